@@ -1,0 +1,18 @@
+//! Everything of IRON that needs no neural network: cameras and rays, IRON datasets, images,
+//! the Mitsuba 0.6 rough-plastic BRDF with its transmittance tables, geometry (meshes, marching
+//! cubes, BVH queries, Chamfer), metrics, the CPU reference renderer and the synthetic scenes.
+//!
+//! Conventions used throughout: world units are the normalized scene (object inside the unit
+//! sphere), cameras follow OpenCV (x right, y down, z forward), pixel (i, j) has its centre at
+//! (i + 0.5, j + 0.5), and images in memory are **linear** radiance unless a name says otherwise.
+
+pub mod brdf;
+pub mod camera;
+pub mod dataset;
+pub mod geometry;
+pub mod image;
+pub mod metrics;
+pub mod render;
+pub mod synth;
+
+pub use glam::{DMat3, DMat4, DVec2, DVec3};

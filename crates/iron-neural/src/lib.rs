@@ -1,0 +1,4 @@
+//! Neural fields, volume and surface renderers and the two IRON training stages (candle).
+//!
+//! Empty until the stage-1 issue: the foundation (`iron-core`) comes first, and `iron-core`
+//! never depends on this crate or on candle.
