@@ -16,3 +16,21 @@ pub mod render;
 pub mod synth;
 
 pub use glam::{DMat3, DMat4, DVec2, DVec3};
+
+/// Helpers for the test suites of this workspace.
+#[doc(hidden)]
+pub mod testing {
+    use std::path::PathBuf;
+
+    /// `../shared/reference` beside the checkout (Mitsuba conformance data; see its README).
+    /// Panics with a clear message when it is missing: conformance tests never skip silently.
+    pub fn reference_dir() -> PathBuf {
+        let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/reference");
+        assert!(
+            dir.join("README.md").is_file(),
+            "reference data not found at {} (expected ../shared/reference beside the checkout)",
+            dir.display()
+        );
+        dir
+    }
+}
