@@ -85,12 +85,25 @@ impl Camera {
                  (expected an orthonormal rotation with det +1; scale or reflection is not allowed)"
             );
         }
-        Ok(Self { width, height, k: kmat, rotation, translation: m.w_axis.truncate() })
+        Ok(Self {
+            width,
+            height,
+            k: kmat,
+            rotation,
+            translation: m.w_axis.truncate(),
+        })
     }
 
     /// A camera at `eye` looking at `target`, with `up` roughly the world's up direction (the
     /// image's y axis points away from it), horizontal field of view `fov_x_deg`.
-    pub fn look_at(eye: DVec3, target: DVec3, up: DVec3, fov_x_deg: f64, width: u32, height: u32) -> Self {
+    pub fn look_at(
+        eye: DVec3,
+        target: DVec3,
+        up: DVec3,
+        fov_x_deg: f64,
+        width: u32,
+        height: u32,
+    ) -> Self {
         let z = (target - eye).normalize();
         let mut x = z.cross(up);
         if x.length_squared() < 1e-12 {
@@ -105,7 +118,13 @@ impl Camera {
             DVec3::new(0.0, fx, 0.0),
             DVec3::new(0.5 * width as f64, 0.5 * height as f64, 1.0),
         );
-        Self { width, height, k, rotation, translation: -(rotation * eye) }
+        Self {
+            width,
+            height,
+            k,
+            rotation,
+            translation: -(rotation * eye),
+        }
     }
 
     /// Row-major 4x4 K as stored in `cam_dict_norm.json`.
@@ -133,7 +152,10 @@ impl Camera {
     /// World-space ray through the continuous image point `(u, v)` (pixel centres at +0.5).
     pub fn ray(&self, u: f64, v: f64) -> Ray {
         let d_cam = self.k.inverse() * DVec3::new(u, v, 1.0);
-        Ray { origin: self.center(), dir: (self.rotation.transpose() * d_cam).normalize() }
+        Ray {
+            origin: self.center(),
+            dir: (self.rotation.transpose() * d_cam).normalize(),
+        }
     }
 
     /// Ray through the centre of pixel (column `i`, row `j`).
@@ -163,7 +185,14 @@ mod tests {
     use super::*;
 
     fn cam() -> Camera {
-        Camera::look_at(DVec3::new(1.0, -2.0, 2.5), DVec3::ZERO, DVec3::Z, 40.0, 64, 48)
+        Camera::look_at(
+            DVec3::new(1.0, -2.0, 2.5),
+            DVec3::ZERO,
+            DVec3::Z,
+            40.0,
+            64,
+            48,
+        )
     }
 
     #[test]
@@ -192,7 +221,14 @@ mod tests {
     fn opencv_axes_y_down() {
         // A camera looking along +x from the origin side with world z up: image y grows downwards,
         // so a point above the target projects to a smaller row.
-        let c = Camera::look_at(DVec3::new(-3.0, 0.0, 0.0), DVec3::ZERO, DVec3::Z, 60.0, 32, 32);
+        let c = Camera::look_at(
+            DVec3::new(-3.0, 0.0, 0.0),
+            DVec3::ZERO,
+            DVec3::Z,
+            60.0,
+            32,
+            32,
+        );
         let (up, _) = c.project(DVec3::new(0.0, 0.0, 0.5)).unwrap();
         assert!(up.y < 16.0);
         // x right: world -y is to the right when looking along +x with z up.
@@ -206,13 +242,28 @@ mod tests {
         let k = c.k_row_major();
         let mut w = c.w2c_row_major();
         w[0] *= 2.0;
-        assert!(Camera::from_iron(&k, &w, 64, 48).unwrap_err().to_string().contains("not rigid"));
+        assert!(
+            Camera::from_iron(&k, &w, 64, 48)
+                .unwrap_err()
+                .to_string()
+                .contains("not rigid")
+        );
         let zero = [0.0; 16];
         let mut z = zero;
         z[15] = 1.0;
-        assert!(Camera::from_iron(&k, &z, 64, 48).unwrap_err().to_string().contains("not invertible"));
+        assert!(
+            Camera::from_iron(&k, &z, 64, 48)
+                .unwrap_err()
+                .to_string()
+                .contains("not invertible")
+        );
         let mut n = c.w2c_row_major();
         n[3] = f64::NAN;
-        assert!(Camera::from_iron(&k, &n, 64, 48).unwrap_err().to_string().contains("non-finite"));
+        assert!(
+            Camera::from_iron(&k, &n, 64, 48)
+                .unwrap_err()
+                .to_string()
+                .contains("non-finite")
+        );
     }
 }

@@ -16,7 +16,12 @@ pub struct Image {
 impl Image {
     /// A black image.
     pub fn new(width: usize, height: usize, channels: usize) -> Self {
-        Self { width, height, channels, data: vec![0.0; width * height * channels] }
+        Self {
+            width,
+            height,
+            channels,
+            data: vec![0.0; width * height * channels],
+        }
     }
 
     /// Index of the first channel of pixel (column `x`, row `y`) in `data`.

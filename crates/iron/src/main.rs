@@ -10,7 +10,11 @@ use clap::{Parser, Subcommand};
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 #[derive(Parser)]
-#[command(name = "iron", version, about = "IRON inverse rendering: flash photos to a relightable, textured 3D asset")]
+#[command(
+    name = "iron",
+    version,
+    about = "IRON inverse rendering: flash photos to a relightable, textured 3D asset"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -38,7 +42,9 @@ fn set_flush_to_zero() {
 
 fn main() {
     set_flush_to_zero();
-    let _ = rayon::ThreadPoolBuilder::new().start_handler(|_| set_flush_to_zero()).build_global();
+    let _ = rayon::ThreadPoolBuilder::new()
+        .start_handler(|_| set_flush_to_zero())
+        .build_global();
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Chamfer(a) => commands::chamfer::run(a),

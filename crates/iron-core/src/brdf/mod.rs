@@ -14,6 +14,10 @@ pub struct Material {
 
 impl Default for Material {
     fn default() -> Self {
-        Self { diffuse: [0.5; 3], specular: [1.0; 3], roughness: 0.3 }
+        Self {
+            diffuse: [0.5; 3],
+            specular: [1.0; 3],
+            roughness: 0.3,
+        }
     }
 }

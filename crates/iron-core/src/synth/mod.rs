@@ -1,1 +1,8 @@
-//! placeholder
+//! Synthetic flash-photo datasets with ground truth: built-in scenes, camera layouts and the
+//! dataset generator behind `iron synth`.
+
+pub mod cameras;
+pub mod scenes;
+
+pub use cameras::{CameraRig, Layout};
+pub use scenes::{SyntheticScene, builtin_scenes, scene_by_name};
