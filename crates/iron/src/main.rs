@@ -22,6 +22,10 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Run the main job on the built-in demo scene.
+    Demo(commands::demo::DemoArgs),
+    /// Render a synthetic flash-photo dataset with ground truth.
+    Synth(commands::synth::SynthArgs),
     /// Compute the Chamfer L1 distance between two meshes (IRON's protocol).
     Chamfer(commands::chamfer::ChamferArgs),
 }
@@ -47,6 +51,8 @@ fn main() {
         .build_global();
     let cli = Cli::parse();
     let result = match &cli.command {
+        Command::Demo(a) => commands::demo::run(a),
+        Command::Synth(a) => commands::synth::run(a).map(|_| ()),
         Command::Chamfer(a) => commands::chamfer::run(a),
     };
     if let Err(e) = result {

@@ -2,7 +2,11 @@
 //! dataset generator behind `iron synth`.
 
 pub mod cameras;
+pub mod generate;
 pub mod scenes;
 
 pub use cameras::{CameraRig, Layout};
 pub use scenes::{SyntheticScene, builtin_scenes, scene_by_name};
+
+
+pub use generate::{GroundTruth, SynthSettings, scene_mesh, write_camera_split, write_dataset};

@@ -1,3 +1,6 @@
 //! One module per subcommand: its clap arguments and its `run`.
 
 pub mod chamfer;
+pub mod demo;
+pub mod progress;
+pub mod synth;

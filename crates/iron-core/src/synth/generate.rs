@@ -1,0 +1,239 @@
+//! The dataset generator behind `iron synth`: ground-truth meshes of the built-in scenes and
+//! flash-photo datasets rendered from them with the reference renderer.
+
+use super::cameras::CameraRig;
+use super::scenes::SyntheticScene;
+use crate::brdf::Material;
+use crate::camera::Camera;
+use crate::dataset::{View, WriteOptions, write_light, write_split};
+use crate::geometry::TriMesh;
+use crate::geometry::components::largest_component;
+use crate::geometry::marching_cubes::{marching_cubes, sample_grid};
+use crate::geometry::ply::write_ply;
+use crate::image::{ExrPrecision, Image, write_exr};
+use crate::render::{Light, MaterialSource, RenderSettings, Rendering, Scene};
+use anyhow::{Context, Result, bail};
+use glam::DVec3;
+use rayon::prelude::*;
+use std::path::Path;
+
+/// Step of the central differences that give ground-truth normals from an SDF.
+const NORMAL_STEP: f64 = 1e-5;
+
+/// The ground-truth mesh of a built-in scene: marching cubes of its SDF over [-1, 1]^3 at the
+/// scene's resolution, largest component, normals from the SDF gradient, per-vertex materials.
+pub fn scene_mesh(scene: &dyn SyntheticScene) -> Result<TriMesh> {
+    let res = scene.mesh_resolution();
+    let grid = sample_grid(|p| scene.sdf(p), DVec3::splat(-1.0), DVec3::splat(1.0), res);
+    let mesh = largest_component(&marching_cubes(&grid, 0.0));
+    if mesh.triangles.is_empty() {
+        bail!("scene '{}' produced an empty mesh at resolution {res}", scene.name());
+    }
+    let normals: Vec<DVec3> = mesh
+        .positions
+        .par_iter()
+        .map(|&p| {
+            let d = |e: DVec3| scene.sdf(p + e * NORMAL_STEP) - scene.sdf(p - e * NORMAL_STEP);
+            DVec3::new(d(DVec3::X), d(DVec3::Y), d(DVec3::Z)).normalize_or(DVec3::Y)
+        })
+        .collect();
+    let materials = mesh.positions.par_iter().map(|&p| scene.material(p)).collect();
+    Ok(TriMesh { normals: Some(normals), materials: Some(materials), ..mesh })
+}
+
+/// What a synthetic dataset is rendered from.
+pub struct GroundTruth {
+    /// The renderable mesh with its materials.
+    pub scene: Scene,
+    /// The materials, as given (for `gt_materials.json`).
+    pub materials: MaterialSource,
+    /// Where the ground truth came from (`builtin:blob`, a mesh path, ...).
+    pub source: String,
+    /// Human-readable description.
+    pub description: String,
+}
+
+impl GroundTruth {
+    /// Ground truth of a built-in scene (per-vertex materials on its marching-cubes mesh).
+    pub fn builtin(scene: &dyn SyntheticScene) -> Result<Self> {
+        let mesh = scene_mesh(scene)?;
+        Ok(Self {
+            scene: Scene::new(mesh, MaterialSource::PerVertex)?,
+            materials: MaterialSource::PerVertex,
+            source: format!("builtin:{}", scene.name()),
+            description: scene.description().to_string(),
+        })
+    }
+
+    /// Ground truth from a user mesh: its per-vertex materials when it has them and no
+    /// constant material is forced, else `constant`.
+    pub fn from_mesh(mesh: TriMesh, constant: Option<Material>, source: &str) -> Result<Self> {
+        let materials = match (constant, &mesh.materials) {
+            (Some(m), _) => MaterialSource::Constant(m),
+            (None, Some(_)) => MaterialSource::PerVertex,
+            (None, None) => MaterialSource::Constant(Material::default()),
+        };
+        let description = match &materials {
+            MaterialSource::Constant(m) => format!("mesh {source} with constant material {m:?}"),
+            _ => format!("mesh {source} with its per-vertex materials"),
+        };
+        Ok(Self {
+            scene: Scene::new(mesh, materials.clone())?,
+            materials,
+            source: source.to_string(),
+            description,
+        })
+    }
+}
+
+/// Settings of a synthetic dataset.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct SynthSettings {
+    pub rig: CameraRig,
+    pub train_views: usize,
+    pub test_views: usize,
+    /// Flash intensity (`light.txt`).
+    pub light: f64,
+    /// Supersampling per axis of the colour images (AOVs use the pixel centre).
+    pub samples_per_axis: u32,
+}
+
+/// Renders a set of cameras with the flash; calls `progress` after each view.
+pub fn render_views(
+    gt: &GroundTruth,
+    cameras: &[(String, Camera)],
+    light: f64,
+    samples_per_axis: u32,
+    progress: &(dyn Fn() + Sync),
+) -> Vec<Rendering> {
+    let settings = RenderSettings { samples_per_axis };
+    cameras
+        .iter()
+        .map(|(_, c)| {
+            let r = gt.scene.render(c, &Light::flash(light), &settings);
+            progress();
+            r
+        })
+        .collect()
+}
+
+fn views_of(cameras: &[(String, Camera)], renders: &[Rendering]) -> Vec<View> {
+    cameras
+        .iter()
+        .zip(renders)
+        .map(|((name, camera), r)| View {
+            name: name.clone(),
+            camera: camera.clone(),
+            image: r.color.clone(),
+            mask: Some(r.aovs.mask.clone()),
+        })
+        .collect()
+}
+
+/// Writes the per-view ground-truth AOVs of a split as linear EXR files `aov/<stem>_<aov>.exr`.
+pub fn write_aovs(dir: &Path, cameras: &[(String, Camera)], renders: &[Rendering]) -> Result<()> {
+    let aov_dir = dir.join("aov");
+    std::fs::create_dir_all(&aov_dir).with_context(|| format!("cannot create {}", aov_dir.display()))?;
+    cameras.par_iter().zip(renders).try_for_each(|((name, _), r)| {
+        let stem = name.trim_end_matches(".png");
+        let a = &r.aovs;
+        let maps: [(&str, &Image); 8] = [
+            ("mask", &a.mask),
+            ("depth", &a.depth),
+            ("normal", &a.normal),
+            ("diffuse_albedo", &a.diffuse_albedo),
+            ("specular_albedo", &a.specular_albedo),
+            ("roughness", &a.roughness),
+            ("diffuse", &a.diffuse),
+            ("specular", &a.specular),
+        ];
+        for (aov, img) in maps {
+            write_exr(aov_dir.join(format!("{stem}_{aov}.exr")), img, ExrPrecision::Float)?;
+        }
+        Ok(())
+    })
+}
+
+fn named(cameras: Vec<Camera>) -> Vec<(String, Camera)> {
+    cameras.into_iter().enumerate().map(|(i, c)| (format!("{i}.png"), c)).collect()
+}
+
+/// Refuses to write into a folder that already holds files unless `force`; with `force`,
+/// removes what a previous synth run wrote there.
+pub fn prepare_output(out: &Path, force: bool) -> Result<()> {
+    if out.exists() {
+        if !out.is_dir() {
+            bail!("{} exists and is not a folder", out.display());
+        }
+        let non_empty = std::fs::read_dir(out)
+            .with_context(|| format!("cannot read {}", out.display()))?
+            .next()
+            .is_some();
+        if non_empty && !force {
+            bail!("{} already exists and is not empty (pass --force to overwrite it)", out.display());
+        }
+        for sub in ["train", "test", "image", "mask", "aov", "image_linear"] {
+            let p = out.join(sub);
+            if p.is_dir() {
+                std::fs::remove_dir_all(&p).with_context(|| format!("cannot remove {}", p.display()))?;
+            }
+        }
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))
+}
+
+/// Writes a complete IRON dataset: `train/` and `test/` splits (images, masks, cameras),
+/// linear EXR copies and ground-truth AOVs of the test views, `light.txt`, `gt_mesh.ply`
+/// (with per-vertex materials when the ground truth has them) and `gt_materials.json`.
+pub fn write_dataset(out: &Path, gt: &GroundTruth, settings: &SynthSettings, progress: &(dyn Fn() + Sync)) -> Result<()> {
+    let train = named(settings.rig.cameras(settings.train_views, 0.0));
+    let test = named(settings.rig.cameras(settings.test_views, 0.5));
+    let train_renders = render_views(gt, &train, settings.light, settings.samples_per_axis, progress);
+    write_split(out.join("train"), &views_of(&train, &train_renders), &WriteOptions::default())?;
+    drop(train_renders);
+    let test_renders = render_views(gt, &test, settings.light, settings.samples_per_axis, progress);
+    let test_options = WriteOptions { linear_copy: Some(ExrPrecision::Float), ..WriteOptions::default() };
+    write_split(out.join("test"), &views_of(&test, &test_renders), &test_options)?;
+    write_aovs(&out.join("test"), &test, &test_renders)?;
+    write_light(out, settings.light)?;
+    let mut mesh = gt.scene.mesh().clone();
+    if let MaterialSource::Constant(m) = &gt.materials {
+        mesh.materials = Some(vec![*m; mesh.positions.len()]);
+    }
+    write_ply(&out.join("gt_mesh.ply"), &mesh)?;
+    write_gt_json(out, gt, settings)
+}
+
+fn write_gt_json(out: &Path, gt: &GroundTruth, settings: &SynthSettings) -> Result<()> {
+    let materials = match &gt.materials {
+        MaterialSource::Constant(m) => serde_json::json!({ "type": "constant", "value": m }),
+        MaterialSource::PerVertex => serde_json::json!({ "type": "per_vertex", "file": "gt_mesh.ply" }),
+        MaterialSource::Textured(_) => serde_json::json!({ "type": "textured" }),
+    };
+    let json = serde_json::json!({
+        "source": gt.source,
+        "description": gt.description,
+        "bsdf": "mitsuba 0.6 roughplastic (iron)",
+        "distribution": "ggx",
+        "int_ior": 1.49,
+        "ext_ior": 1.000277,
+        "nonlinear": false,
+        "diffuse_convention": "iron",
+        "materials": materials,
+        "light_intensity": settings.light,
+        "light": "point light at each camera centre (collocated flash); no environment",
+        "png_encoding": "uint8(clip(linear^(1/2.2)) * 255 + 0.5)",
+        "aovs": "test/aov/<view>_<aov>.exr: mask, depth (camera z), normal (world, unit), diffuse_albedo, specular_albedo, roughness (GGX alpha), diffuse, specular (linear radiance); from the pixel-centre ray",
+        "settings": settings,
+    });
+    let path = out.join("gt_materials.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&json)? + "\n").with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// Renders exactly the cameras of `cameras` into `out/image/` and `out/mask/` with
+/// `out/cam_dict_norm.json` (and `out/light.txt`).
+pub fn write_camera_split(out: &Path, gt: &GroundTruth, cameras: &[(String, Camera)], light: f64, samples_per_axis: u32, progress: &(dyn Fn() + Sync)) -> Result<()> {
+    let renders = render_views(gt, cameras, light, samples_per_axis, progress);
+    write_split(out, &views_of(cameras, &renders), &WriteOptions::default())?;
+    write_light(out, light)
+}
