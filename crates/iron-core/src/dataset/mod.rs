@@ -1,1 +1,719 @@
-//! placeholder
+//! IRON datasets: reading, validating and writing the layout of METHOD.md §1.
+//!
+//! ```text
+//! SCENE/light.txt                         optional: one float, the flash intensity
+//! SCENE/{train,test}/cam_dict_norm.json   {"<name>.png": {"K": [16], "W2C": [16], "img_size": [W, H]}}
+//! SCENE/{train,test}/image/<name>.png     8- or 16-bit, gamma 2.2 (linear = (v/max)^2.2)
+//! SCENE/{train,test}/image/<name>.exr     or: linear EXR (half or float)
+//! SCENE/{train,test}/mask/<name>.png      optional: 255 = object
+//! ```
+//!
+//! **File rule.** A cam_dict key is `<name>.png` (or `<name>.exr`); its image is
+//! `image/<name>.png` or `image/<name>.exr`, exactly one of the two must exist. Its mask, if the
+//! split has a `mask/` folder, is `mask/<name>.png`. Other folders (e.g. the reference data's
+//! `image_linear/`) are ignored. The key, unchanged, is the view's [`View::name`].
+//!
+//! K and W2C are row-major; W2C maps world to camera in the OpenCV convention (x right, y down,
+//! z forward); see [`crate::camera`]. Images in memory are linear RGB.
+//!
+//! Loading is strict: anything that would silently train on wrong data is an error whose message
+//! names the file and the problem; suspicious but usable geometry (a camera inside the unit
+//! sphere, a camera that does not see the origin) is returned in `warnings` for the caller to
+//! print. The library never prints.
+
+mod cam_dict;
+mod natural;
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, anyhow, bail};
+use rayon::prelude::*;
+
+pub use cam_dict::{format_cam_dict, parse_cam_dict, read_cam_dict, write_cam_dict};
+pub use natural::natural_cmp;
+
+use crate::camera::Camera;
+use crate::image::{ChannelMode, ExrPrecision, Image, PngDepth, extension_lower};
+
+/// File name of the camera dictionary inside a split folder.
+pub const CAM_DICT: &str = "cam_dict_norm.json";
+/// File name of the light intensity inside a scene root.
+pub const LIGHT_FILE: &str = "light.txt";
+
+/// One view: the cam_dict key, its camera, its linear RGB image and optional mask.
+#[derive(Clone, Debug)]
+pub struct View {
+    /// The cam_dict key, e.g. `"12.png"` (also for an EXR image).
+    pub name: String,
+    /// The camera (OpenCV axes, K in pixels).
+    pub camera: Camera,
+    /// Linear RGB radiance, `camera.width` x `camera.height`, 3 channels.
+    pub image: Image,
+    /// One channel, 1.0 = object, 0.0 = background (read as v/255, no gamma).
+    pub mask: Option<Image>,
+}
+
+impl View {
+    /// The name without its `.png` / `.exr` extension: the file stem used in `image/` and `mask/`.
+    pub fn stem(&self) -> &str {
+        key_stem(&self.name).unwrap_or(&self.name)
+    }
+}
+
+/// The views of one split, in natural order of their names ("2.png" before "10.png").
+#[derive(Clone, Debug, Default)]
+pub struct Split {
+    pub views: Vec<View>,
+}
+
+impl Split {
+    /// Number of views.
+    pub fn len(&self) -> usize {
+        self.views.len()
+    }
+
+    /// Whether there are no views.
+    pub fn is_empty(&self) -> bool {
+        self.views.is_empty()
+    }
+
+    /// The view with the given cam_dict key.
+    pub fn get(&self, name: &str) -> Option<&View> {
+        self.views.iter().find(|v| v.name == name)
+    }
+
+    /// Loads and validates a split folder (`cam_dict_norm.json`, `image/`, optional `mask/`).
+    /// Returns the split and its warnings (see the module documentation).
+    pub fn load(dir: impl AsRef<Path>) -> Result<(Split, Vec<String>)> {
+        load_split(dir.as_ref())
+    }
+}
+
+/// An IRON scene: both splits and the optional light intensity.
+#[derive(Clone, Debug)]
+pub struct IronDataset {
+    /// The folder that was loaded (a scene root, or a split folder when loaded as one).
+    pub root: PathBuf,
+    /// The flash intensity of `light.txt`, when present.
+    pub light: Option<f64>,
+    /// The training views.
+    pub train: Split,
+    /// The test views, when the scene has a `test/` split.
+    pub test: Option<Split>,
+    /// Non-fatal problems found while loading, each naming its file (for the CLI to print).
+    pub warnings: Vec<String>,
+}
+
+impl IronDataset {
+    /// Loads a scene root (`train/` required, `test/` and `light.txt` optional) or a single split
+    /// folder (one containing `cam_dict_norm.json`: it becomes `train`, `test` is `None`, and
+    /// `light.txt` is looked up in the folder and then in its parent).
+    pub fn load(path: impl AsRef<Path>) -> Result<IronDataset> {
+        let root = path.as_ref();
+        if !root.is_dir() {
+            bail!("dataset {} is not a folder", root.display());
+        }
+        let mut warnings = Vec::new();
+        if root.join(CAM_DICT).is_file() {
+            let (train, w) = load_split(root)?;
+            warnings.extend(w);
+            let light_file = [root.join(LIGHT_FILE), root.join("..").join(LIGHT_FILE)]
+                .into_iter()
+                .find(|p| p.is_file());
+            let light = light_file.map(read_light).transpose()?;
+            return Ok(IronDataset {
+                root: root.to_path_buf(),
+                light,
+                train,
+                test: None,
+                warnings,
+            });
+        }
+        let train_dir = root.join("train");
+        if !train_dir.join(CAM_DICT).is_file() {
+            bail!(
+                "{} is not an IRON dataset: neither {} nor {} exists",
+                root.display(),
+                root.join(CAM_DICT).display(),
+                train_dir.join(CAM_DICT).display()
+            );
+        }
+        let (train, w) = load_split(&train_dir)?;
+        warnings.extend(w);
+        let test_dir = root.join("test");
+        let test = if test_dir.join(CAM_DICT).is_file() {
+            let (t, w) = load_split(&test_dir)?;
+            warnings.extend(w);
+            Some(t)
+        } else {
+            if test_dir.is_dir() {
+                warnings.push(format!(
+                    "{}: folder without {CAM_DICT}; no test split loaded",
+                    test_dir.display()
+                ));
+            }
+            None
+        };
+        let light_path = root.join(LIGHT_FILE);
+        let light = if light_path.exists() {
+            Some(read_light(&light_path)?)
+        } else {
+            None
+        };
+        Ok(IronDataset {
+            root: root.to_path_buf(),
+            light,
+            train,
+            test,
+            warnings,
+        })
+    }
+
+    /// Writes the scene to `root` in IRON's layout: `train/`, `test/` (if any) and `light.txt`
+    /// (if any), see [`write_split`].
+    pub fn write(&self, root: impl AsRef<Path>, options: &WriteOptions) -> Result<()> {
+        let root = root.as_ref();
+        write_split(root.join("train"), &self.train.views, options)?;
+        if let Some(test) = &self.test {
+            write_split(root.join("test"), &test.views, options)?;
+        }
+        if let Some(l) = self.light {
+            write_light(root, l)?;
+        }
+        Ok(())
+    }
+}
+
+/// Reads `light.txt`: exactly one finite, positive number (surrounding whitespace allowed).
+pub fn read_light(path: impl AsRef<Path>) -> Result<f64> {
+    let path = path.as_ref();
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| anyhow!("cannot read light intensity {}: {e}", path.display()))?;
+    let words: Vec<&str> = text.split_whitespace().collect();
+    if words.len() != 1 {
+        bail!(
+            "{}: expected one number, found {} words",
+            path.display(),
+            words.len()
+        );
+    }
+    let v: f64 = words[0]
+        .parse()
+        .map_err(|e| anyhow!("{}: `{}` is not a number ({e})", path.display(), words[0]))?;
+    if !(v.is_finite() && v > 0.0) {
+        bail!(
+            "{}: light intensity must be finite and positive, found {v}",
+            path.display()
+        );
+    }
+    Ok(v)
+}
+
+/// Writes `root/light.txt` (creating `root`), the flash intensity as one float.
+pub fn write_light(root: impl AsRef<Path>, light: f64) -> Result<()> {
+    let root = root.as_ref();
+    if !(light.is_finite() && light > 0.0) {
+        bail!("light intensity must be finite and positive, got {light}");
+    }
+    std::fs::create_dir_all(root).map_err(|e| anyhow!("cannot create {}: {e}", root.display()))?;
+    let path = root.join(LIGHT_FILE);
+    std::fs::write(&path, format!("{light}\n"))
+        .map_err(|e| anyhow!("cannot write {}: {e}", path.display()))
+}
+
+/// `<stem>` of a key `<stem>.png` / `<stem>.exr` (extension case-insensitive).
+fn key_stem(key: &str) -> Option<&str> {
+    let (stem, ext) = key.rsplit_once('.')?;
+    (matches!(ext.to_ascii_lowercase().as_str(), "png" | "exr") && !stem.is_empty()).then_some(stem)
+}
+
+fn check_key(key: &str) -> Result<&str> {
+    let stem = key_stem(key)
+        .ok_or_else(|| anyhow!("key \"{key}\" must be an image name ending in .png (or .exr)"))?;
+    if key.contains(['/', '\\']) || stem == "." || stem == ".." {
+        bail!("key \"{key}\" must be a plain file name, not a path");
+    }
+    Ok(stem)
+}
+
+/// Files of a folder by stem: stem → file names with a png/exr extension; plus other files.
+struct Listing {
+    by_stem: BTreeMap<String, Vec<String>>,
+    others: Vec<String>,
+}
+
+fn list_images(dir: &Path) -> Result<Listing> {
+    let mut by_stem: BTreeMap<String, Vec<String>> = BTreeMap::new();
+    let mut others = Vec::new();
+    let rd = std::fs::read_dir(dir).map_err(|e| anyhow!("cannot list {}: {e}", dir.display()))?;
+    for entry in rd {
+        let entry = entry.map_err(|e| anyhow!("cannot list {}: {e}", dir.display()))?;
+        let path = entry.path();
+        if !path.is_file() {
+            continue;
+        }
+        let Some(name) = path
+            .file_name()
+            .and_then(|n| n.to_str())
+            .map(str::to_string)
+        else {
+            others.push(path.display().to_string());
+            continue;
+        };
+        if name.starts_with('.') {
+            continue;
+        }
+        match (
+            extension_lower(&path).as_deref(),
+            path.file_stem().and_then(|s| s.to_str()),
+        ) {
+            (Some("png" | "exr"), Some(stem)) => {
+                by_stem.entry(stem.to_string()).or_default().push(name)
+            }
+            _ => others.push(name),
+        }
+    }
+    Ok(Listing { by_stem, others })
+}
+
+fn list_names(v: &[String]) -> String {
+    const SHOWN: usize = 5;
+    let mut s = v
+        .iter()
+        .take(SHOWN)
+        .map(|n| format!("\"{n}\""))
+        .collect::<Vec<_>>()
+        .join(", ");
+    if v.len() > SHOWN {
+        s.push_str(&format!(" and {} more", v.len() - SHOWN));
+    }
+    s
+}
+
+struct Pending {
+    key: String,
+    camera: Camera,
+    image: PathBuf,
+    mask: Option<PathBuf>,
+}
+
+fn load_split(dir: &Path) -> Result<(Split, Vec<String>)> {
+    let dict_path = dir.join(CAM_DICT);
+    let cams = read_cam_dict(&dict_path)?;
+    let mut warnings = Vec::new();
+
+    let image_dir = dir.join("image");
+    if !image_dir.is_dir() {
+        bail!(
+            "{}: missing image folder {}",
+            dir.display(),
+            image_dir.display()
+        );
+    }
+    let images = list_images(&image_dir)?;
+    for o in &images.others {
+        warnings.push(format!(
+            "{}: ignored file \"{o}\" (not .png or .exr)",
+            image_dir.display()
+        ));
+    }
+    let mask_dir = dir.join("mask");
+    let masks = if mask_dir.is_dir() {
+        Some(list_images(&mask_dir)?)
+    } else {
+        None
+    };
+
+    let mut stems = BTreeSet::new();
+    let mut missing = Vec::new();
+    let mut ambiguous = Vec::new();
+    let mut missing_masks = Vec::new();
+    let mut pending = Vec::with_capacity(cams.len());
+    for (key, camera) in cams {
+        let stem = check_key(&key)
+            .with_context(|| format!("{}", dict_path.display()))?
+            .to_string();
+        if !stems.insert(stem.clone()) {
+            bail!(
+                "{}: two keys have the same file stem \"{stem}\"",
+                dict_path.display()
+            );
+        }
+        let candidates: Vec<&String> = images
+            .by_stem
+            .get(&stem)
+            .map(|v| {
+                v.iter()
+                    .filter(|n| matches!(ext_of(n).as_str(), "png" | "exr"))
+                    .collect()
+            })
+            .unwrap_or_default();
+        let image = match candidates.as_slice() {
+            [] => {
+                missing.push(key.clone());
+                continue;
+            }
+            [one] => image_dir.join(one),
+            _ => {
+                ambiguous.push(key.clone());
+                continue;
+            }
+        };
+        let mask = match &masks {
+            None => None,
+            Some(m) => {
+                let file = m
+                    .by_stem
+                    .get(&stem)
+                    .and_then(|v| v.iter().find(|n| ext_of(n) == "png"))
+                    .map(|n| mask_dir.join(n));
+                if file.is_none() {
+                    missing_masks.push(key.clone());
+                }
+                file
+            }
+        };
+        pending.push(Pending {
+            key,
+            camera,
+            image,
+            mask,
+        });
+    }
+    if !missing.is_empty() {
+        bail!(
+            "{}: {} camera key(s) without an image in {} (expected <name>.png or <name>.exr): {}",
+            dict_path.display(),
+            missing.len(),
+            image_dir.display(),
+            list_names(&missing)
+        );
+    }
+    if !ambiguous.is_empty() {
+        bail!(
+            "{}: both a .png and an .exr image exist for key(s) {}; keep one",
+            image_dir.display(),
+            list_names(&ambiguous)
+        );
+    }
+    let extra: Vec<String> = images
+        .by_stem
+        .iter()
+        .filter(|(s, _)| !stems.contains(*s))
+        .flat_map(|(_, v)| v.iter().cloned())
+        .collect();
+    if !extra.is_empty() {
+        bail!(
+            "{}: {} image(s) without a camera in {}: {}",
+            image_dir.display(),
+            extra.len(),
+            dict_path.display(),
+            list_names(&extra)
+        );
+    }
+    if let Some(m) = &masks {
+        if !missing_masks.is_empty() {
+            warnings.push(format!(
+                "{}: no mask for {} of {} views: {}",
+                mask_dir.display(),
+                missing_masks.len(),
+                pending.len(),
+                list_names(&missing_masks)
+            ));
+        }
+        let extra: Vec<String> = m
+            .by_stem
+            .iter()
+            .filter(|(s, _)| !stems.contains(*s))
+            .flat_map(|(_, v)| v.iter().cloned())
+            .collect();
+        if !extra.is_empty() {
+            warnings.push(format!(
+                "{}: ignored {} mask(s) without a camera: {}",
+                mask_dir.display(),
+                extra.len(),
+                list_names(&extra)
+            ));
+        }
+    }
+
+    let loaded: Vec<Result<View>> = pending.into_par_iter().map(load_view).collect();
+    let mut views = Vec::with_capacity(loaded.len());
+    let mut errors = Vec::new();
+    for r in loaded {
+        match r {
+            Ok(v) => views.push(v),
+            Err(e) => errors.push(e),
+        }
+    }
+    if let Some(first) = errors.first() {
+        let more = if errors.len() > 1 {
+            format!(" (and {} more view(s) failed)", errors.len() - 1)
+        } else {
+            String::new()
+        };
+        bail!("{first:#}{more}");
+    }
+    for v in &views {
+        warnings.extend(camera_warnings(&dict_path, &v.name, &v.camera));
+    }
+    Ok((Split { views }, warnings))
+}
+
+fn ext_of(name: &str) -> String {
+    extension_lower(Path::new(name)).unwrap_or_default()
+}
+
+fn load_view(p: Pending) -> Result<View> {
+    let (w, h) = (p.camera.width as usize, p.camera.height as usize);
+    let image = crate::image::read_image(&p.image, ChannelMode::Rgb)?;
+    if image.size() != (w, h) {
+        bail!(
+            "{}: image is {}x{} but img_size of \"{}\" is {w}x{h}",
+            p.image.display(),
+            image.width,
+            image.height,
+            p.key
+        );
+    }
+    if let Some((x, y, c, v)) = image.first_non_finite() {
+        bail!(
+            "{}: non-finite value {v} at pixel ({x}, {y}) channel {c}",
+            p.image.display()
+        );
+    }
+    let mask = match &p.mask {
+        None => None,
+        Some(path) => {
+            let m = crate::image::read_mask(path)?;
+            if m.size() != (w, h) {
+                bail!(
+                    "{}: mask is {}x{} but img_size of \"{}\" is {w}x{h}",
+                    path.display(),
+                    m.width,
+                    m.height,
+                    p.key
+                );
+            }
+            Some(m)
+        }
+    };
+    Ok(View {
+        name: p.key,
+        camera: p.camera,
+        image,
+        mask,
+    })
+}
+
+/// Geometry warnings for one camera: its centre inside the unit sphere (the object's bound), or
+/// the origin (the object's centre) behind it or projecting outside the image.
+pub fn camera_warnings(file: &Path, key: &str, cam: &Camera) -> Vec<String> {
+    let mut w = Vec::new();
+    let d = cam.center().length();
+    if d < 1.0 {
+        w.push(format!(
+            "{}: camera \"{key}\" has its centre at distance {d:.4} from the origin, inside the \
+             unit sphere that should bound the object",
+            file.display()
+        ));
+    }
+    match cam.project(glam::DVec3::ZERO) {
+        None => w.push(format!(
+            "{}: camera \"{key}\" does not see the origin (it lies behind the camera)",
+            file.display()
+        )),
+        Some((q, _)) => {
+            if !(q.x >= 0.0 && q.y >= 0.0 && q.x < cam.width as f64 && q.y < cam.height as f64) {
+                w.push(format!(
+                    "{}: camera \"{key}\" does not see the origin (it projects to ({:.1}, {:.1}), \
+                     outside the {}x{} image)",
+                    file.display(),
+                    q.x,
+                    q.y,
+                    cam.width,
+                    cam.height
+                ));
+            }
+        }
+    }
+    w
+}
+
+/// How [`write_split`] stores images.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ImageFileFormat {
+    /// `image/<name>.png`, gamma 2.2 at the given depth.
+    Png(PngDepth),
+    /// `image/<name>.exr`, linear.
+    Exr(ExrPrecision),
+}
+
+/// Options of [`write_split`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct WriteOptions {
+    /// Format of the training input in `image/` (default: 8-bit PNG, like IRON's data).
+    pub image: ImageFileFormat,
+    /// Also write linear copies `image_linear/<name>.exr` (the reference data's convention; the
+    /// loader ignores that folder). Default: none.
+    pub linear_copy: Option<ExrPrecision>,
+}
+
+impl Default for WriteOptions {
+    fn default() -> Self {
+        Self {
+            image: ImageFileFormat::Png(PngDepth::Eight),
+            linear_copy: None,
+        }
+    }
+}
+
+/// Writes one split folder in IRON's layout: `cam_dict_norm.json` (views in the given order),
+/// `image/<stem>.png|exr`, `mask/<stem>.png` for views that have a mask, and optional
+/// `image_linear/<stem>.exr`. Creates the folders; files are written in parallel.
+///
+/// A view's name is its cam_dict key: `"<stem>.png"` (a name without `.png`/`.exr` gets `.png`
+/// appended). Fails before writing anything when names are invalid or repeated, an image or
+/// mask does not match its camera's size, an image has other than 1 or 3 channels, an EXR would
+/// store non-finite values, or `image/` / `mask/` already hold image files that are not
+/// overwritten (they would make the dataset invalid: remove them first).
+pub fn write_split(dir: impl AsRef<Path>, views: &[View], options: &WriteOptions) -> Result<()> {
+    let dir = dir.as_ref();
+    let mut keys = Vec::with_capacity(views.len());
+    let mut stems = BTreeSet::new();
+    for v in views {
+        let key = if key_stem(&v.name).is_some() {
+            v.name.clone()
+        } else {
+            format!("{}.png", v.name)
+        };
+        let stem = check_key(&key).with_context(|| format!("cannot write {}", dir.display()))?;
+        if !stems.insert(stem.to_string()) {
+            bail!("cannot write {}: two views named \"{stem}\"", dir.display());
+        }
+        let size = (v.camera.width as usize, v.camera.height as usize);
+        if v.image.size() != size {
+            bail!(
+                "cannot write {}: view \"{key}\" has a {}x{} image for a {}x{} camera",
+                dir.display(),
+                v.image.width,
+                v.image.height,
+                size.0,
+                size.1
+            );
+        }
+        if !matches!(v.image.channels, 1 | 3) {
+            bail!(
+                "cannot write {}: view \"{key}\" has {} channels (expected 1 or 3)",
+                dir.display(),
+                v.image.channels
+            );
+        }
+        if let Some(m) = &v.mask {
+            if m.size() != size {
+                bail!(
+                    "cannot write {}: view \"{key}\" has a {}x{} mask for a {}x{} camera",
+                    dir.display(),
+                    m.width,
+                    m.height,
+                    size.0,
+                    size.1
+                );
+            }
+        }
+        let needs_finite =
+            matches!(options.image, ImageFileFormat::Exr(_)) || options.linear_copy.is_some();
+        if needs_finite {
+            if let Some((x, y, c, val)) = v.image.first_non_finite() {
+                bail!(
+                    "cannot write {}: view \"{key}\" has non-finite value {val} at ({x}, {y}) channel {c}",
+                    dir.display()
+                );
+            }
+        }
+        keys.push(key);
+    }
+    if views.is_empty() {
+        bail!("cannot write {}: no views", dir.display());
+    }
+    let image_ext = match options.image {
+        ImageFileFormat::Png(_) => "png",
+        ImageFileFormat::Exr(_) => "exr",
+    };
+    let stems_vec: Vec<String> = keys
+        .iter()
+        .map(|k| key_stem(k).unwrap_or(k).to_string())
+        .collect();
+    let image_dir = dir.join("image");
+    let mask_dir = dir.join("mask");
+    let linear_dir = dir.join("image_linear");
+    for (folder, ext, wanted) in [
+        (&image_dir, image_ext, true),
+        (&mask_dir, "png", views.iter().any(|v| v.mask.is_some())),
+    ] {
+        if folder.is_dir() {
+            let listing = list_images(folder)?;
+            let stray: Vec<String> = listing
+                .by_stem
+                .iter()
+                .flat_map(|(s, names)| {
+                    names
+                        .iter()
+                        .filter(|n| !(wanted && stems.contains(s) && **n == format!("{s}.{ext}")))
+                        .cloned()
+                        .collect::<Vec<_>>()
+                })
+                .collect();
+            if !stray.is_empty() {
+                bail!(
+                    "cannot write {}: {} already holds image file(s) this split would not \
+                     overwrite: {}",
+                    dir.display(),
+                    folder.display(),
+                    list_names(&stray)
+                );
+            }
+        }
+    }
+    let mut folders = vec![&image_dir];
+    if views.iter().any(|v| v.mask.is_some()) {
+        folders.push(&mask_dir);
+    }
+    if options.linear_copy.is_some() {
+        folders.push(&linear_dir);
+    }
+    for f in folders {
+        std::fs::create_dir_all(f).map_err(|e| anyhow!("cannot create {}: {e}", f.display()))?;
+    }
+    write_cam_dict(
+        dir.join(CAM_DICT),
+        keys.iter()
+            .map(String::as_str)
+            .zip(views.iter().map(|v| &v.camera)),
+    )?;
+    views
+        .par_iter()
+        .zip(stems_vec.par_iter())
+        .try_for_each(|(v, stem)| -> Result<()> {
+            let rgb;
+            let img = if v.image.channels == 3 {
+                &v.image
+            } else {
+                rgb = v.image.to_rgb();
+                &rgb
+            };
+            let path = image_dir.join(format!("{stem}.{image_ext}"));
+            match options.image {
+                ImageFileFormat::Png(depth) => crate::image::write_png(&path, img, depth)?,
+                ImageFileFormat::Exr(p) => crate::image::write_exr(&path, img, p)?,
+            }
+            if let Some(m) = &v.mask {
+                crate::image::write_mask(mask_dir.join(format!("{stem}.png")), m)?;
+            }
+            if let Some(p) = options.linear_copy {
+                crate::image::write_exr(linear_dir.join(format!("{stem}.exr")), img, p)?;
+            }
+            Ok(())
+        })
+}
