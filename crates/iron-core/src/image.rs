@@ -23,9 +23,14 @@ pub const GAMMA: f32 = 2.2;
 /// colour images; masks are 0/1; depth in world units).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Image {
+    /// Columns (pixels).
     pub width: usize,
+    /// Rows (pixels); row 0 is the top of the image (OpenCV y down).
     pub height: usize,
+    /// Interleaved values per pixel (3 for RGB, 1 for masks and depth).
     pub channels: usize,
+    /// `height * width * channels` values, row-major: pixel (x, y) channel c at
+    /// `(y * width + x) * channels + c`.
     pub data: Vec<f32>,
 }
 
@@ -333,8 +338,9 @@ fn read_png_raw(path: &Path, mode: ChannelMode) -> Result<RawPng> {
 pub fn read_png(path: impl AsRef<Path>, mode: ChannelMode) -> Result<Image> {
     let path = path.as_ref();
     let raw = read_png_raw(path, mode)?;
+    // Computed in f64 (2.2 exactly, not the f32 GAMMA) and rounded once.
     let lut: Vec<f32> = (0..=raw.max)
-        .map(|v| ((v as f64 / raw.max as f64).powf(GAMMA as f64)) as f32)
+        .map(|v| ((v as f64 / raw.max as f64).powf(2.2f64)) as f32)
         .collect();
     let data = raw.values.iter().map(|&v| lut[v as usize]).collect();
     Image::from_data(raw.width, raw.height, raw.channels, data)

@@ -54,7 +54,10 @@ fn scene(root: &Path) {
 }
 
 fn load_err(root: &Path) -> String {
-    let msg = format!("{:#}", IronDataset::load(root).expect_err("loading should fail"));
+    let msg = format!(
+        "{:#}",
+        IronDataset::load(root).expect_err("loading should fail")
+    );
     eprintln!("{msg}");
     msg
 }

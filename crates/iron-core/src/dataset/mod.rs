@@ -19,7 +19,9 @@
 //! Loading is strict: anything that would silently train on wrong data is an error whose message
 //! names the file and the problem; suspicious but usable geometry (a camera inside the unit
 //! sphere, a camera that does not see the origin) is returned in `warnings` for the caller to
-//! print. The library never prints.
+//! print. The library never prints. Errors carry context: print them with `{:#}` (anyhow's
+//! alternate format) to get the whole chain, e.g. `train/cam_dict_norm.json: camera "3.png":
+//! W2C is not rigid: ...`.
 
 mod cam_dict;
 mod natural;
@@ -64,6 +66,7 @@ impl View {
 /// The views of one split, in natural order of their names ("2.png" before "10.png").
 #[derive(Clone, Debug, Default)]
 pub struct Split {
+    /// The views, sorted with [`natural_cmp`] on their names.
     pub views: Vec<View>,
 }
 
@@ -610,27 +613,26 @@ pub fn write_split(dir: impl AsRef<Path>, views: &[View], options: &WriteOptions
                 v.image.channels
             );
         }
-        if let Some(m) = &v.mask {
-            if m.size() != size {
-                bail!(
-                    "cannot write {}: view \"{key}\" has a {}x{} mask for a {}x{} camera",
-                    dir.display(),
-                    m.width,
-                    m.height,
-                    size.0,
-                    size.1
-                );
-            }
+        if let Some(m) = &v.mask
+            && m.size() != size
+        {
+            bail!(
+                "cannot write {}: view \"{key}\" has a {}x{} mask for a {}x{} camera",
+                dir.display(),
+                m.width,
+                m.height,
+                size.0,
+                size.1
+            );
         }
         let needs_finite =
             matches!(options.image, ImageFileFormat::Exr(_)) || options.linear_copy.is_some();
-        if needs_finite {
-            if let Some((x, y, c, val)) = v.image.first_non_finite() {
-                bail!(
-                    "cannot write {}: view \"{key}\" has non-finite value {val} at ({x}, {y}) channel {c}",
-                    dir.display()
-                );
-            }
+        if needs_finite && let Some((x, y, c, val)) = v.image.first_non_finite() {
+            bail!(
+                "cannot write {}: view \"{key}\" has non-finite value {val} at ({x}, {y}) \
+                 channel {c}",
+                dir.display()
+            );
         }
         keys.push(key);
     }

@@ -34,20 +34,19 @@ fn check_inputs(a: &Image, b: &Image, mask: Option<&Image>, what: &str) -> Resul
     if a.len_pixels() == 0 || a.channels == 0 {
         bail!("{what}: empty image");
     }
-    if let Some(m) = mask {
-        if m.size() != a.size()
+    if let Some(m) = mask
+        && (m.size() != a.size()
             || m.channels == 0
-            || m.data.len() != m.width * m.height * m.channels
-        {
-            bail!(
-                "{what}: mask is {}x{}x{}, images are {}x{}",
-                m.width,
-                m.height,
-                m.channels,
-                a.width,
-                a.height
-            );
-        }
+            || m.data.len() != m.width * m.height * m.channels)
+    {
+        bail!(
+            "{what}: mask is {}x{}x{}, images are {}x{}",
+            m.width,
+            m.height,
+            m.channels,
+            a.width,
+            a.height
+        );
     }
     if let Some((x, y, c, v)) = a.first_non_finite() {
         bail!("{what}: first image has non-finite value {v} at ({x}, {y}) channel {c}");

@@ -25,7 +25,9 @@ pub struct SsimOptions {
     pub window: usize,
     /// Standard deviation of the Gaussian weights, in pixels.
     pub sigma: f64,
+    /// Luminance stabilizer: C1 = (k1 · data_range)².
     pub k1: f64,
+    /// Contrast stabilizer: C2 = (k2 · data_range)².
     pub k2: f64,
     /// Dynamic range L of the values (1 for images in [0, 1]).
     pub data_range: f64,
@@ -55,7 +57,7 @@ impl SsimOptions {
     }
 
     fn check(&self) -> Result<()> {
-        if self.window == 0 || self.window % 2 == 0 {
+        if self.window == 0 || self.window.is_multiple_of(2) {
             bail!("SSIM: window must be odd, got {}", self.window);
         }
         if !(self.sigma > 0.0 && self.sigma.is_finite()) {
