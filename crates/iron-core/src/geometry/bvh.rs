@@ -45,6 +45,9 @@ pub struct MeshBvh {
     positions: Vec<DVec3>,
     triangles: Vec<[u32; 3]>,
     bvh: Bvh,
+    /// Bounding sphere of the vertices (centre of the box, half its diagonal).
+    centre: DVec3,
+    radius: f64,
 }
 
 impl std::fmt::Debug for MeshBvh {
@@ -79,7 +82,14 @@ impl MeshBvh {
             })
             .collect();
         let bvh = Bvh::from_leaves(BvhBuildStrategy::Binned, &leaves);
-        Ok(Self { positions: mesh.positions.clone(), triangles: mesh.triangles.clone(), bvh })
+        let (lo, hi) = mesh.bounding_box().unwrap_or_default();
+        Ok(Self {
+            positions: mesh.positions.clone(),
+            triangles: mesh.triangles.clone(),
+            bvh,
+            centre: 0.5 * (lo + hi),
+            radius: 0.5 * lo.distance(hi) * (1.0 + 1e-9) + pad.x,
+        })
     }
 
     /// Number of triangles.
@@ -99,10 +109,23 @@ impl MeshBvh {
         if !(t_min < t_max) || !ray.origin.is_finite() || !ray.dir.is_finite() {
             return None;
         }
-        let pray = parry3d_f64::query::Ray::new(ray.origin, ray.dir);
+        // parry's box test only looks forward from the origin, so start the box ray at the
+        // first parameter that matters (t_min, or where the ray can first meet the root box
+        // when t_min is very negative) and shift its times back. Box costs are lower bounds used
+        // only for pruning; `slack` keeps them conservative under the shift's rounding.
+        let reach = (ray.origin.distance(self.centre) + self.radius) / ray.dir.length();
+        let t_lo = t_min.max(-reach);
+        if !t_lo.is_finite() {
+            return None;
+        }
+        let pray = parry3d_f64::query::Ray::new(ray.origin + ray.dir * t_lo, ray.dir);
+        let slack = 1e-9 * (reach.abs() + t_lo.abs());
         let found = self.bvh.find_best(
             t_max,
-            |node, best| node.cast_ray(&pray, best),
+            |node, best| {
+                let toi = node.cast_ray(&pray, best - t_lo);
+                if toi == f64::MAX { f64::MAX } else { t_lo + toi - slack }
+            },
             |leaf, _| {
                 let (t, bary) = intersect_triangle(ray, self.triangle(leaf))?;
                 (t >= t_min && t < t_max).then_some((t, bary))

@@ -1,8 +1,12 @@
 //! Wavefront OBJ reading (through `tobj`) and writing.
 //!
-//! Reading triangulates polygons (fans), concatenates all objects and groups of the file, and
-//! ignores materials (`mtllib` files are not opened). OBJ indexes positions, texture coordinates
-//! and normals separately; [`ObjVertices`] chooses how they become per-vertex attributes.
+//! Reading triangulates polygons (fans) and ignores materials (`mtllib` files are not opened).
+//! Objects and groups (`o`, `g`) and `usemtl` are ignored too, so the whole file is one mesh and
+//! a vertex shared by two groups stays one vertex (tobj would otherwise split the file into
+//! models with their own vertex numbering, breaking watertightness). Vertices are numbered in
+//! the order faces first use them (tobj's numbering), and vertices no face uses are dropped.
+//! OBJ indexes positions, texture coordinates and normals separately; [`ObjVertices`] chooses how
+//! they become per-vertex attributes.
 
 use super::TriMesh;
 use anyhow::{Context, Result, anyhow};
@@ -52,7 +56,17 @@ fn parse_obj(bytes: &[u8], vertices: ObjVertices) -> Result<TriMesh> {
         ignore_lines: true,
         ..Default::default()
     };
-    let mut reader = std::io::BufReader::new(bytes);
+    // One model for the whole file: drop the lines that would start a new tobj model.
+    let text = std::str::from_utf8(bytes).map_err(|e| anyhow!("not UTF-8 text ({e})"))?;
+    let filtered: String = text
+        .lines()
+        .map(|l| match l.split_whitespace().next() {
+            Some("o" | "g" | "usemtl" | "mtllib") => "",
+            _ => l,
+        })
+        .flat_map(|l| [l, "\n"])
+        .collect();
+    let mut reader = std::io::BufReader::new(filtered.as_bytes());
     let (models, _materials) =
         tobj::load_obj_buf(&mut reader, &options, |_| Err(tobj::LoadError::GenericFailure))
             .map_err(|e| anyhow!("{e}"))?;
@@ -97,7 +111,7 @@ fn parse_obj(bytes: &[u8], vertices: ObjVertices) -> Result<TriMesh> {
             }
         }
     }
-    mesh.normals = normals.map(|a| a.into_iter().map(|n| n.try_normalize().unwrap_or(n)).collect());
+    mesh.normals = normals.map(|a| a.into_iter().map(super::ply::fix_length).collect());
     mesh.uvs = uvs;
     if mesh.positions.is_empty() {
         mesh.normals = None;

@@ -4,7 +4,7 @@
 //! Formats `ascii`, `binary_little_endian` and `binary_big_endian`, any scalar type (`char`,
 //! `uchar`, `short`, `ushort`, `int`, `uint`, `float`, `double` and the `int8`...`float64`
 //! spellings). Recognised vertex properties (all optional except `x y z`):
-//! - `nx ny nz`: normals (normalized on reading when non-zero);
+//! - `nx ny nz`: normals (normalized on reading unless already of unit length or zero);
 //! - `s t`, `u v`, `texture_u texture_v` or `texture_s texture_t`: texture coordinates;
 //! - `red green blue` (or `r g b`): vertex colours, used as **diffuse albedo**. Integer colours
 //!   are display-encoded: `uchar` is divided by 255 (`ushort` by 65535, other integer types by
@@ -315,6 +315,12 @@ impl VertexLayout {
     }
 }
 
+/// Normalizes a normal read from a file when it is clearly not of unit length (and not zero);
+/// unit normals are kept bit for bit so files round-trip exactly.
+pub(crate) fn fix_length(n: DVec3) -> DVec3 {
+    if (n.length_squared() - 1.0).abs() > 1e-9 { n.try_normalize().unwrap_or(n) } else { n }
+}
+
 /// Display-encoded integer colour to linear albedo (see the module docs).
 fn linear_from_encoded(v: f64, ty: Scalar) -> f64 {
     if ty.is_float() {
@@ -436,7 +442,7 @@ fn read_vertices(src: &mut Source, element: &Element, reserve: usize, mesh: &mut
         mesh.positions.push(DVec3::new(row[ix], row[iy], row[iz]));
         if let Some(normals) = &mut normals {
             let n = DVec3::from_array(layout.normal.map(|k| row[k.unwrap_or(0)]));
-            normals.push(n.try_normalize().unwrap_or(n));
+            normals.push(fix_length(n));
         }
         if let Some(uvs) = &mut uvs {
             uvs.push(DVec2::new(row[layout.uv[0].unwrap_or(0)], row[layout.uv[1].unwrap_or(0)]));
