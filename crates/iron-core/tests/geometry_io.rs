@@ -23,17 +23,38 @@ fn assert_same(a: &TriMesh, b: &TriMesh) {
     first("triangles", &a.triangles, &b.triangles);
     assert_eq!(a.normals.is_some(), b.normals.is_some(), "normals presence");
     assert_eq!(a.uvs.is_some(), b.uvs.is_some(), "uvs presence");
-    assert_eq!(a.materials.is_some(), b.materials.is_some(), "materials presence");
-    first("normals", a.normals.as_deref().unwrap_or(&[]), b.normals.as_deref().unwrap_or(&[]));
-    first("uvs", a.uvs.as_deref().unwrap_or(&[]), b.uvs.as_deref().unwrap_or(&[]));
-    first("materials", a.materials.as_deref().unwrap_or(&[]), b.materials.as_deref().unwrap_or(&[]));
+    assert_eq!(
+        a.materials.is_some(),
+        b.materials.is_some(),
+        "materials presence"
+    );
+    first(
+        "normals",
+        a.normals.as_deref().unwrap_or(&[]),
+        b.normals.as_deref().unwrap_or(&[]),
+    );
+    first(
+        "uvs",
+        a.uvs.as_deref().unwrap_or(&[]),
+        b.uvs.as_deref().unwrap_or(&[]),
+    );
+    first(
+        "materials",
+        a.materials.as_deref().unwrap_or(&[]),
+        b.materials.as_deref().unwrap_or(&[]),
+    );
 }
 
 /// Like [`assert_same`] after renumbering `b`'s vertices to match `a`'s by position (OBJ reading
 /// numbers vertices in order of first use).
 fn assert_same_up_to_vertex_order(a: &TriMesh, b: &TriMesh) {
     let key = |p: &DVec3| p.to_array().map(f64::to_bits);
-    let index: std::collections::HashMap<_, usize> = a.positions.iter().enumerate().map(|(i, p)| (key(p), i)).collect();
+    let index: std::collections::HashMap<_, usize> = a
+        .positions
+        .iter()
+        .enumerate()
+        .map(|(i, p)| (key(p), i))
+        .collect();
     let perm: Vec<usize> = b.positions.iter().map(|p| index[&key(p)]).collect();
     let mut c = a.clone();
     fn permute<T: Copy>(v: &[T], perm: &[usize]) -> Vec<T> {
@@ -47,13 +68,22 @@ fn assert_same_up_to_vertex_order(a: &TriMesh, b: &TriMesh) {
     for (new, &old) in perm.iter().enumerate() {
         to_b[old] = new as u32;
     }
-    c.triangles = a.triangles.iter().map(|t| t.map(|v| to_b[v as usize])).collect();
+    c.triangles = a
+        .triangles
+        .iter()
+        .map(|t| t.map(|v| to_b[v as usize]))
+        .collect();
     assert_same(&c, b);
 }
 
 fn textured_sphere() -> TriMesh {
     let mut m = icosphere(0.7, 2);
-    m.uvs = Some(m.positions.iter().map(|p| DVec2::new(p.x * 0.5 + 0.5, p.y * 0.25 + 0.5)).collect());
+    m.uvs = Some(
+        m.positions
+            .iter()
+            .map(|p| DVec2::new(p.x * 0.5 + 0.5, p.y * 0.25 + 0.5))
+            .collect(),
+    );
     m.materials = Some(
         m.positions
             .iter()
@@ -88,13 +118,21 @@ fn obj_round_trips_and_writes_material_lines() {
     let mut m = textured_sphere();
     m.materials = None; // OBJ has no per-vertex materials
     let path = dir.path().join("a.obj");
-    let opts = ObjWriteOptions { mtllib: Some("a.mtl".into()), usemtl: Some("skin".into()) };
+    let opts = ObjWriteOptions {
+        mtllib: Some("a.mtl".into()),
+        usemtl: Some("skin".into()),
+    };
     write_obj(&path, &m, &opts).unwrap();
     let text = std::fs::read_to_string(&path).unwrap();
     assert!(text.contains("mtllib a.mtl\n") && text.contains("usemtl skin\n"));
     assert!(text.contains("f 1/1/1 "));
     assert_same_up_to_vertex_order(&m, &read_obj(&path).unwrap());
-    assert_eq!(read_obj_with(&path, ObjVertices::Corners).unwrap().num_triangles(), m.num_triangles());
+    assert_eq!(
+        read_obj_with(&path, ObjVertices::Corners)
+            .unwrap()
+            .num_triangles(),
+        m.num_triangles()
+    );
     // Positions only.
     let plain = TriMesh::new(m.positions.clone(), m.triangles.clone());
     write_mesh(&path, &plain).unwrap();
@@ -110,10 +148,17 @@ fn obj_quads_objects_and_inconsistent_attributes() {
     let p = write(dir.path(), "q.obj", text);
     let m = read_obj(&p).unwrap();
     assert_eq!(m.num_triangles(), 3);
-    assert_eq!(m.num_vertices(), 5, "objects share vertices: one mesh, positions welded");
+    assert_eq!(
+        m.num_vertices(),
+        5,
+        "objects share vertices: one mesh, positions welded"
+    );
     assert_eq!(triangle_components(&m).1, 1);
     assert!(m.normals.is_some(), "one normal everywhere is consistent");
-    assert!(m.uvs.is_none(), "vertex 2 has two uvs: dropped in Positions mode");
+    assert!(
+        m.uvs.is_none(),
+        "vertex 2 has two uvs: dropped in Positions mode"
+    );
     let c = read_obj_with(&p, ObjVertices::Corners).unwrap();
     assert!(c.uvs.is_some() && c.normals.is_some());
     assert_eq!(c.num_triangles(), 3);
@@ -138,30 +183,55 @@ fn ply_ascii_binary_endianness_and_foreign_properties() {
     assert_eq!(mat[0].specular, Material::default().specular);
     // The same mesh in both binary byte orders, with int indices and a ushort list count.
     for big in [false, true] {
-        let fmt = if big { "binary_big_endian" } else { "binary_little_endian" };
+        let fmt = if big {
+            "binary_big_endian"
+        } else {
+            "binary_little_endian"
+        };
         let mut b = format!(
             "ply\nformat {fmt} 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n\
              property uchar red\nproperty uchar green\nproperty uchar blue\nelement face 1\n\
              property list ushort int vertex_indices\nend_header\n"
         )
         .into_bytes();
-        let f32b = |v: f32| if big { v.to_be_bytes() } else { v.to_le_bytes() };
-        for (p, c) in [([0.0f32, 0.0, 0.0], [255u8, 0, 51]), ([1.0, 0.0, 0.0], [0, 0, 0]), ([0.0, 1.0, 0.0], [0, 0, 0])] {
+        let f32b = |v: f32| {
+            if big {
+                v.to_be_bytes()
+            } else {
+                v.to_le_bytes()
+            }
+        };
+        for (p, c) in [
+            ([0.0f32, 0.0, 0.0], [255u8, 0, 51]),
+            ([1.0, 0.0, 0.0], [0, 0, 0]),
+            ([0.0, 1.0, 0.0], [0, 0, 0]),
+        ] {
             for v in p {
                 b.extend(f32b(v));
             }
             b.extend(c);
         }
-        b.extend(if big { 3u16.to_be_bytes() } else { 3u16.to_le_bytes() });
+        b.extend(if big {
+            3u16.to_be_bytes()
+        } else {
+            3u16.to_le_bytes()
+        });
         for i in [0i32, 1, 2] {
-            b.extend(if big { i.to_be_bytes() } else { i.to_le_bytes() });
+            b.extend(if big {
+                i.to_be_bytes()
+            } else {
+                i.to_le_bytes()
+            });
         }
         let m = read_ply(&write(dir.path(), "b.ply", &b)).unwrap();
         assert_eq!(m.positions[1], DVec3::X);
         assert_eq!(m.triangles, vec![[0, 1, 2]]);
         let d = m.materials.as_ref().unwrap()[0].diffuse;
         assert_eq!(d[0], 1.0);
-        assert!((d[2] - 0.2f64.powf(2.2)).abs() < 1e-12, "uchar colours are linearized with gamma 2.2");
+        assert!(
+            (d[2] - 0.2f64.powf(2.2)).abs() < 1e-12,
+            "uchar colours are linearized with gamma 2.2"
+        );
     }
 }
 
@@ -202,12 +272,22 @@ fn malformed_files_give_errors_naming_file_and_problem() {
     ];
     for (name, bytes, expected) in cases {
         let p = write(dir.path(), name, bytes);
-        let err = read_mesh(&p).map(|m| format!("{} triangles", m.num_triangles())).unwrap_err();
+        let err = read_mesh(&p)
+            .map(|m| format!("{} triangles", m.num_triangles()))
+            .unwrap_err();
         let msg = format!("{err:#}");
-        assert!(msg.contains(name), "{name}: message does not name the file: {msg}");
-        assert!(msg.contains(expected), "{name}: expected `{expected}` in: {msg}");
+        assert!(
+            msg.contains(name),
+            "{name}: message does not name the file: {msg}"
+        );
+        assert!(
+            msg.contains(expected),
+            "{name}: expected `{expected}` in: {msg}"
+        );
     }
     let missing = read_mesh(&dir.path().join("missing.ply")).unwrap_err();
     assert!(format!("{missing:#}").contains("missing.ply"));
-    assert!(format!("{:#}", read_mesh(Path::new("x.stl")).unwrap_err()).contains("unknown mesh format"));
+    assert!(
+        format!("{:#}", read_mesh(Path::new("x.stl")).unwrap_err()).contains("unknown mesh format")
+    );
 }

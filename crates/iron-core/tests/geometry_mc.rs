@@ -44,20 +44,35 @@ fn sphere_is_watertight_outward_genus_zero_and_close_to_the_sphere() {
 
     // Chamfer to the true sphere: mesh vertices to the sphere analytically, and dense points of
     // the sphere (an icosphere's vertices lie exactly on it) to the mesh surface.
-    let to_sphere = mesh.positions.iter().map(|p| (p.length() - r).abs()).sum::<f64>()
+    let to_sphere = mesh
+        .positions
+        .iter()
+        .map(|p| (p.length() - r).abs())
+        .sum::<f64>()
         / mesh.num_vertices() as f64;
     let bvh = MeshBvh::new(&mesh).unwrap();
     let samples = icosphere(r, 6);
-    let to_mesh = samples.positions.iter().map(|&p| bvh.closest_point(p).distance).sum::<f64>()
+    let to_mesh = samples
+        .positions
+        .iter()
+        .map(|&p| bvh.closest_point(p).distance)
+        .sum::<f64>()
         / samples.num_vertices() as f64;
     let chamfer = 0.5 * (to_sphere + to_mesh);
-    println!("marching cubes sphere r={r} at 128^3: Chamfer L1 {chamfer:.3e} ({to_sphere:.3e}, {to_mesh:.3e})");
+    println!(
+        "marching cubes sphere r={r} at 128^3: Chamfer L1 {chamfer:.3e} ({to_sphere:.3e}, {to_mesh:.3e})"
+    );
     assert!(chamfer <= 1e-3, "{chamfer}");
 }
 
 #[test]
 fn torus_has_euler_characteristic_zero() {
-    let grid = sample_grid(torus_sdf(0.55, 0.2), DVec3::splat(-1.0), DVec3::splat(1.0), 64);
+    let grid = sample_grid(
+        torus_sdf(0.55, 0.2),
+        DVec3::splat(-1.0),
+        DVec3::splat(1.0),
+        64,
+    );
     let mesh = marching_cubes(&grid, 0.0);
     assert_watertight(&mesh, "torus");
     assert_eq!(mesh.euler_characteristic(), 0);
@@ -70,9 +85,13 @@ fn level_and_orientation_follow_increasing_values() {
     // triangles (normals towards increasing values, i.e. inwards).
     let grid = sample_grid(sphere_sdf(0.5), DVec3::splat(-1.0), DVec3::splat(1.0), 48);
     let mesh = marching_cubes(&grid, 0.25);
-    let mean_r = mesh.positions.iter().map(|p| p.length()).sum::<f64>() / mesh.num_vertices() as f64;
+    let mean_r =
+        mesh.positions.iter().map(|p| p.length()).sum::<f64>() / mesh.num_vertices() as f64;
     assert!((mean_r - 0.75).abs() < 1e-3, "{mean_r}");
-    let neg = Grid { values: grid.values.iter().map(|v| -v).collect(), ..grid.clone() };
+    let neg = Grid {
+        values: grid.values.iter().map(|v| -v).collect(),
+        ..grid.clone()
+    };
     let inv = marching_cubes(&neg, -0.25);
     assert_watertight(&inv, "negated");
     assert!(inv.signed_volume() < 0.0);
@@ -84,12 +103,19 @@ fn noise_grid(seed: u64, n: usize, quantize: Option<f64>) -> Grid {
     let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
     let bumps: Vec<(DVec3, f64, f64)> = (0..40)
         .map(|_| {
-            let c = DVec3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0));
+            let c = DVec3::new(
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+            );
             (c, rng.random_range(0.08..0.3), rng.random_range(-1.0..1.0))
         })
         .collect();
     let f = move |p: DVec3| {
-        0.1 + bumps.iter().map(|(c, s, a)| a * (-(p - *c).length_squared() / (s * s)).exp()).sum::<f64>()
+        0.1 + bumps
+            .iter()
+            .map(|(c, s, a)| a * (-(p - *c).length_squared() / (s * s)).exp())
+            .sum::<f64>()
     };
     let mut grid = sample_grid(f, DVec3::splat(-1.0), DVec3::splat(1.0), n);
     let [nx, ny, nz] = grid.dims;
@@ -118,7 +144,12 @@ fn ambiguous_faces(grid: &Grid, level: f64) -> usize {
         for j in 0..ny - 1 {
             for i in 0..nx {
                 // faces normal to x at sample plane i
-                let (a, b, c, d) = (inside(i, j, k), inside(i, j + 1, k), inside(i, j + 1, k + 1), inside(i, j, k + 1));
+                let (a, b, c, d) = (
+                    inside(i, j, k),
+                    inside(i, j + 1, k),
+                    inside(i, j + 1, k + 1),
+                    inside(i, j, k + 1),
+                );
                 if a == c && b == d && a != b {
                     count += 1;
                 }
@@ -135,11 +166,22 @@ fn random_smooth_fields_are_watertight_including_ambiguous_cases() {
         let grid = noise_grid(seed, 40, None);
         total_ambiguous += ambiguous_faces(&grid, 0.0);
         let mesh = marching_cubes(&grid, 0.0);
-        assert!(mesh.num_triangles() > 100, "seed {seed}: {} triangles", mesh.num_triangles());
+        assert!(
+            mesh.num_triangles() > 100,
+            "seed {seed}: {} triangles",
+            mesh.num_triangles()
+        );
         assert_watertight(&mesh, &format!("noise seed {seed}"));
-        assert_eq!(mesh.euler_characteristic() % 2, 0, "closed orientable surfaces have even χ");
+        assert_eq!(
+            mesh.euler_characteristic() % 2,
+            0,
+            "closed orientable surfaces have even χ"
+        );
     }
-    assert!(total_ambiguous > 0, "the fields should exercise ambiguous faces");
+    assert!(
+        total_ambiguous > 0,
+        "the fields should exercise ambiguous faces"
+    );
 }
 
 #[test]
@@ -154,9 +196,16 @@ fn samples_exactly_at_the_level_keep_the_mesh_watertight() {
         assert_watertight(&mesh, &format!("quantized seed {seed}"));
         let degenerate = mesh.face_areas().iter().filter(|&&a| a == 0.0).count();
         // Normals stay finite and unit even with zero-area triangles.
-        assert!(mesh.vertex_normals().iter().all(|n| (n.length() - 1.0).abs() < 1e-9));
+        assert!(
+            mesh.vertex_normals()
+                .iter()
+                .all(|n| (n.length() - 1.0).abs() < 1e-9)
+        );
         if seed == 10 {
-            println!("quantized field: {} triangles, {degenerate} of zero area", mesh.num_triangles());
+            println!(
+                "quantized field: {} triangles, {degenerate} of zero area",
+                mesh.num_triangles()
+            );
         }
     }
 }
@@ -178,7 +227,11 @@ fn tiny_and_empty_grids() {
         let mut values = vec![1.0; 64];
         for c in 0..8 {
             if mask >> c & 1 == 1 {
-                let (i, j, k) = (1 + (c & 1) as usize, 1 + (c >> 1 & 1) as usize, 1 + (c >> 2 & 1) as usize);
+                let (i, j, k) = (
+                    1 + (c & 1) as usize,
+                    1 + (c >> 1 & 1) as usize,
+                    1 + (c >> 2 & 1) as usize,
+                );
                 values[i + 4 * (j + 4 * k)] = -1.0;
             }
         }
@@ -216,9 +269,21 @@ fn largest_component_keeps_the_big_sphere_and_its_attributes() {
 #[test]
 fn mesh_utilities_on_a_unit_cube() {
     // Unit cube as 12 outward triangles.
-    let p: Vec<DVec3> = (0..8).map(|c| DVec3::new((c & 1) as f64, (c >> 1 & 1) as f64, (c >> 2 & 1) as f64)).collect();
-    let quads = [[0, 2, 3, 1], [4, 5, 7, 6], [0, 1, 5, 4], [2, 6, 7, 3], [0, 4, 6, 2], [1, 3, 7, 5]];
-    let tris = quads.iter().flat_map(|q| [[q[0], q[1], q[2]], [q[0], q[2], q[3]]]).collect();
+    let p: Vec<DVec3> = (0..8)
+        .map(|c| DVec3::new((c & 1) as f64, (c >> 1 & 1) as f64, (c >> 2 & 1) as f64))
+        .collect();
+    let quads = [
+        [0, 2, 3, 1],
+        [4, 5, 7, 6],
+        [0, 1, 5, 4],
+        [2, 6, 7, 3],
+        [0, 4, 6, 2],
+        [1, 3, 7, 5],
+    ];
+    let tris = quads
+        .iter()
+        .flat_map(|q| [[q[0], q[1], q[2]], [q[0], q[2], q[3]]])
+        .collect();
     let cube = TriMesh::new(p, tris);
     assert!(cube.is_watertight());
     assert!((cube.signed_volume() - 1.0).abs() < 1e-12);

@@ -7,7 +7,11 @@ use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
 
 fn random_point(rng: &mut Pcg64, r: f64) -> DVec3 {
-    DVec3::new(rng.random_range(-r..r), rng.random_range(-r..r), rng.random_range(-r..r))
+    DVec3::new(
+        rng.random_range(-r..r),
+        rng.random_range(-r..r),
+        rng.random_range(-r..r),
+    )
 }
 
 /// A soup of random triangles, including a few degenerate ones (collinear, coincident corners).
@@ -39,7 +43,10 @@ fn random_soup(rng: &mut Pcg64, n: usize) -> TriMesh {
 #[test]
 fn ray_casts_match_brute_force() {
     let mut rng = Pcg64::seed_from_u64(1);
-    for (mesh, rays) in [(random_soup(&mut rng, 300), 2000), (icosphere(0.8, 3), 1000)] {
+    for (mesh, rays) in [
+        (random_soup(&mut rng, 300), 2000),
+        (icosphere(0.8, 3), 1000),
+    ] {
         let bvh = MeshBvh::new(&mesh).unwrap();
         let mut hits = 0;
         for _ in 0..rays {
@@ -47,7 +54,11 @@ fn ray_casts_match_brute_force() {
             let dir = (random_point(&mut rng, 1.0) - origin * 0.5).normalize();
             let ray = Ray { origin, dir };
             let t_min = rng.random_range(-0.5..0.5);
-            let t_max = if rng.random_bool(0.5) { f64::INFINITY } else { rng.random_range(0.0..3.0) };
+            let t_max = if rng.random_bool(0.5) {
+                f64::INFINITY
+            } else {
+                rng.random_range(0.0..3.0)
+            };
             let fast = bvh.intersect(&ray, t_min, t_max);
             let slow = bvh.intersect_brute_force(&ray, t_min, t_max);
             match (fast, slow) {
@@ -65,7 +76,9 @@ fn ray_casts_match_brute_force() {
                 other => panic!("bvh and brute force disagree: {other:?}"),
             }
             let shadow = bvh.occluded(&ray, t_max);
-            let expect = bvh.intersect_brute_force(&ray, f64::MIN_POSITIVE, t_max).is_some();
+            let expect = bvh
+                .intersect_brute_force(&ray, f64::MIN_POSITIVE, t_max)
+                .is_some();
             assert_eq!(shadow, expect);
         }
         assert!(hits > rays / 10, "too few hits to be a test: {hits}");
@@ -76,24 +89,41 @@ fn ray_casts_match_brute_force() {
 fn rays_hit_both_faces_and_report_the_stored_normal() {
     let tri = TriMesh::new(vec![DVec3::ZERO, DVec3::X, DVec3::Y], vec![[0, 1, 2]]);
     let bvh = MeshBvh::new(&tri).unwrap();
-    let down = Ray { origin: DVec3::new(0.2, 0.2, 1.0), dir: -DVec3::Z };
-    let up = Ray { origin: DVec3::new(0.2, 0.2, -1.0), dir: DVec3::Z };
+    let down = Ray {
+        origin: DVec3::new(0.2, 0.2, 1.0),
+        dir: -DVec3::Z,
+    };
+    let up = Ray {
+        origin: DVec3::new(0.2, 0.2, -1.0),
+        dir: DVec3::Z,
+    };
     for ray in [down, up] {
         let h = bvh.intersect(&ray, 0.0, f64::INFINITY).expect("hit");
         assert!((h.t - 1.0).abs() < 1e-15);
         assert_eq!(h.geometric_normal, DVec3::Z);
         let b = h.barycentric;
-        assert!((b[0] - 0.6).abs() < 1e-12 && (b[1] - 0.2).abs() < 1e-12 && (b[2] - 0.2).abs() < 1e-12);
+        assert!(
+            (b[0] - 0.6).abs() < 1e-12 && (b[1] - 0.2).abs() < 1e-12 && (b[2] - 0.2).abs() < 1e-12
+        );
     }
-    assert!(bvh.intersect(&down, 0.0, 1.0).is_none(), "t_max is exclusive");
+    assert!(
+        bvh.intersect(&down, 0.0, 1.0).is_none(),
+        "t_max is exclusive"
+    );
     assert!(bvh.intersect(&down, 1.5, 9.0).is_none());
     assert!(bvh.occluded(&down, 2.0) && !bvh.occluded(&down, 0.5));
     // A ray along a shared edge of a closed mesh hits (watertight test).
     let sphere = icosphere(1.0, 1);
     let sb = MeshBvh::new(&sphere).unwrap();
     for v in &sphere.positions {
-        let ray = Ray { origin: *v * 3.0, dir: -v.normalize() };
-        assert!(sb.intersect(&ray, 0.0, f64::INFINITY).is_some(), "ray through a vertex missed");
+        let ray = Ray {
+            origin: *v * 3.0,
+            dir: -v.normalize(),
+        };
+        assert!(
+            sb.intersect(&ray, 0.0, f64::INFINITY).is_some(),
+            "ray through a vertex missed"
+        );
     }
 }
 
@@ -115,11 +145,16 @@ fn closest_points_match_brute_force_and_are_exact() {
         let [a, b, c] = [0; 3].map(|_| random_point(&mut rng, 1.0));
         let p = random_point(&mut rng, 2.0);
         let q = closest_point_on_triangle(p, [a, b, c]);
-        let r = parry3d_f64::shape::Triangle::new(a, b, c).project_local_point(p, true).point;
+        let r = parry3d_f64::shape::Triangle::new(a, b, c)
+            .project_local_point(p, true)
+            .point;
         assert!((q.distance(p) - r.distance(p)).abs() < 1e-12, "{q} vs {r}");
     }
     // Degenerate triangles: distance to the segment / point.
-    let q = closest_point_on_triangle(DVec3::new(0.5, 1.0, 0.0), [DVec3::ZERO, DVec3::X, DVec3::X * 0.5]);
+    let q = closest_point_on_triangle(
+        DVec3::new(0.5, 1.0, 0.0),
+        [DVec3::ZERO, DVec3::X, DVec3::X * 0.5],
+    );
     assert!((q - DVec3::new(0.5, 0.0, 0.0)).length() < 1e-15);
     let q = closest_point_on_triangle(DVec3::ONE, [DVec3::X; 3]);
     assert_eq!(q, DVec3::X);
@@ -150,7 +185,11 @@ fn icosphere_chamfer_matches_the_radius_gap() {
         assert!((r.chamfer_l1 - 0.5 * (r.a_to_b_mean + r.b_to_a_mean)).abs() < 1e-15);
         assert!(r.a_to_b_max >= r.a_to_b_mean - 1e-12 && r.b_to_a_max >= r.b_to_a_mean - 1e-12);
         let json = serde_json::to_value(r).unwrap();
-        assert!(json["chamfer_l1"].is_f64() && json["a_to_b_mean"].is_f64() && json["b_to_a_mean"].is_f64());
+        assert!(
+            json["chamfer_l1"].is_f64()
+                && json["a_to_b_mean"].is_f64()
+                && json["b_to_a_mean"].is_f64()
+        );
     }
     let a = icosphere(0.9, 4);
     let same = chamfer_l1(&a, &a).unwrap();

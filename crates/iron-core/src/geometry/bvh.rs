@@ -65,14 +65,22 @@ impl MeshBvh {
     /// closest-point queries treat them as segments or points.
     pub fn new(mesh: &TriMesh) -> Result<Self> {
         if mesh.triangles.is_empty() {
-            bail!("cannot build a BVH: the mesh has no triangles ({} vertices)", mesh.positions.len());
+            bail!(
+                "cannot build a BVH: the mesh has no triangles ({} vertices)",
+                mesh.positions.len()
+            );
         }
-        mesh.validate().context("cannot build a BVH on an invalid mesh")?;
+        mesh.validate()
+            .context("cannot build a BVH on an invalid mesh")?;
         // Flat boxes (axis-aligned triangles) are fine for the traversal, but widen every box by
         // a hair so rounding in the slab test cannot reject a grazing hit.
         let scale = mesh
             .bounding_box()
-            .map(|(lo, hi)| (hi - lo).max_element().max(lo.abs().max(hi.abs()).max_element()))
+            .map(|(lo, hi)| {
+                (hi - lo)
+                    .max_element()
+                    .max(lo.abs().max(hi.abs()).max_element())
+            })
             .unwrap_or(1.0);
         let pad = DVec3::splat(1e-12 * scale.max(f64::MIN_POSITIVE));
         let leaves: Vec<Aabb> = (0..mesh.triangles.len())
@@ -124,7 +132,11 @@ impl MeshBvh {
             t_max,
             |node, best| {
                 let toi = node.cast_ray(&pray, best - t_lo);
-                if toi == f64::MAX { f64::MAX } else { t_lo + toi - slack }
+                if toi == f64::MAX {
+                    f64::MAX
+                } else {
+                    t_lo + toi - slack
+                }
             },
             |leaf, _| {
                 let (t, bary) = intersect_triangle(ray, self.triangle(leaf))?;
@@ -133,7 +145,12 @@ impl MeshBvh {
         );
         found.map(|(triangle, (t, barycentric))| {
             let [a, b, c] = self.triangle(triangle);
-            Hit { t, triangle, barycentric, geometric_normal: (b - a).cross(c - a).normalize_or_zero() }
+            Hit {
+                t,
+                triangle,
+                barycentric,
+                geometric_normal: (b - a).cross(c - a).normalize_or_zero(),
+            }
         })
     }
 
@@ -173,7 +190,11 @@ impl MeshBvh {
             },
         );
         match found {
-            Some((triangle, (distance, point))) => Closest { point, distance, triangle },
+            Some((triangle, (distance, point))) => Closest {
+                point,
+                distance,
+                triangle,
+            },
             // Only reachable for a non-finite query: fall back to a linear scan.
             None => self.closest_point_brute_force(p),
         }
@@ -181,12 +202,20 @@ impl MeshBvh {
 
     /// [`MeshBvh::closest_point`] by testing every triangle (for tests and as a fallback).
     pub fn closest_point_brute_force(&self, p: DVec3) -> Closest {
-        let mut best = Closest { point: self.triangle(0)[0], distance: f64::INFINITY, triangle: 0 };
+        let mut best = Closest {
+            point: self.triangle(0)[0],
+            distance: f64::INFINITY,
+            triangle: 0,
+        };
         for t in 0..self.triangles.len() as u32 {
             let q = closest_point_on_triangle(p, self.triangle(t));
             let d = p.distance(q);
             if d < best.distance {
-                best = Closest { point: q, distance: d, triangle: t };
+                best = Closest {
+                    point: q,
+                    distance: d,
+                    triangle: t,
+                };
             }
         }
         best
@@ -200,7 +229,12 @@ impl MeshBvh {
             if let Some((t, barycentric)) = intersect_triangle(ray, v) {
                 if t >= t_min && t < t_max && best.is_none_or(|b| t < b.t) {
                     let geometric_normal = (v[1] - v[0]).cross(v[2] - v[0]).normalize_or_zero();
-                    best = Some(Hit { t, triangle: tri, barycentric, geometric_normal });
+                    best = Some(Hit {
+                        t,
+                        triangle: tri,
+                        barycentric,
+                        geometric_normal,
+                    });
                 }
             }
         }
@@ -257,7 +291,10 @@ pub fn closest_point_on_triangle(p: DVec3, [a, b, c]: [DVec3; 3]) -> DVec3 {
     let ab = b - a;
     let ac = c - a;
     let n2 = ab.cross(ac).length_squared();
-    let scale2 = ab.length_squared().max(ac.length_squared()).max((c - b).length_squared());
+    let scale2 = ab
+        .length_squared()
+        .max(ac.length_squared())
+        .max((c - b).length_squared());
     if !(n2 > 1e-24 * scale2 * scale2) {
         return closest_on_degenerate(p, [a, b, c]);
     }
@@ -293,7 +330,11 @@ pub fn closest_point_on_triangle(p: DVec3, [a, b, c]: [DVec3; 3]) -> DVec3 {
     }
     let denom = 1.0 / (va + vb + vc);
     let q = a + ab * (vb * denom) + ac * (vc * denom);
-    if q.is_finite() { q } else { closest_on_degenerate(p, [a, b, c]) }
+    if q.is_finite() {
+        q
+    } else {
+        closest_on_degenerate(p, [a, b, c])
+    }
 }
 
 fn closest_on_segment(p: DVec3, a: DVec3, b: DVec3) -> DVec3 {
@@ -306,10 +347,14 @@ fn closest_on_segment(p: DVec3, a: DVec3, b: DVec3) -> DVec3 {
 }
 
 fn closest_on_degenerate(p: DVec3, [a, b, c]: [DVec3; 3]) -> DVec3 {
-    [closest_on_segment(p, a, b), closest_on_segment(p, b, c), closest_on_segment(p, c, a)]
-        .into_iter()
-        .min_by(|x, y| p.distance_squared(*x).total_cmp(&p.distance_squared(*y)))
-        .unwrap_or(a)
+    [
+        closest_on_segment(p, a, b),
+        closest_on_segment(p, b, c),
+        closest_on_segment(p, c, a),
+    ]
+    .into_iter()
+    .min_by(|x, y| p.distance_squared(*x).total_cmp(&p.distance_squared(*y)))
+    .unwrap_or(a)
 }
 
 #[allow(dead_code)]

@@ -37,9 +37,18 @@ pub fn chamfer_l1(a: &TriMesh, b: &TriMesh) -> Result<ChamferReport> {
 
 /// [`chamfer_l1`] reusing BVHs already built on `a` and `b` (e.g. a reference mesh evaluated
 /// against many outputs).
-pub fn chamfer_l1_with(a: &TriMesh, bvh_a: &MeshBvh, b: &TriMesh, bvh_b: &MeshBvh) -> Result<ChamferReport> {
+pub fn chamfer_l1_with(
+    a: &TriMesh,
+    bvh_a: &MeshBvh,
+    b: &TriMesh,
+    bvh_b: &MeshBvh,
+) -> Result<ChamferReport> {
     if a.positions.is_empty() || b.positions.is_empty() {
-        bail!("Chamfer distance needs vertices on both meshes ({} and {})", a.positions.len(), b.positions.len());
+        bail!(
+            "Chamfer distance needs vertices on both meshes ({} and {})",
+            a.positions.len(),
+            b.positions.len()
+        );
     }
     let (a_to_b_mean, a_to_b_max) = one_way(a, bvh_b);
     let (b_to_a_mean, b_to_a_max) = one_way(b, bvh_a);

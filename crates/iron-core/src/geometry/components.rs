@@ -10,7 +10,10 @@ struct DisjointSets {
 
 impl DisjointSets {
     fn new(n: usize) -> Self {
-        Self { parent: (0..n as u32).collect(), size: vec![1; n] }
+        Self {
+            parent: (0..n as u32).collect(),
+            size: vec![1; n],
+        }
     }
 
     fn find(&mut self, mut x: u32) -> u32 {
@@ -75,7 +78,12 @@ pub fn largest_component(mesh: &TriMesh) -> TriMesh {
         sizes[l as usize] += 1;
     }
     // max_by_key keeps the last maximum; iterate in reverse so the first one wins ties.
-    let best = sizes.iter().enumerate().rev().max_by_key(|(_, s)| **s).map(|(i, _)| i as u32);
+    let best = sizes
+        .iter()
+        .enumerate()
+        .rev()
+        .max_by_key(|(_, s)| **s)
+        .map(|(i, _)| i as u32);
     let keep: Vec<bool> = labels.iter().map(|&l| Some(l) == best).collect();
     mesh.select_triangles(&keep)
 }

@@ -58,9 +58,17 @@ impl Grid {
     pub fn new(origin: DVec3, spacing: DVec3, dims: [usize; 3], values: Vec<f64>) -> Result<Self> {
         let n = dims.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d));
         if n != Some(values.len()) {
-            bail!("grid of {dims:?} samples needs {n:?} values, got {}", values.len());
+            bail!(
+                "grid of {dims:?} samples needs {n:?} values, got {}",
+                values.len()
+            );
         }
-        Ok(Self { origin, spacing, dims, values })
+        Ok(Self {
+            origin,
+            spacing,
+            dims,
+            values,
+        })
     }
 
     /// Linear index of sample `(i, j, k)`.
@@ -103,15 +111,28 @@ pub fn sample_grid_dims(
     dims: [usize; 3],
 ) -> Grid {
     let dims = dims.map(|d| d.max(2));
-    let spacing = (max - min) / DVec3::new(dims[0] as f64 - 1.0, dims[1] as f64 - 1.0, dims[2] as f64 - 1.0);
+    let spacing = (max - min)
+        / DVec3::new(
+            dims[0] as f64 - 1.0,
+            dims[1] as f64 - 1.0,
+            dims[2] as f64 - 1.0,
+        );
     let mut values = vec![0.0; dims[0] * dims[1] * dims[2]];
-    values.par_chunks_mut(dims[0]).enumerate().for_each(|(row, out)| {
-        let (j, k) = (row % dims[1], row / dims[1]);
-        for (i, v) in out.iter_mut().enumerate() {
-            *v = f(min + spacing * DVec3::new(i as f64, j as f64, k as f64));
-        }
-    });
-    Grid { origin: min, spacing, dims, values }
+    values
+        .par_chunks_mut(dims[0])
+        .enumerate()
+        .for_each(|(row, out)| {
+            let (j, k) = (row % dims[1], row / dims[1]);
+            for (i, v) in out.iter_mut().enumerate() {
+                *v = f(min + spacing * DVec3::new(i as f64, j as f64, k as f64));
+            }
+        });
+    Grid {
+        origin: min,
+        spacing,
+        dims,
+        values,
+    }
 }
 
 // ----- The generated case table -----------------------------------------------------------------
@@ -133,7 +154,10 @@ fn edge_low_corner(e: usize) -> usize {
 fn edge_of(c0: usize, c1: usize) -> usize {
     let (lo, hi) = (c0.min(c1), c0.max(c1));
     let axis = (hi ^ lo).trailing_zeros() as usize;
-    (0..4).map(|m| 4 * axis + m).find(|&e| edge_low_corner(e) == lo).expect("cube edge")
+    (0..4)
+        .map(|m| 4 * axis + m)
+        .find(|&e| edge_low_corner(e) == lo)
+        .expect("cube edge")
 }
 
 /// The faces (axis, side) an edge lies on.
@@ -209,7 +233,10 @@ fn build_case(mask: usize) -> Vec<CubeLoop> {
         }
         debug_assert_eq!(e, start, "segments must chain into closed loops");
         let triangulation = choose_triangulation(&edges);
-        loops.push(CubeLoop { edges, triangulation });
+        loops.push(CubeLoop {
+            edges,
+            triangulation,
+        });
     }
     loops
 }
@@ -222,7 +249,9 @@ fn choose_triangulation(edges: &[u8]) -> LoopTriangulation {
     };
     (0..n)
         .find(|&p| (2..n - 1).all(|d| !share_face(edges[p], edges[(p + d) % n])))
-        .map_or(LoopTriangulation::Centroid, |pivot| LoopTriangulation::Fan { pivot })
+        .map_or(LoopTriangulation::Centroid, |pivot| {
+            LoopTriangulation::Fan { pivot }
+        })
 }
 
 // ----- Extraction --------------------------------------------------------------------------------
@@ -247,7 +276,11 @@ pub fn marching_cubes(grid: &Grid, level: f64) -> TriMesh {
         let v0 = grid.value(i, j, k);
         let v1 = grid.value(hi[0], hi[1], hi[2]);
         let t = (level - v0) / (v1 - v0);
-        let t = if t.is_finite() { t.clamp(0.0, 1.0) } else { 0.5 };
+        let t = if t.is_finite() {
+            t.clamp(0.0, 1.0)
+        } else {
+            0.5
+        };
         let mut p = grid.point(i, j, k);
         p[axis] = grid.origin[axis] + grid.spacing[axis] * ([i, j, k][axis] as f64 + t);
         p
@@ -313,7 +346,11 @@ pub fn marching_cubes(grid: &Grid, level: f64) -> TriMesh {
     let mut verts: Vec<(u64, DVec3)> = slabs.iter().flat_map(|s| s.0.iter().copied()).collect();
     verts.par_sort_unstable_by_key(|v| v.0);
     verts.dedup_by_key(|v| v.0);
-    let index_of = |key: u64| verts.binary_search_by_key(&key, |v| v.0).expect("welded vertex") as u32;
+    let index_of = |key: u64| {
+        verts
+            .binary_search_by_key(&key, |v| v.0)
+            .expect("welded vertex") as u32
+    };
     let triangles: Vec<[u32; 3]> = slabs
         .par_iter()
         .flat_map_iter(|s| s.1.iter().map(|t| t.map(index_of)))
@@ -329,10 +366,15 @@ mod tests {
     fn every_case_chains_into_loops_with_each_crossing_once() {
         for mask in 0..256usize {
             let inside = |c: usize| (mask >> c) & 1 == 1;
-            let mut crossed: Vec<usize> =
-                (0..12).filter(|&e| inside(edge_low_corner(e)) != inside(edge_low_corner(e) | 1 << (e / 4))).collect();
-            let mut in_loops: Vec<usize> =
-                build_case(mask).iter().flat_map(|l| l.edges.iter().map(|&e| e as usize)).collect();
+            let mut crossed: Vec<usize> = (0..12)
+                .filter(|&e| {
+                    inside(edge_low_corner(e)) != inside(edge_low_corner(e) | 1 << (e / 4))
+                })
+                .collect();
+            let mut in_loops: Vec<usize> = build_case(mask)
+                .iter()
+                .flat_map(|l| l.edges.iter().map(|&e| e as usize))
+                .collect();
             crossed.sort();
             in_loops.sort();
             assert_eq!(crossed, in_loops, "mask {mask:#010b}");

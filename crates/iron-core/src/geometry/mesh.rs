@@ -51,7 +51,11 @@ impl EdgeTopology {
 impl TriMesh {
     /// A mesh without attributes.
     pub fn new(positions: Vec<DVec3>, triangles: Vec<[u32; 3]>) -> Self {
-        Self { positions, triangles, ..Default::default() }
+        Self {
+            positions,
+            triangles,
+            ..Default::default()
+        }
     }
 
     /// Number of vertices (including unused ones).
@@ -69,7 +73,10 @@ impl TriMesh {
     pub fn validate(&self) -> Result<()> {
         let n = self.positions.len();
         if let Some(i) = self.positions.iter().position(|p| !p.is_finite()) {
-            bail!("vertex {i} has a non-finite position {:?}", self.positions[i]);
+            bail!(
+                "vertex {i} has a non-finite position {:?}",
+                self.positions[i]
+            );
         }
         for (t, tri) in self.triangles.iter().enumerate() {
             if let Some(&v) = tri.iter().find(|&&v| v as usize >= n) {
@@ -93,7 +100,11 @@ impl TriMesh {
     #[inline]
     pub fn triangle_positions(&self, t: usize) -> [DVec3; 3] {
         let [a, b, c] = self.triangles[t];
-        [self.positions[a as usize], self.positions[b as usize], self.positions[c as usize]]
+        [
+            self.positions[a as usize],
+            self.positions[b as usize],
+            self.positions[c as usize],
+        ]
     }
 
     /// `(b - a) × (c - a)` of triangle `t`: its right-hand normal scaled by twice its area.
@@ -111,17 +122,23 @@ impl TriMesh {
 
     /// [`TriMesh::face_normal`] of every triangle.
     pub fn face_normals(&self) -> Vec<DVec3> {
-        (0..self.triangles.len()).map(|t| self.face_normal(t)).collect()
+        (0..self.triangles.len())
+            .map(|t| self.face_normal(t))
+            .collect()
     }
 
     /// Area of every triangle (square world units).
     pub fn face_areas(&self) -> Vec<f64> {
-        (0..self.triangles.len()).map(|t| 0.5 * self.scaled_face_normal(t).length()).collect()
+        (0..self.triangles.len())
+            .map(|t| 0.5 * self.scaled_face_normal(t).length())
+            .collect()
     }
 
     /// Total surface area (square world units).
     pub fn surface_area(&self) -> f64 {
-        (0..self.triangles.len()).map(|t| 0.5 * self.scaled_face_normal(t).length()).sum()
+        (0..self.triangles.len())
+            .map(|t| 0.5 * self.scaled_face_normal(t).length())
+            .sum()
     }
 
     /// Area-weighted vertex normals: the normalized sum of the scaled face normals of the
@@ -136,7 +153,9 @@ impl TriMesh {
                 acc[v as usize] += n;
             }
         }
-        acc.into_iter().map(|n| n.try_normalize().unwrap_or(DVec3::Z)).collect()
+        acc.into_iter()
+            .map(|n| n.try_normalize().unwrap_or(DVec3::Z))
+            .collect()
     }
 
     /// Sets `normals` to [`TriMesh::vertex_normals`].
@@ -147,14 +166,20 @@ impl TriMesh {
     /// Axis-aligned bounding box `(min, max)` of all vertices, `None` for a mesh without any.
     pub fn bounding_box(&self) -> Option<(DVec3, DVec3)> {
         let first = *self.positions.first()?;
-        Some(self.positions.iter().fold((first, first), |(lo, hi), &p| (lo.min(p), hi.max(p))))
+        Some(
+            self.positions
+                .iter()
+                .fold((first, first), |(lo, hi), &p| (lo.min(p), hi.max(p))),
+        )
     }
 
     /// Signed enclosed volume by the divergence theorem, Σ a·(b×c)/6 (cubic world units).
     /// Positive for a closed mesh oriented outward, negative if inside out; meaningless for an
     /// open mesh. Computed relative to the bounding-box centre to limit cancellation.
     pub fn signed_volume(&self) -> f64 {
-        let Some((lo, hi)) = self.bounding_box() else { return 0.0 };
+        let Some((lo, hi)) = self.bounding_box() else {
+            return 0.0;
+        };
         let o = 0.5 * (lo + hi);
         (0..self.triangles.len())
             .map(|t| {
@@ -229,9 +254,18 @@ impl TriMesh {
     /// The mesh made of the triangles `t` with `keep[t]`, without the vertices no kept triangle
     /// uses; attributes follow their vertices, relative order is preserved.
     pub fn select_triangles(&self, keep: &[bool]) -> TriMesh {
-        let triangles =
-            self.triangles.iter().zip(keep).filter(|(_, k)| **k).map(|(t, _)| *t).collect();
-        TriMesh { triangles, ..self.clone() }.without_unused_vertices()
+        let triangles = self
+            .triangles
+            .iter()
+            .zip(keep)
+            .filter(|(_, k)| **k)
+            .map(|(t, _)| *t)
+            .collect();
+        TriMesh {
+            triangles,
+            ..self.clone()
+        }
+        .without_unused_vertices()
     }
 
     /// Drops the vertices that no triangle uses, renumbering the rest in their original order
@@ -265,9 +299,21 @@ impl TriMesh {
         TriMesh {
             positions: pick(&self.positions, &kept),
             triangles: self.triangles,
-            normals: self.normals.as_deref().filter(|a| a.len() == n).map(|a| pick(a, &kept)),
-            uvs: self.uvs.as_deref().filter(|a| a.len() == n).map(|a| pick(a, &kept)),
-            materials: self.materials.as_deref().filter(|a| a.len() == n).map(|a| pick(a, &kept)),
+            normals: self
+                .normals
+                .as_deref()
+                .filter(|a| a.len() == n)
+                .map(|a| pick(a, &kept)),
+            uvs: self
+                .uvs
+                .as_deref()
+                .filter(|a| a.len() == n)
+                .map(|a| pick(a, &kept)),
+            materials: self
+                .materials
+                .as_deref()
+                .filter(|a| a.len() == n)
+                .map(|a| pick(a, &kept)),
         }
     }
 }

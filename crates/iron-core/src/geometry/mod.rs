@@ -37,11 +37,17 @@ pub enum MeshFormat {
 impl MeshFormat {
     /// The format named by a path's extension (`.obj` or `.ply`, any case).
     pub fn from_path(path: &Path) -> Result<Self> {
-        let ext = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
+        let ext = path
+            .extension()
+            .and_then(|e| e.to_str())
+            .map(str::to_ascii_lowercase);
         match ext.as_deref() {
             Some("obj") => Ok(Self::Obj),
             Some("ply") => Ok(Self::Ply),
-            _ => bail!("{}: unknown mesh format (expected a .obj or .ply file)", path.display()),
+            _ => bail!(
+                "{}: unknown mesh format (expected a .obj or .ply file)",
+                path.display()
+            ),
         }
     }
 }

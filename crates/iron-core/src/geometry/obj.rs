@@ -67,9 +67,10 @@ fn parse_obj(bytes: &[u8], vertices: ObjVertices) -> Result<TriMesh> {
         .flat_map(|l| [l, "\n"])
         .collect();
     let mut reader = std::io::BufReader::new(filtered.as_bytes());
-    let (models, _materials) =
-        tobj::load_obj_buf(&mut reader, &options, |_| Err(tobj::LoadError::GenericFailure))
-            .map_err(|e| anyhow!("{e}"))?;
+    let (models, _materials) = tobj::load_obj_buf(&mut reader, &options, |_| {
+        Err(tobj::LoadError::GenericFailure)
+    })
+    .map_err(|e| anyhow!("{e}"))?;
     let mut mesh = TriMesh::default();
     let mut normals: Option<Vec<DVec3>> = Some(Vec::new());
     let mut uvs: Option<Vec<DVec2>> = Some(Vec::new());
@@ -77,7 +78,11 @@ fn parse_obj(bytes: &[u8], vertices: ObjVertices) -> Result<TriMesh> {
         let m = &model.mesh;
         let base = mesh.positions.len();
         let n = m.positions.len() / 3;
-        mesh.positions.extend(m.positions.chunks_exact(3).map(|p| DVec3::new(p[0], p[1], p[2])));
+        mesh.positions.extend(
+            m.positions
+                .chunks_exact(3)
+                .map(|p| DVec3::new(p[0], p[1], p[2])),
+        );
         if m.indices.len() % 3 != 0 {
             return Err(anyhow!("object `{}` did not triangulate", model.name));
         }
@@ -85,14 +90,26 @@ fn parse_obj(bytes: &[u8], vertices: ObjVertices) -> Result<TriMesh> {
             if (i as usize) < n {
                 u32::try_from(base + i as usize).map_err(|_| anyhow!("too many vertices"))
             } else {
-                Err(anyhow!("object `{}` refers to vertex {i} of {n}", model.name))
+                Err(anyhow!(
+                    "object `{}` refers to vertex {i} of {n}",
+                    model.name
+                ))
             }
         };
         for t in m.indices.chunks_exact(3) {
-            mesh.triangles.push([offset(t[0])?, offset(t[1])?, offset(t[2])?]);
+            mesh.triangles
+                .push([offset(t[0])?, offset(t[1])?, offset(t[2])?]);
         }
-        let nv: Vec<DVec3> = m.normals.chunks_exact(3).map(|v| DVec3::new(v[0], v[1], v[2])).collect();
-        let tv: Vec<DVec2> = m.texcoords.chunks_exact(2).map(|v| DVec2::new(v[0], v[1])).collect();
+        let nv: Vec<DVec3> = m
+            .normals
+            .chunks_exact(3)
+            .map(|v| DVec3::new(v[0], v[1], v[2]))
+            .collect();
+        let tv: Vec<DVec2> = m
+            .texcoords
+            .chunks_exact(2)
+            .map(|v| DVec2::new(v[0], v[1]))
+            .collect();
         match vertices {
             ObjVertices::Corners => {
                 // Attributes come aligned with the positions (or absent).
@@ -106,7 +123,8 @@ fn parse_obj(bytes: &[u8], vertices: ObjVertices) -> Result<TriMesh> {
                 });
             }
             ObjVertices::Positions => {
-                normals = normals.and_then(|a| per_position(a, n, &m.indices, &m.normal_indices, &nv));
+                normals =
+                    normals.and_then(|a| per_position(a, n, &m.indices, &m.normal_indices, &nv));
                 uvs = uvs.and_then(|a| per_position(a, n, &m.indices, &m.texcoord_indices, &tv));
             }
         }

@@ -87,8 +87,15 @@ impl Scalar {
 
 #[derive(Clone, Debug)]
 enum Property {
-    Scalar { name: String, ty: Scalar },
-    List { name: String, count: Scalar, item: Scalar },
+    Scalar {
+        name: String,
+        ty: Scalar,
+    },
+    List {
+        name: String,
+        count: Scalar,
+        item: Scalar,
+    },
 }
 
 #[derive(Clone, Debug)]
@@ -115,6 +122,9 @@ struct Header {
 }
 
 fn parse_header(bytes: &[u8]) -> Result<Header> {
+    if !(bytes.starts_with(b"ply\n") || bytes.starts_with(b"ply\r\n")) {
+        bail!("not a PLY file (the first line is not `ply`)");
+    }
     let mut pos = 0;
     let mut line_no = 0;
     let mut format = None;
@@ -148,12 +158,20 @@ fn parse_header(bytes: &[u8]) -> Result<Header> {
                 });
             }
             Some("element") => {
-                let [_, name, count] = words[..] else { return Err(at("expected `element NAME COUNT`")) };
+                let [_, name, count] = words[..] else {
+                    return Err(at("expected `element NAME COUNT`"));
+                };
                 let count = count.parse().map_err(|_| at("bad element count"))?;
-                elements.push(Element { name: name.to_string(), count, props: Vec::new() });
+                elements.push(Element {
+                    name: name.to_string(),
+                    count,
+                    props: Vec::new(),
+                });
             }
             Some("property") => {
-                let element = elements.last_mut().ok_or_else(|| at("property before any element"))?;
+                let element = elements
+                    .last_mut()
+                    .ok_or_else(|| at("property before any element"))?;
                 let prop = match words[..] {
                     [_, "list", count, item, name] => Property::List {
                         name: name.to_string(),
@@ -164,7 +182,11 @@ fn parse_header(bytes: &[u8]) -> Result<Header> {
                         name: name.to_string(),
                         ty: Scalar::parse(ty).ok_or_else(|| at("unknown property type"))?,
                     },
-                    _ => return Err(at("expected `property TYPE NAME` or `property list T T NAME`")),
+                    _ => {
+                        return Err(at(
+                            "expected `property TYPE NAME` or `property list T T NAME`",
+                        ));
+                    }
                 };
                 element.props.push(prop);
             }
@@ -173,21 +195,43 @@ fn parse_header(bytes: &[u8]) -> Result<Header> {
         }
     }
     let format = format.ok_or_else(|| anyhow!("header has no format line"))?;
-    Ok(Header { format, elements, body: pos, lines: line_no })
+    Ok(Header {
+        format,
+        elements,
+        body: pos,
+        lines: line_no,
+    })
 }
 
 /// Where element values come from: ASCII lines (one element per line) or binary bytes.
 enum Source<'a> {
-    Ascii { lines: std::str::Lines<'a>, line_no: usize, tokens: Vec<&'a str>, next: usize },
-    Binary { data: &'a [u8], pos: usize, big_endian: bool },
+    Ascii {
+        lines: std::str::Lines<'a>,
+        line_no: usize,
+        tokens: Vec<&'a str>,
+        next: usize,
+    },
+    Binary {
+        data: &'a [u8],
+        pos: usize,
+        big_endian: bool,
+    },
 }
 
 impl<'a> Source<'a> {
     /// Starts an element instance (ASCII: moves to the next non-empty line).
     fn begin(&mut self) -> Result<()> {
-        if let Source::Ascii { lines, line_no, tokens, next } = self {
+        if let Source::Ascii {
+            lines,
+            line_no,
+            tokens,
+            next,
+        } = self
+        {
             loop {
-                let line = lines.next().ok_or_else(|| anyhow!("unexpected end of file"))?;
+                let line = lines
+                    .next()
+                    .ok_or_else(|| anyhow!("unexpected end of file"))?;
                 *line_no += 1;
                 tokens.clear();
                 tokens.extend(line.split_whitespace());
@@ -204,7 +248,10 @@ impl<'a> Source<'a> {
     fn end(&mut self) -> Result<()> {
         if let Source::Ascii { tokens, next, .. } = self {
             if *next != tokens.len() {
-                bail!("{} values left over at the end of the line", tokens.len() - *next);
+                bail!(
+                    "{} values left over at the end of the line",
+                    tokens.len() - *next
+                );
             }
         }
         Ok(())
@@ -213,17 +260,27 @@ impl<'a> Source<'a> {
     fn read(&mut self, ty: Scalar) -> Result<f64> {
         match self {
             Source::Ascii { tokens, next, .. } => {
-                let tok = tokens.get(*next).ok_or_else(|| anyhow!("too few values on the line"))?;
+                let tok = tokens
+                    .get(*next)
+                    .ok_or_else(|| anyhow!("too few values on the line"))?;
                 *next += 1;
-                let v: f64 = tok.parse().map_err(|_| anyhow!("`{tok}` is not a number"))?;
+                let v: f64 = tok
+                    .parse()
+                    .map_err(|_| anyhow!("`{tok}` is not a number"))?;
                 if !ty.is_float() && v.fract() != 0.0 {
                     bail!("`{tok}` is not an integer");
                 }
                 Ok(v)
             }
-            Source::Binary { data, pos, big_endian } => {
+            Source::Binary {
+                data,
+                pos,
+                big_endian,
+            } => {
                 let n = ty.size();
-                let b = data.get(*pos..*pos + n).ok_or_else(|| anyhow!("unexpected end of file"))?;
+                let b = data
+                    .get(*pos..*pos + n)
+                    .ok_or_else(|| anyhow!("unexpected end of file"))?;
                 *pos += n;
                 let mut a = [0u8; 8];
                 a[..n].copy_from_slice(b);
@@ -277,7 +334,9 @@ impl VertexLayout {
     fn new(props: &[Property]) -> Self {
         let find = |names: &[&str]| {
             names.iter().find_map(|n| {
-                props.iter().position(|p| matches!(p, Property::Scalar { name, .. } if name == n))
+                props
+                    .iter()
+                    .position(|p| matches!(p, Property::Scalar { name, .. } if name == n))
             })
         };
         let find_typed = |names: &[&str]| {
@@ -286,7 +345,12 @@ impl VertexLayout {
                 Property::List { .. } => None,
             })
         };
-        let uv_pairs = [["s", "t"], ["u", "v"], ["texture_u", "texture_v"], ["texture_s", "texture_t"]];
+        let uv_pairs = [
+            ["s", "t"],
+            ["u", "v"],
+            ["texture_u", "texture_v"],
+            ["texture_s", "texture_t"],
+        ];
         let uv = uv_pairs
             .iter()
             .map(|[a, b]| [find(&[a]), find(&[b])])
@@ -296,9 +360,21 @@ impl VertexLayout {
             pos: [find(&["x"]), find(&["y"]), find(&["z"])],
             normal: [find(&["nx"]), find(&["ny"]), find(&["nz"])],
             uv,
-            color: [find_typed(&["red", "r"]), find_typed(&["green", "g"]), find_typed(&["blue", "b"])],
-            diffuse: [find(&["diffuse_r"]), find(&["diffuse_g"]), find(&["diffuse_b"])],
-            specular: [find(&["specular_r"]), find(&["specular_g"]), find(&["specular_b"])],
+            color: [
+                find_typed(&["red", "r"]),
+                find_typed(&["green", "g"]),
+                find_typed(&["blue", "b"]),
+            ],
+            diffuse: [
+                find(&["diffuse_r"]),
+                find(&["diffuse_g"]),
+                find(&["diffuse_b"]),
+            ],
+            specular: [
+                find(&["specular_r"]),
+                find(&["specular_g"]),
+                find(&["specular_b"]),
+            ],
             roughness: find(&["roughness"]),
         }
     }
@@ -318,7 +394,11 @@ impl VertexLayout {
 /// Normalizes a normal read from a file when it is clearly not of unit length (and not zero);
 /// unit normals are kept bit for bit so files round-trip exactly.
 pub(crate) fn fix_length(n: DVec3) -> DVec3 {
-    if (n.length_squared() - 1.0).abs() > 1e-9 { n.try_normalize().unwrap_or(n) } else { n }
+    if (n.length_squared() - 1.0).abs() > 1e-9 {
+        n.try_normalize().unwrap_or(n)
+    } else {
+        n
+    }
 }
 
 /// Display-encoded integer colour to linear albedo (see the module docs).
@@ -335,14 +415,18 @@ fn parse_ply(bytes: &[u8]) -> Result<TriMesh> {
     let body = &bytes[header.body..];
     let mut src = match header.format {
         Format::Ascii => Source::Ascii {
-            lines: std::str::from_utf8(body).map_err(|_| anyhow!("ASCII body is not text"))?.lines(),
+            lines: std::str::from_utf8(body)
+                .map_err(|_| anyhow!("ASCII body is not text"))?
+                .lines(),
             line_no: header.lines,
             tokens: Vec::new(),
             next: 0,
         },
-        Format::BinaryLe | Format::BinaryBe => {
-            Source::Binary { data: body, pos: 0, big_endian: header.format == Format::BinaryBe }
-        }
+        Format::BinaryLe | Format::BinaryBe => Source::Binary {
+            data: body,
+            pos: 0,
+            big_endian: header.format == Format::BinaryBe,
+        },
     };
     let mut mesh = TriMesh::default();
     let mut saw_vertex = false;
@@ -389,7 +473,9 @@ fn parse_ply(bytes: &[u8]) -> Result<TriMesh> {
     let n = mesh.positions.len();
     for (f, tri) in mesh.triangles.iter().enumerate() {
         if let Some(v) = tri.iter().find(|&&v| v as usize >= n) {
-            bail!("a triangle of face element (triangle {f}) refers to vertex {v}, but there are {n} vertices");
+            bail!(
+                "a triangle of face element (triangle {f}) refers to vertex {v}, but there are {n} vertices"
+            );
         }
     }
     mesh.validate()?;
@@ -413,7 +499,12 @@ fn skip_element(src: &mut Source, element: &Element) -> Result<()> {
     src.end()
 }
 
-fn read_vertices(src: &mut Source, element: &Element, reserve: usize, mesh: &mut TriMesh) -> Result<()> {
+fn read_vertices(
+    src: &mut Source,
+    element: &Element,
+    reserve: usize,
+    mesh: &mut TriMesh,
+) -> Result<()> {
     let layout = VertexLayout::new(&element.props);
     let [Some(ix), Some(iy), Some(iz)] = layout.pos else {
         bail!("the vertex element lacks one of the properties x, y, z");
@@ -445,7 +536,10 @@ fn read_vertices(src: &mut Source, element: &Element, reserve: usize, mesh: &mut
             normals.push(fix_length(n));
         }
         if let Some(uvs) = &mut uvs {
-            uvs.push(DVec2::new(row[layout.uv[0].unwrap_or(0)], row[layout.uv[1].unwrap_or(0)]));
+            uvs.push(DVec2::new(
+                row[layout.uv[0].unwrap_or(0)],
+                row[layout.uv[1].unwrap_or(0)],
+            ));
         }
         if let Some(materials) = &mut materials {
             let mut m = Material::default();
@@ -471,7 +565,12 @@ fn read_vertices(src: &mut Source, element: &Element, reserve: usize, mesh: &mut
     Ok(())
 }
 
-fn read_faces(src: &mut Source, element: &Element, reserve: usize, triangles: &mut Vec<[u32; 3]>) -> Result<()> {
+fn read_faces(
+    src: &mut Source,
+    element: &Element,
+    reserve: usize,
+    triangles: &mut Vec<[u32; 3]>,
+) -> Result<()> {
     let list = element
         .props
         .iter()
@@ -504,7 +603,10 @@ fn read_faces(src: &mut Source, element: &Element, reserve: usize, triangles: &m
             }
             src.end()?;
             if poly.len() < 3 {
-                bail!("a face needs at least 3 vertices, this one has {}", poly.len());
+                bail!(
+                    "a face needs at least 3 vertices, this one has {}",
+                    poly.len()
+                );
             }
             Ok(())
         };
@@ -520,7 +622,10 @@ fn encode_ply(mesh: &TriMesh) -> Result<Vec<u8>> {
     mesh.validate().context("cannot write an invalid mesh")?;
     let n = mesh.positions.len();
     let mut out = Vec::with_capacity(64 * n + 13 * mesh.triangles.len() + 512);
-    writeln!(out, "ply\nformat binary_little_endian 1.0\ncomment written by iron")?;
+    writeln!(
+        out,
+        "ply\nformat binary_little_endian 1.0\ncomment written by iron"
+    )?;
     writeln!(out, "element vertex {n}")?;
     for p in ["x", "y", "z"] {
         writeln!(out, "property double {p}")?;
@@ -537,7 +642,15 @@ fn encode_ply(mesh: &TriMesh) -> Result<Vec<u8>> {
         for p in ["red", "green", "blue"] {
             writeln!(out, "property uchar {p}")?;
         }
-        for p in ["diffuse_r", "diffuse_g", "diffuse_b", "specular_r", "specular_g", "specular_b", "roughness"] {
+        for p in [
+            "diffuse_r",
+            "diffuse_g",
+            "diffuse_b",
+            "specular_r",
+            "specular_g",
+            "specular_b",
+            "roughness",
+        ] {
             writeln!(out, "property double {p}")?;
         }
     }

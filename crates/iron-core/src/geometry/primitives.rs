@@ -40,7 +40,8 @@ pub fn icosphere(radius: f64, subdivisions: u32) -> TriMesh {
     }
     let mut dirs: Vec<DVec3> = corners.iter().map(|c| c.normalize()).collect();
     for _ in 0..subdivisions.min(MAX_ICOSPHERE_SUBDIVISIONS) {
-        let mut midpoint: HashMap<(u32, u32), u32> = HashMap::with_capacity(triangles.len() * 3 / 2);
+        let mut midpoint: HashMap<(u32, u32), u32> =
+            HashMap::with_capacity(triangles.len() * 3 / 2);
         let mut mid = |a: u32, b: u32, dirs: &mut Vec<DVec3>| -> u32 {
             *midpoint.entry((a.min(b), a.max(b))).or_insert_with(|| {
                 dirs.push((dirs[a as usize] + dirs[b as usize]).normalize());
@@ -57,5 +58,10 @@ pub fn icosphere(radius: f64, subdivisions: u32) -> TriMesh {
         triangles = next;
     }
     let positions = dirs.iter().map(|&d| d * radius).collect();
-    TriMesh { positions, triangles, normals: Some(dirs), ..Default::default() }
+    TriMesh {
+        positions,
+        triangles,
+        normals: Some(dirs),
+        ..Default::default()
+    }
 }
