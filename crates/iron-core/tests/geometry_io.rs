@@ -267,6 +267,16 @@ fn malformed_files_give_errors_naming_file_and_problem() {
             b.push(200); // a 200-gon with no indices
             b
         }, "end of file"),
+        (
+            "huge_ascii.ply",
+            b"ply\nformat ascii 1.0\nelement vertex 999999999999\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n".to_vec(),
+            "end of file",
+        ),
+        (
+            "bad_count.ply",
+            b"ply\nformat ascii 1.0\nelement vertex -3\nend_header\n".to_vec(),
+            "bad element count",
+        ),
         ("garbage.obj", b"v 0 0 0\nv 1 0 zz\nf 1 2 3\n".to_vec(), "invalid OBJ"),
         ("range.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n".to_vec(), "invalid OBJ"),
     ];

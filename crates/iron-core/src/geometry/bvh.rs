@@ -114,7 +114,12 @@ impl MeshBvh {
     /// Nearest hit with `t_min <= t < t_max`, on either face of any triangle. `ray.dir` need not
     /// be normalized (`t` is in units of its length).
     pub fn intersect(&self, ray: &Ray, t_min: f64, t_max: f64) -> Option<Hit> {
-        if !(t_min < t_max) || !ray.origin.is_finite() || !ray.dir.is_finite() {
+        if t_min.is_nan()
+            || t_max.is_nan()
+            || t_min >= t_max
+            || !ray.origin.is_finite()
+            || !ray.dir.is_finite()
+        {
             return None;
         }
         // parry's box test only looks forward from the origin, so start the box ray at the
@@ -157,7 +162,7 @@ impl MeshBvh {
     /// Whether anything is hit with `0 < t < t_max` (shadow rays; stops at the first hit found).
     /// Offset the origin off the surface it starts on to avoid self-shadowing.
     pub fn occluded(&self, ray: &Ray, t_max: f64) -> bool {
-        if !(t_max > 0.0) || !ray.origin.is_finite() || !ray.dir.is_finite() {
+        if t_max.is_nan() || t_max <= 0.0 || !ray.origin.is_finite() || !ray.dir.is_finite() {
             return false;
         }
         let pray = parry3d_f64::query::Ray::new(ray.origin, ray.dir);
@@ -166,13 +171,13 @@ impl MeshBvh {
             if node.cast_ray(&pray, t_max) >= t_max {
                 return TraversalAction::Prune;
             }
-            if let Some(leaf) = node.leaf_data() {
-                if let Some((t, _)) = intersect_triangle(ray, self.triangle(leaf)) {
-                    if t > 0.0 && t < t_max {
-                        hit = true;
-                        return TraversalAction::EarlyExit;
-                    }
-                }
+            if let Some(leaf) = node.leaf_data()
+                && let Some((t, _)) = intersect_triangle(ray, self.triangle(leaf))
+                && t > 0.0
+                && t < t_max
+            {
+                hit = true;
+                return TraversalAction::EarlyExit;
             }
             TraversalAction::Continue
         });
@@ -226,16 +231,18 @@ impl MeshBvh {
         let mut best: Option<Hit> = None;
         for tri in 0..self.triangles.len() as u32 {
             let v = self.triangle(tri);
-            if let Some((t, barycentric)) = intersect_triangle(ray, v) {
-                if t >= t_min && t < t_max && best.is_none_or(|b| t < b.t) {
-                    let geometric_normal = (v[1] - v[0]).cross(v[2] - v[0]).normalize_or_zero();
-                    best = Some(Hit {
-                        t,
-                        triangle: tri,
-                        barycentric,
-                        geometric_normal,
-                    });
-                }
+            if let Some((t, barycentric)) = intersect_triangle(ray, v)
+                && t >= t_min
+                && t < t_max
+                && best.is_none_or(|b| t < b.t)
+            {
+                let geometric_normal = (v[1] - v[0]).cross(v[2] - v[0]).normalize_or_zero();
+                best = Some(Hit {
+                    t,
+                    triangle: tri,
+                    barycentric,
+                    geometric_normal,
+                });
             }
         }
         best
@@ -295,7 +302,7 @@ pub fn closest_point_on_triangle(p: DVec3, [a, b, c]: [DVec3; 3]) -> DVec3 {
         .length_squared()
         .max(ac.length_squared())
         .max((c - b).length_squared());
-    if !(n2 > 1e-24 * scale2 * scale2) {
+    if n2.is_nan() || n2 <= 1e-24 * scale2 * scale2 {
         return closest_on_degenerate(p, [a, b, c]);
     }
     let ap = p - a;
@@ -340,7 +347,7 @@ pub fn closest_point_on_triangle(p: DVec3, [a, b, c]: [DVec3; 3]) -> DVec3 {
 fn closest_on_segment(p: DVec3, a: DVec3, b: DVec3) -> DVec3 {
     let ab = b - a;
     let l2 = ab.length_squared();
-    if !(l2 > 0.0) {
+    if l2.is_nan() || l2 <= 0.0 {
         return a;
     }
     a + ab * ((p - a).dot(ab) / l2).clamp(0.0, 1.0)

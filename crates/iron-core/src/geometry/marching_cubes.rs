@@ -23,7 +23,8 @@
 //! segments, shared with the neighbour, and every other edge is interior to one cube and used by
 //! two of its triangles. A loop is fan-triangulated from a pivot whose diagonals do not lie on a
 //! cube face; when no such pivot exists (loops through ambiguous faces), an extra vertex at the
-//! loop's centroid is added and the loop is triangulated as a fan around it.
+//! loop's centroid is added and the loop is triangulated as a fan around it (a safety net: with
+//! the face rule above, every loop of the generated table has such a pivot; a unit test checks).
 //!
 //! # Degenerate triangles
 //! When a sample equals the level exactly, the crossings on its edges sit on the sample itself,
@@ -260,6 +261,10 @@ fn choose_triangulation(edges: &[u8]) -> LoopTriangulation {
 /// or `CENTROID_BIT | (4 * linear cube index + loop)` for a loop centroid.
 const CENTROID_BIT: u64 = 1 << 63;
 
+/// What one z-slab of cubes produces: `(vertex key, position)` for every vertex it references
+/// (with repeats), and its triangles as vertex keys.
+type SlabOutput = (Vec<(u64, DVec3)>, Vec<[u64; 3]>);
+
 /// Extracts the isosurface `value == level` of `grid` (see the module docs for orientation,
 /// watertightness and degenerate triangles). Vertices are welded, one per crossed grid edge
 /// (plus one per loop that needs a centroid), and numbered deterministically. Runs in parallel
@@ -285,7 +290,7 @@ pub fn marching_cubes(grid: &Grid, level: f64) -> TriMesh {
         p[axis] = grid.origin[axis] + grid.spacing[axis] * ([i, j, k][axis] as f64 + t);
         p
     };
-    let slabs: Vec<(Vec<(u64, DVec3)>, Vec<[u64; 3]>)> = (0..nz - 1)
+    let slabs: Vec<SlabOutput> = (0..nz - 1)
         .into_par_iter()
         .map(|k| {
             let mut verts = Vec::new();
@@ -379,6 +384,28 @@ mod tests {
             in_loops.sort();
             assert_eq!(crossed, in_loops, "mask {mask:#010b}");
         }
+    }
+
+    #[test]
+    fn table_shape() {
+        let loops: Vec<CubeLoop> = (0..256).flat_map(build_case).collect();
+        let centroid = loops
+            .iter()
+            .filter(|l| matches!(l.triangulation, LoopTriangulation::Centroid))
+            .count();
+        let longest = loops.iter().map(|l| l.edges.len()).max().unwrap();
+        // Loops have 3 to 12 crossings. With the cut-off-inside-corners rule every loop has a fan
+        // pivot whose diagonals avoid the cube faces, so the centroid fallback is never needed.
+        assert!(
+            loops
+                .iter()
+                .all(|l| l.edges.len() >= 3 && l.edges.len() <= 12)
+        );
+        assert_eq!(centroid, 0);
+        println!(
+            "{} loops, {centroid} with a centroid vertex, longest {longest}",
+            loops.len()
+        );
     }
 
     #[test]

@@ -54,7 +54,6 @@ fn parse_obj(bytes: &[u8], vertices: ObjVertices) -> Result<TriMesh> {
         single_index: vertices == ObjVertices::Corners,
         ignore_points: true,
         ignore_lines: true,
-        ..Default::default()
     };
     // One model for the whole file: drop the lines that would start a new tobj model.
     let text = std::str::from_utf8(bytes).map_err(|e| anyhow!("not UTF-8 text ({e})"))?;

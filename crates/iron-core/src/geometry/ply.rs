@@ -246,13 +246,13 @@ impl<'a> Source<'a> {
 
     /// Ends an element instance (ASCII: no values may be left on the line).
     fn end(&mut self) -> Result<()> {
-        if let Source::Ascii { tokens, next, .. } = self {
-            if *next != tokens.len() {
-                bail!(
-                    "{} values left over at the end of the line",
-                    tokens.len() - *next
-                );
-            }
+        if let Source::Ascii { tokens, next, .. } = self
+            && *next != tokens.len()
+        {
+            bail!(
+                "{} values left over at the end of the line",
+                tokens.len() - *next
+            );
         }
         Ok(())
     }
@@ -431,28 +431,29 @@ fn parse_ply(bytes: &[u8]) -> Result<TriMesh> {
     let mut mesh = TriMesh::default();
     let mut saw_vertex = false;
     for element in &header.elements {
-        // Never trust a count for allocation: each element needs at least a byte (binary) or a
-        // line (ASCII), so this bounds the reservation by the file size.
-        let reserve = element.count.min(body.len());
-        if header.format != Format::Ascii {
-            let min_size: usize = element
-                .props
-                .iter()
-                .map(|p| match p {
-                    Property::Scalar { ty, .. } => ty.size(),
-                    Property::List { count, .. } => count.size(),
-                })
-                .sum();
-            if element.count.saturating_mul(min_size) > body.len() {
-                bail!(
-                    "file truncated: {} {} elements need at least {} bytes, the body has {}",
-                    element.count,
-                    element.name,
-                    element.count.saturating_mul(min_size),
-                    body.len()
-                );
-            }
+        // Never trust a count for allocation: bound the reservation by what the file can hold.
+        // An element takes at least the sizes of its scalars and list counts (binary), or two
+        // characters per property (ASCII: a digit and a separator).
+        let min_size: usize = element
+            .props
+            .iter()
+            .map(|p| match (header.format, p) {
+                (Format::Ascii, _) => 2,
+                (_, Property::Scalar { ty, .. }) => ty.size(),
+                (_, Property::List { count, .. }) => count.size(),
+            })
+            .sum::<usize>()
+            .max(1);
+        if header.format != Format::Ascii && element.count.saturating_mul(min_size) > body.len() {
+            bail!(
+                "file truncated: {} {} elements need at least {} bytes, the body has {}",
+                element.count,
+                element.name,
+                element.count.saturating_mul(min_size),
+                body.len()
+            );
         }
+        let reserve = element.count.min(body.len() / min_size);
         match element.name.as_str() {
             "vertex" if !saw_vertex => {
                 saw_vertex = true;
