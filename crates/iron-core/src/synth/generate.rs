@@ -148,7 +148,7 @@ pub fn write_aovs(dir: &Path, cameras: &[(String, Camera)], renders: &[Rendering
             ("specular", &a.specular),
         ];
         for (aov, img) in maps {
-            write_exr(aov_dir.join(format!("{stem}_{aov}.exr")), img, ExrPrecision::Float)?;
+            write_exr(aov_dir.join(format!("{stem}_{aov}.exr")), img, ExrPrecision::F32)?;
         }
         Ok(())
     })
@@ -192,7 +192,7 @@ pub fn write_dataset(out: &Path, gt: &GroundTruth, settings: &SynthSettings, pro
     write_split(out.join("train"), &views_of(&train, &train_renders), &WriteOptions::default())?;
     drop(train_renders);
     let test_renders = render_views(gt, &test, settings.light, settings.samples_per_axis, progress);
-    let test_options = WriteOptions { linear_copy: Some(ExrPrecision::Float), ..WriteOptions::default() };
+    let test_options = WriteOptions { linear_copy: Some(ExrPrecision::F32), ..WriteOptions::default() };
     write_split(out.join("test"), &views_of(&test, &test_renders), &test_options)?;
     write_aovs(&out.join("test"), &test, &test_renders)?;
     write_light(out, settings.light)?;
