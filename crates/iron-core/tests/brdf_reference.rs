@@ -54,3 +54,36 @@ fn internal_diffuse_matches_mitsuba06() {
     }
     println!("internal diffuse: max rel err {max_rel:.2e}");
 }
+
+#[test]
+#[ignore]
+fn print_internal_diffuse() {
+    let reference = read_floats("mitsuba06_ggx_eta1.49/internal_diffuse_transmittance_50.txt");
+    let t0 = std::time::Instant::now();
+    let t = TransmittanceTables::compute(IRON_ETA, 50, 100, 4.0, Default::default());
+    println!("build {:?}", t0.elapsed());
+    for i in 0..50 {
+        println!("{i} {:.5} ours {:.6} mitsuba {:.6} rel {:+.2e}", t.alpha_at(i), t.internal_diffuse_node(i), reference[i], t.internal_diffuse_node(i) / reference[i] - 1.0);
+    }
+}
+
+#[test]
+#[ignore]
+fn print_quadrature_convergence() {
+    use iron_core::brdf::transmittance::Quadrature;
+    let fine = TransmittanceTables::compute(IRON_ETA, 50, 100, 4.0, Quadrature { n_theta: 64, n_phi: 128 });
+    for (nt, np) in [(12, 16), (16, 16), (16, 24), (24, 24), (24, 32)] {
+        let t0 = std::time::Instant::now();
+        let t = TransmittanceTables::compute(IRON_ETA, 50, 100, 4.0, Quadrature { n_theta: nt, n_phi: np });
+        let el = t0.elapsed();
+        let (mut de, mut di, mut dd) = (0.0f64, 0.0f64, 0.0f64);
+        for i in 0..50 {
+            dd = dd.max((t.internal_diffuse_node(i) - fine.internal_diffuse_node(i)).abs());
+            for j in 0..100 {
+                de = de.max((t.external_node(i, j) - fine.external_node(i, j)).abs());
+                di = di.max((t.internal_node(i, j) - fine.internal_node(i, j)).abs());
+            }
+        }
+        println!("{nt}x{np}: build {el:?}, max |diff| ext {de:.1e} int {di:.1e} diffuse {dd:.1e}");
+    }
+}

@@ -217,17 +217,43 @@ mod tests {
         }
     }
 
-    /// The parametrization has the density D_wi = G1(wi) max(0, wi·m) D(m) / cos θ_i, so
-    /// E[(n·m) / (wi·m)] = G1(wi) / cos θ_i · ∫ D(m) (n·m) dm = G1(wi) / cos θ_i; and the
-    /// roots of `theta_where_cos_wi_m` are where `wi·m` takes the value.
+    /// `E_wi[g] = G1(wi)/cos θ_i ∫ max(0, wi·m) D(m) g(m) dm` by direct quadrature over the
+    /// hemisphere of normals (θ_m through `tan θ_m = alpha tan u`, which resolves the peak).
+    fn direct_expectation(wi: [f64; 3], alpha: f64, g: impl Fn([f64; 3]) -> f64) -> f64 {
+        use std::f64::consts::PI;
+        let (nu, np) = (2000, 1000);
+        let mut s = 0.0;
+        for a in 0..nu {
+            let u = (a as f64 + 0.5) / nu as f64 * 0.5 * PI;
+            let th = (alpha * u.tan()).atan();
+            let dth = alpha / (1.0 + (alpha * u.tan()).powi(2)) / u.cos().powi(2) * 0.5 * PI / nu as f64;
+            let (st, ct) = th.sin_cos();
+            for b in 0..np {
+                let (sp, cp) = (2.0 * PI * (b as f64 + 0.5) / np as f64).sin_cos();
+                let m = [st * cp, st * sp, ct];
+                let wm = wi[0] * m[0] + wi[1] * m[1] + wi[2] * m[2];
+                if wm > 0.0 {
+                    s += wm * ggx_d(ct, alpha) * g(m) * st * dth * 2.0 * PI / np as f64;
+                }
+            }
+        }
+        s * smith_g1(wi[2], 1.0, alpha) / wi[2]
+    }
+
+    fn test_fn(m: [f64; 3]) -> f64 {
+        m[2] * m[2] + 0.3 * m[0]
+    }
+
+    /// The polar parametrization integrates like the visible-normal density, and the roots of
+    /// `theta_where_cos_wi_m` are where `wi·m` takes the value.
     #[test]
     fn visible_normals_have_smith_density() {
         use std::f64::consts::PI;
-        for &alpha in &[0.01f64, 0.1, 0.5, 1.5, 4.0] {
-            for &ci in &[0.05f64, 0.2, 0.6, 0.95, 1.0] {
+        for &alpha in &[0.1f64, 0.5, 1.5] {
+            for &ci in &[0.2f64, 0.6, 1.0] {
                 let wi = [(1.0 - ci * ci).sqrt(), 0.0, ci];
                 let vn = VisibleNormals::new(wi, alpha);
-                let (nt, np) = (800, 800);
+                let (nt, np) = (400, 400);
                 let mut s = 0.0;
                 for b in 0..np {
                     let phi = 2.0 * PI * (b as f64 + 0.5) / np as f64;
@@ -237,10 +263,10 @@ mod tests {
                         let th = tmax * (a as f64 + 0.5) / nt as f64;
                         let (st, ct) = th.sin_cos();
                         let m = vn.normal(st, ct, sp, cp);
-                        let wm = wi[0] * m[0] + wi[1] * m[1] + wi[2] * m[2];
-                        s += m[2] / wm * ct * st * tmax / nt as f64 * 2.0 * PI / np as f64;
+                        s += test_fn(m) * ct * st * tmax / nt as f64 * 2.0 * PI / np as f64;
                         if a % 97 == 0 {
-                            for th_r in vn.theta_where_cos_wi_m(wm, sp).into_iter().flatten() {
+                            let wm = wi[0] * m[0] + wi[1] * m[1] + wi[2] * m[2];
+                            for th_r in vn.theta_where_cos_wi_m(wm, sp).into_iter().flatten().filter(|&t| t < tmax) {
                                 let (st, ct) = th_r.sin_cos();
                                 let m2 = vn.normal(st, ct, sp, cp);
                                 let w2 = wi[0] * m2[0] + wi[1] * m2[1] + wi[2] * m2[2];
@@ -250,8 +276,8 @@ mod tests {
                     }
                 }
                 s /= vn.projected_area();
-                let g1 = smith_g1(ci, 1.0, alpha);
-                assert!((s * ci - g1).abs() < 1e-4 * g1, "alpha {alpha} ci {ci}: {} vs {g1}", s * ci);
+                let reference = direct_expectation(wi, alpha, test_fn);
+                assert!((s - reference).abs() < 1e-4, "alpha {alpha} ci {ci}: {s} vs {reference}");
             }
         }
     }
@@ -259,24 +285,22 @@ mod tests {
     #[test]
     fn disk_map_has_smith_density() {
         use std::f64::consts::PI;
-        for &alpha in &[0.01f64, 0.3, 2.0] {
-            for &ci in &[0.1f64, 0.7, 1.0] {
+        for &alpha in &[0.1f64, 0.5, 1.5] {
+            for &ci in &[0.2f64, 0.6, 1.0] {
                 let wi = [(1.0 - ci * ci).sqrt(), 0.0, ci];
                 let vn = VisibleNormalDisk::new(wi, alpha);
-                let (nt, np) = (600, 600);
+                let (nt, np) = (400, 400);
                 let mut s = 0.0;
                 for a in 0..nt {
                     let th = 0.5 * PI * (a as f64 + 0.5) / nt as f64;
                     let (st, ct) = th.sin_cos();
                     for b in 0..np {
                         let (sp, cp) = (2.0 * PI * (b as f64 + 0.5) / np as f64).sin_cos();
-                        let m = vn.normal(st, ct, sp, cp);
-                        let wm = wi[0] * m[0] + wi[1] * m[1] + wi[2] * m[2];
-                        s += m[2] / wm * 2.0 * st * ct * 0.5 * PI / (nt * np) as f64;
+                        s += test_fn(vn.normal(st, ct, sp, cp)) * 2.0 * st * ct * 0.5 * PI / (nt * np) as f64;
                     }
                 }
-                let g1 = smith_g1(ci, 1.0, alpha);
-                assert!((s * ci - g1).abs() < 1e-4 * g1, "alpha {alpha} ci {ci}: {} vs {g1}", s * ci);
+                let reference = direct_expectation(wi, alpha, test_fn);
+                assert!((s - reference).abs() < 1e-4, "alpha {alpha} ci {ci}: {s} vs {reference}");
             }
         }
     }

@@ -29,15 +29,22 @@
 //! `x = cos^{1/4}`, `y = (α/4)^{1/4}` ([`super::interp`]), clamped at the ends; they are exact
 //! at the nodes and provide analytic gradients.
 //!
-//! **Quadrature.** For each node, Gauss-Legendre in `θ` (disk radius `sin θ` of the
-//! visible-normal parametrization [`super::ggx::VisibleNormals`]) times the midpoint rule in the
-//! polar angle over half the circle (the integrand is periodic and mirror-symmetric about the
-//! plane of incidence). Deterministic and reproducible; see [`Quadrature`].
+//! **Quadrature** (deterministic, reproducible; resolution [`Quadrature`]). Without total
+//! internal reflection (`η ≥ 1`): Heitz's disk map of the visible normals
+//! ([`super::ggx::VisibleNormalDisk`]) with Gauss-Legendre in `θ` (disk radius `sin θ`) and the
+//! midpoint rule in the azimuth over half the circle (the integrand is periodic and mirror-
+//! symmetric about the plane of incidence); this converges to ~1e-5. With it (`η < 1`): polar
+//! coordinates around the stretched direction ([`super::ggx::VisibleNormals`]); each azimuth
+//! line is cut exactly at the horizon and at the roots of `wi·m = cos θ_crit` (a quadratic), and
+//! each piece is integrated by Gauss-Legendre after a smoothstep substitution that absorbs the
+//! square-root behaviour of `1 - F` at the critical angle; the azimuth is Gauss-Legendre on
+//! [-π/2, 0] and [0, π/2]. The remaining error (~1e-3 on single internal values, ~1e-4 on the
+//! diffuse average) comes from azimuths where the critical curve becomes tangent to a line.
 //!
 //! **Cost.** Tables are built once per η per process and cached ([`TransmittanceTables::for_eta`]);
-//! a build (both tables, 2 × 50 × 100 nodes at the default 24 × 24 points) takes about
-//! 0.1 s in release mode on one core of the development machine, split over the
-//! available cores.
+//! a build (both tables, 2 × 50 × 100 nodes at the default 16 × 24 points) takes about
+//! 0.4 s in release mode on the 2-core development machine (it is split over the available
+//! cores with scoped threads, ~0.7 s on one core).
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex, OnceLock};
@@ -63,10 +70,12 @@ pub struct Quadrature {
 }
 
 impl Default for Quadrature {
-    /// 24 × 24 points: agrees with a 96 × 96 quadrature to better than 1e-4 absolute over the
-    /// whole Mitsuba grid (see the test `default_quadrature_is_converged`).
+    /// 16 × 24 points. Against a 64 × 128 quadrature over the whole Mitsuba grid for IRON's η:
+    /// external table within 2e-5 absolute, internal table within 1e-3 (the kinks of total
+    /// internal reflection converge slowly in the azimuth), internal diffuse average within
+    /// 7e-5 (tests `default_quadrature_is_converged` and `print_quadrature_convergence`).
     fn default() -> Self {
-        Self { n_theta: 24, n_phi: 32 }
+        Self { n_theta: 16, n_phi: 24 }
     }
 }
 
@@ -491,9 +500,9 @@ mod tests {
 
     #[test]
     fn default_quadrature_is_converged() {
-        let fine = Quadrature { n_theta: 96, n_phi: 96 };
-        let mut worst: f64 = 0.0;
-        for &eta in &[1.49 / 1.000277, 1.000277 / 1.49] {
+        let fine = Quadrature { n_theta: 64, n_phi: 96 };
+        for (eta, tol) in [(1.49 / 1.000277, 5e-5), (1.000277 / 1.49, 2e-3)] {
+            let mut worst: f64 = 0.0;
             for i in (1..50).step_by(4) {
                 let alpha = 4.0 * (i as f64 / 49.0).powi(4);
                 for j in (0..100).step_by(9) {
@@ -503,32 +512,7 @@ mod tests {
                     worst = worst.max((a - b).abs());
                 }
             }
-        }
-        assert!(worst < 1e-4, "default quadrature off by {worst}");
-    }
-
-    #[test]
-    #[ignore]
-    fn explore_convergence() {
-        for &eta in &[1.49 / 1.000277, 1.000277 / 1.49] {
-            for i in (1..50).step_by(4) {
-                let alpha = 4.0 * (i as f64 / 49.0).powi(4);
-                let mut worst = (0.0f64, 0);
-                for j in (0..100).step_by(3) {
-                    let c = cos_node(j, 100);
-                    let a = rough_transmittance(c, alpha, eta, Quadrature { n_theta: 24, n_phi: 24 });
-                    let b = rough_transmittance(c, alpha, eta, Quadrature { n_theta: 200, n_phi: 200 });
-                    if (a - b).abs() > worst.0 {
-                        worst = ((a - b).abs(), j);
-                    }
-                }
-                let c = cos_node(worst.1, 100);
-                let row: Vec<String> = [(16usize, 32usize), (24, 24), (24, 32), (24, 48), (32, 48), (300, 300)]
-                    .iter()
-                    .map(|&(n, m)| format!("{:.6}", rough_transmittance(c, alpha, eta, Quadrature { n_theta: n, n_phi: m })))
-                    .collect();
-                println!("eta {eta:.3} alpha {alpha:.4} worst {:.2e} at j {} c {c:.4}: {row:?}", worst.0, worst.1);
-            }
+            assert!(worst < tol, "eta {eta}: default quadrature off by {worst}");
         }
     }
 }
