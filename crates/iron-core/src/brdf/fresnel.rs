@@ -19,7 +19,11 @@ pub fn fresnel_dielectric<F: BrdfFloat>(cos_i: F, eta: F) -> (F, F) {
     if cos_i.is_nan() || eta.is_nan() {
         return (F::nan(), F::nan());
     }
-    let (ci, eta) = if cos_i < F::zero() { (-cos_i, one / eta) } else { (cos_i, eta) };
+    let (ci, eta) = if cos_i < F::zero() {
+        (-cos_i, one / eta)
+    } else {
+        (cos_i, eta)
+    };
     if eta == one {
         return (F::zero(), ci);
     }
@@ -49,7 +53,11 @@ pub fn fresnel_normal_incidence<F: BrdfFloat>(eta: F) -> F {
 pub fn refract<F: BrdfFloat>(wi: [F; 3], m: [F; 3], cos_i: F, cos_t: F, eta: F) -> [F; 3] {
     let r = F::one() / eta;
     let k = r * cos_i - cos_t;
-    [-r * wi[0] + k * m[0], -r * wi[1] + k * m[1], -r * wi[2] + k * m[2]]
+    [
+        -r * wi[0] + k * m[0],
+        -r * wi[1] + k * m[1],
+        -r * wi[2] + k * m[2],
+    ]
 }
 
 #[cfg(test)]

@@ -27,8 +27,11 @@ pub fn ggx_d<F: BrdfFloat>(cos_m: F, alpha: F) -> F {
 /// `cos_v` may be negative (directions below the macro surface, e.g. refracted ones).
 #[inline]
 pub fn smith_g1<F: BrdfFloat>(cos_v: F, v_dot_m: F, alpha: F) -> F {
-    if !(v_dot_m * cos_v > F::zero()) {
-        return if v_dot_m.is_nan() || cos_v.is_nan() { F::nan() } else { F::zero() };
+    if v_dot_m.is_nan() || cos_v.is_nan() {
+        return F::nan();
+    }
+    if v_dot_m * cos_v <= F::zero() {
+        return F::zero();
     }
     let c2 = (cos_v * cos_v).min(F::one());
     let tan2 = (F::one() - c2) / c2;
@@ -58,7 +61,13 @@ impl VisibleNormalDisk {
     /// Prepares the map for direction `wi` (unit, `wi.z > 0`) and roughness `alpha > 0`.
     pub fn new(wi: [f64; 3], alpha: f64) -> Self {
         let p = VisibleNormals::new(wi, alpha);
-        Self { alpha, vh: p.vh, t1: p.t1, t2: p.t2, s: 0.5 * (1.0 + p.vh[2]) }
+        Self {
+            alpha,
+            vh: p.vh,
+            t1: p.t1,
+            t2: p.t2,
+            s: 0.5 * (1.0 + p.vh[2]),
+        }
     }
 
     /// The visible normal for the disk point of radius `r` ∈ [0, 1] (`rz = √(1 - r²)`) and
@@ -129,7 +138,13 @@ impl VisibleNormals {
             vh[2] * t1[0] - vh[0] * t1[2],
             vh[0] * t1[1] - vh[1] * t1[0],
         ];
-        Self { alpha, swi_len: l, vh, t1, t2 }
+        Self {
+            alpha,
+            swi_len: l,
+            vh,
+            t1,
+            t2,
+        }
     }
 
     /// Projected area `A = π (1 + vh.z) / 2` normalizing the density.
@@ -141,7 +156,11 @@ impl VisibleNormals {
     /// meets the horizon `nh.z = 0` (only for `sin_phi < 0`).
     pub fn theta_max(&self, sin_phi: f64) -> f64 {
         let a = self.t2[2] * sin_phi; // nh.z = a sin θ + vh.z cos θ (t1.z = 0)
-        if a >= 0.0 { std::f64::consts::FRAC_PI_2 } else { (self.vh[2] / -a).atan() }
+        if a >= 0.0 {
+            std::f64::consts::FRAC_PI_2
+        } else {
+            (self.vh[2] / -a).atan()
+        }
     }
 
     /// The microfacet normal (unit, unstretched) at `(θ, φ)` given their sines and cosines.
@@ -172,7 +191,7 @@ impl VisibleNormals {
         let qc = k2 * (a2 + (1.0 - a2) * q * q) - 1.0;
         let mut out = [None, None];
         let disc = qb * qb - 4.0 * qa * qc;
-        if !(disc >= 0.0) || qa <= 0.0 {
+        if disc.is_nan() || disc < 0.0 || qa <= 0.0 {
             return out;
         }
         let sq = disc.sqrt();
@@ -226,7 +245,8 @@ mod tests {
         for a in 0..nu {
             let u = (a as f64 + 0.5) / nu as f64 * 0.5 * PI;
             let th = (alpha * u.tan()).atan();
-            let dth = alpha / (1.0 + (alpha * u.tan()).powi(2)) / u.cos().powi(2) * 0.5 * PI / nu as f64;
+            let dth =
+                alpha / (1.0 + (alpha * u.tan()).powi(2)) / u.cos().powi(2) * 0.5 * PI / nu as f64;
             let (st, ct) = th.sin_cos();
             for b in 0..np {
                 let (sp, cp) = (2.0 * PI * (b as f64 + 0.5) / np as f64).sin_cos();
@@ -266,7 +286,12 @@ mod tests {
                         s += test_fn(m) * ct * st * tmax / nt as f64 * 2.0 * PI / np as f64;
                         if a % 97 == 0 {
                             let wm = wi[0] * m[0] + wi[1] * m[1] + wi[2] * m[2];
-                            for th_r in vn.theta_where_cos_wi_m(wm, sp).into_iter().flatten().filter(|&t| t < tmax) {
+                            for th_r in vn
+                                .theta_where_cos_wi_m(wm, sp)
+                                .into_iter()
+                                .flatten()
+                                .filter(|&t| t < tmax)
+                            {
                                 let (st, ct) = th_r.sin_cos();
                                 let m2 = vn.normal(st, ct, sp, cp);
                                 let w2 = wi[0] * m2[0] + wi[1] * m2[1] + wi[2] * m2[2];
@@ -277,7 +302,10 @@ mod tests {
                 }
                 s /= vn.projected_area();
                 let reference = direct_expectation(wi, alpha, test_fn);
-                assert!((s - reference).abs() < 1e-4, "alpha {alpha} ci {ci}: {s} vs {reference}");
+                assert!(
+                    (s - reference).abs() < 1e-4,
+                    "alpha {alpha} ci {ci}: {s} vs {reference}"
+                );
             }
         }
     }
@@ -296,11 +324,15 @@ mod tests {
                     let (st, ct) = th.sin_cos();
                     for b in 0..np {
                         let (sp, cp) = (2.0 * PI * (b as f64 + 0.5) / np as f64).sin_cos();
-                        s += test_fn(vn.normal(st, ct, sp, cp)) * 2.0 * st * ct * 0.5 * PI / (nt * np) as f64;
+                        s += test_fn(vn.normal(st, ct, sp, cp)) * 2.0 * st * ct * 0.5 * PI
+                            / (nt * np) as f64;
                     }
                 }
                 let reference = direct_expectation(wi, alpha, test_fn);
-                assert!((s - reference).abs() < 1e-4, "alpha {alpha} ci {ci}: {s} vs {reference}");
+                assert!(
+                    (s - reference).abs() < 1e-4,
+                    "alpha {alpha} ci {ci}: {s} vs {reference}"
+                );
             }
         }
     }

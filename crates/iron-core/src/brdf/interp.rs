@@ -26,7 +26,11 @@ impl CubicWeights {
     pub fn new(x: f64, n: usize) -> Self {
         debug_assert!(n >= 2);
         if x.is_nan() {
-            return Self { idx: [0; 4], w: [f64::NAN; 4], dw: [f64::NAN; 4] };
+            return Self {
+                idx: [0; 4],
+                w: [f64::NAN; 4],
+                dw: [f64::NAN; 4],
+            };
         }
         let inside = (0.0..=1.0).contains(&x);
         let scale = (n - 1) as f64;
@@ -121,7 +125,9 @@ mod tests {
     use super::*;
 
     fn data(n: usize) -> Vec<f64> {
-        (0..n).map(|k| ((k * 7919) % 13) as f64 * 0.1 + (k as f64).sin()).collect()
+        (0..n)
+            .map(|k| ((k * 7919) % 13) as f64 * 0.1 + (k as f64).sin())
+            .collect()
     }
 
     #[test]
@@ -155,7 +161,10 @@ mod tests {
             let h = 1e-6;
             let (_, g) = cubic_1d(&d, x);
             let fd = (cubic_1d(&d, x + h).0 - cubic_1d(&d, x - h).0) / (2.0 * h);
-            assert!((g - fd).abs() < 1e-6 * (1.0 + g.abs()), "x {x}: {g} vs {fd}");
+            assert!(
+                (g - fd).abs() < 1e-6 * (1.0 + g.abs()),
+                "x {x}: {g} vs {fd}"
+            );
         }
         for k in 1..n - 1 {
             let x = k as f64 / (n - 1) as f64;
@@ -188,8 +197,10 @@ mod tests {
         let h = 1e-6;
         for &(x, y) in &[(0.13, 0.77), (0.5, 0.01), (0.99, 0.42)] {
             let (_, gx, gy) = cubic_2d(&d, nx, ny, x, y);
-            let fx = (cubic_2d(&d, nx, ny, x + h, y).0 - cubic_2d(&d, nx, ny, x - h, y).0) / (2.0 * h);
-            let fy = (cubic_2d(&d, nx, ny, x, y + h).0 - cubic_2d(&d, nx, ny, x, y - h).0) / (2.0 * h);
+            let fx =
+                (cubic_2d(&d, nx, ny, x + h, y).0 - cubic_2d(&d, nx, ny, x - h, y).0) / (2.0 * h);
+            let fy =
+                (cubic_2d(&d, nx, ny, x, y + h).0 - cubic_2d(&d, nx, ny, x, y - h).0) / (2.0 * h);
             assert!((gx - fx).abs() < 1e-6 && (gy - fy).abs() < 1e-6);
         }
     }

@@ -23,7 +23,7 @@ pub mod interp;
 pub mod roughplastic;
 pub mod transmittance;
 
-pub use roughplastic::{Lobes, RoughPlastic};
+pub use roughplastic::{LobeFactors, Lobes, RoughPlastic};
 pub use transmittance::TransmittanceTables;
 
 /// Interior index of refraction of IRON's material (Mitsuba's `intIOR`, polypropylene).
@@ -84,6 +84,10 @@ pub struct Material {
 
 impl Default for Material {
     fn default() -> Self {
-        Self { diffuse: [0.5; 3], specular: [1.0; 3], roughness: 0.3 }
+        Self {
+            diffuse: [0.5; 3],
+            specular: [1.0; 3],
+            roughness: 0.3,
+        }
     }
 }

@@ -1,8 +1,8 @@
 //! Mitsuba 0.6 `roughplastic` BSDF with the GGX distribution and `nonlinear = false`, the
 //! material model of IRON.
 //!
-//! For a view direction `wi`, a light direction `wo` (unit vectors pointing away from the
-//! surface) and the unit normal `n`, with `h = normalize(wi + wo)`, `a = max(alpha, 1e-4)` and
+//! For a view direction `wi` (to the camera), a light direction `wo` (to the light; unit
+//! vectors pointing away from the surface, Mitsuba's naming) and the unit normal `n`, with `h = normalize(wi + wo)`, `a = max(alpha, 1e-4)` and
 //! `η = intIOR / extIOR`, the value returned is **BSDF · cos θ_o** (`cos θ_o = n·wo`), the
 //! quantity Mitsuba's `eval` returns:
 //!
@@ -34,7 +34,10 @@ pub struct Lobes<F> {
 impl<F: BrdfFloat> Lobes<F> {
     /// Both lobes zero.
     pub fn zero() -> Self {
-        Self { diffuse: [F::zero(); 3], specular: [F::zero(); 3] }
+        Self {
+            diffuse: [F::zero(); 3],
+            specular: [F::zero(); 3],
+        }
     }
 
     /// `diffuse + specular`.
@@ -63,7 +66,10 @@ impl<F: BrdfFloat> LobeFactors<F> {
     }
 
     fn nan() -> Self {
-        Self { diffuse: F::nan(), specular: F::nan() }
+        Self {
+            diffuse: F::nan(),
+            specular: F::nan(),
+        }
     }
 }
 
@@ -97,7 +103,12 @@ impl RoughPlastic {
         );
         let eta = int_ior / ext_ior;
         let tables = TransmittanceTables::for_eta(eta)?;
-        Ok(Self { eta, inv_eta2: 1.0 / (eta * eta), f0: fresnel_normal_incidence(eta), tables })
+        Ok(Self {
+            eta,
+            inv_eta2: 1.0 / (eta * eta),
+            f0: fresnel_normal_incidence(eta),
+            tables,
+        })
     }
 
     /// Relative index of refraction `int_ior / ext_ior`.
@@ -123,14 +134,24 @@ impl RoughPlastic {
     }
 
     /// Albedo-independent factors for any pair of directions (see [`Self::eval`]).
-    pub fn factors<F: BrdfFloat>(&self, alpha: F, n: [F; 3], wi: [F; 3], wo: [F; 3]) -> LobeFactors<F> {
+    pub fn factors<F: BrdfFloat, V: Into<[F; 3]>>(
+        &self,
+        n: V,
+        wi: V,
+        wo: V,
+        alpha: F,
+    ) -> LobeFactors<F> {
+        let (n, wi, wo) = (n.into(), wi.into(), wo.into());
         let cos_i = dot(n, wi);
         let cos_o = dot(n, wo);
         if cos_i.is_nan() || cos_o.is_nan() || alpha.is_nan() {
             return LobeFactors::nan();
         }
         if cos_i <= F::zero() || cos_o <= F::zero() {
-            return LobeFactors { diffuse: F::zero(), specular: F::zero() };
+            return LobeFactors {
+                diffuse: F::zero(),
+                specular: F::zero(),
+            };
         }
         let a = alpha.max(F::of(MIN_ALPHA));
         let one = F::one();
@@ -167,31 +188,35 @@ impl RoughPlastic {
         LobeFactors { diffuse, specular }
     }
 
-    /// Mitsuba 0.6 `roughplastic` for any pair of directions: BSDF · cos θ_o, split into lobes.
+    /// Mitsuba 0.6 `roughplastic` for any pair of directions: **BSDF · cos θ_o** with
+    /// `cos θ_o = n·wo`, split into lobes (Mitsuba's `eval(wi, wo)`).
     ///
-    /// `kd`, `ks`: linear diffuse and specular albedos; `alpha`: GGX roughness (clamped to
-    /// ≥ 1e-4); `n`: unit normal; `wi`: unit direction to the camera; `wo`: unit direction to the
-    /// light. Zero when either direction is at or below the surface (`n·wi ≤ 0` or `n·wo ≤ 0`);
-    /// NaN when a cosine or `alpha` is NaN. Inputs are not renormalized.
-    pub fn eval<F: BrdfFloat>(
+    /// `n`: unit normal; `wi`: unit direction **to the camera**; `wo`: unit direction **to the
+    /// light** (the cosine factor is the light's, so radiance = value · L / d²); `kd`, `ks`:
+    /// linear diffuse and specular albedos; `alpha`: GGX roughness (clamped to ≥ 1e-4).
+    /// Vectors are `[F; 3]` or anything convertible (e.g. `glam::DVec3`). Zero when either
+    /// direction is at or below the surface (`n·wi ≤ 0` or `n·wo ≤ 0`); NaN when a cosine or
+    /// `alpha` is NaN. Inputs are not renormalized. The BSDF itself is symmetric, so swapping
+    /// `wi` and `wo` only changes the cosine factor.
+    pub fn eval<F: BrdfFloat, V: Into<[F; 3]>>(
         &self,
+        n: V,
+        wi: V,
+        wo: V,
         kd: [F; 3],
         ks: [F; 3],
         alpha: F,
-        n: [F; 3],
-        wi: [F; 3],
-        wo: [F; 3],
     ) -> Lobes<F> {
-        self.factors(alpha, n, wi, wo).apply(kd, ks)
+        self.factors(n, wi, wo, alpha).apply(kd, ks)
     }
 
-    /// [`Self::eval`] for a [`Material`] and glam vectors (f64).
-    pub fn eval_material(&self, m: &Material, n: glam::DVec3, wi: glam::DVec3, wo: glam::DVec3) -> Lobes<f64> {
-        self.eval(m.diffuse, m.specular, m.roughness, n.to_array(), wi.to_array(), wo.to_array())
+    /// [`Self::eval`] for a [`Material`] (f64).
+    pub fn eval_material<V: Into<[f64; 3]>>(&self, n: V, wi: V, wo: V, m: &Material) -> Lobes<f64> {
+        self.eval(n, wi, wo, m.diffuse, m.specular, m.roughness)
     }
 
-    /// Albedo-independent factors of the collocated case (see [`Self::eval_collocated_cos`]).
-    pub fn factors_collocated<F: BrdfFloat>(&self, alpha: F, cos: F) -> LobeFactors<F> {
+    /// Albedo-independent factors of the collocated case (see [`Self::eval_collocated`]).
+    pub fn factors_collocated<F: BrdfFloat>(&self, cos: F, alpha: F) -> LobeFactors<F> {
         if cos.is_nan() || alpha.is_nan() {
             return LobeFactors::nan();
         }
@@ -211,20 +236,20 @@ impl RoughPlastic {
         LobeFactors { diffuse, specular }
     }
 
-    /// Fast path for a collocated light (`wi = wo = v`, IRON's flash), exactly METHOD.md §4:
-    /// `c = clamp(cos, 1e-5, 0.99999)`, `a = max(alpha, 1e-4)`,
-    /// specular `ks F(1) D G1² / (4c)`, diffuse `kd / (1 - Fdr(a)) / π · c · T(c, a)² / η²`.
-    /// `cos = n·v`. As in IRON there is no below-surface test: `cos ≤ 1e-5` is clamped to 1e-5.
-    /// Equals [`Self::eval`] with `wi = wo` for `cos` within the clamping range. NaN `cos` or
-    /// `alpha` give NaN.
-    pub fn eval_collocated_cos<F: BrdfFloat>(&self, kd: [F; 3], ks: [F; 3], alpha: F, cos: F) -> Lobes<F> {
-        self.factors_collocated(alpha, cos).apply(kd, ks)
-    }
-
-    /// [`Self::eval_collocated_cos`] with `cos = n·v` for the unit normal `n` and unit direction
-    /// to the camera and light `v`.
-    pub fn eval_collocated<F: BrdfFloat>(&self, kd: [F; 3], ks: [F; 3], alpha: F, n: [F; 3], v: [F; 3]) -> Lobes<F> {
-        self.eval_collocated_cos(kd, ks, alpha, dot(n, v))
+    /// Fast path for a collocated light (`wi = wo = v`, IRON's flash), exactly METHOD.md §4,
+    /// BSDF · cos as [`Self::eval`]: with `cos = n·v`, `c = clamp(cos, 1e-5, 0.99999)`,
+    /// `a = max(alpha, 1e-4)`: specular `ks F(1) D G1² / (4c)`, diffuse
+    /// `kd / (1 - Fdr(a)) / π · c · T(c, a)² / η²`. As in IRON there is no below-surface test:
+    /// `cos ≤ 1e-5` is clamped to 1e-5. Equals [`Self::eval`] with `wi = wo` for `cos` inside the
+    /// clamping range. NaN `cos` or `alpha` give NaN.
+    pub fn eval_collocated<F: BrdfFloat>(
+        &self,
+        cos: F,
+        kd: [F; 3],
+        ks: [F; 3],
+        alpha: F,
+    ) -> Lobes<F> {
+        self.factors_collocated(cos, alpha).apply(kd, ks)
     }
 }
 
@@ -247,7 +272,7 @@ mod tests {
         let rp = RoughPlastic::iron();
         // At wi = wo = n the specular factor is F0 D(1) / 4 with G = 1.
         let n = [0.0f64, 0.0, 1.0];
-        let f = rp.factors(0.3, n, n, n);
+        let f = rp.factors(n, n, n, 0.3);
         assert!((f.specular - rp.f0() * ggx_d(1.0, 0.3) / 4.0).abs() < 1e-12 * f.specular);
     }
 
@@ -257,14 +282,42 @@ mod tests {
         let n = [0.0f64, 0.0, 1.0];
         let up = [0.0, 0.6, 0.8];
         let down = [0.0, 0.6, -0.8];
-        assert_eq!(rp.eval([1.0; 3], [1.0; 3], 0.3, n, up, down), Lobes::zero());
-        assert_eq!(rp.eval([1.0; 3], [1.0; 3], 0.3, n, down, up), Lobes::zero());
-        assert!(rp.eval([1.0; 3], [1.0; 3], f64::NAN, n, up, up).total()[0].is_nan());
-        assert!(rp.eval([1.0; 3], [1.0; 3], 0.3, n, [f64::NAN; 3], up).total()[0].is_nan());
-        assert!(rp.eval_collocated_cos([1.0; 3], [1.0; 3], 0.3, f64::NAN).total()[0].is_nan());
+        assert_eq!(rp.eval(n, up, down, [1.0; 3], [1.0; 3], 0.3), Lobes::zero());
+        assert_eq!(rp.eval(n, down, up, [1.0; 3], [1.0; 3], 0.3), Lobes::zero());
+        assert!(rp.eval(n, up, up, [1.0; 3], [1.0; 3], f64::NAN).total()[0].is_nan());
+        assert!(
+            rp.eval(n, [f64::NAN; 3], up, [1.0; 3], [1.0; 3], 0.3)
+                .total()[0]
+                .is_nan()
+        );
+        assert!(
+            rp.eval_collocated(f64::NAN, [1.0; 3], [1.0; 3], 0.3)
+                .total()[0]
+                .is_nan()
+        );
         // alpha = 0 and negative alpha are clamped, not NaN.
-        assert!(rp.eval([1.0; 3], [1.0; 3], 0.0, n, up, up).total()[0].is_finite());
-        assert!(rp.eval_collocated_cos([1.0f64; 3], [1.0; 3], -1.0, -0.5).total()[0].is_finite());
+        assert!(rp.eval(n, up, up, [1.0; 3], [1.0; 3], 0.0).total()[0].is_finite());
+        assert!(
+            rp.eval_collocated(-0.5, [1.0f64; 3], [1.0; 3], -1.0)
+                .total()[0]
+                .is_finite()
+        );
         assert!(RoughPlastic::new(f64::NAN, 1.0).is_err());
+    }
+
+    #[test]
+    fn accepts_glam_vectors_and_materials() {
+        use glam::DVec3;
+        let rp = RoughPlastic::iron();
+        let (n, wi, wo) = (
+            DVec3::Z,
+            DVec3::new(0.3, 0.1, 0.9).normalize(),
+            DVec3::new(-0.5, 0.2, 0.7).normalize(),
+        );
+        let m = Material::default();
+        let a = rp.eval(n, wi, wo, m.diffuse, m.specular, m.roughness);
+        let b = rp.eval_material(n.to_array(), wi.to_array(), wo.to_array(), &m);
+        assert_eq!(a, b);
+        assert!(a.total()[0] > 0.0);
     }
 }

@@ -19,8 +19,9 @@
 //! `roughplastic`. As in Mitsuba, this average is the exact integral `∫₀¹ 2c T̃(c) dc` of the
 //! cubic interpolant `T̃` of the tabulated internal transmittance (100 cosine nodes warped by
 //! `x⁴`), not of `T` itself: near α = 0 the spline overshoots at the kink of total internal
-//! reflection, which makes the average ≈ 1.5% larger than the exact one (0.41635 against
-//! 0.41001 for IRON's η). We follow Mitsuba's definition because IRON's results rest on it.
+//! reflection, which makes the average ≈ 1.4% larger than the exact one at α = 0 for IRON's η
+//! (0.41591 here, 0.41635 in Mitsuba's file, exactly 0.41001), ≈ 0.4% at α = 0.01 and < 0.03%
+//! from α = 0.05 on. We follow Mitsuba's definition because IRON's results rest on it.
 //!
 //! **Grid** (Mitsuba's `ggx.dat` layout): `n_alpha = 50` roughness nodes `α_i = 4 (i/49)⁴` and
 //! `n_cos = 100` cosine nodes `cos_j = (j/99)⁴`; the `j = 0` value is integrated at
@@ -42,9 +43,9 @@
 //! diffuse average) comes from azimuths where the critical curve becomes tangent to a line.
 //!
 //! **Cost.** Tables are built once per η per process and cached ([`TransmittanceTables::for_eta`]);
-//! a build (both tables, 2 × 50 × 100 nodes at the default 16 × 24 points) takes about
-//! 0.4 s in release mode on the 2-core development machine (it is split over the available
-//! cores with scoped threads, ~0.7 s on one core).
+//! a build (both tables, 2 × 50 × 100 nodes at the default 16 × 24 points) takes ≈ 0.35 s in
+//! release mode on one core of the 2-core development machine and ≈ 0.25 s on both (nodes are
+//! split over the available cores with scoped threads).
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex, OnceLock};
@@ -75,7 +76,10 @@ impl Default for Quadrature {
     /// internal reflection converge slowly in the azimuth), internal diffuse average within
     /// 7e-5 (tests `default_quadrature_is_converged` and `print_quadrature_convergence`).
     fn default() -> Self {
-        Self { n_theta: 16, n_phi: 24 }
+        Self {
+            n_theta: 16,
+            n_phi: 24,
+        }
     }
 }
 
@@ -162,7 +166,12 @@ impl QuadraturePoints {
                 polar.push((sp, cp, w * quarter));
             }
         }
-        Self { radial, polar, disk_radial, disk_polar }
+        Self {
+            radial,
+            polar,
+            disk_radial,
+            disk_polar,
+        }
     }
 }
 
@@ -202,7 +211,11 @@ fn transmittance_with(cos_i: f64, alpha: f64, eta: f64, qp: &QuadraturePoints) -
         let vn = VisibleNormalDisk::new(wi, alpha);
         let mut sum = 0.0;
         for &(r, rz, w) in &qp.disk_radial {
-            let line: f64 = qp.disk_polar.iter().map(|&(sp, cp)| integrand(vn.normal(r, rz, sp, cp))).sum();
+            let line: f64 = qp
+                .disk_polar
+                .iter()
+                .map(|&(sp, cp)| integrand(vn.normal(r, rz, sp, cp)))
+                .sum();
             sum += w * line;
         }
         return sum;
@@ -268,10 +281,16 @@ impl TransmittanceTables {
     /// by the bits of `eta`; concurrent first calls for the same `eta` compute once).
     /// Errors when `eta` is not finite and positive.
     pub fn for_eta(eta: f64) -> anyhow::Result<Arc<Self>> {
-        anyhow::ensure!(eta.is_finite() && eta > 0.0, "relative IOR must be finite and > 0, got {eta}");
+        anyhow::ensure!(
+            eta.is_finite() && eta > 0.0,
+            "relative IOR must be finite and > 0, got {eta}"
+        );
         static CACHE: OnceLock<Cache> = OnceLock::new();
         let cell = {
-            let mut map = CACHE.get_or_init(Default::default).lock().unwrap_or_else(|p| p.into_inner());
+            let mut map = CACHE
+                .get_or_init(Default::default)
+                .lock()
+                .unwrap_or_else(|p| p.into_inner());
             map.entry(eta.to_bits()).or_default().clone()
         };
         Ok(cell
@@ -297,7 +316,9 @@ impl TransmittanceTables {
         let rows = |inv: bool| -> Vec<f64> {
             let eta_side = if inv { 1.0 / eta } else { eta };
             let mut out = vec![0.0; n_alpha * n_cos];
-            let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).clamp(1, 16);
+            let threads = std::thread::available_parallelism()
+                .map_or(1, |n| n.get())
+                .clamp(1, 16);
             // Rows i ≡ k (mod threads) go to thread k (costs vary with alpha).
             let chunks: Vec<Vec<(usize, Vec<f64>)>> = std::thread::scope(|s| {
                 let handles: Vec<_> = (0..threads)
@@ -310,7 +331,12 @@ impl TransmittanceTables {
                                     let alpha = alpha_node(i, n_alpha, alpha_max);
                                     let row = (0..n_cos)
                                         .map(|j| {
-                                            transmittance_with(cos_node(j, n_cos), alpha, eta_side, qp)
+                                            transmittance_with(
+                                                cos_node(j, n_cos),
+                                                alpha,
+                                                eta_side,
+                                                qp,
+                                            )
                                         })
                                         .collect();
                                     (i, row)
@@ -319,7 +345,10 @@ impl TransmittanceTables {
                         })
                     })
                     .collect();
-                handles.into_iter().map(|h| h.join().expect("transmittance worker panicked")).collect()
+                handles
+                    .into_iter()
+                    .map(|h| h.join().expect("transmittance worker panicked"))
+                    .collect()
             });
             for (i, row) in chunks.into_iter().flatten() {
                 out[i * n_cos..(i + 1) * n_cos].copy_from_slice(&row);
@@ -328,9 +357,18 @@ impl TransmittanceTables {
         };
         let external = rows(false);
         let internal = rows(true);
-        let internal_diffuse =
-            (0..n_alpha).map(|i| cosine_weighted_spline_average(&internal[i * n_cos..(i + 1) * n_cos])).collect();
-        Self { eta, n_alpha, n_cos, alpha_max, external, internal, internal_diffuse }
+        let internal_diffuse = (0..n_alpha)
+            .map(|i| cosine_weighted_spline_average(&internal[i * n_cos..(i + 1) * n_cos]))
+            .collect();
+        Self {
+            eta,
+            n_alpha,
+            n_cos,
+            alpha_max,
+            external,
+            internal,
+            internal_diffuse,
+        }
     }
 
     /// The relative index of refraction (inside over outside) of these tables.
@@ -384,7 +422,14 @@ impl TransmittanceTables {
     /// evaluated at `max(cos, 1e-12)` / `max(alpha, 1e-12)` to stay finite. Callers that need
     /// well-conditioned gradients clamp `cos ≥ 1e-5` and `alpha ≥ 1e-4` (METHOD.md §4).
     pub fn external_value_and_gradient(&self, cos: f64, alpha: f64) -> (f64, f64, f64) {
-        lookup_2d(&self.external, self.n_cos, self.n_alpha, self.alpha_max, cos, alpha)
+        lookup_2d(
+            &self.external,
+            self.n_cos,
+            self.n_alpha,
+            self.alpha_max,
+            cos,
+            alpha,
+        )
     }
 
     /// Internal transmittance (light arriving from inside at cosine `cos` with the inward
@@ -396,7 +441,14 @@ impl TransmittanceTables {
     /// `(T, ∂T/∂cos, ∂T/∂alpha)` of the internal interpolant (as
     /// [`Self::external_value_and_gradient`]).
     pub fn internal_value_and_gradient(&self, cos: f64, alpha: f64) -> (f64, f64, f64) {
-        lookup_2d(&self.internal, self.n_cos, self.n_alpha, self.alpha_max, cos, alpha)
+        lookup_2d(
+            &self.internal,
+            self.n_cos,
+            self.n_alpha,
+            self.alpha_max,
+            cos,
+            alpha,
+        )
     }
 
     /// Internal diffuse transmittance (cosine-weighted hemispherical average of the internal
@@ -436,11 +488,22 @@ fn warp(u: f64) -> (f64, f64) {
         return (f64::NAN, f64::NAN);
     }
     let uc = u.clamp(0.0, 1.0);
-    let d = if (0.0..=1.0).contains(&u) { 0.25 * uc.max(1e-12).powf(-0.75) } else { 0.0 };
+    let d = if (0.0..=1.0).contains(&u) {
+        0.25 * uc.max(1e-12).powf(-0.75)
+    } else {
+        0.0
+    };
     (uc.sqrt().sqrt(), d)
 }
 
-fn lookup_2d(data: &[f64], n_cos: usize, n_alpha: usize, alpha_max: f64, cos: f64, alpha: f64) -> (f64, f64, f64) {
+fn lookup_2d(
+    data: &[f64],
+    n_cos: usize,
+    n_alpha: usize,
+    alpha_max: f64,
+    cos: f64,
+    alpha: f64,
+) -> (f64, f64, f64) {
     let (x, dx) = warp(cos);
     let (y, dy) = warp(alpha / alpha_max);
     let (v, gx, gy) = cubic_2d(data, n_cos, n_alpha, x, y);
@@ -500,7 +563,10 @@ mod tests {
 
     #[test]
     fn default_quadrature_is_converged() {
-        let fine = Quadrature { n_theta: 64, n_phi: 96 };
+        let fine = Quadrature {
+            n_theta: 64,
+            n_phi: 96,
+        };
         for (eta, tol) in [(1.49 / 1.000277, 5e-5), (1.000277 / 1.49, 2e-3)] {
             let mut worst: f64 = 0.0;
             for i in (1..50).step_by(4) {
