@@ -196,7 +196,7 @@ impl RoughPlastic {
     /// linear diffuse and specular albedos; `alpha`: GGX roughness (clamped to ≥ 1e-4).
     /// Vectors are `[F; 3]` or anything convertible (e.g. `glam::DVec3`). Zero when either
     /// direction is at or below the surface (`n·wi ≤ 0` or `n·wo ≤ 0`); NaN when a cosine or
-    /// `alpha` is NaN. Inputs are not renormalized. The BSDF itself is symmetric, so swapping
+    /// `alpha` is NaN (the specular lobe is also NaN for `alpha = ∞`). Inputs are not renormalized. The BSDF itself is symmetric, so swapping
     /// `wi` and `wo` only changes the cosine factor.
     pub fn eval<F: BrdfFloat, V: Into<[F; 3]>>(
         &self,
