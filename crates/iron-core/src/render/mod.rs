@@ -36,13 +36,18 @@ pub enum Light {
     /// The flash: a point light at the camera centre. No shadows are possible.
     Collocated { intensity: [f64; 3] },
     /// A point light anywhere; occlusion is tested with shadow rays.
-    Point { position: DVec3, intensity: [f64; 3] },
+    Point {
+        position: DVec3,
+        intensity: [f64; 3],
+    },
 }
 
 impl Light {
     /// A grey collocated flash of the given intensity.
     pub fn flash(intensity: f64) -> Self {
-        Self::Collocated { intensity: [intensity; 3] }
+        Self::Collocated {
+            intensity: [intensity; 3],
+        }
     }
 }
 
@@ -56,7 +61,9 @@ pub struct RenderSettings {
 
 impl Default for RenderSettings {
     fn default() -> Self {
-        Self { samples_per_axis: 1 }
+        Self {
+            samples_per_axis: 1,
+        }
     }
 }
 
@@ -114,7 +121,9 @@ impl Scene {
         match &materials {
             MaterialSource::PerVertex => match &mesh.materials {
                 Some(m) if m.len() == mesh.positions.len() => {}
-                _ => bail!("the mesh has no per-vertex materials (give constant materials instead)"),
+                _ => {
+                    bail!("the mesh has no per-vertex materials (give constant materials instead)")
+                }
             },
             MaterialSource::Textured(_) => match &mesh.uvs {
                 Some(uv) if uv.len() == mesh.positions.len() => {}
@@ -127,7 +136,13 @@ impl Scene {
             Some(n) if n.len() == mesh.positions.len() => n.clone(),
             _ => mesh.vertex_normals(),
         };
-        Ok(Self { mesh, bvh, normals, materials, brdf: RoughPlastic::iron() })
+        Ok(Self {
+            mesh,
+            bvh,
+            normals,
+            materials,
+            brdf: RoughPlastic::iron(),
+        })
     }
 
     /// The mesh being rendered.
@@ -145,7 +160,9 @@ impl Scene {
         let tri = self.mesh.triangles[hit.triangle as usize];
         let b = hit.barycentric;
         let idx = tri.map(|v| v as usize);
-        let n = (self.normals[idx[0]] * b[0] + self.normals[idx[1]] * b[1] + self.normals[idx[2]] * b[2])
+        let n = (self.normals[idx[0]] * b[0]
+            + self.normals[idx[1]] * b[1]
+            + self.normals[idx[2]] * b[2])
             .normalize_or(hit.geometric_normal);
         let material = match &self.materials {
             MaterialSource::Constant(m) => *m,
@@ -174,21 +191,46 @@ impl Scene {
         let sample = match *light {
             Light::Collocated { intensity } => {
                 let e = DVec3::from(intensity) / (hit.t * hit.t + 1e-10);
-                let f = self.brdf.eval_collocated(n.dot(v), material.diffuse, material.specular, material.roughness);
-                Sample { diffuse: e * DVec3::from(f.diffuse), specular: e * DVec3::from(f.specular) }
+                let f = self.brdf.eval_collocated(
+                    n.dot(v),
+                    material.diffuse,
+                    material.specular,
+                    material.roughness,
+                );
+                Sample {
+                    diffuse: e * DVec3::from(f.diffuse),
+                    specular: e * DVec3::from(f.specular),
+                }
             }
-            Light::Point { position, intensity } => {
+            Light::Point {
+                position,
+                intensity,
+            } => {
                 let to_light = position - x;
                 let d2 = to_light.length_squared();
                 let wi = to_light / d2.sqrt();
                 let origin = x + ng * SHADOW_EPSILON * if ng.dot(wi) >= 0.0 { 1.0 } else { -1.0 };
                 let shadow = Ray { origin, dir: wi };
-                if ng.dot(wi) <= 0.0 || self.bvh.occluded(&shadow, (position - origin).length() * (1.0 - 1e-9)) {
+                if ng.dot(wi) <= 0.0
+                    || self
+                        .bvh
+                        .occluded(&shadow, (position - origin).length() * (1.0 - 1e-9))
+                {
                     Sample::default()
                 } else {
                     let e = DVec3::from(intensity) / (d2 + 1e-10);
-                    let f = self.brdf.eval(n, wi, v, material.diffuse, material.specular, material.roughness);
-                    Sample { diffuse: e * DVec3::from(f.diffuse), specular: e * DVec3::from(f.specular) }
+                    let f = self.brdf.eval(
+                        n,
+                        v,
+                        wi,
+                        material.diffuse,
+                        material.specular,
+                        material.roughness,
+                    );
+                    Sample {
+                        diffuse: e * DVec3::from(f.diffuse),
+                        specular: e * DVec3::from(f.specular),
+                    }
                 }
             }
         };
@@ -217,7 +259,9 @@ impl Scene {
                             centre_sample = Some(s);
                         }
                         out.color = if n == 1 {
-                            centre_sample.map(|s| s.diffuse + s.specular).unwrap_or(DVec3::ZERO)
+                            centre_sample
+                                .map(|s| s.diffuse + s.specular)
+                                .unwrap_or(DVec3::ZERO)
                         } else {
                             let mut sum = DVec3::ZERO;
                             for sy in 0..n {
@@ -276,8 +320,18 @@ fn assemble(rows: Vec<Vec<PixelOut>>, w: usize, h: usize) -> Rendering {
             aovs.mask.pixel_mut(x, y)[0] = 1.0;
             aovs.depth.pixel_mut(x, y)[0] = p.depth as f32;
             put3(&mut aovs.normal, x, y, p.normal);
-            put3(&mut aovs.diffuse_albedo, x, y, DVec3::from(p.material.diffuse));
-            put3(&mut aovs.specular_albedo, x, y, DVec3::from(p.material.specular));
+            put3(
+                &mut aovs.diffuse_albedo,
+                x,
+                y,
+                DVec3::from(p.material.diffuse),
+            );
+            put3(
+                &mut aovs.specular_albedo,
+                x,
+                y,
+                DVec3::from(p.material.specular),
+            );
             aovs.roughness.pixel_mut(x, y)[0] = p.material.roughness as f32;
             put3(&mut aovs.diffuse, x, y, p.parts.diffuse);
             put3(&mut aovs.specular, x, y, p.parts.specular);

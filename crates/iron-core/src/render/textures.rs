@@ -22,7 +22,8 @@ impl MaterialTextures {
         let d = bilinear(&self.diffuse, uv);
         let s = bilinear(&self.specular, uv);
         let r = bilinear(&self.roughness, uv);
-        let grey_or = |v: &[f64; 4], c: usize, img: &Image| if img.channels >= 3 { v[c] } else { v[0] };
+        let grey_or =
+            |v: &[f64; 4], c: usize, img: &Image| if img.channels >= 3 { v[c] } else { v[0] };
         Material {
             diffuse: std::array::from_fn(|c| grey_or(&d, c, &self.diffuse)),
             specular: std::array::from_fn(|c| grey_or(&s, c, &self.specular)),

@@ -27,7 +27,10 @@ pub fn scene_mesh(scene: &dyn SyntheticScene) -> Result<TriMesh> {
     let grid = sample_grid(|p| scene.sdf(p), DVec3::splat(-1.0), DVec3::splat(1.0), res);
     let mesh = largest_component(&marching_cubes(&grid, 0.0));
     if mesh.triangles.is_empty() {
-        bail!("scene '{}' produced an empty mesh at resolution {res}", scene.name());
+        bail!(
+            "scene '{}' produced an empty mesh at resolution {res}",
+            scene.name()
+        );
     }
     let normals: Vec<DVec3> = mesh
         .positions
@@ -37,8 +40,16 @@ pub fn scene_mesh(scene: &dyn SyntheticScene) -> Result<TriMesh> {
             DVec3::new(d(DVec3::X), d(DVec3::Y), d(DVec3::Z)).normalize_or(DVec3::Y)
         })
         .collect();
-    let materials = mesh.positions.par_iter().map(|&p| scene.material(p)).collect();
-    Ok(TriMesh { normals: Some(normals), materials: Some(materials), ..mesh })
+    let materials = mesh
+        .positions
+        .par_iter()
+        .map(|&p| scene.material(p))
+        .collect();
+    Ok(TriMesh {
+        normals: Some(normals),
+        materials: Some(materials),
+        ..mesh
+    })
 }
 
 /// What a synthetic dataset is rendered from.
@@ -133,29 +144,41 @@ fn views_of(cameras: &[(String, Camera)], renders: &[Rendering]) -> Vec<View> {
 /// Writes the per-view ground-truth AOVs of a split as linear EXR files `aov/<stem>_<aov>.exr`.
 pub fn write_aovs(dir: &Path, cameras: &[(String, Camera)], renders: &[Rendering]) -> Result<()> {
     let aov_dir = dir.join("aov");
-    std::fs::create_dir_all(&aov_dir).with_context(|| format!("cannot create {}", aov_dir.display()))?;
-    cameras.par_iter().zip(renders).try_for_each(|((name, _), r)| {
-        let stem = name.trim_end_matches(".png");
-        let a = &r.aovs;
-        let maps: [(&str, &Image); 8] = [
-            ("mask", &a.mask),
-            ("depth", &a.depth),
-            ("normal", &a.normal),
-            ("diffuse_albedo", &a.diffuse_albedo),
-            ("specular_albedo", &a.specular_albedo),
-            ("roughness", &a.roughness),
-            ("diffuse", &a.diffuse),
-            ("specular", &a.specular),
-        ];
-        for (aov, img) in maps {
-            write_exr(aov_dir.join(format!("{stem}_{aov}.exr")), img, ExrPrecision::F32)?;
-        }
-        Ok(())
-    })
+    std::fs::create_dir_all(&aov_dir)
+        .with_context(|| format!("cannot create {}", aov_dir.display()))?;
+    cameras
+        .par_iter()
+        .zip(renders)
+        .try_for_each(|((name, _), r)| {
+            let stem = name.trim_end_matches(".png");
+            let a = &r.aovs;
+            let maps: [(&str, &Image); 8] = [
+                ("mask", &a.mask),
+                ("depth", &a.depth),
+                ("normal", &a.normal),
+                ("diffuse_albedo", &a.diffuse_albedo),
+                ("specular_albedo", &a.specular_albedo),
+                ("roughness", &a.roughness),
+                ("diffuse", &a.diffuse),
+                ("specular", &a.specular),
+            ];
+            for (aov, img) in maps {
+                write_exr(
+                    aov_dir.join(format!("{stem}_{aov}.exr")),
+                    img,
+                    ExrPrecision::F32,
+                )?;
+            }
+            Ok(())
+        })
 }
 
 fn named(cameras: Vec<Camera>) -> Vec<(String, Camera)> {
-    cameras.into_iter().enumerate().map(|(i, c)| (format!("{i}.png"), c)).collect()
+    cameras
+        .into_iter()
+        .enumerate()
+        .map(|(i, c)| (format!("{i}.png"), c))
+        .collect()
 }
 
 /// Refuses to write into a folder that already holds files unless `force`; with `force`,
@@ -170,12 +193,16 @@ pub fn prepare_output(out: &Path, force: bool) -> Result<()> {
             .next()
             .is_some();
         if non_empty && !force {
-            bail!("{} already exists and is not empty (pass --force to overwrite it)", out.display());
+            bail!(
+                "{} already exists and is not empty (pass --force to overwrite it)",
+                out.display()
+            );
         }
         for sub in ["train", "test", "image", "mask", "aov", "image_linear"] {
             let p = out.join(sub);
             if p.is_dir() {
-                std::fs::remove_dir_all(&p).with_context(|| format!("cannot remove {}", p.display()))?;
+                std::fs::remove_dir_all(&p)
+                    .with_context(|| format!("cannot remove {}", p.display()))?;
             }
         }
     }
@@ -185,15 +212,43 @@ pub fn prepare_output(out: &Path, force: bool) -> Result<()> {
 /// Writes a complete IRON dataset: `train/` and `test/` splits (images, masks, cameras),
 /// linear EXR copies and ground-truth AOVs of the test views, `light.txt`, `gt_mesh.ply`
 /// (with per-vertex materials when the ground truth has them) and `gt_materials.json`.
-pub fn write_dataset(out: &Path, gt: &GroundTruth, settings: &SynthSettings, progress: &(dyn Fn() + Sync)) -> Result<()> {
+pub fn write_dataset(
+    out: &Path,
+    gt: &GroundTruth,
+    settings: &SynthSettings,
+    progress: &(dyn Fn() + Sync),
+) -> Result<()> {
     let train = named(settings.rig.cameras(settings.train_views, 0.0));
     let test = named(settings.rig.cameras(settings.test_views, 0.5));
-    let train_renders = render_views(gt, &train, settings.light, settings.samples_per_axis, progress);
-    write_split(out.join("train"), &views_of(&train, &train_renders), &WriteOptions::default())?;
+    let train_renders = render_views(
+        gt,
+        &train,
+        settings.light,
+        settings.samples_per_axis,
+        progress,
+    );
+    write_split(
+        out.join("train"),
+        &views_of(&train, &train_renders),
+        &WriteOptions::default(),
+    )?;
     drop(train_renders);
-    let test_renders = render_views(gt, &test, settings.light, settings.samples_per_axis, progress);
-    let test_options = WriteOptions { linear_copy: Some(ExrPrecision::F32), ..WriteOptions::default() };
-    write_split(out.join("test"), &views_of(&test, &test_renders), &test_options)?;
+    let test_renders = render_views(
+        gt,
+        &test,
+        settings.light,
+        settings.samples_per_axis,
+        progress,
+    );
+    let test_options = WriteOptions {
+        linear_copy: Some(ExrPrecision::F32),
+        ..WriteOptions::default()
+    };
+    write_split(
+        out.join("test"),
+        &views_of(&test, &test_renders),
+        &test_options,
+    )?;
     write_aovs(&out.join("test"), &test, &test_renders)?;
     write_light(out, settings.light)?;
     let mut mesh = gt.scene.mesh().clone();
@@ -207,7 +262,9 @@ pub fn write_dataset(out: &Path, gt: &GroundTruth, settings: &SynthSettings, pro
 fn write_gt_json(out: &Path, gt: &GroundTruth, settings: &SynthSettings) -> Result<()> {
     let materials = match &gt.materials {
         MaterialSource::Constant(m) => serde_json::json!({ "type": "constant", "value": m }),
-        MaterialSource::PerVertex => serde_json::json!({ "type": "per_vertex", "file": "gt_mesh.ply" }),
+        MaterialSource::PerVertex => {
+            serde_json::json!({ "type": "per_vertex", "file": "gt_mesh.ply" })
+        }
         MaterialSource::Textured(_) => serde_json::json!({ "type": "textured" }),
     };
     let json = serde_json::json!({
@@ -227,12 +284,20 @@ fn write_gt_json(out: &Path, gt: &GroundTruth, settings: &SynthSettings) -> Resu
         "settings": settings,
     });
     let path = out.join("gt_materials.json");
-    std::fs::write(&path, serde_json::to_string_pretty(&json)? + "\n").with_context(|| format!("cannot write {}", path.display()))
+    std::fs::write(&path, serde_json::to_string_pretty(&json)? + "\n")
+        .with_context(|| format!("cannot write {}", path.display()))
 }
 
 /// Renders exactly the cameras of `cameras` into `out/image/` and `out/mask/` with
 /// `out/cam_dict_norm.json` (and `out/light.txt`).
-pub fn write_camera_split(out: &Path, gt: &GroundTruth, cameras: &[(String, Camera)], light: f64, samples_per_axis: u32, progress: &(dyn Fn() + Sync)) -> Result<()> {
+pub fn write_camera_split(
+    out: &Path,
+    gt: &GroundTruth,
+    cameras: &[(String, Camera)],
+    light: f64,
+    samples_per_axis: u32,
+    progress: &(dyn Fn() + Sync),
+) -> Result<()> {
     let renders = render_views(gt, cameras, light, samples_per_axis, progress);
     write_split(out, &views_of(cameras, &renders), &WriteOptions::default())?;
     write_light(out, light)

@@ -8,5 +8,4 @@ pub mod scenes;
 pub use cameras::{CameraRig, Layout};
 pub use scenes::{SyntheticScene, builtin_scenes, scene_by_name};
 
-
 pub use generate::{GroundTruth, SynthSettings, scene_mesh, write_camera_split, write_dataset};

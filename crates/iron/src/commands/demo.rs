@@ -5,7 +5,7 @@
 use super::synth::{SynthArgs, is_complete};
 use anyhow::Result;
 use iron_core::dataset::IronDataset;
-use iron_core::geometry::io::read_mesh;
+use iron_core::geometry::read_mesh;
 use iron_core::synth::Layout;
 use std::path::PathBuf;
 
@@ -57,22 +57,40 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     let gt = read_mesh(&data.join("gt_mesh.ply"))?;
     let first = &ds.train.views[0];
     let coverage = |v: &iron_core::dataset::View| {
-        v.mask.as_ref().map(|m| m.data.iter().filter(|&&x| x > 0.5).count() as f64 / m.data.len() as f64).unwrap_or(0.0)
+        v.mask
+            .as_ref()
+            .map(|m| m.data.iter().filter(|&&x| x > 0.5).count() as f64 / m.data.len() as f64)
+            .unwrap_or(0.0)
     };
     let mean_cov = ds.train.views.iter().map(coverage).sum::<f64>() / ds.train.len() as f64;
     let test = ds.test.as_ref().map(|t| t.len()).unwrap_or(0);
     println!("demo dataset: {}", data.display());
     println!("  scene             {}", a.scene);
-    println!("  views             {} train, {test} test, {}x{} px", ds.train.len(), first.camera.width, first.camera.height);
-    println!("  flash intensity   {}", ds.light.map(|l| l.to_string()).unwrap_or_else(|| "unknown".into()));
-    println!("  object coverage   {:.1}% of the pixels (mean over train views)", 100.0 * mean_cov);
+    println!(
+        "  views             {} train, {test} test, {}x{} px",
+        ds.train.len(),
+        first.camera.width,
+        first.camera.height
+    );
+    println!(
+        "  flash intensity   {}",
+        ds.light
+            .map(|l| l.to_string())
+            .unwrap_or_else(|| "unknown".into())
+    );
+    println!(
+        "  object coverage   {:.1}% of the pixels (mean over train views)",
+        100.0 * mean_cov
+    );
     println!(
         "  ground truth      gt_mesh.ply: {} vertices, {} triangles, watertight: {}; test/aov/: normal, depth, albedo, specular albedo, roughness maps",
         gt.positions.len(),
         gt.triangles.len(),
         gt.is_watertight()
     );
-    println!("  files             train/ test/ (cam_dict_norm.json, image/, mask/), light.txt, gt_materials.json");
+    println!(
+        "  files             train/ test/ (cam_dict_norm.json, image/, mask/), light.txt, gt_materials.json"
+    );
     println!("reconstruction (stage 1 and 2 training) is not part of this build yet.");
     Ok(())
 }

@@ -4,8 +4,10 @@ use super::progress::bar;
 use anyhow::{Context, Result, bail};
 use iron_core::brdf::Material;
 use iron_core::dataset::read_cam_dict;
-use iron_core::geometry::io::read_mesh;
-use iron_core::synth::{CameraRig, GroundTruth, Layout, SynthSettings, scene_by_name, write_camera_split, write_dataset};
+use iron_core::geometry::read_mesh;
+use iron_core::synth::{
+    CameraRig, GroundTruth, Layout, SynthSettings, scene_by_name, write_camera_split, write_dataset,
+};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -70,7 +72,11 @@ pub struct SynthArgs {
 fn parse_rgb(s: &str) -> Result<[f64; 3], String> {
     let v: Vec<f64> = s
         .split(',')
-        .map(|x| x.trim().parse::<f64>().map_err(|e| format!("'{x}' is not a number: {e}")))
+        .map(|x| {
+            x.trim()
+                .parse::<f64>()
+                .map_err(|e| format!("'{x}' is not a number: {e}"))
+        })
         .collect::<Result<_, _>>()?;
     match v.as_slice() {
         [r, g, b] => Ok([*r, *g, *b]),
@@ -95,7 +101,10 @@ fn validate(a: &SynthArgs) -> Result<()> {
         bail!("--fov {} must be between 0 and 180 degrees", a.fov);
     }
     if !(a.distance > 1.0) {
-        bail!("--distance {} must exceed 1 (cameras outside the unit sphere)", a.distance);
+        bail!(
+            "--distance {} must exceed 1 (cameras outside the unit sphere)",
+            a.distance
+        );
     }
     if !(a.light > 0.0 && a.light.is_finite()) {
         bail!("--light {} must be a positive intensity", a.light);
@@ -127,7 +136,11 @@ fn validate(a: &SynthArgs) -> Result<()> {
 fn ground_truth(a: &SynthArgs) -> Result<GroundTruth> {
     let Some(path) = &a.mesh else {
         let scene = scene_by_name(&a.scene)?;
-        eprintln!("meshing scene '{}' (marching cubes at {}^3)...", scene.name(), scene.mesh_resolution());
+        eprintln!(
+            "meshing scene '{}' (marching cubes at {}^3)...",
+            scene.name(),
+            scene.mesh_resolution()
+        );
         return GroundTruth::builtin(scene.as_ref());
     };
     let mut mesh = read_mesh(path)?;
@@ -161,12 +174,22 @@ pub fn run(a: &SynthArgs) -> Result<PathBuf> {
     let gt = ground_truth(a)?;
     iron_core::synth::generate::prepare_output(&a.out, a.force)?;
     if let Some(dir) = &a.cameras {
-        let file = if dir.is_dir() { dir.join("cam_dict_norm.json") } else { dir.clone() };
+        let file = if dir.is_dir() {
+            dir.join("cam_dict_norm.json")
+        } else {
+            dir.clone()
+        };
         let cams = read_cam_dict(&file)?;
         let pb = bar(cams.len() as u64, "rendering");
         write_camera_split(&a.out, &gt, &cams, a.light, a.supersample, &|| pb.inc(1))?;
         pb.finish_and_clear();
-        eprintln!("rendered {} views of {} in {:.1} s into {}", cams.len(), file.display(), start.elapsed().as_secs_f64(), a.out.display());
+        eprintln!(
+            "rendered {} views of {} in {:.1} s into {}",
+            cams.len(),
+            file.display(),
+            start.elapsed().as_secs_f64(),
+            a.out.display()
+        );
         return Ok(a.out.clone());
     }
     let settings = SynthSettings {
@@ -183,7 +206,8 @@ pub fn run(a: &SynthArgs) -> Result<PathBuf> {
         samples_per_axis: a.supersample,
     };
     let pb = bar((a.train_views + a.test_views) as u64, "rendering");
-    write_dataset(&a.out, &gt, &settings, &|| pb.inc(1)).with_context(|| format!("cannot write dataset {}", a.out.display()))?;
+    write_dataset(&a.out, &gt, &settings, &|| pb.inc(1))
+        .with_context(|| format!("cannot write dataset {}", a.out.display()))?;
     pb.finish_and_clear();
     eprintln!(
         "wrote {} train + {} test views ({}x{}) of {} in {:.1} s into {}",
