@@ -349,3 +349,229 @@ pub fn interpolate_material(m: &[Material; 3], b: [f64; 3]) -> Material {
         roughness: mix(&|m| m.roughness),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::icosphere;
+    use glam::DVec2;
+
+    /// A square floor z = 0 of half-size 2 (normal +z) and a small square blocker above it.
+    fn floor_with_blocker() -> TriMesh {
+        let q = |c: DVec3, h: f64, base: u32| {
+            let p = vec![
+                c + DVec3::new(-h, -h, 0.0),
+                c + DVec3::new(h, -h, 0.0),
+                c + DVec3::new(h, h, 0.0),
+                c + DVec3::new(-h, h, 0.0),
+            ];
+            (
+                p,
+                vec![[base, base + 1, base + 2], [base, base + 2, base + 3]],
+            )
+        };
+        let (mut p, mut t) = q(DVec3::ZERO, 2.0, 0);
+        let (p2, t2) = q(DVec3::new(0.5, 0.0, 0.5), 0.1, 4);
+        p.extend(p2);
+        t.extend(t2);
+        TriMesh::new(p, t)
+    }
+
+    fn material() -> Material {
+        Material {
+            diffuse: [0.6, 0.4, 0.2],
+            specular: [0.8; 3],
+            roughness: 0.2,
+        }
+    }
+
+    #[test]
+    fn point_light_matches_the_closed_form_and_casts_shadows() {
+        let scene = Scene::new(floor_with_blocker(), MaterialSource::Constant(material())).unwrap();
+        let camera = Camera::look_at(
+            DVec3::new(0.0, -0.2, 3.0),
+            DVec3::ZERO,
+            DVec3::Y,
+            60.0,
+            64,
+            64,
+        );
+        let light_pos = DVec3::new(1.0, 0.0, 1.0);
+        let light = Light::Point {
+            position: light_pos,
+            intensity: [5.0, 4.0, 3.0],
+        };
+        let r = scene.render(&camera, &light, &RenderSettings::default());
+        let brdf = RoughPlastic::iron();
+        let (mut lit, mut shadowed) = (0, 0);
+        for j in 0..64 {
+            for i in 0..64 {
+                let ray = camera.pixel_ray(i, j);
+                let Some(hit) = scene.intersect(&ray) else {
+                    continue;
+                };
+                let x = ray.at(hit.t);
+                let px = DVec3::from_slice(
+                    &r.color
+                        .pixel(i as usize, j as usize)
+                        .iter()
+                        .map(|&v| v as f64)
+                        .collect::<Vec<_>>(),
+                );
+                if x.z.abs() > 1e-9 {
+                    continue; // the blocker itself
+                }
+                // The blocker's shadow: the segment from x to the light crosses z = 0.5 inside it.
+                let s = x + (light_pos - x) * (0.5 / light_pos.z);
+                let in_shadow = (s.x - 0.5).abs() < 0.1 && s.y.abs() < 0.1;
+                if in_shadow {
+                    shadowed += 1;
+                    assert_eq!(px, DVec3::ZERO, "pixel {i},{j} should be in shadow");
+                } else {
+                    lit += 1;
+                    let d = light_pos - x;
+                    let wi = d.normalize();
+                    let m = material();
+                    let f = brdf
+                        .eval(DVec3::Z, -ray.dir, wi, m.diffuse, m.specular, m.roughness)
+                        .total();
+                    let expected = DVec3::new(5.0, 4.0, 3.0) / d.length_squared() * DVec3::from(f);
+                    assert!(
+                        (px - expected).length() <= 1e-5 * expected.length() + 1e-6,
+                        "pixel {i},{j}: {px} vs {expected}"
+                    );
+                }
+            }
+        }
+        assert!(
+            lit > 1000 && shadowed > 10,
+            "lit {lit}, shadowed {shadowed}"
+        );
+    }
+
+    #[test]
+    fn collocated_flash_equals_a_point_light_at_the_camera() {
+        let scene = Scene::new(icosphere(0.7, 4), MaterialSource::Constant(material())).unwrap();
+        let camera = Camera::look_at(
+            DVec3::new(0.3, 0.4, 2.5),
+            DVec3::ZERO,
+            DVec3::Y,
+            40.0,
+            48,
+            48,
+        );
+        let flash = scene.render(&camera, &Light::flash(7.0), &RenderSettings::default());
+        let point = scene.render(
+            &camera,
+            &Light::Point {
+                position: camera.center(),
+                intensity: [7.0; 3],
+            },
+            &RenderSettings::default(),
+        );
+        let mut max_rel: f64 = 0.0;
+        for (a, b) in flash.color.data.iter().zip(&point.color.data) {
+            // Grazing pixels may differ by the cosine clamp of the collocated path.
+            if *a > 1e-3 {
+                max_rel = max_rel.max(((a - b) / a).abs() as f64);
+            }
+        }
+        assert!(max_rel < 1e-4, "max relative difference {max_rel}");
+        assert_eq!(flash.aovs.mask, point.aovs.mask);
+        let covered = flash.aovs.mask.data.iter().filter(|&&m| m > 0.5).count();
+        assert!(covered > 500);
+    }
+
+    #[test]
+    fn supersampling_blends_silhouette_pixels_and_keeps_the_interior() {
+        let scene = Scene::new(icosphere(0.7, 5), MaterialSource::Constant(material())).unwrap();
+        let camera = Camera::look_at(
+            DVec3::new(0.0, 0.0, 3.0),
+            DVec3::ZERO,
+            DVec3::Y,
+            40.0,
+            40,
+            40,
+        );
+        let one = scene.render(
+            &camera,
+            &Light::flash(10.0),
+            &RenderSettings {
+                samples_per_axis: 1,
+            },
+        );
+        let four = scene.render(
+            &camera,
+            &Light::flash(10.0),
+            &RenderSettings {
+                samples_per_axis: 4,
+            },
+        );
+        let centre = |img: &Image| img.pixel(20, 20)[0];
+        assert!((centre(&one.color) - centre(&four.color)).abs() < 1e-2 * centre(&one.color));
+        // Some silhouette pixel is partially covered: strictly between black and its neighbours.
+        let partial = (0..40).any(|i| {
+            let v = four.color.pixel(i, 20)[0];
+            v > 0.0 && one.aovs.mask.pixel(i, 20)[0] == 0.0
+        });
+        assert!(
+            partial,
+            "no partially covered pixel outside the centre-ray mask"
+        );
+        assert_eq!(one.aovs.mask, four.aovs.mask);
+    }
+
+    #[test]
+    fn per_vertex_and_textured_materials_interpolate() {
+        let mut mesh = TriMesh::new(
+            vec![
+                DVec3::new(-1.0, -1.0, 0.0),
+                DVec3::new(1.0, -1.0, 0.0),
+                DVec3::new(0.0, 1.0, 0.0),
+            ],
+            vec![[0, 1, 2]],
+        );
+        let mats = [0.0, 0.5, 1.0].map(|v| Material {
+            diffuse: [v; 3],
+            specular: [v; 3],
+            roughness: 0.1 + v,
+        });
+        mesh.materials = Some(mats.to_vec());
+        mesh.uvs = Some(vec![
+            DVec2::new(0.0, 0.0),
+            DVec2::new(1.0, 0.0),
+            DVec2::new(0.5, 1.0),
+        ]);
+        let scene = Scene::new(mesh.clone(), MaterialSource::PerVertex).unwrap();
+        let ray = Ray {
+            origin: DVec3::new(0.0, 0.0, 1.0),
+            dir: -DVec3::Z,
+        };
+        let hit = scene.intersect(&ray).unwrap();
+        let (_, m) = scene.surface(&hit);
+        let b = hit.barycentric;
+        let expected = 0.5 * b[1] + 1.0 * b[2];
+        assert!(
+            (m.diffuse[0] - expected).abs() < 1e-12 && (m.roughness - 0.1 - expected).abs() < 1e-12
+        );
+        // A texture whose diffuse equals u: the hit at x = 0 has u = 0.5.
+        let tex = MaterialTextures {
+            diffuse: Image::from_fn(64, 64, 3, |x, _, _| (x as f32 + 0.5) / 64.0),
+            specular: Image::new(1, 1, 1),
+            roughness: Image::filled(1, 1, &[0.25]),
+        };
+        let scene = Scene::new(mesh, MaterialSource::Textured(tex)).unwrap();
+        let (_, m) = scene.surface(&scene.intersect(&ray).unwrap());
+        assert!(
+            (m.diffuse[0] - 0.5).abs() < 1e-6 && (m.roughness - 0.25).abs() < 1e-6,
+            "{m:?}"
+        );
+        assert!(
+            Scene::new(
+                TriMesh::new(vec![DVec3::ZERO; 3], vec![[0, 1, 2]]),
+                MaterialSource::PerVertex
+            )
+            .is_err()
+        );
+    }
+}

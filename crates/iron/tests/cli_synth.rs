@@ -1,0 +1,242 @@
+//! `iron synth` and `iron demo` end to end on tiny configurations.
+
+use iron_core::dataset::{IronDataset, Split, read_cam_dict};
+use iron_core::geometry::{chamfer_l1, icosphere, read_mesh};
+use iron_core::image::{ChannelMode, read_exr};
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn iron(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_iron"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn ok(out: &Output) -> String {
+    assert!(
+        out.status.success(),
+        "iron failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn synth_sphere(dir: &Path) {
+    let d = dir.to_str().unwrap();
+    ok(&iron(&[
+        "synth",
+        "--scene",
+        "sphere",
+        "--out",
+        d,
+        "--train-views",
+        "4",
+        "--test-views",
+        "2",
+        "--width",
+        "32",
+    ]));
+}
+
+#[test]
+fn synth_writes_a_valid_dataset_with_ground_truth() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path().join("sphere");
+    synth_sphere(&d);
+    let ds = IronDataset::load(&d).unwrap();
+    assert!(ds.warnings.is_empty(), "{:?}", ds.warnings);
+    assert_eq!(
+        (ds.train.len(), ds.test.as_ref().unwrap().len(), ds.light),
+        (4, 2, Some(20.0))
+    );
+    let view = &ds.test.as_ref().unwrap().views[0];
+    assert_eq!((view.camera.width, view.camera.height), (32, 32));
+    // Ground-truth mesh: watertight, with materials, and the sphere of radius 0.6.
+    let gt = read_mesh(&d.join("gt_mesh.ply")).unwrap();
+    assert!(gt.is_watertight());
+    assert_eq!(gt.materials.as_ref().unwrap()[0].diffuse, [0.5, 0.3, 0.2]);
+    let c = chamfer_l1(&gt, &icosphere(0.6, 6)).unwrap();
+    assert!(c.chamfer_l1 < 2e-3, "{c:?}");
+    // AOVs of the test views: the albedo map equals the constant material inside the mask.
+    let albedo = read_exr(
+        d.join("test/aov/0_diffuse_albedo.exr"),
+        ChannelMode::AsStored,
+    )
+    .unwrap();
+    let mask = view.mask.as_ref().unwrap();
+    for (p, m) in albedo.data.chunks(3).zip(&mask.data) {
+        if *m > 0.5 {
+            assert!((p[0] - 0.5).abs() < 1e-6 && (p[2] - 0.2).abs() < 1e-6);
+        } else {
+            assert_eq!(p, [0.0; 3]);
+        }
+    }
+    for aov in [
+        "depth",
+        "normal",
+        "specular_albedo",
+        "roughness",
+        "diffuse",
+        "specular",
+        "mask",
+    ] {
+        assert!(
+            d.join(format!("test/aov/1_{aov}.exr")).is_file(),
+            "missing {aov}"
+        );
+    }
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d.join("gt_materials.json")).unwrap())
+            .unwrap();
+    assert_eq!(json["light_intensity"], 20.0);
+    // Refuses to overwrite without --force.
+    let again = iron(&[
+        "synth",
+        "--scene",
+        "sphere",
+        "--out",
+        d.to_str().unwrap(),
+        "--width",
+        "16",
+    ]);
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("--force"));
+
+    // --cameras renders exactly those cameras.
+    let out = tmp.path().join("rerender");
+    ok(&iron(&[
+        "synth",
+        "--mesh",
+        d.join("gt_mesh.ply").to_str().unwrap(),
+        "--cameras",
+        d.join("test").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]));
+    let (split, warnings) = Split::load(&out).unwrap();
+    assert!(warnings.is_empty(), "{warnings:?}");
+    let original = read_cam_dict(d.join("test/cam_dict_norm.json")).unwrap();
+    assert_eq!(
+        split
+            .views
+            .iter()
+            .map(|v| (v.name.clone(), v.camera.clone()))
+            .collect::<Vec<_>>(),
+        original
+    );
+    // Same mesh, same materials (per-vertex from the PLY), same cameras: the same images up
+    // to the interpolation of the marching-cubes mesh.
+    let test = ds.test.unwrap();
+    for (a, b) in split.views.iter().zip(&test.views) {
+        let db = iron_core::metrics::psnr(&a.image, &b.image, None).unwrap();
+        assert!(db > 40.0, "{}: {db} dB", a.name);
+    }
+}
+
+#[test]
+fn synth_renders_a_user_mesh_with_vertex_colours_and_rejects_bad_input() {
+    let tmp = tempfile::tempdir().unwrap();
+    // An octahedron with uchar vertex colours (gamma-encoded): all red.
+    let ply = tmp.path().join("octa.ply");
+    let verts = [
+        "0.5 0 0", "-0.5 0 0", "0 0.5 0", "0 -0.5 0", "0 0 0.5", "0 0 -0.5",
+    ];
+    let faces = [
+        "0 2 4", "2 1 4", "1 3 4", "3 0 4", "2 0 5", "1 2 5", "3 1 5", "0 3 5",
+    ];
+    let mut text = format!(
+        "ply\nformat ascii 1.0\nelement vertex 6\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nelement face 8\nproperty list uchar int vertex_indices\nend_header\n"
+    );
+    for v in verts {
+        text += &format!("{v} 255 0 0\n");
+    }
+    for f in faces {
+        text += &format!("3 {f}\n");
+    }
+    std::fs::write(&ply, text).unwrap();
+    let out = tmp.path().join("octa");
+    ok(&iron(&[
+        "synth",
+        "--mesh",
+        ply.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--train-views",
+        "2",
+        "--test-views",
+        "1",
+        "--width",
+        "24",
+        "--roughness",
+        "0.2",
+    ]));
+    let albedo = read_exr(
+        out.join("test/aov/0_diffuse_albedo.exr"),
+        ChannelMode::AsStored,
+    )
+    .unwrap();
+    let rough = read_exr(out.join("test/aov/0_roughness.exr"), ChannelMode::AsStored).unwrap();
+    let hit = rough
+        .data
+        .iter()
+        .position(|&r| r > 0.0)
+        .expect("the mesh is visible");
+    assert!((rough.data[hit] - 0.2).abs() < 1e-6);
+    assert_eq!(&albedo.data[3 * hit..3 * hit + 3], &[1.0, 0.0, 0.0]);
+
+    let bad = iron(&[
+        "synth",
+        "--scene",
+        "teapot",
+        "--out",
+        tmp.path().join("x").to_str().unwrap(),
+    ]);
+    assert!(!bad.status.success());
+    let msg = String::from_utf8_lossy(&bad.stderr);
+    assert!(msg.contains("teapot") && msg.contains("blob"), "{msg}");
+    let bad = iron(&[
+        "synth",
+        "--scene",
+        "sphere",
+        "--fov",
+        "200",
+        "--out",
+        tmp.path().join("y").to_str().unwrap(),
+    ]);
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--fov"));
+    let bad = iron(&[
+        "synth",
+        "--mesh",
+        tmp.path().join("missing.obj").to_str().unwrap(),
+        "--out",
+        tmp.path().join("z").to_str().unwrap(),
+    ]);
+    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("missing.obj"));
+}
+
+#[test]
+fn demo_quick_synthesizes_then_reuses_the_dataset() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path().join("demo");
+    let out = ok(&iron(&[
+        "demo",
+        "--quick",
+        "--scene",
+        "sphere",
+        "--out",
+        d.to_str().unwrap(),
+    ]));
+    assert!(out.contains("32 train, 8 test, 128x128"), "{out}");
+    assert!(out.contains("watertight: true"), "{out}");
+    let again = iron(&[
+        "demo",
+        "--quick",
+        "--scene",
+        "sphere",
+        "--out",
+        d.to_str().unwrap(),
+    ]);
+    ok(&again);
+    assert!(String::from_utf8_lossy(&again.stderr).contains("reusing"));
+}
