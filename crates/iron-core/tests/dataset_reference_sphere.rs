@@ -46,7 +46,7 @@ fn load_mesh() -> (Vec<DVec3>, Vec<[usize; 3]>) {
     let verts = mesh
         .positions
         .chunks_exact(3)
-        .map(|p| DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64))
+        .map(|p| DVec3::new(p[0], p[1], p[2]))
         .collect();
     let faces = mesh
         .indices
@@ -175,7 +175,7 @@ fn projected_gt_mesh_vertices_land_in_the_masks() {
     let pos = &models[0].mesh.positions;
     let verts: Vec<DVec3> = pos
         .chunks_exact(3)
-        .map(|p| DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64))
+        .map(|p| DVec3::new(p[0], p[1], p[2]))
         .collect();
     assert_eq!(verts.len(), 10242);
     for v in &verts {

@@ -100,7 +100,7 @@ fn validate(a: &SynthArgs) -> Result<()> {
     if !(a.fov > 0.0 && a.fov < 180.0) {
         bail!("--fov {} must be between 0 and 180 degrees", a.fov);
     }
-    if !(a.distance > 1.0) {
+    if a.distance.is_nan() || a.distance <= 1.0 {
         bail!(
             "--distance {} must exceed 1 (cameras outside the unit sphere)",
             a.distance
@@ -121,10 +121,10 @@ fn validate(a: &SynthArgs) -> Result<()> {
     if let Some(s) = a.specular {
         check_unit("specular", s)?;
     }
-    if let Some(r) = a.roughness {
-        if !(r > 0.0 && r <= 4.0) {
-            bail!("--roughness {r} must be in (0, 4] (GGX alpha)");
-        }
+    if let Some(r) = a.roughness
+        && !(r > 0.0 && r <= 4.0)
+    {
+        bail!("--roughness {r} must be in (0, 4] (GGX alpha)");
     }
     Ok(())
 }
