@@ -280,6 +280,17 @@ fn list_images(dir: &Path) -> Result<Listing> {
     Ok(Listing { by_stem, others })
 }
 
+impl Listing {
+    /// File names whose stem is not among `stems` (files without a camera).
+    fn without_camera(&self, stems: &BTreeSet<String>) -> Vec<String> {
+        self.by_stem
+            .iter()
+            .filter(|(s, _)| !stems.contains(*s))
+            .flat_map(|(_, v)| v.iter().cloned())
+            .collect()
+    }
+}
+
 fn list_names(v: &[String]) -> String {
     const SHOWN: usize = 5;
     let mut s = v
@@ -400,12 +411,7 @@ fn load_split(dir: &Path) -> Result<(Split, Vec<String>)> {
             list_names(&ambiguous)
         );
     }
-    let extra: Vec<String> = images
-        .by_stem
-        .iter()
-        .filter(|(s, _)| !stems.contains(*s))
-        .flat_map(|(_, v)| v.iter().cloned())
-        .collect();
+    let extra = images.without_camera(&stems);
     if !extra.is_empty() {
         bail!(
             "{}: {} image(s) without a camera in {}: {}",
@@ -425,12 +431,7 @@ fn load_split(dir: &Path) -> Result<(Split, Vec<String>)> {
                 list_names(&missing_masks)
             ));
         }
-        let extra: Vec<String> = m
-            .by_stem
-            .iter()
-            .filter(|(s, _)| !stems.contains(*s))
-            .flat_map(|(_, v)| v.iter().cloned())
-            .collect();
+        let extra = m.without_camera(&stems);
         if !extra.is_empty() {
             warnings.push(format!(
                 "{}: ignored {} mask(s) without a camera: {}",
