@@ -1,4 +1,33 @@
-//! Neural fields, volume and surface renderers and the two IRON training stages (candle).
+//! Neural fields of IRON (CVPR 2022) on candle: positional encodings, weight-normalized MLPs,
+//! the SDF network with its exact, differentiable spatial gradient ∇ₓS, the radiance / diffuse
+//! albedo network, the specular-albedo and roughness heads, the NeRF++ background field, the
+//! NeuS variance and the point-light intensity (METHOD.md §2).
 //!
-//! Empty until the stage-1 issue: the foundation (`iron-core`) comes first, and `iron-core`
-//! never depends on this crate or on candle.
+//! Conventions used throughout the crate:
+//! - Batches are rows: points are `[N, 3]` tensors, every per-point output is `[N, C]`.
+//! - Networks are dtype-generic: they are built in the [`candle_core::DType`] asked for (`F32`
+//!   for training, `F64` for the gradient tests) and expect inputs of that dtype.
+//! - Every trainable tensor is a [`candle_core::Var`] with a stable dotted name such as
+//!   `sdf.lin3.v` (see [`params`]), so optimizers and safetensors checkpoints can address it.
+//! - Initial values are drawn on the host from a seeded PCG stream per parameter name (never from
+//!   candle's global RNG), so a seed fixes every network bit for bit, independently of the order
+//!   in which networks are built.
+//! - `iron-core` never depends on this crate: geometry, IO and the reference renderer stay free
+//!   of candle.
+
+pub mod encodings;
+pub mod fields;
+pub mod mlp;
+pub mod params;
+
+pub use encodings::PositionalEncoding;
+pub use fields::background::{BackgroundConfig, BackgroundNetwork};
+pub use fields::light::PointLight;
+pub use fields::materials::{
+    MaterialHeadConfig, RoughnessNetwork, SpecularAlbedoConfig, SpecularAlbedoNetwork,
+};
+pub use fields::radiance::{RadianceConfig, RadianceNetwork};
+pub use fields::sdf::{SdfConfig, SdfNetwork};
+pub use fields::variance::{VarianceConfig, VarianceNetwork};
+pub use mlp::{Activation, Linear, Mlp, MlpConfig, MlpInit, MlpTape, OutputCotangent, SkipStyle};
+pub use params::{NamedVar, ParamCount, ParamKind, Parameters};

@@ -1,0 +1,166 @@
+//! The NeRF++ background field for what lies outside the unit sphere (stage 1 only).
+//!
+//! Paper shape (METHOD.md §2; NeuS/IRON's `NeRF` class with `use_viewdirs`): a point p is fed as
+//! the inverted-sphere coordinates (p/r, 1/r), r = max(‖p‖, 1), encoded with γ10 (4 → 84 dims);
+//! a trunk of 8 layers of 256 with ReLU after every layer, the encoding re-concatenated NeRF style
+//! as [γ, h] before the 6th layer (NeRF's `skips=[4]`, skip index 5 here); a linear layer to
+//! 1 + 256 (raw density, feature — NeRF's `alpha_linear` and `feature_linear` stacked as one
+//! layer, which is the same map); then [feature, γ4(d)] → 128 (ReLU) → 3.
+//! Density = softplus(raw) (β = 1), colour = sigmoid — the transforms NeuS applies in its renderer.
+//!
+//! IRON's NeRF has plain linear layers with PyTorch's default init, *not* weight normalization,
+//! so `weight_norm` defaults to false here (METHOD.md's blanket "weight normalization on every
+//! linear layer" is taken to mean the SDF and rendering networks; set it to true to normalize).
+
+use candle_core::{DType, Device, Result, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::encodings::PositionalEncoding;
+use crate::fields::check_rows;
+use crate::mlp::{Activation, Mlp, MlpConfig, MlpInit, SkipStyle, softplus};
+use crate::params::{NamedVar, Parameters};
+
+/// Shape of the background field; every field is a config key.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BackgroundConfig {
+    /// Frequencies of γ of the 4 inverted-sphere coordinates (10).
+    pub pos_freqs: usize,
+    /// Frequencies of γ of the view direction (4).
+    pub dir_freqs: usize,
+    /// Trunk layers (8).
+    pub hidden_layers: usize,
+    /// Trunk width, also the width of the colour feature (256).
+    pub width: usize,
+    /// Trunk layers whose input re-concatenates the encoding, NeRF style (`[5]` = NeRF's `skips=[4]`).
+    pub skips: Vec<usize>,
+    /// Width of the view-dependent colour layer (128).
+    pub view_width: usize,
+    /// Weight normalization (false: IRON's NeRF has none).
+    pub weight_norm: bool,
+}
+
+impl BackgroundConfig {
+    /// The reference configuration (IRON's `nerf` block).
+    pub fn paper() -> Self {
+        Self {
+            pos_freqs: 10,
+            dir_freqs: 4,
+            hidden_layers: 8,
+            width: 256,
+            skips: vec![5],
+            view_width: 128,
+            weight_norm: false,
+        }
+    }
+
+    fn trunk_config(&self) -> MlpConfig {
+        MlpConfig {
+            d_in: PositionalEncoding::new(4, self.pos_freqs).out_dim(),
+            d_out: 1 + self.width,
+            hidden_layers: self.hidden_layers,
+            width: self.width,
+            skips: self.skips.clone(),
+            skip_style: SkipStyle::Nerf,
+            activation: Activation::Relu,
+            weight_norm: self.weight_norm,
+        }
+    }
+
+    fn view_config(&self) -> MlpConfig {
+        MlpConfig {
+            d_in: self.width + PositionalEncoding::new(3, self.dir_freqs).out_dim(),
+            d_out: 3,
+            hidden_layers: 1,
+            width: self.view_width,
+            skips: vec![],
+            skip_style: SkipStyle::Nerf,
+            activation: Activation::Relu,
+            weight_norm: self.weight_norm,
+        }
+    }
+}
+
+impl Default for BackgroundConfig {
+    fn default() -> Self {
+        Self::paper()
+    }
+}
+
+/// The background field (module docs).
+pub struct BackgroundNetwork {
+    cfg: BackgroundConfig,
+    pos_enc: PositionalEncoding,
+    dir_enc: PositionalEncoding,
+    trunk: Mlp,
+    view: Mlp,
+}
+
+impl BackgroundNetwork {
+    /// Builds the field with parameters `<prefix>.trunk.lin<l>.*` and `<prefix>.view.lin<l>.*`
+    /// (PyTorch default init) from `seed`.
+    pub fn new(
+        prefix: &str,
+        cfg: &BackgroundConfig,
+        seed: u64,
+        dtype: DType,
+        device: &Device,
+    ) -> Result<Self> {
+        if cfg.hidden_layers == 0 {
+            candle_core::bail!("background trunk needs at least one layer");
+        }
+        Ok(Self {
+            cfg: cfg.clone(),
+            pos_enc: PositionalEncoding::new(4, cfg.pos_freqs),
+            dir_enc: PositionalEncoding::new(3, cfg.dir_freqs),
+            trunk: Mlp::new(
+                &format!("{prefix}.trunk"),
+                &cfg.trunk_config(),
+                MlpInit::TorchDefault,
+                seed,
+                dtype,
+                device,
+            )?,
+            view: Mlp::new(
+                &format!("{prefix}.view"),
+                &cfg.view_config(),
+                MlpInit::TorchDefault,
+                seed,
+                dtype,
+                device,
+            )?,
+        })
+    }
+
+    /// The configuration it was built with.
+    pub fn config(&self) -> &BackgroundConfig {
+        &self.cfg
+    }
+
+    /// Density σ ≥ 0 `[N,1]` and colour in (0, 1) `[N,3]` at points `[N,3]` seen along unit
+    /// directions `[N,3]`.
+    pub fn forward(&self, points: &Tensor, dirs: &Tensor) -> Result<(Tensor, Tensor)> {
+        let n = check_rows("background points", points, None, 3)?;
+        check_rows("background directions", dirs, Some(n), 3)?;
+        let r = points
+            .sqr()?
+            .sum_keepdim(1)?
+            .sqrt()?
+            .clamp(1.0, f64::INFINITY)?;
+        let inv_r = r.recip()?;
+        let p4 = Tensor::cat(&[&points.broadcast_mul(&inv_r)?, &inv_r], 1)?;
+        let out = self.trunk.forward(&self.pos_enc.forward(&p4)?)?;
+        let density = softplus(&out.narrow(1, 0, 1)?, 1.0)?;
+        let feature = out.narrow(1, 1, self.cfg.width)?;
+        let view_in = Tensor::cat(&[&feature, &self.dir_enc.forward(dirs)?], 1)?;
+        let colour = candle_nn::ops::sigmoid(&self.view.forward(&view_in)?)?;
+        Ok((density, colour))
+    }
+}
+
+impl Parameters for BackgroundNetwork {
+    fn named_vars(&self) -> Vec<NamedVar> {
+        let mut v = self.trunk.named_vars();
+        v.extend(self.view.named_vars());
+        v
+    }
+}

@@ -1,0 +1,160 @@
+//! The radiance network of stage 1, reused as the diffuse-albedo network β of stage 2.
+//!
+//! Paper shape (METHOD.md §2; IRON's `RenderingNetwork`, mode `idr`): input
+//! [γ10(x), γ4(n2), n, f] (63 + 27 + 3 + 256 = 349 dims; the concatenation order of IRON's code,
+//! so IRON checkpoints map column for column) → 8 hidden layers of 256 with ReLU; the input is
+//! re-concatenated at layer 4 as [h, input]/√2 (layer 4 takes 256 + 349) → 3 outputs, sigmoid.
+//! PyTorch default initialization, weight normalization on every layer.
+//!
+//! In stage 1 `n` is the unnormalized ∇ₓS and `n2` the unit viewing (ray) direction; in stage 2
+//! the caller passes n2 = −n̂, which makes β view independent.
+
+use candle_core::{DType, Device, Result, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::encodings::PositionalEncoding;
+use crate::fields::check_rows;
+use crate::mlp::{Activation, Mlp, MlpConfig, MlpInit, SkipStyle};
+use crate::params::{NamedVar, Parameters};
+
+/// Shape of the radiance / diffuse-albedo network; every field is a config key.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RadianceConfig {
+    /// Frequencies of γ(x) (10).
+    pub pos_freqs: usize,
+    /// Frequencies of γ(n2) (4).
+    pub dir_freqs: usize,
+    /// Width of the SDF feature f (256; must match [`crate::SdfConfig::feature_size`]).
+    pub feature_size: usize,
+    /// Hidden layers (8).
+    pub hidden_layers: usize,
+    /// Hidden width (256).
+    pub width: usize,
+    /// Skip layers, IRON rendering-network style (`[4]`).
+    pub skips: Vec<usize>,
+    /// Weight normalization (true).
+    pub weight_norm: bool,
+}
+
+impl RadianceConfig {
+    /// The reference configuration of METHOD.md §2.
+    pub fn paper() -> Self {
+        Self {
+            pos_freqs: 10,
+            dir_freqs: 4,
+            feature_size: 256,
+            hidden_layers: 8,
+            width: 256,
+            skips: vec![4],
+            weight_norm: true,
+        }
+    }
+
+    /// Input width: 3(1+2·pos_freqs) + 3(1+2·dir_freqs) + 3 + feature_size (349 for the paper).
+    pub fn input_dim(&self) -> usize {
+        PositionalEncoding::new(3, self.pos_freqs).out_dim()
+            + PositionalEncoding::new(3, self.dir_freqs).out_dim()
+            + 3
+            + self.feature_size
+    }
+
+    /// The MLP shape.
+    pub fn mlp_config(&self) -> MlpConfig {
+        MlpConfig {
+            d_in: self.input_dim(),
+            d_out: 3,
+            hidden_layers: self.hidden_layers,
+            width: self.width,
+            skips: self.skips.clone(),
+            skip_style: SkipStyle::IdrWide,
+            activation: Activation::Relu,
+            weight_norm: self.weight_norm,
+        }
+    }
+}
+
+impl Default for RadianceConfig {
+    fn default() -> Self {
+        Self::paper()
+    }
+}
+
+/// The radiance / diffuse-albedo network (module docs).
+pub struct RadianceNetwork {
+    cfg: RadianceConfig,
+    pos_enc: PositionalEncoding,
+    dir_enc: PositionalEncoding,
+    mlp: Mlp,
+}
+
+impl RadianceNetwork {
+    /// Builds the network with parameters `<prefix>.lin<l>.{v,g,b}` initialized from `seed`.
+    pub fn new(
+        prefix: &str,
+        cfg: &RadianceConfig,
+        seed: u64,
+        dtype: DType,
+        device: &Device,
+    ) -> Result<Self> {
+        let mlp = Mlp::new(
+            prefix,
+            &cfg.mlp_config(),
+            MlpInit::TorchDefault,
+            seed,
+            dtype,
+            device,
+        )?;
+        Ok(Self {
+            cfg: cfg.clone(),
+            pos_enc: PositionalEncoding::new(3, cfg.pos_freqs),
+            dir_enc: PositionalEncoding::new(3, cfg.dir_freqs),
+            mlp,
+        })
+    }
+
+    /// The configuration it was built with.
+    pub fn config(&self) -> &RadianceConfig {
+        &self.cfg
+    }
+
+    /// The underlying MLP.
+    pub fn mlp(&self) -> &Mlp {
+        &self.mlp
+    }
+
+    /// Colour (or albedo) in (0, 1), `[N,3]`, from points `[N,3]`, normals `[N,3]`, directions
+    /// n2 `[N,3]` and SDF features `[N,F]`.
+    pub fn forward(
+        &self,
+        points: &Tensor,
+        normals: &Tensor,
+        dirs: &Tensor,
+        features: &Tensor,
+    ) -> Result<Tensor> {
+        let n = check_rows("radiance points", points, None, 3)?;
+        check_rows("radiance normals", normals, Some(n), 3)?;
+        check_rows("radiance directions", dirs, Some(n), 3)?;
+        check_rows(
+            "radiance features",
+            features,
+            Some(n),
+            self.cfg.feature_size,
+        )?;
+        let input = Tensor::cat(
+            &[
+                &self.pos_enc.forward(points)?,
+                &self.dir_enc.forward(dirs)?,
+                normals,
+                features,
+            ],
+            1,
+        )?;
+        candle_nn::ops::sigmoid(&self.mlp.forward(&input)?)
+    }
+}
+
+impl Parameters for RadianceNetwork {
+    fn named_vars(&self) -> Vec<NamedVar> {
+        self.mlp.named_vars()
+    }
+}

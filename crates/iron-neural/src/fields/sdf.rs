@@ -1,0 +1,339 @@
+//! The SDF network S(x) with its geometry feature f(x) and the exact spatial gradient ∇ₓS.
+//!
+//! Paper shape (METHOD.md §2, IDR/NeuS `SDFNetwork`): γ6(x) (39 dims) → 8 hidden layers of 256
+//! with Softplus β = 100 → 1 + 256 outputs (SDF, feature); the encoding is re-concatenated at the
+//! input of layer 4 as [h, γ(x)]/√2, layer 3 outputting 256 − 39. Weight normalization on every
+//! layer; geometric initialization makes S start as ‖x‖ − 0.5.
+//!
+//! [`SdfNetwork::forward_with_gradient`] returns ∇ₓS from the hand-written reverse sweep
+//! ([`crate::mlp`]): the sweep of the MLP gives ∂S/∂γ, contracted with the encoding's diagonal
+//! Jacobian ([`crate::encodings`]). It is built from ordinary candle ops, so a first-order
+//! backward of a loss of ∇ₓS (eikonal, shading) yields exact parameter gradients.
+
+use candle_core::{DType, Device, Result, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::encodings::PositionalEncoding;
+use crate::fields::check_rows;
+use crate::mlp::{Activation, Mlp, MlpConfig, MlpInit, OutputCotangent, SkipStyle};
+use crate::params::{NamedVar, Parameters};
+
+/// Shape and initialization of the SDF network; every field is a config key.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SdfConfig {
+    /// Frequencies L of the positional encoding γ_L(x) (6).
+    pub n_freqs: usize,
+    /// Hidden layers (8).
+    pub hidden_layers: usize,
+    /// Hidden width (256).
+    pub width: usize,
+    /// Layers whose input re-concatenates γ(x), IDR style (`[4]`).
+    pub skips: Vec<usize>,
+    /// Width F of the geometry feature f fed to the colour/material networks (256).
+    pub feature_size: usize,
+    /// Softplus sharpness β (100).
+    pub softplus_beta: f64,
+    /// Weight normalization on every layer (true).
+    pub weight_norm: bool,
+    /// Geometric initialization to a sphere (true); otherwise PyTorch's default init.
+    pub geometric_init: bool,
+    /// Radius of the initial sphere (0.5).
+    pub init_radius: f64,
+}
+
+impl SdfConfig {
+    /// The reference configuration of METHOD.md §2.
+    pub fn paper() -> Self {
+        Self {
+            n_freqs: 6,
+            hidden_layers: 8,
+            width: 256,
+            skips: vec![4],
+            feature_size: 256,
+            softplus_beta: 100.0,
+            weight_norm: true,
+            geometric_init: true,
+            init_radius: 0.5,
+        }
+    }
+
+    /// The positional encoding of the input points.
+    pub fn encoding(&self) -> PositionalEncoding {
+        PositionalEncoding::new(3, self.n_freqs)
+    }
+
+    /// The MLP shape: γ(x) → 1 + F outputs.
+    pub fn mlp_config(&self) -> MlpConfig {
+        MlpConfig {
+            d_in: self.encoding().out_dim(),
+            d_out: 1 + self.feature_size,
+            hidden_layers: self.hidden_layers,
+            width: self.width,
+            skips: self.skips.clone(),
+            skip_style: SkipStyle::Idr,
+            activation: Activation::Softplus {
+                beta: self.softplus_beta,
+            },
+            weight_norm: self.weight_norm,
+        }
+    }
+}
+
+impl Default for SdfConfig {
+    fn default() -> Self {
+        Self::paper()
+    }
+}
+
+/// The SDF network (module docs).
+pub struct SdfNetwork {
+    cfg: SdfConfig,
+    encoding: PositionalEncoding,
+    mlp: Mlp,
+}
+
+impl SdfNetwork {
+    /// Builds the network with parameters `<prefix>.lin<l>.{v,g,b}` initialized from `seed`.
+    pub fn new(
+        prefix: &str,
+        cfg: &SdfConfig,
+        seed: u64,
+        dtype: DType,
+        device: &Device,
+    ) -> Result<Self> {
+        if !(cfg.softplus_beta > 0.0 && cfg.softplus_beta.is_finite()) {
+            candle_core::bail!(
+                "SDF softplus beta must be positive, got {}",
+                cfg.softplus_beta
+            );
+        }
+        let init = if cfg.geometric_init {
+            MlpInit::Geometric {
+                radius: cfg.init_radius,
+                xyz_dims: 3,
+            }
+        } else {
+            MlpInit::TorchDefault
+        };
+        let mlp = Mlp::new(prefix, &cfg.mlp_config(), init, seed, dtype, device)?;
+        Ok(Self {
+            cfg: cfg.clone(),
+            encoding: cfg.encoding(),
+            mlp,
+        })
+    }
+
+    /// The configuration it was built with.
+    pub fn config(&self) -> &SdfConfig {
+        &self.cfg
+    }
+
+    /// The underlying MLP (γ(x) → [S, f]).
+    pub fn mlp(&self) -> &Mlp {
+        &self.mlp
+    }
+
+    fn split(&self, out: &Tensor) -> Result<(Tensor, Tensor)> {
+        Ok((
+            out.narrow(1, 0, 1)?,
+            out.narrow(1, 1, self.cfg.feature_size)?,
+        ))
+    }
+
+    /// S(x) `[N,1]` and f(x) `[N,F]` for points `x` `[N,3]`.
+    pub fn forward(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
+        check_rows("SDF input", x, None, 3)?;
+        let out = self.mlp.forward(&self.encoding.forward(x)?)?;
+        self.split(&out)
+    }
+
+    /// S(x) alone, `[N,1]`.
+    pub fn sdf(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(self.forward(x)?.0)
+    }
+
+    /// S(x) `[N,1]`, f(x) `[N,F]` and ∇ₓS(x) `[N,3]` (unnormalized), exact and differentiable
+    /// with respect to the parameters (and to `x`). Costs about twice [`Self::forward`].
+    pub fn forward_with_gradient(&self, x: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+        check_rows("SDF input", x, None, 3)?;
+        let (enc, d_enc) = self.encoding.forward_with_derivative(x)?;
+        let (out, tape) = self.mlp.forward_with_tape(&enc)?;
+        let g_enc = self.mlp.input_vjp(&tape, OutputCotangent::Unit(0))?;
+        let grad = self.encoding.vjp(&d_enc, &g_enc)?;
+        let (sdf, feature) = self.split(&out)?;
+        Ok((sdf, feature, grad))
+    }
+
+    /// ∇ₓS(x) alone, `[N,3]`.
+    pub fn gradient(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(self.forward_with_gradient(x)?.2)
+    }
+}
+
+impl Parameters for SdfNetwork {
+    fn named_vars(&self) -> Vec<NamedVar> {
+        self.mlp.named_vars()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::params::{HostRng, ParamCount};
+
+    #[test]
+    fn paper_parameter_counts() -> Result<()> {
+        let net = SdfNetwork::new("sdf", &SdfConfig::paper(), 0, DType::F32, &Device::Cpu)?;
+        let c = net.param_count();
+        assert_eq!(
+            c,
+            ParamCount {
+                weights_and_biases: 526_810,
+                gains: 7 * 256 + 217 + 257,
+                other: 0
+            }
+        );
+        let names: Vec<String> = net.named_vars().into_iter().map(|p| p.name).collect();
+        assert_eq!(names.len(), 27);
+        assert_eq!(&names[9..12], ["sdf.lin3.v", "sdf.lin3.g", "sdf.lin3.b"]);
+        assert_eq!(net.mlp().layers()[3].out_dim(), 256 - 39);
+        assert_eq!(net.mlp().layers()[4].in_dim(), 256);
+        Ok(())
+    }
+
+    /// Deviation of S from ‖x‖ − 0.5 over seeded points of [-1, 1]³ inside the unit ball:
+    /// (rms of S − (‖x‖ − 0.5), mean of (S + 0.5)/‖x‖, max S for ‖x‖ < 0.3, min S for ‖x‖ > 0.8).
+    fn sphere_stats(net: &SdfNetwork) -> Result<(f64, f64, f64, f64)> {
+        let x = HostRng::for_param(9, "points").uniform_tensor(
+            &[1024, 3],
+            -1.0,
+            1.0,
+            DType::F64,
+            &Device::Cpu,
+        )?;
+        let s = net.sdf(&x)?.flatten_all()?.to_vec1::<f64>()?;
+        let (mut se, mut ratio, mut n, mut inner_max, mut outer_min) =
+            (0.0, 0.0, 0usize, f64::MIN, f64::MAX);
+        for (si, pi) in s.iter().zip(x.to_vec2::<f64>()?) {
+            let r = (pi[0] * pi[0] + pi[1] * pi[1] + pi[2] * pi[2]).sqrt();
+            if r > 1.0 {
+                continue;
+            }
+            n += 1;
+            se += (si - (r - 0.5)).powi(2);
+            ratio += (si + 0.5) / r;
+            if r < 0.3 {
+                inner_max = inner_max.max(*si);
+            }
+            if r > 0.8 {
+                outer_min = outer_min.min(*si);
+            }
+        }
+        Ok((
+            (se / n as f64).sqrt(),
+            ratio / n as f64,
+            inner_max,
+            outer_min,
+        ))
+    }
+
+    /// Geometric initialization: the paper-size network starts as a sphere of radius ~0.5.
+    ///
+    /// At width 256 the match is statistical, not tight: a random ReLU-like layer preserves ‖h‖
+    /// only in expectation (relative fluctuation ~√5/(2√width) per layer), so the radius varies by
+    /// ~±20% with direction, and softplus(0)/β = ln2/100 per unit lifts S(0) from −0.5 to about
+    /// −0.2. This is the IDR/NeuS initialization as specified; the second test shows the
+    /// fluctuation shrinking as 1/√width in the ReLU limit, which is what makes it a sphere.
+    #[test]
+    fn geometric_init_is_a_sphere() -> Result<()> {
+        let net = SdfNetwork::new("sdf", &SdfConfig::paper(), 1, DType::F64, &Device::Cpu)?;
+        let (rms, ratio, inner_max, outer_min) = sphere_stats(&net)?;
+        eprintln!(
+            "paper init: rms |S - (|x| - 0.5)| {rms:.3}, mean (S + 0.5)/|x| {ratio:.3}, max S(|x| < 0.3) {inner_max:.3}, min S(|x| > 0.8) {outer_min:.3}"
+        );
+        assert!(rms < 0.2, "rms deviation {rms}");
+        assert!((0.85..1.3).contains(&ratio), "mean ratio {ratio}");
+        assert!(
+            inner_max < 0.0 && outer_min > 0.0,
+            "inside {inner_max}, outside {outer_min}"
+        );
+        Ok(())
+    }
+
+    #[test]
+    fn geometric_init_tends_to_the_sphere_with_width() -> Result<()> {
+        let cfg = SdfConfig {
+            width: 1024,
+            softplus_beta: 1e5,
+            ..SdfConfig::paper()
+        };
+        let net = SdfNetwork::new("sdf", &cfg, 1, DType::F64, &Device::Cpu)?;
+        let (rms, ratio, _, _) = sphere_stats(&net)?;
+        eprintln!("width 1024, beta 1e5 init: rms {rms:.3}, mean ratio {ratio:.3}");
+        assert!(rms < 0.07, "rms deviation {rms}");
+        assert!((0.93..1.07).contains(&ratio), "mean ratio {ratio}");
+        Ok(())
+    }
+
+    #[test]
+    fn same_seed_same_network() -> Result<()> {
+        let cfg = SdfConfig {
+            hidden_layers: 3,
+            width: 48,
+            skips: vec![2],
+            feature_size: 8,
+            ..SdfConfig::paper()
+        };
+        let a = SdfNetwork::new("sdf", &cfg, 5, DType::F64, &Device::Cpu)?;
+        let b = SdfNetwork::new("sdf", &cfg, 5, DType::F64, &Device::Cpu)?;
+        let c = SdfNetwork::new("sdf", &cfg, 6, DType::F64, &Device::Cpu)?;
+        let av = a.named_vars()[0]
+            .var
+            .as_tensor()
+            .flatten_all()?
+            .to_vec1::<f64>()?;
+        let bv = b.named_vars()[0]
+            .var
+            .as_tensor()
+            .flatten_all()?
+            .to_vec1::<f64>()?;
+        let cv = c.named_vars()[0]
+            .var
+            .as_tensor()
+            .flatten_all()?
+            .to_vec1::<f64>()?;
+        assert_eq!(av, bv);
+        assert_ne!(av, cv);
+        Ok(())
+    }
+
+    #[test]
+    fn bad_input_is_an_error() -> Result<()> {
+        let cfg = SdfConfig {
+            hidden_layers: 2,
+            width: 48,
+            skips: vec![1],
+            feature_size: 4,
+            ..SdfConfig::paper()
+        };
+        let net = SdfNetwork::new("sdf", &cfg, 0, DType::F64, &Device::Cpu)?;
+        assert!(
+            net.forward(&Tensor::zeros((4, 2), DType::F64, &Device::Cpu)?)
+                .is_err()
+        );
+        assert!(
+            net.forward_with_gradient(&Tensor::zeros(4, DType::F64, &Device::Cpu)?)
+                .is_err()
+        );
+        // An empty batch is fine.
+        let (s, f, g) =
+            net.forward_with_gradient(&Tensor::zeros((0, 3), DType::F64, &Device::Cpu)?)?;
+        assert_eq!(
+            (s.dims(), f.dims(), g.dims()),
+            (&[0, 1][..], &[0, 4][..], &[0, 3][..])
+        );
+        let bad = SdfConfig { width: 30, ..cfg };
+        assert!(SdfNetwork::new("sdf", &bad, 0, DType::F64, &Device::Cpu).is_err());
+        Ok(())
+    }
+}
