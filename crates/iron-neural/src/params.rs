@@ -7,8 +7,10 @@
 //! state, so they never depend on construction order.
 //!
 //! Initial values are drawn on the host by [`HostRng`]: one PCG-64 stream per parameter, selected
-//! by the run seed and the parameter's full name, so the value of `sdf.lin3.v` depends only on the
-//! seed and on that layer's shape and init rule.
+//! by the run seed and a name, so the value of `sdf.lin3.v` depends only on the seed and on that
+//! layer's name, shape and init rule. Linear layers draw from the streams `<layer>.w` and
+//! `<layer>.b` whether or not they are weight-normalized, so switching weight normalization on or
+//! off leaves the initial effective weights unchanged.
 
 use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::VarMap;

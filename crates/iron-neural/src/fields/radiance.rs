@@ -8,6 +8,10 @@
 //!
 //! In stage 1 `n` is the unnormalized ∇ₓS and `n2` the unit viewing (ray) direction; in stage 2
 //! the caller passes n2 = −n̂, which makes β view independent.
+//!
+//! (IRON's stage 2 reverses the channel order of this network's output, because its stage 1
+//! trained on BGR images as OpenCV loads them; this project uses RGB in both stages, so the
+//! network is reused as is.)
 
 use candle_core::{DType, Device, Result, Tensor};
 use serde::{Deserialize, Serialize};
