@@ -2,3 +2,6 @@
 //!
 //! Empty until the stage-1 issue: the foundation (`iron-core`) comes first, and `iron-core`
 //! never depends on this crate or on candle.
+
+pub mod renderers;
+pub mod samplers;

@@ -1,0 +1,455 @@
+//! The NeuS renderer on analytic fields: a sphere SDF `S(x) = k (‖x‖ - r)` with its exact
+//! gradient, a constant radiance, a constant background, a fixed `inv_s`.
+
+use anyhow::Result;
+use candle_core::{DType, Device, Tensor, Var};
+use iron_core::DVec3;
+use iron_core::camera::Ray;
+use iron_neural::renderers::{NeusConfig, NeusFields, NeusRenderer, transmittance};
+use rand::{RngCore, SeedableRng};
+use rand_pcg::Pcg64Mcg;
+
+/// A sphere of learnable radius centred at the origin, its SDF scaled by `scale`.
+struct SphereFields {
+    radius: Var,
+    color: Var,
+    scale: f64,
+    bg_density: f64,
+    bg_rgb: [f64; 3],
+    inv_s: Tensor,
+}
+
+impl SphereFields {
+    fn new(radius: f64, inv_s: f64, dtype: DType) -> Result<Self> {
+        let dev = Device::Cpu;
+        Ok(Self {
+            radius: Var::from_tensor(&Tensor::new(&[[radius]], &dev)?.to_dtype(dtype)?)?,
+            color: Var::from_tensor(&Tensor::new(&[[0.9, 0.1, 0.3]], &dev)?.to_dtype(dtype)?)?,
+            scale: 1.0,
+            bg_density: 0.0,
+            bg_rgb: [0.2, 0.4, 0.6],
+            inv_s: Tensor::new(&[[inv_s]], &dev)?.to_dtype(dtype)?,
+        })
+    }
+
+    fn norm(x: &Tensor) -> Result<Tensor> {
+        // Regularized at the centre, where the exact gradient x/‖x‖ is undefined.
+        Ok((x.sqr()?.sum_keepdim(1)? + 1e-24)?.sqrt()?)
+    }
+}
+
+impl NeusFields for SphereFields {
+    fn sdf(&self, x: &Tensor) -> Result<Tensor> {
+        Ok((Self::norm(x)?.broadcast_sub(self.radius.as_tensor())? * self.scale)?)
+    }
+
+    fn sdf_with_gradient(&self, x: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+        let norm = Self::norm(x)?;
+        let sdf = (norm.broadcast_sub(self.radius.as_tensor())? * self.scale)?;
+        let grad = (x.broadcast_div(&norm)? * self.scale)?;
+        let feature = Tensor::zeros((x.dim(0)?, 2), x.dtype(), x.device())?;
+        Ok((sdf, feature, grad))
+    }
+
+    fn radiance(&self, x: &Tensor, _g: &Tensor, _d: &Tensor, _f: &Tensor) -> Result<Tensor> {
+        Ok(self
+            .color
+            .as_tensor()
+            .broadcast_as((x.dim(0)?, 3))?
+            .contiguous()?)
+    }
+
+    fn background(&self, x: &Tensor, _dirs: &Tensor) -> Result<(Tensor, Tensor)> {
+        // Opaque (with `bg_density`) only far out, beyond radius 1.5: NeuS also gives the
+        // background field the inside samples that lie outside the unit sphere.
+        let n = x.dim(0)?;
+        let far_out = Self::norm(x)?.gt(1.5)?.to_dtype(x.dtype())?;
+        let density = (far_out * self.bg_density)?;
+        let rgb = Tensor::new(&[self.bg_rgb], x.device())?
+            .to_dtype(x.dtype())?
+            .broadcast_as((n, 3))?
+            .contiguous()?;
+        Ok((density, rgb))
+    }
+
+    fn inv_s(&self) -> Result<Tensor> {
+        Ok(self.inv_s.clone())
+    }
+}
+
+const EYE: DVec3 = DVec3::new(0.0, 0.0, -3.0);
+
+/// Rays from `EYE` through points `(x, y, 0)`.
+fn rays_through(targets: &[(f64, f64)]) -> Vec<Ray> {
+    targets
+        .iter()
+        .map(|&(x, y)| Ray {
+            origin: EYE,
+            dir: (DVec3::new(x, y, 0.0) - EYE).normalize(),
+        })
+        .collect()
+}
+
+/// Distance to the first intersection with the sphere of radius `r`, if any.
+fn sphere_hit(ray: &Ray, r: f64) -> Option<f64> {
+    let b = ray.origin.dot(ray.dir);
+    let disc = b * b - (ray.origin.length_squared() - r * r);
+    (disc > 0.0).then(|| -b - disc.sqrt())
+}
+
+fn col(t: &Tensor) -> Result<Vec<f64>> {
+    Ok(t.flatten_all()?.to_dtype(DType::F64)?.to_vec1::<f64>()?)
+}
+
+fn rows3(t: &Tensor) -> Result<Vec<[f64; 3]>> {
+    Ok(col(t)?.chunks(3).map(|c| [c[0], c[1], c[2]]).collect())
+}
+
+const HITS: [(f64, f64); 5] = [
+    (0.0, 0.0),
+    (0.2, 0.1),
+    (-0.3, 0.25),
+    (0.0, -0.4),
+    (0.45, 0.1),
+];
+const MISSES: [(f64, f64); 2] = [(0.8, 0.0), (1.6, 0.3)];
+
+/// Depth, weight sum and normal of a sphere at a high `inv_s`, deterministic sampling.
+fn check_sphere(config: NeusConfig, inv_s: f64, depth_tol: f64) -> Result<f64> {
+    let r = 0.5;
+    let fields = SphereFields::new(r, inv_s, DType::F64)?;
+    let renderer = NeusRenderer::new(config)?;
+    let mut targets = HITS.to_vec();
+    targets.extend(MISSES);
+    let rays = rays_through(&targets);
+    let out = renderer.render(&fields, &rays, 1_000_000, None)?;
+    let depth = col(&out.depth)?;
+    let wsum = col(&out.weight_sum)?;
+    let normal = rows3(&out.normal)?;
+    let mut max_err: f64 = 0.0;
+    for (k, ray) in rays.iter().enumerate() {
+        match sphere_hit(ray, r) {
+            Some(t) => {
+                let err = (depth[k] - t).abs();
+                max_err = max_err.max(err);
+                assert!(err < depth_tol, "ray {k}: depth {} vs {t}", depth[k]);
+                assert!(
+                    (wsum[k] - 1.0).abs() < 1e-3,
+                    "ray {k}: weight sum {}",
+                    wsum[k]
+                );
+                let n = ray.at(t).normalize();
+                let got = DVec3::from_array(normal[k]);
+                assert!((got - n).length() < 1e-2, "ray {k}: normal {got} vs {n}");
+            }
+            None => {
+                assert!(wsum[k] < 2e-3, "ray {k} misses but weight sum {}", wsum[k]);
+            }
+        }
+    }
+    Ok(max_err)
+}
+
+#[test]
+fn sphere_depth_matches_ray_sphere_distance_at_high_inv_s() -> Result<()> {
+    // Paper sampling (64 + 4x16, up-sampling inv_s up to 512) rendered with inv_s = 1e4.
+    let err = check_sphere(NeusConfig::paper(), 1e4, 1e-3)?;
+    eprintln!("paper sampling, inv_s 1e4: max depth error {err:.2e}");
+    // Finer up-sampling: 8 rounds of 16 (inv_s up to 8192).
+    let fine = NeusConfig {
+        n_importance: 128,
+        up_sample_steps: 8,
+        ..NeusConfig::paper()
+    };
+    let err = check_sphere(fine, 1e4, 1e-3)?;
+    eprintln!("8x16 up-sampling, inv_s 1e4: max depth error {err:.2e}");
+    Ok(())
+}
+
+#[test]
+fn up_sampled_samples_concentrate_near_the_surface() -> Result<()> {
+    let r = 0.5;
+    let fields = SphereFields::new(r, 1e4, DType::F64)?;
+    let config = NeusConfig::paper();
+    let renderer = NeusRenderer::new(config.clone())?;
+    let rays = rays_through(&HITS);
+    let samples = renderer.sample(&fields, &rays, None)?;
+    for (k, ray) in rays.iter().enumerate() {
+        let t_hit = sphere_hit(ray, r).unwrap();
+        let t = samples.inside_of(k);
+        assert_eq!(t.len(), 128);
+        assert!(t.windows(2).all(|w| w[0] <= w[1]), "ray {k} unsorted");
+        assert!(t[0] >= samples.near[k] && t[127] <= samples.far[k]);
+        let within = |h: f64| t.iter().filter(|&&tk| (tk - t_hit).abs() < h).count();
+        eprintln!(
+            "ray {k}: {} / {} / {} of 128 samples within 0.1 / 0.02 / 0.005 of the surface",
+            within(0.1),
+            within(0.02),
+            within(0.005)
+        );
+        // The 64 uniform samples alone put ~6.4 within ±0.1 and ~1.3 within ±0.02.
+        assert!(within(0.1) >= 64, "ray {k}: samples not concentrated");
+        assert!(within(0.02) >= 40, "ray {k}: samples not concentrated");
+    }
+    // A ray that misses the sphere gets no concentration: its up-sampled depths spread out.
+    let miss = rays_through(&[(1.6, 0.3)]);
+    let s = renderer.sample(&fields, &miss, None)?;
+    let t = s.inside_of(0);
+    assert!(t[127] - t[0] > 1.5);
+    Ok(())
+}
+
+#[test]
+fn jittered_sampling_is_seeded_sorted_and_bounded() -> Result<()> {
+    let fields = SphereFields::new(0.5, 1e3, DType::F64)?;
+    let config = NeusConfig {
+        importance_perturb: true,
+        ..NeusConfig::paper()
+    };
+    let renderer = NeusRenderer::new(config)?;
+    let rays = rays_through(&HITS);
+    let draw = |seed: u64| -> Result<_> {
+        let mut rng = Pcg64Mcg::seed_from_u64(seed);
+        renderer.sample(&fields, &rays, Some(&mut rng as &mut dyn RngCore))
+    };
+    let (a, b, c) = (draw(7)?, draw(7)?, draw(8)?);
+    assert_eq!(a, b);
+    assert_ne!(a.inside, c.inside);
+    for k in 0..rays.len() {
+        let t = a.inside_of(k);
+        assert!(t.windows(2).all(|w| w[0] <= w[1]));
+        assert!(t[0] >= a.near[k] && *t.last().unwrap() <= a.far[k]);
+        let o = a.outside_of(k);
+        assert_eq!(o.len(), 32);
+        assert!(o.windows(2).all(|w| w[0] <= w[1]) && o[0] > a.far[k]);
+    }
+    Ok(())
+}
+
+#[test]
+fn opaque_background_shows_through_misses_only() -> Result<()> {
+    let mut fields = SphereFields::new(0.5, 1e4, DType::F64)?;
+    fields.bg_density = 1e4;
+    let renderer = NeusRenderer::new(NeusConfig::paper())?;
+    let rays = rays_through(&[(0.0, 0.0), (0.2, 0.1), (0.8, 0.0), (1.6, 0.3)]);
+    let out = renderer.render(&fields, &rays, 1_000_000, None)?;
+    let color = rows3(&out.color)?;
+    let wsum = col(&out.weight_sum)?;
+    for k in 0..2 {
+        for c in 0..3 {
+            assert!(
+                (color[k][c] - [0.9, 0.1, 0.3][c]).abs() < 1e-3,
+                "hit {k}: {:?}",
+                color[k]
+            );
+        }
+    }
+    // The miss through the unit sphere keeps the floor α = 1e-5 of NeuS's opacity at each of
+    // its ~80 samples inside the unit sphere; the one outside it is pure background.
+    for (k, tol) in [(2, 2e-3), (3, 1e-6)] {
+        assert!(wsum[k] < tol, "miss {k}: weight sum {}", wsum[k]);
+        for c in 0..3 {
+            let err = (color[k][c] - fields.bg_rgb[c]).abs();
+            assert!(err < tol, "miss {k}: {:?}", color[k]);
+        }
+    }
+    let all: f64 = col(&out.weights.sum(1)?)?
+        .iter()
+        .fold(0.0, |a, w| a.max(*w));
+    // Σ w may exceed 1 by ~1e-7 per sample behind an opaque one: NeuS adds 1e-7 to 1 - α.
+    assert!(all <= 1.0 + 1e-4, "{all}");
+    Ok(())
+}
+
+#[test]
+fn transmittance_matches_a_scalar_cumulative_product() -> Result<()> {
+    let alpha_rows = [
+        vec![0.0, 0.1, 0.5, 1.0, 0.3, 0.9],
+        vec![0.2, 0.2, 0.0, 0.0, 0.7, 1.0],
+        vec![1.0, 0.5, 0.5, 0.5, 0.5, 0.5],
+    ];
+    let flat: Vec<f64> = alpha_rows.concat();
+    let alpha = Var::from_tensor(&Tensor::from_vec(flat, (3, 6), &Device::Cpu)?)?;
+    let trans = transmittance(alpha.as_tensor())?;
+    let got = col(&trans)?;
+    // Loss Σ_i c_i α_i T_i, and its gradient, against a direct scalar implementation.
+    let coef = [0.3, -1.0, 2.0, 0.5, 1.5, -0.7];
+    let scalar_loss = |row: &[f64]| {
+        let (mut t, mut loss) = (1.0, 0.0);
+        for (i, a) in row.iter().enumerate() {
+            loss += coef[i] * a * t;
+            t *= 1.0 - a + 1e-7;
+        }
+        loss
+    };
+    for (r, row) in alpha_rows.iter().enumerate() {
+        let mut t = 1.0;
+        for (i, a) in row.iter().enumerate() {
+            assert!((got[r * 6 + i] - t).abs() < 1e-12 * t.max(1e-7) + 1e-15);
+            t *= 1.0 - a + 1e-7;
+        }
+    }
+    let c = Tensor::new(&coef, &Device::Cpu)?.unsqueeze(0)?;
+    let loss = (alpha.as_tensor() * &trans)?.broadcast_mul(&c)?.sum_all()?;
+    let grad = col(loss.backward()?.get(&alpha).unwrap())?;
+    for (r, row) in alpha_rows.iter().enumerate() {
+        for i in 0..6 {
+            let mut exact = 0.0;
+            // ∂/∂α_i of Σ_k c_k α_k Π_{j<k} (1 - α_j + 1e-7).
+            let keep = |j: usize| 1.0 - row[j] + 1e-7;
+            let prefix: f64 = (0..i).map(keep).product();
+            exact += coef[i] * prefix;
+            for k in i + 1..6 {
+                let others: f64 = (0..k).filter(|&j| j != i).map(keep).product();
+                exact -= coef[k] * row[k] * others;
+            }
+            let g = grad[r * 6 + i];
+            assert!((g - exact).abs() < 1e-9, "row {r}, α_{i}: {g} vs {exact}");
+        }
+    }
+    let expect: f64 = alpha_rows.iter().map(|row| scalar_loss(row)).sum();
+    let value = loss.to_scalar::<f64>()?;
+    assert!((value - expect).abs() < 1e-12, "{value} vs {expect}");
+    Ok(())
+}
+
+#[test]
+fn colour_gradient_is_the_weight_sum() -> Result<()> {
+    let fields = SphereFields::new(0.5, 1e3, DType::F64)?;
+    let renderer = NeusRenderer::new(NeusConfig::paper())?;
+    let rays = rays_through(&[(0.0, 0.0), (0.3, 0.2), (0.8, 0.0)]);
+    let out = renderer.render(&fields, &rays, 1_000_000, None)?;
+    let loss = out.color.sum(0)?; // [3]: channel sums
+    let loss = (loss * Tensor::new(&[1.0, 2.0, 3.0], &Device::Cpu)?)?.sum_all()?;
+    let grads = loss.backward()?;
+    let g = col(grads.get(&fields.color).unwrap())?;
+    let wsum: f64 = col(&out.weight_sum)?.iter().sum();
+    for (c, gc) in g.iter().enumerate() {
+        let expect = (c as f64 + 1.0) * wsum;
+        assert!((gc - expect).abs() < 1e-9, "channel {c}: {gc} vs {expect}");
+    }
+    assert!(wsum > 1.9 && wsum < 2.01, "{wsum}");
+    Ok(())
+}
+
+#[test]
+fn depth_gradient_wrt_radius_matches_finite_differences() -> Result<()> {
+    // Fixed samples (no up-sampling, so the depths do not move with r) and a moderate inv_s,
+    // so that the rendered depth is a smooth function of the radius.
+    let config = NeusConfig {
+        n_samples: 256,
+        n_importance: 0,
+        n_outside: 8,
+        ..NeusConfig::paper()
+    };
+    let renderer = NeusRenderer::new(config)?;
+    let rays = rays_through(&[(0.0, 0.0), (0.25, -0.1)]);
+    let r0 = 0.5;
+    let fields = SphereFields::new(r0, 40.0, DType::F64)?;
+    let samples = renderer.sample(&fields, &rays, None)?;
+    let depth_at = |r: f64| -> Result<Vec<f64>> {
+        let f = SphereFields::new(r, 40.0, DType::F64)?;
+        col(&renderer.render_samples(&f, samples.clone(), 20_000)?.depth)
+    };
+    let h = 1e-5;
+    let (dp, dm) = (depth_at(r0 + h)?, depth_at(r0 - h)?);
+    for k in 0..rays.len() {
+        let out = renderer.render_samples(&fields, samples.clone(), 20_000)?;
+        let d_k = out.depth.narrow(0, k, 1)?.sum_all()?;
+        let g = col(d_k.backward()?.get(&fields.radius).unwrap())?[0];
+        let fd = (dp[k] - dm[k]) / (2.0 * h);
+        eprintln!("ray {k}: d depth / d r = {g:.6} (central FD {fd:.6})");
+        assert!(g < 0.0, "a larger sphere must come closer: {g}");
+        assert!((g - fd).abs() < 1e-6 * fd.abs().max(1.0), "{g} vs FD {fd}");
+    }
+    Ok(())
+}
+
+#[test]
+fn depth_gradient_wrt_radius_approaches_the_analytic_one() -> Result<()> {
+    // Full sampling pipeline: the gradient has the sign and roughly the size of
+    // dt_hit/dr = -r / sqrt(b² - |o|² + r²).
+    let r = 0.5;
+    let fields = SphereFields::new(r, 200.0, DType::F64)?;
+    let renderer = NeusRenderer::new(NeusConfig::paper())?;
+    let rays = rays_through(&[(0.0, 0.0), (0.3, 0.2)]);
+    for (k, ray) in rays.iter().enumerate() {
+        let out = renderer.render(&fields, std::slice::from_ref(ray), 1_000_000, None)?;
+        let g = col(out
+            .depth
+            .sum_all()?
+            .backward()?
+            .get(&fields.radius)
+            .unwrap())?[0];
+        let b = ray.origin.dot(ray.dir);
+        let exact = -r / (b * b - ray.origin.length_squared() + r * r).sqrt();
+        eprintln!("ray {k}: d depth / d r = {g:.4}, analytic {exact:.4}");
+        assert!((g - exact).abs() < 0.05 * exact.abs(), "{g} vs {exact}");
+    }
+    Ok(())
+}
+
+#[test]
+fn eikonal_term_is_the_gradient_norm_error() -> Result<()> {
+    let mut fields = SphereFields::new(0.5, 1e3, DType::F64)?;
+    let renderer = NeusRenderer::new(NeusConfig::paper())?;
+    // Not the ray through the centre, where the sphere's gradient is undefined.
+    let rays = rays_through(&HITS[1..]);
+    let out = renderer.render(&fields, &rays, 0, None)?;
+    assert!(out.eikonal.to_scalar::<f64>()?.abs() < 1e-12);
+    assert_eq!(out.gradients.dims(), &[4, 128, 3]);
+    assert_eq!(out.eikonal_mask.dims(), &[4, 128]);
+    fields.scale = 2.0;
+    let out = renderer.render(&fields, &rays, 0, None)?;
+    assert!((out.eikonal.to_scalar::<f64>()? - 1.0).abs() < 1e-9);
+    // Rays far outside the 1.2 sphere have no eikonal samples.
+    let out = renderer.render(&fields, &rays_through(&[(4.0, 0.0)]), 0, None)?;
+    assert_eq!(out.eikonal.to_scalar::<f64>()?, 0.0);
+    Ok(())
+}
+
+#[test]
+fn f32_rendering_during_annealing_is_finite_and_close() -> Result<()> {
+    let fields = SphereFields::new(0.5, 500.0, DType::F32)?;
+    let renderer = NeusRenderer::new(NeusConfig::paper())?;
+    let rays = rays_through(&HITS);
+    let mut rng = Pcg64Mcg::seed_from_u64(3);
+    for iteration in [0, 25_000, 50_000] {
+        let out = renderer.render(&fields, &rays, iteration, Some(&mut rng))?;
+        assert_eq!(out.color.dtype(), DType::F32);
+        let depth = col(&out.depth)?;
+        let wsum = col(&out.weight_sum)?;
+        for (k, ray) in rays.iter().enumerate() {
+            let t = sphere_hit(ray, 0.5).unwrap();
+            assert!(
+                (depth[k] - t).abs() < 1e-2,
+                "it {iteration}, ray {k}: {} vs {t}",
+                depth[k]
+            );
+            assert!((wsum[k] - 1.0).abs() < 1e-2);
+        }
+        let loss = (out.color.sum_all()? + out.eikonal)?;
+        let grads = loss.backward()?;
+        let g = col(grads.get(&fields.radius).unwrap())?[0];
+        assert!(g.is_finite(), "it {iteration}: {g}");
+    }
+    Ok(())
+}
+
+#[test]
+fn invalid_input_is_an_error() -> Result<()> {
+    let fields = SphereFields::new(0.5, 1e3, DType::F64)?;
+    let renderer = NeusRenderer::new(NeusConfig::paper())?;
+    assert!(renderer.render(&fields, &[], 0, None).is_err());
+    let bad = Ray {
+        origin: EYE,
+        dir: DVec3::ZERO,
+    };
+    assert!(renderer.render(&fields, &[bad], 0, None).is_err());
+    let config = NeusConfig {
+        n_samples: 0,
+        ..NeusConfig::paper()
+    };
+    assert!(NeusRenderer::new(config).is_err());
+    Ok(())
+}
