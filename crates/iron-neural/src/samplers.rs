@@ -236,6 +236,25 @@ mod tests {
     }
 
     #[test]
+    fn section_weights_peak_at_the_zero_crossing() {
+        // Head-on ray into a sphere of radius 0.5 from z = -3: S(t) = |t - 3| - 0.5, surface at
+        // t = 2.5, samples every 0.1 from 2.05.
+        let (o, d) = (DVec3::new(0.0, 0.0, -3.0), DVec3::Z);
+        let t: Vec<f64> = (0..20).map(|k| 2.05 + 0.1 * k as f64).collect();
+        let sdf: Vec<f64> = t.iter().map(|t| (t - 3.0).abs() - 0.5).collect();
+        let w = neus_section_weights(&t, &sdf, o, d, 64.0).unwrap();
+        assert_eq!(w.len(), 19);
+        let best = (0..19).max_by(|&a, &b| w[a].total_cmp(&w[b])).unwrap();
+        assert!(t[best] < 2.5 && t[best + 1] > 2.5, "peak in section {best}");
+        assert!(w[best] > 0.9 && w.iter().sum::<f64>() < 1.0 + 1e-6);
+        // Outside the unit sphere the slope is ignored: a ray that misses gets only the floor.
+        let o = DVec3::new(0.0, 1.5, -3.0);
+        let w = neus_section_weights(&t, &[1.0; 20], o, d, 64.0).unwrap();
+        assert!(w.iter().all(|&w| w < 2e-5));
+        assert!(neus_section_weights(&t, &sdf[1..], o, d, 64.0).is_err());
+    }
+
+    #[test]
     fn merge_keeps_values_with_depths() {
         let (t, v) = merge_sorted(
             &[0.0, 2.0, 4.0],

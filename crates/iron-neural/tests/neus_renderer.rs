@@ -16,6 +16,9 @@ struct SphereFields {
     scale: f64,
     bg_density: f64,
     bg_rgb: [f64; 3],
+    /// Colours that vary with position (radiance `c (1 + 0.1 x)`, background `c exp(-‖x‖/20)`),
+    /// so that a sample mixed up with another shows.
+    varying: bool,
     inv_s: Tensor,
 }
 
@@ -28,6 +31,7 @@ impl SphereFields {
             scale: 1.0,
             bg_density: 0.0,
             bg_rgb: [0.2, 0.4, 0.6],
+            varying: false,
             inv_s: Tensor::new(&[[inv_s]], &dev)?.to_dtype(dtype)?,
         })
     }
@@ -52,11 +56,13 @@ impl NeusFields for SphereFields {
     }
 
     fn radiance(&self, x: &Tensor, _g: &Tensor, _d: &Tensor, _f: &Tensor) -> Result<Tensor> {
-        Ok(self
-            .color
-            .as_tensor()
-            .broadcast_as((x.dim(0)?, 3))?
-            .contiguous()?)
+        let rgb = self.color.as_tensor().broadcast_as((x.dim(0)?, 3))?;
+        if self.varying {
+            let gain = (x.narrow(1, 0, 1)? * 0.1)?.affine(1.0, 1.0)?;
+            Ok(rgb.broadcast_mul(&gain)?)
+        } else {
+            Ok(rgb.contiguous()?)
+        }
     }
 
     fn background(&self, x: &Tensor, _dirs: &Tensor) -> Result<(Tensor, Tensor)> {
@@ -69,6 +75,10 @@ impl NeusFields for SphereFields {
             .to_dtype(x.dtype())?
             .broadcast_as((n, 3))?
             .contiguous()?;
+        if self.varying {
+            let gain = (Self::norm(x)? * (-1.0 / 20.0))?.exp()?;
+            return Ok((density, rgb.broadcast_mul(&gain)?));
+        }
         Ok((density, rgb))
     }
 
@@ -258,6 +268,143 @@ fn opaque_background_shows_through_misses_only() -> Result<()> {
         .fold(0.0, |a, w| a.max(*w));
     // Σ w may exceed 1 by ~1e-7 per sample behind an opaque one: NeuS adds 1e-7 to 1 - α.
     assert!(all <= 1.0 + 1e-4, "{all}");
+    Ok(())
+}
+
+/// The field values of `SphereFields` (varying, f64) at one point, on the host.
+struct HostSphere {
+    radius: f64,
+    scale: f64,
+    color: [f64; 3],
+    bg_density: f64,
+    bg_rgb: [f64; 3],
+}
+
+impl HostSphere {
+    fn sdf_grad(&self, p: DVec3) -> (f64, DVec3) {
+        let n = (p.length_squared() + 1e-24).sqrt();
+        (self.scale * (n - self.radius), p * (self.scale / n))
+    }
+    fn rgb(&self, p: DVec3) -> DVec3 {
+        DVec3::from_array(self.color) * (1.0 + 0.1 * p.x)
+    }
+    fn background(&self, p: DVec3) -> (f64, DVec3) {
+        let density = if p.length() > 1.5 {
+            self.bg_density
+        } else {
+            0.0
+        };
+        (
+            density,
+            DVec3::from_array(self.bg_rgb) * (-p.length() / 20.0).exp(),
+        )
+    }
+}
+
+#[test]
+fn rendering_matches_a_scalar_implementation_of_method_section_3() -> Result<()> {
+    let (radius, scale, inv_s, bg_density) = (0.5, 1.3, 50.0, 0.7);
+    let mut fields = SphereFields::new(radius, inv_s, DType::F64)?;
+    fields.scale = scale;
+    fields.bg_density = bg_density;
+    fields.varying = true;
+    let host = HostSphere {
+        radius,
+        scale,
+        color: [0.9, 0.1, 0.3],
+        bg_density,
+        bg_rgb: fields.bg_rgb,
+    };
+    let config = NeusConfig {
+        n_samples: 16,
+        n_importance: 8,
+        up_sample_steps: 2,
+        n_outside: 6,
+        ..NeusConfig::paper()
+    };
+    let renderer = NeusRenderer::new(config.clone())?;
+    let rays = rays_through(&[(0.1, 0.05), (0.45, 0.1), (0.8, 0.0), (1.6, 0.3)]);
+    let mut rng = Pcg64Mcg::seed_from_u64(11);
+    let samples = renderer.sample(&fields, &rays, Some(&mut rng))?;
+    let iteration = 15_000; // annealing ratio 0.3
+    let ratio = 0.3;
+    let out = renderer.render_samples(&fields, samples.clone(), iteration)?;
+    let (color, depth) = (rows3(&out.color)?, col(&out.depth)?);
+    let (wsum, normal) = (col(&out.weight_sum)?, rows3(&out.normal)?);
+    let sigmoid = |x: f64| 1.0 / (1.0 + (-x).exp());
+    for (r, ray) in rays.iter().enumerate() {
+        let (o, d) = (ray.origin, ray.dir);
+        let last = (samples.far[r] - samples.near[r]) / config.n_samples as f64;
+        // (alpha, rgb, foreground?, midpoint depth, unit normal) of every sample, front to back.
+        let mut seq = Vec::new();
+        let t = samples.inside_of(r);
+        for i in 0..t.len() {
+            let delta = if i + 1 < t.len() {
+                t[i + 1] - t[i]
+            } else {
+                last
+            };
+            let tm = t[i] + delta / 2.0;
+            let p = o + d * tm;
+            if p.length() < 1.0 {
+                let (s, g) = host.sdf_grad(p);
+                let c = d.dot(g);
+                let c_hat = -((-c / 2.0 + 0.5).max(0.0) * (1.0 - ratio) + (-c).max(0.0) * ratio);
+                let prev = sigmoid(inv_s * (s - c_hat * delta / 2.0));
+                let next = sigmoid(inv_s * (s + c_hat * delta / 2.0));
+                let alpha = ((prev - next + 1e-5) / (prev + 1e-5)).clamp(0.0, 1.0);
+                seq.push((alpha, host.rgb(p), true, tm, g.normalize()));
+            } else {
+                let (sigma, rgb) = host.background(p);
+                seq.push((1.0 - (-sigma * delta).exp(), rgb, false, tm, DVec3::ZERO));
+            }
+        }
+        let t = samples.outside_of(r);
+        for j in 0..t.len() {
+            let delta = if j + 1 < t.len() {
+                t[j + 1] - t[j]
+            } else {
+                last
+            };
+            let (sigma, rgb) = host.background(o + d * (t[j] + delta / 2.0));
+            seq.push((1.0 - (-sigma * delta).exp(), rgb, false, 0.0, DVec3::ZERO));
+        }
+        let (mut trans, mut c_sum, mut d_sum, mut w_sum, mut n_sum) =
+            (1.0, DVec3::ZERO, 0.0, 0.0, DVec3::ZERO);
+        for (alpha, rgb, fg, tm, n) in seq {
+            let w = alpha * trans;
+            c_sum += rgb * w;
+            if fg {
+                d_sum += w * tm;
+                w_sum += w;
+                n_sum += n * w;
+            }
+            trans *= 1.0 - alpha + 1e-7;
+        }
+        let close = |a: f64, b: f64| (a - b).abs() < 1e-10;
+        assert!(
+            close(depth[r], d_sum),
+            "ray {r}: depth {} vs {d_sum}",
+            depth[r]
+        );
+        assert!(
+            close(wsum[r], w_sum),
+            "ray {r}: weight sum {} vs {w_sum}",
+            wsum[r]
+        );
+        for c in 0..3 {
+            assert!(
+                close(color[r][c], c_sum[c]),
+                "ray {r}: {:?} vs {c_sum}",
+                color[r]
+            );
+            assert!(
+                close(normal[r][c], n_sum[c]),
+                "ray {r}: {:?} vs {n_sum}",
+                normal[r]
+            );
+        }
+    }
     Ok(())
 }
 

@@ -189,9 +189,10 @@ pub struct RaySamples {
     pub n_inside: usize,
     /// Background samples per ray.
     pub n_outside: usize,
-    /// Sorted inside depths, `[rays x n_inside]` row-major.
+    /// Sorted inside depths, `[rays x n_inside]` row-major: sample `i` stands for the section
+    /// `[t_i, t_{i+1}]` (the last one `[t_i, t_i + sample_dist]`), shaded at its midpoint.
     pub inside: Vec<f64>,
-    /// Sorted background depths, `[rays x n_outside]` row-major.
+    /// Sorted background depths, `[rays x n_outside]` row-major, sections as for `inside`.
     pub outside: Vec<f64>,
 }
 
@@ -400,8 +401,13 @@ impl NeusRenderer {
         let (n_in, n_out) = (samples.n_inside, samples.n_outside);
         ensure!(n_rays > 0 && n_in > 0, "nothing to render");
         ensure!(
-            samples.inside.len() == n_rays * n_in && samples.outside.len() == n_rays * n_out,
-            "inconsistent RaySamples"
+            samples.dirs.len() == n_rays
+                && samples.near.len() == n_rays
+                && samples.far.len() == n_rays
+                && samples.sample_dist.len() == n_rays
+                && samples.inside.len() == n_rays * n_in
+                && samples.outside.len() == n_rays * n_out,
+            "inconsistent RaySamples: lengths do not match {n_rays} rays of {n_in} + {n_out} samples"
         );
         let n_total = n_in + n_out;
         let m = n_rays * n_in;
