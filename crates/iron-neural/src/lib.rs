@@ -1,7 +1,8 @@
 //! Neural fields of IRON (CVPR 2022) on candle: positional encodings, weight-normalized MLPs,
 //! the SDF network with its exact, differentiable spatial gradient ∇ₓS, the radiance / diffuse
 //! albedo network, the specular-albedo and roughness heads, the NeRF++ background field, the
-//! NeuS variance and the point-light intensity (METHOD.md §2).
+//! NeuS variance and the point-light intensity (METHOD.md §2); the ray samplers and the NeuS
+//! volume renderer of stage 1 (§3).
 //!
 //! Conventions used throughout the crate:
 //! - Batches are rows: points are `[N, 3]` tensors, every per-point output is `[N, C]`.
@@ -19,6 +20,8 @@ pub mod encodings;
 pub mod fields;
 pub mod mlp;
 pub mod params;
+pub mod renderers;
+pub mod samplers;
 
 pub use encodings::PositionalEncoding;
 pub use fields::background::{BackgroundConfig, BackgroundNetwork};
