@@ -1,0 +1,254 @@
+//! Configuration presets and `--set key.path=value` overrides, for any serde config type.
+//!
+//! A preset is a TOML document that spells out **every** key of the config (so that every
+//! number of METHOD.md is visible and overridable). A run's config is built by
+//!
+//! 1. loading a base preset ([`Preset::parse`] for text embedded with `include_str!`,
+//!    [`Preset::from_file`] for `--preset FILE.toml`),
+//! 2. applying the command line's overrides in order ([`Preset::apply_overrides`]): each
+//!    `key.path=value` must name a key that exists in the preset (else the error names the key
+//!    and lists the valid keys at that level), and its value must have the preset value's type
+//!    (an integer is accepted where the preset has a float);
+//! 3. deserializing into the config type ([`Preset::deserialize`]); config structs should use
+//!    `#[serde(deny_unknown_fields)]` so that a typo in a preset file fails too. Errors quote
+//!    the offending key with its full dotted path;
+//! 4. writing the resolved config to `RUN/config.toml` ([`write_config`]), which
+//!    [`read_config`] (or [`Preset::from_file`], to override it again) loads back to an equal
+//!    value.
+//!
+//! # Override values
+//! The text after the first `=` is parsed as a TOML value: `5e-4`, `100000`, `true`,
+//! `"text"`, `[64, 64]`, `{ kind = "constant" }`. Text that is not a TOML value and does not
+//! start with a quote or bracket is taken as a string (`--set train.device=cpu`), and where the
+//! preset holds a string an unquoted value is always taken literally (`--set name=123`).
+//! A table may be replaced as a whole by an inline table (to switch an enum variant); its
+//! contents are then checked by the deserialization only.
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use anyhow::{Context, Result, anyhow, bail, ensure};
+use serde::Serialize;
+use serde::de::DeserializeOwned;
+use toml::{Table, Value};
+
+use crate::checkpoint::write_atomic;
+
+/// A preset (or any config document) as a TOML table, with a name for error messages.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Preset {
+    /// Where it came from: a preset name (`"cpu"`) or a file path.
+    pub name: String,
+    /// The document.
+    pub table: Table,
+}
+
+impl Preset {
+    /// Parses preset text; `name` names it in errors.
+    pub fn parse(name: &str, text: &str) -> Result<Self> {
+        let table: Table = text
+            .parse()
+            .map_err(|e| anyhow!("preset `{name}` is not valid TOML: {e}"))?;
+        Ok(Self {
+            name: name.to_string(),
+            table,
+        })
+    }
+
+    /// Reads and parses a preset file (e.g. `--preset FILE.toml` or a run's `config.toml`).
+    pub fn from_file(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading config {}", path.display()))?;
+        Self::parse(&path.display().to_string(), &text)
+    }
+
+    /// The value at a dotted key path, if present.
+    pub fn get(&self, key: &str) -> Option<&Value> {
+        let mut parts = key.split('.');
+        let mut v = self.table.get(parts.next()?)?;
+        for p in parts {
+            v = v.as_table()?.get(p)?;
+        }
+        Some(v)
+    }
+
+    /// Every leaf key (non-table value) as a dotted path, sorted.
+    pub fn leaf_keys(&self) -> Vec<String> {
+        fn walk(t: &Table, prefix: &str, out: &mut Vec<String>) {
+            for (k, v) in t {
+                let path = if prefix.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{prefix}.{k}")
+                };
+                match v {
+                    Value::Table(sub) => walk(sub, &path, out),
+                    _ => out.push(path),
+                }
+            }
+        }
+        let mut out = Vec::new();
+        walk(&self.table, "", &mut out);
+        out
+    }
+
+    /// Applies one override `key.path=value` (module documentation for the rules).
+    pub fn apply_override(&mut self, spec: &str) -> Result<()> {
+        let (key, raw) = spec
+            .split_once('=')
+            .ok_or_else(|| anyhow!("--set `{spec}`: expected key.path=value"))?;
+        let key = key.trim();
+        let raw = raw.trim();
+        let parts: Vec<&str> = key.split('.').collect();
+        ensure!(
+            !key.is_empty() && parts.iter().all(|p| !p.is_empty()),
+            "--set `{spec}`: empty key or key segment"
+        );
+        let mut table = &mut self.table;
+        for (depth, part) in parts.iter().enumerate() {
+            let here = parts[..depth].join(".");
+            let level = if here.is_empty() {
+                "the top level".to_string()
+            } else {
+                format!("`{here}`")
+            };
+            if !table.contains_key(*part) {
+                let valid: Vec<&str> = table.keys().map(String::as_str).collect();
+                bail!(
+                    "--set `{spec}`: unknown key `{key}` (config `{}`): {level} has no `{part}` (valid keys there: {})",
+                    self.name,
+                    valid.join(", ")
+                );
+            }
+            if depth + 1 == parts.len() {
+                let slot = table.get_mut(*part).expect("checked above");
+                *slot = converted(slot, raw)
+                    .map_err(|e| anyhow!("--set `{spec}`: key `{key}`: {e}"))?;
+                return Ok(());
+            }
+            match table.get_mut(*part) {
+                Some(Value::Table(sub)) => table = sub,
+                Some(other) => bail!(
+                    "--set `{spec}`: `{}` is {}, not a table, so `{key}` does not exist",
+                    parts[..=depth].join("."),
+                    describe(other)
+                ),
+                None => unreachable!("checked above"),
+            }
+        }
+        unreachable!("the loop returns at the last segment")
+    }
+
+    /// Applies overrides in order (later ones win).
+    pub fn apply_overrides<S: AsRef<str>>(&mut self, specs: &[S]) -> Result<()> {
+        for s in specs {
+            self.apply_override(s.as_ref())?;
+        }
+        Ok(())
+    }
+
+    /// Deserializes the document into `T`. Errors name the preset and quote the offending
+    /// key with its full dotted path (unknown fields, missing fields, wrong types).
+    pub fn deserialize<T: DeserializeOwned>(&self) -> Result<T> {
+        let text = dotted_document(&self.table);
+        toml::from_str(&text).map_err(|e| anyhow!("config `{}` is not valid: {e}", self.name))
+    }
+}
+
+/// Loads `base`, applies `overrides` and deserializes: the whole of steps 1-3 of the module
+/// documentation.
+pub fn resolve<T: DeserializeOwned, S: AsRef<str>>(mut base: Preset, overrides: &[S]) -> Result<T> {
+    base.apply_overrides(overrides)?;
+    base.deserialize()
+}
+
+/// The TOML text of a resolved config (what [`write_config`] writes).
+pub fn config_to_string<T: Serialize>(config: &T) -> Result<String> {
+    toml::to_string(config).map_err(|e| anyhow!("serializing the config to TOML: {e}"))
+}
+
+/// Writes the fully resolved config to `path` (e.g. `RUN/config.toml`), atomically.
+pub fn write_config<T: Serialize>(config: &T, path: impl AsRef<Path>) -> Result<()> {
+    let path = path.as_ref();
+    let text = config_to_string(config).with_context(|| format!("writing {}", path.display()))?;
+    write_atomic(path, text.as_bytes())
+}
+
+/// Reads a config written by [`write_config`] (or any complete config file).
+pub fn read_config<T: DeserializeOwned>(path: impl AsRef<Path>) -> Result<T> {
+    Preset::from_file(path)?.deserialize()
+}
+
+/// The new value for `old` from the override text `raw`, type-checked against `old`.
+fn converted(old: &Value, raw: &str) -> Result<Value> {
+    let quoted = raw.starts_with(['"', '\'', '[', '{']);
+    if old.is_str() && !quoted {
+        return Ok(Value::String(raw.to_string()));
+    }
+    let new = match raw.parse::<Value>() {
+        Ok(v) => v,
+        Err(e) if quoted => bail!("`{raw}` is not a TOML value: {e}"),
+        Err(_) => Value::String(raw.to_string()),
+    };
+    Ok(match (old, new) {
+        (Value::Float(_), Value::Integer(i)) => Value::Float(i as f64),
+        (Value::String(_), n @ Value::String(_))
+        | (Value::Integer(_), n @ Value::Integer(_))
+        | (Value::Float(_), n @ Value::Float(_))
+        | (Value::Boolean(_), n @ Value::Boolean(_))
+        | (Value::Datetime(_), n @ Value::Datetime(_))
+        | (Value::Array(_), n @ Value::Array(_))
+        | (Value::Table(_), n @ Value::Table(_)) => n,
+        (old, new) => bail!(
+            "expected {} like the preset's `{old}`, got {} `{new}`",
+            describe(old),
+            describe(&new)
+        ),
+    })
+}
+
+fn describe(v: &Value) -> &'static str {
+    match v {
+        Value::String(_) => "a string",
+        Value::Integer(_) => "an integer",
+        Value::Float(_) => "a float",
+        Value::Boolean(_) => "a boolean",
+        Value::Datetime(_) => "a date-time",
+        Value::Array(_) => "an array",
+        Value::Table(_) => "a table",
+    }
+}
+
+/// The table as a TOML document with one `full.dotted.key = value` line per leaf, so that
+/// the deserializer's error snippets show the complete path of the offending key.
+fn dotted_document(table: &Table) -> String {
+    fn key_text(k: &str) -> String {
+        let bare = !k.is_empty()
+            && k.bytes()
+                .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-');
+        if bare {
+            k.to_string()
+        } else {
+            Value::String(k.to_string()).to_string()
+        }
+    }
+    fn walk(t: &Table, prefix: &str, out: &mut String) {
+        for (k, v) in t {
+            let path = if prefix.is_empty() {
+                key_text(k)
+            } else {
+                format!("{prefix}.{}", key_text(k))
+            };
+            match v {
+                Value::Table(sub) if !sub.is_empty() => walk(sub, &path, out),
+                _ => {
+                    let _ = writeln!(out, "{path} = {v}");
+                }
+            }
+        }
+    }
+    let mut out = String::new();
+    walk(table, "", &mut out);
+    out
+}

@@ -1,0 +1,369 @@
+//! Adam with parameter groups and a serializable state.
+//!
+//! Why our own: candle-nn's optimizers keep their moments private, so a checkpoint could not
+//! hold them and `--resume` would not continue bit for bit. This one exports its whole state
+//! as named tensors ([`Adam::export_state`]) that go into the checkpoint file next to the
+//! weights, and imports them back ([`Adam::import_state`]).
+//!
+//! The update is PyTorch's `torch.optim.Adam` with its defaults (β1 = 0.9, β2 = 0.999,
+//! ε = 1e-8, no weight decay, no AMSGrad), bias-corrected, per element, in the parameter's
+//! dtype:
+//!
+//! ```text
+//! t ← t + 1                                   (per parameter)
+//! m ← β1·m + (1 − β1)·g
+//! v ← β2·v + (1 − β2)·g²
+//! θ ← θ − (lr / (1 − β1^t)) · m / (√v / √(1 − β2^t) + ε)
+//! ```
+//!
+//! (PyTorch ≥ 1.13 writes the first line as `m.lerp_(g, 1 − β1)`, which can differ from this in
+//! the last bit; the bias-correction factors are computed in f64 as PyTorch does in Python.)
+//!
+//! Parameters are organized in [`ParamGroup`]s with their own learning rate (stage 2: SDF 1e-5,
+//! materials 1e-4, light 1e-2). [`Adam::step`] multiplies every group's rate by a common
+//! `lr_scale`, the value of a [`crate::schedule::LrSchedule`] at the current iteration.
+//!
+//! **A parameter without a gradient in a step is left untouched: its value, its moments and its
+//! step count do not change.** This matches PyTorch, which skips parameters whose `.grad` is
+//! `None` (the default since `zero_grad(set_to_none=True)`); in candle a parameter that did not
+//! take part in the loss simply has no entry in the [`GradStore`]. Each parameter therefore has
+//! its own step count `t`, as in PyTorch's per-parameter `state["step"]`.
+
+use std::collections::{BTreeMap, HashSet};
+
+use anyhow::{Context, Result, anyhow, bail, ensure};
+use candle_core::{DType, Tensor, Var, backprop::GradStore};
+use serde::{Deserialize, Serialize};
+
+/// Adam's hyper-parameters other than the learning rate (PyTorch's defaults).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AdamConfig {
+    /// Decay of the first-moment (mean) estimate; default 0.9.
+    pub beta1: f64,
+    /// Decay of the second-moment (uncentred variance) estimate; default 0.999.
+    pub beta2: f64,
+    /// Added to `√v̂` in the denominator; default 1e-8.
+    pub eps: f64,
+}
+
+impl Default for AdamConfig {
+    fn default() -> Self {
+        Self {
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+        }
+    }
+}
+
+impl AdamConfig {
+    /// Checks `0 ≤ β < 1` and `ε > 0` (finite).
+    pub fn validate(&self) -> Result<()> {
+        for (name, b) in [("beta1", self.beta1), ("beta2", self.beta2)] {
+            ensure!(
+                (0.0..1.0).contains(&b),
+                "Adam {name} must be in [0, 1), got {b}"
+            );
+        }
+        ensure!(
+            self.eps.is_finite() && self.eps > 0.0,
+            "Adam eps must be positive and finite, got {}",
+            self.eps
+        );
+        Ok(())
+    }
+}
+
+/// A set of parameters sharing one learning rate.
+#[derive(Clone, Debug)]
+pub struct ParamGroup {
+    /// The group's name (e.g. `"sdf"`, `"materials"`, `"light"`), used by
+    /// [`Adam::set_group_lr`] and in error messages.
+    pub name: String,
+    /// Base learning rate of the group (before the schedule's `lr_scale`).
+    pub lr: f64,
+    /// The parameters, by unique name (the same names as in the checkpoint's model tensors).
+    pub params: Vec<(String, Var)>,
+}
+
+impl ParamGroup {
+    /// A group from its name, learning rate and named parameters.
+    pub fn new(name: impl Into<String>, lr: f64, params: Vec<(String, Var)>) -> Self {
+        Self {
+            name: name.into(),
+            lr,
+            params,
+        }
+    }
+}
+
+/// Adam's state for one parameter.
+#[derive(Clone, Debug)]
+struct ParamState {
+    /// First moment, same shape and dtype as the parameter.
+    m: Tensor,
+    /// Second moment, same shape and dtype as the parameter.
+    v: Tensor,
+    /// Number of updates this parameter received (PyTorch's `state["step"]`).
+    step: u64,
+}
+
+/// Prefix of the first-moment tensors in [`Adam::export_state`].
+pub const STATE_M: &str = "m/";
+/// Prefix of the second-moment tensors in [`Adam::export_state`].
+pub const STATE_V: &str = "v/";
+/// Prefix of the step-count tensors (I64 scalars) in [`Adam::export_state`].
+pub const STATE_STEP: &str = "step/";
+
+/// Adam over named parameters in groups with their own learning rates (see the module
+/// documentation for the exact update).
+#[derive(Debug)]
+pub struct Adam {
+    config: AdamConfig,
+    groups: Vec<ParamGroup>,
+    /// State of the parameters that received at least one update, by parameter name.
+    state: BTreeMap<String, ParamState>,
+}
+
+impl Adam {
+    /// An optimizer over `groups`. Fails when a parameter name appears twice (in any groups),
+    /// a group name appears twice, a learning rate is negative or not finite, or `config` is
+    /// invalid. All moments start at zero (created lazily at a parameter's first update).
+    pub fn new(groups: Vec<ParamGroup>, config: AdamConfig) -> Result<Self> {
+        config.validate()?;
+        let mut group_names = HashSet::new();
+        let mut param_names = HashSet::new();
+        for g in &groups {
+            ensure!(
+                group_names.insert(g.name.as_str()),
+                "Adam: parameter group `{}` appears twice",
+                g.name
+            );
+            check_lr(g.lr).with_context(|| format!("Adam: parameter group `{}`", g.name))?;
+            for (name, _) in &g.params {
+                ensure!(
+                    param_names.insert(name.as_str()),
+                    "Adam: parameter `{name}` appears twice (group `{}`)",
+                    g.name
+                );
+            }
+        }
+        Ok(Self {
+            config,
+            groups,
+            state: BTreeMap::new(),
+        })
+    }
+
+    /// An optimizer with one group called `"all"`.
+    pub fn single(params: Vec<(String, Var)>, lr: f64, config: AdamConfig) -> Result<Self> {
+        Self::new(vec![ParamGroup::new("all", lr, params)], config)
+    }
+
+    /// The hyper-parameters.
+    pub fn config(&self) -> &AdamConfig {
+        &self.config
+    }
+
+    /// The parameter groups.
+    pub fn groups(&self) -> &[ParamGroup] {
+        &self.groups
+    }
+
+    /// Sets the base learning rate of the group called `group`.
+    pub fn set_group_lr(&mut self, group: &str, lr: f64) -> Result<()> {
+        check_lr(lr).with_context(|| format!("Adam: parameter group `{group}`"))?;
+        let names: Vec<&str> = self.groups.iter().map(|g| g.name.as_str()).collect();
+        let joined = names.join(", ");
+        let g = self
+            .groups
+            .iter_mut()
+            .find(|g| g.name == group)
+            .ok_or_else(|| anyhow!("Adam: no parameter group `{group}` (groups: {joined})"))?;
+        g.lr = lr;
+        Ok(())
+    }
+
+    /// The base learning rate of the group called `group`.
+    pub fn group_lr(&self, group: &str) -> Option<f64> {
+        self.groups.iter().find(|g| g.name == group).map(|g| g.lr)
+    }
+
+    /// How many updates the parameter `name` has received (0 before its first gradient);
+    /// `None` for an unknown name.
+    pub fn step_count(&self, name: &str) -> Option<u64> {
+        if !self.params().any(|(n, _)| n == name) {
+            return None;
+        }
+        Some(self.state.get(name).map_or(0, |s| s.step))
+    }
+
+    /// All parameters with their names, group by group.
+    pub fn params(&self) -> impl Iterator<Item = (&str, &Var)> {
+        self.groups
+            .iter()
+            .flat_map(|g| g.params.iter().map(|(n, v)| (n.as_str(), v)))
+    }
+
+    /// One Adam update of every parameter that has a gradient in `grads`, with learning rate
+    /// `group.lr * lr_scale` (`lr_scale` ≥ 0, typically [`crate::schedule::LrSchedule::factor`]).
+    /// Parameters without a gradient are skipped entirely (module documentation). Fails when
+    /// a gradient's shape or dtype differs from its parameter's.
+    pub fn step(&mut self, grads: &GradStore, lr_scale: f64) -> Result<()> {
+        ensure!(
+            lr_scale.is_finite() && lr_scale >= 0.0,
+            "Adam: lr_scale must be finite and non-negative, got {lr_scale}"
+        );
+        let AdamConfig { beta1, beta2, eps } = self.config;
+        for group in &self.groups {
+            let lr = group.lr * lr_scale;
+            for (name, var) in &group.params {
+                let Some(grad) = grads.get(var.as_tensor()) else {
+                    continue;
+                };
+                let grad = grad.detach();
+                let theta = var.as_tensor().detach();
+                ensure!(
+                    grad.dims() == theta.dims() && grad.dtype() == theta.dtype(),
+                    "Adam: gradient of `{name}` is {:?} {:?}, the parameter is {:?} {:?}",
+                    grad.dtype(),
+                    grad.dims(),
+                    theta.dtype(),
+                    theta.dims()
+                );
+                let update = || -> candle_core::Result<(Tensor, Tensor, Tensor, u64)> {
+                    let (m, v, t) = match self.state.get(name) {
+                        Some(s) => (s.m.clone(), s.v.clone(), s.step),
+                        None => (theta.zeros_like()?, theta.zeros_like()?, 0),
+                    };
+                    let t = t + 1;
+                    let m = (m.affine(beta1, 0.0)? + grad.affine(1.0 - beta1, 0.0)?)?;
+                    let v = (v.affine(beta2, 0.0)? + grad.sqr()?.affine(1.0 - beta2, 0.0)?)?;
+                    let bias1 = 1.0 - beta1.powf(t as f64);
+                    let bias2 = 1.0 - beta2.powf(t as f64);
+                    let step_size = lr / bias1;
+                    let denom = v.sqrt()?.affine(1.0 / bias2.sqrt(), eps)?;
+                    let delta = (m.affine(step_size, 0.0)? / denom)?;
+                    let next = (theta.clone() - delta)?;
+                    Ok((m, v, next, t))
+                };
+                let (m, v, next, t) =
+                    update().with_context(|| format!("Adam: updating `{name}`"))?;
+                var.set(&next)
+                    .with_context(|| format!("Adam: writing `{name}`"))?;
+                self.state
+                    .insert(name.clone(), ParamState { m, v, step: t });
+            }
+        }
+        Ok(())
+    }
+
+    /// The optimizer's state as named tensors: for every parameter that has received at least
+    /// one update, `m/<name>` and `v/<name>` (same shape and dtype as the parameter) and
+    /// `step/<name>` (an I64 scalar). Learning rates and betas are configuration, not state,
+    /// and are not included. The tensors are snapshots: later steps do not change them.
+    pub fn export_state(&self) -> Result<Vec<(String, Tensor)>> {
+        let mut out = Vec::with_capacity(3 * self.state.len());
+        for (name, s) in &self.state {
+            let step = i64::try_from(s.step)
+                .map_err(|_| anyhow!("Adam: step count of `{name}` overflows i64"))?;
+            out.push((format!("{STATE_M}{name}"), s.m.clone()));
+            out.push((format!("{STATE_V}{name}"), s.v.clone()));
+            out.push((
+                format!("{STATE_STEP}{name}"),
+                Tensor::new(step, s.m.device())?,
+            ));
+        }
+        Ok(out)
+    }
+
+    /// Replaces the whole state by one exported with [`Adam::export_state`] (parameters absent
+    /// from `tensors` start fresh). Validates everything before changing anything: every name
+    /// must be `m/`, `v/` or `step/` followed by a parameter of this optimizer; each listed
+    /// parameter needs all three; moments must have the parameter's shape and dtype, step
+    /// counts must be I64 scalars ≥ 1. Tensors are moved to the parameter's device.
+    pub fn import_state(
+        &mut self,
+        tensors: impl IntoIterator<Item = (String, Tensor)>,
+    ) -> Result<()> {
+        let vars: BTreeMap<&str, &Var> = self.params().collect();
+        let mut parts: BTreeMap<String, [Option<Tensor>; 3]> = BTreeMap::new();
+        for (key, tensor) in tensors {
+            let (slot, name) = if let Some(n) = key.strip_prefix(STATE_M) {
+                (0, n)
+            } else if let Some(n) = key.strip_prefix(STATE_V) {
+                (1, n)
+            } else if let Some(n) = key.strip_prefix(STATE_STEP) {
+                (2, n)
+            } else {
+                bail!(
+                    "Adam state: tensor `{key}` is not `{STATE_M}…`, `{STATE_V}…` or `{STATE_STEP}…`"
+                );
+            };
+            ensure!(
+                vars.contains_key(name),
+                "Adam state: tensor `{key}` is for parameter `{name}`, which this optimizer does not have"
+            );
+            let entry = parts.entry(name.to_string()).or_default();
+            ensure!(
+                entry[slot].is_none(),
+                "Adam state: tensor `{key}` appears twice"
+            );
+            entry[slot] = Some(tensor);
+        }
+        let mut state = BTreeMap::new();
+        for (name, [m, v, step]) in parts {
+            let var = vars[name.as_str()];
+            let p = var.as_tensor();
+            let moment = |t: Option<Tensor>, prefix: &str| -> Result<Tensor> {
+                let t = t.ok_or_else(|| {
+                    anyhow!("Adam state: `{prefix}{name}` is missing (the state of `{name}` is incomplete)")
+                })?;
+                ensure!(
+                    t.dims() == p.dims() && t.dtype() == p.dtype(),
+                    "Adam state: `{prefix}{name}` is {:?} {:?}, the parameter is {:?} {:?}",
+                    t.dtype(),
+                    t.dims(),
+                    p.dtype(),
+                    p.dims()
+                );
+                Ok(t.to_device(p.device())?.detach())
+            };
+            let m = moment(m, STATE_M)?;
+            let v = moment(v, STATE_V)?;
+            let step = step.ok_or_else(|| {
+                anyhow!("Adam state: `{STATE_STEP}{name}` is missing (the state of `{name}` is incomplete)")
+            })?;
+            ensure!(
+                step.dtype() == DType::I64 && step.elem_count() == 1,
+                "Adam state: `{STATE_STEP}{name}` must be one I64 value, got {:?} {:?}",
+                step.dtype(),
+                step.dims()
+            );
+            let count = step.flatten_all()?.to_vec1::<i64>()?[0];
+            ensure!(
+                count >= 1,
+                "Adam state: `{STATE_STEP}{name}` is {count}, expected ≥ 1"
+            );
+            state.insert(
+                name,
+                ParamState {
+                    m,
+                    v,
+                    step: count as u64,
+                },
+            );
+        }
+        self.state = state;
+        Ok(())
+    }
+}
+
+fn check_lr(lr: f64) -> Result<()> {
+    ensure!(
+        lr.is_finite() && lr >= 0.0,
+        "learning rate must be finite and non-negative, got {lr}"
+    );
+    Ok(())
+}
