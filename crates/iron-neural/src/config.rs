@@ -105,39 +105,27 @@ impl Preset {
             !key.is_empty() && parts.iter().all(|p| !p.is_empty()),
             "--set `{spec}`: empty key or key segment"
         );
-        let mut table = &mut self.table;
-        for (depth, part) in parts.iter().enumerate() {
-            let here = parts[..depth].join(".");
-            let level = if here.is_empty() {
-                "the top level".to_string()
-            } else {
-                format!("`{here}`")
-            };
-            if !table.contains_key(*part) {
-                let valid: Vec<&str> = table.keys().map(String::as_str).collect();
-                bail!(
-                    "--set `{spec}`: unknown key `{key}` (config `{}`): {level} has no `{part}` (valid keys there: {})",
+        set_path(&mut self.table, &parts, 0, raw).map_err(|e| match e {
+            PathError::Unknown { depth, valid } => {
+                let here = parts[..depth].join(".");
+                let level = if here.is_empty() {
+                    "the top level".to_string()
+                } else {
+                    format!("`{here}`")
+                };
+                anyhow!(
+                    "--set `{spec}`: unknown key `{key}` (config `{}`): {level} has no `{}` (valid keys there: {})",
                     self.name,
+                    parts[depth],
                     valid.join(", ")
-                );
+                )
             }
-            if depth + 1 == parts.len() {
-                let slot = table.get_mut(*part).expect("checked above");
-                *slot = converted(slot, raw)
-                    .map_err(|e| anyhow!("--set `{spec}`: key `{key}`: {e}"))?;
-                return Ok(());
-            }
-            match table.get_mut(*part) {
-                Some(Value::Table(sub)) => table = sub,
-                Some(other) => bail!(
-                    "--set `{spec}`: `{}` is {}, not a table, so `{key}` does not exist",
-                    parts[..=depth].join("."),
-                    describe(other)
-                ),
-                None => unreachable!("checked above"),
-            }
-        }
-        unreachable!("the loop returns at the last segment")
+            PathError::NotTable { depth, kind } => anyhow!(
+                "--set `{spec}`: `{}` is {kind}, not a table, so `{key}` does not exist",
+                parts[..=depth].join(".")
+            ),
+            PathError::Value(e) => anyhow!("--set `{spec}`: key `{key}`: {e}"),
+        })
     }
 
     /// Applies overrides in order (later ones win).
@@ -178,6 +166,44 @@ pub fn write_config<T: Serialize>(config: &T, path: impl AsRef<Path>) -> Result<
 /// Reads a config written by [`write_config`] (or any complete config file).
 pub fn read_config<T: DeserializeOwned>(path: impl AsRef<Path>) -> Result<T> {
     Preset::from_file(path)?.deserialize()
+}
+
+/// Why [`set_path`] failed (turned into a message by [`Preset::apply_override`]).
+enum PathError {
+    /// `parts[depth]` is not a key of its table, whose keys are `valid`.
+    Unknown { depth: usize, valid: Vec<String> },
+    /// `parts[..=depth]` holds a non-table value (`kind`) but more segments follow.
+    NotTable { depth: usize, kind: &'static str },
+    /// The value does not fit the preset's value.
+    Value(anyhow::Error),
+}
+
+/// Replaces the value at `parts[depth..]` below `table` by `raw`, converted and type-checked.
+fn set_path(table: &mut Table, parts: &[&str], depth: usize, raw: &str) -> Result<(), PathError> {
+    let unknown = |t: &Table| PathError::Unknown {
+        depth,
+        valid: t.keys().cloned().collect(),
+    };
+    if !table.contains_key(parts[depth]) {
+        return Err(unknown(table));
+    }
+    let Some(slot) = table.get_mut(parts[depth]) else {
+        return Err(PathError::Unknown {
+            depth,
+            valid: Vec::new(),
+        });
+    };
+    if depth + 1 == parts.len() {
+        *slot = converted(slot, raw).map_err(PathError::Value)?;
+        return Ok(());
+    }
+    match slot {
+        Value::Table(sub) => set_path(sub, parts, depth + 1, raw),
+        other => Err(PathError::NotTable {
+            depth,
+            kind: describe(other),
+        }),
+    }
 }
 
 /// The new value for `old` from the override text `raw`, type-checked against `old`.
