@@ -16,12 +16,18 @@
 //! - `iron-core` never depends on this crate: geometry, IO and the reference renderer stay free
 //!   of candle.
 
+pub mod checkpoint;
+pub mod config;
 pub mod encodings;
 pub mod fields;
+pub mod logging;
 pub mod mlp;
+pub mod optim;
 pub mod params;
+pub mod pixel_sampler;
 pub mod renderers;
 pub mod samplers;
+pub mod schedule;
 
 pub use encodings::PositionalEncoding;
 pub use fields::background::{BackgroundConfig, BackgroundNetwork};
