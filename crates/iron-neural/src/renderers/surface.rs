@@ -1,0 +1,487 @@
+//! Ray–surface intersection of IRON's stage 2 (METHOD.md §4, "Intersection" and
+//! "Differentiable intersection").
+//!
+//! 1. [`intersect`] finds the first zero crossing of the SDF along each ray **without
+//!    gradient**: ray vs unit sphere; sphere tracing from the entry point (at most
+//!    [`IntersectConfig::max_steps`] steps, converged when `|S| ≤ converge_eps`); rays that did
+//!    not converge get [`IntersectConfig::dense_samples`] uniform samples on the remaining segment
+//!    (from the last point with `S > 0` to the sphere exit; for a ray whose trace left the unit
+//!    sphere, the whole chord, since a learned SDF that overestimates distances can make the
+//!    trace jump over a thin part), the first sign change `+ → −` is bracketed and bisected until
+//!    the bracket is at most
+//!    [`IntersectConfig::bisect_tol`] long (the returned depth is the bracket midpoint, so it lies
+//!    within `bisect_tol / 2` of the sign change along the ray). Rays that miss the unit sphere or
+//!    show no sign change are background. All rays are processed at once: every SDF evaluation is
+//!    one batched tensor call over the active rays (split in chunks of
+//!    [`IntersectConfig::max_points_per_eval`]); the bookkeeping is on the host in `f64`.
+//! 2. [`differentiable_surface_points`] turns the constant hits `x0` into
+//!    `x_θ = x0 + d · (S_θ(x0) − sg[S_θ(x0)]) / max(−d·∇S, 1e-4)`: its value is `x0`, its first
+//!    derivative with respect to the SDF parameters moves the point along the ray by exactly the
+//!    amount the surface crossing moves (implicit function theorem on `S(o + t d; θ) = 0`:
+//!    `dt/dθ = −(∂S/∂θ)/(d·∇S) = (∂S/∂θ)/(−d·∇S)`).
+//!
+//!    **Sign**: METHOD.md §4 writes `x0 − d · (…)/max(−d·∇S, 1e-4)`. With the positive
+//!    denominator `−d·∇S` that moves the point the wrong way (a sphere whose radius grows would
+//!    push its hit away from the camera); it is the form `x0 − d (…)/(d·∇S)` with the signed
+//!    denominator rewritten without flipping the sign. This module uses the correct sign, which
+//!    the finite-difference tests of `tests/stage2_intersection.rs` check.
+//!
+//! Everything is written against [`SurfaceField`], implemented for [`SdfNetwork`] and for the
+//! analytic [`SphereField`] (a sphere whose radius may be a trainable [`Var`], used by tests).
+//! Points are `[N, 3]` rows in world (normalized scene) coordinates; depths `t` are distances
+//! along unit ray directions.
+
+use anyhow::{Context, Result, ensure};
+use candle_core::{DType, Device, Tensor, Var};
+use iron_core::DVec3;
+use iron_core::camera::Ray;
+use serde::{Deserialize, Serialize};
+
+use crate::fields::sdf::SdfNetwork;
+
+/// Smallest value of the denominator `−d·∇S` of the differentiable intersection (METHOD.md §4):
+/// keeps grazing hits from producing huge derivatives.
+pub const MIN_RAY_COS: f64 = 1e-4;
+
+/// An SDF the surface renderer can intersect and differentiate.
+///
+/// Inputs are `[N, 3]` points; the dtype and device of the results are those of the input.
+pub trait SurfaceField {
+    /// S(x) `[N, 1]`. Used without gradient by the intersection and the edge walk (the caller
+    /// detaches the result), and differentiably by the re-parametrizations.
+    fn sdf(&self, x: &Tensor) -> Result<Tensor>;
+
+    /// S(x) `[N, 1]` and the unnormalized spatial gradient ∇ₓS(x) `[N, 3]`, both differentiable
+    /// with respect to the field's parameters and to `x`.
+    fn sdf_with_gradient(&self, x: &Tensor) -> Result<(Tensor, Tensor)>;
+}
+
+impl SurfaceField for SdfNetwork {
+    fn sdf(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(SdfNetwork::sdf(self, x)?)
+    }
+
+    fn sdf_with_gradient(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
+        let (s, _feature, g) = self.forward_with_gradient(x)?;
+        Ok((s, g))
+    }
+}
+
+/// The exact SDF of a sphere, `S(x) = ‖x − c‖ − r`, with a radius that may be a trainable
+/// variable (a one-element [`Var`], `[]` or `[1]`) so that tests can differentiate through the
+/// renderer with respect to it. The gradient is `(x − c)/‖x − c‖` (undefined at the centre).
+pub struct SphereField {
+    /// Centre of the sphere (constant).
+    pub center: DVec3,
+    /// Radius, a one-element variable of the dtype the field is evaluated in.
+    pub radius: Var,
+}
+
+impl SphereField {
+    /// A sphere of radius `radius` at `center`, the radius a `[1]` variable of `dtype`.
+    pub fn new(center: DVec3, radius: f64, dtype: DType, device: &Device) -> Result<Self> {
+        let radius = Var::from_tensor(&Tensor::new(&[radius], device)?.to_dtype(dtype)?)?;
+        Ok(Self { center, radius })
+    }
+
+    /// The current radius.
+    pub fn radius_value(&self) -> Result<f64> {
+        Ok(self
+            .radius
+            .as_tensor()
+            .to_dtype(DType::F64)?
+            .flatten_all()?
+            .to_vec1::<f64>()?[0])
+    }
+
+    fn offset(&self, x: &Tensor) -> Result<Tensor> {
+        let c = Tensor::new(&[self.center.to_array()], x.device())?.to_dtype(x.dtype())?;
+        Ok(x.broadcast_sub(&c)?)
+    }
+
+    fn radius_row(&self) -> Result<Tensor> {
+        Ok(self.radius.as_tensor().reshape((1, 1))?)
+    }
+}
+
+impl SurfaceField for SphereField {
+    fn sdf(&self, x: &Tensor) -> Result<Tensor> {
+        check_points("sphere SDF input", x)?;
+        let len = self.offset(x)?.sqr()?.sum_keepdim(1)?.sqrt()?;
+        Ok(len.broadcast_sub(&self.radius_row()?)?)
+    }
+
+    fn sdf_with_gradient(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
+        check_points("sphere SDF input", x)?;
+        let off = self.offset(x)?;
+        let len = off.sqr()?.sum_keepdim(1)?.sqrt()?;
+        let grad = off.broadcast_div(&len)?;
+        Ok((len.broadcast_sub(&self.radius_row()?)?, grad))
+    }
+}
+
+/// Checks that `x` is an `[N, 3]` point tensor.
+pub(crate) fn check_points(what: &str, x: &Tensor) -> Result<usize> {
+    match x.dims() {
+        &[n, 3] => Ok(n),
+        dims => anyhow::bail!("{what}: expected [N, 3], got {dims:?}"),
+    }
+}
+
+/// Settings of the intersection; [`IntersectConfig::paper`] is METHOD.md §4. Missing keys in a
+/// serialized config take the paper values.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct IntersectConfig {
+    /// Sphere-tracing steps `t ← t + S` at most (16).
+    pub max_steps: usize,
+    /// A ray has converged when `|S(o + t d)| ≤ converge_eps` (5e-5).
+    pub converge_eps: f64,
+    /// Uniform samples on the remaining segment of a ray that did not converge (128), including
+    /// both ends of the segment.
+    pub dense_samples: usize,
+    /// Bisection stops when the bracket around the sign change is at most this long along the
+    /// ray (1e-4, scene units); the depth returned is the bracket's midpoint, i.e. within
+    /// `bisect_tol / 2` of the crossing of the piecewise-monotone SDF.
+    pub bisect_tol: f64,
+    /// Largest number of points per SDF evaluation (memory bound of the dense sampling).
+    pub max_points_per_eval: usize,
+}
+
+impl IntersectConfig {
+    /// IRON's settings: 16 steps, 5e-5, 128 samples, bisection to 1e-4.
+    pub fn paper() -> Self {
+        Self {
+            max_steps: 16,
+            converge_eps: 5e-5,
+            dense_samples: 128,
+            bisect_tol: 1e-4,
+            max_points_per_eval: 1 << 16,
+        }
+    }
+
+    /// Checks that the settings can run.
+    pub fn validate(&self) -> Result<()> {
+        ensure!(
+            self.converge_eps.is_finite() && self.converge_eps >= 0.0,
+            "converge_eps must be finite and non-negative, got {}",
+            self.converge_eps
+        );
+        ensure!(
+            self.dense_samples >= 2,
+            "dense_samples must be at least 2, got {}",
+            self.dense_samples
+        );
+        ensure!(
+            self.bisect_tol.is_finite() && self.bisect_tol > 0.0,
+            "bisect_tol must be positive, got {}",
+            self.bisect_tol
+        );
+        ensure!(
+            self.max_points_per_eval >= 1,
+            "max_points_per_eval must be at least 1"
+        );
+        Ok(())
+    }
+}
+
+impl Default for IntersectConfig {
+    fn default() -> Self {
+        Self::paper()
+    }
+}
+
+/// How a ray's hit was found.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum HitKind {
+    /// The ray misses the unit sphere, or shows no `+ → −` sign change of S on it: background.
+    Miss,
+    /// Sphere tracing converged (`|S| ≤ converge_eps`).
+    Traced,
+    /// Dense sampling found a sign change, bisected to `bisect_tol`.
+    Bisected,
+}
+
+/// The result of [`intersect`] for `R` rays (host, `f64`, no gradient).
+#[derive(Clone, Debug, PartialEq)]
+pub struct SurfaceHits {
+    /// How each ray ended.
+    pub kind: Vec<HitKind>,
+    /// Depth along the unit direction of each hit; `f64::INFINITY` for misses.
+    pub t: Vec<f64>,
+    /// Hit points `o + t d`; `DVec3::ZERO` for misses.
+    pub points: Vec<DVec3>,
+}
+
+impl SurfaceHits {
+    /// Number of rays.
+    pub fn len(&self) -> usize {
+        self.kind.len()
+    }
+
+    /// Whether there are no rays.
+    pub fn is_empty(&self) -> bool {
+        self.kind.is_empty()
+    }
+
+    /// Whether ray `r` hit the surface.
+    pub fn is_hit(&self, r: usize) -> bool {
+        self.kind[r] != HitKind::Miss
+    }
+
+    /// The hit mask, one `bool` per ray.
+    pub fn mask(&self) -> Vec<bool> {
+        self.kind.iter().map(|k| *k != HitKind::Miss).collect()
+    }
+
+    /// Indices of the rays that hit.
+    pub fn hit_indices(&self) -> Vec<usize> {
+        (0..self.len()).filter(|&r| self.is_hit(r)).collect()
+    }
+
+    /// The hit mask as an `[R, 1]` tensor of 0/1 in `dtype`.
+    pub fn mask_tensor(&self, dtype: DType, device: &Device) -> Result<Tensor> {
+        let m: Vec<f64> = self
+            .mask()
+            .iter()
+            .map(|&h| f64::from(u8::from(h)))
+            .collect();
+        Ok(Tensor::from_vec(m, (self.len(), 1), device)?.to_dtype(dtype)?)
+    }
+}
+
+/// Points as an `[N, 3]` tensor of `dtype` on `device`.
+pub fn points_tensor(points: &[DVec3], dtype: DType, device: &Device) -> Result<Tensor> {
+    let flat: Vec<f64> = points.iter().flat_map(|p| p.to_array()).collect();
+    Ok(Tensor::from_vec(flat, (points.len(), 3), device)?.to_dtype(dtype)?)
+}
+
+/// An `[N, 3]` tensor as host points (detached, converted to `f64`).
+pub fn tensor_points(x: &Tensor) -> Result<Vec<DVec3>> {
+    check_points("points", x)?;
+    Ok(x.detach()
+        .to_dtype(DType::F64)?
+        .to_vec2::<f64>()?
+        .into_iter()
+        .map(|r| DVec3::new(r[0], r[1], r[2]))
+        .collect())
+}
+
+/// S at host points, without gradient, in chunks of at most `chunk` points.
+pub(crate) fn eval_sdf(
+    field: &dyn SurfaceField,
+    points: &[DVec3],
+    chunk: usize,
+    dtype: DType,
+    device: &Device,
+) -> Result<Vec<f64>> {
+    let mut out = Vec::with_capacity(points.len());
+    for part in points.chunks(chunk.max(1)) {
+        let s = field.sdf(&points_tensor(part, dtype, device)?)?;
+        ensure!(
+            s.dims() == [part.len(), 1],
+            "SDF returned {:?} for {} points",
+            s.dims(),
+            part.len()
+        );
+        out.extend(
+            s.detach()
+                .to_dtype(DType::F64)?
+                .flatten_all()?
+                .to_vec1::<f64>()?,
+        );
+    }
+    Ok(out)
+}
+
+/// S and ∇S at host points, without gradient, in chunks of at most `chunk` points.
+pub(crate) fn eval_sdf_gradient(
+    field: &dyn SurfaceField,
+    points: &[DVec3],
+    chunk: usize,
+    dtype: DType,
+    device: &Device,
+) -> Result<(Vec<f64>, Vec<DVec3>)> {
+    let mut s_out = Vec::with_capacity(points.len());
+    let mut g_out = Vec::with_capacity(points.len());
+    for part in points.chunks(chunk.max(1)) {
+        let (s, g) = field.sdf_with_gradient(&points_tensor(part, dtype, device)?)?;
+        ensure!(
+            s.dims() == [part.len(), 1] && g.dims() == [part.len(), 3],
+            "SDF with gradient returned {:?} and {:?} for {} points",
+            s.dims(),
+            g.dims(),
+            part.len()
+        );
+        s_out.extend(
+            s.detach()
+                .to_dtype(DType::F64)?
+                .flatten_all()?
+                .to_vec1::<f64>()?,
+        );
+        g_out.extend(tensor_points(&g)?);
+    }
+    Ok((s_out, g_out))
+}
+
+/// The segment `[t_in, t_out]` of a ray (unit `dir`) inside the unit sphere, `t_in ≥ 0`;
+/// `None` when the ray misses the sphere or the sphere lies behind the origin.
+pub fn unit_sphere_segment(ray: &Ray) -> Option<(f64, f64)> {
+    let m = -ray.origin.dot(ray.dir);
+    let closest2 = ray.origin.length_squared() - m * m;
+    let disc = 1.0 - closest2;
+    if !(disc > 0.0) {
+        return None;
+    }
+    let h = disc.sqrt();
+    let (t_in, t_out) = ((m - h).max(0.0), m + h);
+    (t_out > t_in).then_some((t_in, t_out))
+}
+
+/// Ray–surface intersection without gradient (module docs), for rays with unit directions.
+///
+/// `dtype`/`device` are those the field is evaluated in. Errors when a configuration is invalid,
+/// a ray direction is not of unit length, or the field fails or returns values of the wrong
+/// shape.
+pub fn intersect(
+    field: &dyn SurfaceField,
+    rays: &[Ray],
+    cfg: &IntersectConfig,
+    dtype: DType,
+    device: &Device,
+) -> Result<SurfaceHits> {
+    cfg.validate()?;
+    for (r, ray) in rays.iter().enumerate() {
+        ensure!(
+            (ray.dir.length() - 1.0).abs() < 1e-6 && ray.origin.is_finite(),
+            "ray {r}: direction must be of unit length and the origin finite ({ray:?})"
+        );
+    }
+    let n = rays.len();
+    let mut hits = SurfaceHits {
+        kind: vec![HitKind::Miss; n],
+        t: vec![f64::INFINITY; n],
+        points: vec![DVec3::ZERO; n],
+    };
+    let segments: Vec<Option<(f64, f64)>> = rays.iter().map(unit_sphere_segment).collect();
+    let chunk = cfg.max_points_per_eval;
+
+    // Sphere tracing: (ray, current t, last evaluated t with S > 0).
+    let mut active: Vec<(usize, f64, f64)> = (0..n)
+        .filter_map(|r| segments[r].map(|(t0, _)| (r, t0, t0)))
+        .collect();
+    // Rays left for dense sampling, with the start of their remaining segment.
+    let mut unconverged: Vec<(usize, f64)> = Vec::new();
+    for step in 0..=cfg.max_steps {
+        if active.is_empty() {
+            break;
+        }
+        let pts: Vec<DVec3> = active.iter().map(|&(r, t, _)| rays[r].at(t)).collect();
+        let s = eval_sdf(field, &pts, chunk, dtype, device)?;
+        let mut next = Vec::with_capacity(active.len());
+        for (i, (&(r, t, t_pos), &sv)) in active.iter().zip(&s).enumerate() {
+            let far = segments[r].map_or(t, |seg| seg.1);
+            ensure!(sv.is_finite(), "SDF is not finite at {:?}", pts[i]);
+            if sv.abs() <= cfg.converge_eps {
+                hits.kind[r] = HitKind::Traced;
+                hits.t[r] = t;
+                hits.points[r] = rays[r].at(t);
+            } else if sv < 0.0 {
+                // Overshot (or started inside): the crossing lies after the last positive point.
+                unconverged.push((r, t_pos));
+            } else if step == cfg.max_steps {
+                unconverged.push((r, t));
+            } else if t + sv >= far {
+                // Leaving the unit sphere without a crossing: with an SDF that overestimates
+                // distances (a learned one) the trace may have jumped over a thin part, so the
+                // whole chord is searched. For an exact SDF nothing is there to find.
+                unconverged.push((r, segments[r].map_or(t, |seg| seg.0)));
+            } else {
+                next.push((r, t + sv, t));
+            }
+        }
+        active = next;
+    }
+
+    // Dense sampling of the remaining segments: first sign change + → −.
+    let ns = cfg.dense_samples;
+    let mut brackets: Vec<(usize, f64, f64)> = Vec::new();
+    for group in unconverged.chunks((chunk / ns).max(1)) {
+        let mut pts = Vec::with_capacity(group.len() * ns);
+        for &(r, a) in group {
+            let b = segments[r].map_or(a, |seg| seg.1).max(a);
+            for k in 0..ns {
+                pts.push(rays[r].at(a + (b - a) * k as f64 / (ns - 1) as f64));
+            }
+        }
+        let s = eval_sdf(field, &pts, chunk, dtype, device)?;
+        for (g, &(r, a)) in group.iter().enumerate() {
+            let b = segments[r].map_or(a, |seg| seg.1).max(a);
+            let sr = &s[g * ns..(g + 1) * ns];
+            if let Some(k) = (0..ns - 1).find(|&k| sr[k] > 0.0 && sr[k + 1] <= 0.0) {
+                let tk = |k: usize| a + (b - a) * k as f64 / (ns - 1) as f64;
+                brackets.push((r, tk(k), tk(k + 1)));
+            }
+        }
+    }
+
+    // Batched bisection: S(lo) > 0, S(hi) ≤ 0.
+    while !brackets.is_empty() {
+        let (done, open): (Vec<_>, Vec<_>) = brackets
+            .into_iter()
+            .partition(|&(_, lo, hi)| hi - lo <= cfg.bisect_tol);
+        for (r, lo, hi) in done {
+            let t = 0.5 * (lo + hi);
+            hits.kind[r] = HitKind::Bisected;
+            hits.t[r] = t;
+            hits.points[r] = rays[r].at(t);
+        }
+        if open.is_empty() {
+            break;
+        }
+        let pts: Vec<DVec3> = open
+            .iter()
+            .map(|&(r, lo, hi)| rays[r].at(0.5 * (lo + hi)))
+            .collect();
+        let s = eval_sdf(field, &pts, chunk, dtype, device)?;
+        brackets = open
+            .into_iter()
+            .zip(s)
+            .map(|((r, lo, hi), sv)| {
+                let mid = 0.5 * (lo + hi);
+                if sv > 0.0 { (r, mid, hi) } else { (r, lo, mid) }
+            })
+            .collect();
+    }
+    Ok(hits)
+}
+
+/// The differentiable intersection `x_θ = x0 + d · (S_θ(x0) − sg[S_θ(x0)]) / max(−d·∇S, 1e-4)`
+/// (see the module docs for the sign, which differs from METHOD.md's typo).
+///
+/// `x0` `[N, 3]` are hits found by [`intersect`] (treated as constants), `dirs` `[N, 3]` the unit
+/// ray directions. The value of the result is `x0`; its derivative with respect to the field's
+/// parameters is `dx/dθ = d (∂S/∂θ) / max(−d·∇S, 1e-4)`, the motion of the ray's first crossing.
+/// The denominator is detached: it multiplies a term whose value is 0, so it would not change the
+/// first derivative. Evaluate normals and materials at the returned points (so that they also
+/// follow the moving point).
+pub fn differentiable_surface_points(
+    field: &dyn SurfaceField,
+    x0: &Tensor,
+    dirs: &Tensor,
+) -> Result<Tensor> {
+    let n = check_points("surface points", x0)?;
+    ensure!(
+        dirs.dims() == [n, 3],
+        "ray directions: expected [{n}, 3], got {:?}",
+        dirs.dims()
+    );
+    let x0 = x0.detach();
+    let dirs = dirs.detach();
+    let (s, g) = field
+        .sdf_with_gradient(&x0)
+        .context("SDF at the surface points")?;
+    let cos = (dirs.mul(&g.detach())?.sum_keepdim(1)?.neg()?).maximum(MIN_RAY_COS)?;
+    let shift = (&s - s.detach())?.broadcast_div(&cos)?;
+    Ok((x0 + dirs.broadcast_mul(&shift)?)?)
+}
