@@ -301,7 +301,7 @@ pub fn surface_walk(
             }
             let w = n - v / q;
             let wl = w.length();
-            if !(wl > 1e-12) {
+            if wl.is_nan() || wl <= 1e-12 {
                 continue;
             }
             let w = w / wl - s[k] * n;

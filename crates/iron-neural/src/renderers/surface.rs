@@ -330,7 +330,7 @@ pub fn unit_sphere_segment(ray: &Ray) -> Option<(f64, f64)> {
     let m = -ray.origin.dot(ray.dir);
     let closest2 = ray.origin.length_squared() - m * m;
     let disc = 1.0 - closest2;
-    if !(disc > 0.0) {
+    if disc.is_nan() || disc <= 0.0 {
         return None;
     }
     let h = disc.sqrt();
