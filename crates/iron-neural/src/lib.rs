@@ -16,6 +16,7 @@
 //! - `iron-core` never depends on this crate: geometry, IO and the reference renderer stay free
 //!   of candle.
 
+pub mod brdf;
 pub mod checkpoint;
 pub mod config;
 pub mod encodings;
