@@ -22,6 +22,7 @@ pub mod config;
 pub mod encodings;
 pub mod fields;
 pub mod logging;
+pub mod losses;
 pub mod mlp;
 pub mod optim;
 pub mod params;
