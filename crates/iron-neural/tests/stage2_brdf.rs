@@ -612,3 +612,47 @@ fn helpers_and_errors() -> Result<()> {
     assert!(TensorRoughPlastic::new(&RoughPlastic::new(1.0, 1.5)?, DType::F32, &DEV).is_err());
     Ok(())
 }
+
+/// Prints the cost of shading one 128x128 training patch (forward + backward, f32, CPU) and
+/// checks that every gradient is finite there.
+#[test]
+fn collocated_patch_cost() -> Result<()> {
+    let t = TensorRoughPlastic::iron(DType::F32, &DEV)?;
+    let n = 128 * 128;
+    let mut rng = HostRng::for_param(9, "patch");
+    let u = |rng: &mut HostRng, k: usize, lo: f64, hi: f64| -> Vec<f64> {
+        (0..k).map(|_| rng.uniform(lo, hi)).collect()
+    };
+    let c = Var::from_tensor(&col(&u(&mut rng, n, -0.1, 1.0), DType::F32)?)?;
+    let a = Var::from_tensor(&col(&u(&mut rng, n, 0.0, 1.0), DType::F32)?)?;
+    let kd = Var::from_tensor(
+        &Tensor::from_vec(u(&mut rng, 3 * n, 0.0, 1.0), (n, 3), &DEV)?.to_dtype(DType::F32)?,
+    )?;
+    let ks = Tensor::ones((n, 3), DType::F32, &DEV)?;
+    let l = Var::from_tensor(&Tensor::new(&[20.0f32], &DEV)?)?;
+    let d2 = col(&u(&mut rng, n, 1.0, 9.0), DType::F32)?;
+    let start = std::time::Instant::now();
+    let out = t.shade_collocated(
+        c.as_tensor(),
+        kd.as_tensor(),
+        &ks,
+        a.as_tensor(),
+        l.as_tensor(),
+        &d2,
+    )?;
+    let loss = gamma_encode(&out.rgb()?)?.sum_all()?;
+    let g = loss.backward()?;
+    let secs = start.elapsed().as_secs_f64();
+    println!(
+        "128x128 collocated shading, forward + backward (f32, CPU): {:.1} ms",
+        1e3 * secs
+    );
+    for v in [&c, &a, &kd, &l] {
+        assert!(
+            host(g.get(v.as_tensor()).unwrap())?
+                .iter()
+                .all(|x| x.is_finite())
+        );
+    }
+    Ok(())
+}
