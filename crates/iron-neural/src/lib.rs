@@ -16,11 +16,13 @@
 //! - `iron-core` never depends on this crate: geometry, IO and the reference renderer stay free
 //!   of candle.
 
+pub mod brdf;
 pub mod checkpoint;
 pub mod config;
 pub mod encodings;
 pub mod fields;
 pub mod logging;
+pub mod losses;
 pub mod mlp;
 pub mod optim;
 pub mod params;
