@@ -28,6 +28,10 @@ enum Command {
     Synth(commands::synth::SynthArgs),
     /// Compute the Chamfer L1 distance between two meshes (IRON's protocol).
     Chamfer(commands::chamfer::ChamferArgs),
+    /// Import cameras from COLMAP, NeuS/IDR or NeRF into an IRON dataset.
+    Import(commands::import::ImportArgs),
+    /// Report on a dataset before training; fails when it cannot work.
+    Check(commands::check::CheckArgs),
 }
 
 /// Sets flush-to-zero and denormals-are-zero for this thread's SSE unit: the SDF network's
@@ -54,6 +58,8 @@ fn main() {
         Command::Demo(a) => commands::demo::run(a),
         Command::Synth(a) => commands::synth::run(a).map(|_| ()),
         Command::Chamfer(a) => commands::chamfer::run(a),
+        Command::Import(a) => commands::import::run(a),
+        Command::Check(a) => commands::check::run(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -24,6 +24,14 @@
 //! W2C is not rigid: ...`.
 
 mod cam_dict;
+pub mod check;
+pub mod colmap;
+pub mod idr;
+pub mod import;
+pub mod lens;
+pub mod nerf;
+pub mod normalize;
+pub mod npy;
 mod natural;
 
 use std::collections::{BTreeMap, BTreeSet};

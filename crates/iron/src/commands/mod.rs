@@ -1,6 +1,8 @@
 //! One module per subcommand: its clap arguments and its `run`.
 
 pub mod chamfer;
+pub mod check;
 pub mod demo;
+pub mod import;
 pub mod progress;
 pub mod synth;

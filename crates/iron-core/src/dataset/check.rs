@@ -1,0 +1,341 @@
+//! `iron check`: what can be told about a dataset before hours of training.
+//!
+//! Per view: image size, intrinsics, camera distance, whether the camera sees the unit sphere
+//! (whole, partly, not at all), the fraction of the image the sphere covers, the median linear
+//! luminance inside the sphere's footprint (scaled by the squared camera distance, since a
+//! collocated flash falls off as 1/d²: what remains should be constant when exposure, ISO and
+//! white balance were fixed) and the fraction of saturated pixels.
+//!
+//! **Errors** (the dataset cannot work): no training view, an unreadable or missing image or
+//! camera file, an image whose size differs from its camera, non-finite pixels, a camera inside
+//! the unit sphere, a camera that does not see the sphere at all. **Warnings**: the sphere only
+//! partly in view, a tiny footprint, exposure outliers (a factor 2 from the median: auto-exposure
+//! was probably on), saturation, few views. Images are read one at a time per thread.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Result, anyhow};
+use glam::{DVec2, DVec3};
+use rayon::prelude::*;
+
+use crate::camera::Camera;
+use crate::image::{ChannelMode, read_image};
+
+use super::normalize::frustum_inradius;
+use super::{CAM_DICT, read_cam_dict};
+
+/// How much of the unit sphere a camera sees.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Visibility {
+    /// The whole sphere is inside the view frustum.
+    Full,
+    /// Part of it.
+    Partial,
+    /// None of it (or the camera is inside it).
+    None,
+}
+
+/// The findings for one view.
+#[derive(Clone, Debug)]
+pub struct ViewCheck {
+    /// `"train"` or `"test"`.
+    pub split: String,
+    /// The cam_dict key.
+    pub name: String,
+    pub camera: Camera,
+    /// Distance of the camera centre from the origin.
+    pub distance: f64,
+    pub visibility: Visibility,
+    /// Fraction of pixel centres whose ray hits the unit sphere.
+    pub coverage: f64,
+    /// Median linear luminance of the pixels inside the sphere's footprint (None without image
+    /// or footprint).
+    pub median: Option<f64>,
+    /// `median · distance²`, the flash-falloff-corrected brightness.
+    pub exposure: Option<f64>,
+    /// Fraction of pixels with a channel at or above 0.999 (8-bit 255).
+    pub saturated: f64,
+}
+
+/// The whole report.
+#[derive(Clone, Debug, Default)]
+pub struct CheckReport {
+    pub views: Vec<ViewCheck>,
+    /// Reasons the dataset cannot work (non-empty: `iron check` fails).
+    pub errors: Vec<String>,
+    /// Things to look at.
+    pub warnings: Vec<String>,
+}
+
+impl CheckReport {
+    /// Whether the dataset can be trained on.
+    pub fn ok(&self) -> bool {
+        self.errors.is_empty()
+    }
+}
+
+/// Whether the ray from `o` along unit `d` hits the unit sphere at the origin in front of `o`.
+fn hits_unit_sphere(o: DVec3, d: DVec3) -> bool {
+    let m = -o.dot(d);
+    let closest2 = (o + d * m).length_squared();
+    closest2 < 1.0 && (m > 0.0 || o.length_squared() < 1.0)
+}
+
+fn find_image(dir: &Path, key: &str) -> Option<PathBuf> {
+    let stem = key.rsplit_once('.').map(|s| s.0).unwrap_or(key);
+    ["png", "exr"].iter().map(|e| dir.join(format!("{stem}.{e}"))).find(|p| p.is_file())
+}
+
+fn check_view(split: &str, name: &str, cam: &Camera, image: Option<PathBuf>) -> (ViewCheck, Vec<String>) {
+    let mut errors = Vec::new();
+    let distance = cam.center().length();
+    let (w, h) = (cam.width as usize, cam.height as usize);
+    let stride = (w.max(h) / 256).max(1);
+    let mut inside = Vec::new();
+    let mut samples = 0usize;
+    for j in (0..h).step_by(stride) {
+        for i in (0..w).step_by(stride) {
+            samples += 1;
+            if hits_unit_sphere(cam.center(), cam.pixel_ray(i as u32, j as u32).dir) {
+                inside.push((i, j));
+            }
+        }
+    }
+    let coverage = inside.len() as f64 / samples.max(1) as f64;
+    let visibility = if distance > 1.0 && frustum_inradius(cam, DVec3::ZERO) >= 1.0 {
+        Visibility::Full
+    } else if coverage > 0.0 && distance > 1.0 {
+        Visibility::Partial
+    } else {
+        Visibility::None
+    };
+    let (mut median, mut saturated) = (None, 0.0);
+    match image {
+        None => errors.push(format!("{split}/{name}: no image {split}/image/<stem>.png or .exr")),
+        Some(p) => match read_image(&p, ChannelMode::Rgb) {
+            Err(e) => errors.push(format!("{split}/{name}: {e:#}")),
+            Ok(img) if img.size() != (w, h) => errors.push(format!(
+                "{}: image is {}x{} but the camera says {w}x{h}",
+                p.display(),
+                img.width,
+                img.height
+            )),
+            Ok(img) => {
+                if let Some((x, y, c, v)) = img.first_non_finite() {
+                    errors.push(format!("{}: non-finite value {v} at ({x}, {y}) channel {c}", p.display()));
+                }
+                let sat = (0..h)
+                    .flat_map(|y| (0..w).map(move |x| (x, y)))
+                    .filter(|&(x, y)| img.pixel(x, y).iter().any(|&v| v >= 0.999))
+                    .count();
+                saturated = sat as f64 / (w * h) as f64;
+                let mut lum: Vec<f64> = inside
+                    .iter()
+                    .map(|&(x, y)| {
+                        let p = img.pixel(x, y);
+                        0.2126 * p[0] as f64 + 0.7152 * p[1] as f64 + 0.0722 * p[2] as f64
+                    })
+                    .collect();
+                if !lum.is_empty() {
+                    lum.sort_by(f64::total_cmp);
+                    median = Some(lum[lum.len() / 2]);
+                }
+            }
+        },
+    }
+    let v = ViewCheck {
+        split: split.into(),
+        name: name.into(),
+        camera: cam.clone(),
+        distance,
+        visibility,
+        coverage,
+        median,
+        exposure: median.map(|m| m * distance * distance),
+        saturated,
+    };
+    (v, errors)
+}
+
+/// Checks the dataset at `root` (a scene root with `train/` and optional `test/`, or one split
+/// folder). Returns `Err` only when `root` is not a folder; everything else is in the report.
+pub fn check_dataset(root: impl AsRef<Path>) -> Result<CheckReport> {
+    let root = root.as_ref();
+    if !root.is_dir() {
+        return Err(anyhow!("{} is not a folder", root.display()));
+    }
+    let mut rep = CheckReport::default();
+    let splits: Vec<(String, PathBuf)> = if root.join(CAM_DICT).is_file() {
+        vec![("train".into(), root.to_path_buf())]
+    } else {
+        ["train", "test"]
+            .iter()
+            .map(|s| (s.to_string(), root.join(s)))
+            .filter(|(s, d)| s == "train" || d.join(CAM_DICT).is_file())
+            .collect()
+    };
+    let mut jobs = Vec::new();
+    for (split, dir) in &splits {
+        match read_cam_dict(dir.join(CAM_DICT)) {
+            Err(e) => rep.errors.push(format!("{e:#}")),
+            Ok(cams) => {
+                for (k, c) in cams {
+                    let img = find_image(&dir.join("image"), &k);
+                    jobs.push((split.clone(), k, c, img));
+                }
+            }
+        }
+    }
+    let results: Vec<(ViewCheck, Vec<String>)> =
+        jobs.into_par_iter().map(|(s, k, c, i)| check_view(&s, &k, &c, i)).collect();
+    for (v, e) in results {
+        rep.errors.extend(e);
+        rep.views.push(v);
+    }
+    let train = rep.views.iter().filter(|v| v.split == "train").count();
+    if train == 0 && rep.errors.is_empty() {
+        rep.errors.push("no training views".into());
+    } else if train < 20 {
+        rep.warnings.push(format!("only {train} training views (IRON's captures have 100-400)"));
+    }
+    for v in &rep.views {
+        let id = format!("{}/{}", v.split, v.name);
+        if v.distance <= 1.0 {
+            rep.errors.push(format!(
+                "{id}: the camera is inside the unit sphere (distance {:.3}); the object's bounding \
+                 sphere must leave every camera outside (re-import with a smaller --radius-scale or --sphere)",
+                v.distance
+            ));
+        } else if v.visibility == Visibility::None {
+            rep.errors.push(format!("{id}: the camera does not see the unit sphere at all"));
+        } else if v.visibility == Visibility::Partial {
+            rep.warnings.push(format!(
+                "{id}: only part of the unit sphere is in view ({:.0}% of the image); fine if the object itself is in view",
+                v.coverage * 100.0
+            ));
+        }
+        if v.visibility != Visibility::None && v.coverage < 0.02 {
+            rep.warnings.push(format!("{id}: the sphere covers only {:.2}% of the image", v.coverage * 100.0));
+        }
+        if v.saturated > 0.02 {
+            rep.warnings.push(format!("{id}: {:.1}% of the pixels are saturated (lower the exposure)", v.saturated * 100.0));
+        }
+    }
+    let mut ex: Vec<f64> = rep.views.iter().filter_map(|v| v.exposure).filter(|e| *e > 0.0).collect();
+    if ex.len() >= 3 {
+        ex.sort_by(f64::total_cmp);
+        let med = ex[ex.len() / 2];
+        let outliers: Vec<String> = rep
+            .views
+            .iter()
+            .filter(|v| v.exposure.is_some_and(|e| !(e > 0.5 * med && e < 2.0 * med)))
+            .map(|v| format!("{}/{} ({:.2}x)", v.split, v.name, v.exposure.unwrap_or(0.0) / med))
+            .collect();
+        if !outliers.is_empty() {
+            rep.warnings.push(format!(
+                "{} view(s) differ from the median brightness by more than 2x after the 1/d² flash \
+                 falloff (auto-exposure or auto white balance on?): {}",
+                outliers.len(),
+                outliers.iter().take(8).cloned().collect::<Vec<_>>().join(", ")
+            ));
+        }
+    }
+    let sizes: std::collections::BTreeSet<(u32, u32)> = rep.views.iter().map(|v| (v.camera.width, v.camera.height)).collect();
+    if sizes.len() > 1 {
+        rep.warnings.push(format!("{} different image sizes: {sizes:?}", sizes.len()));
+    }
+    Ok(rep)
+}
+
+/// Draws the camera frusta around the unit sphere from two orthographic views side by side
+/// (left: from above, along the mean camera up direction; right: from the side), 480x480 each,
+/// train cameras blue, test orange, cameras with errors red; writes a PNG.
+pub fn draw_frusta(rep: &CheckReport, path: impl AsRef<Path>) -> Result<()> {
+    const S: usize = 480;
+    let mut px = vec![255u8; 2 * S * S * 3];
+    let mut up = rep.views.iter().map(|v| -v.camera.rotation.row(1)).sum::<DVec3>();
+    if up.length() < 1e-6 * rep.views.len().max(1) as f64 {
+        up = DVec3::Y;
+    }
+    let up = up.normalize();
+    let e1 = up.any_orthonormal_vector();
+    let e2 = up.cross(e1);
+    let extent = rep.views.iter().map(|v| v.distance).fold(1.0f64, f64::max) * 1.15;
+    let depth = 0.25 * {
+        let mut d: Vec<f64> = rep.views.iter().map(|v| v.distance).collect();
+        d.sort_by(f64::total_cmp);
+        d.get(d.len() / 2).copied().unwrap_or(2.0)
+    };
+    // Panel p: screen (x right, y up) axes.
+    let axes = [(e1, e2), (e1, up)];
+    let to_px = |p: usize, q: DVec3| -> DVec2 {
+        let (ax, ay) = axes[p];
+        let s = 0.5 * S as f64 / extent;
+        DVec2::new(p as f64 * S as f64 + 0.5 * S as f64 + q.dot(ax) * s, 0.5 * S as f64 - q.dot(ay) * s)
+    };
+    let mut line = |p: usize, a: DVec3, b: DVec3, c: [u8; 3]| {
+        let (pa, pb) = (to_px(p, a), to_px(p, b));
+        let n = ((pb - pa).abs().max_element().ceil() as usize).max(1);
+        for k in 0..=n {
+            let q = pa + (pb - pa) * (k as f64 / n as f64);
+            let (x, y) = (q.x.floor(), q.y.floor());
+            let lo = p as f64 * S as f64;
+            if x >= lo && x < lo + S as f64 && y >= 0.0 && y < S as f64 {
+                let i = (y as usize * 2 * S + x as usize) * 3;
+                px[i..i + 3].copy_from_slice(&c);
+            }
+        }
+    };
+    for p in 0..2 {
+        // Unit sphere: outline and great circles.
+        let (ax, ay) = axes[p];
+        let az = ax.cross(ay);
+        let circles = [(ax, ay, [40, 40, 40]), (ax, az, [170, 170, 170]), (ay, az, [170, 170, 170])];
+        for (u, v, c) in circles {
+            for k in 0..96 {
+                let (t0, t1) = (k as f64 / 96.0 * std::f64::consts::TAU, (k + 1) as f64 / 96.0 * std::f64::consts::TAU);
+                line(p, u * t0.cos() + v * t0.sin(), u * t1.cos() + v * t1.sin(), c);
+            }
+        }
+        let bad: std::collections::BTreeSet<String> = rep
+            .errors
+            .iter()
+            .filter_map(|e| e.split(':').next().map(str::to_string))
+            .collect();
+        for v in &rep.views {
+            let cam = &v.camera;
+            let colour = if bad.contains(&format!("{}/{}", v.split, v.name)) {
+                [220, 30, 30]
+            } else if v.split == "test" {
+                [240, 150, 0]
+            } else {
+                [40, 100, 230]
+            };
+            let (w, h) = (cam.width as f64, cam.height as f64);
+            let o = cam.center();
+            let corners: Vec<DVec3> = [(0.0, 0.0), (w, 0.0), (w, h), (0.0, h)]
+                .iter()
+                .map(|&(u, vv)| {
+                    let d = cam.ray(u, vv).dir;
+                    o + d * (depth / d.dot(cam.forward()))
+                })
+                .collect();
+            for i in 0..4 {
+                line(p, o, corners[i], colour);
+                line(p, corners[i], corners[(i + 1) % 4], colour);
+            }
+            // Image top edge marked twice so that the camera's up is visible.
+            let top = (corners[0] + corners[1]) * 0.5;
+            line(p, top, top + (corners[0] - corners[3]) * 0.2, colour);
+        }
+    }
+    for y in 0..S {
+        let i = (y * 2 * S + S) * 3;
+        px[i..i + 3].copy_from_slice(&[0, 0, 0]);
+    }
+    let path = path.as_ref();
+    image::RgbImage::from_raw(2 * S as u32, S as u32, px)
+        .ok_or_else(|| anyhow!("frusta image buffer has the wrong size"))?
+        .save(path)
+        .map_err(|e| anyhow!("cannot write {}: {e}", path.display()))
+}
