@@ -208,11 +208,6 @@ pub fn check_dataset(root: impl AsRef<Path>) -> Result<CheckReport> {
             ));
         } else if v.visibility == Visibility::None {
             rep.errors.push(format!("{id}: the camera does not see the unit sphere at all"));
-        } else if v.visibility == Visibility::Partial {
-            rep.warnings.push(format!(
-                "{id}: only part of the unit sphere is in view ({:.0}% of the image); fine if the object itself is in view",
-                v.coverage * 100.0
-            ));
         }
         if v.visibility != Visibility::None && v.coverage < 0.02 {
             rep.warnings.push(format!("{id}: the sphere covers only {:.2}% of the image", v.coverage * 100.0));
@@ -220,6 +215,20 @@ pub fn check_dataset(root: impl AsRef<Path>) -> Result<CheckReport> {
         if v.saturated > 0.02 {
             rep.warnings.push(format!("{id}: {:.1}% of the pixels are saturated (lower the exposure)", v.saturated * 100.0));
         }
+    }
+    let partial: Vec<String> = rep
+        .views
+        .iter()
+        .filter(|v| v.visibility == Visibility::Partial && v.distance > 1.0)
+        .map(|v| format!("{}/{}", v.split, v.name))
+        .collect();
+    if !partial.is_empty() {
+        rep.warnings.push(format!(
+            "{} view(s) see only part of the unit sphere (fine when the object itself is in view, \
+             it usually is smaller than its bound): {}",
+            partial.len(),
+            partial.iter().take(8).cloned().collect::<Vec<_>>().join(", ")
+        ));
     }
     let mut ex: Vec<f64> = rep.views.iter().filter_map(|v| v.exposure).filter(|e| *e > 0.0).collect();
     if ex.len() >= 3 {
