@@ -83,10 +83,18 @@ fn hits_unit_sphere(o: DVec3, d: DVec3) -> bool {
 
 fn find_image(dir: &Path, key: &str) -> Option<PathBuf> {
     let stem = key.rsplit_once('.').map(|s| s.0).unwrap_or(key);
-    ["png", "exr"].iter().map(|e| dir.join(format!("{stem}.{e}"))).find(|p| p.is_file())
+    ["png", "exr"]
+        .iter()
+        .map(|e| dir.join(format!("{stem}.{e}")))
+        .find(|p| p.is_file())
 }
 
-fn check_view(split: &str, name: &str, cam: &Camera, image: Option<PathBuf>) -> (ViewCheck, Vec<String>) {
+fn check_view(
+    split: &str,
+    name: &str,
+    cam: &Camera,
+    image: Option<PathBuf>,
+) -> (ViewCheck, Vec<String>) {
     let mut errors = Vec::new();
     let distance = cam.center().length();
     let (w, h) = (cam.width as usize, cam.height as usize);
@@ -111,7 +119,9 @@ fn check_view(split: &str, name: &str, cam: &Camera, image: Option<PathBuf>) -> 
     };
     let (mut median, mut saturated) = (None, 0.0);
     match image {
-        None => errors.push(format!("{split}/{name}: no image {split}/image/<stem>.png or .exr")),
+        None => errors.push(format!(
+            "{split}/{name}: no image {split}/image/<stem>.png or .exr"
+        )),
         Some(p) => match read_image(&p, ChannelMode::Rgb) {
             Err(e) => errors.push(format!("{split}/{name}: {e:#}")),
             Ok(img) if img.size() != (w, h) => errors.push(format!(
@@ -122,7 +132,10 @@ fn check_view(split: &str, name: &str, cam: &Camera, image: Option<PathBuf>) -> 
             )),
             Ok(img) => {
                 if let Some((x, y, c, v)) = img.first_non_finite() {
-                    errors.push(format!("{}: non-finite value {v} at ({x}, {y}) channel {c}", p.display()));
+                    errors.push(format!(
+                        "{}: non-finite value {v} at ({x}, {y}) channel {c}",
+                        p.display()
+                    ));
                 }
                 let sat = (0..h)
                     .flat_map(|y| (0..w).map(move |x| (x, y)))
@@ -186,8 +199,10 @@ pub fn check_dataset(root: impl AsRef<Path>) -> Result<CheckReport> {
             }
         }
     }
-    let results: Vec<(ViewCheck, Vec<String>)> =
-        jobs.into_par_iter().map(|(s, k, c, i)| check_view(&s, &k, &c, i)).collect();
+    let results: Vec<(ViewCheck, Vec<String>)> = jobs
+        .into_par_iter()
+        .map(|(s, k, c, i)| check_view(&s, &k, &c, i))
+        .collect();
     for (v, e) in results {
         rep.errors.extend(e);
         rep.views.push(v);
@@ -196,7 +211,9 @@ pub fn check_dataset(root: impl AsRef<Path>) -> Result<CheckReport> {
     if train == 0 && rep.errors.is_empty() {
         rep.errors.push("no training views".into());
     } else if train < 20 {
-        rep.warnings.push(format!("only {train} training views (IRON's captures have 100-400)"));
+        rep.warnings.push(format!(
+            "only {train} training views (IRON's captures have 100-400)"
+        ));
     }
     for v in &rep.views {
         let id = format!("{}/{}", v.split, v.name);
@@ -207,13 +224,21 @@ pub fn check_dataset(root: impl AsRef<Path>) -> Result<CheckReport> {
                 v.distance
             ));
         } else if v.visibility == Visibility::None {
-            rep.errors.push(format!("{id}: the camera does not see the unit sphere at all"));
+            rep.errors.push(format!(
+                "{id}: the camera does not see the unit sphere at all"
+            ));
         }
         if v.visibility != Visibility::None && v.coverage < 0.02 {
-            rep.warnings.push(format!("{id}: the sphere covers only {:.2}% of the image", v.coverage * 100.0));
+            rep.warnings.push(format!(
+                "{id}: the sphere covers only {:.2}% of the image",
+                v.coverage * 100.0
+            ));
         }
         if v.saturated > 0.02 {
-            rep.warnings.push(format!("{id}: {:.1}% of the pixels are saturated (lower the exposure)", v.saturated * 100.0));
+            rep.warnings.push(format!(
+                "{id}: {:.1}% of the pixels are saturated (lower the exposure)",
+                v.saturated * 100.0
+            ));
         }
     }
     let partial: Vec<String> = rep
@@ -227,31 +252,61 @@ pub fn check_dataset(root: impl AsRef<Path>) -> Result<CheckReport> {
             "{} view(s) see only part of the unit sphere (fine when the object itself is in view, \
              it usually is smaller than its bound): {}",
             partial.len(),
-            partial.iter().take(8).cloned().collect::<Vec<_>>().join(", ")
+            partial
+                .iter()
+                .take(8)
+                .cloned()
+                .collect::<Vec<_>>()
+                .join(", ")
         ));
     }
-    let mut ex: Vec<f64> = rep.views.iter().filter_map(|v| v.exposure).filter(|e| *e > 0.0).collect();
+    let mut ex: Vec<f64> = rep
+        .views
+        .iter()
+        .filter_map(|v| v.exposure)
+        .filter(|e| *e > 0.0)
+        .collect();
     if ex.len() >= 3 {
         ex.sort_by(f64::total_cmp);
         let med = ex[ex.len() / 2];
         let outliers: Vec<String> = rep
             .views
             .iter()
-            .filter(|v| v.exposure.is_some_and(|e| !(e > 0.5 * med && e < 2.0 * med)))
-            .map(|v| format!("{}/{} ({:.2}x)", v.split, v.name, v.exposure.unwrap_or(0.0) / med))
+            .filter(|v| {
+                v.exposure
+                    .is_some_and(|e| !(e > 0.5 * med && e < 2.0 * med))
+            })
+            .map(|v| {
+                format!(
+                    "{}/{} ({:.2}x)",
+                    v.split,
+                    v.name,
+                    v.exposure.unwrap_or(0.0) / med
+                )
+            })
             .collect();
         if !outliers.is_empty() {
             rep.warnings.push(format!(
                 "{} view(s) differ from the median brightness by more than 2x after the 1/d² flash \
                  falloff (auto-exposure or auto white balance on?): {}",
                 outliers.len(),
-                outliers.iter().take(8).cloned().collect::<Vec<_>>().join(", ")
+                outliers
+                    .iter()
+                    .take(8)
+                    .cloned()
+                    .collect::<Vec<_>>()
+                    .join(", ")
             ));
         }
     }
-    let sizes: std::collections::BTreeSet<(u32, u32)> = rep.views.iter().map(|v| (v.camera.width, v.camera.height)).collect();
+    let sizes: std::collections::BTreeSet<(u32, u32)> = rep
+        .views
+        .iter()
+        .map(|v| (v.camera.width, v.camera.height))
+        .collect();
     if sizes.len() > 1 {
-        rep.warnings.push(format!("{} different image sizes: {sizes:?}", sizes.len()));
+        rep.warnings
+            .push(format!("{} different image sizes: {sizes:?}", sizes.len()));
     }
     Ok(rep)
 }
@@ -262,7 +317,11 @@ pub fn check_dataset(root: impl AsRef<Path>) -> Result<CheckReport> {
 pub fn draw_frusta(rep: &CheckReport, path: impl AsRef<Path>) -> Result<()> {
     const S: usize = 480;
     let mut px = vec![255u8; 2 * S * S * 3];
-    let mut up = rep.views.iter().map(|v| -v.camera.rotation.row(1)).sum::<DVec3>();
+    let mut up = rep
+        .views
+        .iter()
+        .map(|v| -v.camera.rotation.row(1))
+        .sum::<DVec3>();
     if up.length() < 1e-6 * rep.views.len().max(1) as f64 {
         up = DVec3::Y;
     }
@@ -280,7 +339,10 @@ pub fn draw_frusta(rep: &CheckReport, path: impl AsRef<Path>) -> Result<()> {
     let to_px = |p: usize, q: DVec3| -> DVec2 {
         let (ax, ay) = axes[p];
         let s = 0.5 * S as f64 / extent;
-        DVec2::new(p as f64 * S as f64 + 0.5 * S as f64 + q.dot(ax) * s, 0.5 * S as f64 - q.dot(ay) * s)
+        DVec2::new(
+            p as f64 * S as f64 + 0.5 * S as f64 + q.dot(ax) * s,
+            0.5 * S as f64 - q.dot(ay) * s,
+        )
     };
     let mut line = |p: usize, a: DVec3, b: DVec3, c: [u8; 3]| {
         let (pa, pb) = (to_px(p, a), to_px(p, b));
@@ -299,11 +361,23 @@ pub fn draw_frusta(rep: &CheckReport, path: impl AsRef<Path>) -> Result<()> {
         // Unit sphere: outline and great circles.
         let (ax, ay) = axes[p];
         let az = ax.cross(ay);
-        let circles = [(ax, ay, [40, 40, 40]), (ax, az, [170, 170, 170]), (ay, az, [170, 170, 170])];
+        let circles = [
+            (ax, ay, [40, 40, 40]),
+            (ax, az, [170, 170, 170]),
+            (ay, az, [170, 170, 170]),
+        ];
         for (u, v, c) in circles {
             for k in 0..96 {
-                let (t0, t1) = (k as f64 / 96.0 * std::f64::consts::TAU, (k + 1) as f64 / 96.0 * std::f64::consts::TAU);
-                line(p, u * t0.cos() + v * t0.sin(), u * t1.cos() + v * t1.sin(), c);
+                let (t0, t1) = (
+                    k as f64 / 96.0 * std::f64::consts::TAU,
+                    (k + 1) as f64 / 96.0 * std::f64::consts::TAU,
+                );
+                line(
+                    p,
+                    u * t0.cos() + v * t0.sin(),
+                    u * t1.cos() + v * t1.sin(),
+                    c,
+                );
             }
         }
         let bad: std::collections::BTreeSet<String> = rep

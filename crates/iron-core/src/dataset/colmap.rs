@@ -62,7 +62,12 @@ const MODELS: [(CameraModel, i32, &str, usize); 12] = [
     (CameraModel::OpenCvFisheye, 5, "OPENCV_FISHEYE", 8),
     (CameraModel::FullOpenCv, 6, "FULL_OPENCV", 12),
     (CameraModel::Fov, 7, "FOV", 5),
-    (CameraModel::SimpleRadialFisheye, 8, "SIMPLE_RADIAL_FISHEYE", 4),
+    (
+        CameraModel::SimpleRadialFisheye,
+        8,
+        "SIMPLE_RADIAL_FISHEYE",
+        4,
+    ),
     (CameraModel::RadialFisheye, 9, "RADIAL_FISHEYE", 5),
     (CameraModel::ThinPrismFisheye, 10, "THIN_PRISM_FISHEYE", 12),
     (
@@ -75,7 +80,10 @@ const MODELS: [(CameraModel, i32, &str, usize); 12] = [
 
 impl CameraModel {
     fn entry(self) -> &'static (CameraModel, i32, &'static str, usize) {
-        MODELS.iter().find(|m| m.0 == self).expect("every model is listed")
+        MODELS
+            .iter()
+            .find(|m| m.0 == self)
+            .expect("every model is listed")
     }
 
     /// The model with COLMAP's numeric id (binary files).
@@ -124,15 +132,23 @@ impl ColmapCamera {
         use CameraModel as M;
         let p = &self.params;
         let (fx, fy, cx, cy, rest) = match self.model {
-            M::SimplePinhole | M::SimpleRadial | M::Radial | M::SimpleRadialFisheye | M::RadialFisheye => {
-                (p[0], p[0], p[1], p[2], &p[3..])
-            }
+            M::SimplePinhole
+            | M::SimpleRadial
+            | M::Radial
+            | M::SimpleRadialFisheye
+            | M::RadialFisheye => (p[0], p[0], p[1], p[2], &p[3..]),
             _ => (p[0], p[1], p[2], p[3], &p[4..]),
         };
         let d = match self.model {
             M::SimplePinhole | M::Pinhole => Distortion::None,
-            M::SimpleRadial => Distortion::Radial { k1: rest[0], k2: 0.0 },
-            M::Radial => Distortion::Radial { k1: rest[0], k2: rest[1] },
+            M::SimpleRadial => Distortion::Radial {
+                k1: rest[0],
+                k2: 0.0,
+            },
+            M::Radial => Distortion::Radial {
+                k1: rest[0],
+                k2: rest[1],
+            },
             M::OpenCv => Distortion::OpenCv {
                 k: [rest[0], rest[1], 0.0, 0.0, 0.0, 0.0],
                 p: [rest[2], rest[3]],
@@ -144,8 +160,12 @@ impl ColmapCamera {
             M::OpenCvFisheye => Distortion::Fisheye {
                 k: [rest[0], rest[1], rest[2], rest[3]],
             },
-            M::SimpleRadialFisheye => Distortion::Fisheye { k: [rest[0], 0.0, 0.0, 0.0] },
-            M::RadialFisheye => Distortion::Fisheye { k: [rest[0], rest[1], 0.0, 0.0] },
+            M::SimpleRadialFisheye => Distortion::Fisheye {
+                k: [rest[0], 0.0, 0.0, 0.0],
+            },
+            M::RadialFisheye => Distortion::Fisheye {
+                k: [rest[0], rest[1], 0.0, 0.0],
+            },
             M::Fov => Distortion::Fov { omega: rest[0] },
             M::ThinPrismFisheye | M::RadTanThinPrismFisheye => bail!(
                 "camera {}: iron does not undistort the {} model; run COLMAP's undistorter \
@@ -155,7 +175,13 @@ impl ColmapCamera {
                 self.model.name()
             ),
         };
-        if !(fx > 0.0 && fy > 0.0 && fx.is_finite() && fy.is_finite() && cx.is_finite() && cy.is_finite()) {
+        if !(fx > 0.0
+            && fy > 0.0
+            && fx.is_finite()
+            && fy.is_finite()
+            && cx.is_finite()
+            && cy.is_finite())
+        {
             bail!(
                 "camera {}: focal lengths must be positive and finite, principal point finite \
                  (fx {fx}, fy {fy}, cx {cx}, cy {cy})",
@@ -239,7 +265,12 @@ impl ColmapModel {
                 let (k, d) = cam.intrinsics()?;
                 let (w, h) = (u32::try_from(cam.width), u32::try_from(cam.height));
                 let (Ok(width), Ok(height)) = (w, h) else {
-                    bail!("camera {}: size {}x{} is too large", cam.id, cam.width, cam.height);
+                    bail!(
+                        "camera {}: size {}x{} is too large",
+                        cam.id,
+                        cam.width,
+                        cam.height
+                    );
                 };
                 if width == 0 || height == 0 {
                     bail!("camera {}: empty image size {width}x{height}", cam.id);
@@ -247,7 +278,12 @@ impl ColmapModel {
                 let q = im.qvec;
                 let n = (q.iter().map(|v| v * v).sum::<f64>()).sqrt();
                 if !(n.is_finite() && n > 1e-9) || im.tvec.iter().any(|v| !v.is_finite()) {
-                    bail!("image {} (\"{}\"): invalid pose {q:?} {:?}", im.id, im.name, im.tvec);
+                    bail!(
+                        "image {} (\"{}\"): invalid pose {q:?} {:?}",
+                        im.id,
+                        im.name,
+                        im.tvec
+                    );
                 }
                 let camera = Camera {
                     width,
@@ -304,7 +340,8 @@ pub fn read_text_model(dir: impl AsRef<Path>) -> Result<ColmapModel> {
     let text = |n: &str| -> Result<(PathBuf, String)> {
         let p = dir.join(n);
         let b = read_file(&p)?;
-        let s = String::from_utf8(b).map_err(|e| anyhow!("{}: not UTF-8 text: {e}", p.display()))?;
+        let s =
+            String::from_utf8(b).map_err(|e| anyhow!("{}: not UTF-8 text: {e}", p.display()))?;
         Ok((p, s))
     };
     let (p, s) = text("cameras.txt")?;
@@ -349,7 +386,9 @@ pub fn parse_cameras_txt(text: &str, file: &Path) -> Result<BTreeMap<u32, Colmap
         }
         let mut t = l.split_whitespace();
         let id: u32 = num(t.next(), "CAMERA_ID", file, ln)?;
-        let name = t.next().ok_or_else(|| anyhow!("{}:{ln}: missing MODEL", file.display()))?;
+        let name = t
+            .next()
+            .ok_or_else(|| anyhow!("{}:{ln}: missing MODEL", file.display()))?;
         let model = CameraModel::from_name(name).ok_or_else(|| {
             anyhow!(
                 "{}:{ln}: unknown camera model `{name}` (known: {})",
@@ -361,7 +400,8 @@ pub fn parse_cameras_txt(text: &str, file: &Path) -> Result<BTreeMap<u32, Colmap
         let height: u64 = num(t.next(), "HEIGHT", file, ln)?;
         let params = t
             .map(|s| {
-                num::<f64>(Some(s), "parameter", file, ln).and_then(|v| finite(v, "parameter", file, ln))
+                num::<f64>(Some(s), "parameter", file, ln)
+                    .and_then(|v| finite(v, "parameter", file, ln))
             })
             .collect::<Result<Vec<_>>>()?;
         if params.len() != model.num_params() {
@@ -391,7 +431,10 @@ pub fn parse_cameras_txt(text: &str, file: &Path) -> Result<BTreeMap<u32, Colmap
 /// `IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME` and a line of `X Y POINT3D_ID` triples.
 pub fn parse_images_txt(text: &str, file: &Path) -> Result<Vec<ColmapImage>> {
     let mut out = Vec::new();
-    let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim_start().starts_with('#'));
+    let mut lines = text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim_start().starts_with('#'));
     while let Some((i, line)) = lines.next() {
         let ln = i + 1;
         let l = line.trim();
@@ -402,11 +445,21 @@ pub fn parse_images_txt(text: &str, file: &Path) -> Result<Vec<ColmapImage>> {
         let id: u32 = num(t.next(), "IMAGE_ID", file, ln)?;
         let mut q = [0.0; 4];
         for (k, v) in q.iter_mut().enumerate() {
-            *v = finite(num(t.next(), ["QW", "QX", "QY", "QZ"][k], file, ln)?, "quaternion", file, ln)?;
+            *v = finite(
+                num(t.next(), ["QW", "QX", "QY", "QZ"][k], file, ln)?,
+                "quaternion",
+                file,
+                ln,
+            )?;
         }
         let mut tv = [0.0; 3];
         for (k, v) in tv.iter_mut().enumerate() {
-            *v = finite(num(t.next(), ["TX", "TY", "TZ"][k], file, ln)?, "translation", file, ln)?;
+            *v = finite(
+                num(t.next(), ["TX", "TY", "TZ"][k], file, ln)?,
+                "translation",
+                file,
+                ln,
+            )?;
         }
         let camera_id: u32 = num(t.next(), "CAMERA_ID", file, ln)?;
         // The name is the rest of the line (COLMAP names have no spaces, but be lenient).
@@ -468,7 +521,12 @@ pub fn parse_points_txt(text: &str, file: &Path) -> Result<Vec<ColmapPoint>> {
         let id: u64 = num(t.next(), "POINT3D_ID", file, ln)?;
         let mut xyz = [0.0; 3];
         for (k, v) in xyz.iter_mut().enumerate() {
-            *v = finite(num(t.next(), ["X", "Y", "Z"][k], file, ln)?, "coordinate", file, ln)?;
+            *v = finite(
+                num(t.next(), ["X", "Y", "Z"][k], file, ln)?,
+                "coordinate",
+                file,
+                ln,
+            )?;
         }
         let mut rgb = [0u8; 3];
         for (k, v) in rgb.iter_mut().enumerate() {
@@ -485,7 +543,12 @@ pub fn parse_points_txt(text: &str, file: &Path) -> Result<Vec<ColmapPoint>> {
         }
         let track = rest
             .chunks_exact(2)
-            .map(|c| Ok((num(Some(c[0]), "IMAGE_ID", file, ln)?, num(Some(c[1]), "POINT2D_IDX", file, ln)?)))
+            .map(|c| {
+                Ok((
+                    num(Some(c[0]), "IMAGE_ID", file, ln)?,
+                    num(Some(c[1]), "POINT2D_IDX", file, ln)?,
+                ))
+            })
             .collect::<Result<Vec<_>>>()?;
         out.push(ColmapPoint {
             id,
@@ -504,7 +567,9 @@ pub fn write_text_model(dir: impl AsRef<Path>, m: &ColmapModel) -> Result<()> {
     use std::fmt::Write;
     let dir = dir.as_ref();
     std::fs::create_dir_all(dir).map_err(|e| anyhow!("cannot create {}: {e}", dir.display()))?;
-    let mut s = String::from("# Camera list with one line of data per camera:\n#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n");
+    let mut s = String::from(
+        "# Camera list with one line of data per camera:\n#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n",
+    );
     for c in m.cameras.values() {
         let _ = write!(s, "{} {} {} {}", c.id, c.model.name(), c.width, c.height);
         for p in &c.params {
@@ -513,18 +578,34 @@ pub fn write_text_model(dir: impl AsRef<Path>, m: &ColmapModel) -> Result<()> {
         s.push('\n');
     }
     write(&dir.join("cameras.txt"), s.as_bytes())?;
-    let mut s = String::from("# Image list with two lines of data per image:\n#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n#   POINTS2D[] as (X, Y, POINT3D_ID)\n");
+    let mut s = String::from(
+        "# Image list with two lines of data per image:\n#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n#   POINTS2D[] as (X, Y, POINT3D_ID)\n",
+    );
     for im in &m.images {
         let [qw, qx, qy, qz] = im.qvec;
         let [tx, ty, tz] = im.tvec;
-        let _ = writeln!(s, "{} {qw:?} {qx:?} {qy:?} {qz:?} {tx:?} {ty:?} {tz:?} {} {}", im.id, im.camera_id, im.name);
-        let pts: Vec<String> = im.points2d.iter().map(|(x, y, p)| format!("{x:?} {y:?} {p}")).collect();
+        let _ = writeln!(
+            s,
+            "{} {qw:?} {qx:?} {qy:?} {qz:?} {tx:?} {ty:?} {tz:?} {} {}",
+            im.id, im.camera_id, im.name
+        );
+        let pts: Vec<String> = im
+            .points2d
+            .iter()
+            .map(|(x, y, p)| format!("{x:?} {y:?} {p}"))
+            .collect();
         let _ = writeln!(s, "{}", pts.join(" "));
     }
     write(&dir.join("images.txt"), s.as_bytes())?;
-    let mut s = String::from("# 3D point list with one line of data per point:\n#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n");
+    let mut s = String::from(
+        "# 3D point list with one line of data per point:\n#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n",
+    );
     for p in &m.points {
-        let _ = write!(s, "{} {:?} {:?} {:?} {} {} {} {:?}", p.id, p.xyz.x, p.xyz.y, p.xyz.z, p.rgb[0], p.rgb[1], p.rgb[2], p.error);
+        let _ = write!(
+            s,
+            "{} {:?} {:?} {:?} {} {} {} {:?}",
+            p.id, p.xyz.x, p.xyz.y, p.xyz.z, p.rgb[0], p.rgb[1], p.rgb[2], p.error
+        );
         for (a, b) in &p.track {
             let _ = write!(s, " {a} {b}");
         }
@@ -566,13 +647,19 @@ impl<'a> Reader<'a> {
         Ok(s)
     }
     fn u64(&mut self, what: &str) -> Result<u64> {
-        Ok(u64::from_le_bytes(self.take(8, what)?.try_into().expect("8 bytes")))
+        Ok(u64::from_le_bytes(
+            self.take(8, what)?.try_into().expect("8 bytes"),
+        ))
     }
     fn u32(&mut self, what: &str) -> Result<u32> {
-        Ok(u32::from_le_bytes(self.take(4, what)?.try_into().expect("4 bytes")))
+        Ok(u32::from_le_bytes(
+            self.take(4, what)?.try_into().expect("4 bytes"),
+        ))
     }
     fn i32(&mut self, what: &str) -> Result<i32> {
-        Ok(i32::from_le_bytes(self.take(4, what)?.try_into().expect("4 bytes")))
+        Ok(i32::from_le_bytes(
+            self.take(4, what)?.try_into().expect("4 bytes"),
+        ))
     }
     fn f64(&mut self, what: &str) -> Result<f64> {
         let at = self.pos;
@@ -602,7 +689,11 @@ impl<'a> Reader<'a> {
         Ok(n as usize)
     }
     fn bad(&self, at: usize, msg: impl std::fmt::Display) -> anyhow::Error {
-        anyhow!("{}: byte offset {at}, {}: {msg}", self.file.display(), self.record)
+        anyhow!(
+            "{}: byte offset {at}, {}: {msg}",
+            self.file.display(),
+            self.record
+        )
     }
     fn finish(&self) -> Result<()> {
         if self.pos != self.data.len() {
@@ -641,7 +732,12 @@ pub fn read_binary_model(dir: impl AsRef<Path>) -> Result<ColmapModel> {
 
 /// Parses the bytes of `cameras.bin` (see [`read_binary_model`]).
 pub fn parse_cameras_bin(data: &[u8], file: &Path) -> Result<BTreeMap<u32, ColmapCamera>> {
-    let mut r = Reader { data, pos: 0, file, record: "the header".into() };
+    let mut r = Reader {
+        data,
+        pos: 0,
+        file,
+        record: "the header".into(),
+    };
     let n = r.count("number of cameras", 24)?;
     let mut out = BTreeMap::new();
     for i in 0..n {
@@ -657,7 +753,19 @@ pub fn parse_cameras_bin(data: &[u8], file: &Path) -> Result<BTreeMap<u32, Colma
         let params = (0..model.num_params())
             .map(|_| r.f64("a parameter"))
             .collect::<Result<Vec<_>>>()?;
-        if out.insert(id, ColmapCamera { id, model, width, height, params }).is_some() {
+        if out
+            .insert(
+                id,
+                ColmapCamera {
+                    id,
+                    model,
+                    width,
+                    height,
+                    params,
+                },
+            )
+            .is_some()
+        {
             return Err(r.bad(start, format!("camera id {id} defined twice")));
         }
     }
@@ -667,7 +775,12 @@ pub fn parse_cameras_bin(data: &[u8], file: &Path) -> Result<BTreeMap<u32, Colma
 
 /// Parses the bytes of `images.bin` (see [`read_binary_model`]).
 pub fn parse_images_bin(data: &[u8], file: &Path) -> Result<Vec<ColmapImage>> {
-    let mut r = Reader { data, pos: 0, file, record: "the header".into() };
+    let mut r = Reader {
+        data,
+        pos: 0,
+        file,
+        record: "the header".into(),
+    };
     let n = r.count("number of images", 4 + 56 + 4 + 1 + 8)?;
     let mut out = Vec::with_capacity(n);
     for i in 0..n {
@@ -680,7 +793,10 @@ pub fn parse_images_bin(data: &[u8], file: &Path) -> Result<Vec<ColmapImage>> {
         }
         let qn = q.iter().map(|v| v * v).sum::<f64>().sqrt();
         if (qn - 1.0).abs() > 1e-3 {
-            return Err(r.bad(at, format!("quaternion {q:?} is not of unit length (norm {qn})")));
+            return Err(r.bad(
+                at,
+                format!("quaternion {q:?} is not of unit length (norm {qn})"),
+            ));
         }
         let mut tv = [0.0; 3];
         for v in tv.iter_mut() {
@@ -707,7 +823,14 @@ pub fn parse_images_bin(data: &[u8], file: &Path) -> Result<Vec<ColmapImage>> {
             let p = r.u64("a POINT3D_ID")? as i64;
             points2d.push((x, y, p));
         }
-        out.push(ColmapImage { id, qvec: q, tvec: tv, camera_id, name, points2d });
+        out.push(ColmapImage {
+            id,
+            qvec: q,
+            tvec: tv,
+            camera_id,
+            name,
+            points2d,
+        });
     }
     r.finish()?;
     Ok(out)
@@ -715,7 +838,12 @@ pub fn parse_images_bin(data: &[u8], file: &Path) -> Result<Vec<ColmapImage>> {
 
 /// Parses the bytes of `points3D.bin` (see [`read_binary_model`]).
 pub fn parse_points_bin(data: &[u8], file: &Path) -> Result<Vec<ColmapPoint>> {
-    let mut r = Reader { data, pos: 0, file, record: "the header".into() };
+    let mut r = Reader {
+        data,
+        pos: 0,
+        file,
+        record: "the header".into(),
+    };
     let n = r.count("number of points", 8 + 24 + 3 + 8 + 8)?;
     let mut out = Vec::with_capacity(n);
     for i in 0..n {
@@ -732,7 +860,13 @@ pub fn parse_points_bin(data: &[u8], file: &Path) -> Result<Vec<ColmapPoint>> {
         for _ in 0..tn {
             track.push((r.u32("IMAGE_ID")?, r.u32("POINT2D_IDX")?));
         }
-        out.push(ColmapPoint { id, xyz: DVec3::new(x, y, z), rgb, error, track });
+        out.push(ColmapPoint {
+            id,
+            xyz: DVec3::new(x, y, z),
+            rgb,
+            error,
+            track,
+        });
     }
     r.finish()?;
     Ok(out)
@@ -796,7 +930,10 @@ pub fn write_binary_model(dir: impl AsRef<Path>, m: &ColmapModel) -> Result<()> 
 pub fn source_scene(sparse_dir: &Path, images_dir: &Path) -> Result<super::import::SourceScene> {
     let (model, format) = read_model(sparse_dir)?;
     if model.images.is_empty() {
-        bail!("{}: the model has no registered images", sparse_dir.display());
+        bail!(
+            "{}: the model has no registered images",
+            sparse_dir.display()
+        );
     }
     let views = model
         .cameras_of_images()
@@ -809,7 +946,11 @@ pub fn source_scene(sparse_dir: &Path, images_dir: &Path) -> Result<super::impor
             distortion,
         })
         .collect();
-    let points = model.points.iter().map(|p| (p.xyz, p.track.len(), p.error)).collect();
+    let points = model
+        .points
+        .iter()
+        .map(|p| (p.xyz, p.track.len(), p.error))
+        .collect();
     let kind = match format {
         ColmapFormat::Text => "text",
         ColmapFormat::Binary => "binary",

@@ -85,23 +85,38 @@ fn mat(a: &NpyArray, key: &str) -> Result<[[f64; 4]; 4]> {
 /// Fails when counts differ, a matrix is missing or singular, or `scale_mat` is not a uniform
 /// scale plus translation.
 pub fn source_scene(input: &Path, images_dir: Option<&Path>) -> Result<SourceScene> {
-    let npz = if input.is_dir() { input.join("cameras_sphere.npz") } else { input.to_path_buf() };
+    let npz = if input.is_dir() {
+        input.join("cameras_sphere.npz")
+    } else {
+        input.to_path_buf()
+    };
     let arrays = read_npz(&npz)?;
     let root = npz.parent().unwrap_or(Path::new("."));
-    let images_dir = images_dir.map(Path::to_path_buf).unwrap_or_else(|| root.join("image"));
+    let images_dir = images_dir
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|| root.join("image"));
     let mut photos: Vec<String> = std::fs::read_dir(&images_dir)
         .map_err(|e| anyhow!("cannot list images {}: {e}", images_dir.display()))?
         .filter_map(|e| e.ok())
         .map(|e| e.file_name().to_string_lossy().to_string())
         .filter(|n| {
             let l = n.to_ascii_lowercase();
-            !n.starts_with('.') && [".png", ".jpg", ".jpeg", ".exr"].iter().any(|e| l.ends_with(e))
+            !n.starts_with('.')
+                && [".png", ".jpg", ".jpeg", ".exr"]
+                    .iter()
+                    .any(|e| l.ends_with(e))
         })
         .collect();
     photos.sort();
-    let count = (0..).take_while(|i| arrays.contains_key(&format!("world_mat_{i}"))).count();
+    let count = (0..)
+        .take_while(|i| arrays.contains_key(&format!("world_mat_{i}")))
+        .count();
     if count == 0 {
-        bail!("{}: no world_mat_0 (keys: {:?})", npz.display(), arrays.keys().collect::<Vec<_>>());
+        bail!(
+            "{}: no world_mat_0 (keys: {:?})",
+            npz.display(),
+            arrays.keys().collect::<Vec<_>>()
+        );
     }
     if count != photos.len() {
         bail!(
@@ -119,13 +134,21 @@ pub fn source_scene(input: &Path, images_dir: Option<&Path>) -> Result<SourceSce
             let r = s[0][0];
             let uniform = (s[1][1] - r).abs() <= 1e-9 * r.abs()
                 && (s[2][2] - r).abs() <= 1e-9 * r.abs()
-                && [s[0][1], s[0][2], s[1][0], s[1][2], s[2][0], s[2][1], s[3][0], s[3][1], s[3][2]]
-                    .iter()
-                    .all(|v| v.abs() <= 1e-12 * r.abs());
+                && [
+                    s[0][1], s[0][2], s[1][0], s[1][2], s[2][0], s[2][1], s[3][0], s[3][1], s[3][2],
+                ]
+                .iter()
+                .all(|v| v.abs() <= 1e-12 * r.abs());
             if !(uniform && r > 0.0 && (s[3][3] - 1.0).abs() < 1e-12) {
-                bail!("{}: scale_mat_0 is not a uniform scale plus translation: {s:?}", npz.display());
+                bail!(
+                    "{}: scale_mat_0 is not a uniform scale plus translation: {s:?}",
+                    npz.display()
+                );
             }
-            Some(Sphere { center: DVec3::new(s[0][3], s[1][3], s[2][3]), radius: r })
+            Some(Sphere {
+                center: DVec3::new(s[0][3], s[1][3], s[2][3]),
+                radius: r,
+            })
         }
     };
     let mut views = Vec::with_capacity(count);
@@ -136,12 +159,21 @@ pub fn source_scene(input: &Path, images_dir: Option<&Path>) -> Result<SourceSce
             .map_err(|e| anyhow!("{}: {key}: {e}", npz.display()))?;
         let path = images_dir.join(name);
         let (wd, ht) = image::image_dimensions(&path)
-            .or_else(|_| crate::image::read_image(&path, crate::image::ChannelMode::Rgb).map(|im| (im.width as u32, im.height as u32)))
+            .or_else(|_| {
+                crate::image::read_image(&path, crate::image::ChannelMode::Rgb)
+                    .map(|im| (im.width as u32, im.height as u32))
+            })
             .map_err(|e| anyhow!("cannot read the size of {}: {e}", path.display()))?;
         views.push(SourceView {
             name: name.clone(),
             image: path,
-            camera: Camera { width: wd, height: ht, k, rotation: r, translation: t },
+            camera: Camera {
+                width: wd,
+                height: ht,
+                k,
+                rotation: r,
+                translation: t,
+            },
             distortion: Distortion::None,
         });
     }
@@ -169,7 +201,10 @@ pub fn world_mat(cam: &Camera) -> [[f64; 4]; 4] {
 
 /// The same as an [`NpyArray`] of shape (4, 4).
 pub fn mat_array(m: &[[f64; 4]; 4]) -> NpyArray {
-    NpyArray { shape: vec![4, 4], data: m.iter().flatten().copied().collect() }
+    NpyArray {
+        shape: vec![4, 4],
+        data: m.iter().flatten().copied().collect(),
+    }
 }
 
 #[cfg(test)]
@@ -178,15 +213,30 @@ mod tests {
 
     #[test]
     fn rq_recovers_k_r_t_from_a_scaled_projection() {
-        let mut cam = Camera::look_at(DVec3::new(1.0, 2.0, -3.0), DVec3::ZERO, DVec3::Y, 35.0, 800, 600);
+        let mut cam = Camera::look_at(
+            DVec3::new(1.0, 2.0, -3.0),
+            DVec3::ZERO,
+            DVec3::Y,
+            35.0,
+            800,
+            600,
+        );
         cam.k.y_axis.x = 0.5; // skew survives
         cam.k.z_axis.y = 310.0;
         let w = world_mat(&cam);
         for lambda in [1.0, -2.5, 1e-3] {
             let p = [0, 1, 2].map(|r| w[r].map(|v| v * lambda));
             let (k, r, t) = decompose_projection(p).unwrap();
-            assert!((k - cam.k).to_cols_array().iter().all(|v| v.abs() < 1e-9), "{k:?}");
-            assert!((r - cam.rotation).to_cols_array().iter().all(|v| v.abs() < 1e-12));
+            assert!(
+                (k - cam.k).to_cols_array().iter().all(|v| v.abs() < 1e-9),
+                "{k:?}"
+            );
+            assert!(
+                (r - cam.rotation)
+                    .to_cols_array()
+                    .iter()
+                    .all(|v| v.abs() < 1e-12)
+            );
             assert!((t - cam.translation).length() < 1e-12);
         }
     }

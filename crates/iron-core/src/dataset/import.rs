@@ -17,7 +17,9 @@ use crate::image::{ChannelMode, Image, PngDepth};
 
 use super::lens::{Distortion, fit_size, resize_area, scale_intrinsics, undistort};
 use super::natural::natural_cmp;
-use super::normalize::{Normalization, NormalizationFile, Sphere, SphereOptions, robust_sphere, sphere_from_cameras};
+use super::normalize::{
+    Normalization, NormalizationFile, Sphere, SphereOptions, robust_sphere, sphere_from_cameras,
+};
 use super::{CAM_DICT, write_cam_dict};
 
 /// One imported view in the source frame.
@@ -107,30 +109,56 @@ pub fn read_photo(path: &Path) -> Result<Image> {
         .decode()
         .map_err(|e| anyhow!("cannot decode {}: {e}", path.display()))?
         .to_rgb8();
-    let lut: Vec<f32> = (0..256).map(|v| (v as f64 / 255.0).powf(2.2) as f32).collect();
+    let lut: Vec<f32> = (0..256)
+        .map(|v| (v as f64 / 255.0).powf(2.2) as f32)
+        .collect();
     let (w, h) = (img.width() as usize, img.height() as usize);
-    Image::from_data(w, h, 3, img.into_raw().into_iter().map(|v| lut[v as usize]).collect())
+    Image::from_data(
+        w,
+        h,
+        3,
+        img.into_raw()
+            .into_iter()
+            .map(|v| lut[v as usize])
+            .collect(),
+    )
 }
 
 /// Reads the mask of a view from `dir`: `<stem>.png` or `<name>.png`.
 fn find_mask(dir: &Path, view: &SourceView) -> Option<PathBuf> {
-    let base = Path::new(&view.name).file_name().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
-    let stem = Path::new(&base).file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
-    [format!("{stem}.png"), format!("{base}.png"), view.name.clone() + ".png"]
-        .into_iter()
-        .map(|n| dir.join(n))
-        .find(|p| p.is_file())
+    let base = Path::new(&view.name)
+        .file_name()
+        .map(|s| s.to_string_lossy().to_string())
+        .unwrap_or_default();
+    let stem = Path::new(&base)
+        .file_stem()
+        .map(|s| s.to_string_lossy().to_string())
+        .unwrap_or_default();
+    [
+        format!("{stem}.png"),
+        format!("{base}.png"),
+        view.name.clone() + ".png",
+    ]
+    .into_iter()
+    .map(|n| dir.join(n))
+    .find(|p| p.is_file())
 }
 
 /// Chooses the normalization of a scene (see [`SphereChoice`]).
-pub fn choose_normalization(scene: &SourceScene, choice: &SphereChoice) -> Result<(Normalization, String)> {
+pub fn choose_normalization(
+    scene: &SourceScene,
+    choice: &SphereChoice,
+) -> Result<(Normalization, String)> {
     let (sphere, note) = match choice {
         SphereChoice::Given(s) => (*s, "given by the user (--sphere)".to_string()),
         SphereChoice::Auto(o) => {
             if !scene.points.is_empty() {
                 robust_sphere(&scene.points, o)?
             } else if let Some(s) = scene.format_sphere {
-                (s, "the input's own normalization (IDR/NeuS scale_mat)".to_string())
+                (
+                    s,
+                    "the input's own normalization (IDR/NeuS scale_mat)".to_string(),
+                )
             } else {
                 let cams: Vec<Camera> = scene.views.iter().map(|v| v.camera.clone()).collect();
                 sphere_from_cameras(&cams, o.radius_scale.min(1.0))?
@@ -154,7 +182,9 @@ pub fn write_import(scene: &SourceScene, o: &ImportOptions) -> Result<ImportRepo
         let mut seen = std::collections::BTreeSet::new();
         for s in &stems {
             if !seen.insert(s.clone()) {
-                bail!("two images map to the same output name \"{s}.png\" (names differing only by extension?)");
+                bail!(
+                    "two images map to the same output name \"{s}.png\" (names differing only by extension?)"
+                );
             }
         }
     }
@@ -178,7 +208,9 @@ pub fn write_import(scene: &SourceScene, o: &ImportOptions) -> Result<ImportRepo
     let mut notes = Vec::new();
     let undistorted = views.iter().filter(|v| !v.distortion.is_none()).count();
     if undistorted > 0 {
-        notes.push(format!("{undistorted} view(s) undistorted to pinhole images (same K and size)"));
+        notes.push(format!(
+            "{undistorted} view(s) undistorted to pinhole images (same K and size)"
+        ));
     }
     if o.masks.is_some() {
         let missing = masks.iter().filter(|m| m.is_none()).count();
@@ -187,13 +219,18 @@ pub fn write_import(scene: &SourceScene, o: &ImportOptions) -> Result<ImportRepo
                 "{} of {} images have no mask in {} (expected <stem>.png or <name>.png)",
                 missing,
                 views.len(),
-                o.masks.as_ref().map(|p| p.display().to_string()).unwrap_or_default()
+                o.masks
+                    .as_ref()
+                    .map(|p| p.display().to_string())
+                    .unwrap_or_default()
             );
         }
     }
 
     let is_test = |i: usize| o.test_every > 0 && i % o.test_every == o.test_every - 1;
-    let splits: Vec<&str> = (0..views.len()).map(|i| if is_test(i) { "test" } else { "train" }).collect();
+    let splits: Vec<&str> = (0..views.len())
+        .map(|i| if is_test(i) { "test" } else { "train" })
+        .collect();
     if !splits.contains(&"train") {
         bail!("--test-every {} leaves no training view", o.test_every);
     }
@@ -202,7 +239,8 @@ pub fn write_import(scene: &SourceScene, o: &ImportOptions) -> Result<ImportRepo
             for sub in ["image", "mask"] {
                 if sub == "image" || o.masks.is_some() {
                     let d = o.out.join(s).join(sub);
-                    std::fs::create_dir_all(&d).map_err(|e| anyhow!("cannot create {}: {e}", d.display()))?;
+                    std::fs::create_dir_all(&d)
+                        .map_err(|e| anyhow!("cannot create {}: {e}", d.display()))?;
                 }
             }
         }
@@ -238,11 +276,22 @@ pub fn write_import(scene: &SourceScene, o: &ImportOptions) -> Result<ImportRepo
             let to = (cams[i].width as usize, cams[i].height as usize);
             let img = resize_area(&undistort(&img, v.camera.k, &v.distortion), to.0, to.1);
             let dir = o.out.join(splits[i]);
-            crate::image::write_png(dir.join("image").join(format!("{}.png", stems[i])), &img, PngDepth::Eight)?;
+            crate::image::write_png(
+                dir.join("image").join(format!("{}.png", stems[i])),
+                &img,
+                PngDepth::Eight,
+            )?;
             if let Some(mp) = &masks[i] {
                 let m = crate::image::read_mask(mp)?;
                 if m.size() != (v.camera.width as usize, v.camera.height as usize) {
-                    bail!("{}: mask is {}x{}, its photo {}x{}", mp.display(), m.width, m.height, v.camera.width, v.camera.height);
+                    bail!(
+                        "{}: mask is {}x{}, its photo {}x{}",
+                        mp.display(),
+                        m.width,
+                        m.height,
+                        v.camera.width,
+                        v.camera.height
+                    );
                 }
                 let m = resize_area(&undistort(&m, v.camera.k, &v.distortion), to.0, to.1)
                     .map(|x| if x > 0.5 { 1.0 } else { 0.0 });
@@ -256,13 +305,19 @@ pub fn write_import(scene: &SourceScene, o: &ImportOptions) -> Result<ImportRepo
             .map(|i| (format!("{}.png", stems[i]), &cams[i]))
             .collect();
         if !entries.is_empty() {
-            write_cam_dict(o.out.join(s).join(CAM_DICT), entries.iter().map(|(k, c)| (k.as_str(), *c)))?;
+            write_cam_dict(
+                o.out.join(s).join(CAM_DICT),
+                entries.iter().map(|(k, c)| (k.as_str(), *c)),
+            )?;
         }
     }
     for (i, c) in cams.iter().enumerate() {
         let d = c.center().length();
         if d <= 1.0 {
-            notes.push(format!("camera \"{}\" lies inside the unit sphere (distance {d:.3}); check the sphere", views[i].name));
+            notes.push(format!(
+                "camera \"{}\" lies inside the unit sphere (distance {d:.3}); check the sphere",
+                views[i].name
+            ));
         }
     }
     NormalizationFile::new(&norm, &sphere_source, &scene.description)
@@ -270,5 +325,11 @@ pub fn write_import(scene: &SourceScene, o: &ImportOptions) -> Result<ImportRepo
         .context("writing normalization.json")?;
     stems.clear();
     let test = splits.iter().filter(|s| **s == "test").count();
-    Ok(ImportReport { train: views.len() - test, test, normalization: norm, sphere_source, notes })
+    Ok(ImportReport {
+        train: views.len() - test,
+        test,
+        normalization: norm,
+        sphere_source,
+        notes,
+    })
 }

@@ -214,20 +214,51 @@ mod tests {
         // centre. After an area resize, the value at an output pixel centre is the source
         // coordinate it stands for; the scaled K must map the same 3D point there.
         let (w, h) = (60usize, 45usize);
-        let img = Image::from_fn(w, h, 2, |x, y, c| if c == 0 { x as f32 + 0.5 } else { y as f32 + 0.5 });
-        let cam = Camera::look_at(DVec3::new(0.3, -2.0, 0.5), DVec3::ZERO, DVec3::Z, 50.0, w as u32, h as u32);
-        let to = fit_size(w as u32, h as u32, Some(24));
-        assert_eq!(to, (24, 18));
-        let small = resize_area(&img, to.0 as usize, to.1 as usize);
-        let k2 = scale_intrinsics(cam.k, (w as u32, h as u32), to);
-        let cam2 = Camera { k: k2, width: to.0, height: to.1, ..cam.clone() };
-        for (i, j) in [(0usize, 0usize), (5, 7), (23, 17), (12, 9)] {
-            // The 3D point seen at the centre of output pixel (i, j)...
-            let p = cam2.pixel_ray(i as u32, j as u32).at(2.0);
-            let (q, _) = cam.project(p).unwrap();
-            // ...is where the source image's coordinate says it comes from.
-            let got = DVec2::new(small.get(i, j, 0) as f64, small.get(i, j, 1) as f64);
-            assert!((got - q).length() < 1e-3, "pixel ({i},{j}): {got:?} vs {q:?}");
+        let img = Image::from_fn(w, h, 2, |x, y, c| {
+            if c == 0 {
+                x as f32 + 0.5
+            } else {
+                y as f32 + 0.5
+            }
+        });
+        let cam = Camera::look_at(
+            DVec3::new(0.3, -2.0, 0.5),
+            DVec3::ZERO,
+            DVec3::Z,
+            50.0,
+            w as u32,
+            h as u32,
+        );
+        assert_eq!(fit_size(w as u32, h as u32, Some(24)), (24, 18));
+        assert_eq!(fit_size(w as u32, h as u32, Some(100)), (60, 45));
+        // Integer factor 3: exact. Factor 0.4: the box average of pixel-centre samples is off
+        // by at most a fraction of a source pixel (a half-weighted border pixel), no drift.
+        for (max, tol) in [(20u32, 1e-4), (24, 0.08)] {
+            let to = fit_size(w as u32, h as u32, Some(max));
+            let small = resize_area(&img, to.0 as usize, to.1 as usize);
+            let k2 = scale_intrinsics(cam.k, (w as u32, h as u32), to);
+            let cam2 = Camera {
+                k: k2,
+                width: to.0,
+                height: to.1,
+                ..cam.clone()
+            };
+            for (i, j) in [
+                (0usize, 0usize),
+                (5, 7),
+                (to.0 as usize - 1, to.1 as usize - 1),
+                (12, 9),
+            ] {
+                // The 3D point seen at the centre of output pixel (i, j)...
+                let p = cam2.pixel_ray(i as u32, j as u32).at(2.0);
+                let (q, _) = cam.project(p).unwrap();
+                // ...is where the source image's coordinate says it comes from.
+                let got = DVec2::new(small.get(i, j, 0) as f64, small.get(i, j, 1) as f64);
+                assert!(
+                    (got - q).length() < tol,
+                    "{max}: pixel ({i},{j}): {got:?} vs {q:?}"
+                );
+            }
         }
         // Box weights sum to one.
         for ws in box_weights(45, 18) {
@@ -237,17 +268,33 @@ mod tests {
 
     #[test]
     fn undistortion_samples_where_the_distorted_camera_sees_the_point() {
-        let k = DMat3::from_cols(DVec3::new(40.0, 0.0, 0.0), DVec3::new(0.0, 42.0, 0.0), DVec3::new(31.0, 23.5, 1.0));
-        let d = Distortion::OpenCv { k: [-0.2, 0.05, 0.0, 0.0, 0.0, 0.0], p: [0.001, -0.002] };
+        let k = DMat3::from_cols(
+            DVec3::new(40.0, 0.0, 0.0),
+            DVec3::new(0.0, 42.0, 0.0),
+            DVec3::new(31.0, 23.5, 1.0),
+        );
+        let d = Distortion::OpenCv {
+            k: [-0.2, 0.05, 0.0, 0.0, 0.0, 0.0],
+            p: [0.001, -0.002],
+        };
         // A photo whose value is its own continuous coordinate: the undistorted image then holds,
         // at each pixel, the photo coordinate it was sampled from = the distorted projection.
-        let img = Image::from_fn(64, 48, 2, |x, y, c| if c == 0 { x as f32 + 0.5 } else { y as f32 + 0.5 });
+        let img = Image::from_fn(64, 48, 2, |x, y, c| {
+            if c == 0 {
+                x as f32 + 0.5
+            } else {
+                y as f32 + 0.5
+            }
+        });
         let u = undistort(&img, k, &d);
         for (i, j) in [(32usize, 24usize), (10, 10), (50, 40)] {
             let n = k.inverse() * DVec3::new(i as f64 + 0.5, j as f64 + 0.5, 1.0);
             let q = k * d.distort(DVec2::new(n.x, n.y)).extend(1.0);
             let got = DVec2::new(u.get(i, j, 0) as f64, u.get(i, j, 1) as f64);
-            assert!((got - DVec2::new(q.x, q.y)).length() < 1e-3, "{got:?} vs {q:?}");
+            assert!(
+                (got - DVec2::new(q.x, q.y)).length() < 1e-3,
+                "{got:?} vs {q:?}"
+            );
         }
         // The identity models leave the image alone; fisheye and FOV bend towards the centre.
         assert!(Distortion::Radial { k1: 0.0, k2: 0.0 }.is_none());

@@ -29,10 +29,10 @@ pub mod colmap;
 pub mod idr;
 pub mod import;
 pub mod lens;
+mod natural;
 pub mod nerf;
 pub mod normalize;
 pub mod npy;
-mod natural;
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};

@@ -26,7 +26,10 @@ use super::import::{SourceScene, SourceView};
 use super::lens::Distortion;
 
 fn get(frame: &Value, top: &Value, key: &str) -> Option<f64> {
-    frame.get(key).and_then(Value::as_f64).or_else(|| top.get(key).and_then(Value::as_f64))
+    frame
+        .get(key)
+        .and_then(Value::as_f64)
+        .or_else(|| top.get(key).and_then(Value::as_f64))
 }
 
 fn resolve(base: &Path, file_path: &str) -> Option<PathBuf> {
@@ -71,7 +74,10 @@ fn input_files(input: &Path) -> Result<Vec<PathBuf>> {
         .filter(|p| p.is_file())
         .collect();
     if split.is_empty() {
-        bail!("{}: neither a transforms.json file nor a folder holding transforms*.json", input.display());
+        bail!(
+            "{}: neither a transforms.json file nor a folder holding transforms*.json",
+            input.display()
+        );
     }
     Ok(split)
 }
@@ -82,9 +88,13 @@ pub fn source_scene(input: &Path, images_dir: Option<&Path>) -> Result<SourceSce
     let files = input_files(input)?;
     let mut views = Vec::new();
     for file in &files {
-        let text = std::fs::read_to_string(file).map_err(|e| anyhow!("cannot read {}: {e}", file.display()))?;
-        let top: Value = serde_json::from_str(&text).map_err(|e| anyhow!("{}: {e}", file.display()))?;
-        let base = images_dir.map(Path::to_path_buf).unwrap_or_else(|| file.parent().unwrap_or(Path::new(".")).to_path_buf());
+        let text = std::fs::read_to_string(file)
+            .map_err(|e| anyhow!("cannot read {}: {e}", file.display()))?;
+        let top: Value =
+            serde_json::from_str(&text).map_err(|e| anyhow!("{}: {e}", file.display()))?;
+        let base = images_dir
+            .map(Path::to_path_buf)
+            .unwrap_or_else(|| file.parent().unwrap_or(Path::new(".")).to_path_buf());
         let frames = top
             .get("frames")
             .and_then(Value::as_array)
@@ -95,7 +105,12 @@ pub fn source_scene(input: &Path, images_dir: Option<&Path>) -> Result<SourceSce
                 .get("file_path")
                 .and_then(Value::as_str)
                 .ok_or_else(|| ctx("no \"file_path\"".into()))?;
-            let path = resolve(&base, fp).ok_or_else(|| ctx(format!("image \"{fp}\" not found under {} (with or without .png/.jpg/.exr)", base.display())))?;
+            let path = resolve(&base, fp).ok_or_else(|| {
+                ctx(format!(
+                    "image \"{fp}\" not found under {} (with or without .png/.jpg/.exr)",
+                    base.display()
+                ))
+            })?;
             let rows = f
                 .get("transform_matrix")
                 .and_then(Value::as_array)
@@ -104,26 +119,41 @@ pub fn source_scene(input: &Path, images_dir: Option<&Path>) -> Result<SourceSce
             let mut m = [[0.0; 4]; 4];
             m[3] = [0.0, 0.0, 0.0, 1.0];
             for (r, row) in rows.iter().enumerate() {
-                let vals = row.as_array().filter(|v| v.len() == 4).ok_or_else(|| ctx(format!("transform_matrix row {r} must have 4 numbers")))?;
+                let vals = row
+                    .as_array()
+                    .filter(|v| v.len() == 4)
+                    .ok_or_else(|| ctx(format!("transform_matrix row {r} must have 4 numbers")))?;
                 for (c, v) in vals.iter().enumerate() {
-                    m[r][c] = v.as_f64().filter(|x| x.is_finite()).ok_or_else(|| ctx(format!("transform_matrix[{r}][{c}] is not a finite number")))?;
+                    m[r][c] = v.as_f64().filter(|x| x.is_finite()).ok_or_else(|| {
+                        ctx(format!("transform_matrix[{r}][{c}] is not a finite number"))
+                    })?;
                 }
             }
             let c2w = DMat4::from_cols_array_2d(&m).transpose();
             let rot = DMat3::from_mat4(c2w);
-            let ortho = (rot * rot.transpose() - DMat3::IDENTITY).to_cols_array().iter().fold(0.0f64, |a, v| a.max(v.abs()));
+            let ortho = (rot * rot.transpose() - DMat3::IDENTITY)
+                .to_cols_array()
+                .iter()
+                .fold(0.0f64, |a, v| a.max(v.abs()));
             if ortho > 1e-4 || (rot.determinant() - 1.0).abs() > 1e-4 {
-                bail!(ctx(format!("transform_matrix is not a rigid camera-to-world transform (|R Rᵀ − I| = {ortho:.2e}, det {:.4})", rot.determinant())));
+                bail!(ctx(format!(
+                    "transform_matrix is not a rigid camera-to-world transform (|R Rᵀ − I| = {ortho:.2e}, det {:.4})",
+                    rot.determinant()
+                )));
             }
             let (r, t) = opengl_c2w_to_opencv_w2c(c2w);
             let (w, h) = match (get(f, &top, "w"), get(f, &top, "h")) {
                 (Some(w), Some(h)) => (w.round() as u32, h.round() as u32),
                 _ => image::image_dimensions(&path)
-                    .or_else(|_| crate::image::read_image(&path, crate::image::ChannelMode::Rgb).map(|im| (im.width as u32, im.height as u32)))
+                    .or_else(|_| {
+                        crate::image::read_image(&path, crate::image::ChannelMode::Rgb)
+                            .map(|im| (im.width as u32, im.height as u32))
+                    })
                     .map_err(|e| ctx(format!("cannot read the size of {}: {e}", path.display())))?,
             };
             let fl = |fl: &str, angle: &str, size: u32| {
-                get(f, &top, fl).or_else(|| get(f, &top, angle).map(|a| 0.5 * size as f64 / (0.5 * a).tan()))
+                get(f, &top, fl)
+                    .or_else(|| get(f, &top, angle).map(|a| 0.5 * size as f64 / (0.5 * a).tan()))
             };
             let fx = fl("fl_x", "camera_angle_x", w);
             let fy = fl("fl_y", "camera_angle_y", h);
@@ -131,23 +161,58 @@ pub fn source_scene(input: &Path, images_dir: Option<&Path>) -> Result<SourceSce
                 (Some(x), Some(y)) => (x, y),
                 (Some(x), None) => (x, x),
                 (None, Some(y)) => (y, y),
-                (None, None) => bail!(ctx("no focal length: expected fl_x/fl_y or camera_angle_x".into())),
+                (None, None) => bail!(ctx(
+                    "no focal length: expected fl_x/fl_y or camera_angle_x".into()
+                )),
             };
             if !(fx > 0.0 && fy > 0.0 && fx.is_finite() && fy.is_finite()) {
                 bail!(ctx(format!("focal lengths must be positive ({fx}, {fy})")));
             }
             let cx = get(f, &top, "cx").unwrap_or(0.5 * w as f64);
             let cy = get(f, &top, "cy").unwrap_or(0.5 * h as f64);
-            let k = DMat3::from_cols(DVec3::new(fx, 0.0, 0.0), DVec3::new(0.0, fy, 0.0), DVec3::new(cx, cy, 1.0));
+            let k = DMat3::from_cols(
+                DVec3::new(fx, 0.0, 0.0),
+                DVec3::new(0.0, fy, 0.0),
+                DVec3::new(cx, cy, 1.0),
+            );
             let d = |key| get(f, &top, key).unwrap_or(0.0);
-            let distortion = Distortion::OpenCv { k: [d("k1"), d("k2"), d("k3"), 0.0, 0.0, 0.0], p: [d("p1"), d("p2")] };
-            let distortion = if distortion.is_none() { Distortion::None } else { distortion };
-            let name = path.strip_prefix(&base).unwrap_or(&path).to_string_lossy().to_string();
-            views.push(SourceView { name, image: path, camera: Camera { width: w, height: h, k, rotation: r, translation: t }, distortion });
+            let distortion = Distortion::OpenCv {
+                k: [d("k1"), d("k2"), d("k3"), 0.0, 0.0, 0.0],
+                p: [d("p1"), d("p2")],
+            };
+            let distortion = if distortion.is_none() {
+                Distortion::None
+            } else {
+                distortion
+            };
+            let name = path
+                .strip_prefix(&base)
+                .unwrap_or(&path)
+                .to_string_lossy()
+                .to_string();
+            views.push(SourceView {
+                name,
+                image: path,
+                camera: Camera {
+                    width: w,
+                    height: h,
+                    k,
+                    rotation: r,
+                    translation: t,
+                },
+                distortion,
+            });
         }
     }
     Ok(SourceScene {
-        description: format!("NeRF transforms {}", files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>().join(", ")),
+        description: format!(
+            "NeRF transforms {}",
+            files
+                .iter()
+                .map(|f| f.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
         views,
         points: Vec::new(),
         format_sphere: None,

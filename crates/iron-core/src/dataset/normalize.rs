@@ -29,12 +29,19 @@ impl Sphere {
     pub fn parse(s: &str) -> Result<Sphere> {
         let v: Vec<f64> = s
             .split(',')
-            .map(|x| x.trim().parse::<f64>().map_err(|e| anyhow!("`{x}` is not a number ({e})")))
+            .map(|x| {
+                x.trim()
+                    .parse::<f64>()
+                    .map_err(|e| anyhow!("`{x}` is not a number ({e})"))
+            })
             .collect::<Result<_>>()?;
         if v.len() != 4 || v.iter().any(|x| !x.is_finite()) || v[3] <= 0.0 {
             bail!("expected a sphere `cx,cy,cz,r` with four finite numbers and r > 0, got `{s}`");
         }
-        Ok(Sphere { center: DVec3::new(v[0], v[1], v[2]), radius: v[3] })
+        Ok(Sphere {
+            center: DVec3::new(v[0], v[1], v[2]),
+            radius: v[3],
+        })
     }
 }
 
@@ -50,7 +57,10 @@ pub struct Normalization {
 impl Normalization {
     /// Maps `sphere` onto the unit sphere.
     pub fn from_sphere(sphere: &Sphere) -> Normalization {
-        Normalization { center: sphere.center, scale: 1.0 / sphere.radius }
+        Normalization {
+            center: sphere.center,
+            scale: 1.0 / sphere.radius,
+        }
     }
 
     /// Original → normalized.
@@ -79,7 +89,8 @@ impl Normalization {
 
     /// Row-major 4x4 matrix normalized → original.
     pub fn inverse_matrix(&self) -> [f64; 16] {
-        let m = DMat4::from_translation(self.center) * DMat4::from_scale(DVec3::splat(1.0 / self.scale));
+        let m = DMat4::from_translation(self.center)
+            * DMat4::from_scale(DVec3::splat(1.0 / self.scale));
         m.transpose().to_cols_array()
     }
 }
@@ -126,7 +137,10 @@ impl NormalizationFile {
 
     /// The normalization it describes.
     pub fn normalization(&self) -> Normalization {
-        Normalization { center: DVec3::from_array(self.center), scale: self.scale }
+        Normalization {
+            center: DVec3::from_array(self.center),
+            scale: self.scale,
+        }
     }
 
     /// Writes it as pretty JSON.
@@ -139,7 +153,8 @@ impl NormalizationFile {
     /// Reads a `normalization.json` written by [`NormalizationFile::write`].
     pub fn read(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
-        let s = std::fs::read_to_string(path).map_err(|e| anyhow!("cannot read {}: {e}", path.display()))?;
+        let s = std::fs::read_to_string(path)
+            .map_err(|e| anyhow!("cannot read {}: {e}", path.display()))?;
         serde_json::from_str(&s).map_err(|e| anyhow!("{}: {e}", path.display()))
     }
 }
@@ -159,14 +174,23 @@ pub struct SphereOptions {
 
 impl Default for SphereOptions {
     fn default() -> Self {
-        Self { min_track: 3, max_error: 2.0, keep_fraction: 0.99, radius_scale: 1.1 }
+        Self {
+            min_track: 3,
+            max_error: 2.0,
+            keep_fraction: 0.99,
+            radius_scale: 1.1,
+        }
     }
 }
 
 fn median(v: &mut [f64]) -> f64 {
     v.sort_by(f64::total_cmp);
     let n = v.len();
-    if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
 }
 
 fn quantile_sorted(v: &[f64], q: f64) -> f64 {
@@ -182,7 +206,10 @@ fn quantile_sorted(v: &[f64], q: f64) -> f64 {
 /// `median distance + 6 · 1.4826 · MAD` from it; re-centre on the middle of the bounding box
 /// of the survivors' 1st..99th percentiles per axis; the radius is the `keep_fraction`
 /// quantile of the survivors' distances from that centre, times `radius_scale`.
-pub fn robust_sphere(points: &[(DVec3, usize, f64)], o: &SphereOptions) -> Result<(Sphere, String)> {
+pub fn robust_sphere(
+    points: &[(DVec3, usize, f64)],
+    o: &SphereOptions,
+) -> Result<(Sphere, String)> {
     if points.is_empty() {
         bail!("no sparse points to bound the object; pass --sphere cx,cy,cz,r");
     }
@@ -192,9 +219,15 @@ pub fn robust_sphere(points: &[(DVec3, usize, f64)], o: &SphereOptions) -> Resul
         .map(|p| p.0)
         .collect();
     let (pts, filter_note) = if good.len() >= 20 {
-        (good, format!("track >= {} and error <= {} px", o.min_track, o.max_error))
+        (
+            good,
+            format!("track >= {} and error <= {} px", o.min_track, o.max_error),
+        )
     } else {
-        (points.iter().map(|p| p.0).collect(), "all points (too few passed the track/error filter)".to_string())
+        (
+            points.iter().map(|p| p.0).collect(),
+            "all points (too few passed the track/error filter)".to_string(),
+        )
     };
     let med = |f: fn(&DVec3) -> f64| median(&mut pts.iter().map(f).collect::<Vec<_>>());
     let c0 = DVec3::new(med(|p| p.x), med(|p| p.y), med(|p| p.z));
@@ -202,7 +235,12 @@ pub fn robust_sphere(points: &[(DVec3, usize, f64)], o: &SphereOptions) -> Resul
     let md = median(&mut d.clone());
     let mad = median(&mut d.iter().map(|x| (x - md).abs()).collect::<Vec<_>>());
     let cut = md + 6.0 * 1.4826 * mad.max(1e-12 * md.max(1.0));
-    let inl: Vec<DVec3> = pts.iter().zip(d.drain(..)).filter(|(_, di)| *di <= cut).map(|(p, _)| *p).collect();
+    let inl: Vec<DVec3> = pts
+        .iter()
+        .zip(d.drain(..))
+        .filter(|(_, di)| *di <= cut)
+        .map(|(p, _)| *p)
+        .collect();
     let axis = |f: fn(&DVec3) -> f64| {
         let mut v: Vec<f64> = inl.iter().map(f).collect();
         v.sort_by(f64::total_cmp);
@@ -224,7 +262,13 @@ pub fn robust_sphere(points: &[(DVec3, usize, f64)], o: &SphereOptions) -> Resul
         o.keep_fraction * 100.0,
         o.radius_scale
     );
-    Ok((Sphere { center: c, radius: r }, note))
+    Ok((
+        Sphere {
+            center: c,
+            radius: r,
+        },
+        note,
+    ))
 }
 
 /// A sphere from the cameras alone (no sparse points): centred at the point closest, in least
@@ -245,7 +289,9 @@ pub fn sphere_from_cameras(cams: &[Camera], radius_scale: f64) -> Result<(Sphere
         b += m * cam.center();
     }
     if a.determinant().abs() < 1e-9 * cams.len() as f64 {
-        bail!("the optical axes are (nearly) parallel, they do not meet at an object; pass --sphere");
+        bail!(
+            "the optical axes are (nearly) parallel, they do not meet at an object; pass --sphere"
+        );
     }
     let c = a.inverse() * b;
     let mut r = f64::INFINITY;
@@ -256,8 +302,14 @@ pub fn sphere_from_cameras(cams: &[Camera], radius_scale: f64) -> Result<(Sphere
         bail!("the point where the optical axes meet is not seen by every camera; pass --sphere");
     }
     Ok((
-        Sphere { center: c, radius: r * radius_scale },
-        format!("cameras: centre where the optical axes meet, radius of the largest sphere all {} cameras see x {radius_scale}", cams.len()),
+        Sphere {
+            center: c,
+            radius: r * radius_scale,
+        },
+        format!(
+            "cameras: centre where the optical axes meet, radius of the largest sphere all {} cameras see x {radius_scale}",
+            cams.len()
+        ),
     ))
 }
 
@@ -267,7 +319,12 @@ pub fn frustum_inradius(cam: &Camera, p: DVec3) -> f64 {
     let (w, h) = (cam.width as f64, cam.height as f64);
     let o = cam.center();
     let corner = |u: f64, v: f64| cam.ray(u, v).dir;
-    let cs = [corner(0.0, 0.0), corner(w, 0.0), corner(w, h), corner(0.0, h)];
+    let cs = [
+        corner(0.0, 0.0),
+        corner(w, 0.0),
+        corner(w, h),
+        corner(0.0, h),
+    ];
     let inside = cam.forward();
     let mut r = f64::INFINITY;
     for i in 0..4 {
@@ -286,8 +343,18 @@ mod tests {
 
     #[test]
     fn camera_normalization_keeps_projections() {
-        let cam = Camera::look_at(DVec3::new(3.0, 1.0, 7.0), DVec3::new(1.0, 2.0, 3.0), DVec3::Y, 45.0, 64, 48);
-        let n = Normalization::from_sphere(&Sphere { center: DVec3::new(1.0, 2.0, 3.0), radius: 2.5 });
+        let cam = Camera::look_at(
+            DVec3::new(3.0, 1.0, 7.0),
+            DVec3::new(1.0, 2.0, 3.0),
+            DVec3::Y,
+            45.0,
+            64,
+            48,
+        );
+        let n = Normalization::from_sphere(&Sphere {
+            center: DVec3::new(1.0, 2.0, 3.0),
+            radius: 2.5,
+        });
         let cn = n.apply_camera(&cam);
         let p = DVec3::new(1.5, 2.2, 2.7);
         let (a, _) = cam.project(p).unwrap();
@@ -298,7 +365,12 @@ mod tests {
         let m = DMat4::from_cols_array(&n.matrix()).transpose();
         assert!((m.transform_point3(p) - n.apply(p)).length() < 1e-12);
         let mi = DMat4::from_cols_array(&n.inverse_matrix()).transpose();
-        assert!((mi * m - DMat4::IDENTITY).to_cols_array().iter().all(|v| v.abs() < 1e-12));
+        assert!(
+            (mi * m - DMat4::IDENTITY)
+                .to_cols_array()
+                .iter()
+                .all(|v| v.abs() < 1e-12)
+        );
     }
 
     #[test]
@@ -306,11 +378,24 @@ mod tests {
         let target = DVec3::new(0.5, -1.0, 2.0);
         let cams: Vec<Camera> = [DVec3::X, DVec3::Y, DVec3::Z, -DVec3::X]
             .iter()
-            .map(|d| Camera::look_at(target + *d * 4.0, target, DVec3::new(0.3, 1.0, 0.2), 40.0, 64, 64))
+            .map(|d| {
+                Camera::look_at(
+                    target + *d * 4.0,
+                    target,
+                    DVec3::new(0.3, 1.0, 0.2),
+                    40.0,
+                    64,
+                    64,
+                )
+            })
             .collect();
         let (s, _) = sphere_from_cameras(&cams, 1.0).unwrap();
         assert!((s.center - target).length() < 1e-9);
-        assert!((s.radius - 4.0 * 20f64.to_radians().sin()).abs() < 1e-6, "{}", s.radius);
+        assert!(
+            (s.radius - 4.0 * 20f64.to_radians().sin()).abs() < 1e-6,
+            "{}",
+            s.radius
+        );
         assert!(Sphere::parse("1,2,3,0.5").is_ok());
         assert!(Sphere::parse("1,2,3").is_err());
         assert!(Sphere::parse("1,2,3,-1").is_err());

@@ -37,14 +37,18 @@ pub fn parse_npy(bytes: &[u8], what: &str) -> Result<NpyArray> {
             if bytes.len() < 12 {
                 bail!("{what}: truncated .npy header");
             }
-            (u32::from_le_bytes(bytes[8..12].try_into().expect("4 bytes")) as usize, 12)
+            (
+                u32::from_le_bytes(bytes[8..12].try_into().expect("4 bytes")) as usize,
+                12,
+            )
         }
         v => bail!("{what}: unsupported .npy version {v}"),
     };
     let header = bytes
         .get(start..start + hlen)
         .ok_or_else(|| anyhow!("{what}: truncated .npy header"))?;
-    let header = std::str::from_utf8(header).map_err(|_| anyhow!("{what}: .npy header is not text"))?;
+    let header =
+        std::str::from_utf8(header).map_err(|_| anyhow!("{what}: .npy header is not text"))?;
     let descr = header_value(header, "descr")
         .and_then(|s| s.strip_prefix('\''))
         .and_then(|s| s.split('\'').next())
@@ -60,19 +64,32 @@ pub fn parse_npy(bytes: &[u8], what: &str) -> Result<NpyArray> {
         .split(',')
         .map(str::trim)
         .filter(|s| !s.is_empty())
-        .map(|s| s.parse::<usize>().map_err(|e| anyhow!("{what}: bad shape ({shape_s}): {e}")))
+        .map(|s| {
+            s.parse::<usize>()
+                .map_err(|e| anyhow!("{what}: bad shape ({shape_s}): {e}"))
+        })
         .collect::<Result<Vec<_>>>()?;
     let n: usize = shape.iter().product();
     let (size, conv): (usize, fn(&[u8]) -> f64) = match descr {
         "<f8" => (8, |b| f64::from_le_bytes(b.try_into().expect("8 bytes"))),
-        "<f4" => (4, |b| f32::from_le_bytes(b.try_into().expect("4 bytes")) as f64),
-        "<i8" => (8, |b| i64::from_le_bytes(b.try_into().expect("8 bytes")) as f64),
-        "<i4" => (4, |b| i32::from_le_bytes(b.try_into().expect("4 bytes")) as f64),
+        "<f4" => (4, |b| {
+            f32::from_le_bytes(b.try_into().expect("4 bytes")) as f64
+        }),
+        "<i8" => (8, |b| {
+            i64::from_le_bytes(b.try_into().expect("8 bytes")) as f64
+        }),
+        "<i4" => (4, |b| {
+            i32::from_le_bytes(b.try_into().expect("4 bytes")) as f64
+        }),
         d => bail!("{what}: unsupported dtype '{d}' (expected little-endian float64/float32)"),
     };
     let body = &bytes[start + hlen..];
     if body.len() < n * size {
-        bail!("{what}: {} data bytes for shape {shape:?} of '{descr}', need {}", body.len(), n * size);
+        bail!(
+            "{what}: {} data bytes for shape {shape:?} of '{descr}', need {}",
+            body.len(),
+            n * size
+        );
     }
     let mut data: Vec<f64> = body[..n * size].chunks_exact(size).map(conv).collect();
     if fortran && shape.len() == 2 {
@@ -88,7 +105,14 @@ pub fn parse_npy(bytes: &[u8], what: &str) -> Result<NpyArray> {
 pub fn format_npy(a: &NpyArray) -> Vec<u8> {
     let shape = match a.shape.len() {
         1 => format!("({},)", a.shape[0]),
-        _ => format!("({})", a.shape.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(", ")),
+        _ => format!(
+            "({})",
+            a.shape
+                .iter()
+                .map(|s| s.to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
     };
     let mut h = format!("{{'descr': '<f8', 'fortran_order': False, 'shape': {shape}, }}");
     while (10 + h.len() + 1) % 64 != 0 {
@@ -107,32 +131,47 @@ pub fn format_npy(a: &NpyArray) -> Vec<u8> {
 /// Reads every array of an `.npz` archive; keys are the member names without `.npy`.
 pub fn read_npz(path: impl AsRef<Path>) -> Result<BTreeMap<String, NpyArray>> {
     let path = path.as_ref();
-    let f = std::fs::File::open(path).map_err(|e| anyhow!("cannot open {}: {e}", path.display()))?;
-    let mut z = zip::ZipArchive::new(f).map_err(|e| anyhow!("{}: not an .npz (zip) archive: {e}", path.display()))?;
+    let f =
+        std::fs::File::open(path).map_err(|e| anyhow!("cannot open {}: {e}", path.display()))?;
+    let mut z = zip::ZipArchive::new(f)
+        .map_err(|e| anyhow!("{}: not an .npz (zip) archive: {e}", path.display()))?;
     let mut out = BTreeMap::new();
     for i in 0..z.len() {
-        let mut file = z.by_index(i).map_err(|e| anyhow!("{}: member {i}: {e}", path.display()))?;
+        let mut file = z
+            .by_index(i)
+            .map_err(|e| anyhow!("{}: member {i}: {e}", path.display()))?;
         let name = file
             .name()
             .map_err(|e| anyhow!("{}: member {i}: {e}", path.display()))?
             .to_string();
         let mut bytes = Vec::new();
-        file.read_to_end(&mut bytes).map_err(|e| anyhow!("{}: cannot read {name}: {e}", path.display()))?;
+        file.read_to_end(&mut bytes)
+            .map_err(|e| anyhow!("{}: cannot read {name}: {e}", path.display()))?;
         let key = name.strip_suffix(".npy").unwrap_or(&name).to_string();
-        out.insert(key, parse_npy(&bytes, &format!("{}: {name}", path.display()))?);
+        out.insert(
+            key,
+            parse_npy(&bytes, &format!("{}: {name}", path.display()))?,
+        );
     }
     Ok(out)
 }
 
 /// Writes an `.npz` archive (stored, like `np.savez`) of float64 arrays.
-pub fn write_npz<'a>(path: impl AsRef<Path>, arrays: impl IntoIterator<Item = (&'a str, &'a NpyArray)>) -> Result<()> {
+pub fn write_npz<'a>(
+    path: impl AsRef<Path>,
+    arrays: impl IntoIterator<Item = (&'a str, &'a NpyArray)>,
+) -> Result<()> {
     let path = path.as_ref();
-    let f = std::fs::File::create(path).map_err(|e| anyhow!("cannot create {}: {e}", path.display()))?;
+    let f = std::fs::File::create(path)
+        .map_err(|e| anyhow!("cannot create {}: {e}", path.display()))?;
     let mut z = zip::ZipWriter::new(f);
-    let opts = zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
+    let opts =
+        zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
     for (k, a) in arrays {
-        z.start_file(format!("{k}.npy"), opts).map_err(|e| anyhow!("{}: {e}", path.display()))?;
-        z.write_all(&format_npy(a)).map_err(|e| anyhow!("{}: {e}", path.display()))?;
+        z.start_file(format!("{k}.npy"), opts)
+            .map_err(|e| anyhow!("{}: {e}", path.display()))?;
+        z.write_all(&format_npy(a))
+            .map_err(|e| anyhow!("{}: {e}", path.display()))?;
     }
     z.finish().map_err(|e| anyhow!("{}: {e}", path.display()))?;
     Ok(())
@@ -144,7 +183,10 @@ mod tests {
 
     #[test]
     fn npy_round_trip_and_fortran_order() {
-        let a = NpyArray { shape: vec![2, 3], data: vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.5] };
+        let a = NpyArray {
+            shape: vec![2, 3],
+            data: vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.5],
+        };
         let b = format_npy(&a);
         assert_eq!((b.len() - a.data.len() * 8) % 64, 0);
         assert_eq!(parse_npy(&b, "t").unwrap(), a);
@@ -158,6 +200,11 @@ mod tests {
             f.extend(v.to_le_bytes());
         }
         assert_eq!(parse_npy(&f, "t").unwrap(), a);
-        assert!(parse_npy(b"garbage...", "t").unwrap_err().to_string().contains("magic"));
+        assert!(
+            parse_npy(b"garbage...", "t")
+                .unwrap_err()
+                .to_string()
+                .contains("magic")
+        );
     }
 }

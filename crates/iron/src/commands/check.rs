@@ -22,27 +22,63 @@ fn stats(v: &mut [f64]) -> String {
         return "-".into();
     }
     v.sort_by(f64::total_cmp);
-    format!("min {:.4}, median {:.4}, max {:.4}", v[0], v[v.len() / 2], v[v.len() - 1])
+    format!(
+        "min {:.4}, median {:.4}, max {:.4}",
+        v[0],
+        v[v.len() / 2],
+        v[v.len() - 1]
+    )
 }
 
 /// Prints the report, writes the picture, exits non-zero (an error) when the dataset cannot work.
 pub fn run(args: &CheckArgs) -> Result<()> {
     let rep = check_dataset(&args.data)?;
     let count = |s: &str| rep.views.iter().filter(|v| v.split == s).count();
-    println!("{}: {} train, {} test views", args.data.display(), count("train"), count("test"));
-    let sizes: std::collections::BTreeSet<(u32, u32)> = rep.views.iter().map(|v| (v.camera.width, v.camera.height)).collect();
-    println!("  image sizes: {}", sizes.iter().map(|(w, h)| format!("{w}x{h}")).collect::<Vec<_>>().join(", "));
+    println!(
+        "{}: {} train, {} test views",
+        args.data.display(),
+        count("train"),
+        count("test")
+    );
+    let sizes: std::collections::BTreeSet<(u32, u32)> = rep
+        .views
+        .iter()
+        .map(|v| (v.camera.width, v.camera.height))
+        .collect();
+    println!(
+        "  image sizes: {}",
+        sizes
+            .iter()
+            .map(|(w, h)| format!("{w}x{h}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
     let col = |f: &dyn Fn(&iron_core::dataset::check::ViewCheck) -> Option<f64>| -> String {
         stats(&mut rep.views.iter().filter_map(f).collect::<Vec<_>>())
     };
     println!("  fx: {}", col(&|v| Some(v.camera.k.x_axis.x)));
     println!("  fy: {}", col(&|v| Some(v.camera.k.y_axis.y)));
-    println!("  cx/width: {}", col(&|v| Some(v.camera.k.z_axis.x / v.camera.width as f64)));
-    println!("  cy/height: {}", col(&|v| Some(v.camera.k.z_axis.y / v.camera.height as f64)));
+    println!(
+        "  cx/width: {}",
+        col(&|v| Some(v.camera.k.z_axis.x / v.camera.width as f64))
+    );
+    println!(
+        "  cy/height: {}",
+        col(&|v| Some(v.camera.k.z_axis.y / v.camera.height as f64))
+    );
     println!("  camera distance: {}", col(&|v| Some(v.distance)));
-    println!("  sphere coverage of the image: {}", col(&|v| Some(v.coverage)));
-    println!("  median brightness in the sphere (linear): {}", col(&|v| v.median));
-    println!("  ... times distance² (flash falloff removed): {}", col(&|v| v.exposure));
+    println!(
+        "  sphere coverage of the image: {}",
+        col(&|v| Some(v.coverage))
+    );
+    println!(
+        "  median brightness in the sphere (linear): {}",
+        col(&|v| v.median)
+    );
+    println!(
+        "  ... times distance² (flash falloff removed): {}",
+        col(&|v| v.exposure)
+    );
     println!("  saturated fraction: {}", col(&|v| Some(v.saturated)));
     let vis = |x: Visibility| rep.views.iter().filter(|v| v.visibility == x).count();
     println!(
@@ -68,9 +104,15 @@ pub fn run(args: &CheckArgs) -> Result<()> {
             );
         }
     }
-    let pic = args.picture.clone().unwrap_or_else(|| args.data.join("check_cameras.png"));
+    let pic = args
+        .picture
+        .clone()
+        .unwrap_or_else(|| args.data.join("check_cameras.png"));
     match draw_frusta(&rep, &pic) {
-        Ok(()) => println!("  camera picture: {} (left: from above, right: from the side; blue train, orange test, red broken)", pic.display()),
+        Ok(()) => println!(
+            "  camera picture: {} (left: from above, right: from the side; blue train, orange test, red broken)",
+            pic.display()
+        ),
         Err(e) => println!("  (no camera picture: {e:#})"),
     }
     for w in &rep.warnings {
@@ -80,7 +122,11 @@ pub fn run(args: &CheckArgs) -> Result<()> {
         println!("ERROR: {e}");
     }
     if !rep.ok() {
-        bail!("{}: {} problem(s) make this dataset unusable (see ERROR lines above)", args.data.display(), rep.errors.len());
+        bail!(
+            "{}: {} problem(s) make this dataset unusable (see ERROR lines above)",
+            args.data.display(),
+            rep.errors.len()
+        );
     }
     println!("ok: the dataset looks usable");
     Ok(())

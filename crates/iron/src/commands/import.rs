@@ -1,7 +1,7 @@
 //! `iron import colmap|idr|nerf`: cameras from other tools into an IRON dataset.
 
 use anyhow::Result;
-use iron_core::dataset::import::{ImportOptions, SphereChoice, SourceScene, write_import};
+use iron_core::dataset::import::{ImportOptions, SourceScene, SphereChoice, write_import};
 use iron_core::dataset::normalize::{Sphere, SphereOptions};
 use iron_core::dataset::{colmap, idr, nerf};
 use std::path::PathBuf;
@@ -88,7 +88,11 @@ fn parse_sphere(s: &str) -> Result<Sphere, String> {
 /// Reads the input, normalizes, writes the dataset and prints what it did.
 pub fn run(args: &ImportArgs) -> Result<()> {
     let (scene, o): (SourceScene, &OutputArgs) = match &args.source {
-        Source::Colmap { sparse_dir, images, out } => (colmap::source_scene(sparse_dir, images)?, out),
+        Source::Colmap {
+            sparse_dir,
+            images,
+            out,
+        } => (colmap::source_scene(sparse_dir, images)?, out),
         Source::Idr { input, images, out } => (idr::source_scene(input, images.as_deref())?, out),
         Source::Nerf { input, images, out } => (nerf::source_scene(input, images.as_deref())?, out),
     };
