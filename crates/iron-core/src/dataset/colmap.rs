@@ -479,7 +479,7 @@ pub fn parse_images_txt(text: &str, file: &Path) -> Result<Vec<ColmapImage>> {
         let mut points2d = Vec::new();
         if let Some((j, pl)) = lines.next() {
             let toks: Vec<&str> = pl.split_whitespace().collect();
-            if toks.len() % 3 != 0 {
+            if !toks.len().is_multiple_of(3) {
                 bail!(
                     "{}:{}: the POINTS2D line of image {id} has {} values, not a multiple of 3 \
                      (X Y POINT3D_ID); each image takes two lines",
@@ -534,7 +534,7 @@ pub fn parse_points_txt(text: &str, file: &Path) -> Result<Vec<ColmapPoint>> {
         }
         let error: f64 = num(t.next(), "ERROR", file, ln)?;
         let rest: Vec<&str> = t.collect();
-        if rest.len() % 2 != 0 {
+        if !rest.len().is_multiple_of(2) {
             bail!(
                 "{}:{ln}: the track of point {id} has {} values, expected (IMAGE_ID, POINT2D_IDX) pairs",
                 file.display(),

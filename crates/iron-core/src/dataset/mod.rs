@@ -22,6 +22,13 @@
 //! print. The library never prints. Errors carry context: print them with `{:#}` (anyhow's
 //! alternate format) to get the whole chain, e.g. `train/cam_dict_norm.json: camera "3.png":
 //! W2C is not rigid: ...`.
+//!
+//! **Importing** other tools' cameras: [`colmap`] (sparse models, text and binary), [`idr`]
+//! (NeuS/IDR `cameras_sphere.npz`, through the small [`npy`] reader), [`nerf`]
+//! (`transforms.json`, OpenGL axes) each produce an [`import::SourceScene`];
+//! [`import::write_import`] normalizes it into the unit sphere ([`normalize`]), undistorts and
+//! downscales the photos ([`lens`]) and writes this layout plus `normalization.json`.
+//! [`check`] reports whether a dataset can work before training.
 
 mod cam_dict;
 pub mod check;
