@@ -48,8 +48,8 @@ pub struct ViewCheck {
     pub visibility: Visibility,
     /// Fraction of pixel centres whose ray hits the unit sphere.
     pub coverage: f64,
-    /// Median linear luminance of the pixels inside the sphere's footprint (None without image
-    /// or footprint).
+    /// Median linear luminance of the lit pixels (luminance > 1e-3: the dark room's background
+    /// is black) inside the sphere's footprint (None without image or such pixels).
     pub median: Option<f64>,
     /// `median · distance²`, the flash-falloff-corrected brightness.
     pub exposure: Option<f64>,
@@ -148,6 +148,8 @@ fn check_view(
                         let p = img.pixel(x, y);
                         0.2126 * p[0] as f64 + 0.7152 * p[1] as f64 + 0.0722 * p[2] as f64
                     })
+                    // The dark room's background is black: the object is what the flash lit.
+                    .filter(|&l| l > 1e-3)
                     .collect();
                 if !lum.is_empty() {
                     lum.sort_by(f64::total_cmp);
@@ -234,12 +236,6 @@ pub fn check_dataset(root: impl AsRef<Path>) -> Result<CheckReport> {
                 v.coverage * 100.0
             ));
         }
-        if v.saturated > 0.02 {
-            rep.warnings.push(format!(
-                "{id}: {:.1}% of the pixels are saturated (lower the exposure)",
-                v.saturated * 100.0
-            ));
-        }
     }
     let partial: Vec<String> = rep
         .views
@@ -258,6 +254,19 @@ pub fn check_dataset(root: impl AsRef<Path>) -> Result<CheckReport> {
                 .cloned()
                 .collect::<Vec<_>>()
                 .join(", ")
+        ));
+    }
+    let sat: Vec<String> = rep
+        .views
+        .iter()
+        .filter(|v| v.saturated > 0.02)
+        .map(|v| format!("{}/{} ({:.1}%)", v.split, v.name, v.saturated * 100.0))
+        .collect();
+    if !sat.is_empty() {
+        rep.warnings.push(format!(
+            "{} view(s) have more than 2% saturated pixels (lower the exposure or the flash): {}",
+            sat.len(),
+            sat.iter().take(8).cloned().collect::<Vec<_>>().join(", ")
         ));
     }
     let mut ex: Vec<f64> = rep
