@@ -22,9 +22,24 @@
 //! print. The library never prints. Errors carry context: print them with `{:#}` (anyhow's
 //! alternate format) to get the whole chain, e.g. `train/cam_dict_norm.json: camera "3.png":
 //! W2C is not rigid: ...`.
+//!
+//! **Importing** other tools' cameras: [`colmap`] (sparse models, text and binary), [`idr`]
+//! (NeuS/IDR `cameras_sphere.npz`, through the small [`npy`] reader), [`nerf`]
+//! (`transforms.json`, OpenGL axes) each produce an [`import::SourceScene`];
+//! [`import::write_import`] normalizes it into the unit sphere ([`normalize`]), undistorts and
+//! downscales the photos ([`lens`]) and writes this layout plus `normalization.json`.
+//! [`check`] reports whether a dataset can work before training.
 
 mod cam_dict;
+pub mod check;
+pub mod colmap;
+pub mod idr;
+pub mod import;
+pub mod lens;
 mod natural;
+pub mod nerf;
+pub mod normalize;
+pub mod npy;
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
