@@ -134,14 +134,14 @@ impl SyntheticScene for Blob {
     fn material(&self, p: DVec3) -> Material {
         let band = 0.5 + 0.5 * (7.0 * (p.x + 0.6 * p.y) + 2.0 * (3.0 * p.z).sin()).sin();
         let base = mix3(
-            [0.75, 0.3, 0.12],
-            [0.15, 0.4, 0.7],
+            [0.45, 0.18, 0.08],
+            [0.09, 0.24, 0.42],
             smoothstep(0.2, 0.8, band),
         );
         let spot_pos = DVec3::new((9.0 * p.x).sin(), (9.0 * p.y).sin(), (9.0 * p.z).sin());
         let spots = smoothstep(0.75, 0.95, spot_pos.x * spot_pos.y * spot_pos.z + 0.5);
         Material {
-            diffuse: mix3(base, [0.9, 0.85, 0.3], spots),
+            diffuse: mix3(base, [0.52, 0.49, 0.16], spots),
             specular: [0.6; 3],
             roughness: 0.25,
         }
@@ -200,7 +200,7 @@ impl SyntheticScene for Frame {
             // Shiny bars whose colour shifts with height.
             let t = smoothstep(-0.3, 0.5, p.y);
             Material {
-                diffuse: mix3([0.7, 0.12, 0.1], [0.85, 0.65, 0.15], t),
+                diffuse: mix3([0.45, 0.08, 0.06], [0.55, 0.42, 0.1], t),
                 specular: [0.9; 3],
                 roughness: 0.08,
             }
@@ -209,7 +209,7 @@ impl SyntheticScene for Frame {
             let cell = DVec2::new(p.x, p.z) * 5.0;
             let check = ((cell.x.floor() + cell.y.floor()) as i64).rem_euclid(2) as f64;
             Material {
-                diffuse: mix3([0.2, 0.22, 0.25], [0.8, 0.8, 0.75], check),
+                diffuse: mix3([0.12, 0.13, 0.15], [0.5, 0.5, 0.47], check),
                 specular: [0.3 + 0.3 * check; 3],
                 roughness: 0.45,
             }
