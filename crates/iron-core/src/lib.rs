@@ -9,6 +9,7 @@
 pub mod brdf;
 pub mod camera;
 pub mod dataset;
+pub mod export;
 pub mod geometry;
 pub mod image;
 pub mod metrics;
