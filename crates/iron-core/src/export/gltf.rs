@@ -33,7 +33,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 fn align4(buf: &mut Vec<u8>, fill: u8) {
-    while buf.len() % 4 != 0 {
+    while !buf.len().is_multiple_of(4) {
         buf.push(fill);
     }
 }

@@ -59,8 +59,8 @@ pub const ASSET_FORMAT: &str = "iron-asset";
 /// `version` of `asset.json` this code writes and reads.
 pub const ASSET_VERSION: u32 = 1;
 
-/// Options of [`export_asset`].
-#[derive(Clone, Debug, PartialEq)]
+/// Options of [`export_asset`] (defaults: IRON's 512 samples and 2048² textures).
+#[derive(Clone, Debug, Default, PartialEq)]
 pub struct ExportOptions {
     pub extract: ExtractOptions,
     /// Texture size and dilation; the unwrapper packs for `bake.size`.
@@ -70,17 +70,6 @@ pub struct ExportOptions {
     pub unwrap: UnwrapOptions,
     /// Replace an existing ASSET folder (only one with our `asset.json`, never another folder).
     pub force: bool,
-}
-
-impl Default for ExportOptions {
-    fn default() -> Self {
-        Self {
-            extract: ExtractOptions::default(),
-            bake: BakeOptions::default(),
-            unwrap: UnwrapOptions::default(),
-            force: false,
-        }
-    }
 }
 
 /// The manifest `asset.json`: marks a folder as an iron ASSET and says what is in it.
