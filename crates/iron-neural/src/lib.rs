@@ -2,7 +2,7 @@
 //! the SDF network with its exact, differentiable spatial gradient ∇ₓS, the radiance / diffuse
 //! albedo network, the specular-albedo and roughness heads, the NeRF++ background field, the
 //! NeuS variance and the point-light intensity (METHOD.md §2); the ray samplers and the NeuS
-//! volume renderer of stage 1 (§3).
+//! volume renderer of stage 1 (§3) and its trainer ([`stage1`]).
 //!
 //! Conventions used throughout the crate:
 //! - Batches are rows: points are `[N, 3]` tensors, every per-point output is `[N, C]`.
@@ -28,6 +28,7 @@ pub mod pixel_sampler;
 pub mod renderers;
 pub mod samplers;
 pub mod schedule;
+pub mod stage1;
 
 pub use encodings::PositionalEncoding;
 pub use fields::background::{BackgroundConfig, BackgroundNetwork};

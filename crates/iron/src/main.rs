@@ -28,6 +28,10 @@ enum Command {
     Synth(commands::synth::SynthArgs),
     /// Compute the Chamfer L1 distance between two meshes (IRON's protocol).
     Chamfer(commands::chamfer::ChamferArgs),
+    /// Train on a dataset (stage 1: NeuS volume rendering of the SDF) into a run folder.
+    Train(commands::train::TrainArgs),
+    /// Time the training loops (seconds per iteration, peak memory).
+    Bench(commands::bench::BenchArgs),
 }
 
 /// Sets flush-to-zero and denormals-are-zero for this thread's SSE unit: the SDF network's
@@ -44,7 +48,33 @@ fn set_flush_to_zero() {
     }
 }
 
+// mimalloc's `mi_option_set` (linked through the `mimalloc` crate; declared here because the
+// crate exposes it only with a feature that needs another dependency).
+unsafe extern "C" {
+    fn mi_option_set(option: i32, value: std::ffi::c_long);
+}
+/// `mi_option_purge_delay` in mimalloc.h (v2 and v3): -1 never returns freed pages to the OS.
+const MI_OPTION_PURGE_DELAY: i32 = 15;
+
+/// Runtime settings measured to matter on small shared CPUs (ARCHITECTURE.md, issue 3):
+/// - mimalloc keeps freed memory (by default it purges after 10 ms, and the per-op tensors of a
+///   training step then cost a third of the time in page faults: `clear_page_erms`);
+/// - candle's element-wise ops run on the calling thread unless `CANDLE_NUM_THREADS` says
+///   otherwise: its spinning barrier pool cost 10-15% of a stage-1 step waiting for workers on
+///   2 busy cores, while matrix products keep both cores through rayon.
+fn tune_runtime() {
+    // SAFETY: called first thing in `main`, before any other thread exists; mi_option_set only
+    // stores an integer option.
+    unsafe {
+        mi_option_set(MI_OPTION_PURGE_DELAY, -1);
+        if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+            std::env::set_var("CANDLE_NUM_THREADS", "1");
+        }
+    }
+}
+
 fn main() {
+    tune_runtime();
     set_flush_to_zero();
     let _ = rayon::ThreadPoolBuilder::new()
         .start_handler(|_| set_flush_to_zero())
@@ -54,6 +84,8 @@ fn main() {
         Command::Demo(a) => commands::demo::run(a),
         Command::Synth(a) => commands::synth::run(a).map(|_| ()),
         Command::Chamfer(a) => commands::chamfer::run(a),
+        Command::Train(a) => commands::train::run(a),
+        Command::Bench(a) => commands::bench::run(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -22,6 +22,7 @@ use crate::params::{NamedVar, Parameters};
 
 /// Shape of the background field; every field is a config key.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct BackgroundConfig {
     /// Frequencies of γ of the 4 inverted-sphere coordinates (10).
     pub pos_freqs: usize,

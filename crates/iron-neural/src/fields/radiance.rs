@@ -23,6 +23,7 @@ use crate::params::{NamedVar, Parameters};
 
 /// Shape of the radiance / diffuse-albedo network; every field is a config key.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct RadianceConfig {
     /// Frequencies of γ(x) (10).
     pub pos_freqs: usize,

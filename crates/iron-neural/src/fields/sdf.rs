@@ -20,6 +20,7 @@ use crate::params::{NamedVar, Parameters};
 
 /// Shape and initialization of the SDF network; every field is a config key.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct SdfConfig {
     /// Frequencies L of the positional encoding γ_L(x) (6).
     pub n_freqs: usize,

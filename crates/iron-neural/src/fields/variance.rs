@@ -8,6 +8,7 @@ use crate::params::{NamedVar, ParamKind, Parameters, var_from_host};
 
 /// Initial value and scale of the variance parameter; config keys.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct VarianceConfig {
     /// Initial v (0.3).
     pub init: f64,

@@ -1,6 +1,8 @@
 //! One module per subcommand: its clap arguments and its `run`.
 
+pub mod bench;
 pub mod chamfer;
 pub mod demo;
 pub mod progress;
 pub mod synth;
+pub mod train;

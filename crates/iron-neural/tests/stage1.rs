@@ -1,0 +1,305 @@
+//! Stage 1: presets, config overrides, the run folder, bit-exact resume, non-finite losses.
+
+use std::path::Path;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use iron_core::dataset::{IronDataset, Split, View};
+use iron_core::synth::{CameraRig, GroundTruth, Layout, scene_by_name};
+use iron_neural::checkpoint::{Checkpoint, latest_checkpoint};
+use iron_neural::optim::AdamConfig;
+use iron_neural::renderers::neus::NeusConfig;
+use iron_neural::schedule::LrSchedule;
+use iron_neural::stage1::{
+    RunMode, Silent, Stage1Config, Stage1Observer, Stage1Trainer, StepStats, prepare_run,
+};
+use iron_neural::{BackgroundConfig, RadianceConfig, SdfConfig, VarianceConfig};
+
+/// A tiny in-memory dataset: the built-in sphere seen by `n` cameras at `w`x`w` pixels.
+fn sphere_dataset(n: usize, w: u32) -> IronDataset {
+    let gt = GroundTruth::builtin(scene_by_name("sphere").unwrap().as_ref()).unwrap();
+    let rig = CameraRig {
+        layout: Layout::Sphere,
+        distance: 2.5,
+        fov_x_deg: 40.0,
+        width: w,
+        height: w,
+    };
+    let cams: Vec<(String, _)> = rig
+        .cameras(n, 0.0)
+        .into_iter()
+        .enumerate()
+        .map(|(i, c)| (format!("{i}.png"), c))
+        .collect();
+    let renders = iron_core::synth::generate::render_views(&gt, &cams, 20.0, 1, &|| {});
+    let views = cams
+        .into_iter()
+        .zip(renders)
+        .map(|((name, camera), r)| View {
+            name,
+            camera,
+            image: r.color,
+            mask: None,
+        })
+        .collect();
+    IronDataset {
+        root: "memory".into(),
+        light: Some(20.0),
+        train: Split { views },
+        test: None,
+        warnings: Vec::new(),
+    }
+}
+
+/// A config small enough that a few iterations take milliseconds.
+fn tiny_config(iterations: u64) -> Stage1Config {
+    let over = [
+        "sdf.hidden_layers=2",
+        "sdf.width=16",
+        "sdf.skips=[1]",
+        "sdf.feature_size=8",
+        "sdf.n_freqs=2",
+        "radiance.feature_size=8",
+        "radiance.hidden_layers=1",
+        "radiance.width=16",
+        "radiance.pos_freqs=2",
+        "radiance.dir_freqs=1",
+        "background.hidden_layers=1",
+        "background.width=8",
+        "background.view_width=8",
+        "background.pos_freqs=1",
+        "background.dir_freqs=1",
+        "renderer.n_samples=8",
+        "renderer.n_importance=8",
+        "renderer.n_outside=4",
+        "renderer.anneal_end=10",
+        "train.rays_per_batch=32",
+        "train.schedule.warm_up=2",
+        "train.schedule.end=8",
+        "output.log_every=1",
+        "output.checkpoint_every=2",
+        "output.validate_every=3",
+        "output.val_downscale=4",
+        "output.val_mesh_resolution=12",
+        "output.mesh_resolution=16",
+        "output.chunk_rays=64",
+        "output.chunk_points=1000",
+    ];
+    let mut over: Vec<String> = over.iter().map(|s| s.to_string()).collect();
+    over.push(format!("train.iterations={iterations}"));
+    Stage1Config::resolve(Stage1Config::builtin_preset("cpu").unwrap(), &over).unwrap()
+}
+
+#[test]
+fn paper_preset_is_method_md() {
+    let c = Stage1Config::named("paper").unwrap();
+    // The network blocks are exactly the fields' paper configurations (tested there against
+    // IRON's parameter counts), and the explicit numbers of METHOD.md §2-§3:
+    assert_eq!(c.sdf, SdfConfig::paper());
+    assert_eq!(c.radiance, RadianceConfig::paper());
+    assert_eq!(c.background, BackgroundConfig::paper());
+    assert_eq!(c.variance, VarianceConfig::paper());
+    assert_eq!(c.renderer, NeusConfig::paper());
+    assert_eq!(
+        (
+            c.sdf.n_freqs,
+            c.sdf.hidden_layers,
+            c.sdf.width,
+            &c.sdf.skips
+        ),
+        (6, 8, 256, &vec![4])
+    );
+    assert_eq!((c.sdf.softplus_beta, c.sdf.init_radius), (100.0, 0.5));
+    assert_eq!((c.radiance.pos_freqs, c.radiance.dir_freqs), (10, 4));
+    assert_eq!(c.radiance.input_dim(), 349);
+    assert_eq!((c.variance.init, c.variance.scale), (0.3, 10.0));
+    let r = &c.renderer;
+    assert_eq!(
+        (r.n_samples, r.n_importance, r.up_sample_steps, r.n_outside),
+        (64, 64, 4, 32)
+    );
+    assert_eq!((r.up_sample_inv_s, r.anneal_end), (64.0, 50_000));
+    let t = &c.train;
+    assert_eq!((t.iterations, t.rays_per_batch), (100_000, 512));
+    assert_eq!((t.lr, t.eikonal_weight), (5e-4, 0.1));
+    assert_eq!(t.schedule, LrSchedule::neus(100_000));
+    assert_eq!(t.adam, AdamConfig::default());
+}
+
+#[test]
+fn presets_round_trip_and_validate() {
+    for name in ["paper", "cpu"] {
+        let c = Stage1Config::named(name).unwrap();
+        let text = c.to_toml().unwrap();
+        let back: Stage1Config = iron_neural::config::Preset::parse("rt", &text)
+            .unwrap()
+            .deserialize()
+            .unwrap();
+        assert_eq!(back, c, "{name}");
+    }
+    let cpu = Stage1Config::named("cpu").unwrap();
+    assert_eq!(cpu.train.eikonal_weight, 0.1);
+}
+
+#[test]
+fn bad_overrides_and_files_fail_clearly() {
+    let cpu = || Stage1Config::builtin_preset("cpu").unwrap();
+    let e = Stage1Config::resolve(cpu(), &["train.learning_rate=1"]).unwrap_err();
+    let msg = format!("{e:#}");
+    assert!(msg.contains("unknown key") && msg.contains("lr"), "{msg}");
+    let e = Stage1Config::resolve(cpu(), &["train.iterations=many"]).unwrap_err();
+    assert!(format!("{e:#}").contains("train.iterations"), "{e:#}");
+    let e = Stage1Config::resolve(cpu(), &["radiance.feature_size=7"]).unwrap_err();
+    assert!(format!("{e:#}").contains("feature_size"), "{e:#}");
+    // A typo in a preset file (deny_unknown_fields, down to the network blocks).
+    let text = Stage1Config::named("cpu")
+        .unwrap()
+        .to_toml()
+        .unwrap()
+        .replace("n_freqs", "n_freq");
+    let e = iron_neural::config::Preset::parse("typo.toml", &text)
+        .unwrap()
+        .deserialize::<Stage1Config>()
+        .unwrap_err();
+    assert!(format!("{e:#}").contains("n_freq"), "{e:#}");
+    let e = Stage1Config::preset("no-such-preset").unwrap_err();
+    assert!(format!("{e:#}").contains("paper, cpu"), "{e:#}");
+}
+
+/// Sets the stop flag (as Ctrl-C does) once `at` iterations are done.
+struct StopAt {
+    at: u64,
+    flag: Arc<AtomicBool>,
+}
+impl Stage1Observer for StopAt {
+    fn step(&mut self, s: &StepStats) {
+        if s.iteration == self.at {
+            self.flag.store(true, Ordering::SeqCst);
+        }
+    }
+}
+
+fn model_and_optimizer(dir: &Path) -> Checkpoint {
+    let (_, path) = latest_checkpoint(dir.join("stage1")).unwrap().unwrap();
+    Checkpoint::load(path, &candle_core::Device::Cpu).unwrap()
+}
+
+fn bytes(t: &candle_core::Tensor) -> Vec<u8> {
+    let t = t.flatten_all().unwrap();
+    match t.dtype() {
+        candle_core::DType::I64 => t
+            .to_vec1::<i64>()
+            .unwrap()
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect(),
+        _ => t
+            .to_dtype(candle_core::DType::F32)
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect(),
+    }
+}
+
+#[test]
+fn interrupted_and_resumed_equals_uninterrupted_bit_for_bit() {
+    let data = sphere_dataset(3, 16);
+    let tmp = tempfile::tempdir().unwrap();
+    let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
+    let cfg = tiny_config(7);
+    let never = AtomicBool::new(false);
+
+    prepare_run(&a, &cfg, RunMode::Fresh).unwrap();
+    let mut ta = Stage1Trainer::new(cfg.clone(), data.clone()).unwrap();
+    let out = ta.train(&a, false, &never, &mut Silent).unwrap();
+    assert_eq!((out.iterations, out.interrupted), (7, false));
+    assert!(a.join("mesh.ply").is_file() && a.join("stage1/mesh.ply").is_file());
+    assert!(a.join("stage1/val/000003_color.png").is_file());
+    assert!(a.join("stage1/val/000006_normal.png").is_file());
+    assert!(a.join("stage1/val/000003_depth.png").is_file());
+
+    // Interrupted after 3 iterations (an odd one: not a checkpoint iteration), then resumed.
+    prepare_run(&b, &cfg, RunMode::Fresh).unwrap();
+    let flag = Arc::new(AtomicBool::new(false));
+    let mut stop = StopAt {
+        at: 3,
+        flag: flag.clone(),
+    };
+    let mut tb = Stage1Trainer::new(cfg.clone(), data.clone()).unwrap();
+    let out = tb.train(&b, false, &flag, &mut stop).unwrap();
+    assert_eq!((out.iterations, out.interrupted), (3, true));
+    assert!(b.join("stage1/ckpt_3.safetensors").is_file());
+    drop(tb);
+    prepare_run(&b, &cfg, RunMode::Resume).unwrap();
+    let mut tb = Stage1Trainer::new(cfg.clone(), data).unwrap();
+    let out = tb.train(&b, true, &never, &mut Silent).unwrap();
+    assert_eq!((out.iterations, out.interrupted), (7, false));
+
+    let (ca, cb) = (model_and_optimizer(&a), model_and_optimizer(&b));
+    assert_eq!(ca.iteration, 7);
+    assert_eq!(cb.iteration, 7);
+    assert_eq!(ca.model.len(), cb.model.len());
+    for (name, t) in &ca.model {
+        assert_eq!(bytes(t), bytes(&cb.model[name]), "parameter {name} differs");
+    }
+    assert_eq!(ca.optimizer.len(), cb.optimizer.len());
+    for (name, t) in &ca.optimizer {
+        assert_eq!(
+            bytes(t),
+            bytes(&cb.optimizer[name]),
+            "optimizer {name} differs"
+        );
+    }
+    assert_eq!(
+        ca.meta("stage1.sampler").unwrap(),
+        cb.meta("stage1.sampler").unwrap()
+    );
+    // The metrics of the resumed run have one line per iteration, no duplicates.
+    let recs = iron_neural::logging::read_metrics(b.join("metrics.jsonl")).unwrap();
+    let its: Vec<u64> = recs.iter().map(|r| r.iteration).collect();
+    assert_eq!(its, (1..=7).collect::<Vec<_>>());
+}
+
+#[test]
+fn non_finite_loss_stops_with_a_clear_message() {
+    let data = sphere_dataset(2, 8);
+    let mut t = Stage1Trainer::new(tiny_config(5), data).unwrap();
+    t.step().unwrap();
+    let v = &t.model().variance;
+    for p in iron_neural::Parameters::named_vars(v) {
+        let nan = (p.var.as_tensor().ones_like().unwrap() * f64::NAN).unwrap();
+        p.var.set(&nan).unwrap();
+    }
+    let e = t.step().unwrap_err();
+    let msg = format!("{e:#}");
+    assert!(msg.contains("iteration 1") && msg.contains("term"), "{msg}");
+    assert_eq!(t.iteration(), 1);
+    let e = t.checkpoint().unwrap_err();
+    assert!(format!("{e:#}").contains("variance.v"), "{e:#}");
+}
+
+#[test]
+fn run_folder_is_not_overwritten_by_accident() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    let cfg = tiny_config(4);
+    prepare_run(&run, &cfg, RunMode::Fresh).unwrap();
+    let e = prepare_run(&run, &cfg, RunMode::Fresh).unwrap_err();
+    assert!(format!("{e}").contains("--resume"), "{e}");
+    let other = tiny_config(9);
+    let e = prepare_run(&run, &other, RunMode::Fresh).unwrap_err();
+    let msg = format!("{e}");
+    assert!(
+        msg.contains("different config") && msg.contains("train.iterations"),
+        "{msg}"
+    );
+    std::fs::create_dir_all(run.join("stage1")).unwrap();
+    std::fs::write(run.join("stage1/ckpt_2.safetensors"), b"x").unwrap();
+    prepare_run(&run, &other, RunMode::Force).unwrap();
+    assert!(!run.join("stage1").exists());
+    let e = prepare_run(&tmp.path().join("none"), &cfg, RunMode::Resume).unwrap_err();
+    assert!(format!("{e}").contains("nothing to resume"), "{e}");
+}

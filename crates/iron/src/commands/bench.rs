@@ -1,0 +1,205 @@
+//! `iron bench`: timings of the training loops (never measured by tests, ARCHITECTURE.md).
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use iron_core::dataset::IronDataset;
+use iron_core::synth::Layout;
+use iron_neural::stage1::{Stage1Config, Stage1Trainer};
+use serde::Serialize;
+
+use super::synth::{SynthArgs, run as synth};
+
+/// Arguments of `iron bench`.
+#[derive(clap::Args, Clone, Debug)]
+pub struct BenchArgs {
+    #[command(subcommand)]
+    pub what: BenchCommand,
+}
+
+/// What to benchmark.
+#[derive(clap::Subcommand, Clone, Debug)]
+pub enum BenchCommand {
+    /// Seconds per stage-1 training iteration and peak memory.
+    Stage1(BenchStage1Args),
+}
+
+/// Arguments of `iron bench stage1`.
+#[derive(clap::Args, Clone, Debug)]
+pub struct BenchStage1Args {
+    /// Config: `cpu`, `paper` or a TOML file.
+    #[arg(long, default_value = "cpu")]
+    pub preset: String,
+    /// Override one config key (repeatable), as for `iron train`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub overrides: Vec<String>,
+    /// Timed iterations (after the warm-up ones).
+    #[arg(long, default_value_t = 5)]
+    pub iters: usize,
+    /// Untimed iterations first (allocator and caches warm up).
+    #[arg(long, default_value_t = 1)]
+    pub warmup: usize,
+    /// Dataset to train on (default: a small synthetic blob dataset made in a temporary folder;
+    /// the cost of an iteration does not depend on the image size).
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    /// Print one JSON object instead of text.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// The result of `iron bench stage1 --json`.
+#[derive(Debug, Serialize)]
+pub struct Stage1Bench {
+    /// Preset (or file) benchmarked.
+    pub preset: String,
+    /// Median seconds per training iteration over the timed ones.
+    pub seconds_per_iter_median: f64,
+    /// Fastest timed iteration.
+    pub seconds_per_iter_min: f64,
+    /// Mean of the timed iterations.
+    pub seconds_per_iter_mean: f64,
+    /// Every timed iteration.
+    pub seconds_per_iter: Vec<f64>,
+    /// Mean seconds per phase of an iteration (sampling, forward, backward, optimizer).
+    pub phase_seconds_mean: BTreeMap<&'static str, f64>,
+    /// Peak resident memory of the process (VmHWM) in MiB.
+    pub peak_rss_mb: f64,
+    /// Rays per iteration.
+    pub rays_per_batch: usize,
+    /// Samples per ray: inside (stratified + importance) + background.
+    pub samples_per_ray: usize,
+    /// Threads of the compute pool.
+    pub threads: usize,
+}
+
+/// Peak resident set size of this process in MiB (`VmHWM` of /proc/self/status; 0 where that
+/// file does not exist).
+pub fn peak_rss_mb() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1))
+                .and_then(|kb| kb.parse::<f64>().ok())
+        })
+        .map_or(0.0, |kb| kb / 1024.0)
+}
+
+/// Median of a non-empty slice.
+fn median(v: &[f64]) -> f64 {
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    let n = s.len();
+    if n % 2 == 1 {
+        s[n / 2]
+    } else {
+        0.5 * (s[n / 2 - 1] + s[n / 2])
+    }
+}
+
+/// Runs `iron bench`.
+pub fn run(a: &BenchArgs) -> Result<()> {
+    match &a.what {
+        BenchCommand::Stage1(b) => bench_stage1(b),
+    }
+}
+
+fn bench_stage1(a: &BenchStage1Args) -> Result<()> {
+    if a.iters == 0 {
+        bail!("--iters must be at least 1");
+    }
+    let config = Stage1Config::resolve(Stage1Config::preset(&a.preset)?, &a.overrides)?;
+    let tmp;
+    let data = match &a.data {
+        Some(d) => d.clone(),
+        None => {
+            tmp = tempfile::tempdir().context("creating a temporary folder")?;
+            let out = tmp.path().join("blob");
+            synth(&SynthArgs {
+                scene: "blob".into(),
+                mesh: None,
+                diffuse: None,
+                specular: None,
+                roughness: None,
+                cameras: None,
+                out,
+                train_views: 4,
+                test_views: 1,
+                width: 128,
+                height: None,
+                fov: 40.0,
+                distance: 2.5,
+                layout: Layout::Sphere,
+                light: 20.0,
+                supersample: 1,
+                force: false,
+            })?
+        }
+    };
+    let dataset = IronDataset::load(&data)
+        .with_context(|| format!("loading the dataset {}", data.display()))?;
+    let rays = config.train.rays_per_batch;
+    let samples = config.renderer.n_inside() + config.renderer.n_outside;
+    let mut trainer = Stage1Trainer::new(config, dataset)?;
+    for _ in 0..a.warmup {
+        trainer.step()?;
+    }
+    let mut times = Vec::with_capacity(a.iters);
+    let mut phases = [0.0; 4];
+    for k in 0..a.iters {
+        let t = Instant::now();
+        let s = trainer.step()?;
+        times.push(t.elapsed().as_secs_f64());
+        for (acc, p) in phases.iter_mut().zip(s.phases) {
+            *acc += p / a.iters as f64;
+        }
+        if !a.json {
+            eprintln!(
+                "iteration {}: {:.3} s (sampling {:.3}, forward {:.3}, backward {:.3}, Adam {:.3})",
+                k + 1,
+                times[k],
+                s.phases[0],
+                s.phases[1],
+                s.phases[2],
+                s.phases[3]
+            );
+        }
+    }
+    let report = Stage1Bench {
+        preset: a.preset.clone(),
+        seconds_per_iter_median: median(&times),
+        seconds_per_iter_min: times.iter().copied().fold(f64::INFINITY, f64::min),
+        seconds_per_iter_mean: times.iter().sum::<f64>() / times.len() as f64,
+        seconds_per_iter: times,
+        phase_seconds_mean: BTreeMap::from([
+            ("sampling", phases[0]),
+            ("forward", phases[1]),
+            ("backward", phases[2]),
+            ("optimizer", phases[3]),
+        ]),
+        peak_rss_mb: peak_rss_mb(),
+        rays_per_batch: rays,
+        samples_per_ray: samples,
+        threads: rayon::current_num_threads(),
+    };
+    if a.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        println!(
+            "stage 1 ({} preset, {} rays x {} samples, {} threads): {:.3} s/iteration (median of {}, min {:.3}), peak RSS {:.0} MiB",
+            report.preset,
+            report.rays_per_batch,
+            report.samples_per_ray,
+            report.threads,
+            report.seconds_per_iter_median,
+            report.seconds_per_iter.len(),
+            report.seconds_per_iter_min,
+            report.peak_rss_mb
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,202 @@
+//! `iron train --stage 1` end to end on a tiny configuration (seconds), and `iron bench stage1`.
+
+use iron_core::geometry::{chamfer_l1, icosphere, read_mesh};
+use iron_neural::checkpoint::Checkpoint;
+use iron_neural::logging::read_metrics;
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn iron(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_iron"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn ok(out: &Output) -> String {
+    assert!(
+        out.status.success(),
+        "iron failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn fails(out: &Output) -> String {
+    assert!(!out.status.success(), "iron should have failed");
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+/// Small networks and few samples: 200 iterations in a few seconds on 2 cores.
+const TINY: &[&str] = &[
+    "sdf.hidden_layers=3",
+    "sdf.width=32",
+    "sdf.skips=[]",
+    "sdf.feature_size=16",
+    "radiance.feature_size=16",
+    "radiance.hidden_layers=2",
+    "radiance.width=32",
+    "background.hidden_layers=1",
+    "background.width=16",
+    "background.view_width=8",
+    "renderer.n_samples=16",
+    "renderer.n_importance=16",
+    "renderer.n_outside=4",
+    "renderer.anneal_end=100",
+    "train.rays_per_batch=128",
+    "train.lr=2e-3",
+    "train.schedule.warm_up=20",
+    "train.schedule.end=200",
+    "output.log_every=10",
+    "output.checkpoint_every=50",
+    "output.validate_every=100",
+    "output.val_downscale=2",
+    "output.val_mesh_resolution=16",
+    "output.mesh_resolution=48",
+];
+
+fn train(data: &Path, run: &Path, extra: &[&str]) -> Output {
+    let mut args = vec![
+        "train",
+        data.to_str().unwrap(),
+        "--out",
+        run.to_str().unwrap(),
+        "--stage",
+        "1",
+    ];
+    for s in TINY {
+        args.extend(["--set", s]);
+    }
+    args.extend(extra);
+    iron(&args)
+}
+
+fn model(run: &Path, iteration: u64) -> Vec<(String, Vec<f32>)> {
+    let ck = Checkpoint::load(
+        run.join(format!("stage1/ckpt_{iteration}.safetensors")),
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+    ck.model
+        .iter()
+        .map(|(n, t)| {
+            (
+                n.clone(),
+                t.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn stage1_trains_a_sphere_end_to_end() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("sphere");
+    ok(&iron(&[
+        "synth",
+        "--scene",
+        "sphere",
+        "--out",
+        data.to_str().unwrap(),
+        "--train-views",
+        "8",
+        "--test-views",
+        "1",
+        "--width",
+        "32",
+        "--supersample",
+        "1",
+    ]));
+    let run = tmp.path().join("run");
+    ok(&train(&data, &run, &["--iters", "200"]));
+
+    for f in [
+        "config.toml",
+        "metrics.jsonl",
+        "mesh.ply",
+        "stage1/mesh.ply",
+        "stage1/ckpt_200.safetensors",
+        "stage1/val/000100_color.png",
+        "stage1/val/000100_normal.png",
+        "stage1/val/000100_depth.png",
+        "stage1/val/000100_mesh.ply",
+    ] {
+        assert!(run.join(f).is_file(), "missing {f}");
+    }
+    // The loss falls.
+    let recs = read_metrics(run.join("metrics.jsonl")).unwrap();
+    assert_eq!(recs.last().unwrap().iteration, 200);
+    let loss = |r: &[iron_neural::logging::MetricsRecord]| {
+        r.iter().map(|r| r.loss["total"]).sum::<f64>() / r.len() as f64
+    };
+    let (first, last) = (loss(&recs[..3]), loss(&recs[recs.len() - 3..]));
+    assert!(last < 0.7 * first, "loss {first} -> {last}");
+    // The surface moves from the initial sphere (radius 0.5) toward the true one (radius 0.6).
+    let gt = read_mesh(&data.join("gt_mesh.ply")).unwrap();
+    let initial = chamfer_l1(&icosphere(0.5, 5), &gt).unwrap().chamfer_l1;
+    let trained = chamfer_l1(&read_mesh(&run.join("mesh.ply")).unwrap(), &gt)
+        .unwrap()
+        .chamfer_l1;
+    assert!(
+        trained < 0.5 * initial,
+        "Chamfer to the truth: initial sphere {initial}, trained {trained}"
+    );
+
+    // The run folder is protected; a resumed run continues it exactly.
+    let err = fails(&train(&data, &run, &["--iters", "200"]));
+    assert!(err.contains("--resume") && err.contains("--force"), "{err}");
+    let half = tmp.path().join("half");
+    ok(&train(&data, &half, &["--iters", "100"]));
+    ok(&iron(&[
+        "train",
+        data.to_str().unwrap(),
+        "--out",
+        half.to_str().unwrap(),
+        "--resume",
+        "--iters",
+        "200",
+    ]));
+    assert_eq!(model(&half, 200), model(&run, 200));
+    let recs = read_metrics(half.join("metrics.jsonl")).unwrap();
+    assert_eq!(recs.last().unwrap().iteration, 200);
+}
+
+#[test]
+fn train_refuses_what_it_cannot_do() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    let data = tmp.path().join("missing");
+    let err = fails(&train(&data, &run, &["--stage", "2"]));
+    assert!(
+        err.contains("not implemented yet: stage 2 is issue 4"),
+        "{err}"
+    );
+    let err = fails(&train(&data, &run, &["--set", "train.learning_rate=1"]));
+    assert!(err.contains("unknown key"), "{err}");
+    let err = fails(&iron(&[
+        "train",
+        "x",
+        "--out",
+        run.to_str().unwrap(),
+        "--resume",
+    ]));
+    assert!(err.contains("nothing to resume"), "{err}");
+}
+
+#[test]
+fn bench_stage1_prints_json() {
+    let out = ok(&iron(&[
+        "bench",
+        "stage1",
+        "--iters",
+        "2",
+        "--json",
+        "--set",
+        "sdf.width=32",
+        "--set",
+        "train.rays_per_batch=64",
+    ]));
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert!(v["seconds_per_iter_median"].as_f64().unwrap() > 0.0, "{v}");
+    assert!(v["peak_rss_mb"].as_f64().unwrap() > 0.0, "{v}");
+}
