@@ -166,11 +166,14 @@ fn train_refuses_what_it_cannot_do() {
     let tmp = tempfile::tempdir().unwrap();
     let run = tmp.path().join("run");
     let data = tmp.path().join("missing");
-    let err = fails(&train(&data, &run, &["--stage", "2"]));
-    assert!(
-        err.contains("not implemented yet: stage 2 is issue 4"),
-        "{err}"
-    );
+    let (d, r) = (data.to_str().unwrap(), run.to_str().unwrap());
+    for stage in ["2", "all"] {
+        let err = fails(&iron(&["train", d, "--out", r, "--stage", stage]));
+        assert!(
+            err.contains("not implemented yet: stage 2 is issue 4"),
+            "{err}"
+        );
+    }
     let err = fails(&train(&data, &run, &["--set", "train.learning_rate=1"]));
     assert!(err.contains("unknown key"), "{err}");
     let err = fails(&iron(&[
@@ -192,7 +195,7 @@ fn bench_stage1_prints_json() {
         "2",
         "--json",
         "--set",
-        "sdf.width=32",
+        "sdf.width=48",
         "--set",
         "train.rays_per_batch=64",
     ]));

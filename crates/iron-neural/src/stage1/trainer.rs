@@ -525,7 +525,7 @@ impl Stage1Trainer {
         let o = self.config.output.clone();
         let mut last_saved = if resume { Some(self.iteration) } else { None };
         let mut last_stats = None;
-        let due = |it: u64, every: u64| every > 0 && it % every == 0;
+        let due = |it: u64, every: u64| every > 0 && it.is_multiple_of(every);
         observer.started(self.iteration, total);
         while self.iteration < total {
             if stop.load(Ordering::SeqCst) {

@@ -106,7 +106,12 @@ impl Stage1Observer for BarObserver {
     }
 
     fn note(&mut self, message: &str) {
-        self.bar.println(message);
+        if self.bar.is_hidden() {
+            // Not a terminal (logs, CI): indicatif drops `println` of hidden bars.
+            eprintln!("{message}");
+        } else {
+            self.bar.println(message);
+        }
     }
 }
 
