@@ -1,8 +1,10 @@
 //! One module per subcommand: its clap arguments and its `run`.
 
+pub mod bench;
 pub mod chamfer;
 pub mod check;
 pub mod demo;
 pub mod import;
 pub mod progress;
 pub mod synth;
+pub mod train;
