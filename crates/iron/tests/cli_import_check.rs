@@ -106,6 +106,25 @@ fn import_colmap_then_check_passes() {
         "{text}"
     );
     assert!(out.join("check_cameras.png").is_file());
+
+    // The imported dataset trains: a few stage-1 iterations with a coarse final mesh.
+    let run = tmp.path().join("run");
+    let o = iron(&[
+        "train",
+        out.to_str().unwrap(),
+        "--out",
+        run.to_str().unwrap(),
+        "--preset",
+        "cpu",
+        "--stage",
+        "1",
+        "--iters",
+        "3",
+        "--set",
+        "output.mesh_resolution=24",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(run.join("stage1/mesh.ply").is_file() && run.join("metrics.jsonl").is_file());
 }
 
 #[test]
