@@ -31,6 +31,7 @@ pub mod renderers;
 pub mod samplers;
 pub mod schedule;
 pub mod stage1;
+pub mod stage2;
 
 pub use encodings::PositionalEncoding;
 pub use fields::background::{BackgroundConfig, BackgroundNetwork};

@@ -648,7 +648,7 @@ pub fn downscaled_camera(camera: &Camera, factor: u32) -> Camera {
 }
 
 /// Box-filter downscale by an integer factor (partial blocks at the edges are dropped).
-fn box_downscale(img: &Image, factor: usize) -> Image {
+pub(crate) fn box_downscale(img: &Image, factor: usize) -> Image {
     let f = factor.max(1);
     let (w, h) = ((img.width / f).max(1), (img.height / f).max(1));
     let ch = img.channels;

@@ -1,0 +1,976 @@
+//! The stage-2 training loop, its run folder, validation grids, whole-view rendering and mesh
+//! extraction.
+
+use std::fs;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use anyhow::{Context, Result, anyhow, bail, ensure};
+use candle_core::{DType, Device, Tensor};
+use iron_core::DVec3;
+use iron_core::camera::{Camera, Ray};
+use iron_core::dataset::{IronDataset, View};
+use iron_core::geometry::{Grid, TriMesh, largest_component, marching_cubes, write_ply};
+use iron_core::image::{Image, PngDepth, decode_gamma, encode_gamma, write_png};
+use rand::{Rng, SeedableRng};
+use rand_pcg::Pcg64;
+
+use super::config::Stage2Config;
+use super::model::{Stage2Model, SurfaceShading};
+use crate::PointLight;
+use crate::brdf::{TensorRoughPlastic, gamma_encode};
+use crate::checkpoint::{Checkpoint, latest_checkpoint};
+use crate::config::Preset;
+use crate::logging::{MetricsLog, MetricsRecord};
+use crate::losses::{eikonal_loss, pyramid_l2_loss, roughness_range_loss, ssim_loss};
+use crate::optim::Adam;
+use crate::pixel_sampler::{PatchSampler, PatchSamplerState, TargetEncoding};
+use crate::renderers::edges::{EdgeConfig, PixelWindow, blend, sample_edges};
+use crate::renderers::surface::{
+    SurfaceHits, differentiable_surface_points, intersect, points_tensor,
+};
+use crate::stage1::Stage1Config;
+use crate::stage1::trainer::{META_CONFIG as STAGE1_META_CONFIG, box_downscale, downscaled_camera};
+
+/// Checkpoint metadata key of the patch sampler's state (JSON).
+pub const META_SAMPLER: &str = "stage2.sampler";
+/// Checkpoint metadata key of the accumulated stage-2 training seconds.
+pub const META_SECONDS: &str = "stage2.seconds";
+/// Checkpoint metadata key of the resolved stage-2 config (TOML text), for readers.
+pub const META_CONFIG: &str = "stage2.config";
+/// Checkpoint metadata key of the stage-1 config the networks' shapes come from (TOML text).
+pub const META_STAGE1_CONFIG: &str = "stage2.stage1_config";
+
+const DTYPE: DType = DType::F32;
+/// Stream selector of the uniform eikonal points.
+const STREAM_EIKONAL: u64 = 0x6569_6b6f_6e61_6c32;
+
+fn splitmix64(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+/// The generator of iteration `iteration`'s uniform eikonal points: a function of
+/// `(seed, iteration)` only, so a resumed run draws exactly the points of the uninterrupted one.
+pub fn eikonal_rng(seed: u64, iteration: u64) -> Pcg64 {
+    Pcg64::seed_from_u64(splitmix64(splitmix64(seed ^ STREAM_EIKONAL) ^ iteration))
+}
+
+/// What one stage-2 iteration measured.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Stage2StepStats {
+    /// Completed stage-2 iterations after this step.
+    pub iteration: u64,
+    /// Total weighted loss.
+    pub loss: f64,
+    /// Gaussian-pyramid L2 (unweighted).
+    pub pyramid: f64,
+    /// `1 − SSIM` over the hit/edge pixels (unweighted).
+    pub ssim: f64,
+    /// Eikonal term on uniform + surface points (unweighted).
+    pub eikonal: f64,
+    /// Roughness range term (unweighted).
+    pub roughness_range: f64,
+    /// PSNR of the patch in dB (gamma space, every pixel).
+    pub psnr: f64,
+    /// Fraction of the patch's pixel-centre rays that hit the surface.
+    pub hit_fraction: f64,
+    /// Edge pixels of the patch (0 with edge sampling off).
+    pub edge_pixels: usize,
+    /// The light intensity L used by the step.
+    pub light: f64,
+    /// Wall-clock seconds of the step.
+    pub seconds: f64,
+    /// Seconds of its phases: intersection and edge sampling (no gradient), shading and loss
+    /// (forward), backward pass, optimizer update.
+    pub phases: [f64; 4],
+}
+
+/// What [`Stage2Trainer::train`] reports to its caller as it goes.
+pub trait Stage2Observer {
+    /// Training starts (or resumes) at `start` completed iterations out of `total`.
+    fn started(&mut self, _start: u64, _total: u64) {}
+    /// An iteration finished.
+    fn step(&mut self, _stats: &Stage2StepStats) {}
+    /// Something worth telling the user (checkpoint written, validation, mesh).
+    fn note(&mut self, _message: &str) {}
+}
+
+/// An observer that ignores everything.
+pub struct Silent2;
+impl Stage2Observer for Silent2 {}
+
+/// How a call of [`Stage2Trainer::train`] ended.
+#[derive(Clone, Debug)]
+pub struct Stage2Outcome {
+    /// Completed iterations.
+    pub iterations: u64,
+    /// Stopped by the stop flag (Ctrl-C) before the end; a checkpoint was written.
+    pub interrupted: bool,
+    /// The final mesh (`RUN/stage2/mesh.ply`), when training finished.
+    pub mesh: Option<PathBuf>,
+    /// Accumulated training seconds (across resumes).
+    pub seconds: f64,
+    /// The last step's statistics, if any step ran.
+    pub last: Option<Stage2StepStats>,
+}
+
+/// One view rendered by the stage-2 model (collocated flash, pixel-centre rays). Every image is
+/// `width x height`; colour-like images are **linear**, 0 where the ray misses.
+#[derive(Clone, Debug)]
+pub struct Stage2Render {
+    /// Linear radiance, diffuse + specular, RGB.
+    pub color: Image,
+    /// Diffuse lobe, RGB.
+    pub diffuse: Image,
+    /// Specular lobe, RGB.
+    pub specular: Image,
+    /// Diffuse albedo β, RGB.
+    pub albedo: Image,
+    /// Specular albedo κ, RGB.
+    pub specular_albedo: Image,
+    /// Roughness α, grey.
+    pub roughness: Image,
+    /// World unit normals n̂ (components in [-1, 1]), RGB.
+    pub normal: Image,
+    /// Camera-space z of the hit (scene units), grey.
+    pub depth: Image,
+    /// 1 where the pixel-centre ray hits the surface, grey.
+    pub mask: Image,
+    /// 1 at the edge pixels found by edge-aware sampling on the whole view, grey.
+    pub edges: Image,
+}
+
+/// The stage-2 trainer: model, BRDF tables, optimizer, patch sampler and the training views.
+pub struct Stage2Trainer {
+    config: Stage2Config,
+    stage1: Stage1Config,
+    model: Stage2Model,
+    brdf: TensorRoughPlastic,
+    adam: Adam,
+    sampler: PatchSampler,
+    views: Vec<View>,
+    val_view: View,
+    device: Device,
+    iteration: u64,
+    seconds: f64,
+}
+
+impl Stage2Trainer {
+    /// A trainer at iteration 0 for `dataset`'s training views, with the networks' shapes of the
+    /// stage-1 config `stage1` (weights still at their initial values: call
+    /// [`Self::init_from_stage1`] or [`Self::restore`]). The light starts at
+    /// `light.init_scale · median(‖camera centre‖)²` over the training cameras.
+    pub fn new(config: Stage2Config, stage1: Stage1Config, dataset: IronDataset) -> Result<Self> {
+        config.validate()?;
+        let device = Device::Cpu;
+        let views = dataset.train.views;
+        ensure!(
+            !views.is_empty(),
+            "the dataset {} has no training views",
+            dataset.root.display()
+        );
+        for v in &views {
+            ensure!(
+                v.image.channels == 3,
+                "training image {} has {} channels, expected RGB",
+                v.name,
+                v.image.channels
+            );
+        }
+        let cams: Vec<Camera> = views.iter().map(|v| v.camera.clone()).collect();
+        let light = PointLight::initial_intensity(&cams, config.light.init_scale)
+            .context("no training cameras for the light's initial intensity")?;
+        let model = Stage2Model::new(
+            &stage1.sdf,
+            &stage1.radiance,
+            &config,
+            light,
+            DTYPE,
+            &device,
+        )
+        .context("building the stage-2 networks")?;
+        let brdf = TensorRoughPlastic::iron(DTYPE, &device)?;
+        let adam = Adam::new(model.param_groups(&config), config.train.adam)?;
+        let sampler = PatchSampler::for_views(&views, config.train.patch_size, config.seed)
+            .context("train.patch_size")?;
+        let val_split = match &dataset.test {
+            Some(t) if !t.is_empty() => &t.views,
+            _ => &views,
+        };
+        let k = config.output.val_view;
+        let val_view = val_split
+            .get(k)
+            .ok_or_else(|| {
+                anyhow!(
+                    "output.val_view = {k}, but the validation split has {} views",
+                    val_split.len()
+                )
+            })?
+            .clone();
+        Ok(Self {
+            config,
+            stage1,
+            model,
+            brdf,
+            adam,
+            sampler,
+            views,
+            val_view,
+            device,
+            iteration: 0,
+            seconds: 0.0,
+        })
+    }
+
+    /// Copies the SDF and radiance (→ diffuse albedo) networks of a stage-1 checkpoint.
+    pub fn init_from_stage1(&mut self, ck: &Checkpoint) -> Result<()> {
+        self.model.load_stage1(ck)
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &Stage2Config {
+        &self.config
+    }
+
+    /// The stage-1 configuration the SDF and diffuse shapes come from.
+    pub fn stage1_config(&self) -> &Stage1Config {
+        &self.stage1
+    }
+
+    /// The networks.
+    pub fn model(&self) -> &Stage2Model {
+        &self.model
+    }
+
+    /// Completed iterations.
+    pub fn iteration(&self) -> u64 {
+        self.iteration
+    }
+
+    /// Accumulated training seconds (carried across resumes).
+    pub fn seconds(&self) -> f64 {
+        self.seconds
+    }
+
+    /// The validation view.
+    pub fn val_view(&self) -> &View {
+        &self.val_view
+    }
+
+    /// One training iteration (METHOD.md §4): the next random patch; intersection of its pixel
+    /// rays (no gradient); edge-aware sampling; differentiable surface points of every hit of
+    /// the centre, inside and outside rays; collocated shading; edge pixels blended; gamma
+    /// 1/2.2; pyramid L2 + SSIM (hit/edge pixels) + eikonal (uniform + surface points) +
+    /// roughness range; one Adam step. A non-finite loss is an error naming the iteration and
+    /// the terms; the parameters are then left as they were.
+    pub fn step(&mut self) -> Result<Stage2StepStats> {
+        let start = Instant::now();
+        let it = self.iteration;
+        let dev = self.device.clone();
+        let (patch, target) = self
+            .sampler
+            .next_batch(&self.views, TargetEncoding::Gamma)?;
+        let camera = self.views[patch.image].camera.clone();
+        let window = PixelWindow::from(&patch);
+        let size = patch.size as usize;
+        let n_pix = window.len();
+
+        // No-gradient phase: intersections and edge sampling.
+        let rays = window.rays(&camera);
+        let hits = intersect(&self.model.sdf, &rays, &self.config.intersect, DTYPE, &dev)
+            .with_context(|| format!("intersecting the patch of iteration {it}"))?;
+        let edges = sample_edges(
+            &self.model.sdf,
+            &camera,
+            &window,
+            &hits,
+            &self.config.edges,
+            DTYPE,
+            &dev,
+        )
+        .with_context(|| format!("edge sampling at iteration {it}"))?;
+        let extra_rays: Vec<Ray> = edges
+            .inside_rays
+            .iter()
+            .chain(&edges.outside_rays)
+            .copied()
+            .collect();
+        let extra_hits = if extra_rays.is_empty() {
+            None
+        } else {
+            Some(intersect(
+                &self.model.sdf,
+                &extra_rays,
+                &self.config.intersect,
+                DTYPE,
+                &dev,
+            )?)
+        };
+        // Shaded points: the centre hits, then the hits of the inside/outside rays. Bank row 0
+        // is black (misses); row 1 + k is shaded point k.
+        let mut shade_rays: Vec<Ray> = Vec::new();
+        let mut shade_x0: Vec<DVec3> = Vec::new();
+        let mut bank_row = |ray: &Ray, h: &SurfaceHits, r: usize| -> u32 {
+            if h.is_hit(r) {
+                shade_rays.push(*ray);
+                shade_x0.push(h.points[r]);
+                shade_rays.len() as u32
+            } else {
+                0
+            }
+        };
+        let centre_rows: Vec<u32> = (0..n_pix).map(|p| bank_row(&rays[p], &hits, p)).collect();
+        let e = edges.len();
+        let (in_rows, out_rows): (Vec<u32>, Vec<u32>) = match &extra_hits {
+            Some(h) => (
+                (0..e).map(|k| bank_row(&extra_rays[k], h, k)).collect(),
+                (0..e)
+                    .map(|k| bank_row(&extra_rays[e + k], h, e + k))
+                    .collect(),
+            ),
+            None => (Vec::new(), Vec::new()),
+        };
+        let n_centre = centre_rows.iter().filter(|&&r| r > 0).count();
+        let t_forward = Instant::now();
+
+        // Differentiable phase.
+        let zero = Tensor::zeros((1, 3), DTYPE, &dev)?;
+        let shading = if shade_x0.is_empty() {
+            None
+        } else {
+            Some(self.shade_points(&shade_rays, &shade_x0)?)
+        };
+        let bank = match &shading {
+            Some(s) => Tensor::cat(&[&zero, &s.rgb], 0)?,
+            None => zero.clone(),
+        };
+        let bank_len = bank.dim(0)? as u32;
+        let mut pixel_rows = centre_rows.clone();
+        let full = if e > 0 {
+            let idx = |v: &[u32]| Tensor::from_vec(v.to_vec(), v.len(), &dev);
+            let c_in = bank.index_select(&idx(&in_rows)?, 0)?;
+            let c_out = bank.index_select(&idx(&out_rows)?, 0)?;
+            let blended = blend(&edges.weights, &c_in, &c_out)?;
+            for (k, p) in edges.pixels.iter().enumerate() {
+                pixel_rows[p.index] = bank_len + k as u32;
+            }
+            Tensor::cat(&[&bank, &blended], 0)?
+        } else {
+            bank
+        };
+        let mut mask = vec![0f32; n_pix];
+        for (m, &r) in mask.iter_mut().zip(&pixel_rows) {
+            *m = if r > 0 { 1.0 } else { 0.0 };
+        }
+        let rows = Tensor::from_vec(pixel_rows, n_pix, &dev)?;
+        let pred_lin = full.index_select(&rows, 0)?.reshape((size, size, 3))?;
+        let pred = gamma_encode(&pred_lin)?;
+        let gt = Tensor::from_vec(target.data.clone(), (size, size, 3), &dev)?.to_dtype(DTYPE)?;
+        let mask_t = Tensor::from_vec(mask, (size, size), &dev)?.to_dtype(DTYPE)?;
+        let pyramid = pyramid_l2_loss(&pred, &gt)?;
+        let ssim = ssim_loss(&pred, &gt, Some(&mask_t))?;
+        let uniform = self.uniform_points(it)?;
+        let g_uniform = self.model.sdf.gradient(&uniform)?;
+        let grads = match &shading {
+            Some(s) => Tensor::cat(&[&g_uniform, &s.gradient], 0)?,
+            None => g_uniform,
+        };
+        let eikonal = eikonal_loss(&grads)?;
+        let rough = match &shading {
+            Some(s) if n_centre > 0 => roughness_range_loss(&s.roughness.narrow(0, 0, n_centre)?)?,
+            _ => Tensor::zeros((), DTYPE, &dev)?,
+        };
+        let t = &self.config.train;
+        let total = (((pyramid.affine(t.pyramid_weight, 0.0)?
+            + ssim.affine(t.ssim_weight, 0.0)?)?
+            + eikonal.affine(t.eikonal_weight, 0.0)?)?
+            + rough.affine(t.roughness_range_weight, 0.0)?)?;
+        let scalar = |t: &Tensor| -> Result<f64> { Ok(t.to_dtype(DType::F64)?.to_scalar()?) };
+        let (pyr_v, ssim_v, eik_v, rough_v, total_v) = (
+            scalar(&pyramid)?,
+            scalar(&ssim)?,
+            scalar(&eikonal)?,
+            scalar(&rough)?,
+            scalar(&total)?,
+        );
+        if !total_v.is_finite() {
+            bail!(
+                "the stage-2 loss became {total_v} at iteration {it} (pyramid L2 {pyr_v}, 1 - SSIM \
+                 {ssim_v}, eikonal {eik_v}, roughness range {rough_v}); training stopped, the \
+                 parameters were not updated. Lower the learning rates (stage2.train.lr_*) or \
+                 resume from the last checkpoint"
+            );
+        }
+        let mse = scalar(&(&pred - &gt)?.sqr()?.mean_all()?)?;
+        let light = self.model.light_intensity()?;
+        let t_backward = Instant::now();
+        let grads = total.backward()?;
+        let t_optim = Instant::now();
+        self.adam.step(&grads, 1.0)?;
+        drop(grads);
+        let t_end = Instant::now();
+        let phases = [
+            (t_forward - start).as_secs_f64(),
+            (t_backward - t_forward).as_secs_f64(),
+            (t_optim - t_backward).as_secs_f64(),
+            (t_end - t_optim).as_secs_f64(),
+        ];
+        self.iteration += 1;
+        let seconds = start.elapsed().as_secs_f64();
+        self.seconds += seconds;
+        Ok(Stage2StepStats {
+            iteration: self.iteration,
+            loss: total_v,
+            pyramid: pyr_v,
+            ssim: ssim_v,
+            eikonal: eik_v,
+            roughness_range: rough_v,
+            psnr: -10.0 * mse.max(1e-20).log10(),
+            hit_fraction: n_centre as f64 / n_pix.max(1) as f64,
+            edge_pixels: e,
+            light,
+            seconds,
+            phases,
+        })
+    }
+
+    /// Differentiable shading of hits `x0` of `rays`: the differentiable intersection, then the
+    /// collocated BRDF at those points.
+    fn shade_points(&self, rays: &[Ray], x0: &[DVec3]) -> Result<SurfaceShading> {
+        let dev = &self.device;
+        let x0 = points_tensor(x0, DTYPE, dev)?;
+        let dirs = points_tensor(&rays.iter().map(|r| r.dir).collect::<Vec<_>>(), DTYPE, dev)?;
+        let origins = points_tensor(
+            &rays.iter().map(|r| r.origin).collect::<Vec<_>>(),
+            DTYPE,
+            dev,
+        )?;
+        let x = differentiable_surface_points(&self.model.sdf, &x0, &dirs)?;
+        self.model.shade_collocated(&self.brdf, &x, &dirs, &origins)
+    }
+
+    /// `train.eikonal_points` points uniform in [-1, 1]³ for iteration `it`, `[N, 3]`.
+    fn uniform_points(&self, it: u64) -> Result<Tensor> {
+        let n = self.config.train.eikonal_points;
+        let mut rng = eikonal_rng(self.config.seed, it);
+        let v: Vec<f32> = (0..3 * n).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+        Ok(Tensor::from_vec(v, (n, 3), &self.device)?.to_dtype(DTYPE)?)
+    }
+
+    /// The trainer's whole state: weights, Adam moments, sampler state, seconds and configs.
+    /// Fails when a parameter is not finite (a checkpoint is never written from a diverged
+    /// model).
+    pub fn checkpoint(&self) -> Result<Checkpoint> {
+        for (name, var) in self.model.named_pairs() {
+            let s = var
+                .as_tensor()
+                .sum_all()?
+                .to_dtype(DType::F64)?
+                .to_scalar::<f64>()?;
+            ensure!(
+                s.is_finite(),
+                "parameter `{name}` is not finite at stage-2 iteration {}; not writing a checkpoint",
+                self.iteration
+            );
+        }
+        let mut ck = Checkpoint::from_model(self.iteration, &self.model.named_pairs())?
+            .with_optimizer(&self.adam)?;
+        ck.set_meta_json(META_SAMPLER, &self.sampler.state())?;
+        ck.set_meta(META_SECONDS, format!("{:?}", self.seconds))?;
+        ck.set_meta(META_CONFIG, self.config.to_toml()?)?;
+        ck.set_meta(META_STAGE1_CONFIG, self.stage1.to_toml()?)?;
+        Ok(ck)
+    }
+
+    /// Continues from a checkpoint written by [`Self::checkpoint`]: weights, optimizer,
+    /// sampler, iteration and seconds.
+    pub fn restore(&mut self, ck: &Checkpoint) -> Result<()> {
+        let state: PatchSamplerState = ck.meta_json(META_SAMPLER)?;
+        self.sampler
+            .restore(&state)
+            .context("the checkpoint's patch sampler does not fit this dataset and config")?;
+        ck.restore_model(&self.model.named_pairs()).context(
+            "the checkpoint's networks do not fit this config (were network sizes changed?)",
+        )?;
+        ck.restore_optimizer(&mut self.adam)?;
+        self.iteration = ck.iteration;
+        self.seconds = ck
+            .meta(META_SECONDS)
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(0.0);
+        Ok(())
+    }
+
+    /// Renders every pixel of `camera` with the collocated flash (pixel-centre rays, no edge
+    /// blending), in chunks of `output.chunk_rays`, and marks the edge pixels that edge-aware
+    /// sampling finds on the whole view (with `edges` settings; disabled: none).
+    pub fn render_view(&self, camera: &Camera, edges: &EdgeConfig) -> Result<Stage2Render> {
+        render_view(
+            &self.model,
+            &self.brdf,
+            camera,
+            &self.config.intersect,
+            edges,
+            self.config.output.chunk_rays,
+        )
+    }
+
+    /// Renders the validation view at 1/`output.val_downscale`, writes
+    /// `<dir>/<iter>_grid.png` (3 x 3 tiles: GT, colour, normal / edge mask, diffuse, specular /
+    /// albedo, specular albedo, roughness; colours gamma-encoded) and returns the PSNR (gamma
+    /// space, every pixel) against the box-downscaled ground truth.
+    pub fn validate_images(&self, dir: &Path) -> Result<f64> {
+        let ds = self.config.output.val_downscale;
+        let cam = downscaled_camera(&self.val_view.camera, ds);
+        let r = self.render_view(&cam, &self.config.edges)?;
+        let gt = box_downscale(&self.val_view.image, ds as usize);
+        let grid = validation_grid(&gt, &r)?;
+        fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        // write_png gamma-encodes linear values: pass decoded values so the file stores the
+        // display values of the grid.
+        write_png(
+            dir.join(format!("{:06}_grid.png", self.iteration)),
+            &grid.map(decode_gamma),
+            PngDepth::Eight,
+        )?;
+        Ok(psnr_gamma(&r.color, &gt))
+    }
+
+    /// The SDF sampled on `resolution` points per axis over [-1, 1]³.
+    pub fn sdf_grid(&self, resolution: usize) -> Result<Grid> {
+        sdf_grid(&self.model, resolution, self.config.output.chunk_points)
+    }
+
+    /// Marching cubes of the SDF at level 0 on a `resolution`³ grid over [-1, 1]³, largest
+    /// connected component. Fails when the SDF has no zero crossing there.
+    pub fn extract_mesh(&self, resolution: usize) -> Result<TriMesh> {
+        let mesh = largest_component(&marching_cubes(&self.sdf_grid(resolution)?, 0.0));
+        ensure!(
+            mesh.num_triangles() > 0,
+            "the SDF has no zero crossing in [-1, 1]³ at stage-2 iteration {} (resolution {resolution}): no surface to extract",
+            self.iteration
+        );
+        Ok(mesh)
+    }
+
+    /// Writes a checkpoint into `RUN/stage2/`, keeping `output.checkpoints_kept` of them.
+    pub fn save_checkpoint(&self, run_dir: &Path) -> Result<PathBuf> {
+        self.checkpoint()?.save_in_dir(
+            stage_dir(run_dir),
+            Some(self.config.output.checkpoints_kept),
+        )
+    }
+
+    /// Trains until `train.iterations`. Fresh (`resume` false): the SDF and diffuse networks are
+    /// loaded from the finished stage 1 of `run_dir` ([`finished_stage1`]). With `resume`,
+    /// continues from the latest checkpoint of `RUN/stage2/`. Writes metrics (stage 2 lines of
+    /// `RUN/metrics.jsonl`, after stage 1's), checkpoints and validation grids. Checks `stop`
+    /// before every iteration: when set, writes a checkpoint and returns with `interrupted`.
+    /// At the end writes `RUN/stage2/mesh.ply` and copies it to `RUN/mesh.ply`.
+    pub fn train(
+        &mut self,
+        run_dir: &Path,
+        resume: bool,
+        stop: &AtomicBool,
+        observer: &mut dyn Stage2Observer,
+    ) -> Result<Stage2Outcome> {
+        let stage = stage_dir(run_dir);
+        fs::create_dir_all(&stage).with_context(|| format!("creating {}", stage.display()))?;
+        let metrics_path = run_dir.join("metrics.jsonl");
+        let mut metrics = if resume {
+            let (it, path) = latest_checkpoint(&stage)?.ok_or_else(|| {
+                anyhow!(
+                    "nothing to resume: no checkpoint in {} (start stage 2 over with --force)",
+                    stage.display()
+                )
+            })?;
+            let ck = Checkpoint::load(&path, &self.device)?;
+            self.restore(&ck)
+                .with_context(|| format!("resuming from {}", path.display()))?;
+            observer.note(&format!(
+                "resuming stage 2 from {} (iteration {it})",
+                path.display()
+            ));
+            MetricsLog::resume(&metrics_path, 2, self.iteration)?
+        } else {
+            let (_, ck_path) = finished_stage1(run_dir)?;
+            let ck = Checkpoint::load(&ck_path, &self.device)?;
+            self.init_from_stage1(&ck)
+                .with_context(|| format!("initializing from {}", ck_path.display()))?;
+            observer.note(&format!(
+                "stage 2 starts from {} (light {:.3})",
+                ck_path.display(),
+                self.model.light_intensity()?
+            ));
+            MetricsLog::resume(&metrics_path, 2, 0)?
+        };
+        let total = self.config.train.iterations;
+        let o = self.config.output.clone();
+        let mut last_saved = if resume { Some(self.iteration) } else { None };
+        let mut last_stats = None;
+        let due = |it: u64, every: u64| every > 0 && it.is_multiple_of(every);
+        observer.started(self.iteration, total);
+        while self.iteration < total {
+            if stop.load(Ordering::SeqCst) {
+                let path = if last_saved == Some(self.iteration) {
+                    latest_checkpoint(&stage)?.map(|(_, p)| p)
+                } else {
+                    Some(self.save_checkpoint(run_dir)?)
+                };
+                if let Some(p) = path {
+                    observer.note(&format!(
+                        "interrupted at stage-2 iteration {}: checkpoint {} (continue with --resume)",
+                        self.iteration,
+                        p.display()
+                    ));
+                }
+                return Ok(Stage2Outcome {
+                    iterations: self.iteration,
+                    interrupted: true,
+                    mesh: None,
+                    seconds: self.seconds,
+                    last: last_stats,
+                });
+            }
+            let stats = match self.step() {
+                Ok(s) => s,
+                Err(e) => {
+                    let keep = match latest_checkpoint(&stage)? {
+                        Some((it, p)) => format!(
+                            "the last good checkpoint is {} (iteration {it})",
+                            p.display()
+                        ),
+                        None => "no stage-2 checkpoint was written yet".to_string(),
+                    };
+                    return Err(e.context(format!("stage 2 stopped; {keep}")));
+                }
+            };
+            observer.step(&stats);
+            let it = self.iteration;
+            let mut val_psnr = None;
+            if due(it, o.validate_every) && it < total {
+                let val = stage.join("val");
+                val_psnr = Some(self.validate_images(&val)?);
+                observer.note(&format!(
+                    "stage-2 validation at iteration {it}: PSNR {:.2} dB, grid in {}",
+                    val_psnr.unwrap_or(f64::NAN),
+                    val.display()
+                ));
+            }
+            if due(it, o.log_every) || it == total || val_psnr.is_some() {
+                let mut rec = MetricsRecord::new(2, it, self.config.train.lr_sdf, self.seconds)
+                    .with_loss("total", stats.loss)
+                    .with_loss("pyramid", stats.pyramid)
+                    .with_loss("ssim", stats.ssim)
+                    .with_loss("eikonal", stats.eikonal)
+                    .with_loss("roughness_range", stats.roughness_range)
+                    .with_psnr(stats.psnr);
+                rec.extra.insert("light".into(), stats.light.into());
+                rec.extra
+                    .insert("hit_fraction".into(), stats.hit_fraction.into());
+                rec.extra
+                    .insert("edge_pixels".into(), (stats.edge_pixels as u64).into());
+                rec.extra
+                    .insert("seconds_per_iter".into(), stats.seconds.into());
+                if let Some(p) = val_psnr {
+                    rec.extra.insert("val_psnr".into(), p.into());
+                }
+                metrics.log(&rec)?;
+            }
+            if due(it, o.checkpoint_every) || it == total {
+                self.save_checkpoint(run_dir)?;
+                last_saved = Some(it);
+            }
+            last_stats = Some(stats);
+        }
+        if last_saved != Some(self.iteration) {
+            self.save_checkpoint(run_dir)?;
+        }
+        let val = stage.join("val");
+        let p = self.validate_images(&val)?;
+        observer.note(&format!(
+            "stage-2 validation at the end: PSNR {p:.2} dB, grid in {}",
+            val.display()
+        ));
+        observer.note(&format!(
+            "extracting the mesh (marching cubes at {}³)",
+            o.mesh_resolution
+        ));
+        let mesh = self.extract_mesh(o.mesh_resolution)?;
+        let mesh_path = stage.join("mesh.ply");
+        write_ply(&mesh_path, &mesh)?;
+        let top = run_dir.join("mesh.ply");
+        fs::copy(&mesh_path, &top)
+            .with_context(|| format!("copying {} to {}", mesh_path.display(), top.display()))?;
+        observer.note(&format!(
+            "mesh: {} ({} vertices, {} triangles), copied to {}",
+            mesh_path.display(),
+            mesh.num_vertices(),
+            mesh.num_triangles(),
+            top.display()
+        ));
+        Ok(Stage2Outcome {
+            iterations: self.iteration,
+            interrupted: false,
+            mesh: Some(mesh_path),
+            seconds: self.seconds,
+            last: last_stats,
+        })
+    }
+}
+
+/// Renders every pixel of `camera` with `model` (collocated flash, pixel-centre rays), in
+/// chunks of `chunk` rays (module type [`Stage2Render`]); edge pixels of the whole view are
+/// marked with the `edges` settings.
+pub fn render_view(
+    model: &Stage2Model,
+    brdf: &TensorRoughPlastic,
+    camera: &Camera,
+    intersect_cfg: &crate::renderers::surface::IntersectConfig,
+    edges: &EdgeConfig,
+    chunk: usize,
+) -> Result<Stage2Render> {
+    let dev = model.light.intensity().device().clone();
+    let dtype = model.light.intensity().dtype();
+    let (w, h) = (camera.width as usize, camera.height as usize);
+    let window = PixelWindow {
+        x0: 0,
+        y0: 0,
+        width: camera.width,
+        height: camera.height,
+    };
+    let rays = window.rays(camera);
+    let hits = intersect(&model.sdf, &rays, intersect_cfg, dtype, &dev)?;
+    let idx = hits.hit_indices();
+    let mut out = Stage2Render {
+        color: Image::new(w, h, 3),
+        diffuse: Image::new(w, h, 3),
+        specular: Image::new(w, h, 3),
+        albedo: Image::new(w, h, 3),
+        specular_albedo: Image::new(w, h, 3),
+        roughness: Image::new(w, h, 1),
+        normal: Image::new(w, h, 3),
+        depth: Image::new(w, h, 1),
+        mask: Image::new(w, h, 1),
+        edges: Image::new(w, h, 1),
+    };
+    for part in idx.chunks(chunk.max(1)) {
+        let pts: Vec<DVec3> = part.iter().map(|&k| hits.points[k]).collect();
+        let x = points_tensor(&pts, dtype, &dev)?;
+        let dirs = points_tensor(
+            &part.iter().map(|&k| rays[k].dir).collect::<Vec<_>>(),
+            dtype,
+            &dev,
+        )?;
+        let origins = points_tensor(
+            &part.iter().map(|&k| rays[k].origin).collect::<Vec<_>>(),
+            dtype,
+            &dev,
+        )?;
+        let s = model.shade_collocated(brdf, &x, &dirs, &origins)?;
+        let host = |t: &Tensor| -> Result<Vec<f32>> {
+            Ok(t.detach().flatten_all()?.to_dtype(DType::F32)?.to_vec1()?)
+        };
+        let put = |img: &mut Image, t: &Tensor| -> Result<()> {
+            let v = host(t)?;
+            let c = img.channels;
+            for (j, &k) in part.iter().enumerate() {
+                let (px, py) = (k % w, k / w);
+                img.pixel_mut(px, py)
+                    .copy_from_slice(&v[c * j..c * (j + 1)]);
+            }
+            Ok(())
+        };
+        put(&mut out.color, &s.rgb)?;
+        put(&mut out.diffuse, &s.diffuse)?;
+        put(&mut out.specular, &s.specular)?;
+        put(&mut out.albedo, &s.albedo)?;
+        put(&mut out.specular_albedo, &s.specular_albedo)?;
+        put(&mut out.roughness, &s.roughness)?;
+        put(&mut out.normal, &s.normal)?;
+        for &k in part {
+            let (px, py) = (k % w, k / w);
+            out.mask.pixel_mut(px, py)[0] = 1.0;
+            out.depth.pixel_mut(px, py)[0] = camera.depth(hits.points[k]) as f32;
+        }
+    }
+    let e = sample_edges(&model.sdf, camera, &window, &hits, edges, dtype, &dev)?;
+    for p in &e.pixels {
+        out.edges
+            .pixel_mut(p.pixel[0] as usize, p.pixel[1] as usize)[0] = 1.0;
+    }
+    Ok(out)
+}
+
+/// PSNR in dB of the gamma-encoded, clamped linear `pred` against the gamma-encoded `gt`
+/// (same size, RGB), over every pixel.
+pub fn psnr_gamma(pred: &Image, gt: &Image) -> f64 {
+    let mse = pred
+        .data
+        .iter()
+        .zip(&gt.data)
+        .map(|(a, b)| {
+            f64::from(encode_gamma(a.clamp(0.0, 1.0)) - encode_gamma(b.clamp(0.0, 1.0))).powi(2)
+        })
+        .sum::<f64>()
+        / pred.data.len().max(1) as f64;
+    -10.0 * mse.max(1e-20).log10()
+}
+
+/// The 3 x 3 validation grid in display values (gamma-encoded colours, normals as
+/// `(n + 1)/2`, masks and roughness as grey): GT, colour, normal / edge mask (edges white, other
+/// hits dark grey), diffuse, specular / albedo, specular albedo, roughness.
+pub fn validation_grid(gt: &Image, r: &Stage2Render) -> Result<Image> {
+    let (w, h) = (r.color.width, r.color.height);
+    ensure!(
+        gt.width == w && gt.height == h,
+        "ground truth {}x{} vs render {w}x{h}",
+        gt.width,
+        gt.height
+    );
+    let gamma = |img: &Image| img.to_rgb().map(|v| encode_gamma(v.clamp(0.0, 1.0)));
+    let normal = Image::from_fn(w, h, 3, |x, y, c| {
+        if r.mask.get(x, y, 0) > 0.5 {
+            0.5 * (r.normal.get(x, y, c) + 1.0)
+        } else {
+            0.0
+        }
+    });
+    let edges = Image::from_fn(w, h, 3, |x, y, _| {
+        if r.edges.get(x, y, 0) > 0.5 {
+            1.0
+        } else if r.mask.get(x, y, 0) > 0.5 {
+            0.25
+        } else {
+            0.0
+        }
+    });
+    let tiles = [
+        gamma(gt),
+        gamma(&r.color),
+        normal,
+        edges,
+        gamma(&r.diffuse),
+        gamma(&r.specular),
+        gamma(&r.albedo),
+        gamma(&r.specular_albedo),
+        r.roughness.to_rgb().map(|v| v.clamp(0.0, 1.0)),
+    ];
+    let mut grid = Image::new(3 * w, 3 * h, 3);
+    for (t, tile) in tiles.iter().enumerate() {
+        let (ox, oy) = ((t % 3) * w, (t / 3) * h);
+        for y in 0..h {
+            for x in 0..w {
+                grid.pixel_mut(ox + x, oy + y)
+                    .copy_from_slice(tile.pixel(x, y));
+            }
+        }
+    }
+    Ok(grid)
+}
+
+/// The SDF of `model` on `resolution` points per axis over [-1, 1]³ (forward passes in chunks of
+/// `chunk` points, no gradient kept).
+pub fn sdf_grid(model: &Stage2Model, resolution: usize, chunk: usize) -> Result<Grid> {
+    let n = resolution.max(2);
+    let spacing = 2.0 / (n - 1) as f64;
+    let total = n * n * n;
+    let dtype = model.light.intensity().dtype();
+    let mut values = Vec::with_capacity(total);
+    let mut start = 0;
+    while start < total {
+        let end = (start + chunk.max(1)).min(total);
+        let pts: Vec<[f32; 3]> = (start..end)
+            .map(|idx| {
+                let (i, j, k) = (idx % n, (idx / n) % n, idx / (n * n));
+                [
+                    (-1.0 + spacing * i as f64) as f32,
+                    (-1.0 + spacing * j as f64) as f32,
+                    (-1.0 + spacing * k as f64) as f32,
+                ]
+            })
+            .collect();
+        values.extend(
+            model
+                .sdf_values(&pts, chunk, dtype)?
+                .into_iter()
+                .map(f64::from),
+        );
+        start = end;
+    }
+    Grid::new(DVec3::splat(-1.0), DVec3::splat(spacing), [n; 3], values)
+}
+
+/// `RUN/stage2`.
+pub fn stage_dir(run_dir: &Path) -> PathBuf {
+    run_dir.join("stage2")
+}
+
+/// The finished stage 1 of `run_dir`: its config (from the final checkpoint's metadata) and the
+/// path of that checkpoint. Fails with a message saying what to run when stage 1 has not
+/// finished (no `RUN/stage1/mesh.ply`, no checkpoint, or fewer iterations than configured).
+pub fn finished_stage1(run_dir: &Path) -> Result<(Stage1Config, PathBuf)> {
+    let s1 = crate::stage1::trainer::stage_dir(run_dir);
+    let hint = format!(
+        "stage 2 starts from a finished stage 1 in {}: run `iron train DATA --out {} --stage 1` (or `--stage all`) first",
+        s1.display(),
+        run_dir.display()
+    );
+    let Some((it, path)) = latest_checkpoint(&s1).unwrap_or(None) else {
+        bail!("no stage-1 checkpoint in {}; {hint}", s1.display());
+    };
+    let text = Checkpoint::load(&path, &Device::Cpu)?
+        .meta(STAGE1_META_CONFIG)
+        .map(str::to_string)
+        .with_context(|| format!("{} holds no stage-1 config; {hint}", path.display()))?;
+    let cfg = Stage1Config::resolve(
+        Preset::parse(&path.display().to_string(), &text)?,
+        &[] as &[&str],
+    )?;
+    ensure!(
+        it >= cfg.train.iterations && s1.join("mesh.ply").is_file(),
+        "stage 1 has not finished ({} of {} iterations, mesh {}): continue it with `--stage 1 --resume`; {hint}",
+        it,
+        cfg.train.iterations,
+        if s1.join("mesh.ply").is_file() {
+            "written"
+        } else {
+            "not written yet"
+        }
+    );
+    Ok((cfg, path))
+}
+
+/// How [`prepare_stage2`] treats an existing `RUN/stage2`.
+pub use crate::stage1::RunMode;
+
+/// Sets up `RUN/stage2/` for a stage-2 run with `config` and writes `RUN/stage2/config.toml`:
+/// - [`RunMode::Fresh`]: fails when `RUN/stage2` already holds a run (pass `--resume` or
+///   `--force`);
+/// - [`RunMode::Resume`]: `RUN/stage2/config.toml` must exist; it is replaced by `config`;
+/// - [`RunMode::Force`]: deletes `RUN/stage2/` (stage 2's metrics lines are dropped when the
+///   trainer starts), then starts fresh.
+pub fn prepare_stage2(run_dir: &Path, config: &Stage2Config, mode: RunMode) -> Result<()> {
+    let dir = stage_dir(run_dir);
+    let path = dir.join("config.toml");
+    match mode {
+        RunMode::Fresh if path.is_file() => bail!(
+            "{} already holds a stage-2 run: pass --resume to continue it, or --force to start stage 2 over",
+            run_dir.display()
+        ),
+        RunMode::Resume if !path.is_file() => bail!(
+            "nothing to resume in stage 2: {} does not exist",
+            path.display()
+        ),
+        RunMode::Force if dir.is_dir() => {
+            fs::remove_dir_all(&dir).with_context(|| format!("removing {}", dir.display()))?;
+        }
+        _ => {}
+    }
+    fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    crate::checkpoint::write_atomic(&path, config.to_toml()?.as_bytes())
+}
