@@ -231,6 +231,16 @@ impl Stage2Trainer {
         self.model.load_stage1(ck)
     }
 
+    /// Loads the SDF and diffuse networks from the final checkpoint of the finished stage 1 in
+    /// `run_dir` ([`finished_stage1`]); returns that checkpoint's path.
+    pub fn init_from_run(&mut self, run_dir: &Path) -> Result<PathBuf> {
+        let (_, path) = finished_stage1(run_dir)?;
+        let ck = Checkpoint::load(&path, &self.device)?;
+        self.init_from_stage1(&ck)
+            .with_context(|| format!("initializing from {}", path.display()))?;
+        Ok(path)
+    }
+
     /// The configuration.
     pub fn config(&self) -> &Stage2Config {
         &self.config
@@ -597,10 +607,7 @@ impl Stage2Trainer {
             ));
             MetricsLog::resume(&metrics_path, 2, self.iteration)?
         } else {
-            let (_, ck_path) = finished_stage1(run_dir)?;
-            let ck = Checkpoint::load(&ck_path, &self.device)?;
-            self.init_from_stage1(&ck)
-                .with_context(|| format!("initializing from {}", ck_path.display()))?;
+            let ck_path = self.init_from_run(run_dir)?;
             observer.note(&format!(
                 "stage 2 starts from {} (light {:.3})",
                 ck_path.display(),

@@ -8,6 +8,7 @@ use anyhow::{Context, Result, bail};
 use iron_core::dataset::IronDataset;
 use iron_core::synth::Layout;
 use iron_neural::stage1::{Stage1Config, Stage1Trainer};
+use iron_neural::stage2::{Stage2Config, Stage2Trainer, finished_stage1};
 use serde::Serialize;
 
 use super::synth::{SynthArgs, run as synth};
@@ -24,6 +25,62 @@ pub struct BenchArgs {
 pub enum BenchCommand {
     /// Seconds per stage-1 training iteration and peak memory.
     Stage1(BenchStage1Args),
+    /// Seconds per stage-2 training iteration, the fraction of patch pixels that hit the
+    /// object, and peak memory.
+    Stage2(BenchStage2Args),
+}
+
+/// Arguments of `iron bench stage2`.
+#[derive(clap::Args, Clone, Debug)]
+pub struct BenchStage2Args {
+    /// Config of both stages: `cpu`, `paper` (stage 1's only gives the network shapes).
+    #[arg(long, default_value = "cpu")]
+    pub preset: String,
+    /// Override one stage-2 config key (repeatable, without the `stage2.` prefix).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub overrides: Vec<String>,
+    /// Timed iterations (after the warm-up ones).
+    #[arg(long, default_value_t = 5)]
+    pub iters: usize,
+    /// Untimed iterations first.
+    #[arg(long, default_value_t = 1)]
+    pub warmup: usize,
+    /// Dataset to train on (default: a synthetic blob dataset at 256x256 in a temporary folder).
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    /// A run folder with a finished stage 1 to start from (its networks and their shapes);
+    /// default: the preset's stage-1 networks at their initialization (the SDF a sphere of
+    /// radius 0.5).
+    #[arg(long)]
+    pub run: Option<PathBuf>,
+    /// Print one JSON object instead of text.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// The result of `iron bench stage2 --json`.
+#[derive(Debug, Serialize)]
+pub struct Stage2Bench {
+    /// Preset (or file) benchmarked.
+    pub preset: String,
+    /// Median seconds per training iteration over the timed ones.
+    pub seconds_per_iter_median: f64,
+    /// Mean of the timed iterations.
+    pub seconds_per_iter_mean: f64,
+    /// Every timed iteration.
+    pub seconds_per_iter: Vec<f64>,
+    /// Fraction of patch pixels hitting the object, per timed iteration.
+    pub hit_fraction: Vec<f64>,
+    /// Mean of `hit_fraction`.
+    pub hit_fraction_mean: f64,
+    /// Mean seconds per phase (intersection+edges, forward, backward, optimizer).
+    pub phase_seconds_mean: BTreeMap<&'static str, f64>,
+    /// Patch side in pixels.
+    pub patch_size: u32,
+    /// Peak resident memory of the process (VmHWM) in MiB.
+    pub peak_rss_mb: f64,
+    /// Threads of the compute pool.
+    pub threads: usize,
 }
 
 /// Arguments of `iron bench stage1`.
@@ -105,6 +162,7 @@ fn median(v: &[f64]) -> f64 {
 pub fn run(a: &BenchArgs) -> Result<()> {
     match &a.what {
         BenchCommand::Stage1(b) => bench_stage1(b),
+        BenchCommand::Stage2(b) => bench_stage2(b),
     }
 }
 
@@ -199,6 +257,111 @@ fn bench_stage1(a: &BenchStage1Args) -> Result<()> {
             report.seconds_per_iter.len(),
             report.seconds_per_iter_min,
             report.peak_rss_mb
+        );
+    }
+    Ok(())
+}
+
+fn bench_stage2(a: &BenchStage2Args) -> Result<()> {
+    if a.iters == 0 {
+        bail!("--iters must be at least 1");
+    }
+    let config = Stage2Config::resolve(Stage2Config::preset(&a.preset)?, &a.overrides)?;
+    let stage1 = match &a.run {
+        Some(run) => finished_stage1(run)?.0,
+        None => Stage1Config::named(if a.preset == "paper" { "paper" } else { "cpu" })?,
+    };
+    let tmp;
+    let data = match &a.data {
+        Some(d) => d.clone(),
+        None => {
+            tmp = tempfile::tempdir().context("creating a temporary folder")?;
+            synth(&SynthArgs {
+                scene: "blob".into(),
+                mesh: None,
+                diffuse: None,
+                specular: None,
+                roughness: None,
+                cameras: None,
+                out: tmp.path().join("blob"),
+                train_views: 4,
+                test_views: 1,
+                width: 256,
+                height: None,
+                fov: 40.0,
+                distance: 2.5,
+                layout: Layout::Sphere,
+                light: 20.0,
+                supersample: 1,
+                force: false,
+            })?
+        }
+    };
+    let dataset = IronDataset::load(&data)
+        .with_context(|| format!("loading the dataset {}", data.display()))?;
+    let patch = config.train.patch_size;
+    let mut trainer = Stage2Trainer::new(config, stage1, dataset)?;
+    if let Some(run) = &a.run {
+        trainer.init_from_run(run)?;
+    }
+    for _ in 0..a.warmup {
+        trainer.step()?;
+    }
+    let mut times = Vec::with_capacity(a.iters);
+    let mut hits = Vec::with_capacity(a.iters);
+    let mut phases = [0.0; 4];
+    for k in 0..a.iters {
+        let t = Instant::now();
+        let s = trainer.step()?;
+        times.push(t.elapsed().as_secs_f64());
+        hits.push(s.hit_fraction);
+        for (acc, p) in phases.iter_mut().zip(s.phases) {
+            *acc += p / a.iters as f64;
+        }
+        if !a.json {
+            eprintln!(
+                "iteration {}: {:.3} s, {:.0}% of the patch hits, {} edge pixels (intersection+edges {:.3}, forward {:.3}, backward {:.3}, Adam {:.3})",
+                k + 1,
+                times[k],
+                100.0 * s.hit_fraction,
+                s.edge_pixels,
+                s.phases[0],
+                s.phases[1],
+                s.phases[2],
+                s.phases[3]
+            );
+        }
+    }
+    let report = Stage2Bench {
+        preset: a.preset.clone(),
+        seconds_per_iter_median: median(&times),
+        seconds_per_iter_mean: times.iter().sum::<f64>() / times.len() as f64,
+        seconds_per_iter: times,
+        hit_fraction_mean: hits.iter().sum::<f64>() / hits.len() as f64,
+        hit_fraction: hits,
+        phase_seconds_mean: BTreeMap::from([
+            ("intersection", phases[0]),
+            ("forward", phases[1]),
+            ("backward", phases[2]),
+            ("optimizer", phases[3]),
+        ]),
+        patch_size: patch,
+        peak_rss_mb: peak_rss_mb(),
+        threads: rayon::current_num_threads(),
+    };
+    if a.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        println!(
+            "stage 2 ({} preset, {p}x{p} patches, {} threads): {:.3} s/iteration (median of {}, mean {:.3}), {:.0}% of patch pixels hit the object, peak RSS {:.0} MiB",
+            report.preset,
+            report.threads,
+            report.seconds_per_iter_median,
+            report.seconds_per_iter.len(),
+            report.seconds_per_iter_mean,
+            100.0 * report.hit_fraction_mean,
+            report.peak_rss_mb,
+            p = report.patch_size,
         );
     }
     Ok(())
