@@ -152,6 +152,8 @@ fn stage1_trains_a_sphere_end_to_end() {
         data.to_str().unwrap(),
         "--out",
         half.to_str().unwrap(),
+        "--stage",
+        "1",
         "--resume",
         "--iters",
         "200",
@@ -167,13 +169,8 @@ fn train_refuses_what_it_cannot_do() {
     let run = tmp.path().join("run");
     let data = tmp.path().join("missing");
     let (d, r) = (data.to_str().unwrap(), run.to_str().unwrap());
-    for stage in ["2", "all"] {
-        let err = fails(&iron(&["train", d, "--out", r, "--stage", stage]));
-        assert!(
-            err.contains("not implemented yet: stage 2 is issue 4"),
-            "{err}"
-        );
-    }
+    let err = fails(&iron(&["train", d, "--out", r, "--stage", "3"]));
+    assert!(err.contains("expected 1, 2 or all"), "{err}");
     let err = fails(&train(&data, &run, &["--set", "train.learning_rate=1"]));
     assert!(err.contains("unknown key"), "{err}");
     let err = fails(&iron(&[
@@ -181,6 +178,8 @@ fn train_refuses_what_it_cannot_do() {
         "x",
         "--out",
         run.to_str().unwrap(),
+        "--stage",
+        "1",
         "--resume",
     ]));
     assert!(err.contains("nothing to resume"), "{err}");

@@ -327,6 +327,23 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         // Fail before loading anything when stage 1 is missing.
         finished_stage1(&a.out)?;
     }
+    // Resolve every config before the (possibly long) work, so that a typo fails at once.
+    let skip1 = stages == Stages::All && a.resume && finished_stage1(&a.out).is_ok();
+    let cfg1 = if stages.has1() && !skip1 {
+        Some(resolve_config(a)?)
+    } else {
+        None
+    };
+    let cfg2 = if stages.has2() {
+        let resume2 = match stages {
+            Stages::Two => a.resume,
+            // `all --resume`: stage 2 continues if it has started, else starts fresh.
+            _ => a.resume && a.out.join("stage2").join("config.toml").is_file(),
+        };
+        Some(resolve_config2(a, resume2)?)
+    } else {
+        None
+    };
     let dataset = load_dataset(&a.data)?;
     let stop = Arc::new(AtomicBool::new(false));
     {
@@ -340,35 +357,29 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         .context("installing the Ctrl-C handler")?;
     }
     let start = Instant::now();
-    if stages.has1() {
-        let skip = stages == Stages::All && a.resume && finished_stage1(&a.out).is_ok();
-        if skip {
-            eprintln!(
-                "stage 1 in {} has finished: resuming with stage 2",
-                a.out.display()
-            );
-        } else {
-            train_stage1(a, dataset.clone(), &stop, start)?;
-        }
+    if skip1 {
+        eprintln!(
+            "stage 1 in {} has finished: resuming with stage 2",
+            a.out.display()
+        );
     }
-    if stages.has2() {
-        let resume2 = match stages {
-            Stages::Two => a.resume,
-            // `all --resume`: stage 2 continues if it has started, else starts fresh.
-            _ => a.resume && a.out.join("stage2").join("config.toml").is_file(),
-        };
-        train_stage2(a, dataset, resume2, &stop, start)?;
+    if let Some((config, mode)) = cfg1 {
+        train_stage1(a, config, mode, dataset.clone(), &stop, start)?;
+    }
+    if let Some((config, mode)) = cfg2 {
+        train_stage2(a, config, mode, dataset, &stop, start)?;
     }
     Ok(())
 }
 
 fn train_stage1(
     a: &TrainArgs,
+    config: Stage1Config,
+    mode: RunMode,
     dataset: IronDataset,
     stop: &AtomicBool,
     start: Instant,
 ) -> Result<()> {
-    let (config, mode) = resolve_config(a)?;
     let n_views = dataset.train.len();
     prepare_run(&a.out, &config, mode)?;
     let mut trainer = Stage1Trainer::new(config, dataset)?;
@@ -402,13 +413,13 @@ fn train_stage1(
 
 fn train_stage2(
     a: &TrainArgs,
+    config: Stage2Config,
+    mode: RunMode,
     dataset: IronDataset,
-    resume: bool,
     stop: &AtomicBool,
     start: Instant,
 ) -> Result<()> {
     let (stage1, _) = finished_stage1(&a.out)?;
-    let (config, mode) = resolve_config2(a, resume)?;
     let n_views = dataset.train.len();
     prepare_stage2(&a.out, &config, mode)?;
     let mut trainer = Stage2Trainer::new(config, stage1, dataset)?;

@@ -1,0 +1,309 @@
+//! `iron train --stage 2` / `--stage all` end to end on a tiny configuration (seconds): the run
+//! folder's files, a falling loss, bit-exact resume, and the refusal without a finished stage 1;
+//! `iron bench stage2`.
+
+use iron_neural::checkpoint::Checkpoint;
+use iron_neural::logging::read_metrics;
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn iron(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_iron"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn ok(out: &Output) -> String {
+    assert!(
+        out.status.success(),
+        "iron failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn fails(out: &Output) -> String {
+    assert!(!out.status.success(), "iron should have failed");
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+/// Stage 1: small networks, 150 iterations in a few seconds.
+const TINY1: &[&str] = &[
+    "sdf.hidden_layers=3",
+    "sdf.width=32",
+    "sdf.skips=[]",
+    "sdf.feature_size=16",
+    "radiance.feature_size=16",
+    "radiance.hidden_layers=2",
+    "radiance.width=32",
+    "background.hidden_layers=1",
+    "background.width=16",
+    "background.view_width=8",
+    "renderer.n_samples=16",
+    "renderer.n_importance=16",
+    "renderer.n_outside=4",
+    "renderer.anneal_end=100",
+    "train.iterations=150",
+    "train.rays_per_batch=128",
+    "train.lr=2e-3",
+    "train.schedule.warm_up=20",
+    "train.schedule.end=150",
+    "output.log_every=50",
+    "output.checkpoint_every=0",
+    "output.validate_every=0",
+    "output.mesh_resolution=32",
+];
+
+/// Stage 2: 32x32 patches of a 48x48 dataset, one-layer heads.
+const TINY2: &[&str] = &[
+    "stage2.train.patch_size=32",
+    "stage2.train.eikonal_points=256",
+    "stage2.specular.head.hidden_layers=1",
+    "stage2.specular.head.width=16",
+    "stage2.roughness.hidden_layers=1",
+    "stage2.roughness.width=16",
+    "stage2.intersect.dense_samples=32",
+    "stage2.output.log_every=5",
+    "stage2.output.checkpoint_every=10",
+    "stage2.output.validate_every=20",
+    "stage2.output.val_downscale=1",
+    "stage2.output.mesh_resolution=32",
+];
+
+fn synth(dir: &Path) {
+    ok(&iron(&[
+        "synth",
+        "--scene",
+        "sphere",
+        "--out",
+        dir.to_str().unwrap(),
+        "--train-views",
+        "8",
+        "--test-views",
+        "1",
+        "--width",
+        "48",
+        "--supersample",
+        "1",
+    ]));
+}
+
+fn train(data: &Path, run: &Path, stage: &str, extra: &[&str]) -> Output {
+    let mut args = vec![
+        "train",
+        data.to_str().unwrap(),
+        "--out",
+        run.to_str().unwrap(),
+        "--stage",
+        stage,
+    ];
+    if stage != "2" {
+        for s in TINY1 {
+            args.extend(["--set", s]);
+        }
+    }
+    for s in TINY2 {
+        args.extend(["--set", s]);
+    }
+    args.extend(extra);
+    iron(&args)
+}
+
+/// Every model and optimizer tensor of a checkpoint, as f32 values (bit patterns compared).
+fn tensors(path: &Path) -> Vec<(String, Vec<u32>)> {
+    let ck = Checkpoint::load(path, &candle_core::Device::Cpu).unwrap();
+    let mut out: Vec<(String, Vec<u32>)> = ck
+        .model
+        .iter()
+        .chain(ck.optimizer.iter())
+        .filter(|(_, t)| t.dtype() == candle_core::DType::F32)
+        .map(|(n, t)| {
+            let v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            (n.clone(), v.into_iter().map(f32::to_bits).collect())
+        })
+        .collect();
+    out.sort();
+    out
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let target = to.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            copy_dir(&e.path(), &target);
+        } else {
+            std::fs::copy(e.path(), target).unwrap();
+        }
+    }
+}
+
+#[test]
+fn stage_all_trains_both_stages_and_stage2_resumes_bit_exactly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("sphere");
+    synth(&data);
+    let run = tmp.path().join("run");
+    let out = ok(&train(
+        &data,
+        &run,
+        "all",
+        &["--set", "stage2.train.iterations=40"],
+    ));
+    assert!(
+        out.contains("stage 1 finished") && out.contains("stage 2 finished"),
+        "{out}"
+    );
+    for f in [
+        "config.toml",
+        "metrics.jsonl",
+        "mesh.ply",
+        "stage1/mesh.ply",
+        "stage1/ckpt_150.safetensors",
+        "stage2/config.toml",
+        "stage2/mesh.ply",
+        "stage2/ckpt_40.safetensors",
+        "stage2/ckpt_30.safetensors",
+        "stage2/val/000020_grid.png",
+        "stage2/val/000040_grid.png",
+    ] {
+        assert!(run.join(f).is_file(), "missing {f}");
+    }
+    // RUN/mesh.ply is stage 2's.
+    assert_eq!(
+        std::fs::read(run.join("mesh.ply")).unwrap(),
+        std::fs::read(run.join("stage2/mesh.ply")).unwrap()
+    );
+    // The resolved stage-2 config holds the overrides, and the heads' feature width is the SDF's.
+    let cfg = std::fs::read_to_string(run.join("stage2/config.toml")).unwrap();
+    assert!(cfg.contains("patch_size = 32"), "{cfg}");
+    assert!(cfg.contains("enabled = true"), "{cfg}");
+    // The validation grid is 3 x 3 tiles of the 48x48 view.
+    let grid = image::open(run.join("stage2/val/000040_grid.png")).unwrap();
+    assert_eq!((grid.width(), grid.height()), (144, 144));
+
+    // Metrics: stage-1 lines, then stage-2 lines up to 40, with a falling loss.
+    let recs = read_metrics(run.join("metrics.jsonl")).unwrap();
+    let s2: Vec<_> = recs.iter().filter(|r| r.stage == 2).collect();
+    assert!(recs.iter().any(|r| r.stage == 1));
+    assert_eq!(s2.last().unwrap().iteration, 40);
+    assert!(s2.iter().all(|r| r.extra.contains_key("hit_fraction")));
+    let mean = |r: &[&iron_neural::logging::MetricsRecord]| {
+        r.iter().map(|r| r.loss["total"]).sum::<f64>() / r.len() as f64
+    };
+    let (first, last) = (mean(&s2[..2]), mean(&s2[s2.len() - 2..]));
+    assert!(last < 0.8 * first, "stage-2 loss {first} -> {last}");
+
+    // Stage 2 again: refused without --resume/--force.
+    let err = fails(&train(&data, &run, "2", &[]));
+    assert!(err.contains("--resume") && err.contains("--force"), "{err}");
+
+    // Resume: 20 iterations, then continue to 40 == 40 straight (weights and Adam state).
+    let straight = tmp.path().join("straight");
+    let half = tmp.path().join("half");
+    for r in [&straight, &half] {
+        copy_dir(&run, r);
+        std::fs::remove_dir_all(r.join("stage2")).unwrap();
+    }
+    ok(&train(&data, &straight, "2", &["--iters", "40"]));
+    ok(&train(&data, &half, "2", &["--iters", "20"]));
+    assert!(!half.join("stage2/ckpt_40.safetensors").exists());
+    ok(&iron(&[
+        "train",
+        data.to_str().unwrap(),
+        "--out",
+        half.to_str().unwrap(),
+        "--stage",
+        "2",
+        "--resume",
+        "--iters",
+        "40",
+    ]));
+    let (a, b) = (
+        tensors(&straight.join("stage2/ckpt_40.safetensors")),
+        tensors(&half.join("stage2/ckpt_40.safetensors")),
+    );
+    assert!(
+        a.iter().any(|(n, _)| n.contains("light")),
+        "{:?}",
+        a.iter().map(|x| &x.0).collect::<Vec<_>>()
+    );
+    assert_eq!(a.len(), b.len());
+    for ((na, va), (nb, vb)) in a.iter().zip(&b) {
+        assert_eq!(na, nb);
+        assert!(va == vb, "tensor {na} differs after resume");
+    }
+    // The fresh stage 2 above started from stage 1, not from the earlier stage 2: its weights
+    // equal those of the first run's (same seed, same stage 1).
+    assert_eq!(
+        tensors(&straight.join("stage2/ckpt_40.safetensors")),
+        tensors(&run.join("stage2/ckpt_40.safetensors"))
+    );
+    let recs = read_metrics(half.join("metrics.jsonl")).unwrap();
+    let its: Vec<u64> = recs
+        .iter()
+        .filter(|r| r.stage == 2)
+        .map(|r| r.iteration)
+        .collect();
+    assert_eq!(its, (1..=8).map(|k| 5 * k).collect::<Vec<_>>());
+}
+
+#[test]
+fn stage2_without_stage1_fails_clearly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("sphere");
+    let run = tmp.path().join("run");
+    // Before the dataset is even read.
+    let err = fails(&train(&data, &run, "2", &[]));
+    assert!(
+        err.contains("finished stage 1") && err.contains("--stage 1"),
+        "{err}"
+    );
+    // Stage-1 keys cannot change in --stage 2; stage-2 keys need a stage-2 run.
+    let err = fails(&iron(&[
+        "train",
+        data.to_str().unwrap(),
+        "--out",
+        run.to_str().unwrap(),
+        "--stage",
+        "2",
+        "--set",
+        "train.lr=1",
+    ]));
+    assert!(err.contains("stage2.KEY"), "{err}");
+    let err = fails(&iron(&[
+        "train",
+        data.to_str().unwrap(),
+        "--out",
+        run.to_str().unwrap(),
+        "--stage",
+        "1",
+        "--set",
+        "stage2.train.lr_sdf=1",
+    ]));
+    assert!(err.contains("--stage 2 or --stage all"), "{err}");
+}
+
+#[test]
+fn bench_stage2_prints_json() {
+    let out = ok(&iron(&[
+        "bench",
+        "stage2",
+        "--iters",
+        "1",
+        "--warmup",
+        "0",
+        "--json",
+        "--set",
+        "train.patch_size=32",
+        "--set",
+        "train.eikonal_points=128",
+    ]));
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert!(v["seconds_per_iter_median"].as_f64().unwrap() > 0.0, "{v}");
+    let h = v["hit_fraction_mean"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&h), "{v}");
+    assert_eq!(v["patch_size"].as_u64(), Some(32));
+}
