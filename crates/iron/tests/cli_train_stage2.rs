@@ -248,6 +248,29 @@ fn stage_all_trains_both_stages_and_stage2_resumes_bit_exactly() {
         .map(|r| r.iteration)
         .collect();
     assert_eq!(its, (1..=8).map(|k| 5 * k).collect::<Vec<_>>());
+
+    // A diverging light (absurd learning rate) stops training with a message naming the
+    // iteration and the last checkpoint, which stays loadable.
+    let err = fails(&train(
+        &data,
+        &half,
+        "2",
+        &[
+            "--force",
+            "--iters",
+            "5",
+            "--set",
+            "stage2.train.lr_light=1e30",
+            "--set",
+            "stage2.output.checkpoint_every=1",
+        ],
+    ));
+    assert!(
+        err.contains("loss became") && err.contains("iteration 1") && err.contains("ckpt_1"),
+        "{err}"
+    );
+    assert!(!half.join("stage2/ckpt_40.safetensors").exists());
+    tensors(&half.join("stage2/ckpt_1.safetensors"));
 }
 
 #[test]

@@ -217,3 +217,51 @@ impl Stage2Config {
         crate::config::config_to_string(self)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn paper_preset_is_method_section_4() {
+        let c = Stage2Config::named("paper").unwrap();
+        let t = &c.train;
+        assert_eq!((t.iterations, t.patch_size), (50_000, 128));
+        assert_eq!((t.lr_sdf, t.lr_materials, t.lr_light), (1e-5, 1e-4, 1e-2));
+        assert_eq!(
+            (t.pyramid_weight, t.ssim_weight, t.eikonal_weight),
+            (
+                1.0,
+                crate::losses::SSIM_WEIGHT,
+                crate::losses::EIKONAL_WEIGHT
+            )
+        );
+        assert_eq!(
+            t.roughness_range_weight,
+            crate::losses::ROUGHNESS_RANGE_WEIGHT
+        );
+        assert_eq!(t.eikonal_points, 8192);
+        assert_eq!(c.edges, EdgeConfig::paper());
+        assert_eq!(c.intersect, IntersectConfig::paper());
+        assert_eq!(c.specular, SpecularAlbedoConfig::paper());
+        assert_eq!(c.roughness, MaterialHeadConfig::paper_roughness());
+        assert_eq!(c.light.init_scale, 8.0);
+        assert_eq!(t.adam, AdamConfig::default());
+    }
+
+    #[test]
+    fn cpu_preset_is_valid_and_round_trips() {
+        let c = Stage2Config::named("cpu").unwrap();
+        assert!(c.edges.enabled && !c.specular.metal);
+        let back: Stage2Config = Preset::parse("rt", &c.to_toml().unwrap())
+            .unwrap()
+            .deserialize()
+            .unwrap();
+        assert_eq!(back, c);
+        let bad = Stage2Config::resolve(
+            Stage2Config::builtin_preset("cpu").unwrap(),
+            &["train.patch_size=8"],
+        );
+        assert!(format!("{:#}", bad.unwrap_err()).contains("patch_size"));
+    }
+}

@@ -225,3 +225,71 @@ impl Parameters for Stage2Model {
         v
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::stage1::{Stage1Config, Stage1Model};
+
+    fn values(t: &Tensor) -> Vec<f32> {
+        t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    }
+
+    #[test]
+    fn stage1_sdf_and_radiance_initialize_sdf_and_diffuse() {
+        let dev = Device::Cpu;
+        let mut s1cfg = Stage1Config::named("cpu").unwrap();
+        s1cfg.seed = 7;
+        let s1 = Stage1Model::new(&s1cfg, DType::F32, &dev).unwrap();
+        let ck = Checkpoint::from_model(10, &s1.named_pairs()).unwrap();
+        let cfg = Stage2Config::named("cpu").unwrap();
+        let m = Stage2Model::new(&s1cfg.sdf, &s1cfg.radiance, &cfg, 3.0, DType::F32, &dev).unwrap();
+        // Seeds differ (7 vs 0): before loading the weights differ.
+        let x = Tensor::new(&[[0.1f32, -0.2, 0.3], [0.4, 0.0, -0.1]], &dev).unwrap();
+        let before = values(&m.sdf.sdf(&x).unwrap());
+        m.load_stage1(&ck).unwrap();
+        let (s_ref, f_ref, g_ref) = s1.sdf.forward_with_gradient(&x).unwrap();
+        let (s, f, g) = m.sdf.forward_with_gradient(&x).unwrap();
+        assert_ne!(before, values(&s_ref));
+        assert_eq!(values(&s), values(&s_ref));
+        assert_eq!(values(&f), values(&f_ref));
+        assert_eq!(values(&g), values(&g_ref));
+        let n2 = Tensor::new(&[[0.0f32, 0.0, 1.0], [1.0, 0.0, 0.0]], &dev).unwrap();
+        assert_eq!(
+            values(&m.diffuse.forward(&x, &g, &n2, &f).unwrap()),
+            values(&s1.radiance.forward(&x, &g_ref, &n2, &f_ref).unwrap())
+        );
+        // The heads take the SDF's feature width whatever the preset says; groups cover all.
+        assert_eq!(
+            m.specular.config().head.feature_size,
+            s1cfg.sdf.feature_size
+        );
+        let groups = m.param_groups(&cfg);
+        let n: usize = groups.iter().map(|g| g.params.len()).sum();
+        assert_eq!(n, m.named_vars().len());
+        assert_eq!(m.light_intensity().unwrap(), 3.0);
+    }
+
+    #[test]
+    fn collocated_shading_adds_the_lobes_with_a_grey_specular_albedo() {
+        let dev = Device::Cpu;
+        let s1cfg = Stage1Config::named("cpu").unwrap();
+        let cfg = Stage2Config::named("cpu").unwrap();
+        let m = Stage2Model::new(&s1cfg.sdf, &s1cfg.radiance, &cfg, 8.0, DType::F32, &dev).unwrap();
+        let brdf = TensorRoughPlastic::iron(DType::F32, &dev).unwrap();
+        // A point of the initial SDF (roughly the sphere of radius 0.5) seen from +z.
+        let x = Tensor::new(&[[0.0f32, 0.0, 0.5]], &dev).unwrap();
+        let d = Tensor::new(&[[0.0f32, 0.0, -1.0]], &dev).unwrap();
+        let o = Tensor::new(&[[0.0f32, 0.0, 2.5]], &dev).unwrap();
+        let s = m.shade_collocated(&brdf, &x, &d, &o).unwrap();
+        let ks = values(&s.specular_albedo);
+        assert!(ks.iter().all(|&v| (v - ks[0]).abs() < 1e-7), "{ks:?}");
+        let n = values(&s.normal);
+        let len = n.iter().map(|v| v * v).sum::<f32>().sqrt();
+        assert!((len - 1.0).abs() < 1e-5, "{n:?}");
+        let rgb = values(&s.rgb);
+        let sum: Vec<f32> = values(&(&s.diffuse + &s.specular).unwrap());
+        assert_eq!(rgb, sum);
+        assert!(rgb.iter().all(|v| v.is_finite() && *v >= 0.0), "{rgb:?}");
+    }
+}
