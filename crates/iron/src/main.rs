@@ -32,7 +32,8 @@ enum Command {
     Import(commands::import::ImportArgs),
     /// Report on a dataset before training; fails when it cannot work.
     Check(commands::check::CheckArgs),
-    /// Train on a dataset (stage 1: NeuS volume rendering of the SDF) into a run folder.
+    /// Train on a dataset into a run folder: stage 1 (NeuS volume rendering of the SDF), then
+    /// stage 2 (edge-aware physically based rendering: materials, light, refined surface).
     Train(commands::train::TrainArgs),
     /// Time the training loops (seconds per iteration, peak memory).
     Bench(commands::bench::BenchArgs),
