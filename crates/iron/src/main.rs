@@ -35,6 +35,8 @@ enum Command {
     /// Train on a dataset into a run folder: stage 1 (NeuS volume rendering of the SDF), then
     /// stage 2 (edge-aware physically based rendering: materials, light, refined surface).
     Train(commands::train::TrainArgs),
+    /// Render cameras with a trained model (images and AOVs), under the flash or a point light.
+    Render(commands::render::RenderArgs),
     /// Time the training loops (seconds per iteration, peak memory).
     Bench(commands::bench::BenchArgs),
 }
@@ -92,6 +94,7 @@ fn main() {
         Command::Import(a) => commands::import::run(a),
         Command::Check(a) => commands::check::run(a),
         Command::Train(a) => commands::train::run(a),
+        Command::Render(a) => commands::render::run(a),
         Command::Bench(a) => commands::bench::run(a),
     };
     if let Err(e) = result {

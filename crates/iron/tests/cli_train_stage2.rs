@@ -2,6 +2,9 @@
 //! folder's files, a falling loss, bit-exact resume, and the refusal without a finished stage 1;
 //! `iron bench stage2`.
 
+use iron_core::dataset::read_cam_dict;
+use iron_core::geometry::{chamfer_l1, read_mesh};
+use iron_core::image::{ChannelMode, read_exr, read_mask, read_png};
 use iron_neural::checkpoint::Checkpoint;
 use iron_neural::logging::read_metrics;
 use std::path::Path;
@@ -58,6 +61,7 @@ const TINY1: &[&str] = &[
 /// Stage 2: 32x32 patches of a 48x48 dataset, one-layer heads.
 const TINY2: &[&str] = &[
     "stage2.train.patch_size=32",
+    "stage2.train.sdf_warmup=20",
     "stage2.train.eikonal_points=256",
     "stage2.specular.head.hidden_layers=1",
     "stage2.specular.head.width=16",
@@ -195,6 +199,108 @@ fn stage_all_trains_both_stages_and_stage2_resumes_bit_exactly() {
     };
     let (first, last) = (mean(&s2[..2]), mean(&s2[s2.len() - 2..]));
     assert!(last < 0.8 * first, "stage-2 loss {first} -> {last}");
+
+    // Render the test camera: an image and the AOVs, a mask that matches the true silhouette.
+    let rend = tmp.path().join("render");
+    let test = data.join("test");
+    let render = |out: &Path, light: &str| {
+        ok(&iron(&[
+            "render",
+            run.to_str().unwrap(),
+            "--cameras",
+            test.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--light",
+            light,
+        ]))
+    };
+    render(&rend, "collocated");
+    for kind in [
+        "normal",
+        "depth",
+        "mask",
+        "diffuse_albedo",
+        "specular_albedo",
+        "roughness",
+    ] {
+        assert!(
+            rend.join(format!("aov/0_{kind}.exr")).is_file(),
+            "missing {kind}"
+        );
+    }
+    let flash = read_png(rend.join("image/0.png"), ChannelMode::Rgb).unwrap();
+    assert_eq!((flash.width, flash.height), (48, 48));
+    let mask = read_exr(rend.join("aov/0_mask.exr"), ChannelMode::AsStored).unwrap();
+    let gt = read_mask(test.join("mask/0.png")).unwrap();
+    let (mut inter, mut union) = (0.0, 0.0);
+    for (a, b) in mask.data.iter().zip(&gt.data) {
+        let (a, b) = (*a > 0.5, *b > 0.5);
+        inter += f64::from(u8::from(a && b));
+        union += f64::from(u8::from(a || b));
+    }
+    // (The initial sphere of radius 0.5 has IoU 0.69 with the true one of radius 0.6.)
+    assert!(inter / union > 0.75, "silhouette IoU {}", inter / union);
+    // Stage 2 starts from stage 1's surface and refines it (20 SDF steps at lr 5e-5 move it a
+    // little; a restart from the initial sphere would be ~0.05 away).
+    let mesh = |m: &str| read_mesh(&run.join(m)).unwrap();
+    let moved = chamfer_l1(&mesh("stage1/mesh.ply"), &mesh("stage2/mesh.ply"))
+        .unwrap()
+        .chamfer_l1;
+    assert!(
+        moved > 0.0 && moved < 0.03,
+        "stage 1 -> stage 2 surface Chamfer {moved}"
+    );
+    // Relighting with a point light at the camera centre and the learned intensity reproduces
+    // the flash render (general-direction BRDF == collocated one; no false shadows).
+    let eye = read_cam_dict(test.join("cam_dict_norm.json")).unwrap()[0]
+        .1
+        .center();
+    let ck = Checkpoint::load(
+        run.join("stage2/ckpt_40.safetensors"),
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+    let l = ck.model["light.intensity"].to_vec1::<f32>().unwrap()[0];
+    let at_eye = tmp.path().join("at_eye");
+    render(&at_eye, &format!("point:{},{},{}:{l}", eye.x, eye.y, eye.z));
+    let relit = read_png(at_eye.join("image/0.png"), ChannelMode::Rgb).unwrap();
+    let mse = relit
+        .data
+        .iter()
+        .zip(&flash.data)
+        .map(|(a, b)| f64::from(a - b).powi(2))
+        .sum::<f64>()
+        / flash.data.len() as f64;
+    assert!(
+        mse < 1e-5,
+        "point light at the eye vs flash: linear MSE {mse}"
+    );
+    // A light behind the object leaves the side the camera sees dark.
+    let behind = tmp.path().join("behind");
+    render(
+        &behind,
+        &format!("point:{},{},{}:{l}", -eye.x, -eye.y, -eye.z),
+    );
+    let dark = read_png(behind.join("image/0.png"), ChannelMode::Rgb).unwrap();
+    let mean = |i: &iron_core::image::Image| i.data.iter().map(|&v| f64::from(v)).sum::<f64>();
+    assert!(
+        mean(&dark) < 0.2 * mean(&flash),
+        "behind {} vs flash {}",
+        mean(&dark),
+        mean(&flash)
+    );
+    let err = fails(&iron(&[
+        "render",
+        run.to_str().unwrap(),
+        "--cameras",
+        test.to_str().unwrap(),
+        "--out",
+        behind.to_str().unwrap(),
+        "--light",
+        "point:1,2:3",
+    ]));
+    assert!(err.contains("three"), "{err}");
 
     // Stage 2 again: refused without --resume/--force.
     let err = fails(&train(&data, &run, "2", &[]));

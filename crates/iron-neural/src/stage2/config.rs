@@ -67,6 +67,12 @@ pub struct Stage2TrainConfig {
     pub patch_size: u32,
     /// Adam learning rate of the SDF network (1e-5).
     pub lr_sdf: f64,
+    /// Iterations at the start during which the SDF is not updated (its learning rate is 0)
+    /// while the materials and the light adapt to stage 1's surface (0: IRON has no such
+    /// phase). Stage 1's colours start the diffuse albedo several times too bright under the
+    /// initial light, and until the materials have absorbed that, the photometric loss pulls
+    /// the silhouette inward.
+    pub sdf_warmup: u64,
     /// Adam learning rate of the material networks: diffuse, specular, roughness (1e-4).
     pub lr_materials: f64,
     /// Adam learning rate of the light intensity (1e-2).
@@ -241,6 +247,7 @@ mod tests {
             crate::losses::ROUGHNESS_RANGE_WEIGHT
         );
         assert_eq!(t.eikonal_points, 8192);
+        assert_eq!(t.sdf_warmup, 0);
         assert_eq!(c.edges, EdgeConfig::paper());
         assert_eq!(c.intersect, IntersectConfig::paper());
         assert_eq!(c.specular, SpecularAlbedoConfig::paper());

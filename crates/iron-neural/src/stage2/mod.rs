@@ -19,6 +19,7 @@ pub mod trainer;
 pub use config::{LightConfig, Stage2Config, Stage2OutputConfig, Stage2TrainConfig};
 pub use model::{Stage2Model, SurfaceShading};
 pub use trainer::{
-    RunMode, Silent2, Stage2Observer, Stage2Outcome, Stage2Render, Stage2StepStats, Stage2Trainer,
-    finished_stage1, prepare_stage2, render_view, stage_dir,
+    LoadedRun, RenderLight, RunMode, Silent2, Stage2Observer, Stage2Outcome, Stage2Render,
+    Stage2StepStats, Stage2Trainer, finished_stage1, load_run, prepare_stage2, render_view,
+    stage_dir,
 };

@@ -420,6 +420,12 @@ impl Stage2Trainer {
         let t_backward = Instant::now();
         let grads = total.backward()?;
         let t_optim = Instant::now();
+        let lr_sdf = if it < self.config.train.sdf_warmup {
+            0.0
+        } else {
+            self.config.train.lr_sdf
+        };
+        self.adam.set_group_lr("sdf", lr_sdf)?;
         self.adam.step(&grads, 1.0)?;
         drop(grads);
         let t_end = Instant::now();
@@ -526,6 +532,7 @@ impl Stage2Trainer {
             &self.config.intersect,
             edges,
             self.config.output.chunk_rays,
+            RenderLight::Collocated,
         )
     }
 
@@ -669,7 +676,12 @@ impl Stage2Trainer {
                 ));
             }
             if due(it, o.log_every) || it == total || val_psnr.is_some() {
-                let mut rec = MetricsRecord::new(2, it, self.config.train.lr_sdf, self.seconds)
+                let lr = if it <= self.config.train.sdf_warmup {
+                    0.0
+                } else {
+                    self.config.train.lr_sdf
+                };
+                let mut rec = MetricsRecord::new(2, it, lr, self.seconds)
                     .with_loss("total", stats.loss)
                     .with_loss("pyramid", stats.pyramid)
                     .with_loss("ssim", stats.ssim)
@@ -730,9 +742,29 @@ impl Stage2Trainer {
     }
 }
 
-/// Renders every pixel of `camera` with `model` (collocated flash, pixel-centre rays), in
-/// chunks of `chunk` rays (module type [`Stage2Render`]); edge pixels of the whole view are
-/// marked with the `edges` settings.
+/// The light of a render.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum RenderLight {
+    /// The learned flash at the camera centre (what training sees); no shadows are possible.
+    Collocated,
+    /// A point light at `position` (scene units) of intensity `intensity` (the same units as
+    /// the learned L: radiance scales as `intensity / d²`), with shadow rays traced through the
+    /// SDF.
+    Point {
+        /// Position in the normalized scene frame.
+        position: DVec3,
+        /// Intensity L.
+        intensity: f64,
+    },
+}
+
+/// Offset of shadow-ray origins along the unit normal (scene units): clears the surface the ray
+/// starts on (the SDF there is ~0, and sphere tracing would stop at once).
+pub const SHADOW_OFFSET: f64 = 2e-3;
+
+/// Renders every pixel of `camera` with `model` lit by `light` (pixel-centre rays), in chunks of
+/// `chunk` rays (module type [`Stage2Render`]); edge pixels of the whole view are marked with
+/// the `edges` settings (pass a disabled config to skip that work).
 pub fn render_view(
     model: &Stage2Model,
     brdf: &TensorRoughPlastic,
@@ -740,6 +772,7 @@ pub fn render_view(
     intersect_cfg: &crate::renderers::surface::IntersectConfig,
     edges: &EdgeConfig,
     chunk: usize,
+    light: RenderLight,
 ) -> Result<Stage2Render> {
     let dev = model.light.intensity().device().clone();
     let dtype = model.light.intensity().dtype();
@@ -778,7 +811,22 @@ pub fn render_view(
             dtype,
             &dev,
         )?;
-        let s = model.shade_collocated(brdf, &x, &dirs, &origins)?;
+        let s = match light {
+            RenderLight::Collocated => model.shade_collocated(brdf, &x, &dirs, &origins)?,
+            RenderLight::Point {
+                position,
+                intensity,
+            } => shade_point_light(
+                model,
+                brdf,
+                intersect_cfg,
+                &x,
+                &pts,
+                &dirs,
+                position,
+                intensity,
+            )?,
+        };
         let host = |t: &Tensor| -> Result<Vec<f32>> {
             Ok(t.detach().flatten_all()?.to_dtype(DType::F32)?.to_vec1()?)
         };
@@ -811,6 +859,123 @@ pub fn render_view(
             .pixel_mut(p.pixel[0] as usize, p.pixel[1] as usize)[0] = 1.0;
     }
     Ok(out)
+}
+
+/// Shading of surface points `x` (host copy `pts`) seen along `dirs` under a point light at
+/// `position` of intensity `intensity`, with shadow rays: a point is lit when the ray from
+/// `x + SHADOW_OFFSET n̂` towards the light meets no surface before the light.
+#[allow(clippy::too_many_arguments)]
+fn shade_point_light(
+    model: &Stage2Model,
+    brdf: &TensorRoughPlastic,
+    intersect_cfg: &crate::renderers::surface::IntersectConfig,
+    x: &Tensor,
+    pts: &[DVec3],
+    dirs: &Tensor,
+    position: DVec3,
+    intensity: f64,
+) -> Result<SurfaceShading> {
+    let (dtype, dev) = (x.dtype(), x.device().clone());
+    let [normal, gradient, albedo, specular_albedo, roughness] = model.materials(x)?;
+    let normals = crate::renderers::surface::tensor_points(&normal)?;
+    let mut shadow_rays = Vec::with_capacity(pts.len());
+    let mut dist = Vec::with_capacity(pts.len());
+    let mut to_light = Vec::with_capacity(pts.len());
+    for (p, n) in pts.iter().zip(&normals) {
+        let origin = *p + SHADOW_OFFSET * *n;
+        let d = position - origin;
+        let len = d.length().max(1e-12);
+        shadow_rays.push(Ray {
+            origin,
+            dir: d / len,
+        });
+        dist.push(len);
+        to_light.push((position - *p).normalize_or_zero());
+    }
+    let blockers = intersect(&model.sdf, &shadow_rays, intersect_cfg, dtype, &dev)?;
+    let visible: Vec<f64> = (0..pts.len())
+        .map(|k| f64::from(u8::from(!blockers.is_hit(k) || blockers.t[k] >= dist[k])))
+        .collect();
+    let visible = Tensor::from_vec(visible, (pts.len(), 1), &dev)?.to_dtype(dtype)?;
+    let wo = points_tensor(&to_light, dtype, &dev)?;
+    let lp = points_tensor(&[position], dtype, &dev)?;
+    let dist2 = x.broadcast_sub(&lp)?.sqr()?.sum_keepdim(1)?;
+    let l = Tensor::new(&[intensity], &dev)?.to_dtype(dtype)?;
+    let lobes = brdf.shade(
+        &normal,
+        &dirs.neg()?,
+        &wo,
+        &albedo,
+        &specular_albedo,
+        &roughness,
+        &l,
+        &dist2,
+    )?;
+    let diffuse = lobes.diffuse.broadcast_mul(&visible)?;
+    let specular = lobes.specular.broadcast_mul(&visible)?;
+    Ok(SurfaceShading {
+        rgb: (&diffuse + &specular)?,
+        diffuse,
+        specular,
+        albedo,
+        specular_albedo,
+        roughness,
+        normal,
+        gradient,
+    })
+}
+
+/// A trained stage-2 model loaded from a run folder.
+pub struct LoadedRun {
+    /// The networks, with the checkpoint's weights.
+    pub model: Stage2Model,
+    /// The stage-2 config the checkpoint was written with.
+    pub config: Stage2Config,
+    /// The checkpoint's iteration.
+    pub iteration: u64,
+    /// The checkpoint file.
+    pub checkpoint: PathBuf,
+    /// The BRDF tables, in the model's dtype.
+    pub brdf: TensorRoughPlastic,
+}
+
+/// Loads the latest stage-2 checkpoint of `run_dir` (networks shaped by the stage-1 and
+/// stage-2 configs stored in it). Fails with a message saying what to run when there is none.
+pub fn load_run(run_dir: &Path) -> Result<LoadedRun> {
+    let dir = stage_dir(run_dir);
+    let (iteration, path) = latest_checkpoint(&dir).unwrap_or(None).ok_or_else(|| {
+        anyhow!(
+            "no stage-2 checkpoint in {}: train stage 2 first (`iron train DATA --out {}`)",
+            dir.display(),
+            run_dir.display()
+        )
+    })?;
+    let ck = Checkpoint::load(&path, &Device::Cpu)?;
+    let parse = |key: &str| -> Result<Preset> {
+        let text = ck
+            .meta(key)
+            .with_context(|| format!("{} has no `{key}` metadata", path.display()))?;
+        Preset::parse(&format!("{} ({key})", path.display()), text)
+    };
+    let stage1 = Stage1Config::resolve(parse(META_STAGE1_CONFIG)?, &[] as &[&str])?;
+    let config = Stage2Config::resolve(parse(META_CONFIG)?, &[] as &[&str])?;
+    let model = Stage2Model::new(
+        &stage1.sdf,
+        &stage1.radiance,
+        &config,
+        1.0,
+        DTYPE,
+        &Device::Cpu,
+    )?;
+    ck.restore_model(&model.named_pairs())
+        .with_context(|| format!("loading {}", path.display()))?;
+    Ok(LoadedRun {
+        model,
+        config,
+        iteration,
+        checkpoint: path,
+        brdf: TensorRoughPlastic::iron(DTYPE, &Device::Cpu)?,
+    })
 }
 
 /// PSNR in dB of the gamma-encoded, clamped linear `pred` against the gamma-encoded `gt`

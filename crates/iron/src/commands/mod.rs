@@ -6,5 +6,6 @@ pub mod check;
 pub mod demo;
 pub mod import;
 pub mod progress;
+pub mod render;
 pub mod synth;
 pub mod train;

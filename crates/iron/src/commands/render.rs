@@ -1,0 +1,170 @@
+//! `iron render`: render cameras with a trained stage-2 model: gamma-encoded PNG images and
+//! linear EXR AOVs, under the learned flash or a point light with shadows (relighting).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail, ensure};
+use iron_core::DVec3;
+use iron_core::dataset::read_cam_dict;
+use iron_core::image::{ExrPrecision, PngDepth, write_exr, write_png};
+use iron_neural::renderers::edges::EdgeConfig;
+use iron_neural::stage2::{RenderLight, load_run, render_view};
+
+use super::progress::bar;
+
+/// Arguments of `iron render`.
+#[derive(clap::Args, Clone, Debug)]
+pub struct RenderArgs {
+    /// Run folder with a trained stage 2 (its latest `stage2/ckpt_<iter>.safetensors` is used).
+    pub run: PathBuf,
+    /// Cameras: a split folder holding `cam_dict_norm.json` (e.g. DATA/test) or the file itself.
+    #[arg(long)]
+    pub cameras: PathBuf,
+    /// Output folder: `image/<name>.png` and `aov/<name>_<kind>.exr`.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// `collocated` (the learned flash at each camera) or `point:x,y,z:intensity` (a point light
+    /// in the normalized scene frame, with shadow rays; intensity in the units of the learned
+    /// light, printed by `iron train`).
+    #[arg(long, default_value = "collocated")]
+    pub light: String,
+    /// Render at 1/N of the cameras' resolution.
+    #[arg(long, default_value_t = 1)]
+    pub downscale: u32,
+}
+
+/// Parses `--light`.
+pub fn parse_light(s: &str) -> Result<RenderLight> {
+    if s == "collocated" {
+        return Ok(RenderLight::Collocated);
+    }
+    let Some(rest) = s.strip_prefix("point:") else {
+        bail!("--light `{s}`: expected `collocated` or `point:x,y,z:intensity`");
+    };
+    let (pos, intensity) = rest
+        .split_once(':')
+        .with_context(|| format!("--light `{s}`: expected `point:x,y,z:intensity`"))?;
+    let xyz: Vec<f64> = pos
+        .split(',')
+        .map(|v| v.trim().parse::<f64>())
+        .collect::<std::result::Result<_, _>>()
+        .with_context(|| format!("--light `{s}`: position `{pos}` is not three numbers"))?;
+    ensure!(
+        xyz.len() == 3 && xyz.iter().all(|v| v.is_finite()),
+        "--light `{s}`: position `{pos}` is not three finite numbers"
+    );
+    let intensity: f64 = intensity
+        .trim()
+        .parse()
+        .with_context(|| format!("--light `{s}`: intensity `{intensity}` is not a number"))?;
+    ensure!(
+        intensity.is_finite() && intensity >= 0.0,
+        "--light `{s}`: intensity must be finite and non-negative"
+    );
+    Ok(RenderLight::Point {
+        position: DVec3::new(xyz[0], xyz[1], xyz[2]),
+        intensity,
+    })
+}
+
+/// The AOV kinds written per camera, in order.
+pub const AOV_KINDS: [&str; 6] = [
+    "normal",
+    "depth",
+    "mask",
+    "diffuse_albedo",
+    "specular_albedo",
+    "roughness",
+];
+
+/// Runs `iron render`.
+pub fn run(a: &RenderArgs) -> Result<()> {
+    ensure!(a.downscale >= 1, "--downscale must be at least 1");
+    let light = parse_light(&a.light)?;
+    let file = if a.cameras.is_dir() {
+        a.cameras.join("cam_dict_norm.json")
+    } else {
+        a.cameras.clone()
+    };
+    let cams = read_cam_dict(&file)?;
+    ensure!(!cams.is_empty(), "{} holds no cameras", file.display());
+    let loaded = load_run(&a.run)?;
+    eprintln!(
+        "rendering {} cameras of {} with {} (stage-2 iteration {}), light {}",
+        cams.len(),
+        file.display(),
+        loaded.checkpoint.display(),
+        loaded.iteration,
+        match light {
+            RenderLight::Collocated => format!(
+                "collocated flash L = {:.4}",
+                loaded.model.light_intensity()?
+            ),
+            RenderLight::Point {
+                position,
+                intensity,
+            } => format!(
+                "point at ({}, {}, {}), intensity {intensity}",
+                position.x, position.y, position.z
+            ),
+        }
+    );
+    let (img_dir, aov_dir) = (a.out.join("image"), a.out.join("aov"));
+    for d in [&img_dir, &aov_dir] {
+        std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+    }
+    let no_edges = EdgeConfig {
+        enabled: false,
+        ..EdgeConfig::paper()
+    };
+    let start = Instant::now();
+    let pb = bar(cams.len() as u64, "rendering");
+    for (name, cam) in &cams {
+        let cam = iron_neural::stage1::trainer::downscaled_camera(cam, a.downscale);
+        let r = render_view(
+            &loaded.model,
+            &loaded.brdf,
+            &cam,
+            &loaded.config.intersect,
+            &no_edges,
+            loaded.config.output.chunk_rays,
+            light,
+        )
+        .with_context(|| format!("rendering camera `{name}`"))?;
+        let stem = Path::new(name)
+            .file_stem()
+            .and_then(|s| s.to_str())
+            .unwrap_or(name)
+            .to_string();
+        write_png(
+            img_dir.join(format!("{stem}.png")),
+            &r.color.map(|v| v.clamp(0.0, 1.0)),
+            PngDepth::Eight,
+        )?;
+        for (kind, img) in AOV_KINDS.iter().zip([
+            &r.normal,
+            &r.depth,
+            &r.mask,
+            &r.albedo,
+            &r.specular_albedo,
+            &r.roughness,
+        ]) {
+            write_exr(
+                aov_dir.join(format!("{stem}_{kind}.exr")),
+                img,
+                ExrPrecision::F32,
+            )?;
+        }
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    println!(
+        "rendered {} views in {:.1} s into {} (image/*.png gamma-encoded, aov/*_{{{}}}.exr linear)",
+        cams.len(),
+        start.elapsed().as_secs_f64(),
+        a.out.display(),
+        AOV_KINDS.join(",")
+    );
+    Ok(())
+}
