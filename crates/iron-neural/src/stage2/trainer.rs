@@ -688,6 +688,11 @@ impl Stage2Trainer {
                     .with_loss("eikonal", stats.eikonal)
                     .with_loss("roughness_range", stats.roughness_range)
                     .with_psnr(stats.psnr);
+                // `lr` is the SDF's rate (0 during the warm-up); the other groups' are constant.
+                rec.extra
+                    .insert("lr_materials".into(), self.config.train.lr_materials.into());
+                rec.extra
+                    .insert("lr_light".into(), self.config.train.lr_light.into());
                 rec.extra.insert("light".into(), stats.light.into());
                 rec.extra
                     .insert("hit_fraction".into(), stats.hit_fraction.into());
