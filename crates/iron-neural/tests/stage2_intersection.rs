@@ -11,8 +11,8 @@ use iron_core::DVec3;
 use iron_core::camera::{Camera, Ray};
 use iron_neural::params::HostRng;
 use iron_neural::renderers::surface::{
-    HitKind, IntersectConfig, SphereField, SurfaceField, differentiable_surface_points, intersect,
-    points_tensor, tensor_points,
+    HitKind, IntersectConfig, SphereField, SurfaceField, SurfaceHits,
+    differentiable_surface_points, intersect, points_tensor, tensor_points,
 };
 use iron_neural::{Parameters, SdfNetwork};
 
@@ -367,5 +367,55 @@ fn differentiable_intersection_mlp_matches_fd() -> Result<()> {
     let fd = finite_differences(&net, &rays, &dir, 1e-6)?;
     let (ex, es) = compare("small SDF MLP", &ad, &fd, 1e-3);
     assert!(ex <= 1e-4 && es <= 1e-4);
+    Ok(())
+}
+
+/// Counts the points a field is evaluated at.
+struct Counting<F>(F, std::sync::atomic::AtomicUsize);
+
+impl<F: SurfaceField> SurfaceField for Counting<F> {
+    fn sdf(&self, x: &Tensor) -> Result<Tensor> {
+        self.1
+            .fetch_add(x.dim(0)?, std::sync::atomic::Ordering::Relaxed);
+        self.0.sdf(x)
+    }
+    fn sdf_with_gradient(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
+        self.1
+            .fetch_add(x.dim(0)?, std::sync::atomic::Ordering::Relaxed);
+        self.0.sdf_with_gradient(x)
+    }
+}
+
+/// `exit_search = false` (IDR/IRON: a trace that leaves the unit sphere is a miss) finds the same
+/// hits of an exact SDF with a fraction of the evaluations; with an SDF that overestimates
+/// distances it loses the hits whose trace jumped over the object.
+#[test]
+fn exit_search_off_is_cheaper_and_exact_for_exact_sdfs() -> Result<()> {
+    let dev = Device::Cpu;
+    let rays = all_rays(&camera(48));
+    let off = IntersectConfig {
+        exit_search: false,
+        ..IntersectConfig::paper()
+    };
+    let run = |scale: f64, cfg: &IntersectConfig| -> Result<(SurfaceHits, usize)> {
+        let field = Counting(
+            Overestimating(SphereField::new(CENTER, 0.5, DType::F64, &dev)?, scale),
+            std::sync::atomic::AtomicUsize::new(0),
+        );
+        let hits = intersect(&field, &rays, cfg, DType::F64, &dev)?;
+        Ok((hits, field.1.into_inner()))
+    };
+    let (with, n_with) = run(1.0, &IntersectConfig::paper())?;
+    let (without, n_without) = run(1.0, &off)?;
+    assert_eq!(with.mask(), without.mask());
+    assert_eq!(with.t, without.t);
+    assert!(
+        2 * n_without < n_with,
+        "evaluations: {n_without} without exit search, {n_with} with"
+    );
+    let (with3, _) = run(3.0, &IntersectConfig::paper())?;
+    let (without3, _) = run(3.0, &off)?;
+    let count = |h: &SurfaceHits| h.mask().iter().filter(|&&m| m).count();
+    assert!(count(&without3) <= count(&with3));
     Ok(())
 }

@@ -146,6 +146,12 @@ pub struct IntersectConfig {
     pub bisect_tol: f64,
     /// Largest number of points per SDF evaluation (memory bound of the dense sampling).
     pub max_points_per_eval: usize,
+    /// Rays whose sphere trace leaves the unit sphere without a crossing get the dense search
+    /// of their whole chord (true): robust to SDFs that overestimate distances, but every ray
+    /// that passes beside the object then costs `dense_samples` evaluations, which dominates
+    /// an iteration on a CPU (`iron bench stage2`). False: such rays are background, as in
+    /// IDR/IRON's tracer (which treats a trace that reaches the far end as a miss).
+    pub exit_search: bool,
 }
 
 impl IntersectConfig {
@@ -157,6 +163,7 @@ impl IntersectConfig {
             dense_samples: 128,
             bisect_tol: 1e-4,
             max_points_per_eval: 1 << 16,
+            exit_search: true,
         }
     }
 
@@ -394,8 +401,11 @@ pub fn intersect(
             } else if t + sv >= far {
                 // Leaving the unit sphere without a crossing: with an SDF that overestimates
                 // distances (a learned one) the trace may have jumped over a thin part, so the
-                // whole chord is searched. For an exact SDF nothing is there to find.
-                unconverged.push((r, segments[r].map_or(t, |seg| seg.0)));
+                // whole chord is searched (`exit_search`). For an exact SDF nothing is there to
+                // find; without `exit_search` the ray is background, as in IDR/IRON's tracer.
+                if cfg.exit_search {
+                    unconverged.push((r, segments[r].map_or(t, |seg| seg.0)));
+                }
             } else {
                 next.push((r, t + sv, t));
             }

@@ -101,7 +101,7 @@ pub struct Stage2OutputConfig {
     pub checkpoint_every: u64,
     /// Checkpoints kept in `RUN/stage2/` (older ones are deleted; at least 1).
     pub checkpoints_kept: usize,
-    /// A validation grid image every this many iterations (0: never).
+    /// A validation grid image every this many iterations and at the end (0: never).
     pub validate_every: u64,
     /// Index of the validation view in the test split (the train split when there is none).
     pub val_view: usize,
@@ -249,7 +249,13 @@ mod tests {
         assert_eq!(t.eikonal_points, 8192);
         assert_eq!(t.sdf_warmup, 0);
         assert_eq!(c.edges, EdgeConfig::paper());
-        assert_eq!(c.intersect, IntersectConfig::paper());
+        assert_eq!(
+            c.intersect,
+            IntersectConfig {
+                exit_search: false,
+                ..IntersectConfig::paper()
+            }
+        );
         assert_eq!(c.specular, SpecularAlbedoConfig::paper());
         assert_eq!(c.roughness, MaterialHeadConfig::paper_roughness());
         assert_eq!(c.light.init_scale, 8.0);

@@ -714,12 +714,14 @@ impl Stage2Trainer {
         if last_saved != Some(self.iteration) {
             self.save_checkpoint(run_dir)?;
         }
-        let val = stage.join("val");
-        let p = self.validate_images(&val)?;
-        observer.note(&format!(
-            "stage-2 validation at the end: PSNR {p:.2} dB, grid in {}",
-            val.display()
-        ));
+        if o.validate_every > 0 {
+            let val = stage.join("val");
+            let p = self.validate_images(&val)?;
+            observer.note(&format!(
+                "stage-2 validation at the end: PSNR {p:.2} dB, grid in {}",
+                val.display()
+            ));
+        }
         observer.note(&format!(
             "extracting the mesh (marching cubes at {}³)",
             o.mesh_resolution
