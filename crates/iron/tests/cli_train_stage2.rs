@@ -215,7 +215,12 @@ fn stage_all_trains_both_stages_and_stage2_resumes_bit_exactly() {
             light,
         ]))
     };
-    render(&rend, "collocated");
+    let report = render(&rend, "collocated");
+    // The synthetic split has images and true materials: the render reports against them.
+    assert!(
+        report.contains("PSNR against the images") && report.contains("diffuse albedo PSNR"),
+        "{report}"
+    );
     for kind in [
         "normal",
         "depth",

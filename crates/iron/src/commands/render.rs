@@ -7,9 +7,12 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail, ensure};
 use iron_core::DVec3;
 use iron_core::dataset::read_cam_dict;
-use iron_core::image::{ExrPrecision, PngDepth, write_exr, write_png};
+use iron_core::image::{
+    ChannelMode, ExrPrecision, Image, PngDepth, read_exr, read_image, write_exr, write_png,
+};
 use iron_neural::renderers::edges::EdgeConfig;
-use iron_neural::stage2::{RenderLight, load_run, render_view};
+use iron_neural::stage2::trainer::psnr_gamma;
+use iron_neural::stage2::{RenderLight, Stage2Render, load_run, render_view};
 
 use super::progress::bar;
 
@@ -118,6 +121,8 @@ pub fn run(a: &RenderArgs) -> Result<()> {
         enabled: false,
         ..EdgeConfig::paper()
     };
+    let split_dir = file.parent().map(Path::to_path_buf).unwrap_or_default();
+    let mut report = Report::default();
     let start = Instant::now();
     let pb = bar(cams.len() as u64, "rendering");
     for (name, cam) in &cams {
@@ -156,9 +161,13 @@ pub fn run(a: &RenderArgs) -> Result<()> {
                 ExrPrecision::F32,
             )?;
         }
+        if a.downscale == 1 {
+            report.add(&split_dir, name, &stem, &r, light)?;
+        }
         pb.inc(1);
     }
     pb.finish_and_clear();
+    report.print();
     println!(
         "rendered {} views in {:.1} s into {} (image/*.png gamma-encoded, aov/*_{{{}}}.exr linear)",
         cams.len(),
@@ -167,4 +176,99 @@ pub fn run(a: &RenderArgs) -> Result<()> {
         AOV_KINDS.join(",")
     );
     Ok(())
+}
+
+/// Comparisons with the ground truth found next to the cameras (`image/<name>`, and the
+/// `aov/<stem>_{mask,diffuse_albedo,roughness}.exr` that `iron synth` writes).
+#[derive(Default)]
+struct Report {
+    psnr: Vec<f64>,
+    /// (rendered, true) diffuse albedo pairs, every channel, at pixels both masks cover.
+    albedo: Vec<(f64, f64)>,
+    /// |α − α_true| at pixels both masks cover.
+    roughness_err: Vec<f64>,
+}
+
+impl Report {
+    fn add(
+        &mut self,
+        dir: &Path,
+        name: &str,
+        stem: &str,
+        r: &Stage2Render,
+        light: RenderLight,
+    ) -> Result<()> {
+        let gt_path = dir.join("image").join(name);
+        if light == RenderLight::Collocated && gt_path.is_file() {
+            let gt = read_image(&gt_path, ChannelMode::Rgb)?;
+            if gt.same_shape(&r.color) {
+                self.psnr.push(psnr_gamma(&r.color, &gt));
+            }
+        }
+        let aov = |kind: &str| -> Option<Image> {
+            read_exr(
+                dir.join("aov").join(format!("{stem}_{kind}.exr")),
+                ChannelMode::AsStored,
+            )
+            .ok()
+        };
+        if let (Some(mask), Some(kd), Some(rough)) =
+            (aov("mask"), aov("diffuse_albedo"), aov("roughness"))
+        {
+            let (w, h) = (r.mask.width, r.mask.height);
+            if (mask.width, mask.height) != (w, h) || kd.channels != 3 {
+                return Ok(());
+            }
+            for y in 0..h {
+                for x in 0..w {
+                    if mask.get(x, y, 0) > 0.5 && r.mask.get(x, y, 0) > 0.5 {
+                        for c in 0..3 {
+                            self.albedo.push((
+                                f64::from(r.albedo.get(x, y, c)),
+                                f64::from(kd.get(x, y, c)),
+                            ));
+                        }
+                        self.roughness_err.push(
+                            (f64::from(r.roughness.get(x, y, 0)) - f64::from(rough.get(x, y, 0)))
+                                .abs(),
+                        );
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn print(&mut self) {
+        if !self.psnr.is_empty() {
+            println!(
+                "PSNR against the images (gamma space, whole image): mean {:.2} dB over {} views (min {:.2}, max {:.2})",
+                self.psnr.iter().sum::<f64>() / self.psnr.len() as f64,
+                self.psnr.len(),
+                self.psnr.iter().copied().fold(f64::INFINITY, f64::min),
+                self.psnr.iter().copied().fold(f64::NEG_INFINITY, f64::max)
+            );
+        }
+        if !self.albedo.is_empty() {
+            // One global scale (the light-albedo ambiguity): s = Σ a g / Σ a².
+            let (ag, aa) = self
+                .albedo
+                .iter()
+                .fold((0.0, 0.0), |(ag, aa), (a, g)| (ag + a * g, aa + a * a));
+            let s = if aa > 0.0 { ag / aa } else { 1.0 };
+            let mse = self
+                .albedo
+                .iter()
+                .map(|(a, g)| (s * a - g).powi(2))
+                .sum::<f64>()
+                / self.albedo.len() as f64;
+            self.roughness_err.sort_by(f64::total_cmp);
+            let med = self.roughness_err[self.roughness_err.len() / 2];
+            println!(
+                "against the true materials ({} surface pixels): diffuse albedo PSNR {:.2} dB after one global scale ({s:.3}), roughness median |error| {med:.4}",
+                self.roughness_err.len(),
+                -10.0 * mse.max(1e-20).log10()
+            );
+        }
+    }
 }
