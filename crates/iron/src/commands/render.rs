@@ -187,6 +187,9 @@ struct Report {
     albedo: Vec<(f64, f64)>,
     /// |α − α_true| at pixels both masks cover.
     roughness_err: Vec<f64>,
+    /// Pixels in both masks and in either (silhouette IoU).
+    mask_inter: f64,
+    mask_union: f64,
 }
 
 impl Report {
@@ -221,7 +224,10 @@ impl Report {
             }
             for y in 0..h {
                 for x in 0..w {
-                    if mask.get(x, y, 0) > 0.5 && r.mask.get(x, y, 0) > 0.5 {
+                    let (m_gt, m) = (mask.get(x, y, 0) > 0.5, r.mask.get(x, y, 0) > 0.5);
+                    self.mask_inter += f64::from(u8::from(m_gt && m));
+                    self.mask_union += f64::from(u8::from(m_gt || m));
+                    if m_gt && m {
                         for c in 0..3 {
                             self.albedo.push((
                                 f64::from(r.albedo.get(x, y, c)),
@@ -265,9 +271,10 @@ impl Report {
             self.roughness_err.sort_by(f64::total_cmp);
             let med = self.roughness_err[self.roughness_err.len() / 2];
             println!(
-                "against the true materials ({} surface pixels): diffuse albedo PSNR {:.2} dB after one global scale ({s:.3}), roughness median |error| {med:.4}",
+                "against the true materials ({} surface pixels): diffuse albedo PSNR {:.2} dB after one global scale ({s:.3}), roughness median |error| {med:.4}; silhouette IoU {:.4}",
                 self.roughness_err.len(),
-                -10.0 * mse.max(1e-20).log10()
+                -10.0 * mse.max(1e-20).log10(),
+                self.mask_inter / self.mask_union.max(1.0)
             );
         }
     }
