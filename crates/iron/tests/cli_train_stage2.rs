@@ -360,6 +360,16 @@ fn stage_all_trains_both_stages_and_stage2_resumes_bit_exactly() {
         .collect();
     assert_eq!(its, (1..=8).map(|k| 5 * k).collect::<Vec<_>>());
 
+    // `--stage all --resume` on a finished run trains neither stage again.
+    let out = train(&data, &straight, "all", &["--resume"]);
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    let stdout = ok(&out);
+    assert!(err.contains("has finished: resuming with stage 2"), "{err}");
+    assert!(
+        !stdout.contains("stage 1 finished") && stdout.contains("stage 2 finished: 40 iterations"),
+        "{stdout}"
+    );
+
     // A diverging light (absurd learning rate) stops training with a message naming the
     // iteration and the last checkpoint, which stays loadable.
     let err = fails(&train(
