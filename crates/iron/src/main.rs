@@ -37,6 +37,8 @@ enum Command {
     Train(commands::train::TrainArgs),
     /// Render cameras with a trained model (images and AOVs), under the flash or a point light.
     Render(commands::render::RenderArgs),
+    /// Export a trained run as a textured asset: OBJ+MTL, GLB, Mitsuba 3 XML, PLY and maps.
+    Export(commands::export::ExportArgs),
     /// Time the training loops (seconds per iteration, peak memory).
     Bench(commands::bench::BenchArgs),
 }
@@ -95,6 +97,7 @@ fn main() {
         Command::Check(a) => commands::check::run(a),
         Command::Train(a) => commands::train::run(a),
         Command::Render(a) => commands::render::run(a),
+        Command::Export(a) => commands::export::run(a),
         Command::Bench(a) => commands::bench::run(a),
     };
     if let Err(e) = result {

@@ -5,6 +5,7 @@
 use iron_core::dataset::read_cam_dict;
 use iron_core::geometry::{chamfer_l1, read_mesh};
 use iron_core::image::{ChannelMode, read_exr, read_mask, read_png};
+use iron_core::metrics::psnr;
 use iron_neural::checkpoint::Checkpoint;
 use iron_neural::logging::read_metrics;
 use std::path::Path;
@@ -306,6 +307,72 @@ fn stage_all_trains_both_stages_and_stage2_resumes_bit_exactly() {
         "point:1,2:3",
     ]));
     assert!(err.contains("three"), "{err}");
+
+    // Export the asset; it renders (reference mesh renderer) within 1 dB of the networks.
+    let asset = tmp.path().join("asset");
+    let export = |extra: &[&str]| {
+        let mut args = vec![
+            "export",
+            run.to_str().unwrap(),
+            "--out",
+            asset.to_str().unwrap(),
+            "--resolution",
+            "64",
+            "--texture-size",
+            "256",
+            "--cameras",
+            test.to_str().unwrap(),
+        ];
+        args.extend(extra);
+        iron(&args)
+    };
+    ok(&export(&[]));
+    for f in [
+        "asset.json",
+        "mesh.obj",
+        "mesh.mtl",
+        "model.glb",
+        "scene.xml",
+        "mesh.ply",
+        "diffuse_albedo.png",
+        "diffuse_albedo.exr",
+        "specular_albedo.png",
+        "roughness.png",
+        "roughness_alpha.exr",
+    ] {
+        assert!(asset.join(f).is_file(), "asset lacks {f}");
+    }
+    let err = fails(&export(&[]));
+    assert!(err.contains("--force"), "{err}");
+    ok(&export(&["--force"]));
+    let asset_render = tmp.path().join("asset_render");
+    ok(&iron(&[
+        "render",
+        asset.to_str().unwrap(),
+        "--cameras",
+        test.to_str().unwrap(),
+        "--out",
+        asset_render.to_str().unwrap(),
+    ]));
+    let truth = read_png(test.join("image/0.png"), ChannelMode::Rgb).unwrap();
+    let from_asset = read_png(asset_render.join("image/0.png"), ChannelMode::Rgb).unwrap();
+    let (p_net, p_asset) = (
+        psnr(&flash, &truth, None).unwrap(),
+        psnr(&from_asset, &truth, None).unwrap(),
+    );
+    assert!(
+        (p_net - p_asset).abs() <= 1.0,
+        "test view PSNR: networks {p_net:.2} dB, asset {p_asset:.2} dB"
+    );
+    // A folder that is not ours is never overwritten, and a run without stage 2 cannot export.
+    let err = fails(&iron(&[
+        "export",
+        run.to_str().unwrap(),
+        "--out",
+        test.to_str().unwrap(),
+        "--force",
+    ]));
+    assert!(err.contains("not an iron asset"), "{err}");
 
     // Stage 2 again: refused without --resume/--force.
     let err = fails(&train(&data, &run, "2", &[]));

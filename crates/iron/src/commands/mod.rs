@@ -4,6 +4,7 @@ pub mod bench;
 pub mod chamfer;
 pub mod check;
 pub mod demo;
+pub mod export;
 pub mod import;
 pub mod progress;
 pub mod render;

@@ -6,20 +6,24 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail, ensure};
 use iron_core::DVec3;
+use iron_core::camera::Camera;
 use iron_core::dataset::read_cam_dict;
+use iron_core::export::{FILE_MANIFEST, read_asset};
 use iron_core::image::{
     ChannelMode, ExrPrecision, Image, PngDepth, read_exr, read_image, write_exr, write_png,
 };
+use iron_core::render::{Light, MaterialSource, RenderSettings, Scene};
 use iron_neural::renderers::edges::EdgeConfig;
 use iron_neural::stage2::trainer::psnr_gamma;
-use iron_neural::stage2::{RenderLight, Stage2Render, load_run, render_view};
+use iron_neural::stage2::{LoadedRun, RenderLight, Stage2Render, load_run, render_view};
 
 use super::progress::bar;
 
 /// Arguments of `iron render`.
 #[derive(clap::Args, Clone, Debug)]
 pub struct RenderArgs {
-    /// Run folder with a trained stage 2 (its latest `stage2/ckpt_<iter>.safetensors` is used).
+    /// Run folder with a trained stage 2 (its latest `stage2/ckpt_<iter>.safetensors` is used),
+    /// or an ASSET folder written by `iron export` (rendered by the reference mesh renderer).
     pub run: PathBuf,
     /// Cameras: a split folder holding `cam_dict_norm.json` (e.g. DATA/test) or the file itself.
     #[arg(long)]
@@ -92,18 +96,14 @@ pub fn run(a: &RenderArgs) -> Result<()> {
     };
     let cams = read_cam_dict(&file)?;
     ensure!(!cams.is_empty(), "{} holds no cameras", file.display());
-    let loaded = load_run(&a.run)?;
+    let source = Source::open(&a.run)?;
     eprintln!(
-        "rendering {} cameras of {} with {} (stage-2 iteration {}), light {}",
+        "rendering {} cameras of {} with {}, light {}",
         cams.len(),
         file.display(),
-        loaded.checkpoint.display(),
-        loaded.iteration,
+        source.describe(),
         match light {
-            RenderLight::Collocated => format!(
-                "collocated flash L = {:.4}",
-                loaded.model.light_intensity()?
-            ),
+            RenderLight::Collocated => format!("collocated flash L = {:.4}", source.flash()?),
             RenderLight::Point {
                 position,
                 intensity,
@@ -117,26 +117,15 @@ pub fn run(a: &RenderArgs) -> Result<()> {
     for d in [&img_dir, &aov_dir] {
         std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
     }
-    let no_edges = EdgeConfig {
-        enabled: false,
-        ..EdgeConfig::paper()
-    };
     let split_dir = file.parent().map(Path::to_path_buf).unwrap_or_default();
     let mut report = Report::default();
     let start = Instant::now();
     let pb = bar(cams.len() as u64, "rendering");
     for (name, cam) in &cams {
         let cam = iron_neural::stage1::trainer::downscaled_camera(cam, a.downscale);
-        let r = render_view(
-            &loaded.model,
-            &loaded.brdf,
-            &cam,
-            &loaded.config.intersect,
-            &no_edges,
-            loaded.config.output.chunk_rays,
-            light,
-        )
-        .with_context(|| format!("rendering camera `{name}`"))?;
+        let r = source
+            .render(&cam, light)
+            .with_context(|| format!("rendering camera `{name}`"))?;
         let stem = Path::new(name)
             .file_stem()
             .and_then(|s| s.to_str())
@@ -176,6 +165,102 @@ pub fn run(a: &RenderArgs) -> Result<()> {
         AOV_KINDS.join(",")
     );
     Ok(())
+}
+
+/// What `iron render` renders: the trained networks of a run, or an exported ASSET through the
+/// reference renderer of `iron-core` (so network and asset renders can be compared).
+enum Source {
+    Network(Box<LoadedRun>),
+    Asset {
+        scene: Box<Scene>,
+        intensity: f64,
+        folder: PathBuf,
+    },
+}
+
+impl Source {
+    /// An ASSET folder when it holds `asset.json`, otherwise a run folder.
+    fn open(path: &Path) -> Result<Self> {
+        if path.join(FILE_MANIFEST).is_file() {
+            let asset = read_asset(path)?;
+            let intensity = asset.manifest.light_intensity[0];
+            let scene = Scene::new(asset.mesh, MaterialSource::Textured(asset.textures))
+                .with_context(|| format!("preparing the asset {}", path.display()))?;
+            return Ok(Self::Asset {
+                scene: Box::new(scene),
+                intensity,
+                folder: path.to_path_buf(),
+            });
+        }
+        Ok(Self::Network(Box::new(load_run(path)?)))
+    }
+
+    fn describe(&self) -> String {
+        match self {
+            Self::Network(r) => format!(
+                "{} (stage-2 iteration {})",
+                r.checkpoint.display(),
+                r.iteration
+            ),
+            Self::Asset { folder, .. } => {
+                format!("the asset {} (reference renderer)", folder.display())
+            }
+        }
+    }
+
+    /// The learned flash intensity.
+    fn flash(&self) -> Result<f64> {
+        match self {
+            Self::Network(r) => r.model.light_intensity(),
+            Self::Asset { intensity, .. } => Ok(*intensity),
+        }
+    }
+
+    fn render(&self, cam: &Camera, light: RenderLight) -> Result<Stage2Render> {
+        match self {
+            Self::Network(r) => render_view(
+                &r.model,
+                &r.brdf,
+                cam,
+                &r.config.intersect,
+                &EdgeConfig {
+                    enabled: false,
+                    ..EdgeConfig::paper()
+                },
+                r.config.output.chunk_rays,
+                light,
+            ),
+            Self::Asset {
+                scene, intensity, ..
+            } => {
+                let light = match light {
+                    RenderLight::Collocated => Light::flash(*intensity),
+                    RenderLight::Point {
+                        position,
+                        intensity,
+                    } => Light::Point {
+                        position,
+                        intensity: [intensity; 3],
+                    },
+                };
+                let out = scene.render(cam, &light, &RenderSettings::default());
+                let (w, h) = (out.color.width, out.color.height);
+                let blank = |c: usize| Image::new(w, h, c);
+                Ok(Stage2Render {
+                    color: out.color,
+                    diffuse: blank(3),
+                    specular: blank(3),
+                    albedo: out.aovs.diffuse_albedo,
+                    specular_albedo: out.aovs.specular_albedo,
+                    roughness: out.aovs.roughness,
+                    normal: out.aovs.normal,
+                    depth: out.aovs.depth,
+                    mask: out.aovs.mask,
+                    edges: blank(1),
+                })
+            }
+        }
+    }
 }
 
 /// Comparisons with the ground truth found next to the cameras (`image/<name>`, and the
