@@ -172,7 +172,7 @@ impl<'a> NetworkFields<'a> {
         match self.run.model.sdf_values(&pts, pts.len().max(1), dtype) {
             Ok(v) => v.into_iter().map(f64::from).collect(),
             Err(e) => {
-                self.keep(e.into());
+                self.keep(e);
                 vec![f64::NAN; p.len()]
             }
         }
