@@ -257,23 +257,31 @@ fn baked_textures_match_the_field_at_random_surface_points() {
             uvs[tri[0] as usize] * w[0] + uvs[tri[1] as usize] * w[1] + uvs[tri[2] as usize] * w[2];
         let truth = scene.material(p);
         let got = baked.textures.sample(tuv);
-        let e = (0..3)
-            .map(|c| (truth.diffuse[c] - got.diffuse[c]).abs())
-            .fold(0.0, f64::max);
+        // Every map: diffuse RGB, grey specular albedo, roughness.
+        let channels = |m: &iron_core::brdf::Material| {
+            [
+                m.diffuse[0],
+                m.diffuse[1],
+                m.diffuse[2],
+                m.specular[0],
+                m.roughness,
+            ]
+        };
+        let (tc, gc) = (channels(&truth), channels(&got));
+        let e = (0..5).map(|c| (tc[c] - gc[c]).abs()).fold(0.0, f64::max);
         errs.push(e);
-        assert!((got.specular[0] - 0.6).abs() < 1e-6 && (got.roughness - 0.25).abs() < 1e-6);
         let h = 1e-4;
         for axis in [DVec3::X, DVec3::Y, DVec3::Z] {
-            let d = scene.material(p + axis * h);
-            for c in 0..3 {
-                lip = lip.max(((d.diffuse[c] - truth.diffuse[c]) / h).abs() * 3f64.sqrt());
+            let d = channels(&scene.material(p + axis * h));
+            for c in 0..5 {
+                lip = lip.max(((d[c] - tc[c]) / h).abs() * 3f64.sqrt());
             }
         }
     }
     let mean = errs.iter().sum::<f64>() / errs.len() as f64;
     let max = errs.iter().copied().fold(0.0, f64::max);
     println!(
-        "bake {size}²: texel {texel_world:.4} world units, field Lipschitz ~{lip:.2}, diffuse error mean {mean:.4} max {max:.4} (bound 2·L·texel = {:.4})",
+        "bake {size}²: texel {texel_world:.4} world units, field Lipschitz ~{lip:.2}, material error mean {mean:.4} max {max:.4} (bound 2·L·texel = {:.4})",
         2.0 * lip * texel_world
     );
     assert!(max <= 2.0 * lip * texel_world, "max error {max}");

@@ -100,7 +100,8 @@ impl SyntheticScene for Sphere {
 }
 
 /// The medium scene: four smoothly merged lobes with a bowl-shaped dent (concave creases and a
-/// concave cup), with colour bands and spots in the diffuse albedo; grey specular, one roughness.
+/// concave cup), with colour bands and spots in the diffuse albedo, and grey specular albedo and
+/// roughness varying smoothly over the surface.
 pub struct Blob;
 
 impl SyntheticScene for Blob {
@@ -109,7 +110,7 @@ impl SyntheticScene for Blob {
     }
     fn description(&self) -> &'static str {
         "smooth four-lobed blob with a dent (concavities), banded and spotted diffuse albedo, \
-         specular 0.6, roughness 0.25"
+         specular albedo 0.3-0.7 and roughness 0.18-0.45 varying smoothly"
     }
     fn sdf(&self, p: DVec3) -> f64 {
         let lobes = [
@@ -140,10 +141,15 @@ impl SyntheticScene for Blob {
         );
         let spot_pos = DVec3::new((9.0 * p.x).sin(), (9.0 * p.y).sin(), (9.0 * p.z).sin());
         let spots = smoothstep(0.75, 0.95, spot_pos.x * spot_pos.y * spot_pos.z + 0.5);
+        // Specular albedo from 0.3 to 0.7 across x - z/2; roughness from 0.18 (top) to 0.45
+        // (bottom), with a wave: both smooth and independent of the albedo pattern, and no
+        // highlight saturates under the default flash (peak specular ~0.33 at alpha 0.18).
+        let specular = 0.3 + 0.4 * smoothstep(-0.4, 0.4, p.x - 0.5 * p.z);
+        let rough = 0.18 + 0.27 * smoothstep(-0.4, 0.5, -p.y + 0.15 * (4.0 * p.x).sin());
         Material {
             diffuse: mix3(base, [0.52, 0.49, 0.16], spots),
-            specular: [0.6; 3],
-            roughness: 0.25,
+            specular: [specular; 3],
+            roughness: rough,
         }
     }
 }
