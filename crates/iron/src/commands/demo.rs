@@ -1,35 +1,105 @@
-//! `iron demo`: the main job on the built-in scene. For now it synthesizes the built-in
-//! dataset with the reference renderer (or reuses it) and reports what it holds;
-//! reconstruction joins when the training stages land.
+//! `iron demo`: the whole pipeline on a built-in scene: synthesize the dataset (or reuse it),
+//! train both stages with the `cpu` preset shortened for a demo, export the asset, evaluate
+//! it against the ground truth and print a summary. Re-running into the same folder resumes
+//! (a finished step is skipped, an interrupted training continues from its checkpoint).
 
-use super::synth::{SynthArgs, is_complete};
-use anyhow::Result;
-use iron_core::dataset::IronDataset;
-use iron_core::geometry::read_mesh;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result};
 use iron_core::synth::Layout;
-use std::path::PathBuf;
+use iron_neural::logging::read_metrics;
+
+use super::export::ExportArgs;
+use super::synth::{SynthArgs, is_complete};
+use super::train::TrainArgs;
 
 /// Arguments of `iron demo`.
 #[derive(clap::Args, Clone, Debug)]
 pub struct DemoArgs {
-    /// Output folder (re-running into it reuses what is there).
+    /// Output folder: data/ (the dataset), run/ (training), asset/ (export), run/eval/.
+    /// Re-running into it resumes instead of starting over.
     #[arg(long, default_value = "out/demo")]
     pub out: PathBuf,
     /// Built-in scene (sphere, blob, frame).
     #[arg(long, default_value = "blob")]
     pub scene: String,
-    /// A smaller, faster configuration (fewer, smaller views).
+    /// A coarse but recognizable result in about 3 minutes (fewer, smaller views; fewer
+    /// iterations) instead of about 15.
     #[arg(long)]
     pub quick: bool,
+    /// Image width and height of the synthesized views (default 256, or 128 with --quick).
+    #[arg(long)]
+    pub width: Option<u32>,
 }
 
+/// The sizes of one demo configuration.
+struct DemoPlan {
+    train_views: usize,
+    width: u32,
+    /// `--set` overrides of both stages on top of the `cpu` preset.
+    overrides: Vec<String>,
+    export_resolution: usize,
+    texture_size: usize,
+}
+
+impl DemoPlan {
+    fn new(a: &DemoArgs) -> Self {
+        let set = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+        if a.quick {
+            Self {
+                train_views: 32,
+                width: a.width.unwrap_or(128),
+                overrides: set(&[
+                    "train.iterations=500",
+                    "train.schedule.warm_up=50",
+                    "train.schedule.end=500",
+                    "renderer.anneal_end=200",
+                    "output.validate_every=250",
+                    "output.checkpoint_every=250",
+                    "output.mesh_resolution=96",
+                    "stage2.train.iterations=150",
+                    "stage2.train.patch_size=48",
+                    "stage2.train.sdf_warmup=50",
+                    "stage2.output.validate_every=150",
+                    "stage2.output.checkpoint_every=150",
+                    "stage2.output.mesh_resolution=96",
+                ]),
+                export_resolution: 128,
+                texture_size: 512,
+            }
+        } else {
+            Self {
+                train_views: 64,
+                width: a.width.unwrap_or(256),
+                overrides: set(&[
+                    "train.iterations=2000",
+                    "train.schedule.end=2000",
+                    "output.validate_every=1000",
+                    "stage2.train.iterations=700",
+                    "stage2.output.validate_every=350",
+                ]),
+                export_resolution: 256,
+                texture_size: 1024,
+            }
+        }
+    }
+}
+
+/// Runs `iron demo`.
 pub fn run(a: &DemoArgs) -> Result<()> {
+    let plan = DemoPlan::new(a);
+    let start = Instant::now();
     let data = a.out.join("data");
+    let run = a.out.join("run");
+    let asset = a.out.join("asset");
+
+    // 1. The dataset.
     if is_complete(&data) {
-        eprintln!("reusing the dataset in {}", data.display());
+        eprintln!("[1/4] reusing the dataset in {}", data.display());
     } else {
-        let (views, size) = if a.quick { (32, 128) } else { (64, 256) };
-        let synth = SynthArgs {
+        eprintln!("[1/4] synthesizing the '{}' scene", a.scene);
+        super::synth::run(&SynthArgs {
             scene: a.scene.clone(),
             mesh: None,
             diffuse: None,
@@ -37,9 +107,9 @@ pub fn run(a: &DemoArgs) -> Result<()> {
             roughness: None,
             cameras: None,
             out: data.clone(),
-            train_views: views,
+            train_views: plan.train_views,
             test_views: 8,
-            width: size,
+            width: plan.width,
             height: None,
             fov: 40.0,
             distance: 2.5,
@@ -47,50 +117,92 @@ pub fn run(a: &DemoArgs) -> Result<()> {
             light: 20.0,
             supersample: 2,
             force: true,
-        };
-        super::synth::run(&synth)?;
+        })?;
     }
-    let ds = IronDataset::load(&data)?;
-    for w in &ds.warnings {
-        eprintln!("warning: {w}");
+
+    // 2. Both stages (skipped when stage 2 finished; resumed when a run was interrupted).
+    if run.join("stage2").join("mesh.ply").is_file() {
+        eprintln!("[2/4] reusing the trained run in {}", run.display());
+    } else {
+        let resume = run.join("config.toml").is_file();
+        eprintln!(
+            "[2/4] {} both stages into {} (cpu preset, demo length)",
+            if resume { "resuming" } else { "training" },
+            run.display()
+        );
+        super::train::run(&TrainArgs {
+            data: data.clone(),
+            out: run.clone(),
+            preset: Some("cpu".into()),
+            overrides: plan.overrides.clone(),
+            stage: "all".into(),
+            iters: None,
+            seed: None,
+            no_edge_sampling: false,
+            metal: false,
+            resume,
+            force: false,
+        })?;
     }
-    let gt = read_mesh(&data.join("gt_mesh.ply"))?;
-    let first = &ds.train.views[0];
-    let coverage = |v: &iron_core::dataset::View| {
-        v.mask
-            .as_ref()
-            .map(|m| m.data.iter().filter(|&&x| x > 0.5).count() as f64 / m.data.len() as f64)
+
+    // 3. The asset.
+    if asset.join(iron_core::export::FILE_MANIFEST).is_file() {
+        eprintln!("[3/4] reusing the asset in {}", asset.display());
+    } else {
+        eprintln!("[3/4] exporting the asset");
+        super::export::run(&ExportArgs {
+            run: run.clone(),
+            out: asset.clone(),
+            resolution: plan.export_resolution,
+            texture_size: plan.texture_size,
+            cameras: Some(data.join("test")),
+            force: true,
+        })?;
+    }
+
+    // 4. Evaluation against the ground truth.
+    eprintln!("[4/4] evaluating the test views");
+    let renders = a.out.join("test_renders");
+    super::render::run(&super::render::RenderArgs {
+        run: run.clone(),
+        cameras: data.join("test"),
+        out: renders.clone(),
+        light: "collocated".into(),
+        downscale: 1,
+    })?;
+    let chamfer = iron_core::geometry::chamfer_l1(
+        &iron_core::geometry::read_mesh(&run.join("mesh.ply"))?,
+        &iron_core::geometry::read_mesh(&data.join("gt_mesh.ply"))?,
+    )?;
+
+    let (s1, s2) = stage_seconds(&run)?;
+    println!();
+    println!("iron demo: '{}' scene{}", a.scene, if a.quick { " (quick)" } else { "" });
+    println!("  stage 1 (NeuS)            {s1:>8.1} s of training");
+    println!("  stage 2 (edge-aware PBR)  {s2:>8.1} s of training");
+    println!(
+        "  Chamfer L1 to the truth   {:>8.2e}  (RUN/mesh.ply vs data/gt_mesh.ply)",
+        chamfer.chamfer_l1
+    );
+    println!("  total now                 {:>8.1} s", start.elapsed().as_secs_f64());
+    println!("files:");
+    println!("  dataset   {}", data.display());
+    println!("  run       {} (checkpoints, validation images, mesh.ply)", run.display());
+    println!("  asset     {} (mesh.obj/mtl, model.glb, scene.xml, maps)", asset.display());
+    println!("  renders   {} (test views and AOVs)", renders.display());
+    Ok(())
+}
+
+/// Accumulated training seconds of each stage, from the last record of each in metrics.jsonl.
+fn stage_seconds(run: &Path) -> Result<(f64, f64)> {
+    let path = run.join("metrics.jsonl");
+    let recs = read_metrics(&path).with_context(|| format!("reading {}", path.display()))?;
+    let last = |stage: u32| {
+        recs.iter()
+            .rev()
+            .find(|r| r.stage == stage)
+            .map(|r| r.seconds)
             .unwrap_or(0.0)
     };
-    let mean_cov = ds.train.views.iter().map(coverage).sum::<f64>() / ds.train.len() as f64;
-    let test = ds.test.as_ref().map(|t| t.len()).unwrap_or(0);
-    println!("demo dataset: {}", data.display());
-    println!("  scene             {}", a.scene);
-    println!(
-        "  views             {} train, {test} test, {}x{} px",
-        ds.train.len(),
-        first.camera.width,
-        first.camera.height
-    );
-    println!(
-        "  flash intensity   {}",
-        ds.light
-            .map(|l| l.to_string())
-            .unwrap_or_else(|| "unknown".into())
-    );
-    println!(
-        "  object coverage   {:.1}% of the pixels (mean over train views)",
-        100.0 * mean_cov
-    );
-    println!(
-        "  ground truth      gt_mesh.ply: {} vertices, {} triangles, watertight: {}; test/aov/: normal, depth, albedo, specular albedo, roughness maps",
-        gt.positions.len(),
-        gt.triangles.len(),
-        gt.is_watertight()
-    );
-    println!(
-        "  files             train/ test/ (cam_dict_norm.json, image/, mask/), light.txt, gt_materials.json"
-    );
-    println!("reconstruction (stage 1 and 2 training) is not part of this build yet.");
-    Ok(())
+    Ok((last(1), last(2)))
 }
