@@ -37,6 +37,9 @@ enum Command {
     Train(commands::train::TrainArgs),
     /// Render cameras with a trained model (images and AOVs), under the flash or a point light.
     Render(commands::render::RenderArgs),
+    /// Evaluate a trained run on a dataset's test split: image, geometry and material metrics
+    /// against the ground truth (`RUN/eval/metrics.json`, per-view images).
+    Eval(commands::eval::EvalArgs),
     /// Export a trained run as a textured asset: OBJ+MTL, GLB, Mitsuba 3 XML, PLY and maps.
     Export(commands::export::ExportArgs),
     /// Time the training loops (seconds per iteration, peak memory).
@@ -97,6 +100,7 @@ fn main() {
         Command::Check(a) => commands::check::run(a),
         Command::Train(a) => commands::train::run(a),
         Command::Render(a) => commands::render::run(a),
+        Command::Eval(a) => commands::eval::run(a),
         Command::Export(a) => commands::export::run(a),
         Command::Bench(a) => commands::bench::run(a),
     };

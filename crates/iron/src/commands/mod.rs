@@ -3,7 +3,9 @@
 pub mod bench;
 pub mod chamfer;
 pub mod check;
+pub mod compare;
 pub mod demo;
+pub mod eval;
 pub mod export;
 pub mod import;
 pub mod progress;

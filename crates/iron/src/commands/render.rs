@@ -9,14 +9,12 @@ use iron_core::DVec3;
 use iron_core::camera::Camera;
 use iron_core::dataset::read_cam_dict;
 use iron_core::export::{FILE_MANIFEST, read_asset};
-use iron_core::image::{
-    ChannelMode, ExrPrecision, Image, PngDepth, read_exr, read_image, write_exr, write_png,
-};
+use iron_core::image::{ExrPrecision, Image, PngDepth, write_exr, write_png};
 use iron_core::render::{Light, MaterialSource, RenderSettings, Scene};
 use iron_neural::renderers::edges::EdgeConfig;
-use iron_neural::stage2::trainer::psnr_gamma;
 use iron_neural::stage2::{LoadedRun, RenderLight, Stage2Render, load_run, render_view};
 
+use super::compare::{Truth, compare_view, summarize};
 use super::progress::bar;
 
 /// Arguments of `iron render`.
@@ -118,7 +116,7 @@ pub fn run(a: &RenderArgs) -> Result<()> {
         std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
     }
     let split_dir = file.parent().map(Path::to_path_buf).unwrap_or_default();
-    let mut report = Report::default();
+    let mut views = Vec::new();
     let start = Instant::now();
     let pb = bar(cams.len() as u64, "rendering");
     for (name, cam) in &cams {
@@ -151,12 +149,18 @@ pub fn run(a: &RenderArgs) -> Result<()> {
             )?;
         }
         if a.downscale == 1 {
-            report.add(&split_dir, name, &stem, &r, light)?;
+            let truth = Truth::load(&split_dir, name, &stem)?;
+            views.push(compare_view(
+                name,
+                &r,
+                &truth,
+                light == RenderLight::Collocated,
+            )?);
         }
         pb.inc(1);
     }
     pb.finish_and_clear();
-    report.print();
+    summarize(&mut views).print_short();
     println!(
         "rendered {} views in {:.1} s into {} (image/*.png gamma-encoded, aov/*_{{{}}}.exr linear)",
         cams.len(),
@@ -169,7 +173,7 @@ pub fn run(a: &RenderArgs) -> Result<()> {
 
 /// What `iron render` renders: the trained networks of a run, or an exported ASSET through the
 /// reference renderer of `iron-core` (so network and asset renders can be compared).
-enum Source {
+pub(crate) enum Source {
     Network(Box<LoadedRun>),
     Asset {
         scene: Box<Scene>,
@@ -180,7 +184,7 @@ enum Source {
 
 impl Source {
     /// An ASSET folder when it holds `asset.json`, otherwise a run folder.
-    fn open(path: &Path) -> Result<Self> {
+    pub(crate) fn open(path: &Path) -> Result<Self> {
         if path.join(FILE_MANIFEST).is_file() {
             let asset = read_asset(path)?;
             let intensity = asset.manifest.light_intensity[0];
@@ -195,7 +199,7 @@ impl Source {
         Ok(Self::Network(Box::new(load_run(path)?)))
     }
 
-    fn describe(&self) -> String {
+    pub(crate) fn describe(&self) -> String {
         match self {
             Self::Network(r) => format!(
                 "{} (stage-2 iteration {})",
@@ -209,14 +213,14 @@ impl Source {
     }
 
     /// The learned flash intensity.
-    fn flash(&self) -> Result<f64> {
+    pub(crate) fn flash(&self) -> Result<f64> {
         match self {
             Self::Network(r) => r.model.light_intensity(),
             Self::Asset { intensity, .. } => Ok(*intensity),
         }
     }
 
-    fn render(&self, cam: &Camera, light: RenderLight) -> Result<Stage2Render> {
+    pub(crate) fn render(&self, cam: &Camera, light: RenderLight) -> Result<Stage2Render> {
         match self {
             Self::Network(r) => render_view(
                 &r.model,
@@ -259,108 +263,6 @@ impl Source {
                     edges: blank(1),
                 })
             }
-        }
-    }
-}
-
-/// Comparisons with the ground truth found next to the cameras (`image/<name>`, and the
-/// `aov/<stem>_{mask,diffuse_albedo,roughness}.exr` that `iron synth` writes).
-#[derive(Default)]
-struct Report {
-    psnr: Vec<f64>,
-    /// (rendered, true) diffuse albedo pairs, every channel, at pixels both masks cover.
-    albedo: Vec<(f64, f64)>,
-    /// |α − α_true| at pixels both masks cover.
-    roughness_err: Vec<f64>,
-    /// Pixels in both masks and in either (silhouette IoU).
-    mask_inter: f64,
-    mask_union: f64,
-}
-
-impl Report {
-    fn add(
-        &mut self,
-        dir: &Path,
-        name: &str,
-        stem: &str,
-        r: &Stage2Render,
-        light: RenderLight,
-    ) -> Result<()> {
-        let gt_path = dir.join("image").join(name);
-        if light == RenderLight::Collocated && gt_path.is_file() {
-            let gt = read_image(&gt_path, ChannelMode::Rgb)?;
-            if gt.same_shape(&r.color) {
-                self.psnr.push(psnr_gamma(&r.color, &gt));
-            }
-        }
-        let aov = |kind: &str| -> Option<Image> {
-            read_exr(
-                dir.join("aov").join(format!("{stem}_{kind}.exr")),
-                ChannelMode::AsStored,
-            )
-            .ok()
-        };
-        if let (Some(mask), Some(kd), Some(rough)) =
-            (aov("mask"), aov("diffuse_albedo"), aov("roughness"))
-        {
-            let (w, h) = (r.mask.width, r.mask.height);
-            if (mask.width, mask.height) != (w, h) || kd.channels != 3 {
-                return Ok(());
-            }
-            for y in 0..h {
-                for x in 0..w {
-                    let (m_gt, m) = (mask.get(x, y, 0) > 0.5, r.mask.get(x, y, 0) > 0.5);
-                    self.mask_inter += f64::from(u8::from(m_gt && m));
-                    self.mask_union += f64::from(u8::from(m_gt || m));
-                    if m_gt && m {
-                        for c in 0..3 {
-                            self.albedo.push((
-                                f64::from(r.albedo.get(x, y, c)),
-                                f64::from(kd.get(x, y, c)),
-                            ));
-                        }
-                        self.roughness_err.push(
-                            (f64::from(r.roughness.get(x, y, 0)) - f64::from(rough.get(x, y, 0)))
-                                .abs(),
-                        );
-                    }
-                }
-            }
-        }
-        Ok(())
-    }
-
-    fn print(&mut self) {
-        if !self.psnr.is_empty() {
-            println!(
-                "PSNR against the images (gamma space, whole image): mean {:.2} dB over {} views (min {:.2}, max {:.2})",
-                self.psnr.iter().sum::<f64>() / self.psnr.len() as f64,
-                self.psnr.len(),
-                self.psnr.iter().copied().fold(f64::INFINITY, f64::min),
-                self.psnr.iter().copied().fold(f64::NEG_INFINITY, f64::max)
-            );
-        }
-        if !self.albedo.is_empty() {
-            // One global scale (the light-albedo ambiguity): s = Σ a g / Σ a².
-            let (ag, aa) = self
-                .albedo
-                .iter()
-                .fold((0.0, 0.0), |(ag, aa), (a, g)| (ag + a * g, aa + a * a));
-            let s = if aa > 0.0 { ag / aa } else { 1.0 };
-            let mse = self
-                .albedo
-                .iter()
-                .map(|(a, g)| (s * a - g).powi(2))
-                .sum::<f64>()
-                / self.albedo.len() as f64;
-            self.roughness_err.sort_by(f64::total_cmp);
-            let med = self.roughness_err[self.roughness_err.len() / 2];
-            println!(
-                "against the true materials ({} surface pixels): diffuse albedo PSNR {:.2} dB after one global scale ({s:.3}), roughness median |error| {med:.4}; silhouette IoU {:.4}",
-                self.roughness_err.len(),
-                -10.0 * mse.max(1e-20).log10(),
-                self.mask_inter / self.mask_union.max(1.0)
-            );
         }
     }
 }

@@ -1,0 +1,389 @@
+//! Comparison of a render with the ground truth of a dataset split, shared by `iron render`
+//! (its summary) and `iron eval` (per-view table and `metrics.json`).
+//!
+//! Conventions (those of `iron synth` and `iron_core::render::Aovs`, and of the stage-2 render):
+//! - `image/<name>`: gamma-2.2 encoded photo, read back as linear; PSNR and SSIM compare the
+//!   gamma-encoded, clamped values (what one looks at), peak 1;
+//! - `aov/<stem>_mask.exr`: 1 where the pixel-centre ray hits the object (the stage-2 mask is
+//!   also a pixel-centre hit); without it `mask/<name>` (plain PNG) is the mask;
+//! - `aov/<stem>_normal.exr`: unit world-space shading normal facing the camera; the stage-2
+//!   normal is the unit SDF gradient (outwards, so facing the camera at a first hit) and is
+//!   compared as it is: a normal pointing away is a real error;
+//! - `aov/<stem>_{diffuse_albedo,specular_albedo}.exr`: linear RGB; `_roughness.exr`: GGX
+//!   alpha, the same parameter as the network's roughness.
+//!
+//! Material and normal errors are taken over the pixels both masks cover.
+
+use std::path::Path;
+
+use anyhow::{Context, Result, ensure};
+use iron_core::image::{ChannelMode, Image, read_exr, read_image, read_mask};
+use iron_core::metrics::{psnr, ssim};
+use iron_neural::stage2::Stage2Render;
+
+/// The ground truth of one view found in a split folder; each part is optional.
+pub struct Truth {
+    /// The photo, linear RGB (`image/<name>`).
+    pub image: Option<Image>,
+    /// The object mask, 1 channel (`aov/<stem>_mask.exr`, else `mask/<name>`).
+    pub mask: Option<Image>,
+    /// Unit world normals facing the camera (`aov/<stem>_normal.exr`).
+    pub normal: Option<Image>,
+    /// (diffuse albedo, specular albedo, roughness) when all three AOVs exist.
+    pub materials: Option<(Image, Image, Image)>,
+}
+
+impl Truth {
+    /// Reads what exists of the ground truth of view `name` (file stem `stem`) in `split_dir`;
+    /// files that exist but cannot be read are errors.
+    pub fn load(split_dir: &Path, name: &str, stem: &str) -> Result<Self> {
+        let image_path = split_dir.join("image").join(name);
+        let image = if image_path.is_file() {
+            Some(read_image(&image_path, ChannelMode::Rgb)?)
+        } else {
+            None
+        };
+        let aov = |kind: &str| -> Result<Option<Image>> {
+            let p = split_dir.join("aov").join(format!("{stem}_{kind}.exr"));
+            if p.is_file() {
+                Ok(Some(read_exr(&p, ChannelMode::AsStored)?))
+            } else {
+                Ok(None)
+            }
+        };
+        let mask = match aov("mask")? {
+            Some(m) => Some(m),
+            None => {
+                let p = split_dir
+                    .join("mask")
+                    .join(Path::new(name).with_extension("png"));
+                if p.is_file() {
+                    Some(read_mask(&p)?)
+                } else {
+                    None
+                }
+            }
+        };
+        let normal = aov("normal")?;
+        let materials = match (
+            aov("diffuse_albedo")?,
+            aov("specular_albedo")?,
+            aov("roughness")?,
+        ) {
+            (Some(kd), Some(ks), Some(r)) => Some((kd, ks, r)),
+            _ => None,
+        };
+        Ok(Self {
+            image,
+            mask,
+            normal,
+            materials,
+        })
+    }
+}
+
+/// Sums over the surface pixels of one view (both masks) of the diffuse-albedo comparison, so
+/// that a global scale can be fitted over all views afterwards: with rendered a and true g,
+/// `Σ (s a − g)² = s² Σa² − 2 s Σag + Σg²`.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct AlbedoSums {
+    /// Σ a², every channel.
+    pub aa: f64,
+    /// Σ a g.
+    pub ag: f64,
+    /// Σ g².
+    pub gg: f64,
+    /// Number of values (3 per pixel).
+    pub n: f64,
+}
+
+impl AlbedoSums {
+    fn add(&mut self, o: &Self) {
+        self.aa += o.aa;
+        self.ag += o.ag;
+        self.gg += o.gg;
+        self.n += o.n;
+    }
+
+    /// The least-squares scale `s = Σag / Σa²` (1 when the render is black).
+    pub fn scale(&self) -> f64 {
+        if self.aa > 0.0 { self.ag / self.aa } else { 1.0 }
+    }
+
+    /// PSNR (peak 1) of `s a` against g.
+    pub fn psnr(&self, s: f64) -> f64 {
+        let mse = (s * s * self.aa - 2.0 * s * self.ag + self.gg).max(0.0) / self.n.max(1.0);
+        -10.0 * mse.max(1e-20).log10()
+    }
+}
+
+/// The metrics of one view; `None` where the ground truth lacks what they need.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct ViewMetrics {
+    /// Camera name in the split.
+    pub name: String,
+    /// PSNR (dB) of the gamma-encoded image, every pixel.
+    pub psnr: Option<f64>,
+    /// PSNR (dB) of the gamma-encoded image, inside the true mask.
+    pub psnr_masked: Option<f64>,
+    /// SSIM of the gamma-encoded image, every pixel (11x11 Gaussian window).
+    pub ssim: Option<f64>,
+    /// Silhouette IoU of the rendered and true masks.
+    pub mask_iou: Option<f64>,
+    /// Pixels both masks cover (those the errors below are taken over).
+    pub surface_pixels: usize,
+    /// Mean angle (degrees) between rendered and true normals.
+    pub normal_error_deg: Option<f64>,
+    /// Diffuse-albedo PSNR (dB), as rendered.
+    pub diffuse_albedo_psnr: Option<f64>,
+    /// Diffuse-albedo PSNR (dB) after the one global scale of the whole split.
+    pub diffuse_albedo_psnr_scaled: Option<f64>,
+    /// Mean |κ − κ_true| of the specular albedo, every channel.
+    pub specular_albedo_mae: Option<f64>,
+    /// Median |α − α_true| of the roughness.
+    pub roughness_median_abs_error: Option<f64>,
+    /// Mean |α − α_true| of the roughness.
+    pub roughness_mean_abs_error: Option<f64>,
+    #[serde(skip)]
+    mask_counts: Option<(f64, f64)>,
+    #[serde(skip)]
+    normal_sum: f64,
+    #[serde(skip)]
+    albedo: Option<AlbedoSums>,
+    #[serde(skip)]
+    specular_sum: f64,
+    #[serde(skip)]
+    roughness_errors: Vec<f64>,
+}
+
+/// Summary over a split (means of the per-view image metrics; pixel-weighted errors).
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct Summary {
+    /// Views compared.
+    pub views: usize,
+    /// Mean per-view PSNR (dB), every pixel.
+    pub psnr: Option<f64>,
+    /// Mean per-view PSNR (dB) inside the true mask.
+    pub psnr_masked: Option<f64>,
+    /// Mean per-view SSIM.
+    pub ssim: Option<f64>,
+    /// Silhouette IoU over all views' pixels.
+    pub mask_iou: Option<f64>,
+    /// Surface pixels over all views.
+    pub surface_pixels: usize,
+    /// Mean normal angle (degrees) over all surface pixels.
+    pub normal_error_deg: Option<f64>,
+    /// Diffuse-albedo PSNR (dB) over all surface pixels, as rendered.
+    pub diffuse_albedo_psnr: Option<f64>,
+    /// Diffuse-albedo PSNR (dB) after one global scale (the light-albedo ambiguity).
+    pub diffuse_albedo_psnr_scaled: Option<f64>,
+    /// That scale, `s = Σ a g / Σ a²`.
+    pub diffuse_albedo_scale: Option<f64>,
+    /// Mean |κ − κ_true| over all surface pixels and channels.
+    pub specular_albedo_mae: Option<f64>,
+    /// Median |α − α_true| over all surface pixels.
+    pub roughness_median_abs_error: Option<f64>,
+    /// Mean |α − α_true| over all surface pixels.
+    pub roughness_mean_abs_error: Option<f64>,
+}
+
+fn median(v: &mut [f64]) -> Option<f64> {
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    Some(v[v.len() / 2])
+}
+
+fn mean(v: impl IntoIterator<Item = f64>) -> Option<f64> {
+    let (s, n) = v.into_iter().fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
+    (n > 0).then(|| s / n as f64)
+}
+
+/// Compares one render with its ground truth. `compare_image` is false when the render's light
+/// is not the dataset's flash (relighting), so the photo says nothing about it.
+pub fn compare_view(
+    name: &str,
+    r: &Stage2Render,
+    truth: &Truth,
+    compare_image: bool,
+) -> Result<ViewMetrics> {
+    let (w, h) = (r.mask.width, r.mask.height);
+    let mut m = ViewMetrics {
+        name: name.to_string(),
+        ..ViewMetrics::default()
+    };
+    let sized = |img: &Image, what: &str| -> Result<()> {
+        ensure!(
+            (img.width, img.height) == (w, h),
+            "view `{name}`: the true {what} is {}x{}, the render {w}x{h}",
+            img.width,
+            img.height
+        );
+        Ok(())
+    };
+    if compare_image && let Some(gt) = &truth.image {
+        sized(gt, "image")?;
+        let (p, g) = (r.color.to_gamma(), gt.to_gamma());
+        m.psnr = Some(psnr(&p, &g, None)?);
+        m.ssim = Some(ssim(&p, &g, None).with_context(|| format!("SSIM of view `{name}`"))?);
+        if let Some(mask) = &truth.mask {
+            sized(mask, "mask")?;
+            // A view whose mask is empty has no masked PSNR.
+            m.psnr_masked = psnr(&p, &g, Some(mask)).ok();
+        }
+    }
+    let Some(mask) = &truth.mask else {
+        return Ok(m);
+    };
+    sized(mask, "mask")?;
+    let inside = |x: usize, y: usize| mask.get(x, y, 0) > 0.5 && r.mask.get(x, y, 0) > 0.5;
+    let (mut inter, mut union) = (0.0, 0.0);
+    for y in 0..h {
+        for x in 0..w {
+            let (a, b) = (mask.get(x, y, 0) > 0.5, r.mask.get(x, y, 0) > 0.5);
+            inter += f64::from(u8::from(a && b));
+            union += f64::from(u8::from(a || b));
+        }
+    }
+    m.mask_counts = Some((inter, union));
+    m.mask_iou = (union > 0.0).then(|| inter / union);
+    m.surface_pixels = inter as usize;
+    let pixels = || (0..h).flat_map(move |y| (0..w).map(move |x| (x, y)));
+    if let Some(n) = &truth.normal {
+        sized(n, "normal")?;
+        ensure!(n.channels == 3, "view `{name}`: the true normal is not RGB");
+        for (x, y) in pixels().filter(|&(x, y)| inside(x, y)) {
+            let v = |img: &Image| {
+                let p = img.pixel(x, y);
+                iron_core::DVec3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]))
+                    .normalize_or_zero()
+            };
+            let cos = v(&r.normal).dot(v(n)).clamp(-1.0, 1.0);
+            m.normal_sum += cos.acos().to_degrees();
+        }
+        m.normal_error_deg = (inter > 0.0).then(|| m.normal_sum / inter);
+    }
+    if let Some((kd, ks, rough)) = &truth.materials {
+        for (img, what, c) in [
+            (kd, "diffuse albedo", 3),
+            (ks, "specular albedo", 3),
+            (rough, "roughness", 1),
+        ] {
+            sized(img, what)?;
+            ensure!(
+                img.channels == c,
+                "view `{name}`: the true {what} has {} channels, not {c}",
+                img.channels
+            );
+        }
+        let mut sums = AlbedoSums::default();
+        for (x, y) in pixels().filter(|&(x, y)| inside(x, y)) {
+            for c in 0..3 {
+                let (a, g) = (
+                    f64::from(r.albedo.get(x, y, c)),
+                    f64::from(kd.get(x, y, c)),
+                );
+                sums.aa += a * a;
+                sums.ag += a * g;
+                sums.gg += g * g;
+                sums.n += 1.0;
+                m.specular_sum +=
+                    (f64::from(r.specular_albedo.get(x, y, c)) - f64::from(ks.get(x, y, c))).abs();
+            }
+            m.roughness_errors
+                .push((f64::from(r.roughness.get(x, y, 0)) - f64::from(rough.get(x, y, 0))).abs());
+        }
+        if inter > 0.0 {
+            m.diffuse_albedo_psnr = Some(sums.psnr(1.0));
+            m.specular_albedo_mae = Some(m.specular_sum / (3.0 * inter));
+            m.roughness_mean_abs_error = mean(m.roughness_errors.iter().copied());
+            m.roughness_median_abs_error = median(&mut m.roughness_errors.clone());
+            m.albedo = Some(sums);
+        }
+    }
+    Ok(m)
+}
+
+/// Fills each view's scaled diffuse-albedo PSNR with the one scale fitted over all views, and
+/// returns the summary.
+pub fn summarize(views: &mut [ViewMetrics]) -> Summary {
+    let opt_mean = |f: &dyn Fn(&ViewMetrics) -> Option<f64>| mean(views.iter().filter_map(f));
+    let mut s = Summary {
+        views: views.len(),
+        psnr: opt_mean(&|v| v.psnr),
+        psnr_masked: opt_mean(&|v| v.psnr_masked),
+        ssim: opt_mean(&|v| v.ssim),
+        surface_pixels: views.iter().map(|v| v.surface_pixels).sum(),
+        ..Summary::default()
+    };
+    let (inter, union) = views
+        .iter()
+        .filter_map(|v| v.mask_counts)
+        .fold((0.0, 0.0), |(i, u), (a, b)| (i + a, u + b));
+    s.mask_iou = (union > 0.0).then(|| inter / union);
+    let with_normals: Vec<_> = views
+        .iter()
+        .filter(|v| v.normal_error_deg.is_some())
+        .collect();
+    let n_px: usize = with_normals.iter().map(|v| v.surface_pixels).sum();
+    if n_px > 0 {
+        s.normal_error_deg =
+            Some(with_normals.iter().map(|v| v.normal_sum).sum::<f64>() / n_px as f64);
+    }
+    let mut total = AlbedoSums::default();
+    let mut spec = (0.0, 0.0);
+    let mut rough = Vec::new();
+    for v in views.iter() {
+        if let Some(a) = &v.albedo {
+            total.add(a);
+            spec.0 += v.specular_sum;
+            spec.1 += 3.0 * v.surface_pixels as f64;
+            rough.extend_from_slice(&v.roughness_errors);
+        }
+    }
+    if total.n > 0.0 {
+        let scale = total.scale();
+        for v in views.iter_mut() {
+            if let Some(a) = &v.albedo {
+                v.diffuse_albedo_psnr_scaled = Some(a.psnr(scale));
+            }
+        }
+        s.diffuse_albedo_scale = Some(scale);
+        s.diffuse_albedo_psnr = Some(total.psnr(1.0));
+        s.diffuse_albedo_psnr_scaled = Some(total.psnr(scale));
+        s.specular_albedo_mae = Some(spec.0 / spec.1);
+        s.roughness_mean_abs_error = mean(rough.iter().copied());
+        s.roughness_median_abs_error = median(&mut rough);
+    }
+    s
+}
+
+impl Summary {
+    /// The few lines `iron render` prints after rendering a split with ground truth.
+    pub fn print_short(&self) {
+        if let Some(p) = self.psnr {
+            println!(
+                "PSNR against the images (gamma space, whole image): mean {p:.2} dB over {} views{}; SSIM {:.4}",
+                self.views,
+                self.psnr_masked
+                    .map(|m| format!(" ({m:.2} dB inside the true mask)"))
+                    .unwrap_or_default(),
+                self.ssim.unwrap_or(f64::NAN),
+            );
+        }
+        if let (Some(scaled), Some(scale), Some(med)) = (
+            self.diffuse_albedo_psnr_scaled,
+            self.diffuse_albedo_scale,
+            self.roughness_median_abs_error,
+        ) {
+            println!(
+                "against the true materials ({} surface pixels): diffuse albedo PSNR {scaled:.2} dB after one global scale ({scale:.3}), roughness median |error| {med:.4}; silhouette IoU {:.4}",
+                self.surface_pixels,
+                self.mask_iou.unwrap_or(f64::NAN)
+            );
+        } else if let Some(iou) = self.mask_iou {
+            println!("silhouette IoU against the true masks: {iou:.4}");
+        }
+    }
+}
