@@ -1,6 +1,6 @@
 //! `iron train --stage 2` / `--stage all` end to end on a tiny configuration (seconds): the run
 //! folder's files, a falling loss, bit-exact resume, and the refusal without a finished stage 1;
-//! `iron bench stage2`.
+//! `iron eval` on the trained run and its refusals; `iron bench stage2`.
 
 use iron_core::dataset::read_cam_dict;
 use iron_core::geometry::{chamfer_l1, read_mesh};
@@ -374,6 +374,85 @@ fn stage_all_trains_both_stages_and_stage2_resumes_bit_exactly() {
     ]));
     assert!(err.contains("not an iron asset"), "{err}");
 
+    // Evaluate the test split: metrics.json with finite, plausible values, the per-view images.
+    let eval = |extra: &[&str]| {
+        let mut args = vec![
+            "eval",
+            run.to_str().unwrap(),
+            "--data",
+            data.to_str().unwrap(),
+        ];
+        args.extend(extra);
+        iron(&args)
+    };
+    let table = ok(&eval(&[]));
+    assert!(
+        table.contains("PSNR") && table.contains("Chamfer L1") && table.contains("all"),
+        "{table}"
+    );
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("eval/metrics.json")).unwrap())
+            .unwrap();
+    let num = |v: &serde_json::Value, k: &str| -> f64 {
+        let x = v[k]
+            .as_f64()
+            .unwrap_or_else(|| panic!("metrics.json: `{k}` is not a number: {v}"));
+        assert!(x.is_finite(), "metrics.json: `{k}` = {x}");
+        x
+    };
+    let chamfer = num(&m, "chamfer_l1");
+    assert!(chamfer > 0.0 && chamfer < 0.2, "Chamfer {chamfer}");
+    let s = &m["summary"];
+    assert_eq!(s["views"].as_u64(), Some(1));
+    let views = m["views"].as_array().unwrap();
+    assert_eq!(views.len(), 1);
+    for v in [s, &views[0]] {
+        for k in [
+            "psnr",
+            "psnr_masked",
+            "diffuse_albedo_psnr",
+            "diffuse_albedo_psnr_scaled",
+        ] {
+            let p = num(v, k);
+            assert!(p > 5.0 && p < 60.0, "{k} = {p}");
+        }
+        let ssim = num(v, "ssim");
+        assert!(ssim > 0.0 && ssim <= 1.0, "SSIM {ssim}");
+        let iou = num(v, "mask_iou");
+        assert!(iou > 0.75 && iou <= 1.0, "IoU {iou}");
+        let normal = num(v, "normal_error_deg");
+        assert!(normal > 0.0 && normal < 45.0, "normal error {normal}");
+        for k in [
+            "specular_albedo_mae",
+            "roughness_median_abs_error",
+            "roughness_mean_abs_error",
+        ] {
+            let e = num(v, k);
+            assert!((0.0..=1.0).contains(&e), "{k} = {e}");
+        }
+        assert!(v["surface_pixels"].as_u64().unwrap() > 100, "{v}");
+    }
+    // One global scale can only improve the albedo fit.
+    assert!(num(s, "diffuse_albedo_psnr_scaled") >= num(s, "diffuse_albedo_psnr") - 1e-9);
+    // The image metrics are those `iron render` wrote above.
+    let p_gamma = psnr(&flash.to_gamma(), &truth.to_gamma(), None).unwrap();
+    assert!((num(s, "psnr") - p_gamma).abs() < 0.05, "{p_gamma}");
+    for f in ["0_prediction.png", "0_truth.png", "0_side_by_side.png"] {
+        assert!(run.join("eval").join(f).is_file(), "eval lacks {f}");
+    }
+    let sbs = image::open(run.join("eval/0_side_by_side.png")).unwrap();
+    assert_eq!((sbs.width(), sbs.height()), (96, 48));
+    let pred = read_png(run.join("eval/0_prediction.png"), ChannelMode::Rgb).unwrap();
+    assert_eq!(pred.data, flash.data);
+    // Bad input: a dataset without the split, an output folder that cannot be created.
+    let err = fails(&eval(&["--split", "val"]));
+    assert!(err.contains("no `val` split"), "{err}");
+    std::fs::rename(run.join("eval"), tmp.path().join("eval_ok")).unwrap();
+    std::fs::write(run.join("eval"), b"in the way").unwrap();
+    let err = fails(&eval(&[]));
+    assert!(err.contains("cannot create the output folder"), "{err}");
+    std::fs::remove_file(run.join("eval")).unwrap();
+
     // Stage 2 again: refused without --resume/--force.
     let err = fails(&train(&data, &run, "2", &[]));
     assert!(err.contains("--resume") && err.contains("--force"), "{err}");
@@ -495,6 +574,37 @@ fn stage2_without_stage1_fails_clearly() {
         "stage2.train.lr_sdf=1",
     ]));
     assert!(err.contains("--stage 2 or --stage all"), "{err}");
+}
+
+#[test]
+fn eval_without_stage2_fails_clearly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("sphere");
+    synth(&data);
+    let eval = |run: &Path| {
+        fails(&iron(&[
+            "eval",
+            run.to_str().unwrap(),
+            "--data",
+            data.to_str().unwrap(),
+        ]))
+    };
+    let run = tmp.path().join("run");
+    let err = eval(&run);
+    assert!(
+        err.contains("not a run folder") && err.contains("iron train"),
+        "{err}"
+    );
+    // A run with stage 1 only names the command that trains stage 2.
+    std::fs::create_dir_all(run.join("stage1")).unwrap();
+    let err = eval(&run);
+    assert!(
+        err.contains("stage 1 only")
+            && err.contains("--stage 2")
+            && err.contains("no stage-2 checkpoint"),
+        "{err}"
+    );
+    assert!(!run.join("eval").exists());
 }
 
 #[test]

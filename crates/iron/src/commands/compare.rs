@@ -107,7 +107,11 @@ impl AlbedoSums {
 
     /// The least-squares scale `s = Σag / Σa²` (1 when the render is black).
     pub fn scale(&self) -> f64 {
-        if self.aa > 0.0 { self.ag / self.aa } else { 1.0 }
+        if self.aa > 0.0 {
+            self.ag / self.aa
+        } else {
+            1.0
+        }
     }
 
     /// PSNR (peak 1) of `s a` against g.
@@ -196,7 +200,9 @@ fn median(v: &mut [f64]) -> Option<f64> {
 }
 
 fn mean(v: impl IntoIterator<Item = f64>) -> Option<f64> {
-    let (s, n) = v.into_iter().fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
+    let (s, n) = v
+        .into_iter()
+        .fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
     (n > 0).then(|| s / n as f64)
 }
 
@@ -280,10 +286,7 @@ pub fn compare_view(
         let mut sums = AlbedoSums::default();
         for (x, y) in pixels().filter(|&(x, y)| inside(x, y)) {
             for c in 0..3 {
-                let (a, g) = (
-                    f64::from(r.albedo.get(x, y, c)),
-                    f64::from(kd.get(x, y, c)),
-                );
+                let (a, g) = (f64::from(r.albedo.get(x, y, c)), f64::from(kd.get(x, y, c)));
                 sums.aa += a * a;
                 sums.ag += a * g;
                 sums.gg += g * g;
