@@ -144,6 +144,8 @@ pub struct ViewMetrics {
     pub diffuse_albedo_psnr_scaled: Option<f64>,
     /// Mean |κ − κ_true| of the specular albedo, every channel.
     pub specular_albedo_mae: Option<f64>,
+    /// Mean |s κ − κ_true| with the global diffuse-albedo scale s (the light scales both).
+    pub specular_albedo_mae_scaled: Option<f64>,
     /// Median |α − α_true| of the roughness.
     pub roughness_median_abs_error: Option<f64>,
     /// Mean |α − α_true| of the roughness.
@@ -155,7 +157,7 @@ pub struct ViewMetrics {
     #[serde(skip)]
     albedo: Option<AlbedoSums>,
     #[serde(skip)]
-    specular_sum: f64,
+    specular_pairs: Vec<(f32, f32)>,
     #[serde(skip)]
     roughness_errors: Vec<f64>,
 }
@@ -185,10 +187,21 @@ pub struct Summary {
     pub diffuse_albedo_scale: Option<f64>,
     /// Mean |κ − κ_true| over all surface pixels and channels.
     pub specular_albedo_mae: Option<f64>,
+    /// Mean |s κ − κ_true| with the global diffuse-albedo scale s.
+    pub specular_albedo_mae_scaled: Option<f64>,
     /// Median |α − α_true| over all surface pixels.
     pub roughness_median_abs_error: Option<f64>,
     /// Mean |α − α_true| over all surface pixels.
     pub roughness_mean_abs_error: Option<f64>,
+}
+
+/// Mean |s κ − κ_true| over (rendered, true) pairs.
+fn specular_mae(pairs: &[(f32, f32)], s: f64) -> f64 {
+    pairs
+        .iter()
+        .map(|&(a, g)| (s * f64::from(a) - f64::from(g)).abs())
+        .sum::<f64>()
+        / pairs.len().max(1) as f64
 }
 
 fn median(v: &mut [f64]) -> Option<f64> {
@@ -291,15 +304,15 @@ pub fn compare_view(
                 sums.ag += a * g;
                 sums.gg += g * g;
                 sums.n += 1.0;
-                m.specular_sum +=
-                    (f64::from(r.specular_albedo.get(x, y, c)) - f64::from(ks.get(x, y, c))).abs();
+                m.specular_pairs
+                    .push((r.specular_albedo.get(x, y, c), ks.get(x, y, c)));
             }
             m.roughness_errors
                 .push((f64::from(r.roughness.get(x, y, 0)) - f64::from(rough.get(x, y, 0))).abs());
         }
         if inter > 0.0 {
             m.diffuse_albedo_psnr = Some(sums.psnr(1.0));
-            m.specular_albedo_mae = Some(m.specular_sum / (3.0 * inter));
+            m.specular_albedo_mae = Some(specular_mae(&m.specular_pairs, 1.0));
             m.roughness_mean_abs_error = mean(m.roughness_errors.iter().copied());
             m.roughness_median_abs_error = median(&mut m.roughness_errors.clone());
             m.albedo = Some(sums);
@@ -335,13 +348,12 @@ pub fn summarize(views: &mut [ViewMetrics]) -> Summary {
             Some(with_normals.iter().map(|v| v.normal_sum).sum::<f64>() / n_px as f64);
     }
     let mut total = AlbedoSums::default();
-    let mut spec = (0.0, 0.0);
+    let mut spec = Vec::new();
     let mut rough = Vec::new();
     for v in views.iter() {
         if let Some(a) = &v.albedo {
             total.add(a);
-            spec.0 += v.specular_sum;
-            spec.1 += 3.0 * v.surface_pixels as f64;
+            spec.extend_from_slice(&v.specular_pairs);
             rough.extend_from_slice(&v.roughness_errors);
         }
     }
@@ -350,12 +362,14 @@ pub fn summarize(views: &mut [ViewMetrics]) -> Summary {
         for v in views.iter_mut() {
             if let Some(a) = &v.albedo {
                 v.diffuse_albedo_psnr_scaled = Some(a.psnr(scale));
+                v.specular_albedo_mae_scaled = Some(specular_mae(&v.specular_pairs, scale));
             }
         }
         s.diffuse_albedo_scale = Some(scale);
         s.diffuse_albedo_psnr = Some(total.psnr(1.0));
         s.diffuse_albedo_psnr_scaled = Some(total.psnr(scale));
-        s.specular_albedo_mae = Some(spec.0 / spec.1);
+        s.specular_albedo_mae = Some(specular_mae(&spec, 1.0));
+        s.specular_albedo_mae_scaled = Some(specular_mae(&spec, scale));
         s.roughness_mean_abs_error = mean(rough.iter().copied());
         s.roughness_median_abs_error = median(&mut rough);
     }
@@ -388,5 +402,114 @@ impl Summary {
         } else if let Some(iou) = self.mask_iou {
             println!("silhouette IoU against the true masks: {iou:.4}");
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 16x16 render of a disc of radius 5 with constant materials and +z normals.
+    fn render(albedo: f32, spec: f32, rough: f32, radius: f64) -> Stage2Render {
+        let (w, h) = (16, 16);
+        let inside = |x: usize, y: usize| {
+            ((x as f64 - 7.5).powi(2) + (y as f64 - 7.5).powi(2)).sqrt() < radius
+        };
+        let on = |v: f32, c: usize| {
+            Image::from_fn(w, h, c, |x, y, _| if inside(x, y) { v } else { 0.0 })
+        };
+        Stage2Render {
+            color: Image::from_fn(w, h, 3, |x, y, c| {
+                if inside(x, y) {
+                    0.2 + 0.1 * c as f32
+                } else {
+                    0.0
+                }
+            }),
+            diffuse: Image::new(w, h, 3),
+            specular: Image::new(w, h, 3),
+            albedo: on(albedo, 3),
+            specular_albedo: on(spec, 3),
+            roughness: on(rough, 1),
+            normal: Image::from_fn(
+                w,
+                h,
+                3,
+                |x, y, c| {
+                    if inside(x, y) && c == 2 { 1.0 } else { 0.0 }
+                },
+            ),
+            depth: Image::new(w, h, 1),
+            mask: on(1.0, 1),
+            edges: Image::new(w, h, 1),
+        }
+    }
+
+    fn truth_of(r: &Stage2Render) -> Truth {
+        Truth {
+            image: Some(r.color.clone()),
+            mask: Some(r.mask.clone()),
+            normal: Some(r.normal.clone()),
+            materials: Some((
+                r.albedo.clone(),
+                r.specular_albedo.clone(),
+                r.roughness.clone(),
+            )),
+        }
+    }
+
+    #[test]
+    fn a_render_of_the_truth_is_perfect_and_one_scale_absorbs_the_light_ambiguity() {
+        let gt = render(0.5, 1.0, 0.3, 5.0);
+        let truth = truth_of(&gt);
+        // The same render: no error at all.
+        let mut v = vec![compare_view("a", &gt, &truth, true).unwrap()];
+        let s = summarize(&mut v);
+        assert_eq!(s.mask_iou, Some(1.0));
+        assert!(s.normal_error_deg.unwrap() < 1e-6);
+        assert!(s.psnr.unwrap() > 100.0 && s.ssim.unwrap() > 0.9999);
+        assert_eq!(s.roughness_median_abs_error, Some(0.0));
+        // Albedos at half the truth (a light twice too strong): raw errors, none after the
+        // global scale 2; roughness off by 0.1; a wrong normal (90°) everywhere.
+        let mut r = render(0.25, 0.5, 0.4, 5.0);
+        r.normal = r.normal.map(|_| 0.0);
+        for y in 0..16 {
+            for x in 0..16 {
+                if r.mask.get(x, y, 0) > 0.5 {
+                    r.normal.pixel_mut(x, y)[0] = 1.0;
+                }
+            }
+        }
+        let mut v = vec![compare_view("b", &r, &truth, true).unwrap()];
+        let s = summarize(&mut v);
+        assert!((s.diffuse_albedo_scale.unwrap() - 2.0).abs() < 1e-6);
+        assert!((s.diffuse_albedo_psnr.unwrap() - -10.0 * 0.0625f64.log10()).abs() < 1e-4);
+        assert!(s.diffuse_albedo_psnr_scaled.unwrap() > 100.0);
+        assert!((s.specular_albedo_mae.unwrap() - 0.5).abs() < 1e-6);
+        assert!(s.specular_albedo_mae_scaled.unwrap() < 1e-6);
+        assert!((s.roughness_mean_abs_error.unwrap() - 0.1).abs() < 1e-6);
+        assert!((s.normal_error_deg.unwrap() - 90.0).abs() < 1e-4);
+        assert_eq!(
+            v[0].diffuse_albedo_psnr_scaled,
+            s.diffuse_albedo_psnr_scaled
+        );
+        // A smaller silhouette: IoU below 1, errors over the shared pixels only.
+        let small = render(0.5, 1.0, 0.3, 3.0);
+        let v = compare_view("c", &small, &truth, false).unwrap();
+        let iou = v.mask_iou.unwrap();
+        assert!(iou > 0.2 && iou < 0.6, "IoU {iou}");
+        assert!(v.psnr.is_none() && v.ssim.is_none());
+        assert_eq!(v.roughness_median_abs_error, Some(0.0));
+    }
+
+    #[test]
+    fn a_truth_of_another_size_is_an_error() {
+        let gt = render(0.5, 1.0, 0.3, 5.0);
+        let mut truth = truth_of(&gt);
+        truth.mask = Some(Image::new(8, 8, 1));
+        let err = compare_view("a", &gt, &truth, true)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("8x8"), "{err}");
     }
 }

@@ -131,7 +131,7 @@ fn cell(v: Option<f64>, digits: usize) -> String {
 
 fn print_table(views: &[ViewMetrics], s: &Summary) {
     println!(
-        "{:<14} {:>7} {:>7} {:>7} {:>7} {:>8} {:>7} {:>7} {:>7} {:>7} {:>7}",
+        "{:<14} {:>7} {:>7} {:>7} {:>7} {:>8} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7}",
         "view",
         "PSNR",
         "PSNR_m",
@@ -141,15 +141,16 @@ fn print_table(views: &[ViewMetrics], s: &Summary) {
         "kd",
         "kd_s",
         "ks_err",
+        "ks_s",
         "α_med",
         "α_mean"
     );
-    const DIGITS: [usize; 10] = [2, 2, 4, 4, 2, 2, 2, 4, 4, 4];
-    let row = |name: &str, vals: [Option<f64>; 10]| {
+    const DIGITS: [usize; 11] = [2, 2, 4, 4, 2, 2, 2, 4, 4, 4, 4];
+    let row = |name: &str, vals: [Option<f64>; 11]| {
         let cells: Vec<String> = vals
             .iter()
             .zip(DIGITS)
-            .zip([7, 7, 7, 7, 8, 7, 7, 7, 7, 7])
+            .zip([7, 7, 7, 7, 8, 7, 7, 7, 7, 7, 7])
             .map(|((v, d), w)| format!("{:>w$}", cell(*v, d)))
             .collect();
         println!("{name:<14} {}", cells.join(" "));
@@ -166,6 +167,7 @@ fn print_table(views: &[ViewMetrics], s: &Summary) {
                 v.diffuse_albedo_psnr,
                 v.diffuse_albedo_psnr_scaled,
                 v.specular_albedo_mae,
+                v.specular_albedo_mae_scaled,
                 v.roughness_median_abs_error,
                 v.roughness_mean_abs_error,
             ],
@@ -182,12 +184,13 @@ fn print_table(views: &[ViewMetrics], s: &Summary) {
             s.diffuse_albedo_psnr,
             s.diffuse_albedo_psnr_scaled,
             s.specular_albedo_mae,
+            s.specular_albedo_mae_scaled,
             s.roughness_median_abs_error,
             s.roughness_mean_abs_error,
         ],
     );
     println!(
-        "(PSNR/SSIM of gamma-encoded images; PSNR_m inside the true mask; normal: mean angle in degrees; kd: diffuse-albedo PSNR, kd_s after one global scale{}; ks_err: specular albedo mean |error|; α: roughness |error|; errors over pixels both masks cover)",
+        "(PSNR/SSIM of gamma-encoded images; PSNR_m inside the true mask; normal: mean angle in degrees; kd: diffuse-albedo PSNR, kd_s after one global scale{}; ks_err: specular albedo mean |error|, ks_s after the same scale; α: roughness |error|; errors over pixels both masks cover)",
         s.diffuse_albedo_scale
             .map(|k| format!(" = {k:.4}"))
             .unwrap_or_default()
