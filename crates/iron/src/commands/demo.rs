@@ -160,36 +160,69 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         })?;
     }
 
-    // 4. Evaluation against the ground truth.
+    // 4. Evaluation against the ground truth (RUN/eval/metrics.json, side-by-side images).
     eprintln!("[4/4] evaluating the test views");
-    let renders = a.out.join("test_renders");
-    super::render::run(&super::render::RenderArgs {
+    super::eval::run(&super::eval::EvalArgs {
         run: run.clone(),
-        cameras: data.join("test"),
-        out: renders.clone(),
-        light: "collocated".into(),
-        downscale: 1,
+        data: data.clone(),
+        gt_mesh: None,
+        split: "test".into(),
     })?;
-    let chamfer = iron_core::geometry::chamfer_l1(
-        &iron_core::geometry::read_mesh(&run.join("mesh.ply"))?,
-        &iron_core::geometry::read_mesh(&data.join("gt_mesh.ply"))?,
-    )?;
+    let metrics_path = run.join("eval").join("metrics.json");
+    let metrics: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(&metrics_path)
+            .with_context(|| format!("reading {}", metrics_path.display()))?,
+    )
+    .with_context(|| format!("parsing {}", metrics_path.display()))?;
+    let num = |v: &serde_json::Value| v.as_f64().unwrap_or(f64::NAN);
+    let summary = &metrics["summary"];
 
     let (s1, s2) = stage_seconds(&run)?;
     println!();
-    println!("iron demo: '{}' scene{}", a.scene, if a.quick { " (quick)" } else { "" });
-    println!("  stage 1 (NeuS)            {s1:>8.1} s of training");
-    println!("  stage 2 (edge-aware PBR)  {s2:>8.1} s of training");
     println!(
-        "  Chamfer L1 to the truth   {:>8.2e}  (RUN/mesh.ply vs data/gt_mesh.ply)",
-        chamfer.chamfer_l1
+        "iron demo: '{}' scene{}",
+        a.scene,
+        if a.quick { " (quick)" } else { "" }
     );
-    println!("  total now                 {:>8.1} s", start.elapsed().as_secs_f64());
+    let rows = [
+        ("stage 1 (NeuS), training s", format!("{s1:.1}")),
+        ("stage 2 (edge-aware PBR), training s", format!("{s2:.1}")),
+        (
+            "Chamfer L1 to the true mesh",
+            format!("{:.2e}", num(&metrics["chamfer_l1"])),
+        ),
+        ("test PSNR, dB", format!("{:.2}", num(&summary["psnr"]))),
+        ("test SSIM", format!("{:.4}", num(&summary["ssim"]))),
+        (
+            "diffuse albedo PSNR (one global scale), dB",
+            format!("{:.2}", num(&summary["diffuse_albedo_psnr_scaled"])),
+        ),
+        (
+            "roughness median |error|",
+            format!("{:.4}", num(&summary["roughness_median_abs_error"])),
+        ),
+        (
+            "total time now, s",
+            format!("{:.1}", start.elapsed().as_secs_f64()),
+        ),
+    ];
+    for (k, v) in rows {
+        println!("  {k:<44} {v:>10}");
+    }
     println!("files:");
     println!("  dataset   {}", data.display());
-    println!("  run       {} (checkpoints, validation images, mesh.ply)", run.display());
-    println!("  asset     {} (mesh.obj/mtl, model.glb, scene.xml, maps)", asset.display());
-    println!("  renders   {} (test views and AOVs)", renders.display());
+    println!(
+        "  run       {} (checkpoints, validation images, mesh.ply)",
+        run.display()
+    );
+    println!(
+        "  asset     {} (mesh.obj/mtl, model.glb, scene.xml, maps)",
+        asset.display()
+    );
+    println!(
+        "  eval      {} (metrics.json, prediction/truth side by side)",
+        run.join("eval").display()
+    );
     Ok(())
 }
 
