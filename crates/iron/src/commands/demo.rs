@@ -31,6 +31,10 @@ pub struct DemoArgs {
     /// Image width and height of the synthesized views (default 256, or 128 with --quick).
     #[arg(long)]
     pub width: Option<u32>,
+    /// Override a training config key on top of the demo's settings, as `iron train --set`
+    /// (e.g. `--set train.iterations=300`, `--set stage2.train.iterations=100`). Repeatable.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub overrides: Vec<String>,
 }
 
 /// The sizes of one demo configuration.
@@ -45,7 +49,12 @@ struct DemoPlan {
 
 impl DemoPlan {
     fn new(a: &DemoArgs) -> Self {
-        let set = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+        let set = |v: &[&str]| {
+            v.iter()
+                .map(|s| s.to_string())
+                .chain(a.overrides.iter().cloned())
+                .collect::<Vec<_>>()
+        };
         if a.quick {
             Self {
                 train_views: 32,

@@ -1,0 +1,95 @@
+//! `iron demo --quick` end to end at a tiny size: every step's files, the summary, a resumed
+//! re-run that reuses everything, and metrics that beat the untrained starting point.
+
+use iron_core::geometry::{chamfer_l1, icosphere, read_mesh};
+use std::process::Command;
+
+fn iron(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_iron"))
+        .args(args)
+        .output()
+        .expect("running iron")
+}
+
+#[test]
+fn quick_demo_runs_the_whole_pipeline_and_beats_the_initial_sphere() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("demo");
+    let args = [
+        "demo",
+        "--quick",
+        "--out",
+        out.to_str().unwrap(),
+        "--width",
+        "48",
+        "--set",
+        "train.iterations=200",
+        "--set",
+        "train.schedule.end=200",
+        "--set",
+        "renderer.anneal_end=100",
+        "--set",
+        "output.mesh_resolution=48",
+        "--set",
+        "stage2.train.iterations=30",
+        "--set",
+        "stage2.train.patch_size=32",
+        "--set",
+        "stage2.train.sdf_warmup=10",
+        "--set",
+        "stage2.output.mesh_resolution=48",
+    ];
+    let o = iron(&args);
+    let stdout = String::from_utf8_lossy(&o.stdout).to_string();
+    assert!(
+        o.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    for f in [
+        "data/train/cam_dict_norm.json",
+        "data/gt_mesh.ply",
+        "run/mesh.ply",
+        "run/stage2/mesh.ply",
+        "run/eval/metrics.json",
+        "run/eval/0_side_by_side.png",
+        "asset/model.glb",
+        "asset/mesh.obj",
+        "asset/scene.xml",
+    ] {
+        assert!(out.join(f).is_file(), "missing {f}");
+    }
+    for row in [
+        "Chamfer L1",
+        "test PSNR",
+        "diffuse albedo PSNR",
+        "roughness",
+    ] {
+        assert!(stdout.contains(row), "summary lacks {row}:\n{stdout}");
+    }
+    // Better than the untrained network: the geometric initialization is a sphere of radius 0.5.
+    let gt = read_mesh(&out.join("data/gt_mesh.ply")).unwrap();
+    let initial = chamfer_l1(&icosphere(0.5, 4), &gt).unwrap().chamfer_l1;
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("run/eval/metrics.json")).unwrap())
+            .unwrap();
+    let trained = m["chamfer_l1"].as_f64().unwrap();
+    assert!(
+        trained < 0.7 * initial,
+        "Chamfer: initial sphere {initial}, trained {trained}"
+    );
+    let psnr = m["summary"]["psnr"].as_f64().unwrap();
+    assert!(psnr > 15.0, "test PSNR {psnr}");
+
+    // Re-running reuses every step.
+    let o = iron(&args);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{stderr}");
+    for step in [
+        "reusing the dataset",
+        "reusing the trained run",
+        "reusing the asset",
+    ] {
+        assert!(stderr.contains(step), "{step}:\n{stderr}");
+    }
+}
