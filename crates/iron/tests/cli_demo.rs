@@ -2,14 +2,9 @@
 //! re-run that reuses everything, and metrics that beat the untrained starting point.
 
 use iron_core::geometry::{chamfer_l1, icosphere, read_mesh};
-use std::process::Command;
 
-fn iron(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_iron"))
-        .args(args)
-        .output()
-        .expect("running iron")
-}
+mod common;
+use common::iron;
 
 #[test]
 fn quick_demo_runs_the_whole_pipeline_and_beats_the_initial_sphere() {

@@ -1,7 +1,5 @@
 //! `iron import colmap` on a COLMAP text model and `iron check` on good and broken datasets.
 
-use std::process::Command;
-
 use iron_core::DVec3;
 use iron_core::camera::Camera;
 use iron_core::dataset::colmap::{
@@ -11,12 +9,8 @@ use iron_core::dataset::{View, WriteOptions, write_split};
 use iron_core::image::Image;
 use iron_core::synth::{CameraRig, Layout};
 
-fn iron(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_iron"))
-        .args(args)
-        .output()
-        .unwrap()
-}
+mod common;
+use common::iron;
 
 fn rig() -> Vec<Camera> {
     CameraRig {

@@ -4,23 +4,9 @@ use iron_core::dataset::{IronDataset, Split, read_cam_dict};
 use iron_core::geometry::{chamfer_l1, icosphere, read_mesh};
 use iron_core::image::{ChannelMode, read_exr};
 use std::path::Path;
-use std::process::{Command, Output};
 
-fn iron(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_iron"))
-        .args(args)
-        .output()
-        .unwrap()
-}
-
-fn ok(out: &Output) -> String {
-    assert!(
-        out.status.success(),
-        "iron failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
+mod common;
+use common::{iron, ok};
 
 fn synth_sphere(dir: &Path) {
     let d = dir.to_str().unwrap();

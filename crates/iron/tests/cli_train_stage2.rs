@@ -9,28 +9,10 @@ use iron_core::metrics::psnr;
 use iron_neural::checkpoint::Checkpoint;
 use iron_neural::logging::read_metrics;
 use std::path::Path;
-use std::process::{Command, Output};
+use std::process::Output;
 
-fn iron(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_iron"))
-        .args(args)
-        .output()
-        .unwrap()
-}
-
-fn ok(out: &Output) -> String {
-    assert!(
-        out.status.success(),
-        "iron failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
-
-fn fails(out: &Output) -> String {
-    assert!(!out.status.success(), "iron should have failed");
-    String::from_utf8_lossy(&out.stderr).into_owned()
-}
+mod common;
+use common::{fails, iron, ok};
 
 /// Stage 1: small networks, 150 iterations in a few seconds.
 const TINY1: &[&str] = &[
