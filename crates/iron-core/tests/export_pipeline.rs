@@ -74,6 +74,53 @@ fn export_mesh_is_watertight_on_the_surface_and_principal_axis_aligned() {
 }
 
 #[test]
+fn narrow_band_extraction_equals_querying_every_sample() {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    for scene in [&Blob as &dyn SyntheticScene, &Frame] {
+        let queries = AtomicUsize::new(0);
+        let counted = |p: &[DVec3]| {
+            queries.fetch_add(p.len(), Ordering::Relaxed);
+            p.iter().map(|&q| scene.sdf(q)).collect::<Vec<f64>>()
+        };
+        let banded = extract_mesh(&counted, &small_extract(96)).unwrap();
+        let banded_queries = queries.swap(0, Ordering::Relaxed);
+        let full = extract_mesh(
+            &counted,
+            &ExtractOptions {
+                band_coarse_diagonals: None,
+                ..small_extract(96)
+            },
+        )
+        .unwrap();
+        let full_queries = queries.load(Ordering::Relaxed);
+        println!(
+            "{}: {} of {} field queries with the narrow band",
+            scene.name(),
+            banded_queries,
+            full_queries
+        );
+        // Same triangles at the same places: far samples only ever decide signs.
+        assert_eq!(
+            banded.mesh.triangles,
+            full.mesh.triangles,
+            "{}",
+            scene.name()
+        );
+        assert_eq!(
+            banded.mesh.positions,
+            full.mesh.positions,
+            "{}",
+            scene.name()
+        );
+        assert!(
+            (banded_queries as f64) < 0.6 * full_queries as f64,
+            "{}: {banded_queries} vs {full_queries}",
+            scene.name()
+        );
+    }
+}
+
+#[test]
 fn extraction_errors_are_clear() {
     let empty = |p: &[DVec3]| vec![1.0; p.len()];
     let e = extract_mesh(&empty, &small_extract(32))

@@ -44,7 +44,7 @@ impl Default for BakeOptions {
         Self {
             size: 2048,
             dilation_texels: 8,
-            chunk_points: 1 << 16,
+            chunk_points: 1 << 14,
         }
     }
 }

@@ -49,6 +49,11 @@ pub struct ExtractOptions {
     pub slab_layers: usize,
     /// Most points per call of the field.
     pub chunk_points: usize,
+    /// Narrow band, in coarse-cell diagonals: a fine sample whose trilinearly interpolated
+    /// coarse value is farther than this from 0 takes that value instead of a field query (its
+    /// sign is certain for a field with |∇S| ≈ 1, so no triangle is lost; only cells that cross
+    /// the surface need exact values). `None` queries every fine sample.
+    pub band_coarse_diagonals: Option<f64>,
 }
 
 impl Default for ExtractOptions {
@@ -56,10 +61,11 @@ impl Default for ExtractOptions {
         Self {
             samples_shortest: 512,
             bounds: (DVec3::splat(-1.0), DVec3::splat(1.0)),
-            coarse_resolution: 96,
+            coarse_resolution: 160,
             padding_coarse_cells: 1.5,
             slab_layers: 32,
-            chunk_points: 1 << 16,
+            chunk_points: 1 << 14,
+            band_coarse_diagonals: Some(1.5),
         }
     }
 }
@@ -120,6 +126,31 @@ pub(crate) fn eval_sdf(sdf: SdfBatch<'_>, points: &[DVec3], chunk: usize) -> Res
         out.extend(part);
     }
     Ok(out)
+}
+
+/// Trilinear interpolation of `grid` at world point `p`, clamped to the grid's box.
+fn trilinear(grid: &Grid, p: DVec3) -> f64 {
+    let t = (p - grid.origin) / grid.spacing;
+    let mut idx = [0usize; 3];
+    let mut frac = [0.0f64; 3];
+    for a in 0..3 {
+        let max = (grid.dims[a] - 2) as f64;
+        let f = t[a].clamp(0.0, max + 1.0);
+        let i = f.floor().min(max);
+        idx[a] = i as usize;
+        frac[a] = f - i;
+    }
+    let mut v = 0.0;
+    for c in 0..8 {
+        let (di, dj, dk) = (c & 1, (c >> 1) & 1, (c >> 2) & 1);
+        let w = [di, dj, dk]
+            .iter()
+            .zip(frac)
+            .map(|(&d, f)| if d == 1 { f } else { 1.0 - f })
+            .product::<f64>();
+        v += w * grid.value(idx[0] + di, idx[1] + dj, idx[2] + dk);
+    }
+    v
 }
 
 /// Symmetric 3×3 eigen-decomposition by cyclic Jacobi rotations: `(eigenvalues, eigenvectors as
@@ -248,7 +279,6 @@ pub fn extract_mesh(sdf: SdfBatch<'_>, options: &ExtractOptions) -> Result<Extra
         );
     }
     let coarse_mesh = largest_component(&marching_cubes(&coarse, 0.0));
-    drop(coarse);
     if coarse_mesh.num_triangles() == 0 {
         bail!(
             "the SDF has no zero level set inside {lo:?}..{hi:?} at {n}³ samples (empty or \
@@ -305,11 +335,22 @@ pub fn extract_mesh(sdf: SdfBatch<'_>, options: &ExtractOptions) -> Result<Extra
     let [nx, ny, nz] = dims;
     let layer_len = nx * ny;
     let nudge = 1e-7 * spacing;
+    let band = options
+        .band_coarse_diagonals
+        .map(|b| b * cell.length())
+        .unwrap_or(f64::INFINITY);
     let eval_layer = |k: usize| -> Result<Vec<f64>> {
         let pts: Vec<DVec3> = (0..layer_len)
             .map(|idx| grid.world(DVec3::new((idx % nx) as f64, (idx / nx) as f64, k as f64)))
             .collect();
-        let mut v = eval_sdf(sdf, &pts, options.chunk_points)?;
+        let guess: Vec<f64> = pts.iter().map(|p| trilinear(&coarse, *p)).collect();
+        let near: Vec<usize> = (0..pts.len()).filter(|&i| guess[i].abs() <= band).collect();
+        let near_pts: Vec<DVec3> = near.iter().map(|&i| pts[i]).collect();
+        let exact = eval_sdf(sdf, &near_pts, options.chunk_points)?;
+        let mut v = guess;
+        for (&i, e) in near.iter().zip(exact) {
+            v[i] = e;
+        }
         for x in &mut v {
             if x.is_nan() {
                 bail!("the SDF returned NaN at layer {k}");
