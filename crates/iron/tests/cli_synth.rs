@@ -1,4 +1,4 @@
-//! `iron synth` and `iron demo` end to end on tiny configurations.
+//! `iron synth` end to end on tiny configurations (`iron demo`: cli_demo.rs).
 
 use iron_core::dataset::{IronDataset, Split, read_cam_dict};
 use iron_core::geometry::{chamfer_l1, icosphere, read_mesh};
@@ -197,30 +197,4 @@ fn synth_renders_a_user_mesh_with_vertex_colours_and_rejects_bad_input() {
         tmp.path().join("z").to_str().unwrap(),
     ]);
     assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("missing.obj"));
-}
-
-#[test]
-fn demo_quick_synthesizes_then_reuses_the_dataset() {
-    let tmp = tempfile::tempdir().unwrap();
-    let d = tmp.path().join("demo");
-    let out = ok(&iron(&[
-        "demo",
-        "--quick",
-        "--scene",
-        "sphere",
-        "--out",
-        d.to_str().unwrap(),
-    ]));
-    assert!(out.contains("32 train, 8 test, 128x128"), "{out}");
-    assert!(out.contains("watertight: true"), "{out}");
-    let again = iron(&[
-        "demo",
-        "--quick",
-        "--scene",
-        "sphere",
-        "--out",
-        d.to_str().unwrap(),
-    ]);
-    ok(&again);
-    assert!(String::from_utf8_lossy(&again.stderr).contains("reusing"));
 }
