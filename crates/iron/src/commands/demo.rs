@@ -142,7 +142,8 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         super::train::run(&TrainArgs {
             data: data.clone(),
             out: run.clone(),
-            preset: Some("cpu".into()),
+            // A resumed run keeps the config it was started with (RUN/config.toml).
+            preset: (!resume).then(|| "cpu".into()),
             overrides: plan.overrides.clone(),
             stage: "all".into(),
             iters: None,
