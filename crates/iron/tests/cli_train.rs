@@ -7,27 +7,10 @@ use std::path::Path;
 use std::process::Output;
 
 mod common;
-use common::{fails, iron, ok};
+use common::{TINY_STAGE1, fails, iron, ok};
 
-/// Small networks and few samples: 200 iterations in a few seconds on 2 cores.
+/// On top of [`TINY_STAGE1`]: 200 iterations with validation and checkpoints.
 const TINY: &[&str] = &[
-    "sdf.hidden_layers=3",
-    "sdf.width=32",
-    "sdf.skips=[]",
-    "sdf.feature_size=16",
-    "radiance.feature_size=16",
-    "radiance.hidden_layers=2",
-    "radiance.width=32",
-    "background.hidden_layers=1",
-    "background.width=16",
-    "background.view_width=8",
-    "renderer.n_samples=16",
-    "renderer.n_importance=16",
-    "renderer.n_outside=4",
-    "renderer.anneal_end=100",
-    "train.rays_per_batch=128",
-    "train.lr=2e-3",
-    "train.schedule.warm_up=20",
     "train.schedule.end=200",
     "output.log_every=10",
     "output.checkpoint_every=50",
@@ -46,7 +29,7 @@ fn train(data: &Path, run: &Path, extra: &[&str]) -> Output {
         "--stage",
         "1",
     ];
-    for s in TINY {
+    for s in TINY_STAGE1.iter().chain(TINY) {
         args.extend(["--set", s]);
     }
     args.extend(extra);

@@ -12,28 +12,11 @@ use std::path::Path;
 use std::process::Output;
 
 mod common;
-use common::{fails, iron, ok};
+use common::{TINY_STAGE1, fails, iron, ok};
 
-/// Stage 1: small networks, 150 iterations in a few seconds.
+/// Stage 1 on top of [`TINY_STAGE1`]: 150 iterations, no validation.
 const TINY1: &[&str] = &[
-    "sdf.hidden_layers=3",
-    "sdf.width=32",
-    "sdf.skips=[]",
-    "sdf.feature_size=16",
-    "radiance.feature_size=16",
-    "radiance.hidden_layers=2",
-    "radiance.width=32",
-    "background.hidden_layers=1",
-    "background.width=16",
-    "background.view_width=8",
-    "renderer.n_samples=16",
-    "renderer.n_importance=16",
-    "renderer.n_outside=4",
-    "renderer.anneal_end=100",
     "train.iterations=150",
-    "train.rays_per_batch=128",
-    "train.lr=2e-3",
-    "train.schedule.warm_up=20",
     "train.schedule.end=150",
     "output.log_every=50",
     "output.checkpoint_every=0",
@@ -86,7 +69,7 @@ fn train(data: &Path, run: &Path, stage: &str, extra: &[&str]) -> Output {
         stage,
     ];
     if stage != "2" {
-        for s in TINY1 {
+        for s in TINY_STAGE1.iter().chain(TINY1) {
             args.extend(["--set", s]);
         }
     }

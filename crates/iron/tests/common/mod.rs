@@ -26,3 +26,25 @@ pub fn fails(out: &Output) -> String {
     assert!(!out.status.success(), "iron should have failed");
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
+
+/// Stage-1 networks and sampling small enough that a few hundred iterations take seconds on
+/// 2 cores (`--set` values; each test adds its iteration counts and outputs).
+pub const TINY_STAGE1: &[&str] = &[
+    "sdf.hidden_layers=3",
+    "sdf.width=32",
+    "sdf.skips=[]",
+    "sdf.feature_size=16",
+    "radiance.feature_size=16",
+    "radiance.hidden_layers=2",
+    "radiance.width=32",
+    "background.hidden_layers=1",
+    "background.width=16",
+    "background.view_width=8",
+    "renderer.n_samples=16",
+    "renderer.n_importance=16",
+    "renderer.n_outside=4",
+    "renderer.anneal_end=100",
+    "train.rays_per_batch=128",
+    "train.lr=2e-3",
+    "train.schedule.warm_up=20",
+];
