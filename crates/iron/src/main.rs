@@ -42,6 +42,9 @@ enum Command {
     Eval(commands::eval::EvalArgs),
     /// Export a trained run as a textured asset: OBJ+MTL, GLB, Mitsuba 3 XML, PLY and maps.
     Export(commands::export::ExportArgs),
+    /// Build a self-contained HTML report of a run: metrics, test views next to the truth,
+    /// material maps, training curves, a relit turntable and the config.
+    Report(commands::report::ReportArgs),
     /// Time the training loops (seconds per iteration, peak memory).
     Bench(commands::bench::BenchArgs),
 }
@@ -102,6 +105,7 @@ fn main() {
         Command::Render(a) => commands::render::run(a),
         Command::Eval(a) => commands::eval::run(a),
         Command::Export(a) => commands::export::run(a),
+        Command::Report(a) => commands::report::run(a),
         Command::Bench(a) => commands::bench::run(a),
     };
     if let Err(e) = result {

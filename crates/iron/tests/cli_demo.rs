@@ -51,6 +51,8 @@ fn quick_demo_runs_the_whole_pipeline_and_beats_the_initial_sphere() {
         "asset/model.glb",
         "asset/mesh.obj",
         "asset/scene.xml",
+        "report.html",
+        "turntable.png",
     ] {
         assert!(out.join(f).is_file(), "missing {f}");
     }
@@ -76,6 +78,36 @@ fn quick_demo_runs_the_whole_pipeline_and_beats_the_initial_sphere() {
     let psnr = m["summary"]["psnr"].as_f64().unwrap();
     assert!(psnr > 15.0, "test PSNR {psnr}");
 
+    check_report(
+        &std::fs::read_to_string(out.join("report.html")).unwrap(),
+        8,
+    );
+
+    // `iron report` on its own: a run without an evaluation is refused with the command that
+    // makes one; an evaluated run gets its page, the turntable from the networks.
+    let run = out.join("run");
+    let bare = tmp.path().join("bare_run");
+    std::fs::create_dir_all(&bare).unwrap();
+    let stderr = common::fails(&iron(&["report", bare.to_str().unwrap()]));
+    assert!(stderr.contains("iron eval"), "{stderr}");
+    let page = tmp.path().join("alone/page.html");
+    common::ok(&iron(&[
+        "report",
+        run.to_str().unwrap(),
+        "--out",
+        page.to_str().unwrap(),
+        "--frames",
+        "2",
+        "--frame-size",
+        "32",
+    ]));
+    let html = std::fs::read_to_string(&page).unwrap();
+    check_report(&html, 2);
+    assert!(
+        html.contains("stage-2 iteration"),
+        "turntable of the networks"
+    );
+
     // Re-running reuses every step.
     let o = iron(&args);
     let stderr = String::from_utf8_lossy(&o.stderr);
@@ -86,5 +118,41 @@ fn quick_demo_runs_the_whole_pipeline_and_beats_the_initial_sphere() {
         "reusing the asset",
     ] {
         assert!(stderr.contains(step), "{step}:\n{stderr}");
+    }
+}
+
+/// The page is self-contained and has every section: inlined images (5 per test view and the
+/// turntable), inline SVG charts, the metrics and the config; nothing is fetched.
+fn check_report(html: &str, frames: usize) {
+    assert!(html.starts_with("<!DOCTYPE html>"));
+    let images = html.matches("src=\"data:image/png;base64,").count();
+    assert_eq!(
+        images,
+        8 * 5 + 1,
+        "8 views x (image, normals, 3 materials) + turntable"
+    );
+    assert!(
+        html.matches("<svg").count() >= 4,
+        "loss and PSNR charts of both stages"
+    );
+    for section in [
+        "Metrics",
+        "Chamfer L1",
+        "Test views",
+        "Training curves",
+        "stage 1 (NeuS): loss",
+        "stage 2 (PBR): PSNR",
+        "Turntable",
+        "Config",
+        "[sdf]",
+    ] {
+        assert!(html.contains(section), "report lacks `{section}`");
+    }
+    assert!(html.contains(&format!("{frames} frames of")));
+    for external in ["src=\"http", "href=\"http", "<script", "<link", "url("] {
+        assert!(
+            !html.contains(external),
+            "report fetches something: `{external}`"
+        );
     }
 }

@@ -1,6 +1,6 @@
 //! `iron demo`: the whole pipeline on a built-in scene: synthesize the dataset (or reuse it),
 //! train both stages with the `cpu` preset shortened for a demo, export the asset, evaluate
-//! it against the ground truth and print a summary. Re-running into the same folder resumes
+//! it against the ground truth, write `DIR/report.html` and print a summary. Re-running into the same folder resumes
 //! (a finished step is skipped, an interrupted training continues from its checkpoint).
 
 use std::path::{Path, PathBuf};
@@ -105,9 +105,9 @@ pub fn run(a: &DemoArgs) -> Result<()> {
 
     // 1. The dataset.
     if is_complete(&data) {
-        eprintln!("[1/4] reusing the dataset in {}", data.display());
+        eprintln!("[1/5] reusing the dataset in {}", data.display());
     } else {
-        eprintln!("[1/4] synthesizing the '{}' scene", a.scene);
+        eprintln!("[1/5] synthesizing the '{}' scene", a.scene);
         super::synth::run(&SynthArgs {
             scene: a.scene.clone(),
             mesh: None,
@@ -131,11 +131,11 @@ pub fn run(a: &DemoArgs) -> Result<()> {
 
     // 2. Both stages (skipped when stage 2 finished; resumed when a run was interrupted).
     if run.join("stage2").join("mesh.ply").is_file() {
-        eprintln!("[2/4] reusing the trained run in {}", run.display());
+        eprintln!("[2/5] reusing the trained run in {}", run.display());
     } else {
         let resume = run.join("config.toml").is_file();
         eprintln!(
-            "[2/4] {} both stages into {} (cpu preset, demo length)",
+            "[2/5] {} both stages into {} (cpu preset, demo length)",
             if resume { "resuming" } else { "training" },
             run.display()
         );
@@ -157,9 +157,9 @@ pub fn run(a: &DemoArgs) -> Result<()> {
 
     // 3. The asset.
     if asset.join(iron_core::export::FILE_MANIFEST).is_file() {
-        eprintln!("[3/4] reusing the asset in {}", asset.display());
+        eprintln!("[3/5] reusing the asset in {}", asset.display());
     } else {
-        eprintln!("[3/4] exporting the asset");
+        eprintln!("[3/5] exporting the asset");
         super::export::run(&ExportArgs {
             run: run.clone(),
             out: asset.clone(),
@@ -171,7 +171,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     }
 
     // 4. Evaluation against the ground truth (RUN/eval/metrics.json, side-by-side images).
-    eprintln!("[4/4] evaluating the test views");
+    eprintln!("[4/5] evaluating the test views");
     super::eval::run(&super::eval::EvalArgs {
         run: run.clone(),
         data: data.clone(),
@@ -186,6 +186,18 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     .with_context(|| format!("parsing {}", metrics_path.display()))?;
     let num = |v: &serde_json::Value| v.as_f64().unwrap_or(f64::NAN);
     let summary = &metrics["summary"];
+
+    // 5. The report (DIR/report.html), with the asset in the turntable.
+    eprintln!("[5/5] writing the report");
+    let report = a.out.join("report.html");
+    super::report::run(&super::report::ReportArgs {
+        run: run.clone(),
+        data: Some(data.clone()),
+        asset: Some(asset.clone()),
+        out: Some(report.clone()),
+        frames: 8,
+        frame_size: if a.quick { 96 } else { 160 },
+    })?;
 
     let (s1, s2) = stage_seconds(&run)?;
     println!();
@@ -220,6 +232,10 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         println!("  {k:<44} {v:>10}");
     }
     println!("files:");
+    println!(
+        "  report    {} (open it in a browser: views, materials, curves, turntable)",
+        report.display()
+    );
     println!("  dataset   {}", data.display());
     println!(
         "  run       {} (checkpoints, validation images, mesh.ply)",

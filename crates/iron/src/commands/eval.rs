@@ -4,7 +4,9 @@
 //! (IRON's protocol), normal angular error, silhouette IoU and, when the split has the true
 //! material AOVs of `iron synth`, diffuse-albedo PSNR (raw and after one global scale),
 //! specular-albedo and roughness errors. Writes `RUN/eval/metrics.json` and, per view,
-//! `<stem>_prediction.png`, `<stem>_truth.png` and `<stem>_side_by_side.png`.
+//! `<stem>_prediction.png`, `<stem>_truth.png` and `<stem>_side_by_side.png`, and for each AOV
+//! the truth has `<stem>_{normal,diffuse_albedo,specular_albedo,roughness}_side_by_side.png`
+//! (prediction | truth; what `iron report` shows).
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -12,12 +14,13 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail, ensure};
 use iron_core::dataset::read_cam_dict;
 use iron_core::geometry::{ChamferReport, chamfer_l1, read_mesh};
-use iron_core::image::{Image, PngDepth, write_png};
-use iron_neural::stage2::RenderLight;
+use iron_core::image::{PngDepth, write_png};
+use iron_neural::stage2::{RenderLight, Stage2Render};
 
 use super::compare::{Summary, Truth, ViewMetrics, compare_view, summarize};
 use super::progress::bar;
 use super::render::Source;
+use super::visualize::{grey_display, linear_display, normal_display, side_by_side};
 
 /// Arguments of `iron eval`.
 #[derive(clap::Args, Clone, Debug)]
@@ -110,19 +113,6 @@ fn open_source(run: &Path) -> Result<Source> {
         );
     }
     Ok(source)
-}
-
-/// `prediction | truth`, side by side.
-fn side_by_side(a: &Image, b: &Image) -> Image {
-    let w = a.width;
-    Image::from_fn(a.width + b.width, a.height.max(b.height), 3, |x, y, c| {
-        let (img, x) = if x < w { (a, x) } else { (b, x - w) };
-        if y < img.height {
-            img.get(x, y, c.min(img.channels - 1))
-        } else {
-            0.0
-        }
-    })
 }
 
 fn cell(v: Option<f64>, digits: usize) -> String {
@@ -268,6 +258,7 @@ pub fn run(a: &EvalArgs) -> Result<()> {
     let start = Instant::now();
     let pb = bar(cams.len() as u64, "evaluating");
     let mut views = Vec::with_capacity(cams.len());
+    let mut renders = Vec::with_capacity(cams.len());
     for (name, cam) in &cams {
         let stem = Path::new(name)
             .file_stem()
@@ -298,10 +289,15 @@ pub fn run(a: &EvalArgs) -> Result<()> {
             write_png(out.join(file), img, PngDepth::Eight)?;
         }
         views.push(compare_view(name, &r, &truth, true)?);
+        renders.push((stem, r, truth));
         pb.inc(1);
     }
     pb.finish_and_clear();
     let summary = summarize(&mut views);
+    let scale = summary.diffuse_albedo_scale.unwrap_or(1.0) as f32;
+    for (stem, r, truth) in &renders {
+        write_aov_comparisons(&out, stem, r, truth, scale)?;
+    }
     if summary.diffuse_albedo_psnr.is_none() {
         notes.push(format!(
             "material errors skipped: {} has no ground-truth material AOVs (aov/<view>_{{diffuse_albedo,specular_albedo,roughness}}.exr)",
@@ -337,10 +333,62 @@ pub fn run(a: &EvalArgs) -> Result<()> {
         println!("note: {n}");
     }
     println!(
-        "evaluated {} views in {:.1} s: {} (and <view>_{{prediction,truth,side_by_side}}.png)",
+        "evaluated {} views in {:.1} s: {} (and <view>_{{prediction,truth,side_by_side}}.png, <view>_{{{}}}_side_by_side.png)",
         views.len(),
         start.elapsed().as_secs_f64(),
-        json_path.display()
+        json_path.display(),
+        AOV_COMPARISONS.join(",")
     );
+    Ok(())
+}
+
+/// The AOVs written as `<stem>_<kind>_side_by_side.png` (prediction | truth), in order.
+pub const AOV_COMPARISONS: [&str; 4] = ["normal", "diffuse_albedo", "specular_albedo", "roughness"];
+
+/// Writes `<stem>_<kind>_side_by_side.png` for each AOV the truth has. The predicted diffuse
+/// albedo is shown times the split's global scale `albedo_scale` (what the scaled albedo PSNR
+/// compares), the specular albedo as it is; normals as `(n + 1) / 2`, roughness α as grey.
+fn write_aov_comparisons(
+    out: &Path,
+    stem: &str,
+    r: &Stage2Render,
+    truth: &Truth,
+    albedo_scale: f32,
+) -> Result<()> {
+    let Some(mask) = &truth.mask else {
+        return Ok(());
+    };
+    let mut pairs = Vec::new();
+    if let Some(n) = &truth.normal {
+        pairs.push((
+            "normal",
+            normal_display(&r.normal, &r.mask),
+            normal_display(n, mask),
+        ));
+    }
+    if let Some((kd, ks, rough)) = &truth.materials {
+        pairs.push((
+            "diffuse_albedo",
+            linear_display(&r.albedo, &r.mask, albedo_scale),
+            linear_display(kd, mask, 1.0),
+        ));
+        pairs.push((
+            "specular_albedo",
+            linear_display(&r.specular_albedo, &r.mask, 1.0),
+            linear_display(ks, mask, 1.0),
+        ));
+        pairs.push((
+            "roughness",
+            grey_display(&r.roughness, &r.mask),
+            grey_display(rough, mask),
+        ));
+    }
+    for (kind, pred, gt) in pairs {
+        write_png(
+            out.join(format!("{stem}_{kind}_side_by_side.png")),
+            &side_by_side(&pred, &gt),
+            PngDepth::Eight,
+        )?;
+    }
     Ok(())
 }

@@ -10,5 +10,7 @@ pub mod export;
 pub mod import;
 pub mod progress;
 pub mod render;
+pub mod report;
 pub mod synth;
 pub mod train;
+pub mod visualize;
