@@ -48,6 +48,8 @@ pre{background:#f7f7f7;padding:10px;font-size:12px;overflow:auto;max-height:480p
 pub struct Page {
     body: String,
     title: String,
+    /// (anchor, heading) of each section, in order.
+    sections: Vec<(String, String)>,
 }
 
 /// (JSON key of the summary and of each view, label, decimals) of the metrics tables.
@@ -83,11 +85,21 @@ impl Page {
         Self {
             body: String::new(),
             title: title.to_string(),
+            sections: Vec::new(),
         }
     }
 
+    /// A section heading with an anchor (`#` + the lower-case words joined by `-`), listed in
+    /// the page's contents line.
     fn h2(&mut self, t: &str) {
-        let _ = writeln!(self.body, "<h2>{}</h2>", escape(t));
+        let id: String = t
+            .split(|c: char| !c.is_alphanumeric())
+            .filter(|w| !w.is_empty())
+            .map(str::to_lowercase)
+            .collect::<Vec<_>>()
+            .join("-");
+        let _ = writeln!(self.body, "<h2 id=\"{id}\">{}</h2>", escape(t));
+        self.sections.push((id, t.to_string()));
     }
 
     /// A remark in the page (something that could not be shown, and why).
@@ -255,7 +267,8 @@ impl Page {
         let _ = writeln!(
             self.body,
             "<div class=\"turntable\">{}</div><p class=\"cap\">{} frames of {}: the camera circles the object about the \
-             capture's up axis; a point light with the learned flash's intensity, 45° up, circles the other way.</p>",
+             capture's up axis; a point light with the learned flash's intensity, 40° up, sweeps from 75° left of the camera \
+             to 75° right.</p>",
             png_img(strip, "turntable")?,
             frames,
             escape(what)
@@ -263,9 +276,15 @@ impl Page {
         Ok(())
     }
 
-    /// The run's resolved config.
-    pub fn config(&mut self, path: &Path) {
+    /// The run's resolved configs (each file that exists).
+    pub fn config(&mut self, paths: &[&Path]) {
         self.h2("Config");
+        for path in paths.iter().filter(|p| p.is_file()) {
+            self.config_file(path);
+        }
+    }
+
+    fn config_file(&mut self, path: &Path) {
         match std::fs::read_to_string(path) {
             Ok(text) => {
                 let _ = writeln!(
@@ -281,9 +300,15 @@ impl Page {
 
     /// Writes the page atomically (a temporary file beside it, then a rename).
     pub fn write(&self, out: &Path) -> Result<()> {
+        let contents: Vec<String> = self
+            .sections
+            .iter()
+            .map(|(id, t)| format!("<a href=\"#{id}\">{}</a>", escape(t)))
+            .collect();
         let html = format!(
             "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>{t}</title><style>{STYLE}</style></head>\n\
-             <body><h1>{t}</h1>\n{}</body></html>\n",
+             <body><h1>{t}</h1>\n<p class=\"cap\">{}</p>\n{}</body></html>\n",
+            contents.join(" · "),
             self.body,
             t = escape(&self.title)
         );

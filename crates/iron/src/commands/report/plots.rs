@@ -115,6 +115,13 @@ pub fn line_chart(
                 .map_err(|e| err(&e))?
                 .label(series[i].name.as_str())
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c));
+            // Sparse series (validation every N iterations) also get a marker per point, so a
+            // single point shows.
+            if pts.len() < 20 {
+                chart
+                    .draw_series(pts.iter().map(|&p| Circle::new(p, 3, c.filled())))
+                    .map_err(|e| err(&e))?;
+            }
         }
         chart
             .configure_series_labels()

@@ -1,6 +1,7 @@
 //! A turntable of a result relit by a moving point light: the camera circles the object about
-//! the capture's up axis while a point light circles the other way, so every frame shows the
-//! surface under a different light direction (not the flash the photos were taken with).
+//! the capture's up axis while a point light above it sweeps from one side of the camera to the
+//! other, so every frame shows the surface under a different light direction (not the flash
+//! the photos were taken with) and the lit side stays in view.
 
 use anyhow::{Context, Result, ensure};
 use iron_core::DVec3;
@@ -69,16 +70,21 @@ impl Orbit {
         r * (flat * elevation.cos() + self.up * elevation.sin())
     }
 
-    /// Frame `i` of `n`: the camera at azimuth 2πi/n, and the light's position, at the
-    /// camera's distance, 45° above the plane, starting 90° to the camera's side and circling
-    /// the other way.
+    /// Frame `i` of `n`: the camera at azimuth 2πi/n, and the light's position at the
+    /// camera's distance, 40° above the plane, sweeping from 75° on one side of the camera to
+    /// 75° on the other over the frames (so the lit side moves while the object turns).
     pub fn frame(&self, i: usize, n: usize, size: u32) -> (Camera, DVec3) {
         let t = std::f64::consts::TAU * i as f64 / n as f64;
         let eye = self.point(t, self.elevation, self.distance);
         let cam = Camera::look_at(eye, DVec3::ZERO, self.up, self.fov_x_deg, size, size);
+        let sweep = if n > 1 {
+            i as f64 / (n - 1) as f64
+        } else {
+            0.5
+        };
         let light = self.point(
-            std::f64::consts::FRAC_PI_2 - t,
-            std::f64::consts::FRAC_PI_4,
+            t + (150.0 * sweep - 75.0_f64).to_radians(),
+            40f64.to_radians(),
             self.distance,
         );
         (cam, light)
@@ -136,6 +142,11 @@ mod tests {
         let (c0, light) = o.frame(0, 8, 64);
         assert!((c0.center() - cams[0].center()).length() < 0.1);
         assert!((light.length() - 2.5).abs() < 1e-9);
+        // The light is on the camera's side of the object in every frame, never behind it.
+        for i in 0..8 {
+            let (c, l) = o.frame(i, 8, 64);
+            assert!(c.center().dot(l) > 0.0, "frame {i}");
+        }
         // Half a turn later the camera is on the other side.
         let (c4, _) = o.frame(4, 8, 64);
         assert!(c4.center().dot(c0.center()) < 0.0);
