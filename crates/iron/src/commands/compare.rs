@@ -121,11 +121,11 @@ impl AlbedoSums {
     }
 }
 
-/// The metrics of one view; `None` where the ground truth lacks what they need.
+/// Image, geometry and material scores against the ground truth; `None` where the ground truth
+/// lacks what a score needs. For one view they are that view's; in a [`Summary`] the image
+/// scores (PSNR, SSIM) are means of the views' and the others are taken over all views' pixels.
 #[derive(Clone, Debug, Default, serde::Serialize)]
-pub struct ViewMetrics {
-    /// Camera name in the split.
-    pub name: String,
+pub struct Scores {
     /// PSNR (dB) of the gamma-encoded image, every pixel.
     pub psnr: Option<f64>,
     /// PSNR (dB) of the gamma-encoded image, inside the true mask.
@@ -140,7 +140,8 @@ pub struct ViewMetrics {
     pub normal_error_deg: Option<f64>,
     /// Diffuse-albedo PSNR (dB), as rendered.
     pub diffuse_albedo_psnr: Option<f64>,
-    /// Diffuse-albedo PSNR (dB) after the one global scale of the whole split.
+    /// Diffuse-albedo PSNR (dB) after the one global scale of the whole split (the
+    /// light-albedo ambiguity).
     pub diffuse_albedo_psnr_scaled: Option<f64>,
     /// Mean |κ − κ_true| of the specular albedo, every channel.
     pub specular_albedo_mae: Option<f64>,
@@ -150,6 +151,40 @@ pub struct ViewMetrics {
     pub roughness_median_abs_error: Option<f64>,
     /// Mean |α − α_true| of the roughness.
     pub roughness_mean_abs_error: Option<f64>,
+}
+
+impl Scores {
+    /// The scores in the column order of `iron eval`'s table ([`Scores::COLUMNS`]).
+    pub fn columns(&self) -> [Option<f64>; 11] {
+        [
+            self.psnr,
+            self.psnr_masked,
+            self.ssim,
+            self.mask_iou,
+            self.normal_error_deg,
+            self.diffuse_albedo_psnr,
+            self.diffuse_albedo_psnr_scaled,
+            self.specular_albedo_mae,
+            self.specular_albedo_mae_scaled,
+            self.roughness_median_abs_error,
+            self.roughness_mean_abs_error,
+        ]
+    }
+
+    /// Short headings of [`Scores::columns`].
+    pub const COLUMNS: [&str; 11] = [
+        "PSNR", "PSNR_m", "SSIM", "IoU", "normal°", "kd", "kd_s", "ks_err", "ks_s", "α_med",
+        "α_mean",
+    ];
+}
+
+/// The scores of one view, with the sums a [`Summary`] needs.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct ViewMetrics {
+    /// Camera name in the split.
+    pub name: String,
+    #[serde(flatten)]
+    pub scores: Scores,
     #[serde(skip)]
     mask_counts: Option<(f64, f64)>,
     #[serde(skip)]
@@ -162,37 +197,15 @@ pub struct ViewMetrics {
     roughness_errors: Vec<f64>,
 }
 
-/// Summary over a split (means of the per-view image metrics; pixel-weighted errors).
+/// The scores of a whole split.
 #[derive(Clone, Debug, Default, serde::Serialize)]
 pub struct Summary {
     /// Views compared.
     pub views: usize,
-    /// Mean per-view PSNR (dB), every pixel.
-    pub psnr: Option<f64>,
-    /// Mean per-view PSNR (dB) inside the true mask.
-    pub psnr_masked: Option<f64>,
-    /// Mean per-view SSIM.
-    pub ssim: Option<f64>,
-    /// Silhouette IoU over all views' pixels.
-    pub mask_iou: Option<f64>,
-    /// Surface pixels over all views.
-    pub surface_pixels: usize,
-    /// Mean normal angle (degrees) over all surface pixels.
-    pub normal_error_deg: Option<f64>,
-    /// Diffuse-albedo PSNR (dB) over all surface pixels, as rendered.
-    pub diffuse_albedo_psnr: Option<f64>,
-    /// Diffuse-albedo PSNR (dB) after one global scale (the light-albedo ambiguity).
-    pub diffuse_albedo_psnr_scaled: Option<f64>,
-    /// That scale, `s = Σ a g / Σ a²`.
+    #[serde(flatten)]
+    pub scores: Scores,
+    /// The global diffuse-albedo scale, `s = Σ a g / Σ a²`.
     pub diffuse_albedo_scale: Option<f64>,
-    /// Mean |κ − κ_true| over all surface pixels and channels.
-    pub specular_albedo_mae: Option<f64>,
-    /// Mean |s κ − κ_true| with the global diffuse-albedo scale s.
-    pub specular_albedo_mae_scaled: Option<f64>,
-    /// Median |α − α_true| over all surface pixels.
-    pub roughness_median_abs_error: Option<f64>,
-    /// Mean |α − α_true| over all surface pixels.
-    pub roughness_mean_abs_error: Option<f64>,
 }
 
 /// Mean |s κ − κ_true| over (rendered, true) pairs.
@@ -244,12 +257,12 @@ pub fn compare_view(
     if compare_image && let Some(gt) = &truth.image {
         sized(gt, "image")?;
         let (p, g) = (r.color.to_gamma(), gt.to_gamma());
-        m.psnr = Some(psnr(&p, &g, None)?);
-        m.ssim = Some(ssim(&p, &g, None).with_context(|| format!("SSIM of view `{name}`"))?);
+        m.scores.psnr = Some(psnr(&p, &g, None)?);
+        m.scores.ssim = Some(ssim(&p, &g, None).with_context(|| format!("SSIM of view `{name}`"))?);
         if let Some(mask) = &truth.mask {
             sized(mask, "mask")?;
             // A view whose mask is empty has no masked PSNR.
-            m.psnr_masked = psnr(&p, &g, Some(mask)).ok();
+            m.scores.psnr_masked = psnr(&p, &g, Some(mask)).ok();
         }
     }
     let Some(mask) = &truth.mask else {
@@ -266,8 +279,8 @@ pub fn compare_view(
         }
     }
     m.mask_counts = Some((inter, union));
-    m.mask_iou = (union > 0.0).then(|| inter / union);
-    m.surface_pixels = inter as usize;
+    m.scores.mask_iou = (union > 0.0).then(|| inter / union);
+    m.scores.surface_pixels = inter as usize;
     let pixels = || (0..h).flat_map(move |y| (0..w).map(move |x| (x, y)));
     if let Some(n) = &truth.normal {
         sized(n, "normal")?;
@@ -281,7 +294,7 @@ pub fn compare_view(
             let cos = v(&r.normal).dot(v(n)).clamp(-1.0, 1.0);
             m.normal_sum += cos.acos().to_degrees();
         }
-        m.normal_error_deg = (inter > 0.0).then(|| m.normal_sum / inter);
+        m.scores.normal_error_deg = (inter > 0.0).then(|| m.normal_sum / inter);
     }
     if let Some((kd, ks, rough)) = &truth.materials {
         for (img, what, c) in [
@@ -311,10 +324,10 @@ pub fn compare_view(
                 .push((f64::from(r.roughness.get(x, y, 0)) - f64::from(rough.get(x, y, 0))).abs());
         }
         if inter > 0.0 {
-            m.diffuse_albedo_psnr = Some(sums.psnr(1.0));
-            m.specular_albedo_mae = Some(specular_mae(&m.specular_pairs, 1.0));
-            m.roughness_mean_abs_error = mean(m.roughness_errors.iter().copied());
-            m.roughness_median_abs_error = median(&mut m.roughness_errors.clone());
+            m.scores.diffuse_albedo_psnr = Some(sums.psnr(1.0));
+            m.scores.specular_albedo_mae = Some(specular_mae(&m.specular_pairs, 1.0));
+            m.scores.roughness_mean_abs_error = mean(m.roughness_errors.iter().copied());
+            m.scores.roughness_median_abs_error = median(&mut m.roughness_errors.clone());
             m.albedo = Some(sums);
         }
     }
@@ -327,24 +340,27 @@ pub fn summarize(views: &mut [ViewMetrics]) -> Summary {
     let opt_mean = |f: &dyn Fn(&ViewMetrics) -> Option<f64>| mean(views.iter().filter_map(f));
     let mut s = Summary {
         views: views.len(),
-        psnr: opt_mean(&|v| v.psnr),
-        psnr_masked: opt_mean(&|v| v.psnr_masked),
-        ssim: opt_mean(&|v| v.ssim),
-        surface_pixels: views.iter().map(|v| v.surface_pixels).sum(),
+        scores: Scores {
+            psnr: opt_mean(&|v| v.scores.psnr),
+            psnr_masked: opt_mean(&|v| v.scores.psnr_masked),
+            ssim: opt_mean(&|v| v.scores.ssim),
+            surface_pixels: views.iter().map(|v| v.scores.surface_pixels).sum(),
+            ..Scores::default()
+        },
         ..Summary::default()
     };
     let (inter, union) = views
         .iter()
         .filter_map(|v| v.mask_counts)
         .fold((0.0, 0.0), |(i, u), (a, b)| (i + a, u + b));
-    s.mask_iou = (union > 0.0).then(|| inter / union);
+    s.scores.mask_iou = (union > 0.0).then(|| inter / union);
     let with_normals: Vec<_> = views
         .iter()
-        .filter(|v| v.normal_error_deg.is_some())
+        .filter(|v| v.scores.normal_error_deg.is_some())
         .collect();
-    let n_px: usize = with_normals.iter().map(|v| v.surface_pixels).sum();
+    let n_px: usize = with_normals.iter().map(|v| v.scores.surface_pixels).sum();
     if n_px > 0 {
-        s.normal_error_deg =
+        s.scores.normal_error_deg =
             Some(with_normals.iter().map(|v| v.normal_sum).sum::<f64>() / n_px as f64);
     }
     let mut total = AlbedoSums::default();
@@ -361,17 +377,17 @@ pub fn summarize(views: &mut [ViewMetrics]) -> Summary {
         let scale = total.scale();
         for v in views.iter_mut() {
             if let Some(a) = &v.albedo {
-                v.diffuse_albedo_psnr_scaled = Some(a.psnr(scale));
-                v.specular_albedo_mae_scaled = Some(specular_mae(&v.specular_pairs, scale));
+                v.scores.diffuse_albedo_psnr_scaled = Some(a.psnr(scale));
+                v.scores.specular_albedo_mae_scaled = Some(specular_mae(&v.specular_pairs, scale));
             }
         }
         s.diffuse_albedo_scale = Some(scale);
-        s.diffuse_albedo_psnr = Some(total.psnr(1.0));
-        s.diffuse_albedo_psnr_scaled = Some(total.psnr(scale));
-        s.specular_albedo_mae = Some(specular_mae(&spec, 1.0));
-        s.specular_albedo_mae_scaled = Some(specular_mae(&spec, scale));
-        s.roughness_mean_abs_error = mean(rough.iter().copied());
-        s.roughness_median_abs_error = median(&mut rough);
+        s.scores.diffuse_albedo_psnr = Some(total.psnr(1.0));
+        s.scores.diffuse_albedo_psnr_scaled = Some(total.psnr(scale));
+        s.scores.specular_albedo_mae = Some(specular_mae(&spec, 1.0));
+        s.scores.specular_albedo_mae_scaled = Some(specular_mae(&spec, scale));
+        s.scores.roughness_mean_abs_error = mean(rough.iter().copied());
+        s.scores.roughness_median_abs_error = median(&mut rough);
     }
     s
 }
@@ -379,27 +395,28 @@ pub fn summarize(views: &mut [ViewMetrics]) -> Summary {
 impl Summary {
     /// The few lines `iron render` prints after rendering a split with ground truth.
     pub fn print_short(&self) {
-        if let Some(p) = self.psnr {
+        if let Some(p) = self.scores.psnr {
             println!(
                 "PSNR against the images (gamma space, whole image): mean {p:.2} dB over {} views{}; SSIM {:.4}",
                 self.views,
-                self.psnr_masked
+                self.scores
+                    .psnr_masked
                     .map(|m| format!(" ({m:.2} dB inside the true mask)"))
                     .unwrap_or_default(),
-                self.ssim.unwrap_or(f64::NAN),
+                self.scores.ssim.unwrap_or(f64::NAN),
             );
         }
         if let (Some(scaled), Some(scale), Some(med)) = (
-            self.diffuse_albedo_psnr_scaled,
+            self.scores.diffuse_albedo_psnr_scaled,
             self.diffuse_albedo_scale,
-            self.roughness_median_abs_error,
+            self.scores.roughness_median_abs_error,
         ) {
             println!(
                 "against the true materials ({} surface pixels): diffuse albedo PSNR {scaled:.2} dB after one global scale ({scale:.3}), roughness median |error| {med:.4}; silhouette IoU {:.4}",
-                self.surface_pixels,
-                self.mask_iou.unwrap_or(f64::NAN)
+                self.scores.surface_pixels,
+                self.scores.mask_iou.unwrap_or(f64::NAN)
             );
-        } else if let Some(iou) = self.mask_iou {
+        } else if let Some(iou) = self.scores.mask_iou {
             println!("silhouette IoU against the true masks: {iou:.4}");
         }
     }
@@ -465,10 +482,10 @@ mod tests {
         // The same render: no error at all.
         let mut v = vec![compare_view("a", &gt, &truth, true).unwrap()];
         let s = summarize(&mut v);
-        assert_eq!(s.mask_iou, Some(1.0));
-        assert!(s.normal_error_deg.unwrap() < 1e-6);
-        assert!(s.psnr.unwrap() > 100.0 && s.ssim.unwrap() > 0.9999);
-        assert_eq!(s.roughness_median_abs_error, Some(0.0));
+        assert_eq!(s.scores.mask_iou, Some(1.0));
+        assert!(s.scores.normal_error_deg.unwrap() < 1e-6);
+        assert!(s.scores.psnr.unwrap() > 100.0 && s.scores.ssim.unwrap() > 0.9999);
+        assert_eq!(s.scores.roughness_median_abs_error, Some(0.0));
         // Albedos at half the truth (a light twice too strong): raw errors, none after the
         // global scale 2; roughness off by 0.1; a wrong normal (90°) everywhere.
         let mut r = render(0.25, 0.5, 0.4, 5.0);
@@ -483,23 +500,23 @@ mod tests {
         let mut v = vec![compare_view("b", &r, &truth, true).unwrap()];
         let s = summarize(&mut v);
         assert!((s.diffuse_albedo_scale.unwrap() - 2.0).abs() < 1e-6);
-        assert!((s.diffuse_albedo_psnr.unwrap() - -10.0 * 0.0625f64.log10()).abs() < 1e-4);
-        assert!(s.diffuse_albedo_psnr_scaled.unwrap() > 100.0);
-        assert!((s.specular_albedo_mae.unwrap() - 0.5).abs() < 1e-6);
-        assert!(s.specular_albedo_mae_scaled.unwrap() < 1e-6);
-        assert!((s.roughness_mean_abs_error.unwrap() - 0.1).abs() < 1e-6);
-        assert!((s.normal_error_deg.unwrap() - 90.0).abs() < 1e-4);
+        assert!((s.scores.diffuse_albedo_psnr.unwrap() - -10.0 * 0.0625f64.log10()).abs() < 1e-4);
+        assert!(s.scores.diffuse_albedo_psnr_scaled.unwrap() > 100.0);
+        assert!((s.scores.specular_albedo_mae.unwrap() - 0.5).abs() < 1e-6);
+        assert!(s.scores.specular_albedo_mae_scaled.unwrap() < 1e-6);
+        assert!((s.scores.roughness_mean_abs_error.unwrap() - 0.1).abs() < 1e-6);
+        assert!((s.scores.normal_error_deg.unwrap() - 90.0).abs() < 1e-4);
         assert_eq!(
-            v[0].diffuse_albedo_psnr_scaled,
-            s.diffuse_albedo_psnr_scaled
+            v[0].scores.diffuse_albedo_psnr_scaled,
+            s.scores.diffuse_albedo_psnr_scaled
         );
         // A smaller silhouette: IoU below 1, errors over the shared pixels only.
         let small = render(0.5, 1.0, 0.3, 3.0);
         let v = compare_view("c", &small, &truth, false).unwrap();
-        let iou = v.mask_iou.unwrap();
+        let iou = v.scores.mask_iou.unwrap();
         assert!(iou > 0.2 && iou < 0.6, "IoU {iou}");
-        assert!(v.psnr.is_none() && v.ssim.is_none());
-        assert_eq!(v.roughness_median_abs_error, Some(0.0));
+        assert!(v.scores.psnr.is_none() && v.scores.ssim.is_none());
+        assert_eq!(v.scores.roughness_median_abs_error, Some(0.0));
     }
 
     #[test]

@@ -17,7 +17,7 @@ use iron_core::geometry::{ChamferReport, chamfer_l1, read_mesh};
 use iron_core::image::{PngDepth, write_png};
 use iron_neural::stage2::{RenderLight, Stage2Render};
 
-use super::compare::{Summary, Truth, ViewMetrics, compare_view, summarize};
+use super::compare::{Scores, Summary, Truth, ViewMetrics, compare_view, summarize};
 use super::progress::bar;
 use super::render::Source;
 use super::visualize::{grey_display, linear_display, normal_display, side_by_side};
@@ -120,65 +120,28 @@ fn cell(v: Option<f64>, digits: usize) -> String {
 }
 
 fn print_table(views: &[ViewMetrics], s: &Summary) {
-    println!(
-        "{:<14} {:>7} {:>7} {:>7} {:>7} {:>8} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7}",
-        "view",
-        "PSNR",
-        "PSNR_m",
-        "SSIM",
-        "IoU",
-        "normal°",
-        "kd",
-        "kd_s",
-        "ks_err",
-        "ks_s",
-        "α_med",
-        "α_mean"
-    );
     const DIGITS: [usize; 11] = [2, 2, 4, 4, 2, 2, 2, 4, 4, 4, 4];
-    let row = |name: &str, vals: [Option<f64>; 11]| {
-        let cells: Vec<String> = vals
+    const WIDTHS: [usize; 11] = [7, 7, 7, 7, 8, 7, 7, 7, 7, 7, 7];
+    let heads: Vec<String> = Scores::COLUMNS
+        .iter()
+        .zip(WIDTHS)
+        .map(|(h, w)| format!("{h:>w$}"))
+        .collect();
+    println!("{:<14} {}", "view", heads.join(" "));
+    let row = |name: &str, scores: &Scores| {
+        let cells: Vec<String> = scores
+            .columns()
             .iter()
             .zip(DIGITS)
-            .zip([7, 7, 7, 7, 8, 7, 7, 7, 7, 7, 7])
+            .zip(WIDTHS)
             .map(|((v, d), w)| format!("{:>w$}", cell(*v, d)))
             .collect();
         println!("{name:<14} {}", cells.join(" "));
     };
     for v in views {
-        row(
-            &v.name,
-            [
-                v.psnr,
-                v.psnr_masked,
-                v.ssim,
-                v.mask_iou,
-                v.normal_error_deg,
-                v.diffuse_albedo_psnr,
-                v.diffuse_albedo_psnr_scaled,
-                v.specular_albedo_mae,
-                v.specular_albedo_mae_scaled,
-                v.roughness_median_abs_error,
-                v.roughness_mean_abs_error,
-            ],
-        );
+        row(&v.name, &v.scores);
     }
-    row(
-        "all",
-        [
-            s.psnr,
-            s.psnr_masked,
-            s.ssim,
-            s.mask_iou,
-            s.normal_error_deg,
-            s.diffuse_albedo_psnr,
-            s.diffuse_albedo_psnr_scaled,
-            s.specular_albedo_mae,
-            s.specular_albedo_mae_scaled,
-            s.roughness_median_abs_error,
-            s.roughness_mean_abs_error,
-        ],
-    );
+    row("all", &s.scores);
     println!(
         "(PSNR/SSIM of gamma-encoded images; PSNR_m inside the true mask; normal: mean angle in degrees; kd: diffuse-albedo PSNR, kd_s after one global scale{}; ks_err: specular albedo mean |error|, ks_s after the same scale; α: roughness |error|; errors over pixels both masks cover)",
         s.diffuse_albedo_scale
@@ -298,13 +261,13 @@ pub fn run(a: &EvalArgs) -> Result<()> {
     for (stem, r, truth) in &renders {
         write_aov_comparisons(&out, stem, r, truth, scale)?;
     }
-    if summary.diffuse_albedo_psnr.is_none() {
+    if summary.scores.diffuse_albedo_psnr.is_none() {
         notes.push(format!(
             "material errors skipped: {} has no ground-truth material AOVs (aov/<view>_{{diffuse_albedo,specular_albedo,roughness}}.exr)",
             split_dir.display()
         ));
     }
-    if summary.normal_error_deg.is_none() {
+    if summary.scores.normal_error_deg.is_none() {
         notes.push(format!(
             "normal error skipped: {} has no ground-truth normals (aov/<view>_normal.exr) or masks",
             split_dir.display()
