@@ -184,7 +184,7 @@ impl Page {
         self.h2("Test views: prediction | truth");
         let mut t = String::from(
             "<table class=\"views\"><tr><th class=\"l\">view</th><th>image</th><th>normals</th>\
-             <th>diffuse albedo (× global scale)</th><th>specular albedo</th><th>roughness α</th></tr>\n",
+             <th>diffuse albedo (× global scale)</th><th>specular albedo</th><th>roughness α (black 0, white 1)</th></tr>\n",
         );
         let mut missing = Vec::new();
         for view in eval["views"].as_array().into_iter().flatten() {
@@ -253,6 +253,10 @@ impl Page {
             self.note("no logged training steps");
             return;
         }
+        self.body.push_str(
+            "<p class=\"cap\">One point per logged step: the loss and PSNR of that step's batch (stage 2: one patch, so a \
+             patch that is mostly background scores high); dots: the validation view.</p>\n",
+        );
         self.body.push_str("<div class=\"charts\">\n");
         for svg in charts {
             self.body.push_str(svg);
@@ -267,8 +271,8 @@ impl Page {
         let _ = writeln!(
             self.body,
             "<div class=\"turntable\">{}</div><p class=\"cap\">{} frames of {}: the camera circles the object about the \
-             capture's up axis; a point light with the learned flash's intensity, 40° up, sweeps from 75° left of the camera \
-             to 75° right.</p>",
+             capture's up axis; a point light with the learned flash's intensity, 40° up, sweeps from 55° left of the camera \
+             to 55° right.</p>",
             png_img(strip, "turntable")?,
             frames,
             escape(what)

@@ -71,8 +71,8 @@ impl Orbit {
     }
 
     /// Frame `i` of `n`: the camera at azimuth 2πi/n, and the light's position at the
-    /// camera's distance, 40° above the plane, sweeping from 75° on one side of the camera to
-    /// 75° on the other over the frames (so the lit side moves while the object turns).
+    /// camera's distance, 40° above the plane, sweeping from 55° on one side of the camera to
+    /// 55° on the other over the frames (so the lit side moves while the object turns).
     pub fn frame(&self, i: usize, n: usize, size: u32) -> (Camera, DVec3) {
         let t = std::f64::consts::TAU * i as f64 / n as f64;
         let eye = self.point(t, self.elevation, self.distance);
@@ -83,7 +83,7 @@ impl Orbit {
             0.5
         };
         let light = self.point(
-            t + (150.0 * sweep - 75.0_f64).to_radians(),
+            t + (110.0 * sweep - 55.0_f64).to_radians(),
             40f64.to_radians(),
             self.distance,
         );
