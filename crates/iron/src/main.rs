@@ -42,7 +42,7 @@ enum Command {
     Eval(commands::eval::EvalArgs),
     /// Export a trained run as a textured asset: OBJ+MTL, GLB, Mitsuba 3 XML, PLY and maps.
     Export(commands::export::ExportArgs),
-    /// Time the training loops (seconds per iteration, peak memory).
+    /// Time the training loops (seconds per iteration, peak memory) and the UV unwrapper.
     Bench(commands::bench::BenchArgs),
 }
 

@@ -24,7 +24,10 @@ pub mod writers;
 
 pub use bake::{BakeOptions, BakedTextures, MaterialBatch, bake_textures};
 pub use mesh::{ExtractOptions, ExtractedMesh, OrientedGrid, SdfBatch, extract_mesh};
-pub use uv::{UnwrapOptions, UnwrapStats, UvMesh, unwrap};
+pub use uv::{
+    AtlasMetrics, UnwrapOptions, UnwrapStats, UvMesh, atlas_metrics, packing_efficiency, unwrap,
+    uv_charts,
+};
 
 use crate::brdf::Material;
 use crate::camera::Camera;

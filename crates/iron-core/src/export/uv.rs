@@ -35,6 +35,20 @@ pub struct UnwrapOptions {
     /// Half-angle of the normal cone of a chart around its seed triangle's normal, degrees
     /// (below 90).
     pub max_chart_angle_deg: f64,
+    /// How charts are packed.
+    pub packer: Packer,
+}
+
+/// Chart packers of [`unwrap`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Packer {
+    /// Each chart's minimum-area bounding rectangle, skyline-packed (the first packer).
+    Rectangles,
+    /// Each chart's column profile (the rows its triangles touch in every texel column),
+    /// packed against a skyline of the tops of the charts below in four rotations, so that
+    /// ragged charts nest into each other (see `profile_pack`).
+    #[default]
+    Profiles,
 }
 
 impl Default for UnwrapOptions {
@@ -43,6 +57,7 @@ impl Default for UnwrapOptions {
             texture_size: 2048,
             gutter_texels: 6,
             max_chart_angle_deg: 50.0,
+            packer: Packer::default(),
         }
     }
 }
@@ -285,6 +300,8 @@ struct Chart {
     vertices: Vec<u32>,
     coords: Vec<DVec2>,
     size: DVec2,
+    /// The chart's triangles in indices into `vertices`.
+    local_tris: Vec<[u32; 3]>,
 }
 
 /// Per-vertex scratch arrays shared by the chart projections.
@@ -356,10 +373,15 @@ fn project_chart(
     for p in &mut coords {
         *p -= lo;
     }
+    let local_tris = tris
+        .iter()
+        .map(|&t| mesh.triangles[t as usize].map(|v| scratch.local[v as usize]))
+        .collect();
     Chart {
         vertices,
         coords,
         size: hi - lo,
+        local_tris,
     }
 }
 
@@ -518,53 +540,52 @@ pub fn unwrap(mesh: &TriMesh, options: &UnwrapOptions) -> Result<UvMesh> {
         }
     }
 
-    // 3. Packing: the largest texel density for which every chart rectangle (plus gutter) fits.
+    // 3. Packing: the largest texel density for which every chart (plus gutter) fits, found by
+    // halving until one packing succeeds, then bisection.
     let g = options.gutter_texels;
     let size = options.texture_size;
-    let bin = size - g;
-    let rects_at = |scale: f64| -> Vec<(usize, usize)> {
-        charts
-            .iter()
-            .map(|c| {
-                (
-                    (c.size.x * scale).ceil() as usize + 1 + g,
-                    (c.size.y * scale).ceil() as usize + 1 + g,
-                )
-            })
-            .collect()
-    };
     let total_area: f64 = charts.iter().map(|c| c.size.x * c.size.y).sum();
-    let mut hi_s = size as f64 / total_area.sqrt().max(1e-300);
-    let mut lo_s = 0.0;
-    let mut placed = None;
-    // The lower end must pack: shrink until it does (tiny charts still need their gutter).
-    let mut probe = hi_s;
-    for _ in 0..60 {
-        if let Some(p) = skyline_pack(&rects_at(probe), bin) {
-            lo_s = probe;
-            placed = Some(p);
-            break;
+    let start = size as f64 / total_area.sqrt().max(1e-300);
+    let placement = match options.packer {
+        Packer::Rectangles => {
+            let bin = size - g;
+            let rects_at = |scale: f64| -> Vec<(usize, usize)> {
+                charts
+                    .iter()
+                    .map(|c| {
+                        (
+                            (c.size.x * scale).ceil() as usize + 1 + g,
+                            (c.size.y * scale).ceil() as usize + 1 + g,
+                        )
+                    })
+                    .collect()
+            };
+            let (scale, placed) = search_scale(start, 24, |s| skyline_pack(&rects_at(s), bin))
+                .ok_or_else(|| {
+                    anyhow::anyhow!(
+                        "{} charts do not fit a {size}² texture with a gutter of {g} texels",
+                        charts.len()
+                    )
+                })?;
+            let placed = placed
+                .iter()
+                .map(|pl| ProfilePlacement {
+                    x: pl.x + g,
+                    y: pl.y + g,
+                    rot: if pl.rotated { 1 } else { 0 },
+                })
+                .collect();
+            (scale, placed)
         }
-        hi_s = probe;
-        probe *= 0.5;
-    }
-    let mut placed = placed.ok_or_else(|| {
-        anyhow::anyhow!(
-            "{} charts do not fit a {size}² texture with a gutter of {g} texels",
-            charts.len()
-        )
-    })?;
-    for _ in 0..24 {
-        let mid = 0.5 * (lo_s + hi_s);
-        match skyline_pack(&rects_at(mid), bin) {
-            Some(p) => {
-                lo_s = mid;
-                placed = p;
-            }
-            None => hi_s = mid,
-        }
-    }
-    let scale = lo_s;
+        Packer::Profiles => search_scale(start, 14, |s| profile_pack(&charts, s, size, g))
+            .ok_or_else(|| {
+                anyhow::anyhow!(
+                    "{} charts do not fit a {size}² texture with a gutter of {g} texels",
+                    charts.len()
+                )
+            })?,
+    };
+    let (scale, placed) = placement;
 
     // 4. Split vertices and write UVs.
     let mut positions = Vec::new();
@@ -575,15 +596,9 @@ pub fn unwrap(mesh: &TriMesh, options: &UnwrapOptions) -> Result<UvMesh> {
     for (c, chart) in charts.iter().enumerate() {
         let pl = placed[c];
         let base = positions.len() as u32;
-        let h_tex = (chart.size.y * scale).ceil() + 1.0;
-        for (i, (&v, p)) in chart.vertices.iter().zip(&chart.coords).enumerate() {
-            let t = *p * scale + DVec2::splat(0.5);
-            let t = if pl.rotated {
-                DVec2::new(h_tex - t.y, t.x)
-            } else {
-                t
-            };
-            let texel = DVec2::new((pl.x + g) as f64, (pl.y + g) as f64) + t;
+        let (q, _, _) = chart_texels(chart, scale, pl.rot);
+        for (i, (&v, t)) in chart.vertices.iter().zip(&q).enumerate() {
+            let texel = DVec2::new(pl.x as f64, pl.y as f64) + *t;
             uvs.push(texel / size as f64);
             positions.push(mesh.positions[v as usize]);
             original_vertex.push(v);
@@ -617,13 +632,205 @@ pub fn unwrap(mesh: &TriMesh, options: &UnwrapOptions) -> Result<UvMesh> {
     })
 }
 
+/// A chart's footprint in texels at one scale and rotation: for each of its texel columns, the
+/// rows `[bottom, top)` its triangles may touch (conservatively: their bounding boxes);
+/// `bottom > top` for a column nothing touches.
+#[derive(Debug)]
+struct Profile {
+    bottom: Vec<i32>,
+    top: Vec<i32>,
+    max_top: i32,
+}
+
+/// Texel coordinates of a chart's vertices at `scale`, in the rotation `rot` (quarter turns
+/// counter-clockwise) of its `w`×`h` texel box, and that box's size in the rotation.
+fn chart_texels(chart: &Chart, scale: f64, rot: u8) -> (Vec<DVec2>, usize, usize) {
+    let w = (chart.size.x * scale).ceil() + 1.0;
+    let h = (chart.size.y * scale).ceil() + 1.0;
+    let q: Vec<DVec2> = chart
+        .coords
+        .iter()
+        .map(|p| {
+            let t = *p * scale + DVec2::splat(0.5);
+            match rot {
+                0 => t,
+                1 => DVec2::new(h - t.y, t.x),
+                2 => DVec2::new(w - t.x, h - t.y),
+                _ => DVec2::new(t.y, w - t.x),
+            }
+        })
+        .collect();
+    let (w, h) = (w as usize, h as usize);
+    if rot % 2 == 0 { (q, w, h) } else { (q, h, w) }
+}
+
+/// [`Profile`] of a chart from its texel coordinates (see [`chart_texels`]).
+fn chart_profile(chart: &Chart, q: &[DVec2], w: usize, h: usize) -> Profile {
+    let mut bottom = vec![i32::MAX; w];
+    let mut top = vec![i32::MIN; w];
+    for tri in &chart.local_tris {
+        let [a, b, c] = tri.map(|v| q[v as usize]);
+        let lo = a.min(b).min(c);
+        let hi = a.max(b).max(c);
+        let x0 = (lo.x.floor().max(0.0) as usize).min(w - 1);
+        let x1 = ((hi.x.ceil() - 1.0).max(lo.x.floor()).max(0.0) as usize).min(w - 1);
+        let y0 = (lo.y.floor().max(0.0) as i32).min(h as i32 - 1);
+        let y1 = (hi.y.ceil() as i32).clamp(y0 + 1, h as i32);
+        for x in x0..=x1 {
+            bottom[x] = bottom[x].min(y0);
+            top[x] = top[x].max(y1);
+        }
+    }
+    let max_top = top.iter().copied().max().unwrap_or(0).max(0);
+    Profile {
+        bottom,
+        top,
+        max_top,
+    }
+}
+
+/// Where [`profile_pack`] put a chart: its box's bottom-left texel and its rotation.
+#[derive(Clone, Copy, Debug)]
+struct ProfilePlacement {
+    x: usize,
+    y: usize,
+    rot: u8,
+}
+
+/// Packs chart footprints into a `size`² texture, largest first, each at the position and
+/// quarter-turn rotation where its top ends lowest (then leftmost), against a skyline of the
+/// tops of the charts placed so far: a chart's ragged bottom nests into the ragged tops below
+/// it, which rectangles cannot do. At least `gutter` empty texels separate two footprints
+/// (along rows, columns and diagonals) and a footprint from the border. `None` if they do not
+/// all fit. Deterministic.
+fn profile_pack(
+    charts: &[Chart],
+    scale: f64,
+    size: usize,
+    gutter: usize,
+) -> Option<Vec<ProfilePlacement>> {
+    let g = gutter as i32;
+    let mut order: Vec<usize> = (0..charts.len()).collect();
+    let key = |c: &Chart| {
+        let (w, h) = (c.size.x * scale, c.size.y * scale);
+        (w.max(h), w * h)
+    };
+    order.sort_by(|&a, &b| {
+        let (ka, kb) = (key(&charts[a]), key(&charts[b]));
+        kb.0.total_cmp(&ka.0)
+            .then(kb.1.total_cmp(&ka.1))
+            .then(a.cmp(&b))
+    });
+    let mut sky = vec![0i32; size]; // top of the footprints placed in each column
+    let mut out = vec![ProfilePlacement { x: 0, y: 0, rot: 0 }; charts.len()];
+    let mut dil: Vec<i32> = Vec::new();
+    for &ci in &order {
+        let chart = &charts[ci];
+        let mut best: Option<(i32, i32, usize, u8)> = None; // (top, y, x, rot)
+        for rot in 0..4u8 {
+            let (q, w, h) = chart_texels(chart, scale, rot);
+            if w + 2 * gutter > size || h + 2 * gutter > size {
+                continue;
+            }
+            let p = chart_profile(chart, &q, w, h);
+            // Dilated bottom over columns -g..w+g of the box: the lowest row a texel of the
+            // skyline may reach in that column, relative to the box's bottom.
+            let dw = w + 2 * gutter;
+            dil.clear();
+            dil.resize(dw, i32::MAX);
+            for c in 0..w {
+                if p.bottom[c] <= p.top[c] {
+                    let v = p.bottom[c] - g;
+                    for d in &mut dil[c..=c + 2 * gutter] {
+                        *d = (*d).min(v);
+                    }
+                }
+            }
+            let limit = size as i32 - g; // tops must stay at or below this row
+            for x in gutter..=size - gutter - w {
+                // Lowest y such that y + dil[k] >= sky[x - g + k] for every column k.
+                let base = x - gutter;
+                let mut y = 0i32;
+                let bound = best.map_or(i32::MAX, |b| b.0) - p.max_top; // prune: y must stay below
+                let mut pruned = false;
+                for (k, &d) in dil.iter().enumerate() {
+                    if d != i32::MAX {
+                        y = y.max(sky[base + k] - d);
+                        if y > bound {
+                            pruned = true;
+                            break;
+                        }
+                    }
+                }
+                if pruned {
+                    continue;
+                }
+                let top = y + p.max_top;
+                if top > limit {
+                    continue;
+                }
+                let cand = (top, y, x, rot);
+                if best.is_none_or(|b| (cand.0, cand.1, cand.2) < (b.0, b.1, b.2)) {
+                    best = Some(cand);
+                }
+            }
+        }
+        let (_, y, x, rot) = best?;
+        let (q, w, h) = chart_texels(chart, scale, rot);
+        let p = chart_profile(chart, &q, w, h);
+        for (c, (&b, &t)) in p.bottom.iter().zip(&p.top).enumerate() {
+            if b <= t {
+                sky[x + c] = sky[x + c].max(y + t);
+            }
+        }
+        out[ci] = ProfilePlacement {
+            x,
+            y: y as usize,
+            rot,
+        };
+    }
+    Some(out)
+}
+
+/// The largest scale (texels per world unit) at which `pack` succeeds, and its result: from
+/// `start`, halved until a packing succeeds (at most 60 times), then `steps` bisections between
+/// that scale and the last one that failed.
+fn search_scale<P>(
+    start: f64,
+    steps: usize,
+    mut pack: impl FnMut(f64) -> Option<P>,
+) -> Option<(f64, P)> {
+    let mut hi = start;
+    let mut probe = start;
+    let mut found = None;
+    for _ in 0..60 {
+        if let Some(p) = pack(probe) {
+            found = Some((probe, p));
+            break;
+        }
+        hi = probe;
+        probe *= 0.5;
+    }
+    let (mut lo, mut placed) = found?;
+    for _ in 0..steps {
+        let mid = 0.5 * (lo + hi);
+        match pack(mid) {
+            Some(p) => {
+                lo = mid;
+                placed = p;
+            }
+            None => hi = mid,
+        }
+    }
+    Some((lo, placed))
+}
+
 /// Packing efficiency, stretch and flips of a mesh with UVs, for a nominal density of
 /// `uv_per_unit` (UV units per world unit).
 pub fn atlas_stats(mesh: &TriMesh, uv_per_unit: f64, charts: usize) -> UnwrapStats {
     let Some(uvs) = &mesh.uvs else {
         return UnwrapStats::default();
     };
-    let mut covered = 0.0;
     let (mut l2_acc, mut area_acc, mut worst) = (0.0, 0.0, 1.0f64);
     let mut flipped = 0;
     for (t, tri) in mesh.triangles.iter().enumerate() {
@@ -631,7 +838,6 @@ pub fn atlas_stats(mesh: &TriMesh, uv_per_unit: f64, charts: usize) -> UnwrapSta
         let a2 = 0.5 * (b - a).perp_dot(c - a);
         let [q1, q2, q3] = mesh.triangle_positions(t);
         let a3 = 0.5 * (q2 - q1).cross(q3 - q1).length();
-        covered += a2 * uv_per_unit * uv_per_unit;
         if a3 <= 0.0 {
             continue;
         }
@@ -651,7 +857,7 @@ pub fn atlas_stats(mesh: &TriMesh, uv_per_unit: f64, charts: usize) -> UnwrapSta
     }
     UnwrapStats {
         charts,
-        packing_efficiency: covered,
+        packing_efficiency: packing_efficiency(mesh),
         texels_per_unit: 0.0,
         stretch_l2: (l2_acc / area_acc.max(1e-300)).sqrt(),
         stretch_max: worst,
@@ -659,9 +865,324 @@ pub fn atlas_stats(mesh: &TriMesh, uv_per_unit: f64, charts: usize) -> UnwrapSta
     }
 }
 
+/// Packing efficiency of a mesh with UVs: Σ |UV triangle area| over the unit square, i.e. the
+/// fraction of [0, 1]² covered by charts when charts do not overlap (0 without UVs). The one
+/// definition used for iron's atlas ([`UnwrapStats::packing_efficiency`]) and for any other
+/// unwrapper it is compared with (`iron bench unwrap`). Absolute areas, so a chart that another
+/// unwrapper mirrored counts like any other.
+pub fn packing_efficiency(mesh: &TriMesh) -> f64 {
+    let Some(uvs) = &mesh.uvs else {
+        return 0.0;
+    };
+    mesh.triangles
+        .iter()
+        .map(|tri| {
+            let [a, b, c] = tri.map(|v| uvs[v as usize]);
+            0.5 * (b - a).perp_dot(c - a).abs()
+        })
+        .sum()
+}
+
+/// Charts of a mesh with UVs, found from the UVs alone: the connected components of triangles
+/// that share a vertex (unwrappers split vertices along chart seams, so two charts share
+/// none). Returns the number of charts and the chart of every triangle.
+pub fn uv_charts(mesh: &TriMesh) -> (usize, Vec<u32>) {
+    let n = mesh.num_vertices();
+    let mut parent: Vec<u32> = (0..n as u32).collect();
+    fn find(parent: &mut [u32], mut v: u32) -> u32 {
+        while parent[v as usize] != v {
+            parent[v as usize] = parent[parent[v as usize] as usize];
+            v = parent[v as usize];
+        }
+        v
+    }
+    for tri in &mesh.triangles {
+        let r0 = find(&mut parent, tri[0]);
+        for &v in &tri[1..] {
+            let r = find(&mut parent, v);
+            if r != r0 {
+                let (lo, hi) = (r.min(r0), r.max(r0));
+                parent[hi as usize] = lo;
+            }
+        }
+    }
+    let mut label = vec![u32::MAX; n];
+    let mut count = 0u32;
+    let chart_of = mesh
+        .triangles
+        .iter()
+        .map(|tri| {
+            let r = find(&mut parent, tri[0]) as usize;
+            if label[r] == u32::MAX {
+                label[r] = count;
+                count += 1;
+            }
+            label[r]
+        })
+        .collect();
+    (count as usize, chart_of)
+}
+
+/// Figures of an atlas computed from a mesh with UVs alone, so that two unwrappers can be
+/// compared with the same definitions (`iron bench unwrap`).
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct AtlasMetrics {
+    /// Charts ([`uv_charts`]).
+    pub charts: usize,
+    /// [`packing_efficiency`].
+    pub packing_efficiency: f64,
+    /// Texel-area stretch of a triangle: its share of the UV area over its share of the 3D
+    /// area (1 where texel density is the mesh's mean), taken as max(s, 1/s) so that shrinking
+    /// and growing count alike; the largest over triangles with a positive 3D area (infinite
+    /// if one has no UV area).
+    pub area_stretch_max: f64,
+    /// 3D-area-weighted mean of the same max(s, 1/s) (1 for uniform density).
+    pub area_stretch_mean: f64,
+    /// Sander's L2 stretch, normalized by the mesh's mean density (1 for an isometry up to
+    /// scale; ≥ 1).
+    pub stretch_l2: f64,
+    /// Largest 2D→3D singular value of any triangle at the mean density.
+    pub stretch_max: f64,
+    /// Triangles whose orientation in UV differs from the majority of their chart (a fold or
+    /// a flip; a mirrored chart counts as none), or whose UV area is zero while their 3D area
+    /// is positive.
+    pub flipped: usize,
+    /// Smallest distance in texels between texels covered by different charts, minus one
+    /// (the number of empty texels between them), checked up to a radius; `None` if no two
+    /// charts come that close. See [`min_chart_gap_texels`].
+    pub min_gap_texels: Option<usize>,
+}
+
+/// [`AtlasMetrics`] of `mesh`; the gap is measured on a `texture_size`² grid up to
+/// `gap_radius` texels (0 skips it).
+pub fn atlas_metrics(mesh: &TriMesh, texture_size: usize, gap_radius: usize) -> AtlasMetrics {
+    let Some(uvs) = &mesh.uvs else {
+        return AtlasMetrics::default();
+    };
+    let (charts, chart_of) = uv_charts(mesh);
+    let nt = mesh.num_triangles();
+    let mut a2s = vec![0.0; nt];
+    let mut a3s = vec![0.0; nt];
+    let mut orient = vec![0i64; charts];
+    for (t, tri) in mesh.triangles.iter().enumerate() {
+        let [a, b, c] = tri.map(|v| uvs[v as usize]);
+        a2s[t] = 0.5 * (b - a).perp_dot(c - a);
+        a3s[t] = 0.5 * mesh.scaled_face_normal(t).length();
+        if a3s[t] > 0.0 {
+            orient[chart_of[t] as usize] += if a2s[t] > 0.0 { 1 } else { -1 };
+        }
+    }
+    let total2: f64 = a2s.iter().map(|a| a.abs()).sum();
+    let total3: f64 = a3s.iter().sum();
+    let density = (total2 / total3.max(1e-300)).sqrt(); // UV units per world unit
+    let mut m = AtlasMetrics {
+        charts,
+        packing_efficiency: packing_efficiency(mesh),
+        stretch_max: 1.0,
+        area_stretch_max: 1.0,
+        ..Default::default()
+    };
+    let (mut l2_acc, mut mean_acc, mut area_acc) = (0.0, 0.0, 0.0);
+    for (t, tri) in mesh.triangles.iter().enumerate() {
+        let a3 = a3s[t];
+        if a3 <= 0.0 {
+            continue;
+        }
+        let sign = if orient[chart_of[t] as usize] >= 0 {
+            1.0
+        } else {
+            -1.0
+        };
+        let a2 = a2s[t] * sign;
+        area_acc += a3;
+        if a2 <= 0.0 {
+            m.flipped += 1;
+            m.area_stretch_max = f64::INFINITY;
+            continue;
+        }
+        let s = (a2 / total2) / (a3 / total3);
+        let d = s.max(1.0 / s);
+        m.area_stretch_max = m.area_stretch_max.max(d);
+        mean_acc += a3 * d;
+        // Sander et al.'s 2D→3D Jacobian, with UVs in world units at the mean density.
+        let [a, b, c] = tri.map(|v| uvs[v as usize] / density);
+        let a2w = a2 / (density * density) * sign;
+        let [q1, q2, q3] = mesh.triangle_positions(t);
+        let ss = (q1 * (b.y - c.y) + q2 * (c.y - a.y) + q3 * (a.y - b.y)) / (2.0 * a2w);
+        let st = (q1 * (c.x - b.x) + q2 * (a.x - c.x) + q3 * (b.x - a.x)) / (2.0 * a2w);
+        let (p, q, r) = (ss.dot(ss), ss.dot(st), st.dot(st));
+        let root = ((p - r).powi(2) + 4.0 * q * q).sqrt();
+        m.stretch_max = m.stretch_max.max((0.5 * (p + r + root)).sqrt());
+        l2_acc += a3 * 0.5 * (p + r);
+    }
+    m.area_stretch_mean = mean_acc / area_acc.max(1e-300);
+    m.stretch_l2 = (l2_acc / area_acc.max(1e-300)).sqrt();
+    if gap_radius > 0 {
+        m.min_gap_texels = min_chart_gap_texels(mesh, &chart_of, texture_size, gap_radius);
+    }
+    m
+}
+
+/// Rasterizes every triangle conservatively (every texel whose interior meets the triangle's) into
+/// a `size`² grid labelled by chart, and returns the smallest number of empty texels between
+/// texels of two different charts along a row, a column or a diagonal — the gutter the atlas
+/// actually has — looking up to `radius` texels away; `None` if no two charts are that close.
+/// Texels claimed by two charts (overlapping charts) give `Some(0)`.
+pub fn min_chart_gap_texels(
+    mesh: &TriMesh,
+    chart_of: &[u32],
+    size: usize,
+    radius: usize,
+) -> Option<usize> {
+    let uvs = mesh.uvs.as_ref()?;
+    const EMPTY: u32 = u32::MAX;
+    let mut label = vec![EMPTY; size * size];
+    let mut overlap = false;
+    for (t, tri) in mesh.triangles.iter().enumerate() {
+        let p = tri.map(|v| uvs[v as usize] * size as f64);
+        let lo = p[0].min(p[1]).min(p[2]);
+        let hi = p[0].max(p[1]).max(p[2]);
+        let area = (p[1] - p[0]).perp_dot(p[2] - p[0]);
+        if area == 0.0 {
+            continue;
+        }
+        let sign = area.signum();
+        let first = |l: f64| (l.floor().max(0.0) as usize).min(size - 1);
+        let last =
+            |l: f64, h: f64| ((h.ceil() - 1.0).max(l.floor()).max(0.0) as usize).min(size - 1);
+        let eps = 1e-9 * area.abs().sqrt();
+        for y in first(lo.y)..=last(lo.y, hi.y) {
+            for x in first(lo.x)..=last(lo.x, hi.x) {
+                // The open texel square (x, x+1)×(y, y+1) meets the triangle's interior unless
+                // an edge line separates them (the bounding box gives the other axes).
+                let touches = (0..3).all(|k| {
+                    let (a, b) = (p[k], p[(k + 1) % 3]);
+                    let e = b - a;
+                    let corners = [(0.0, 0.0), (1.0, 0.0), (0.0, 1.0), (1.0, 1.0)];
+                    corners.iter().any(|&(cx, cy)| {
+                        let q = DVec2::new(x as f64 + cx, y as f64 + cy);
+                        sign * e.perp_dot(q - a) > eps
+                    })
+                });
+                if !touches {
+                    continue;
+                }
+                let l = &mut label[y * size + x];
+                if *l == EMPTY {
+                    *l = chart_of[t];
+                } else if *l != chart_of[t] {
+                    overlap = true;
+                }
+            }
+        }
+    }
+    if overlap {
+        return Some(0);
+    }
+    let mut best: Option<usize> = None;
+    let dirs: [(isize, isize); 4] = [(1, 0), (0, 1), (1, 1), (1, -1)];
+    for y in 0..size {
+        for x in 0..size {
+            let l = label[y * size + x];
+            if l == EMPTY {
+                continue;
+            }
+            for &(dx, dy) in &dirs {
+                // Walk from a texel of a chart across empty texels to the next covered one.
+                let nx = x as isize + dx;
+                let ny = y as isize + dy;
+                if nx < 0 || ny < 0 || nx >= size as isize || ny >= size as isize {
+                    continue;
+                }
+                let next = label[ny as usize * size + nx as usize];
+                if next != EMPTY {
+                    if next != l {
+                        best = Some(0); // two charts touch
+                    }
+                    continue;
+                }
+                for k in 2..=radius + 1 {
+                    let (qx, qy) = (x as isize + dx * k as isize, y as isize + dy * k as isize);
+                    if qx < 0 || qy < 0 || qx >= size as isize || qy >= size as isize {
+                        break;
+                    }
+                    let m = label[qy as usize * size + qx as usize];
+                    if m == EMPTY {
+                        continue;
+                    }
+                    if m != l {
+                        best = Some(best.map_or(k - 1, |b| b.min(k - 1)));
+                    }
+                    break;
+                }
+            }
+        }
+    }
+    best
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A square chart (two triangles) and a mirrored triangle chart, 3D positions = 2 × UV.
+    fn two_chart_atlas() -> TriMesh {
+        let uv = [
+            (0.1, 0.1),
+            (0.3, 0.1),
+            (0.3, 0.3),
+            (0.1, 0.3),
+            (0.5, 0.5),
+            (0.5, 0.9),
+            (0.7, 0.5),
+        ];
+        TriMesh {
+            positions: uv
+                .iter()
+                .map(|&(x, y)| DVec3::new(2.0 * x, 2.0 * y, 0.0))
+                .collect(),
+            triangles: vec![[0, 1, 2], [0, 2, 3], [4, 5, 6]],
+            normals: None,
+            uvs: Some(uv.iter().map(|&(x, y)| DVec2::new(x, y)).collect()),
+            materials: None,
+        }
+    }
+
+    #[test]
+    fn packing_efficiency_and_metrics_of_a_hand_computed_atlas() {
+        let mesh = two_chart_atlas();
+        // 0.2 × 0.2 square + ½ · 0.2 · 0.4 triangle (clockwise in UV: counted by its area).
+        assert!((packing_efficiency(&mesh) - 0.08).abs() < 1e-12);
+        let (charts, chart_of) = uv_charts(&mesh);
+        assert_eq!((charts, chart_of), (2, vec![0, 0, 1]));
+        let m = atlas_metrics(&mesh, 10, 8);
+        assert_eq!(m.charts, 2);
+        assert!((m.packing_efficiency - 0.08).abs() < 1e-12);
+        assert_eq!(m.flipped, 0, "a mirrored chart is not a flip");
+        for v in [
+            m.area_stretch_max,
+            m.area_stretch_mean,
+            m.stretch_l2,
+            m.stretch_max,
+        ] {
+            assert!((v - 1.0).abs() < 1e-9, "{m:?}");
+        }
+        // On a 10² grid the square covers texels 1..=2, the triangle starts at texel (5, 5):
+        // texels (3, 3) and (4, 4) lie between them on the diagonal.
+        assert_eq!(m.min_gap_texels, Some(2));
+        let (_, chart_of) = uv_charts(&mesh);
+        assert_eq!(min_chart_gap_texels(&mesh, &chart_of, 10, 1), None);
+        // Halving the triangle's UV area doubles the square's share: area stretch 4/3 and 2/3.
+        let mut skew = mesh.clone();
+        skew.uvs.as_mut().unwrap()[5] = DVec2::new(0.5, 0.7);
+        let m = atlas_metrics(&skew, 10, 0);
+        assert!((m.packing_efficiency - 0.06).abs() < 1e-12);
+        assert!((m.area_stretch_max - 1.5).abs() < 1e-9, "{m:?}");
+        // A triangle folded against its chart is a flip.
+        let mut fold = mesh.clone();
+        fold.uvs.as_mut().unwrap()[3] = DVec2::new(0.35, 0.0);
+        assert_eq!(atlas_metrics(&fold, 10, 0).flipped, 1);
+    }
 
     #[test]
     fn skyline_packs_squares_without_overlap() {

@@ -1,4 +1,5 @@
-//! `iron bench`: timings of the training loops (never measured by tests, ARCHITECTURE.md).
+//! `iron bench`: timings of the training loops (never measured by tests, ARCHITECTURE.md), and
+//! the UV unwrapper against xatlas (`bench_unwrap.rs`).
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -28,6 +29,9 @@ pub enum BenchCommand {
     /// Seconds per stage-2 training iteration, the fraction of patch pixels that hit the
     /// object, and peak memory.
     Stage2(BenchStage2Args),
+    /// UV unwrapping of meshes by iron and, when built with `--features xatlas-compare`, by
+    /// xatlas: charts, packing efficiency, stretch, gutter, time.
+    Unwrap(super::bench_unwrap::BenchUnwrapArgs),
 }
 
 /// Arguments of `iron bench stage2`.
@@ -163,6 +167,7 @@ pub fn run(a: &BenchArgs) -> Result<()> {
     match &a.what {
         BenchCommand::Stage1(b) => bench_stage1(b),
         BenchCommand::Stage2(b) => bench_stage2(b),
+        BenchCommand::Unwrap(b) => super::bench_unwrap::run(b),
     }
 }
 

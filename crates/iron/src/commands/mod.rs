@@ -1,6 +1,7 @@
 //! One module per subcommand: its clap arguments and its `run`.
 
 pub mod bench;
+pub mod bench_unwrap;
 pub mod chamfer;
 pub mod check;
 pub mod compare;
@@ -12,3 +13,5 @@ pub mod progress;
 pub mod render;
 pub mod synth;
 pub mod train;
+#[cfg(feature = "xatlas-compare")]
+pub mod xatlas_ffi;
