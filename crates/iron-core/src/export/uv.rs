@@ -661,7 +661,11 @@ fn chart_texels(chart: &Chart, scale: f64, rot: u8) -> (Vec<DVec2>, usize, usize
         })
         .collect();
     let (w, h) = (w as usize, h as usize);
-    if rot % 2 == 0 { (q, w, h) } else { (q, h, w) }
+    if rot.is_multiple_of(2) {
+        (q, w, h)
+    } else {
+        (q, h, w)
+    }
 }
 
 /// [`Profile`] of a chart from its texel coordinates (see [`chart_texels`]).

@@ -7,9 +7,12 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use iron_core::DVec3;
-use iron_core::export::uv::{AtlasMetrics, Packer, UnwrapOptions, atlas_metrics, unwrap};
+use iron_core::export::uv::{
+    AtlasMetrics, Packer, UnwrapOptions, atlas_metrics, unwrap, uv_charts,
+};
 use iron_core::export::{ExtractOptions, extract_mesh};
 use iron_core::geometry::{TriMesh, read_mesh};
+use iron_core::image::{Image, PngDepth, write_png};
 use iron_core::synth::scenes::scene_by_name;
 use serde::Serialize;
 
@@ -50,6 +53,9 @@ pub struct BenchUnwrapArgs {
     /// Skip xatlas even when it is built in.
     #[arg(long)]
     pub no_xatlas: bool,
+    /// Write a picture of every atlas (charts in colours, 1024²) into this folder.
+    #[arg(long, value_name = "DIR")]
+    pub atlas_png: Option<PathBuf>,
     /// Print one JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -173,10 +179,12 @@ pub fn run(a: &BenchUnwrapArgs) -> Result<()> {
             if !a.json {
                 print_row(&row, rows.is_empty());
             }
+            save_png(a, &row, &uv.mesh)?;
             rows.push(row);
         }
         if use_xatlas {
-            let row = run_xatlas(a, label, mesh, padding, gap_radius)?;
+            let (row, uv_mesh) = run_xatlas(a, label, mesh, padding, gap_radius)?;
+            save_png(a, &row, &uv_mesh)?;
             if !a.json {
                 print_row(&row, false);
             }
@@ -208,6 +216,57 @@ pub fn run(a: &BenchUnwrapArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// With `--atlas-png`: the atlas of `mesh` (UVs) as a picture, one colour per chart, white
+/// where no chart is.
+fn save_png(a: &BenchUnwrapArgs, row: &UnwrapRow, mesh: &TriMesh) -> Result<()> {
+    let Some(dir) = &a.atlas_png else {
+        return Ok(());
+    };
+    let Some(uvs) = &mesh.uvs else {
+        return Ok(());
+    };
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let n = 1024usize;
+    let mut img = Image::filled(n, n, &[1.0, 1.0, 1.0]);
+    let (_, chart_of) = uv_charts(mesh);
+    for (t, tri) in mesh.triangles.iter().enumerate() {
+        let h = (chart_of[t] as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40;
+        let colour = [0, 8, 16].map(|s| 0.15 + 0.7 * ((h >> s) & 0xff) as f32 / 255.0);
+        let p = tri.map(|v| uvs[v as usize] * n as f64);
+        let lo = p[0].min(p[1]).min(p[2]);
+        let hi = p[0].max(p[1]).max(p[2]);
+        let area = (p[1] - p[0]).perp_dot(p[2] - p[0]);
+        if area == 0.0 {
+            continue;
+        }
+        let clampi = |x: f64| (x.max(0.0) as usize).min(n - 1);
+        for y in clampi(lo.y.floor())..=clampi(hi.y.ceil()) {
+            for x in clampi(lo.x.floor())..=clampi(hi.x.ceil()) {
+                let c = iron_core::DVec2::new(x as f64 + 0.5, y as f64 + 0.5);
+                let inside = (0..3).all(|k| {
+                    let (u, v) = (p[k], p[(k + 1) % 3]);
+                    area.signum() * (v - u).perp_dot(c - u) >= 0.0
+                });
+                if inside {
+                    // v up in the texture: row 0 of the picture is v = 1.
+                    img.pixel_mut(x, n - 1 - y).copy_from_slice(&colour);
+                }
+            }
+        }
+    }
+    let name: String = format!("{}_{}", row.mesh, row.unwrapper)
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    write_png(dir.join(format!("{name}.png")), &img, PngDepth::Eight)
 }
 
 fn print_row(r: &UnwrapRow, header: bool) {
@@ -252,7 +311,7 @@ fn run_xatlas(
     mesh: &TriMesh,
     padding: u32,
     gap_radius: usize,
-) -> Result<UnwrapRow> {
+) -> Result<(UnwrapRow, TriMesh)> {
     use super::xatlas_ffi::{ChartOptions, XatlasSettings, unwrap as xatlas_unwrap};
     let t = Instant::now();
     let x = xatlas_unwrap(
@@ -263,11 +322,19 @@ fn run_xatlas(
             attempts: a.xatlas_attempts,
             search_steps: a.xatlas_search_steps,
             charts: ChartOptions::default(),
+            verbose: !a.json,
         },
     )
     .with_context(|| format!("xatlas unwrap of {label}"))?;
     let seconds = t.elapsed().as_secs_f64();
     let metrics = atlas_metrics(&x.mesh, a.texture_size, gap_radius);
+    if x.unmapped_triangles > 0 && !a.json {
+        eprintln!(
+            "{label}: xatlas left {} of {} triangles in no chart (dropped from its metrics)",
+            x.unmapped_triangles,
+            mesh.num_triangles()
+        );
+    }
     if metrics.charts != x.charts && !a.json {
         // The shared definition (components by shared vertices) is the one in the table.
         eprintln!(
@@ -275,7 +342,7 @@ fn run_xatlas(
             x.charts, metrics.charts
         );
     }
-    Ok(UnwrapRow {
+    let row = UnwrapRow {
         mesh: label.to_string(),
         vertices: mesh.num_vertices(),
         triangles: mesh.num_triangles(),
@@ -285,15 +352,23 @@ fn run_xatlas(
         seconds,
         xatlas: Some(serde_json::json!({
             "charts_reported": x.charts,
+            "unmapped_triangles": x.unmapped_triangles,
             "utilization": x.utilization,
             "packs": x.packs,
             "seconds_charts": x.seconds_charts,
             "seconds_pack": x.seconds_pack,
         })),
-    })
+    };
+    Ok((row, x.mesh))
 }
 
 #[cfg(not(feature = "xatlas-compare"))]
-fn run_xatlas(_: &BenchUnwrapArgs, _: &str, _: &TriMesh, _: u32, _: usize) -> Result<UnwrapRow> {
+fn run_xatlas(
+    _: &BenchUnwrapArgs,
+    _: &str,
+    _: &TriMesh,
+    _: u32,
+    _: usize,
+) -> Result<(UnwrapRow, TriMesh)> {
     bail!("xatlas is not built in (build with --features xatlas-compare)")
 }

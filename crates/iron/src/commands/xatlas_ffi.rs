@@ -174,15 +174,19 @@ pub struct XatlasSettings {
     /// Steps of the search for the largest texels-per-unit that packs into one atlas.
     pub search_steps: usize,
     pub charts: ChartOptions,
+    /// Print each step to stderr.
+    pub verbose: bool,
 }
 
 /// What [`unwrap`] produced.
 pub struct XatlasResult {
     /// The mesh split along xatlas's seams, UVs in [0, 1]² (OBJ convention up to a mirror,
-    /// which the shared metrics ignore).
+    /// which the shared metrics ignore), without the triangles xatlas left unmapped.
     pub mesh: TriMesh,
     /// Charts xatlas reports.
     pub charts: usize,
+    /// Input triangles xatlas put in no chart (left out of `mesh`).
+    pub unmapped_triangles: usize,
     /// Texels per world unit of the final packing.
     pub texels_per_unit: f64,
     /// xatlas's own utilization figure (texels covered by dilated chart rasters).
@@ -230,31 +234,73 @@ pub fn unwrap(mesh: &TriMesh, s: &XatlasSettings) -> Result<XatlasResult> {
         xatlas_compute_charts(atlas.0, s.charts, None, std::ptr::null_mut());
         xatlas_parameterize_charts(atlas.0, None, None, std::ptr::null_mut());
         let seconds_charts = t0.elapsed().as_secs_f64();
+        if s.verbose {
+            eprintln!(
+                "  xatlas charts + parameterization: {} charts, {seconds_charts:.2} s",
+                (*atlas.0).chart_count
+            );
+        }
 
         let t1 = Instant::now();
         let mut packs = 0;
-        let mut pack = |tpu: f32| -> u32 {
+        // Charts larger than maxChartSize are scaled down by xatlas (and 2019 xatlas corrupts
+        // its heap when a chart does not fit an empty atlas): keep every chart within the
+        // atlas less its padding, and count a packing where a chart reached that size as not
+        // fitting, so that all charts keep one density.
+        let max_chart = s.texture_size.saturating_sub(2 * s.padding + 4).max(1);
+        let mut pack = |tpu: f32| -> bool {
             packs += 1;
             let o = PackOptions {
                 attempts: s.attempts,
                 texels_per_unit: tpu,
                 resolution: s.texture_size,
-                max_chart_size: s.texture_size,
+                max_chart_size: max_chart,
                 block_align: false,
                 conservative: true,
                 padding: s.padding,
             };
+            let t = Instant::now();
             xatlas_pack_charts(atlas.0, o, None, std::ptr::null_mut());
-            (*atlas.0).atlas_count
+            let a = &*atlas.0;
+            let mut largest = 0.0f32;
+            if a.mesh_count == 1 {
+                let m = &*a.meshes;
+                let verts = std::slice::from_raw_parts(m.vertex_array, m.vertex_count as usize);
+                let charts = std::slice::from_raw_parts(m.chart_array, m.chart_count as usize);
+                for c in charts {
+                    let idx = std::slice::from_raw_parts(c.index_array, c.index_count as usize);
+                    let (mut lo, mut hi) = ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
+                    for &i in idx {
+                        let uv = verts[i as usize].uv;
+                        for k in 0..2 {
+                            lo[k] = lo[k].min(uv[k]);
+                            hi[k] = hi[k].max(uv[k]);
+                        }
+                    }
+                    largest = largest.max(hi[0] - lo[0]).max(hi[1] - lo[1]);
+                }
+            }
+            let fits = a.atlas_count == 1 && largest < max_chart as f32 - 2.0;
+            if s.verbose {
+                eprintln!(
+                    "  xatlas PackCharts at {:.2} texels/unit: {} atlas(es), largest chart {:.0} \
+                     texels, {:.2} s",
+                    a.texels_per_unit,
+                    a.atlas_count,
+                    largest,
+                    t.elapsed().as_secs_f64()
+                );
+            }
+            fits
         };
         // xatlas's own estimate (75% utilization) to start from.
         let first = pack(0.0);
         let estimate = (*atlas.0).texels_per_unit;
         ensure!(estimate > 0.0, "xatlas gave no texel density");
-        let (mut lo, mut hi) = if first == 1 {
+        let (mut lo, mut hi) = if first {
             let mut lo = estimate;
             let mut hi = estimate * 1.25;
-            while pack(hi) == 1 {
+            while pack(hi) {
                 lo = hi;
                 hi *= 1.25;
                 ensure!(hi.is_finite(), "xatlas: density search diverged");
@@ -263,7 +309,7 @@ pub fn unwrap(mesh: &TriMesh, s: &XatlasSettings) -> Result<XatlasResult> {
         } else {
             let mut hi = estimate;
             let mut lo = estimate * 0.8;
-            while pack(lo) != 1 {
+            while !pack(lo) {
                 hi = lo;
                 lo *= 0.8;
                 ensure!(lo > 0.0, "xatlas: nothing fits one atlas");
@@ -272,9 +318,9 @@ pub fn unwrap(mesh: &TriMesh, s: &XatlasSettings) -> Result<XatlasResult> {
         };
         for _ in 0..s.search_steps {
             let mid = 0.5 * (lo + hi);
-            if pack(mid) == 1 { lo = mid } else { hi = mid }
+            if pack(mid) { lo = mid } else { hi = mid }
         }
-        if pack(lo) != 1 {
+        if !pack(lo) {
             bail!("xatlas: the final packing does not fit one atlas");
         }
         let seconds_pack = t1.elapsed().as_secs_f64();
@@ -289,15 +335,29 @@ pub fn unwrap(mesh: &TriMesh, s: &XatlasSettings) -> Result<XatlasResult> {
             .iter()
             .map(|v| DVec2::new(v.uv[0] as f64 / w, v.uv[1] as f64 / h))
             .collect();
-        ensure!(
-            verts.iter().all(|v| v.atlas_index == 0),
-            "xatlas left vertices outside the atlas"
-        );
+        let outside = verts.iter().filter(|v| v.atlas_index != 0).count();
+        if outside > 0 && s.verbose {
+            let mut kinds: Vec<i32> = verts.iter().map(|v| v.atlas_index).collect();
+            kinds.sort_unstable();
+            kinds.dedup();
+            eprintln!(
+                "  xatlas: {outside} of {} vertices outside atlas 0 (atlas indices {kinds:?})",
+                verts.len()
+            );
+        }
         let positions: Vec<DVec3> = verts
             .iter()
             .map(|v| mesh.positions[v.xref as usize])
             .collect();
-        let triangles: Vec<[u32; 3]> = idx.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+        // Triangles xatlas left out of every chart (their vertices have atlas index -1 and UV
+        // (0, 0)) are dropped and counted.
+        let all = idx.len() / 3;
+        let triangles: Vec<[u32; 3]> = idx
+            .chunks_exact(3)
+            .map(|c| [c[0], c[1], c[2]])
+            .filter(|t| t.iter().all(|&v| verts[v as usize].atlas_index == 0))
+            .collect();
+        let unmapped_triangles = all - triangles.len();
         let utilization = if a.utilization.is_null() || a.atlas_count == 0 {
             f64::NAN
         } else {
@@ -312,6 +372,7 @@ pub fn unwrap(mesh: &TriMesh, s: &XatlasSettings) -> Result<XatlasResult> {
                 materials: None,
             },
             charts: a.chart_count as usize,
+            unmapped_triangles,
             texels_per_unit: a.texels_per_unit as f64,
             utilization,
             seconds_charts,
