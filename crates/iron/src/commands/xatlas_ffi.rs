@@ -243,10 +243,11 @@ pub fn unwrap(mesh: &TriMesh, s: &XatlasSettings) -> Result<XatlasResult> {
 
         let t1 = Instant::now();
         let mut packs = 0;
-        // Charts larger than maxChartSize are scaled down by xatlas (and 2019 xatlas corrupts
-        // its heap when a chart does not fit an empty atlas): keep every chart within the
-        // atlas less its padding, and count a packing where a chart reached that size as not
-        // fitting, so that all charts keep one density.
+        // Charts larger than maxChartSize are scaled down by xatlas; 2019 xatlas corrupts its
+        // heap when a chart does not fit an empty atlas, so maxChartSize is the atlas less its
+        // padding. (A chart that reaches it keeps a lower density than the others: that is
+        // xatlas's own behaviour and shows in the area stretch. Degenerate charts, whose
+        // parametric area is near zero, always reach it.)
         let max_chart = s.texture_size.saturating_sub(2 * s.padding + 4).max(1);
         let mut pack = |tpu: f32| -> bool {
             packs += 1;
@@ -271,6 +272,9 @@ pub fn unwrap(mesh: &TriMesh, s: &XatlasSettings) -> Result<XatlasResult> {
                     let idx = std::slice::from_raw_parts(c.index_array, c.index_count as usize);
                     let (mut lo, mut hi) = ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
                     for &i in idx {
+                        if verts[i as usize].atlas_index != 0 {
+                            continue;
+                        }
                         let uv = verts[i as usize].uv;
                         for k in 0..2 {
                             lo[k] = lo[k].min(uv[k]);
@@ -280,7 +284,7 @@ pub fn unwrap(mesh: &TriMesh, s: &XatlasSettings) -> Result<XatlasResult> {
                     largest = largest.max(hi[0] - lo[0]).max(hi[1] - lo[1]);
                 }
             }
-            let fits = a.atlas_count == 1 && largest < max_chart as f32 - 2.0;
+            let fits = a.atlas_count == 1;
             if s.verbose {
                 eprintln!(
                     "  xatlas PackCharts at {:.2} texels/unit: {} atlas(es), largest chart {:.0} \
