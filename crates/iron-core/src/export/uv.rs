@@ -577,7 +577,8 @@ pub fn unwrap(mesh: &TriMesh, options: &UnwrapOptions) -> Result<UvMesh> {
                 .collect();
             (scale, placed)
         }
-        Packer::Profiles => search_scale(start, 14, |s| profile_pack(&charts, s, size, g))
+        // 10 bisections: the scale within 0.1% of the largest that packs.
+        Packer::Profiles => search_scale(start, 10, |s| profile_pack(&charts, s, size, g))
             .ok_or_else(|| {
                 anyhow::anyhow!(
                     "{} charts do not fit a {size}² texture with a gutter of {g} texels",
@@ -693,6 +694,10 @@ fn chart_profile(chart: &Chart, q: &[DVec2], w: usize, h: usize) -> Profile {
     }
 }
 
+/// A column of the dilated profile that constrains nothing: far below any skyline value once
+/// subtracted (skyline values are below 2²⁰ texels), without overflow.
+const NO_CONSTRAINT: i32 = 1 << 28;
+
 /// Where [`profile_pack`] put a chart: its box's bottom-left texel and its rotation.
 #[derive(Clone, Copy, Debug)]
 struct ProfilePlacement {
@@ -741,7 +746,7 @@ fn profile_pack(
             // skyline may reach in that column, relative to the box's bottom.
             let dw = w + 2 * gutter;
             dil.clear();
-            dil.resize(dw, i32::MAX);
+            dil.resize(dw, NO_CONSTRAINT);
             for c in 0..w {
                 if p.bottom[c] <= p.top[c] {
                     let v = p.bottom[c] - g;
@@ -752,21 +757,18 @@ fn profile_pack(
             }
             let limit = size as i32 - g; // tops must stay at or below this row
             for x in gutter..=size - gutter - w {
-                // Lowest y such that y + dil[k] >= sky[x - g + k] for every column k.
-                let base = x - gutter;
-                let mut y = 0i32;
+                // Lowest y such that y + dil[k] >= sky[x - g + k] for every column k, in
+                // chunks (that the compiler vectorizes) with a check against the best so far.
+                let window = &sky[x - gutter..x - gutter + dw];
                 let bound = best.map_or(i32::MAX, |b| b.0) - p.max_top; // prune: y must stay below
-                let mut pruned = false;
-                for (k, &d) in dil.iter().enumerate() {
-                    if d != i32::MAX {
-                        y = y.max(sky[base + k] - d);
-                        if y > bound {
-                            pruned = true;
-                            break;
-                        }
+                let mut y = 0i32;
+                for (sk, dk) in window.chunks(32).zip(dil.chunks(32)) {
+                    y = sk.iter().zip(dk).fold(y, |m, (&a, &d)| m.max(a - d));
+                    if y > bound {
+                        break;
                     }
                 }
-                if pruned {
+                if y > bound {
                     continue;
                 }
                 let top = y + p.max_top;
@@ -1186,6 +1188,37 @@ mod tests {
         let mut fold = mesh.clone();
         fold.uvs.as_mut().unwrap()[3] = DVec2::new(0.35, 0.0);
         assert_eq!(atlas_metrics(&fold, 10, 0).flipped, 1);
+    }
+
+    #[test]
+    fn both_packers_keep_the_gutter_and_profiles_pack_denser() {
+        let mesh = crate::geometry::primitives::icosphere(1.0, 4);
+        let mut eff = Vec::new();
+        for packer in [Packer::Rectangles, Packer::Profiles] {
+            let options = UnwrapOptions {
+                texture_size: 256,
+                gutter_texels: 3,
+                packer,
+                ..Default::default()
+            };
+            let uv = unwrap(&mesh, &options).unwrap();
+            let m = atlas_metrics(&uv.mesh, 256, 8);
+            assert_eq!(m.flipped, 0, "{packer:?}");
+            assert!(
+                m.min_gap_texels.is_some_and(|g| g >= 3),
+                "{packer:?}: {m:?}"
+            );
+            let uvs = uv.mesh.uvs.as_ref().unwrap();
+            let border = 3.0 / 256.0;
+            assert!(
+                uvs.iter()
+                    .all(|p| p.min_element() >= border && p.max_element() <= 1.0 - border),
+                "{packer:?}: a chart in the border gutter"
+            );
+            assert_eq!(unwrap(&mesh, &options).unwrap().mesh.uvs, uv.mesh.uvs);
+            eff.push(m.packing_efficiency);
+        }
+        assert!(eff[1] > eff[0], "{eff:?}");
     }
 
     #[test]
