@@ -385,6 +385,25 @@ fn project_chart(
     }
 }
 
+/// V − E + F of a set of triangles (1 for a disk, 0 for a disk with one hole).
+fn euler_characteristic(mesh: &TriMesh, tris: &[u32]) -> i64 {
+    let mut vertices: Vec<u32> = Vec::with_capacity(tris.len() * 3);
+    let mut edges: Vec<u64> = Vec::with_capacity(tris.len() * 3);
+    for &t in tris {
+        let tri = mesh.triangles[t as usize];
+        for k in 0..3 {
+            let (a, b) = (tri[k], tri[(k + 1) % 3]);
+            vertices.push(a);
+            edges.push(((a.min(b) as u64) << 32) | a.max(b) as u64);
+        }
+    }
+    vertices.sort_unstable();
+    vertices.dedup();
+    edges.sort_unstable();
+    edges.dedup();
+    vertices.len() as i64 - edges.len() as i64 + tris.len() as i64
+}
+
 /// Whether two 2D triangles (counter-clockwise) have intersecting interiors: no separating
 /// axis among their edge normals, with a relative tolerance so that triangles sharing an edge
 /// or a vertex do not count.
@@ -529,6 +548,27 @@ pub fn unwrap(mesh: &TriMesh, options: &UnwrapOptions) -> Result<UvMesh> {
                 project_chart(mesh, &chart, &scaled, &normals, &degenerate, &mut scratch);
             if angle > 4.0 && chart.len() > 1 && chart_folds(mesh, &chart, &projected, &scratch) {
                 work.push((chart, angle * 0.6));
+                continue;
+            }
+            // A chart with holes (a flat face of a frame around its window) wastes the hole in
+            // the packing: split it across its longer side; each half, grown again, nests.
+            if chart.len() >= 8 && euler_characteristic(mesh, &chart) <= 0 {
+                let axis = if projected.size.x >= projected.size.y {
+                    0
+                } else {
+                    1
+                };
+                let centroid = |t: u32| -> f64 {
+                    mesh.triangles[t as usize]
+                        .iter()
+                        .map(|&v| projected.coords[scratch.local[v as usize] as usize][axis])
+                        .sum::<f64>()
+                };
+                let mut sorted = chart;
+                sorted.sort_by(|&a, &b| centroid(a).total_cmp(&centroid(b)).then(a.cmp(&b)));
+                let second = sorted.split_off(sorted.len() / 2);
+                work.push((sorted, angle));
+                work.push((second, angle));
                 continue;
             }
             let id = charts_tris.len() as u32;
