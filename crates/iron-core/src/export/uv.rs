@@ -1,10 +1,17 @@
-//! A pure-Rust UV unwrapper: charts by region growing within a normal cone, orthographic
-//! projection of each chart onto the plane perpendicular to its mean normal, minimum-area
-//! bounding rectangles, and skyline packing into [0, 1]² with a gutter.
+//! A pure-Rust UV unwrapper: charts by region growing within a normal cone (a chart with holes
+//! is split in two), orthographic projection of each chart onto the plane perpendicular to its
+//! mean normal, rotation to the minimum-area bounding rectangle, and packing of the charts'
+//! column profiles against a skyline into [0, 1]² with a gutter ([`Packer::Profiles`]; the
+//! first packer, bounding rectangles, is [`Packer::Rectangles`]).
 //!
 //! Why not xatlas: the only Rust binding on crates.io (`xatlas-rs` 0.1.3) vendors a 2019
-//! xatlas, builds it with `cc` and has seen no release since; this unwrapper has no C++ and
-//! its guarantees are easy to state and test:
+//! xatlas, builds it with `cc`, has seen no release since and does not link on Linux as
+//! published. `iron bench unwrap` (built with `--features xatlas-compare`) compares the two on
+//! the same meshes with the same metrics ([`atlas_metrics`]); on marching-cubes meshes of the
+//! built-in scenes that 2019 xatlas can handle (≤ 15k vertices: its charting time grows
+//! about quadratically, and it crashes on some meshes) iron packs about as densely on smooth
+//! shapes and less densely on the frame, with lower stretch and no flips or unmapped
+//! triangles. This unwrapper has no C++ and its guarantees are easy to state and test:
 //! - **No flips**: every triangle of a chart has a normal within `max_chart_angle_deg` (< 90°)
 //!   of the chart's seed normal, and the chart is projected along a direction `d` such that
 //!   every non-degenerate triangle has `n · d > 0` (its mean normal, or the seed normal if the
