@@ -392,6 +392,54 @@ fn project_chart(
     }
 }
 
+/// Whether the boundary of a set of triangles has, besides its longest loop, a loop at least
+/// a quarter as long (3D edge lengths): a hole worth splitting the chart for.
+fn has_large_hole(mesh: &TriMesh, tris: &[u32]) -> bool {
+    // Boundary half-edges: directed edges whose twin is not in the set.
+    let mut directed: Vec<(u32, u32)> = tris
+        .iter()
+        .flat_map(|&t| {
+            let tri = mesh.triangles[t as usize];
+            (0..3).map(move |k| (tri[k], tri[(k + 1) % 3]))
+        })
+        .collect();
+    directed.sort_unstable();
+    let has = |e: (u32, u32)| directed.binary_search(&e).is_ok();
+    let mut boundary: Vec<(u32, u32)> = directed
+        .iter()
+        .copied()
+        .filter(|&(a, b)| !has((b, a)))
+        .collect();
+    boundary.sort_unstable();
+    boundary.dedup();
+    let mut used = vec![false; boundary.len()];
+    let mut loops: Vec<f64> = Vec::new();
+    for start in 0..boundary.len() {
+        if used[start] {
+            continue;
+        }
+        let mut length = 0.0;
+        let mut i = start;
+        loop {
+            used[i] = true;
+            let (a, b) = boundary[i];
+            length += (mesh.positions[b as usize] - mesh.positions[a as usize]).length();
+            // The next unused boundary edge leaving b (any, at a non-manifold vertex).
+            let from = boundary.partition_point(|&(x, _)| x < b);
+            match (from..boundary.len())
+                .take_while(|&j| boundary[j].0 == b)
+                .find(|&j| !used[j])
+            {
+                Some(j) => i = j,
+                None => break,
+            }
+        }
+        loops.push(length);
+    }
+    loops.sort_by(|a, b| b.total_cmp(a));
+    loops.len() >= 2 && loops[1] >= 0.25 * loops[0]
+}
+
 /// V − E + F of a set of triangles (1 for a disk, 0 for a disk with one hole).
 fn euler_characteristic(mesh: &TriMesh, tris: &[u32]) -> i64 {
     let mut vertices: Vec<u32> = Vec::with_capacity(tris.len() * 3);
@@ -557,9 +605,13 @@ pub fn unwrap(mesh: &TriMesh, options: &UnwrapOptions) -> Result<UvMesh> {
                 work.push((chart, angle * 0.6));
                 continue;
             }
-            // A chart with holes (a flat face of a frame around its window) wastes the hole in
-            // the packing: split it across its longer side; each half, grown again, nests.
-            if chart.len() >= 8 && euler_characteristic(mesh, &chart) <= 0 {
+            // A chart with a large hole (a flat face of a frame around its window) wastes the
+            // hole in the packing: split it across its longer side; each half, grown again,
+            // nests. (Small holes, a triangle or two left to another chart, cost nothing.)
+            if chart.len() >= 8
+                && euler_characteristic(mesh, &chart) <= 0
+                && has_large_hole(mesh, &chart)
+            {
                 let axis = if projected.size.x >= projected.size.y {
                     0
                 } else {
