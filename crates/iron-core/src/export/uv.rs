@@ -9,9 +9,10 @@
 //! published. `iron bench unwrap` (built with `--features xatlas-compare`) compares the two on
 //! the same meshes with the same metrics ([`atlas_metrics`]); on marching-cubes meshes of the
 //! built-in scenes that 2019 xatlas can handle (≤ 15k vertices: its charting time grows
-//! about quadratically, and it crashes on some meshes) iron packs about as densely on smooth
-//! shapes and less densely on the frame, with lower stretch and no flips or unmapped
-//! triangles. This unwrapper has no C++ and its guarantees are easy to state and test:
+//! about quadratically, it crashed on blob at 48 samples, and it leaves some triangles
+//! unmapped or collapsed), iron packs as densely on the sphere and blob (0.55–0.57 against
+//! 0.52–0.60) and less densely on the frame (0.37 against 0.41–0.50). This unwrapper has no
+//! C++ and its guarantees are easy to state and test:
 //! - **No flips**: every triangle of a chart has a normal within `max_chart_angle_deg` (< 90°)
 //!   of the chart's seed normal, and the chart is projected along a direction `d` such that
 //!   every non-degenerate triangle has `n · d > 0` (its mean normal, or the seed normal if the
