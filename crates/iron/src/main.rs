@@ -45,7 +45,7 @@ enum Command {
     /// Build a self-contained HTML report of a run: metrics, test views next to the truth,
     /// material maps, training curves, a relit turntable and the config.
     Report(commands::report::ReportArgs),
-    /// Time the training loops (seconds per iteration, peak memory).
+    /// Time the training loops (seconds per iteration, peak memory) and the UV unwrapper.
     Bench(commands::bench::BenchArgs),
 }
 

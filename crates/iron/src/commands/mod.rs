@@ -1,6 +1,7 @@
 //! One module per subcommand: its clap arguments and its `run`.
 
 pub mod bench;
+pub mod bench_unwrap;
 pub mod chamfer;
 pub mod check;
 pub mod compare;
@@ -14,3 +15,5 @@ pub mod report;
 pub mod synth;
 pub mod train;
 pub mod visualize;
+#[cfg(feature = "xatlas-compare")]
+pub mod xatlas_ffi;
