@@ -1,0 +1,31 @@
+//! `iron bench unwrap` on a built-in scene without the xatlas feature: iron's atlas metrics on
+//! a marching-cubes blob (the figures of the xatlas comparison in the closing note of issue 5).
+
+mod common;
+use common::{iron, ok};
+
+#[test]
+fn bench_unwrap_reports_a_dense_atlas_with_the_gutter_kept() {
+    let out = ok(&iron(&[
+        "bench",
+        "unwrap",
+        "--scene",
+        "blob",
+        "--samples",
+        "32",
+        "--json",
+    ]));
+    let v: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    let rows = v["rows"].as_array().unwrap();
+    let iron_row = rows.iter().find(|r| r["unwrapper"] == "iron").unwrap();
+    let m = &iron_row["metrics"];
+    // xatlas-rs 0.1.3 packs this mesh to 0.519 with a 7-texel gap (closing note of issue 5).
+    let packing = m["packing_efficiency"].as_f64().unwrap();
+    assert!(packing > 0.52, "packing {packing}");
+    assert_eq!(m["flipped"], 0);
+    assert!(m["min_gap_texels"].as_f64().unwrap() >= 6.0, "{m}");
+    assert!(m["stretch_l2"].as_f64().unwrap() < 1.1, "{m}");
+    if cfg!(not(feature = "xatlas-compare")) {
+        assert_eq!(v["xatlas"], false);
+    }
+}
