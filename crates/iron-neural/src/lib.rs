@@ -21,6 +21,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod encodings;
 pub mod fields;
+pub mod fused;
 pub mod logging;
 pub mod losses;
 pub mod mlp;
@@ -42,5 +43,7 @@ pub use fields::materials::{
 pub use fields::radiance::{RadianceConfig, RadianceNetwork};
 pub use fields::sdf::{SdfConfig, SdfNetwork};
 pub use fields::variance::{VarianceConfig, VarianceNetwork};
-pub use mlp::{Activation, Linear, Mlp, MlpConfig, MlpInit, MlpTape, OutputCotangent, SkipStyle};
+pub use mlp::{
+    Activation, Linear, Mlp, MlpConfig, MlpInit, MlpTape, NnConfig, OutputCotangent, SkipStyle,
+};
 pub use params::{NamedVar, ParamCount, ParamKind, Parameters};

@@ -19,9 +19,13 @@
 //! exact gradient with respect to the parameters (weight-norm `v`, `g` and biases), which is how
 //! the eikonal loss and every normal-dependent loss are trained without double backward.
 
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
 use candle_core::{DType, Device, Result, Tensor, Var};
 use serde::{Deserialize, Serialize};
 
+use crate::fused::{FusedMlpOp, FusedMode, FusedPlan};
 use crate::params::{HostRng, NamedVar, ParamKind, Parameters, var_from_host};
 
 /// Hidden-layer nonlinearity.
@@ -69,6 +73,22 @@ pub fn softplus(x: &Tensor, beta: f64) -> Result<Tensor> {
         .log()?
         .affine(1.0 / beta, 0.0)?;
     x.relu()? + tail
+}
+
+/// How the networks are evaluated: section `[nn]` of both stages' configs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NnConfig {
+    /// Fused CPU kernels ([`crate::fused`]) for every MLP (true); `false` keeps the generic
+    /// candle ops (same results to rounding; for debugging and for devices the kernels do not
+    /// cover, where the candle ops are used anyway).
+    pub fused: bool,
+}
+
+impl Default for NnConfig {
+    fn default() -> Self {
+        Self { fused: true }
+    }
 }
 
 /// How a skip connection re-injects the MLP input.
@@ -270,6 +290,11 @@ impl Linear {
         }
     }
 
+    /// The bias b, `[out]`.
+    pub fn bias(&self) -> &Tensor {
+        self.bias.as_tensor()
+    }
+
     /// x Wᵀ + b for `x` `[N, in]` and an effective weight `w` from [`Self::effective_weight`].
     pub fn forward_with_weight(&self, x: &Tensor, w: &Tensor) -> Result<Tensor> {
         x.matmul(&w.t()?)?.broadcast_add(self.bias.as_tensor())
@@ -328,6 +353,10 @@ pub enum OutputCotangent {
 pub struct Mlp {
     cfg: MlpConfig,
     layers: Vec<Linear>,
+    /// Layout for the fused kernels ([`crate::fused`]).
+    plan: Arc<FusedPlan>,
+    /// Evaluate through the fused kernels (CPU tensors only); otherwise with generic candle ops.
+    fused: AtomicBool,
 }
 
 impl Mlp {
@@ -400,7 +429,43 @@ impl Mlp {
         Ok(Self {
             cfg: cfg.clone(),
             layers,
+            plan: Arc::new(FusedPlan::new(cfg)),
+            fused: AtomicBool::new(true),
         })
+    }
+
+    /// Chooses the fused kernels (`true`, the default) or the generic candle ops (`false`) for
+    /// [`Self::forward`] and [`Self::forward_with_input_grad`]. Both give the same results (to
+    /// rounding); [`Self::forward_with_tape`] and [`Self::input_vjp`] always use candle ops.
+    pub fn set_fused(&self, on: bool) {
+        self.fused.store(on, Ordering::Relaxed);
+    }
+
+    /// Whether the fused kernels are chosen ([`Self::set_fused`]).
+    pub fn is_fused(&self) -> bool {
+        self.fused.load(Ordering::Relaxed)
+    }
+
+    fn use_fused(&self, x: &Tensor) -> bool {
+        self.is_fused() && x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64)
+    }
+
+    /// The flat parameter buffer of the fused kernels: `W_0, b_0, W_1, b_1, …` with the
+    /// effective (weight-normalized) weights, differentiable with respect to the variables.
+    pub fn flat_params(&self) -> Result<Tensor> {
+        let mut parts = Vec::with_capacity(2 * self.layers.len());
+        for layer in &self.layers {
+            parts.push(layer.effective_weight()?.flatten_all()?);
+            parts.push(layer.bias().clone());
+        }
+        Tensor::cat(&parts, 0)
+    }
+
+    fn fused_apply(&self, x: &Tensor, mode: FusedMode) -> Result<Tensor> {
+        self.check_input(x)?;
+        let op = FusedMlpOp::new(self.plan.clone(), mode)?;
+        let p = self.flat_params()?;
+        x.contiguous()?.apply_op2(&p, op)
     }
 
     /// The shape this MLP was built with.
@@ -459,7 +524,26 @@ impl Mlp {
 
     /// y = MLP(x) for `x` `[N, d_in]`; returns `[N, d_out]`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if self.use_fused(x) {
+            return self.fused_apply(x, FusedMode::Forward);
+        }
         Ok(self.run(x, false)?.0)
+    }
+
+    /// y = MLP(x) `[N, d_out]` and ∂y_i/∂x `[N, d_in]` (the sweep of [`Self::input_vjp`] with
+    /// the cotangent [`OutputCotangent::Unit`]`(i)`), both differentiable with respect to the
+    /// parameters and to `x`.
+    pub fn forward_with_input_grad(&self, x: &Tensor, i: usize) -> Result<(Tensor, Tensor)> {
+        if self.use_fused(x) {
+            let out = self.fused_apply(x, FusedMode::WithInputGrad(i))?;
+            return Ok((
+                out.narrow(1, 0, self.cfg.d_out)?,
+                out.narrow(1, self.cfg.d_out, self.cfg.d_in)?,
+            ));
+        }
+        let (y, tape) = self.forward_with_tape(x)?;
+        let g = self.input_vjp(&tape, OutputCotangent::Unit(i))?;
+        Ok((y, g))
     }
 
     /// y = MLP(x) and the tape for [`Self::input_vjp`].

@@ -54,7 +54,8 @@ impl BackgroundConfig {
         }
     }
 
-    fn trunk_config(&self) -> MlpConfig {
+    /// Shape of the trunk MLP (γ(p/r, 1/r) → density and feature).
+    pub fn trunk_config(&self) -> MlpConfig {
         MlpConfig {
             d_in: PositionalEncoding::new(4, self.pos_freqs).out_dim(),
             d_out: 1 + self.width,
@@ -67,7 +68,8 @@ impl BackgroundConfig {
         }
     }
 
-    fn view_config(&self) -> MlpConfig {
+    /// Shape of the view-dependent colour head.
+    pub fn view_config(&self) -> MlpConfig {
         MlpConfig {
             d_in: self.width + PositionalEncoding::new(3, self.dir_freqs).out_dim(),
             d_out: 3,
@@ -97,6 +99,12 @@ pub struct BackgroundNetwork {
 }
 
 impl BackgroundNetwork {
+    /// Fused kernels (`true`) or generic candle ops for the network's MLPs ([`crate::Mlp::set_fused`]).
+    pub fn set_fused(&self, on: bool) {
+        self.trunk.set_fused(on);
+        self.view.set_fused(on);
+    }
+
     /// Builds the field with parameters `<prefix>.trunk.lin<l>.*` and `<prefix>.view.lin<l>.*`
     /// (PyTorch default init) from `seed`.
     pub fn new(

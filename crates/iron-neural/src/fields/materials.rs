@@ -64,7 +64,8 @@ impl MaterialHeadConfig {
         PositionalEncoding::new(3, self.pos_freqs).out_dim() + 3 + self.feature_size
     }
 
-    fn mlp_config(&self, d_out: usize) -> MlpConfig {
+    /// Shape of the head's MLP with `d_out` outputs.
+    pub fn mlp_config(&self, d_out: usize) -> MlpConfig {
         MlpConfig {
             d_in: self.input_dim(),
             d_out,
@@ -111,6 +112,10 @@ struct MaterialHead {
 }
 
 impl MaterialHead {
+    fn set_fused(&self, on: bool) {
+        self.mlp.set_fused(on);
+    }
+
     fn new(
         prefix: &str,
         cfg: &MaterialHeadConfig,
@@ -159,6 +164,11 @@ pub struct SpecularAlbedoNetwork {
 }
 
 impl SpecularAlbedoNetwork {
+    /// Fused kernels (`true`) or generic candle ops for the network's MLPs ([`crate::Mlp::set_fused`]).
+    pub fn set_fused(&self, on: bool) {
+        self.head.set_fused(on);
+    }
+
     /// Builds the head with parameters `<prefix>.lin<l>.{v,g,b}` initialized from `seed`.
     pub fn new(
         prefix: &str,
@@ -202,6 +212,11 @@ pub struct RoughnessNetwork {
 }
 
 impl RoughnessNetwork {
+    /// Fused kernels (`true`) or generic candle ops for the network's MLPs ([`crate::Mlp::set_fused`]).
+    pub fn set_fused(&self, on: bool) {
+        self.head.set_fused(on);
+    }
+
     /// Builds the head with parameters `<prefix>.lin<l>.{v,g,b}` initialized from `seed`.
     pub fn new(
         prefix: &str,

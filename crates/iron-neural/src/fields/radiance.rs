@@ -93,6 +93,11 @@ pub struct RadianceNetwork {
 }
 
 impl RadianceNetwork {
+    /// Fused kernels (`true`) or generic candle ops for the network's MLPs ([`crate::Mlp::set_fused`]).
+    pub fn set_fused(&self, on: bool) {
+        self.mlp.set_fused(on);
+    }
+
     /// Builds the network with parameters `<prefix>.lin<l>.{v,g,b}` initialized from `seed`.
     pub fn new(
         prefix: &str,

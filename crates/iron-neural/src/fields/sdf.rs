@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::encodings::PositionalEncoding;
 use crate::fields::check_rows;
-use crate::mlp::{Activation, Mlp, MlpConfig, MlpInit, OutputCotangent, SkipStyle};
+use crate::mlp::{Activation, Mlp, MlpConfig, MlpInit, SkipStyle};
 use crate::params::{NamedVar, Parameters};
 
 /// Shape and initialization of the SDF network; every field is a config key.
@@ -94,6 +94,11 @@ pub struct SdfNetwork {
 }
 
 impl SdfNetwork {
+    /// Fused kernels (`true`) or generic candle ops for the network's MLPs ([`crate::Mlp::set_fused`]).
+    pub fn set_fused(&self, on: bool) {
+        self.mlp.set_fused(on);
+    }
+
     /// Builds the network with parameters `<prefix>.lin<l>.{v,g,b}` initialized from `seed`.
     pub fn new(
         prefix: &str,
@@ -158,8 +163,7 @@ impl SdfNetwork {
     pub fn forward_with_gradient(&self, x: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
         check_rows("SDF input", x, None, 3)?;
         let (enc, d_enc) = self.encoding.forward_with_derivative(x)?;
-        let (out, tape) = self.mlp.forward_with_tape(&enc)?;
-        let g_enc = self.mlp.input_vjp(&tape, OutputCotangent::Unit(0))?;
+        let (out, g_enc) = self.mlp.forward_with_input_grad(&enc, 0)?;
         let grad = self.encoding.vjp(&d_enc, &g_enc)?;
         let (sdf, feature) = self.split(&out)?;
         Ok((sdf, feature, grad))

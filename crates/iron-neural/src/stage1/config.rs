@@ -40,6 +40,9 @@ pub struct Stage1Config {
     pub train: TrainConfig,
     /// Logging, checkpoints, validation and mesh extraction.
     pub output: OutputConfig,
+    /// How the networks are evaluated (`nn.fused`; absent in configs written before it: on).
+    #[serde(default)]
+    pub nn: crate::mlp::NnConfig,
 }
 
 /// Optimization settings of stage 1.

@@ -22,6 +22,13 @@ pub struct Stage1Model {
 }
 
 impl Stage1Model {
+    /// Fused kernels (`true`) or generic candle ops for every MLP (config key `nn.fused`).
+    pub fn set_fused(&self, on: bool) {
+        self.sdf.set_fused(on);
+        self.radiance.set_fused(on);
+        self.background.set_fused(on);
+    }
+
     /// Builds every network of `cfg`, initialized from `cfg.seed` (each parameter draws from its
     /// own named stream, so the networks do not depend on each other's construction).
     pub fn new(cfg: &Stage1Config, dtype: DType, device: &Device) -> Result<Self> {

@@ -146,6 +146,7 @@ impl Stage1Trainer {
         config.validate()?;
         let device = Device::Cpu;
         let model = Stage1Model::new(&config, DTYPE, &device).context("building the networks")?;
+        model.set_fused(config.nn.fused);
         let renderer = NeusRenderer::new(config.renderer.clone())?;
         let adam = Adam::single(model.named_pairs(), config.train.lr, config.train.adam)?;
         let views = dataset.train.views;

@@ -46,6 +46,9 @@ pub struct Stage2Config {
     pub train: Stage2TrainConfig,
     /// Logging, checkpoints, validation and mesh extraction.
     pub output: Stage2OutputConfig,
+    /// How the networks are evaluated (`nn.fused`; absent in configs written before it: on).
+    #[serde(default)]
+    pub nn: crate::mlp::NnConfig,
 }
 
 /// The light's initialization.

@@ -58,6 +58,14 @@ pub struct SurfaceShading {
 }
 
 impl Stage2Model {
+    /// Fused kernels (`true`) or generic candle ops for every MLP (config key `nn.fused`).
+    pub fn set_fused(&self, on: bool) {
+        self.sdf.set_fused(on);
+        self.diffuse.set_fused(on);
+        self.specular.set_fused(on);
+        self.roughness.set_fused(on);
+    }
+
     /// Builds the networks: the SDF and diffuse albedo with stage 1's shapes `sdf_cfg` and
     /// `diffuse_cfg` (initialized from `cfg.seed`, to be overwritten by
     /// [`Self::load_stage1`]), the material heads of `cfg` with their `feature_size` set to the

@@ -193,6 +193,7 @@ impl Stage2Trainer {
             &device,
         )
         .context("building the stage-2 networks")?;
+        model.set_fused(config.nn.fused);
         let brdf = TensorRoughPlastic::iron(DTYPE, &device)?;
         let adam = Adam::new(model.param_groups(&config), config.train.adam)?;
         let sampler = PatchSampler::for_views(&views, config.train.patch_size, config.seed)
@@ -974,6 +975,7 @@ pub fn load_run(run_dir: &Path) -> Result<LoadedRun> {
         DTYPE,
         &Device::Cpu,
     )?;
+    model.set_fused(config.nn.fused);
     ck.restore_model(&model.named_pairs())
         .with_context(|| format!("loading {}", path.display()))?;
     Ok(LoadedRun {

@@ -28,6 +28,71 @@ pub enum BenchCommand {
     /// Seconds per stage-2 training iteration, the fraction of patch pixels that hit the
     /// object, and peak memory.
     Stage2(BenchStage2Args),
+    /// GFLOP/s of the SDF network's forward, normals (∇ₓS sweep) and backward, fused and
+    /// unfused, next to the measured single-precision matmul peak.
+    Mlp(BenchMlpArgs),
+}
+
+/// Arguments of `iron bench mlp`.
+#[derive(clap::Args, Clone, Debug)]
+pub struct BenchMlpArgs {
+    /// Network shapes: the SDF network of the stage-1 preset `cpu`, `paper` or a TOML file.
+    #[arg(long, default_value = "paper")]
+    pub preset: String,
+    /// Points per evaluation.
+    #[arg(long, default_value_t = 65536)]
+    pub points: usize,
+    /// Repetitions (the best is reported).
+    #[arg(long, default_value_t = 3)]
+    pub reps: usize,
+    /// Skip the unfused (generic candle ops) timings.
+    #[arg(long)]
+    pub fused_only: bool,
+    /// Print one JSON object instead of text.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Timings of one path in `iron bench mlp`.
+#[derive(Debug, Serialize)]
+pub struct MlpPathBench {
+    /// Seconds of y = MLP(x).
+    pub forward_s: f64,
+    /// Seconds of y and ∇ₓS (forward + sweep).
+    pub normals_s: f64,
+    /// Seconds of the backward of a loss on y and ∇ₓS (every parameter and input gradient,
+    /// second-order terms included).
+    pub backward_s: f64,
+    /// GFLOP/s of the forward (2 · Σ in·out per point).
+    pub forward_gflops: f64,
+    /// GFLOP/s of forward + sweep.
+    pub normals_gflops: f64,
+    /// GFLOP/s of the backward, counting the algorithm's FLOPs without recomputation (4 · the
+    /// forward + sweep FLOPs: two products per product of the forward and of the sweep).
+    pub backward_gflops: f64,
+    /// Algorithmic FLOPs of normals + backward over their total time (a training step of the
+    /// network) as GFLOP/s.
+    pub step_gflops: f64,
+}
+
+/// The result of `iron bench mlp --json`.
+#[derive(Debug, Serialize)]
+pub struct MlpBench {
+    /// Preset whose SDF network was timed.
+    pub preset: String,
+    /// Points per evaluation.
+    pub points: usize,
+    /// Layer shapes `(in, out)`.
+    pub layers: Vec<(usize, usize)>,
+    /// Measured single-precision matmul peak: one 2048³ product per thread through the same
+    /// `gemm` kernel, all threads at once.
+    pub sgemm_peak_gflops: f64,
+    /// The fused kernels.
+    pub fused: MlpPathBench,
+    /// Generic candle ops (absent with `--fused-only`).
+    pub unfused: Option<MlpPathBench>,
+    /// Threads of the compute pool.
+    pub threads: usize,
 }
 
 /// Arguments of `iron bench stage2`.
@@ -53,6 +118,9 @@ pub struct BenchStage2Args {
     /// radius 0.5).
     #[arg(long)]
     pub run: Option<PathBuf>,
+    /// Time only the path the config chooses (`nn.fused`), not both.
+    #[arg(long)]
+    pub no_compare: bool,
     /// Print one JSON object instead of text.
     #[arg(long)]
     pub json: bool,
@@ -81,6 +149,10 @@ pub struct Stage2Bench {
     pub peak_rss_mb: f64,
     /// Threads of the compute pool.
     pub threads: usize,
+    /// Whether the MLPs ran through the fused kernels (`nn.fused`).
+    pub fused: bool,
+    /// The same benchmark with the other path (`nn.fused` flipped), unless `--no-compare`.
+    pub other_path: Option<Box<Stage2Bench>>,
 }
 
 /// Arguments of `iron bench stage1`.
@@ -102,6 +174,9 @@ pub struct BenchStage1Args {
     /// the cost of an iteration does not depend on the image size).
     #[arg(long)]
     pub data: Option<PathBuf>,
+    /// Time only the path the config chooses (`nn.fused`), not both.
+    #[arg(long)]
+    pub no_compare: bool,
     /// Print one JSON object instead of text.
     #[arg(long)]
     pub json: bool,
@@ -130,6 +205,10 @@ pub struct Stage1Bench {
     pub samples_per_ray: usize,
     /// Threads of the compute pool.
     pub threads: usize,
+    /// Whether the MLPs ran through the fused kernels (`nn.fused`).
+    pub fused: bool,
+    /// The same benchmark with the other path (`nn.fused` flipped), unless `--no-compare`.
+    pub other_path: Option<Box<Stage1Bench>>,
 }
 
 /// Peak resident set size of this process in MiB (`VmHWM` of /proc/self/status; 0 where that
@@ -163,6 +242,7 @@ pub fn run(a: &BenchArgs) -> Result<()> {
     match &a.what {
         BenchCommand::Stage1(b) => bench_stage1(b),
         BenchCommand::Stage2(b) => bench_stage2(b),
+        BenchCommand::Mlp(b) => bench_mlp(b),
     }
 }
 
@@ -200,6 +280,39 @@ fn bench_stage1(a: &BenchStage1Args) -> Result<()> {
     };
     let dataset = IronDataset::load(&data)
         .with_context(|| format!("loading the dataset {}", data.display()))?;
+    let mut report = time_stage1(a, config.clone(), dataset.clone())?;
+    if !a.no_compare {
+        let mut other = config;
+        other.nn.fused = !other.nn.fused;
+        report.other_path = Some(Box::new(time_stage1(a, other, dataset)?));
+    }
+    if a.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        for r in std::iter::once(&report).chain(report.other_path.as_deref()) {
+            println!(
+                "stage 1 ({} preset, {} rays x {} samples, {} threads, {}): {:.3} s/iteration (median of {}, min {:.3}), peak RSS {:.0} MiB",
+                r.preset,
+                r.rays_per_batch,
+                r.samples_per_ray,
+                r.threads,
+                if r.fused { "fused" } else { "unfused" },
+                r.seconds_per_iter_median,
+                r.seconds_per_iter.len(),
+                r.seconds_per_iter_min,
+                r.peak_rss_mb
+            );
+        }
+    }
+    Ok(())
+}
+
+fn time_stage1(
+    a: &BenchStage1Args,
+    config: Stage1Config,
+    dataset: IronDataset,
+) -> Result<Stage1Bench> {
+    let fused = config.nn.fused;
     let rays = config.train.rays_per_batch;
     let samples = config.renderer.n_inside() + config.renderer.n_outside;
     let mut trainer = Stage1Trainer::new(config, dataset)?;
@@ -217,7 +330,8 @@ fn bench_stage1(a: &BenchStage1Args) -> Result<()> {
         }
         if !a.json {
             eprintln!(
-                "iteration {}: {:.3} s (sampling {:.3}, forward {:.3}, backward {:.3}, Adam {:.3})",
+                "{} iteration {}: {:.3} s (sampling {:.3}, forward {:.3}, backward {:.3}, Adam {:.3})",
+                if fused { "fused" } else { "unfused" },
                 k + 1,
                 times[k],
                 s.phases[0],
@@ -227,7 +341,7 @@ fn bench_stage1(a: &BenchStage1Args) -> Result<()> {
             );
         }
     }
-    let report = Stage1Bench {
+    Ok(Stage1Bench {
         preset: a.preset.clone(),
         seconds_per_iter_median: median(&times),
         seconds_per_iter_min: times.iter().copied().fold(f64::INFINITY, f64::min),
@@ -243,23 +357,9 @@ fn bench_stage1(a: &BenchStage1Args) -> Result<()> {
         rays_per_batch: rays,
         samples_per_ray: samples,
         threads: rayon::current_num_threads(),
-    };
-    if a.json {
-        println!("{}", serde_json::to_string(&report)?);
-    } else {
-        println!(
-            "stage 1 ({} preset, {} rays x {} samples, {} threads): {:.3} s/iteration (median of {}, min {:.3}), peak RSS {:.0} MiB",
-            report.preset,
-            report.rays_per_batch,
-            report.samples_per_ray,
-            report.threads,
-            report.seconds_per_iter_median,
-            report.seconds_per_iter.len(),
-            report.seconds_per_iter_min,
-            report.peak_rss_mb
-        );
-    }
-    Ok(())
+        fused,
+        other_path: None,
+    })
 }
 
 fn bench_stage2(a: &BenchStage2Args) -> Result<()> {
@@ -299,6 +399,40 @@ fn bench_stage2(a: &BenchStage2Args) -> Result<()> {
     };
     let dataset = IronDataset::load(&data)
         .with_context(|| format!("loading the dataset {}", data.display()))?;
+    let mut report = time_stage2(a, config.clone(), stage1.clone(), dataset.clone())?;
+    if !a.no_compare {
+        let mut other = config;
+        other.nn.fused = !other.nn.fused;
+        report.other_path = Some(Box::new(time_stage2(a, other, stage1, dataset)?));
+    }
+    if a.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        for r in std::iter::once(&report).chain(report.other_path.as_deref()) {
+            println!(
+                "stage 2 ({} preset, {p}x{p} patches, {} threads, {}): {:.3} s/iteration (median of {}, mean {:.3}), {:.0}% of patch pixels hit the object, peak RSS {:.0} MiB",
+                r.preset,
+                r.threads,
+                if r.fused { "fused" } else { "unfused" },
+                r.seconds_per_iter_median,
+                r.seconds_per_iter.len(),
+                r.seconds_per_iter_mean,
+                100.0 * r.hit_fraction_mean,
+                r.peak_rss_mb,
+                p = r.patch_size,
+            );
+        }
+    }
+    Ok(())
+}
+
+fn time_stage2(
+    a: &BenchStage2Args,
+    config: Stage2Config,
+    stage1: Stage1Config,
+    dataset: IronDataset,
+) -> Result<Stage2Bench> {
+    let fused = config.nn.fused;
     let patch = config.train.patch_size;
     let mut trainer = Stage2Trainer::new(config, stage1, dataset)?;
     if let Some(run) = &a.run {
@@ -320,7 +454,8 @@ fn bench_stage2(a: &BenchStage2Args) -> Result<()> {
         }
         if !a.json {
             eprintln!(
-                "iteration {}: {:.3} s, {:.0}% of the patch hits, {} edge pixels (intersection+edges {:.3}, forward {:.3}, backward {:.3}, Adam {:.3})",
+                "{} iteration {}: {:.3} s, {:.0}% of the patch hits, {} edge pixels (intersection+edges {:.3}, forward {:.3}, backward {:.3}, Adam {:.3})",
+                if fused { "fused" } else { "unfused" },
                 k + 1,
                 times[k],
                 100.0 * s.hit_fraction,
@@ -332,7 +467,7 @@ fn bench_stage2(a: &BenchStage2Args) -> Result<()> {
             );
         }
     }
-    let report = Stage2Bench {
+    Ok(Stage2Bench {
         preset: a.preset.clone(),
         seconds_per_iter_median: median(&times),
         seconds_per_iter_mean: times.iter().sum::<f64>() / times.len() as f64,
@@ -348,21 +483,136 @@ fn bench_stage2(a: &BenchStage2Args) -> Result<()> {
         patch_size: patch,
         peak_rss_mb: peak_rss_mb(),
         threads: rayon::current_num_threads(),
+        fused,
+        other_path: None,
+    })
+}
+
+/// Best wall time of `reps` runs of `f`.
+fn best_of(reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
+    let mut best = f64::INFINITY;
+    for _ in 0..reps.max(1) {
+        let t = Instant::now();
+        f()?;
+        best = best.min(t.elapsed().as_secs_f64());
+    }
+    Ok(best)
+}
+
+fn time_mlp_path(
+    mlp: &iron_neural::Mlp,
+    x: &candle_core::Tensor,
+    cy: &candle_core::Tensor,
+    cg: &candle_core::Tensor,
+    reps: usize,
+    flops: (f64, f64),
+) -> Result<MlpPathBench> {
+    let forward_s = best_of(reps, || {
+        std::hint::black_box(mlp.forward(x)?);
+        Ok(())
+    })?;
+    let normals_s = best_of(reps, || {
+        std::hint::black_box(mlp.forward_with_input_grad(x, 0)?);
+        Ok(())
+    })?;
+    let mut backward_s = f64::INFINITY;
+    for _ in 0..reps.max(1) {
+        let (y, g) = mlp.forward_with_input_grad(x, 0)?;
+        let loss = ((&y * cy)?.sum_all()? + (&g * cg)?.sum_all()?)?;
+        let t = Instant::now();
+        std::hint::black_box(loss.backward()?);
+        backward_s = backward_s.min(t.elapsed().as_secs_f64());
+    }
+    let (fwd, sweep) = flops;
+    let normals = fwd + sweep;
+    let backward = 2.0 * normals;
+    Ok(MlpPathBench {
+        forward_s,
+        normals_s,
+        backward_s,
+        forward_gflops: fwd / forward_s / 1e9,
+        normals_gflops: normals / normals_s / 1e9,
+        backward_gflops: backward / backward_s / 1e9,
+        step_gflops: (normals + backward) / (normals_s + backward_s) / 1e9,
+    })
+}
+
+fn bench_mlp(a: &BenchMlpArgs) -> Result<()> {
+    use candle_core::{DType, Device};
+    use iron_neural::params::HostRng;
+    if a.points == 0 {
+        bail!("--points must be at least 1");
+    }
+    let config = Stage1Config::resolve(Stage1Config::preset(&a.preset)?, &[] as &[&str])?;
+    let cfg = config.sdf.mlp_config();
+    let dev = Device::Cpu;
+    let mlp = iron_neural::Mlp::new(
+        "sdf",
+        &cfg,
+        iron_neural::MlpInit::Geometric {
+            radius: 0.5,
+            xyz_dims: 3,
+        },
+        0,
+        DType::F32,
+        &dev,
+    )?;
+    let n = a.points;
+    let x =
+        HostRng::for_param(1, "x").uniform_tensor(&[n, cfg.d_in], -1.0, 1.0, DType::F32, &dev)?;
+    let cy =
+        HostRng::for_param(2, "cy").normal_tensor(&[n, cfg.d_out], 0.0, 1.0, DType::F32, &dev)?;
+    let cg =
+        HostRng::for_param(3, "cg").normal_tensor(&[n, cfg.d_in], 0.0, 1.0, DType::F32, &dev)?;
+    let layers = cfg.layer_dims();
+    let macs: f64 = layers.iter().map(|&(i, o)| (i * o) as f64).sum();
+    let last = layers.last().map_or(0.0, |&(i, o)| (i * o) as f64);
+    // Forward: 2 · Σ in·out per point; sweep: the same without the output layer.
+    let flops = (2.0 * macs * n as f64, 2.0 * (macs - last) * n as f64);
+    let sgemm_peak_gflops = iron_neural::fused::sgemm_gflops(2048, 3);
+    mlp.set_fused(true);
+    let fused = time_mlp_path(&mlp, &x, &cy, &cg, a.reps, flops)?;
+    let unfused = if a.fused_only {
+        None
+    } else {
+        mlp.set_fused(false);
+        Some(time_mlp_path(&mlp, &x, &cy, &cg, a.reps, flops)?)
+    };
+    let report = MlpBench {
+        preset: a.preset.clone(),
+        points: n,
+        layers,
+        sgemm_peak_gflops,
+        fused,
+        unfused,
+        threads: rayon::current_num_threads(),
     };
     if a.json {
         println!("{}", serde_json::to_string(&report)?);
     } else {
         println!(
-            "stage 2 ({} preset, {p}x{p} patches, {} threads): {:.3} s/iteration (median of {}, mean {:.3}), {:.0}% of patch pixels hit the object, peak RSS {:.0} MiB",
+            "SDF network of `{}` ({} layers, {} points, {} threads); sgemm peak {:.1} GFLOP/s",
             report.preset,
+            report.layers.len(),
+            n,
             report.threads,
-            report.seconds_per_iter_median,
-            report.seconds_per_iter.len(),
-            report.seconds_per_iter_mean,
-            100.0 * report.hit_fraction_mean,
-            report.peak_rss_mb,
-            p = report.patch_size,
+            report.sgemm_peak_gflops
         );
+        for (name, p) in std::iter::once(("fused", &report.fused))
+            .chain(report.unfused.as_ref().map(|u| ("unfused", u)))
+        {
+            println!(
+                "{name:>8}: forward {:.3} s ({:.1} GFLOP/s), normals {:.3} s ({:.1}), backward {:.3} s ({:.1}); normals + backward {:.1} GFLOP/s = {:.0}% of peak",
+                p.forward_s,
+                p.forward_gflops,
+                p.normals_s,
+                p.normals_gflops,
+                p.backward_s,
+                p.backward_gflops,
+                p.step_gflops,
+                100.0 * p.step_gflops / report.sgemm_peak_gflops
+            );
+        }
     }
     Ok(())
 }

@@ -1,0 +1,1013 @@
+//! Fused CPU kernels for [`crate::mlp::Mlp`]: one candle custom op evaluates a whole MLP (and,
+//! optionally, the reverse sweep giving ∂y_i/∂x) block by block from one flat parameter buffer,
+//! and its hand-written backward gives the gradients of the parameters and of the input,
+//! including the second-order terms of losses on the sweep's output.
+//!
+//! # What the op computes
+//! [`FusedMlpOp`] is a [`CustomOp2`] of `x` `[N, d_in]` and `p`, the flat buffer of the
+//! *effective* weights and biases (`W_0, b_0, W_1, b_1, …`, each `W_l` `[out, in]` row-major; the
+//! weight-norm reparametrization stays outside, as ordinary candle ops, so its gradient is
+//! candle's). In [`FusedMode::Forward`] it returns y `[N, d_out]`; in
+//! [`FusedMode::WithInputGrad`]`(i)` it returns `[y | ∂y_i/∂x]`, `[N, d_out + d_in]`.
+//!
+//! Forward, for a block of points: a_0 = x; z_l = a_l W_lᵀ + b_l; h_{l+1} = φ(z_l) (l < H), with
+//! a_{l+1} = h_{l+1} or the skip concatenation; y = z_H. The sweep (module docs of
+//! [`crate::mlp`]): q_H = e_i W_H; r_{l} = the h-part of q_l (scaled at a skip);
+//! u_{l-1} = r_l ⊙ φ'(z_{l-1}); q_{l-1} = u_{l-1} W_{l-1}; ∂y_i/∂x = q_0 + the skip x-parts.
+//!
+//! Backward, given ȳ and ḡ (the cotangent of the sweep's output): an upward adjoint sweep
+//! (q̄_0 = ḡ; W̄_l += u_lᵀ q̄_l; ū_l = q̄_l W_lᵀ; r̄_{l+1} = ū_l ⊙ φ'(z_l); the adjoint of φ'(z_l),
+//! ū_l ⊙ r_{l+1}, becomes a cotangent ū_l ⊙ r_{l+1} ⊙ φ''(z_l) on z_l), then the ordinary
+//! backward of the forward network with those cotangents added layer by layer
+//! (W̄_l += z̄_lᵀ a_l, b̄_l += Σ z̄_l, ā_l = z̄_l W_l, z̄_{l-1} = h̄_l ⊙ φ'(z_{l-1}) + injected).
+//! The backward recomputes the forward and the sweep per block instead of storing them, so the op
+//! keeps no state and its memory is a few MiB per thread.
+//!
+//! # Numerics and determinism
+//! Matrix products go through the `gemm` crate (the kernel candle's CPU matmul uses, with runtime
+//! SIMD dispatch). In f32 the softplus and logistic functions use a vectorizable exp (Cephes'
+//! degree-6 polynomial with Cody–Waite reduction, ≤ 2 ulp on the range used) and log1p on (0, 1]
+//! by the atanh series to w¹⁵ (w = t/(2+t) ≤ 1/3, truncation ≤ 3e-9 relative); both are within a
+//! few ulp of libm. f64 uses the standard library. Points are split into blocks of
+//! [`BLOCK`] rows, and for the backward into at most [`MAX_CHUNKS`] chunks whose count depends
+//! only on N; each chunk accumulates its own parameter gradient and the chunks are summed in chunk
+//! order, so results do not depend on the number of threads.
+
+use candle_core::{CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+use crate::mlp::{Activation, MlpConfig, SkipStyle};
+
+/// Rows (points) per block: the unit of work held in cache (about 4 MiB of workspace for the
+/// paper's 8 x 256 network).
+pub const BLOCK: usize = 128;
+/// The backward's parameter gradients are accumulated in at most this many chunks.
+pub const MAX_CHUNKS: usize = 32;
+/// The smallest chunk of the backward, in points.
+pub const MIN_CHUNK: usize = 512;
+
+/// How a skip layer's input is laid out.
+#[derive(Clone, Debug)]
+struct SkipPlan {
+    /// Column of the MLP input inside the concatenation.
+    x_off: usize,
+    /// Column of the previous activations.
+    h_off: usize,
+    /// Scale of the whole concatenation.
+    scale: f64,
+}
+
+#[derive(Clone, Debug)]
+struct LayerPlan {
+    inp: usize,
+    out: usize,
+    w_off: usize,
+    b_off: usize,
+    /// Set when the input of this layer is a skip concatenation.
+    skip: Option<SkipPlan>,
+}
+
+/// The layout of an MLP for the fused kernels: layer widths, skips and parameter offsets.
+#[derive(Clone, Debug)]
+pub struct FusedPlan {
+    d_in: usize,
+    d_out: usize,
+    layers: Vec<LayerPlan>,
+    activation: Activation,
+    param_len: usize,
+}
+
+impl FusedPlan {
+    /// The plan of an MLP of shape `cfg`.
+    pub fn new(cfg: &MlpConfig) -> Self {
+        let dims = cfg.layer_dims();
+        let mut layers = Vec::with_capacity(dims.len());
+        let mut off = 0;
+        for (l, &(inp, out)) in dims.iter().enumerate() {
+            let skip = (l > 0 && cfg.skips.contains(&l)).then(|| {
+                let hw = inp - cfg.d_in;
+                let (x_off, h_off, scale) = match cfg.skip_style {
+                    SkipStyle::Idr | SkipStyle::IdrWide => (hw, 0, std::f64::consts::FRAC_1_SQRT_2),
+                    SkipStyle::Nerf => (0, cfg.d_in, 1.0),
+                };
+                SkipPlan {
+                    x_off,
+                    h_off,
+                    scale,
+                }
+            });
+            layers.push(LayerPlan {
+                inp,
+                out,
+                w_off: off,
+                b_off: off + inp * out,
+                skip,
+            });
+            off += inp * out + out;
+        }
+        Self {
+            d_in: cfg.d_in,
+            d_out: cfg.d_out,
+            layers,
+            activation: cfg.activation,
+            param_len: off,
+        }
+    }
+
+    /// Length of the flat parameter buffer.
+    pub fn param_len(&self) -> usize {
+        self.param_len
+    }
+
+    fn hidden(&self) -> usize {
+        self.layers.len() - 1
+    }
+
+    fn max_width(&self) -> usize {
+        self.layers
+            .iter()
+            .map(|l| l.inp.max(l.out))
+            .max()
+            .unwrap_or(1)
+    }
+
+    /// Width of the h-part of layer `l`'s input (l ≥ 1).
+    fn h_width(&self, l: usize) -> usize {
+        self.layers[l - 1].out
+    }
+
+    fn h_off(&self, l: usize) -> usize {
+        self.layers[l].skip.as_ref().map_or(0, |s| s.h_off)
+    }
+
+    fn skip_scale(&self, l: usize) -> f64 {
+        self.layers[l].skip.as_ref().map_or(1.0, |s| s.scale)
+    }
+}
+
+/// What the op returns.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FusedMode {
+    /// y `[N, d_out]`.
+    Forward,
+    /// `[y | ∂y_i/∂x]`, `[N, d_out + d_in]`.
+    WithInputGrad(usize),
+}
+
+/// The fused MLP op (module docs).
+#[derive(Clone, Debug)]
+pub struct FusedMlpOp {
+    plan: std::sync::Arc<FusedPlan>,
+    mode: FusedMode,
+}
+
+impl FusedMlpOp {
+    /// The op for `plan` in `mode`.
+    pub fn new(plan: std::sync::Arc<FusedPlan>, mode: FusedMode) -> Result<Self> {
+        if let FusedMode::WithInputGrad(i) = mode
+            && i >= plan.d_out
+        {
+            candle_core::bail!("fused MLP: output index {i} out of range");
+        }
+        Ok(Self { plan, mode })
+    }
+
+    fn out_cols(&self) -> usize {
+        match self.mode {
+            FusedMode::Forward => self.plan.d_out,
+            FusedMode::WithInputGrad(_) => self.plan.d_out + self.plan.d_in,
+        }
+    }
+
+    fn unit(&self) -> Option<usize> {
+        match self.mode {
+            FusedMode::Forward => None,
+            FusedMode::WithInputGrad(i) => Some(i),
+        }
+    }
+
+    fn check(&self, x_len: usize, p_len: usize) -> Result<usize> {
+        if p_len != self.plan.param_len {
+            candle_core::bail!(
+                "fused MLP: {p_len} parameters for a network of {}",
+                self.plan.param_len
+            );
+        }
+        if x_len % self.plan.d_in != 0 {
+            candle_core::bail!("fused MLP: input is not [N, {}]", self.plan.d_in);
+        }
+        Ok(x_len / self.plan.d_in)
+    }
+
+    /// Evaluates the op on host slices (the kernel behind `cpu_fwd`).
+    pub fn forward_host<T: Real>(&self, x: &[T], p: &[T]) -> Result<Vec<T>> {
+        let n = self.check(x.len(), p.len())?;
+        let plan = &*self.plan;
+        let oc = self.out_cols();
+        let mut out = vec![T::ZERO; n * oc];
+        let unit = self.unit();
+        out.par_chunks_mut(BLOCK * oc)
+            .zip(x.par_chunks(BLOCK * plan.d_in))
+            .for_each_init(
+                || Workspace::new(plan, unit.is_some(), false),
+                |ws, (o, xb)| {
+                    let rows = xb.len() / plan.d_in;
+                    ws.forward(plan, p, xb, rows, unit);
+                    let ylen = plan.d_out;
+                    for r in 0..rows {
+                        o[r * oc..r * oc + ylen].copy_from_slice(&ws.y[r * ylen..(r + 1) * ylen]);
+                        if unit.is_some() {
+                            let d = plan.d_in;
+                            o[r * oc + ylen..(r + 1) * oc]
+                                .copy_from_slice(&ws.gx[r * d..(r + 1) * d]);
+                        }
+                    }
+                },
+            );
+        Ok(out)
+    }
+
+    /// The backward on host slices: (x̄ `[N, d_in]`, p̄) for the output cotangent `grad`
+    /// (`[N, out_cols]`).
+    pub fn backward_host<T: Real>(&self, x: &[T], p: &[T], grad: &[T]) -> Result<(Vec<T>, Vec<T>)> {
+        let n = self.check(x.len(), p.len())?;
+        let plan = &*self.plan;
+        let oc = self.out_cols();
+        if grad.len() != n * oc {
+            candle_core::bail!("fused MLP: output cotangent of the wrong size");
+        }
+        let unit = self.unit();
+        let d_in = plan.d_in;
+        let mut xbar = vec![T::ZERO; n * d_in];
+        if n == 0 {
+            return Ok((xbar, vec![T::ZERO; plan.param_len]));
+        }
+        // Chunks: their count depends only on n, so the reduction order is fixed.
+        let n_chunks = n.div_ceil(MIN_CHUNK).clamp(1, MAX_CHUNKS);
+        let chunk = n.div_ceil(n_chunks).div_ceil(BLOCK) * BLOCK;
+        let grads: Vec<Vec<T>> = xbar
+            .par_chunks_mut(chunk * d_in)
+            .enumerate()
+            .map(|(c, xb_out)| {
+                let start = c * chunk;
+                let rows_c = xb_out.len() / d_in;
+                let mut ws = Workspace::new(plan, unit.is_some(), true);
+                let mut pg = vec![T::ZERO; plan.param_len];
+                let mut r0 = 0;
+                while r0 < rows_c {
+                    let rows = BLOCK.min(rows_c - r0);
+                    let g0 = start + r0;
+                    let xb = &x[g0 * d_in..(g0 + rows) * d_in];
+                    let gb = &grad[g0 * oc..(g0 + rows) * oc];
+                    ws.forward(plan, p, xb, rows, unit);
+                    ws.backward(plan, p, gb, oc, rows, unit, &mut pg);
+                    xb_out[r0 * d_in..(r0 + rows) * d_in].copy_from_slice(&ws.xbar[..rows * d_in]);
+                    r0 += rows;
+                }
+                pg
+            })
+            .collect();
+        let mut pbar = vec![T::ZERO; plan.param_len];
+        pbar.par_chunks_mut(4096).enumerate().for_each(|(k, dst)| {
+            let o = k * 4096;
+            let len = dst.len();
+            for g in &grads {
+                for (d, s) in dst.iter_mut().zip(&g[o..o + len]) {
+                    *d += *s;
+                }
+            }
+        });
+        Ok((xbar, pbar))
+    }
+}
+
+fn host_slice<'a, T: candle_core::WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
+    let v = s.as_slice::<T>()?;
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&v[a..b]),
+        None => candle_core::bail!("fused MLP: inputs must be contiguous"),
+    }
+}
+
+impl CustomOp2 for FusedMlpOp {
+    fn name(&self) -> &'static str {
+        "fused-mlp"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let oc = self.out_cols();
+        match (s1, s2) {
+            (CpuStorage::F32(_), CpuStorage::F32(_)) => {
+                let y = self.forward_host::<f32>(host_slice(s1, l1)?, host_slice(s2, l2)?)?;
+                let n = y.len() / oc;
+                Ok((CpuStorage::F32(y), Shape::from((n, oc))))
+            }
+            (CpuStorage::F64(_), CpuStorage::F64(_)) => {
+                let y = self.forward_host::<f64>(host_slice(s1, l1)?, host_slice(s2, l2)?)?;
+                let n = y.len() / oc;
+                Ok((CpuStorage::F64(y), Shape::from((n, oc))))
+            }
+            _ => candle_core::bail!("fused MLP: f32 or f64 inputs of one dtype"),
+        }
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        p: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let dev = x.device();
+        let x_dims = x.dims().to_vec();
+        let p_len = p.elem_count();
+        match x.dtype() {
+            DType::F32 => {
+                let (xb, pb) = self.backward_host::<f32>(
+                    &x.flatten_all()?.to_vec1::<f32>()?,
+                    &p.flatten_all()?.to_vec1::<f32>()?,
+                    &grad.flatten_all()?.to_vec1::<f32>()?,
+                )?;
+                Ok((
+                    Some(Tensor::from_vec(xb, x_dims, dev)?),
+                    Some(Tensor::from_vec(pb, p_len, dev)?.reshape(p.shape())?),
+                ))
+            }
+            DType::F64 => {
+                let (xb, pb) = self.backward_host::<f64>(
+                    &x.flatten_all()?.to_vec1::<f64>()?,
+                    &p.flatten_all()?.to_vec1::<f64>()?,
+                    &grad.flatten_all()?.to_vec1::<f64>()?,
+                )?;
+                Ok((
+                    Some(Tensor::from_vec(xb, x_dims, dev)?),
+                    Some(Tensor::from_vec(pb, p_len, dev)?.reshape(p.shape())?),
+                ))
+            }
+            dt => candle_core::bail!("fused MLP: unsupported dtype {dt:?}"),
+        }
+    }
+}
+
+/// Per-block buffers (row-major, `rows` × width packed).
+struct Workspace<T> {
+    /// Input of every layer.
+    a: Vec<Vec<T>>,
+    /// φ'(z_l) of every hidden layer.
+    d: Vec<Vec<T>>,
+    /// Sweep: q_l (input-side gradient of every layer) and u_l (pre-activation side).
+    q: Vec<Vec<T>>,
+    u: Vec<Vec<T>>,
+    /// Output of the block and the sweep's result.
+    y: Vec<T>,
+    gx: Vec<T>,
+    /// Scratch (pre-activations).
+    z: Vec<T>,
+    // Backward.
+    dinj: Vec<Vec<T>>,
+    qbar: Vec<T>,
+    qbar_next: Vec<T>,
+    ubar: Vec<T>,
+    zbar: Vec<T>,
+    zbar_next: Vec<T>,
+    abar: Vec<T>,
+    xbar: Vec<T>,
+}
+
+impl<T: Real> Workspace<T> {
+    fn new(plan: &FusedPlan, sweep: bool, backward: bool) -> Self {
+        let b = BLOCK;
+        let h = plan.hidden();
+        let mw = plan.max_width();
+        let per_layer = |f: &dyn Fn(&LayerPlan) -> usize, count: usize, on: bool| -> Vec<Vec<T>> {
+            if on {
+                plan.layers[..count]
+                    .iter()
+                    .map(|l| vec![T::ZERO; b * f(l)])
+                    .collect()
+            } else {
+                Vec::new()
+            }
+        };
+        let bw = |on: bool| {
+            if on {
+                vec![T::ZERO; b * mw]
+            } else {
+                Vec::new()
+            }
+        };
+        Self {
+            a: per_layer(&|l| l.inp, h + 1, true),
+            d: per_layer(&|l| l.out, h, true),
+            q: per_layer(&|l| l.inp, h + 1, sweep),
+            u: per_layer(&|l| l.out, h, sweep),
+            y: vec![T::ZERO; b * plan.d_out],
+            gx: vec![T::ZERO; b * plan.d_in],
+            z: vec![T::ZERO; b * mw],
+            dinj: per_layer(&|l| l.out, h, backward && sweep),
+            qbar: bw(backward && sweep),
+            qbar_next: bw(backward && sweep),
+            ubar: bw(backward && sweep),
+            zbar: bw(backward),
+            zbar_next: bw(backward),
+            abar: bw(backward),
+            xbar: if backward {
+                vec![T::ZERO; b * plan.d_in]
+            } else {
+                Vec::new()
+            },
+        }
+    }
+
+    /// Forward (and the sweep when `unit` is set) of `rows` points `x`.
+    fn forward(&mut self, plan: &FusedPlan, p: &[T], x: &[T], rows: usize, unit: Option<usize>) {
+        let hc = plan.hidden();
+        let d_in = plan.d_in;
+        self.a[0][..rows * d_in].copy_from_slice(&x[..rows * d_in]);
+        for (l, lp) in plan.layers.iter().enumerate() {
+            let (inp, out) = (lp.inp, lp.out);
+            let w = &p[lp.w_off..lp.w_off + inp * out];
+            let b = &p[lp.b_off..lp.b_off + out];
+            let dst: &mut [T] = if l == hc { &mut self.y } else { &mut self.z };
+            for r in 0..rows {
+                dst[r * out..(r + 1) * out].copy_from_slice(b);
+            }
+            // z = a Wᵀ + b.
+            mm(
+                rows,
+                out,
+                inp,
+                &mut dst[..rows * out],
+                out,
+                true,
+                &self.a[l][..rows * inp],
+                inp,
+                1,
+                w,
+                1,
+                inp,
+            );
+            if l == hc {
+                break;
+            }
+            // h_{l+1} = φ(z_l) into the next layer's input (with the skip concatenation).
+            let next = &plan.layers[l + 1];
+            let s = <T as Real>::from_f64(plan.skip_scale(l + 1));
+            let h_off = plan.h_off(l + 1);
+            let ninp = next.inp;
+            let (a_lo, a_hi) = self.a.split_at_mut(l + 1);
+            let _ = a_lo;
+            let an = &mut a_hi[0];
+            let dl = &mut self.d[l];
+            for r in 0..rows {
+                let zr = &self.z[r * out..(r + 1) * out];
+                let hr = &mut an[r * ninp + h_off..r * ninp + h_off + out];
+                let dr = &mut dl[r * out..(r + 1) * out];
+                T::activation_row(plan.activation, zr, s, hr, dr);
+            }
+            if let Some(sk) = &next.skip {
+                for r in 0..rows {
+                    let xr = &x[r * d_in..(r + 1) * d_in];
+                    let dstx = &mut an[r * ninp + sk.x_off..r * ninp + sk.x_off + d_in];
+                    for (dv, xv) in dstx.iter_mut().zip(xr) {
+                        *dv = s * *xv;
+                    }
+                }
+            }
+        }
+        let Some(i) = unit else { return };
+        // The sweep: q_H = e_i W_H.
+        let lh = &plan.layers[hc];
+        let wrow = &p[lh.w_off + i * lh.inp..lh.w_off + (i + 1) * lh.inp];
+        for r in 0..rows {
+            self.q[hc][r * lh.inp..(r + 1) * lh.inp].copy_from_slice(wrow);
+        }
+        let gx = &mut self.gx[..rows * d_in];
+        gx.iter_mut().for_each(|v| *v = T::ZERO);
+        for l in (1..=hc).rev() {
+            let inp = plan.layers[l].inp;
+            let hw = plan.h_width(l);
+            let h_off = plan.h_off(l);
+            let s = <T as Real>::from_f64(plan.skip_scale(l));
+            let (q_lo, q_hi) = self.q.split_at_mut(l);
+            let ql = &q_hi[0];
+            if let Some(sk) = &plan.layers[l].skip {
+                for r in 0..rows {
+                    let src = &ql[r * inp + sk.x_off..r * inp + sk.x_off + d_in];
+                    for (g, v) in gx[r * d_in..(r + 1) * d_in].iter_mut().zip(src) {
+                        *g += s * *v;
+                    }
+                }
+            }
+            // u_{l-1} = r_l ⊙ φ'(z_{l-1}), r_l = s · (h-part of q_l).
+            let ul = &mut self.u[l - 1];
+            let dl = &self.d[l - 1];
+            for r in 0..rows {
+                let src = &ql[r * inp + h_off..r * inp + h_off + hw];
+                let dr = &dl[r * hw..(r + 1) * hw];
+                for ((uv, qv), dv) in ul[r * hw..(r + 1) * hw].iter_mut().zip(src).zip(dr) {
+                    *uv = s * *qv * *dv;
+                }
+            }
+            // q_{l-1} = u_{l-1} W_{l-1}.
+            let lp = &plan.layers[l - 1];
+            let w = &p[lp.w_off..lp.w_off + lp.inp * lp.out];
+            mm(
+                rows,
+                lp.inp,
+                lp.out,
+                &mut q_lo[l - 1][..rows * lp.inp],
+                lp.inp,
+                false,
+                &ul[..rows * lp.out],
+                lp.out,
+                1,
+                w,
+                lp.inp,
+                1,
+            );
+        }
+        for (g, v) in gx.iter_mut().zip(&self.q[0][..rows * d_in]) {
+            *g += *v;
+        }
+    }
+
+    /// Backward of the block last run by [`Self::forward`]: cotangent `grad` (`rows` × `oc`),
+    /// parameter gradients accumulated into `pg`, x̄ into `self.xbar`.
+    fn backward(
+        &mut self,
+        plan: &FusedPlan,
+        p: &[T],
+        grad: &[T],
+        oc: usize,
+        rows: usize,
+        unit: Option<usize>,
+        pg: &mut [T],
+    ) {
+        let hc = plan.hidden();
+        let d_in = plan.d_in;
+        let d_out = plan.d_out;
+        let xbar = &mut self.xbar[..rows * d_in];
+        xbar.iter_mut().for_each(|v| *v = T::ZERO);
+        if let Some(i) = unit {
+            // Upward adjoint sweep, q̄_0 = ḡ.
+            for r in 0..rows {
+                self.qbar[r * d_in..(r + 1) * d_in]
+                    .copy_from_slice(&grad[r * oc + d_out..(r + 1) * oc]);
+            }
+            for l in 0..hc {
+                let lp = &plan.layers[l];
+                let (inp, out) = (lp.inp, lp.out);
+                let w = &p[lp.w_off..lp.w_off + inp * out];
+                // W̄_l += u_lᵀ q̄_l.
+                mm(
+                    out,
+                    inp,
+                    rows,
+                    &mut pg[lp.w_off..lp.w_off + inp * out],
+                    inp,
+                    true,
+                    &self.u[l][..rows * out],
+                    1,
+                    out,
+                    &self.qbar[..rows * inp],
+                    inp,
+                    1,
+                );
+                // ū_l = q̄_l W_lᵀ.
+                mm(
+                    rows,
+                    out,
+                    inp,
+                    &mut self.ubar[..rows * out],
+                    out,
+                    false,
+                    &self.qbar[..rows * inp],
+                    inp,
+                    1,
+                    w,
+                    1,
+                    inp,
+                );
+                // r_{l+1} = s · h-part of q_{l+1}; r̄ = ū ⊙ φ'(z_l); injected z̄_l = ū ⊙ r ⊙ φ''.
+                let nl = &plan.layers[l + 1];
+                let ninp = nl.inp;
+                let h_off = plan.h_off(l + 1);
+                let s = <T as Real>::from_f64(plan.skip_scale(l + 1));
+                let qn = &self.q[l + 1];
+                let dl = &self.d[l];
+                let inj = &mut self.dinj[l];
+                let act = plan.activation;
+                for r in 0..rows {
+                    let ub = &self.ubar[r * out..(r + 1) * out];
+                    let dr = &dl[r * out..(r + 1) * out];
+                    let qr = &qn[r * ninp + h_off..r * ninp + h_off + out];
+                    let qbn = &mut self.qbar_next[r * ninp + h_off..r * ninp + h_off + out];
+                    let ir = &mut inj[r * out..(r + 1) * out];
+                    for j in 0..out {
+                        let rv = s * qr[j];
+                        qbn[j] = s * ub[j] * dr[j];
+                        ir[j] = ub[j] * rv * T::second_derivative(act, dr[j]);
+                    }
+                }
+                if let Some(sk) = &nl.skip {
+                    for r in 0..rows {
+                        let gr = &grad[r * oc + d_out..(r + 1) * oc];
+                        let dst =
+                            &mut self.qbar_next[r * ninp + sk.x_off..r * ninp + sk.x_off + d_in];
+                        for (dv, gv) in dst.iter_mut().zip(gr) {
+                            *dv = s * *gv;
+                        }
+                    }
+                }
+                std::mem::swap(&mut self.qbar, &mut self.qbar_next);
+            }
+            // W̄_H[i] += Σ_rows q̄_H.
+            let lh = &plan.layers[hc];
+            let dst = &mut pg[lh.w_off + i * lh.inp..lh.w_off + (i + 1) * lh.inp];
+            for r in 0..rows {
+                for (dv, qv) in dst.iter_mut().zip(&self.qbar[r * lh.inp..(r + 1) * lh.inp]) {
+                    *dv += *qv;
+                }
+            }
+        }
+        // Downward: backward of the forward network, z̄_H = ȳ.
+        for r in 0..rows {
+            self.zbar[r * d_out..(r + 1) * d_out].copy_from_slice(&grad[r * oc..r * oc + d_out]);
+        }
+        for l in (0..=hc).rev() {
+            let lp = &plan.layers[l];
+            let (inp, out) = (lp.inp, lp.out);
+            let w = &p[lp.w_off..lp.w_off + inp * out];
+            // W̄_l += z̄_lᵀ a_l; b̄_l += Σ z̄_l.
+            mm(
+                out,
+                inp,
+                rows,
+                &mut pg[lp.w_off..lp.w_off + inp * out],
+                inp,
+                true,
+                &self.zbar[..rows * out],
+                1,
+                out,
+                &self.a[l][..rows * inp],
+                inp,
+                1,
+            );
+            {
+                let bd = &mut pg[lp.b_off..lp.b_off + out];
+                for r in 0..rows {
+                    for (dv, zv) in bd.iter_mut().zip(&self.zbar[r * out..(r + 1) * out]) {
+                        *dv += *zv;
+                    }
+                }
+            }
+            // ā_l = z̄_l W_l.
+            mm(
+                rows,
+                inp,
+                out,
+                &mut self.abar[..rows * inp],
+                inp,
+                false,
+                &self.zbar[..rows * out],
+                out,
+                1,
+                w,
+                inp,
+                1,
+            );
+            if l == 0 {
+                for (xv, av) in xbar.iter_mut().zip(&self.abar[..rows * d_in]) {
+                    *xv += *av;
+                }
+                break;
+            }
+            let s = <T as Real>::from_f64(plan.skip_scale(l));
+            if let Some(sk) = &lp.skip {
+                for r in 0..rows {
+                    let src = &self.abar[r * inp + sk.x_off..r * inp + sk.x_off + d_in];
+                    for (xv, av) in xbar[r * d_in..(r + 1) * d_in].iter_mut().zip(src) {
+                        *xv += s * *av;
+                    }
+                }
+            }
+            // z̄_{l-1} = s · h-part(ā_l) ⊙ φ'(z_{l-1}) + injected.
+            let hw = plan.h_width(l);
+            let h_off = plan.h_off(l);
+            let dl = &self.d[l - 1];
+            let with_inj = unit.is_some();
+            for r in 0..rows {
+                let src = &self.abar[r * inp + h_off..r * inp + h_off + hw];
+                let dr = &dl[r * hw..(r + 1) * hw];
+                let zn = &mut self.zbar_next[r * hw..(r + 1) * hw];
+                if with_inj {
+                    let ir = &self.dinj[l - 1][r * hw..(r + 1) * hw];
+                    for j in 0..hw {
+                        zn[j] = s * src[j] * dr[j] + ir[j];
+                    }
+                } else {
+                    for j in 0..hw {
+                        zn[j] = s * src[j] * dr[j];
+                    }
+                }
+            }
+            std::mem::swap(&mut self.zbar, &mut self.zbar_next);
+        }
+    }
+}
+
+/// dst (`m` × `n`, row stride `dst_rs`) = [dst +] lhs · rhs, with `lhs` (`m` × `k`) and `rhs`
+/// (`k` × `n`) given by their row and column strides.
+#[allow(clippy::too_many_arguments)]
+fn mm<T: Real>(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [T],
+    dst_rs: usize,
+    accumulate: bool,
+    lhs: &[T],
+    lhs_rs: usize,
+    lhs_cs: usize,
+    rhs: &[T],
+    rhs_rs: usize,
+    rhs_cs: usize,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            for r in 0..m {
+                dst[r * dst_rs..r * dst_rs + n]
+                    .iter_mut()
+                    .for_each(|v| *v = T::ZERO);
+            }
+        }
+        return;
+    }
+    assert!(
+        (m - 1) * dst_rs + n <= dst.len(),
+        "fused MLP: dst too small"
+    );
+    assert!(
+        (m - 1) * lhs_rs + (k - 1) * lhs_cs < lhs.len(),
+        "fused MLP: lhs too small"
+    );
+    assert!(
+        (k - 1) * rhs_rs + (n - 1) * rhs_cs < rhs.len(),
+        "fused MLP: rhs too small"
+    );
+    // SAFETY: the asserts above keep every index the product touches inside the slices; dst
+    // does not alias lhs or rhs (distinct borrows).
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            dst_rs as isize,
+            accumulate,
+            lhs.as_ptr(),
+            lhs_cs as isize,
+            lhs_rs as isize,
+            rhs.as_ptr(),
+            rhs_cs as isize,
+            rhs_rs as isize,
+            T::ONE,
+            T::ONE,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
+
+/// Measures single-precision matmul throughput through the same kernel: GFLOP/s of an
+/// `n` × `n` × `n` product (best of `reps`), with `threads` rayon threads each running its own
+/// product (so the figure is the machine's aggregate peak for independent blocks, which is how
+/// the fused op uses the kernel).
+pub fn sgemm_gflops(n: usize, reps: usize) -> f64 {
+    let threads = rayon::current_num_threads().max(1);
+    let a = vec![1.0f32 / n as f32; n * n];
+    let b = vec![0.5f32; n * n];
+    let mut best = f64::INFINITY;
+    for _ in 0..reps.max(1) {
+        let t = std::time::Instant::now();
+        (0..threads).into_par_iter().for_each(|_| {
+            let mut c = vec![0f32; n * n];
+            mm(n, n, n, &mut c, n, false, &a, n, 1, &b, n, 1);
+            std::hint::black_box(&c);
+        });
+        best = best.min(t.elapsed().as_secs_f64());
+    }
+    2.0 * (n * n * n * threads) as f64 / best / 1e9
+}
+
+/// Floating-point types of the fused kernels.
+pub trait Real:
+    Copy
+    + Send
+    + Sync
+    + 'static
+    + PartialOrd
+    + std::fmt::Debug
+    + std::ops::Add<Output = Self>
+    + std::ops::Sub<Output = Self>
+    + std::ops::Mul<Output = Self>
+    + std::ops::AddAssign
+    + candle_core::WithDType
+{
+    /// 0.
+    const ZERO: Self;
+    /// 1.
+    const ONE: Self;
+    /// From f64 (rounded).
+    fn from_f64(v: f64) -> Self;
+    /// h = s · φ(z) and d = φ'(z) for one row.
+    fn activation_row(act: Activation, z: &[Self], s: Self, h: &mut [Self], d: &mut [Self]);
+    /// φ''(z) from d = φ'(z).
+    fn second_derivative(act: Activation, d: Self) -> Self;
+}
+
+impl Real for f64 {
+    const ZERO: Self = 0.0;
+    const ONE: Self = 1.0;
+    fn from_f64(v: f64) -> Self {
+        v
+    }
+    fn activation_row(act: Activation, z: &[f64], s: f64, h: &mut [f64], d: &mut [f64]) {
+        match act {
+            Activation::Relu => {
+                for j in 0..z.len() {
+                    let zj = z[j];
+                    h[j] = s * zj.max(0.0);
+                    d[j] = if zj >= 0.0 { 1.0 } else { 0.0 };
+                }
+            }
+            Activation::Softplus { beta } => {
+                for j in 0..z.len() {
+                    let zj = z[j];
+                    let t = (-beta * zj.abs()).exp();
+                    h[j] = s * (zj.max(0.0) + t.ln_1p() / beta);
+                    let inv = 1.0 / (1.0 + t);
+                    d[j] = if zj >= 0.0 { inv } else { t * inv };
+                }
+            }
+        }
+    }
+    fn second_derivative(act: Activation, d: f64) -> f64 {
+        match act {
+            Activation::Relu => 0.0,
+            Activation::Softplus { beta } => beta * d * (1.0 - d),
+        }
+    }
+}
+
+impl Real for f32 {
+    const ZERO: Self = 0.0;
+    const ONE: Self = 1.0;
+    fn from_f64(v: f64) -> Self {
+        v as f32
+    }
+    fn activation_row(act: Activation, z: &[f32], s: f32, h: &mut [f32], d: &mut [f32]) {
+        match act {
+            Activation::Relu => {
+                let n = z.len().min(h.len()).min(d.len());
+                for j in 0..n {
+                    let zj = z[j];
+                    h[j] = s * zj.max(0.0);
+                    d[j] = if zj >= 0.0 { 1.0 } else { 0.0 };
+                }
+            }
+            Activation::Softplus { beta } => simd::softplus_row(z, beta as f32, s, h, d),
+        }
+    }
+    fn second_derivative(act: Activation, d: f32) -> f32 {
+        match act {
+            Activation::Relu => 0.0,
+            Activation::Softplus { beta } => beta as f32 * d * (1.0 - d),
+        }
+    }
+}
+
+/// Vectorizable f32 exp / log1p / softplus, compiled for AVX-512 and AVX2 with runtime dispatch.
+pub mod simd {
+    /// e^x for x ≤ 0 (clamped at −87.3, below which it returns ~1.2e-38), within 2 ulp: Cephes'
+    /// `expf` (Cody–Waite reduction by ln 2, degree-6 polynomial), branch-free so loops of it
+    /// vectorize.
+    #[inline(always)]
+    pub fn exp_neg(x: f32) -> f32 {
+        const LOG2E: f32 = std::f32::consts::LOG2_E;
+        const C1: f32 = 0.693_359_4;
+        const C2: f32 = -2.121_944_4e-4;
+        const MAGIC: f32 = 12_582_912.0; // 1.5 · 2^23: adding it rounds to an integer.
+        let x = x.clamp(-87.3, 0.0);
+        let n = (x * LOG2E + MAGIC) - MAGIC;
+        let r = x - n * C1 - n * C2;
+        let mut p = 1.987_569_1e-4f32;
+        p = p * r + 1.398_199_9e-3;
+        p = p * r + 8.333_452e-3;
+        p = p * r + 4.166_579_6e-2;
+        p = p * r + 1.666_666_5e-1;
+        p = p * r + 5.000_000_1e-1;
+        let e = p * r * r + r + 1.0;
+        let bits = ((n as i32 + 127) as u32) << 23;
+        e * f32::from_bits(bits)
+    }
+
+    /// log(1 + t) for t in [0, 1]: 2 atanh(w), w = t/(2 + t) ≤ 1/3, by its series to w¹⁵
+    /// (truncation below 3e-9 relative).
+    #[inline(always)]
+    pub fn log1p_unit(t: f32) -> f32 {
+        let w = t / (2.0 + t);
+        let w2 = w * w;
+        let mut p = 1.0f32 / 15.0;
+        p = p * w2 + 1.0 / 13.0;
+        p = p * w2 + 1.0 / 11.0;
+        p = p * w2 + 1.0 / 9.0;
+        p = p * w2 + 1.0 / 7.0;
+        p = p * w2 + 1.0 / 5.0;
+        p = p * w2 + 1.0 / 3.0;
+        p = p * w2 + 1.0;
+        2.0 * w * p
+    }
+
+    #[inline(always)]
+    fn softplus_row_impl(z: &[f32], beta: f32, s: f32, h: &mut [f32], d: &mut [f32]) {
+        let n = z.len().min(h.len()).min(d.len());
+        let (z, h, d) = (&z[..n], &mut h[..n], &mut d[..n]);
+        let inv_beta = 1.0 / beta;
+        for j in 0..n {
+            let zj = z[j];
+            let t = exp_neg(-beta * zj.abs());
+            h[j] = s * (zj.max(0.0) + log1p_unit(t) * inv_beta);
+            let inv = 1.0 / (1.0 + t);
+            d[j] = if zj >= 0.0 { inv } else { t * inv };
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn softplus_row_avx512(z: &[f32], beta: f32, s: f32, h: &mut [f32], d: &mut [f32]) {
+        softplus_row_impl(z, beta, s, h, d)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn softplus_row_avx2(z: &[f32], beta: f32, s: f32, h: &mut [f32], d: &mut [f32]) {
+        softplus_row_impl(z, beta, s, h, d)
+    }
+
+    /// h = s · softplus_β(z), d = σ(βz) for one row, with the best SIMD the CPU has.
+    pub fn softplus_row(z: &[f32], beta: f32, s: f32, h: &mut [f32], d: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU supports AVX-512F (checked above).
+                return unsafe { softplus_row_avx512(z, beta, s, h, d) };
+            }
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                // SAFETY: the CPU supports AVX2 and FMA (checked above).
+                return unsafe { softplus_row_avx2(z, beta, s, h, d) };
+            }
+        }
+        softplus_row_impl(z, beta, s, h, d)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::simd::*;
+
+    #[test]
+    fn exp_and_log1p_are_accurate() {
+        let mut max_e = 0f64;
+        let mut max_l = 0f64;
+        for k in 0..200_000 {
+            let x = -87.0 * k as f64 / 200_000.0;
+            let e = exp_neg(x as f32) as f64;
+            let r = (x as f32 as f64).exp();
+            max_e = max_e.max(((e - r) / r).abs());
+            let t = k as f64 / 200_000.0;
+            let l = log1p_unit(t as f32) as f64;
+            let rl = (t as f32 as f64).ln_1p();
+            if rl > 0.0 {
+                max_l = max_l.max(((l - rl) / rl).abs());
+            }
+        }
+        assert!(max_e < 3.0e-7, "exp relative error {max_e}");
+        assert!(max_l < 3.0e-7, "log1p relative error {max_l}");
+    }
+}

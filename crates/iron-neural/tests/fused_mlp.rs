@@ -1,0 +1,261 @@
+//! The fused MLP kernels (`iron_neural::fused`) against the generic candle path: forward, the
+//! ∇ₓ sweep, and every parameter and input gradient of a loss with an eikonal term and a
+//! normal-dependent term, for the network shapes of every preset.
+//!
+//! Errors are measured per tensor as max|fused − candle| / max|candle| (normwise relative).
+
+use candle_core::{DType, Device, Result, Tensor, Var};
+use iron_neural::params::HostRng;
+use iron_neural::stage1::Stage1Config;
+use iron_neural::stage2::Stage2Config;
+use iron_neural::{Mlp, MlpConfig, MlpInit, Parameters};
+
+fn rel_err(a: &Tensor, b: &Tensor) -> Result<f64> {
+    let a = a.to_dtype(DType::F64)?.flatten_all()?;
+    let b = b.to_dtype(DType::F64)?.flatten_all()?;
+    let diff = (&a - &b)?.abs()?.max(0)?.to_scalar::<f64>()?;
+    let scale = b.abs()?.max(0)?.to_scalar::<f64>()?;
+    Ok(if scale > 0.0 { diff / scale } else { diff })
+}
+
+/// Loss of y and (optionally) g = ∂y_0/∂x: a random linear term of y, an eikonal term of g and a
+/// random linear term of g. Returns (y, g, every gradient: variables in order, then x).
+fn run(
+    mlp: &Mlp,
+    x: &Var,
+    with_grad: bool,
+    cy: &Tensor,
+    cg: &Tensor,
+) -> Result<(Tensor, Option<Tensor>, Vec<Tensor>)> {
+    let (y, g) = if with_grad {
+        let (y, g) = mlp.forward_with_input_grad(x.as_tensor(), 0)?;
+        (y, Some(g))
+    } else {
+        (mlp.forward(x.as_tensor())?, None)
+    };
+    let mut loss = (&y * cy)?.sum_all()?;
+    if let Some(g) = &g {
+        let norm = g.sqr()?.sum_keepdim(1)?.sqrt()?;
+        let eik = (norm - 1.0)?.sqr()?.sum_all()?;
+        loss = (loss + (eik * 0.1)?)?;
+        loss = (loss + (g * cg)?.sum_all()?)?;
+    }
+    let grads = loss.backward()?;
+    let mut out = Vec::new();
+    for nv in mlp.named_vars() {
+        out.push(
+            grads
+                .get(nv.var.as_tensor())
+                .cloned()
+                .unwrap_or(nv.var.zeros_like()?),
+        );
+    }
+    out.push(grads.get(x.as_tensor()).cloned().unwrap());
+    Ok((y, g, out))
+}
+
+/// Compares the two paths for `cfg` on `n` random points; returns the largest relative error.
+fn compare(
+    name: &str,
+    cfg: &MlpConfig,
+    init: MlpInit,
+    n: usize,
+    dtype: DType,
+    with_grad: bool,
+) -> Result<f64> {
+    let dev = Device::Cpu;
+    let mlp = Mlp::new("m", cfg, init, 3, dtype, &dev)?;
+    let x = Var::from_tensor(&HostRng::for_param(1, "x").uniform_tensor(
+        &[n, cfg.d_in],
+        -1.0,
+        1.0,
+        dtype,
+        &dev,
+    )?)?;
+    let cy = HostRng::for_param(2, "cy").normal_tensor(&[n, cfg.d_out], 0.0, 1.0, dtype, &dev)?;
+    let cg = HostRng::for_param(4, "cg").normal_tensor(&[n, cfg.d_in], 0.0, 1.0, dtype, &dev)?;
+    mlp.set_fused(true);
+    let (yf, gf, df) = run(&mlp, &x, with_grad, &cy, &cg)?;
+    mlp.set_fused(false);
+    let (yu, gu, du) = run(&mlp, &x, with_grad, &cy, &cg)?;
+    let mut worst = rel_err(&yf, &yu)?;
+    let mut report = format!("{name} ({dtype:?}, N {n}): y {worst:.1e}");
+    if let (Some(gf), Some(gu)) = (&gf, &gu) {
+        let e = rel_err(gf, gu)?;
+        report += &format!(", grad_x {e:.1e}");
+        worst = worst.max(e);
+    }
+    let names: Vec<String> = mlp
+        .named_vars()
+        .into_iter()
+        .map(|v| v.name)
+        .chain(["x".to_string()])
+        .collect();
+    let mut worst_grad = (0.0, String::new());
+    for ((a, b), nm) in df.iter().zip(&du).zip(&names) {
+        let e = rel_err(a, b)?;
+        if e > worst_grad.0 {
+            worst_grad = (e, nm.clone());
+        }
+    }
+    report += &format!(", gradients {:.1e} ({})", worst_grad.0, worst_grad.1);
+    eprintln!("{report}");
+    Ok(worst.max(worst_grad.0))
+}
+
+fn geometric() -> MlpInit {
+    MlpInit::Geometric {
+        radius: 0.5,
+        xyz_dims: 3,
+    }
+}
+
+/// Every network shape of the stage-1 and stage-2 presets.
+fn preset_shapes(preset: &str) -> Result<Vec<(String, MlpConfig, MlpInit, bool)>> {
+    let s1 = Stage1Config::named(preset).map_err(candle_core::Error::wrap)?;
+    let s2 = Stage2Config::named(preset).map_err(candle_core::Error::wrap)?;
+    let mut spec = s2.specular.head.clone();
+    spec.feature_size = s1.sdf.feature_size;
+    let mut rough = s2.roughness.clone();
+    rough.feature_size = s1.sdf.feature_size;
+    Ok(vec![
+        (
+            format!("{preset} sdf"),
+            s1.sdf.mlp_config(),
+            geometric(),
+            true,
+        ),
+        (
+            format!("{preset} radiance"),
+            s1.radiance.mlp_config(),
+            MlpInit::TorchDefault,
+            false,
+        ),
+        (
+            format!("{preset} background trunk"),
+            s1.background.trunk_config(),
+            MlpInit::TorchDefault,
+            false,
+        ),
+        (
+            format!("{preset} background view"),
+            s1.background.view_config(),
+            MlpInit::TorchDefault,
+            false,
+        ),
+        (
+            format!("{preset} specular"),
+            spec.mlp_config(1),
+            MlpInit::TorchDefault,
+            false,
+        ),
+        (
+            format!("{preset} roughness"),
+            rough.mlp_config(1),
+            MlpInit::TorchDefault,
+            false,
+        ),
+    ])
+}
+
+#[test]
+fn fused_matches_candle_for_the_paper_shapes_f32() -> Result<()> {
+    for (name, cfg, init, with_grad) in preset_shapes("paper")? {
+        let e = compare(&name, &cfg, init, 300, DType::F32, with_grad)?;
+        assert!(e < 1e-5, "{name}: relative error {e:e}");
+    }
+    Ok(())
+}
+
+#[test]
+fn fused_matches_candle_for_the_cpu_shapes_f32() -> Result<()> {
+    // 1100 points: several blocks and several gradient chunks, the last ones partial.
+    for (name, cfg, init, with_grad) in preset_shapes("cpu")? {
+        let e = compare(&name, &cfg, init, 1100, DType::F32, with_grad)?;
+        assert!(e < 1e-5, "{name}: relative error {e:e}");
+    }
+    Ok(())
+}
+
+#[test]
+fn fused_matches_candle_in_f64() -> Result<()> {
+    for (name, cfg, init, with_grad) in preset_shapes("cpu")? {
+        let e = compare(&name, &cfg, init, 700, DType::F64, with_grad)?;
+        assert!(e < 1e-11, "{name}: relative error {e:e}");
+    }
+    Ok(())
+}
+
+/// The sweep (and its second-order backward) for every skip style and both activations, with
+/// the sweep on a ReLU network too.
+#[test]
+fn fused_sweep_for_every_skip_style() -> Result<()> {
+    use iron_neural::{Activation, SkipStyle};
+    for style in [SkipStyle::Idr, SkipStyle::IdrWide, SkipStyle::Nerf] {
+        for act in [Activation::Relu, Activation::Softplus { beta: 100.0 }] {
+            for skips in [vec![], vec![1], vec![2, 3]] {
+                let cfg = MlpConfig {
+                    d_in: 7,
+                    d_out: 4,
+                    hidden_layers: 3,
+                    width: 24,
+                    skips,
+                    skip_style: style,
+                    activation: act,
+                    weight_norm: true,
+                };
+                for dtype in [DType::F32, DType::F64] {
+                    let e = compare(
+                        &format!("{style:?} {act:?} skips {:?}", cfg.skips),
+                        &cfg,
+                        MlpInit::TorchDefault,
+                        150,
+                        dtype,
+                        true,
+                    )?;
+                    let tol = if dtype == DType::F32 { 1e-5 } else { 1e-11 };
+                    assert!(e < tol, "relative error {e:e}");
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Results do not depend on the number of threads (fixed blocks, fixed reduction order).
+#[test]
+fn fused_gradients_do_not_depend_on_the_thread_count() -> Result<()> {
+    let s1 = Stage1Config::named("cpu").map_err(candle_core::Error::wrap)?;
+    let cfg = s1.sdf.mlp_config();
+    let dev = Device::Cpu;
+    let mlp = Mlp::new("m", &cfg, geometric(), 3, DType::F32, &dev)?;
+    let x = Var::from_tensor(&HostRng::for_param(1, "x").uniform_tensor(
+        &[2000, cfg.d_in],
+        -1.0,
+        1.0,
+        DType::F32,
+        &dev,
+    )?)?;
+    let cy = HostRng::for_param(2, "cy").normal_tensor(
+        &[2000, cfg.d_out],
+        0.0,
+        1.0,
+        DType::F32,
+        &dev,
+    )?;
+    let cg =
+        HostRng::for_param(4, "cg").normal_tensor(&[2000, cfg.d_in], 0.0, 1.0, DType::F32, &dev)?;
+    let flat = |v: Vec<Tensor>| -> Result<Vec<Vec<f32>>> {
+        v.iter()
+            .map(|t| t.flatten_all()?.to_vec1::<f32>())
+            .collect()
+    };
+    let (_, _, a) = run(&mlp, &x, true, &cy, &cg)?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    let (_, _, b) = pool.install(|| run(&mlp, &x, true, &cy, &cg))?;
+    assert_eq!(flat(a)?, flat(b)?);
+    Ok(())
+}
