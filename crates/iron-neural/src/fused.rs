@@ -20,8 +20,9 @@
 //! ū_l ⊙ r_{l+1}, becomes a cotangent ū_l ⊙ r_{l+1} ⊙ φ''(z_l) on z_l), then the ordinary
 //! backward of the forward network with those cotangents added layer by layer
 //! (W̄_l += z̄_lᵀ a_l, b̄_l += Σ z̄_l, ā_l = z̄_l W_l, z̄_{l-1} = h̄_l ⊙ φ'(z_{l-1}) + injected).
-//! The backward recomputes the forward and the sweep per block instead of storing them, so the op
-//! keeps no state and its memory is a few MiB per thread.
+//! When the result will be differentiated the forward keeps every block's activations, φ' and
+//! sweep values (the tape, ~16 bytes per hidden unit and point with the sweep) for the backward;
+//! otherwise, or when the tape is gone, the backward recomputes them block by block.
 //!
 //! # Numerics and determinism
 //! Matrix products go through the `gemm` crate (the kernel candle's CPU matmul uses, with runtime
@@ -154,22 +155,77 @@ pub enum FusedMode {
     WithInputGrad(usize),
 }
 
+/// The forward's per-block buffers, kept for the backward.
+enum Tape {
+    F32(Vec<Workspace<f32>>),
+    F64(Vec<Workspace<f64>>),
+}
+
+/// Element types whose tapes the op can keep.
+trait TapeElem: Real {
+    fn wrap(blocks: Vec<Workspace<Self>>) -> Tape;
+    fn unwrap(tape: Tape) -> Option<Vec<Workspace<Self>>>;
+}
+
+impl TapeElem for f32 {
+    fn wrap(blocks: Vec<Workspace<f32>>) -> Tape {
+        Tape::F32(blocks)
+    }
+    fn unwrap(tape: Tape) -> Option<Vec<Workspace<f32>>> {
+        match tape {
+            Tape::F32(b) => Some(b),
+            Tape::F64(_) => None,
+        }
+    }
+}
+
+impl TapeElem for f64 {
+    fn wrap(blocks: Vec<Workspace<f64>>) -> Tape {
+        Tape::F64(blocks)
+    }
+    fn unwrap(tape: Tape) -> Option<Vec<Workspace<f64>>> {
+        match tape {
+            Tape::F64(b) => Some(b),
+            Tape::F32(_) => None,
+        }
+    }
+}
+
 /// The fused MLP op (module docs).
-#[derive(Clone, Debug)]
+#[derive(Clone)]
 pub struct FusedMlpOp {
     plan: std::sync::Arc<FusedPlan>,
     mode: FusedMode,
+    /// Keep the forward's activations (and sweep) for the backward instead of recomputing them.
+    keep_tape: bool,
+    tape: std::sync::Arc<std::sync::Mutex<Option<Tape>>>,
+}
+
+impl std::fmt::Debug for FusedMlpOp {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("FusedMlpOp")
+            .field("mode", &self.mode)
+            .field("keep_tape", &self.keep_tape)
+            .finish()
+    }
 }
 
 impl FusedMlpOp {
-    /// The op for `plan` in `mode`.
-    pub fn new(plan: std::sync::Arc<FusedPlan>, mode: FusedMode) -> Result<Self> {
+    /// The op for `plan` in `mode`. With `keep_tape` the forward keeps every block's
+    /// activations (about 4 bytes x Σ widths x 4 per point with the sweep) for the backward,
+    /// which otherwise recomputes them (no memory, ~1/3 more arithmetic).
+    pub fn new(plan: std::sync::Arc<FusedPlan>, mode: FusedMode, keep_tape: bool) -> Result<Self> {
         if let FusedMode::WithInputGrad(i) = mode
             && i >= plan.d_out
         {
             candle_core::bail!("fused MLP: output index {i} out of range");
         }
-        Ok(Self { plan, mode })
+        Ok(Self {
+            plan,
+            mode,
+            keep_tape,
+            tape: Default::default(),
+        })
     }
 
     fn out_cols(&self) -> usize {
@@ -200,36 +256,60 @@ impl FusedMlpOp {
     }
 
     /// Evaluates the op on host slices (the kernel behind `cpu_fwd`).
-    pub fn forward_host<T: Real>(&self, x: &[T], p: &[T]) -> Result<Vec<T>> {
+    #[allow(private_bounds)]
+    pub fn forward_host<T: TapeElem>(&self, x: &[T], p: &[T]) -> Result<Vec<T>> {
         let n = self.check(x.len(), p.len())?;
         let plan = &*self.plan;
         let oc = self.out_cols();
         let mut out = vec![T::ZERO; n * oc];
         let unit = self.unit();
-        out.par_chunks_mut(BLOCK * oc)
-            .zip(x.par_chunks(BLOCK * plan.d_in))
-            .for_each_init(
-                || Workspace::new(plan, unit.is_some(), false),
-                |ws, (o, xb)| {
+        let copy_out = |ws: &Workspace<T>, o: &mut [T], rows: usize| {
+            let ylen = plan.d_out;
+            let d = plan.d_in;
+            for r in 0..rows {
+                o[r * oc..r * oc + ylen].copy_from_slice(&ws.y[r * ylen..(r + 1) * ylen]);
+                if unit.is_some() {
+                    o[r * oc + ylen..(r + 1) * oc].copy_from_slice(&ws.gx[r * d..(r + 1) * d]);
+                }
+            }
+        };
+        if self.keep_tape {
+            let blocks: Vec<Workspace<T>> = out
+                .par_chunks_mut(BLOCK * oc)
+                .zip(x.par_chunks(BLOCK * plan.d_in))
+                .map(|(o, xb)| {
                     let rows = xb.len() / plan.d_in;
+                    let mut ws = Workspace::new(plan, unit.is_some(), false);
                     ws.forward(plan, p, xb, rows, unit);
-                    let ylen = plan.d_out;
-                    for r in 0..rows {
-                        o[r * oc..r * oc + ylen].copy_from_slice(&ws.y[r * ylen..(r + 1) * ylen]);
-                        if unit.is_some() {
-                            let d = plan.d_in;
-                            o[r * oc + ylen..(r + 1) * oc]
-                                .copy_from_slice(&ws.gx[r * d..(r + 1) * d]);
-                        }
-                    }
-                },
-            );
+                    copy_out(&ws, o, rows);
+                    ws
+                })
+                .collect();
+            *self.tape.lock().unwrap_or_else(|e| e.into_inner()) = Some(T::wrap(blocks));
+        } else {
+            out.par_chunks_mut(BLOCK * oc)
+                .zip(x.par_chunks(BLOCK * plan.d_in))
+                .for_each_init(
+                    || Workspace::new(plan, unit.is_some(), false),
+                    |ws, (o, xb)| {
+                        let rows = xb.len() / plan.d_in;
+                        ws.forward(plan, p, xb, rows, unit);
+                        copy_out(ws, o, rows);
+                    },
+                );
+        }
         Ok(out)
     }
 
     /// The backward on host slices: (x̄ `[N, d_in]`, p̄) for the output cotangent `grad`
-    /// (`[N, out_cols]`).
-    pub fn backward_host<T: Real>(&self, x: &[T], p: &[T], grad: &[T]) -> Result<(Vec<T>, Vec<T>)> {
+    /// (`[N, out_cols]`). Uses the tape of the last forward when there is one (and drops it).
+    #[allow(private_bounds)]
+    pub fn backward_host<T: TapeElem>(
+        &self,
+        x: &[T],
+        p: &[T],
+        grad: &[T],
+    ) -> Result<(Vec<T>, Vec<T>)> {
         let n = self.check(x.len(), p.len())?;
         let plan = &*self.plan;
         let oc = self.out_cols();
@@ -242,6 +322,13 @@ impl FusedMlpOp {
         if n == 0 {
             return Ok((xbar, vec![T::ZERO; plan.param_len]));
         }
+        let tape = self
+            .tape
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .take()
+            .and_then(T::unwrap)
+            .filter(|b| b.len() == n.div_ceil(BLOCK));
         // Chunks: their count depends only on n, so the reduction order is fixed.
         let n_chunks = n.div_ceil(MIN_CHUNK).clamp(1, MAX_CHUNKS);
         let chunk = n.div_ceil(n_chunks).div_ceil(BLOCK) * BLOCK;
@@ -252,21 +339,33 @@ impl FusedMlpOp {
                 let start = c * chunk;
                 let rows_c = xb_out.len() / d_in;
                 let mut ws = Workspace::new(plan, unit.is_some(), true);
+                let mut fw = if tape.is_none() {
+                    Some(Workspace::new(plan, unit.is_some(), false))
+                } else {
+                    None
+                };
                 let mut pg = vec![T::ZERO; plan.param_len];
                 let mut r0 = 0;
                 while r0 < rows_c {
                     let rows = BLOCK.min(rows_c - r0);
                     let g0 = start + r0;
-                    let xb = &x[g0 * d_in..(g0 + rows) * d_in];
                     let gb = &grad[g0 * oc..(g0 + rows) * oc];
-                    ws.forward(plan, p, xb, rows, unit);
-                    ws.backward(plan, p, gb, oc, rows, unit, &mut pg);
+                    let t = match (&tape, &mut fw) {
+                        (Some(blocks), _) => &blocks[g0 / BLOCK],
+                        (None, Some(f)) => {
+                            f.forward(plan, p, &x[g0 * d_in..(g0 + rows) * d_in], rows, unit);
+                            &*f
+                        }
+                        (None, None) => unreachable!("a chunk without tape recomputes"),
+                    };
+                    ws.backward(t, plan, p, gb, oc, rows, unit, &mut pg);
                     xb_out[r0 * d_in..(r0 + rows) * d_in].copy_from_slice(&ws.xbar[..rows * d_in]);
                     r0 += rows;
                 }
                 pg
             })
             .collect();
+        drop(tape);
         let mut pbar = vec![T::ZERO; plan.param_len];
         pbar.par_chunks_mut(4096).enumerate().for_each(|(k, dst)| {
             let o = k * 4096;
@@ -538,10 +637,11 @@ impl<T: Real> Workspace<T> {
         }
     }
 
-    /// Backward of the block last run by [`Self::forward`]: cotangent `grad` (`rows` × `oc`),
+    /// Backward of the block whose forward (and sweep) `t` holds, with `self` as scratch: cotangent `grad` (`rows` × `oc`),
     /// parameter gradients accumulated into `pg`, x̄ into `self.xbar`.
     fn backward(
         &mut self,
+        t: &Workspace<T>,
         plan: &FusedPlan,
         p: &[T],
         grad: &[T],
@@ -573,7 +673,7 @@ impl<T: Real> Workspace<T> {
                     &mut pg[lp.w_off..lp.w_off + inp * out],
                     inp,
                     true,
-                    &self.u[l][..rows * out],
+                    &t.u[l][..rows * out],
                     1,
                     out,
                     &self.qbar[..rows * inp],
@@ -600,8 +700,8 @@ impl<T: Real> Workspace<T> {
                 let ninp = nl.inp;
                 let h_off = plan.h_off(l + 1);
                 let s = <T as Real>::from_f64(plan.skip_scale(l + 1));
-                let qn = &self.q[l + 1];
-                let dl = &self.d[l];
+                let qn = &t.q[l + 1];
+                let dl = &t.d[l];
                 let inj = &mut self.dinj[l];
                 let act = plan.activation;
                 for r in 0..rows {
@@ -656,7 +756,7 @@ impl<T: Real> Workspace<T> {
                 &self.zbar[..rows * out],
                 1,
                 out,
-                &self.a[l][..rows * inp],
+                &t.a[l][..rows * inp],
                 inp,
                 1,
             );
@@ -701,7 +801,7 @@ impl<T: Real> Workspace<T> {
             // z̄_{l-1} = s · h-part(ā_l) ⊙ φ'(z_{l-1}) + injected.
             let hw = plan.h_width(l);
             let h_off = plan.h_off(l);
-            let dl = &self.d[l - 1];
+            let dl = &t.d[l - 1];
             let with_inj = unit.is_some();
             for r in 0..rows {
                 let src = &self.abar[r * inp + h_off..r * inp + h_off + hw];

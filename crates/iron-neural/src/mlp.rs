@@ -463,8 +463,10 @@ impl Mlp {
 
     fn fused_apply(&self, x: &Tensor, mode: FusedMode) -> Result<Tensor> {
         self.check_input(x)?;
-        let op = FusedMlpOp::new(self.plan.clone(), mode)?;
         let p = self.flat_params()?;
+        // Keep the activations for the backward only where there will be one.
+        let keep_tape = p.track_op() || x.track_op();
+        let op = FusedMlpOp::new(self.plan.clone(), mode, keep_tape)?;
         x.contiguous()?.apply_op2(&p, op)
     }
 

@@ -259,3 +259,39 @@ fn fused_gradients_do_not_depend_on_the_thread_count() -> Result<()> {
     assert_eq!(flat(a)?, flat(b)?);
     Ok(())
 }
+
+/// The backward from the forward's tape and the backward that recomputes it agree exactly.
+#[test]
+fn fused_backward_with_and_without_tape_agree() -> Result<()> {
+    use iron_neural::fused::{FusedMlpOp, FusedMode, FusedPlan};
+    use std::sync::Arc;
+    let s1 = Stage1Config::named("cpu").map_err(candle_core::Error::wrap)?;
+    let cfg = s1.sdf.mlp_config();
+    let mlp = Mlp::new("m", &cfg, geometric(), 3, DType::F32, &Device::Cpu)?;
+    let p = mlp.flat_params()?.to_vec1::<f32>()?;
+    let n = 1000;
+    let x = HostRng::for_param(1, "x")
+        .uniform_tensor(&[n * cfg.d_in], -1.0, 1.0, DType::F32, &Device::Cpu)?
+        .to_vec1::<f32>()?;
+    let plan = Arc::new(FusedPlan::new(&cfg));
+    for mode in [FusedMode::Forward, FusedMode::WithInputGrad(0)] {
+        let oc = cfg.d_out
+            + if mode == FusedMode::Forward {
+                0
+            } else {
+                cfg.d_in
+            };
+        let g = HostRng::for_param(2, "g")
+            .normal_tensor(&[n * oc], 0.0, 1.0, DType::F32, &Device::Cpu)?
+            .to_vec1::<f32>()?;
+        let with = FusedMlpOp::new(plan.clone(), mode, true)?;
+        let without = FusedMlpOp::new(plan.clone(), mode, false)?;
+        let ya = with.forward_host(&x, &p)?;
+        let yb = without.forward_host(&x, &p)?;
+        assert_eq!(ya, yb);
+        let ga = with.backward_host(&x, &p, &g)?;
+        let gb = without.backward_host(&x, &p, &g)?;
+        assert_eq!(ga, gb, "{mode:?}");
+    }
+    Ok(())
+}
