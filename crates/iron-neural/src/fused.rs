@@ -39,9 +39,9 @@ use rayon::prelude::*;
 
 use crate::mlp::{Activation, MlpConfig, SkipStyle};
 
-/// Rows (points) per block: the unit of work held in cache (about 4 MiB of workspace for the
-/// paper's 8 x 256 network).
-pub const BLOCK: usize = 128;
+/// Rows (points) per block: the unit of work (about 9 MiB of tape for the paper's 8 x 256
+/// network with the sweep; each product is 256 x 256 x 256, large enough for the gemm kernel).
+pub const BLOCK: usize = 256;
 /// The backward's parameter gradients are accumulated in at most this many chunks.
 pub const MAX_CHUNKS: usize = 32;
 /// The smallest chunk of the backward, in points.
@@ -279,7 +279,7 @@ impl FusedMlpOp {
                 .zip(x.par_chunks(BLOCK * plan.d_in))
                 .map(|(o, xb)| {
                     let rows = xb.len() / plan.d_in;
-                    let mut ws = Workspace::new(plan, unit.is_some(), false);
+                    let mut ws = Workspace::take(plan, unit.is_some(), false);
                     ws.forward(plan, p, xb, rows, unit);
                     copy_out(&ws, o, rows);
                     ws
@@ -290,7 +290,7 @@ impl FusedMlpOp {
             out.par_chunks_mut(BLOCK * oc)
                 .zip(x.par_chunks(BLOCK * plan.d_in))
                 .for_each_init(
-                    || Workspace::new(plan, unit.is_some(), false),
+                    || Workspace::take(plan, unit.is_some(), false),
                     |ws, (o, xb)| {
                         let rows = xb.len() / plan.d_in;
                         ws.forward(plan, p, xb, rows, unit);
@@ -338,9 +338,9 @@ impl FusedMlpOp {
             .map(|(c, xb_out)| {
                 let start = c * chunk;
                 let rows_c = xb_out.len() / d_in;
-                let mut ws = Workspace::new(plan, unit.is_some(), true);
+                let mut ws = Workspace::take(plan, unit.is_some(), true);
                 let mut fw = if tape.is_none() {
-                    Some(Workspace::new(plan, unit.is_some(), false))
+                    Some(Workspace::take(plan, unit.is_some(), false))
                 } else {
                     None
                 };
@@ -454,8 +454,41 @@ impl CustomOp2 for FusedMlpOp {
     }
 }
 
+/// Which buffers a workspace has (pooled workspaces are reused only for the same key).
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+struct WsKey {
+    dims: Vec<(usize, usize)>,
+    d_in: usize,
+    d_out: usize,
+    sweep: bool,
+    backward: bool,
+}
+
+/// Workspaces of finished ops, reused instead of allocated (and zeroed) again: a stage-1
+/// iteration of the paper preset keeps ~3 GiB of tape alive at once, every iteration.
+const POOL_MAX_BYTES: usize = 12 << 30;
+static POOL_BYTES: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+static POOL_HITS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+static POOL_MISSES: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+
+/// (workspaces reused from the pool, workspaces allocated, bytes pooled now).
+pub fn pool_stats() -> (usize, usize, usize) {
+    use std::sync::atomic::Ordering::Relaxed;
+    (
+        POOL_HITS.load(Relaxed),
+        POOL_MISSES.load(Relaxed),
+        POOL_BYTES.load(Relaxed),
+    )
+}
+
+static POOL_F32: std::sync::Mutex<Vec<Workspace<f32>>> = std::sync::Mutex::new(Vec::new());
+static POOL_F64: std::sync::Mutex<Vec<Workspace<f64>>> = std::sync::Mutex::new(Vec::new());
+
 /// Per-block buffers (row-major, `rows` × width packed).
-struct Workspace<T> {
+struct Workspace<T: Real> {
+    key: WsKey,
+    /// Bytes held (for the pool's cap).
+    bytes: usize,
     /// Input of every layer.
     a: Vec<Vec<T>>,
     /// φ'(z_l) of every hidden layer.
@@ -479,7 +512,70 @@ struct Workspace<T> {
     xbar: Vec<T>,
 }
 
+impl<T: Real> Drop for Workspace<T> {
+    /// Returns the buffers to the pool (up to its cap).
+    fn drop(&mut self) {
+        use std::sync::atomic::Ordering;
+        if self.a.is_empty() {
+            return;
+        }
+        let Ok(mut pool) = T::pool().lock() else {
+            return;
+        };
+        if POOL_BYTES.load(Ordering::Relaxed) + self.bytes > POOL_MAX_BYTES {
+            return;
+        }
+        POOL_BYTES.fetch_add(self.bytes, Ordering::Relaxed);
+        let take = std::mem::take::<Vec<T>>;
+        let take2 = std::mem::take::<Vec<Vec<T>>>;
+        let ws = Workspace {
+            key: std::mem::take(&mut self.key),
+            bytes: self.bytes,
+            a: take2(&mut self.a),
+            d: take2(&mut self.d),
+            q: take2(&mut self.q),
+            u: take2(&mut self.u),
+            y: take(&mut self.y),
+            gx: take(&mut self.gx),
+            z: take(&mut self.z),
+            dinj: take2(&mut self.dinj),
+            qbar: take(&mut self.qbar),
+            qbar_next: take(&mut self.qbar_next),
+            ubar: take(&mut self.ubar),
+            zbar: take(&mut self.zbar),
+            zbar_next: take(&mut self.zbar_next),
+            abar: take(&mut self.abar),
+            xbar: take(&mut self.xbar),
+        };
+        pool.push(ws);
+    }
+}
+
 impl<T: Real> Workspace<T> {
+    /// A workspace from the pool, or a new one. Its buffers hold stale values: every kernel
+    /// writes what it later reads.
+    fn take(plan: &FusedPlan, sweep: bool, backward: bool) -> Self {
+        let key = WsKey {
+            dims: plan.layers.iter().map(|l| (l.inp, l.out)).collect(),
+            d_in: plan.d_in,
+            d_out: plan.d_out,
+            sweep,
+            backward,
+        };
+        if let Ok(mut pool) = T::pool().lock()
+            && let Some(i) = pool.iter().position(|w| w.key == key)
+        {
+            let ws = pool.swap_remove(i);
+            POOL_BYTES.fetch_sub(ws.bytes, std::sync::atomic::Ordering::Relaxed);
+            POOL_HITS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            return ws;
+        }
+        POOL_MISSES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let mut ws = Self::new(plan, sweep, backward);
+        ws.key = key;
+        ws
+    }
+
     fn new(plan: &FusedPlan, sweep: bool, backward: bool) -> Self {
         let b = BLOCK;
         let h = plan.hidden();
@@ -501,7 +597,9 @@ impl<T: Real> Workspace<T> {
                 Vec::new()
             }
         };
-        Self {
+        let mut ws = Self {
+            key: WsKey::default(),
+            bytes: 0,
             a: per_layer(&|l| l.inp, h + 1, true),
             d: per_layer(&|l| l.out, h, true),
             q: per_layer(&|l| l.inp, h + 1, sweep),
@@ -521,7 +619,25 @@ impl<T: Real> Workspace<T> {
             } else {
                 Vec::new()
             },
-        }
+        };
+        let len = |v: &Vec<Vec<T>>| v.iter().map(Vec::len).sum::<usize>();
+        ws.bytes = std::mem::size_of::<T>()
+            * (len(&ws.a)
+                + len(&ws.d)
+                + len(&ws.q)
+                + len(&ws.u)
+                + len(&ws.dinj)
+                + ws.y.len()
+                + ws.gx.len()
+                + ws.z.len()
+                + ws.qbar.len()
+                + ws.qbar_next.len()
+                + ws.ubar.len()
+                + ws.zbar.len()
+                + ws.zbar_next.len()
+                + ws.abar.len()
+                + ws.xbar.len());
+        ws
     }
 
     /// Forward (and the sweep when `unit` is set) of `rows` points `x`.
@@ -937,11 +1053,19 @@ pub trait Real:
     fn activation_row(act: Activation, z: &[Self], s: Self, h: &mut [Self], d: &mut [Self]);
     /// φ''(z) from d = φ'(z).
     fn second_derivative(act: Activation, d: Self) -> Self;
+    /// The pool of finished workspaces of this type.
+    #[doc(hidden)]
+    #[allow(private_interfaces)]
+    fn pool() -> &'static std::sync::Mutex<Vec<Workspace<Self>>>;
 }
 
 impl Real for f64 {
     const ZERO: Self = 0.0;
     const ONE: Self = 1.0;
+    #[allow(private_interfaces)]
+    fn pool() -> &'static std::sync::Mutex<Vec<Workspace<f64>>> {
+        &POOL_F64
+    }
     fn from_f64(v: f64) -> Self {
         v
     }
@@ -976,6 +1100,10 @@ impl Real for f64 {
 impl Real for f32 {
     const ZERO: Self = 0.0;
     const ONE: Self = 1.0;
+    #[allow(private_interfaces)]
+    fn pool() -> &'static std::sync::Mutex<Vec<Workspace<f32>>> {
+        &POOL_F32
+    }
     fn from_f64(v: f64) -> Self {
         v as f32
     }

@@ -329,6 +329,11 @@ fn time_stage1(
             *acc += p / a.iters as f64;
         }
         if !a.json {
+            let (hits, misses, pooled) = iron_neural::fused::pool_stats();
+            eprintln!(
+                "fused workspaces: {hits} reused, {misses} allocated, {:.0} MiB pooled",
+                pooled as f64 / 1048576.0
+            );
             eprintln!(
                 "{} iteration {}: {:.3} s (sampling {:.3}, forward {:.3}, backward {:.3}, Adam {:.3})",
                 if fused { "fused" } else { "unfused" },
