@@ -24,6 +24,10 @@
 //! sweep values (the tape, ~16 bytes per hidden unit and point with the sweep) for the backward;
 //! otherwise, or when the tape is gone, the backward recomputes them block by block.
 //!
+//! The backward returns plain tensors: it is not differentiable again, so candle's own double
+//! backward through this op is not available (the sweep makes it unnecessary; a test that
+//! compares against candle's double backward switches the fused path off).
+//!
 //! # Numerics and determinism
 //! Matrix products go through the `gemm` crate (the kernel candle's CPU matmul uses, with runtime
 //! SIMD dispatch). In f32 the softplus and logistic functions use a vectorizable exp (Cephes'
@@ -249,7 +253,7 @@ impl FusedMlpOp {
                 self.plan.param_len
             );
         }
-        if x_len % self.plan.d_in != 0 {
+        if !x_len.is_multiple_of(self.plan.d_in) {
             candle_core::bail!("fused MLP: input is not [N, {}]", self.plan.d_in);
         }
         Ok(x_len / self.plan.d_in)
@@ -332,7 +336,7 @@ impl FusedMlpOp {
         // Chunks: their count depends only on n, so the reduction order is fixed.
         let n_chunks = n.div_ceil(MIN_CHUNK).clamp(1, MAX_CHUNKS);
         let chunk = n.div_ceil(n_chunks).div_ceil(BLOCK) * BLOCK;
-        let grads: Vec<Vec<T>> = xbar
+        let grads: Vec<Workspace<T>> = xbar
             .par_chunks_mut(chunk * d_in)
             .enumerate()
             .map(|(c, xb_out)| {
@@ -344,7 +348,9 @@ impl FusedMlpOp {
                 } else {
                     None
                 };
-                let mut pg = vec![T::ZERO; plan.param_len];
+                // This chunk's parameter gradient (a pooled buffer, zeroed here).
+                let mut pg = std::mem::take(&mut ws.pg);
+                pg.iter_mut().for_each(|v| *v = T::ZERO);
                 let mut r0 = 0;
                 while r0 < rows_c {
                     let rows = BLOCK.min(rows_c - r0);
@@ -362,7 +368,8 @@ impl FusedMlpOp {
                     xb_out[r0 * d_in..(r0 + rows) * d_in].copy_from_slice(&ws.xbar[..rows * d_in]);
                     r0 += rows;
                 }
-                pg
+                ws.pg = pg;
+                ws
             })
             .collect();
         drop(tape);
@@ -371,7 +378,7 @@ impl FusedMlpOp {
             let o = k * 4096;
             let len = dst.len();
             for g in &grads {
-                for (d, s) in dst.iter_mut().zip(&g[o..o + len]) {
+                for (d, s) in dst.iter_mut().zip(&g.pg[o..o + len]) {
                     *d += *s;
                 }
             }
@@ -510,6 +517,8 @@ struct Workspace<T: Real> {
     zbar_next: Vec<T>,
     abar: Vec<T>,
     xbar: Vec<T>,
+    /// A chunk's parameter gradient.
+    pg: Vec<T>,
 }
 
 impl<T: Real> Drop for Workspace<T> {
@@ -546,6 +555,7 @@ impl<T: Real> Drop for Workspace<T> {
             zbar_next: take(&mut self.zbar_next),
             abar: take(&mut self.abar),
             xbar: take(&mut self.xbar),
+            pg: take(&mut self.pg),
         };
         pool.push(ws);
     }
@@ -619,6 +629,11 @@ impl<T: Real> Workspace<T> {
             } else {
                 Vec::new()
             },
+            pg: if backward {
+                vec![T::ZERO; plan.param_len]
+            } else {
+                Vec::new()
+            },
         };
         let len = |v: &Vec<Vec<T>>| v.iter().map(Vec::len).sum::<usize>();
         ws.bytes = std::mem::size_of::<T>()
@@ -636,7 +651,8 @@ impl<T: Real> Workspace<T> {
                 + ws.zbar.len()
                 + ws.zbar_next.len()
                 + ws.abar.len()
-                + ws.xbar.len());
+                + ws.xbar.len()
+                + ws.pg.len());
         ws
     }
 
@@ -1147,7 +1163,7 @@ pub mod simd {
         p = p * r + 8.333_452e-3;
         p = p * r + 4.166_579_6e-2;
         p = p * r + 1.666_666_5e-1;
-        p = p * r + 5.000_000_1e-1;
+        p = p * r + 0.5;
         let e = p * r * r + r + 1.0;
         let bits = ((n as i32 + 127) as u32) << 23;
         e * f32::from_bits(bits)

@@ -24,6 +24,8 @@ fn sweep_gradients_match_candle_double_backward() -> Result<()> {
     let ours = sweep_loss(&net, &x0)?.backward()?;
 
     // Candle: ∇ₓS by a first backward that keeps its graph, then a backward of the loss of it.
+    // This needs candle's own ops: the fused kernels' backward is not differentiable again.
+    net.set_fused(false);
     let x = Var::from_tensor(&x0)?;
     let (s, f) = net.forward(x.as_tensor())?;
     let first = s.sum_all()?.backward()?;
