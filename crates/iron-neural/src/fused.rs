@@ -473,10 +473,34 @@ struct WsKey {
 
 /// Workspaces of finished ops, reused instead of allocated (and zeroed) again: a stage-1
 /// iteration of the paper preset keeps ~3 GiB of tape alive at once, every iteration.
-const POOL_MAX_BYTES: usize = 12 << 30;
+/// The pool never holds more than this; [`clear_pool`] empties it (each trainer does on
+/// creation, so one stage's buffers do not outlive it).
+const POOL_MAX_BYTES: usize = 8 << 30;
 static POOL_BYTES: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
 static POOL_HITS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
 static POOL_MISSES: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+
+/// Frees every pooled workspace (their memory goes back to the allocator).
+pub fn clear_pool() {
+    let drained_f32: Vec<Workspace<f32>> = POOL_F32
+        .lock()
+        .map(|mut p| std::mem::take(&mut *p))
+        .unwrap_or_default();
+    let drained_f64: Vec<Workspace<f64>> = POOL_F64
+        .lock()
+        .map(|mut p| std::mem::take(&mut *p))
+        .unwrap_or_default();
+    let freed: usize = drained_f32.iter().map(|w| w.bytes).sum::<usize>()
+        + drained_f64.iter().map(|w| w.bytes).sum::<usize>();
+    POOL_BYTES.fetch_sub(freed, std::sync::atomic::Ordering::Relaxed);
+    // Dropping them must not put them back: mark them empty first.
+    for mut w in drained_f32 {
+        w.a.clear();
+    }
+    for mut w in drained_f64 {
+        w.a.clear();
+    }
+}
 
 /// (workspaces reused from the pool, workspaces allocated, bytes pooled now).
 pub fn pool_stats() -> (usize, usize, usize) {

@@ -145,6 +145,8 @@ impl Stage1Trainer {
     pub fn new(config: Stage1Config, dataset: IronDataset) -> Result<Self> {
         config.validate()?;
         let device = Device::Cpu;
+        // Buffers pooled by the fused kernels for an earlier trainer are not needed any more.
+        crate::fused::clear_pool();
         let model = Stage1Model::new(&config, DTYPE, &device).context("building the networks")?;
         model.set_fused(config.nn.fused);
         let renderer = NeusRenderer::new(config.renderer.clone())?;

@@ -184,6 +184,8 @@ impl Stage2Trainer {
         let cams: Vec<Camera> = views.iter().map(|v| v.camera.clone()).collect();
         let light = PointLight::initial_intensity(&cams, config.light.init_scale)
             .context("no training cameras for the light's initial intensity")?;
+        // Buffers pooled by the fused kernels for an earlier trainer are not needed any more.
+        crate::fused::clear_pool();
         let model = Stage2Model::new(
             &stage1.sdf,
             &stage1.radiance,

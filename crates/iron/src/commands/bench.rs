@@ -580,6 +580,7 @@ fn bench_mlp(a: &BenchMlpArgs) -> Result<()> {
     let unfused = if a.fused_only {
         None
     } else {
+        iron_neural::fused::clear_pool();
         mlp.set_fused(false);
         Some(time_mlp_path(&mlp, &x, &cy, &cg, a.reps, flops)?)
     };
