@@ -184,6 +184,8 @@ impl Stage2Trainer {
         let cams: Vec<Camera> = views.iter().map(|v| v.camera.clone()).collect();
         let light = PointLight::initial_intensity(&cams, config.light.init_scale)
             .context("no training cameras for the light's initial intensity")?;
+        // Buffers pooled by the fused kernels for an earlier trainer are not needed any more.
+        crate::fused::clear_pool();
         let model = Stage2Model::new(
             &stage1.sdf,
             &stage1.radiance,
@@ -193,6 +195,7 @@ impl Stage2Trainer {
             &device,
         )
         .context("building the stage-2 networks")?;
+        model.set_fused(config.nn.fused);
         let brdf = TensorRoughPlastic::iron(DTYPE, &device)?;
         let adam = Adam::new(model.param_groups(&config), config.train.adam)?;
         let sampler = PatchSampler::for_views(&views, config.train.patch_size, config.seed)
@@ -974,6 +977,7 @@ pub fn load_run(run_dir: &Path) -> Result<LoadedRun> {
         DTYPE,
         &Device::Cpu,
     )?;
+    model.set_fused(config.nn.fused);
     ck.restore_model(&model.named_pairs())
         .with_context(|| format!("loading {}", path.display()))?;
     Ok(LoadedRun {
