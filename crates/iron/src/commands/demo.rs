@@ -24,8 +24,8 @@ pub struct DemoArgs {
     /// Built-in scene (sphere, blob, frame).
     #[arg(long, default_value = "blob")]
     pub scene: String,
-    /// A coarse but recognizable result in about 3 minutes (fewer, smaller views; fewer
-    /// iterations) instead of about 15.
+    /// A coarse but recognizable result in about 1 minute on 2 cores (fewer, smaller views; fewer
+    /// iterations) instead of about 5.
     #[arg(long)]
     pub quick: bool,
     /// Image width and height of the synthesized views (default 256, or 128 with --quick).
@@ -60,6 +60,7 @@ impl DemoPlan {
                 train_views: 32,
                 width: a.width.unwrap_or(128),
                 overrides: set(&[
+                    "train.rays_per_batch=128",
                     "train.iterations=500",
                     "train.schedule.warm_up=50",
                     "train.schedule.end=500",
@@ -82,6 +83,7 @@ impl DemoPlan {
                 train_views: 64,
                 width: a.width.unwrap_or(256),
                 overrides: set(&[
+                    "train.rays_per_batch=128",
                     "train.iterations=2000",
                     "train.schedule.end=2000",
                     "output.validate_every=1000",
