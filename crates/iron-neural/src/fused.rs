@@ -202,6 +202,9 @@ pub struct FusedMlpOp {
     mode: FusedMode,
     /// Keep the forward's activations (and sweep) for the backward instead of recomputing them.
     keep_tape: bool,
+    /// Compute x̄ in the backward (off when nothing upstream of x needs a gradient: the
+    /// first layer's input product is then skipped and no x̄ tensor is returned).
+    input_gradient: bool,
     tape: std::sync::Arc<std::sync::Mutex<Option<Tape>>>,
 }
 
@@ -210,6 +213,7 @@ impl std::fmt::Debug for FusedMlpOp {
         f.debug_struct("FusedMlpOp")
             .field("mode", &self.mode)
             .field("keep_tape", &self.keep_tape)
+            .field("input_gradient", &self.input_gradient)
             .finish()
     }
 }
@@ -228,8 +232,17 @@ impl FusedMlpOp {
             plan,
             mode,
             keep_tape,
+            input_gradient: true,
             tape: Default::default(),
         })
+    }
+
+    /// The same op without x̄: its backward returns no input gradient (for inputs that need
+    /// none, such as encodings of constant sample points), which saves the first layer's
+    /// input product and candle's accumulation of an unused `[N, d_in]` tensor.
+    pub fn without_input_gradient(mut self) -> Self {
+        self.input_gradient = false;
+        self
     }
 
     fn out_cols(&self) -> usize {
@@ -307,6 +320,7 @@ impl FusedMlpOp {
 
     /// The backward on host slices: (x̄ `[N, d_in]`, p̄) for the output cotangent `grad`
     /// (`[N, out_cols]`). Uses the tape of the last forward when there is one (and drops it).
+    /// Without the input gradient ([`Self::without_input_gradient`]) x̄ is empty.
     #[allow(private_bounds)]
     pub fn backward_host<T: TapeElem>(
         &self,
@@ -322,7 +336,8 @@ impl FusedMlpOp {
         }
         let unit = self.unit();
         let d_in = plan.d_in;
-        let mut xbar = vec![T::ZERO; n * d_in];
+        let want_x = self.input_gradient;
+        let mut xbar = vec![T::ZERO; if want_x { n * d_in } else { 0 }];
         if n == 0 {
             return Ok((xbar, vec![T::ZERO; plan.param_len]));
         }
@@ -336,12 +351,18 @@ impl FusedMlpOp {
         // Chunks: their count depends only on n, so the reduction order is fixed.
         let n_chunks = n.div_ceil(MIN_CHUNK).clamp(1, MAX_CHUNKS);
         let chunk = n.div_ceil(n_chunks).div_ceil(BLOCK) * BLOCK;
-        let grads: Vec<Workspace<T>> = xbar
-            .par_chunks_mut(chunk * d_in)
+        let chunk_count = n.div_ceil(chunk);
+        let mut xbar_parts: Vec<&mut [T]> = if want_x {
+            xbar.chunks_mut(chunk * d_in).collect()
+        } else {
+            (0..chunk_count).map(|_| <&mut [T]>::default()).collect()
+        };
+        let grads: Vec<Workspace<T>> = xbar_parts
+            .par_iter_mut()
             .enumerate()
             .map(|(c, xb_out)| {
                 let start = c * chunk;
-                let rows_c = xb_out.len() / d_in;
+                let rows_c = chunk.min(n - start);
                 let mut ws = Workspace::take(plan, unit.is_some(), true);
                 let mut fw = if tape.is_none() {
                     Some(Workspace::take(plan, unit.is_some(), false))
@@ -364,8 +385,11 @@ impl FusedMlpOp {
                         }
                         (None, None) => unreachable!("a chunk without tape recomputes"),
                     };
-                    ws.backward(t, plan, p, gb, oc, rows, unit, &mut pg);
-                    xb_out[r0 * d_in..(r0 + rows) * d_in].copy_from_slice(&ws.xbar[..rows * d_in]);
+                    ws.backward(t, plan, p, gb, oc, rows, unit, want_x, &mut pg);
+                    if want_x {
+                        xb_out[r0 * d_in..(r0 + rows) * d_in]
+                            .copy_from_slice(&ws.xbar[..rows * d_in]);
+                    }
                     r0 += rows;
                 }
                 ws.pg = pg;
@@ -385,6 +409,43 @@ impl FusedMlpOp {
         });
         Ok((xbar, pbar))
     }
+}
+
+impl FusedMlpOp {
+    /// The backward on the tensors' own host buffers (no copies of x, p or the cotangent).
+    fn bwd_typed<T: TapeElem>(
+        &self,
+        x: &Tensor,
+        p: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let dev = x.device();
+        let (xb, pb) = with_host_slice::<T, _>(x, |xs| {
+            with_host_slice::<T, _>(p, |ps| {
+                with_host_slice::<T, _>(grad, |gs| self.backward_host::<T>(xs, ps, gs))
+            })
+        })?;
+        let xbar = if self.input_gradient {
+            Some(Tensor::from_vec(xb, x.dims(), dev)?)
+        } else {
+            None
+        };
+        Ok((xbar, Some(Tensor::from_vec(pb, p.shape(), dev)?)))
+    }
+}
+
+/// Runs `f` on a CPU tensor's contiguous elements in place, or on a copy when the tensor is
+/// strided.
+fn with_host_slice<T: Real, R>(t: &Tensor, f: impl FnOnce(&[T]) -> Result<R>) -> Result<R> {
+    {
+        let (storage, layout) = t.storage_and_layout();
+        if let candle_core::Storage::Cpu(cpu) = &*storage
+            && let Some((a, b)) = layout.contiguous_offsets()
+        {
+            return f(&cpu.as_slice::<T>()?[a..b]);
+        }
+    }
+    f(&t.flatten_all()?.to_vec1::<T>()?)
 }
 
 fn host_slice<'a, T: candle_core::WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
@@ -430,32 +491,9 @@ impl CustomOp2 for FusedMlpOp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let dev = x.device();
-        let x_dims = x.dims().to_vec();
-        let p_len = p.elem_count();
         match x.dtype() {
-            DType::F32 => {
-                let (xb, pb) = self.backward_host::<f32>(
-                    &x.flatten_all()?.to_vec1::<f32>()?,
-                    &p.flatten_all()?.to_vec1::<f32>()?,
-                    &grad.flatten_all()?.to_vec1::<f32>()?,
-                )?;
-                Ok((
-                    Some(Tensor::from_vec(xb, x_dims, dev)?),
-                    Some(Tensor::from_vec(pb, p_len, dev)?.reshape(p.shape())?),
-                ))
-            }
-            DType::F64 => {
-                let (xb, pb) = self.backward_host::<f64>(
-                    &x.flatten_all()?.to_vec1::<f64>()?,
-                    &p.flatten_all()?.to_vec1::<f64>()?,
-                    &grad.flatten_all()?.to_vec1::<f64>()?,
-                )?;
-                Ok((
-                    Some(Tensor::from_vec(xb, x_dims, dev)?),
-                    Some(Tensor::from_vec(pb, p_len, dev)?.reshape(p.shape())?),
-                ))
-            }
+            DType::F32 => self.bwd_typed::<f32>(x, p, grad),
+            DType::F64 => self.bwd_typed::<f64>(x, p, grad),
             dt => candle_core::bail!("fused MLP: unsupported dtype {dt:?}"),
         }
     }
@@ -804,6 +842,7 @@ impl<T: Real> Workspace<T> {
         oc: usize,
         rows: usize,
         unit: Option<usize>,
+        want_x: bool,
         pg: &mut [T],
     ) {
         let hc = plan.hidden();
@@ -924,6 +963,9 @@ impl<T: Real> Workspace<T> {
                     }
                 }
             }
+            if l == 0 && !want_x {
+                break;
+            }
             // ā_l = z̄_l W_l.
             mm(
                 rows,
@@ -946,7 +988,7 @@ impl<T: Real> Workspace<T> {
                 break;
             }
             let s = <T as Real>::from_f64(plan.skip_scale(l));
-            if let Some(sk) = &lp.skip {
+            if let Some(sk) = lp.skip.as_ref().filter(|_| want_x) {
                 for r in 0..rows {
                     let src = &self.abar[r * inp + sk.x_off..r * inp + sk.x_off + d_in];
                     for (xv, av) in xbar[r * d_in..(r + 1) * d_in].iter_mut().zip(src) {

@@ -466,7 +466,10 @@ impl Mlp {
         let p = self.flat_params()?;
         // Keep the activations for the backward only where there will be one.
         let keep_tape = p.track_op() || x.track_op();
-        let op = FusedMlpOp::new(self.plan.clone(), mode, keep_tape)?;
+        let mut op = FusedMlpOp::new(self.plan.clone(), mode, keep_tape)?;
+        if !x.track_op() {
+            op = op.without_input_gradient();
+        }
         x.contiguous()?.apply_op2(&p, op)
     }
 

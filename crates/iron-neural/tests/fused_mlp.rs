@@ -292,6 +292,44 @@ fn fused_backward_with_and_without_tape_agree() -> Result<()> {
         let ga = with.backward_host(&x, &p, &g)?;
         let gb = without.backward_host(&x, &p, &g)?;
         assert_eq!(ga, gb, "{mode:?}");
+        // Without the input gradient: the same parameter gradient, no x̄.
+        let no_x = FusedMlpOp::new(plan.clone(), mode, false)?.without_input_gradient();
+        let (xc, pc) = no_x.backward_host(&x, &p, &g)?;
+        assert!(xc.is_empty());
+        assert_eq!(pc, ga.1, "{mode:?}");
+        assert!(ga.0.iter().any(|v| *v != 0.0));
+    }
+    Ok(())
+}
+
+/// Through candle: an MLP on a constant input (no gradient wanted for it) gives the same
+/// parameter gradients as on a variable input, and no gradient for the input.
+#[test]
+fn constant_input_gets_no_gradient_and_the_same_parameter_gradients() -> Result<()> {
+    let s1 = Stage1Config::named("cpu").map_err(candle_core::Error::wrap)?;
+    let cfg = s1.sdf.mlp_config();
+    let mlp = Mlp::new("m", &cfg, geometric(), 3, DType::F32, &Device::Cpu)?;
+    let n = 700;
+    let x = HostRng::for_param(1, "x").uniform_tensor(
+        &[n, cfg.d_in],
+        -1.0,
+        1.0,
+        DType::F32,
+        &Device::Cpu,
+    )?;
+    let xv = Var::from_tensor(&x)?;
+    let loss_of = |x: &Tensor| -> Result<Tensor> {
+        let (y, g) = mlp.forward_with_input_grad(x, 0)?;
+        y.sum_all()? + g.sqr()?.sum_all()?
+    };
+    let with_x = loss_of(xv.as_tensor())?.backward()?;
+    let without_x = loss_of(&x)?.backward()?;
+    assert!(with_x.get(xv.as_tensor()).is_some());
+    assert!(without_x.get(&x).is_none());
+    for nv in mlp.named_vars() {
+        let a = with_x.get(nv.var.as_tensor()).unwrap();
+        let b = without_x.get(nv.var.as_tensor()).unwrap();
+        assert_eq!(rel_err(b, a)?, 0.0, "{}", nv.name);
     }
     Ok(())
 }
