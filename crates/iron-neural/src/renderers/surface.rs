@@ -413,28 +413,21 @@ pub fn intersect(
         active = next;
     }
 
-    // Dense sampling of the remaining segments: first sign change + → −.
+    // Dense sampling of the remaining segments: first sign change + → −, searched front to back
+    // in rounds of `DENSE_ROUND` samples per ray; a ray leaves the search at its first sign
+    // change, so a crossing near the start of its segment costs a few evaluations instead of
+    // `dense_samples` (the samples, and so the bracket found, are those of one full pass).
     let ns = cfg.dense_samples;
-    let mut brackets: Vec<(usize, f64, f64)> = Vec::new();
-    for group in unconverged.chunks((chunk / ns).max(1)) {
-        let mut pts = Vec::with_capacity(group.len() * ns);
-        for &(r, a) in group {
-            let b = segments[r].map_or(a, |seg| seg.1).max(a);
-            for k in 0..ns {
-                pts.push(rays[r].at(a + (b - a) * k as f64 / (ns - 1) as f64));
-            }
-        }
-        let s = eval_sdf(field, &pts, chunk, dtype, device)?;
-        for (g, &(r, a)) in group.iter().enumerate() {
-            let b = segments[r].map_or(a, |seg| seg.1).max(a);
-            let sr = &s[g * ns..(g + 1) * ns];
-            if let Some(k) = (0..ns - 1).find(|&k| sr[k] > 0.0 && sr[k + 1] <= 0.0) {
-                let tk = |k: usize| a + (b - a) * k as f64 / (ns - 1) as f64;
-                brackets.push((r, tk(k), tk(k + 1)));
-            }
-        }
-    }
-
+    let mut brackets = first_sign_changes(
+        field,
+        rays,
+        &segments,
+        &unconverged,
+        ns,
+        chunk,
+        dtype,
+        device,
+    )?;
     // Batched bisection: S(lo) > 0, S(hi) ≤ 0.
     while !brackets.is_empty() {
         let (done, open): (Vec<_>, Vec<_>) = brackets
@@ -466,6 +459,64 @@ pub fn intersect(
     Ok(hits)
 }
 
+/// Samples evaluated per ray and round of the dense search.
+const DENSE_ROUND: usize = 16;
+
+/// For each `(ray, a)`, the first pair of consecutive samples `k, k+1` among the `ns` uniform
+/// samples of `[a, sphere exit]` with `S(k) > 0 ≥ S(k+1)`, as `(ray, t_k, t_{k+1})`; rays without
+/// one are left out. Rounds of [`DENSE_ROUND`] samples go front to back over the rays still
+/// searching, so each ray is evaluated only up to its first sign change.
+#[allow(clippy::too_many_arguments)]
+fn first_sign_changes(
+    field: &dyn SurfaceField,
+    rays: &[Ray],
+    segments: &[Option<(f64, f64)>],
+    starts: &[(usize, f64)],
+    ns: usize,
+    chunk: usize,
+    dtype: DType,
+    device: &Device,
+) -> Result<Vec<(usize, f64, f64)>> {
+    // (ray, a, b, next sample index, S of the previous sample).
+    let mut open: Vec<(usize, f64, f64, usize, f64)> = starts
+        .iter()
+        .map(|&(r, a)| (r, a, segments[r].map_or(a, |seg| seg.1).max(a), 0, f64::NAN))
+        .collect();
+    let tk = |a: f64, b: f64, k: usize| a + (b - a) * k as f64 / (ns - 1) as f64;
+    let mut found = Vec::new();
+    while !open.is_empty() {
+        let mut pts = Vec::new();
+        let mut counts = Vec::with_capacity(open.len());
+        for &(r, a, b, k0, _) in &open {
+            let k1 = (k0 + DENSE_ROUND).min(ns);
+            counts.push(k1 - k0);
+            pts.extend((k0..k1).map(|k| rays[r].at(tk(a, b, k))));
+        }
+        let s = eval_sdf(field, &pts, chunk, dtype, device)?;
+        let mut next = Vec::with_capacity(open.len());
+        let mut off = 0;
+        for (&(r, a, b, k0, mut prev), &c) in open.iter().zip(&counts) {
+            let mut hit = None;
+            for (j, &sv) in s[off..off + c].iter().enumerate() {
+                let k = k0 + j;
+                if k > 0 && prev > 0.0 && sv <= 0.0 {
+                    hit = Some(k - 1);
+                    break;
+                }
+                prev = sv;
+            }
+            off += c;
+            match hit {
+                Some(k) => found.push((r, tk(a, b, k), tk(a, b, k + 1))),
+                None if k0 + c < ns => next.push((r, a, b, k0 + c, prev)),
+                None => {}
+            }
+        }
+        open = next;
+    }
+    Ok(found)
+}
+
 /// The differentiable intersection `x_θ = x0 + d · (S_θ(x0) − sg[S_θ(x0)]) / max(−d·∇S, 1e-4)`
 /// (see the module docs for the sign, which differs from METHOD.md's typo).
 ///
@@ -494,4 +545,67 @@ pub fn differentiable_surface_points(
     let cos = (dirs.mul(&g.detach())?.sum_keepdim(1)?.neg()?).maximum(MIN_RAY_COS)?;
     let shift = (&s - s.detach())?.broadcast_div(&cos)?;
     Ok((x0 + dirs.broadcast_mul(&shift)?)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The front-to-back dense search finds the bracket of one full pass over every sample, for
+    /// crossings early, late and absent, with the rounds splitting pairs of samples.
+    #[test]
+    fn dense_search_matches_one_full_pass() -> Result<()> {
+        let dev = Device::Cpu;
+        let field = SphereField::new(DVec3::new(0.1, -0.05, 0.0), 0.45, DType::F64, &dev)?;
+        let o = DVec3::new(0.0, 0.0, -3.0);
+        let rays: Vec<Ray> = (0..60)
+            .map(|i| {
+                let u = -0.25 + 0.5 * i as f64 / 59.0;
+                Ray {
+                    origin: o,
+                    dir: DVec3::new(u, 0.3 * u, 1.0).normalize(),
+                }
+            })
+            .collect();
+        let segments: Vec<Option<(f64, f64)>> = rays.iter().map(unit_sphere_segment).collect();
+        // Starts at the sphere entry and part-way in (some past the first crossing).
+        let starts: Vec<(usize, f64)> = (0..rays.len())
+            .filter_map(|r| segments[r].map(|(a, b)| (r, a + (b - a) * (r % 5) as f64 / 8.0)))
+            .collect();
+        for ns in [2, 17, 40, 128] {
+            let found = first_sign_changes(
+                &field,
+                &rays,
+                &segments,
+                &starts,
+                ns,
+                1000,
+                DType::F64,
+                &dev,
+            )?;
+            let mut reference = Vec::new();
+            for &(r, a) in &starts {
+                let b = segments[r].map_or(a, |seg| seg.1).max(a);
+                let tk = |k: usize| a + (b - a) * k as f64 / (ns - 1) as f64;
+                let pts: Vec<DVec3> = (0..ns).map(|k| rays[r].at(tk(k))).collect();
+                let s = eval_sdf(&field, &pts, 1000, DType::F64, &dev)?;
+                if let Some(k) = (0..ns - 1).find(|&k| s[k] > 0.0 && s[k + 1] <= 0.0) {
+                    reference.push((r, tk(k), tk(k + 1)));
+                }
+            }
+            let mut found = found;
+            found.sort_by_key(|f| f.0);
+            assert_eq!(found, reference, "{ns} samples");
+            // Two samples are the segment's ends, both outside: nothing to find.
+            let hits = found.len();
+            if ns > 2 {
+                assert!(
+                    hits > 10 && hits < starts.len(),
+                    "{hits} of {} rays cross",
+                    starts.len()
+                );
+            }
+        }
+        Ok(())
+    }
 }
