@@ -1212,78 +1212,108 @@ impl Real for f32 {
 
 /// Vectorizable f32 exp / log1p / softplus, compiled for AVX-512 and AVX2 with runtime dispatch.
 pub mod simd {
-    /// e^x for x ≤ 0 (clamped at −87.3, below which it returns ~1.2e-38), within 2 ulp: Cephes'
-    /// `expf` (Cody–Waite reduction by ln 2, degree-6 polynomial), branch-free so loops of it
-    /// vectorize.
+    /// a·b + c, fused (one rounding) where the CPU has FMA (`FMA`), else two operations: the
+    /// polynomials below are chains of these.
     #[inline(always)]
-    pub fn exp_neg(x: f32) -> f32 {
+    fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
+        if FMA { a.mul_add(b, c) } else { a * b + c }
+    }
+
+    #[inline(always)]
+    fn exp_neg_impl<const FMA: bool>(x: f32) -> f32 {
         const LOG2E: f32 = std::f32::consts::LOG2_E;
         const C1: f32 = 0.693_359_4;
         const C2: f32 = -2.121_944_4e-4;
         const MAGIC: f32 = 12_582_912.0; // 1.5 · 2^23: adding it rounds to an integer.
         let x = x.clamp(-87.3, 0.0);
-        let n = (x * LOG2E + MAGIC) - MAGIC;
-        let r = x - n * C1 - n * C2;
+        let n = madd::<FMA>(x, LOG2E, MAGIC) - MAGIC;
+        let r = madd::<FMA>(-n, C2, madd::<FMA>(-n, C1, x));
         let mut p = 1.987_569_1e-4f32;
-        p = p * r + 1.398_199_9e-3;
-        p = p * r + 8.333_452e-3;
-        p = p * r + 4.166_579_6e-2;
-        p = p * r + 1.666_666_5e-1;
-        p = p * r + 0.5;
-        let e = p * r * r + r + 1.0;
+        p = madd::<FMA>(p, r, 1.398_199_9e-3);
+        p = madd::<FMA>(p, r, 8.333_452e-3);
+        p = madd::<FMA>(p, r, 4.166_579_6e-2);
+        p = madd::<FMA>(p, r, 1.666_666_5e-1);
+        p = madd::<FMA>(p, r, 0.5);
+        let e = madd::<FMA>(p, r * r, r + 1.0);
         let bits = ((n as i32 + 127) as u32) << 23;
         e * f32::from_bits(bits)
+    }
+
+    /// 2 atanh(w) = log((1 + w)/(1 - w)) for 0 ≤ w ≤ 1/3, by its series to w¹⁵.
+    #[inline(always)]
+    fn two_atanh<const FMA: bool>(w: f32) -> f32 {
+        let w2 = w * w;
+        let mut p = 1.0f32 / 15.0;
+        p = madd::<FMA>(p, w2, 1.0 / 13.0);
+        p = madd::<FMA>(p, w2, 1.0 / 11.0);
+        p = madd::<FMA>(p, w2, 1.0 / 9.0);
+        p = madd::<FMA>(p, w2, 1.0 / 7.0);
+        p = madd::<FMA>(p, w2, 1.0 / 5.0);
+        p = madd::<FMA>(p, w2, 1.0 / 3.0);
+        p = madd::<FMA>(p, w2, 1.0);
+        2.0 * w * p
+    }
+
+    /// e^x for x ≤ 0 (clamped at −87.3, below which it returns ~1.2e-38), within 2 ulp: Cephes'
+    /// `expf` (Cody–Waite reduction by ln 2, degree-6 polynomial), branch-free so loops of it
+    /// vectorize.
+    #[inline(always)]
+    pub fn exp_neg(x: f32) -> f32 {
+        exp_neg_impl::<false>(x)
     }
 
     /// log(1 + t) for t in [0, 1]: 2 atanh(w), w = t/(2 + t) ≤ 1/3, by its series to w¹⁵
     /// (truncation below 3e-9 relative).
     #[inline(always)]
     pub fn log1p_unit(t: f32) -> f32 {
-        let w = t / (2.0 + t);
-        let w2 = w * w;
-        let mut p = 1.0f32 / 15.0;
-        p = p * w2 + 1.0 / 13.0;
-        p = p * w2 + 1.0 / 11.0;
-        p = p * w2 + 1.0 / 9.0;
-        p = p * w2 + 1.0 / 7.0;
-        p = p * w2 + 1.0 / 5.0;
-        p = p * w2 + 1.0 / 3.0;
-        p = p * w2 + 1.0;
-        2.0 * w * p
+        two_atanh::<false>(t / (2.0 + t))
     }
 
+    /// One row of softplus and its derivative. Both 1/(1 + t) and w = t/(2 + t) come from one
+    /// division, q = 1/((1 + t)(2 + t)): divisions are the slowest vector instructions here.
     #[inline(always)]
-    fn softplus_row_impl(z: &[f32], beta: f32, s: f32, h: &mut [f32], d: &mut [f32]) {
+    fn softplus_row_impl<const FMA: bool>(
+        z: &[f32],
+        beta: f32,
+        s: f32,
+        h: &mut [f32],
+        d: &mut [f32],
+    ) {
         let n = z.len().min(h.len()).min(d.len());
         let (z, h, d) = (&z[..n], &mut h[..n], &mut d[..n]);
         let inv_beta = 1.0 / beta;
         for j in 0..n {
             let zj = z[j];
-            let t = exp_neg(-beta * zj.abs());
-            h[j] = s * (zj.max(0.0) + log1p_unit(t) * inv_beta);
-            let inv = 1.0 / (1.0 + t);
+            let t = exp_neg_impl::<FMA>(-beta * zj.abs());
+            let (a, b) = (1.0 + t, 2.0 + t);
+            let q = 1.0 / (a * b);
+            let inv = b * q;
+            let l = two_atanh::<FMA>(t * a * q);
+            h[j] = s * madd::<FMA>(l, inv_beta, zj.max(0.0));
             d[j] = if zj >= 0.0 { inv } else { t * inv };
         }
     }
 
     #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
+    #[target_feature(enable = "avx512f,fma")]
     unsafe fn softplus_row_avx512(z: &[f32], beta: f32, s: f32, h: &mut [f32], d: &mut [f32]) {
-        softplus_row_impl(z, beta, s, h, d)
+        softplus_row_impl::<true>(z, beta, s, h, d)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn softplus_row_avx2(z: &[f32], beta: f32, s: f32, h: &mut [f32], d: &mut [f32]) {
-        softplus_row_impl(z, beta, s, h, d)
+        softplus_row_impl::<true>(z, beta, s, h, d)
     }
 
     /// h = s · softplus_β(z), d = σ(βz) for one row, with the best SIMD the CPU has.
     pub fn softplus_row(z: &[f32], beta: f32, s: f32, h: &mut [f32], d: &mut [f32]) {
         #[cfg(target_arch = "x86_64")]
         {
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                // SAFETY: the CPU supports AVX-512F (checked above).
+            if std::arch::is_x86_feature_detected!("avx512f")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                // SAFETY: the CPU supports AVX-512F and FMA (checked above).
                 return unsafe { softplus_row_avx512(z, beta, s, h, d) };
             }
             if std::arch::is_x86_feature_detected!("avx2")
@@ -1293,7 +1323,7 @@ pub mod simd {
                 return unsafe { softplus_row_avx2(z, beta, s, h, d) };
             }
         }
-        softplus_row_impl(z, beta, s, h, d)
+        softplus_row_impl::<false>(z, beta, s, h, d)
     }
 }
 
@@ -1319,5 +1349,33 @@ mod tests {
         }
         assert!(max_e < 3.0e-7, "exp relative error {max_e}");
         assert!(max_l < 3.0e-7, "log1p relative error {max_l}");
+    }
+
+    /// The dispatched row kernel (FMA, one division) against f64: h = s · softplus_β(z) and
+    /// d = σ(βz), for β = 100 (the SDF's) and 1, across the range the networks see, with a
+    /// row length that leaves a tail after the vector loop.
+    #[test]
+    fn softplus_row_is_accurate() {
+        for beta in [100.0f32, 1.0] {
+            let n = 4001;
+            let z: Vec<f32> = (0..n)
+                .map(|k| (-1.0 + 2.0 * k as f32 / (n - 1) as f32) * 40.0 / beta)
+                .collect();
+            let (mut h, mut d) = (vec![0f32; n], vec![0f32; n]);
+            softplus_row(&z, beta, 0.5, &mut h, &mut d);
+            let (mut eh, mut ed) = (0f64, 0f64);
+            for k in 0..n {
+                let (zk, b) = (z[k] as f64, beta as f64);
+                let rh = 0.5 * (zk.max(0.0) + (-b * zk.abs()).exp().ln_1p() / b);
+                let rd = 1.0 / (1.0 + (-b * zk).exp());
+                eh = eh.max(((h[k] as f64 - rh) / rh).abs());
+                ed = ed.max(((d[k] as f64 - rd) / rd).abs());
+            }
+            // f32 rounding of β|z| (up to 40) alone moves e^(-β|z|) by ~2.4e-6 relative: the
+            // kernel before this FMA/one-division form measured 1.53e-6 and 1.49e-6 here.
+            eprintln!("beta {beta}: softplus {eh:.3e}, sigmoid {ed:.3e}");
+            assert!(eh < 2.5e-6, "beta {beta}: softplus relative error {eh}");
+            assert!(ed < 2.5e-6, "beta {beta}: sigmoid relative error {ed}");
+        }
     }
 }

@@ -88,8 +88,9 @@ pub struct MlpBench {
     pub points: usize,
     /// Layer shapes `(in, out)`.
     pub layers: Vec<(usize, usize)>,
-    /// Measured single-precision matmul peak: one 2048³ product per thread through the same
-    /// `gemm` kernel, all threads at once.
+    /// Measured single-precision matmul peak: the best of one 1024³ (8 tries) or 2048³ (3 tries)
+    /// product per thread through the same `gemm` kernel, all threads at once, measured before
+    /// and after the fused timings.
     pub sgemm_peak_gflops: f64,
     /// The fused kernels.
     pub fused: MlpPathBench,
@@ -579,9 +580,15 @@ fn bench_mlp(a: &BenchMlpArgs) -> Result<()> {
     let last = layers.last().map_or(0.0, |&(i, o)| (i * o) as f64);
     // Forward: 2 · Σ in·out per point; sweep: the same without the output layer.
     let flops = (2.0 * macs * n as f64, 2.0 * (macs - last) * n as f64);
-    let sgemm_peak_gflops = iron_neural::fused::sgemm_gflops(2048, 3);
+    // The peak is the best the kernel reaches, measured before and after the fused timings and
+    // at two sizes: on a shared machine a single measurement is often far below it.
+    let peak = || {
+        iron_neural::fused::sgemm_gflops(1024, 8).max(iron_neural::fused::sgemm_gflops(2048, 3))
+    };
+    let peak_before = peak();
     mlp.set_fused(true);
     let fused = time_mlp_path(&mlp, &x, &cy, &cg, a.reps, flops)?;
+    let sgemm_peak_gflops = peak_before.max(peak());
     let unfused = if a.fused_only {
         None
     } else {
