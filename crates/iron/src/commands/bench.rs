@@ -582,9 +582,8 @@ fn bench_mlp(a: &BenchMlpArgs) -> Result<()> {
     let flops = (2.0 * macs * n as f64, 2.0 * (macs - last) * n as f64);
     // The peak is the best the kernel reaches, measured before and after the fused timings and
     // at two sizes: on a shared machine a single measurement is often far below it.
-    let peak = || {
-        iron_neural::fused::sgemm_gflops(1024, 8).max(iron_neural::fused::sgemm_gflops(2048, 3))
-    };
+    let peak =
+        || iron_neural::fused::sgemm_gflops(1024, 8).max(iron_neural::fused::sgemm_gflops(2048, 3));
     let peak_before = peak();
     mlp.set_fused(true);
     let fused = time_mlp_path(&mlp, &x, &cy, &cg, a.reps, flops)?;
