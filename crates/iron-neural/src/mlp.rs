@@ -462,8 +462,19 @@ impl Mlp {
     }
 
     fn fused_apply(&self, x: &Tensor, mode: FusedMode) -> Result<Tensor> {
+        self.fused_apply_with(x, mode, false)
+    }
+
+    /// The fused op on `x`; with `no_grad` on detached parameters, so that nothing is tracked
+    /// and the forward keeps no tape (its per-thread buffers stay in cache).
+    fn fused_apply_with(&self, x: &Tensor, mode: FusedMode, no_grad: bool) -> Result<Tensor> {
         self.check_input(x)?;
-        let p = self.flat_params()?;
+        let p = if no_grad {
+            self.flat_params()?.detach()
+        } else {
+            self.flat_params()?
+        };
+        let x = if no_grad { x.detach() } else { x.clone() };
         // Keep the activations for the backward only where there will be one.
         let keep_tape = p.track_op() || x.track_op();
         let mut op = FusedMlpOp::new(self.plan.clone(), mode, keep_tape)?;
@@ -525,6 +536,32 @@ impl Mlp {
             act_derivs,
         });
         Ok((h, tape))
+    }
+
+    /// y = MLP(x) without gradient (a detached result; the fused path builds no graph and keeps
+    /// no activations): for sampling, ray marching and meshing. Same values as [`Self::forward`].
+    pub fn forward_no_grad(&self, x: &Tensor) -> Result<Tensor> {
+        if self.use_fused(x) {
+            return self.fused_apply_with(x, FusedMode::Forward, true);
+        }
+        Ok(self.run(&x.detach(), false)?.0.detach())
+    }
+
+    /// [`Self::forward_with_input_grad`] without gradient (detached results).
+    pub fn forward_with_input_grad_no_grad(
+        &self,
+        x: &Tensor,
+        i: usize,
+    ) -> Result<(Tensor, Tensor)> {
+        if self.use_fused(x) {
+            let out = self.fused_apply_with(x, FusedMode::WithInputGrad(i), true)?;
+            return Ok((
+                out.narrow(1, 0, self.cfg.d_out)?,
+                out.narrow(1, self.cfg.d_out, self.cfg.d_in)?,
+            ));
+        }
+        let (y, g) = self.forward_with_input_grad(&x.detach(), i)?;
+        Ok((y.detach(), g.detach()))
     }
 
     /// y = MLP(x) for `x` `[N, d_in]`; returns `[N, d_out]`.

@@ -158,6 +158,26 @@ impl SdfNetwork {
         Ok(self.forward(x)?.0)
     }
 
+    /// S(x) `[N,1]` without gradient (detached; no graph, no kept activations): for sampling,
+    /// ray marching and meshing. Same values as [`Self::sdf`].
+    pub fn sdf_no_grad(&self, x: &Tensor) -> Result<Tensor> {
+        check_rows("SDF input", x, None, 3)?;
+        let out = self
+            .mlp
+            .forward_no_grad(&self.encoding.forward(&x.detach())?)?;
+        Ok(out.narrow(1, 0, 1)?)
+    }
+
+    /// S(x) `[N,1]` and ∇ₓS(x) `[N,3]` without gradient (detached). Same values as
+    /// [`Self::forward_with_gradient`].
+    pub fn sdf_and_gradient_no_grad(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
+        check_rows("SDF input", x, None, 3)?;
+        let (enc, d_enc) = self.encoding.forward_with_derivative(&x.detach())?;
+        let (out, g_enc) = self.mlp.forward_with_input_grad_no_grad(&enc, 0)?;
+        let grad = self.encoding.vjp(&d_enc, &g_enc)?;
+        Ok((out.narrow(1, 0, 1)?, grad.detach()))
+    }
+
     /// S(x) `[N,1]`, f(x) `[N,F]` and ∇ₓS(x) `[N,3]` (unnormalized), exact and differentiable
     /// with respect to the parameters (and to `x`). Costs about twice [`Self::forward`].
     pub fn forward_with_gradient(&self, x: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
@@ -185,6 +205,35 @@ impl Parameters for SdfNetwork {
 mod tests {
     use super::*;
     use crate::params::{HostRng, ParamCount};
+
+    /// The no-gradient evaluations give the values of the differentiable ones, fused and
+    /// unfused, untracked.
+    #[test]
+    fn no_grad_evaluations_match() -> Result<()> {
+        let net = SdfNetwork::new("sdf", &SdfConfig::paper(), 2, DType::F32, &Device::Cpu)?;
+        let x = HostRng::for_param(4, "x").uniform_tensor(
+            &[700, 3],
+            -0.9,
+            0.9,
+            DType::F32,
+            &Device::Cpu,
+        )?;
+        for fused in [true, false] {
+            net.set_fused(fused);
+            let s = net.sdf(&x)?;
+            let (s2, _f, g) = net.forward_with_gradient(&x)?;
+            let s_ng = net.sdf_no_grad(&x)?;
+            let (s2_ng, g_ng) = net.sdf_and_gradient_no_grad(&x)?;
+            assert!(s.track_op() && g.track_op());
+            assert!(!s_ng.track_op() && !s2_ng.track_op() && !g_ng.track_op());
+            let same = |a: &Tensor, b: &Tensor| -> Result<bool> {
+                Ok(a.flatten_all()?.to_vec1::<f32>()? == b.flatten_all()?.to_vec1::<f32>()?)
+            };
+            assert!(same(&s, &s_ng)?, "fused {fused}");
+            assert!(same(&s2, &s2_ng)? && same(&g, &g_ng)?, "fused {fused}");
+        }
+        Ok(())
+    }
 
     #[test]
     fn paper_parameter_counts() -> Result<()> {

@@ -54,11 +54,31 @@ pub trait SurfaceField {
     /// S(x) `[N, 1]` and the unnormalized spatial gradient ∇ₓS(x) `[N, 3]`, both differentiable
     /// with respect to the field's parameters and to `x`.
     fn sdf_with_gradient(&self, x: &Tensor) -> Result<(Tensor, Tensor)>;
+
+    /// S(x) without gradient (detached), as the intersection uses it; implementations may
+    /// skip building the graph.
+    fn sdf_no_grad(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(self.sdf(x)?.detach())
+    }
+
+    /// S(x) and ∇ₓS(x) without gradient (detached), as the edge walk uses them.
+    fn sdf_with_gradient_no_grad(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
+        let (s, g) = self.sdf_with_gradient(x)?;
+        Ok((s.detach(), g.detach()))
+    }
 }
 
 impl SurfaceField for SdfNetwork {
     fn sdf(&self, x: &Tensor) -> Result<Tensor> {
         Ok(SdfNetwork::sdf(self, x)?)
+    }
+
+    fn sdf_no_grad(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(SdfNetwork::sdf_no_grad(self, x)?)
+    }
+
+    fn sdf_with_gradient_no_grad(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
+        Ok(self.sdf_and_gradient_no_grad(x)?)
     }
 
     fn sdf_with_gradient(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
@@ -284,7 +304,7 @@ pub(crate) fn eval_sdf(
 ) -> Result<Vec<f64>> {
     let mut out = Vec::with_capacity(points.len());
     for part in points.chunks(chunk.max(1)) {
-        let s = field.sdf(&points_tensor(part, dtype, device)?)?;
+        let s = field.sdf_no_grad(&points_tensor(part, dtype, device)?)?;
         ensure!(
             s.dims() == [part.len(), 1],
             "SDF returned {:?} for {} points",
@@ -312,7 +332,7 @@ pub(crate) fn eval_sdf_gradient(
     let mut s_out = Vec::with_capacity(points.len());
     let mut g_out = Vec::with_capacity(points.len());
     for part in points.chunks(chunk.max(1)) {
-        let (s, g) = field.sdf_with_gradient(&points_tensor(part, dtype, device)?)?;
+        let (s, g) = field.sdf_with_gradient_no_grad(&points_tensor(part, dtype, device)?)?;
         ensure!(
             s.dims() == [part.len(), 1] && g.dims() == [part.len(), 3],
             "SDF with gradient returned {:?} and {:?} for {} points",

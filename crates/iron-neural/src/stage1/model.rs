@@ -63,7 +63,7 @@ impl Stage1Model {
             let flat: Vec<f32> = part.iter().flatten().copied().collect();
             let t = Tensor::from_vec(flat, (part.len(), 3), &device)?;
             let dtype = self.variance.inv_s()?.dtype();
-            let s = self.sdf.sdf(&t.to_dtype(dtype)?)?;
+            let s = self.sdf.sdf_no_grad(&t.to_dtype(dtype)?)?;
             out.extend(s.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()?);
         }
         Ok(out)
@@ -82,7 +82,7 @@ impl Parameters for Stage1Model {
 
 impl NeusFields for Stage1Model {
     fn sdf(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(self.sdf.sdf(x)?)
+        Ok(self.sdf.sdf_no_grad(x)?)
     }
 
     fn sdf_with_gradient(&self, x: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {

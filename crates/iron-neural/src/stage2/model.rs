@@ -216,7 +216,7 @@ impl Stage2Model {
         for part in x.chunks(chunk.max(1)) {
             let flat: Vec<f32> = part.iter().flatten().copied().collect();
             let t = Tensor::from_vec(flat, (part.len(), 3), &device)?.to_dtype(dtype)?;
-            let s = self.sdf.sdf(&t)?;
+            let s = self.sdf.sdf_no_grad(&t)?;
             out.extend(s.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()?);
         }
         Ok(out)
