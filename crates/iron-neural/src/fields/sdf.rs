@@ -165,7 +165,7 @@ impl SdfNetwork {
         let out = self
             .mlp
             .forward_no_grad(&self.encoding.forward(&x.detach())?)?;
-        Ok(out.narrow(1, 0, 1)?)
+        out.narrow(1, 0, 1)
     }
 
     /// S(x) `[N,1]` and ∇ₓS(x) `[N,3]` without gradient (detached). Same values as
