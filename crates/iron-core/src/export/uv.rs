@@ -55,8 +55,13 @@ pub enum Packer {
     /// Each chart's column profile (the rows its triangles touch in every texel column),
     /// packed against a skyline of the tops of the charts below in four rotations, so that
     /// ragged charts nest into each other (see `profile_pack`).
-    #[default]
     Profiles,
+    /// Each chart's texel footprint (the texels its triangles may touch, row by row), placed
+    /// bottom-left first against an occupancy bitmap of the charts placed so far in four
+    /// rotations, so that small charts also fill the holes that the skyline of
+    /// [`Packer::Profiles`] closes over (the windows of a frame's faces; see `raster_pack`).
+    #[default]
+    Raster,
 }
 
 impl Default for UnwrapOptions {
@@ -677,6 +682,13 @@ pub fn unwrap(mesh: &TriMesh, options: &UnwrapOptions) -> Result<UvMesh> {
                 .collect();
             (scale, placed)
         }
+        Packer::Raster => search_scale(start, 10, |s| raster_pack(&charts, s, size, g))
+            .ok_or_else(|| {
+                anyhow::anyhow!(
+                    "{} charts do not fit a {size}² texture with a gutter of {g} texels",
+                    charts.len()
+                )
+            })?,
         // 10 bisections: the scale within 0.1% of the largest that packs.
         Packer::Profiles => search_scale(start, 10, |s| profile_pack(&charts, s, size, g))
             .ok_or_else(|| {
@@ -891,6 +903,251 @@ fn profile_pack(
         }
         out[ci] = ProfilePlacement {
             x,
+            y: y as usize,
+            rot,
+        };
+    }
+    Some(out)
+}
+
+/// The texels a chart's triangles may touch at one scale and rotation (see [`chart_texels`]),
+/// row by row: for each texel row of its box, sorted disjoint column intervals `[a, b)`. A
+/// texel is in when the triangle meets the closed texel row and its column lies within the
+/// triangle's extent across that row (a superset of the texels whose interior meets it).
+fn chart_rows(chart: &Chart, q: &[DVec2], w: usize, h: usize) -> Vec<Vec<(i32, i32)>> {
+    let mut rows: Vec<Vec<(i32, i32)>> = vec![Vec::new(); h];
+    for tri in &chart.local_tris {
+        let p = tri.map(|v| q[v as usize]);
+        let lo = p[0].min(p[1]).min(p[2]);
+        let hi = p[0].max(p[1]).max(p[2]);
+        let y0 = (lo.y.floor().max(0.0) as usize).min(h - 1);
+        let y1 = ((hi.y.ceil() - 1.0).max(lo.y.floor()).max(0.0) as usize).min(h - 1);
+        for (y, row) in rows.iter_mut().enumerate().take(y1 + 1).skip(y0) {
+            let (s0, s1) = (y as f64, y as f64 + 1.0);
+            let (mut x0, mut x1) = (f64::INFINITY, f64::NEG_INFINITY);
+            for k in 0..3 {
+                let (a, b) = (p[k], p[(k + 1) % 3]);
+                if a.y >= s0 && a.y <= s1 {
+                    x0 = x0.min(a.x);
+                    x1 = x1.max(a.x);
+                }
+                for s in [s0, s1] {
+                    if (a.y - s) * (b.y - s) < 0.0 {
+                        let x = a.x + (s - a.y) / (b.y - a.y) * (b.x - a.x);
+                        x0 = x0.min(x);
+                        x1 = x1.max(x);
+                    }
+                }
+            }
+            if x0 > x1 {
+                // Rounding left the row without a point: take the triangle's extent.
+                (x0, x1) = (lo.x, hi.x);
+            }
+            let c0 = (x0.floor().max(0.0) as i32).min(w as i32 - 1);
+            let c1 = (x1.ceil() as i32).clamp(c0 + 1, w as i32);
+            row.push((c0, c1));
+        }
+    }
+    for row in &mut rows {
+        merge_intervals(row);
+    }
+    rows
+}
+
+/// Sorts intervals `[a, b)` and merges those that overlap or touch.
+fn merge_intervals(row: &mut Vec<(i32, i32)>) {
+    row.sort_unstable();
+    let mut out: Vec<(i32, i32)> = Vec::with_capacity(row.len());
+    for &(a, b) in row.iter() {
+        match out.last_mut() {
+            Some(last) if a <= last.1 => last.1 = last.1.max(b),
+            _ => out.push((a, b)),
+        }
+    }
+    *row = out;
+}
+
+/// An occupancy bitmap of `size`² texels, one bit per texel, rows of `words` 64-bit words.
+struct Occupancy {
+    bits: Vec<u64>,
+    words: usize,
+    size: usize,
+    /// The longest run of free texels in each row.
+    max_run: Vec<i32>,
+}
+
+impl Occupancy {
+    fn new(size: usize) -> Self {
+        let words = size.div_ceil(64);
+        Self {
+            bits: vec![0; words * size],
+            words,
+            size,
+            max_run: vec![size as i32; size],
+        }
+    }
+
+    /// Recomputes `max_run[y]`.
+    fn update_run(&mut self, y: usize) {
+        let (mut x, mut best) = (0, 0);
+        while x < self.size {
+            let f = self.first_clear(y, x);
+            if f >= self.size {
+                break;
+            }
+            let e = self.first_set(y, f, self.size).unwrap_or(self.size);
+            best = best.max(e - f);
+            x = e;
+        }
+        self.max_run[y] = best as i32;
+    }
+
+    /// The first occupied texel of row `y` in columns `[from, to)`.
+    fn first_set(&self, y: usize, from: usize, to: usize) -> Option<usize> {
+        let row = &self.bits[y * self.words..(y + 1) * self.words];
+        let mut i = from;
+        while i < to {
+            let word = row[i / 64] >> (i % 64);
+            if word != 0 {
+                let p = i + word.trailing_zeros() as usize;
+                return (p < to).then_some(p);
+            }
+            i = (i / 64 + 1) * 64;
+        }
+        None
+    }
+
+    /// The first free texel of row `y` at or after column `from` (`size` if none).
+    fn first_clear(&self, y: usize, from: usize) -> usize {
+        let row = &self.bits[y * self.words..(y + 1) * self.words];
+        let mut i = from;
+        while i < self.size {
+            let word = !row[i / 64] >> (i % 64);
+            if word != 0 {
+                return (i + word.trailing_zeros() as usize).min(self.size);
+            }
+            i = (i / 64 + 1) * 64;
+        }
+        self.size
+    }
+
+    /// Marks columns `[from, to)` of row `y` occupied.
+    fn set(&mut self, y: usize, from: usize, to: usize) {
+        let row = &mut self.bits[y * self.words..(y + 1) * self.words];
+        for i in from..to {
+            row[i / 64] |= 1 << (i % 64);
+        }
+    }
+}
+
+/// Packs chart footprints ([`chart_rows`]) into a `size`² texture, largest first, each at the
+/// position and quarter-turn rotation where its top ends lowest (then lowest, then leftmost)
+/// among all positions where its footprint dilated by `gutter` texels (along rows, columns and
+/// diagonals) meets no texel of a chart placed before and stays inside the texture: bottom-left
+/// fill against an occupancy bitmap, so a chart may go into a hole enclosed by others. Every
+/// row of positions is scanned left to right, jumping past each occupied run that blocks a
+/// footprint row. `None` if the charts do not all fit. Deterministic.
+fn raster_pack(
+    charts: &[Chart],
+    scale: f64,
+    size: usize,
+    gutter: usize,
+) -> Option<Vec<ProfilePlacement>> {
+    let g = gutter as i32;
+    let mut order: Vec<usize> = (0..charts.len()).collect();
+    let key = |c: &Chart| {
+        let (w, h) = (c.size.x * scale, c.size.y * scale);
+        (w.max(h), w * h)
+    };
+    order.sort_by(|&a, &b| {
+        let (ka, kb) = (key(&charts[a]), key(&charts[b]));
+        kb.0.total_cmp(&ka.0)
+            .then(kb.1.total_cmp(&ka.1))
+            .then(a.cmp(&b))
+    });
+    let mut occ = Occupancy::new(size);
+    let mut out = vec![ProfilePlacement { x: 0, y: 0, rot: 0 }; charts.len()];
+    let n = size as i32;
+    for &ci in &order {
+        let chart = &charts[ci];
+        // (top, y, x, rot, core rows) of the best position so far.
+        let mut best: Option<(i32, i32, i32, u8, Vec<Vec<(i32, i32)>>)> = None;
+        for rot in 0..4u8 {
+            let (q, w, h) = chart_texels(chart, scale, rot);
+            if w + 2 * gutter > size || h + 2 * gutter > size {
+                continue;
+            }
+            let rows = chart_rows(chart, &q, w, h);
+            let Some(r_lo) = rows.iter().position(|r| !r.is_empty()) else {
+                continue;
+            };
+            let r_hi = rows.iter().rposition(|r| !r.is_empty()).unwrap_or(r_lo) as i32;
+            // Dilated intervals (atlas row offset from the box's bottom, a, b), widest first.
+            let mut dil: Vec<Vec<(i32, i32)>> = vec![Vec::new(); h + 2 * gutter];
+            for (r, row) in rows.iter().enumerate() {
+                for &(a, b) in row {
+                    for d in &mut dil[r..=r + 2 * gutter] {
+                        d.push((a - g, b + g));
+                    }
+                }
+            }
+            let mut tests: Vec<(i32, i32, i32)> = Vec::new();
+            for (j, d) in dil.iter_mut().enumerate() {
+                merge_intervals(d);
+                tests.extend(d.iter().map(|&(a, b)| (j as i32 - g, a, b)));
+            }
+            tests.sort_by_key(|&(r, a, b)| (std::cmp::Reverse(b - a), r, a));
+            // Quick rejection of a row of positions: some footprint rows of the widest
+            // intervals, each against the longest free run of its atlas row.
+            let quick: Vec<(i32, i32)> =
+                tests.iter().take(4).map(|&(r, a, b)| (r, b - a)).collect();
+            let a_min = tests.iter().map(|t| t.1).min()?;
+            let b_max = tests.iter().map(|t| t.2).max()?;
+            let (x_lo, x_hi) = ((-a_min).max(0), n - b_max);
+            let (y_lo, y_hi) = ((g - r_lo as i32).max(0), n - 1 - g - r_hi);
+            let top_off = r_hi + 1;
+            let mut y = y_lo;
+            'rows: while y <= y_hi {
+                let top = y + top_off;
+                if best.as_ref().is_some_and(|b| (top, y) >= (b.0, b.1)) {
+                    break;
+                }
+                if quick
+                    .iter()
+                    .any(|&(r, w)| occ.max_run[(y + r) as usize] < w)
+                {
+                    y += 1;
+                    continue;
+                }
+                let mut x = x_lo;
+                'cols: while x <= x_hi {
+                    for i in 0..tests.len() {
+                        let (r, a, b) = tests[i];
+                        let row = (y + r) as usize;
+                        if let Some(o) = occ.first_set(row, (x + a) as usize, (x + b) as usize) {
+                            // Every position until this interval starts past the run is blocked.
+                            x = occ.first_clear(row, o) as i32 - a;
+                            // The interval that failed is tested first at the next positions.
+                            tests[..=i].rotate_right(1);
+                            continue 'cols;
+                        }
+                    }
+                    best = Some((top, y, x, rot, rows));
+                    break 'rows;
+                }
+                y += 1;
+            }
+        }
+        let (_, y, x, rot, rows) = best?;
+        for (r, row) in rows.iter().enumerate() {
+            let ay = (y + r as i32) as usize;
+            for &(a, b) in row {
+                occ.set(ay, (x + a) as usize, (x + b) as usize);
+            }
+            occ.update_run(ay);
+        }
+        out[ci] = ProfilePlacement {
+            x: x as usize,
             y: y as usize,
             rot,
         };

@@ -46,9 +46,10 @@ pub struct BenchUnwrapArgs {
     /// Bisection steps of the search for xatlas's largest density that fits one atlas.
     #[arg(long, default_value_t = 8)]
     pub xatlas_search_steps: usize,
-    /// iron's packer (repeatable, to compare them): `profiles` (the default) or `rectangles`
-    /// (the first packer: bounding rectangles).
-    #[arg(long = "iron-packer", value_enum, default_values_t = [IronPacker::Profiles])]
+    /// iron's packer (repeatable, to compare them): `raster` (the default: bottom-left fill
+    /// against an occupancy bitmap), `profiles` (column profiles against a skyline) or
+    /// `rectangles` (the first packer: bounding rectangles).
+    #[arg(long = "iron-packer", value_enum, default_values_t = [IronPacker::Raster])]
     pub iron_packers: Vec<IronPacker>,
     /// Skip xatlas even when it is built in.
     #[arg(long)]
@@ -64,6 +65,7 @@ pub struct BenchUnwrapArgs {
 /// iron's packers ([`Packer`]).
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
 pub enum IronPacker {
+    Raster,
     Profiles,
     Rectangles,
 }
@@ -75,7 +77,8 @@ pub struct UnwrapRow {
     pub mesh: String,
     pub vertices: usize,
     pub triangles: usize,
-    /// `iron` (profile packer), `iron-rect` (rectangle packer) or `xatlas`.
+    /// `iron` (raster packer), `iron-prof` (profile packer), `iron-rect` (rectangle packer)
+    /// or `xatlas`.
     pub unwrapper: &'static str,
     /// The shared metrics (`iron_core::export::uv::atlas_metrics`).
     pub metrics: AtlasMetrics,
@@ -155,6 +158,7 @@ pub fn run(a: &BenchUnwrapArgs) -> Result<()> {
                 texture_size: a.texture_size,
                 gutter_texels: gutter,
                 packer: match packer {
+                    IronPacker::Raster => Packer::Raster,
                     IronPacker::Profiles => Packer::Profiles,
                     IronPacker::Rectangles => Packer::Rectangles,
                 },
@@ -168,7 +172,8 @@ pub fn run(a: &BenchUnwrapArgs) -> Result<()> {
                 vertices: mesh.num_vertices(),
                 triangles: mesh.num_triangles(),
                 unwrapper: match packer {
-                    IronPacker::Profiles => "iron",
+                    IronPacker::Raster => "iron",
+                    IronPacker::Profiles => "iron-prof",
                     IronPacker::Rectangles => "iron-rect",
                 },
                 metrics: atlas_metrics(&uv.mesh, a.texture_size, gap_radius),
