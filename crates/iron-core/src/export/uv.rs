@@ -317,6 +317,18 @@ struct Chart {
     local_tris: Vec<[u32; 3]>,
 }
 
+/// Σ of a chart's 2D triangle areas (world units²).
+fn chart_area(chart: &Chart) -> f64 {
+    chart
+        .local_tris
+        .iter()
+        .map(|t| {
+            let [a, b, c] = t.map(|v| chart.coords[v as usize]);
+            0.5 * (b - a).perp_dot(c - a).abs()
+        })
+        .sum()
+}
+
 /// Per-vertex scratch arrays shared by the chart projections.
 struct Scratch {
     stamp: Vec<u32>,
@@ -649,7 +661,12 @@ pub fn unwrap(mesh: &TriMesh, options: &UnwrapOptions) -> Result<UvMesh> {
     // halving until one packing succeeds, then bisection.
     let g = options.gutter_texels;
     let size = options.texture_size;
-    let total_area: f64 = charts.iter().map(|c| c.size.x * c.size.y).sum();
+    // The search starts where the charts' bounding rectangles (for the rectangle packer) or
+    // the charts themselves would cover the whole texture: no packing succeeds above.
+    let total_area: f64 = match options.packer {
+        Packer::Rectangles => charts.iter().map(|c| c.size.x * c.size.y).sum(),
+        Packer::Profiles | Packer::Raster => charts.iter().map(chart_area).sum(),
+    };
     let start = size as f64 / total_area.sqrt().max(1e-300);
     let placement = match options.packer {
         Packer::Rectangles => {
@@ -1155,9 +1172,10 @@ fn raster_pack(
     Some(out)
 }
 
-/// The largest scale (texels per world unit) at which `pack` succeeds, and its result: from
+/// A large scale (texels per world unit) at which `pack` succeeds, and its result: from
 /// `start`, halved until a packing succeeds (at most 60 times), then `steps` bisections between
-/// that scale and the last one that failed.
+/// that scale and the last one that failed, then probes 1% to 5% above the result (packing is
+/// not monotonic in the scale), keeping the largest that succeeds.
 fn search_scale<P>(
     start: f64,
     steps: usize,
@@ -1183,6 +1201,16 @@ fn search_scale<P>(
                 placed = p;
             }
             None => hi = mid,
+        }
+    }
+    // Packings are not monotonic in the scale (a chart that grows a little may nest better):
+    // a few probes above the bisection's result.
+    let base = lo;
+    for k in 1..=5 {
+        let s = base * (1.0 + 0.01 * k as f64);
+        if let Some(p) = pack(s) {
+            lo = s;
+            placed = p;
         }
     }
     Some((lo, placed))
