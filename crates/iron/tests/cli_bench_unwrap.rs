@@ -19,13 +19,37 @@ fn bench_unwrap_reports_a_dense_atlas_with_the_gutter_kept() {
     let rows = v["rows"].as_array().unwrap();
     let iron_row = rows.iter().find(|r| r["unwrapper"] == "iron").unwrap();
     let m = &iron_row["metrics"];
-    // xatlas-rs 0.1.3 packs this mesh to 0.519 with a 7-texel gap (closing note of issue 5).
+    // xatlas-rs 0.1.3 packs this mesh to 0.519 with a 7-texel gap (closing note of issue 5);
+    // iron's raster packer to 0.69.
     let packing = m["packing_efficiency"].as_f64().unwrap();
-    assert!(packing > 0.52, "packing {packing}");
+    assert!(packing > 0.6, "packing {packing}");
     assert_eq!(m["flipped"], 0);
     assert!(m["min_gap_texels"].as_f64().unwrap() >= 6.0, "{m}");
     assert!(m["stretch_l2"].as_f64().unwrap() < 1.1, "{m}");
     if cfg!(not(feature = "xatlas-compare")) {
         assert_eq!(v["xatlas"], false);
     }
+}
+
+#[test]
+fn bench_unwrap_packs_the_frame_denser_than_xatlas() {
+    let out = ok(&iron(&[
+        "bench",
+        "unwrap",
+        "--scene",
+        "frame",
+        "--samples",
+        "32",
+        "--no-xatlas",
+        "--json",
+    ]));
+    let v: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    let rows = v["rows"].as_array().unwrap();
+    let m = &rows.iter().find(|r| r["unwrapper"] == "iron").unwrap()["metrics"];
+    // xatlas-rs 0.1.3: 0.408 with a 7-texel gap, L2 stretch 1.22, 8 flipped triangles.
+    let packing = m["packing_efficiency"].as_f64().unwrap();
+    assert!(packing > 0.5, "packing {packing}");
+    assert_eq!(m["flipped"], 0);
+    assert!(m["min_gap_texels"].as_f64().unwrap() >= 6.0, "{m}");
+    assert!(m["stretch_l2"].as_f64().unwrap() < 1.02, "{m}");
 }

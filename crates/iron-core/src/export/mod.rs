@@ -5,7 +5,7 @@
 //! Pipeline of [`export_asset`]:
 //! 1. [`mesh::extract_mesh`]: marching cubes on a grid aligned with the object's principal
 //!    axes (512 samples along the shortest axis by default), slab by slab, largest component.
-//! 2. [`uv::unwrap`]: charts, orthographic projection, profile packing with a gutter.
+//! 2. [`uv::unwrap`]: charts, orthographic projection, raster packing with a gutter.
 //! 3. [`bake::bake_textures`]: diffuse albedo, specular albedo and GGX alpha at every covered
 //!    texel, dilated past the chart borders.
 //! 4. Writers: `mesh.obj` + `mesh.mtl` with PNG maps and linear EXR copies ([`writers`]),

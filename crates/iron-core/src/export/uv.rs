@@ -1,29 +1,48 @@
-//! A pure-Rust UV unwrapper: charts by region growing within a normal cone (a chart with holes
-//! is split in two), orthographic projection of each chart onto the plane perpendicular to its
-//! mean normal, rotation to the minimum-area bounding rectangle, and packing of the charts'
-//! column profiles against a skyline into [0, 1]² with a gutter ([`Packer::Profiles`]; the
-//! first packer, bounding rectangles, is [`Packer::Rectangles`]).
+//! A pure-Rust UV unwrapper: charts by region growing within a normal cone (a chart whose
+//! projection folds, or that projects more than 1% of its area over 15° beyond the cone, is
+//! grown again with a narrower cone; a chart with a large hole is split in two), orthographic
+//! projection of each chart onto the plane perpendicular to its mean normal, rotation to the
+//! minimum-area bounding rectangle, and bottom-left fill of the charts' texel footprints into an
+//! occupancy bitmap of [0, 1]² with a gutter ([`Packer::Raster`]: small charts go into the
+//! windows of a frame's faces, which a skyline closes over; the earlier packers, column
+//! profiles against a skyline and bounding rectangles, are [`Packer::Profiles`] and
+//! [`Packer::Rectangles`]).
 //!
 //! Why not xatlas: the only Rust binding on crates.io (`xatlas-rs` 0.1.3) vendors a 2019
 //! xatlas, builds it with `cc`, has seen no release since and does not link on Linux as
 //! published. `iron bench unwrap` (built with `--features xatlas-compare`) compares the two on
-//! the same meshes with the same metrics ([`atlas_metrics`]); on marching-cubes meshes of the
-//! built-in scenes that 2019 xatlas can handle (≤ 15k vertices: its charting time grows
-//! about quadratically, it crashed on blob at 48 samples, and it leaves some triangles
-//! unmapped or collapsed), iron packs as densely on the sphere and blob (0.55–0.57 against
-//! 0.52–0.60) and less densely on the frame (0.37 against 0.41–0.50). This unwrapper has no
-//! C++ and its guarantees are easy to state and test:
+//! the same meshes with the same metrics ([`atlas_metrics`]); that 2019 xatlas handles
+//! marching-cubes meshes of the built-in scenes up to about 15k vertices (its charting time
+//! grows about quadratically, it crashed on blob at 48 samples, and it leaves some triangles
+//! unmapped, flipped or collapsed). Packing (Σ UV area) at 2048², iron with a 6-texel gutter,
+//! xatlas with `padding` 3 (gap 3 to 7 texels, the `gap` column of the bench) unless noted:
+//!
+//! | mesh | iron | iron, gutter 3 | xatlas (gap) | iron / xatlas L2 stretch |
+//! |---|---|---|---|---|
+//! | sphere@48 | 0.583 | | 0.553 (7) | 1.021 / 1.018 |
+//! | blob@32 | 0.623 | | 0.519 (7) | 1.017 / 1.018 |
+//! | blob@40 | 0.598 | | 0.595 (6) | 1.018 / 1.452 |
+//! | frame@32 | 0.564 | 0.593 | 0.422 (3); 0.408 (7, padding 6) | 1.010 / 1.219 |
+//! | frame@48 | 0.544 | 0.544 | 0.500 (3) | 1.005 / 1.012 |
+//!
+//! (Before the raster packer and the stretch check, iron packed the frame to 0.37 and kept a
+//! chart of L2 stretch 4 on frame@48: the slab's bottom seeded on its bevel with the slab's
+//! sides projected edge-on.) This unwrapper has no C++ and its guarantees are easy to state and
+//! test:
 //! - **No flips**: every triangle of a chart has a normal within `max_chart_angle_deg` (< 90°)
 //!   of the chart's seed normal, and the chart is projected along a direction `d` such that
 //!   every non-degenerate triangle has `n · d > 0` (its mean normal, or the seed normal if the
 //!   mean fails that test), so projected triangles keep their counter-clockwise orientation.
 //! - **Bounded stretch**: an orthographic projection shrinks a triangle by `n · d` across one
 //!   direction and not at all along the other, so the 2D→3D singular values are 1 and
-//!   `1 / (n · d)` (at most `1 / cos(2 · max_chart_angle_deg)` in the worst case, in practice
-//!   much less), and texel density is uniform across charts.
-//! - **No overlaps between charts**: charts occupy disjoint texel rectangles separated by at
-//!   least `gutter_texels`. Overlaps *within* a chart are possible in principle (a chart that
-//!   folds over itself in projection); the tests rasterize the atlas and count them.
+//!   `1 / (n · d)`; at least 99% of every chart's area has `n · d ≥ cos(max_chart_angle_deg +
+//!   15°)` (singular value ≤ 2.37 at the default 50°), and texel density is uniform across
+//!   charts.
+//! - **No overlaps between charts**: each chart's footprint (a superset of the texels its
+//!   triangles touch), dilated by `gutter_texels` along rows, columns and diagonals, meets no
+//!   texel of another chart's footprint nor the border. Overlaps *within* a chart are
+//!   possible in principle (a chart that folds over itself in projection is grown again, down
+//!   to a 4° cone); the tests rasterize the atlas and count them.
 //!
 //! UV convention: OBJ (u right, v up, origin at the bottom-left of the image), like
 //! [`crate::render::MaterialTextures`].
@@ -310,6 +329,8 @@ fn skyline_pack(rects: &[(usize, usize)], bin: usize) -> Option<Vec<Placement>> 
 /// Per-chart data before packing: its triangles, vertices and 2D coordinates (world units,
 /// rotated so the bounding rectangle is minimal, starting at (0, 0)).
 struct Chart {
+    /// The direction the chart is projected along.
+    axis: DVec3,
     vertices: Vec<u32>,
     coords: Vec<DVec2>,
     size: DVec2,
@@ -403,6 +424,7 @@ fn project_chart(
         .map(|&t| mesh.triangles[t as usize].map(|v| scratch.local[v as usize]))
         .collect();
     Chart {
+        axis: d,
         vertices,
         coords,
         size: hi - lo,
@@ -587,6 +609,10 @@ pub fn unwrap(mesh: &TriMesh, options: &UnwrapOptions) -> Result<UvMesh> {
             grown[t as usize] = false;
         }
         let cos_max = angle.to_radians().cos();
+        let cos_bound = (options.max_chart_angle_deg + 15.0)
+            .min(89.0)
+            .to_radians()
+            .cos();
         let mut seeds = tris.clone();
         seeds.sort_by(|&a, &b| areas[b as usize].total_cmp(&areas[a as usize]));
         let mut queue = VecDeque::new();
@@ -619,7 +645,24 @@ pub fn unwrap(mesh: &TriMesh, options: &UnwrapOptions) -> Result<UvMesh> {
             }
             let projected =
                 project_chart(mesh, &chart, &scaled, &normals, &degenerate, &mut scratch);
-            if angle > 4.0 && chart.len() > 1 && chart_folds(mesh, &chart, &projected, &scratch) {
+            // A chart seeded on a bevel between two faces may take in both faces (each within
+            // the cone of the seed) and project one of them nearly edge-on: regrown too when
+            // more than 1% of its area lies over 15° outside the cone around its axis.
+            let overstretched = || {
+                let over: f64 = chart
+                    .iter()
+                    .filter(|&&t| {
+                        !degenerate(t as usize)
+                            && normals[t as usize].dot(projected.axis) < cos_bound
+                    })
+                    .map(|&t| areas[t as usize])
+                    .sum();
+                over > 0.01 * chart.iter().map(|&t| areas[t as usize]).sum::<f64>()
+            };
+            if angle > 4.0
+                && chart.len() > 1
+                && (overstretched() || chart_folds(mesh, &chart, &projected, &scratch))
+            {
                 work.push((chart, angle * 0.6));
                 continue;
             }
@@ -927,19 +970,23 @@ fn profile_pack(
     Some(out)
 }
 
-/// The texels a chart's triangles may touch at one scale and rotation (see [`chart_texels`]),
-/// row by row: for each texel row of its box, sorted disjoint column intervals `[a, b)`. A
-/// texel is in when the triangle meets the closed texel row and its column lies within the
-/// triangle's extent across that row (a superset of the texels whose interior meets it).
-fn chart_rows(chart: &Chart, q: &[DVec2], w: usize, h: usize) -> Vec<Vec<(i32, i32)>> {
-    let mut rows: Vec<Vec<(i32, i32)>> = vec![Vec::new(); h];
+/// The texels a chart's triangles may touch at one scale in its four rotations (see
+/// [`chart_texels`]), row by row: for each texel row of the rotated box, sorted disjoint column
+/// intervals `[a, b)`. A texel is in when the triangle meets the closed texel row and its
+/// column lies within the triangle's extent across that row (a superset of the texels whose
+/// interior meets it). The chart is rasterized once, unrotated, into a bitmap; the quarter
+/// turns map texel cells onto texel cells, so the other rotations are read off the bitmap.
+fn chart_rows(chart: &Chart, scale: f64) -> [Footprint; 4] {
+    let (q, w, h) = chart_texels(chart, scale, 0);
+    let words = w.div_ceil(64);
+    let mut bits = vec![0u64; words * h];
     for tri in &chart.local_tris {
         let p = tri.map(|v| q[v as usize]);
         let lo = p[0].min(p[1]).min(p[2]);
         let hi = p[0].max(p[1]).max(p[2]);
         let y0 = (lo.y.floor().max(0.0) as usize).min(h - 1);
         let y1 = ((hi.y.ceil() - 1.0).max(lo.y.floor()).max(0.0) as usize).min(h - 1);
-        for (y, row) in rows.iter_mut().enumerate().take(y1 + 1).skip(y0) {
+        for y in y0..=y1 {
             let (s0, s1) = (y as f64, y as f64 + 1.0);
             let (mut x0, mut x1) = (f64::INFINITY, f64::NEG_INFINITY);
             for k in 0..3 {
@@ -960,16 +1007,53 @@ fn chart_rows(chart: &Chart, q: &[DVec2], w: usize, h: usize) -> Vec<Vec<(i32, i
                 // Rounding left the row without a point: take the triangle's extent.
                 (x0, x1) = (lo.x, hi.x);
             }
-            let c0 = (x0.floor().max(0.0) as i32).min(w as i32 - 1);
-            let c1 = (x1.ceil() as i32).clamp(c0 + 1, w as i32);
-            row.push((c0, c1));
+            let c0 = (x0.floor().max(0.0) as usize).min(w - 1);
+            let c1 = (x1.ceil() as usize).clamp(c0 + 1, w);
+            let row = &mut bits[y * words..(y + 1) * words];
+            for c in c0..c1 {
+                row[c / 64] |= 1 << (c % 64);
+            }
         }
     }
-    for row in &mut rows {
-        merge_intervals(row);
-    }
-    rows
+    let bit = |c: usize, r: usize| bits[r * words + c / 64] >> (c % 64) & 1 == 1;
+    // Runs of set bits along a line of `n` cells.
+    let runs = |n: usize, get: &dyn Fn(usize) -> bool| -> Vec<(i32, i32)> {
+        let mut out = Vec::new();
+        let mut k = 0;
+        while k < n {
+            if get(k) {
+                let start = k;
+                while k < n && get(k) {
+                    k += 1;
+                }
+                out.push((start as i32, k as i32));
+            } else {
+                k += 1;
+            }
+        }
+        out
+    };
+    let rot0: Footprint = (0..h).map(|r| runs(w, &|c| bit(c, r))).collect();
+    // Half turn: cell (c, r) → (w − 1 − c, h − 1 − r).
+    let rot2 = (0..h)
+        .map(|r| {
+            rot0[h - 1 - r]
+                .iter()
+                .rev()
+                .map(|&(a, b)| (w as i32 - b, w as i32 - a))
+                .collect()
+        })
+        .collect();
+    // Quarter turn: cell (c, r) → (h − 1 − r, c): row c of the turned box is column c,
+    // reversed.
+    let rot1 = (0..w).map(|c| runs(h, &|k| bit(c, h - 1 - k))).collect();
+    // Three quarters: cell (c, r) → (r, w − 1 − c).
+    let rot3 = (0..w).map(|k| runs(h, &|r| bit(w - 1 - k, r))).collect();
+    [rot0, rot1, rot2, rot3]
 }
+
+/// A chart's footprint: per texel row of its box, sorted disjoint column intervals `[a, b)`.
+type Footprint = Vec<Vec<(i32, i32)>>;
 
 /// Sorts intervals `[a, b)` and merges those that overlap or touch.
 fn merge_intervals(row: &mut Vec<(i32, i32)>) {
@@ -1088,13 +1172,15 @@ fn raster_pack(
     for &ci in &order {
         let chart = &charts[ci];
         // (top, y, x, rot, core rows) of the best position so far.
-        let mut best: Option<(i32, i32, i32, u8, Vec<Vec<(i32, i32)>>)> = None;
-        for rot in 0..4u8 {
-            let (q, w, h) = chart_texels(chart, scale, rot);
+        let mut best: Option<(i32, i32, i32, u8, Footprint)> = None;
+        let footprints = chart_rows(chart, scale);
+        // The unrotated box is footprints[1].len() columns by footprints[0].len() rows.
+        let (w0, h0) = (footprints[1].len(), footprints[0].len());
+        for (rot, rows) in (0..4u8).zip(footprints) {
+            let (w, h) = if rot % 2 == 0 { (w0, h0) } else { (h0, w0) };
             if w + 2 * gutter > size || h + 2 * gutter > size {
                 continue;
             }
-            let rows = chart_rows(chart, &q, w, h);
             let Some(r_lo) = rows.iter().position(|r| !r.is_empty()) else {
                 continue;
             };
@@ -1576,10 +1662,10 @@ mod tests {
     }
 
     #[test]
-    fn both_packers_keep_the_gutter_and_profiles_pack_denser() {
+    fn all_packers_keep_the_gutter_and_raster_packs_densest() {
         let mesh = crate::geometry::primitives::icosphere(1.0, 4);
         let mut eff = Vec::new();
-        for packer in [Packer::Rectangles, Packer::Profiles] {
+        for packer in [Packer::Rectangles, Packer::Profiles, Packer::Raster] {
             let options = UnwrapOptions {
                 texture_size: 256,
                 gutter_texels: 3,
@@ -1603,7 +1689,101 @@ mod tests {
             assert_eq!(unwrap(&mesh, &options).unwrap().mesh.uvs, uv.mesh.uvs);
             eff.push(m.packing_efficiency);
         }
-        assert!(eff[1] > eff[0], "{eff:?}");
+        assert!(eff[1] > eff[0] && eff[2] > eff[1], "{eff:?}");
+    }
+
+    #[test]
+    fn footprints_of_the_four_rotations_are_the_rotated_rasters() {
+        // An L-shaped chart of three unit squares (six triangles), at 3.3 texels per unit.
+        let coords: Vec<DVec2> = [(0., 0.), (1., 0.), (2., 0.), (0., 1.), (1., 1.), (2., 1.)]
+            .iter()
+            .chain(&[(0., 2.), (1., 2.)])
+            .map(|&(x, y)| DVec2::new(x, y))
+            .collect();
+        let chart = Chart {
+            axis: DVec3::Z,
+            vertices: (0..8).collect(),
+            coords,
+            size: DVec2::new(2.0, 2.0),
+            local_tris: vec![
+                [0, 1, 4],
+                [0, 4, 3],
+                [1, 2, 5],
+                [1, 5, 4],
+                [3, 4, 7],
+                [3, 7, 6],
+            ],
+        };
+        let rows = chart_rows(&chart, 3.3);
+        for (rot, rows) in rows.iter().enumerate() {
+            // Every texel whose centre lies in a triangle of the turned chart is in its
+            // footprint, and the footprint has at most a texel's border more.
+            let (q, w, h) = chart_texels(&chart, 3.3, rot as u8);
+            assert_eq!(rows.len(), h, "rotation {rot}");
+            let has = |c: i32, r: usize| rows[r].iter().any(|&(a, b)| a <= c && c < b);
+            let mut centres = 0;
+            for r in 0..h {
+                for c in 0..w {
+                    let p = DVec2::new(c as f64 + 0.5, r as f64 + 0.5);
+                    let inside = chart.local_tris.iter().any(|t| {
+                        let [a, b, d] = t.map(|v| q[v as usize]);
+                        [(a, b), (b, d), (d, a)]
+                            .iter()
+                            .all(|&(u, v)| (v - u).perp_dot(p - u) >= 0.0)
+                    });
+                    if inside {
+                        centres += 1;
+                        assert!(has(c as i32, r), "rotation {rot}: texel ({c}, {r}) missing");
+                    }
+                }
+            }
+            let filled: usize = rows.iter().flatten().map(|&(a, b)| (b - a) as usize).sum();
+            assert!(
+                centres >= 30 && filled <= centres + 2 * (w + h),
+                "rotation {rot}"
+            );
+            assert!(filled < w * h, "rotation {rot}: the empty quarter is empty");
+        }
+        // The empty quarter is at the top right unrotated, top left after a quarter turn.
+        let top = |r: &Vec<Vec<(i32, i32)>>| r.last().unwrap().clone();
+        assert!(top(&rows[0])[0].0 == 0 && top(&rows[0])[0].1 < 7);
+        assert!(top(&rows[1])[0].0 > 0 && top(&rows[1])[0].1 == 8);
+    }
+
+    /// The frame scene at a low resolution: thin bars, sharp edges, windows.
+    fn small_frame() -> TriMesh {
+        use crate::synth::scenes::{Frame, SyntheticScene};
+        let sdf = |p: &[DVec3]| p.iter().map(|&q| Frame.sdf(q)).collect::<Vec<f64>>();
+        let options = crate::export::ExtractOptions {
+            samples_shortest: 32,
+            ..Default::default()
+        };
+        crate::export::extract_mesh(&sdf, &options).unwrap().mesh
+    }
+
+    #[test]
+    fn the_frame_packs_densely_without_flips_overlaps_or_stretched_charts() {
+        let mesh = small_frame();
+        let mut eff = Vec::new();
+        for packer in [Packer::Profiles, Packer::Raster] {
+            let options = UnwrapOptions {
+                texture_size: 1024,
+                gutter_texels: 3,
+                packer,
+                ..Default::default()
+            };
+            let uv = unwrap(&mesh, &options).unwrap();
+            let m = atlas_metrics(&uv.mesh, 1024, 8);
+            assert_eq!(m.flipped, 0, "{packer:?}");
+            assert!(
+                m.min_gap_texels.is_some_and(|g| g >= 3),
+                "{packer:?}: {m:?}"
+            );
+            assert!(m.stretch_l2 < 1.02, "{packer:?}: {m:?}");
+            eff.push(m.packing_efficiency);
+        }
+        // xatlas-rs 0.1.3 packs this mesh to 0.42 at 2048² with a 3-texel gap.
+        assert!(eff[1] > 0.45 && eff[1] > 1.2 * eff[0], "{eff:?}");
     }
 
     #[test]
