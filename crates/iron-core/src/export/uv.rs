@@ -878,6 +878,23 @@ struct ProfilePlacement {
     rot: u8,
 }
 
+/// The order the footprint packers place charts in: longest side first, then largest
+/// rectangle, then index (deterministic).
+fn packing_order(charts: &[Chart], scale: f64) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..charts.len()).collect();
+    let key = |c: &Chart| {
+        let (w, h) = (c.size.x * scale, c.size.y * scale);
+        (w.max(h), w * h)
+    };
+    order.sort_by(|&a, &b| {
+        let (ka, kb) = (key(&charts[a]), key(&charts[b]));
+        kb.0.total_cmp(&ka.0)
+            .then(kb.1.total_cmp(&ka.1))
+            .then(a.cmp(&b))
+    });
+    order
+}
+
 /// Packs chart footprints into a `size`² texture, largest first, each at the position and
 /// quarter-turn rotation where its top ends lowest (then leftmost), against a skyline of the
 /// tops of the charts placed so far: a chart's ragged bottom nests into the ragged tops below
@@ -891,17 +908,7 @@ fn profile_pack(
     gutter: usize,
 ) -> Option<Vec<ProfilePlacement>> {
     let g = gutter as i32;
-    let mut order: Vec<usize> = (0..charts.len()).collect();
-    let key = |c: &Chart| {
-        let (w, h) = (c.size.x * scale, c.size.y * scale);
-        (w.max(h), w * h)
-    };
-    order.sort_by(|&a, &b| {
-        let (ka, kb) = (key(&charts[a]), key(&charts[b]));
-        kb.0.total_cmp(&ka.0)
-            .then(kb.1.total_cmp(&ka.1))
-            .then(a.cmp(&b))
-    });
+    let order = packing_order(charts, scale);
     let mut sky = vec![0i32; size]; // top of the footprints placed in each column
     let mut out = vec![ProfilePlacement { x: 0, y: 0, rot: 0 }; charts.len()];
     let mut dil: Vec<i32> = Vec::new();
@@ -1155,17 +1162,7 @@ fn raster_pack(
     gutter: usize,
 ) -> Option<Vec<ProfilePlacement>> {
     let g = gutter as i32;
-    let mut order: Vec<usize> = (0..charts.len()).collect();
-    let key = |c: &Chart| {
-        let (w, h) = (c.size.x * scale, c.size.y * scale);
-        (w.max(h), w * h)
-    };
-    order.sort_by(|&a, &b| {
-        let (ka, kb) = (key(&charts[a]), key(&charts[b]));
-        kb.0.total_cmp(&ka.0)
-            .then(kb.1.total_cmp(&ka.1))
-            .then(a.cmp(&b))
-    });
+    let order = packing_order(charts, scale);
     let mut occ = Occupancy::new(size);
     let mut out = vec![ProfilePlacement { x: 0, y: 0, rot: 0 }; charts.len()];
     let n = size as i32;
