@@ -3,22 +3,31 @@
 
 mod common;
 use common::{iron, ok};
+use serde_json::Value;
 
-#[test]
-fn bench_unwrap_reports_a_dense_atlas_with_the_gutter_kept() {
-    let out = ok(&iron(&[
+/// `iron bench unwrap --scene SCENE --samples 32 --json [extra]`: the whole report and the
+/// metrics of iron's row.
+fn bench_iron(scene: &str, extra: &[&str]) -> (Value, Value) {
+    let mut args = vec![
         "bench",
         "unwrap",
         "--scene",
-        "blob",
+        scene,
         "--samples",
         "32",
         "--json",
-    ]));
-    let v: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    ];
+    args.extend_from_slice(extra);
+    let out = ok(&iron(&args));
+    let v: Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
     let rows = v["rows"].as_array().unwrap();
-    let iron_row = rows.iter().find(|r| r["unwrapper"] == "iron").unwrap();
-    let m = &iron_row["metrics"];
+    let m = rows.iter().find(|r| r["unwrapper"] == "iron").unwrap()["metrics"].clone();
+    (v, m)
+}
+
+#[test]
+fn bench_unwrap_reports_a_dense_atlas_with_the_gutter_kept() {
+    let (v, m) = bench_iron("blob", &[]);
     // xatlas-rs 0.1.3 packs this mesh to 0.519 with a 7-texel gap (closing note of issue 5);
     // iron's raster packer to 0.69.
     let packing = m["packing_efficiency"].as_f64().unwrap();
@@ -33,19 +42,7 @@ fn bench_unwrap_reports_a_dense_atlas_with_the_gutter_kept() {
 
 #[test]
 fn bench_unwrap_packs_the_frame_denser_than_xatlas() {
-    let out = ok(&iron(&[
-        "bench",
-        "unwrap",
-        "--scene",
-        "frame",
-        "--samples",
-        "32",
-        "--no-xatlas",
-        "--json",
-    ]));
-    let v: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
-    let rows = v["rows"].as_array().unwrap();
-    let m = &rows.iter().find(|r| r["unwrapper"] == "iron").unwrap()["metrics"];
+    let (_, m) = bench_iron("frame", &["--no-xatlas"]);
     // xatlas-rs 0.1.3: 0.408 with a 7-texel gap, L2 stretch 1.22, 8 flipped triangles.
     let packing = m["packing_efficiency"].as_f64().unwrap();
     assert!(packing > 0.5, "packing {packing}");

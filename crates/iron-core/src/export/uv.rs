@@ -1658,24 +1658,36 @@ mod tests {
         assert_eq!(atlas_metrics(&fold, 10, 0).flipped, 1);
     }
 
+    /// Unwraps `mesh` for a `size`² texture with `gutter` and `packer`, and checks what every
+    /// atlas must have: no flipped triangle and at least the gutter between charts.
+    fn unwrap_checked(
+        mesh: &TriMesh,
+        size: usize,
+        gutter: usize,
+        packer: Packer,
+    ) -> (UvMesh, AtlasMetrics) {
+        let options = UnwrapOptions {
+            texture_size: size,
+            gutter_texels: gutter,
+            packer,
+            ..Default::default()
+        };
+        let uv = unwrap(mesh, &options).unwrap();
+        let m = atlas_metrics(&uv.mesh, size, 8);
+        assert_eq!(m.flipped, 0, "{packer:?}");
+        assert!(
+            m.min_gap_texels.is_some_and(|g| g >= gutter),
+            "{packer:?}: {m:?}"
+        );
+        (uv, m)
+    }
+
     #[test]
     fn all_packers_keep_the_gutter_and_raster_packs_densest() {
         let mesh = crate::geometry::primitives::icosphere(1.0, 4);
         let mut eff = Vec::new();
         for packer in [Packer::Rectangles, Packer::Profiles, Packer::Raster] {
-            let options = UnwrapOptions {
-                texture_size: 256,
-                gutter_texels: 3,
-                packer,
-                ..Default::default()
-            };
-            let uv = unwrap(&mesh, &options).unwrap();
-            let m = atlas_metrics(&uv.mesh, 256, 8);
-            assert_eq!(m.flipped, 0, "{packer:?}");
-            assert!(
-                m.min_gap_texels.is_some_and(|g| g >= 3),
-                "{packer:?}: {m:?}"
-            );
+            let (uv, m) = unwrap_checked(&mesh, 256, 3, packer);
             let uvs = uv.mesh.uvs.as_ref().unwrap();
             let border = 3.0 / 256.0;
             assert!(
@@ -1683,7 +1695,10 @@ mod tests {
                     .all(|p| p.min_element() >= border && p.max_element() <= 1.0 - border),
                 "{packer:?}: a chart in the border gutter"
             );
-            assert_eq!(unwrap(&mesh, &options).unwrap().mesh.uvs, uv.mesh.uvs);
+            assert_eq!(
+                unwrap_checked(&mesh, 256, 3, packer).0.mesh.uvs,
+                uv.mesh.uvs
+            );
             eff.push(m.packing_efficiency);
         }
         assert!(eff[1] > eff[0] && eff[2] > eff[1], "{eff:?}");
@@ -1763,19 +1778,7 @@ mod tests {
         let mesh = small_frame();
         let mut eff = Vec::new();
         for packer in [Packer::Profiles, Packer::Raster] {
-            let options = UnwrapOptions {
-                texture_size: 1024,
-                gutter_texels: 3,
-                packer,
-                ..Default::default()
-            };
-            let uv = unwrap(&mesh, &options).unwrap();
-            let m = atlas_metrics(&uv.mesh, 1024, 8);
-            assert_eq!(m.flipped, 0, "{packer:?}");
-            assert!(
-                m.min_gap_texels.is_some_and(|g| g >= 3),
-                "{packer:?}: {m:?}"
-            );
+            let (_, m) = unwrap_checked(&mesh, 1024, 3, packer);
             assert!(m.stretch_l2 < 1.02, "{packer:?}: {m:?}");
             eff.push(m.packing_efficiency);
         }
