@@ -440,9 +440,9 @@ fn with_host_slice<T: Real, R>(t: &Tensor, f: impl FnOnce(&[T]) -> Result<R>) ->
     {
         let (storage, layout) = t.storage_and_layout();
         if let candle_core::Storage::Cpu(cpu) = &*storage
-            && let Some((a, b)) = layout.contiguous_offsets()
+            && layout.is_contiguous()
         {
-            return f(&cpu.as_slice::<T>()?[a..b]);
+            return f(host_slice::<T>(cpu, layout)?);
         }
     }
     f(&t.flatten_all()?.to_vec1::<T>()?)

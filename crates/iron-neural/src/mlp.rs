@@ -461,6 +461,14 @@ impl Mlp {
         Tensor::cat(&parts, 0)
     }
 
+    /// The fused op's `[y | ∂y_i/∂x]` as (y, ∂y_i/∂x).
+    fn split_input_grad(&self, out: &Tensor) -> Result<(Tensor, Tensor)> {
+        Ok((
+            out.narrow(1, 0, self.cfg.d_out)?,
+            out.narrow(1, self.cfg.d_out, self.cfg.d_in)?,
+        ))
+    }
+
     fn fused_apply(&self, x: &Tensor, mode: FusedMode) -> Result<Tensor> {
         self.fused_apply_with(x, mode, false)
     }
@@ -554,11 +562,11 @@ impl Mlp {
         i: usize,
     ) -> Result<(Tensor, Tensor)> {
         if self.use_fused(x) {
-            let out = self.fused_apply_with(x, FusedMode::WithInputGrad(i), true)?;
-            return Ok((
-                out.narrow(1, 0, self.cfg.d_out)?,
-                out.narrow(1, self.cfg.d_out, self.cfg.d_in)?,
-            ));
+            return self.split_input_grad(&self.fused_apply_with(
+                x,
+                FusedMode::WithInputGrad(i),
+                true,
+            )?);
         }
         let (y, g) = self.forward_with_input_grad(&x.detach(), i)?;
         Ok((y.detach(), g.detach()))
@@ -577,11 +585,7 @@ impl Mlp {
     /// parameters and to `x`.
     pub fn forward_with_input_grad(&self, x: &Tensor, i: usize) -> Result<(Tensor, Tensor)> {
         if self.use_fused(x) {
-            let out = self.fused_apply(x, FusedMode::WithInputGrad(i))?;
-            return Ok((
-                out.narrow(1, 0, self.cfg.d_out)?,
-                out.narrow(1, self.cfg.d_out, self.cfg.d_in)?,
-            ));
+            return self.split_input_grad(&self.fused_apply(x, FusedMode::WithInputGrad(i))?);
         }
         let (y, tape) = self.forward_with_tape(x)?;
         let g = self.input_vjp(&tape, OutputCotangent::Unit(i))?;
