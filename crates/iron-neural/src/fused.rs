@@ -43,6 +43,8 @@ use rayon::prelude::*;
 
 use crate::mlp::{Activation, MlpConfig, SkipStyle};
 
+pub mod chain;
+
 /// Rows (points) per block: the unit of work (about 9 MiB of tape for the paper's 8 x 256
 /// network with the sweep; each product is 256 x 256 x 256, large enough for the gemm kernel).
 pub const BLOCK: usize = 256;
@@ -348,9 +350,7 @@ impl FusedMlpOp {
             .take()
             .and_then(T::unwrap)
             .filter(|b| b.len() == n.div_ceil(BLOCK));
-        // Chunks: their count depends only on n, so the reduction order is fixed.
-        let n_chunks = n.div_ceil(MIN_CHUNK).clamp(1, MAX_CHUNKS);
-        let chunk = n.div_ceil(n_chunks).div_ceil(BLOCK) * BLOCK;
+        let chunk = chunk_rows(n);
         let chunk_count = n.div_ceil(chunk);
         let mut xbar_parts: Vec<&mut [T]> = if want_x {
             xbar.chunks_mut(chunk * d_in).collect()
@@ -397,18 +397,31 @@ impl FusedMlpOp {
             })
             .collect();
         drop(tape);
-        let mut pbar = vec![T::ZERO; plan.param_len];
-        pbar.par_chunks_mut(4096).enumerate().for_each(|(k, dst)| {
-            let o = k * 4096;
-            let len = dst.len();
-            for g in &grads {
-                for (d, s) in dst.iter_mut().zip(&g.pg[o..o + len]) {
-                    *d += *s;
-                }
-            }
-        });
-        Ok((xbar, pbar))
+        let parts: Vec<&[T]> = grads.iter().map(|g| &g.pg[..]).collect();
+        Ok((xbar, sum_in_order(&parts, plan.param_len)))
     }
+}
+
+/// Rows per chunk of a backward over `n` points: a multiple of [`BLOCK`], with at most
+/// [`MAX_CHUNKS`] chunks whose count depends only on `n`, so the reduction order is fixed.
+fn chunk_rows(n: usize) -> usize {
+    let n_chunks = n.div_ceil(MIN_CHUNK).clamp(1, MAX_CHUNKS);
+    n.div_ceil(n_chunks).div_ceil(BLOCK).max(1) * BLOCK
+}
+
+/// Σ of the chunks' parameter gradients `parts` (each at least `len` long), added in chunk
+/// order (deterministic whatever the thread count).
+fn sum_in_order<T: Real>(parts: &[&[T]], len: usize) -> Vec<T> {
+    let mut sum = vec![T::ZERO; len];
+    sum.par_chunks_mut(4096).enumerate().for_each(|(k, dst)| {
+        let (o, n) = (k * 4096, dst.len());
+        for g in parts {
+            for (d, s) in dst.iter_mut().zip(&g[o..o + n]) {
+                *d += *s;
+            }
+        }
+    });
+    sum
 }
 
 impl FusedMlpOp {

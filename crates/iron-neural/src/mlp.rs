@@ -25,6 +25,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use candle_core::{DType, Device, Result, Tensor, Var};
 use serde::{Deserialize, Serialize};
 
+use crate::fused::chain::{ChainLayout, FusedChainOp};
 use crate::fused::{FusedMlpOp, FusedMode, FusedPlan};
 use crate::params::{HostRng, NamedVar, ParamKind, Parameters, var_from_host};
 
@@ -490,6 +491,26 @@ impl Mlp {
             op = op.without_input_gradient();
         }
         x.contiguous()?.apply_op2(&p, op)
+    }
+
+    /// This MLP chained into `second` in one fused op ([`crate::fused::chain`]): the output
+    /// `[y₁[emit] | ∇ | y₂]` for constants `consts` `[N, C]` laid out by `layout`,
+    /// differentiable with respect to both networks' parameters (not to `consts`). `None` when
+    /// either network is on the unfused path (or the tensors are not f32/f64 on the CPU): the
+    /// caller then evaluates the two networks one after the other.
+    pub fn chain_into(
+        &self,
+        second: &Mlp,
+        consts: &Tensor,
+        layout: ChainLayout,
+    ) -> Result<Option<Tensor>> {
+        if !(self.use_fused(consts) && second.use_fused(consts)) {
+            return Ok(None);
+        }
+        let (p1, p2) = (self.flat_params()?, second.flat_params()?);
+        let keep_tape = p1.track_op() || p2.track_op();
+        let op = FusedChainOp::new(self.plan.clone(), second.plan.clone(), layout, keep_tape)?;
+        Ok(Some(consts.detach().contiguous()?.apply_op3(&p1, &p2, op)?))
     }
 
     /// The shape this MLP was built with.

@@ -17,6 +17,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::encodings::PositionalEncoding;
 use crate::fields::check_rows;
+use crate::fused::chain::{ChainInput, ChainLayout};
 use crate::mlp::{Activation, Mlp, MlpConfig, MlpInit, SkipStyle, softplus};
 use crate::params::{NamedVar, Parameters};
 
@@ -157,12 +158,42 @@ impl BackgroundNetwork {
             .clamp(1.0, f64::INFINITY)?;
         let inv_r = r.recip()?;
         let p4 = Tensor::cat(&[&points.broadcast_mul(&inv_r)?, &inv_r], 1)?;
-        let out = self.trunk.forward(&self.pos_enc.forward(&p4)?)?;
-        let density = softplus(&out.narrow(1, 0, 1)?, 1.0)?;
-        let feature = out.narrow(1, 1, self.cfg.width)?;
-        let view_in = Tensor::cat(&[&feature, &self.dir_enc.forward(dirs)?], 1)?;
-        let colour = candle_nn::ops::sigmoid(&self.view.forward(&view_in)?)?;
-        Ok((density, colour))
+        let (pos, dir) = (self.pos_enc.forward(&p4)?, self.dir_enc.forward(dirs)?);
+        // With both networks fused and constant inputs, one chained op ([`crate::fused::chain`]):
+        // the trunk's feature and the view head's input never become tensors.
+        let chained = if points.track_op() || dirs.track_op() {
+            None
+        } else {
+            let (dp, dd) = (pos.dim(1)?, dir.dim(1)?);
+            let layout = ChainLayout {
+                consts: dp + dd,
+                first_input_off: 0,
+                gradient: None,
+                second_input: vec![
+                    ChainInput::First {
+                        off: 1,
+                        len: self.cfg.width,
+                    },
+                    ChainInput::Const { off: dp, len: dd },
+                ],
+                emit_first: (0, 1),
+            };
+            let consts = Tensor::cat(&[&pos, &dir], 1)?;
+            self.trunk.chain_into(&self.view, &consts, layout)?
+        };
+        let (density_raw, colour_raw) = match chained {
+            Some(out) => (out.narrow(1, 0, 1)?, out.narrow(1, 1, 3)?),
+            None => {
+                let out = self.trunk.forward(&pos)?;
+                let feature = out.narrow(1, 1, self.cfg.width)?;
+                let view_in = Tensor::cat(&[&feature, &dir], 1)?;
+                (out.narrow(1, 0, 1)?, self.view.forward(&view_in)?)
+            }
+        };
+        Ok((
+            softplus(&density_raw, 1.0)?,
+            candle_nn::ops::sigmoid(&colour_raw)?,
+        ))
     }
 }
 

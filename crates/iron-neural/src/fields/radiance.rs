@@ -18,6 +18,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::encodings::PositionalEncoding;
 use crate::fields::check_rows;
+use crate::fields::sdf::SdfNetwork;
+use crate::fused::chain::{ChainGradient, ChainInput, ChainLayout};
 use crate::mlp::{Activation, Mlp, MlpConfig, MlpInit, SkipStyle};
 use crate::params::{NamedVar, Parameters};
 
@@ -160,6 +162,69 @@ impl RadianceNetwork {
             1,
         )?;
         candle_nn::ops::sigmoid(&self.mlp.forward(&input)?)
+    }
+
+    /// Stage 1's shading of points `x` `[N,3]` seen along unit `dirs` `[N,3]`: S(x) `[N,1]`,
+    /// the unnormalized ∇ₓS `[N,3]` and the colour `[N,3]`, i.e.
+    /// [`SdfNetwork::forward_with_gradient`] followed by [`Self::forward`]`(x, ∇ₓS, dirs, f)`,
+    /// differentiable with respect to both networks' parameters. With both networks fused this
+    /// is one op ([`crate::fused::chain`]): the feature and the 349-wide input never become
+    /// tensors. Gives no gradient with respect to `x` or `dirs`.
+    pub fn shade_sdf(
+        &self,
+        sdf: &SdfNetwork,
+        x: &Tensor,
+        dirs: &Tensor,
+    ) -> Result<(Tensor, Tensor, Tensor)> {
+        let n = check_rows("shading points", x, None, 3)?;
+        check_rows("shading directions", dirs, Some(n), 3)?;
+        let f = sdf.config().feature_size;
+        if f != self.cfg.feature_size {
+            candle_core::bail!(
+                "SDF feature of {f} for a radiance network that takes {}",
+                self.cfg.feature_size
+            );
+        }
+        let (x, dirs) = (x.detach(), dirs.detach());
+        let (enc, jac) = sdf.config().encoding().forward_with_derivative(&x)?;
+        let (pos, dir) = (self.pos_enc.forward(&x)?, self.dir_enc.forward(&dirs)?);
+        let d1 = enc.dim(1)?;
+        let layout = ChainLayout {
+            consts: 2 * d1 + pos.dim(1)? + dir.dim(1)?,
+            first_input_off: 0,
+            gradient: Some(ChainGradient {
+                unit: 0,
+                jacobian_off: d1,
+                coords: 3,
+            }),
+            // The column order of Self::forward.
+            second_input: vec![
+                ChainInput::Const {
+                    off: 2 * d1,
+                    len: pos.dim(1)?,
+                },
+                ChainInput::Const {
+                    off: 2 * d1 + pos.dim(1)?,
+                    len: dir.dim(1)?,
+                },
+                ChainInput::Gradient,
+                ChainInput::First { off: 1, len: f },
+            ],
+            emit_first: (0, 1),
+        };
+        let consts = Tensor::cat(&[&enc, &jac, &pos, &dir], 1)?;
+        match sdf.mlp().chain_into(&self.mlp, &consts, layout)? {
+            Some(out) => Ok((
+                out.narrow(1, 0, 1)?,
+                out.narrow(1, 1, 3)?,
+                candle_nn::ops::sigmoid(&out.narrow(1, 4, 3)?)?,
+            )),
+            None => {
+                let (s, feature, gradient) = sdf.forward_with_gradient(&x)?;
+                let rgb = self.forward(&x, &gradient, &dirs, &feature)?;
+                Ok((s, gradient, rgb))
+            }
+        }
     }
 }
 

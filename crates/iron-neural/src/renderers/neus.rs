@@ -59,6 +59,21 @@ pub trait NeusFields {
         feature: &Tensor,
     ) -> Result<Tensor>;
 
+    /// Differentiable SDF `[N, 1]`, gradient `∇ₓS` `[N, 3]` and colour `[N, 3]` at points `x`
+    /// seen along `dirs`: [`Self::sdf_with_gradient`] followed by [`Self::radiance`] (the
+    /// default), or one fused evaluation of both that gives the same values.
+    fn shade(&self, x: &Tensor, dirs: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+        let (sdf, feature, gradient) = self.sdf_with_gradient(x)?;
+        ensure!(
+            feature.rank() == 2 && feature.dim(0)? == x.dim(0)?,
+            "feature has shape {:?}, expected [{}, F]",
+            feature.dims(),
+            x.dim(0)?
+        );
+        let rgb = self.radiance(x, &gradient, dirs, &feature)?;
+        Ok((sdf, gradient, rgb))
+    }
+
     /// NeRF++ background at points `x` `[N, 3]` outside the unit sphere (raw world positions; the
     /// field does its own inverted-sphere parametrization) seen along unit `dirs` `[N, 3]`:
     /// `(density [N, 1] >= 0, rgb [N, 3])`. Density is per unit length.
@@ -477,15 +492,9 @@ impl NeusRenderer {
         // Foreground: NeuS opacity from the SDF with the annealed cosine.
         let x = host_tensor(x_in, (m, 3), &device, dtype)?;
         let dirs = host_tensor(d_in, (m, 3), &device, dtype)?;
-        let (sdf, feature, gradient) = fields.sdf_with_gradient(&x)?;
+        let (sdf, gradient, rgb) = fields.shade(&x, &dirs)?;
         expect_dims(&sdf, &[m, 1], "sdf")?;
         expect_dims(&gradient, &[m, 3], "SDF gradient")?;
-        ensure!(
-            feature.rank() == 2 && feature.dim(0)? == m,
-            "feature has shape {:?}, expected [{m}, F]",
-            feature.dims()
-        );
-        let rgb = fields.radiance(&x, &gradient, &dirs, &feature)?;
         expect_dims(&rgb, &[m, 3], "radiance")?;
         let ratio = self.config.cos_anneal_ratio(iteration);
         let cos = (&dirs * &gradient)?.sum_keepdim(1)?;

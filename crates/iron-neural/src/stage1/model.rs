@@ -101,6 +101,10 @@ impl NeusFields for Stage1Model {
         Ok(self.radiance.forward(x, gradient, dirs, feature)?)
     }
 
+    fn shade(&self, x: &Tensor, dirs: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+        Ok(self.radiance.shade_sdf(&self.sdf, x, dirs)?)
+    }
+
     fn background(&self, x: &Tensor, dirs: &Tensor) -> Result<(Tensor, Tensor)> {
         Ok(self.background.forward(x, dirs)?)
     }
