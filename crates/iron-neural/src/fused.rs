@@ -1239,7 +1239,11 @@ pub mod simd {
         const C2: f32 = -2.121_944_4e-4;
         const MAGIC: f32 = 12_582_912.0; // 1.5 · 2^23: adding it rounds to an integer.
         let x = x.clamp(-87.3, 0.0);
-        let n = madd::<FMA>(x, LOG2E, MAGIC) - MAGIC;
+        let shifted = madd::<FMA>(x, LOG2E, MAGIC);
+        let n = shifted - MAGIC;
+        // n as an integer, read from the mantissa of `shifted` (an `as i32` cast saturates, which
+        // compiles to scalar code).
+        let n_int = shifted.to_bits() as i32 - MAGIC.to_bits() as i32;
         let r = madd::<FMA>(-n, C2, madd::<FMA>(-n, C1, x));
         let mut p = 1.987_569_1e-4f32;
         p = madd::<FMA>(p, r, 1.398_199_9e-3);
@@ -1248,7 +1252,7 @@ pub mod simd {
         p = madd::<FMA>(p, r, 1.666_666_5e-1);
         p = madd::<FMA>(p, r, 0.5);
         let e = madd::<FMA>(p, r * r, r + 1.0);
-        let bits = ((n as i32 + 127) as u32) << 23;
+        let bits = ((n_int + 127) as u32) << 23;
         e * f32::from_bits(bits)
     }
 
