@@ -19,8 +19,8 @@
 //! exact gradient with respect to the parameters (weight-norm `v`, `g` and biases), which is how
 //! the eikonal loss and every normal-dependent loss are trained without double backward.
 
-use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
 
 use candle_core::{DType, Device, Result, Tensor, Var};
 use serde::{Deserialize, Serialize};
@@ -358,6 +358,8 @@ pub struct Mlp {
     plan: Arc<FusedPlan>,
     /// Evaluate through the fused kernels (CPU tensors only); otherwise with generic candle ops.
     fused: AtomicBool,
+    /// The detached flat parameters while [`Self::with_frozen_params`] runs.
+    frozen: Mutex<Option<Tensor>>,
 }
 
 impl Mlp {
@@ -432,6 +434,7 @@ impl Mlp {
             layers,
             plan: Arc::new(FusedPlan::new(cfg)),
             fused: AtomicBool::new(true),
+            frozen: Mutex::new(None),
         })
     }
 
@@ -474,14 +477,45 @@ impl Mlp {
         self.fused_apply_with(x, mode, false)
     }
 
-    /// The fused op on `x`; with `no_grad` on detached parameters, so that nothing is tracked
-    /// and the forward keeps no tape (its per-thread buffers stay in cache).
+    /// Runs `f` with the parameters frozen: the no-gradient evaluations inside it
+    /// ([`Self::forward_no_grad`], [`Self::forward_with_input_grad_no_grad`]) share one detached
+    /// flat parameter buffer instead of building it per call (3.5 ms for the paper's SDF,
+    /// against ~1 ms of kernel time for a sphere-tracing step of a thousand rays). The
+    /// parameters must not change while `f` runs. Nested calls keep the outer snapshot.
+    pub fn with_frozen_params<R>(&self, f: impl FnOnce() -> R) -> Result<R> {
+        let lock = || self.frozen.lock().unwrap_or_else(|e| e.into_inner());
+        if lock().is_some() {
+            return Ok(f());
+        }
+        /// Clears the snapshot when `f` returns or unwinds.
+        struct Thaw<'a>(&'a Mutex<Option<Tensor>>);
+        impl Drop for Thaw<'_> {
+            fn drop(&mut self) {
+                *self.0.lock().unwrap_or_else(|e| e.into_inner()) = None;
+            }
+        }
+        *lock() = Some(self.flat_params()?.detach());
+        let _thaw = Thaw(&self.frozen);
+        Ok(f())
+    }
+
+    /// The fused op on `x`; with `no_grad` on detached parameters (the frozen snapshot when
+    /// there is one), so that nothing is tracked and the forward keeps no tape (its per-thread
+    /// buffers stay in cache).
     fn fused_apply_with(&self, x: &Tensor, mode: FusedMode, no_grad: bool) -> Result<Tensor> {
         self.check_input(x)?;
-        let p = if no_grad {
-            self.flat_params()?.detach()
+        let frozen = if no_grad {
+            self.frozen
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .clone()
         } else {
-            self.flat_params()?
+            None
+        };
+        let p = match frozen {
+            Some(p) => p,
+            None if no_grad => self.flat_params()?.detach(),
+            None => self.flat_params()?,
         };
         let x = if no_grad { x.detach() } else { x.clone() };
         // Keep the activations for the backward only where there will be one.
@@ -697,6 +731,31 @@ mod tests {
             activation: act,
             weight_norm: true,
         }
+    }
+
+    #[test]
+    fn frozen_parameters_are_one_snapshot_until_the_closure_returns() -> Result<()> {
+        let c = cfg(SkipStyle::Idr, Activation::Softplus { beta: 10.0 });
+        let dev = Device::Cpu;
+        let mlp = Mlp::new("m", &c, MlpInit::TorchDefault, 1, DType::F64, &dev)?;
+        let x =
+            HostRng::for_param(2, "x").uniform_tensor(&[300, 5], -1.0, 1.0, DType::F64, &dev)?;
+        let y = |m: &Mlp| -> Result<Vec<f64>> { m.forward_no_grad(&x)?.flatten_all()?.to_vec1() };
+        let bias = &mlp.layers[0].named_vars()[2].var;
+        let before = y(&mlp)?;
+        let (inside, changed_inside) = mlp.with_frozen_params(|| -> Result<_> {
+            let inside = y(&mlp)?;
+            bias.set(&(bias.as_tensor() + 0.5)?)?;
+            Ok((inside, y(&mlp)?))
+        })??;
+        let after = y(&mlp)?;
+        assert_eq!(inside, before);
+        // The snapshot is kept while the closure runs, and dropped when it returns.
+        assert_eq!(changed_inside, before);
+        assert_ne!(after, before);
+        // Nested snapshots keep the outer one; an unfrozen evaluation sees the change.
+        mlp.with_frozen_params(|| mlp.with_frozen_params(|| assert_eq!(y(&mlp).unwrap(), after)))??;
+        Ok(())
     }
 
     #[test]

@@ -168,6 +168,27 @@ impl SdfNetwork {
         out.narrow(1, 0, 1)
     }
 
+    /// S at host points `x` (no gradient), evaluated in chunks of `chunk` points as `dtype`
+    /// tensors on `device` with the parameters frozen once for all chunks (meshing).
+    pub fn sdf_values(
+        &self,
+        x: &[[f32; 3]],
+        chunk: usize,
+        dtype: DType,
+        device: &Device,
+    ) -> Result<Vec<f32>> {
+        self.mlp.with_frozen_params(|| {
+            let mut out = Vec::with_capacity(x.len());
+            for part in x.chunks(chunk.max(1)) {
+                let flat: Vec<f32> = part.iter().flatten().copied().collect();
+                let t = Tensor::from_vec(flat, (part.len(), 3), device)?.to_dtype(dtype)?;
+                let s = self.sdf_no_grad(&t)?;
+                out.extend(s.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()?);
+            }
+            Ok(out)
+        })?
+    }
+
     /// S(x) `[N,1]` and ∇ₓS(x) `[N,3]` without gradient (detached). Same values as
     /// [`Self::forward_with_gradient`].
     pub fn sdf_and_gradient_no_grad(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {

@@ -41,7 +41,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::pixel_sampler::PatchDraw;
 use crate::renderers::surface::{
-    SurfaceField, SurfaceHits, check_points, eval_sdf_gradient, points_tensor,
+    SurfaceField, SurfaceHits, check_points, eval_sdf_gradient, points_tensor, with_frozen,
 };
 
 /// Settings of edge-aware sampling; [`EdgeConfig::paper`] is METHOD.md §4. Missing keys in a
@@ -599,7 +599,9 @@ pub fn sample_edges(
         cfg.depth_threshold,
     )?;
     let starts: Vec<DVec3> = cand.iter().map(|&k| hits.points[k]).collect();
-    let walked = surface_walk(field, camera.center(), &starts, cfg, dtype, device)?;
+    let walked = with_frozen(field, || {
+        surface_walk(field, camera.center(), &starts, cfg, dtype, device)
+    })?;
     let found = walked.iter().flatten().count();
     let pixels = edge_pixels(camera, window, &walked);
     if pixels.is_empty() {

@@ -66,6 +66,25 @@ pub trait SurfaceField {
         let (s, g) = self.sdf_with_gradient(x)?;
         Ok((s.detach(), g.detach()))
     }
+
+    /// Runs `f`, during which the no-gradient evaluations may share one snapshot of the
+    /// parameters (which must not change meanwhile): the intersection and the edge walk make
+    /// dozens of small calls. The default just runs `f`.
+    fn with_frozen(&self, f: &mut dyn FnMut() -> Result<()>) -> Result<()> {
+        f()
+    }
+}
+
+/// `f`'s value, computed with `field`'s parameters frozen ([`SurfaceField::with_frozen`]).
+pub(crate) fn with_frozen<R>(field: &dyn SurfaceField, f: impl FnOnce() -> Result<R>) -> Result<R> {
+    let (mut f, mut out) = (Some(f), None);
+    field.with_frozen(&mut || {
+        if let Some(f) = f.take() {
+            out = Some(f()?);
+        }
+        Ok(())
+    })?;
+    out.context("SurfaceField::with_frozen did not run its closure")
 }
 
 impl SurfaceField for SdfNetwork {
@@ -79,6 +98,10 @@ impl SurfaceField for SdfNetwork {
 
     fn sdf_with_gradient_no_grad(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
         Ok(self.sdf_and_gradient_no_grad(x)?)
+    }
+
+    fn with_frozen(&self, f: &mut dyn FnMut() -> Result<()>) -> Result<()> {
+        self.mlp().with_frozen_params(f)?
     }
 
     fn sdf_with_gradient(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
@@ -384,6 +407,17 @@ pub fn intersect(
             "ray {r}: direction must be of unit length and the origin finite ({ray:?})"
         );
     }
+    with_frozen(field, || intersect_checked(field, rays, cfg, dtype, device))
+}
+
+/// [`intersect`] on checked rays.
+fn intersect_checked(
+    field: &dyn SurfaceField,
+    rays: &[Ray],
+    cfg: &IntersectConfig,
+    dtype: DType,
+    device: &Device,
+) -> Result<SurfaceHits> {
     let n = rays.len();
     let mut hits = SurfaceHits {
         kind: vec![HitKind::Miss; n],

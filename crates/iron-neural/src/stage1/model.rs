@@ -57,16 +57,10 @@ impl Stage1Model {
     /// The SDF at points `x` `[N, 3]` as host values, evaluated in chunks of `chunk` points
     /// (forward pass only; the graph of a chunk is dropped before the next one).
     pub fn sdf_values(&self, x: &[[f32; 3]], chunk: usize) -> Result<Vec<f32>> {
-        let device = self.variance.inv_s()?.device().clone();
-        let mut out = Vec::with_capacity(x.len());
-        for part in x.chunks(chunk.max(1)) {
-            let flat: Vec<f32> = part.iter().flatten().copied().collect();
-            let t = Tensor::from_vec(flat, (part.len(), 3), &device)?;
-            let dtype = self.variance.inv_s()?.dtype();
-            let s = self.sdf.sdf_no_grad(&t.to_dtype(dtype)?)?;
-            out.extend(s.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()?);
-        }
-        Ok(out)
+        let inv_s = self.variance.inv_s()?;
+        Ok(self
+            .sdf
+            .sdf_values(x, chunk, inv_s.dtype(), inv_s.device())?)
     }
 }
 

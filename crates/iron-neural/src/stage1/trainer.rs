@@ -232,9 +232,12 @@ impl Stage1Trainer {
         let rays = batch.rays(&self.views[batch.image].camera);
         let mut rng = jitter_rng(self.config.seed, it);
         let t_sample = Instant::now();
+        // The up-sampling rounds evaluate the SDF without gradient: one parameter snapshot.
         let samples = self
-            .renderer
-            .sample(&self.model, &rays, Some(&mut rng))
+            .model
+            .sdf
+            .mlp()
+            .with_frozen_params(|| self.renderer.sample(&self.model, &rays, Some(&mut rng)))?
             .with_context(|| format!("placing the samples of iteration {it}"))?;
         let t_render = Instant::now();
         let out = self

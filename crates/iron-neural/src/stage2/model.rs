@@ -212,14 +212,7 @@ impl Stage2Model {
     /// The SDF at host points `x`, without gradient, in chunks of `chunk` points.
     pub fn sdf_values(&self, x: &[[f32; 3]], chunk: usize, dtype: DType) -> Result<Vec<f32>> {
         let device = self.light.intensity().device().clone();
-        let mut out = Vec::with_capacity(x.len());
-        for part in x.chunks(chunk.max(1)) {
-            let flat: Vec<f32> = part.iter().flatten().copied().collect();
-            let t = Tensor::from_vec(flat, (part.len(), 3), &device)?.to_dtype(dtype)?;
-            let s = self.sdf.sdf_no_grad(&t)?;
-            out.extend(s.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()?);
-        }
-        Ok(out)
+        Ok(self.sdf.sdf_values(x, chunk, dtype, &device)?)
     }
 }
 
