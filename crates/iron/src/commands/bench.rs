@@ -115,9 +115,19 @@ pub struct BenchStage2Args {
     /// Untimed iterations first.
     #[arg(long, default_value_t = 1)]
     pub warmup: usize,
-    /// Dataset to train on (default: a synthetic blob dataset at 256x256 in a temporary folder).
+    /// Dataset to train on (default: a synthetic blob dataset, `--width` pixels wide with the
+    /// cameras at `--distance`, in a temporary folder).
     #[arg(long)]
     pub data: Option<PathBuf>,
+    /// Image width of the synthetic dataset. `--width 128 --distance 2.2` makes the patch the
+    /// whole image with ~17% of its pixels (~2,800) on the initial SDF: the content of the
+    /// original implementation's reference patch (128x128, ~2,750 surface pixels).
+    #[arg(long, default_value_t = 256)]
+    pub width: u32,
+    /// Camera distance of the synthetic dataset (scene units; the initial SDF is a sphere of
+    /// radius 0.5 at the origin).
+    #[arg(long, default_value_t = 2.5)]
+    pub distance: f64,
     /// A run folder with a finished stage 1 to start from (its networks and their shapes);
     /// default: the preset's stage-1 networks at their initialization (the SDF a sphere of
     /// radius 0.5).
@@ -397,10 +407,10 @@ fn bench_stage2(a: &BenchStage2Args) -> Result<()> {
                 out: tmp.path().join("blob"),
                 train_views: 4,
                 test_views: 1,
-                width: 256,
+                width: a.width,
                 height: None,
                 fov: 40.0,
-                distance: 2.5,
+                distance: a.distance,
                 layout: Layout::Sphere,
                 light: 20.0,
                 supersample: 1,
