@@ -3,6 +3,10 @@
 //! and its hand-written backward gives the gradients of the parameters and of the input,
 //! including the second-order terms of losses on the sweep's output.
 //!
+//! [`chain`] runs two such networks as one op when the second is fed by the first (stage 1's
+//! SDF and radiance networks, the background's trunk and view head), so that the wide
+//! intermediate never becomes a candle tensor.
+//!
 //! # What the op computes
 //! [`FusedMlpOp`] is a [`CustomOp2`] of `x` `[N, d_in]` and `p`, the flat buffer of the
 //! *effective* weights and biases (`W_0, b_0, W_1, b_1, …`, each `W_l` `[out, in]` row-major; the
