@@ -473,6 +473,45 @@ fn host_slice<'a, T: candle_core::WithDType>(s: &'a CpuStorage, l: &Layout) -> R
     }
 }
 
+/// A forward kernel on host slices, generic over the element type (for [`cpu_forward`]).
+trait HostForward {
+    fn forward_slices<T: TapeElem>(&self, inputs: &[&[T]]) -> Result<Vec<T>>;
+}
+
+impl HostForward for FusedMlpOp {
+    fn forward_slices<T: TapeElem>(&self, inputs: &[&[T]]) -> Result<Vec<T>> {
+        self.forward_host(inputs[0], inputs[1])
+    }
+}
+
+/// A custom op's `cpu_fwd`: runs `op` on the inputs' host slices, all f32 or all f64, and
+/// returns rows of `cols` columns.
+fn cpu_forward(
+    op: &impl HostForward,
+    inputs: &[(&CpuStorage, &Layout)],
+    cols: usize,
+    what: &str,
+) -> Result<(CpuStorage, Shape)> {
+    fn slices<'a, T: candle_core::WithDType>(
+        inputs: &[(&'a CpuStorage, &Layout)],
+    ) -> Result<Vec<&'a [T]>> {
+        inputs.iter().map(|(s, l)| host_slice::<T>(s, l)).collect()
+    }
+    let all = |f: fn(&CpuStorage) -> bool| inputs.iter().all(|(s, _)| f(s));
+    let (storage, len) = if all(|s| matches!(s, CpuStorage::F32(_))) {
+        let y = op.forward_slices::<f32>(&slices(inputs)?)?;
+        let len = y.len();
+        (CpuStorage::F32(y), len)
+    } else if all(|s| matches!(s, CpuStorage::F64(_))) {
+        let y = op.forward_slices::<f64>(&slices(inputs)?)?;
+        let len = y.len();
+        (CpuStorage::F64(y), len)
+    } else {
+        candle_core::bail!("{what}: f32 or f64 inputs of one dtype")
+    };
+    Ok((storage, Shape::from((len / cols.max(1), cols))))
+}
+
 impl CustomOp2 for FusedMlpOp {
     fn name(&self) -> &'static str {
         "fused-mlp"
@@ -485,20 +524,7 @@ impl CustomOp2 for FusedMlpOp {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let oc = self.out_cols();
-        match (s1, s2) {
-            (CpuStorage::F32(_), CpuStorage::F32(_)) => {
-                let y = self.forward_host::<f32>(host_slice(s1, l1)?, host_slice(s2, l2)?)?;
-                let n = y.len() / oc;
-                Ok((CpuStorage::F32(y), Shape::from((n, oc))))
-            }
-            (CpuStorage::F64(_), CpuStorage::F64(_)) => {
-                let y = self.forward_host::<f64>(host_slice(s1, l1)?, host_slice(s2, l2)?)?;
-                let n = y.len() / oc;
-                Ok((CpuStorage::F64(y), Shape::from((n, oc))))
-            }
-            _ => candle_core::bail!("fused MLP: f32 or f64 inputs of one dtype"),
-        }
+        cpu_forward(self, &[(s1, l1), (s2, l2)], self.out_cols(), "fused MLP")
     }
 
     fn bwd(

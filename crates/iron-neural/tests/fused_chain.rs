@@ -5,18 +5,13 @@
 //!
 //! Errors are measured per tensor as max|fused − candle| / max|candle| (normwise relative).
 
+mod common;
+
 use candle_core::{DType, Device, Result, Tensor};
+use common::rel_err;
 use iron_neural::params::HostRng;
 use iron_neural::stage1::{Stage1Config, Stage1Model};
 use iron_neural::{Parameters, renderers::neus::NeusFields};
-
-fn rel_err(a: &Tensor, b: &Tensor) -> Result<f64> {
-    let a = a.to_dtype(DType::F64)?.flatten_all()?;
-    let b = b.to_dtype(DType::F64)?.flatten_all()?;
-    let diff = (&a - &b)?.abs()?.max(0)?.to_scalar::<f64>()?;
-    let scale = b.abs()?.max(0)?.to_scalar::<f64>()?;
-    Ok(if scale > 0.0 { diff / scale } else { diff })
-}
 
 /// Outputs (S, ∇ₓS, colour, background density, background colour) and the gradient of every
 /// variable of a loss with random linear terms on each output and an eikonal term.

@@ -4,19 +4,14 @@
 //!
 //! Errors are measured per tensor as max|fused − candle| / max|candle| (normwise relative).
 
+mod common;
+
 use candle_core::{DType, Device, Result, Tensor, Var};
+use common::rel_err;
 use iron_neural::params::HostRng;
 use iron_neural::stage1::Stage1Config;
 use iron_neural::stage2::Stage2Config;
 use iron_neural::{Mlp, MlpConfig, MlpInit, Parameters};
-
-fn rel_err(a: &Tensor, b: &Tensor) -> Result<f64> {
-    let a = a.to_dtype(DType::F64)?.flatten_all()?;
-    let b = b.to_dtype(DType::F64)?.flatten_all()?;
-    let diff = (&a - &b)?.abs()?.max(0)?.to_scalar::<f64>()?;
-    let scale = b.abs()?.max(0)?.to_scalar::<f64>()?;
-    Ok(if scale > 0.0 { diff / scale } else { diff })
-}
 
 /// Loss of y and (optionally) g = ∂y_0/∂x: a random linear term of y, an eikonal term of g and a
 /// random linear term of g. Returns (y, g, every gradient: variables in order, then x).

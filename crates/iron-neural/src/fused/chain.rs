@@ -32,8 +32,8 @@ use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 use super::{
-    BLOCK, FusedPlan, Real, Tape, TapeElem, Workspace, chunk_rows, host_slice, sum_in_order,
-    with_host_slice,
+    BLOCK, FusedPlan, HostForward, Real, Tape, TapeElem, Workspace, chunk_rows, cpu_forward,
+    sum_in_order, with_host_slice,
 };
 
 /// Where a column range of the second network's input comes from.
@@ -549,6 +549,12 @@ impl FusedChainOp {
     }
 }
 
+impl HostForward for FusedChainOp {
+    fn forward_slices<T: TapeElem>(&self, inputs: &[&[T]]) -> Result<Vec<T>> {
+        self.forward_host(inputs[0], inputs[1], inputs[2])
+    }
+}
+
 impl CustomOp3 for FusedChainOp {
     fn name(&self) -> &'static str {
         "fused-mlp-chain"
@@ -563,29 +569,12 @@ impl CustomOp3 for FusedChainOp {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let oc = self.out_cols();
-        let (storage, len) = match (s1, s2, s3) {
-            (CpuStorage::F32(_), CpuStorage::F32(_), CpuStorage::F32(_)) => {
-                let y = self.forward_host::<f32>(
-                    host_slice(s1, l1)?,
-                    host_slice(s2, l2)?,
-                    host_slice(s3, l3)?,
-                )?;
-                let len = y.len();
-                (CpuStorage::F32(y), len)
-            }
-            (CpuStorage::F64(_), CpuStorage::F64(_), CpuStorage::F64(_)) => {
-                let y = self.forward_host::<f64>(
-                    host_slice(s1, l1)?,
-                    host_slice(s2, l2)?,
-                    host_slice(s3, l3)?,
-                )?;
-                let len = y.len();
-                (CpuStorage::F64(y), len)
-            }
-            _ => candle_core::bail!("fused chain: f32 or f64 inputs of one dtype"),
-        };
-        Ok((storage, Shape::from((len / oc, oc))))
+        cpu_forward(
+            self,
+            &[(s1, l1), (s2, l2), (s3, l3)],
+            self.out_cols(),
+            "fused chain",
+        )
     }
 
     fn bwd(

@@ -112,3 +112,12 @@ pub fn fd_entry(var: &Var, i: usize, h: f64, f: &dyn Fn() -> Result<f64>) -> Res
 pub fn entry(t: &Tensor, i: usize) -> Result<f64> {
     Ok(t.flatten_all()?.to_vec1::<f64>()?[i])
 }
+
+/// max|a − b| / max|b| (normwise relative error; the absolute one when b is 0).
+pub fn rel_err(a: &Tensor, b: &Tensor) -> Result<f64> {
+    let a = a.to_dtype(DType::F64)?.flatten_all()?;
+    let b = b.to_dtype(DType::F64)?.flatten_all()?;
+    let diff = (&a - &b)?.abs()?.max(0)?.to_scalar::<f64>()?;
+    let scale = b.abs()?.max(0)?.to_scalar::<f64>()?;
+    Ok(if scale > 0.0 { diff / scale } else { diff })
+}
