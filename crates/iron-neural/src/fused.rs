@@ -125,6 +125,23 @@ impl FusedPlan {
         }
     }
 
+    /// The same network computing only its first `k` outputs (`1 ≤ k ≤ d_out`): the last layer
+    /// uses the first `k` rows of its weight, the parameter buffer is unchanged. For
+    /// no-gradient queries that need the SDF alone (1 of the paper's 257 outputs, an eighth of
+    /// the work). The outputs are those of the full network up to rounding (the last product
+    /// has another shape).
+    pub fn with_outputs(&self, k: usize) -> Result<Self> {
+        if k == 0 || k > self.d_out {
+            candle_core::bail!("fused MLP: {k} of {} outputs", self.d_out);
+        }
+        let mut plan = self.clone();
+        plan.d_out = k;
+        if let Some(last) = plan.layers.last_mut() {
+            last.out = k;
+        }
+        Ok(plan)
+    }
+
     /// Length of the flat parameter buffer.
     pub fn param_len(&self) -> usize {
         self.param_len

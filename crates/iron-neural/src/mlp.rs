@@ -465,16 +465,13 @@ impl Mlp {
         Tensor::cat(&parts, 0)
     }
 
-    /// The fused op's `[y | ∂y_i/∂x]` as (y, ∂y_i/∂x).
-    fn split_input_grad(&self, out: &Tensor) -> Result<(Tensor, Tensor)> {
-        Ok((
-            out.narrow(1, 0, self.cfg.d_out)?,
-            out.narrow(1, self.cfg.d_out, self.cfg.d_in)?,
-        ))
+    /// The fused op's `[y | ∂y_i/∂x]` (with `k` columns of y) as (y, ∂y_i/∂x).
+    fn split_input_grad(&self, out: &Tensor, k: usize) -> Result<(Tensor, Tensor)> {
+        Ok((out.narrow(1, 0, k)?, out.narrow(1, k, self.cfg.d_in)?))
     }
 
     fn fused_apply(&self, x: &Tensor, mode: FusedMode) -> Result<Tensor> {
-        self.fused_apply_with(x, mode, false)
+        self.fused_apply_with(x, mode, false, self.cfg.d_out)
     }
 
     /// Runs `f` with the parameters frozen: the no-gradient evaluations inside it
@@ -502,8 +499,20 @@ impl Mlp {
     /// The fused op on `x`; with `no_grad` on detached parameters (the frozen snapshot when
     /// there is one), so that nothing is tracked and the forward keeps no tape (its per-thread
     /// buffers stay in cache).
-    fn fused_apply_with(&self, x: &Tensor, mode: FusedMode, no_grad: bool) -> Result<Tensor> {
+    /// Only the first `outputs` outputs are computed ([`FusedPlan::with_outputs`]).
+    fn fused_apply_with(
+        &self,
+        x: &Tensor,
+        mode: FusedMode,
+        no_grad: bool,
+        outputs: usize,
+    ) -> Result<Tensor> {
         self.check_input(x)?;
+        let plan = if outputs == self.cfg.d_out {
+            self.plan.clone()
+        } else {
+            Arc::new(self.plan.with_outputs(outputs)?)
+        };
         let frozen = if no_grad {
             self.frozen
                 .lock()
@@ -520,7 +529,7 @@ impl Mlp {
         let x = if no_grad { x.detach() } else { x.clone() };
         // Keep the activations for the backward only where there will be one.
         let keep_tape = p.track_op() || x.track_op();
-        let mut op = FusedMlpOp::new(self.plan.clone(), mode, keep_tape)?;
+        let mut op = FusedMlpOp::new(plan, mode, keep_tape)?;
         if !x.track_op() {
             op = op.without_input_gradient();
         }
@@ -604,10 +613,21 @@ impl Mlp {
     /// y = MLP(x) without gradient (a detached result; the fused path builds no graph and keeps
     /// no activations): for sampling, ray marching and meshing. Same values as [`Self::forward`].
     pub fn forward_no_grad(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward_no_grad_head(x, self.cfg.d_out)
+    }
+
+    /// The first `k` columns of [`Self::forward_no_grad`], `[N, k]`: the fused path computes
+    /// only those (the SDF alone is 1 of the paper's 257 outputs), equal to the full
+    /// evaluation up to rounding.
+    pub fn forward_no_grad_head(&self, x: &Tensor, k: usize) -> Result<Tensor> {
+        self.check_head(k, None)?;
         if self.use_fused(x) {
-            return self.fused_apply_with(x, FusedMode::Forward, true);
+            return self.fused_apply_with(x, FusedMode::Forward, true, k);
         }
-        Ok(self.run(&x.detach(), false)?.0.detach())
+        self.run(&x.detach(), false)?
+            .0
+            .narrow(1, 0, k)
+            .map(|y| y.detach())
     }
 
     /// [`Self::forward_with_input_grad`] without gradient (detached results).
@@ -616,15 +636,34 @@ impl Mlp {
         x: &Tensor,
         i: usize,
     ) -> Result<(Tensor, Tensor)> {
+        self.forward_with_input_grad_no_grad_head(x, i, self.cfg.d_out)
+    }
+
+    /// [`Self::forward_with_input_grad_no_grad`] with only the first `k` outputs of y (`i < k`),
+    /// as [`Self::forward_no_grad_head`].
+    pub fn forward_with_input_grad_no_grad_head(
+        &self,
+        x: &Tensor,
+        i: usize,
+        k: usize,
+    ) -> Result<(Tensor, Tensor)> {
+        self.check_head(k, Some(i))?;
         if self.use_fused(x) {
-            return self.split_input_grad(&self.fused_apply_with(
-                x,
-                FusedMode::WithInputGrad(i),
-                true,
-            )?);
+            let out = self.fused_apply_with(x, FusedMode::WithInputGrad(i), true, k)?;
+            return self.split_input_grad(&out, k);
         }
         let (y, g) = self.forward_with_input_grad(&x.detach(), i)?;
-        Ok((y.detach(), g.detach()))
+        Ok((y.narrow(1, 0, k)?.detach(), g.detach()))
+    }
+
+    fn check_head(&self, k: usize, unit: Option<usize>) -> Result<()> {
+        if k == 0 || k > self.cfg.d_out || unit.is_some_and(|i| i >= k) {
+            candle_core::bail!(
+                "MLP head of {k} of {} outputs (differentiated output {unit:?})",
+                self.cfg.d_out
+            );
+        }
+        Ok(())
     }
 
     /// y = MLP(x) for `x` `[N, d_in]`; returns `[N, d_out]`.
@@ -640,7 +679,8 @@ impl Mlp {
     /// parameters and to `x`.
     pub fn forward_with_input_grad(&self, x: &Tensor, i: usize) -> Result<(Tensor, Tensor)> {
         if self.use_fused(x) {
-            return self.split_input_grad(&self.fused_apply(x, FusedMode::WithInputGrad(i))?);
+            let out = self.fused_apply(x, FusedMode::WithInputGrad(i))?;
+            return self.split_input_grad(&out, self.cfg.d_out);
         }
         let (y, tape) = self.forward_with_tape(x)?;
         let g = self.input_vjp(&tape, OutputCotangent::Unit(i))?;

@@ -158,14 +158,13 @@ impl SdfNetwork {
         Ok(self.forward(x)?.0)
     }
 
-    /// S(x) `[N,1]` without gradient (detached; no graph, no kept activations): for sampling,
-    /// ray marching and meshing. Same values as [`Self::sdf`].
+    /// S(x) `[N,1]` without gradient (detached; no graph, no kept activations, and only the
+    /// SDF output of the last layer): for sampling, ray marching and meshing. The values of
+    /// [`Self::sdf`] up to rounding.
     pub fn sdf_no_grad(&self, x: &Tensor) -> Result<Tensor> {
         check_rows("SDF input", x, None, 3)?;
-        let out = self
-            .mlp
-            .forward_no_grad(&self.encoding.forward(&x.detach())?)?;
-        out.narrow(1, 0, 1)
+        self.mlp
+            .forward_no_grad_head(&self.encoding.forward(&x.detach())?, 1)
     }
 
     /// S at host points `x` (no gradient), evaluated in chunks of `chunk` points as `dtype`
@@ -189,14 +188,14 @@ impl SdfNetwork {
         })?
     }
 
-    /// S(x) `[N,1]` and ∇ₓS(x) `[N,3]` without gradient (detached). Same values as
-    /// [`Self::forward_with_gradient`].
+    /// S(x) `[N,1]` and ∇ₓS(x) `[N,3]` without gradient (detached; only the SDF output of the
+    /// last layer). The values of [`Self::forward_with_gradient`] up to rounding.
     pub fn sdf_and_gradient_no_grad(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
         check_rows("SDF input", x, None, 3)?;
         let (enc, d_enc) = self.encoding.forward_with_derivative(&x.detach())?;
-        let (out, g_enc) = self.mlp.forward_with_input_grad_no_grad(&enc, 0)?;
+        let (s, g_enc) = self.mlp.forward_with_input_grad_no_grad_head(&enc, 0, 1)?;
         let grad = self.encoding.vjp(&d_enc, &g_enc)?;
-        Ok((out.narrow(1, 0, 1)?, grad.detach()))
+        Ok((s, grad.detach()))
     }
 
     /// S(x) `[N,1]`, f(x) `[N,F]` and ∇ₓS(x) `[N,3]` (unnormalized), exact and differentiable
@@ -227,8 +226,8 @@ mod tests {
     use super::*;
     use crate::params::{HostRng, ParamCount};
 
-    /// The no-gradient evaluations give the values of the differentiable ones, fused and
-    /// unfused, untracked.
+    /// The no-gradient evaluations give the values of the differentiable ones (to f32
+    /// rounding: they compute the SDF output alone), fused and unfused, untracked.
     #[test]
     fn no_grad_evaluations_match() -> Result<()> {
         let net = SdfNetwork::new("sdf", &SdfConfig::paper(), 2, DType::F32, &Device::Cpu)?;
@@ -248,7 +247,13 @@ mod tests {
             assert!(s.track_op() && g.track_op());
             assert!(!s_ng.track_op() && !s2_ng.track_op() && !g_ng.track_op());
             let same = |a: &Tensor, b: &Tensor| -> Result<bool> {
-                Ok(a.flatten_all()?.to_vec1::<f32>()? == b.flatten_all()?.to_vec1::<f32>()?)
+                let (a, b) = (
+                    a.flatten_all()?.to_vec1::<f32>()?,
+                    b.flatten_all()?.to_vec1::<f32>()?,
+                );
+                let scale = b.iter().fold(0f32, |m, v| m.max(v.abs()));
+                Ok(a.len() == b.len()
+                    && a.iter().zip(&b).all(|(x, y)| (x - y).abs() <= 1e-6 * scale))
             };
             assert!(same(&s, &s_ng)?, "fused {fused}");
             assert!(same(&s2, &s2_ng)? && same(&g, &g_ng)?, "fused {fused}");
