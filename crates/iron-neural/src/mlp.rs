@@ -496,10 +496,9 @@ impl Mlp {
         Ok(f())
     }
 
-    /// The fused op on `x`; with `no_grad` on detached parameters (the frozen snapshot when
-    /// there is one), so that nothing is tracked and the forward keeps no tape (its per-thread
-    /// buffers stay in cache).
-    /// Only the first `outputs` outputs are computed ([`FusedPlan::with_outputs`]).
+    /// The fused op on `x`, computing the first `outputs` outputs ([`FusedPlan::with_outputs`]);
+    /// with `no_grad` on detached parameters (the frozen snapshot when there is one), so that
+    /// nothing is tracked and the forward keeps no tape (its per-thread buffers stay in cache).
     fn fused_apply_with(
         &self,
         x: &Tensor,
@@ -513,18 +512,18 @@ impl Mlp {
         } else {
             Arc::new(self.plan.with_outputs(outputs)?)
         };
-        let frozen = if no_grad {
-            self.frozen
+        let p = if no_grad {
+            let frozen = self
+                .frozen
                 .lock()
                 .unwrap_or_else(|e| e.into_inner())
-                .clone()
+                .clone();
+            match frozen {
+                Some(p) => p,
+                None => self.flat_params()?.detach(),
+            }
         } else {
-            None
-        };
-        let p = match frozen {
-            Some(p) => p,
-            None if no_grad => self.flat_params()?.detach(),
-            None => self.flat_params()?,
+            self.flat_params()?
         };
         let x = if no_grad { x.detach() } else { x.clone() };
         // Keep the activations for the backward only where there will be one.
