@@ -8,7 +8,7 @@
 mod common;
 
 use candle_core::{DType, Device, Result, Tensor};
-use common::rel_err;
+use common::{rel_err, var_grads};
 use iron_neural::params::HostRng;
 use iron_neural::stage1::{Stage1Config, Stage1Model};
 use iron_neural::{Parameters, renderers::neus::NeusFields};
@@ -32,14 +32,7 @@ fn run(model: &Stage1Model, x: &Tensor, d: &Tensor, bx: &Tensor) -> Result<Vec<T
     }
     let grads = loss.backward()?;
     let mut out = vec![s, g, rgb, density, bg_rgb];
-    for nv in model.named_vars() {
-        out.push(
-            grads
-                .get(nv.var.as_tensor())
-                .cloned()
-                .unwrap_or(nv.var.zeros_like()?),
-        );
-    }
+    out.extend(var_grads(model, &grads)?);
     Ok(out)
 }
 

@@ -7,7 +7,7 @@
 mod common;
 
 use candle_core::{DType, Device, Result, Tensor, Var};
-use common::rel_err;
+use common::{rel_err, var_grads};
 use iron_neural::params::HostRng;
 use iron_neural::stage1::Stage1Config;
 use iron_neural::stage2::Stage2Config;
@@ -36,15 +36,7 @@ fn run(
         loss = (loss + (g * cg)?.sum_all()?)?;
     }
     let grads = loss.backward()?;
-    let mut out = Vec::new();
-    for nv in mlp.named_vars() {
-        out.push(
-            grads
-                .get(nv.var.as_tensor())
-                .cloned()
-                .unwrap_or(nv.var.zeros_like()?),
-        );
-    }
+    let mut out = var_grads(mlp, &grads)?;
     out.push(grads.get(x.as_tensor()).cloned().unwrap());
     Ok((y, g, out))
 }

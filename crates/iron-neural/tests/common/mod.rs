@@ -121,3 +121,18 @@ pub fn rel_err(a: &Tensor, b: &Tensor) -> Result<f64> {
     let scale = b.abs()?.max(0)?.to_scalar::<f64>()?;
     Ok(if scale > 0.0 { diff / scale } else { diff })
 }
+
+/// The gradient of every variable of `net` in `grads`, in `named_vars` order (zeros for a
+/// variable the loss does not reach).
+pub fn var_grads(
+    net: &impl Parameters,
+    grads: &candle_core::backprop::GradStore,
+) -> Result<Vec<Tensor>> {
+    net.named_vars()
+        .iter()
+        .map(|nv| match grads.get(nv.var.as_tensor()) {
+            Some(g) => Ok(g.clone()),
+            None => nv.var.zeros_like(),
+        })
+        .collect()
+}
