@@ -26,7 +26,7 @@ use candle_core::{DType, Device, Result, Tensor, Var};
 use serde::{Deserialize, Serialize};
 
 use crate::fused::chain::{ChainLayout, FusedChainOp};
-use crate::fused::{FusedMlpOp, FusedMode, FusedPlan};
+use crate::fused::{FusedMlpOp, FusedMode, FusedPlan, TransposedWeights};
 use crate::params::{HostRng, NamedVar, ParamKind, Parameters, var_from_host};
 
 /// Hidden-layer nonlinearity.
@@ -349,6 +349,15 @@ pub enum OutputCotangent {
     Tensor(Tensor),
 }
 
+/// A frozen snapshot of an [`Mlp`]'s parameters ([`Mlp::with_frozen_params`]).
+#[derive(Clone)]
+struct Frozen {
+    /// The detached flat parameters.
+    p: Tensor,
+    /// Their transposed weights, on the fused path.
+    transposed: Option<TransposedWeights>,
+}
+
 /// A multilayer perceptron (module docs): the single interface through which fields evaluate
 /// their networks.
 pub struct Mlp {
@@ -358,8 +367,9 @@ pub struct Mlp {
     plan: Arc<FusedPlan>,
     /// Evaluate through the fused kernels (CPU tensors only); otherwise with generic candle ops.
     fused: AtomicBool,
-    /// The detached flat parameters while [`Self::with_frozen_params`] runs.
-    frozen: Mutex<Option<Tensor>>,
+    /// The detached flat parameters (and their transposed weights, on the fused path) while
+    /// [`Self::with_frozen_params`] runs.
+    frozen: Mutex<Option<Frozen>>,
 }
 
 impl Mlp {
@@ -478,20 +488,28 @@ impl Mlp {
     /// ([`Self::forward_no_grad`], [`Self::forward_with_input_grad_no_grad`]) share one detached
     /// flat parameter buffer instead of building it per call (3.5 ms for the paper's SDF,
     /// against ~1 ms of kernel time for a sphere-tracing step of a thousand rays). The
-    /// parameters must not change while `f` runs. Nested calls keep the outer snapshot.
+    /// parameters must not change while `f` runs. Nested calls keep the outer snapshot. On the
+    /// fused path the snapshot also holds the weights transposed once
+    /// ([`crate::fused::transposed_weights`]), the layout of the forward's fastest product.
     pub fn with_frozen_params<R>(&self, f: impl FnOnce() -> R) -> Result<R> {
         let lock = || self.frozen.lock().unwrap_or_else(|e| e.into_inner());
         if lock().is_some() {
             return Ok(f());
         }
         /// Clears the snapshot when `f` returns or unwinds.
-        struct Thaw<'a>(&'a Mutex<Option<Tensor>>);
+        struct Thaw<'a>(&'a Mutex<Option<Frozen>>);
         impl Drop for Thaw<'_> {
             fn drop(&mut self) {
                 *self.0.lock().unwrap_or_else(|e| e.into_inner()) = None;
             }
         }
-        *lock() = Some(self.flat_params()?.detach());
+        let p = self.flat_params()?.detach();
+        let transposed = if self.use_fused(&p) {
+            Some(TransposedWeights::new(&self.plan, &p)?)
+        } else {
+            None
+        };
+        *lock() = Some(Frozen { p, transposed });
         let _thaw = Thaw(&self.frozen);
         Ok(f())
     }
@@ -512,18 +530,18 @@ impl Mlp {
         } else {
             Arc::new(self.plan.with_outputs(outputs)?)
         };
-        let p = if no_grad {
-            let frozen = self
-                .frozen
+        let frozen = if no_grad {
+            self.frozen
                 .lock()
                 .unwrap_or_else(|e| e.into_inner())
-                .clone();
-            match frozen {
-                Some(p) => p,
-                None => self.flat_params()?.detach(),
-            }
+                .clone()
         } else {
-            self.flat_params()?
+            None
+        };
+        let (p, transposed) = match frozen {
+            Some(f) => (f.p, f.transposed),
+            None if no_grad => (self.flat_params()?.detach(), None),
+            None => (self.flat_params()?, None),
         };
         let x = if no_grad { x.detach() } else { x.clone() };
         // Keep the activations for the backward only where there will be one.
@@ -531,6 +549,9 @@ impl Mlp {
         let mut op = FusedMlpOp::new(plan, mode, keep_tape)?;
         if !x.track_op() {
             op = op.without_input_gradient();
+        }
+        if let Some(t) = transposed {
+            op = op.with_transposed_weights(t);
         }
         x.contiguous()?.apply_op2(&p, op)
     }

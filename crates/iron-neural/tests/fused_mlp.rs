@@ -289,6 +289,81 @@ fn fused_backward_with_and_without_tape_agree() -> Result<()> {
     Ok(())
 }
 
+/// The kernels reading transposed weights (built by a large call itself, or handed over from a
+/// frozen snapshot) give the same bits as with the row-major weights alone: forward, sweep and
+/// every gradient, f32 and f64, the paper's SDF and its SDF-only head.
+#[test]
+fn transposed_weights_give_the_same_bits() -> Result<()> {
+    use iron_neural::fused::{FusedMlpOp, FusedMode, FusedPlan, TransposedWeights};
+    use std::sync::Arc;
+    let s1 = Stage1Config::named("paper").map_err(candle_core::Error::wrap)?;
+    let cfg = s1.sdf.mlp_config();
+    let dev = Device::Cpu;
+    for dtype in [DType::F32, DType::F64] {
+        let mlp = Mlp::new("m", &cfg, geometric(), 3, dtype, &dev)?;
+        let pt = mlp.flat_params()?.detach();
+        let full = Arc::new(FusedPlan::new(&cfg));
+        let cache = TransposedWeights::new(&full, &pt)?;
+        for (plan, mode) in [
+            (full.clone(), FusedMode::WithInputGrad(0)),
+            (full.clone(), FusedMode::Forward),
+            (Arc::new(full.with_outputs(1)?), FusedMode::Forward),
+        ] {
+            let oc = FusedMlpOp::new(plan.clone(), mode, false)?.out_cols();
+            // 2100 points build their own transposed weights; 300 use the handed-over ones.
+            for (n, cached) in [(2100, false), (300, true)] {
+                let x = HostRng::for_param(1, "x").uniform_tensor(
+                    &[n * cfg.d_in],
+                    -1.0,
+                    1.0,
+                    dtype,
+                    &dev,
+                )?;
+                let g =
+                    HostRng::for_param(2, "g").normal_tensor(&[n * oc], 0.0, 1.0, dtype, &dev)?;
+                let op = || FusedMlpOp::new(plan.clone(), mode, false);
+                let fast = if cached {
+                    op()?.with_transposed_weights(cache.clone())
+                } else {
+                    op()?
+                };
+                let plain = op()?.without_transposed_weights();
+                if dtype == DType::F32 {
+                    let (x, p, g) = (
+                        x.to_vec1::<f32>()?,
+                        pt.to_vec1::<f32>()?,
+                        g.to_vec1::<f32>()?,
+                    );
+                    let y = fast.forward_host(&x, &p)?;
+                    assert_eq!(y, plain.forward_host(&x, &p)?, "{dtype:?} {mode:?} n {n}");
+                    assert!(y.iter().all(|v| v.is_finite()) && y.iter().any(|v| *v != 0.0));
+                    let grads = fast.backward_host(&x, &p, &g)?;
+                    assert_eq!(
+                        grads,
+                        plain.backward_host(&x, &p, &g)?,
+                        "{dtype:?} {mode:?} n {n}"
+                    );
+                } else {
+                    let (x, p, g) = (
+                        x.to_vec1::<f64>()?,
+                        pt.to_vec1::<f64>()?,
+                        g.to_vec1::<f64>()?,
+                    );
+                    let y = fast.forward_host(&x, &p)?;
+                    assert_eq!(y, plain.forward_host(&x, &p)?, "{dtype:?} {mode:?} n {n}");
+                    let grads = fast.backward_host(&x, &p, &g)?;
+                    assert_eq!(
+                        grads,
+                        plain.backward_host(&x, &p, &g)?,
+                        "{dtype:?} {mode:?} n {n}"
+                    );
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Through candle: an MLP on a constant input (no gradient wanted for it) gives the same
 /// parameter gradients as on a variable input, and no gradient for the input.
 #[test]

@@ -32,8 +32,8 @@ use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 use super::{
-    BLOCK, FusedPlan, HostForward, Real, Tape, TapeElem, Workspace, chunk_rows, cpu_forward,
-    sum_in_order, with_host_slice,
+    BLOCK, FusedPlan, HostForward, Real, Tape, TapeElem, Weights, Workspace, chunk_rows,
+    cpu_forward, sum_in_order, with_host_slice,
 };
 
 /// Where a column range of the second network's input comes from.
@@ -262,8 +262,8 @@ impl FusedChainOp {
         &self,
         c: &[T],
         rows: usize,
-        p1: &[T],
-        p2: &[T],
+        (p1, p2): (Weights<'_, T>, Weights<'_, T>),
+        tape: bool,
         w1: &mut Workspace<T>,
         w2: &mut Workspace<T>,
         s: &mut Scratch<T>,
@@ -275,7 +275,7 @@ impl FusedChainOp {
             let src = &c[r * cw + lay.first_input_off..r * cw + lay.first_input_off + d1];
             s.x1[r * d1..(r + 1) * d1].copy_from_slice(src);
         }
-        w1.forward(&self.first, p1, &s.x1, rows, self.unit());
+        w1.forward(&self.first, p1, &s.x1, rows, self.unit(), tape);
         let k = lay.coords();
         if let Some(g) = lay.gradient {
             for r in 0..rows {
@@ -299,7 +299,7 @@ impl FusedChainOp {
                 col += src.len();
             }
         }
-        w2.forward(&self.second, p2, &s.x2, rows, None);
+        w2.forward(&self.second, p2, &s.x2, rows, None, tape);
     }
 
     /// Writes a block's output rows `[y₁[emit] | ∇ | y₂]`.
@@ -330,6 +330,11 @@ impl FusedChainOp {
         let mut out = vec![T::ZERO; n * oc];
         let sweep = self.unit().is_some();
         let (f, s) = (&*self.first, &*self.second);
+        let (mut owned1, mut owned2) = (Vec::new(), Vec::new());
+        let ps = (
+            Weights::for_call(f, p1, n, None, &mut owned1),
+            Weights::for_call(s, p2, n, None, &mut owned2),
+        );
         let chunks = out.par_chunks_mut(BLOCK * oc).zip(c.par_chunks(BLOCK * cw));
         if self.keep_tape {
             let blocks: Vec<(Workspace<T>, Workspace<T>)> = chunks
@@ -339,7 +344,7 @@ impl FusedChainOp {
                         let rows = cb.len() / cw;
                         let mut w1 = Workspace::take(f, sweep, false);
                         let mut w2 = Workspace::take(s, false, false);
-                        self.forward_block(cb, rows, p1, p2, &mut w1, &mut w2, sc);
+                        self.forward_block(cb, rows, ps, true, &mut w1, &mut w2, sc);
                         self.write_out(o, rows, &w1, &w2, sc);
                         (w1, w2)
                     },
@@ -358,7 +363,7 @@ impl FusedChainOp {
                 },
                 |(w1, w2, sc), (o, cb)| {
                     let rows = cb.len() / cw;
-                    self.forward_block(cb, rows, p1, p2, w1, w2, sc);
+                    self.forward_block(cb, rows, ps, false, w1, w2, sc);
                     self.write_out(o, rows, w1, w2, sc);
                 },
             );
@@ -394,6 +399,11 @@ impl FusedChainOp {
             .and_then(|(a, b)| Some((T::unwrap(a)?, T::unwrap(b)?)))
             .filter(|(a, b)| a.len() == blocks && b.len() == blocks);
         let sweep = self.unit().is_some();
+        let (mut owned1, mut owned2) = (Vec::new(), Vec::new());
+        let ps = (
+            Weights::for_call(f, p1, n, None, &mut owned1),
+            Weights::for_call(s, p2, n, None, &mut owned2),
+        );
         let chunk = chunk_rows(n);
         let grads: Vec<(Workspace<T>, Workspace<T>)> = (0..n.div_ceil(chunk))
             .into_par_iter()
@@ -421,7 +431,7 @@ impl FusedChainOp {
                     let (t1, t2) = match (&tape, &mut fw) {
                         (Some((a, b)), _) => (&a[g0 / BLOCK], &b[g0 / BLOCK]),
                         (None, Some((w1, w2))) => {
-                            self.forward_block(cb, rows, p1, p2, w1, w2, &mut sc);
+                            self.forward_block(cb, rows, ps, true, w1, w2, &mut sc);
                             (&*w1, &*w2)
                         }
                         (None, None) => unreachable!("a chunk without tape recomputes"),
@@ -431,8 +441,7 @@ impl FusedChainOp {
                         cb,
                         gb,
                         rows,
-                        p1,
-                        p2,
+                        ps,
                         (t1, t2),
                         (&mut b1, &mut b2),
                         &mut sc,
@@ -462,8 +471,7 @@ impl FusedChainOp {
         c: &[T],
         grad: &[T],
         rows: usize,
-        p1: &[T],
-        p2: &[T],
+        (p1, p2): (Weights<'_, T>, Weights<'_, T>),
         (t1, t2): (&Workspace<T>, &Workspace<T>),
         (b1, b2): (&mut Workspace<T>, &mut Workspace<T>),
         s: &mut Scratch<T>,
