@@ -1103,6 +1103,15 @@ impl<T: Real> Workspace<T> {
         let d_out = plan.d_out;
         let xbar = &mut self.xbar[..rows * d_in];
         xbar.iter_mut().for_each(|v| *v = T::ZERO);
+        // Without a cotangent on the sweep's output (∇ₓS used detached, as by the
+        // differentiable intersection) the adjoint sweep would only add zeros: skip it.
+        let unit = unit.filter(|_| {
+            (0..rows).any(|r| {
+                grad[r * oc + d_out..(r + 1) * oc]
+                    .iter()
+                    .any(|v| *v != T::ZERO)
+            })
+        });
         if let Some(i) = unit {
             // Upward adjoint sweep, q̄_0 = ḡ.
             for r in 0..rows {

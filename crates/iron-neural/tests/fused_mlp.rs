@@ -364,6 +364,44 @@ fn transposed_weights_give_the_same_bits() -> Result<()> {
     Ok(())
 }
 
+/// With no cotangent on the sweep's output (∇ₓS used detached) the backward of the op with the
+/// sweep gives exactly the gradients of the op without it.
+#[test]
+fn detached_sweep_output_adds_nothing_to_the_backward() -> Result<()> {
+    use iron_neural::fused::{FusedMlpOp, FusedMode, FusedPlan};
+    use std::sync::Arc;
+    let s1 = Stage1Config::named("cpu").map_err(candle_core::Error::wrap)?;
+    let cfg = s1.sdf.mlp_config();
+    let dev = Device::Cpu;
+    let mlp = Mlp::new("m", &cfg, geometric(), 3, DType::F32, &dev)?;
+    let p = mlp.flat_params()?.to_vec1::<f32>()?;
+    let n = 700;
+    let x = HostRng::for_param(1, "x")
+        .uniform_tensor(&[n * cfg.d_in], -1.0, 1.0, DType::F32, &dev)?
+        .to_vec1::<f32>()?;
+    let gy = HostRng::for_param(2, "g")
+        .normal_tensor(&[n * cfg.d_out], 0.0, 1.0, DType::F32, &dev)?
+        .to_vec1::<f32>()?;
+    // [ȳ | 0] for the op with the sweep.
+    let mut g = vec![0f32; n * (cfg.d_out + cfg.d_in)];
+    for r in 0..n {
+        let row = r * (cfg.d_out + cfg.d_in);
+        g[row..row + cfg.d_out].copy_from_slice(&gy[r * cfg.d_out..(r + 1) * cfg.d_out]);
+    }
+    let plan = Arc::new(FusedPlan::new(&cfg));
+    for tape in [true, false] {
+        let sweep = FusedMlpOp::new(plan.clone(), FusedMode::WithInputGrad(0), tape)?;
+        let plain = FusedMlpOp::new(plan.clone(), FusedMode::Forward, tape)?;
+        sweep.forward_host(&x, &p)?;
+        plain.forward_host(&x, &p)?;
+        let a = sweep.backward_host(&x, &p, &g)?;
+        let b = plain.backward_host(&x, &p, &gy)?;
+        assert_eq!(a, b, "tape {tape}");
+        assert!(a.1.iter().any(|v| *v != 0.0));
+    }
+    Ok(())
+}
+
 /// Through candle: an MLP on a constant input (no gradient wanted for it) gives the same
 /// parameter gradients as on a variable input, and no gradient for the input.
 #[test]
