@@ -968,18 +968,22 @@ impl<T: Real> Workspace<T> {
             let (inp, out) = (lp.inp, lp.out);
             let (wt, wt_rs, wt_cs) = wts.wt(lp);
             let b = &p[lp.b_off..lp.b_off + out];
-            let dst: &mut [T] = if l == hc { &mut self.y } else { &mut self.z };
-            for r in 0..rows {
-                dst[r * out..(r + 1) * out].copy_from_slice(b);
+            // y = a Wᵀ + b for the last layer; z = a Wᵀ for a hidden one, whose bias the
+            // activation adds (one pass less over the block).
+            let last = l == hc;
+            let dst: &mut [T] = if last { &mut self.y } else { &mut self.z };
+            if last {
+                for r in 0..rows {
+                    dst[r * out..(r + 1) * out].copy_from_slice(b);
+                }
             }
-            // z = a Wᵀ + b.
             mm(
                 rows,
                 out,
                 inp,
                 &mut dst[..rows * out],
                 out,
-                true,
+                last,
                 &(if l == 0 {
                     x
                 } else if tape {
@@ -996,7 +1000,7 @@ impl<T: Real> Workspace<T> {
             if l == hc {
                 break;
             }
-            // h_{l+1} = φ(z_l) into the next layer's input (with the skip concatenation).
+            // h_{l+1} = φ(z_l + b_l) into the next layer's input (with the skip concatenation).
             let next = &plan.layers[l + 1];
             let s = <T as Real>::from_f64(plan.skip_scale(l + 1));
             let h_off = plan.h_off(l + 1);
@@ -1012,9 +1016,9 @@ impl<T: Real> Workspace<T> {
                 let hr = &mut an[r * ninp + h_off..r * ninp + h_off + out];
                 if keep_d {
                     let dr = &mut dl[r * out..(r + 1) * out];
-                    T::activation_row(plan.activation, zr, s, hr, dr);
+                    T::activation_row(plan.activation, zr, b, s, hr, dr);
                 } else {
-                    T::activation_value_row(plan.activation, zr, s, hr);
+                    T::activation_value_row(plan.activation, zr, b, s, hr);
                 }
             }
             if let Some(sk) = &next.skip {
@@ -1393,10 +1397,17 @@ pub trait Real:
     const ONE: Self;
     /// From f64 (rounded).
     fn from_f64(v: f64) -> Self;
-    /// h = s · φ(z) and d = φ'(z) for one row.
-    fn activation_row(act: Activation, z: &[Self], s: Self, h: &mut [Self], d: &mut [Self]);
-    /// h = s · φ(z) alone, the same values as [`Self::activation_row`].
-    fn activation_value_row(act: Activation, z: &[Self], s: Self, h: &mut [Self]);
+    /// h = s · φ(z + b) and d = φ'(z + b) for one row (`b` the layer's bias).
+    fn activation_row(
+        act: Activation,
+        z: &[Self],
+        b: &[Self],
+        s: Self,
+        h: &mut [Self],
+        d: &mut [Self],
+    );
+    /// h = s · φ(z + b) alone, the same values as [`Self::activation_row`].
+    fn activation_value_row(act: Activation, z: &[Self], b: &[Self], s: Self, h: &mut [Self]);
     /// φ''(z) from d = φ'(z).
     fn second_derivative(act: Activation, d: Self) -> Self;
     /// The pool of finished workspaces of this type.
@@ -1415,18 +1426,19 @@ impl Real for f64 {
     fn from_f64(v: f64) -> Self {
         v
     }
-    fn activation_row(act: Activation, z: &[f64], s: f64, h: &mut [f64], d: &mut [f64]) {
+    fn activation_row(act: Activation, z: &[f64], b: &[f64], s: f64, h: &mut [f64], d: &mut [f64]) {
+        let n = z.len().min(b.len()).min(h.len()).min(d.len());
         match act {
             Activation::Relu => {
-                for j in 0..z.len() {
-                    let zj = z[j];
+                for j in 0..n {
+                    let zj = z[j] + b[j];
                     h[j] = s * zj.max(0.0);
                     d[j] = if zj >= 0.0 { 1.0 } else { 0.0 };
                 }
             }
             Activation::Softplus { beta } => {
-                for j in 0..z.len() {
-                    let zj = z[j];
+                for j in 0..n {
+                    let zj = z[j] + b[j];
                     let t = (-beta * zj.abs()).exp();
                     h[j] = s * (zj.max(0.0) + t.ln_1p() / beta);
                     let inv = 1.0 / (1.0 + t);
@@ -1435,8 +1447,9 @@ impl Real for f64 {
             }
         }
     }
-    fn activation_value_row(act: Activation, z: &[f64], s: f64, h: &mut [f64]) {
-        for (hj, &zj) in h.iter_mut().zip(z) {
+    fn activation_value_row(act: Activation, z: &[f64], b: &[f64], s: f64, h: &mut [f64]) {
+        for ((hj, &zj), &bj) in h.iter_mut().zip(z).zip(b) {
+            let zj = zj + bj;
             *hj = match act {
                 Activation::Relu => s * zj.max(0.0),
                 Activation::Softplus { beta } => {
@@ -1463,27 +1476,27 @@ impl Real for f32 {
     fn from_f64(v: f64) -> Self {
         v as f32
     }
-    fn activation_row(act: Activation, z: &[f32], s: f32, h: &mut [f32], d: &mut [f32]) {
+    fn activation_row(act: Activation, z: &[f32], b: &[f32], s: f32, h: &mut [f32], d: &mut [f32]) {
         match act {
             Activation::Relu => {
-                let n = z.len().min(h.len()).min(d.len());
+                let n = z.len().min(b.len()).min(h.len()).min(d.len());
                 for j in 0..n {
-                    let zj = z[j];
+                    let zj = z[j] + b[j];
                     h[j] = s * zj.max(0.0);
                     d[j] = if zj >= 0.0 { 1.0 } else { 0.0 };
                 }
             }
-            Activation::Softplus { beta } => simd::softplus_row(z, beta as f32, s, h, d),
+            Activation::Softplus { beta } => simd::softplus_row(z, b, beta as f32, s, h, d),
         }
     }
-    fn activation_value_row(act: Activation, z: &[f32], s: f32, h: &mut [f32]) {
+    fn activation_value_row(act: Activation, z: &[f32], b: &[f32], s: f32, h: &mut [f32]) {
         match act {
             Activation::Relu => {
-                for (hj, &zj) in h.iter_mut().zip(z) {
-                    *hj = s * zj.max(0.0);
+                for ((hj, &zj), &bj) in h.iter_mut().zip(z).zip(b) {
+                    *hj = s * (zj + bj).max(0.0);
                 }
             }
-            Activation::Softplus { beta } => simd::softplus_value_row(z, beta as f32, s, h),
+            Activation::Softplus { beta } => simd::softplus_value_row(z, b, beta as f32, s, h),
         }
     }
     fn second_derivative(act: Activation, d: f32) -> f32 {
@@ -1563,18 +1576,19 @@ pub mod simd {
     #[inline(always)]
     fn softplus_row_impl<const FMA: bool, const D: bool>(
         z: &[f32],
+        bias: &[f32],
         beta: f32,
         s: f32,
         h: &mut [f32],
         d: &mut [f32],
     ) {
-        let n = z.len().min(h.len());
+        let n = z.len().min(bias.len()).min(h.len());
         let n = if D { n.min(d.len()) } else { n };
-        let (z, h) = (&z[..n], &mut h[..n]);
+        let (z, bias, h) = (&z[..n], &bias[..n], &mut h[..n]);
         let d = if D { &mut d[..n] } else { &mut d[..0] };
         let inv_beta = 1.0 / beta;
         for j in 0..n {
-            let zj = z[j];
+            let zj = z[j] + bias[j];
             let t = exp_neg_impl::<FMA>(-beta * zj.abs());
             let (a, b) = (1.0 + t, 2.0 + t);
             let q = 1.0 / (a * b);
@@ -1591,29 +1605,32 @@ pub mod simd {
     #[target_feature(enable = "avx512f,fma")]
     unsafe fn softplus_row_avx512<const D: bool>(
         z: &[f32],
+        bias: &[f32],
         beta: f32,
         s: f32,
         h: &mut [f32],
         d: &mut [f32],
     ) {
-        softplus_row_impl::<true, D>(z, beta, s, h, d)
+        softplus_row_impl::<true, D>(z, bias, beta, s, h, d)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn softplus_row_avx2<const D: bool>(
         z: &[f32],
+        bias: &[f32],
         beta: f32,
         s: f32,
         h: &mut [f32],
         d: &mut [f32],
     ) {
-        softplus_row_impl::<true, D>(z, beta, s, h, d)
+        softplus_row_impl::<true, D>(z, bias, beta, s, h, d)
     }
 
     /// [`softplus_row_impl`] with the best SIMD the CPU has.
     fn softplus_dispatch<const D: bool>(
         z: &[f32],
+        bias: &[f32],
         beta: f32,
         s: f32,
         h: &mut [f32],
@@ -1625,27 +1642,28 @@ pub mod simd {
                 && std::arch::is_x86_feature_detected!("fma")
             {
                 // SAFETY: the CPU supports AVX-512F and FMA (checked above).
-                return unsafe { softplus_row_avx512::<D>(z, beta, s, h, d) };
+                return unsafe { softplus_row_avx512::<D>(z, bias, beta, s, h, d) };
             }
             if std::arch::is_x86_feature_detected!("avx2")
                 && std::arch::is_x86_feature_detected!("fma")
             {
                 // SAFETY: the CPU supports AVX2 and FMA (checked above).
-                return unsafe { softplus_row_avx2::<D>(z, beta, s, h, d) };
+                return unsafe { softplus_row_avx2::<D>(z, bias, beta, s, h, d) };
             }
         }
-        softplus_row_impl::<false, D>(z, beta, s, h, d)
+        softplus_row_impl::<false, D>(z, bias, beta, s, h, d)
     }
 
-    /// h = s · softplus_β(z), d = σ(βz) for one row, with the best SIMD the CPU has.
-    pub fn softplus_row(z: &[f32], beta: f32, s: f32, h: &mut [f32], d: &mut [f32]) {
-        softplus_dispatch::<true>(z, beta, s, h, d)
+    /// h = s · softplus_β(z + bias), d = σ(β(z + bias)) for one row, with the best SIMD the
+    /// CPU has.
+    pub fn softplus_row(z: &[f32], bias: &[f32], beta: f32, s: f32, h: &mut [f32], d: &mut [f32]) {
+        softplus_dispatch::<true>(z, bias, beta, s, h, d)
     }
 
-    /// h = s · softplus_β(z) alone for one row: the h of [`softplus_row`], without the
+    /// h = s · softplus_β(z + bias) alone for one row: the h of [`softplus_row`], without the
     /// derivative's store (no-gradient forwards).
-    pub fn softplus_value_row(z: &[f32], beta: f32, s: f32, h: &mut [f32]) {
-        softplus_dispatch::<false>(z, beta, s, h, &mut [])
+    pub fn softplus_value_row(z: &[f32], bias: &[f32], beta: f32, s: f32, h: &mut [f32]) {
+        softplus_dispatch::<false>(z, bias, beta, s, h, &mut [])
     }
 }
 
@@ -1684,10 +1702,23 @@ mod tests {
                 .map(|k| (-1.0 + 2.0 * k as f32 / (n - 1) as f32) * 40.0 / beta)
                 .collect();
             let (mut h, mut d) = (vec![0f32; n], vec![0f32; n]);
-            softplus_row(&z, beta, 0.5, &mut h, &mut d);
+            // The bias is added first: z split as (z - c) + c gives the same bits where exact.
+            let c: Vec<f32> = (0..n)
+                .map(|k| if k % 3 == 0 { 0.0 } else { 0.25 })
+                .collect();
+            let zc: Vec<f32> = z.iter().zip(&c).map(|(a, b)| a - b).collect();
+            let zero = vec![0f32; n];
+            softplus_row(&z, &zero, beta, 0.5, &mut h, &mut d);
             let mut h_only = vec![0f32; n];
-            softplus_value_row(&z, beta, 0.5, &mut h_only);
+            softplus_value_row(&z, &zero, beta, 0.5, &mut h_only);
             assert_eq!(h_only, h, "beta {beta}: the value-only row differs");
+            let (mut hb, mut db) = (vec![0f32; n], vec![0f32; n]);
+            softplus_row(&zc, &c, beta, 0.5, &mut hb, &mut db);
+            for k in 0..n {
+                if zc[k] + c[k] == z[k] {
+                    assert_eq!((hb[k], db[k]), (h[k], d[k]), "beta {beta}: bias at {k}");
+                }
+            }
             let (mut eh, mut ed) = (0f64, 0f64);
             for k in 0..n {
                 let (zk, b) = (z[k] as f64, beta as f64);
