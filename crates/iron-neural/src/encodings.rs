@@ -10,9 +10,42 @@
 //! 2^k cos(2^k p) for the sine blocks and −2^k sin(2^k p) for the cosine blocks. A
 //! vector–Jacobian product is then an elementwise product and a sum over blocks
 //! ([`PositionalEncoding::vjp`]), built from ordinary differentiable ops.
+//!
+//! Points that need no gradient (sample points, the intersection's and the meshing's queries)
+//! are encoded on the host with rows in parallel; candle's element-wise ops would run on one
+//! thread while the fused networks' workers wait. The values are the same bits: the same
+//! scaling and the same `sin`/`cos` per element.
 
-use candle_core::{Result, Tensor};
+use candle_core::{DType, Result, Tensor, WithDType};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+
+/// The element types the host encoding handles, with the `sin`/`cos` candle's ops use.
+trait Trig: WithDType {
+    fn sin(self) -> Self;
+    fn cos(self) -> Self;
+}
+
+impl Trig for f32 {
+    fn sin(self) -> Self {
+        f32::sin(self)
+    }
+    fn cos(self) -> Self {
+        f32::cos(self)
+    }
+}
+
+impl Trig for f64 {
+    fn sin(self) -> Self {
+        f64::sin(self)
+    }
+    fn cos(self) -> Self {
+        f64::cos(self)
+    }
+}
+
+/// Rows per parallel task of the host encoding.
+const HOST_ROWS: usize = 1024;
 
 /// The positional encoding γ_L of `d_in`-dimensional points with `n_freqs` = L frequencies.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -47,6 +80,9 @@ impl PositionalEncoding {
     /// γ_L(x) for `x` of shape `[N, d_in]`; returns `[N, out_dim]`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         self.check(x)?;
+        if let Some((y, _)) = self.forward_host(x, false)? {
+            return Ok(y);
+        }
         let mut parts = Vec::with_capacity(1 + 2 * self.n_freqs);
         parts.push(x.clone());
         for k in 0..self.n_freqs {
@@ -60,6 +96,9 @@ impl PositionalEncoding {
     /// γ_L(x) and its diagonal Jacobian D (module docs), both `[N, out_dim]`.
     pub fn forward_with_derivative(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
         self.check(x)?;
+        if let Some((y, Some(d))) = self.forward_host(x, true)? {
+            return Ok((y, d));
+        }
         let mut parts = Vec::with_capacity(1 + 2 * self.n_freqs);
         let mut derivs = Vec::with_capacity(1 + 2 * self.n_freqs);
         parts.push(x.clone());
@@ -74,6 +113,77 @@ impl PositionalEncoding {
             parts.push(c);
         }
         Ok((Tensor::cat(&parts, 1)?, Tensor::cat(&derivs, 1)?))
+    }
+
+    /// γ_L(x) (and D with `with_d`) on the host, rows in parallel, for an `x` that needs no
+    /// gradient on the CPU in f32/f64; `None` otherwise (the candle-op path then runs). The same
+    /// values as that path: x·2^k + 0, its sine and cosine, D = 2^k cos and −2^k sin.
+    fn forward_host(&self, x: &Tensor, with_d: bool) -> Result<Option<(Tensor, Option<Tensor>)>> {
+        if x.track_op() || !x.device().is_cpu() {
+            return Ok(None);
+        }
+        match x.dtype() {
+            DType::F32 => self.encode_rows::<f32>(x, with_d).map(Some),
+            DType::F64 => self.encode_rows::<f64>(x, with_d).map(Some),
+            _ => Ok(None),
+        }
+    }
+
+    fn encode_rows<T: Trig>(&self, x: &Tensor, with_d: bool) -> Result<(Tensor, Option<Tensor>)> {
+        let (n, d_in, w) = (x.dim(0)?, self.d_in, self.out_dim());
+        let xs = x.flatten_all()?.to_vec1::<T>()?;
+        let mut y = vec![T::zero(); n * w];
+        let mut dv = vec![T::zero(); if with_d { n * w } else { 0 }];
+        let (zero, one) = (T::from_f64(0.0), T::from_f64(1.0));
+        let encode = |xr: &[T], yr: &mut [T], dr: &mut [T]| {
+            yr[..d_in].copy_from_slice(xr);
+            if with_d {
+                dr[..d_in].iter_mut().for_each(|v| *v = one);
+            }
+            for k in 0..self.n_freqs {
+                let f = (1u64 << k) as f64;
+                let (mul, neg) = (T::from_f64(f), T::from_f64(-f));
+                let (so, co) = ((1 + 2 * k) * d_in, (2 + 2 * k) * d_in);
+                for (j, &p) in xr.iter().enumerate() {
+                    let xk = p * mul + zero;
+                    let (sv, cv) = (xk.sin(), xk.cos());
+                    yr[so + j] = sv;
+                    yr[co + j] = cv;
+                    if with_d {
+                        dr[so + j] = cv * mul + zero;
+                        dr[co + j] = sv * neg + zero;
+                    }
+                }
+            }
+        };
+        let rows = HOST_ROWS;
+        if with_d {
+            y.par_chunks_mut(rows * w)
+                .zip(dv.par_chunks_mut(rows * w))
+                .zip(xs.par_chunks(rows * d_in))
+                .for_each(|((yc, dc), xc)| {
+                    for ((yr, dr), xr) in
+                        yc.chunks_mut(w).zip(dc.chunks_mut(w)).zip(xc.chunks(d_in))
+                    {
+                        encode(xr, yr, dr);
+                    }
+                });
+        } else {
+            y.par_chunks_mut(rows * w)
+                .zip(xs.par_chunks(rows * d_in))
+                .for_each(|(yc, xc)| {
+                    for (yr, xr) in yc.chunks_mut(w).zip(xc.chunks(d_in)) {
+                        encode(xr, yr, &mut []);
+                    }
+                });
+        }
+        let dev = x.device();
+        let d = if with_d {
+            Some(Tensor::from_vec(dv, (n, w), dev)?)
+        } else {
+            None
+        };
+        Ok((Tensor::from_vec(y, (n, w), dev)?, d))
     }
 
     /// Vector–Jacobian product: given D from [`Self::forward_with_derivative`] and the cotangent
@@ -117,6 +227,39 @@ mod tests {
             assert!((y[6 + j] - p[j].cos()).abs() < 1e-15);
             assert!((y[9 + j] - (2.0 * p[j]).sin()).abs() < 1e-15);
             assert!((y[12 + j] - (2.0 * p[j]).cos()).abs() < 1e-15);
+        }
+        Ok(())
+    }
+
+    /// The host path (constant points) gives the candle-op path's bits (the same points as a
+    /// variable take that path), values and Jacobian, f32 and f64, with a partial last task.
+    #[test]
+    fn host_encoding_matches_the_candle_ops_bit_for_bit() -> Result<()> {
+        for dtype in [DType::F32, DType::F64] {
+            for (d_in, l) in [(3, 6), (3, 10), (3, 4), (4, 10), (3, 0)] {
+                let pe = PositionalEncoding::new(d_in, l);
+                let x = HostRng::for_param(3, "x").uniform_tensor(
+                    &[2 * HOST_ROWS + 37, d_in],
+                    -1.5,
+                    1.5,
+                    dtype,
+                    &Device::Cpu,
+                )?;
+                let var = candle_core::Var::from_tensor(&x)?;
+                let bits = |t: &Tensor| -> Result<Vec<f64>> {
+                    t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()
+                };
+                assert!(pe.forward_host(&x, true)?.is_some());
+                assert!(pe.forward_host(var.as_tensor(), true)?.is_none());
+                assert_eq!(
+                    bits(&pe.forward(&x)?)?,
+                    bits(&pe.forward(var.as_tensor())?)?
+                );
+                let (y, d) = pe.forward_with_derivative(&x)?;
+                let (yv, dv) = pe.forward_with_derivative(var.as_tensor())?;
+                assert_eq!(bits(&y)?, bits(&yv)?, "{dtype:?} d_in {d_in} L {l}");
+                assert_eq!(bits(&d)?, bits(&dv)?, "{dtype:?} d_in {d_in} L {l}");
+            }
         }
         Ok(())
     }
