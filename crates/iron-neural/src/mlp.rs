@@ -358,6 +358,18 @@ struct Frozen {
     transposed: Option<TransposedWeights>,
 }
 
+/// Ends a parameter snapshot of an [`Mlp`] when dropped ([`Mlp::freeze_params`],
+/// [`Mlp::share_params`]); a nested guard ends nothing.
+pub struct ParamsGuard<'a>(Option<Box<dyn FnOnce() + 'a>>);
+
+impl Drop for ParamsGuard<'_> {
+    fn drop(&mut self) {
+        if let Some(end) = self.0.take() {
+            end();
+        }
+    }
+}
+
 /// A multilayer perceptron (module docs): the single interface through which fields evaluate
 /// their networks.
 pub struct Mlp {
@@ -370,6 +382,8 @@ pub struct Mlp {
     /// The detached flat parameters (and their transposed weights, on the fused path) while
     /// [`Self::with_frozen_params`] runs.
     frozen: Mutex<Option<Frozen>>,
+    /// The differentiable flat parameters while a [`Self::share_params`] guard lives.
+    shared: Mutex<Option<Tensor>>,
 }
 
 impl Mlp {
@@ -445,6 +459,7 @@ impl Mlp {
             plan: Arc::new(FusedPlan::new(cfg)),
             fused: AtomicBool::new(true),
             frozen: Mutex::new(None),
+            shared: Mutex::new(None),
         })
     }
 
@@ -492,26 +507,65 @@ impl Mlp {
     /// fused path the snapshot also holds the weights transposed once
     /// ([`crate::fused::transposed_weights`]), the layout of the forward's fastest product.
     pub fn with_frozen_params<R>(&self, f: impl FnOnce() -> R) -> Result<R> {
-        let lock = || self.frozen.lock().unwrap_or_else(|e| e.into_inner());
-        if lock().is_some() {
-            return Ok(f());
+        let _frozen = self.freeze_params()?;
+        Ok(f())
+    }
+
+    /// [`Self::with_frozen_params`] as a guard: the snapshot holds until the guard is dropped.
+    /// Taken from the shared parameters when a [`Self::share_params`] guard lives.
+    pub fn freeze_params(&self) -> Result<ParamsGuard<'_>> {
+        let mut slot = self.frozen.lock().unwrap_or_else(|e| e.into_inner());
+        if slot.is_some() {
+            return Ok(ParamsGuard(None));
         }
-        /// Clears the snapshot when `f` returns or unwinds.
-        struct Thaw<'a>(&'a Mutex<Option<Frozen>>);
-        impl Drop for Thaw<'_> {
-            fn drop(&mut self) {
-                *self.0.lock().unwrap_or_else(|e| e.into_inner()) = None;
-            }
-        }
-        let p = self.flat_params()?.detach();
+        let shared = self
+            .shared
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone();
+        let p = match shared {
+            Some(p) => p.detach(),
+            None => self.flat_params()?.detach(),
+        };
         let transposed = if self.use_fused(&p) {
             Some(TransposedWeights::new(&self.plan, &p)?)
         } else {
             None
         };
-        *lock() = Some(Frozen { p, transposed });
-        let _thaw = Thaw(&self.frozen);
-        Ok(f())
+        *slot = Some(Frozen { p, transposed });
+        Ok(ParamsGuard(Some(Box::new(|| {
+            *self.frozen.lock().unwrap_or_else(|e| e.into_inner()) = None;
+        }))))
+    }
+
+    /// While the guard lives, every fused evaluation with gradient shares one differentiable
+    /// flat parameter tensor instead of building its own: a training step that evaluates a
+    /// network several times (stage 2's SDF: at the hits, at the moving surface points, at the
+    /// eikonal points, plus the no-gradient snapshots) builds and differentiates the weight
+    /// normalization once (~3.5 ms forward for the paper's SDF, on one thread). The parameters
+    /// must not change while it lives; nested guards keep the outer tensor.
+    pub fn share_params(&self) -> Result<ParamsGuard<'_>> {
+        let mut slot = self.shared.lock().unwrap_or_else(|e| e.into_inner());
+        if slot.is_some() {
+            return Ok(ParamsGuard(None));
+        }
+        *slot = Some(self.flat_params()?);
+        Ok(ParamsGuard(Some(Box::new(|| {
+            *self.shared.lock().unwrap_or_else(|e| e.into_inner()) = None;
+        }))))
+    }
+
+    /// The flat parameters for an evaluation with gradient: the shared ones when there are.
+    fn params_with_grad(&self) -> Result<Tensor> {
+        let shared = self
+            .shared
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone();
+        match shared {
+            Some(p) => Ok(p),
+            None => self.flat_params(),
+        }
     }
 
     /// The fused op on `x`, computing the first `outputs` outputs ([`FusedPlan::with_outputs`]);
@@ -540,8 +594,8 @@ impl Mlp {
         };
         let (p, transposed) = match frozen {
             Some(f) => (f.p, f.transposed),
-            None if no_grad => (self.flat_params()?.detach(), None),
-            None => (self.flat_params()?, None),
+            None if no_grad => (self.params_with_grad()?.detach(), None),
+            None => (self.params_with_grad()?, None),
         };
         let x = if no_grad { x.detach() } else { x.clone() };
         // Keep the activations for the backward only where there will be one.
@@ -570,7 +624,7 @@ impl Mlp {
         if !(self.use_fused(consts) && second.use_fused(consts)) {
             return Ok(None);
         }
-        let (p1, p2) = (self.flat_params()?, second.flat_params()?);
+        let (p1, p2) = (self.params_with_grad()?, second.params_with_grad()?);
         let keep_tape = p1.track_op() || p2.track_op();
         let op = FusedChainOp::new(self.plan.clone(), second.plan.clone(), layout, keep_tape)?;
         Ok(Some(consts.detach().contiguous()?.apply_op3(&p1, &p2, op)?))
@@ -791,6 +845,74 @@ mod tests {
             activation: act,
             weight_norm: true,
         }
+    }
+
+    /// Under a `share_params` guard the evaluations with gradient share one parameter tensor:
+    /// the same values and (to rounding) the same gradients as without; a frozen snapshot taken
+    /// under it has its values; the guard's end lets later evaluations see new parameters.
+    #[test]
+    fn shared_parameters_give_the_same_values_and_gradients() -> Result<()> {
+        let c = cfg(SkipStyle::Idr, Activation::Softplus { beta: 10.0 });
+        let dev = Device::Cpu;
+        let mlp = Mlp::new("m", &c, MlpInit::TorchDefault, 1, DType::F64, &dev)?;
+        let rng = |name: &str| {
+            HostRng::for_param(3, name).uniform_tensor(&[400, 5], -1.0, 1.0, DType::F64, &dev)
+        };
+        let (x1, x2) = (rng("x1")?, rng("x2")?);
+        let run = || -> Result<(Vec<f64>, Vec<f64>)> {
+            let (y1, g1) = mlp.forward_with_input_grad(&x1, 0)?;
+            let y2 = mlp.forward(&x2)?;
+            let loss = ((y1.sqr()?.sum_all()? + g1.sqr()?.sum_all()?)? + y2.sum_all()?)?;
+            let grads = loss.backward()?;
+            let mut all = Vec::new();
+            for nv in mlp.named_vars() {
+                all.extend(
+                    grads
+                        .get(nv.var.as_tensor())
+                        .unwrap()
+                        .flatten_all()?
+                        .to_vec1::<f64>()?,
+                );
+            }
+            Ok((y2.flatten_all()?.to_vec1()?, all))
+        };
+        let (y_alone, g_alone) = run()?;
+        let (y_shared, g_shared, frozen_y) = {
+            assert_ne!(mlp.params_with_grad()?.id(), mlp.params_with_grad()?.id());
+            let _shared = mlp.share_params()?;
+            let _nested = mlp.share_params()?;
+            assert_eq!(mlp.params_with_grad()?.id(), mlp.params_with_grad()?.id());
+            let (y, g) = run()?;
+            let _frozen = mlp.freeze_params()?;
+            (
+                y,
+                g,
+                mlp.forward_no_grad(&x2)?.flatten_all()?.to_vec1::<f64>()?,
+            )
+        };
+        assert_eq!(y_shared, y_alone);
+        let scale = g_alone.iter().fold(0f64, |m, v| m.max(v.abs()));
+        let worst = g_alone
+            .iter()
+            .zip(&g_shared)
+            .fold(0f64, |m, (a, b)| m.max((a - b).abs()));
+        assert!(
+            worst <= 1e-12 * scale,
+            "gradients differ by {worst} (scale {scale})"
+        );
+        let near = y_alone
+            .iter()
+            .zip(&frozen_y)
+            .all(|(a, b)| (a - b).abs() <= 1e-12 * (1.0 + a.abs()));
+        assert!(
+            near,
+            "the frozen snapshot under the shared parameters differs"
+        );
+        // After the guard: a change of the parameters is seen.
+        let bias = &mlp.layers[0].named_vars()[2].var;
+        bias.set(&(bias.as_tensor() + 0.5)?)?;
+        assert_ne!(mlp.forward(&x2)?.flatten_all()?.to_vec1::<f64>()?, y_alone);
+        Ok(())
     }
 
     #[test]

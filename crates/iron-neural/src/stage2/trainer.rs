@@ -292,6 +292,12 @@ impl Stage2Trainer {
         let size = patch.size as usize;
         let n_pix = window.len();
 
+        // One weight-normalized parameter tensor of the SDF for the whole step: its detached
+        // snapshot for the no-gradient phase, then every evaluation with gradient.
+        let sdf_mlp = self.model.sdf.mlp();
+        let shared = sdf_mlp.share_params()?;
+        let frozen = sdf_mlp.freeze_params()?;
+
         // No-gradient phase: intersections and edge sampling.
         let rays = window.rays(&camera);
         let hits = intersect(&self.model.sdf, &rays, &self.config.intersect, DTYPE, &dev)
@@ -323,6 +329,7 @@ impl Stage2Trainer {
                 &dev,
             )?)
         };
+        drop(frozen);
         // Shaded points: the centre hits, then the hits of the inside/outside rays. Bank row 0
         // is black (misses); row 1 + k is shaded point k.
         let mut shade_rays: Vec<Ray> = Vec::new();
@@ -420,6 +427,7 @@ impl Stage2Trainer {
         }
         let mse = scalar(&(&pred - &gt)?.sqr()?.mean_all()?)?;
         let light = self.model.light_intensity()?;
+        drop(shared);
         let t_backward = Instant::now();
         let grads = total.backward()?;
         let t_optim = Instant::now();
