@@ -483,8 +483,9 @@ impl FusedMlpOp {
                 .collect();
             *self.tape.lock().unwrap_or_else(|e| e.into_inner()) = Some(T::wrap(blocks));
         } else {
-            out.par_chunks_mut(BLOCK * oc)
-                .zip(x.par_chunks(BLOCK * plan.d_in))
+            let rows = lean_block_rows(n);
+            out.par_chunks_mut(rows * oc)
+                .zip(x.par_chunks(rows * plan.d_in))
                 .for_each_init(
                     || Workspace::take(plan, unit.is_some(), false),
                     |ws, (o, xb)| {
@@ -579,6 +580,15 @@ impl FusedMlpOp {
         let parts: Vec<&[T]> = grads.iter().map(|g| &g.pg[..]).collect();
         Ok((xbar, sum_in_order(&parts, plan.param_len)))
     }
+}
+
+/// Rows per block of a forward without tape over `n` points: [`BLOCK`], or fewer so that the
+/// blocks come in an even number of equal size (the two cores of a small machine get equal
+/// shares of the small calls of sphere tracing and bisection). It depends on `n` alone, so
+/// results do not depend on the thread count.
+fn lean_block_rows(n: usize) -> usize {
+    let blocks = n.div_ceil(BLOCK).max(1);
+    n.div_ceil(blocks + blocks % 2).max(1)
 }
 
 /// Rows per chunk of a backward over `n` points: a multiple of [`BLOCK`], with at most
