@@ -38,9 +38,19 @@
 //! degree-6 polynomial with Cody–Waite reduction, ≤ 2 ulp on the range used) and log1p on (0, 1]
 //! by the atanh series to w¹⁵ (w = t/(2+t) ≤ 1/3, truncation ≤ 3e-9 relative); both are within a
 //! few ulp of libm. f64 uses the standard library. Points are split into blocks of
-//! [`BLOCK`] rows, and for the backward into at most [`MAX_CHUNKS`] chunks whose count depends
+//! [`BLOCK`] rows (a forward without tape: into an even number of equal blocks of at most
+//! [`BLOCK`] rows), and for the backward into at most [`MAX_CHUNKS`] chunks whose count depends
 //! only on N; each chunk accumulates its own parameter gradient and the chunks are summed in chunk
 //! order, so results do not depend on the number of threads.
+//!
+//! # Speed
+//! - The products `a Wᵀ` (forward) and `q̄ Wᵀ` (adjoint sweep) read each layer's weight
+//!   transposed ([`transposed_weights`]): the `gemm` crate packs that contiguous layout faster
+//!   than the transposed view of `W`, with the same arithmetic. Frozen snapshots build it once
+//!   ([`TransposedWeights`]); calls of at least 2048 points build their own.
+//! - A forward without tape keeps two layer inputs in turn and no φ' unless the sweep needs it,
+//!   so a block's buffers stay in cache; hidden layers' biases are added by the activation.
+//! - A block whose sweep output has no cotangent skips the adjoint sweep (it adds only zeros).
 
 use candle_core::{CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
@@ -385,7 +395,7 @@ impl FusedMlpOp {
 
     /// The same op reading transposed weights from `t`, which must have been built from the
     /// very parameters the op is applied to (a frozen snapshot): calls of any size then use
-    /// them, where otherwise only calls of at least [`TRANSPOSE_MIN_ROWS`] points build their
+    /// them, where otherwise only calls of at least 2048 points build their
     /// own.
     pub fn with_transposed_weights(mut self, t: TransposedWeights) -> Self {
         self.transposed = Some(t);

@@ -14,8 +14,8 @@
 //! [`FusedChainOp`] is a [`CustomOp3`] of `c` `[N, C]` (constant per-point inputs: encodings and
 //! the encoding's Jacobian; no gradient), `p₁` and `p₂` (the two networks' flat effective
 //! parameter buffers, as for the single op). Per point, with the layout [`ChainLayout`]:
-//! - y₁ = MLP₁(c[first_input]) and, with [`ChainLayout::gradient`], the sweep ∂y₁ᵤ/∂x₁ and the
-//!   spatial gradient ∇_k = Σ_{j ≡ k mod coords} (∂y₁ᵤ/∂x₁)_j D_j, D = c[jacobian] the diagonal
+//! - y₁ = MLP₁(c\[first_input\]) and, with [`ChainLayout::gradient`], the sweep ∂y₁ᵤ/∂x₁ and the
+//!   spatial gradient ∇_k = Σ_{j ≡ k mod coords} (∂y₁ᵤ/∂x₁)_j D_j, D = c\[jacobian\] the diagonal
 //!   Jacobian of a positional encoding ([`crate::encodings`]);
 //! - x₂ = the concatenation of [`ChainInput`] segments (constant columns, columns of y₁, ∇);
 //! - y₂ = MLP₂(x₂);
