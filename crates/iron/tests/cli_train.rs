@@ -167,3 +167,28 @@ fn bench_stage1_prints_json() {
     assert!(v["seconds_per_iter_median"].as_f64().unwrap() > 0.0, "{v}");
     assert!(v["peak_rss_mb"].as_f64().unwrap() > 0.0, "{v}");
 }
+
+/// `iron bench mlp` on a small problem: every timing and rate positive and finite, for the
+/// fused path and the unfused one, next to a positive peak.
+#[test]
+fn bench_mlp_prints_json() {
+    let out = ok(&iron(&[
+        "bench", "mlp", "--preset", "cpu", "--points", "600", "--reps", "1", "--json",
+    ]));
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert!(v["sgemm_peak_gflops"].as_f64().unwrap() > 0.0, "{v}");
+    for path in ["fused", "unfused"] {
+        for key in [
+            "forward_s",
+            "normals_s",
+            "backward_s",
+            "query_s",
+            "forward_gflops",
+            "step_gflops",
+            "query_gflops",
+        ] {
+            let x = v[path][key].as_f64().unwrap_or(f64::NAN);
+            assert!(x.is_finite() && x > 0.0, "{path}.{key} = {x}: {v}");
+        }
+    }
+}

@@ -77,6 +77,11 @@ pub struct MlpPathBench {
     /// Algorithmic FLOPs of normals + backward over their total time (a training step of the
     /// network) as GFLOP/s.
     pub step_gflops: f64,
+    /// Seconds of a no-gradient query of the first output alone (S, as sphere tracing, the dense
+    /// search and meshing ask for it), with the parameters frozen once as those callers do.
+    pub query_s: f64,
+    /// GFLOP/s of the query (2 · in·out per point, the last layer for one output).
+    pub query_gflops: f64,
 }
 
 /// The result of `iron bench mlp --json`.
@@ -526,7 +531,7 @@ fn time_mlp_path(
     cy: &candle_core::Tensor,
     cg: &candle_core::Tensor,
     reps: usize,
-    flops: (f64, f64),
+    flops: (f64, f64, f64),
 ) -> Result<MlpPathBench> {
     let forward_s = best_of(reps, || {
         std::hint::black_box(mlp.forward(x)?);
@@ -544,7 +549,13 @@ fn time_mlp_path(
         std::hint::black_box(loss.backward()?);
         backward_s = backward_s.min(t.elapsed().as_secs_f64());
     }
-    let (fwd, sweep) = flops;
+    let query_s = mlp.with_frozen_params(|| {
+        best_of(reps, || {
+            std::hint::black_box(mlp.forward_no_grad_head(x, 1)?);
+            Ok(())
+        })
+    })??;
+    let (fwd, sweep, query) = flops;
     let normals = fwd + sweep;
     let backward = 2.0 * normals;
     Ok(MlpPathBench {
@@ -555,6 +566,8 @@ fn time_mlp_path(
         normals_gflops: normals / normals_s / 1e9,
         backward_gflops: backward / backward_s / 1e9,
         step_gflops: (normals + backward) / (normals_s + backward_s) / 1e9,
+        query_s,
+        query_gflops: query / query_s / 1e9,
     })
 }
 
@@ -587,9 +600,16 @@ fn bench_mlp(a: &BenchMlpArgs) -> Result<()> {
         HostRng::for_param(3, "cg").normal_tensor(&[n, cfg.d_in], 0.0, 1.0, DType::F32, &dev)?;
     let layers = cfg.layer_dims();
     let macs: f64 = layers.iter().map(|&(i, o)| (i * o) as f64).sum();
-    let last = layers.last().map_or(0.0, |&(i, o)| (i * o) as f64);
-    // Forward: 2 · Σ in·out per point; sweep: the same without the output layer.
-    let flops = (2.0 * macs * n as f64, 2.0 * (macs - last) * n as f64);
+    let (last, last_in) = layers
+        .last()
+        .map_or((0.0, 0.0), |&(i, o)| ((i * o) as f64, i as f64));
+    // Forward: 2 · Σ in·out per point; sweep: the same without the output layer; the query:
+    // the forward with one output.
+    let flops = (
+        2.0 * macs * n as f64,
+        2.0 * (macs - last) * n as f64,
+        2.0 * (macs - last + last_in) * n as f64,
+    );
     // The peak is the best the kernel reaches, measured before and after the fused timings and
     // at two sizes: on a shared machine a single measurement is often far below it.
     let peak =
@@ -629,7 +649,7 @@ fn bench_mlp(a: &BenchMlpArgs) -> Result<()> {
             .chain(report.unfused.as_ref().map(|u| ("unfused", u)))
         {
             println!(
-                "{name:>8}: forward {:.3} s ({:.1} GFLOP/s), normals {:.3} s ({:.1}), backward {:.3} s ({:.1}); normals + backward {:.1} GFLOP/s = {:.0}% of peak",
+                "{name:>8}: forward {:.3} s ({:.1} GFLOP/s), normals {:.3} s ({:.1}), backward {:.3} s ({:.1}); normals + backward {:.1} GFLOP/s = {:.0}% of peak; S-only query {:.3} s ({:.1} GFLOP/s)",
                 p.forward_s,
                 p.forward_gflops,
                 p.normals_s,
@@ -637,7 +657,9 @@ fn bench_mlp(a: &BenchMlpArgs) -> Result<()> {
                 p.backward_s,
                 p.backward_gflops,
                 p.step_gflops,
-                100.0 * p.step_gflops / report.sgemm_peak_gflops
+                100.0 * p.step_gflops / report.sgemm_peak_gflops,
+                p.query_s,
+                p.query_gflops
             );
         }
     }
