@@ -23,16 +23,20 @@ pub use glam::{DMat3, DMat4, DVec2, DVec3};
 pub mod testing {
     use std::path::PathBuf;
 
+    /// The folder of the crate under test: the one `cargo test` names at run time
+    /// (`CARGO_MANIFEST_DIR` in the environment), else the one this crate was compiled in, so
+    /// that a test binary reused from a build cache filled by another checkout still finds this
+    /// checkout's files.
+    pub fn crate_dir() -> PathBuf {
+        std::env::var_os("CARGO_MANIFEST_DIR")
+            .map(PathBuf::from)
+            .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")))
+    }
+
     /// `../shared/reference` beside the checkout (Mitsuba conformance data; see its README).
     /// Panics with a clear message when it is missing: conformance tests never skip silently.
-    /// The crate folder is the one `cargo test` names at run time (`CARGO_MANIFEST_DIR` in the
-    /// environment), else the one it was compiled in: a test binary reused from a build cache
-    /// filled by another checkout still finds this checkout's data.
     pub fn reference_dir() -> PathBuf {
-        let crate_dir = std::env::var_os("CARGO_MANIFEST_DIR")
-            .map(PathBuf::from)
-            .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")));
-        let dir = crate_dir.join("../../../shared/reference");
+        let dir = crate_dir().join("../../../shared/reference");
         assert!(
             dir.join("README.md").is_file(),
             "reference data not found at {} (expected ../shared/reference beside the checkout)",

@@ -75,7 +75,7 @@ fn glb_passes_the_khronos_validator() {
     std::fs::write(&file, &bytes).unwrap();
 
     let modules = npm_prefix().join("node_modules");
-    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../scripts/validate_glb.js");
+    let script = iron_core::testing::crate_dir().join("../../scripts/validate_glb.js");
     let how = format!(
         "this test needs Node.js and the gltf-validator npm package in {}: run \
          `npm install --prefix {} gltf-validator` (or set IRON_NPM_PREFIX); .ci/run does this",
