@@ -97,6 +97,14 @@ fn geometric() -> MlpInit {
     }
 }
 
+/// The `cpu` preset's SDF network (config and an f32 network with the geometric init).
+fn cpu_sdf() -> Result<(MlpConfig, Mlp)> {
+    let s1 = Stage1Config::named("cpu").map_err(candle_core::Error::wrap)?;
+    let cfg = s1.sdf.mlp_config();
+    let mlp = Mlp::new("m", &cfg, geometric(), 3, DType::F32, &Device::Cpu)?;
+    Ok((cfg, mlp))
+}
+
 /// Every network shape of the stage-1 and stage-2 presets.
 fn preset_shapes(preset: &str) -> Result<Vec<(String, MlpConfig, MlpInit, bool)>> {
     let s1 = Stage1Config::named(preset).map_err(candle_core::Error::wrap)?;
@@ -212,10 +220,8 @@ fn fused_sweep_for_every_skip_style() -> Result<()> {
 /// Results do not depend on the number of threads (fixed blocks, fixed reduction order).
 #[test]
 fn fused_gradients_do_not_depend_on_the_thread_count() -> Result<()> {
-    let s1 = Stage1Config::named("cpu").map_err(candle_core::Error::wrap)?;
-    let cfg = s1.sdf.mlp_config();
+    let (cfg, mlp) = cpu_sdf()?;
     let dev = Device::Cpu;
-    let mlp = Mlp::new("m", &cfg, geometric(), 3, DType::F32, &dev)?;
     let x = Var::from_tensor(&HostRng::for_param(1, "x").uniform_tensor(
         &[2000, cfg.d_in],
         -1.0,
@@ -252,9 +258,7 @@ fn fused_gradients_do_not_depend_on_the_thread_count() -> Result<()> {
 fn fused_backward_with_and_without_tape_agree() -> Result<()> {
     use iron_neural::fused::{FusedMlpOp, FusedMode, FusedPlan};
     use std::sync::Arc;
-    let s1 = Stage1Config::named("cpu").map_err(candle_core::Error::wrap)?;
-    let cfg = s1.sdf.mlp_config();
-    let mlp = Mlp::new("m", &cfg, geometric(), 3, DType::F32, &Device::Cpu)?;
+    let (cfg, mlp) = cpu_sdf()?;
     let p = mlp.flat_params()?.to_vec1::<f32>()?;
     let n = 1000;
     let x = HostRng::for_param(1, "x")
@@ -370,10 +374,8 @@ fn transposed_weights_give_the_same_bits() -> Result<()> {
 fn detached_sweep_output_adds_nothing_to_the_backward() -> Result<()> {
     use iron_neural::fused::{FusedMlpOp, FusedMode, FusedPlan};
     use std::sync::Arc;
-    let s1 = Stage1Config::named("cpu").map_err(candle_core::Error::wrap)?;
-    let cfg = s1.sdf.mlp_config();
+    let (cfg, mlp) = cpu_sdf()?;
     let dev = Device::Cpu;
-    let mlp = Mlp::new("m", &cfg, geometric(), 3, DType::F32, &dev)?;
     let p = mlp.flat_params()?.to_vec1::<f32>()?;
     let n = 700;
     let x = HostRng::for_param(1, "x")
@@ -406,9 +408,7 @@ fn detached_sweep_output_adds_nothing_to_the_backward() -> Result<()> {
 /// parameter gradients as on a variable input, and no gradient for the input.
 #[test]
 fn constant_input_gets_no_gradient_and_the_same_parameter_gradients() -> Result<()> {
-    let s1 = Stage1Config::named("cpu").map_err(candle_core::Error::wrap)?;
-    let cfg = s1.sdf.mlp_config();
-    let mlp = Mlp::new("m", &cfg, geometric(), 3, DType::F32, &Device::Cpu)?;
+    let (cfg, mlp) = cpu_sdf()?;
     let n = 700;
     let x = HostRng::for_param(1, "x").uniform_tensor(
         &[n, cfg.d_in],
