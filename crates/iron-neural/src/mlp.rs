@@ -518,15 +518,7 @@ impl Mlp {
         if slot.is_some() {
             return Ok(ParamsGuard(None));
         }
-        let shared = self
-            .shared
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .clone();
-        let p = match shared {
-            Some(p) => p.detach(),
-            None => self.flat_params()?.detach(),
-        };
+        let p = self.params_with_grad()?.detach();
         let transposed = if self.use_fused(&p) {
             Some(TransposedWeights::new(&self.plan, &p)?)
         } else {
