@@ -262,19 +262,24 @@ struct Weights<'a, T> {
     t: Option<&'a [T]>,
 }
 
+/// Whether a call over `n` points that reads transposed weights (`reads`) should build them.
+fn worth_transposing(n: usize, reads: bool) -> bool {
+    reads && n >= TRANSPOSE_MIN_ROWS
+}
+
 impl<'a, T: Copy + 'static> Weights<'a, T> {
-    /// The weights for a call over `n` points: the `cached` transposed copy when there is one,
-    /// else one built into `owned` when the call is large enough to pay for it.
+    /// The weights for a call: the `cached` transposed copy when there is one, else one built
+    /// into `owned` when `build` ([`worth_transposing`]).
     fn for_call(
         plan: &FusedPlan,
         p: &'a [T],
-        n: usize,
         cached: Option<&'a TransposedWeights>,
+        build: bool,
         owned: &'a mut Vec<T>,
     ) -> Self {
         let t = match cached.and_then(|c| c.get::<T>(p.len())) {
             Some(t) => Some(t),
-            None if n >= TRANSPOSE_MIN_ROWS => {
+            None if build => {
                 *owned = transposed_weights(plan, p);
                 Some(&owned[..])
             }
@@ -413,11 +418,11 @@ impl FusedMlpOp {
     fn weights<'a, T: Copy + 'static>(
         &'a self,
         p: &'a [T],
-        n: usize,
+        build: bool,
         owned: &'a mut Vec<T>,
     ) -> Weights<'a, T> {
         if self.transpose {
-            Weights::for_call(&self.plan, p, n, self.transposed.as_ref(), owned)
+            Weights::for_call(&self.plan, p, self.transposed.as_ref(), build, owned)
         } else {
             Weights { p, t: None }
         }
@@ -468,7 +473,7 @@ impl FusedMlpOp {
         let mut out = vec![T::ZERO; n * oc];
         let unit = self.unit();
         let mut owned = Vec::new();
-        let w = self.weights(p, n, &mut owned);
+        let w = self.weights(p, worth_transposing(n, true), &mut owned);
         let copy_out = |ws: &Workspace<T>, o: &mut [T], rows: usize| {
             let ylen = plan.d_out;
             let d = plan.d_in;
@@ -527,8 +532,6 @@ impl FusedMlpOp {
         let unit = self.unit();
         let d_in = plan.d_in;
         let want_x = self.input_gradient;
-        let mut owned = Vec::new();
-        let w = self.weights(p, n, &mut owned);
         let mut xbar = vec![T::ZERO; if want_x { n * d_in } else { 0 }];
         if n == 0 {
             return Ok((xbar, vec![T::ZERO; plan.param_len]));
@@ -540,6 +543,10 @@ impl FusedMlpOp {
             .take()
             .and_then(T::unwrap)
             .filter(|b| b.len() == n.div_ceil(BLOCK));
+        // Transposed weights are read by a recomputed forward and by the adjoint sweep.
+        let mut owned = Vec::new();
+        let reads = tape.is_none() || unit.is_some();
+        let w = self.weights(p, worth_transposing(n, reads), &mut owned);
         let chunk = chunk_rows(n);
         let chunk_count = n.div_ceil(chunk);
         let mut xbar_parts: Vec<&mut [T]> = if want_x {
@@ -1436,6 +1443,12 @@ pub trait Real:
     fn pool() -> &'static std::sync::Mutex<Vec<Workspace<Self>>>;
 }
 
+/// softplus_β(z) = max(z, 0) + log1p(e^(−β|z|))/β in f64, with t = e^(−β|z|).
+fn softplus_f64(z: f64, beta: f64) -> (f64, f64) {
+    let t = (-beta * z.abs()).exp();
+    (z.max(0.0) + t.ln_1p() / beta, t)
+}
+
 impl Real for f64 {
     const ZERO: Self = 0.0;
     const ONE: Self = 1.0;
@@ -1459,8 +1472,8 @@ impl Real for f64 {
             Activation::Softplus { beta } => {
                 for j in 0..n {
                     let zj = z[j] + b[j];
-                    let t = (-beta * zj.abs()).exp();
-                    h[j] = s * (zj.max(0.0) + t.ln_1p() / beta);
+                    let (sp, t) = softplus_f64(zj, beta);
+                    h[j] = s * sp;
                     let inv = 1.0 / (1.0 + t);
                     d[j] = if zj >= 0.0 { inv } else { t * inv };
                 }
@@ -1472,9 +1485,7 @@ impl Real for f64 {
             let zj = zj + bj;
             *hj = match act {
                 Activation::Relu => s * zj.max(0.0),
-                Activation::Softplus { beta } => {
-                    s * (zj.max(0.0) + (-beta * zj.abs()).exp().ln_1p() / beta)
-                }
+                Activation::Softplus { beta } => s * softplus_f64(zj, beta).0,
             };
         }
     }

@@ -33,7 +33,7 @@ use rayon::prelude::*;
 
 use super::{
     BLOCK, FusedPlan, HostForward, Real, Tape, TapeElem, Weights, Workspace, chunk_rows,
-    cpu_forward, sum_in_order, with_host_slice,
+    cpu_forward, sum_in_order, with_host_slice, worth_transposing,
 };
 
 /// Where a column range of the second network's input comes from.
@@ -331,9 +331,10 @@ impl FusedChainOp {
         let sweep = self.unit().is_some();
         let (f, s) = (&*self.first, &*self.second);
         let (mut owned1, mut owned2) = (Vec::new(), Vec::new());
+        let build = worth_transposing(n, true);
         let ps = (
-            Weights::for_call(f, p1, n, None, &mut owned1),
-            Weights::for_call(s, p2, n, None, &mut owned2),
+            Weights::for_call(f, p1, None, build, &mut owned1),
+            Weights::for_call(s, p2, None, build, &mut owned2),
         );
         let chunks = out.par_chunks_mut(BLOCK * oc).zip(c.par_chunks(BLOCK * cw));
         if self.keep_tape {
@@ -399,10 +400,19 @@ impl FusedChainOp {
             .and_then(|(a, b)| Some((T::unwrap(a)?, T::unwrap(b)?)))
             .filter(|(a, b)| a.len() == blocks && b.len() == blocks);
         let sweep = self.unit().is_some();
+        // Transposed weights are read by recomputed forwards and by the first network's
+        // adjoint sweep.
         let (mut owned1, mut owned2) = (Vec::new(), Vec::new());
+        let recompute = tape.is_none();
         let ps = (
-            Weights::for_call(f, p1, n, None, &mut owned1),
-            Weights::for_call(s, p2, n, None, &mut owned2),
+            Weights::for_call(
+                f,
+                p1,
+                None,
+                worth_transposing(n, recompute || sweep),
+                &mut owned1,
+            ),
+            Weights::for_call(s, p2, None, worth_transposing(n, recompute), &mut owned2),
         );
         let chunk = chunk_rows(n);
         let grads: Vec<(Workspace<T>, Workspace<T>)> = (0..n.div_ceil(chunk))
