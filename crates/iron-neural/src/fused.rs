@@ -35,10 +35,10 @@
 //! # Numerics and determinism
 //! Matrix products go through the `gemm` crate (the kernel candle's CPU matmul uses, with runtime
 //! SIMD dispatch). In f32 the softplus and logistic functions use a vectorizable exp (Cephes'
-//! degree-6 polynomial with Cody–Waite reduction, ≤ 2 ulp on the range used) and log1p on (0, 1]
-//! by the atanh series to w¹⁵ (w = t/(2+t) ≤ 1/3, truncation ≤ 3e-9 relative); both are within a
-//! few ulp of libm. f64 uses the standard library. Points are split into blocks of
-//! [`BLOCK`] rows (a forward without tape: into an even number of equal blocks of at most
+//! degree-6 polynomial with Cody–Waite reduction, ≤ 2 ulp on the range used) and log1p on
+//! [0, 1] without division (Cephes' `logf` polynomial on 1 + t, plus the rounding error of 1 + t;
+//! ≤ 2 ulp measured); both are within a few ulp of libm. f64 uses the standard library. Points
+//! are split into blocks of [`BLOCK`] rows (a forward without tape: into an even number of equal blocks of at most
 //! [`BLOCK`] rows), and for the backward into at most [`MAX_CHUNKS`] chunks whose count depends
 //! only on N; each chunk accumulates its own parameter gradient and the chunks are summed in chunk
 //! order, so results do not depend on the number of threads.
@@ -1571,19 +1571,30 @@ pub mod simd {
         e * f32::from_bits(bits)
     }
 
-    /// 2 atanh(w) = log((1 + w)/(1 - w)) for 0 ≤ w ≤ 1/3, by its series to w¹⁵.
+    /// log(1 + t) for t in [0, 1] without division: log m of m = 1 + t by Cephes' `logf`
+    /// (m reduced to [√½, √2], degree-8 polynomial), plus the rounding error of 1 + t,
+    /// t − (m − 1), which keeps small t accurate to the last bits.
     #[inline(always)]
-    fn two_atanh<const FMA: bool>(w: f32) -> f32 {
-        let w2 = w * w;
-        let mut p = 1.0f32 / 15.0;
-        p = madd::<FMA>(p, w2, 1.0 / 13.0);
-        p = madd::<FMA>(p, w2, 1.0 / 11.0);
-        p = madd::<FMA>(p, w2, 1.0 / 9.0);
-        p = madd::<FMA>(p, w2, 1.0 / 7.0);
-        p = madd::<FMA>(p, w2, 1.0 / 5.0);
-        p = madd::<FMA>(p, w2, 1.0 / 3.0);
-        p = madd::<FMA>(p, w2, 1.0);
-        2.0 * w * p
+    fn log1p_unit_impl<const FMA: bool>(t: f32) -> f32 {
+        const LN2_HI: f32 = 0.693_359_4;
+        const LN2_LO: f32 = -2.121_944_4e-4;
+        let m = 1.0 + t;
+        let c = t - (m - 1.0);
+        let big = m > std::f32::consts::SQRT_2;
+        let k = if big { 1.0f32 } else { 0.0 };
+        let f = if big { 0.5 * m } else { m } - 1.0;
+        let z = f * f;
+        let mut p = 7.037_683_6e-2f32;
+        p = madd::<FMA>(p, f, -1.151_461e-1);
+        p = madd::<FMA>(p, f, 1.167_699_9e-1);
+        p = madd::<FMA>(p, f, -1.242_014_1e-1);
+        p = madd::<FMA>(p, f, 1.424_932_3e-1);
+        p = madd::<FMA>(p, f, -1.666_805_8e-1);
+        p = madd::<FMA>(p, f, 2.000_071_5e-1);
+        p = madd::<FMA>(p, f, -2.499_999_4e-1);
+        p = madd::<FMA>(p, f, 0.333_333_3);
+        let y = madd::<FMA>(f * z, p, madd::<FMA>(-0.5, z, c + k * LN2_LO));
+        madd::<FMA>(k, LN2_HI, f + y)
     }
 
     /// e^x for x ≤ 0 (clamped at −87.3, below which it returns ~1.2e-38), within 2 ulp: Cephes'
@@ -1594,16 +1605,15 @@ pub mod simd {
         exp_neg_impl::<false>(x)
     }
 
-    /// log(1 + t) for t in [0, 1]: 2 atanh(w), w = t/(2 + t) ≤ 1/3, by its series to w¹⁵
-    /// (truncation below 3e-9 relative).
+    /// log(1 + t) for t in [0, 1], within 2 ulp, without division (see [`log1p_unit_impl`]).
     #[inline(always)]
     pub fn log1p_unit(t: f32) -> f32 {
-        two_atanh::<false>(t / (2.0 + t))
+        log1p_unit_impl::<false>(t)
     }
 
-    /// One row of softplus and its derivative. Both 1/(1 + t) and w = t/(2 + t) come from one
-    /// division, q = 1/((1 + t)(2 + t)): divisions are the slowest vector instructions here.
-    /// With `D` false only h is written (`d` may be empty); h is the same either way.
+    /// One row of softplus and its derivative: the value needs no division (the slowest vector
+    /// instruction here), the derivative one, 1/(1 + t). With `D` false only h is written (`d`
+    /// may be empty); h is the same either way.
     #[inline(always)]
     fn softplus_row_impl<const FMA: bool, const D: bool>(
         z: &[f32],
@@ -1621,12 +1631,10 @@ pub mod simd {
         for j in 0..n {
             let zj = z[j] + bias[j];
             let t = exp_neg_impl::<FMA>(-beta * zj.abs());
-            let (a, b) = (1.0 + t, 2.0 + t);
-            let q = 1.0 / (a * b);
-            let l = two_atanh::<FMA>(t * a * q);
+            let l = log1p_unit_impl::<FMA>(t);
             h[j] = s * madd::<FMA>(l, inv_beta, zj.max(0.0));
             if D {
-                let inv = b * q;
+                let inv = 1.0 / (1.0 + t);
                 d[j] = if zj >= 0.0 { inv } else { t * inv };
             }
         }
@@ -1718,11 +1726,17 @@ mod tests {
                 max_l = max_l.max(((l - rl) / rl).abs());
             }
         }
+        // Small t, where 1 + t rounds: the rounding error t − (m − 1) carries the low bits.
+        for k in 0..2000 {
+            let t = (-(k as f64) * 0.04).exp2() as f32;
+            let (l, rl) = (log1p_unit(t) as f64, (t as f64).ln_1p());
+            max_l = max_l.max(((l - rl) / rl).abs());
+        }
         assert!(max_e < 3.0e-7, "exp relative error {max_e}");
         assert!(max_l < 3.0e-7, "log1p relative error {max_l}");
     }
 
-    /// The dispatched row kernel (FMA, one division) against f64: h = s · softplus_β(z) and
+    /// The dispatched row kernel (FMA) against f64: h = s · softplus_β(z) and
     /// d = σ(βz), for β = 100 (the SDF's) and 1, across the range the networks see, with a
     /// row length that leaves a tail after the vector loop.
     #[test]
