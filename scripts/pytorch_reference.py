@@ -1,0 +1,211 @@
+#!/usr/bin/env python3
+"""PyTorch timings on this machine, to compare `iron bench` with the original implementation.
+
+iron's speed targets are ratios to the original PyTorch implementation on the same machine, and
+the machines these benchmarks run on change from day to day. The original cannot be run here, so
+this script times in PyTorch, with the paper preset's networks, the network work of:
+
+- `mlp`: the workload of `iron bench mlp`: the SDF network (γ6 input, 39 dims; 8 x 256 softplus
+  β = 100, weight norm, skip at 4 with the concatenation / √2; 1 + 256 outputs) on 65,536 points,
+  forward without gradient, and forward + normals (∇S with `create_graph`) + backward of
+  sum(y·cy) + sum(∇S·cg). Compare with the sum of `iron bench mlp`'s normals and backward
+  seconds.
+- `stage1`: a lower bound of the original's stage-1 iteration (`iron bench stage1 --preset
+  paper`): 512 rays; the no-gradient SDF queries of the coarse samples (64 per ray) and of the 4
+  up-sampling rounds (16 per ray each); the SDF with normals at the 128 samples per ray, the
+  colour network there, the background network at 32 samples per ray; one backward.
+- `stage2`: a lower bound of the original's stage-2 iteration on its reference patch (`iron bench
+  stage2 --preset paper --width 128 --distance 2.2`, a 128x128 patch with ~2,800 surface
+  pixels): the intersection's no-gradient SDF queries in the original's batches (17
+  sphere-tracing batches of the rays still marching, sizes measured by iron's tracer, which is
+  the same algorithm; all 128 dense samples of each of the 1,060 rays that did not converge in
+  one batch, where iron stops at each ray's first sign change; 7 bisection steps of the 494
+  bracketed rays; the SDF computes its 257 outputs, as the original's `sdf()` does); then S, f
+  and ∇S at the surface points and at 8,192 uniform points (eikonal), the three material networks
+  at the surface points, one backward.
+
+The lower bounds leave out everything but the networks (ray sampling, alpha compositing, the edge
+walk and the edge rays, the BRDF, the losses, Adam, Python's work between batches), so the
+original takes longer than they say. Run each next to the iron benchmark it matches:
+
+    python3 scripts/pytorch_reference.py mlp|stage1|stage2 [--flush-denormal] [--reps N]
+
+`--flush-denormal` sets FTZ/DAZ as iron does (the original does not). PyTorch's best
+configuration also keeps freed memory with jemalloc (Debian: `apt-get install libjemalloc2`):
+
+    LD_PRELOAD=/usr/lib/x86_64-linux-gnu/libjemalloc.so.2 \\
+    MALLOC_CONF="retain:true,dirty_decay_ms:-1,muzzy_decay_ms:-1" \\
+        python3 scripts/pytorch_reference.py stage2 --flush-denormal
+
+Needs `torch` (`pip install torch`; the CPU is enough). Weights are PyTorch's default
+initialization: the time does not depend on them.
+"""
+
+import argparse
+import time
+
+import torch
+from torch import nn
+
+# Rays still marching at sphere-tracing steps 0..16 on the reference patch (iron's tracer).
+TRACE_BATCHES = [16380, 16235, 15156, 12594, 9628, 7601, 6022, 4846, 3959, 3261, 2721, 2291,
+                 1956, 1676, 1463, 1269, 1135]
+UNCONVERGED, DENSE_SAMPLES, BRACKETED, BISECTIONS = 1060, 128, 494, 7
+SURFACE, EIKONAL = 2800, 8192
+RAYS, COARSE, UP_ROUNDS, UP_SAMPLES, OUTSIDE = 512, 64, 4, 16, 32
+
+
+def pe(x: torch.Tensor, freqs: int) -> torch.Tensor:
+    """γ_L(x) = [x, sin(2^k x), cos(2^k x)], k < L (METHOD.md §2)."""
+    out = [x]
+    for k in range(freqs):
+        out += [torch.sin(2.0**k * x), torch.cos(2.0**k * x)]
+    return torch.cat(out, 1)
+
+
+class Mlp(nn.Module):
+    """Linear layers with a skip. `style`: "idr" (the layer before the skip outputs width - d_in,
+    [h, x] / √2: the SDF network), "wide" ([h, x] / √2 with h of full width: IRON's rendering
+    networks), "nerf" ([x, h] unscaled), None (no skip)."""
+
+    def __init__(self, d_in, width, hidden, d_out, skip, act, style=None, weight_norm=True):
+        super().__init__()
+        dims = [d_in] + [width] * hidden + [d_out]
+        self.skip, self.hidden, self.act, self.style = skip, hidden, act, style
+        self.lins = nn.ModuleList()
+        for l in range(hidden + 1):
+            n_in, n_out = dims[l], dims[l + 1]
+            if style in ("wide", "nerf") and l == skip:
+                n_in += d_in
+            if style == "idr" and l + 1 == skip:
+                n_out -= d_in
+            lin = nn.Linear(n_in, n_out)
+            self.lins.append(nn.utils.parametrizations.weight_norm(lin) if weight_norm else lin)
+
+    def forward(self, x):
+        h = x
+        for l, lin in enumerate(self.lins):
+            if self.style is not None and l == self.skip:
+                h = torch.cat([x, h], 1) if self.style == "nerf" else torch.cat([h, x], 1) / 2**0.5
+            h = lin(h)
+            if l < self.hidden:
+                h = self.act(h)
+        return h
+
+
+def sdf_network() -> Mlp:
+    return Mlp(39, 256, 8, 257, 4, nn.Softplus(beta=100), style="idr")
+
+
+def query(sdf: Mlp, n: int) -> None:
+    """S at n points without gradient, through the whole network."""
+    with torch.no_grad():
+        sdf(pe(torch.rand(n, 3) * 2 - 1, 6))[:, :1]
+
+
+def sdf_with_normals(sdf: Mlp, n: int):
+    x = (torch.rand(n, 3) * 2 - 1).requires_grad_(True)
+    y = sdf(pe(x, 6))
+    (g,) = torch.autograd.grad(y[:, 0].sum(), x, create_graph=True)
+    return x, y, g
+
+
+def mlp_workload():
+    sdf = sdf_network()
+    n = 65536
+    x = (torch.rand(n, 39) * 2 - 1).requires_grad_(True)
+    cy, cg = torch.randn(n, 257), torch.randn(n, 39)
+
+    def forward():
+        with torch.no_grad():
+            sdf(x)
+
+    def step():
+        y = sdf(x)
+        (g,) = torch.autograd.grad(y[:, 0].sum(), x, create_graph=True)
+        ((y * cy).sum() + (g * cg).sum()).backward()
+
+    return [("forward (no grad)", forward), ("forward + normals + backward", step)]
+
+
+def stage1_workload():
+    sdf = sdf_network()
+    colour = Mlp(349, 256, 8, 3, 4, nn.ReLU(), style="wide")
+    # NeRF++ background: γ10 of (p/r, 1/r) (84), density trunk 8 x 256 with the input re-entering
+    # the 6th layer, then a 128-wide view branch on [trunk, γ4(view)] (256 + 27).
+    trunk = Mlp(84, 256, 7, 256, 5, nn.ReLU(), style="nerf", weight_norm=False)
+    sigma, view = nn.Linear(256, 1), Mlp(283, 128, 1, 3, None, nn.ReLU(), weight_norm=False)
+
+    def no_grad():
+        query(sdf, RAYS * COARSE)
+        for _ in range(UP_ROUNDS):
+            query(sdf, RAYS * UP_SAMPLES)
+
+    def differentiable():
+        n = RAYS * (COARSE + UP_ROUNDS * UP_SAMPLES)
+        x, y, g = sdf_with_normals(sdf, n)
+        d = torch.nn.functional.normalize(torch.randn(n, 3), dim=1)
+        rgb = torch.sigmoid(colour(torch.cat([pe(x, 10), pe(d, 4), g, y[:, 1:]], 1)))
+        eikonal = ((g.norm(dim=1) - 1) ** 2).mean()
+        p = torch.rand(RAYS * OUTSIDE, 4)
+        dv = torch.nn.functional.normalize(torch.randn(RAYS * OUTSIDE, 3), dim=1)
+        h = trunk(pe(p, 10))
+        bg = torch.sigmoid(view(torch.cat([h, pe(dv, 4)], 1))) * torch.relu(sigma(h))
+        (rgb.mean() + y[:, :1].mean() + bg.mean() + 0.1 * eikonal).backward()
+
+    return [("no-gradient SDF queries", no_grad), ("differentiable part", differentiable)]
+
+
+def stage2_workload():
+    sdf = sdf_network()
+    diffuse = Mlp(349, 256, 8, 3, 4, nn.ReLU(), style="wide")
+    specular = Mlp(298, 256, 4, 3, None, nn.ReLU())
+    roughness = Mlp(298, 256, 4, 1, None, nn.ReLU())
+
+    def intersection():
+        for n in TRACE_BATCHES:
+            query(sdf, n)
+        query(sdf, UNCONVERGED * DENSE_SAMPLES)
+        for _ in range(BISECTIONS):
+            query(sdf, BRACKETED)
+
+    def differentiable():
+        x, y, g = sdf_with_normals(sdf, SURFACE + EIKONAL)
+        eikonal = ((g.norm(dim=1) - 1) ** 2).mean()
+        xs, n, f = x[:SURFACE], g[:SURFACE], y[:SURFACE, 1:]
+        n2 = torch.nn.functional.normalize(n, dim=1)
+        kd = torch.sigmoid(diffuse(torch.cat([pe(xs, 10), n, pe(n2, 4), f], 1)))
+        ks = specular(torch.cat([pe(xs, 6), n, f], 1)).abs()
+        rough = roughness(torch.cat([pe(xs, 6), n, f], 1)).abs()
+        (kd.mean() + ks.mean() + rough.mean() + 0.1 * eikonal).backward()
+
+    return [("intersection", intersection), ("differentiable part", differentiable)]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("workload", choices=["mlp", "stage1", "stage2"])
+    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--flush-denormal", action="store_true",
+                    help="set FTZ/DAZ (torch.set_flush_denormal), as iron does")
+    a = ap.parse_args()
+    if a.flush_denormal and not torch.set_flush_denormal(True):
+        raise SystemExit("this CPU does not support flushing denormals")
+    torch.manual_seed(0)
+    parts = {"mlp": mlp_workload, "stage1": stage1_workload, "stage2": stage2_workload}[a.workload]()
+    print(f"{a.workload}: torch {torch.__version__}, {torch.get_num_threads()} threads, "
+          f"flush denormal {a.flush_denormal}")
+    best = [float("inf")] * len(parts)
+    for _ in range(max(a.reps, 1)):
+        for i, (_, f) in enumerate(parts):
+            t = time.perf_counter()
+            f()
+            best[i] = min(best[i], time.perf_counter() - t)
+    for (name, _), s in zip(parts, best):
+        print(f"{name}: {s:.3f} s")
+    if a.workload != "mlp":
+        print(f"lower bound of the original's iteration: {sum(best):.3f} s (best of {a.reps} each)")
+
+
+if __name__ == "__main__":
+    main()
