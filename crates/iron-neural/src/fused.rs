@@ -38,8 +38,8 @@
 //! degree-6 polynomial with Cody–Waite reduction, ≤ 2 ulp on the range used) and log1p on
 //! [0, 1] without division (Cephes' `logf` polynomial on 1 + t, plus the rounding error of 1 + t;
 //! ≤ 2 ulp measured); both are within a few ulp of libm. f64 uses the standard library. Points
-//! are split into blocks of [`BLOCK`] rows (a forward without tape: into an even number of equal blocks of at most
-//! [`BLOCK`] rows), and for the backward into at most [`MAX_CHUNKS`] chunks whose count depends
+//! are split into blocks of [`BLOCK`] rows (a forward without tape: into an even number of equal
+//! blocks of at most [`BLOCK`] rows), and for the backward into at most [`MAX_CHUNKS`] chunks whose count depends
 //! only on N; each chunk accumulates its own parameter gradient and the chunks are summed in chunk
 //! order, so results do not depend on the number of threads.
 //!
@@ -1547,11 +1547,14 @@ pub mod simd {
         if FMA { a.mul_add(b, c) } else { a * b + c }
     }
 
+    /// ln 2 = LN2_HI + LN2_LO, the high part with few mantissa bits so that n · LN2_HI is exact
+    /// (Cody–Waite; Cephes' split, shared by the exp reduction and the log reconstruction).
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+
     #[inline(always)]
     fn exp_neg_impl<const FMA: bool>(x: f32) -> f32 {
         const LOG2E: f32 = std::f32::consts::LOG2_E;
-        const C1: f32 = 0.693_359_4;
-        const C2: f32 = -2.121_944_4e-4;
         const MAGIC: f32 = 12_582_912.0; // 1.5 · 2^23: adding it rounds to an integer.
         let x = x.clamp(-87.3, 0.0);
         let shifted = madd::<FMA>(x, LOG2E, MAGIC);
@@ -1559,7 +1562,7 @@ pub mod simd {
         // n as an integer, read from the mantissa of `shifted` (an `as i32` cast saturates, which
         // compiles to scalar code).
         let n_int = shifted.to_bits() as i32 - MAGIC.to_bits() as i32;
-        let r = madd::<FMA>(-n, C2, madd::<FMA>(-n, C1, x));
+        let r = madd::<FMA>(-n, LN2_LO, madd::<FMA>(-n, LN2_HI, x));
         let mut p = 1.987_569_1e-4f32;
         p = madd::<FMA>(p, r, 1.398_199_9e-3);
         p = madd::<FMA>(p, r, 8.333_452e-3);
@@ -1576,8 +1579,6 @@ pub mod simd {
     /// t − (m − 1), which keeps small t accurate to the last bits.
     #[inline(always)]
     fn log1p_unit_impl<const FMA: bool>(t: f32) -> f32 {
-        const LN2_HI: f32 = 0.693_359_4;
-        const LN2_LO: f32 = -2.121_944_4e-4;
         let m = 1.0 + t;
         let c = t - (m - 1.0);
         let big = m > std::f32::consts::SQRT_2;
