@@ -1606,7 +1606,8 @@ pub mod simd {
         exp_neg_impl::<false>(x)
     }
 
-    /// log(1 + t) for t in [0, 1], within 2 ulp, without division (see [`log1p_unit_impl`]).
+    /// log(1 + t) for t in [0, 1], within 2 ulp, without division: Cephes' `logf` on 1 + t plus
+    /// the rounding error of 1 + t.
     #[inline(always)]
     pub fn log1p_unit(t: f32) -> f32 {
         log1p_unit_impl::<false>(t)
