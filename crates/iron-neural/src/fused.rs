@@ -39,9 +39,9 @@
 //! [0, 1] without division (Cephes' `logf` polynomial on 1 + t, plus the rounding error of 1 + t;
 //! ≤ 2 ulp measured); both are within a few ulp of libm. f64 uses the standard library. Points
 //! are split into blocks of [`BLOCK`] rows (a forward without tape: into an even number of equal
-//! blocks of at most [`BLOCK`] rows), and for the backward into at most [`MAX_CHUNKS`] chunks whose count depends
-//! only on N; each chunk accumulates its own parameter gradient and the chunks are summed in chunk
-//! order, so results do not depend on the number of threads.
+//! blocks of at most [`BLOCK`] rows), and for the backward into at most [`MAX_CHUNKS`] chunks
+//! whose count depends only on N; each chunk accumulates its own parameter gradient and the
+//! chunks are summed in chunk order, so results do not depend on the number of threads.
 //!
 //! # Speed
 //! - The products `a Wᵀ` (forward) and `q̄ Wᵀ` (adjoint sweep) read each layer's weight
