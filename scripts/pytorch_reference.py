@@ -192,7 +192,8 @@ def main() -> None:
     if a.flush_denormal and not torch.set_flush_denormal(True):
         raise SystemExit("this CPU does not support flushing denormals")
     torch.manual_seed(0)
-    parts = {"mlp": mlp_workload, "stage1": stage1_workload, "stage2": stage2_workload}[a.workload]()
+    workloads = {"mlp": mlp_workload, "stage1": stage1_workload, "stage2": stage2_workload}
+    parts = workloads[a.workload]()
     print(f"{a.workload}: torch {torch.__version__}, {torch.get_num_threads()} threads, "
           f"flush denormal {a.flush_denormal}")
     best = [float("inf")] * len(parts)
