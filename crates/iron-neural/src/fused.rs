@@ -34,10 +34,10 @@
 //!
 //! # Numerics and determinism
 //! Matrix products go through the `gemm` crate (the kernel candle's CPU matmul uses, with runtime
-//! SIMD dispatch). In f32 the softplus and logistic functions use a vectorizable exp (Cephes'
-//! degree-6 polynomial with Cody–Waite reduction, ≤ 2 ulp on the range used) and log1p on
-//! [0, 1] without division (Cephes' `logf` polynomial on 1 + t, plus the rounding error of 1 + t;
-//! ≤ 2 ulp measured); both are within a few ulp of libm. f64 uses the standard library. Points
+//! SIMD dispatch). In f32 the softplus and logistic functions use a vectorizable exp (Cody–Waite
+//! reduction by ln 2 and a degree-6 minimax polynomial; 1.2e-7 relative measured) and log1p on
+//! [0, 1] as t times a degree-8 minimax polynomial (no division, no range reduction; 2.3e-7
+//! relative measured); both are within a few ulp of libm. f64 uses the standard library. Points
 //! are split into blocks of [`BLOCK`] rows (a forward without tape: into an even number of equal
 //! blocks of at most [`BLOCK`] rows), and for the backward into at most [`MAX_CHUNKS`] chunks
 //! whose count depends only on N; each chunk accumulates its own parameter gradient and the
@@ -1548,66 +1548,63 @@ pub mod simd {
     }
 
     /// ln 2 = LN2_HI + LN2_LO, the high part with few mantissa bits so that n · LN2_HI is exact
-    /// (Cody–Waite; Cephes' split, shared by the exp reduction and the log reconstruction).
+    /// (Cody–Waite; Cephes' split).
     const LN2_HI: f32 = 0.693_359_4;
     const LN2_LO: f32 = -2.121_944_4e-4;
 
+    /// e^x = 2^n · e^r, r = x − n ln 2 in [−ln 2/2, ln 2/2], e^r = 1 + r + r² q(r) with q of
+    /// degree 4 (minimax in relative error, 3.1e-9; 1.2e-7 after f32 rounding, as the degree-5
+    /// form of Cephes' `expf`, one FMA fewer); coefficients from
+    /// `scripts/fit_activation_polynomials.py`.
     #[inline(always)]
     fn exp_neg_impl<const FMA: bool>(x: f32) -> f32 {
         const LOG2E: f32 = std::f32::consts::LOG2_E;
         const MAGIC: f32 = 12_582_912.0; // 1.5 · 2^23: adding it rounds to an integer.
-        let x = x.clamp(-87.3, 0.0);
+        // Below −87.3 the scale 2^n would leave the normal range; x ≤ 0 needs no upper clamp.
+        let x = x.max(-87.3);
         let shifted = madd::<FMA>(x, LOG2E, MAGIC);
         let n = shifted - MAGIC;
         // n as an integer, read from the mantissa of `shifted` (an `as i32` cast saturates, which
         // compiles to scalar code).
         let n_int = shifted.to_bits() as i32 - MAGIC.to_bits() as i32;
         let r = madd::<FMA>(-n, LN2_LO, madd::<FMA>(-n, LN2_HI, x));
-        let mut p = 1.987_569_1e-4f32;
-        p = madd::<FMA>(p, r, 1.398_199_9e-3);
-        p = madd::<FMA>(p, r, 8.333_452e-3);
-        p = madd::<FMA>(p, r, 4.166_579_6e-2);
-        p = madd::<FMA>(p, r, 1.666_666_5e-1);
-        p = madd::<FMA>(p, r, 0.5);
-        let e = madd::<FMA>(p, r * r, r + 1.0);
+        let mut q = 1.381_46e-3f32;
+        q = madd::<FMA>(q, r, 8.368_71e-3);
+        q = madd::<FMA>(q, r, 4.166_839e-2);
+        q = madd::<FMA>(q, r, 1.666_652_1e-1);
+        q = madd::<FMA>(q, r, 4.999_999_4e-1);
+        let e = madd::<FMA>(q, r * r, r + 1.0);
         let bits = ((n_int + 127) as u32) << 23;
         e * f32::from_bits(bits)
     }
 
-    /// log(1 + t) for t in [0, 1] without division: log m of m = 1 + t by Cephes' `logf`
-    /// (m reduced to [√½, √2], degree-8 polynomial), plus the rounding error of 1 + t,
-    /// t − (m − 1), which keeps small t accurate to the last bits.
+    /// log(1 + t) for t in [0, 1] as t · g(t), g(t) = log(1 + t)/t by a degree-8 polynomial
+    /// (minimax in relative error on [0, 1], 3.0e-8; 2.3e-7 measured after f32 rounding): no
+    /// division and no range reduction, and small t stays within an ulp since g(0) ≈ 1.
+    /// Coefficients from `scripts/fit_activation_polynomials.py`.
     #[inline(always)]
     fn log1p_unit_impl<const FMA: bool>(t: f32) -> f32 {
-        let m = 1.0 + t;
-        let c = t - (m - 1.0);
-        let big = m > std::f32::consts::SQRT_2;
-        let k = if big { 1.0f32 } else { 0.0 };
-        let f = if big { 0.5 * m } else { m } - 1.0;
-        let z = f * f;
-        let mut p = 7.037_683_6e-2f32;
-        p = madd::<FMA>(p, f, -1.151_461e-1);
-        p = madd::<FMA>(p, f, 1.167_699_9e-1);
-        p = madd::<FMA>(p, f, -1.242_014_1e-1);
-        p = madd::<FMA>(p, f, 1.424_932_3e-1);
-        p = madd::<FMA>(p, f, -1.666_805_8e-1);
-        p = madd::<FMA>(p, f, 2.000_071_5e-1);
-        p = madd::<FMA>(p, f, -2.499_999_4e-1);
-        p = madd::<FMA>(p, f, 0.333_333_3);
-        let y = madd::<FMA>(f * z, p, madd::<FMA>(-0.5, z, c + k * LN2_LO));
-        madd::<FMA>(k, LN2_HI, f + y)
+        let mut g = 5.232_717e-3f32;
+        g = madd::<FMA>(g, t, -2.950_536_6e-2);
+        g = madd::<FMA>(g, t, 7.822_623e-2);
+        g = madd::<FMA>(g, t, -1.366_327_7e-1);
+        g = madd::<FMA>(g, t, 1.910_602_6e-1);
+        g = madd::<FMA>(g, t, -2.484_299e-1);
+        g = madd::<FMA>(g, t, 3.331_909_8e-1);
+        g = madd::<FMA>(g, t, -4.999_949_3e-1);
+        g = madd::<FMA>(g, t, 9.999_999_4e-1);
+        t * g
     }
 
-    /// e^x for x ≤ 0 (clamped at −87.3, below which it returns ~1.2e-38), within 2 ulp: Cephes'
-    /// `expf` (Cody–Waite reduction by ln 2, degree-6 polynomial), branch-free so loops of it
-    /// vectorize.
+    /// e^x for x ≤ 0 (clamped at −87.3, below which it returns ~1.2e-38), within 1.2e-7 relative
+    /// (Cody–Waite reduction by ln 2, degree-6 polynomial), branch-free so loops of it vectorize.
     #[inline(always)]
     pub fn exp_neg(x: f32) -> f32 {
         exp_neg_impl::<false>(x)
     }
 
-    /// log(1 + t) for t in [0, 1], within 2 ulp, without division: Cephes' `logf` on 1 + t plus
-    /// the rounding error of 1 + t.
+    /// log(1 + t) for t in [0, 1], within 2.3e-7 relative, without division: t times a
+    /// polynomial in t.
     #[inline(always)]
     pub fn log1p_unit(t: f32) -> f32 {
         log1p_unit_impl::<false>(t)
@@ -1728,7 +1725,7 @@ mod tests {
                 max_l = max_l.max(((l - rl) / rl).abs());
             }
         }
-        // Small t, where 1 + t rounds: the rounding error t − (m − 1) carries the low bits.
+        // Small t, where 1 + t rounds to 1: log1p must still keep t's relative precision.
         for k in 0..2000 {
             let t = (-(k as f64) * 0.04).exp2() as f32;
             let (l, rl) = (log1p_unit(t) as f64, (t as f64).ln_1p());
