@@ -30,6 +30,13 @@ original takes longer than they say. Run each next to the iron benchmark it matc
 
     python3 scripts/pytorch_reference.py mlp|stage1|stage2 [--flush-denormal] [--reps N]
 
+For stage 2 the intersection's batches depend on the SDF and the patch: `--queries` replays those
+of a benchmark run (every timed iteration, the mean per iteration) instead of the reference
+patch's built-in ones:
+
+    iron bench stage2 --preset paper --width 128 --distance 2.2 --no-compare --json > s2.json
+    python3 scripts/pytorch_reference.py stage2 --queries s2.json
+
 `--flush-denormal` sets FTZ/DAZ as iron does (the original does not). PyTorch's best
 configuration also keeps freed memory with jemalloc (Debian: `apt-get install libjemalloc2`):
 
@@ -42,12 +49,15 @@ initialization: the time does not depend on them.
 """
 
 import argparse
+import json
 import time
 
 import torch
 from torch import nn
 
-# Rays still marching at sphere-tracing steps 0..16 on the reference patch (iron's tracer).
+# Rays still marching at sphere-tracing steps 0..16 on the reference patch (iron's tracer; the
+# first iteration of `iron bench stage2 --preset paper --width 128 --distance 2.2`). `--queries`
+# replaces these with the batches a benchmark run recorded.
 TRACE_BATCHES = [16380, 16235, 15156, 12594, 9628, 7601, 6022, 4846, 3959, 3261, 2721, 2291,
                  1956, 1676, 1463, 1269, 1135]
 UNCONVERGED, DENSE_SAMPLES, BRACKETED, BISECTIONS = 1060, 128, 494, 7
@@ -125,7 +135,7 @@ def mlp_workload():
         (g,) = torch.autograd.grad(y[:, 0].sum(), x, create_graph=True)
         ((y * cy).sum() + (g * cg).sum()).backward()
 
-    return [("forward (no grad)", forward), ("forward + normals + backward", step)]
+    return [("forward (no grad)", forward, 1), ("forward + normals + backward", step, 1)]
 
 
 def stage1_workload():
@@ -153,33 +163,61 @@ def stage1_workload():
         bg = torch.sigmoid(view(torch.cat([h, pe(dv, 4)], 1))) * torch.relu(sigma(h))
         (rgb.mean() + y[:, :1].mean() + bg.mean() + 0.1 * eikonal).backward()
 
-    return [("no-gradient SDF queries", no_grad), ("differentiable part", differentiable)]
+    return [("no-gradient SDF queries", no_grad, 1), ("differentiable part", differentiable, 1)]
 
 
-def stage2_workload():
+def recorded_queries(path: str):
+    """The intersection batches of each timed iteration of `iron bench stage2 --json` (saved in
+    `path`), as the original would evaluate them: the sphere-tracing steps, all `DENSE_SAMPLES`
+    samples of each ray that did not converge in one batch, the bisection steps; for the patch
+    rays and the edge rays. Also the mean number of surface points (patch hits)."""
+    with open(path) as f:
+        bench = json.load(f)
+    iterations = []
+    for runs in zip(bench["intersect_queries"], bench["edge_ray_queries"]):
+        batches = []
+        for q in runs:
+            batches += q["tracing"] + [q["dense_rays"] * DENSE_SAMPLES] + q["bisection"]
+        iterations.append([n for n in batches if n > 0])
+    if not iterations:
+        raise SystemExit(f"{path}: no timed iterations with intersection queries")
+    surface = round(bench["hit_fraction_mean"] * bench["patch_size"] ** 2)
+    return iterations, surface
+
+
+def stage2_workload(queries=None):
+    """`queries`: a file of `iron bench stage2 --json` to replay (else the reference patch's
+    batches above); the intersection's time is then the mean over its iterations."""
+    if queries is None:
+        iterations = [TRACE_BATCHES + [UNCONVERGED * DENSE_SAMPLES] + [BRACKETED] * BISECTIONS]
+        surface = SURFACE
+    else:
+        iterations, surface = recorded_queries(queries)
+        print(f"replaying {len(iterations)} iterations of {queries}: "
+              f"{sum(map(sum, iterations)) / len(iterations):.0f} intersection points and "
+              f"{surface} surface points per iteration")
     sdf = sdf_network()
     diffuse = Mlp(349, 256, 8, 3, 4, nn.ReLU(), style="wide")
     specular = Mlp(298, 256, 4, 3, None, nn.ReLU())
     roughness = Mlp(298, 256, 4, 1, None, nn.ReLU())
 
     def intersection():
-        for n in TRACE_BATCHES:
-            query(sdf, n)
-        query(sdf, UNCONVERGED * DENSE_SAMPLES)
-        for _ in range(BISECTIONS):
-            query(sdf, BRACKETED)
+        for batches in iterations:
+            for n in batches:
+                query(sdf, n)
 
     def differentiable():
-        x, y, g = sdf_with_normals(sdf, SURFACE + EIKONAL)
+        x, y, g = sdf_with_normals(sdf, surface + EIKONAL)
         eikonal = ((g.norm(dim=1) - 1) ** 2).mean()
-        xs, n, f = x[:SURFACE], g[:SURFACE], y[:SURFACE, 1:]
+        xs, n, f = x[:surface], g[:surface], y[:surface, 1:]
         n2 = torch.nn.functional.normalize(n, dim=1)
         kd = torch.sigmoid(diffuse(torch.cat([pe(xs, 10), n, pe(n2, 4), f], 1)))
         ks = specular(torch.cat([pe(xs, 6), n, f], 1)).abs()
         rough = roughness(torch.cat([pe(xs, 6), n, f], 1)).abs()
         (kd.mean() + ks.mean() + rough.mean() + 0.1 * eikonal).backward()
 
-    return [("intersection", intersection), ("differentiable part", differentiable)]
+    return [("intersection", intersection, len(iterations)),
+            ("differentiable part", differentiable, 1)]
 
 
 def main() -> None:
@@ -188,21 +226,27 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--flush-denormal", action="store_true",
                     help="set FTZ/DAZ (torch.set_flush_denormal), as iron does")
+    ap.add_argument("--queries", metavar="BENCH.json",
+                    help="stage2: replay the intersection batches and surface points recorded by "
+                         "`iron bench stage2 --json > BENCH.json` (mean per iteration)")
     a = ap.parse_args()
+    if a.queries and a.workload != "stage2":
+        raise SystemExit("--queries applies to the stage2 workload only")
     if a.flush_denormal and not torch.set_flush_denormal(True):
         raise SystemExit("this CPU does not support flushing denormals")
     torch.manual_seed(0)
-    workloads = {"mlp": mlp_workload, "stage1": stage1_workload, "stage2": stage2_workload}
+    workloads = {"mlp": mlp_workload, "stage1": stage1_workload,
+                 "stage2": lambda: stage2_workload(a.queries)}
     parts = workloads[a.workload]()
     print(f"{a.workload}: torch {torch.__version__}, {torch.get_num_threads()} threads, "
           f"flush denormal {a.flush_denormal}")
     best = [float("inf")] * len(parts)
     for _ in range(max(a.reps, 1)):
-        for i, (_, f) in enumerate(parts):
+        for i, (_, f, per) in enumerate(parts):
             t = time.perf_counter()
             f()
-            best[i] = min(best[i], time.perf_counter() - t)
-    for (name, _), s in zip(parts, best):
+            best[i] = min(best[i], (time.perf_counter() - t) / per)
+    for (name, _, _), s in zip(parts, best):
         print(f"{name}: {s:.3f} s")
     if a.workload != "mlp":
         print(f"lower bound of the original's iteration: {sum(best):.3f} s (best of {a.reps} each)")

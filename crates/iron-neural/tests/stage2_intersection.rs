@@ -419,3 +419,56 @@ fn exit_search_off_is_cheaper_and_exact_for_exact_sdfs() -> Result<()> {
     assert!(count(&without3) <= count(&with3));
     Ok(())
 }
+
+/// The query record of [`intersect`] (what `iron bench stage2` reports) agrees with an
+/// independent count of the field's evaluations, and with the hits: the first tracing step
+/// evaluates every ray that meets the unit sphere, the steps and bisection batches only shrink,
+/// the dense search evaluates at most `dense_samples` points per ray it was handed, and every
+/// bracket it found ends as a bisected hit.
+#[test]
+fn query_record_matches_the_evaluations() -> Result<()> {
+    let dev = Device::Cpu;
+    let rays = all_rays(&camera(48));
+    let in_sphere = rays.iter().filter(|r| unit_chord(r) > 0.0).count();
+    // Exact, and overestimating by 3x (overshoots: dense search and bisection).
+    for scale in [1.0, 3.0] {
+        let field = Counting(
+            Overestimating(SphereField::new(CENTER, 0.5, DType::F64, &dev)?, scale),
+            std::sync::atomic::AtomicUsize::new(0),
+        );
+        let cfg = IntersectConfig::paper();
+        let hits = intersect(&field, &rays, &cfg, DType::F64, &dev)?;
+        let q = &hits.queries;
+        assert_eq!(q.total(), field.1.into_inner(), "scale {scale}: {q:?}");
+        assert_eq!(q.tracing.first(), Some(&in_sphere), "scale {scale}");
+        assert!(q.tracing.len() <= cfg.max_steps + 1);
+        assert!(
+            q.tracing.windows(2).all(|w| w[1] <= w[0]),
+            "{:?}",
+            q.tracing
+        );
+        assert!(
+            q.bisection.windows(2).all(|w| w[1] <= w[0]),
+            "{:?}",
+            q.bisection
+        );
+        assert!(q.dense_points <= q.dense_rays * cfg.dense_samples);
+        let bisected = hits
+            .kind
+            .iter()
+            .filter(|&&k| k == HitKind::Bisected)
+            .count();
+        assert_eq!(
+            q.bisection.first().copied().unwrap_or(0),
+            bisected,
+            "scale {scale}"
+        );
+        if scale > 1.0 {
+            assert!(
+                bisected > 0 && q.dense_rays >= bisected,
+                "scale {scale}: {q:?}"
+            );
+        }
+    }
+    Ok(())
+}

@@ -592,4 +592,14 @@ fn bench_stage2_prints_json() {
     let h = v["hit_fraction_mean"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&h), "{v}");
     assert_eq!(v["patch_size"].as_u64(), Some(32));
+    // The intersection's query record of the one timed iteration: its first sphere-tracing
+    // step evaluates the rays of the patch that meet the unit sphere (at most 32 x 32).
+    let q = &v["intersect_queries"][0];
+    let first = q["tracing"][0].as_u64().unwrap();
+    assert!(first > 0 && first <= 32 * 32, "{v}");
+    assert!(
+        q["dense_points"].as_u64().is_some() && q["bisection"].is_array(),
+        "{v}"
+    );
+    assert!(v["edge_ray_queries"][0]["tracing"].is_array(), "{v}");
 }

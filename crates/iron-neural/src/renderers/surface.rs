@@ -252,6 +252,30 @@ pub enum HitKind {
     Bisected,
 }
 
+/// The SDF evaluations one [`intersect`] call made, by phase: the workload of its no-gradient
+/// network queries (`iron bench stage2` reports it, and `scripts/pytorch_reference.py` replays
+/// it in the original's batches).
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize)]
+pub struct IntersectQueries {
+    /// Points of each sphere-tracing step: the rays still marching.
+    pub tracing: Vec<usize>,
+    /// Rays handed to the dense search (those that did not converge).
+    pub dense_rays: usize,
+    /// Points the dense search evaluated (each ray up to its first sign change).
+    pub dense_points: usize,
+    /// Points of each bisection step: the brackets still open.
+    pub bisection: Vec<usize>,
+}
+
+impl IntersectQueries {
+    /// All points evaluated.
+    pub fn total(&self) -> usize {
+        self.tracing.iter().sum::<usize>()
+            + self.dense_points
+            + self.bisection.iter().sum::<usize>()
+    }
+}
+
 /// The result of [`intersect`] for `R` rays (host, `f64`, no gradient).
 #[derive(Clone, Debug, PartialEq)]
 pub struct SurfaceHits {
@@ -261,6 +285,8 @@ pub struct SurfaceHits {
     pub t: Vec<f64>,
     /// Hit points `o + t d`; `DVec3::ZERO` for misses.
     pub points: Vec<DVec3>,
+    /// The SDF evaluations that found them.
+    pub queries: IntersectQueries,
 }
 
 impl SurfaceHits {
@@ -423,6 +449,7 @@ fn intersect_checked(
         kind: vec![HitKind::Miss; n],
         t: vec![f64::INFINITY; n],
         points: vec![DVec3::ZERO; n],
+        queries: IntersectQueries::default(),
     };
     let segments: Vec<Option<(f64, f64)>> = rays.iter().map(unit_sphere_segment).collect();
     let chunk = cfg.max_points_per_eval;
@@ -439,6 +466,7 @@ fn intersect_checked(
         }
         let pts: Vec<DVec3> = active.iter().map(|&(r, t, _)| rays[r].at(t)).collect();
         let s = eval_sdf(field, &pts, chunk, dtype, device)?;
+        hits.queries.tracing.push(pts.len());
         let mut next = Vec::with_capacity(active.len());
         for (i, (&(r, t, t_pos), &sv)) in active.iter().zip(&s).enumerate() {
             let far = segments[r].map_or(t, |seg| seg.1);
@@ -472,7 +500,8 @@ fn intersect_checked(
     // change, so a crossing near the start of its segment costs a few evaluations instead of
     // `dense_samples` (the samples, and so the bracket found, are those of one full pass).
     let ns = cfg.dense_samples;
-    let mut brackets = first_sign_changes(
+    hits.queries.dense_rays = unconverged.len();
+    let (mut brackets, dense_points) = first_sign_changes(
         field,
         rays,
         &segments,
@@ -482,6 +511,7 @@ fn intersect_checked(
         dtype,
         device,
     )?;
+    hits.queries.dense_points = dense_points;
     // Batched bisection: S(lo) > 0, S(hi) ≤ 0.
     while !brackets.is_empty() {
         let (done, open): (Vec<_>, Vec<_>) = brackets
@@ -501,6 +531,7 @@ fn intersect_checked(
             .map(|&(r, lo, hi)| rays[r].at(0.5 * (lo + hi)))
             .collect();
         let s = eval_sdf(field, &pts, chunk, dtype, device)?;
+        hits.queries.bisection.push(pts.len());
         brackets = open
             .into_iter()
             .zip(s)
@@ -513,13 +544,17 @@ fn intersect_checked(
     Ok(hits)
 }
 
+/// A sign change `+ → −` of S along a ray: `(ray, t with S > 0, t with S ≤ 0)`.
+type Bracket = (usize, f64, f64);
+
 /// Samples evaluated per ray and round of the dense search.
 const DENSE_ROUND: usize = 16;
 
 /// For each `(ray, a)`, the first pair of consecutive samples `k, k+1` among the `ns` uniform
 /// samples of `[a, sphere exit]` with `S(k) > 0 ≥ S(k+1)`, as `(ray, t_k, t_{k+1})`; rays without
-/// one are left out. Rounds of [`DENSE_ROUND`] samples go front to back over the rays still
-/// searching, so each ray is evaluated only up to its first sign change.
+/// one are left out, and the number of points evaluated. Rounds of [`DENSE_ROUND`] samples go
+/// front to back over the rays still searching, so each ray is evaluated only up to its first
+/// sign change.
 #[allow(clippy::too_many_arguments)]
 fn first_sign_changes(
     field: &dyn SurfaceField,
@@ -530,7 +565,7 @@ fn first_sign_changes(
     chunk: usize,
     dtype: DType,
     device: &Device,
-) -> Result<Vec<(usize, f64, f64)>> {
+) -> Result<(Vec<Bracket>, usize)> {
     // (ray, a, b, next sample index, S of the previous sample).
     let mut open: Vec<(usize, f64, f64, usize, f64)> = starts
         .iter()
@@ -538,6 +573,7 @@ fn first_sign_changes(
         .collect();
     let tk = |a: f64, b: f64, k: usize| a + (b - a) * k as f64 / (ns - 1) as f64;
     let mut found = Vec::new();
+    let mut evaluated = 0;
     while !open.is_empty() {
         let mut pts = Vec::new();
         let mut counts = Vec::with_capacity(open.len());
@@ -547,6 +583,7 @@ fn first_sign_changes(
             pts.extend((k0..k1).map(|k| rays[r].at(tk(a, b, k))));
         }
         let s = eval_sdf(field, &pts, chunk, dtype, device)?;
+        evaluated += pts.len();
         let mut next = Vec::with_capacity(open.len());
         let mut off = 0;
         for (&(r, a, b, k0, mut prev), &c) in open.iter().zip(&counts) {
@@ -568,7 +605,7 @@ fn first_sign_changes(
         }
         open = next;
     }
-    Ok(found)
+    Ok((found, evaluated))
 }
 
 /// The differentiable intersection `x_θ = x0 + d · (S_θ(x0) − sg[S_θ(x0)]) / max(−d·∇S, 1e-4)`
@@ -627,7 +664,7 @@ mod tests {
             .filter_map(|r| segments[r].map(|(a, b)| (r, a + (b - a) * (r % 5) as f64 / 8.0)))
             .collect();
         for ns in [2, 17, 40, 128] {
-            let found = first_sign_changes(
+            let (found, evaluated) = first_sign_changes(
                 &field,
                 &rays,
                 &segments,
@@ -638,15 +675,25 @@ mod tests {
                 &dev,
             )?;
             let mut reference = Vec::new();
+            // A ray is evaluated in whole rounds, up to the round holding sample k + 1 of its
+            // first sign change (k, k + 1), or to the last sample.
+            let mut reference_evaluated = 0;
             for &(r, a) in &starts {
                 let b = segments[r].map_or(a, |seg| seg.1).max(a);
                 let tk = |k: usize| a + (b - a) * k as f64 / (ns - 1) as f64;
                 let pts: Vec<DVec3> = (0..ns).map(|k| rays[r].at(tk(k))).collect();
                 let s = eval_sdf(&field, &pts, 1000, DType::F64, &dev)?;
-                if let Some(k) = (0..ns - 1).find(|&k| s[k] > 0.0 && s[k + 1] <= 0.0) {
+                let crossing = (0..ns - 1).find(|&k| s[k] > 0.0 && s[k + 1] <= 0.0);
+                if let Some(k) = crossing {
                     reference.push((r, tk(k), tk(k + 1)));
                 }
+                reference_evaluated += crossing.map_or(ns, |k| {
+                    ((k + 1) / DENSE_ROUND + 1)
+                        .saturating_mul(DENSE_ROUND)
+                        .min(ns)
+                });
             }
+            assert_eq!(evaluated, reference_evaluated, "{ns} samples");
             let mut found = found;
             found.sort_by_key(|f| f.0);
             assert_eq!(found, reference, "{ns} samples");

@@ -28,7 +28,7 @@ use crate::optim::Adam;
 use crate::pixel_sampler::{PatchSampler, PatchSamplerState, TargetEncoding};
 use crate::renderers::edges::{EdgeConfig, PixelWindow, blend, sample_edges};
 use crate::renderers::surface::{
-    SurfaceHits, differentiable_surface_points, intersect, points_tensor,
+    IntersectQueries, SurfaceHits, differentiable_surface_points, intersect, points_tensor,
 };
 use crate::stage1::Stage1Config;
 use crate::stage1::trainer::{META_CONFIG as STAGE1_META_CONFIG, box_downscale, downscaled_camera};
@@ -87,6 +87,11 @@ pub struct Stage2StepStats {
     /// Seconds of its phases: intersection and edge sampling (no gradient), shading and loss
     /// (forward), backward pass, optimizer update.
     pub phases: [f64; 4],
+    /// SDF evaluations of the intersection of the patch's pixel-centre rays.
+    pub queries: IntersectQueries,
+    /// SDF evaluations of the intersection of the edge pixels' inside/outside rays (empty
+    /// without edge pixels). The edge walk's evaluations (S and ∇S) are not counted.
+    pub edge_ray_queries: IntersectQueries,
 }
 
 /// What [`Stage2Trainer::train`] reports to its caller as it goes.
@@ -462,6 +467,8 @@ impl Stage2Trainer {
             light,
             seconds,
             phases,
+            queries: hits.queries,
+            edge_ray_queries: extra_hits.map(|h| h.queries).unwrap_or_default(),
         })
     }
 

@@ -8,6 +8,7 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use iron_core::dataset::IronDataset;
 use iron_core::synth::Layout;
+use iron_neural::renderers::surface::IntersectQueries;
 use iron_neural::stage1::{Stage1Config, Stage1Trainer};
 use iron_neural::stage2::{Stage2Config, Stage2Trainer, finished_stage1};
 use serde::Serialize;
@@ -163,6 +164,11 @@ pub struct Stage2Bench {
     pub hit_fraction_mean: f64,
     /// Mean seconds per phase (intersection+edges, forward, backward, optimizer).
     pub phase_seconds_mean: BTreeMap<&'static str, f64>,
+    /// The intersection's SDF evaluations of the patch rays, per timed iteration (the batches
+    /// `scripts/pytorch_reference.py stage2 --queries` replays).
+    pub intersect_queries: Vec<IntersectQueries>,
+    /// The same for the edge pixels' inside/outside rays.
+    pub edge_ray_queries: Vec<IntersectQueries>,
     /// Patch side in pixels.
     pub patch_size: u32,
     /// Peak resident memory of the process (VmHWM) in MiB.
@@ -470,6 +476,7 @@ fn time_stage2(
     let mut times = Vec::with_capacity(a.iters);
     let mut hits = Vec::with_capacity(a.iters);
     let mut phases = [0.0; 4];
+    let (mut queries, mut edge_queries) = (Vec::new(), Vec::new());
     for k in 0..a.iters {
         let t = Instant::now();
         let s = trainer.step()?;
@@ -491,7 +498,13 @@ fn time_stage2(
                 s.phases[2],
                 s.phases[3]
             );
+            eprintln!(
+                "  SDF queries: {}",
+                describe_queries(&s.queries, &s.edge_ray_queries)
+            );
         }
+        queries.push(s.queries);
+        edge_queries.push(s.edge_ray_queries);
     }
     Ok(Stage2Bench {
         preset: a.preset.clone(),
@@ -506,12 +519,30 @@ fn time_stage2(
             ("backward", phases[2]),
             ("optimizer", phases[3]),
         ]),
+        intersect_queries: queries,
+        edge_ray_queries: edge_queries,
         patch_size: patch,
         peak_rss_mb: peak_rss_mb(),
         threads: rayon::current_num_threads(),
         fused,
         other_path: None,
     })
+}
+
+/// One line on an iteration's intersection queries: `patch` for the pixel-centre rays, `edges`
+/// for the edge pixels' rays.
+fn describe_queries(patch: &IntersectQueries, edges: &IntersectQueries) -> String {
+    format!(
+        "{} points: sphere tracing {} in {} steps, dense search {} points on {} rays, bisection {} in {} steps; edge rays {} points",
+        patch.total(),
+        patch.tracing.iter().sum::<usize>(),
+        patch.tracing.len(),
+        patch.dense_points,
+        patch.dense_rays,
+        patch.bisection.iter().sum::<usize>(),
+        patch.bisection.len(),
+        edges.total(),
+    )
 }
 
 /// Best wall time of `reps` runs of `f`.
