@@ -171,17 +171,21 @@ def recorded_queries(path: str):
     `path`), as the original would evaluate them: the sphere-tracing steps, all `DENSE_SAMPLES`
     samples of each ray that did not converge in one batch, the bisection steps; for the patch
     rays and the edge rays. Also the mean number of surface points (patch hits)."""
-    with open(path) as f:
-        bench = json.load(f)
+    try:
+        with open(path) as f:
+            bench = json.load(f)
+        runs = list(zip(bench["intersect_queries"], bench["edge_ray_queries"]))
+        surface = round(bench["hit_fraction_mean"] * bench["patch_size"] ** 2)
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise SystemExit(f"{path}: not the output of `iron bench stage2 --json` ({e!r})")
     iterations = []
-    for runs in zip(bench["intersect_queries"], bench["edge_ray_queries"]):
+    for patch_and_edges in runs:
         batches = []
-        for q in runs:
+        for q in patch_and_edges:
             batches += q["tracing"] + [q["dense_rays"] * DENSE_SAMPLES] + q["bisection"]
         iterations.append([n for n in batches if n > 0])
     if not iterations:
         raise SystemExit(f"{path}: no timed iterations with intersection queries")
-    surface = round(bench["hit_fraction_mean"] * bench["patch_size"] ** 2)
     return iterations, surface
 
 
