@@ -9,7 +9,8 @@ Each is fitted for the least maximum relative error of the function it gives (e^
 Lawson's iteratively reweighted least squares on a fine grid, which converges to the minimax
 polynomial. The script prints the f64 minimax error, the coefficients rounded to f32 (highest
 degree first, the order of the Horner chains in the kernel), and the error of that f32 Horner
-chain with FMA on a grid, the figure the kernel's tests bound.
+chain with FMA on a grid. The kernel's tests bound the whole functions (with exp's range
+reduction, with and without FMA) at 3e-7.
 
     python3 scripts/fit_activation_polynomials.py
 
@@ -23,7 +24,8 @@ mp.mp.dps = 40
 
 
 def fma32(a, b, c):
-    """a*b + c rounded once to f32 (the f64 product of two f32 is exact)."""
+    """a*b + c rounded to f32 (the f64 product of two f32 is exact; the sum's rounding to f64
+    before f32 is far below the errors measured here)."""
     return np.float32(np.float64(a) * np.float64(b) + np.float64(c))
 
 

@@ -31,8 +31,8 @@ original takes longer than they say. Run each next to the iron benchmark it matc
     python3 scripts/pytorch_reference.py mlp|stage1|stage2 [--flush-denormal] [--reps N]
 
 For stage 2 the intersection's batches depend on the SDF and the patch: `--queries` replays those
-of a benchmark run (every timed iteration, the mean per iteration) instead of the reference
-patch's built-in ones:
+of a benchmark run (every timed iteration, the mean per iteration; the edge rays' intersection
+too, which the built-in batches leave out) instead of the reference patch's built-in ones:
 
     iron bench stage2 --preset paper --width 128 --distance 2.2 --no-compare --json > s2.json
     python3 scripts/pytorch_reference.py stage2 --queries s2.json
@@ -174,16 +174,20 @@ def recorded_queries(path: str):
     try:
         with open(path) as f:
             bench = json.load(f)
-        runs = list(zip(bench["intersect_queries"], bench["edge_ray_queries"]))
+        preset = bench["preset"]
         surface = round(bench["hit_fraction_mean"] * bench["patch_size"] ** 2)
+        iterations = []
+        for patch_and_edges in zip(bench["intersect_queries"], bench["edge_ray_queries"]):
+            batches = []
+            for q in patch_and_edges:
+                batches += q["tracing"] + [q["dense_rays"] * DENSE_SAMPLES] + q["bisection"]
+            iterations.append([int(n) for n in batches if n > 0])
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise SystemExit(f"{path}: not the output of `iron bench stage2 --json` ({e!r})")
-    iterations = []
-    for patch_and_edges in runs:
-        batches = []
-        for q in patch_and_edges:
-            batches += q["tracing"] + [q["dense_rays"] * DENSE_SAMPLES] + q["bisection"]
-        iterations.append([n for n in batches if n > 0])
+    if preset != "paper":
+        raise SystemExit(f"{path}: a `{preset}` run; the replay has the paper preset's networks "
+                         f"and {DENSE_SAMPLES} dense samples (use `iron bench stage2 --preset "
+                         f"paper`)")
     if not iterations:
         raise SystemExit(f"{path}: no timed iterations with intersection queries")
     return iterations, surface

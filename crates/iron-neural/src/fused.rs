@@ -1115,8 +1115,9 @@ impl<T: Real> Workspace<T> {
         }
     }
 
-    /// Backward of the block whose forward (and sweep) `t` holds, with `self` as scratch: cotangent `grad` (`rows` × `oc`),
-    /// parameter gradients accumulated into `pg`, x̄ into `self.xbar`.
+    /// Backward of the block whose forward (and sweep) `t` holds, with `self` as scratch:
+    /// cotangent `grad` (`rows` × `oc`), parameter gradients accumulated into `pg`, x̄ into
+    /// `self.xbar`.
     fn backward(
         &mut self,
         t: &Workspace<T>,
@@ -1561,7 +1562,8 @@ pub mod simd {
         const LOG2E: f32 = std::f32::consts::LOG2_E;
         const MAGIC: f32 = 12_582_912.0; // 1.5 · 2^23: adding it rounds to an integer.
         // Below −87.3 the scale 2^n would leave the normal range; x ≤ 0 needs no upper clamp.
-        let x = x.max(-87.3);
+        // A compare-and-select rather than `max`, which would turn NaN into −87.3.
+        let x = if x < -87.3 { -87.3 } else { x };
         let shifted = madd::<FMA>(x, LOG2E, MAGIC);
         let n = shifted - MAGIC;
         // n as an integer, read from the mantissa of `shifted` (an `as i32` cast saturates, which
@@ -1731,6 +1733,7 @@ mod tests {
             let (l, rl) = (log1p_unit(t) as f64, (t as f64).ln_1p());
             max_l = max_l.max(((l - rl) / rl).abs());
         }
+        assert!(exp_neg(f32::NAN).is_nan() && log1p_unit(f32::NAN).is_nan());
         assert!(max_e < 3.0e-7, "exp relative error {max_e}");
         assert!(max_l < 3.0e-7, "log1p relative error {max_l}");
     }
@@ -1777,5 +1780,10 @@ mod tests {
             assert!(eh < 2.5e-6, "beta {beta}: softplus relative error {eh}");
             assert!(ed < 2.5e-6, "beta {beta}: sigmoid relative error {ed}");
         }
+        // NaN stays NaN (the trainers' finiteness checks rely on it), in the vector loop too.
+        let nan = vec![f32::NAN; 35];
+        let (mut h, mut d) = (vec![0f32; 35], vec![0f32; 35]);
+        softplus_row(&nan, &vec![0f32; 35], 100.0, 1.0, &mut h, &mut d);
+        assert!(h.iter().chain(&d).all(|v| v.is_nan()), "{h:?} {d:?}");
     }
 }

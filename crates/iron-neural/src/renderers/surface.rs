@@ -259,9 +259,10 @@ pub enum HitKind {
 pub struct IntersectQueries {
     /// Points of each sphere-tracing step: the rays still marching.
     pub tracing: Vec<usize>,
-    /// Rays handed to the dense search (those that did not converge).
+    /// Rays handed to the dense search (those that did not converge, overshoots included).
     pub dense_rays: usize,
-    /// Points the dense search evaluated (each ray up to its first sign change).
+    /// Points the dense search evaluated (each ray up to the end of the round of samples that
+    /// holds its first sign change).
     pub dense_points: usize,
     /// Points of each bisection step: the brackets still open.
     pub bisection: Vec<usize>,
