@@ -1783,7 +1783,7 @@ mod tests {
         // NaN stays NaN (the trainers' finiteness checks rely on it), in the vector loop too.
         let nan = vec![f32::NAN; 35];
         let (mut h, mut d) = (vec![0f32; 35], vec![0f32; 35]);
-        softplus_row(&nan, &vec![0f32; 35], 100.0, 1.0, &mut h, &mut d);
+        softplus_row(&nan, &[0f32; 35], 100.0, 1.0, &mut h, &mut d);
         assert!(h.iter().chain(&d).all(|v| v.is_nan()), "{h:?} {d:?}");
     }
 }
