@@ -269,11 +269,19 @@ pub struct IntersectQueries {
 }
 
 impl IntersectQueries {
+    /// Points evaluated by sphere tracing, all steps.
+    pub fn tracing_points(&self) -> usize {
+        self.tracing.iter().sum()
+    }
+
+    /// Points evaluated by bisection, all steps.
+    pub fn bisection_points(&self) -> usize {
+        self.bisection.iter().sum()
+    }
+
     /// All points evaluated.
     pub fn total(&self) -> usize {
-        self.tracing.iter().sum::<usize>()
-            + self.dense_points
-            + self.bisection.iter().sum::<usize>()
+        self.tracing_points() + self.dense_points + self.bisection_points()
     }
 }
 

@@ -535,11 +535,11 @@ fn describe_queries(patch: &IntersectQueries, edges: &IntersectQueries) -> Strin
     format!(
         "{} points: sphere tracing {} in {} steps, dense search {} points on {} rays, bisection {} in {} steps; edge rays {} points",
         patch.total(),
-        patch.tracing.iter().sum::<usize>(),
+        patch.tracing_points(),
         patch.tracing.len(),
         patch.dense_points,
         patch.dense_rays,
-        patch.bisection.iter().sum::<usize>(),
+        patch.bisection_points(),
         patch.bisection.len(),
         edges.total(),
     )
