@@ -1548,11 +1548,6 @@ pub mod simd {
         if FMA { a.mul_add(b, c) } else { a * b + c }
     }
 
-    /// ln 2 = LN2_HI + LN2_LO, the high part with few mantissa bits so that n · LN2_HI is exact
-    /// (Cody–Waite; Cephes' split).
-    const LN2_HI: f32 = 0.693_359_4;
-    const LN2_LO: f32 = -2.121_944_4e-4;
-
     /// e^x = 2^n · e^r, r = x − n ln 2 in [−ln 2/2, ln 2/2], e^r = 1 + r + r² q(r) with q of
     /// degree 4 (minimax in relative error, 3.1e-9; 1.2e-7 after f32 rounding, as the degree-5
     /// form of Cephes' `expf`, one FMA fewer); coefficients from
@@ -1560,6 +1555,10 @@ pub mod simd {
     #[inline(always)]
     fn exp_neg_impl<const FMA: bool>(x: f32) -> f32 {
         const LOG2E: f32 = std::f32::consts::LOG2_E;
+        // ln 2 = LN2_HI + LN2_LO, the high part with few mantissa bits so that n · LN2_HI is
+        // exact (Cody–Waite; Cephes' split).
+        const LN2_HI: f32 = 0.693_359_4;
+        const LN2_LO: f32 = -2.121_944_4e-4;
         const MAGIC: f32 = 12_582_912.0; // 1.5 · 2^23: adding it rounds to an integer.
         // Below −87.3 the scale 2^n would leave the normal range; x ≤ 0 needs no upper clamp.
         // A compare-and-select rather than `max`, which would turn NaN into −87.3.
