@@ -166,6 +166,13 @@ def stage1_workload():
     return [("no-gradient SDF queries", no_grad, 1), ("differentiable part", differentiable, 1)]
 
 
+def original_batches(tracing, dense_rays, bisection):
+    """The no-gradient SDF batches of one intersection as the original evaluates them: its
+    sphere-tracing steps, all `DENSE_SAMPLES` samples of every ray that did not converge in one
+    batch, its bisection steps."""
+    return tracing + [dense_rays * DENSE_SAMPLES] + bisection
+
+
 def recorded_queries(path: str):
     """The intersection batches of each timed iteration of `iron bench stage2 --json` (saved in
     `path`), as the original would evaluate them: the sphere-tracing steps, all `DENSE_SAMPLES`
@@ -180,7 +187,7 @@ def recorded_queries(path: str):
         for patch_and_edges in zip(bench["intersect_queries"], bench["edge_ray_queries"]):
             batches = []
             for q in patch_and_edges:
-                batches += q["tracing"] + [q["dense_rays"] * DENSE_SAMPLES] + q["bisection"]
+                batches += original_batches(q["tracing"], q["dense_rays"], q["bisection"])
             iterations.append([int(n) for n in batches if n > 0])
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise SystemExit(f"{path}: not the output of `iron bench stage2 --json` ({e!r})")
@@ -197,7 +204,7 @@ def stage2_workload(queries=None):
     """`queries`: a file of `iron bench stage2 --json` to replay (else the reference patch's
     batches above); the intersection's time is then the mean over its iterations."""
     if queries is None:
-        iterations = [TRACE_BATCHES + [UNCONVERGED * DENSE_SAMPLES] + [BRACKETED] * BISECTIONS]
+        iterations = [original_batches(TRACE_BATCHES, UNCONVERGED, [BRACKETED] * BISECTIONS)]
         surface = SURFACE
     else:
         iterations, surface = recorded_queries(queries)
