@@ -8,6 +8,7 @@ use iron_core::camera::Ray;
 use iron_neural::renderers::{NeusConfig, NeusFields, NeusRenderer, transmittance};
 use rand::{RngCore, SeedableRng};
 use rand_pcg::Pcg64Mcg;
+use std::cell::RefCell;
 
 /// A sphere of learnable radius centred at the origin, its SDF scaled by `scale`.
 struct SphereFields {
@@ -552,6 +553,147 @@ fn eikonal_term_is_the_gradient_norm_error() -> Result<()> {
     // Rays far outside the 1.2 sphere have no eikonal samples.
     let out = renderer.render(&fields, &rays_through(&[(4.0, 0.0)]), 0, None)?;
     assert_eq!(out.eikonal.to_scalar::<f64>()?, 0.0);
+    Ok(())
+}
+
+/// `S(x) = ‖x‖² - r²`, whose gradient `2x` has the norm `2‖x‖`, so that the eikonal term shows
+/// which samples it averages; records the points of every shading call.
+struct RecordingFields {
+    inner: SphereFields,
+    shaded: RefCell<Vec<DVec3>>,
+    gradient_only: RefCell<Vec<DVec3>>,
+}
+
+impl RecordingFields {
+    fn quadratic(&self, x: &Tensor, log: &RefCell<Vec<DVec3>>) -> Result<(Tensor, Tensor)> {
+        log.borrow_mut()
+            .extend(rows3(x)?.into_iter().map(DVec3::from_array));
+        let r2 = self.inner.radius.as_tensor().sqr()?;
+        Ok((x.sqr()?.sum_keepdim(1)?.broadcast_sub(&r2)?, (x * 2.0)?))
+    }
+}
+
+impl NeusFields for RecordingFields {
+    fn sdf(&self, x: &Tensor) -> Result<Tensor> {
+        let r2 = self.inner.radius.as_tensor().sqr()?;
+        Ok(x.sqr()?.sum_keepdim(1)?.broadcast_sub(&r2)?)
+    }
+
+    fn sdf_with_gradient(&self, x: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+        let (s, g) = self.quadratic(x, &self.gradient_only)?;
+        let feature = Tensor::zeros((x.dim(0)?, 2), x.dtype(), x.device())?;
+        Ok((s, feature, g))
+    }
+
+    fn radiance(&self, x: &Tensor, g: &Tensor, d: &Tensor, f: &Tensor) -> Result<Tensor> {
+        self.inner.radiance(x, g, d, f)
+    }
+
+    fn shade(&self, x: &Tensor, dirs: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+        let (s, g) = self.quadratic(x, &self.shaded)?;
+        let feature = Tensor::zeros((x.dim(0)?, 2), x.dtype(), x.device())?;
+        let rgb = self.inner.radiance(x, &g, dirs, &feature)?;
+        Ok((s, g, rgb))
+    }
+
+    fn background(&self, x: &Tensor, dirs: &Tensor) -> Result<(Tensor, Tensor)> {
+        self.inner.background(x, dirs)
+    }
+
+    fn inv_s(&self) -> Result<Tensor> {
+        self.inner.inv_s()
+    }
+}
+
+/// Renders `rays` with [`RecordingFields`] and checks that only the samples that reach the output
+/// were shaded, against the midpoints of METHOD.md §3; returns the numbers of samples in the unit
+/// sphere and in the shell `1 <= ‖p‖ < 1.2`.
+fn check_shaded_samples(rays: &[Ray]) -> Result<(usize, usize)> {
+    let fields = RecordingFields {
+        inner: SphereFields::new(0.5, 50.0, DType::F64)?,
+        shaded: RefCell::default(),
+        gradient_only: RefCell::default(),
+    };
+    let config = NeusConfig {
+        n_samples: 16,
+        n_importance: 8,
+        up_sample_steps: 2,
+        n_outside: 4,
+        ..NeusConfig::paper()
+    };
+    let renderer = NeusRenderer::new(config.clone())?;
+    let samples = renderer.sample(&fields, rays, None)?;
+    let out = renderer.render_samples(&fields, samples.clone(), 0)?;
+    let gradients = rows3(&out.gradients)?;
+    let (mut inside, mut shell, mut err_sum) = (0, 0, 0.0);
+    for r in 0..rays.len() {
+        let (o, d) = (samples.origins[r], samples.dirs[r]);
+        let last = (samples.far[r] - samples.near[r]) / config.n_samples as f64;
+        let t = samples.inside_of(r);
+        for i in 0..t.len() {
+            let delta = if i + 1 < t.len() {
+                t[i + 1] - t[i]
+            } else {
+                last
+            };
+            let p = o + d * (t[i] + delta / 2.0);
+            let g = DVec3::from_array(gradients[r * t.len() + i]);
+            if p.length() < 1.2 {
+                inside += usize::from(p.length() < 1.0);
+                shell += usize::from(p.length() >= 1.0);
+                err_sum += (2.0 * p.length() - 1.0).powi(2);
+                assert!((g - 2.0 * p).length() < 1e-12, "gradient {g} at {p}");
+            } else {
+                assert_eq!(g, DVec3::ZERO, "a gradient outside the eikonal mask at {p}");
+            }
+        }
+    }
+    let shaded = fields.shaded.borrow();
+    let gradient_only = fields.gradient_only.borrow();
+    assert_eq!(shaded.len(), inside);
+    assert_eq!(gradient_only.len(), shell);
+    assert!(shaded.iter().all(|p| p.length() < 1.0));
+    assert!(
+        gradient_only
+            .iter()
+            .all(|p| (1.0..1.2).contains(&p.length()))
+    );
+    assert_eq!(
+        col(&out.eikonal_mask)?.iter().sum::<f64>(),
+        (inside + shell) as f64
+    );
+    let eikonal = out.eikonal.to_scalar::<f64>()?;
+    let expected = err_sum / (inside + shell).max(1) as f64;
+    assert!(
+        (eikonal - expected).abs() < 1e-12,
+        "eikonal {eikonal} vs {expected}"
+    );
+    if inside == 0 {
+        assert!(col(&out.weight_sum)?.iter().all(|&w| w == 0.0));
+        assert!(col(&out.normal)?.iter().all(|&n| n == 0.0));
+    }
+    Ok((inside, shell))
+}
+
+#[test]
+fn only_the_samples_that_reach_the_output_are_shaded() -> Result<()> {
+    // Through the unit sphere, through the shell 1 <= ‖p‖ < 1.2 only, and outside both.
+    let (inside, shell) = check_shaded_samples(&rays_through(&[
+        (0.1, 0.05),
+        (0.8, 0.0),
+        (1.1, 0.0),
+        (1.6, 0.3),
+    ]))?;
+    assert!(
+        inside > 0 && shell > 0,
+        "{inside} samples in the sphere, {shell} in the shell"
+    );
+    // Rays that meet the shell but not the sphere: nothing to shade in colour.
+    let (inside, shell) = check_shaded_samples(&rays_through(&[(1.1, 0.0), (1.6, 0.3)]))?;
+    assert!(
+        inside == 0 && shell > 0,
+        "{inside} samples in the sphere, {shell} in the shell"
+    );
     Ok(())
 }
 

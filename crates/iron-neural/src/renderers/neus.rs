@@ -18,11 +18,16 @@
 //!    `α = clip((σ(s S_prev) - σ(s S_next) + 1e-5) / (σ(s S_prev) + 1e-5), 0, 1)`, `s = inv_s`,
 //!    and the radiance-network colour; an inside sample outside the unit sphere, and every
 //!    background sample, gets `α = 1 - exp(-density δ)` and the colour of the background field.
+//!    Only what reaches the output is evaluated: S, ∇ₓS and the colour at the inside samples in
+//!    the unit sphere, ∇ₓS alone at those with `1 <= ‖p‖ < 1.2` (the eikonal term's other
+//!    samples), no SDF or colour at the rest (the original evaluates both everywhere and
+//!    multiplies by 0; the result is the same).
 //! 6. **Compositing** front to back over the inside samples followed by the background samples:
 //!    `w_i = α_i Π_{j<i} (1 - α_j + 1e-7)` ([`transmittance`]).
 //!
 //! Batches of rays are rendered at once: every field is called once per batch (the SDF once per
-//! up-sampling round), on flat `[N, 3]` point tensors.
+//! up-sampling round, and for shading once with the colour and once for the eikonal shell), on
+//! flat `[N, 3]` point tensors.
 
 use anyhow::{Context, Result, bail, ensure};
 use candle_core::{DType, Device, Tensor};
@@ -250,7 +255,8 @@ pub struct NeusOutput {
     pub weight_sum: Tensor,
     /// Compositing weights of all samples `[R, N_in + N_out]`, inside samples first.
     pub weights: Tensor,
-    /// SDF gradients at all inside samples `[R, N_in, 3]`.
+    /// SDF gradients at the inside samples `[R, N_in, 3]` where `eikonal_mask` is 1; 0 at the
+    /// others (not evaluated: nothing depends on them).
     pub gradients: Tensor,
     /// 1 where an inside sample's midpoint has `‖p‖ < 1.2`, else 0 `[R, N_in]` (constant).
     pub eikonal_mask: Tensor,
@@ -427,7 +433,7 @@ impl NeusRenderer {
         let n_total = n_in + n_out;
         let m = n_rays * n_in;
         ensure!(
-            n_rays * n_total < u32::MAX as usize,
+            n_rays * n_total < BG as usize,
             "too many samples in one batch"
         );
 
@@ -440,17 +446,24 @@ impl NeusRenderer {
         let (device, dtype) = (inv_s.device().clone(), inv_s.dtype());
         let inv_s = inv_s.reshape((1, 1))?.clamp(1e-6, 1e6)?;
 
-        // Host-side geometry of every sample: midpoints, section lengths, which field shades it.
-        let mut x_in = Vec::with_capacity(3 * m);
-        let mut d_in = Vec::with_capacity(3 * m);
-        let mut half_delta = Vec::with_capacity(m);
+        // Host-side geometry of every sample: midpoints, section lengths, which field shades it:
+        // the foreground (‖p‖ < 1), the eikonal shell (1 <= ‖p‖ < 1.2, ∇ₓS only) or the
+        // background (module documentation, step 5).
+        let mut fg_x = Vec::new();
+        let mut fg_d = Vec::new();
+        let mut fg_half_delta = Vec::new();
+        let mut shell_x = Vec::new();
         let mut t_mid = Vec::with_capacity(m);
         let mut in_sphere = Vec::with_capacity(m);
         let mut relax = Vec::with_capacity(m);
-        let mut n_relax = 0usize;
+        // Per inside sample: its foreground row and its shell row, or NONE.
+        let mut fg_row = Vec::with_capacity(m);
+        let mut shell_row = Vec::with_capacity(m);
         let mut bg_x = Vec::new();
         let mut bg_d = Vec::new();
         let mut bg_delta = Vec::new();
+        // Each sample's row in [foreground; background]; background rows carry the BG tag until
+        // the number of foreground rows is known.
         let mut slot = Vec::with_capacity(n_rays * n_total);
         for r in 0..n_rays {
             let (o, d, last) = (samples.origins[r], samples.dirs[r], samples.sample_dist[r]);
@@ -459,20 +472,27 @@ impl NeusRenderer {
                 let delta = if i + 1 < n_in { t[i + 1] - t[i] } else { last };
                 let tm = t[i] + 0.5 * delta;
                 let p = o + d * tm;
-                x_in.extend_from_slice(&[p.x, p.y, p.z]);
-                d_in.extend_from_slice(&[d.x, d.y, d.z]);
-                half_delta.push(0.5 * delta);
                 t_mid.push(tm);
                 let norm = p.length();
-                let near_sphere = norm < 1.2;
-                relax.push(f64::from(u8::from(near_sphere)));
-                n_relax += usize::from(near_sphere);
+                relax.push(f64::from(u8::from(norm < 1.2)));
                 if norm < 1.0 {
                     in_sphere.push(1.0);
-                    slot.push((r * n_in + i) as u32);
+                    fg_row.push(fg_half_delta.len() as u32);
+                    shell_row.push(NONE);
+                    slot.push(fg_half_delta.len() as u32);
+                    fg_x.extend_from_slice(&[p.x, p.y, p.z]);
+                    fg_d.extend_from_slice(&[d.x, d.y, d.z]);
+                    fg_half_delta.push(0.5 * delta);
                 } else {
                     in_sphere.push(0.0);
-                    slot.push((m + bg_delta.len()) as u32);
+                    fg_row.push(NONE);
+                    if norm < 1.2 {
+                        shell_row.push((shell_x.len() / 3) as u32);
+                        shell_x.extend_from_slice(&[p.x, p.y, p.z]);
+                    } else {
+                        shell_row.push(NONE);
+                    }
+                    slot.push(BG | bg_delta.len() as u32);
                     bg_x.extend_from_slice(&[p.x, p.y, p.z]);
                     bg_d.extend_from_slice(&[d.x, d.y, d.z]);
                     bg_delta.push(delta);
@@ -482,34 +502,54 @@ impl NeusRenderer {
             for j in 0..n_out {
                 let delta = if j + 1 < n_out { t[j + 1] - t[j] } else { last };
                 let p = o + d * (t[j] + 0.5 * delta);
-                slot.push((m + bg_delta.len()) as u32);
+                slot.push(BG | bg_delta.len() as u32);
                 bg_x.extend_from_slice(&[p.x, p.y, p.z]);
                 bg_d.extend_from_slice(&[d.x, d.y, d.z]);
                 bg_delta.push(delta);
             }
         }
+        let (n_fg, n_shell, n_bg) = (fg_half_delta.len(), shell_x.len() / 3, bg_delta.len());
+        for s in &mut slot {
+            if *s & BG != 0 {
+                *s = (*s & !BG) + n_fg as u32;
+            }
+        }
 
-        // Foreground: NeuS opacity from the SDF with the annealed cosine.
-        let x = host_tensor(x_in, (m, 3), &device, dtype)?;
-        let dirs = host_tensor(d_in, (m, 3), &device, dtype)?;
-        let (sdf, gradient, rgb) = fields.shade(&x, &dirs)?;
-        expect_dims(&sdf, &[m, 1], "sdf")?;
-        expect_dims(&gradient, &[m, 3], "SDF gradient")?;
-        expect_dims(&rgb, &[m, 3], "radiance")?;
-        let ratio = self.config.cos_anneal_ratio(iteration);
-        let cos = (&dirs * &gradient)?.sum_keepdim(1)?;
-        let relaxed = (cos.affine(-0.5, 0.5)?.relu()? * (1.0 - ratio))?;
-        let true_cos = (cos.neg()?.relu()? * ratio)?;
-        let iter_cos = (relaxed + true_cos)?.neg()?;
-        let step = (iter_cos * host_tensor(half_delta, (m, 1), &device, dtype)?)?;
-        let cdf_prev = candle_nn::ops::sigmoid(&(&sdf - &step)?.broadcast_mul(&inv_s)?)?;
-        let cdf_next = candle_nn::ops::sigmoid(&(&sdf + &step)?.broadcast_mul(&inv_s)?)?;
-        let alpha_fg =
-            (((&cdf_prev - &cdf_next)? + 1e-5)? / (&cdf_prev + 1e-5)?)?.clamp(0.0, 1.0)?;
+        // Foreground: NeuS opacity from the SDF with the annealed cosine, and the colour.
+        let fg = if n_fg > 0 {
+            let x = host_tensor(fg_x, (n_fg, 3), &device, dtype)?;
+            let dirs = host_tensor(fg_d, (n_fg, 3), &device, dtype)?;
+            let (sdf, gradient, rgb) = fields.shade(&x, &dirs)?;
+            expect_dims(&sdf, &[n_fg, 1], "sdf")?;
+            expect_dims(&gradient, &[n_fg, 3], "SDF gradient")?;
+            expect_dims(&rgb, &[n_fg, 3], "radiance")?;
+            let ratio = self.config.cos_anneal_ratio(iteration);
+            let cos = (&dirs * &gradient)?.sum_keepdim(1)?;
+            let relaxed = (cos.affine(-0.5, 0.5)?.relu()? * (1.0 - ratio))?;
+            let true_cos = (cos.neg()?.relu()? * ratio)?;
+            let iter_cos = (relaxed + true_cos)?.neg()?;
+            let half_delta = host_tensor(fg_half_delta, (n_fg, 1), &device, dtype)?;
+            let step = (iter_cos * half_delta)?;
+            let cdf_prev = candle_nn::ops::sigmoid(&(&sdf - &step)?.broadcast_mul(&inv_s)?)?;
+            let cdf_next = candle_nn::ops::sigmoid(&(&sdf + &step)?.broadcast_mul(&inv_s)?)?;
+            let alpha =
+                (((&cdf_prev - &cdf_next)? + 1e-5)? / (&cdf_prev + 1e-5)?)?.clamp(0.0, 1.0)?;
+            Some((alpha, rgb, gradient))
+        } else {
+            None
+        };
+        // The shell: ∇ₓS only, for the eikonal term.
+        let shell_gradient = if n_shell > 0 {
+            let x = host_tensor(shell_x, (n_shell, 3), &device, dtype)?;
+            let (_, _, gradient) = fields.sdf_with_gradient(&x)?;
+            expect_dims(&gradient, &[n_shell, 3], "SDF gradient")?;
+            Some(gradient)
+        } else {
+            None
+        };
 
         // Background: NeRF++ field at the samples outside the unit sphere.
-        let n_bg = bg_delta.len();
-        let (alpha_src, rgb_src) = if n_bg > 0 {
+        let bg = if n_bg > 0 {
             let bx = host_tensor(bg_x, (n_bg, 3), &device, dtype)?;
             let bd = host_tensor(bg_d, (n_bg, 3), &device, dtype)?;
             let (density, bg_rgb) = fields.background(&bx, &bd)?;
@@ -517,18 +557,20 @@ impl NeusRenderer {
             expect_dims(&bg_rgb, &[n_bg, 3], "background rgb")?;
             let delta = host_tensor(bg_delta, (n_bg, 1), &device, dtype)?;
             let alpha_bg = (density * delta)?.neg()?.exp()?.affine(-1.0, 1.0)?;
-            (
-                Tensor::cat(&[&alpha_fg, &alpha_bg], 0)?,
-                Tensor::cat(&[&rgb, &bg_rgb], 0)?,
-            )
+            Some((alpha_bg, bg_rgb))
         } else {
-            (alpha_fg, rgb)
+            None
         };
+        let (alphas, rgbs): (Vec<&Tensor>, Vec<&Tensor>) = fg
+            .iter()
+            .map(|(a, c, _)| (a, c))
+            .chain(bg.iter().map(|(a, c)| (a, c)))
+            .unzip();
         let slot = Tensor::from_vec(slot, n_rays * n_total, &device)?;
-        let alpha = alpha_src
+        let alpha = Tensor::cat(&alphas, 0)?
             .index_select(&slot, 0)?
             .reshape((n_rays, n_total))?;
-        let colors = rgb_src
+        let colors = Tensor::cat(&rgbs, 0)?
             .index_select(&slot, 0)?
             .reshape((n_rays, n_total, 3))?;
 
@@ -539,18 +581,47 @@ impl NeusRenderer {
         let weight_sum = w_fg.sum_keepdim(1)?;
         let t_mid = host_tensor(t_mid, (n_rays, n_in), &device, dtype)?;
         let depth = (&w_fg * t_mid)?.sum_keepdim(1)?;
-        let grad_norm = (gradient.sqr()?.sum_keepdim(1)? + 1e-12)?.sqrt()?;
-        let unit = gradient.broadcast_div(&grad_norm)?;
+
+        // ∇ₓS of the foreground and shell samples (a zero row last, for every other sample),
+        // and its norm.
+        let zero_row = Tensor::zeros((1, 3), dtype, &device)?;
+        let mut evaluated: Vec<&Tensor> = fg.iter().map(|(_, _, g)| g).collect();
+        evaluated.extend(shell_gradient.iter());
+        evaluated.push(&zero_row);
+        let evaluated = Tensor::cat(&evaluated, 0)?;
+        let grad_norm = (evaluated.sqr()?.sum_keepdim(1)? + 1e-12)?.sqrt()?;
+        // Each inside sample's row of `evaluated`: its foreground row, its shell row (when
+        // `with_shell`) or the zero row.
+        let rows = |with_shell: bool| -> Result<Tensor> {
+            let none = (n_fg + n_shell) as u32;
+            let ix: Vec<u32> = fg_row
+                .iter()
+                .zip(&shell_row)
+                .map(|(&f, &s)| match (f, s) {
+                    (f, _) if f != NONE => f,
+                    (_, s) if with_shell && s != NONE => n_fg as u32 + s,
+                    _ => none,
+                })
+                .collect();
+            Ok(Tensor::from_vec(ix, m, &device)?)
+        };
+        let unit = evaluated
+            .broadcast_div(&grad_norm)?
+            .index_select(&rows(false)?, 0)?;
         let normal = w_fg
             .reshape((m, 1))?
             .broadcast_mul(&unit)?
             .reshape((n_rays, n_in, 3))?
             .sum(1)?;
+        let gradients = evaluated
+            .index_select(&rows(true)?, 0)?
+            .reshape((n_rays, n_in, 3))?;
 
         let eikonal_mask = host_tensor(relax, (n_rays, n_in), &device, dtype)?;
+        let n_relax = n_fg + n_shell;
         let eikonal = if n_relax > 0 {
-            let err = (grad_norm - 1.0)?.sqr()?.reshape((n_rays, n_in))?;
-            ((err * &eikonal_mask)?.sum_all()? / n_relax as f64)?
+            let err = (grad_norm.narrow(0, 0, n_relax)? - 1.0)?.sqr()?;
+            (err.sum_all()? / n_relax as f64)?
         } else {
             Tensor::zeros((), dtype, &device)?
         };
@@ -561,7 +632,7 @@ impl NeusRenderer {
             normal,
             weight_sum,
             weights,
-            gradients: gradient.reshape((n_rays, n_in, 3))?,
+            gradients,
             eikonal_mask,
             eikonal,
             inv_s,
@@ -569,6 +640,11 @@ impl NeusRenderer {
         })
     }
 }
+
+/// No row: a sample that is not among the evaluated ones.
+const NONE: u32 = u32::MAX;
+/// Tag of a background row while the foreground rows are still being counted.
+const BG: u32 = 1 << 31;
 
 /// Exclusive transmittance of front-to-back compositing, differentiable:
 /// `T_i = Π_{j<i} (1 - α_j + 1e-7)` for `alpha` `[R, N]`, computed as
