@@ -11,9 +11,12 @@ this script times in PyTorch, with the paper preset's networks, the network work
   sum(y·cy) + sum(∇S·cg). Compare with the sum of `iron bench mlp`'s normals and backward
   seconds.
 - `stage1`: a lower bound of the original's stage-1 iteration (`iron bench stage1 --preset
-  paper`): 512 rays; the no-gradient SDF queries of the coarse samples (64 per ray) and of the 4
-  up-sampling rounds (16 per ray each); the SDF with normals at the 128 samples per ray, the
-  colour network there, the background network at 32 samples per ray; one backward.
+  paper`), with the network calls of IRON's `models/renderer.py` (NeuS's renderer) on 512 rays:
+  the no-gradient SDF queries of the coarse samples (64 per ray) and of the first 3 up-sampling
+  rounds (16 per ray each; the last round's samples are not queried); S and the feature at the
+  128 inside samples per ray, and ∇S there by `SDFNetwork.gradient`, which runs the network a
+  second time; the colour network there; the background network at all 160 depths of each ray
+  (`render_core_outside` gets the inside and the background depths); one backward.
 - `stage2`: a lower bound of the original's stage-2 iteration on its reference patch (`iron bench
   stage2 --preset paper --width 128 --distance 2.2`, a 128x128 patch with ~2,800 surface
   pixels): the intersection's no-gradient SDF queries in the original's batches (17
@@ -63,6 +66,7 @@ TRACE_BATCHES = [16380, 16235, 15156, 12594, 9628, 7601, 6022, 4846, 3959, 3261,
 UNCONVERGED, DENSE_SAMPLES, BRACKETED, BISECTIONS = 1060, 128, 494, 7
 SURFACE, EIKONAL = 2800, 8192
 RAYS, COARSE, UP_ROUNDS, UP_SAMPLES, OUTSIDE = 512, 64, 4, 16, 32
+INSIDE = COARSE + UP_ROUNDS * UP_SAMPLES
 
 
 def pe(x: torch.Tensor, freqs: int) -> torch.Tensor:
@@ -141,26 +145,36 @@ def mlp_workload():
 def stage1_workload():
     sdf = sdf_network()
     colour = Mlp(349, 256, 8, 3, 4, nn.ReLU(), style="wide")
-    # NeRF++ background: γ10 of (p/r, 1/r) (84), density trunk 8 x 256 with the input re-entering
-    # the 6th layer, then a 128-wide view branch on [trunk, γ4(view)] (256 + 27).
+    # NeRF++ background: γ10 of (p/r, 1/r) (84), a trunk of 8 x 256 ReLU layers with the input
+    # re-entering the 6th, density and a 256-wide feature from the trunk, then a 128-wide view
+    # branch on [feature, γ4(view)] (256 + 27).
     trunk = Mlp(84, 256, 7, 256, 5, nn.ReLU(), style="nerf", weight_norm=False)
-    sigma, view = nn.Linear(256, 1), Mlp(283, 128, 1, 3, None, nn.ReLU(), weight_norm=False)
+    sigma, feature = nn.Linear(256, 1), nn.Linear(256, 256)
+    view = Mlp(283, 128, 1, 3, None, nn.ReLU(), weight_norm=False)
 
     def no_grad():
         query(sdf, RAYS * COARSE)
-        for _ in range(UP_ROUNDS):
+        for _ in range(UP_ROUNDS - 1):
             query(sdf, RAYS * UP_SAMPLES)
 
     def differentiable():
-        n = RAYS * (COARSE + UP_ROUNDS * UP_SAMPLES)
-        x, y, g = sdf_with_normals(sdf, n)
+        n = RAYS * INSIDE
+        x = (torch.rand(n, 3) * 2 - 1).requires_grad_(True)
+        # The original's render_core: sdf_network(pts) for S and the feature (pts not yet
+        # requiring a gradient), then sdf_network.gradient(pts), which runs the network again
+        # for ∇S (create_graph).
+        y = sdf(pe(x.detach(), 6))
+        (g,) = torch.autograd.grad(sdf(pe(x, 6))[:, 0].sum(), x, create_graph=True)
         d = torch.nn.functional.normalize(torch.randn(n, 3), dim=1)
         rgb = torch.sigmoid(colour(torch.cat([pe(x, 10), pe(d, 4), g, y[:, 1:]], 1)))
         eikonal = ((g.norm(dim=1) - 1) ** 2).mean()
-        p = torch.rand(RAYS * OUTSIDE, 4)
-        dv = torch.nn.functional.normalize(torch.randn(RAYS * OUTSIDE, 3), dim=1)
-        h = trunk(pe(p, 10))
-        bg = torch.sigmoid(view(torch.cat([h, pe(dv, 4)], 1))) * torch.relu(sigma(h))
+        # render_core_outside runs on all inside and background depths (z_vals_feed).
+        nb = RAYS * (INSIDE + OUTSIDE)
+        p = torch.rand(nb, 4)
+        dv = torch.nn.functional.normalize(torch.randn(nb, 3), dim=1)
+        h = torch.relu(trunk(pe(p, 10)))
+        bg_rgb = torch.sigmoid(view(torch.cat([feature(h), pe(dv, 4)], 1)))
+        bg = bg_rgb * torch.nn.functional.softplus(sigma(h))
         (rgb.mean() + y[:, :1].mean() + bg.mean() + 0.1 * eikonal).backward()
 
     return [("no-gradient SDF queries", no_grad, 1), ("differentiable part", differentiable, 1)]
