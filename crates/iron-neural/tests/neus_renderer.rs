@@ -556,10 +556,12 @@ fn eikonal_term_is_the_gradient_norm_error() -> Result<()> {
     Ok(())
 }
 
-/// `S(x) = ‖x‖² - r²`, whose gradient `2x` has the norm `2‖x‖`, so that the eikonal term shows
-/// which samples it averages; records the points of every shading call.
+/// `S(x) = k (‖x‖² - r²)` with a learnable `k`, whose gradient `2k x` has the norm `2k‖x‖`, so
+/// that the eikonal term and its derivative in `k` show which samples it averages; records the
+/// points of every shading call.
 struct RecordingFields {
     inner: SphereFields,
+    k: Var,
     shaded: RefCell<Vec<DVec3>>,
     gradient_only: RefCell<Vec<DVec3>>,
 }
@@ -568,15 +570,19 @@ impl RecordingFields {
     fn quadratic(&self, x: &Tensor, log: &RefCell<Vec<DVec3>>) -> Result<(Tensor, Tensor)> {
         log.borrow_mut()
             .extend(rows3(x)?.into_iter().map(DVec3::from_array));
-        let r2 = self.inner.radius.as_tensor().sqr()?;
-        Ok((x.sqr()?.sum_keepdim(1)?.broadcast_sub(&r2)?, (x * 2.0)?))
+        let k = self.k.as_tensor();
+        Ok((self.sdf(x)?, (x.broadcast_mul(k)? * 2.0)?))
     }
 }
 
 impl NeusFields for RecordingFields {
     fn sdf(&self, x: &Tensor) -> Result<Tensor> {
         let r2 = self.inner.radius.as_tensor().sqr()?;
-        Ok(x.sqr()?.sum_keepdim(1)?.broadcast_sub(&r2)?)
+        let k = self.k.as_tensor();
+        Ok(x.sqr()?
+            .sum_keepdim(1)?
+            .broadcast_sub(&r2)?
+            .broadcast_mul(k)?)
     }
 
     fn sdf_with_gradient(&self, x: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
@@ -609,8 +615,10 @@ impl NeusFields for RecordingFields {
 /// were shaded, against the midpoints of METHOD.md §3; returns the numbers of samples in the unit
 /// sphere and in the shell `1 <= ‖p‖ < 1.2`.
 fn check_shaded_samples(rays: &[Ray]) -> Result<(usize, usize)> {
+    let k = 0.8;
     let fields = RecordingFields {
         inner: SphereFields::new(0.5, 50.0, DType::F64)?,
+        k: Var::from_tensor(&Tensor::new(&[[k]], &Device::Cpu)?)?,
         shaded: RefCell::default(),
         gradient_only: RefCell::default(),
     };
@@ -625,7 +633,8 @@ fn check_shaded_samples(rays: &[Ray]) -> Result<(usize, usize)> {
     let samples = renderer.sample(&fields, rays, None)?;
     let out = renderer.render_samples(&fields, samples.clone(), 0)?;
     let gradients = rows3(&out.gradients)?;
-    let (mut inside, mut shell, mut err_sum) = (0, 0, 0.0);
+    // Σ (‖∇S‖ - 1)² and its derivative in k over the eikonal mask.
+    let (mut inside, mut shell, mut err_sum, mut d_err_sum) = (0, 0, 0.0, 0.0);
     for r in 0..rays.len() {
         let (o, d) = (samples.origins[r], samples.dirs[r]);
         let last = (samples.far[r] - samples.near[r]) / config.n_samples as f64;
@@ -641,8 +650,9 @@ fn check_shaded_samples(rays: &[Ray]) -> Result<(usize, usize)> {
             if p.length() < 1.2 {
                 inside += usize::from(p.length() < 1.0);
                 shell += usize::from(p.length() >= 1.0);
-                err_sum += (2.0 * p.length() - 1.0).powi(2);
-                assert!((g - 2.0 * p).length() < 1e-12, "gradient {g} at {p}");
+                err_sum += (2.0 * k * p.length() - 1.0).powi(2);
+                d_err_sum += 2.0 * (2.0 * k * p.length() - 1.0) * 2.0 * p.length();
+                assert!((g - 2.0 * k * p).length() < 1e-12, "gradient {g} at {p}");
             } else {
                 assert_eq!(g, DVec3::ZERO, "a gradient outside the eikonal mask at {p}");
             }
@@ -663,10 +673,21 @@ fn check_shaded_samples(rays: &[Ray]) -> Result<(usize, usize)> {
         (inside + shell) as f64
     );
     let eikonal = out.eikonal.to_scalar::<f64>()?;
-    let expected = err_sum / (inside + shell).max(1) as f64;
+    let n = (inside + shell).max(1) as f64;
     assert!(
-        (eikonal - expected).abs() < 1e-12,
-        "eikonal {eikonal} vs {expected}"
+        (eikonal - err_sum / n).abs() < 1e-12,
+        "eikonal {eikonal} vs {}",
+        err_sum / n
+    );
+    // Through the parameters too: every sample of the mask, shell included, reaches k.
+    let d_k = match out.eikonal.backward()?.get(&fields.k) {
+        Some(g) => g.flatten_all()?.to_vec1::<f64>()?[0],
+        None => 0.0,
+    };
+    let expected = d_err_sum / n;
+    assert!(
+        (d_k - expected).abs() < 1e-10,
+        "d eikonal / dk {d_k} vs {expected}"
     );
     if inside == 0 {
         assert!(col(&out.weight_sum)?.iter().all(|&w| w == 0.0));
