@@ -240,10 +240,14 @@ impl Stage1Trainer {
             .with_frozen_params(|| self.renderer.sample(&self.model, &rays, Some(&mut rng)))?
             .with_context(|| format!("placing the samples of iteration {it}"))?;
         let t_render = Instant::now();
-        let out = self
-            .renderer
-            .render_samples(&self.model, samples, it)
-            .with_context(|| format!("rendering the batch of iteration {it}"))?;
+        let out = {
+            // The SDF is evaluated with gradient twice (the shaded samples and the eikonal
+            // shell): one weight-normalized parameter tensor for both.
+            let _shared = self.model.sdf.mlp().share_params()?;
+            self.renderer
+                .render_samples(&self.model, samples, it)
+                .with_context(|| format!("rendering the batch of iteration {it}"))?
+        };
         let target = batch.target_tensor(&self.device, DTYPE)?;
         let diff = (&out.color - &target)?;
         let color = diff.abs()?.sum_keepdim(1)?.mean_all()?;
