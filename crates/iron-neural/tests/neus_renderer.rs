@@ -108,6 +108,32 @@ fn sphere_hit(ray: &Ray, r: f64) -> Option<f64> {
     (disc > 0.0).then(|| -b - disc.sqrt())
 }
 
+/// 16 + 8 inside samples in 2 up-sampling rounds, `n_outside` background samples.
+fn small_config(n_outside: usize) -> NeusConfig {
+    NeusConfig {
+        n_samples: 16,
+        n_importance: 8,
+        up_sample_steps: 2,
+        n_outside,
+        ..NeusConfig::paper()
+    }
+}
+
+/// Midpoint depth and length of the section `[t_i, t_{i+1}]` of each sorted depth `t_i`, the last
+/// one `last` long (METHOD.md §3).
+fn sections(t: &[f64], last: f64) -> Vec<(f64, f64)> {
+    (0..t.len())
+        .map(|i| {
+            let delta = if i + 1 < t.len() {
+                t[i + 1] - t[i]
+            } else {
+                last
+            };
+            (t[i] + delta / 2.0, delta)
+        })
+        .collect()
+}
+
 fn col(t: &Tensor) -> Result<Vec<f64>> {
     Ok(t.flatten_all()?.to_dtype(DType::F64)?.to_vec1::<f64>()?)
 }
@@ -316,13 +342,7 @@ fn rendering_matches_a_scalar_implementation_of_method_section_3() -> Result<()>
         bg_density,
         bg_rgb: fields.bg_rgb,
     };
-    let config = NeusConfig {
-        n_samples: 16,
-        n_importance: 8,
-        up_sample_steps: 2,
-        n_outside: 6,
-        ..NeusConfig::paper()
-    };
+    let config = small_config(6);
     let renderer = NeusRenderer::new(config.clone())?;
     let rays = rays_through(&[(0.1, 0.05), (0.45, 0.1), (0.8, 0.0), (1.6, 0.3)]);
     let mut rng = Pcg64Mcg::seed_from_u64(11);
@@ -338,14 +358,7 @@ fn rendering_matches_a_scalar_implementation_of_method_section_3() -> Result<()>
         let last = (samples.far[r] - samples.near[r]) / config.n_samples as f64;
         // (alpha, rgb, foreground?, midpoint depth, unit normal) of every sample, front to back.
         let mut seq = Vec::new();
-        let t = samples.inside_of(r);
-        for i in 0..t.len() {
-            let delta = if i + 1 < t.len() {
-                t[i + 1] - t[i]
-            } else {
-                last
-            };
-            let tm = t[i] + delta / 2.0;
+        for (tm, delta) in sections(samples.inside_of(r), last) {
             let p = o + d * tm;
             if p.length() < 1.0 {
                 let (s, g) = host.sdf_grad(p);
@@ -360,14 +373,8 @@ fn rendering_matches_a_scalar_implementation_of_method_section_3() -> Result<()>
                 seq.push((1.0 - (-sigma * delta).exp(), rgb, false, tm, DVec3::ZERO));
             }
         }
-        let t = samples.outside_of(r);
-        for j in 0..t.len() {
-            let delta = if j + 1 < t.len() {
-                t[j + 1] - t[j]
-            } else {
-                last
-            };
-            let (sigma, rgb) = host.background(o + d * (t[j] + delta / 2.0));
+        for (tm, delta) in sections(samples.outside_of(r), last) {
+            let (sigma, rgb) = host.background(o + d * tm);
             seq.push((1.0 - (-sigma * delta).exp(), rgb, false, 0.0, DVec3::ZERO));
         }
         let (mut trans, mut c_sum, mut d_sum, mut w_sum, mut n_sum) =
@@ -622,13 +629,7 @@ fn check_shaded_samples(rays: &[Ray]) -> Result<(usize, usize)> {
         shaded: RefCell::default(),
         gradient_only: RefCell::default(),
     };
-    let config = NeusConfig {
-        n_samples: 16,
-        n_importance: 8,
-        up_sample_steps: 2,
-        n_outside: 4,
-        ..NeusConfig::paper()
-    };
+    let config = small_config(4);
     let renderer = NeusRenderer::new(config.clone())?;
     let samples = renderer.sample(&fields, rays, None)?;
     let out = renderer.render_samples(&fields, samples.clone(), 0)?;
@@ -638,15 +639,10 @@ fn check_shaded_samples(rays: &[Ray]) -> Result<(usize, usize)> {
     for r in 0..rays.len() {
         let (o, d) = (samples.origins[r], samples.dirs[r]);
         let last = (samples.far[r] - samples.near[r]) / config.n_samples as f64;
-        let t = samples.inside_of(r);
-        for i in 0..t.len() {
-            let delta = if i + 1 < t.len() {
-                t[i + 1] - t[i]
-            } else {
-                last
-            };
-            let p = o + d * (t[i] + delta / 2.0);
-            let g = DVec3::from_array(gradients[r * t.len() + i]);
+        let sections = sections(samples.inside_of(r), last);
+        for (i, &(tm, _)) in sections.iter().enumerate() {
+            let p = o + d * tm;
+            let g = DVec3::from_array(gradients[r * sections.len() + i]);
             if p.length() < 1.2 {
                 inside += usize::from(p.length() < 1.0);
                 shell += usize::from(p.length() >= 1.0);
