@@ -5,7 +5,7 @@ use anyhow::Result;
 use candle_core::{DType, Device, Tensor, Var};
 use iron_core::DVec3;
 use iron_core::camera::Ray;
-use iron_neural::renderers::{NeusConfig, NeusFields, NeusRenderer, transmittance};
+use iron_neural::renderers::{NeusConfig, NeusFields, NeusRenderer, ShadedSamples, transmittance};
 use rand::{RngCore, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 use std::cell::RefCell;
@@ -654,6 +654,13 @@ fn check_shaded_samples(rays: &[Ray]) -> Result<(usize, usize)> {
             }
         }
     }
+    let n_inside = rays.len() * (config.n_samples + config.n_importance);
+    let expected = ShadedSamples {
+        foreground: inside,
+        shell,
+        background: n_inside - inside + rays.len() * config.n_outside,
+    };
+    assert_eq!(out.shaded, expected);
     let shaded = fields.shaded.borrow();
     let gradient_only = fields.gradient_only.borrow();
     assert_eq!(shaded.len(), inside);

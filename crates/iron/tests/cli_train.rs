@@ -166,6 +166,18 @@ fn bench_stage1_prints_json() {
     let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
     assert!(v["seconds_per_iter_median"].as_f64().unwrap() > 0.0, "{v}");
     assert!(v["peak_rss_mb"].as_f64().unwrap() > 0.0, "{v}");
+    // Every sample is shaded by the foreground fields or by the background field.
+    let samples = v["rays_per_batch"].as_u64().unwrap() * v["samples_per_ray"].as_u64().unwrap();
+    let shaded = v["shaded_samples"].as_array().unwrap();
+    assert_eq!(shaded.len(), 2, "{v}");
+    for n in shaded {
+        let count = |k: &str| n[k].as_u64().unwrap();
+        assert_eq!(count("foreground") + count("background"), samples, "{n}");
+        assert!(
+            count("foreground") > 0 && count("shell") <= count("background"),
+            "{n}"
+        );
+    }
 }
 
 /// `iron bench mlp` on a small problem: every timing and rate positive and finite, for the

@@ -5,7 +5,9 @@ pub mod neus;
 pub mod surface;
 
 pub use edges::{EdgeConfig, EdgePixel, EdgePoint, EdgeSamples, PixelWindow, sample_edges};
-pub use neus::{NeusConfig, NeusFields, NeusOutput, NeusRenderer, RaySamples, transmittance};
+pub use neus::{
+    NeusConfig, NeusFields, NeusOutput, NeusRenderer, RaySamples, ShadedSamples, transmittance,
+};
 pub use surface::{
     HitKind, IntersectConfig, SphereField, SurfaceField, SurfaceHits,
     differentiable_surface_points, intersect,

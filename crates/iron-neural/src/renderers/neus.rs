@@ -238,6 +238,18 @@ impl RaySamples {
     }
 }
 
+/// How many samples of a batch each field shaded (see the module documentation, step 5).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ShadedSamples {
+    /// Inside samples in the unit sphere: S, ∇ₓS and the colour.
+    pub foreground: usize,
+    /// Inside samples in the eikonal shell `1 <= ‖p‖ < 1.2`: ∇ₓS only.
+    pub shell: usize,
+    /// Background-field samples: the inside samples outside the unit sphere and every
+    /// background sample.
+    pub background: usize,
+}
+
 /// What the renderer returns for a batch of `R` rays with `N_in` inside and `N_out` background
 /// samples each. All tensors are differentiable with respect to the fields' parameters.
 #[derive(Clone, Debug)]
@@ -267,6 +279,8 @@ pub struct NeusOutput {
     pub inv_s: Tensor,
     /// The sample depths.
     pub samples: RaySamples,
+    /// How many samples each field shaded.
+    pub shaded: ShadedSamples,
 }
 
 /// The NeuS volume renderer. See the module documentation for the algorithm.
@@ -637,6 +651,11 @@ impl NeusRenderer {
             eikonal,
             inv_s,
             samples,
+            shaded: ShadedSamples {
+                foreground: n_fg,
+                shell: n_shell,
+                background: n_bg,
+            },
         })
     }
 }

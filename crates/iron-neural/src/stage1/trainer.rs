@@ -22,7 +22,7 @@ use crate::checkpoint::{Checkpoint, latest_checkpoint};
 use crate::logging::{MetricsLog, MetricsRecord};
 use crate::optim::Adam;
 use crate::pixel_sampler::{PixelSampler, PixelSamplerState, TargetEncoding};
-use crate::renderers::neus::NeusRenderer;
+use crate::renderers::neus::{NeusRenderer, ShadedSamples};
 
 /// Checkpoint metadata key of the pixel sampler's state (JSON).
 pub const META_SAMPLER: &str = "stage1.sampler";
@@ -53,6 +53,8 @@ pub struct StepStats {
     /// Seconds of its phases: sample placement (up-sampling SDF queries, no gradient),
     /// shading and loss (forward), backward pass, optimizer update.
     pub phases: [f64; 4],
+    /// How many samples of the batch each field shaded.
+    pub shaded: ShadedSamples,
 }
 
 /// What [`Stage1Trainer::train`] reports to its caller as it goes (progress bars, messages).
@@ -249,6 +251,7 @@ impl Stage1Trainer {
                 .with_context(|| format!("rendering the batch of iteration {it}"))?
         };
         let target = batch.target_tensor(&self.device, DTYPE)?;
+        let shaded = out.shaded;
         let diff = (&out.color - &target)?;
         let color = diff.abs()?.sum_keepdim(1)?.mean_all()?;
         let total = (&color + out.eikonal.affine(self.config.train.eikonal_weight, 0.0)?)?;
@@ -298,6 +301,7 @@ impl Stage1Trainer {
             inv_s,
             seconds,
             phases,
+            shaded,
         })
     }
 

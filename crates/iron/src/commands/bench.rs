@@ -233,6 +233,9 @@ pub struct Stage1Bench {
     pub threads: usize,
     /// Whether the MLPs ran through the fused kernels (`nn.fused`).
     pub fused: bool,
+    /// Per timed iteration, how many samples each field shaded (colour and SDF in the unit
+    /// sphere, ∇ₓS alone in the eikonal shell, the background field elsewhere).
+    pub shaded_samples: Vec<iron_neural::renderers::ShadedSamples>,
     /// The same benchmark with the other path (`nn.fused` flipped), unless `--no-compare`.
     pub other_path: Option<Box<Stage1Bench>>,
 }
@@ -348,6 +351,7 @@ fn time_stage1(
     }
     let mut times = Vec::with_capacity(a.iters);
     let mut phases = [0.0; 4];
+    let mut shaded = Vec::with_capacity(a.iters);
     for k in 0..a.iters {
         let t = Instant::now();
         let s = trainer.step()?;
@@ -355,6 +359,7 @@ fn time_stage1(
         for (acc, p) in phases.iter_mut().zip(s.phases) {
             *acc += p / a.iters as f64;
         }
+        shaded.push(s.shaded);
         if !a.json {
             let (hits, misses, pooled) = iron_neural::fused::pool_stats();
             eprintln!(
@@ -370,6 +375,11 @@ fn time_stage1(
                 s.phases[1],
                 s.phases[2],
                 s.phases[3]
+            );
+            let n = s.shaded;
+            eprintln!(
+                "  shaded samples: {} in the unit sphere (SDF + colour), {} in the eikonal shell (∇S only), {} by the background field",
+                n.foreground, n.shell, n.background
             );
         }
     }
@@ -390,6 +400,7 @@ fn time_stage1(
         samples_per_ray: samples,
         threads: rayon::current_num_threads(),
         fused,
+        shaded_samples: shaded,
         other_path: None,
     })
 }
