@@ -251,7 +251,6 @@ impl Stage1Trainer {
                 .with_context(|| format!("rendering the batch of iteration {it}"))?
         };
         let target = batch.target_tensor(&self.device, DTYPE)?;
-        let shaded = out.shaded;
         let diff = (&out.color - &target)?;
         let color = diff.abs()?.sum_keepdim(1)?.mean_all()?;
         let total = (&color + out.eikonal.affine(self.config.train.eikonal_weight, 0.0)?)?;
@@ -301,7 +300,7 @@ impl Stage1Trainer {
             inv_s,
             seconds,
             phases,
-            shaded,
+            shaded: out.shaded,
         })
     }
 
