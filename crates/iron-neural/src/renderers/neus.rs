@@ -468,8 +468,6 @@ impl NeusRenderer {
         let mut fg_half_delta = Vec::new();
         let mut shell_x = Vec::new();
         let mut t_mid = Vec::with_capacity(m);
-        let mut in_sphere = Vec::with_capacity(m);
-        let mut relax = Vec::with_capacity(m);
         // Per inside sample: its foreground row and its shell row, or NONE.
         let mut fg_row = Vec::with_capacity(m);
         let mut shell_row = Vec::with_capacity(m);
@@ -488,9 +486,7 @@ impl NeusRenderer {
                 let p = o + d * tm;
                 t_mid.push(tm);
                 let norm = p.length();
-                relax.push(f64::from(u8::from(norm < 1.2)));
                 if norm < 1.0 {
-                    in_sphere.push(1.0);
                     fg_row.push(fg_half_delta.len() as u32);
                     shell_row.push(NONE);
                     slot.push(fg_half_delta.len() as u32);
@@ -498,7 +494,6 @@ impl NeusRenderer {
                     fg_d.extend_from_slice(&[d.x, d.y, d.z]);
                     fg_half_delta.push(0.5 * delta);
                 } else {
-                    in_sphere.push(0.0);
                     fg_row.push(NONE);
                     if norm < 1.2 {
                         shell_row.push((shell_x.len() / 3) as u32);
@@ -590,7 +585,16 @@ impl NeusRenderer {
 
         let weights = (&alpha * transmittance(&alpha)?)?;
         let color = weights.unsqueeze(2)?.broadcast_mul(&colors)?.sum(1)?;
-        let in_sphere = host_tensor(in_sphere, (n_rays, n_in), &device, dtype)?;
+        // 1 at the foreground samples and, for the eikonal mask, the shell samples too.
+        let mask = |with_shell: bool| -> Result<Tensor> {
+            let m01 = fg_row
+                .iter()
+                .zip(&shell_row)
+                .map(|(&f, &s)| f64::from(u8::from(f != NONE || (with_shell && s != NONE))))
+                .collect();
+            host_tensor(m01, (n_rays, n_in), &device, dtype)
+        };
+        let in_sphere = mask(false)?;
         let w_fg = (weights.narrow(1, 0, n_in)? * in_sphere)?;
         let weight_sum = w_fg.sum_keepdim(1)?;
         let t_mid = host_tensor(t_mid, (n_rays, n_in), &device, dtype)?;
@@ -631,7 +635,7 @@ impl NeusRenderer {
             .index_select(&rows(true)?, 0)?
             .reshape((n_rays, n_in, 3))?;
 
-        let eikonal_mask = host_tensor(relax, (n_rays, n_in), &device, dtype)?;
+        let eikonal_mask = mask(true)?;
         let n_relax = n_fg + n_shell;
         let eikonal = if n_relax > 0 {
             let err = (grad_norm.narrow(0, 0, n_relax)? - 1.0)?.sqr()?;
