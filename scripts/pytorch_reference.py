@@ -70,7 +70,7 @@ INSIDE = COARSE + UP_ROUNDS * UP_SAMPLES
 
 
 def pe(x: torch.Tensor, freqs: int) -> torch.Tensor:
-    """γ_L(x) = [x, sin(2^k x), cos(2^k x)], k < L (METHOD.md §2)."""
+    """γ_L(x) = [x, sin(2^k x), cos(2^k x)], k < L (docs/method.md §2)."""
     out = [x]
     for k in range(freqs):
         out += [torch.sin(2.0**k * x), torch.cos(2.0**k * x)]

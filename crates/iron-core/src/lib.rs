@@ -33,13 +33,15 @@ pub mod testing {
             .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")))
     }
 
-    /// `../shared/reference` beside the checkout (Mitsuba conformance data; see its README).
+    /// The repository's `reference/` folder (Mitsuba conformance data and its provenance, see
+    /// its README), found from the crate folder: every crate sits at `crates/<name>/`.
     /// Panics with a clear message when it is missing: conformance tests never skip silently.
     pub fn reference_dir() -> PathBuf {
-        let dir = crate_dir().join("../../../shared/reference");
+        let dir = crate_dir().join("../../reference");
         assert!(
             dir.join("README.md").is_file(),
-            "reference data not found at {} (expected ../shared/reference beside the checkout)",
+            "reference data not found at {} (the repository's reference/ folder; is the checkout \
+             complete?)",
             dir.display()
         );
         dir

@@ -1,5 +1,5 @@
 //! Conformance of the BRDF module against independent references: Mitsuba 0.6's tabulated GGX
-//! transmittance (`../shared/reference/mitsuba06_ggx_eta1.49/`) and Mitsuba 3's `roughplastic`
+//! transmittance (`reference/mitsuba06_ggx_eta1.49/`) and Mitsuba 3's `roughplastic`
 //! evaluated collocated (`mitsuba3_roughplastic_collocated.csv`); plus consistency, reciprocity,
 //! energy and precision checks.
 

@@ -1,5 +1,5 @@
 //! Conformance of the dataset loader, the cameras and the PNG decoding with the Mitsuba 3
-//! reference sphere (`../shared/reference/mitsuba3_sphere`, see its README): a sphere of radius
+//! reference sphere (`reference/mitsuba3_sphere`, see its README): a sphere of radius
 //! 0.9 at the origin, masks = pixel-centre rays that hit it, PNG = encode_u8(EXR).
 
 use iron_core::DVec3;

@@ -1,4 +1,4 @@
-//! Conformance of the reference renderer with Mitsuba 3 on `../shared/reference/mitsuba3_sphere`.
+//! Conformance of the reference renderer with Mitsuba 3 on `reference/mitsuba3_sphere`.
 
 use iron_core::brdf::Material;
 use iron_core::dataset::IronDataset;

@@ -1,5 +1,5 @@
 //! Differentiable Mitsuba 0.6 `roughplastic` (GGX, `nonlinear = false`) as candle tensor ops:
-//! the physically based shading of IRON's stage 2 (METHOD.md §4).
+//! the physically based shading of IRON's stage 2 (docs/method.md §4).
 //!
 //! This is the tensor twin of the scalar [`iron_core::brdf::RoughPlastic`], which is its test
 //! oracle: the same formulas, the same transmittance tables (the node values are taken from
@@ -36,9 +36,9 @@ use anyhow::{Context, Result, bail, ensure};
 use candle_core::{DType, Device, Tensor};
 use iron_core::brdf::{MIN_ALPHA, RoughPlastic, TransmittanceTables};
 
-/// Lower clamp of the collocated cosine `c` (METHOD.md §4).
+/// Lower clamp of the collocated cosine `c` (docs/method.md §4).
 pub const COS_MIN: f64 = 1e-5;
-/// Upper clamp of the collocated cosine `c` (METHOD.md §4).
+/// Upper clamp of the collocated cosine `c` (docs/method.md §4).
 pub const COS_MAX: f64 = 0.99999;
 /// Added to the squared distance in the light falloff `E = L / (d² + 1e-10)`.
 pub const DIST2_EPS: f64 = 1e-10;
@@ -348,8 +348,8 @@ impl TensorRoughPlastic {
             .recip()?)
     }
 
-    /// Albedo-independent factors of the collocated case (`wi = wo = h = v`), exactly METHOD.md
-    /// §4: with `c = clamp(cos, 1e-5, 0.99999)`, `a = max(alpha, 1e-4)`:
+    /// Albedo-independent factors of the collocated case (`wi = wo = h = v`), exactly
+    /// docs/method.md §4: with `c = clamp(cos, 1e-5, 0.99999)`, `a = max(alpha, 1e-4)`:
     /// `D = 1 / (π a² (c² + (1 - c²)/a²)²)`, `G1 = 2 / (1 + √(1 + a² tan²θ))`, specular
     /// `F(1) D G1² / (4c)`, diffuse `c T(c, a)² / (π η² (1 - Fdr(a)))`. `1 - c²` is computed as
     /// `(1 - c)(1 + c)` (the same quantity, without cancellation near `c = 1` in f32). As the

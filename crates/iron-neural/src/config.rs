@@ -1,7 +1,7 @@
 //! Configuration presets and `--set key.path=value` overrides, for any serde config type.
 //!
 //! A preset is a TOML document that spells out **every** key of the config (so that every
-//! number of METHOD.md is visible and overridable). A run's config is built by
+//! number of docs/method.md is visible and overridable). A run's config is built by
 //!
 //! 1. loading a base preset ([`Preset::parse`] for text embedded with `include_str!`,
 //!    [`Preset::from_file`] for `--preset FILE.toml`),

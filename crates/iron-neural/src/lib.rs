@@ -1,7 +1,7 @@
 //! Neural fields of IRON (CVPR 2022) on candle: positional encodings, weight-normalized MLPs,
 //! the SDF network with its exact, differentiable spatial gradient ∇ₓS, the radiance / diffuse
 //! albedo network, the specular-albedo and roughness heads, the NeRF++ background field, the
-//! NeuS variance and the point-light intensity (METHOD.md §2); the ray samplers and the NeuS
+//! NeuS variance and the point-light intensity (docs/method.md §2); the ray samplers and the NeuS
 //! volume renderer of stage 1 (§3) and its trainer ([`stage1`]).
 //!
 //! Conventions used throughout the crate:

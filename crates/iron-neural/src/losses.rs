@@ -1,4 +1,4 @@
-//! The losses of IRON's stage 2 (METHOD.md §4), differentiable candle ops.
+//! The losses of IRON's stage 2 (docs/method.md §4), differentiable candle ops.
 //!
 //! **Image layout.** Images are `[H, W, C]` tensors (rows of pixels, channels last: a rendered
 //! patch of `H · W` rows `[H·W, C]` reshaped), compared in whatever space they are given — the
@@ -115,7 +115,7 @@ fn channels_first(t: &Tensor) -> Result<Tensor> {
     Ok(t.permute((2, 0, 1))?.contiguous()?)
 }
 
-/// Gaussian-pyramid L2 of METHOD.md §4: `Δ0 = pred - gt` over the whole `[H, W, C]` patch,
+/// Gaussian-pyramid L2 of docs/method.md §4: `Δ0 = pred - gt` over the whole `[H, W, C]` patch,
 /// `Δ(k+1) = avgpool2(G ⋆ Δk)` with `G` the normalized 7x7 Gaussian of σ = 1 ([`pyramid_kernel`],
 /// zero padding, 'same' size) and 2x2 average pooling (floor for odd sizes), and
 /// `loss = Σ_{k=0}^{4} ‖Δk‖² / (H_k W_k)`: the squared norm sums over all channels and is divided
@@ -240,7 +240,7 @@ pub fn masked_ssim(
     Ok(Some((total / (c as f64 * count))?))
 }
 
-/// The SSIM loss `1 - SSIM` of METHOD.md §4 with the standard window (11x11 Gaussian, σ 1.5,
+/// The SSIM loss `1 - SSIM` of docs/method.md §4 with the standard window (11x11 Gaussian, σ 1.5,
 /// [`SsimOptions::default`]) over the hit/edge pixels `mask` (see [`masked_ssim`]); a scalar
 /// (rank-0) tensor, 0 (no gradient) when no window centre is inside the mask. Multiply by
 /// [`SSIM_WEIGHT`] in the total loss.

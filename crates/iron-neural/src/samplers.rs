@@ -1,4 +1,4 @@
-//! Ray samplers of the NeuS volume renderer (METHOD.md §3), on the host in `f64`.
+//! Ray samplers of the NeuS volume renderer (docs/method.md §3), on the host in `f64`.
 //!
 //! Sample depths never carry a gradient (positions along a ray are constants of the rendering
 //! integral; the gradient flows through the field values at those positions), so everything here
@@ -74,8 +74,9 @@ pub fn logistic(x: f64) -> f64 {
 /// values, replaced by the smaller of it and the previous section's slope (0 before the first),
 /// clamped to `[-1e3, 0]`, and zeroed unless one end of the section lies inside the unit sphere.
 /// With `S_mid` the mean of the two SDF values and `δ` the section length,
-/// `S_prev/next = S_mid ∓ slope·δ/2`, `α = (σ(s S_prev) - σ(s S_next) + 1e-5) / (σ(s S_prev) + 1e-5)`,
-/// and the weight is `α` times the transmittance `Π (1 - α_j + 1e-7)` of the sections before.
+/// `S_prev/next = S_mid ∓ slope·δ/2`, `α = (σ(s S_prev) - σ(s S_next) + 1e-5) / (σ(s S_prev) +
+/// 1e-5)`, and the weight is `α` times the transmittance `Π (1 - α_j + 1e-7)` of the sections
+/// before.
 pub fn neus_section_weights(
     t: &[f64],
     sdf: &[f64],

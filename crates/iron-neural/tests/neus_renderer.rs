@@ -120,7 +120,7 @@ fn small_config(n_outside: usize) -> NeusConfig {
 }
 
 /// Midpoint depth and length of the section `[t_i, t_{i+1}]` of each sorted depth `t_i`, the last
-/// one `last` long (METHOD.md §3).
+/// one `last` long (docs/method.md §3).
 fn sections(t: &[f64], last: f64) -> Vec<(f64, f64)> {
     (0..t.len())
         .map(|i| {
@@ -619,8 +619,8 @@ impl NeusFields for RecordingFields {
 }
 
 /// Renders `rays` with [`RecordingFields`] and checks that only the samples that reach the output
-/// were shaded, against the midpoints of METHOD.md §3; returns the numbers of samples in the unit
-/// sphere and in the shell `1 <= ‖p‖ < 1.2`.
+/// were shaded, against the midpoints of docs/method.md §3; returns the numbers of samples in the
+/// unit sphere and in the shell `1 <= ‖p‖ < 1.2`.
 fn check_shaded_samples(rays: &[Ray]) -> Result<(usize, usize)> {
     let k = 0.8;
     let fields = RecordingFields {

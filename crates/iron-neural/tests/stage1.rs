@@ -94,7 +94,7 @@ fn tiny_config(iterations: u64) -> Stage1Config {
 fn paper_preset_is_method_md() {
     let c = Stage1Config::named("paper").unwrap();
     // The network blocks are exactly the fields' paper configurations (tested there against
-    // IRON's parameter counts), and the explicit numbers of METHOD.md §2-§3:
+    // IRON's parameter counts), and the explicit numbers of docs/method.md §2-§3:
     assert_eq!(c.sdf, SdfConfig::paper());
     assert_eq!(c.radiance, RadianceConfig::paper());
     assert_eq!(c.background, BackgroundConfig::paper());

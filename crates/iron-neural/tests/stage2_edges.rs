@@ -1,4 +1,4 @@
-//! Stage-2 edge-aware sampling (METHOD.md §4, steps 1–4) on an analytic sphere: Sobel
+//! Stage-2 edge-aware sampling (docs/method.md §4, steps 1–4) on an analytic sphere: Sobel
 //! candidates, the surface walk to the silhouette, edge pixels and their inside/outside rays, the
 //! symmetric disk-area weight, and the derivative of a blended edge pixel with respect to the
 //! sphere radius against finite differences of a supersampled render of the pixel disk.

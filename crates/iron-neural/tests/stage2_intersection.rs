@@ -1,4 +1,4 @@
-//! Stage-2 ray–surface intersection (METHOD.md §4): the batched sphere tracer with its dense
+//! Stage-2 ray–surface intersection (docs/method.md §4): the batched sphere tracer with its dense
 //! sampling / bisection fallback against analytic spheres, and the differentiable intersection
 //! x_θ against central finite differences of re-intersecting (and re-shading), for a sphere whose
 //! radius is a variable and for a small SDF network.

@@ -71,7 +71,7 @@ unsafe extern "C" {
 /// `mi_option_purge_delay` in mimalloc.h (v2 and v3): -1 never returns freed pages to the OS.
 const MI_OPTION_PURGE_DELAY: i32 = 15;
 
-/// Runtime settings measured to matter on small shared CPUs (ARCHITECTURE.md, issue 3):
+/// Runtime settings measured to matter on small shared CPUs (docs/architecture.md, issue 3):
 /// - mimalloc keeps freed memory (by default it purges after 10 ms, and the per-op tensors of a
 ///   training step then cost a third of the time in page faults: `clear_page_erms`);
 /// - candle's element-wise ops run on the calling thread unless `CANDLE_NUM_THREADS` says

@@ -7,7 +7,7 @@
 use super::BrdfFloat;
 
 /// GGX normal distribution `D(m)` for a microfacet normal at cosine `cos_m = n·m`:
-/// `alpha² / (π (1 + cos_m² (alpha² - 1))²)`, identical to METHOD.md's
+/// `alpha² / (π (1 + cos_m² (alpha² - 1))²)`, identical to docs/method.md's
 /// `1 / (π a² (c² + (1 - c²)/a²)²)`. Zero for `cos_m ≤ 0`. Units: 1/sr (projected,
 /// `∫ D(m) cos_m dm = 1`).
 #[inline]

@@ -2,9 +2,9 @@
 //! material model of IRON.
 //!
 //! For a view direction `wi` (to the camera), a light direction `wo` (to the light; unit
-//! vectors pointing away from the surface, Mitsuba's naming) and the unit normal `n`, with `h = normalize(wi + wo)`, `a = max(alpha, 1e-4)` and
-//! `η = intIOR / extIOR`, the value returned is **BSDF · cos θ_o** (`cos θ_o = n·wo`), the
-//! quantity Mitsuba's `eval` returns:
+//! vectors pointing away from the surface, Mitsuba's naming) and the unit normal `n`, with `h =
+//! normalize(wi + wo)`, `a = max(alpha, 1e-4)` and `η = intIOR / extIOR`, the value returned is
+//! **BSDF · cos θ_o** (`cos θ_o = n·wo`), the quantity Mitsuba's `eval` returns:
 //!
 //! - specular: `ks · F(wi·h; η) · D(h) · G1(wi) G1(wo) / (4 cos θ_i)`
 //! - diffuse:  `kd / (1 - Fdr(a)) · (1/π) · cos θ_o · T(cos θ_i, a) · T(cos θ_o, a) / η²`
@@ -196,8 +196,8 @@ impl RoughPlastic {
     /// linear diffuse and specular albedos; `alpha`: GGX roughness (clamped to ≥ 1e-4).
     /// Vectors are `[F; 3]` or anything convertible (e.g. `glam::DVec3`). Zero when either
     /// direction is at or below the surface (`n·wi ≤ 0` or `n·wo ≤ 0`); NaN when a cosine or
-    /// `alpha` is NaN (the specular lobe is also NaN for `alpha = ∞`). Inputs are not renormalized. The BSDF itself is symmetric, so swapping
-    /// `wi` and `wo` only changes the cosine factor.
+    /// `alpha` is NaN (the specular lobe is also NaN for `alpha = ∞`). Inputs are not renormalized.
+    /// The BSDF itself is symmetric, so swapping `wi` and `wo` only changes the cosine factor.
     pub fn eval<F: BrdfFloat, V: Into<[F; 3]>>(
         &self,
         n: V,
@@ -236,7 +236,7 @@ impl RoughPlastic {
         LobeFactors { diffuse, specular }
     }
 
-    /// Fast path for a collocated light (`wi = wo = v`, IRON's flash), exactly METHOD.md §4,
+    /// Fast path for a collocated light (`wi = wo = v`, IRON's flash), exactly docs/method.md §4,
     /// BSDF · cos as [`Self::eval`]: with `cos = n·v`, `c = clamp(cos, 1e-5, 0.99999)`,
     /// `a = max(alpha, 1e-4)`: specular `ks F(1) D G1² / (4c)`, diffuse
     /// `kd / (1 - Fdr(a)) / π · c · T(c, a)² / η²`. As in IRON there is no below-surface test:

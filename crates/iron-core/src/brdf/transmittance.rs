@@ -420,7 +420,7 @@ impl TransmittanceTables {
     /// derivative along the clamped variable is 0. The warp makes `∂/∂cos` grow like
     /// `cos^{-3/4}` towards grazing (and `∂/∂alpha` like `alpha^{-3/4}` towards 0); it is
     /// evaluated at `max(cos, 1e-12)` / `max(alpha, 1e-12)` to stay finite. Callers that need
-    /// well-conditioned gradients clamp `cos ≥ 1e-5` and `alpha ≥ 1e-4` (METHOD.md §4).
+    /// well-conditioned gradients clamp `cos ≥ 1e-5` and `alpha ≥ 1e-4` (docs/method.md §4).
     pub fn external_value_and_gradient(&self, cos: f64, alpha: f64) -> (f64, f64, f64) {
         lookup_2d(
             &self.external,

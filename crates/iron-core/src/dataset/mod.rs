@@ -1,4 +1,4 @@
-//! IRON datasets: reading, validating and writing the layout of METHOD.md §1.
+//! IRON datasets: reading, validating and writing the layout of docs/method.md §1.
 //!
 //! ```text
 //! SCENE/light.txt                         optional: one float, the flash intensity

@@ -1,7 +1,7 @@
 //! The NeRF++ background field for what lies outside the unit sphere (stage 1 only).
 //!
-//! Paper shape (METHOD.md §2; NeuS/IRON's `NeRF` class with `use_viewdirs`): a point p is fed as
-//! the inverted-sphere coordinates (p/r, 1/r), r = max(‖p‖, 1), encoded with γ10 (4 → 84 dims);
+//! Paper shape (docs/method.md §2; NeuS/IRON's `NeRF` class with `use_viewdirs`): a point p is fed
+//! as the inverted-sphere coordinates (p/r, 1/r), r = max(‖p‖, 1), encoded with γ10 (4 → 84 dims);
 //! a trunk of 8 layers of 256 with ReLU after every layer, the encoding re-concatenated NeRF style
 //! as [γ, h] before the 6th layer (NeRF's `skips=[4]`, skip index 5 here); a linear layer to
 //! 1 + 256 (raw density, feature — NeRF's `alpha_linear` and `feature_linear` stacked as one
@@ -9,8 +9,8 @@
 //! Density = softplus(raw) (β = 1), colour = sigmoid — the transforms NeuS applies in its renderer.
 //!
 //! IRON's NeRF has plain linear layers with PyTorch's default init, *not* weight normalization,
-//! so `weight_norm` defaults to false here (METHOD.md's blanket "weight normalization on every
-//! linear layer" is taken to mean the SDF and rendering networks; set it to true to normalize).
+//! so `weight_norm` defaults to false here (weight normalization applies to the SDF and rendering
+//! networks, docs/method.md §2; set it to true to normalize).
 
 use candle_core::{DType, Device, Result, Tensor};
 use serde::{Deserialize, Serialize};
@@ -33,7 +33,8 @@ pub struct BackgroundConfig {
     pub hidden_layers: usize,
     /// Trunk width, also the width of the colour feature (256).
     pub width: usize,
-    /// Trunk layers whose input re-concatenates the encoding, NeRF style (`[5]` = NeRF's `skips=[4]`).
+    /// Trunk layers whose input re-concatenates the encoding, NeRF style (`[5]` = NeRF's
+    /// `skips=[4]`).
     pub skips: Vec<usize>,
     /// Width of the view-dependent colour layer (128).
     pub view_width: usize,
@@ -100,7 +101,8 @@ pub struct BackgroundNetwork {
 }
 
 impl BackgroundNetwork {
-    /// Fused kernels (`true`) or generic candle ops for the network's MLPs ([`crate::Mlp::set_fused`]).
+    /// Fused kernels (`true`) or generic candle ops for the network's MLPs
+    /// ([`crate::Mlp::set_fused`]).
     pub fn set_fused(&self, on: bool) {
         self.trunk.set_fused(on);
         self.view.set_fused(on);

@@ -1,7 +1,7 @@
 //! The learned point-light intensity L (grey, one scalar), collocated with the camera.
 //!
-//! IRON initializes it to 8 · median(‖camera centre‖)² (METHOD.md §2), the scale factor being a
-//! config key of the trainer ([`PointLight::initial_intensity`]).
+//! IRON initializes it to 8 · median(‖camera centre‖)² (docs/method.md §2), the scale factor being
+//! a config key of the trainer ([`PointLight::initial_intensity`]).
 
 use candle_core::{DType, Device, Result, Tensor, Var};
 use iron_core::camera::Camera;

@@ -1,6 +1,6 @@
 //! The stage-2 material heads: specular albedo κ and GGX roughness α.
 //!
-//! Paper shape (METHOD.md §2; IRON's `RenderingNetwork`, mode `no_view_dir`): input
+//! Paper shape (docs/method.md §2; IRON's `RenderingNetwork`, mode `no_view_dir`): input
 //! [γ6(x), n, f] (39 + 3 + 256 = 298 dims) → 4 hidden layers of 256 with ReLU → raw output y,
 //! PyTorch default initialization, weight normalization on every layer. Output transforms:
 //! - κ = |0.1 (y + 0.4)| (3 channels), replaced by its channel mean (grey) unless metal mode;
@@ -54,7 +54,7 @@ impl MaterialHeadConfig {
         }
     }
 
-    /// The roughness head of METHOD.md §2: α = |0.1 (y + 0.1)| + 0.01.
+    /// The roughness head of docs/method.md §2: α = |0.1 (y + 0.1)| + 0.01.
     pub fn paper_roughness() -> Self {
         Self::paper(0.1, 0.01)
     }
@@ -164,7 +164,8 @@ pub struct SpecularAlbedoNetwork {
 }
 
 impl SpecularAlbedoNetwork {
-    /// Fused kernels (`true`) or generic candle ops for the network's MLPs ([`crate::Mlp::set_fused`]).
+    /// Fused kernels (`true`) or generic candle ops for the network's MLPs
+    /// ([`crate::Mlp::set_fused`]).
     pub fn set_fused(&self, on: bool) {
         self.head.set_fused(on);
     }
@@ -212,7 +213,8 @@ pub struct RoughnessNetwork {
 }
 
 impl RoughnessNetwork {
-    /// Fused kernels (`true`) or generic candle ops for the network's MLPs ([`crate::Mlp::set_fused`]).
+    /// Fused kernels (`true`) or generic candle ops for the network's MLPs
+    /// ([`crate::Mlp::set_fused`]).
     pub fn set_fused(&self, on: bool) {
         self.head.set_fused(on);
     }

@@ -1,4 +1,4 @@
-//! The learned fields of IRON (METHOD.md §2), one file per role.
+//! The learned fields of IRON (docs/method.md §2), one file per role.
 //!
 //! | field | file | output |
 //! |---|---|---|

@@ -1,6 +1,6 @@
 //! The radiance network of stage 1, reused as the diffuse-albedo network β of stage 2.
 //!
-//! Paper shape (METHOD.md §2; IRON's `RenderingNetwork`, mode `idr`): input
+//! Paper shape (docs/method.md §2; IRON's `RenderingNetwork`, mode `idr`): input
 //! [γ10(x), γ4(n2), n, f] (63 + 27 + 3 + 256 = 349 dims; the concatenation order of IRON's code,
 //! so IRON checkpoints map column for column) → 8 hidden layers of 256 with ReLU; the input is
 //! re-concatenated at layer 4 as [h, input]/√2 (layer 4 takes 256 + 349) → 3 outputs, sigmoid.
@@ -44,7 +44,7 @@ pub struct RadianceConfig {
 }
 
 impl RadianceConfig {
-    /// The reference configuration of METHOD.md §2.
+    /// The reference configuration of docs/method.md §2.
     pub fn paper() -> Self {
         Self {
             pos_freqs: 10,
@@ -95,7 +95,8 @@ pub struct RadianceNetwork {
 }
 
 impl RadianceNetwork {
-    /// Fused kernels (`true`) or generic candle ops for the network's MLPs ([`crate::Mlp::set_fused`]).
+    /// Fused kernels (`true`) or generic candle ops for the network's MLPs
+    /// ([`crate::Mlp::set_fused`]).
     pub fn set_fused(&self, on: bool) {
         self.mlp.set_fused(on);
     }

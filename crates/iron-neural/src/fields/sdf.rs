@@ -1,6 +1,6 @@
 //! The SDF network S(x) with its geometry feature f(x) and the exact spatial gradient ∇ₓS.
 //!
-//! Paper shape (METHOD.md §2, IDR/NeuS `SDFNetwork`): γ6(x) (39 dims) → 8 hidden layers of 256
+//! Paper shape (docs/method.md §2, IDR/NeuS `SDFNetwork`): γ6(x) (39 dims) → 8 hidden layers of 256
 //! with Softplus β = 100 → 1 + 256 outputs (SDF, feature); the encoding is re-concatenated at the
 //! input of layer 4 as [h, γ(x)]/√2, layer 3 outputting 256 − 39. Weight normalization on every
 //! layer; geometric initialization makes S start as ‖x‖ − 0.5.
@@ -43,7 +43,7 @@ pub struct SdfConfig {
 }
 
 impl SdfConfig {
-    /// The reference configuration of METHOD.md §2.
+    /// The reference configuration of docs/method.md §2.
     pub fn paper() -> Self {
         Self {
             n_freqs: 6,
@@ -94,7 +94,8 @@ pub struct SdfNetwork {
 }
 
 impl SdfNetwork {
-    /// Fused kernels (`true`) or generic candle ops for the network's MLPs ([`crate::Mlp::set_fused`]).
+    /// Fused kernels (`true`) or generic candle ops for the network's MLPs
+    /// ([`crate::Mlp::set_fused`]).
     pub fn set_fused(&self, on: bool) {
         self.mlp.set_fused(on);
     }

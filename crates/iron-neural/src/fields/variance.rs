@@ -1,5 +1,5 @@
 //! The learned NeuS variance: inv_s = exp(scale · v), v initialized to 0.3, scale 10
-//! (METHOD.md §2), i.e. inv_s starts at e³ ≈ 20.1.
+//! (docs/method.md §2), i.e. inv_s starts at e³ ≈ 20.1.
 
 use candle_core::{DType, Device, Result, Tensor, Var};
 use serde::{Deserialize, Serialize};

@@ -1,4 +1,4 @@
-//! Edge-aware sampling of IRON's stage 2 (METHOD.md §4, steps 1–4): what makes silhouettes
+//! Edge-aware sampling of IRON's stage 2 (docs/method.md §4, steps 1–4): what makes silhouettes
 //! sharp without masks, by giving the silhouette position a gradient.
 //!
 //! On a patch (a [`PixelWindow`] of one camera) whose pixel rays were intersected with
@@ -44,7 +44,7 @@ use crate::renderers::surface::{
     SurfaceField, SurfaceHits, check_points, eval_sdf_gradient, points_tensor, with_frozen,
 };
 
-/// Settings of edge-aware sampling; [`EdgeConfig::paper`] is METHOD.md §4. Missing keys in a
+/// Settings of edge-aware sampling; [`EdgeConfig::paper`] is docs/method.md §4. Missing keys in a
 /// serialized config take the paper values.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]

@@ -1,4 +1,4 @@
-//! Renderers: the NeuS volume renderer of stage 1 (METHOD.md §3).
+//! Renderers: the NeuS volume renderer of stage 1 (docs/method.md §3).
 
 pub mod edges;
 pub mod neus;

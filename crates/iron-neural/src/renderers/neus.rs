@@ -1,4 +1,4 @@
-//! The NeuS volume renderer of IRON's stage 1 (METHOD.md §3).
+//! The NeuS volume renderer of IRON's stage 1 (docs/method.md §3).
 //!
 //! Per ray (origin `o`, unit direction `d`):
 //! 1. **Bounds** `[near, far] = [m - 1, m + 1]`, `m = -o·d` ([`samplers::sphere_near_far`]).
@@ -89,8 +89,8 @@ pub trait NeusFields {
     fn inv_s(&self) -> Result<Tensor>;
 }
 
-/// Settings of the NeuS renderer (METHOD.md §3). [`NeusConfig::paper`] is IRON's configuration;
-/// missing keys in a serialized config take the paper values.
+/// Settings of the NeuS renderer (docs/method.md §3). [`NeusConfig::paper`] is IRON's
+/// configuration; missing keys in a serialized config take the paper values.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct NeusConfig {
@@ -272,7 +272,7 @@ pub struct NeusOutput {
     pub gradients: Tensor,
     /// 1 where an inside sample's midpoint has `‖p‖ < 1.2`, else 0 `[R, N_in]` (constant).
     pub eikonal_mask: Tensor,
-    /// The eikonal term of METHOD.md §3, a scalar: mean of `(‖∇S‖ - 1)²` over the samples of
+    /// The eikonal term of docs/method.md §3, a scalar: mean of `(‖∇S‖ - 1)²` over the samples of
     /// `eikonal_mask` (0 when there are none).
     pub eikonal: Tensor,
     /// The clamped `inv_s` used for the opacity `[1, 1]` (NeuS clamps to [1e-6, 1e6]).

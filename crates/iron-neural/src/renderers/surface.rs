@@ -1,4 +1,4 @@
-//! Ray–surface intersection of IRON's stage 2 (METHOD.md §4, "Intersection" and
+//! Ray–surface intersection of IRON's stage 2 (docs/method.md §4, "Intersection" and
 //! "Differentiable intersection").
 //!
 //! 1. [`intersect`] finds the first zero crossing of the SDF along each ray **without
@@ -20,11 +20,12 @@
 //!    amount the surface crossing moves (implicit function theorem on `S(o + t d; θ) = 0`:
 //!    `dt/dθ = −(∂S/∂θ)/(d·∇S) = (∂S/∂θ)/(−d·∇S)`).
 //!
-//!    **Sign**: METHOD.md §4 writes `x0 − d · (…)/max(−d·∇S, 1e-4)`. With the positive
-//!    denominator `−d·∇S` that moves the point the wrong way (a sphere whose radius grows would
-//!    push its hit away from the camera); it is the form `x0 − d (…)/(d·∇S)` with the signed
-//!    denominator rewritten without flipping the sign. This module uses the correct sign, which
-//!    the finite-difference tests of `tests/stage2_intersection.rs` check.
+//!    **Sign**: the form `x0 − d · (…)/max(−d·∇S, 1e-4)` seen in write-ups of the method moves
+//!    the point the wrong way with the positive denominator `−d·∇S` (a sphere whose radius
+//!    grows would push its hit away from the camera); it is `x0 − d (…)/(d·∇S)` with the signed
+//!    denominator rewritten without flipping the sign. This module uses the correct sign
+//!    (docs/method.md §4), which the finite-difference tests of `tests/stage2_intersection.rs`
+//!    check.
 //!
 //! Everything is written against [`SurfaceField`], implemented for [`SdfNetwork`] and for the
 //! analytic [`SphereField`] (a sphere whose radius may be a trainable [`Var`], used by tests).
@@ -39,8 +40,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::fields::sdf::SdfNetwork;
 
-/// Smallest value of the denominator `−d·∇S` of the differentiable intersection (METHOD.md §4):
-/// keeps grazing hits from producing huge derivatives.
+/// Smallest value of the denominator `−d·∇S` of the differentiable intersection (docs/method.md
+/// §4): keeps grazing hits from producing huge derivatives.
 pub const MIN_RAY_COS: f64 = 1e-4;
 
 /// An SDF the surface renderer can intersect and differentiate.
@@ -171,7 +172,7 @@ pub(crate) fn check_points(what: &str, x: &Tensor) -> Result<usize> {
     }
 }
 
-/// Settings of the intersection; [`IntersectConfig::paper`] is METHOD.md §4. Missing keys in a
+/// Settings of the intersection; [`IntersectConfig::paper`] is docs/method.md §4. Missing keys in a
 /// serialized config take the paper values.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -618,7 +619,7 @@ fn first_sign_changes(
 }
 
 /// The differentiable intersection `x_θ = x0 + d · (S_θ(x0) − sg[S_θ(x0)]) / max(−d·∇S, 1e-4)`
-/// (see the module docs for the sign, which differs from METHOD.md's typo).
+/// (see the module docs for the sign).
 ///
 /// `x0` `[N, 3]` are hits found by [`intersect`] (treated as constants), `dirs` `[N, 3]` the unit
 /// ray directions. The value of the result is `x0`; its derivative with respect to the field's

@@ -1,4 +1,4 @@
-//! The stage-1 configuration: every knob of METHOD.md §2-§3 plus the trainer's own (intervals,
+//! The stage-1 configuration: every knob of docs/method.md §2-§3 plus the trainer's own (intervals,
 //! resolutions, chunk sizes), with the `paper` and `cpu` presets as embedded TOML files.
 
 use std::path::Path;
@@ -12,7 +12,7 @@ use crate::renderers::neus::NeusConfig;
 use crate::schedule::LrSchedule;
 use crate::{BackgroundConfig, RadianceConfig, SdfConfig, VarianceConfig};
 
-/// The `paper` preset: every value of METHOD.md (IRON's stage 1).
+/// The `paper` preset: every value of docs/method.md (IRON's stage 1).
 pub const PAPER_PRESET: &str = include_str!("../../presets/stage1_paper.toml");
 /// The `cpu` preset: sized for a 2-core machine (the file says what was reduced and why).
 pub const CPU_PRESET: &str = include_str!("../../presets/stage1_cpu.toml");

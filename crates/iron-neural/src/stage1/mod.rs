@@ -1,4 +1,4 @@
-//! Stage 1 of IRON (METHOD.md §3): NeuS volume rendering of the SDF, radiance and background
+//! Stage 1 of IRON (docs/method.md §3): NeuS volume rendering of the SDF, radiance and background
 //! fields, trained on random pixels with an L1 colour loss and the eikonal term.
 //!
 //! - [`config`]: [`Stage1Config`], every knob, with the embedded `paper` and `cpu` presets;
@@ -8,7 +8,7 @@
 //!   from its checkpoints), validation renders and mesh extraction, and [`prepare_run`] for the
 //!   run folder.
 //!
-//! Run folder (ARCHITECTURE.md): `RUN/config.toml` (the resolved config), `RUN/metrics.jsonl`,
+//! Run folder (docs/architecture.md): `RUN/config.toml` (the resolved config), `RUN/metrics.jsonl`,
 //! `RUN/stage1/ckpt_<iter>.safetensors` (weights, Adam state, sampler state),
 //! `RUN/stage1/val/<iter>_{color,normal,depth}.png` and `<iter>_mesh.ply`,
 //! `RUN/stage1/mesh.ply`, copied to `RUN/mesh.ply`.

@@ -83,8 +83,8 @@ impl NeusFields for Stage1Model {
         Ok(self.sdf.forward_with_gradient(x)?)
     }
 
-    /// METHOD.md §2: the network sees the unnormalized gradient as its normal input and the unit
-    /// ray direction as n2.
+    /// docs/method.md §2: the network sees the unnormalized gradient as its normal input and the
+    /// unit ray direction as n2.
     fn radiance(
         &self,
         x: &Tensor,

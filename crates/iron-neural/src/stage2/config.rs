@@ -1,4 +1,4 @@
-//! The stage-2 configuration: every knob of METHOD.md §2 (material heads, light) and §4
+//! The stage-2 configuration: every knob of docs/method.md §2 (material heads, light) and §4
 //! (intersection, edge sampling, losses, optimizer) plus the trainer's own (intervals,
 //! resolutions, chunk sizes), with the `paper` and `cpu` presets as embedded TOML files.
 //!
@@ -18,7 +18,7 @@ use crate::renderers::edges::EdgeConfig;
 use crate::renderers::surface::IntersectConfig;
 use crate::{MaterialHeadConfig, SpecularAlbedoConfig};
 
-/// The `paper` preset: every value of METHOD.md (IRON's stage 2).
+/// The `paper` preset: every value of docs/method.md (IRON's stage 2).
 pub const PAPER_PRESET: &str = include_str!("../../presets/stage2_paper.toml");
 /// The `cpu` preset: sized for a 2-core machine (the file says what was reduced and why).
 pub const CPU_PRESET: &str = include_str!("../../presets/stage2_cpu.toml");
@@ -60,7 +60,7 @@ pub struct LightConfig {
     pub init_scale: f64,
 }
 
-/// Optimization settings of stage 2 (constant learning rates, METHOD.md §4).
+/// Optimization settings of stage 2 (constant learning rates, docs/method.md §4).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Stage2TrainConfig {

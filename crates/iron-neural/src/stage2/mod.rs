@@ -1,5 +1,5 @@
-//! Stage 2 of IRON (METHOD.md §4): edge-aware physically based surface rendering of the SDF with
-//! spatially varying materials and a learned collocated light, trained on random patches.
+//! Stage 2 of IRON (docs/method.md §4): edge-aware physically based surface rendering of the SDF
+//! with spatially varying materials and a learned collocated light, trained on random patches.
 //!
 //! - [`config`]: [`Stage2Config`], every knob, with the embedded `paper` and `cpu` presets;
 //! - [`model`]: [`Stage2Model`], the SDF and diffuse albedo (initialized from stage 1), the

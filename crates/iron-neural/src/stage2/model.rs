@@ -20,9 +20,9 @@ pub const DIFFUSE_PREFIX: &str = "diffuse";
 /// Parameter-name prefix of stage 1's radiance network, which initializes β.
 pub const STAGE1_RADIANCE_PREFIX: &str = "radiance";
 
-/// Stage 2's model (METHOD.md §2, §4): the SDF S (from stage 1), the diffuse albedo β (stage 1's
-/// radiance network, queried with n2 = −n̂), the specular albedo κ, the roughness α and the light
-/// intensity L. Parameter names: `sdf.…`, `diffuse.…`, `specular.…`, `roughness.…`,
+/// Stage 2's model (docs/method.md §2, §4): the SDF S (from stage 1), the diffuse albedo β (stage
+/// 1's radiance network, queried with n2 = −n̂), the specular albedo κ, the roughness α and the
+/// light intensity L. Parameter names: `sdf.…`, `diffuse.…`, `specular.…`, `roughness.…`,
 /// `light.intensity`.
 pub struct Stage2Model {
     /// S with its feature f and exact ∇ₓS.
@@ -164,8 +164,8 @@ impl Stage2Model {
 
     /// The materials at surface points `x` `[N, 3]` (differentiable, e.g. from
     /// [`crate::renderers::surface::differentiable_surface_points`]), without shading: returns
-    /// `(n̂, ∇ₓS, β, κ, α)`. β sees the unnormalized gradient as its normal and n2 = −n̂ (METHOD.md
-    /// §2); κ and α see n̂ (IRON's choice).
+    /// `(n̂, ∇ₓS, β, κ, α)`. β sees the unnormalized gradient as its normal and n2 = −n̂
+    /// (docs/method.md §2); κ and α see n̂ (IRON's choice).
     pub fn materials(&self, x: &Tensor) -> Result<[Tensor; 5]> {
         let (_s, feature, grad) = self.sdf.forward_with_gradient(x)?;
         let len = grad.sqr()?.sum_keepdim(1)?.sqrt()?.maximum(1e-12)?;
@@ -178,7 +178,7 @@ impl Stage2Model {
 
     /// Collocated shading (the flash at the camera centre) of surface points `x` `[N, 3]` seen
     /// along unit ray directions `dirs` `[N, 3]` from `origins` `[N, 3]`: with v = −d,
-    /// c = n̂·v, E = L / ‖x − o‖² (METHOD.md §4, [`TensorRoughPlastic::shade_collocated`]).
+    /// c = n̂·v, E = L / ‖x − o‖² (docs/method.md §4, [`TensorRoughPlastic::shade_collocated`]).
     pub fn shade_collocated(
         &self,
         brdf: &TensorRoughPlastic,

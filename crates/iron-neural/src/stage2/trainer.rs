@@ -279,7 +279,7 @@ impl Stage2Trainer {
         &self.val_view
     }
 
-    /// One training iteration (METHOD.md §4): the next random patch; intersection of its pixel
+    /// One training iteration (docs/method.md §4): the next random patch; intersection of its pixel
     /// rays (no gradient); edge-aware sampling; differentiable surface points of every hit of
     /// the centre, inside and outside rays; collocated shading; edge pixels blended; gamma
     /// 1/2.2; pyramid L2 + SSIM (hit/edge pixels) + eikonal (uniform + surface points) +

@@ -1,4 +1,4 @@
-//! `iron bench`: timings of the training loops (never measured by tests, ARCHITECTURE.md), and
+//! `iron bench`: timings of the training loops (never measured by tests, docs/architecture.md), and
 //! the UV unwrapper against xatlas (`bench_unwrap.rs`).
 
 use std::collections::BTreeMap;
