@@ -35,15 +35,19 @@ pub mod stage1;
 pub mod stage2;
 
 pub use encodings::PositionalEncoding;
-pub use fields::background::{BackgroundConfig, BackgroundNetwork};
+pub use fields::background::{
+    BackgroundConfig, BackgroundNetwork, BackgroundOutput, BackgroundParams,
+};
 pub use fields::light::PointLight;
 pub use fields::materials::{
     MaterialHeadConfig, RoughnessNetwork, SpecularAlbedoConfig, SpecularAlbedoNetwork,
 };
-pub use fields::radiance::{RadianceConfig, RadianceNetwork};
+pub use fields::radiance::{RadianceConfig, RadianceNetwork, SdfShading};
 pub use fields::sdf::{SdfConfig, SdfNetwork};
 pub use fields::variance::{VarianceConfig, VarianceNetwork};
+pub use fields::{BoundSdf, Field, Sdf, SdfField, SdfOutput, SdfRequest};
 pub use mlp::{
-    Activation, Linear, Mlp, MlpConfig, MlpInit, MlpTape, NnConfig, OutputCotangent, SkipStyle,
+    Activation, Linear, Mlp, MlpBackend, MlpConfig, MlpInit, MlpOutput, MlpParams, MlpRequest,
+    MlpTape, NnConfig, OutputCotangent, SkipStyle,
 };
 pub use params::{NamedVar, ParamCount, ParamKind, Parameters};

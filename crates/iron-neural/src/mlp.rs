@@ -6,10 +6,12 @@
 //! *input of `lin_s`* is the concatenation of the previous layer's activations with the MLP input
 //! ([`SkipStyle`] says in which order, with which scaling and which widths).
 //!
-//! This type is the one interface to MLP evaluation in the crate: [`Mlp::forward`],
-//! [`Mlp::forward_with_tape`] and [`Mlp::input_vjp`]. A fused kernel (one custom op running the
-//! whole network block by block from a flat parameter buffer) can replace their bodies later
-//! without touching the fields.
+//! This type is the one interface to MLP evaluation in the crate, after tiny-cuda-nn's: the
+//! backend (the fused CPU kernels of [`crate::fused`], or generic candle ops) is chosen when the
+//! network is built; the parameter values of a step are built once ([`Mlp::params`], a
+//! differentiable [`MlpParams`], or its detached snapshot for queries without gradient) and
+//! passed explicitly to [`Mlp::eval`], which computes what an [`MlpRequest`] names. Nothing is
+//! cached inside the network between calls.
 //!
 //! # The reverse sweep
 //! [`Mlp::input_vjp`] computes ∂(c·y)/∂x for an output cotangent c from quantities kept by the
@@ -19,8 +21,7 @@
 //! exact gradient with respect to the parameters (weight-norm `v`, `g` and biases), which is how
 //! the eikonal loss and every normal-dependent loss are trained without double backward.
 
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 
 use candle_core::{DType, Device, Result, Tensor, Var};
 use serde::{Deserialize, Serialize};
@@ -295,16 +296,6 @@ impl Linear {
     pub fn bias(&self) -> &Tensor {
         self.bias.as_tensor()
     }
-
-    /// x Wᵀ + b for `x` `[N, in]` and an effective weight `w` from [`Self::effective_weight`].
-    pub fn forward_with_weight(&self, x: &Tensor, w: &Tensor) -> Result<Tensor> {
-        x.matmul(&w.t()?)?.broadcast_add(self.bias.as_tensor())
-    }
-
-    /// x Wᵀ + b for `x` `[N, in]`.
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.forward_with_weight(x, &self.effective_weight()?)
-    }
 }
 
 impl Parameters for Linear {
@@ -349,50 +340,120 @@ pub enum OutputCotangent {
     Tensor(Tensor),
 }
 
-/// A frozen snapshot of an [`Mlp`]'s parameters ([`Mlp::with_frozen_params`]).
+/// How an [`Mlp`] is evaluated, chosen once when it is built (config key `nn.fused`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MlpBackend {
+    /// The fused CPU kernels of [`crate::fused`] (CPU f32/f64 tensors; other tensors fall back
+    /// to the candle ops, which give the same values).
+    Fused,
+    /// Generic candle ops, one per layer (for debugging and for candle's own double backward).
+    Candle,
+}
+
+impl MlpBackend {
+    /// The backend of a stage's `[nn]` section.
+    pub fn of(nn: &NnConfig) -> Self {
+        if nn.fused { Self::Fused } else { Self::Candle }
+    }
+}
+
+/// The values of an [`Mlp`]'s parameters for one step: the flat buffer `W_0, b_0, W_1, b_1, …`
+/// of effective (weight-normalized) weights and biases, built once by [`Mlp::params`] and passed
+/// to every evaluation of the step.
+///
+/// Parameters from [`Mlp::params`] are differentiable: evaluations with them build candle's
+/// graph and keep what their backward needs. [`MlpParams::detached`] is a snapshot without
+/// gradient (plus, on the fused backend, the weights transposed once, the layout of the forward's
+/// fastest product): evaluations with it build no graph and keep nothing, and may compute only
+/// the first outputs ([`MlpRequest::outputs`]). They are how sampling, ray marching and meshing
+/// query a network.
 #[derive(Clone)]
-struct Frozen {
-    /// The detached flat parameters.
-    p: Tensor,
-    /// Their transposed weights, on the fused path.
+pub struct MlpParams {
+    flat: Tensor,
     transposed: Option<TransposedWeights>,
 }
 
-/// Ends a parameter snapshot of an [`Mlp`] when dropped ([`Mlp::freeze_params`],
-/// [`Mlp::share_params`]); a nested guard ends nothing.
-pub struct ParamsGuard<'a>(Option<Box<dyn FnOnce() + 'a>>);
+impl MlpParams {
+    /// The flat buffer (differentiable unless detached).
+    pub fn flat(&self) -> &Tensor {
+        &self.flat
+    }
 
-impl Drop for ParamsGuard<'_> {
-    fn drop(&mut self) {
-        if let Some(end) = self.0.take() {
-            end();
+    /// Whether evaluations with these parameters carry gradients (not [`Self::detached`]).
+    pub fn is_tracked(&self) -> bool {
+        self.flat.track_op()
+    }
+
+    /// A snapshot of these values without gradient, for queries that need none.
+    pub fn detached(&self, mlp: &Mlp) -> Result<Self> {
+        let flat = self.flat.detach();
+        let transposed = if mlp.fused_for(&flat) {
+            Some(TransposedWeights::new(&mlp.plan, &flat)?)
+        } else {
+            None
+        };
+        Ok(Self { flat, transposed })
+    }
+}
+
+/// What an evaluation of an [`Mlp`] computes ([`Mlp::eval`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MlpRequest {
+    /// The first `outputs` outputs of y (at most `d_out`). With detached parameters only those
+    /// are computed (the SDF alone is 1 of the paper's 257 outputs); with differentiable ones
+    /// every output is computed and the first `outputs` returned.
+    pub outputs: usize,
+    /// Also ∂y_i/∂x `[N, d_in]` for this output column `i` (`i < outputs`), by the reverse sweep
+    /// (module docs), differentiable with respect to the parameters.
+    pub input_grad: Option<usize>,
+}
+
+impl MlpRequest {
+    /// Every output of y, no input gradient.
+    pub fn all(mlp: &Mlp) -> Self {
+        Self {
+            outputs: mlp.cfg.d_out,
+            input_grad: None,
+        }
+    }
+
+    /// Every output of y and ∂y_i/∂x.
+    pub fn with_input_grad(mlp: &Mlp, i: usize) -> Self {
+        Self {
+            outputs: mlp.cfg.d_out,
+            input_grad: Some(i),
         }
     }
 }
 
+/// What [`Mlp::eval`] returns.
+#[derive(Debug, Clone)]
+pub struct MlpOutput {
+    /// The requested outputs of y, `[N, outputs]`.
+    pub y: Tensor,
+    /// ∂y_i/∂x `[N, d_in]`, when requested.
+    pub input_grad: Option<Tensor>,
+}
+
 /// A multilayer perceptron (module docs): the single interface through which fields evaluate
-/// their networks.
+/// their networks. Its parameters live in [`candle_core::Var`]s; an evaluation reads their values
+/// from an [`MlpParams`] passed in explicitly, and the backend is fixed at construction.
 pub struct Mlp {
     cfg: MlpConfig,
     layers: Vec<Linear>,
     /// Layout for the fused kernels ([`crate::fused`]).
     plan: Arc<FusedPlan>,
-    /// Evaluate through the fused kernels (CPU tensors only); otherwise with generic candle ops.
-    fused: AtomicBool,
-    /// The detached flat parameters (and their transposed weights, on the fused path) while
-    /// [`Self::with_frozen_params`] runs.
-    frozen: Mutex<Option<Frozen>>,
-    /// The differentiable flat parameters while a [`Self::share_params`] guard lives.
-    shared: Mutex<Option<Tensor>>,
+    backend: MlpBackend,
 }
 
 impl Mlp {
     /// Builds the MLP `name` (`name.lin0`, …) of shape `cfg` with initial values from `init`,
-    /// drawn from the seeded per-parameter streams of [`HostRng`].
+    /// drawn from the seeded per-parameter streams of [`HostRng`], evaluated by `backend`.
     pub fn new(
         name: &str,
         cfg: &MlpConfig,
         init: MlpInit,
+        backend: MlpBackend,
         seed: u64,
         dtype: DType,
         device: &Device,
@@ -457,26 +518,27 @@ impl Mlp {
             cfg: cfg.clone(),
             layers,
             plan: Arc::new(FusedPlan::new(cfg)),
-            fused: AtomicBool::new(true),
-            frozen: Mutex::new(None),
-            shared: Mutex::new(None),
+            backend,
         })
     }
 
-    /// Chooses the fused kernels (`true`, the default) or the generic candle ops (`false`) for
-    /// [`Self::forward`] and [`Self::forward_with_input_grad`]. Both give the same results (to
-    /// rounding); [`Self::forward_with_tape`] and [`Self::input_vjp`] always use candle ops.
-    pub fn set_fused(&self, on: bool) {
-        self.fused.store(on, Ordering::Relaxed);
+    /// The backend chosen at construction.
+    pub fn backend(&self) -> MlpBackend {
+        self.backend
     }
 
-    /// Whether the fused kernels are chosen ([`Self::set_fused`]).
-    pub fn is_fused(&self) -> bool {
-        self.fused.load(Ordering::Relaxed)
+    /// The dtype and device of the parameters (and of the inputs the network takes).
+    pub fn dtype_device(&self) -> (DType, Device) {
+        let w = self.layers[0].weight.as_tensor();
+        (w.dtype(), w.device().clone())
     }
 
-    fn use_fused(&self, x: &Tensor) -> bool {
-        self.is_fused() && x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64)
+    /// Whether evaluations with tensors like `t` run on the fused kernels: the fused backend on
+    /// CPU f32/f64 tensors.
+    fn fused_for(&self, t: &Tensor) -> bool {
+        self.backend == MlpBackend::Fused
+            && t.device().is_cpu()
+            && matches!(t.dtype(), DType::F32 | DType::F64)
     }
 
     /// The flat parameter buffer of the fused kernels: `W_0, b_0, W_1, b_1, …` with the
@@ -490,136 +552,131 @@ impl Mlp {
         Tensor::cat(&parts, 0)
     }
 
-    /// The fused op's `[y | ∂y_i/∂x]` (with `k` columns of y) as (y, ∂y_i/∂x).
-    fn split_input_grad(&self, out: &Tensor, k: usize) -> Result<(Tensor, Tensor)> {
-        Ok((out.narrow(1, 0, k)?, out.narrow(1, k, self.cfg.d_in)?))
+    /// The parameters' current values for one step, differentiable ([`MlpParams`]): the weight
+    /// normalization is built (and later differentiated) once however often the step evaluates
+    /// the network.
+    pub fn params(&self) -> Result<MlpParams> {
+        Ok(MlpParams {
+            flat: self.flat_params()?,
+            transposed: None,
+        })
     }
 
-    fn fused_apply(&self, x: &Tensor, mode: FusedMode) -> Result<Tensor> {
-        self.fused_apply_with(x, mode, false, self.cfg.d_out)
+    /// The parameters' current values without gradient: `self.params()?.detached(self)`.
+    pub fn params_detached(&self) -> Result<MlpParams> {
+        self.params()?.detached(self)
     }
 
-    /// Runs `f` with the parameters frozen: the no-gradient evaluations inside it
-    /// ([`Self::forward_no_grad`], [`Self::forward_with_input_grad_no_grad`]) share one detached
-    /// flat parameter buffer instead of building it per call (3.5 ms for the paper's SDF,
-    /// against ~1 ms of kernel time for a sphere-tracing step of a thousand rays). The
-    /// parameters must not change while `f` runs. Nested calls keep the outer snapshot. On the
-    /// fused path the snapshot also holds the weights transposed once
-    /// ([`crate::fused::transposed_weights`]), the layout of the forward's fastest product.
-    pub fn with_frozen_params<R>(&self, f: impl FnOnce() -> R) -> Result<R> {
-        let _frozen = self.freeze_params()?;
-        Ok(f())
-    }
-
-    /// [`Self::with_frozen_params`] as a guard: the snapshot holds until the guard is dropped.
-    /// Taken from the shared parameters when a [`Self::share_params`] guard lives.
-    pub fn freeze_params(&self) -> Result<ParamsGuard<'_>> {
-        let mut slot = self.frozen.lock().unwrap_or_else(|e| e.into_inner());
-        if slot.is_some() {
-            return Ok(ParamsGuard(None));
+    /// Evaluates the network at `x` `[N, d_in]` with the parameter values `params`, computing what
+    /// `request` asks for (see [`MlpParams`] for what detached parameters change).
+    pub fn eval(&self, params: &MlpParams, x: &Tensor, request: MlpRequest) -> Result<MlpOutput> {
+        let k = request.outputs;
+        self.check_input(x)?;
+        if params.flat.elem_count() != self.plan.param_len() {
+            candle_core::bail!(
+                "MLP parameters of {} values for a network of {}",
+                params.flat.elem_count(),
+                self.plan.param_len()
+            );
         }
-        let p = self.params_with_grad()?.detach();
-        let transposed = if self.use_fused(&p) {
-            Some(TransposedWeights::new(&self.plan, &p)?)
-        } else {
-            None
+        if k == 0 || k > self.cfg.d_out || request.input_grad.is_some_and(|i| i >= k) {
+            candle_core::bail!(
+                "MLP head of {k} of {} outputs (differentiated output {:?})",
+                self.cfg.d_out,
+                request.input_grad
+            );
+        }
+        let no_grad = !params.is_tracked();
+        if self.fused_for(x) {
+            let outputs = if no_grad { k } else { self.cfg.d_out };
+            let mode = match request.input_grad {
+                Some(i) => FusedMode::WithInputGrad(i),
+                None => FusedMode::Forward,
+            };
+            let out = self.fused_apply(params, x, mode, outputs)?;
+            let y = out.narrow(1, 0, k)?;
+            let input_grad = match request.input_grad {
+                Some(_) => Some(out.narrow(1, outputs, self.cfg.d_in)?),
+                None => None,
+            };
+            return Ok(MlpOutput { y, input_grad });
+        }
+        let x = if no_grad { x.detach() } else { x.clone() };
+        let weights = self.layer_weights(&params.flat)?;
+        let (y, input_grad) = match request.input_grad {
+            Some(i) => {
+                let (y, tape) = self.run(&x, &weights, true)?;
+                let tape =
+                    tape.ok_or_else(|| candle_core::Error::Msg("MLP tape missing".into()))?;
+                (y, Some(self.input_vjp(&tape, OutputCotangent::Unit(i))?))
+            }
+            None => (self.run(&x, &weights, false)?.0, None),
         };
-        *slot = Some(Frozen { p, transposed });
-        Ok(ParamsGuard(Some(Box::new(|| {
-            *self.frozen.lock().unwrap_or_else(|e| e.into_inner()) = None;
-        }))))
+        let y = if k < self.cfg.d_out {
+            y.narrow(1, 0, k)?
+        } else {
+            y
+        };
+        Ok(MlpOutput { y, input_grad })
     }
 
-    /// While the guard lives, every fused evaluation with gradient shares one differentiable
-    /// flat parameter tensor instead of building its own: a training step that evaluates a
-    /// network several times (stage 2's SDF: at the hits, at the moving surface points, at the
-    /// eikonal points, plus the no-gradient snapshots) builds and differentiates the weight
-    /// normalization once (~3.5 ms forward for the paper's SDF, on one thread). The parameters
-    /// must not change while it lives; nested guards keep the outer tensor.
-    pub fn share_params(&self) -> Result<ParamsGuard<'_>> {
-        let mut slot = self.shared.lock().unwrap_or_else(|e| e.into_inner());
-        if slot.is_some() {
-            return Ok(ParamsGuard(None));
-        }
-        *slot = Some(self.flat_params()?);
-        Ok(ParamsGuard(Some(Box::new(|| {
-            *self.shared.lock().unwrap_or_else(|e| e.into_inner()) = None;
-        }))))
-    }
-
-    /// The flat parameters for an evaluation with gradient: the shared ones when there are.
-    fn params_with_grad(&self) -> Result<Tensor> {
-        let shared = self
-            .shared
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .clone();
-        match shared {
-            Some(p) => Ok(p),
-            None => self.flat_params(),
-        }
-    }
-
-    /// The fused op on `x`, computing the first `outputs` outputs ([`FusedPlan::with_outputs`]);
-    /// with `no_grad` on detached parameters (the frozen snapshot when there is one), so that
-    /// nothing is tracked and the forward keeps no tape (its per-thread buffers stay in cache).
-    fn fused_apply_with(
+    /// The fused op on `x` with `params`, computing the first `outputs` outputs
+    /// ([`FusedPlan::with_outputs`]). With detached parameters nothing is tracked and the forward
+    /// keeps no tape (its per-thread buffers stay in cache).
+    fn fused_apply(
         &self,
+        params: &MlpParams,
         x: &Tensor,
         mode: FusedMode,
-        no_grad: bool,
         outputs: usize,
     ) -> Result<Tensor> {
-        self.check_input(x)?;
         let plan = if outputs == self.cfg.d_out {
             self.plan.clone()
         } else {
             Arc::new(self.plan.with_outputs(outputs)?)
         };
-        let frozen = if no_grad {
-            self.frozen
-                .lock()
-                .unwrap_or_else(|e| e.into_inner())
-                .clone()
+        let x = if params.is_tracked() {
+            x.clone()
         } else {
-            None
+            x.detach()
         };
-        let (p, transposed) = match frozen {
-            Some(f) => (f.p, f.transposed),
-            None if no_grad => (self.params_with_grad()?.detach(), None),
-            None => (self.params_with_grad()?, None),
-        };
-        let x = if no_grad { x.detach() } else { x.clone() };
+        let p = &params.flat;
         // Keep the activations for the backward only where there will be one.
         let keep_tape = p.track_op() || x.track_op();
         let mut op = FusedMlpOp::new(plan, mode, keep_tape)?;
         if !x.track_op() {
             op = op.without_input_gradient();
         }
-        if let Some(t) = transposed {
-            op = op.with_transposed_weights(t);
+        if let Some(t) = &params.transposed {
+            op = op.with_transposed_weights(t.clone());
         }
-        x.contiguous()?.apply_op2(&p, op)
+        x.contiguous()?.apply_op2(p, op)
     }
 
-    /// This MLP chained into `second` in one fused op ([`crate::fused::chain`]): the output
-    /// `[y₁[emit] | ∇ | y₂]` for constants `consts` `[N, C]` laid out by `layout`,
-    /// differentiable with respect to both networks' parameters (not to `consts`). `None` when
-    /// either network is on the unfused path (or the tensors are not f32/f64 on the CPU): the
-    /// caller then evaluates the two networks one after the other.
+    /// This MLP (parameters `p1`) chained into `second` (parameters `p2`) in one fused op
+    /// ([`crate::fused::chain`]): the output `[y₁[emit] | ∇ | y₂]` for constants `consts`
+    /// `[N, C]` laid out by `layout`, differentiable with respect to both networks' parameters
+    /// (not to `consts`). `None` when either network is not on the fused kernels for these
+    /// tensors: the caller then evaluates the two networks one after the other.
     pub fn chain_into(
         &self,
+        p1: &MlpParams,
         second: &Mlp,
+        p2: &MlpParams,
         consts: &Tensor,
         layout: ChainLayout,
     ) -> Result<Option<Tensor>> {
-        if !(self.use_fused(consts) && second.use_fused(consts)) {
+        if !(self.fused_for(consts) && second.fused_for(consts)) {
             return Ok(None);
         }
-        let (p1, p2) = (self.params_with_grad()?, second.params_with_grad()?);
-        let keep_tape = p1.track_op() || p2.track_op();
+        let keep_tape = p1.flat.track_op() || p2.flat.track_op();
         let op = FusedChainOp::new(self.plan.clone(), second.plan.clone(), layout, keep_tape)?;
-        Ok(Some(consts.detach().contiguous()?.apply_op3(&p1, &p2, op)?))
+        Ok(Some(
+            consts
+                .detach()
+                .contiguous()?
+                .apply_op3(&p1.flat, &p2.flat, op)?,
+        ))
     }
 
     /// The shape this MLP was built with.
@@ -639,13 +696,33 @@ impl Mlp {
         }
     }
 
-    fn run(&self, x: &Tensor, keep_tape: bool) -> Result<(Tensor, Option<MlpTape>)> {
+    /// `(W_l, b_l)` of every layer, sliced out of a flat buffer of [`Self::flat_params`]'s layout.
+    fn layer_weights(&self, flat: &Tensor) -> Result<Vec<(Tensor, Tensor)>> {
+        let mut out = Vec::with_capacity(self.layers.len());
+        let mut off = 0;
+        for layer in &self.layers {
+            let (i, o) = (layer.in_dim(), layer.out_dim());
+            let w = flat.narrow(0, off, o * i)?.reshape((o, i))?;
+            off += o * i;
+            let b = flat.narrow(0, off, o)?;
+            off += o;
+            out.push((w, b));
+        }
+        Ok(out)
+    }
+
+    fn run(
+        &self,
+        x: &Tensor,
+        weights: &[(Tensor, Tensor)],
+        keep_tape: bool,
+    ) -> Result<(Tensor, Option<MlpTape>)> {
         let n = self.check_input(x)?;
         let h_count = self.cfg.hidden_layers;
-        let mut weights = Vec::with_capacity(h_count + 1);
+        let mut tape_weights = Vec::with_capacity(h_count + 1);
         let mut act_derivs = Vec::with_capacity(h_count);
         let mut h = x.clone();
-        for (l, layer) in self.layers.iter().enumerate() {
+        for (l, (w, b)) in weights.iter().enumerate() {
             if l > 0 && self.cfg.skips.contains(&l) {
                 h = match self.cfg.skip_style {
                     SkipStyle::Idr | SkipStyle::IdrWide => {
@@ -654,8 +731,7 @@ impl Mlp {
                     SkipStyle::Nerf => Tensor::cat(&[x, &h], 1)?,
                 };
             }
-            let w = layer.effective_weight()?;
-            let z = layer.forward_with_weight(&h, &w)?;
+            let z = h.matmul(&w.t()?)?.broadcast_add(b)?;
             if l < h_count {
                 if keep_tape {
                     act_derivs.push(self.cfg.activation.derivative(&z)?);
@@ -665,97 +741,22 @@ impl Mlp {
                 h = z;
             }
             if keep_tape {
-                weights.push(w);
+                tape_weights.push(w.clone());
             }
         }
         let tape = keep_tape.then_some(MlpTape {
             n,
-            weights,
+            weights: tape_weights,
             act_derivs,
         });
         Ok((h, tape))
     }
 
-    /// y = MLP(x) without gradient (a detached result; the fused path builds no graph and keeps
-    /// no activations): for sampling, ray marching and meshing. Same values as [`Self::forward`].
-    pub fn forward_no_grad(&self, x: &Tensor) -> Result<Tensor> {
-        self.forward_no_grad_head(x, self.cfg.d_out)
-    }
-
-    /// The first `k` columns of [`Self::forward_no_grad`], `[N, k]`: the fused path computes
-    /// only those (the SDF alone is 1 of the paper's 257 outputs), equal to the full
-    /// evaluation up to rounding.
-    pub fn forward_no_grad_head(&self, x: &Tensor, k: usize) -> Result<Tensor> {
-        self.check_head(k, None)?;
-        if self.use_fused(x) {
-            return self.fused_apply_with(x, FusedMode::Forward, true, k);
-        }
-        self.run(&x.detach(), false)?
-            .0
-            .narrow(1, 0, k)
-            .map(|y| y.detach())
-    }
-
-    /// [`Self::forward_with_input_grad`] without gradient (detached results).
-    pub fn forward_with_input_grad_no_grad(
-        &self,
-        x: &Tensor,
-        i: usize,
-    ) -> Result<(Tensor, Tensor)> {
-        self.forward_with_input_grad_no_grad_head(x, i, self.cfg.d_out)
-    }
-
-    /// [`Self::forward_with_input_grad_no_grad`] with only the first `k` outputs of y (`i < k`),
-    /// as [`Self::forward_no_grad_head`].
-    pub fn forward_with_input_grad_no_grad_head(
-        &self,
-        x: &Tensor,
-        i: usize,
-        k: usize,
-    ) -> Result<(Tensor, Tensor)> {
-        self.check_head(k, Some(i))?;
-        if self.use_fused(x) {
-            let out = self.fused_apply_with(x, FusedMode::WithInputGrad(i), true, k)?;
-            return self.split_input_grad(&out, k);
-        }
-        let (y, g) = self.forward_with_input_grad(&x.detach(), i)?;
-        Ok((y.narrow(1, 0, k)?.detach(), g.detach()))
-    }
-
-    fn check_head(&self, k: usize, unit: Option<usize>) -> Result<()> {
-        if k == 0 || k > self.cfg.d_out || unit.is_some_and(|i| i >= k) {
-            candle_core::bail!(
-                "MLP head of {k} of {} outputs (differentiated output {unit:?})",
-                self.cfg.d_out
-            );
-        }
-        Ok(())
-    }
-
-    /// y = MLP(x) for `x` `[N, d_in]`; returns `[N, d_out]`.
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        if self.use_fused(x) {
-            return self.fused_apply(x, FusedMode::Forward);
-        }
-        Ok(self.run(x, false)?.0)
-    }
-
-    /// y = MLP(x) `[N, d_out]` and ∂y_i/∂x `[N, d_in]` (the sweep of [`Self::input_vjp`] with
-    /// the cotangent [`OutputCotangent::Unit`]`(i)`), both differentiable with respect to the
-    /// parameters and to `x`.
-    pub fn forward_with_input_grad(&self, x: &Tensor, i: usize) -> Result<(Tensor, Tensor)> {
-        if self.use_fused(x) {
-            let out = self.fused_apply(x, FusedMode::WithInputGrad(i))?;
-            return self.split_input_grad(&out, self.cfg.d_out);
-        }
-        let (y, tape) = self.forward_with_tape(x)?;
-        let g = self.input_vjp(&tape, OutputCotangent::Unit(i))?;
-        Ok((y, g))
-    }
-
-    /// y = MLP(x) and the tape for [`Self::input_vjp`].
-    pub fn forward_with_tape(&self, x: &Tensor) -> Result<(Tensor, MlpTape)> {
-        let (y, tape) = self.run(x, true)?;
+    /// y = MLP(x) with the generic candle ops and the tape for [`Self::input_vjp`], with the
+    /// parameter values `params` (whatever the backend).
+    pub fn forward_with_tape(&self, params: &MlpParams, x: &Tensor) -> Result<(Tensor, MlpTape)> {
+        let weights = self.layer_weights(&params.flat)?;
+        let (y, tape) = self.run(x, &weights, true)?;
         let tape = tape.ok_or_else(|| candle_core::Error::Msg("MLP tape missing".into()))?;
         Ok((y, tape))
     }
@@ -839,96 +840,109 @@ mod tests {
         }
     }
 
-    /// Under a `share_params` guard the evaluations with gradient share one parameter tensor:
-    /// the same values and (to rounding) the same gradients as without; a frozen snapshot taken
-    /// under it has its values; the guard's end lets later evaluations see new parameters.
+    fn eval_y(mlp: &Mlp, p: &MlpParams, x: &Tensor) -> Result<Vec<f64>> {
+        mlp.eval(p, x, MlpRequest::all(mlp))?
+            .y
+            .flatten_all()?
+            .to_vec1::<f64>()
+    }
+
+    /// Detached parameters give the values of the differentiable ones (fused and candle
+    /// backends), with outputs that carry no gradient; the differentiable ones do.
     #[test]
-    fn shared_parameters_give_the_same_values_and_gradients() -> Result<()> {
+    fn detached_parameters_give_the_same_values_without_gradient() -> Result<()> {
         let c = cfg(SkipStyle::Idr, Activation::Softplus { beta: 10.0 });
         let dev = Device::Cpu;
-        let mlp = Mlp::new("m", &c, MlpInit::TorchDefault, 1, DType::F64, &dev)?;
-        let rng = |name: &str| {
-            HostRng::for_param(3, name).uniform_tensor(&[400, 5], -1.0, 1.0, DType::F64, &dev)
-        };
-        let (x1, x2) = (rng("x1")?, rng("x2")?);
-        let run = || -> Result<(Vec<f64>, Vec<f64>)> {
-            let (y1, g1) = mlp.forward_with_input_grad(&x1, 0)?;
-            let y2 = mlp.forward(&x2)?;
-            let loss = ((y1.sqr()?.sum_all()? + g1.sqr()?.sum_all()?)? + y2.sum_all()?)?;
-            let grads = loss.backward()?;
-            let mut all = Vec::new();
-            for nv in mlp.named_vars() {
-                all.extend(
-                    grads
-                        .get(nv.var.as_tensor())
-                        .unwrap()
-                        .flatten_all()?
-                        .to_vec1::<f64>()?,
-                );
-            }
-            Ok((y2.flatten_all()?.to_vec1()?, all))
-        };
-        let (y_alone, g_alone) = run()?;
-        let (y_shared, g_shared, frozen_y) = {
-            assert_ne!(mlp.params_with_grad()?.id(), mlp.params_with_grad()?.id());
-            let _shared = mlp.share_params()?;
-            let _nested = mlp.share_params()?;
-            assert_eq!(mlp.params_with_grad()?.id(), mlp.params_with_grad()?.id());
-            let (y, g) = run()?;
-            let _frozen = mlp.freeze_params()?;
-            (
-                y,
-                g,
-                mlp.forward_no_grad(&x2)?.flatten_all()?.to_vec1::<f64>()?,
-            )
-        };
-        assert_eq!(y_shared, y_alone);
-        let scale = g_alone.iter().fold(0f64, |m, v| m.max(v.abs()));
-        let worst = g_alone
-            .iter()
-            .zip(&g_shared)
-            .fold(0f64, |m, (a, b)| m.max((a - b).abs()));
-        assert!(
-            worst <= 1e-12 * scale,
-            "gradients differ by {worst} (scale {scale})"
-        );
-        let near = y_alone
-            .iter()
-            .zip(&frozen_y)
-            .all(|(a, b)| (a - b).abs() <= 1e-12 * (1.0 + a.abs()));
-        assert!(
-            near,
-            "the frozen snapshot under the shared parameters differs"
-        );
-        // After the guard: a change of the parameters is seen.
-        let bias = &mlp.layers[0].named_vars()[2].var;
-        bias.set(&(bias.as_tensor() + 0.5)?)?;
-        assert_ne!(mlp.forward(&x2)?.flatten_all()?.to_vec1::<f64>()?, y_alone);
+        let x =
+            HostRng::for_param(3, "x").uniform_tensor(&[400, 5], -1.0, 1.0, DType::F64, &dev)?;
+        for backend in [MlpBackend::Fused, MlpBackend::Candle] {
+            let mlp = Mlp::new("m", &c, MlpInit::TorchDefault, backend, 1, DType::F64, &dev)?;
+            let p = mlp.params()?;
+            let frozen = p.detached(&mlp)?;
+            assert!(p.is_tracked() && !frozen.is_tracked());
+            let tracked = mlp.eval(&p, &x, MlpRequest::with_input_grad(&mlp, 0))?;
+            let plain = mlp.eval(&frozen, &x, MlpRequest::with_input_grad(&mlp, 0))?;
+            let head = mlp.eval(
+                &frozen,
+                &x,
+                MlpRequest {
+                    outputs: 1,
+                    input_grad: Some(0),
+                },
+            )?;
+            assert!(tracked.y.track_op() && !plain.y.track_op() && !head.y.track_op());
+            let v = |t: &Tensor| -> Result<Vec<f64>> { t.flatten_all()?.to_vec1::<f64>() };
+            let close = |a: &[f64], b: &[f64]| {
+                a.len() == b.len()
+                    && a.iter()
+                        .zip(b)
+                        .all(|(a, b)| (a - b).abs() <= 1e-12 * (1.0 + a.abs()))
+            };
+            assert!(close(&v(&tracked.y)?, &v(&plain.y)?), "{backend:?}");
+            let g = |o: &MlpOutput| v(o.input_grad.as_ref().unwrap());
+            assert!(close(&g(&tracked)?, &g(&plain)?), "{backend:?}");
+            assert!(close(&g(&tracked)?, &g(&head)?), "{backend:?}");
+            assert!(
+                close(&v(&tracked.y.narrow(1, 0, 1)?)?, &v(&head.y)?),
+                "{backend:?}"
+            );
+        }
         Ok(())
     }
 
+    /// A detached snapshot keeps the values it was taken with; parameters taken after a change
+    /// of the variables see it.
     #[test]
-    fn frozen_parameters_are_one_snapshot_until_the_closure_returns() -> Result<()> {
+    fn a_detached_snapshot_keeps_its_values() -> Result<()> {
         let c = cfg(SkipStyle::Idr, Activation::Softplus { beta: 10.0 });
         let dev = Device::Cpu;
-        let mlp = Mlp::new("m", &c, MlpInit::TorchDefault, 1, DType::F64, &dev)?;
+        let mlp = Mlp::new(
+            "m",
+            &c,
+            MlpInit::TorchDefault,
+            MlpBackend::Fused,
+            1,
+            DType::F64,
+            &dev,
+        )?;
         let x =
             HostRng::for_param(2, "x").uniform_tensor(&[300, 5], -1.0, 1.0, DType::F64, &dev)?;
-        let y = |m: &Mlp| -> Result<Vec<f64>> { m.forward_no_grad(&x)?.flatten_all()?.to_vec1() };
+        let frozen = mlp.params_detached()?;
+        let before = eval_y(&mlp, &frozen, &x)?;
         let bias = &mlp.layers[0].named_vars()[2].var;
-        let before = y(&mlp)?;
-        let (inside, changed_inside) = mlp.with_frozen_params(|| -> Result<_> {
-            let inside = y(&mlp)?;
-            bias.set(&(bias.as_tensor() + 0.5)?)?;
-            Ok((inside, y(&mlp)?))
-        })??;
-        let after = y(&mlp)?;
-        assert_eq!(inside, before);
-        // The snapshot is kept while the closure runs, and dropped when it returns.
-        assert_eq!(changed_inside, before);
-        assert_ne!(after, before);
-        // Nested snapshots keep the outer one; an unfrozen evaluation sees the change.
-        mlp.with_frozen_params(|| mlp.with_frozen_params(|| assert_eq!(y(&mlp).unwrap(), after)))??;
+        bias.set(&(bias.as_tensor() + 0.5)?)?;
+        assert_eq!(eval_y(&mlp, &frozen, &x)?, before);
+        assert_ne!(eval_y(&mlp, &mlp.params_detached()?, &x)?, before);
+        assert_ne!(eval_y(&mlp, &mlp.params()?, &x)?, before);
+        Ok(())
+    }
+
+    /// Parameters of another network's size are an error, not a wrong result.
+    #[test]
+    fn parameters_of_another_network_are_refused() -> Result<()> {
+        let dev = Device::Cpu;
+        let a = Mlp::new(
+            "a",
+            &cfg(SkipStyle::Idr, Activation::Relu),
+            MlpInit::TorchDefault,
+            MlpBackend::Fused,
+            1,
+            DType::F64,
+            &dev,
+        )?;
+        let mut other = cfg(SkipStyle::Idr, Activation::Relu);
+        other.width = 16;
+        let b = Mlp::new(
+            "b",
+            &other,
+            MlpInit::TorchDefault,
+            MlpBackend::Fused,
+            1,
+            DType::F64,
+            &dev,
+        )?;
+        let x = Tensor::zeros((4, 5), DType::F64, &dev)?;
+        assert!(a.eval(&b.params()?, &x, MlpRequest::all(&a)).is_err());
         Ok(())
     }
 
@@ -1000,7 +1014,16 @@ mod tests {
         for style in [SkipStyle::Idr, SkipStyle::IdrWide, SkipStyle::Nerf] {
             for act in [Activation::Relu, Activation::Softplus { beta: 3.0 }] {
                 let c = cfg(style, act);
-                let mlp = Mlp::new("m", &c, MlpInit::TorchDefault, 7, DType::F64, &dev)?;
+                let mlp = Mlp::new(
+                    "m",
+                    &c,
+                    MlpInit::TorchDefault,
+                    MlpBackend::Candle,
+                    7,
+                    DType::F64,
+                    &dev,
+                )?;
+                let p = mlp.params()?;
                 let x = HostRng::for_param(3, "x").normal_tensor(
                     &[4, 5],
                     0.0,
@@ -1015,7 +1038,7 @@ mod tests {
                     DType::F64,
                     &dev,
                 )?;
-                let (_, tape) = mlp.forward_with_tape(&x)?;
+                let (_, tape) = mlp.forward_with_tape(&p, &x)?;
                 let g = mlp
                     .input_vjp(&tape, OutputCotangent::Tensor(cot.clone()))?
                     .to_vec2::<f64>()?;
@@ -1028,8 +1051,11 @@ mod tests {
                         let mut e = vec![0f64; 20];
                         e[i * 5 + j] = h;
                         let e = Tensor::from_vec(e, (4, 5), &dev)?;
-                        let yp = mlp.forward(&(&x + &e)?)?;
-                        let ym = mlp.forward(&(&x - &e)?)?;
+                        let y = |x: &Tensor| -> Result<Tensor> {
+                            Ok(mlp.eval(&p, x, MlpRequest::all(&mlp))?.y)
+                        };
+                        let yp = y(&(&x + &e)?)?;
+                        let ym = y(&(&x - &e)?)?;
                         let dy = ((yp - ym)? / (2.0 * h))?;
                         let fd = (&dy * &cot)?.sum_all()?.to_scalar::<f64>()?;
                         let fd0 = dy.narrow(1, 1, 1)?.sum_all()?.to_scalar::<f64>()?;

@@ -7,7 +7,7 @@ mod common;
 
 use candle_core::{DType, Device, Result, Var};
 use common::*;
-use iron_neural::{Parameters, SdfNetwork};
+use iron_neural::{Field, MlpBackend, Parameters, SdfField, SdfNetwork, SdfRequest};
 
 #[test]
 fn sweep_gradients_match_candle_double_backward() -> Result<()> {
@@ -15,19 +15,29 @@ fn sweep_gradients_match_candle_double_backward() -> Result<()> {
     // file contains only this test.
     unsafe { std::env::set_var("CANDLE_GRAD_DO_NOT_DETACH", "1") };
     let dev = Device::Cpu;
-    let net = SdfNetwork::new("sdf", &small_sdf_config(), 8, DType::F64, &dev)?;
-    perturb(&net, 21, 0.3, 0.05)?;
+    let build = |backend| -> Result<SdfNetwork> {
+        let net = SdfNetwork::new("sdf", &small_sdf_config(), backend, 8, DType::F64, &dev)?;
+        perturb(&net, 21, 0.3, 0.05)?;
+        Ok(net)
+    };
+    let net = build(MlpBackend::Fused)?;
     let x0 = points(5, 32, -1.0, 1.0)?;
 
     // Ours: reverse sweep, one backward.
-    let (_, _, g_sweep) = net.forward_with_gradient(&x0)?;
+    let g_sweep = sdf_gradient(&net, &x0)?;
     let ours = sweep_loss(&net, &x0)?.backward()?;
 
     // Candle: ∇ₓS by a first backward that keeps its graph, then a backward of the loss of it.
-    // This needs candle's own ops: the fused kernels' backward is not differentiable again.
-    net.set_fused(false);
+    // This needs candle's own ops: the fused kernels' backward is not differentiable again. The
+    // same network on the candle backend (same seed and perturbation, so the same values).
+    let unfused = build(MlpBackend::Candle)?;
     let x = Var::from_tensor(&x0)?;
-    let (s, f) = net.forward(x.as_tensor())?;
+    let request = SdfRequest {
+        feature: true,
+        gradient: false,
+    };
+    let out = unfused.eval(&unfused.params()?, x.as_tensor(), request)?;
+    let (s, f) = (out.sdf, out.feature.unwrap());
     let first = s.sum_all()?.backward()?;
     let g_candle = first
         .get(x.as_tensor())
@@ -39,12 +49,12 @@ fn sweep_gradients_match_candle_double_backward() -> Result<()> {
         / g_candle.sqr()?.sum_all()?.sqrt()?)?
     .to_scalar::<f64>()?;
     let (mut worst_name, mut worst, mut num, mut den) = (String::new(), 0f64, 0f64, 0f64);
-    for p in net.named_vars() {
-        let t = p.var.as_tensor();
+    for (p, q) in net.named_vars().into_iter().zip(unfused.named_vars()) {
+        assert_eq!(p.name, q.name);
         let a = ours
-            .get(t)
+            .get(p.var.as_tensor())
             .ok_or_else(|| candle_core::Error::Msg(format!("sweep: no gradient for {}", p.name)))?;
-        let b = theirs.get(t).ok_or_else(|| {
+        let b = theirs.get(q.var.as_tensor()).ok_or_else(|| {
             candle_core::Error::Msg(format!("candle: no gradient for {}", p.name))
         })?;
         let d2 = (a - b)?.sqr()?.sum_all()?.to_scalar::<f64>()?;

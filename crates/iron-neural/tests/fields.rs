@@ -14,11 +14,19 @@ fn rows(seed: u64, n: usize, w: usize) -> Result<Tensor> {
 fn paper_parameter_counts() -> Result<()> {
     let dev = Device::Cpu;
     let dt = DType::F32;
-    let sdf = SdfNetwork::new("sdf", &SdfConfig::paper(), 0, dt, &dev)?;
-    let radiance = RadianceNetwork::new("radiance", &RadianceConfig::paper(), 0, dt, &dev)?;
+    let sdf = SdfNetwork::new("sdf", &SdfConfig::paper(), MlpBackend::Fused, 0, dt, &dev)?;
+    let radiance = RadianceNetwork::new(
+        "radiance",
+        &RadianceConfig::paper(),
+        MlpBackend::Fused,
+        0,
+        dt,
+        &dev,
+    )?;
     let spec = SpecularAlbedoNetwork::new(
         "specular_albedo",
         &SpecularAlbedoConfig::paper(),
+        MlpBackend::Fused,
         0,
         dt,
         &dev,
@@ -26,11 +34,19 @@ fn paper_parameter_counts() -> Result<()> {
     let rough = RoughnessNetwork::new(
         "roughness",
         &MaterialHeadConfig::paper_roughness(),
+        MlpBackend::Fused,
         0,
         dt,
         &dev,
     )?;
-    let bg = BackgroundNetwork::new("background", &BackgroundConfig::paper(), 0, dt, &dev)?;
+    let bg = BackgroundNetwork::new(
+        "background",
+        &BackgroundConfig::paper(),
+        MlpBackend::Fused,
+        0,
+        dt,
+        &dev,
+    )?;
     let var = VarianceNetwork::new("variance", &VarianceConfig::paper(), dt, &dev)?;
     let light = PointLight::new("light", 5.0, dt, &dev)?;
     let counts = [
@@ -105,21 +121,25 @@ fn field_outputs_have_their_shapes_and_ranges() -> Result<()> {
         skips: vec![2],
         ..RadianceConfig::paper()
     };
-    let radiance = RadianceNetwork::new("radiance", &radiance_cfg, 1, dt, &dev)?;
+    let radiance = RadianceNetwork::new("radiance", &radiance_cfg, MlpBackend::Fused, 1, dt, &dev)?;
     let (p, nrm, d, feat) = (
         rows(1, n, 3)?,
         rows(2, n, 3)?,
         rows(3, n, 3)?,
         rows(4, n, f)?,
     );
-    let rgb = radiance.forward(&p, &nrm, &d, &feat)?;
+    let rgb = radiance.eval(&radiance.params()?, &p, &nrm, &d, &feat)?;
     assert_eq!(rgb.dims(), [n, 3]);
     let v = rgb.flatten_all()?.to_vec1::<f32>()?;
     assert!(v.iter().all(|&c| c > 0.0 && c < 1.0));
-    assert!(radiance.forward(&p, &nrm, &d, &rows(4, n, f + 1)?).is_err());
     assert!(
         radiance
-            .forward(&p, &rows(2, n - 1, 3)?, &d, &feat)
+            .eval(&radiance.params()?, &p, &nrm, &d, &rows(4, n, f + 1)?)
+            .is_err()
+    );
+    assert!(
+        radiance
+            .eval(&radiance.params()?, &p, &rows(2, n - 1, 3)?, &d, &feat)
             .is_err()
     );
 
@@ -137,8 +157,11 @@ fn field_outputs_have_their_shapes_and_ranges() -> Result<()> {
         },
         metal: false,
     };
-    let spec = SpecularAlbedoNetwork::new("specular_albedo", &spec_cfg, 2, dt, &dev)?;
-    let k = spec.forward(&p, &nrm, &feat)?.to_vec2::<f32>()?;
+    let spec =
+        SpecularAlbedoNetwork::new("specular_albedo", &spec_cfg, MlpBackend::Fused, 2, dt, &dev)?;
+    let k = spec
+        .eval(&spec.params()?, &p, &nrm, &feat)?
+        .to_vec2::<f32>()?;
     assert!(
         k.iter()
             .all(|r| r[0] >= 0.0 && r[0] == r[1] && r[1] == r[2]),
@@ -150,19 +173,22 @@ fn field_outputs_have_their_shapes_and_ranges() -> Result<()> {
             metal: true,
             ..spec_cfg
         },
+        MlpBackend::Fused,
         2,
         dt,
         &dev,
     )?;
-    let km = metal.forward(&p, &nrm, &feat)?.to_vec2::<f32>()?;
+    let km = metal
+        .eval(&metal.params()?, &p, &nrm, &feat)?
+        .to_vec2::<f32>()?;
     for (g, c) in k.iter().zip(&km) {
         assert!(
             (g[0] - (c[0] + c[1] + c[2]) / 3.0).abs() < 1e-6,
             "grey = channel mean of the metal output"
         );
     }
-    let rough = RoughnessNetwork::new("roughness", &head, 3, dt, &dev)?;
-    let a = rough.forward(&p, &nrm, &feat)?;
+    let rough = RoughnessNetwork::new("roughness", &head, MlpBackend::Fused, 3, dt, &dev)?;
+    let a = rough.eval(&rough.params()?, &p, &nrm, &feat)?;
     assert_eq!(a.dims(), [n, 1]);
     assert!(
         a.flatten_all()?
@@ -178,9 +204,12 @@ fn field_outputs_have_their_shapes_and_ranges() -> Result<()> {
         view_width: 16,
         ..BackgroundConfig::paper()
     };
-    let bg = BackgroundNetwork::new("background", &bg_cfg, 4, dt, &dev)?;
+    let bg = BackgroundNetwork::new("background", &bg_cfg, MlpBackend::Fused, 4, dt, &dev)?;
     let far = (rows(5, n, 3)? * 4.0)?;
-    let (sigma, col) = bg.forward(&far, &d)?;
+    let BackgroundOutput {
+        density: sigma,
+        rgb: col,
+    } = bg.eval(&bg.params()?, &far, &d)?;
     assert_eq!(sigma.dims(), [n, 1]);
     assert_eq!(col.dims(), [n, 3]);
     assert!(
@@ -196,7 +225,7 @@ fn field_outputs_have_their_shapes_and_ranges() -> Result<()> {
             .iter()
             .all(|&c| c > 0.0 && c < 1.0)
     );
-    assert!(bg.forward(&far, &rows(3, n + 1, 3)?).is_err());
+    assert!(bg.eval(&bg.params()?, &far, &rows(3, n + 1, 3)?).is_err());
     Ok(())
 }
 
@@ -240,8 +269,8 @@ fn empty_batches() -> Result<()> {
         skips: vec![1],
         ..RadianceConfig::paper()
     };
-    let r = RadianceNetwork::new("radiance", &rc, 0, dt, &dev)?;
-    assert_eq!(r.forward(&e3, &e3, &e3, &ef)?.dims(), [0, 3]);
+    let r = RadianceNetwork::new("radiance", &rc, MlpBackend::Fused, 0, dt, &dev)?;
+    assert_eq!(r.eval(&r.params()?, &e3, &e3, &e3, &ef)?.dims(), [0, 3]);
     let head = MaterialHeadConfig {
         feature_size: f,
         hidden_layers: 1,
@@ -254,13 +283,14 @@ fn empty_batches() -> Result<()> {
             head: head.clone(),
             metal: false,
         },
+        MlpBackend::Fused,
         0,
         dt,
         &dev,
     )?;
-    assert_eq!(s.forward(&e3, &e3, &ef)?.dims(), [0, 3]);
-    let a = RoughnessNetwork::new("roughness", &head, 0, dt, &dev)?;
-    assert_eq!(a.forward(&e3, &e3, &ef)?.dims(), [0, 1]);
+    assert_eq!(s.eval(&s.params()?, &e3, &e3, &ef)?.dims(), [0, 3]);
+    let a = RoughnessNetwork::new("roughness", &head, MlpBackend::Fused, 0, dt, &dev)?;
+    assert_eq!(a.eval(&a.params()?, &e3, &e3, &ef)?.dims(), [0, 1]);
     let bc = BackgroundConfig {
         hidden_layers: 2,
         width: 8,
@@ -268,8 +298,8 @@ fn empty_batches() -> Result<()> {
         view_width: 4,
         ..BackgroundConfig::paper()
     };
-    let b = BackgroundNetwork::new("background", &bc, 0, dt, &dev)?;
-    let (d, c) = b.forward(&e3, &e3)?;
+    let b = BackgroundNetwork::new("background", &bc, MlpBackend::Fused, 0, dt, &dev)?;
+    let BackgroundOutput { density: d, rgb: c } = b.eval(&b.params()?, &e3, &e3)?;
     assert_eq!((d.dims(), c.dims()), (&[0, 1][..], &[0, 3][..]));
     Ok(())
 }

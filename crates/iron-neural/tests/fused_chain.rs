@@ -11,14 +11,24 @@ use candle_core::{DType, Device, Result, Tensor};
 use common::{rel_err, var_grads};
 use iron_neural::params::HostRng;
 use iron_neural::stage1::{Stage1Config, Stage1Model};
+use iron_neural::{BackgroundOutput, SdfShading};
 use iron_neural::{Parameters, renderers::neus::NeusFields};
 
 /// Outputs (S, ∇ₓS, colour, background density, background colour) and the gradient of every
 /// variable of a loss with random linear terms on each output and an eikonal term.
 fn run(model: &Stage1Model, x: &Tensor, d: &Tensor, bx: &Tensor) -> Result<Vec<Tensor>> {
     let to = |e: anyhow::Error| candle_core::Error::Msg(format!("{e:#}"));
-    let (s, g, rgb) = model.shade(x, d).map_err(to)?;
-    let (density, bg_rgb) = model.background(bx, d).map_err(to)?;
+    let params = model.params().map_err(to)?;
+    let fields = model.fields(&params);
+    let SdfShading {
+        sdf: s,
+        gradient: g,
+        rgb,
+    } = fields.shade(x, d).map_err(to)?;
+    let BackgroundOutput {
+        density,
+        rgb: bg_rgb,
+    } = fields.background(bx, d).map_err(to)?;
     let mut loss = (g.sqr()?.sum_keepdim(1)?.sqrt()? - 1.0)?.sqr()?.sum_all()?;
     for (k, t) in [&s, &g, &rgb, &density, &bg_rgb].into_iter().enumerate() {
         let c = HostRng::for_param(10 + k as u64, "c").normal_tensor(
@@ -39,16 +49,19 @@ fn run(model: &Stage1Model, x: &Tensor, d: &Tensor, bx: &Tensor) -> Result<Vec<T
 /// Largest relative error between the chained and the separate evaluation for `preset`.
 fn compare(preset: &str, dtype: DType, n: usize) -> Result<f64> {
     let dev = Device::Cpu;
-    let cfg = Stage1Config::named(preset).map_err(candle_core::Error::wrap)?;
-    let model = Stage1Model::new(&cfg, dtype, &dev).map_err(candle_core::Error::wrap)?;
+    let mut cfg = Stage1Config::named(preset).map_err(candle_core::Error::wrap)?;
+    let mut build = |fused: bool| {
+        cfg.nn.fused = fused;
+        Stage1Model::new(&cfg, dtype, &dev).map_err(candle_core::Error::wrap)
+    };
+    // The same networks (same seed) on the fused kernels and on candle's ops.
+    let (model, unfused) = (build(true)?, build(false)?);
     let x = HostRng::for_param(1, "x").uniform_tensor(&[n, 3], -0.8, 0.8, dtype, &dev)?;
     let d = HostRng::for_param(2, "d").normal_tensor(&[n, 3], 0.0, 1.0, dtype, &dev)?;
     let d = d.broadcast_div(&d.sqr()?.sum_keepdim(1)?.sqrt()?)?;
     let bx = HostRng::for_param(3, "bx").uniform_tensor(&[n, 3], 1.0, 4.0, dtype, &dev)?;
-    model.set_fused(true);
     let fused = run(&model, &x, &d, &bx)?;
-    model.set_fused(false);
-    let plain = run(&model, &x, &d, &bx)?;
+    let plain = run(&unfused, &x, &d, &bx)?;
     let names: Vec<String> = ["sdf", "gradient", "rgb", "bg density", "bg rgb"]
         .into_iter()
         .map(String::from)

@@ -11,7 +11,7 @@ use common::{rel_err, var_grads};
 use iron_neural::params::HostRng;
 use iron_neural::stage1::Stage1Config;
 use iron_neural::stage2::Stage2Config;
-use iron_neural::{Mlp, MlpConfig, MlpInit, Parameters};
+use iron_neural::{Mlp, MlpBackend, MlpConfig, MlpInit, MlpOutput, MlpRequest, Parameters};
 
 /// Loss of y and (optionally) g = ∂y_0/∂x: a random linear term of y, an eikonal term of g and a
 /// random linear term of g. Returns (y, g, every gradient: variables in order, then x).
@@ -22,12 +22,12 @@ fn run(
     cy: &Tensor,
     cg: &Tensor,
 ) -> Result<(Tensor, Option<Tensor>, Vec<Tensor>)> {
-    let (y, g) = if with_grad {
-        let (y, g) = mlp.forward_with_input_grad(x.as_tensor(), 0)?;
-        (y, Some(g))
+    let request = if with_grad {
+        MlpRequest::with_input_grad(mlp, 0)
     } else {
-        (mlp.forward(x.as_tensor())?, None)
+        MlpRequest::all(mlp)
     };
+    let MlpOutput { y, input_grad: g } = mlp.eval(&mlp.params()?, x.as_tensor(), request)?;
     let mut loss = (&y * cy)?.sum_all()?;
     if let Some(g) = &g {
         let norm = g.sqr()?.sum_keepdim(1)?.sqrt()?;
@@ -51,7 +51,9 @@ fn compare(
     with_grad: bool,
 ) -> Result<f64> {
     let dev = Device::Cpu;
-    let mlp = Mlp::new("m", cfg, init, 3, dtype, &dev)?;
+    let build = |backend| Mlp::new("m", cfg, init, backend, 3, dtype, &dev);
+    // The same network (same seed) on the fused kernels and on candle's ops.
+    let (mlp, unfused) = (build(MlpBackend::Fused)?, build(MlpBackend::Candle)?);
     let x = Var::from_tensor(&HostRng::for_param(1, "x").uniform_tensor(
         &[n, cfg.d_in],
         -1.0,
@@ -61,10 +63,8 @@ fn compare(
     )?)?;
     let cy = HostRng::for_param(2, "cy").normal_tensor(&[n, cfg.d_out], 0.0, 1.0, dtype, &dev)?;
     let cg = HostRng::for_param(4, "cg").normal_tensor(&[n, cfg.d_in], 0.0, 1.0, dtype, &dev)?;
-    mlp.set_fused(true);
     let (yf, gf, df) = run(&mlp, &x, with_grad, &cy, &cg)?;
-    mlp.set_fused(false);
-    let (yu, gu, du) = run(&mlp, &x, with_grad, &cy, &cg)?;
+    let (yu, gu, du) = run(&unfused, &x, with_grad, &cy, &cg)?;
     let mut worst = rel_err(&yf, &yu)?;
     let mut report = format!("{name} ({dtype:?}, N {n}): y {worst:.1e}");
     if let (Some(gf), Some(gu)) = (&gf, &gu) {
@@ -101,7 +101,15 @@ fn geometric() -> MlpInit {
 fn cpu_sdf() -> Result<(MlpConfig, Mlp)> {
     let s1 = Stage1Config::named("cpu").map_err(candle_core::Error::wrap)?;
     let cfg = s1.sdf.mlp_config();
-    let mlp = Mlp::new("m", &cfg, geometric(), 3, DType::F32, &Device::Cpu)?;
+    let mlp = Mlp::new(
+        "m",
+        &cfg,
+        geometric(),
+        MlpBackend::Fused,
+        3,
+        DType::F32,
+        &Device::Cpu,
+    )?;
     Ok((cfg, mlp))
 }
 
@@ -304,7 +312,7 @@ fn transposed_weights_give_the_same_bits() -> Result<()> {
     let cfg = s1.sdf.mlp_config();
     let dev = Device::Cpu;
     for dtype in [DType::F32, DType::F64] {
-        let mlp = Mlp::new("m", &cfg, geometric(), 3, dtype, &dev)?;
+        let mlp = Mlp::new("m", &cfg, geometric(), MlpBackend::Fused, 3, dtype, &dev)?;
         let pt = mlp.flat_params()?.detach();
         let full = Arc::new(FusedPlan::new(&cfg));
         let cache = TransposedWeights::new(&full, &pt)?;
@@ -419,8 +427,9 @@ fn constant_input_gets_no_gradient_and_the_same_parameter_gradients() -> Result<
     )?;
     let xv = Var::from_tensor(&x)?;
     let loss_of = |x: &Tensor| -> Result<Tensor> {
-        let (y, g) = mlp.forward_with_input_grad(x, 0)?;
-        y.sum_all()? + g.sqr()?.sum_all()?
+        let out = mlp.eval(&mlp.params()?, x, MlpRequest::with_input_grad(&mlp, 0))?;
+        let g = out.input_grad.unwrap();
+        out.y.sum_all()? + g.sqr()?.sum_all()?
     };
     let with_x = loss_of(xv.as_tensor())?.backward()?;
     let without_x = loss_of(&x)?.backward()?;

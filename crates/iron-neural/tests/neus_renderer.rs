@@ -6,6 +6,7 @@ use candle_core::{DType, Device, Tensor, Var};
 use iron_core::DVec3;
 use iron_core::camera::Ray;
 use iron_neural::renderers::{NeusConfig, NeusFields, NeusRenderer, ShadedSamples, transmittance};
+use iron_neural::{BackgroundOutput, Sdf, SdfOutput, SdfRequest, SdfShading};
 use rand::{RngCore, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 use std::cell::RefCell;
@@ -43,20 +44,16 @@ impl SphereFields {
     }
 }
 
-impl NeusFields for SphereFields {
+impl SphereFields {
     fn sdf(&self, x: &Tensor) -> Result<Tensor> {
         Ok((Self::norm(x)?.broadcast_sub(self.radius.as_tensor())? * self.scale)?)
     }
 
-    fn sdf_with_gradient(&self, x: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
-        let norm = Self::norm(x)?;
-        let sdf = (norm.broadcast_sub(self.radius.as_tensor())? * self.scale)?;
-        let grad = (x.broadcast_div(&norm)? * self.scale)?;
-        let feature = Tensor::zeros((x.dim(0)?, 2), x.dtype(), x.device())?;
-        Ok((sdf, feature, grad))
+    fn gradient(&self, x: &Tensor) -> Result<Tensor> {
+        Ok((x.broadcast_div(&Self::norm(x)?)? * self.scale)?)
     }
 
-    fn radiance(&self, x: &Tensor, _g: &Tensor, _d: &Tensor, _f: &Tensor) -> Result<Tensor> {
+    fn radiance(&self, x: &Tensor) -> Result<Tensor> {
         let rgb = self.color.as_tensor().broadcast_as((x.dim(0)?, 3))?;
         if self.varying {
             let gain = (x.narrow(1, 0, 1)? * 0.1)?.affine(1.0, 1.0)?;
@@ -65,8 +62,43 @@ impl NeusFields for SphereFields {
             Ok(rgb.contiguous()?)
         }
     }
+}
 
-    fn background(&self, x: &Tensor, _dirs: &Tensor) -> Result<(Tensor, Tensor)> {
+impl Sdf for SphereFields {
+    fn eval(&self, x: &Tensor, request: SdfRequest) -> Result<SdfOutput> {
+        Ok(SdfOutput {
+            sdf: self.sdf(x)?,
+            feature: None,
+            gradient: match request.gradient {
+                true => Some(self.gradient(x)?),
+                false => None,
+            },
+        })
+    }
+
+    fn dtype(&self) -> DType {
+        self.inv_s.dtype()
+    }
+
+    fn device(&self) -> Device {
+        self.inv_s.device().clone()
+    }
+}
+
+impl NeusFields for SphereFields {
+    fn shade(&self, x: &Tensor, _dirs: &Tensor) -> Result<SdfShading> {
+        Ok(SdfShading {
+            sdf: self.sdf(x)?,
+            gradient: self.gradient(x)?,
+            rgb: self.radiance(x)?,
+        })
+    }
+
+    fn sdf_gradient(&self, x: &Tensor) -> Result<Tensor> {
+        self.gradient(x)
+    }
+
+    fn background(&self, x: &Tensor, _dirs: &Tensor) -> Result<BackgroundOutput> {
         // Opaque (with `bg_density`) only far out, beyond radius 1.5: NeuS also gives the
         // background field the inside samples that lie outside the unit sphere.
         let n = x.dim(0)?;
@@ -78,9 +110,12 @@ impl NeusFields for SphereFields {
             .contiguous()?;
         if self.varying {
             let gain = (Self::norm(x)? * (-1.0 / 20.0))?.exp()?;
-            return Ok((density, rgb.broadcast_mul(&gain)?));
+            return Ok(BackgroundOutput {
+                density,
+                rgb: rgb.broadcast_mul(&gain)?,
+            });
         }
-        Ok((density, rgb))
+        Ok(BackgroundOutput { density, rgb })
     }
 
     fn inv_s(&self) -> Result<Tensor> {
@@ -159,7 +194,7 @@ fn check_sphere(config: NeusConfig, inv_s: f64, depth_tol: f64) -> Result<f64> {
     let mut targets = HITS.to_vec();
     targets.extend(MISSES);
     let rays = rays_through(&targets);
-    let out = renderer.render(&fields, &rays, 1_000_000, None)?;
+    let out = renderer.render(&fields, &fields, &rays, 1_000_000, None)?;
     let depth = col(&out.depth)?;
     let wsum = col(&out.weight_sum)?;
     let normal = rows3(&out.normal)?;
@@ -269,7 +304,7 @@ fn opaque_background_shows_through_misses_only() -> Result<()> {
     fields.bg_density = 1e4;
     let renderer = NeusRenderer::new(NeusConfig::paper())?;
     let rays = rays_through(&[(0.0, 0.0), (0.2, 0.1), (0.8, 0.0), (1.6, 0.3)]);
-    let out = renderer.render(&fields, &rays, 1_000_000, None)?;
+    let out = renderer.render(&fields, &fields, &rays, 1_000_000, None)?;
     let color = rows3(&out.color)?;
     let wsum = col(&out.weight_sum)?;
     for k in 0..2 {
@@ -473,7 +508,7 @@ fn colour_gradient_is_the_weight_sum() -> Result<()> {
     let fields = SphereFields::new(0.5, 1e3, DType::F64)?;
     let renderer = NeusRenderer::new(NeusConfig::paper())?;
     let rays = rays_through(&[(0.0, 0.0), (0.3, 0.2), (0.8, 0.0)]);
-    let out = renderer.render(&fields, &rays, 1_000_000, None)?;
+    let out = renderer.render(&fields, &fields, &rays, 1_000_000, None)?;
     let loss = out.color.sum(0)?; // [3]: channel sums
     let loss = (loss * Tensor::new(&[1.0, 2.0, 3.0], &Device::Cpu)?)?.sum_all()?;
     let grads = loss.backward()?;
@@ -529,7 +564,7 @@ fn depth_gradient_wrt_radius_approaches_the_analytic_one() -> Result<()> {
     let renderer = NeusRenderer::new(NeusConfig::paper())?;
     let rays = rays_through(&[(0.0, 0.0), (0.3, 0.2)]);
     for (k, ray) in rays.iter().enumerate() {
-        let out = renderer.render(&fields, std::slice::from_ref(ray), 1_000_000, None)?;
+        let out = renderer.render(&fields, &fields, std::slice::from_ref(ray), 1_000_000, None)?;
         let g = col(out
             .depth
             .sum_all()?
@@ -550,15 +585,15 @@ fn eikonal_term_is_the_gradient_norm_error() -> Result<()> {
     let renderer = NeusRenderer::new(NeusConfig::paper())?;
     // Not the ray through the centre, where the sphere's gradient is undefined.
     let rays = rays_through(&HITS[1..]);
-    let out = renderer.render(&fields, &rays, 0, None)?;
+    let out = renderer.render(&fields, &fields, &rays, 0, None)?;
     assert!(out.eikonal.to_scalar::<f64>()?.abs() < 1e-12);
     assert_eq!(out.gradients.dims(), &[4, 128, 3]);
     assert_eq!(out.eikonal_mask.dims(), &[4, 128]);
     fields.scale = 2.0;
-    let out = renderer.render(&fields, &rays, 0, None)?;
+    let out = renderer.render(&fields, &fields, &rays, 0, None)?;
     assert!((out.eikonal.to_scalar::<f64>()? - 1.0).abs() < 1e-9);
     // Rays far outside the 1.2 sphere have no eikonal samples.
-    let out = renderer.render(&fields, &rays_through(&[(4.0, 0.0)]), 0, None)?;
+    let out = renderer.render(&fields, &fields, &rays_through(&[(4.0, 0.0)]), 0, None)?;
     assert_eq!(out.eikonal.to_scalar::<f64>()?, 0.0);
     Ok(())
 }
@@ -580,9 +615,7 @@ impl RecordingFields {
         let k = self.k.as_tensor();
         Ok((self.sdf(x)?, (x.broadcast_mul(k)? * 2.0)?))
     }
-}
 
-impl NeusFields for RecordingFields {
     fn sdf(&self, x: &Tensor) -> Result<Tensor> {
         let r2 = self.inner.radius.as_tensor().sqr()?;
         let k = self.k.as_tensor();
@@ -591,25 +624,40 @@ impl NeusFields for RecordingFields {
             .broadcast_sub(&r2)?
             .broadcast_mul(k)?)
     }
+}
 
-    fn sdf_with_gradient(&self, x: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
-        let (s, g) = self.quadratic(x, &self.gradient_only)?;
-        let feature = Tensor::zeros((x.dim(0)?, 2), x.dtype(), x.device())?;
-        Ok((s, feature, g))
+/// Sample placement queries S alone (not recorded).
+impl Sdf for RecordingFields {
+    fn eval(&self, x: &Tensor, request: SdfRequest) -> Result<SdfOutput> {
+        assert!(!request.gradient, "sample placement asked for a gradient");
+        Ok(SdfOutput {
+            sdf: self.sdf(x)?,
+            feature: None,
+            gradient: None,
+        })
     }
 
-    fn radiance(&self, x: &Tensor, g: &Tensor, d: &Tensor, f: &Tensor) -> Result<Tensor> {
-        self.inner.radiance(x, g, d, f)
+    fn dtype(&self) -> DType {
+        self.inner.dtype()
     }
 
-    fn shade(&self, x: &Tensor, dirs: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
-        let (s, g) = self.quadratic(x, &self.shaded)?;
-        let feature = Tensor::zeros((x.dim(0)?, 2), x.dtype(), x.device())?;
-        let rgb = self.inner.radiance(x, &g, dirs, &feature)?;
-        Ok((s, g, rgb))
+    fn device(&self) -> Device {
+        self.inner.device()
+    }
+}
+
+impl NeusFields for RecordingFields {
+    fn sdf_gradient(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(self.quadratic(x, &self.gradient_only)?.1)
     }
 
-    fn background(&self, x: &Tensor, dirs: &Tensor) -> Result<(Tensor, Tensor)> {
+    fn shade(&self, x: &Tensor, _dirs: &Tensor) -> Result<SdfShading> {
+        let (sdf, gradient) = self.quadratic(x, &self.shaded)?;
+        let rgb = self.inner.radiance(x)?;
+        Ok(SdfShading { sdf, gradient, rgb })
+    }
+
+    fn background(&self, x: &Tensor, dirs: &Tensor) -> Result<BackgroundOutput> {
         self.inner.background(x, dirs)
     }
 
@@ -728,7 +776,7 @@ fn f32_rendering_during_annealing_is_finite_and_close() -> Result<()> {
     let rays = rays_through(&HITS);
     let mut rng = Pcg64Mcg::seed_from_u64(3);
     for iteration in [0, 25_000, 50_000] {
-        let out = renderer.render(&fields, &rays, iteration, Some(&mut rng))?;
+        let out = renderer.render(&fields, &fields, &rays, iteration, Some(&mut rng))?;
         assert_eq!(out.color.dtype(), DType::F32);
         let depth = col(&out.depth)?;
         let wsum = col(&out.weight_sum)?;
@@ -753,12 +801,12 @@ fn f32_rendering_during_annealing_is_finite_and_close() -> Result<()> {
 fn invalid_input_is_an_error() -> Result<()> {
     let fields = SphereFields::new(0.5, 1e3, DType::F64)?;
     let renderer = NeusRenderer::new(NeusConfig::paper())?;
-    assert!(renderer.render(&fields, &[], 0, None).is_err());
+    assert!(renderer.render(&fields, &fields, &[], 0, None).is_err());
     let bad = Ray {
         origin: EYE,
         dir: DVec3::ZERO,
     };
-    assert!(renderer.render(&fields, &[bad], 0, None).is_err());
+    assert!(renderer.render(&fields, &fields, &[bad], 0, None).is_err());
     let config = NeusConfig {
         n_samples: 0,
         ..NeusConfig::paper()

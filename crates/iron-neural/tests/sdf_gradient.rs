@@ -5,23 +5,21 @@ mod common;
 
 use candle_core::{DType, Device, Result, Tensor};
 use common::*;
-use iron_neural::{Parameters, SdfConfig, SdfNetwork};
+use iron_neural::{MlpBackend, Parameters, SdfConfig, SdfNetwork};
 
 /// max over points of ‖∇S_sweep − ∇S_fd‖ / ‖∇S_fd‖.
 fn spatial_gradient_error(net: &SdfNetwork, x: &Tensor, h: f64) -> Result<f64> {
     let n = x.dim(0)?;
-    let grad = net.gradient(x)?.to_vec2::<f64>()?;
+    let grad = sdf_gradient(net, x)?.to_vec2::<f64>()?;
     let mut fd = vec![[0f64; 3]; n];
     for j in 0..3 {
         let mut e = vec![0f64; 3];
         e[j] = h;
         let e = Tensor::new(e.as_slice(), x.device())?.unsqueeze(0)?;
-        let sp = net
-            .sdf(&x.broadcast_add(&e)?)?
+        let sp = sdf_value(net, &x.broadcast_add(&e)?)?
             .flatten_all()?
             .to_vec1::<f64>()?;
-        let sm = net
-            .sdf(&x.broadcast_sub(&e)?)?
+        let sm = sdf_value(net, &x.broadcast_sub(&e)?)?
             .flatten_all()?
             .to_vec1::<f64>()?;
         for i in 0..n {
@@ -45,13 +43,27 @@ fn spatial_gradient_matches_finite_differences() -> Result<()> {
     let dev = Device::Cpu;
     let h = 1e-6;
     // Small net at geometric init, then with random (non-init) weights.
-    let small = SdfNetwork::new("sdf", &small_sdf_config(), 3, DType::F64, &dev)?;
+    let small = SdfNetwork::new(
+        "sdf",
+        &small_sdf_config(),
+        MlpBackend::Fused,
+        3,
+        DType::F64,
+        &dev,
+    )?;
     let x = points(1, 64, -1.2, 1.2)?;
     let e_init = spatial_gradient_error(&small, &x, h)?;
     perturb(&small, 11, 0.3, 0.05)?;
     let e_rand = spatial_gradient_error(&small, &x, h)?;
     // Paper-size net, a few points, at init and perturbed.
-    let paper = SdfNetwork::new("sdf", &SdfConfig::paper(), 4, DType::F64, &dev)?;
+    let paper = SdfNetwork::new(
+        "sdf",
+        &SdfConfig::paper(),
+        MlpBackend::Fused,
+        4,
+        DType::F64,
+        &dev,
+    )?;
     let xp = points(2, 6, -1.0, 1.0)?;
     let e_paper_init = spatial_gradient_error(&paper, &xp, h)?;
     perturb(&paper, 12, 0.2, 0.01)?;
@@ -75,7 +87,14 @@ fn spatial_gradient_matches_finite_differences() -> Result<()> {
 #[test]
 fn weight_gradient_of_normal_losses_matches_finite_differences() -> Result<()> {
     let dev = Device::Cpu;
-    let net = SdfNetwork::new("sdf", &small_sdf_config(), 5, DType::F64, &dev)?;
+    let net = SdfNetwork::new(
+        "sdf",
+        &small_sdf_config(),
+        MlpBackend::Fused,
+        5,
+        DType::F64,
+        &dev,
+    )?;
     perturb(&net, 13, 0.3, 0.05)?;
     let x = points(3, 24, -1.0, 1.0)?;
     let grads = sweep_loss(&net, &x)?.backward()?;

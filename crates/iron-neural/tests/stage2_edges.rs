@@ -59,15 +59,8 @@ fn window_at(cam: &Camera, angle: f64) -> PixelWindow {
 
 fn run_edges(field: &SphereField, cfg: &EdgeConfig, window: &PixelWindow) -> Result<EdgeSamples> {
     let cam = camera();
-    let dev = Device::Cpu;
-    let hits = intersect(
-        field,
-        &window.rays(&cam),
-        &IntersectConfig::paper(),
-        DType::F64,
-        &dev,
-    )?;
-    sample_edges(field, &cam, window, &hits, cfg, DType::F64, &dev)
+    let hits = intersect(field, &window.rays(&cam), &IntersectConfig::paper())?;
+    sample_edges(field, field, &cam, window, &hits, cfg)
 }
 
 #[test]
@@ -337,27 +330,15 @@ fn bad_inputs_are_errors() -> Result<()> {
     let dev = Device::Cpu;
     let field = SphereField::new(DVec3::ZERO, R, DType::F64, &dev)?;
     let window = window_at(&cam, 0.5);
-    let hits = intersect(
-        &field,
-        &window.rays(&cam)[..10],
-        &IntersectConfig::paper(),
-        DType::F64,
-        &dev,
-    )?;
+    let hits = intersect(&field, &window.rays(&cam)[..10], &IntersectConfig::paper())?;
     let cfg = EdgeConfig::paper();
-    assert!(sample_edges(&field, &cam, &window, &hits, &cfg, DType::F64, &dev).is_err());
+    assert!(sample_edges(&field, &field, &cam, &window, &hits, &cfg).is_err());
     let bad = EdgeConfig {
         step: 0.0,
         ..EdgeConfig::paper()
     };
-    let hits = intersect(
-        &field,
-        &window.rays(&cam),
-        &IntersectConfig::paper(),
-        DType::F64,
-        &dev,
-    )?;
-    assert!(sample_edges(&field, &cam, &window, &hits, &bad, DType::F64, &dev).is_err());
+    let hits = intersect(&field, &window.rays(&cam), &IntersectConfig::paper())?;
+    assert!(sample_edges(&field, &field, &cam, &window, &hits, &bad).is_err());
     let ones = candle_core::Tensor::ones((3, 3), DType::F64, &dev)?;
     assert!(blend(&ones, &ones, &ones).is_err());
     Ok(())

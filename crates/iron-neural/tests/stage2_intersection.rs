@@ -11,10 +11,12 @@ use iron_core::DVec3;
 use iron_core::camera::{Camera, Ray};
 use iron_neural::params::HostRng;
 use iron_neural::renderers::surface::{
-    HitKind, IntersectConfig, SphereField, SurfaceField, SurfaceHits,
-    differentiable_surface_points, intersect, points_tensor, tensor_points,
+    HitKind, IntersectConfig, SphereField, SurfaceHits, differentiable_surface_points, intersect,
+    points_tensor, tensor_points,
 };
-use iron_neural::{Parameters, SdfNetwork};
+use iron_neural::{
+    Field, MlpBackend, Parameters, Sdf, SdfField, SdfNetwork, SdfOutput, SdfRequest,
+};
 
 const CENTER: DVec3 = DVec3::new(0.1, -0.05, 0.02);
 
@@ -63,14 +65,45 @@ fn unit_chord(ray: &Ray) -> f64 {
 /// overshoots the surface and the dense-sampling / bisection fallback must find it.
 struct Overestimating(SphereField, f64);
 
-impl SurfaceField for Overestimating {
-    fn sdf(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(self.0.sdf(x)?.affine(self.1, 0.0)?)
+impl Sdf for Overestimating {
+    fn eval(&self, x: &Tensor, request: SdfRequest) -> Result<SdfOutput> {
+        let out = self.0.eval(x, request)?;
+        Ok(SdfOutput {
+            sdf: out.sdf.affine(self.1, 0.0)?,
+            feature: None,
+            gradient: match out.gradient {
+                Some(g) => Some(g.affine(self.1, 0.0)?),
+                None => None,
+            },
+        })
     }
-    fn sdf_with_gradient(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
-        let (s, g) = self.0.sdf_with_gradient(x)?;
-        Ok((s.affine(self.1, 0.0)?, g.affine(self.1, 0.0)?))
+    fn dtype(&self) -> DType {
+        self.0.dtype()
     }
+    fn device(&self) -> Device {
+        self.0.device()
+    }
+}
+
+/// An SDF network that reads its parameters' current values at every evaluation, so that the
+/// finite differences below see each change of the variables.
+struct Live<'a>(&'a SdfNetwork);
+
+impl Sdf for Live<'_> {
+    fn eval(&self, x: &Tensor, request: SdfRequest) -> Result<SdfOutput> {
+        Ok(self.0.eval(&self.0.params()?, x, request)?)
+    }
+    fn dtype(&self) -> DType {
+        self.0.dtype_device().0
+    }
+    fn device(&self) -> Device {
+        self.0.dtype_device().1
+    }
+}
+
+/// ∇ₓS of `field` at `x`.
+fn gradient(field: &dyn Sdf, x: &Tensor) -> Result<Tensor> {
+    Ok(field.eval(x, SdfRequest::GRADIENT)?.gradient()?.clone())
 }
 
 /// Paper settings: hits agree with the analytic sphere (mask exactly, depth within the
@@ -84,7 +117,7 @@ fn paper_intersection_matches_analytic_sphere() -> Result<()> {
     let cfg = IntersectConfig::paper();
     for (name, scale) in [("exact", 1.0), ("overestimating x3", 3.0)] {
         let field = Overestimating(SphereField::new(CENTER, r, DType::F64, &dev)?, scale);
-        let hits = intersect(&field, &rays, &cfg, DType::F64, &dev)?;
+        let hits = intersect(&field, &rays, &cfg)?;
         let (mut traced, mut bisected, mut max_err_t, mut max_err_b) = (0, 0, 0.0f64, 0.0f64);
         let mut grazing_missed = 0;
         for (k, ray) in rays.iter().enumerate() {
@@ -157,7 +190,7 @@ fn misses_and_errors() -> Result<()> {
             dir: DVec3::new(1.0, 0.0, 1.0).normalize(), // misses the unit sphere
         },
     ];
-    let hits = intersect(&field, &rays, &IntersectConfig::paper(), DType::F64, &dev)?;
+    let hits = intersect(&field, &rays, &IntersectConfig::paper())?;
     assert_eq!(hits.mask(), [true, false, false]);
     assert!((hits.t[0] - 2.7).abs() < 1e-4);
     assert!(hits.t[1].is_infinite());
@@ -167,13 +200,13 @@ fn misses_and_errors() -> Result<()> {
         origin: o,
         dir: DVec3::new(0.0, 0.0, 2.0),
     }];
-    assert!(intersect(&field, &bad, &IntersectConfig::paper(), DType::F64, &dev).is_err());
+    assert!(intersect(&field, &bad, &IntersectConfig::paper()).is_err());
     let cfg = IntersectConfig {
         dense_samples: 1,
         ..IntersectConfig::paper()
     };
-    assert!(intersect(&field, &rays, &cfg, DType::F64, &dev).is_err());
-    let empty = intersect(&field, &[], &IntersectConfig::paper(), DType::F64, &dev)?;
+    assert!(intersect(&field, &rays, &cfg).is_err());
+    let empty = intersect(&field, &[], &IntersectConfig::paper())?;
     assert!(empty.is_empty());
     Ok(())
 }
@@ -204,9 +237,9 @@ fn shade(x: &Tensor, grad: &Tensor, eye: DVec3) -> Result<Tensor> {
 }
 
 /// The hitting rays among a seeded sample of the camera's pixels (some near the silhouette).
-fn test_rays(field: &dyn SurfaceField, cam: &Camera, n: usize) -> Result<Vec<Ray>> {
+fn test_rays(field: &dyn Sdf, cam: &Camera, n: usize) -> Result<Vec<Ray>> {
     let rays = all_rays(cam);
-    let hits = intersect(field, &rays, &precise(), DType::F64, &Device::Cpu)?;
+    let hits = intersect(field, &rays, &precise())?;
     let idx = hits.hit_indices();
     assert!(idx.len() > n);
     let mut rng = HostRng::for_param(3, "ray-pick");
@@ -218,12 +251,12 @@ fn test_rays(field: &dyn SurfaceField, cam: &Camera, n: usize) -> Result<Vec<Ray
 }
 
 /// `(x0, shade)` of re-intersecting `rays` with the field as it is now (host, f64).
-fn reintersect(field: &dyn SurfaceField, rays: &[Ray]) -> Result<(Vec<DVec3>, Vec<f64>)> {
+fn reintersect(field: &dyn Sdf, rays: &[Ray]) -> Result<(Vec<DVec3>, Vec<f64>)> {
     let dev = Device::Cpu;
-    let hits = intersect(field, rays, &precise(), DType::F64, &dev)?;
+    let hits = intersect(field, rays, &precise())?;
     assert!(hits.mask().iter().all(|&h| h), "a test ray lost its hit");
     let x = points_tensor(&hits.points, DType::F64, &dev)?;
-    let (_, g) = field.sdf_with_gradient(&x)?;
+    let g = gradient(field, &x)?;
     let s = shade(&x, &g, rays[0].origin)?
         .flatten_all()?
         .to_vec1::<f64>()?;
@@ -232,13 +265,9 @@ fn reintersect(field: &dyn SurfaceField, rays: &[Ray]) -> Result<(Vec<DVec3>, Ve
 
 /// Per ray: autodiff derivatives of (x_θ, shade(x_θ, ∇S(x_θ))) along the parameter direction
 /// `dir` (pairs of variable and direction tensor), as (dx [3], dshade).
-fn autodiff(
-    field: &dyn SurfaceField,
-    rays: &[Ray],
-    dir: &[(Var, Tensor)],
-) -> Result<Vec<(DVec3, f64)>> {
+fn autodiff(field: &dyn Sdf, rays: &[Ray], dir: &[(Var, Tensor)]) -> Result<Vec<(DVec3, f64)>> {
     let dev = Device::Cpu;
-    let hits = intersect(field, rays, &precise(), DType::F64, &dev)?;
+    let hits = intersect(field, rays, &precise())?;
     let x0 = points_tensor(&hits.points, DType::F64, &dev)?;
     let d = points_tensor(
         &rays.iter().map(|r| r.dir).collect::<Vec<_>>(),
@@ -251,7 +280,7 @@ fn autodiff(
     for (a, b) in back.iter().zip(&hits.points) {
         assert!((*a - *b).length() < 1e-15);
     }
-    let (_, g) = field.sdf_with_gradient(&x)?;
+    let g = gradient(field, &x)?;
     let s = shade(&x, &g, rays[0].origin)?;
     let directional = |scalar: &Tensor| -> Result<f64> {
         let grads = scalar.backward()?;
@@ -277,7 +306,7 @@ fn autodiff(
 
 /// Central differences of re-intersecting and re-shading along `dir` with step `h`.
 fn finite_differences(
-    field: &dyn SurfaceField,
+    field: &dyn Sdf,
     rays: &[Ray],
     dir: &[(Var, Tensor)],
     h: f64,
@@ -343,10 +372,18 @@ fn differentiable_intersection_sphere_radius_matches_fd() -> Result<()> {
 #[test]
 fn differentiable_intersection_mlp_matches_fd() -> Result<()> {
     let dev = Device::Cpu;
-    let net = SdfNetwork::new("sdf", &common::small_sdf_config(), 11, DType::F64, &dev)?;
+    let net = SdfNetwork::new(
+        "sdf",
+        &common::small_sdf_config(),
+        MlpBackend::Fused,
+        11,
+        DType::F64,
+        &dev,
+    )?;
     common::perturb(&net, 4, 0.05, 0.01)?;
     let cam = camera(40);
-    let rays = test_rays(&net, &cam, 8)?;
+    let live = Live(&net);
+    let rays = test_rays(&live, &cam, 8)?;
     // A seeded random direction in parameter space.
     let dir: Vec<(Var, Tensor)> = net
         .named_vars()
@@ -363,8 +400,8 @@ fn differentiable_intersection_mlp_matches_fd() -> Result<()> {
             Ok((p.var.clone(), d))
         })
         .collect::<Result<_>>()?;
-    let ad = autodiff(&net, &rays, &dir)?;
-    let fd = finite_differences(&net, &rays, &dir, 1e-6)?;
+    let ad = autodiff(&live, &rays, &dir)?;
+    let fd = finite_differences(&live, &rays, &dir, 1e-6)?;
     let (ex, es) = compare("small SDF MLP", &ad, &fd, 1e-3);
     assert!(ex <= 1e-4 && es <= 1e-4);
     Ok(())
@@ -373,16 +410,17 @@ fn differentiable_intersection_mlp_matches_fd() -> Result<()> {
 /// Counts the points a field is evaluated at.
 struct Counting<F>(F, std::sync::atomic::AtomicUsize);
 
-impl<F: SurfaceField> SurfaceField for Counting<F> {
-    fn sdf(&self, x: &Tensor) -> Result<Tensor> {
+impl<F: Sdf> Sdf for Counting<F> {
+    fn eval(&self, x: &Tensor, request: SdfRequest) -> Result<SdfOutput> {
         self.1
             .fetch_add(x.dim(0)?, std::sync::atomic::Ordering::Relaxed);
-        self.0.sdf(x)
+        self.0.eval(x, request)
     }
-    fn sdf_with_gradient(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
-        self.1
-            .fetch_add(x.dim(0)?, std::sync::atomic::Ordering::Relaxed);
-        self.0.sdf_with_gradient(x)
+    fn dtype(&self) -> DType {
+        self.0.dtype()
+    }
+    fn device(&self) -> Device {
+        self.0.device()
     }
 }
 
@@ -402,7 +440,7 @@ fn exit_search_off_is_cheaper_and_exact_for_exact_sdfs() -> Result<()> {
             Overestimating(SphereField::new(CENTER, 0.5, DType::F64, &dev)?, scale),
             std::sync::atomic::AtomicUsize::new(0),
         );
-        let hits = intersect(&field, &rays, cfg, DType::F64, &dev)?;
+        let hits = intersect(&field, &rays, cfg)?;
         Ok((hits, field.1.into_inner()))
     };
     let (with, n_with) = run(1.0, &IntersectConfig::paper())?;
@@ -437,7 +475,7 @@ fn query_record_matches_the_evaluations() -> Result<()> {
             std::sync::atomic::AtomicUsize::new(0),
         );
         let cfg = IntersectConfig::paper();
-        let hits = intersect(&field, &rays, &cfg, DType::F64, &dev)?;
+        let hits = intersect(&field, &rays, &cfg)?;
         let q = &hits.queries;
         assert_eq!(q.total(), field.1.into_inner(), "scale {scale}: {q:?}");
         assert_eq!(q.tracing.first(), Some(&in_sphere), "scale {scale}");

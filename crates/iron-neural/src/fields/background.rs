@@ -16,9 +16,11 @@ use candle_core::{DType, Device, Result, Tensor};
 use serde::{Deserialize, Serialize};
 
 use crate::encodings::PositionalEncoding;
-use crate::fields::check_rows;
+use crate::fields::{Field, check_rows};
 use crate::fused::chain::{ChainInput, ChainLayout};
-use crate::mlp::{Activation, Mlp, MlpConfig, MlpInit, SkipStyle, softplus};
+use crate::mlp::{
+    Activation, Mlp, MlpBackend, MlpConfig, MlpInit, MlpParams, MlpRequest, SkipStyle, softplus,
+};
 use crate::params::{NamedVar, Parameters};
 
 /// Shape of the background field; every field is a config key.
@@ -100,19 +102,31 @@ pub struct BackgroundNetwork {
     view: Mlp,
 }
 
-impl BackgroundNetwork {
-    /// Fused kernels (`true`) or generic candle ops for the network's MLPs
-    /// ([`crate::Mlp::set_fused`]).
-    pub fn set_fused(&self, on: bool) {
-        self.trunk.set_fused(on);
-        self.view.set_fused(on);
-    }
+/// The parameter values of one step of a [`BackgroundNetwork`]: its trunk's and view head's.
+#[derive(Clone)]
+pub struct BackgroundParams {
+    /// The trunk's.
+    pub trunk: MlpParams,
+    /// The view head's.
+    pub view: MlpParams,
+}
 
+/// What the background field returns at its samples.
+#[derive(Clone, Debug)]
+pub struct BackgroundOutput {
+    /// Density σ ≥ 0 per unit length `[N, 1]`.
+    pub density: Tensor,
+    /// Colour in (0, 1) `[N, 3]`.
+    pub rgb: Tensor,
+}
+
+impl BackgroundNetwork {
     /// Builds the field with parameters `<prefix>.trunk.lin<l>.*` and `<prefix>.view.lin<l>.*`
-    /// (PyTorch default init) from `seed`.
+    /// (PyTorch default init) from `seed`, evaluated by `backend`.
     pub fn new(
         prefix: &str,
         cfg: &BackgroundConfig,
+        backend: MlpBackend,
         seed: u64,
         dtype: DType,
         device: &Device,
@@ -128,6 +142,7 @@ impl BackgroundNetwork {
                 &format!("{prefix}.trunk"),
                 &cfg.trunk_config(),
                 MlpInit::TorchDefault,
+                backend,
                 seed,
                 dtype,
                 device,
@@ -136,6 +151,7 @@ impl BackgroundNetwork {
                 &format!("{prefix}.view"),
                 &cfg.view_config(),
                 MlpInit::TorchDefault,
+                backend,
                 seed,
                 dtype,
                 device,
@@ -148,9 +164,14 @@ impl BackgroundNetwork {
         &self.cfg
     }
 
-    /// Density σ ≥ 0 `[N,1]` and colour in (0, 1) `[N,3]` at points `[N,3]` seen along unit
-    /// directions `[N,3]`.
-    pub fn forward(&self, points: &Tensor, dirs: &Tensor) -> Result<(Tensor, Tensor)> {
+    /// Density and colour at points `[N,3]` seen along unit directions `[N,3]`, with the
+    /// parameter values `params`.
+    pub fn eval(
+        &self,
+        params: &BackgroundParams,
+        points: &Tensor,
+        dirs: &Tensor,
+    ) -> Result<BackgroundOutput> {
         let n = check_rows("background points", points, None, 3)?;
         check_rows("background directions", dirs, Some(n), 3)?;
         let r = points
@@ -181,21 +202,47 @@ impl BackgroundNetwork {
                 emit_first: (0, 1),
             };
             let consts = Tensor::cat(&[&pos, &dir], 1)?;
-            self.trunk.chain_into(&self.view, &consts, layout)?
+            self.trunk
+                .chain_into(&params.trunk, &self.view, &params.view, &consts, layout)?
         };
         let (density_raw, colour_raw) = match chained {
             Some(out) => (out.narrow(1, 0, 1)?, out.narrow(1, 1, 3)?),
             None => {
-                let out = self.trunk.forward(&pos)?;
+                let out = self
+                    .trunk
+                    .eval(&params.trunk, &pos, MlpRequest::all(&self.trunk))?
+                    .y;
                 let feature = out.narrow(1, 1, self.cfg.width)?;
                 let view_in = Tensor::cat(&[&feature, &dir], 1)?;
-                (out.narrow(1, 0, 1)?, self.view.forward(&view_in)?)
+                let colour = self
+                    .view
+                    .eval(&params.view, &view_in, MlpRequest::all(&self.view))?
+                    .y;
+                (out.narrow(1, 0, 1)?, colour)
             }
         };
-        Ok((
-            softplus(&density_raw, 1.0)?,
-            candle_nn::ops::sigmoid(&colour_raw)?,
-        ))
+        Ok(BackgroundOutput {
+            density: softplus(&density_raw, 1.0)?,
+            rgb: candle_nn::ops::sigmoid(&colour_raw)?,
+        })
+    }
+}
+
+impl Field for BackgroundNetwork {
+    type Params = BackgroundParams;
+
+    fn params(&self) -> Result<BackgroundParams> {
+        Ok(BackgroundParams {
+            trunk: self.trunk.params()?,
+            view: self.view.params()?,
+        })
+    }
+
+    fn detached(&self, params: &BackgroundParams) -> Result<BackgroundParams> {
+        Ok(BackgroundParams {
+            trunk: params.trunk.detached(&self.trunk)?,
+            view: params.view.detached(&self.view)?,
+        })
     }
 }
 

@@ -12,8 +12,10 @@ use candle_core::{DType, Device, Result, Tensor};
 use serde::{Deserialize, Serialize};
 
 use crate::encodings::PositionalEncoding;
-use crate::fields::check_rows;
-use crate::mlp::{Activation, Mlp, MlpConfig, MlpInit, SkipStyle};
+use crate::fields::{Field, check_rows};
+use crate::mlp::{
+    Activation, Mlp, MlpBackend, MlpConfig, MlpInit, MlpParams, MlpRequest, SkipStyle,
+};
 use crate::params::{NamedVar, Parameters};
 
 /// Shape and output transform of a material head: value = |scale · (y + bias)| + offset.
@@ -112,14 +114,11 @@ struct MaterialHead {
 }
 
 impl MaterialHead {
-    fn set_fused(&self, on: bool) {
-        self.mlp.set_fused(on);
-    }
-
     fn new(
         prefix: &str,
         cfg: &MaterialHeadConfig,
         d_out: usize,
+        backend: MlpBackend,
         seed: u64,
         dtype: DType,
         device: &Device,
@@ -128,6 +127,7 @@ impl MaterialHead {
             prefix,
             &cfg.mlp_config(d_out),
             MlpInit::TorchDefault,
+            backend,
             seed,
             dtype,
             device,
@@ -139,7 +139,13 @@ impl MaterialHead {
         })
     }
 
-    fn forward(&self, points: &Tensor, normals: &Tensor, features: &Tensor) -> Result<Tensor> {
+    fn eval(
+        &self,
+        params: &MlpParams,
+        points: &Tensor,
+        normals: &Tensor,
+        features: &Tensor,
+    ) -> Result<Tensor> {
         let n = check_rows("material points", points, None, 3)?;
         check_rows("material normals", normals, Some(n), 3)?;
         check_rows(
@@ -149,7 +155,7 @@ impl MaterialHead {
             self.cfg.feature_size,
         )?;
         let input = Tensor::cat(&[&self.pos_enc.forward(points)?, normals, features], 1)?;
-        let y = self.mlp.forward(&input)?;
+        let y = self.mlp.eval(params, &input, MlpRequest::all(&self.mlp))?.y;
         let c = &self.cfg;
         y.affine(c.output_scale, c.output_scale * c.output_bias)?
             .abs()?
@@ -164,23 +170,19 @@ pub struct SpecularAlbedoNetwork {
 }
 
 impl SpecularAlbedoNetwork {
-    /// Fused kernels (`true`) or generic candle ops for the network's MLPs
-    /// ([`crate::Mlp::set_fused`]).
-    pub fn set_fused(&self, on: bool) {
-        self.head.set_fused(on);
-    }
-
-    /// Builds the head with parameters `<prefix>.lin<l>.{v,g,b}` initialized from `seed`.
+    /// Builds the head with parameters `<prefix>.lin<l>.{v,g,b}` initialized from `seed`,
+    /// evaluated by `backend`.
     pub fn new(
         prefix: &str,
         cfg: &SpecularAlbedoConfig,
+        backend: MlpBackend,
         seed: u64,
         dtype: DType,
         device: &Device,
     ) -> Result<Self> {
         Ok(Self {
             cfg: cfg.clone(),
-            head: MaterialHead::new(prefix, &cfg.head, 3, seed, dtype, device)?,
+            head: MaterialHead::new(prefix, &cfg.head, 3, backend, seed, dtype, device)?,
         })
     }
 
@@ -190,14 +192,44 @@ impl SpecularAlbedoNetwork {
     }
 
     /// κ `[N,3]` (equal channels unless metal mode) from points, normals `[N,3]` and features
-    /// `[N,F]`.
-    pub fn forward(&self, points: &Tensor, normals: &Tensor, features: &Tensor) -> Result<Tensor> {
-        let k = self.head.forward(points, normals, features)?;
+    /// `[N,F]`, with the parameter values `params`.
+    pub fn eval(
+        &self,
+        params: &MlpParams,
+        points: &Tensor,
+        normals: &Tensor,
+        features: &Tensor,
+    ) -> Result<Tensor> {
+        let k = self.head.eval(params, points, normals, features)?;
         if self.cfg.metal {
             Ok(k)
         } else {
             k.mean_keepdim(1)?.broadcast_as(k.shape())?.contiguous()
         }
+    }
+}
+
+impl Field for SpecularAlbedoNetwork {
+    type Params = MlpParams;
+
+    fn params(&self) -> Result<MlpParams> {
+        self.head.mlp.params()
+    }
+
+    fn detached(&self, params: &MlpParams) -> Result<MlpParams> {
+        params.detached(&self.head.mlp)
+    }
+}
+
+impl Field for RoughnessNetwork {
+    type Params = MlpParams;
+
+    fn params(&self) -> Result<MlpParams> {
+        self.head.mlp.params()
+    }
+
+    fn detached(&self, params: &MlpParams) -> Result<MlpParams> {
+        params.detached(&self.head.mlp)
     }
 }
 
@@ -213,22 +245,18 @@ pub struct RoughnessNetwork {
 }
 
 impl RoughnessNetwork {
-    /// Fused kernels (`true`) or generic candle ops for the network's MLPs
-    /// ([`crate::Mlp::set_fused`]).
-    pub fn set_fused(&self, on: bool) {
-        self.head.set_fused(on);
-    }
-
-    /// Builds the head with parameters `<prefix>.lin<l>.{v,g,b}` initialized from `seed`.
+    /// Builds the head with parameters `<prefix>.lin<l>.{v,g,b}` initialized from `seed`,
+    /// evaluated by `backend`.
     pub fn new(
         prefix: &str,
         cfg: &MaterialHeadConfig,
+        backend: MlpBackend,
         seed: u64,
         dtype: DType,
         device: &Device,
     ) -> Result<Self> {
         Ok(Self {
-            head: MaterialHead::new(prefix, cfg, 1, seed, dtype, device)?,
+            head: MaterialHead::new(prefix, cfg, 1, backend, seed, dtype, device)?,
         })
     }
 
@@ -237,9 +265,16 @@ impl RoughnessNetwork {
         &self.head.cfg
     }
 
-    /// α `[N,1]` from points, normals `[N,3]` and features `[N,F]`.
-    pub fn forward(&self, points: &Tensor, normals: &Tensor, features: &Tensor) -> Result<Tensor> {
-        self.head.forward(points, normals, features)
+    /// α `[N,1]` from points, normals `[N,3]` and features `[N,F]`, with the parameter values
+    /// `params`.
+    pub fn eval(
+        &self,
+        params: &MlpParams,
+        points: &Tensor,
+        normals: &Tensor,
+        features: &Tensor,
+    ) -> Result<Tensor> {
+        self.head.eval(params, points, normals, features)
     }
 }
 

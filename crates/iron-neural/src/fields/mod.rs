@@ -9,6 +9,14 @@
 //! | NeuS variance inv_s | [`variance`] | `[1]` |
 //! | point-light intensity L | [`light`] | `[1]` |
 
+//! Every network implements [`Field`]: its trainable variables ([`Parameters`]) and the values of
+//! its parameters for one step ([`Field::params`], built once and passed to every evaluation of
+//! the step; [`Field::detached`] for the queries that need no gradient). An SDF also implements
+//! [`SdfField`], whose one evaluation entry point returns the outputs an [`SdfRequest`] names;
+//! the renderers see an SDF only through [`Sdf`], a field with its parameter values bound
+//! ([`BoundSdf`]) or an analytic SDF of the tests. A new SDF (say, on a hash grid) is added by
+//! implementing [`Field`] and [`SdfField`] for it (docs/architecture.md).
+
 pub mod background;
 pub mod light;
 pub mod materials;
@@ -16,7 +24,145 @@ pub mod radiance;
 pub mod sdf;
 pub mod variance;
 
-use candle_core::{Result, Tensor};
+use candle_core::{DType, Device, Result, Tensor};
+
+use crate::params::Parameters;
+
+/// A learned field: trainable variables, and the values of its parameters for one step.
+pub trait Field: Parameters {
+    /// The parameter values of one step (e.g. [`crate::mlp::MlpParams`] of each network).
+    type Params: Clone;
+
+    /// The current values, differentiable with respect to the variables: evaluations with them
+    /// build candle's graph.
+    fn params(&self) -> Result<Self::Params>;
+
+    /// A snapshot of `params` without gradient: evaluations with it build no graph and keep
+    /// nothing for a backward (sampling, ray marching, meshing, rendering).
+    fn detached(&self, params: &Self::Params) -> Result<Self::Params>;
+
+    /// `self.detached(&self.params()?)`.
+    fn params_detached(&self) -> Result<Self::Params> {
+        self.detached(&self.params()?)
+    }
+}
+
+/// What an SDF evaluation computes besides S.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct SdfRequest {
+    /// The geometry feature f `[N, F]`.
+    pub feature: bool,
+    /// The unnormalized spatial gradient ∇ₓS `[N, 3]`.
+    pub gradient: bool,
+}
+
+impl SdfRequest {
+    /// S alone.
+    pub const VALUE: Self = Self {
+        feature: false,
+        gradient: false,
+    };
+    /// S and ∇ₓS.
+    pub const GRADIENT: Self = Self {
+        feature: false,
+        gradient: true,
+    };
+    /// S, f and ∇ₓS.
+    pub const ALL: Self = Self {
+        feature: true,
+        gradient: true,
+    };
+}
+
+/// What an SDF evaluation returns: S, and what its [`SdfRequest`] asked for.
+#[derive(Clone, Debug)]
+pub struct SdfOutput {
+    /// S `[N, 1]`.
+    pub sdf: Tensor,
+    /// f `[N, F]`, when requested.
+    pub feature: Option<Tensor>,
+    /// ∇ₓS `[N, 3]` (unnormalized), when requested.
+    pub gradient: Option<Tensor>,
+}
+
+impl SdfOutput {
+    /// ∇ₓS; an error when it was not requested.
+    pub fn gradient(&self) -> anyhow::Result<&Tensor> {
+        self.gradient
+            .as_ref()
+            .ok_or_else(|| anyhow::anyhow!("the SDF gradient was not requested"))
+    }
+
+    /// f; an error when it was not requested.
+    pub fn feature(&self) -> anyhow::Result<&Tensor> {
+        self.feature
+            .as_ref()
+            .ok_or_else(|| anyhow::anyhow!("the SDF feature was not requested"))
+    }
+}
+
+/// A learned signed distance field S(x) with a geometry feature f(x) and its exact spatial
+/// gradient ∇ₓS, differentiable with respect to the parameters.
+pub trait SdfField: Field {
+    /// Width F of the feature f.
+    fn feature_size(&self) -> usize;
+
+    /// The dtype and device of the field's tensors (and of the points it takes).
+    fn dtype_device(&self) -> (DType, Device);
+
+    /// S, and the feature and gradient `request` asks for, at points `x` `[N, 3]` with the
+    /// parameter values `params`: differentiable ones ([`Field::params`]) give outputs that are
+    /// differentiable with respect to the parameters (∇ₓS included, so losses of it train them),
+    /// detached ones outputs without gradient.
+    fn eval(&self, params: &Self::Params, x: &Tensor, request: SdfRequest) -> Result<SdfOutput>;
+
+    /// The field with the parameter values `params` bound, as the renderers query it.
+    fn bind<'a>(&'a self, params: &'a Self::Params) -> BoundSdf<'a, Self>
+    where
+        Self: Sized,
+    {
+        BoundSdf {
+            field: self,
+            params,
+        }
+    }
+}
+
+/// An SDF as the renderers query it: points `[N, 3]` in world (normalized scene) coordinates,
+/// of [`Sdf::dtype`] on [`Sdf::device`]. Whether the outputs carry gradients is the binding's
+/// (a field bound to differentiable parameter values, or to a detached snapshot).
+pub trait Sdf {
+    /// S, and the feature and gradient `request` asks for.
+    fn eval(&self, x: &Tensor, request: SdfRequest) -> anyhow::Result<SdfOutput>;
+
+    /// The dtype of the points the SDF takes.
+    fn dtype(&self) -> DType;
+
+    /// The device of the points the SDF takes.
+    fn device(&self) -> Device;
+}
+
+/// A [`SdfField`] with the parameter values of one step bound ([`SdfField::bind`]).
+pub struct BoundSdf<'a, F: SdfField> {
+    /// The field.
+    pub field: &'a F,
+    /// Its parameter values.
+    pub params: &'a F::Params,
+}
+
+impl<F: SdfField> Sdf for BoundSdf<'_, F> {
+    fn eval(&self, x: &Tensor, request: SdfRequest) -> anyhow::Result<SdfOutput> {
+        Ok(self.field.eval(self.params, x, request)?)
+    }
+
+    fn dtype(&self) -> DType {
+        self.field.dtype_device().0
+    }
+
+    fn device(&self) -> Device {
+        self.field.dtype_device().1
+    }
+}
 
 /// Checks that `t` is `[n, width]` (or `[_, width]` when `n` is `None`) and returns N.
 pub(crate) fn check_rows(what: &str, t: &Tensor, n: Option<usize>, width: usize) -> Result<usize> {

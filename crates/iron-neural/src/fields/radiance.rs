@@ -17,10 +17,12 @@ use candle_core::{DType, Device, Result, Tensor};
 use serde::{Deserialize, Serialize};
 
 use crate::encodings::PositionalEncoding;
-use crate::fields::check_rows;
 use crate::fields::sdf::SdfNetwork;
+use crate::fields::{Field, SdfField, SdfRequest, check_rows};
 use crate::fused::chain::{ChainGradient, ChainInput, ChainLayout};
-use crate::mlp::{Activation, Mlp, MlpConfig, MlpInit, SkipStyle};
+use crate::mlp::{
+    Activation, Mlp, MlpBackend, MlpConfig, MlpInit, MlpParams, MlpRequest, SkipStyle,
+};
 use crate::params::{NamedVar, Parameters};
 
 /// Shape of the radiance / diffuse-albedo network; every field is a config key.
@@ -94,17 +96,24 @@ pub struct RadianceNetwork {
     mlp: Mlp,
 }
 
-impl RadianceNetwork {
-    /// Fused kernels (`true`) or generic candle ops for the network's MLPs
-    /// ([`crate::Mlp::set_fused`]).
-    pub fn set_fused(&self, on: bool) {
-        self.mlp.set_fused(on);
-    }
+/// What stage 1 shades at a sample ([`RadianceNetwork::shade_sdf`]).
+#[derive(Clone, Debug)]
+pub struct SdfShading {
+    /// S `[N, 1]`.
+    pub sdf: Tensor,
+    /// The unnormalized ∇ₓS `[N, 3]`.
+    pub gradient: Tensor,
+    /// The colour `[N, 3]` in (0, 1).
+    pub rgb: Tensor,
+}
 
-    /// Builds the network with parameters `<prefix>.lin<l>.{v,g,b}` initialized from `seed`.
+impl RadianceNetwork {
+    /// Builds the network with parameters `<prefix>.lin<l>.{v,g,b}` initialized from `seed`,
+    /// evaluated by `backend`.
     pub fn new(
         prefix: &str,
         cfg: &RadianceConfig,
+        backend: MlpBackend,
         seed: u64,
         dtype: DType,
         device: &Device,
@@ -113,6 +122,7 @@ impl RadianceNetwork {
             prefix,
             &cfg.mlp_config(),
             MlpInit::TorchDefault,
+            backend,
             seed,
             dtype,
             device,
@@ -136,9 +146,10 @@ impl RadianceNetwork {
     }
 
     /// Colour (or albedo) in (0, 1), `[N,3]`, from points `[N,3]`, normals `[N,3]`, directions
-    /// n2 `[N,3]` and SDF features `[N,F]`.
-    pub fn forward(
+    /// n2 `[N,3]` and SDF features `[N,F]`, with the parameter values `params`.
+    pub fn eval(
         &self,
+        params: &MlpParams,
         points: &Tensor,
         normals: &Tensor,
         dirs: &Tensor,
@@ -162,21 +173,25 @@ impl RadianceNetwork {
             ],
             1,
         )?;
-        candle_nn::ops::sigmoid(&self.mlp.forward(&input)?)
+        let y = self.mlp.eval(params, &input, MlpRequest::all(&self.mlp))?.y;
+        candle_nn::ops::sigmoid(&y)
     }
 
-    /// Stage 1's shading of points `x` `[N,3]` seen along unit `dirs` `[N,3]`: S(x) `[N,1]`,
-    /// the unnormalized ∇ₓS `[N,3]` and the colour `[N,3]`, i.e.
-    /// [`SdfNetwork::forward_with_gradient`] followed by [`Self::forward`]`(x, ∇ₓS, dirs, f)`,
-    /// differentiable with respect to both networks' parameters. With both networks fused this
-    /// is one op ([`crate::fused::chain`]): the feature and the 349-wide input never become
-    /// tensors. Gives no gradient with respect to `x` or `dirs`.
+    /// Stage 1's shading of points `x` `[N,3]` seen along unit `dirs` `[N,3]` with the SDF
+    /// `sdf` (parameter values `sdf_params`) and this network (`params`): S(x), the
+    /// unnormalized ∇ₓS and the colour, i.e. the SDF's [`SdfField::eval`] followed by
+    /// [`Self::eval`]`(x, ∇ₓS, dirs, f)`, differentiable with respect to both networks'
+    /// parameters. With both networks on the fused kernels this is one op
+    /// ([`crate::fused::chain`]): the feature and the 349-wide input never become tensors.
+    /// Gives no gradient with respect to `x` or `dirs`.
     pub fn shade_sdf(
         &self,
+        params: &MlpParams,
         sdf: &SdfNetwork,
+        sdf_params: &MlpParams,
         x: &Tensor,
         dirs: &Tensor,
-    ) -> Result<(Tensor, Tensor, Tensor)> {
+    ) -> Result<SdfShading> {
         let n = check_rows("shading points", x, None, 3)?;
         check_rows("shading directions", dirs, Some(n), 3)?;
         let f = sdf.config().feature_size;
@@ -198,7 +213,7 @@ impl RadianceNetwork {
                 jacobian_off: d1,
                 coords: 3,
             }),
-            // The column order of Self::forward.
+            // The column order of Self::eval.
             second_input: vec![
                 ChainInput::Const {
                     off: 2 * d1,
@@ -214,18 +229,41 @@ impl RadianceNetwork {
             emit_first: (0, 1),
         };
         let consts = Tensor::cat(&[&enc, &jac, &pos, &dir], 1)?;
-        match sdf.mlp().chain_into(&self.mlp, &consts, layout)? {
-            Some(out) => Ok((
-                out.narrow(1, 0, 1)?,
-                out.narrow(1, 1, 3)?,
-                candle_nn::ops::sigmoid(&out.narrow(1, 4, 3)?)?,
-            )),
+        match sdf
+            .mlp()
+            .chain_into(sdf_params, &self.mlp, params, &consts, layout)?
+        {
+            Some(out) => Ok(SdfShading {
+                sdf: out.narrow(1, 0, 1)?,
+                gradient: out.narrow(1, 1, 3)?,
+                rgb: candle_nn::ops::sigmoid(&out.narrow(1, 4, 3)?)?,
+            }),
             None => {
-                let (s, feature, gradient) = sdf.forward_with_gradient(&x)?;
-                let rgb = self.forward(&x, &gradient, &dirs, &feature)?;
-                Ok((s, gradient, rgb))
+                let out = sdf.eval(sdf_params, &x, SdfRequest::ALL)?;
+                let (feature, gradient) = match (out.feature, out.gradient) {
+                    (Some(f), Some(g)) => (f, g),
+                    _ => candle_core::bail!("the SDF did not return its feature and gradient"),
+                };
+                let rgb = self.eval(params, &x, &gradient, &dirs, &feature)?;
+                Ok(SdfShading {
+                    sdf: out.sdf,
+                    gradient,
+                    rgb,
+                })
             }
         }
+    }
+}
+
+impl Field for RadianceNetwork {
+    type Params = MlpParams;
+
+    fn params(&self) -> Result<MlpParams> {
+        self.mlp.params()
+    }
+
+    fn detached(&self, params: &MlpParams) -> Result<MlpParams> {
+        params.detached(&self.mlp)
     }
 }
 

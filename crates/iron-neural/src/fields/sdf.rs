@@ -5,7 +5,7 @@
 //! input of layer 4 as [h, γ(x)]/√2, layer 3 outputting 256 − 39. Weight normalization on every
 //! layer; geometric initialization makes S start as ‖x‖ − 0.5.
 //!
-//! [`SdfNetwork::forward_with_gradient`] returns ∇ₓS from the hand-written reverse sweep
+//! [`SdfField::eval`] returns ∇ₓS from the hand-written reverse sweep
 //! ([`crate::mlp`]): the sweep of the MLP gives ∂S/∂γ, contracted with the encoding's diagonal
 //! Jacobian ([`crate::encodings`]). It is built from ordinary candle ops, so a first-order
 //! backward of a loss of ∇ₓS (eikonal, shading) yields exact parameter gradients.
@@ -14,8 +14,10 @@ use candle_core::{DType, Device, Result, Tensor};
 use serde::{Deserialize, Serialize};
 
 use crate::encodings::PositionalEncoding;
-use crate::fields::check_rows;
-use crate::mlp::{Activation, Mlp, MlpConfig, MlpInit, SkipStyle};
+use crate::fields::{Field, SdfField, SdfOutput, SdfRequest, check_rows};
+use crate::mlp::{
+    Activation, Mlp, MlpBackend, MlpConfig, MlpInit, MlpParams, MlpRequest, SkipStyle,
+};
 use crate::params::{NamedVar, Parameters};
 
 /// Shape and initialization of the SDF network; every field is a config key.
@@ -94,16 +96,12 @@ pub struct SdfNetwork {
 }
 
 impl SdfNetwork {
-    /// Fused kernels (`true`) or generic candle ops for the network's MLPs
-    /// ([`crate::Mlp::set_fused`]).
-    pub fn set_fused(&self, on: bool) {
-        self.mlp.set_fused(on);
-    }
-
-    /// Builds the network with parameters `<prefix>.lin<l>.{v,g,b}` initialized from `seed`.
+    /// Builds the network with parameters `<prefix>.lin<l>.{v,g,b}` initialized from `seed`,
+    /// evaluated by `backend`.
     pub fn new(
         prefix: &str,
         cfg: &SdfConfig,
+        backend: MlpBackend,
         seed: u64,
         dtype: DType,
         device: &Device,
@@ -122,7 +120,15 @@ impl SdfNetwork {
         } else {
             MlpInit::TorchDefault
         };
-        let mlp = Mlp::new(prefix, &cfg.mlp_config(), init, seed, dtype, device)?;
+        let mlp = Mlp::new(
+            prefix,
+            &cfg.mlp_config(),
+            init,
+            backend,
+            seed,
+            dtype,
+            device,
+        )?;
         Ok(Self {
             cfg: cfg.clone(),
             encoding: cfg.encoding(),
@@ -140,79 +146,83 @@ impl SdfNetwork {
         &self.mlp
     }
 
-    fn split(&self, out: &Tensor) -> Result<(Tensor, Tensor)> {
-        Ok((
-            out.narrow(1, 0, 1)?,
-            out.narrow(1, 1, self.cfg.feature_size)?,
-        ))
+    /// S at host points `x` with the detached parameter values `params`, evaluated in chunks of
+    /// `chunk` points as tensors of the network's dtype (meshing).
+    pub fn sdf_values(&self, params: &MlpParams, x: &[[f32; 3]], chunk: usize) -> Result<Vec<f32>> {
+        let (dtype, device) = self.dtype_device();
+        let mut out = Vec::with_capacity(x.len());
+        for part in x.chunks(chunk.max(1)) {
+            let flat: Vec<f32> = part.iter().flatten().copied().collect();
+            let t = Tensor::from_vec(flat, (part.len(), 3), &device)?.to_dtype(dtype)?;
+            let s = self.eval(params, &t, SdfRequest::VALUE)?.sdf;
+            out.extend(s.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()?);
+        }
+        Ok(out)
+    }
+}
+
+impl Field for SdfNetwork {
+    type Params = MlpParams;
+
+    fn params(&self) -> Result<MlpParams> {
+        self.mlp.params()
     }
 
-    /// S(x) `[N,1]` and f(x) `[N,F]` for points `x` `[N,3]`.
-    pub fn forward(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
+    fn detached(&self, params: &MlpParams) -> Result<MlpParams> {
+        params.detached(&self.mlp)
+    }
+}
+
+impl SdfField for SdfNetwork {
+    fn feature_size(&self) -> usize {
+        self.cfg.feature_size
+    }
+
+    fn dtype_device(&self) -> (DType, Device) {
+        self.mlp.dtype_device()
+    }
+
+    /// ∇ₓS comes from the reverse sweep of the MLP contracted with the encoding's Jacobian; with
+    /// detached parameters only the outputs asked for are computed (S alone: 1 of 1 + F).
+    fn eval(&self, params: &MlpParams, x: &Tensor, request: SdfRequest) -> Result<SdfOutput> {
         check_rows("SDF input", x, None, 3)?;
-        let out = self.mlp.forward(&self.encoding.forward(x)?)?;
-        self.split(&out)
-    }
-
-    /// S(x) alone, `[N,1]`.
-    pub fn sdf(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(self.forward(x)?.0)
-    }
-
-    /// S(x) `[N,1]` without gradient (detached; no graph, no kept activations, and only the
-    /// SDF output of the last layer): for sampling, ray marching and meshing. The values of
-    /// [`Self::sdf`] up to rounding.
-    pub fn sdf_no_grad(&self, x: &Tensor) -> Result<Tensor> {
-        check_rows("SDF input", x, None, 3)?;
-        self.mlp
-            .forward_no_grad_head(&self.encoding.forward(&x.detach())?, 1)
-    }
-
-    /// S at host points `x` (no gradient), evaluated in chunks of `chunk` points as `dtype`
-    /// tensors on `device` with the parameters frozen once for all chunks (meshing).
-    pub fn sdf_values(
-        &self,
-        x: &[[f32; 3]],
-        chunk: usize,
-        dtype: DType,
-        device: &Device,
-    ) -> Result<Vec<f32>> {
-        self.mlp.with_frozen_params(|| {
-            let mut out = Vec::with_capacity(x.len());
-            for part in x.chunks(chunk.max(1)) {
-                let flat: Vec<f32> = part.iter().flatten().copied().collect();
-                let t = Tensor::from_vec(flat, (part.len(), 3), device)?.to_dtype(dtype)?;
-                let s = self.sdf_no_grad(&t)?;
-                out.extend(s.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()?);
-            }
-            Ok(out)
-        })?
-    }
-
-    /// S(x) `[N,1]` and ∇ₓS(x) `[N,3]` without gradient (detached; only the SDF output of the
-    /// last layer). The values of [`Self::forward_with_gradient`] up to rounding.
-    pub fn sdf_and_gradient_no_grad(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
-        check_rows("SDF input", x, None, 3)?;
-        let (enc, d_enc) = self.encoding.forward_with_derivative(&x.detach())?;
-        let (s, g_enc) = self.mlp.forward_with_input_grad_no_grad_head(&enc, 0, 1)?;
-        let grad = self.encoding.vjp(&d_enc, &g_enc)?;
-        Ok((s, grad.detach()))
-    }
-
-    /// S(x) `[N,1]`, f(x) `[N,F]` and ∇ₓS(x) `[N,3]` (unnormalized), exact and differentiable
-    /// with respect to the parameters (and to `x`). Costs about twice [`Self::forward`].
-    pub fn forward_with_gradient(&self, x: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
-        check_rows("SDF input", x, None, 3)?;
-        let (enc, d_enc) = self.encoding.forward_with_derivative(x)?;
-        let (out, g_enc) = self.mlp.forward_with_input_grad(&enc, 0)?;
-        let grad = self.encoding.vjp(&d_enc, &g_enc)?;
-        let (sdf, feature) = self.split(&out)?;
-        Ok((sdf, feature, grad))
-    }
-
-    /// ∇ₓS(x) alone, `[N,3]`.
-    pub fn gradient(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(self.forward_with_gradient(x)?.2)
+        let x = if params.is_tracked() {
+            x.clone()
+        } else {
+            x.detach()
+        };
+        let outputs = if request.feature {
+            1 + self.cfg.feature_size
+        } else {
+            1
+        };
+        let mlp_request = MlpRequest {
+            outputs,
+            input_grad: request.gradient.then_some(0),
+        };
+        let (out, gradient) = if request.gradient {
+            let (enc, d_enc) = self.encoding.forward_with_derivative(&x)?;
+            let out = self.mlp.eval(params, &enc, mlp_request)?;
+            let g_enc = out
+                .input_grad
+                .as_ref()
+                .ok_or_else(|| candle_core::Error::Msg("MLP input gradient missing".into()))?;
+            let gradient = self.encoding.vjp(&d_enc, g_enc)?;
+            (out.y, Some(gradient))
+        } else {
+            let out = self
+                .mlp
+                .eval(params, &self.encoding.forward(&x)?, mlp_request)?;
+            (out.y, None)
+        };
+        Ok(SdfOutput {
+            sdf: out.narrow(1, 0, 1)?,
+            feature: match request.feature {
+                true => Some(out.narrow(1, 1, self.cfg.feature_size)?),
+                false => None,
+            },
+            gradient,
+        })
     }
 }
 
@@ -227,11 +237,19 @@ mod tests {
     use super::*;
     use crate::params::{HostRng, ParamCount};
 
+    fn build(cfg: &SdfConfig, backend: MlpBackend, seed: u64, dtype: DType) -> Result<SdfNetwork> {
+        SdfNetwork::new("sdf", cfg, backend, seed, dtype, &Device::Cpu)
+    }
+
+    /// S at `x` with the network's current, differentiable parameter values.
+    fn sdf(net: &SdfNetwork, x: &Tensor) -> Result<Tensor> {
+        Ok(net.eval(&net.params()?, x, SdfRequest::VALUE)?.sdf)
+    }
+
     /// The no-gradient evaluations give the values of the differentiable ones (to f32
     /// rounding: they compute the SDF output alone), fused and unfused, untracked.
     #[test]
     fn no_grad_evaluations_match() -> Result<()> {
-        let net = SdfNetwork::new("sdf", &SdfConfig::paper(), 2, DType::F32, &Device::Cpu)?;
         let x = HostRng::for_param(4, "x").uniform_tensor(
             &[700, 3],
             -0.9,
@@ -239,12 +257,16 @@ mod tests {
             DType::F32,
             &Device::Cpu,
         )?;
-        for fused in [true, false] {
-            net.set_fused(fused);
-            let s = net.sdf(&x)?;
-            let (s2, _f, g) = net.forward_with_gradient(&x)?;
-            let s_ng = net.sdf_no_grad(&x)?;
-            let (s2_ng, g_ng) = net.sdf_and_gradient_no_grad(&x)?;
+        for backend in [MlpBackend::Fused, MlpBackend::Candle] {
+            let fused = backend == MlpBackend::Fused;
+            let net = build(&SdfConfig::paper(), backend, 2, DType::F32)?;
+            let (p, frozen) = (net.params()?, net.params_detached()?);
+            let s = net.eval(&p, &x, SdfRequest::VALUE)?.sdf;
+            let all = net.eval(&p, &x, SdfRequest::ALL)?;
+            let (s2, g) = (all.sdf, all.gradient.unwrap());
+            let s_ng = net.eval(&frozen, &x, SdfRequest::VALUE)?.sdf;
+            let with_g = net.eval(&frozen, &x, SdfRequest::GRADIENT)?;
+            let (s2_ng, g_ng) = (with_g.sdf, with_g.gradient.unwrap());
             assert!(s.track_op() && g.track_op());
             assert!(!s_ng.track_op() && !s2_ng.track_op() && !g_ng.track_op());
             let same = |a: &Tensor, b: &Tensor| -> Result<bool> {
@@ -264,7 +286,7 @@ mod tests {
 
     #[test]
     fn paper_parameter_counts() -> Result<()> {
-        let net = SdfNetwork::new("sdf", &SdfConfig::paper(), 0, DType::F32, &Device::Cpu)?;
+        let net = build(&SdfConfig::paper(), MlpBackend::Fused, 0, DType::F32)?;
         let c = net.param_count();
         assert_eq!(
             c,
@@ -292,7 +314,7 @@ mod tests {
             DType::F64,
             &Device::Cpu,
         )?;
-        let s = net.sdf(&x)?.flatten_all()?.to_vec1::<f64>()?;
+        let s = sdf(net, &x)?.flatten_all()?.to_vec1::<f64>()?;
         let (mut se, mut ratio, mut n, mut inner_max, mut outer_min) =
             (0.0, 0.0, 0usize, f64::MIN, f64::MAX);
         for (si, pi) in s.iter().zip(x.to_vec2::<f64>()?) {
@@ -327,7 +349,7 @@ mod tests {
     /// fluctuation shrinking as 1/√width in the ReLU limit, which is what makes it a sphere.
     #[test]
     fn geometric_init_is_a_sphere() -> Result<()> {
-        let net = SdfNetwork::new("sdf", &SdfConfig::paper(), 1, DType::F64, &Device::Cpu)?;
+        let net = build(&SdfConfig::paper(), MlpBackend::Fused, 1, DType::F64)?;
         let (rms, ratio, inner_max, outer_min) = sphere_stats(&net)?;
         eprintln!(
             "paper init: rms |S - (|x| - 0.5)| {rms:.3}, mean (S + 0.5)/|x| {ratio:.3}, max S(|x| < 0.3) {inner_max:.3}, min S(|x| > 0.8) {outer_min:.3}"
@@ -348,7 +370,7 @@ mod tests {
             softplus_beta: 1e5,
             ..SdfConfig::paper()
         };
-        let net = SdfNetwork::new("sdf", &cfg, 1, DType::F64, &Device::Cpu)?;
+        let net = build(&cfg, MlpBackend::Fused, 1, DType::F64)?;
         let (rms, ratio, _, _) = sphere_stats(&net)?;
         eprintln!("width 1024, beta 1e5 init: rms {rms:.3}, mean ratio {ratio:.3}");
         assert!(rms < 0.07, "rms deviation {rms}");
@@ -365,9 +387,9 @@ mod tests {
             feature_size: 8,
             ..SdfConfig::paper()
         };
-        let a = SdfNetwork::new("sdf", &cfg, 5, DType::F64, &Device::Cpu)?;
-        let b = SdfNetwork::new("sdf", &cfg, 5, DType::F64, &Device::Cpu)?;
-        let c = SdfNetwork::new("sdf", &cfg, 6, DType::F64, &Device::Cpu)?;
+        let a = build(&cfg, MlpBackend::Fused, 5, DType::F64)?;
+        let b = build(&cfg, MlpBackend::Candle, 5, DType::F64)?;
+        let c = build(&cfg, MlpBackend::Fused, 6, DType::F64)?;
         let av = a.named_vars()[0]
             .var
             .as_tensor()
@@ -397,24 +419,20 @@ mod tests {
             feature_size: 4,
             ..SdfConfig::paper()
         };
-        let net = SdfNetwork::new("sdf", &cfg, 0, DType::F64, &Device::Cpu)?;
-        assert!(
-            net.forward(&Tensor::zeros((4, 2), DType::F64, &Device::Cpu)?)
-                .is_err()
-        );
-        assert!(
-            net.forward_with_gradient(&Tensor::zeros(4, DType::F64, &Device::Cpu)?)
-                .is_err()
-        );
+        let net = build(&cfg, MlpBackend::Fused, 0, DType::F64)?;
+        let p = net.params()?;
+        let zeros = |shape: &[usize]| Tensor::zeros(shape, DType::F64, &Device::Cpu);
+        assert!(net.eval(&p, &zeros(&[4, 2])?, SdfRequest::ALL).is_err());
+        assert!(net.eval(&p, &zeros(&[4])?, SdfRequest::ALL).is_err());
         // An empty batch is fine.
-        let (s, f, g) =
-            net.forward_with_gradient(&Tensor::zeros((0, 3), DType::F64, &Device::Cpu)?)?;
+        let out = net.eval(&p, &zeros(&[0, 3])?, SdfRequest::ALL)?;
+        let (s, f, g) = (out.sdf, out.feature.unwrap(), out.gradient.unwrap());
         assert_eq!(
             (s.dims(), f.dims(), g.dims()),
             (&[0, 1][..], &[0, 4][..], &[0, 3][..])
         );
         let bad = SdfConfig { width: 30, ..cfg };
-        assert!(SdfNetwork::new("sdf", &bad, 0, DType::F64, &Device::Cpu).is_err());
+        assert!(build(&bad, MlpBackend::Fused, 0, DType::F64).is_err());
         Ok(())
     }
 }

@@ -39,10 +39,9 @@ use iron_core::camera::{Camera, Ray};
 use iron_core::{DMat3, DVec2, DVec3};
 use serde::{Deserialize, Serialize};
 
+use crate::fields::{Sdf, SdfRequest};
 use crate::pixel_sampler::PatchDraw;
-use crate::renderers::surface::{
-    SurfaceField, SurfaceHits, check_points, eval_sdf_gradient, points_tensor, with_frozen,
-};
+use crate::renderers::surface::{SurfaceHits, check_points, eval_sdf_gradient, points_tensor};
 
 /// Settings of edge-aware sampling; [`EdgeConfig::paper`] is docs/method.md §4. Missing keys in a
 /// serialized config take the paper values.
@@ -261,12 +260,10 @@ pub struct EdgePoint {
 /// steps (or the walk direction is undefined: a normal exactly along the view vector, or a
 /// degenerate gradient). All active points are evaluated in one batched call per step.
 pub fn surface_walk(
-    field: &dyn SurfaceField,
+    field: &dyn Sdf,
     eye: DVec3,
     starts: &[DVec3],
     cfg: &EdgeConfig,
-    dtype: DType,
-    device: &Device,
 ) -> Result<Vec<Option<EdgePoint>>> {
     cfg.validate()?;
     let mut out = vec![None; starts.len()];
@@ -276,7 +273,7 @@ pub fn surface_walk(
             break;
         }
         let pts: Vec<DVec3> = active.iter().map(|&(_, p)| p).collect();
-        let (s, g) = eval_sdf_gradient(field, &pts, cfg.max_points_per_eval, dtype, device)?;
+        let (s, g) = eval_sdf_gradient(field, &pts, cfg.max_points_per_eval)?;
         let mut next = Vec::with_capacity(active.len());
         for (k, &(idx, p)) in active.iter().enumerate() {
             let (gn, to_eye) = (g[k].length(), (eye - p).length());
@@ -454,13 +451,13 @@ impl CameraTensors {
 
 /// The edge-point re-parametrization `x_θ = x − n/(nᵀn) · (S_θ(x) − sg[S_θ(x)])`, `n = ∇S(x)`
 /// detached: value `x` `[N, 3]`, derivative the normal motion of the level set through `x`.
-pub fn reparametrize_edge_points(field: &dyn SurfaceField, x: &Tensor) -> Result<Tensor> {
+pub fn reparametrize_edge_points(field: &dyn Sdf, x: &Tensor) -> Result<Tensor> {
     check_points("edge points", x)?;
     let x = x.detach();
-    let (s, g) = field.sdf_with_gradient(&x)?;
-    let n = g.detach();
+    let out = field.eval(&x, SdfRequest::GRADIENT)?;
+    let (s, n) = (&out.sdf, out.gradient()?.detach());
     let nn = n.sqr()?.sum_keepdim(1)?;
-    let shift = (&s - s.detach())?.broadcast_div(&nn)?;
+    let shift = (s - s.detach())?.broadcast_div(&nn)?;
     Ok((x - n.broadcast_mul(&shift)?)?)
 }
 
@@ -472,13 +469,13 @@ pub fn reparametrize_edge_points(field: &dyn SurfaceField, x: &Tensor) -> Result
 /// `acos`, so it is built as `w(d₀) + w'(d₀) (d − sg[d])`: value and gradient exact, second
 /// derivatives not). `n2` and `c_p` are constants.
 pub fn blend_weights(
-    field: &dyn SurfaceField,
+    field: &dyn Sdf,
     camera: &Camera,
     edges: &[EdgePixel],
     disk_radius: f64,
-    dtype: DType,
-    device: &Device,
 ) -> Result<(Tensor, Tensor, Tensor)> {
+    let (dtype, device) = (field.dtype(), field.device());
+    let device = &device;
     let e = edges.len();
     let x = points_tensor(
         &edges.iter().map(|p| p.edge.point).collect::<Vec<_>>(),
@@ -560,17 +557,20 @@ impl EdgeSamples {
 }
 
 /// Steps 1–4 on one window. `hits` are the intersections of the window's pixel-centre rays
-/// ([`PixelWindow::rays`], row-major). Returns [`EdgeSamples::empty`] when
-/// [`EdgeConfig::enabled`] is false.
+/// ([`PixelWindow::rays`], row-major). The walk (step 2) queries `frozen`, the SDF bound to
+/// detached parameter values; the re-parametrization (step 4) queries `field`, bound to the
+/// differentiable ones (pass the same SDF twice where no gradient is wanted). Returns
+/// [`EdgeSamples::empty`] when [`EdgeConfig::enabled`] is false.
 pub fn sample_edges(
-    field: &dyn SurfaceField,
+    field: &dyn Sdf,
+    frozen: &dyn Sdf,
     camera: &Camera,
     window: &PixelWindow,
     hits: &SurfaceHits,
     cfg: &EdgeConfig,
-    dtype: DType,
-    device: &Device,
 ) -> Result<EdgeSamples> {
+    let (dtype, device) = (field.dtype(), field.device());
+    let device = &device;
     cfg.validate()?;
     ensure!(
         hits.len() == window.len(),
@@ -599,9 +599,7 @@ pub fn sample_edges(
         cfg.depth_threshold,
     )?;
     let starts: Vec<DVec3> = cand.iter().map(|&k| hits.points[k]).collect();
-    let walked = with_frozen(field, || {
-        surface_walk(field, camera.center(), &starts, cfg, dtype, device)
-    })?;
+    let walked = surface_walk(frozen, camera.center(), &starts, cfg)?;
     let found = walked.iter().flatten().count();
     let pixels = edge_pixels(camera, window, &walked);
     if pixels.is_empty() {
@@ -615,8 +613,7 @@ pub fn sample_edges(
     let ray = |u: DVec2| camera.ray(u.x, u.y);
     let inside_rays = pixels.iter().map(|p| ray(p.inside_point(r))).collect();
     let outside_rays = pixels.iter().map(|p| ray(p.outside_point(r))).collect();
-    let (image_pos, signed_distance, weights) =
-        blend_weights(field, camera, &pixels, r, dtype, device)?;
+    let (image_pos, signed_distance, weights) = blend_weights(field, camera, &pixels, r)?;
     Ok(EdgeSamples {
         pixels,
         inside_rays,

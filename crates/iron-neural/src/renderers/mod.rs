@@ -1,4 +1,5 @@
-//! Renderers: the NeuS volume renderer of stage 1 (docs/method.md §3).
+//! Renderers: the NeuS volume renderer of stage 1 (docs/method.md §3), and stage 2's
+//! ray–surface intersection and edge-aware sampling (§4).
 
 pub mod edges;
 pub mod neus;
@@ -9,6 +10,5 @@ pub use neus::{
     NeusConfig, NeusFields, NeusOutput, NeusRenderer, RaySamples, ShadedSamples, transmittance,
 };
 pub use surface::{
-    HitKind, IntersectConfig, SphereField, SurfaceField, SurfaceHits,
-    differentiable_surface_points, intersect,
+    HitKind, IntersectConfig, SphereField, SurfaceHits, differentiable_surface_points, intersect,
 };

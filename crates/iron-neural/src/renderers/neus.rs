@@ -36,53 +36,32 @@ use iron_core::camera::Ray;
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
+use crate::fields::background::BackgroundOutput;
+use crate::fields::radiance::SdfShading;
+use crate::fields::{Sdf, SdfRequest};
 use crate::samplers;
 
-/// The fields the NeuS renderer queries. Implemented by IRON's networks (SDF, radiance,
-/// NeRF++ background, NeuS variance) and, in tests, by analytic fields.
+/// The fields the NeuS renderer shades its samples with, their parameter values bound:
+/// IRON's networks (SDF, radiance, NeRF++ background, NeuS variance; [`crate::stage1`]) or, in
+/// tests, analytic fields. Sample placement queries only an SDF ([`NeusRenderer::sample`]).
 ///
 /// Point tensors are `[N, 3]` in world (normalized scene) coordinates, of the dtype and on the
 /// device of [`NeusFields::inv_s`], which the renderer uses for every tensor it builds.
 pub trait NeusFields {
-    /// SDF values `[N, 1]` at points `x` `[N, 3]`. Used only to place samples (up-sampling): the
-    /// renderer detaches the result, so an implementation need not build a gradient graph.
-    fn sdf(&self, x: &Tensor) -> Result<Tensor>;
+    /// Differentiable S `[N, 1]`, exact ∇ₓS `[N, 3]` and colour `[N, 3]` in [0, 1] at points
+    /// `x` seen along unit `dirs`, for the samples inside the unit sphere. The gradient must
+    /// itself be differentiable with respect to the parameters (it drives the opacity, the
+    /// normals and the eikonal loss).
+    fn shade(&self, x: &Tensor, dirs: &Tensor) -> Result<SdfShading>;
 
-    /// Differentiable SDF `[N, 1]`, feature `[N, F]` and exact spatial gradient `∇ₓS` `[N, 3]` at
-    /// points `x` `[N, 3]`. The gradient must itself be differentiable with respect to the
-    /// parameters (it drives the opacity, the normals and the eikonal loss).
-    fn sdf_with_gradient(&self, x: &Tensor) -> Result<(Tensor, Tensor, Tensor)>;
-
-    /// Colour `[N, 3]` in [0, 1] of samples inside the unit sphere, from the position `x`
-    /// `[N, 3]`, the unnormalized SDF gradient `[N, 3]`, the unit viewing (ray) direction `dirs`
-    /// `[N, 3]` and the SDF feature `[N, F]`.
-    fn radiance(
-        &self,
-        x: &Tensor,
-        gradient: &Tensor,
-        dirs: &Tensor,
-        feature: &Tensor,
-    ) -> Result<Tensor>;
-
-    /// Differentiable SDF `[N, 1]`, gradient `∇ₓS` `[N, 3]` and colour `[N, 3]` at points `x`
-    /// seen along `dirs`: [`Self::sdf_with_gradient`] followed by [`Self::radiance`] (the
-    /// default), or one fused evaluation of both that gives the same values.
-    fn shade(&self, x: &Tensor, dirs: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
-        let (sdf, feature, gradient) = self.sdf_with_gradient(x)?;
-        ensure!(
-            feature.rank() == 2 && feature.dim(0)? == x.dim(0)?,
-            "feature has shape {:?}, expected [{}, F]",
-            feature.dims(),
-            x.dim(0)?
-        );
-        let rgb = self.radiance(x, &gradient, dirs, &feature)?;
-        Ok((sdf, gradient, rgb))
-    }
+    /// Differentiable ∇ₓS `[N, 3]` at points `x`: the eikonal term's samples outside the unit
+    /// sphere.
+    fn sdf_gradient(&self, x: &Tensor) -> Result<Tensor>;
 
     /// NeRF++ background at points `x` `[N, 3]` outside the unit sphere (raw world positions; the
-    /// field does its own inverted-sphere parametrization) seen along unit `dirs` `[N, 3]`:
-    /// `(density [N, 1] >= 0, rgb [N, 3])`. Density is per unit length.
-    fn background(&self, x: &Tensor, dirs: &Tensor) -> Result<(Tensor, Tensor)>;
+    /// field does its own inverted-sphere parametrization) seen along unit `dirs` `[N, 3]`.
+    /// Density is per unit length.
+    fn background(&self, x: &Tensor, dirs: &Tensor) -> Result<BackgroundOutput>;
 
     /// The NeuS inverse standard deviation `inv_s`: a tensor of one element (`[]`, `[1]` or
     /// `[1, 1]`), differentiable. Its dtype and device are those the renderer works in.
@@ -301,38 +280,39 @@ impl NeusRenderer {
         &self.config
     }
 
-    /// Renders a batch of rays: sample placement ([`NeusRenderer::sample`]) followed by
-    /// shading and compositing ([`NeusRenderer::render_samples`]).
+    /// Renders a batch of rays: sample placement ([`NeusRenderer::sample`], querying `sdf`)
+    /// followed by shading and compositing with `fields` ([`NeusRenderer::render_samples`]).
     ///
     /// `iteration` drives the cosine annealing. `rng` is `Some` when training: it jitters the
     /// samples (with `perturb`, and the up-sampling quantiles with `importance_perturb`); `None`
     /// renders deterministically. Ray directions are normalized first, so depths are distances.
-    pub fn render<F: NeusFields + ?Sized>(
+    pub fn render(
         &self,
-        fields: &F,
+        sdf: &dyn Sdf,
+        fields: &dyn NeusFields,
         rays: &[Ray],
         iteration: u64,
         rng: Option<&mut dyn RngCore>,
     ) -> Result<NeusOutput> {
-        let samples = self.sample(fields, rays, rng)?;
+        let samples = self.sample(sdf, rays, rng)?;
         self.render_samples(fields, samples, iteration)
     }
 
     /// Places the samples of a batch of rays (no gradient): bounds, stratified samples,
-    /// `up_sample_steps` rounds of NeuS up-sampling with `inv_s = up_sample_inv_s · 2^i` (the SDF
-    /// is queried through [`NeusFields::sdf`] once per round, except after the last), and the
-    /// background samples. `rng` as in [`NeusRenderer::render`].
-    pub fn sample<F: NeusFields + ?Sized>(
+    /// `up_sample_steps` rounds of NeuS up-sampling with `inv_s = up_sample_inv_s · 2^i` (`sdf`
+    /// is queried once per round, except after the last; bind it to detached parameters: its
+    /// values only place samples), and the background samples. `rng` as in
+    /// [`NeusRenderer::render`].
+    pub fn sample(
         &self,
-        fields: &F,
+        sdf: &dyn Sdf,
         rays: &[Ray],
         mut rng: Option<&mut dyn RngCore>,
     ) -> Result<RaySamples> {
         ensure!(!rays.is_empty(), "no rays to render");
         let c = &self.config;
         c.validate()?;
-        let inv_s = fields.inv_s()?;
-        let (device, dtype) = (inv_s.device().clone(), inv_s.dtype());
+        let (device, dtype) = (sdf.device(), sdf.dtype());
         let n_rays = rays.len();
         let mut origins = Vec::with_capacity(n_rays);
         let mut dirs = Vec::with_capacity(n_rays);
@@ -363,7 +343,7 @@ impl NeusRenderer {
             .filter(|&i| c.importance_in_round(i) > 0)
             .collect();
         if !rounds.is_empty() {
-            let mut sdf_rows = eval_sdf_rows(fields, &origins, &dirs, &t_rows, &device, dtype)?;
+            let mut sdf_rows = eval_sdf_rows(sdf, &origins, &dirs, &t_rows, &device, dtype)?;
             for (k, &round) in rounds.iter().enumerate() {
                 let n_new = c.importance_in_round(round);
                 let inv_s_round = c.up_sample_inv_s * 2f64.powi(round as i32);
@@ -389,7 +369,7 @@ impl NeusRenderer {
                 let new_sdf = if last {
                     new_rows.iter().map(|row| vec![0.0; row.len()]).collect()
                 } else {
-                    eval_sdf_rows(fields, &origins, &dirs, &new_rows, &device, dtype)?
+                    eval_sdf_rows(sdf, &origins, &dirs, &new_rows, &device, dtype)?
                 };
                 for r in 0..n_rays {
                     let (t, s) =
@@ -426,9 +406,9 @@ impl NeusRenderer {
     /// Shades and composites placed samples (differentiable): NeuS opacity with the cosine
     /// annealed at `iteration` inside the unit sphere, background opacity outside it, front to
     /// back compositing. See the module documentation and [`NeusOutput`].
-    pub fn render_samples<F: NeusFields + ?Sized>(
+    pub fn render_samples(
         &self,
-        fields: &F,
+        fields: &dyn NeusFields,
         samples: RaySamples,
         iteration: u64,
     ) -> Result<NeusOutput> {
@@ -528,7 +508,7 @@ impl NeusRenderer {
         let fg = if n_fg > 0 {
             let x = host_tensor(fg_x, (n_fg, 3), &device, dtype)?;
             let dirs = host_tensor(fg_d, (n_fg, 3), &device, dtype)?;
-            let (sdf, gradient, rgb) = fields.shade(&x, &dirs)?;
+            let SdfShading { sdf, gradient, rgb } = fields.shade(&x, &dirs)?;
             expect_dims(&sdf, &[n_fg, 1], "sdf")?;
             expect_dims(&gradient, &[n_fg, 3], "SDF gradient")?;
             expect_dims(&rgb, &[n_fg, 3], "radiance")?;
@@ -550,7 +530,7 @@ impl NeusRenderer {
         // The shell: ∇ₓS only, for the eikonal term.
         let shell_gradient = if n_shell > 0 {
             let x = host_tensor(shell_x, (n_shell, 3), &device, dtype)?;
-            let (_, _, gradient) = fields.sdf_with_gradient(&x)?;
+            let gradient = fields.sdf_gradient(&x)?;
             expect_dims(&gradient, &[n_shell, 3], "SDF gradient")?;
             Some(gradient)
         } else {
@@ -561,7 +541,10 @@ impl NeusRenderer {
         let bg = if n_bg > 0 {
             let bx = host_tensor(bg_x, (n_bg, 3), &device, dtype)?;
             let bd = host_tensor(bg_d, (n_bg, 3), &device, dtype)?;
-            let (density, bg_rgb) = fields.background(&bx, &bd)?;
+            let BackgroundOutput {
+                density,
+                rgb: bg_rgb,
+            } = fields.background(&bx, &bd)?;
             expect_dims(&density, &[n_bg, 1], "background density")?;
             expect_dims(&bg_rgb, &[n_bg, 3], "background rgb")?;
             let delta = host_tensor(bg_delta, (n_bg, 1), &device, dtype)?;
@@ -714,8 +697,8 @@ fn expect_dims(t: &Tensor, dims: &[usize], what: &str) -> Result<()> {
 }
 
 /// SDF values (host `f64`) at the depths `rows[r]` of each ray, in one field call.
-fn eval_sdf_rows<F: NeusFields + ?Sized>(
-    fields: &F,
+fn eval_sdf_rows(
+    sdf: &dyn Sdf,
     origins: &[DVec3],
     dirs: &[DVec3],
     rows: &[Vec<f64>],
@@ -734,7 +717,7 @@ fn eval_sdf_rows<F: NeusFields + ?Sized>(
         }
     }
     let x = host_tensor(pts, (n, 3), device, dtype)?;
-    let sdf = fields.sdf(&x)?.detach();
+    let sdf = sdf.eval(&x, SdfRequest::VALUE)?.sdf.detach();
     ensure!(
         sdf.elem_count() == n,
         "sdf returned shape {:?} for {n} points",

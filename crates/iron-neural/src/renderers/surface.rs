@@ -27,8 +27,9 @@
 //!    (docs/method.md §4), which the finite-difference tests of `tests/stage2_intersection.rs`
 //!    check.
 //!
-//! Everything is written against [`SurfaceField`], implemented for [`SdfNetwork`] and for the
-//! analytic [`SphereField`] (a sphere whose radius may be a trainable [`Var`], used by tests).
+//! Everything is written against [`Sdf`]: a network bound to parameter values
+//! ([`crate::fields::BoundSdf`]) or the analytic [`SphereField`] (a sphere whose radius may be a
+//! trainable [`Var`], used by tests).
 //! Points are `[N, 3]` rows in world (normalized scene) coordinates; depths `t` are distances
 //! along unit ray directions.
 
@@ -38,78 +39,11 @@ use iron_core::DVec3;
 use iron_core::camera::Ray;
 use serde::{Deserialize, Serialize};
 
-use crate::fields::sdf::SdfNetwork;
+use crate::fields::{Sdf, SdfOutput, SdfRequest};
 
 /// Smallest value of the denominator `−d·∇S` of the differentiable intersection (docs/method.md
 /// §4): keeps grazing hits from producing huge derivatives.
 pub const MIN_RAY_COS: f64 = 1e-4;
-
-/// An SDF the surface renderer can intersect and differentiate.
-///
-/// Inputs are `[N, 3]` points; the dtype and device of the results are those of the input.
-pub trait SurfaceField {
-    /// S(x) `[N, 1]`. Used without gradient by the intersection and the edge walk (the caller
-    /// detaches the result), and differentiably by the re-parametrizations.
-    fn sdf(&self, x: &Tensor) -> Result<Tensor>;
-
-    /// S(x) `[N, 1]` and the unnormalized spatial gradient ∇ₓS(x) `[N, 3]`, both differentiable
-    /// with respect to the field's parameters and to `x`.
-    fn sdf_with_gradient(&self, x: &Tensor) -> Result<(Tensor, Tensor)>;
-
-    /// S(x) without gradient (detached), as the intersection uses it; implementations may
-    /// skip building the graph.
-    fn sdf_no_grad(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(self.sdf(x)?.detach())
-    }
-
-    /// S(x) and ∇ₓS(x) without gradient (detached), as the edge walk uses them.
-    fn sdf_with_gradient_no_grad(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
-        let (s, g) = self.sdf_with_gradient(x)?;
-        Ok((s.detach(), g.detach()))
-    }
-
-    /// Runs `f`, during which the no-gradient evaluations may share one snapshot of the
-    /// parameters (which must not change meanwhile): the intersection and the edge walk make
-    /// dozens of small calls. The default just runs `f`.
-    fn with_frozen(&self, f: &mut dyn FnMut() -> Result<()>) -> Result<()> {
-        f()
-    }
-}
-
-/// `f`'s value, computed with `field`'s parameters frozen ([`SurfaceField::with_frozen`]).
-pub(crate) fn with_frozen<R>(field: &dyn SurfaceField, f: impl FnOnce() -> Result<R>) -> Result<R> {
-    let (mut f, mut out) = (Some(f), None);
-    field.with_frozen(&mut || {
-        if let Some(f) = f.take() {
-            out = Some(f()?);
-        }
-        Ok(())
-    })?;
-    out.context("SurfaceField::with_frozen did not run its closure")
-}
-
-impl SurfaceField for SdfNetwork {
-    fn sdf(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(SdfNetwork::sdf(self, x)?)
-    }
-
-    fn sdf_no_grad(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(SdfNetwork::sdf_no_grad(self, x)?)
-    }
-
-    fn sdf_with_gradient_no_grad(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
-        Ok(self.sdf_and_gradient_no_grad(x)?)
-    }
-
-    fn with_frozen(&self, f: &mut dyn FnMut() -> Result<()>) -> Result<()> {
-        self.mlp().with_frozen_params(f)?
-    }
-
-    fn sdf_with_gradient(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
-        let (s, _feature, g) = self.forward_with_gradient(x)?;
-        Ok((s, g))
-    }
-}
 
 /// The exact SDF of a sphere, `S(x) = ‖x − c‖ − r`, with a radius that may be a trainable
 /// variable (a one-element [`Var`], `[]` or `[1]`) so that tests can differentiate through the
@@ -148,19 +82,31 @@ impl SphereField {
     }
 }
 
-impl SurfaceField for SphereField {
-    fn sdf(&self, x: &Tensor) -> Result<Tensor> {
+impl Sdf for SphereField {
+    /// S and ∇ₓS, differentiable with respect to the radius; the sphere has no feature.
+    fn eval(&self, x: &Tensor, request: SdfRequest) -> Result<SdfOutput> {
         check_points("sphere SDF input", x)?;
-        let len = self.offset(x)?.sqr()?.sum_keepdim(1)?.sqrt()?;
-        Ok(len.broadcast_sub(&self.radius_row()?)?)
-    }
-
-    fn sdf_with_gradient(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
-        check_points("sphere SDF input", x)?;
+        ensure!(!request.feature, "the analytic sphere has no feature");
         let off = self.offset(x)?;
         let len = off.sqr()?.sum_keepdim(1)?.sqrt()?;
-        let grad = off.broadcast_div(&len)?;
-        Ok((len.broadcast_sub(&self.radius_row()?)?, grad))
+        let gradient = if request.gradient {
+            Some(off.broadcast_div(&len)?)
+        } else {
+            None
+        };
+        Ok(SdfOutput {
+            sdf: len.broadcast_sub(&self.radius_row()?)?,
+            feature: None,
+            gradient,
+        })
+    }
+
+    fn dtype(&self) -> DType {
+        self.radius.dtype()
+    }
+
+    fn device(&self) -> Device {
+        self.radius.device().clone()
     }
 }
 
@@ -354,16 +300,13 @@ pub fn tensor_points(x: &Tensor) -> Result<Vec<DVec3>> {
 }
 
 /// S at host points, without gradient, in chunks of at most `chunk` points.
-pub(crate) fn eval_sdf(
-    field: &dyn SurfaceField,
-    points: &[DVec3],
-    chunk: usize,
-    dtype: DType,
-    device: &Device,
-) -> Result<Vec<f64>> {
+pub(crate) fn eval_sdf(field: &dyn Sdf, points: &[DVec3], chunk: usize) -> Result<Vec<f64>> {
+    let (dtype, device) = (field.dtype(), field.device());
     let mut out = Vec::with_capacity(points.len());
     for part in points.chunks(chunk.max(1)) {
-        let s = field.sdf_no_grad(&points_tensor(part, dtype, device)?)?;
+        let s = field
+            .eval(&points_tensor(part, dtype, &device)?, SdfRequest::VALUE)?
+            .sdf;
         ensure!(
             s.dims() == [part.len(), 1],
             "SDF returned {:?} for {} points",
@@ -382,16 +325,16 @@ pub(crate) fn eval_sdf(
 
 /// S and ∇S at host points, without gradient, in chunks of at most `chunk` points.
 pub(crate) fn eval_sdf_gradient(
-    field: &dyn SurfaceField,
+    field: &dyn Sdf,
     points: &[DVec3],
     chunk: usize,
-    dtype: DType,
-    device: &Device,
 ) -> Result<(Vec<f64>, Vec<DVec3>)> {
+    let (dtype, device) = (field.dtype(), field.device());
     let mut s_out = Vec::with_capacity(points.len());
     let mut g_out = Vec::with_capacity(points.len());
     for part in points.chunks(chunk.max(1)) {
-        let (s, g) = field.sdf_with_gradient_no_grad(&points_tensor(part, dtype, device)?)?;
+        let out = field.eval(&points_tensor(part, dtype, &device)?, SdfRequest::GRADIENT)?;
+        let (s, g) = (&out.sdf, out.gradient()?);
         ensure!(
             s.dims() == [part.len(), 1] && g.dims() == [part.len(), 3],
             "SDF with gradient returned {:?} and {:?} for {} points",
@@ -405,7 +348,7 @@ pub(crate) fn eval_sdf_gradient(
                 .flatten_all()?
                 .to_vec1::<f64>()?,
         );
-        g_out.extend(tensor_points(&g)?);
+        g_out.extend(tensor_points(g)?);
     }
     Ok((s_out, g_out))
 }
@@ -426,16 +369,10 @@ pub fn unit_sphere_segment(ray: &Ray) -> Option<(f64, f64)> {
 
 /// Ray–surface intersection without gradient (module docs), for rays with unit directions.
 ///
-/// `dtype`/`device` are those the field is evaluated in. Errors when a configuration is invalid,
-/// a ray direction is not of unit length, or the field fails or returns values of the wrong
-/// shape.
-pub fn intersect(
-    field: &dyn SurfaceField,
-    rays: &[Ray],
-    cfg: &IntersectConfig,
-    dtype: DType,
-    device: &Device,
-) -> Result<SurfaceHits> {
+/// Bind `field` to detached parameter values: its values only place the hits (and the dozens of
+/// small calls of the trace then share one snapshot). Errors when a configuration is invalid, a
+/// ray direction is not of unit length, or the field fails or returns values of the wrong shape.
+pub fn intersect(field: &dyn Sdf, rays: &[Ray], cfg: &IntersectConfig) -> Result<SurfaceHits> {
     cfg.validate()?;
     for (r, ray) in rays.iter().enumerate() {
         ensure!(
@@ -443,17 +380,11 @@ pub fn intersect(
             "ray {r}: direction must be of unit length and the origin finite ({ray:?})"
         );
     }
-    with_frozen(field, || intersect_checked(field, rays, cfg, dtype, device))
+    intersect_checked(field, rays, cfg)
 }
 
 /// [`intersect`] on checked rays.
-fn intersect_checked(
-    field: &dyn SurfaceField,
-    rays: &[Ray],
-    cfg: &IntersectConfig,
-    dtype: DType,
-    device: &Device,
-) -> Result<SurfaceHits> {
+fn intersect_checked(field: &dyn Sdf, rays: &[Ray], cfg: &IntersectConfig) -> Result<SurfaceHits> {
     let n = rays.len();
     let mut hits = SurfaceHits {
         kind: vec![HitKind::Miss; n],
@@ -475,7 +406,7 @@ fn intersect_checked(
             break;
         }
         let pts: Vec<DVec3> = active.iter().map(|&(r, t, _)| rays[r].at(t)).collect();
-        let s = eval_sdf(field, &pts, chunk, dtype, device)?;
+        let s = eval_sdf(field, &pts, chunk)?;
         hits.queries.tracing.push(pts.len());
         let mut next = Vec::with_capacity(active.len());
         for (i, (&(r, t, t_pos), &sv)) in active.iter().zip(&s).enumerate() {
@@ -511,16 +442,8 @@ fn intersect_checked(
     // `dense_samples` (the samples, and so the bracket found, are those of one full pass).
     let ns = cfg.dense_samples;
     hits.queries.dense_rays = unconverged.len();
-    let (mut brackets, dense_points) = first_sign_changes(
-        field,
-        rays,
-        &segments,
-        &unconverged,
-        ns,
-        chunk,
-        dtype,
-        device,
-    )?;
+    let (mut brackets, dense_points) =
+        first_sign_changes(field, rays, &segments, &unconverged, ns, chunk)?;
     hits.queries.dense_points = dense_points;
     // Batched bisection: S(lo) > 0, S(hi) ≤ 0.
     while !brackets.is_empty() {
@@ -540,7 +463,7 @@ fn intersect_checked(
             .iter()
             .map(|&(r, lo, hi)| rays[r].at(0.5 * (lo + hi)))
             .collect();
-        let s = eval_sdf(field, &pts, chunk, dtype, device)?;
+        let s = eval_sdf(field, &pts, chunk)?;
         hits.queries.bisection.push(pts.len());
         brackets = open
             .into_iter()
@@ -565,16 +488,13 @@ const DENSE_ROUND: usize = 16;
 /// one are left out, and the number of points evaluated. Rounds of [`DENSE_ROUND`] samples go
 /// front to back over the rays still searching, so each ray is evaluated only up to its first
 /// sign change.
-#[allow(clippy::too_many_arguments)]
 fn first_sign_changes(
-    field: &dyn SurfaceField,
+    field: &dyn Sdf,
     rays: &[Ray],
     segments: &[Option<(f64, f64)>],
     starts: &[(usize, f64)],
     ns: usize,
     chunk: usize,
-    dtype: DType,
-    device: &Device,
 ) -> Result<(Vec<Bracket>, usize)> {
     // (ray, a, b, next sample index, S of the previous sample).
     let mut open: Vec<(usize, f64, f64, usize, f64)> = starts
@@ -592,7 +512,7 @@ fn first_sign_changes(
             counts.push(k1 - k0);
             pts.extend((k0..k1).map(|k| rays[r].at(tk(a, b, k))));
         }
-        let s = eval_sdf(field, &pts, chunk, dtype, device)?;
+        let s = eval_sdf(field, &pts, chunk)?;
         evaluated += pts.len();
         let mut next = Vec::with_capacity(open.len());
         let mut off = 0;
@@ -628,7 +548,7 @@ fn first_sign_changes(
 /// first derivative. Evaluate normals and materials at the returned points (so that they also
 /// follow the moving point).
 pub fn differentiable_surface_points(
-    field: &dyn SurfaceField,
+    field: &dyn Sdf,
     x0: &Tensor,
     dirs: &Tensor,
 ) -> Result<Tensor> {
@@ -640,11 +560,12 @@ pub fn differentiable_surface_points(
     );
     let x0 = x0.detach();
     let dirs = dirs.detach();
-    let (s, g) = field
-        .sdf_with_gradient(&x0)
+    let out = field
+        .eval(&x0, SdfRequest::GRADIENT)
         .context("SDF at the surface points")?;
+    let (s, g) = (&out.sdf, out.gradient()?);
     let cos = (dirs.mul(&g.detach())?.sum_keepdim(1)?.neg()?).maximum(MIN_RAY_COS)?;
-    let shift = (&s - s.detach())?.broadcast_div(&cos)?;
+    let shift = (s - s.detach())?.broadcast_div(&cos)?;
     Ok((x0 + dirs.broadcast_mul(&shift)?)?)
 }
 
@@ -674,16 +595,8 @@ mod tests {
             .filter_map(|r| segments[r].map(|(a, b)| (r, a + (b - a) * (r % 5) as f64 / 8.0)))
             .collect();
         for ns in [2, 17, 40, 128] {
-            let (found, evaluated) = first_sign_changes(
-                &field,
-                &rays,
-                &segments,
-                &starts,
-                ns,
-                1000,
-                DType::F64,
-                &dev,
-            )?;
+            let (found, evaluated) =
+                first_sign_changes(&field, &rays, &segments, &starts, ns, 1000)?;
             let mut reference = Vec::new();
             // A ray is evaluated in whole rounds, up to the round holding sample k + 1 of its
             // first sign change (k, k + 1), or to the last sample.
@@ -692,7 +605,7 @@ mod tests {
                 let b = segments[r].map_or(a, |seg| seg.1).max(a);
                 let tk = |k: usize| a + (b - a) * k as f64 / (ns - 1) as f64;
                 let pts: Vec<DVec3> = (0..ns).map(|k| rays[r].at(tk(k))).collect();
-                let s = eval_sdf(&field, &pts, 1000, DType::F64, &dev)?;
+                let s = eval_sdf(&field, &pts, 1000)?;
                 let crossing = (0..ns - 1).find(|&k| s[k] > 0.0 && s[k + 1] <= 0.0);
                 if let Some(k) = crossing {
                     reference.push((r, tk(k), tk(k + 1)));

@@ -1,9 +1,14 @@
-//! The four networks of stage 1 and their [`NeusFields`] implementation.
+//! The four networks of stage 1, their parameter values for one step, and the fields the NeuS
+//! renderer shades with ([`NeusFields`]).
 
 use anyhow::Result;
 use candle_core::{DType, Device, Tensor, Var};
 
 use super::config::Stage1Config;
+use crate::fields::background::{BackgroundOutput, BackgroundParams};
+use crate::fields::radiance::SdfShading;
+use crate::fields::{Field, SdfField, SdfRequest};
+use crate::mlp::{MlpBackend, MlpParams};
 use crate::params::{NamedVar, Parameters};
 use crate::renderers::neus::NeusFields;
 use crate::{BackgroundNetwork, RadianceNetwork, SdfNetwork, VarianceNetwork};
@@ -21,23 +26,37 @@ pub struct Stage1Model {
     pub variance: VarianceNetwork,
 }
 
-impl Stage1Model {
-    /// Fused kernels (`true`) or generic candle ops for every MLP (config key `nn.fused`).
-    pub fn set_fused(&self, on: bool) {
-        self.sdf.set_fused(on);
-        self.radiance.set_fused(on);
-        self.background.set_fused(on);
-    }
+/// The parameter values of one stage-1 step ([`Stage1Model::params`]).
+#[derive(Clone)]
+pub struct Stage1Params {
+    /// The SDF's.
+    pub sdf: MlpParams,
+    /// The radiance network's.
+    pub radiance: MlpParams,
+    /// The background field's.
+    pub background: BackgroundParams,
+}
 
+impl Stage1Model {
     /// Builds every network of `cfg`, initialized from `cfg.seed` (each parameter draws from its
-    /// own named stream, so the networks do not depend on each other's construction).
+    /// own named stream, so the networks do not depend on each other's construction), on the
+    /// backend of `cfg.nn`.
     pub fn new(cfg: &Stage1Config, dtype: DType, device: &Device) -> Result<Self> {
+        let backend = MlpBackend::of(&cfg.nn);
         Ok(Self {
-            sdf: SdfNetwork::new("sdf", &cfg.sdf, cfg.seed, dtype, device)?,
-            radiance: RadianceNetwork::new("radiance", &cfg.radiance, cfg.seed, dtype, device)?,
+            sdf: SdfNetwork::new("sdf", &cfg.sdf, backend, cfg.seed, dtype, device)?,
+            radiance: RadianceNetwork::new(
+                "radiance",
+                &cfg.radiance,
+                backend,
+                cfg.seed,
+                dtype,
+                device,
+            )?,
             background: BackgroundNetwork::new(
                 "background",
                 &cfg.background,
+                backend,
                 cfg.seed,
                 dtype,
                 device,
@@ -54,13 +73,28 @@ impl Stage1Model {
             .collect()
     }
 
+    /// The networks' current parameter values, differentiable: built once per step.
+    pub fn params(&self) -> Result<Stage1Params> {
+        Ok(Stage1Params {
+            sdf: self.sdf.params()?,
+            radiance: self.radiance.params()?,
+            background: self.background.params()?,
+        })
+    }
+
+    /// The fields the NeuS renderer shades with, with the parameter values `params`.
+    pub fn fields<'a>(&'a self, params: &'a Stage1Params) -> Stage1Fields<'a> {
+        Stage1Fields {
+            model: self,
+            params,
+        }
+    }
+
     /// The SDF at points `x` `[N, 3]` as host values, evaluated in chunks of `chunk` points
-    /// (forward pass only; the graph of a chunk is dropped before the next one).
+    /// without gradient.
     pub fn sdf_values(&self, x: &[[f32; 3]], chunk: usize) -> Result<Vec<f32>> {
-        let inv_s = self.variance.inv_s()?;
-        Ok(self
-            .sdf
-            .sdf_values(x, chunk, inv_s.dtype(), inv_s.device())?)
+        let frozen = self.sdf.params_detached()?;
+        Ok(self.sdf.sdf_values(&frozen, x, chunk)?)
     }
 }
 
@@ -74,36 +108,37 @@ impl Parameters for Stage1Model {
     }
 }
 
-impl NeusFields for Stage1Model {
-    fn sdf(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(self.sdf.sdf_no_grad(x)?)
+/// Stage 1's networks with the parameter values of one step: what the NeuS renderer shades
+/// with ([`Stage1Model::fields`]).
+pub struct Stage1Fields<'a> {
+    model: &'a Stage1Model,
+    params: &'a Stage1Params,
+}
+
+impl NeusFields for Stage1Fields<'_> {
+    /// docs/method.md §2: the radiance network sees the unnormalized gradient as its normal
+    /// input and the unit ray direction as n2.
+    fn shade(&self, x: &Tensor, dirs: &Tensor) -> Result<SdfShading> {
+        let (m, p) = (self.model, self.params);
+        Ok(m.radiance.shade_sdf(&p.radiance, &m.sdf, &p.sdf, x, dirs)?)
     }
 
-    fn sdf_with_gradient(&self, x: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
-        Ok(self.sdf.forward_with_gradient(x)?)
+    fn sdf_gradient(&self, x: &Tensor) -> Result<Tensor> {
+        let out = self
+            .model
+            .sdf
+            .eval(&self.params.sdf, x, SdfRequest::GRADIENT)?;
+        Ok(out.gradient()?.clone())
     }
 
-    /// docs/method.md §2: the network sees the unnormalized gradient as its normal input and the
-    /// unit ray direction as n2.
-    fn radiance(
-        &self,
-        x: &Tensor,
-        gradient: &Tensor,
-        dirs: &Tensor,
-        feature: &Tensor,
-    ) -> Result<Tensor> {
-        Ok(self.radiance.forward(x, gradient, dirs, feature)?)
-    }
-
-    fn shade(&self, x: &Tensor, dirs: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
-        Ok(self.radiance.shade_sdf(&self.sdf, x, dirs)?)
-    }
-
-    fn background(&self, x: &Tensor, dirs: &Tensor) -> Result<(Tensor, Tensor)> {
-        Ok(self.background.forward(x, dirs)?)
+    fn background(&self, x: &Tensor, dirs: &Tensor) -> Result<BackgroundOutput> {
+        Ok(self
+            .model
+            .background
+            .eval(&self.params.background, x, dirs)?)
     }
 
     fn inv_s(&self) -> Result<Tensor> {
-        Ok(self.variance.inv_s()?)
+        Ok(self.model.variance.inv_s()?)
     }
 }

@@ -19,6 +19,7 @@ use rand_pcg::Pcg64;
 use super::config::Stage1Config;
 use super::model::Stage1Model;
 use crate::checkpoint::{Checkpoint, latest_checkpoint};
+use crate::fields::{Field, SdfField};
 use crate::logging::{MetricsLog, MetricsRecord};
 use crate::optim::Adam;
 use crate::pixel_sampler::{PixelSampler, PixelSamplerState, TargetEncoding};
@@ -150,7 +151,6 @@ impl Stage1Trainer {
         // Buffers pooled by the fused kernels for an earlier trainer are not needed any more.
         crate::fused::clear_pool();
         let model = Stage1Model::new(&config, DTYPE, &device).context("building the networks")?;
-        model.set_fused(config.nn.fused);
         let renderer = NeusRenderer::new(config.renderer.clone())?;
         let adam = Adam::single(model.named_pairs(), config.train.lr, config.train.adam)?;
         let views = dataset.train.views;
@@ -234,22 +234,20 @@ impl Stage1Trainer {
         let rays = batch.rays(&self.views[batch.image].camera);
         let mut rng = jitter_rng(self.config.seed, it);
         let t_sample = Instant::now();
-        // The up-sampling rounds evaluate the SDF without gradient: one parameter snapshot.
+        // The parameter values of the step, built once: differentiable for the shading (the SDF
+        // is evaluated with gradient twice, at the shaded samples and in the eikonal shell), and
+        // the SDF's detached snapshot for the up-sampling rounds.
+        let params = self.model.params()?;
+        let frozen = self.model.sdf.detached(&params.sdf)?;
         let samples = self
-            .model
-            .sdf
-            .mlp()
-            .with_frozen_params(|| self.renderer.sample(&self.model, &rays, Some(&mut rng)))?
+            .renderer
+            .sample(&self.model.sdf.bind(&frozen), &rays, Some(&mut rng))
             .with_context(|| format!("placing the samples of iteration {it}"))?;
         let t_render = Instant::now();
-        let out = {
-            // The SDF is evaluated with gradient twice (the shaded samples and the eikonal
-            // shell): one weight-normalized parameter tensor for both.
-            let _shared = self.model.sdf.mlp().share_params()?;
-            self.renderer
-                .render_samples(&self.model, samples, it)
-                .with_context(|| format!("rendering the batch of iteration {it}"))?
-        };
+        let out = self
+            .renderer
+            .render_samples(&self.model.fields(&params), samples, it)
+            .with_context(|| format!("rendering the batch of iteration {it}"))?;
         let target = batch.target_tensor(&self.device, DTYPE)?;
         let diff = (&out.color - &target)?;
         let color = diff.abs()?.sum_keepdim(1)?.mean_all()?;
@@ -360,10 +358,13 @@ impl Stage1Trainer {
         let mut normal = Vec::with_capacity(3 * w * h);
         let mut depth = Vec::with_capacity(w * h);
         let mut opacity = Vec::with_capacity(w * h);
+        let params = self.model.params()?;
+        let frozen = self.model.sdf.detached(&params.sdf)?;
+        let (sdf, fields) = (self.model.sdf.bind(&frozen), self.model.fields(&params));
         for chunk in rays.chunks(self.config.output.chunk_rays) {
             let out = self
                 .renderer
-                .render(&self.model, chunk, self.iteration, None)?;
+                .render(&sdf, &fields, chunk, self.iteration, None)?;
             let host = |t: &Tensor| -> Result<Vec<f32>> {
                 Ok(t.detach().flatten_all()?.to_dtype(DType::F32)?.to_vec1()?)
             };
@@ -457,6 +458,7 @@ impl Stage1Trainer {
         let chunk = self.config.output.chunk_points;
         let mut values = Vec::with_capacity(total);
         let mut pts = Vec::with_capacity(chunk.min(total));
+        let frozen = self.model.sdf.params_detached()?;
         let mut start = 0;
         while start < total {
             let end = (start + chunk).min(total);
@@ -471,7 +473,8 @@ impl Stage1Trainer {
             }
             values.extend(
                 self.model
-                    .sdf_values(&pts, chunk)?
+                    .sdf
+                    .sdf_values(&frozen, &pts, chunk)?
                     .into_iter()
                     .map(f64::from),
             );

@@ -6,6 +6,8 @@ use candle_core::{DType, Device, Tensor, Var};
 use super::config::Stage2Config;
 use crate::brdf::TensorRoughPlastic;
 use crate::checkpoint::Checkpoint;
+use crate::fields::{Field, SdfField, SdfRequest};
+use crate::mlp::{MlpBackend, MlpParams};
 use crate::optim::ParamGroup;
 use crate::params::{NamedVar, Parameters};
 use crate::{
@@ -37,6 +39,47 @@ pub struct Stage2Model {
     pub light: PointLight,
 }
 
+/// The materials at `N` surface points ([`Stage2Model::materials`]), `[N, ·]` tensors.
+#[derive(Clone, Debug)]
+pub struct SurfaceMaterials {
+    /// Unit normal n̂ `[N, 3]`.
+    pub normal: Tensor,
+    /// Unnormalized ∇ₓS `[N, 3]`.
+    pub gradient: Tensor,
+    /// Diffuse albedo β `[N, 3]`.
+    pub albedo: Tensor,
+    /// Specular albedo κ `[N, 3]`.
+    pub specular_albedo: Tensor,
+    /// Roughness α `[N, 1]`.
+    pub roughness: Tensor,
+}
+
+/// The parameter values of one stage-2 step ([`Stage2Model::params`]); the light intensity is
+/// read from its variable.
+#[derive(Clone)]
+pub struct Stage2Params {
+    /// The SDF's.
+    pub sdf: MlpParams,
+    /// The diffuse-albedo network's.
+    pub diffuse: MlpParams,
+    /// The specular-albedo head's.
+    pub specular: MlpParams,
+    /// The roughness head's.
+    pub roughness: MlpParams,
+}
+
+impl Stage2Params {
+    /// A snapshot without gradient, for rendering and export ([`Field::detached`]).
+    pub fn detached(&self, model: &Stage2Model) -> Result<Self> {
+        Ok(Self {
+            sdf: model.sdf.detached(&self.sdf)?,
+            diffuse: model.diffuse.detached(&self.diffuse)?,
+            specular: model.specular.detached(&self.specular)?,
+            roughness: model.roughness.detached(&self.roughness)?,
+        })
+    }
+}
+
 /// Everything the shading of `N` surface points produces, `[N, ·]` tensors (differentiable).
 pub struct SurfaceShading {
     /// Linear radiance towards the camera, diffuse + specular `[N, 3]`.
@@ -58,18 +101,10 @@ pub struct SurfaceShading {
 }
 
 impl Stage2Model {
-    /// Fused kernels (`true`) or generic candle ops for every MLP (config key `nn.fused`).
-    pub fn set_fused(&self, on: bool) {
-        self.sdf.set_fused(on);
-        self.diffuse.set_fused(on);
-        self.specular.set_fused(on);
-        self.roughness.set_fused(on);
-    }
-
     /// Builds the networks: the SDF and diffuse albedo with stage 1's shapes `sdf_cfg` and
     /// `diffuse_cfg` (initialized from `cfg.seed`, to be overwritten by
     /// [`Self::load_stage1`]), the material heads of `cfg` with their `feature_size` set to the
-    /// SDF's, and the light at `light_intensity`.
+    /// SDF's, and the light at `light_intensity`; every network on the backend of `cfg.nn`.
     pub fn new(
         sdf_cfg: &SdfConfig,
         diffuse_cfg: &RadianceConfig,
@@ -85,11 +120,13 @@ impl Stage2Model {
             diffuse_cfg.feature_size
         );
         let (spec_cfg, rough_cfg) = Self::head_configs(sdf_cfg, cfg);
+        let b = MlpBackend::of(&cfg.nn);
+        let seed = cfg.seed;
         Ok(Self {
-            sdf: SdfNetwork::new(SDF_PREFIX, sdf_cfg, cfg.seed, dtype, device)?,
-            diffuse: RadianceNetwork::new(DIFFUSE_PREFIX, diffuse_cfg, cfg.seed, dtype, device)?,
-            specular: SpecularAlbedoNetwork::new("specular", &spec_cfg, cfg.seed, dtype, device)?,
-            roughness: RoughnessNetwork::new("roughness", &rough_cfg, cfg.seed, dtype, device)?,
+            sdf: SdfNetwork::new(SDF_PREFIX, sdf_cfg, b, seed, dtype, device)?,
+            diffuse: RadianceNetwork::new(DIFFUSE_PREFIX, diffuse_cfg, b, seed, dtype, device)?,
+            specular: SpecularAlbedoNetwork::new("specular", &spec_cfg, b, seed, dtype, device)?,
+            roughness: RoughnessNetwork::new("roughness", &rough_cfg, b, seed, dtype, device)?,
             light: PointLight::new("light", light_intensity, dtype, device)?,
         })
     }
@@ -162,18 +199,37 @@ impl Stage2Model {
             .to_vec1::<f64>()?[0])
     }
 
+    /// The networks' current parameter values, differentiable: built once per step.
+    pub fn params(&self) -> Result<Stage2Params> {
+        Ok(Stage2Params {
+            sdf: self.sdf.params()?,
+            diffuse: self.diffuse.params()?,
+            specular: self.specular.params()?,
+            roughness: self.roughness.params()?,
+        })
+    }
+
     /// The materials at surface points `x` `[N, 3]` (differentiable, e.g. from
-    /// [`crate::renderers::surface::differentiable_surface_points`]), without shading: returns
-    /// `(n̂, ∇ₓS, β, κ, α)`. β sees the unnormalized gradient as its normal and n2 = −n̂
+    /// [`crate::renderers::surface::differentiable_surface_points`]) with the parameter values
+    /// `p`, without shading. β sees the unnormalized gradient as its normal and n2 = −n̂
     /// (docs/method.md §2); κ and α see n̂ (IRON's choice).
-    pub fn materials(&self, x: &Tensor) -> Result<[Tensor; 5]> {
-        let (_s, feature, grad) = self.sdf.forward_with_gradient(x)?;
+    pub fn materials(&self, p: &Stage2Params, x: &Tensor) -> Result<SurfaceMaterials> {
+        let out = self.sdf.eval(&p.sdf, x, SdfRequest::ALL)?;
+        let (feature, grad) = (out.feature()?, out.gradient()?);
         let len = grad.sqr()?.sum_keepdim(1)?.sqrt()?.maximum(1e-12)?;
         let normal = grad.broadcast_div(&len)?;
-        let albedo = self.diffuse.forward(x, &grad, &normal.neg()?, &feature)?;
-        let ks = self.specular.forward(x, &normal, &feature)?;
-        let alpha = self.roughness.forward(x, &normal, &feature)?;
-        Ok([normal, grad, albedo, ks, alpha])
+        let albedo = self
+            .diffuse
+            .eval(&p.diffuse, x, grad, &normal.neg()?, feature)?;
+        let specular_albedo = self.specular.eval(&p.specular, x, &normal, feature)?;
+        let roughness = self.roughness.eval(&p.roughness, x, &normal, feature)?;
+        Ok(SurfaceMaterials {
+            normal,
+            gradient: grad.clone(),
+            albedo,
+            specular_albedo,
+            roughness,
+        })
     }
 
     /// Collocated shading (the flash at the camera centre) of surface points `x` `[N, 3]` seen
@@ -181,12 +237,19 @@ impl Stage2Model {
     /// c = n̂·v, E = L / ‖x − o‖² (docs/method.md §4, [`TensorRoughPlastic::shade_collocated`]).
     pub fn shade_collocated(
         &self,
+        p: &Stage2Params,
         brdf: &TensorRoughPlastic,
         x: &Tensor,
         dirs: &Tensor,
         origins: &Tensor,
     ) -> Result<SurfaceShading> {
-        let [normal, gradient, albedo, specular_albedo, roughness] = self.materials(x)?;
+        let SurfaceMaterials {
+            normal,
+            gradient,
+            albedo,
+            specular_albedo,
+            roughness,
+        } = self.materials(p, x)?;
         let cos = normal.mul(&dirs.neg()?)?.sum_keepdim(1)?;
         let dist2 = (x - origins)?.sqr()?.sum_keepdim(1)?;
         let lobes = brdf.shade_collocated(
@@ -210,9 +273,9 @@ impl Stage2Model {
     }
 
     /// The SDF at host points `x`, without gradient, in chunks of `chunk` points.
-    pub fn sdf_values(&self, x: &[[f32; 3]], chunk: usize, dtype: DType) -> Result<Vec<f32>> {
-        let device = self.light.intensity().device().clone();
-        Ok(self.sdf.sdf_values(x, chunk, dtype, &device)?)
+    pub fn sdf_values(&self, x: &[[f32; 3]], chunk: usize) -> Result<Vec<f32>> {
+        let frozen = self.sdf.params_detached()?;
+        Ok(self.sdf.sdf_values(&frozen, x, chunk)?)
     }
 }
 
@@ -247,19 +310,26 @@ mod tests {
         let m = Stage2Model::new(&s1cfg.sdf, &s1cfg.radiance, &cfg, 3.0, DType::F32, &dev).unwrap();
         // Seeds differ (7 vs 0): before loading the weights differ.
         let x = Tensor::new(&[[0.1f32, -0.2, 0.3], [0.4, 0.0, -0.1]], &dev).unwrap();
-        let before = values(&m.sdf.sdf(&x).unwrap());
+        let all = |net: &SdfNetwork| {
+            let o = net
+                .eval(&net.params().unwrap(), &x, SdfRequest::ALL)
+                .unwrap();
+            (o.sdf, o.feature.unwrap(), o.gradient.unwrap())
+        };
+        let before = values(&all(&m.sdf).0);
         m.load_stage1(&ck).unwrap();
-        let (s_ref, f_ref, g_ref) = s1.sdf.forward_with_gradient(&x).unwrap();
-        let (s, f, g) = m.sdf.forward_with_gradient(&x).unwrap();
+        let (s_ref, f_ref, g_ref) = all(&s1.sdf);
+        let (s, f, g) = all(&m.sdf);
         assert_ne!(before, values(&s_ref));
         assert_eq!(values(&s), values(&s_ref));
         assert_eq!(values(&f), values(&f_ref));
         assert_eq!(values(&g), values(&g_ref));
         let n2 = Tensor::new(&[[0.0f32, 0.0, 1.0], [1.0, 0.0, 0.0]], &dev).unwrap();
-        assert_eq!(
-            values(&m.diffuse.forward(&x, &g, &n2, &f).unwrap()),
-            values(&s1.radiance.forward(&x, &g_ref, &n2, &f_ref).unwrap())
-        );
+        let rgb = |net: &RadianceNetwork, g: &Tensor, f: &Tensor| {
+            let p = net.params().unwrap();
+            values(&net.eval(&p, &x, g, &n2, f).unwrap())
+        };
+        assert_eq!(rgb(&m.diffuse, &g, &f), rgb(&s1.radiance, &g_ref, &f_ref));
         // The heads take the SDF's feature width whatever the preset says; groups cover all.
         assert_eq!(
             m.specular.config().head.feature_size,
@@ -282,7 +352,9 @@ mod tests {
         let x = Tensor::new(&[[0.0f32, 0.0, 0.5]], &dev).unwrap();
         let d = Tensor::new(&[[0.0f32, 0.0, -1.0]], &dev).unwrap();
         let o = Tensor::new(&[[0.0f32, 0.0, 2.5]], &dev).unwrap();
-        let s = m.shade_collocated(&brdf, &x, &d, &o).unwrap();
+        let s = m
+            .shade_collocated(&m.params().unwrap(), &brdf, &x, &d, &o)
+            .unwrap();
         let ks = values(&s.specular_albedo);
         assert!(ks.iter().all(|&v| (v - ks[0]).abs() < 1e-7), "{ks:?}");
         let n = values(&s.normal);

@@ -17,11 +17,12 @@ use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
 
 use super::config::Stage2Config;
-use super::model::{Stage2Model, SurfaceShading};
+use super::model::{Stage2Model, Stage2Params, SurfaceMaterials, SurfaceShading};
 use crate::PointLight;
 use crate::brdf::{TensorRoughPlastic, gamma_encode};
 use crate::checkpoint::{Checkpoint, latest_checkpoint};
 use crate::config::Preset;
+use crate::fields::{Field, Sdf, SdfField, SdfRequest};
 use crate::logging::{MetricsLog, MetricsRecord};
 use crate::losses::{eikonal_loss, pyramid_l2_loss, roughness_range_loss, ssim_loss};
 use crate::optim::Adam;
@@ -200,7 +201,6 @@ impl Stage2Trainer {
             &device,
         )
         .context("building the stage-2 networks")?;
-        model.set_fused(config.nn.fused);
         let brdf = TensorRoughPlastic::iron(DTYPE, &device)?;
         let adam = Adam::new(model.param_groups(&config), config.train.adam)?;
         let sampler = PatchSampler::for_views(&views, config.train.patch_size, config.seed)
@@ -297,26 +297,21 @@ impl Stage2Trainer {
         let size = patch.size as usize;
         let n_pix = window.len();
 
-        // One weight-normalized parameter tensor of the SDF for the whole step: its detached
-        // snapshot for the no-gradient phase, then every evaluation with gradient.
-        let sdf_mlp = self.model.sdf.mlp();
-        let shared = sdf_mlp.share_params()?;
-        let frozen = sdf_mlp.freeze_params()?;
+        // The parameter values of the step, built once: differentiable for every evaluation with
+        // gradient, and the SDF's detached snapshot for the no-gradient phase.
+        let params = self.model.params()?;
+        let frozen_sdf = self.model.sdf.detached(&params.sdf)?;
+        let (sdf, frozen) = (
+            self.model.sdf.bind(&params.sdf),
+            self.model.sdf.bind(&frozen_sdf),
+        );
 
         // No-gradient phase: intersections and edge sampling.
         let rays = window.rays(&camera);
-        let hits = intersect(&self.model.sdf, &rays, &self.config.intersect, DTYPE, &dev)
+        let hits = intersect(&frozen, &rays, &self.config.intersect)
             .with_context(|| format!("intersecting the patch of iteration {it}"))?;
-        let edges = sample_edges(
-            &self.model.sdf,
-            &camera,
-            &window,
-            &hits,
-            &self.config.edges,
-            DTYPE,
-            &dev,
-        )
-        .with_context(|| format!("edge sampling at iteration {it}"))?;
+        let edges = sample_edges(&sdf, &frozen, &camera, &window, &hits, &self.config.edges)
+            .with_context(|| format!("edge sampling at iteration {it}"))?;
         let extra_rays: Vec<Ray> = edges
             .inside_rays
             .iter()
@@ -326,15 +321,8 @@ impl Stage2Trainer {
         let extra_hits = if extra_rays.is_empty() {
             None
         } else {
-            Some(intersect(
-                &self.model.sdf,
-                &extra_rays,
-                &self.config.intersect,
-                DTYPE,
-                &dev,
-            )?)
+            Some(intersect(&frozen, &extra_rays, &self.config.intersect)?)
         };
-        drop(frozen);
         // Shaded points: the centre hits, then the hits of the inside/outside rays. Bank row 0
         // is black (misses); row 1 + k is shaded point k.
         let mut shade_rays: Vec<Ray> = Vec::new();
@@ -367,7 +355,7 @@ impl Stage2Trainer {
         let shading = if shade_x0.is_empty() {
             None
         } else {
-            Some(self.shade_points(&shade_rays, &shade_x0)?)
+            Some(self.shade_points(&params, &shade_rays, &shade_x0)?)
         };
         let bank = match &shading {
             Some(s) => Tensor::cat(&[&zero, &s.rgb], 0)?,
@@ -399,7 +387,10 @@ impl Stage2Trainer {
         let pyramid = pyramid_l2_loss(&pred, &gt)?;
         let ssim = ssim_loss(&pred, &gt, Some(&mask_t))?;
         let uniform = self.uniform_points(it)?;
-        let g_uniform = self.model.sdf.gradient(&uniform)?;
+        let g_uniform = sdf
+            .eval(&uniform, SdfRequest::GRADIENT)?
+            .gradient()?
+            .clone();
         let grads = match &shading {
             Some(s) => Tensor::cat(&[&g_uniform, &s.gradient], 0)?,
             None => g_uniform,
@@ -432,7 +423,6 @@ impl Stage2Trainer {
         }
         let mse = scalar(&(&pred - &gt)?.sqr()?.mean_all()?)?;
         let light = self.model.light_intensity()?;
-        drop(shared);
         let t_backward = Instant::now();
         let grads = total.backward()?;
         let t_optim = Instant::now();
@@ -474,7 +464,12 @@ impl Stage2Trainer {
 
     /// Differentiable shading of hits `x0` of `rays`: the differentiable intersection, then the
     /// collocated BRDF at those points.
-    fn shade_points(&self, rays: &[Ray], x0: &[DVec3]) -> Result<SurfaceShading> {
+    fn shade_points(
+        &self,
+        params: &Stage2Params,
+        rays: &[Ray],
+        x0: &[DVec3],
+    ) -> Result<SurfaceShading> {
         let dev = &self.device;
         let x0 = points_tensor(x0, DTYPE, dev)?;
         let dirs = points_tensor(&rays.iter().map(|r| r.dir).collect::<Vec<_>>(), DTYPE, dev)?;
@@ -483,8 +478,9 @@ impl Stage2Trainer {
             DTYPE,
             dev,
         )?;
-        let x = differentiable_surface_points(&self.model.sdf, &x0, &dirs)?;
-        self.model.shade_collocated(&self.brdf, &x, &dirs, &origins)
+        let x = differentiable_surface_points(&self.model.sdf.bind(&params.sdf), &x0, &dirs)?;
+        self.model
+            .shade_collocated(params, &self.brdf, &x, &dirs, &origins)
     }
 
     /// `train.eikonal_points` points uniform in [-1, 1]³ for iteration `it`, `[N, 3]`.
@@ -809,7 +805,10 @@ pub fn render_view(
         height: camera.height,
     };
     let rays = window.rays(camera);
-    let hits = intersect(&model.sdf, &rays, intersect_cfg, dtype, &dev)?;
+    let params = model.params()?;
+    let frozen_sdf = model.sdf.detached(&params.sdf)?;
+    let (sdf, frozen) = (model.sdf.bind(&params.sdf), model.sdf.bind(&frozen_sdf));
+    let hits = intersect(&frozen, &rays, intersect_cfg)?;
     let idx = hits.hit_indices();
     let mut out = Stage2Render {
         color: Image::new(w, h, 3),
@@ -837,12 +836,16 @@ pub fn render_view(
             &dev,
         )?;
         let s = match light {
-            RenderLight::Collocated => model.shade_collocated(brdf, &x, &dirs, &origins)?,
+            RenderLight::Collocated => {
+                model.shade_collocated(&params, brdf, &x, &dirs, &origins)?
+            }
             RenderLight::Point {
                 position,
                 intensity,
             } => shade_point_light(
                 model,
+                &params,
+                &frozen,
                 brdf,
                 intersect_cfg,
                 &x,
@@ -878,7 +881,7 @@ pub fn render_view(
             out.depth.pixel_mut(px, py)[0] = camera.depth(hits.points[k]) as f32;
         }
     }
-    let e = sample_edges(&model.sdf, camera, &window, &hits, edges, dtype, &dev)?;
+    let e = sample_edges(&sdf, &frozen, camera, &window, &hits, edges)?;
     for p in &e.pixels {
         out.edges
             .pixel_mut(p.pixel[0] as usize, p.pixel[1] as usize)[0] = 1.0;
@@ -892,6 +895,8 @@ pub fn render_view(
 #[allow(clippy::too_many_arguments)]
 fn shade_point_light(
     model: &Stage2Model,
+    params: &Stage2Params,
+    frozen: &dyn Sdf,
     brdf: &TensorRoughPlastic,
     intersect_cfg: &crate::renderers::surface::IntersectConfig,
     x: &Tensor,
@@ -901,7 +906,13 @@ fn shade_point_light(
     intensity: f64,
 ) -> Result<SurfaceShading> {
     let (dtype, dev) = (x.dtype(), x.device().clone());
-    let [normal, gradient, albedo, specular_albedo, roughness] = model.materials(x)?;
+    let SurfaceMaterials {
+        normal,
+        gradient,
+        albedo,
+        specular_albedo,
+        roughness,
+    } = model.materials(params, x)?;
     let normals = crate::renderers::surface::tensor_points(&normal)?;
     let mut shadow_rays = Vec::with_capacity(pts.len());
     let mut dist = Vec::with_capacity(pts.len());
@@ -917,7 +928,7 @@ fn shade_point_light(
         dist.push(len);
         to_light.push((position - *p).normalize_or_zero());
     }
-    let blockers = intersect(&model.sdf, &shadow_rays, intersect_cfg, dtype, &dev)?;
+    let blockers = intersect(frozen, &shadow_rays, intersect_cfg)?;
     let visible: Vec<f64> = (0..pts.len())
         .map(|k| f64::from(u8::from(!blockers.is_hit(k) || blockers.t[k] >= dist[k])))
         .collect();
@@ -992,7 +1003,6 @@ pub fn load_run(run_dir: &Path) -> Result<LoadedRun> {
         DTYPE,
         &Device::Cpu,
     )?;
-    model.set_fused(config.nn.fused);
     ck.restore_model(&model.named_pairs())
         .with_context(|| format!("loading {}", path.display()))?;
     Ok(LoadedRun {
@@ -1077,7 +1087,7 @@ pub fn sdf_grid(model: &Stage2Model, resolution: usize, chunk: usize) -> Result<
     let n = resolution.max(2);
     let spacing = 2.0 / (n - 1) as f64;
     let total = n * n * n;
-    let dtype = model.light.intensity().dtype();
+    let frozen = model.sdf.params_detached()?;
     let mut values = Vec::with_capacity(total);
     let mut start = 0;
     while start < total {
@@ -1094,7 +1104,8 @@ pub fn sdf_grid(model: &Stage2Model, resolution: usize, chunk: usize) -> Result<
             .collect();
         values.extend(
             model
-                .sdf_values(&pts, chunk, dtype)?
+                .sdf
+                .sdf_values(&frozen, &pts, chunk)?
                 .into_iter()
                 .map(f64::from),
         );

@@ -3,7 +3,26 @@
 
 use candle_core::{DType, Device, Result, Tensor, Var};
 use iron_neural::params::HostRng;
-use iron_neural::{Parameters, SdfConfig, SdfNetwork};
+use iron_neural::{Field, Parameters, SdfConfig, SdfField, SdfNetwork, SdfRequest};
+
+/// S of `net` at `x` with its current, differentiable parameter values.
+pub fn sdf_value(net: &SdfNetwork, x: &Tensor) -> Result<Tensor> {
+    Ok(net.eval(&net.params()?, x, SdfRequest::VALUE)?.sdf)
+}
+
+/// ∇ₓS of `net` at `x` with its current, differentiable parameter values.
+pub fn sdf_gradient(net: &SdfNetwork, x: &Tensor) -> Result<Tensor> {
+    Ok(sdf_all(net, x)?.2)
+}
+
+/// (S, f, ∇ₓS) of `net` at `x` with its current, differentiable parameter values.
+pub fn sdf_all(net: &SdfNetwork, x: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+    let out = net.eval(&net.params()?, x, SdfRequest::ALL)?;
+    match (out.feature, out.gradient) {
+        (Some(f), Some(g)) => Ok((out.sdf, f, g)),
+        _ => candle_core::bail!("the SDF did not return its feature and gradient"),
+    }
+}
 
 /// A small but non-trivial SDF network: γ3, 4 hidden layers of 24, IDR skip at 2, 5 features,
 /// Softplus β = 100 (the paper's sharpness), weight norm, geometric init.
@@ -67,7 +86,7 @@ pub fn loss_of(sdf: &Tensor, feature: &Tensor, grad: &Tensor) -> Result<Tensor> 
 
 /// L(θ) with ∇ₓS from the reverse sweep.
 pub fn sweep_loss(net: &SdfNetwork, x: &Tensor) -> Result<Tensor> {
-    let (s, f, g) = net.forward_with_gradient(x)?;
+    let (s, f, g) = sdf_all(net, x)?;
     loss_of(&s, &f, &g)
 }
 

@@ -575,28 +575,37 @@ fn time_mlp_path(
     reps: usize,
     flops: (f64, f64, f64),
 ) -> Result<MlpPathBench> {
+    use iron_neural::MlpRequest;
+    // Forward, normals and backward time a training step's evaluation: its parameter values
+    // are built (the weight normalization) inside, as a step does once.
     let forward_s = best_of(reps, || {
-        std::hint::black_box(mlp.forward(x)?);
+        std::hint::black_box(mlp.eval(&mlp.params()?, x, MlpRequest::all(mlp))?);
         Ok(())
     })?;
+    let normals = MlpRequest::with_input_grad(mlp, 0);
     let normals_s = best_of(reps, || {
-        std::hint::black_box(mlp.forward_with_input_grad(x, 0)?);
+        std::hint::black_box(mlp.eval(&mlp.params()?, x, normals)?);
         Ok(())
     })?;
     let mut backward_s = f64::INFINITY;
     for _ in 0..reps.max(1) {
-        let (y, g) = mlp.forward_with_input_grad(x, 0)?;
-        let loss = ((&y * cy)?.sum_all()? + (&g * cg)?.sum_all()?)?;
+        let out = mlp.eval(&mlp.params()?, x, normals)?;
+        let g = out.input_grad.context("the input gradient was requested")?;
+        let loss = ((&out.y * cy)?.sum_all()? + (&g * cg)?.sum_all()?)?;
         let t = Instant::now();
         std::hint::black_box(loss.backward()?);
         backward_s = backward_s.min(t.elapsed().as_secs_f64());
     }
-    let query_s = mlp.with_frozen_params(|| {
-        best_of(reps, || {
-            std::hint::black_box(mlp.forward_no_grad_head(x, 1)?);
-            Ok(())
-        })
-    })??;
+    // The query is sphere tracing's: S alone, with a detached snapshot taken once.
+    let frozen = mlp.params_detached()?;
+    let query = MlpRequest {
+        outputs: 1,
+        input_grad: None,
+    };
+    let query_s = best_of(reps, || {
+        std::hint::black_box(mlp.eval(&frozen, x, query)?);
+        Ok(())
+    })?;
     let (fwd, sweep, query) = flops;
     let normals = fwd + sweep;
     let backward = 2.0 * normals;
@@ -622,17 +631,20 @@ fn bench_mlp(a: &BenchMlpArgs) -> Result<()> {
     let config = Stage1Config::resolve(Stage1Config::preset(&a.preset)?, &[] as &[&str])?;
     let cfg = config.sdf.mlp_config();
     let dev = Device::Cpu;
-    let mlp = iron_neural::Mlp::new(
-        "sdf",
-        &cfg,
-        iron_neural::MlpInit::Geometric {
-            radius: 0.5,
-            xyz_dims: 3,
-        },
-        0,
-        DType::F32,
-        &dev,
-    )?;
+    let build = |backend| {
+        iron_neural::Mlp::new(
+            "sdf",
+            &cfg,
+            iron_neural::MlpInit::Geometric {
+                radius: 0.5,
+                xyz_dims: 3,
+            },
+            backend,
+            0,
+            DType::F32,
+            &dev,
+        )
+    };
     let n = a.points;
     let x =
         HostRng::for_param(1, "x").uniform_tensor(&[n, cfg.d_in], -1.0, 1.0, DType::F32, &dev)?;
@@ -657,14 +669,14 @@ fn bench_mlp(a: &BenchMlpArgs) -> Result<()> {
     let peak =
         || iron_neural::fused::sgemm_gflops(1024, 8).max(iron_neural::fused::sgemm_gflops(2048, 3));
     let peak_before = peak();
-    mlp.set_fused(true);
+    let mlp = build(iron_neural::MlpBackend::Fused)?;
     let fused = time_mlp_path(&mlp, &x, &cy, &cg, a.reps, flops)?;
     let sgemm_peak_gflops = peak_before.max(peak());
     let unfused = if a.fused_only {
         None
     } else {
         iron_neural::fused::clear_pool();
-        mlp.set_fused(false);
+        let mlp = build(iron_neural::MlpBackend::Candle)?;
         Some(time_mlp_path(&mlp, &x, &cy, &cg, a.reps, flops)?)
     };
     let report = MlpBench {

@@ -168,8 +168,7 @@ impl<'a> NetworkFields<'a> {
 
     fn sdf(&self, p: &[DVec3]) -> Vec<f64> {
         let pts: Vec<[f32; 3]> = p.iter().map(|v| v.as_vec3().to_array()).collect();
-        let dtype = self.run.model.light.intensity().dtype();
-        match self.run.model.sdf_values(&pts, pts.len().max(1), dtype) {
+        match self.run.model.sdf_values(&pts, pts.len().max(1)) {
             Ok(v) => v.into_iter().map(f64::from).collect(),
             Err(e) => {
                 self.keep(e);
@@ -202,7 +201,9 @@ impl<'a> NetworkFields<'a> {
         let flat: Vec<f32> = p.iter().flat_map(|v| v.as_vec3().to_array()).collect();
         let light = self.run.model.light.intensity();
         let x = Tensor::from_vec(flat, (p.len(), 3), light.device())?.to_dtype(light.dtype())?;
-        let [_, _, albedo, specular, alpha] = self.run.model.materials(&x)?;
+        let params = self.run.model.params()?;
+        let m = self.run.model.materials(&params, &x)?;
+        let (albedo, specular, alpha) = (m.albedo, m.specular_albedo, m.roughness);
         let host = |t: &Tensor| -> Result<Vec<f32>> {
             Ok(t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?)
         };
