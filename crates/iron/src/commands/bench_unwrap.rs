@@ -7,9 +7,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use iron_core::DVec3;
-use iron_core::export::uv::{
-    AtlasMetrics, Packer, UnwrapOptions, atlas_metrics, unwrap, uv_charts,
-};
+use iron_core::export::uv::{AtlasMetrics, UnwrapOptions, atlas_metrics, unwrap, uv_charts};
 use iron_core::export::{ExtractOptions, extract_mesh};
 use iron_core::geometry::{TriMesh, read_mesh};
 use iron_core::image::{Image, PngDepth, write_png};
@@ -46,11 +44,6 @@ pub struct BenchUnwrapArgs {
     /// Bisection steps of the search for xatlas's largest density that fits one atlas.
     #[arg(long, default_value_t = 8)]
     pub xatlas_search_steps: usize,
-    /// iron's packer (repeatable, to compare them): `raster` (the default: bottom-left fill
-    /// against an occupancy bitmap), `profiles` (column profiles against a skyline) or
-    /// `rectangles` (the first packer: bounding rectangles).
-    #[arg(long = "iron-packer", value_enum, default_values_t = [IronPacker::Raster])]
-    pub iron_packers: Vec<IronPacker>,
     /// Skip xatlas even when it is built in.
     #[arg(long)]
     pub no_xatlas: bool,
@@ -62,14 +55,6 @@ pub struct BenchUnwrapArgs {
     pub json: bool,
 }
 
-/// iron's packers ([`Packer`]).
-#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
-pub enum IronPacker {
-    Raster,
-    Profiles,
-    Rectangles,
-}
-
 /// One unwrapper on one mesh.
 #[derive(Debug, Serialize)]
 pub struct UnwrapRow {
@@ -77,8 +62,7 @@ pub struct UnwrapRow {
     pub mesh: String,
     pub vertices: usize,
     pub triangles: usize,
-    /// `iron` (raster packer), `iron-prof` (profile packer), `iron-rect` (rectangle packer)
-    /// or `xatlas`.
+    /// `iron` or `xatlas`.
     pub unwrapper: &'static str,
     /// The shared metrics (`iron_core::export::uv::atlas_metrics`).
     pub metrics: AtlasMetrics,
@@ -153,40 +137,29 @@ pub fn run(a: &BenchUnwrapArgs) -> Result<()> {
     let meshes = load_meshes(a)?;
     let mut rows = Vec::new();
     for (label, mesh) in &meshes {
-        for &packer in &a.iron_packers {
-            let options = UnwrapOptions {
-                texture_size: a.texture_size,
-                gutter_texels: gutter,
-                packer: match packer {
-                    IronPacker::Raster => Packer::Raster,
-                    IronPacker::Profiles => Packer::Profiles,
-                    IronPacker::Rectangles => Packer::Rectangles,
-                },
-                ..defaults.clone()
-            };
-            let t = Instant::now();
-            let uv = unwrap(mesh, &options).with_context(|| format!("iron unwrap of {label}"))?;
-            let seconds = t.elapsed().as_secs_f64();
-            let row = UnwrapRow {
-                mesh: label.clone(),
-                vertices: mesh.num_vertices(),
-                triangles: mesh.num_triangles(),
-                unwrapper: match packer {
-                    IronPacker::Raster => "iron",
-                    IronPacker::Profiles => "iron-prof",
-                    IronPacker::Rectangles => "iron-rect",
-                },
-                metrics: atlas_metrics(&uv.mesh, a.texture_size, gap_radius),
-                texels_per_unit: uv.stats.texels_per_unit,
-                seconds,
-                xatlas: None,
-            };
-            if !a.json {
-                print_row(&row, rows.is_empty());
-            }
-            save_png(a, &row, &uv.mesh)?;
-            rows.push(row);
+        let options = UnwrapOptions {
+            texture_size: a.texture_size,
+            gutter_texels: gutter,
+            ..defaults.clone()
+        };
+        let t = Instant::now();
+        let uv = unwrap(mesh, &options).with_context(|| format!("iron unwrap of {label}"))?;
+        let seconds = t.elapsed().as_secs_f64();
+        let row = UnwrapRow {
+            mesh: label.clone(),
+            vertices: mesh.num_vertices(),
+            triangles: mesh.num_triangles(),
+            unwrapper: "iron",
+            metrics: atlas_metrics(&uv.mesh, a.texture_size, gap_radius),
+            texels_per_unit: uv.stats.texels_per_unit,
+            seconds,
+            xatlas: None,
+        };
+        if !a.json {
+            print_row(&row, rows.is_empty());
         }
+        save_png(a, &row, &uv.mesh)?;
+        rows.push(row);
         if use_xatlas {
             let (row, uv_mesh) = run_xatlas(a, label, mesh, padding, gap_radius)?;
             save_png(a, &row, &uv_mesh)?;
