@@ -16,8 +16,7 @@
 //!   centre).
 //! - [`eikonal_loss`] and [`roughness_range_loss`].
 //!
-//! The weights of the total loss are [`SSIM_WEIGHT`], [`EIKONAL_WEIGHT`] and
-//! [`ROUGHNESS_RANGE_WEIGHT`] (the pyramid L2 has weight 1).
+//! The weights of the terms in the total loss are config keys (`stage2.train.*_weight`).
 
 use anyhow::{Result, bail, ensure};
 use candle_core::{DType, Device, Tensor};
@@ -29,12 +28,6 @@ pub const PYRAMID_LEVELS: usize = 5;
 pub const PYRAMID_TAPS: usize = 7;
 /// Standard deviation of the pyramid's Gaussian kernel, in pixels.
 pub const PYRAMID_SIGMA: f64 = 1.0;
-/// Weight of `1 - SSIM` in the stage-2 loss.
-pub const SSIM_WEIGHT: f64 = 1.0;
-/// Weight of the eikonal term in the stage-2 loss.
-pub const EIKONAL_WEIGHT: f64 = 0.1;
-/// Weight of the roughness-range term in the stage-2 loss.
-pub const ROUGHNESS_RANGE_WEIGHT: f64 = 0.1;
 /// Roughness above which the roughness-range term penalizes, `relu(α - 0.5)`.
 pub const ROUGHNESS_RANGE_MAX: f64 = 0.5;
 
@@ -242,8 +235,8 @@ pub fn masked_ssim(
 
 /// The SSIM loss `1 - SSIM` of docs/method.md §4 with the standard window (11x11 Gaussian, σ 1.5,
 /// [`SsimOptions::default`]) over the hit/edge pixels `mask` (see [`masked_ssim`]); a scalar
-/// (rank-0) tensor, 0 (no gradient) when no window centre is inside the mask. Multiply by
-/// [`SSIM_WEIGHT`] in the total loss.
+/// (rank-0) tensor, 0 (no gradient) when no window centre is inside the mask. Weighted by
+/// `stage2.train.ssim_weight` in the total loss.
 pub fn ssim_loss(pred: &Tensor, gt: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
     match masked_ssim(pred, gt, mask, &SsimOptions::default())? {
         Some(s) => Ok(s.affine(-1.0, 1.0)?),
@@ -269,7 +262,7 @@ pub fn eikonal_loss(grad: &Tensor) -> Result<Tensor> {
 
 /// Roughness range regularizer `mean over surface pixels of relu(α - 0.5)`, `alpha` `[N, 1]` or
 /// `[N]` the roughness at the surface pixels' points. A scalar (rank-0) tensor; 0 for `N = 0`.
-/// Multiply by [`ROUGHNESS_RANGE_WEIGHT`].
+/// Weighted by `stage2.train.roughness_range_weight` in the total loss.
 pub fn roughness_range_loss(alpha: &Tensor) -> Result<Tensor> {
     let dims = alpha.dims();
     ensure!(

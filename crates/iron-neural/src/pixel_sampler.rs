@@ -30,10 +30,11 @@ use candle_core::{DType, Device, Tensor};
 use iron_core::camera::{Camera, Ray};
 use iron_core::dataset::View;
 use iron_core::image::{Image, encode_gamma};
+use rand::Rng;
 use rand::seq::SliceRandom;
-use rand::{Rng, SeedableRng};
-use rand_pcg::Pcg64;
 use serde::{Deserialize, Serialize};
+
+use crate::rng::{STREAM_ORDER, STREAM_PATCH, STREAM_PIXELS, stream_rng};
 
 /// How target colours are derived from the linear images.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -56,28 +57,10 @@ impl TargetEncoding {
     }
 }
 
-/// Random streams of the samplers (distinct streams keep the sequences independent).
-const STREAM_ORDER: u64 = 0x6f72_6465_7273_6875; // cycle orders
-const STREAM_PIXELS: u64 = 0x7069_7865_6c73_3031; // stage-1 pixels
-const STREAM_PATCH: u64 = 0x7061_7463_6865_7332; // stage-2 patches
-
-/// SplitMix64's finalizer: a bijective 64-bit mix.
-fn splitmix64(mut z: u64) -> u64 {
-    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    z ^ (z >> 31)
-}
-
-/// The generator for item `counter` of stream `stream` of seed `seed`.
-fn rng_for(seed: u64, stream: u64, counter: u64) -> Pcg64 {
-    Pcg64::seed_from_u64(splitmix64(splitmix64(seed ^ stream) ^ counter))
-}
-
 /// The order in which cycle `cycle` visits the `n` images: a permutation of `0..n`.
 fn cycle_order(seed: u64, n: usize, cycle: u64) -> Vec<usize> {
     let mut order: Vec<usize> = (0..n).collect();
-    order.shuffle(&mut rng_for(seed, STREAM_ORDER, cycle));
+    order.shuffle(&mut stream_rng(seed, STREAM_ORDER, cycle));
     order
 }
 
@@ -244,7 +227,7 @@ impl PixelSampler {
         }
         let image = self.order.1[position];
         let (w, h) = self.sizes[image];
-        let mut rng = rng_for(self.seed, STREAM_PIXELS, self.draws);
+        let mut rng = stream_rng(self.seed, STREAM_PIXELS, self.draws);
         let pixels = (0..self.batch)
             .map(|_| [rng.random_range(0..w), rng.random_range(0..h)])
             .collect();
@@ -404,7 +387,7 @@ impl PatchSampler {
     /// The next window: image uniform in `0..images`, top-left uniform over the positions
     /// where the window fits.
     pub fn next_patch(&mut self) -> PatchDraw {
-        let mut rng = rng_for(self.seed, STREAM_PATCH, self.draws);
+        let mut rng = stream_rng(self.seed, STREAM_PATCH, self.draws);
         let image = rng.random_range(0..self.sizes.len());
         let (w, h) = self.sizes[image];
         let x0 = rng.random_range(0..=w - self.patch);

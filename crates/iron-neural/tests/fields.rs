@@ -3,6 +3,7 @@
 
 use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::VarMap;
+use iron_neural::config::RunConfig;
 use iron_neural::params::HostRng;
 use iron_neural::*;
 
@@ -14,10 +15,18 @@ fn rows(seed: u64, n: usize, w: usize) -> Result<Tensor> {
 fn paper_parameter_counts() -> Result<()> {
     let dev = Device::Cpu;
     let dt = DType::F32;
-    let sdf = SdfNetwork::new("sdf", &SdfConfig::paper(), MlpBackend::Fused, 0, dt, &dev)?;
+    let sdf = SdfNetwork::new(
+        "sdf",
+        &RunConfig::paper().stage1.sdf,
+        MlpBackend::Fused,
+        0,
+        dt,
+        &dev,
+    )?;
     let radiance = RadianceNetwork::new(
         "radiance",
-        &RadianceConfig::paper(),
+        &RunConfig::paper().stage1.radiance,
+        256,
         MlpBackend::Fused,
         0,
         dt,
@@ -25,7 +34,8 @@ fn paper_parameter_counts() -> Result<()> {
     )?;
     let spec = SpecularAlbedoNetwork::new(
         "specular_albedo",
-        &SpecularAlbedoConfig::paper(),
+        &RunConfig::paper().stage2.specular,
+        256,
         MlpBackend::Fused,
         0,
         dt,
@@ -33,7 +43,8 @@ fn paper_parameter_counts() -> Result<()> {
     )?;
     let rough = RoughnessNetwork::new(
         "roughness",
-        &MaterialHeadConfig::paper_roughness(),
+        &RunConfig::paper().stage2.roughness,
+        256,
         MlpBackend::Fused,
         0,
         dt,
@@ -41,13 +52,13 @@ fn paper_parameter_counts() -> Result<()> {
     )?;
     let bg = BackgroundNetwork::new(
         "background",
-        &BackgroundConfig::paper(),
+        &RunConfig::paper().stage1.background,
         MlpBackend::Fused,
         0,
         dt,
         &dev,
     )?;
-    let var = VarianceNetwork::new("variance", &VarianceConfig::paper(), dt, &dev)?;
+    let var = VarianceNetwork::new("variance", &RunConfig::paper().stage1.variance, dt, &dev)?;
     let light = PointLight::new("light", 5.0, dt, &dev)?;
     let counts = [
         ("sdf", sdf.param_count()),
@@ -79,8 +90,8 @@ fn paper_parameter_counts() -> Result<()> {
     assert_eq!(counts[4].1, pc(606_596, 0, 0));
     assert_eq!(counts[5].1, pc(0, 0, 1));
     assert_eq!(counts[6].1, pc(0, 0, 1));
-    assert_eq!(RadianceConfig::paper().input_dim(), 349);
-    assert_eq!(MaterialHeadConfig::paper_roughness().input_dim(), 298);
+    assert_eq!(RunConfig::paper().stage1.radiance.input_dim(256), 349);
+    assert_eq!(RunConfig::paper().stage2.roughness.input_dim(256), 298);
 
     // Every name is unique and all of them fit in one VarMap (the checkpoint's key space).
     let vm = VarMap::new();
@@ -115,13 +126,13 @@ fn field_outputs_have_their_shapes_and_ranges() -> Result<()> {
     let n = 17;
     let f = 8;
     let radiance_cfg = RadianceConfig {
-        feature_size: f,
         hidden_layers: 4,
         width: 32,
         skips: vec![2],
-        ..RadianceConfig::paper()
+        ..RunConfig::paper().stage1.radiance
     };
-    let radiance = RadianceNetwork::new("radiance", &radiance_cfg, MlpBackend::Fused, 1, dt, &dev)?;
+    let radiance =
+        RadianceNetwork::new("radiance", &radiance_cfg, f, MlpBackend::Fused, 1, dt, &dev)?;
     let (p, nrm, d, feat) = (
         rows(1, n, 3)?,
         rows(2, n, 3)?,
@@ -144,10 +155,9 @@ fn field_outputs_have_their_shapes_and_ranges() -> Result<()> {
     );
 
     let head = MaterialHeadConfig {
-        feature_size: f,
         hidden_layers: 2,
         width: 16,
-        ..MaterialHeadConfig::paper_roughness()
+        ..RunConfig::paper().stage2.roughness
     };
     let spec_cfg = SpecularAlbedoConfig {
         head: MaterialHeadConfig {
@@ -157,8 +167,15 @@ fn field_outputs_have_their_shapes_and_ranges() -> Result<()> {
         },
         metal: false,
     };
-    let spec =
-        SpecularAlbedoNetwork::new("specular_albedo", &spec_cfg, MlpBackend::Fused, 2, dt, &dev)?;
+    let spec = SpecularAlbedoNetwork::new(
+        "specular_albedo",
+        &spec_cfg,
+        f,
+        MlpBackend::Fused,
+        2,
+        dt,
+        &dev,
+    )?;
     let k = spec
         .eval(&spec.params()?, &p, &nrm, &feat)?
         .to_vec2::<f32>()?;
@@ -173,6 +190,7 @@ fn field_outputs_have_their_shapes_and_ranges() -> Result<()> {
             metal: true,
             ..spec_cfg
         },
+        f,
         MlpBackend::Fused,
         2,
         dt,
@@ -187,7 +205,7 @@ fn field_outputs_have_their_shapes_and_ranges() -> Result<()> {
             "grey = channel mean of the metal output"
         );
     }
-    let rough = RoughnessNetwork::new("roughness", &head, MlpBackend::Fused, 3, dt, &dev)?;
+    let rough = RoughnessNetwork::new("roughness", &head, f, MlpBackend::Fused, 3, dt, &dev)?;
     let a = rough.eval(&rough.params()?, &p, &nrm, &feat)?;
     assert_eq!(a.dims(), [n, 1]);
     assert!(
@@ -202,7 +220,7 @@ fn field_outputs_have_their_shapes_and_ranges() -> Result<()> {
         width: 32,
         skips: vec![3],
         view_width: 16,
-        ..BackgroundConfig::paper()
+        ..RunConfig::paper().stage1.background
     };
     let bg = BackgroundNetwork::new("background", &bg_cfg, MlpBackend::Fused, 4, dt, &dev)?;
     let far = (rows(5, n, 3)? * 4.0)?;
@@ -231,10 +249,10 @@ fn field_outputs_have_their_shapes_and_ranges() -> Result<()> {
 
 #[test]
 fn configs_round_trip_through_serde() {
-    let cfg = SdfConfig::paper();
+    let cfg = RunConfig::paper().stage1.sdf;
     let s = serde_json::to_string(&cfg).unwrap();
     assert_eq!(serde_json::from_str::<SdfConfig>(&s).unwrap(), cfg);
-    let b = BackgroundConfig::paper();
+    let b = RunConfig::paper().stage1.background;
     assert_eq!(
         serde_json::from_str::<BackgroundConfig>(&serde_json::to_string(&b).unwrap()).unwrap(),
         b
@@ -263,19 +281,17 @@ fn empty_batches() -> Result<()> {
     let e3 = Tensor::zeros((0, 3), dt, &dev)?;
     let ef = Tensor::zeros((0, f), dt, &dev)?;
     let rc = RadianceConfig {
-        feature_size: f,
         hidden_layers: 2,
         width: 8,
         skips: vec![1],
-        ..RadianceConfig::paper()
+        ..RunConfig::paper().stage1.radiance
     };
-    let r = RadianceNetwork::new("radiance", &rc, MlpBackend::Fused, 0, dt, &dev)?;
+    let r = RadianceNetwork::new("radiance", &rc, f, MlpBackend::Fused, 0, dt, &dev)?;
     assert_eq!(r.eval(&r.params()?, &e3, &e3, &e3, &ef)?.dims(), [0, 3]);
     let head = MaterialHeadConfig {
-        feature_size: f,
         hidden_layers: 1,
         width: 8,
-        ..MaterialHeadConfig::paper_roughness()
+        ..RunConfig::paper().stage2.roughness
     };
     let s = SpecularAlbedoNetwork::new(
         "specular_albedo",
@@ -283,20 +299,21 @@ fn empty_batches() -> Result<()> {
             head: head.clone(),
             metal: false,
         },
+        f,
         MlpBackend::Fused,
         0,
         dt,
         &dev,
     )?;
     assert_eq!(s.eval(&s.params()?, &e3, &e3, &ef)?.dims(), [0, 3]);
-    let a = RoughnessNetwork::new("roughness", &head, MlpBackend::Fused, 0, dt, &dev)?;
+    let a = RoughnessNetwork::new("roughness", &head, f, MlpBackend::Fused, 0, dt, &dev)?;
     assert_eq!(a.eval(&a.params()?, &e3, &e3, &ef)?.dims(), [0, 1]);
     let bc = BackgroundConfig {
         hidden_layers: 2,
         width: 8,
         skips: vec![2],
         view_width: 4,
-        ..BackgroundConfig::paper()
+        ..RunConfig::paper().stage1.background
     };
     let b = BackgroundNetwork::new("background", &bc, MlpBackend::Fused, 0, dt, &dev)?;
     let BackgroundOutput { density: d, rgb: c } = b.eval(&b.params()?, &e3, &e3)?;

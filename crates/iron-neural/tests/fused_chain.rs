@@ -9,8 +9,9 @@ mod common;
 
 use candle_core::{DType, Device, Result, Tensor};
 use common::{rel_err, var_grads};
+use iron_neural::config::RunConfig;
 use iron_neural::params::HostRng;
-use iron_neural::stage1::{Stage1Config, Stage1Model};
+use iron_neural::stage1::Stage1Model;
 use iron_neural::{BackgroundOutput, SdfShading};
 use iron_neural::{Parameters, renderers::neus::NeusFields};
 
@@ -49,9 +50,9 @@ fn run(model: &Stage1Model, x: &Tensor, d: &Tensor, bx: &Tensor) -> Result<Vec<T
 /// Largest relative error between the chained and the separate evaluation for `preset`.
 fn compare(preset: &str, dtype: DType, n: usize) -> Result<f64> {
     let dev = Device::Cpu;
-    let mut cfg = Stage1Config::named(preset).map_err(candle_core::Error::wrap)?;
+    let mut cfg = RunConfig::named(preset).map_err(candle_core::Error::wrap)?;
     let mut build = |fused: bool| {
-        cfg.nn.fused = fused;
+        cfg.stage1.nn.fused = fused;
         Stage1Model::new(&cfg, dtype, &dev).map_err(candle_core::Error::wrap)
     };
     // The same networks (same seed) on the fused kernels and on candle's ops.

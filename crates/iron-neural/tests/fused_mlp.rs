@@ -8,9 +8,8 @@ mod common;
 
 use candle_core::{DType, Device, Result, Tensor, Var};
 use common::{rel_err, var_grads};
+use iron_neural::config::RunConfig;
 use iron_neural::params::HostRng;
-use iron_neural::stage1::Stage1Config;
-use iron_neural::stage2::Stage2Config;
 use iron_neural::{Mlp, MlpBackend, MlpConfig, MlpInit, MlpOutput, MlpRequest, Parameters};
 
 /// Loss of y and (optionally) g = ∂y_0/∂x: a random linear term of y, an eikonal term of g and a
@@ -99,7 +98,9 @@ fn geometric() -> MlpInit {
 
 /// The `cpu` preset's SDF network (config and an f32 network with the geometric init).
 fn cpu_sdf() -> Result<(MlpConfig, Mlp)> {
-    let s1 = Stage1Config::named("cpu").map_err(candle_core::Error::wrap)?;
+    let s1 = RunConfig::named("cpu")
+        .map_err(candle_core::Error::wrap)?
+        .stage1;
     let cfg = s1.sdf.mlp_config();
     let mlp = Mlp::new(
         "m",
@@ -115,12 +116,10 @@ fn cpu_sdf() -> Result<(MlpConfig, Mlp)> {
 
 /// Every network shape of the stage-1 and stage-2 presets.
 fn preset_shapes(preset: &str) -> Result<Vec<(String, MlpConfig, MlpInit, bool)>> {
-    let s1 = Stage1Config::named(preset).map_err(candle_core::Error::wrap)?;
-    let s2 = Stage2Config::named(preset).map_err(candle_core::Error::wrap)?;
-    let mut spec = s2.specular.head.clone();
-    spec.feature_size = s1.sdf.feature_size;
-    let mut rough = s2.roughness.clone();
-    rough.feature_size = s1.sdf.feature_size;
+    let run = RunConfig::named(preset).map_err(candle_core::Error::wrap)?;
+    let (s1, s2) = (&run.stage1, &run.stage2);
+    let f = s1.sdf.feature_size;
+    let (spec, rough) = (&s2.specular.head, &s2.roughness);
     Ok(vec![
         (
             format!("{preset} sdf"),
@@ -130,7 +129,7 @@ fn preset_shapes(preset: &str) -> Result<Vec<(String, MlpConfig, MlpInit, bool)>
         ),
         (
             format!("{preset} radiance"),
-            s1.radiance.mlp_config(),
+            s1.radiance.mlp_config(f),
             MlpInit::TorchDefault,
             false,
         ),
@@ -148,13 +147,13 @@ fn preset_shapes(preset: &str) -> Result<Vec<(String, MlpConfig, MlpInit, bool)>
         ),
         (
             format!("{preset} specular"),
-            spec.mlp_config(1),
+            spec.mlp_config(1, f),
             MlpInit::TorchDefault,
             false,
         ),
         (
             format!("{preset} roughness"),
-            rough.mlp_config(1),
+            rough.mlp_config(1, f),
             MlpInit::TorchDefault,
             false,
         ),
@@ -308,7 +307,7 @@ fn fused_backward_with_and_without_tape_agree() -> Result<()> {
 fn transposed_weights_give_the_same_bits() -> Result<()> {
     use iron_neural::fused::{FusedMlpOp, FusedMode, FusedPlan, TransposedWeights};
     use std::sync::Arc;
-    let s1 = Stage1Config::named("paper").map_err(candle_core::Error::wrap)?;
+    let s1 = RunConfig::paper().stage1;
     let cfg = s1.sdf.mlp_config();
     let dev = Device::Cpu;
     for dtype in [DType::F32, DType::F64] {

@@ -5,6 +5,7 @@ use anyhow::Result;
 use candle_core::{DType, Device, Tensor, Var};
 use iron_core::DVec3;
 use iron_core::camera::Ray;
+use iron_neural::config::RunConfig;
 use iron_neural::renderers::{NeusConfig, NeusFields, NeusRenderer, ShadedSamples, transmittance};
 use iron_neural::{BackgroundOutput, Sdf, SdfOutput, SdfRequest, SdfShading};
 use rand::{RngCore, SeedableRng};
@@ -150,7 +151,7 @@ fn small_config(n_outside: usize) -> NeusConfig {
         n_importance: 8,
         up_sample_steps: 2,
         n_outside,
-        ..NeusConfig::paper()
+        ..RunConfig::paper().stage1.renderer
     }
 }
 
@@ -225,13 +226,13 @@ fn check_sphere(config: NeusConfig, inv_s: f64, depth_tol: f64) -> Result<f64> {
 #[test]
 fn sphere_depth_matches_ray_sphere_distance_at_high_inv_s() -> Result<()> {
     // Paper sampling (64 + 4x16, up-sampling inv_s up to 512) rendered with inv_s = 1e4.
-    let err = check_sphere(NeusConfig::paper(), 1e4, 1e-3)?;
+    let err = check_sphere(RunConfig::paper().stage1.renderer, 1e4, 1e-3)?;
     eprintln!("paper sampling, inv_s 1e4: max depth error {err:.2e}");
     // Finer up-sampling: 8 rounds of 16 (inv_s up to 8192).
     let fine = NeusConfig {
         n_importance: 128,
         up_sample_steps: 8,
-        ..NeusConfig::paper()
+        ..RunConfig::paper().stage1.renderer
     };
     let err = check_sphere(fine, 1e4, 1e-3)?;
     eprintln!("8x16 up-sampling, inv_s 1e4: max depth error {err:.2e}");
@@ -242,7 +243,7 @@ fn sphere_depth_matches_ray_sphere_distance_at_high_inv_s() -> Result<()> {
 fn up_sampled_samples_concentrate_near_the_surface() -> Result<()> {
     let r = 0.5;
     let fields = SphereFields::new(r, 1e4, DType::F64)?;
-    let config = NeusConfig::paper();
+    let config = RunConfig::paper().stage1.renderer;
     let renderer = NeusRenderer::new(config.clone())?;
     let rays = rays_through(&HITS);
     let samples = renderer.sample(&fields, &rays, None)?;
@@ -276,7 +277,7 @@ fn jittered_sampling_is_seeded_sorted_and_bounded() -> Result<()> {
     let fields = SphereFields::new(0.5, 1e3, DType::F64)?;
     let config = NeusConfig {
         importance_perturb: true,
-        ..NeusConfig::paper()
+        ..RunConfig::paper().stage1.renderer
     };
     let renderer = NeusRenderer::new(config)?;
     let rays = rays_through(&HITS);
@@ -302,7 +303,7 @@ fn jittered_sampling_is_seeded_sorted_and_bounded() -> Result<()> {
 fn opaque_background_shows_through_misses_only() -> Result<()> {
     let mut fields = SphereFields::new(0.5, 1e4, DType::F64)?;
     fields.bg_density = 1e4;
-    let renderer = NeusRenderer::new(NeusConfig::paper())?;
+    let renderer = NeusRenderer::new(RunConfig::paper().stage1.renderer)?;
     let rays = rays_through(&[(0.0, 0.0), (0.2, 0.1), (0.8, 0.0), (1.6, 0.3)]);
     let out = renderer.render(&fields, &fields, &rays, 1_000_000, None)?;
     let color = rows3(&out.color)?;
@@ -506,7 +507,7 @@ fn transmittance_matches_a_scalar_cumulative_product() -> Result<()> {
 #[test]
 fn colour_gradient_is_the_weight_sum() -> Result<()> {
     let fields = SphereFields::new(0.5, 1e3, DType::F64)?;
-    let renderer = NeusRenderer::new(NeusConfig::paper())?;
+    let renderer = NeusRenderer::new(RunConfig::paper().stage1.renderer)?;
     let rays = rays_through(&[(0.0, 0.0), (0.3, 0.2), (0.8, 0.0)]);
     let out = renderer.render(&fields, &fields, &rays, 1_000_000, None)?;
     let loss = out.color.sum(0)?; // [3]: channel sums
@@ -530,7 +531,7 @@ fn depth_gradient_wrt_radius_matches_finite_differences() -> Result<()> {
         n_samples: 256,
         n_importance: 0,
         n_outside: 8,
-        ..NeusConfig::paper()
+        ..RunConfig::paper().stage1.renderer
     };
     let renderer = NeusRenderer::new(config)?;
     let rays = rays_through(&[(0.0, 0.0), (0.25, -0.1)]);
@@ -561,7 +562,7 @@ fn depth_gradient_wrt_radius_approaches_the_analytic_one() -> Result<()> {
     // dt_hit/dr = -r / sqrt(b² - |o|² + r²).
     let r = 0.5;
     let fields = SphereFields::new(r, 200.0, DType::F64)?;
-    let renderer = NeusRenderer::new(NeusConfig::paper())?;
+    let renderer = NeusRenderer::new(RunConfig::paper().stage1.renderer)?;
     let rays = rays_through(&[(0.0, 0.0), (0.3, 0.2)]);
     for (k, ray) in rays.iter().enumerate() {
         let out = renderer.render(&fields, &fields, std::slice::from_ref(ray), 1_000_000, None)?;
@@ -582,7 +583,7 @@ fn depth_gradient_wrt_radius_approaches_the_analytic_one() -> Result<()> {
 #[test]
 fn eikonal_term_is_the_gradient_norm_error() -> Result<()> {
     let mut fields = SphereFields::new(0.5, 1e3, DType::F64)?;
-    let renderer = NeusRenderer::new(NeusConfig::paper())?;
+    let renderer = NeusRenderer::new(RunConfig::paper().stage1.renderer)?;
     // Not the ray through the centre, where the sphere's gradient is undefined.
     let rays = rays_through(&HITS[1..]);
     let out = renderer.render(&fields, &fields, &rays, 0, None)?;
@@ -772,7 +773,7 @@ fn only_the_samples_that_reach_the_output_are_shaded() -> Result<()> {
 #[test]
 fn f32_rendering_during_annealing_is_finite_and_close() -> Result<()> {
     let fields = SphereFields::new(0.5, 500.0, DType::F32)?;
-    let renderer = NeusRenderer::new(NeusConfig::paper())?;
+    let renderer = NeusRenderer::new(RunConfig::paper().stage1.renderer)?;
     let rays = rays_through(&HITS);
     let mut rng = Pcg64Mcg::seed_from_u64(3);
     for iteration in [0, 25_000, 50_000] {
@@ -800,7 +801,7 @@ fn f32_rendering_during_annealing_is_finite_and_close() -> Result<()> {
 #[test]
 fn invalid_input_is_an_error() -> Result<()> {
     let fields = SphereFields::new(0.5, 1e3, DType::F64)?;
-    let renderer = NeusRenderer::new(NeusConfig::paper())?;
+    let renderer = NeusRenderer::new(RunConfig::paper().stage1.renderer)?;
     assert!(renderer.render(&fields, &fields, &[], 0, None).is_err());
     let bad = Ray {
         origin: EYE,
@@ -809,7 +810,7 @@ fn invalid_input_is_an_error() -> Result<()> {
     assert!(renderer.render(&fields, &fields, &[bad], 0, None).is_err());
     let config = NeusConfig {
         n_samples: 0,
-        ..NeusConfig::paper()
+        ..RunConfig::paper().stage1.renderer
     };
     assert!(NeusRenderer::new(config).is_err());
     Ok(())

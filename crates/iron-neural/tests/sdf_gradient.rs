@@ -5,7 +5,8 @@ mod common;
 
 use candle_core::{DType, Device, Result, Tensor};
 use common::*;
-use iron_neural::{MlpBackend, Parameters, SdfConfig, SdfNetwork};
+use iron_neural::config::RunConfig;
+use iron_neural::{MlpBackend, Parameters, SdfNetwork};
 
 /// max over points of ‖∇S_sweep − ∇S_fd‖ / ‖∇S_fd‖.
 fn spatial_gradient_error(net: &SdfNetwork, x: &Tensor, h: f64) -> Result<f64> {
@@ -58,7 +59,7 @@ fn spatial_gradient_matches_finite_differences() -> Result<()> {
     // Paper-size net, a few points, at init and perturbed.
     let paper = SdfNetwork::new(
         "sdf",
-        &SdfConfig::paper(),
+        &RunConfig::paper().stage1.sdf,
         MlpBackend::Fused,
         4,
         DType::F64,

@@ -7,13 +7,12 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use iron_core::dataset::{IronDataset, Split, View};
 use iron_core::synth::{CameraRig, GroundTruth, Layout, scene_by_name};
 use iron_neural::checkpoint::{Checkpoint, latest_checkpoint};
+use iron_neural::config::RunConfig;
+use iron_neural::engine::train::{Stages, TrainRequest, plan};
+use iron_neural::engine::{Observer, RunFolder, RunMode, Silent, StepReport, run_stage};
 use iron_neural::optim::AdamConfig;
-use iron_neural::renderers::neus::NeusConfig;
 use iron_neural::schedule::LrSchedule;
-use iron_neural::stage1::{
-    RunMode, Silent, Stage1Config, Stage1Observer, Stage1Trainer, StepStats, prepare_run,
-};
-use iron_neural::{BackgroundConfig, RadianceConfig, SdfConfig, VarianceConfig};
+use iron_neural::stage1::Stage1Trainer;
 
 /// A tiny in-memory dataset: the built-in sphere seen by `n` cameras at `w`x`w` pixels.
 fn sphere_dataset(n: usize, w: u32) -> IronDataset {
@@ -52,54 +51,48 @@ fn sphere_dataset(n: usize, w: u32) -> IronDataset {
 }
 
 /// A config small enough that a few iterations take milliseconds.
-fn tiny_config(iterations: u64) -> Stage1Config {
+fn tiny_config(iterations: u64) -> RunConfig {
     let over = [
-        "sdf.hidden_layers=2",
-        "sdf.width=16",
-        "sdf.skips=[1]",
-        "sdf.feature_size=8",
-        "sdf.n_freqs=2",
-        "radiance.feature_size=8",
-        "radiance.hidden_layers=1",
-        "radiance.width=16",
-        "radiance.pos_freqs=2",
-        "radiance.dir_freqs=1",
-        "background.hidden_layers=1",
-        "background.width=8",
-        "background.view_width=8",
-        "background.pos_freqs=1",
-        "background.dir_freqs=1",
-        "renderer.n_samples=8",
-        "renderer.n_importance=8",
-        "renderer.n_outside=4",
-        "renderer.anneal_end=10",
-        "train.rays_per_batch=32",
-        "train.schedule.warm_up=2",
-        "train.schedule.end=8",
-        "output.log_every=1",
-        "output.checkpoint_every=2",
-        "output.validate_every=3",
-        "output.val_downscale=4",
-        "output.val_mesh_resolution=12",
-        "output.mesh_resolution=16",
-        "output.chunk_rays=64",
-        "output.chunk_points=1000",
+        "stage1.sdf.hidden_layers=2",
+        "stage1.sdf.width=16",
+        "stage1.sdf.skips=[1]",
+        "stage1.sdf.feature_size=8",
+        "stage1.sdf.n_freqs=2",
+        "stage1.radiance.hidden_layers=1",
+        "stage1.radiance.width=16",
+        "stage1.radiance.pos_freqs=2",
+        "stage1.radiance.dir_freqs=1",
+        "stage1.background.hidden_layers=1",
+        "stage1.background.width=8",
+        "stage1.background.view_width=8",
+        "stage1.background.pos_freqs=1",
+        "stage1.background.dir_freqs=1",
+        "stage1.renderer.n_samples=8",
+        "stage1.renderer.n_importance=8",
+        "stage1.renderer.n_outside=4",
+        "stage1.renderer.anneal_end=10",
+        "stage1.train.rays_per_batch=32",
+        "stage1.train.schedule.warm_up=2",
+        "stage1.train.schedule.end=8",
+        "stage1.output.log_every=1",
+        "stage1.output.checkpoint_every=2",
+        "stage1.output.validate_every=3",
+        "stage1.output.val_downscale=4",
+        "stage1.output.val_mesh_resolution=12",
+        "stage1.output.mesh_resolution=16",
+        "stage1.output.chunk_rays=64",
+        "stage1.output.chunk_points=1000",
     ];
     let mut over: Vec<String> = over.iter().map(|s| s.to_string()).collect();
-    over.push(format!("train.iterations={iterations}"));
-    Stage1Config::resolve(Stage1Config::builtin_preset("cpu").unwrap(), &over).unwrap()
+    over.push(format!("stage1.train.iterations={iterations}"));
+    RunConfig::resolve(RunConfig::builtin("cpu").unwrap(), &over).unwrap()
 }
 
 #[test]
 fn paper_preset_is_method_md() {
-    let c = Stage1Config::named("paper").unwrap();
-    // The network blocks are exactly the fields' paper configurations (tested there against
-    // IRON's parameter counts), and the explicit numbers of docs/method.md §2-§3:
-    assert_eq!(c.sdf, SdfConfig::paper());
-    assert_eq!(c.radiance, RadianceConfig::paper());
-    assert_eq!(c.background, BackgroundConfig::paper());
-    assert_eq!(c.variance, VarianceConfig::paper());
-    assert_eq!(c.renderer, NeusConfig::paper());
+    let c = RunConfig::named("paper").unwrap().stage1;
+    // The explicit numbers of docs/method.md §2-§3 (the networks' parameter counts are tested
+    // against IRON's in tests/fields.rs):
     assert_eq!(
         (
             c.sdf.n_freqs,
@@ -111,7 +104,7 @@ fn paper_preset_is_method_md() {
     );
     assert_eq!((c.sdf.softplus_beta, c.sdf.init_radius), (100.0, 0.5));
     assert_eq!((c.radiance.pos_freqs, c.radiance.dir_freqs), (10, 4));
-    assert_eq!(c.radiance.input_dim(), 349);
+    assert_eq!(c.radiance.input_dim(c.sdf.feature_size), 349);
     assert_eq!((c.variance.init, c.variance.scale), (0.3, 10.0));
     let r = &c.renderer;
     assert_eq!(
@@ -127,42 +120,25 @@ fn paper_preset_is_method_md() {
 }
 
 #[test]
-fn presets_round_trip_and_validate() {
-    for name in ["paper", "cpu"] {
-        let c = Stage1Config::named(name).unwrap();
-        let text = c.to_toml().unwrap();
-        let back: Stage1Config = iron_neural::config::Preset::parse("rt", &text)
-            .unwrap()
-            .deserialize()
-            .unwrap();
-        assert_eq!(back, c, "{name}");
-    }
-    let cpu = Stage1Config::named("cpu").unwrap();
-    assert_eq!(cpu.train.eikonal_weight, 0.1);
-}
-
-#[test]
 fn bad_overrides_and_files_fail_clearly() {
-    let cpu = || Stage1Config::builtin_preset("cpu").unwrap();
-    let e = Stage1Config::resolve(cpu(), &["train.learning_rate=1"]).unwrap_err();
+    let cpu = || RunConfig::builtin("cpu").unwrap();
+    let e = RunConfig::resolve(cpu(), &["stage1.train.learning_rate=1"]).unwrap_err();
     let msg = format!("{e:#}");
     assert!(msg.contains("unknown key") && msg.contains("lr"), "{msg}");
-    let e = Stage1Config::resolve(cpu(), &["train.iterations=many"]).unwrap_err();
+    let e = RunConfig::resolve(cpu(), &["stage1.train.iterations=many"]).unwrap_err();
     assert!(format!("{e:#}").contains("train.iterations"), "{e:#}");
-    let e = Stage1Config::resolve(cpu(), &["radiance.feature_size=7"]).unwrap_err();
+    // The feature width is the SDF's alone (stage1.sdf.feature_size).
+    let e = RunConfig::resolve(cpu(), &["stage1.radiance.feature_size=7"]).unwrap_err();
     assert!(format!("{e:#}").contains("feature_size"), "{e:#}");
-    // A typo in a preset file (deny_unknown_fields, down to the network blocks).
-    let text = Stage1Config::named("cpu")
+    // A typo in a config file (deny_unknown_fields, down to the network blocks).
+    let text = RunConfig::named("cpu")
         .unwrap()
         .to_toml()
         .unwrap()
         .replace("n_freqs", "n_freq");
-    let e = iron_neural::config::Preset::parse("typo.toml", &text)
-        .unwrap()
-        .deserialize::<Stage1Config>()
-        .unwrap_err();
+    let e = RunConfig::from_toml("typo.toml", &text).unwrap_err();
     assert!(format!("{e:#}").contains("n_freq"), "{e:#}");
-    let e = Stage1Config::preset("no-such-preset").unwrap_err();
+    let e = RunConfig::preset("no-such-preset").unwrap_err();
     assert!(format!("{e:#}").contains("paper, cpu"), "{e:#}");
 }
 
@@ -171,9 +147,9 @@ struct StopAt {
     at: u64,
     flag: Arc<AtomicBool>,
 }
-impl Stage1Observer for StopAt {
-    fn step(&mut self, s: &StepStats) {
-        if s.iteration == self.at {
+impl Observer for StopAt {
+    fn step(&mut self, _stage: u32, s: &dyn StepReport) {
+        if s.iteration() == self.at {
             self.flag.store(true, Ordering::SeqCst);
         }
     }
@@ -212,9 +188,10 @@ fn interrupted_and_resumed_equals_uninterrupted_bit_for_bit() {
     let cfg = tiny_config(7);
     let never = AtomicBool::new(false);
 
-    prepare_run(&a, &cfg, RunMode::Fresh).unwrap();
+    let (run_a, run_b) = (RunFolder::new(&a), RunFolder::new(&b));
+    run_a.write_config(&cfg).unwrap();
     let mut ta = Stage1Trainer::new(cfg.clone(), data.clone()).unwrap();
-    let out = ta.train(&a, false, &never, &mut Silent).unwrap();
+    let out = run_stage(&mut ta, &run_a, false, &never, &mut Silent).unwrap();
     assert_eq!((out.iterations, out.interrupted), (7, false));
     assert!(a.join("mesh.ply").is_file() && a.join("stage1/mesh.ply").is_file());
     assert!(a.join("stage1/val/000003_color.png").is_file());
@@ -222,20 +199,20 @@ fn interrupted_and_resumed_equals_uninterrupted_bit_for_bit() {
     assert!(a.join("stage1/val/000003_depth.png").is_file());
 
     // Interrupted after 3 iterations (an odd one: not a checkpoint iteration), then resumed.
-    prepare_run(&b, &cfg, RunMode::Fresh).unwrap();
+    run_b.write_config(&cfg).unwrap();
     let flag = Arc::new(AtomicBool::new(false));
     let mut stop = StopAt {
         at: 3,
         flag: flag.clone(),
     };
     let mut tb = Stage1Trainer::new(cfg.clone(), data.clone()).unwrap();
-    let out = tb.train(&b, false, &flag, &mut stop).unwrap();
+    let out = run_stage(&mut tb, &run_b, false, &flag, &mut stop).unwrap();
     assert_eq!((out.iterations, out.interrupted), (3, true));
     assert!(b.join("stage1/ckpt_3.safetensors").is_file());
     drop(tb);
-    prepare_run(&b, &cfg, RunMode::Resume).unwrap();
+    run_b.prepare_stage(1, RunMode::Resume).unwrap();
     let mut tb = Stage1Trainer::new(cfg.clone(), data).unwrap();
-    let out = tb.train(&b, true, &never, &mut Silent).unwrap();
+    let out = run_stage(&mut tb, &run_b, true, &never, &mut Silent).unwrap();
     assert_eq!((out.iterations, out.interrupted), (7, false));
 
     let (ca, cb) = (model_and_optimizer(&a), model_and_optimizer(&b));
@@ -281,25 +258,56 @@ fn non_finite_loss_stops_with_a_clear_message() {
     assert!(format!("{e:#}").contains("variance.v"), "{e:#}");
 }
 
+/// A request to train stage 1 into `run` with `overrides` on the tiny config's keys.
+fn request(run: &Path, iterations: u64, resume: bool, force: bool) -> TrainRequest {
+    TrainRequest {
+        data: run.join("unused"),
+        out: run.to_path_buf(),
+        preset: None,
+        overrides: vec![format!("stage1.train.iterations={iterations}")],
+        stages: Stages::One,
+        iters: None,
+        seed: None,
+        no_edge_sampling: false,
+        metal: false,
+        resume,
+        force,
+    }
+}
+
 #[test]
 fn run_folder_is_not_overwritten_by_accident() {
     let tmp = tempfile::tempdir().unwrap();
     let run = tmp.path().join("run");
-    let cfg = tiny_config(4);
-    prepare_run(&run, &cfg, RunMode::Fresh).unwrap();
-    let e = prepare_run(&run, &cfg, RunMode::Fresh).unwrap_err();
+    let folder = RunFolder::new(&run);
+    let first = plan(&request(&run, 4, false, false)).unwrap();
+    assert_eq!(first.stage1, Some(RunMode::Fresh));
+    folder.write_config(&first.config).unwrap();
+    // The same config again, or another one: refused, saying what to do and what differs.
+    let e = plan(&request(&run, 4, false, false)).unwrap_err();
     assert!(format!("{e}").contains("--resume"), "{e}");
-    let other = tiny_config(9);
-    let e = prepare_run(&run, &other, RunMode::Fresh).unwrap_err();
-    let msg = format!("{e}");
+    let msg = format!("{}", plan(&request(&run, 9, false, false)).unwrap_err());
     assert!(
-        msg.contains("different config") && msg.contains("train.iterations"),
+        msg.contains("another config") && msg.contains("stage1.train.iterations"),
         "{msg}"
     );
+    // A stage that has started is not started again; --force deletes it and the later one.
     std::fs::create_dir_all(run.join("stage1")).unwrap();
+    std::fs::create_dir_all(run.join("stage2")).unwrap();
     std::fs::write(run.join("stage1/ckpt_2.safetensors"), b"x").unwrap();
-    prepare_run(&run, &other, RunMode::Force).unwrap();
-    assert!(!run.join("stage1").exists());
-    let e = prepare_run(&tmp.path().join("none"), &cfg, RunMode::Resume).unwrap_err();
+    let e = folder.prepare_stage(1, RunMode::Fresh).unwrap_err();
+    assert!(format!("{e}").contains("--force"), "{e}");
+    let forced = plan(&request(&run, 9, false, true)).unwrap();
+    assert_eq!(forced.stage1, Some(RunMode::Force));
+    folder.prepare_stage(1, RunMode::Force).unwrap();
+    assert!(!run.join("stage1").exists() && !run.join("stage2").exists());
+    // Nothing to resume in a folder without a run.
+    let e = plan(&request(&tmp.path().join("none"), 4, true, false)).unwrap_err();
     assert!(format!("{e}").contains("nothing to resume"), "{e}");
+    // A folder that is not a run is not written into.
+    let other = tmp.path().join("photos");
+    std::fs::create_dir_all(&other).unwrap();
+    std::fs::write(other.join("0.png"), b"x").unwrap();
+    let e = plan(&request(&other, 4, false, false)).unwrap_err();
+    assert!(format!("{e}").contains("not an iron run"), "{e}");
 }

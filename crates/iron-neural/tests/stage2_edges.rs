@@ -7,11 +7,12 @@ use anyhow::Result;
 use candle_core::{DType, Device};
 use iron_core::camera::{Camera, Ray};
 use iron_core::{DVec2, DVec3};
+use iron_neural::config::RunConfig;
 use iron_neural::renderers::edges::{
     EdgeConfig, EdgeSamples, PixelWindow, blend, disk_coverage, disk_coverage_derivative,
     edge_candidates, sample_edges, sobel_magnitude,
 };
-use iron_neural::renderers::surface::{IntersectConfig, SphereField, intersect};
+use iron_neural::renderers::surface::{SphereField, intersect};
 
 const R: f64 = 0.3;
 
@@ -59,7 +60,11 @@ fn window_at(cam: &Camera, angle: f64) -> PixelWindow {
 
 fn run_edges(field: &SphereField, cfg: &EdgeConfig, window: &PixelWindow) -> Result<EdgeSamples> {
     let cam = camera();
-    let hits = intersect(field, &window.rays(&cam), &IntersectConfig::paper())?;
+    let hits = intersect(
+        field,
+        &window.rays(&cam),
+        &RunConfig::paper().stage2.intersect,
+    )?;
     sample_edges(field, field, &cam, window, &hits, cfg)
 }
 
@@ -138,7 +143,7 @@ fn edge_points_lie_on_the_silhouette() -> Result<()> {
     let cam = camera();
     let eye = cam.center();
     let field = SphereField::new(DVec3::ZERO, R, DType::F64, &Device::Cpu)?;
-    let cfg = EdgeConfig::paper();
+    let cfg = RunConfig::paper().stage2.edges;
     let mut total = 0;
     for angle in [0.5f64, 2.2, 4.0] {
         let window = window_at(&cam, angle);
@@ -197,7 +202,7 @@ fn edge_points_lie_on_the_silhouette() -> Result<()> {
     // The switch.
     let off = EdgeConfig {
         enabled: false,
-        ..EdgeConfig::paper()
+        ..RunConfig::paper().stage2.edges
     };
     assert!(run_edges(&field, &off, &window_at(&cam, 0.5))?.is_empty());
     Ok(())
@@ -249,10 +254,10 @@ fn blended_edge_pixel_derivative_matches_supersampled_fd() -> Result<()> {
         tangency: 1e-3,
         step: 2e-5,
         max_steps: 6000,
-        ..EdgeConfig::paper()
+        ..RunConfig::paper().stage2.edges
     };
     for (name, cfg, tol) in [
-        ("paper (delta 5e-2)", EdgeConfig::paper(), 0.6),
+        ("paper (delta 5e-2)", RunConfig::paper().stage2.edges, 0.6),
         ("fine walk (delta 1e-3, eps 2e-5)", fine, 1.5e-2),
     ] {
         let field = SphereField::new(DVec3::ZERO, R, DType::F64, &dev)?;
@@ -330,14 +335,22 @@ fn bad_inputs_are_errors() -> Result<()> {
     let dev = Device::Cpu;
     let field = SphereField::new(DVec3::ZERO, R, DType::F64, &dev)?;
     let window = window_at(&cam, 0.5);
-    let hits = intersect(&field, &window.rays(&cam)[..10], &IntersectConfig::paper())?;
-    let cfg = EdgeConfig::paper();
+    let hits = intersect(
+        &field,
+        &window.rays(&cam)[..10],
+        &RunConfig::paper().stage2.intersect,
+    )?;
+    let cfg = RunConfig::paper().stage2.edges;
     assert!(sample_edges(&field, &field, &cam, &window, &hits, &cfg).is_err());
     let bad = EdgeConfig {
         step: 0.0,
-        ..EdgeConfig::paper()
+        ..RunConfig::paper().stage2.edges
     };
-    let hits = intersect(&field, &window.rays(&cam), &IntersectConfig::paper())?;
+    let hits = intersect(
+        &field,
+        &window.rays(&cam),
+        &RunConfig::paper().stage2.intersect,
+    )?;
     assert!(sample_edges(&field, &field, &cam, &window, &hits, &bad).is_err());
     let ones = candle_core::Tensor::ones((3, 3), DType::F64, &dev)?;
     assert!(blend(&ones, &ones, &ones).is_err());

@@ -9,6 +9,7 @@ use anyhow::Result;
 use candle_core::{DType, Device, Tensor, Var};
 use iron_core::DVec3;
 use iron_core::camera::{Camera, Ray};
+use iron_neural::config::RunConfig;
 use iron_neural::params::HostRng;
 use iron_neural::renderers::surface::{
     HitKind, IntersectConfig, SphereField, SurfaceHits, differentiable_surface_points, intersect,
@@ -101,6 +102,15 @@ impl Sdf for Live<'_> {
     }
 }
 
+/// The paper preset's intersection with the exhaustive search of traces that leave the unit
+/// sphere (`exit_search = true`; the preset, as IDR/IRON, has it off).
+fn exhaustive() -> IntersectConfig {
+    IntersectConfig {
+        exit_search: true,
+        ..RunConfig::paper().stage2.intersect
+    }
+}
+
 /// ∇ₓS of `field` at `x`.
 fn gradient(field: &dyn Sdf, x: &Tensor) -> Result<Tensor> {
     Ok(field.eval(x, SdfRequest::GRADIENT)?.gradient()?.clone())
@@ -114,7 +124,7 @@ fn paper_intersection_matches_analytic_sphere() -> Result<()> {
     let cam = camera(48);
     let rays = all_rays(&cam);
     let r = 0.5;
-    let cfg = IntersectConfig::paper();
+    let cfg = exhaustive();
     for (name, scale) in [("exact", 1.0), ("overestimating x3", 3.0)] {
         let field = Overestimating(SphereField::new(CENTER, r, DType::F64, &dev)?, scale);
         let hits = intersect(&field, &rays, &cfg)?;
@@ -190,7 +200,7 @@ fn misses_and_errors() -> Result<()> {
             dir: DVec3::new(1.0, 0.0, 1.0).normalize(), // misses the unit sphere
         },
     ];
-    let hits = intersect(&field, &rays, &IntersectConfig::paper())?;
+    let hits = intersect(&field, &rays, &exhaustive())?;
     assert_eq!(hits.mask(), [true, false, false]);
     assert!((hits.t[0] - 2.7).abs() < 1e-4);
     assert!(hits.t[1].is_infinite());
@@ -200,13 +210,13 @@ fn misses_and_errors() -> Result<()> {
         origin: o,
         dir: DVec3::new(0.0, 0.0, 2.0),
     }];
-    assert!(intersect(&field, &bad, &IntersectConfig::paper()).is_err());
+    assert!(intersect(&field, &bad, &exhaustive()).is_err());
     let cfg = IntersectConfig {
         dense_samples: 1,
-        ..IntersectConfig::paper()
+        ..exhaustive()
     };
     assert!(intersect(&field, &rays, &cfg).is_err());
-    let empty = intersect(&field, &[], &IntersectConfig::paper())?;
+    let empty = intersect(&field, &[], &exhaustive())?;
     assert!(empty.is_empty());
     Ok(())
 }
@@ -218,7 +228,7 @@ fn precise() -> IntersectConfig {
         converge_eps: 1e-13,
         dense_samples: 128,
         bisect_tol: 1e-13,
-        ..IntersectConfig::paper()
+        ..exhaustive()
     }
 }
 
@@ -431,10 +441,8 @@ impl<F: Sdf> Sdf for Counting<F> {
 fn exit_search_off_is_cheaper_and_exact_for_exact_sdfs() -> Result<()> {
     let dev = Device::Cpu;
     let rays = all_rays(&camera(48));
-    let off = IntersectConfig {
-        exit_search: false,
-        ..IntersectConfig::paper()
-    };
+    let off = RunConfig::paper().stage2.intersect;
+    assert!(!off.exit_search);
     let run = |scale: f64, cfg: &IntersectConfig| -> Result<(SurfaceHits, usize)> {
         let field = Counting(
             Overestimating(SphereField::new(CENTER, 0.5, DType::F64, &dev)?, scale),
@@ -443,7 +451,7 @@ fn exit_search_off_is_cheaper_and_exact_for_exact_sdfs() -> Result<()> {
         let hits = intersect(&field, &rays, cfg)?;
         Ok((hits, field.1.into_inner()))
     };
-    let (with, n_with) = run(1.0, &IntersectConfig::paper())?;
+    let (with, n_with) = run(1.0, &exhaustive())?;
     let (without, n_without) = run(1.0, &off)?;
     assert_eq!(with.mask(), without.mask());
     assert_eq!(with.t, without.t);
@@ -451,7 +459,7 @@ fn exit_search_off_is_cheaper_and_exact_for_exact_sdfs() -> Result<()> {
         2 * n_without < n_with,
         "evaluations: {n_without} without exit search, {n_with} with"
     );
-    let (with3, _) = run(3.0, &IntersectConfig::paper())?;
+    let (with3, _) = run(3.0, &exhaustive())?;
     let (without3, _) = run(3.0, &off)?;
     let count = |h: &SurfaceHits| h.mask().iter().filter(|&&m| m).count();
     assert!(count(&without3) <= count(&with3));
@@ -474,7 +482,7 @@ fn query_record_matches_the_evaluations() -> Result<()> {
             Overestimating(SphereField::new(CENTER, 0.5, DType::F64, &dev)?, scale),
             std::sync::atomic::AtomicUsize::new(0),
         );
-        let cfg = IntersectConfig::paper();
+        let cfg = exhaustive();
         let hits = intersect(&field, &rays, &cfg)?;
         let q = &hits.queries;
         assert_eq!(q.total(), field.1.into_inner(), "scale {scale}: {q:?}");

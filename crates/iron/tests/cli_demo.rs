@@ -18,13 +18,13 @@ fn quick_demo_runs_the_whole_pipeline_and_beats_the_initial_sphere() {
         "--width",
         "48",
         "--set",
-        "train.iterations=200",
+        "stage1.train.iterations=200",
         "--set",
-        "train.schedule.end=200",
+        "stage1.train.schedule.end=200",
         "--set",
-        "renderer.anneal_end=100",
+        "stage1.renderer.anneal_end=100",
         "--set",
-        "output.mesh_resolution=48",
+        "stage1.output.mesh_resolution=48",
         "--set",
         "stage2.train.iterations=30",
         "--set",
@@ -144,7 +144,7 @@ fn check_report(html: &str, frames: usize) {
         "stage 2 (PBR): PSNR",
         "Turntable",
         "Config",
-        "[sdf]",
+        "[stage1.sdf]",
     ] {
         assert!(html.contains(section), "report lacks `{section}`");
     }

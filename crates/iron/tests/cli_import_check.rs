@@ -115,7 +115,7 @@ fn import_colmap_then_check_passes() {
         "--iters",
         "3",
         "--set",
-        "output.mesh_resolution=24",
+        "stage1.output.mesh_resolution=24",
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(run.join("stage1/mesh.ply").is_file() && run.join("metrics.jsonl").is_file());

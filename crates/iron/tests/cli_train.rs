@@ -11,13 +11,13 @@ use common::{TINY_STAGE1, fails, iron, ok};
 
 /// On top of [`TINY_STAGE1`]: 200 iterations with validation and checkpoints.
 const TINY: &[&str] = &[
-    "train.schedule.end=200",
-    "output.log_every=10",
-    "output.checkpoint_every=50",
-    "output.validate_every=100",
-    "output.val_downscale=2",
-    "output.val_mesh_resolution=16",
-    "output.mesh_resolution=48",
+    "stage1.train.schedule.end=200",
+    "stage1.output.log_every=10",
+    "stage1.output.checkpoint_every=50",
+    "stage1.output.validate_every=100",
+    "stage1.output.val_downscale=2",
+    "stage1.output.val_mesh_resolution=16",
+    "stage1.output.mesh_resolution=48",
 ];
 
 fn train(data: &Path, run: &Path, extra: &[&str]) -> Output {
@@ -159,9 +159,9 @@ fn bench_stage1_prints_json() {
         "2",
         "--json",
         "--set",
-        "sdf.width=48",
+        "stage1.sdf.width=48",
         "--set",
-        "train.rays_per_batch=64",
+        "stage1.train.rays_per_batch=64",
     ]));
     let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
     assert!(v["seconds_per_iter_median"].as_f64().unwrap() > 0.0, "{v}");

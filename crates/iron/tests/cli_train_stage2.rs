@@ -16,12 +16,12 @@ use common::{TINY_STAGE1, fails, iron, ok};
 
 /// Stage 1 on top of [`TINY_STAGE1`]: 150 iterations, no validation.
 const TINY1: &[&str] = &[
-    "train.iterations=150",
-    "train.schedule.end=150",
-    "output.log_every=50",
-    "output.checkpoint_every=0",
-    "output.validate_every=0",
-    "output.mesh_resolution=32",
+    "stage1.train.iterations=150",
+    "stage1.train.schedule.end=150",
+    "stage1.output.log_every=50",
+    "stage1.output.checkpoint_every=0",
+    "stage1.output.validate_every=0",
+    "stage1.output.mesh_resolution=32",
 ];
 
 /// Stage 2: 32x32 patches of a 48x48 dataset, one-layer heads.
@@ -132,7 +132,6 @@ fn stage_all_trains_both_stages_and_stage2_resumes_bit_exactly() {
         "mesh.ply",
         "stage1/mesh.ply",
         "stage1/ckpt_150.safetensors",
-        "stage2/config.toml",
         "stage2/mesh.ply",
         "stage2/ckpt_40.safetensors",
         "stage2/ckpt_30.safetensors",
@@ -146,10 +145,15 @@ fn stage_all_trains_both_stages_and_stage2_resumes_bit_exactly() {
         std::fs::read(run.join("mesh.ply")).unwrap(),
         std::fs::read(run.join("stage2/mesh.ply")).unwrap()
     );
-    // The resolved stage-2 config holds the overrides, and the heads' feature width is the SDF's.
-    let cfg = std::fs::read_to_string(run.join("stage2/config.toml")).unwrap();
-    assert!(cfg.contains("patch_size = 32"), "{cfg}");
-    assert!(cfg.contains("enabled = true"), "{cfg}");
+    // The run's one config holds both stages with the overrides.
+    let cfg = iron_neural::config::RunConfig::from_toml(
+        "run",
+        &std::fs::read_to_string(run.join("config.toml")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(cfg.stage2.train.patch_size, 32);
+    assert_eq!(cfg.stage1.train.iterations, 150);
+    assert!(cfg.stage2.edges.enabled);
     // The validation grid is 3 x 3 tiles of the 48x48 view.
     let grid = image::open(run.join("stage2/val/000040_grid.png")).unwrap();
     assert_eq!((grid.width(), grid.height()), (144, 144));
@@ -516,7 +520,8 @@ fn stage2_without_stage1_fails_clearly() {
         err.contains("finished stage 1") && err.contains("--stage 1"),
         "{err}"
     );
-    // Stage-1 keys cannot change in --stage 2; stage-2 keys need a stage-2 run.
+    // Stage-1 keys cannot change in --stage 2; stage-2 keys are part of a stage-1 run's config
+    // (it remembers both stages), so this run gets as far as the missing dataset.
     let err = fails(&iron(&[
         "train",
         data.to_str().unwrap(),
@@ -525,7 +530,7 @@ fn stage2_without_stage1_fails_clearly() {
         "--stage",
         "2",
         "--set",
-        "train.lr=1",
+        "stage1.train.lr=1",
     ]));
     assert!(err.contains("stage2.KEY"), "{err}");
     let err = fails(&iron(&[
@@ -538,7 +543,7 @@ fn stage2_without_stage1_fails_clearly() {
         "--set",
         "stage2.train.lr_sdf=1",
     ]));
-    assert!(err.contains("--stage 2 or --stage all"), "{err}");
+    assert!(err.contains("loading the dataset"), "{err}");
 }
 
 #[test]
@@ -583,9 +588,9 @@ fn bench_stage2_prints_json() {
         "0",
         "--json",
         "--set",
-        "train.patch_size=32",
+        "stage2.train.patch_size=32",
         "--set",
-        "train.eikonal_points=128",
+        "stage2.train.eikonal_points=128",
     ]));
     let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
     assert!(v["seconds_per_iter_median"].as_f64().unwrap() > 0.0, "{v}");

@@ -45,19 +45,6 @@ pub struct BackgroundConfig {
 }
 
 impl BackgroundConfig {
-    /// The reference configuration (IRON's `nerf` block).
-    pub fn paper() -> Self {
-        Self {
-            pos_freqs: 10,
-            dir_freqs: 4,
-            hidden_layers: 8,
-            width: 256,
-            skips: vec![5],
-            view_width: 128,
-            weight_norm: false,
-        }
-    }
-
     /// Shape of the trunk MLP (γ(p/r, 1/r) → density and feature).
     pub fn trunk_config(&self) -> MlpConfig {
         MlpConfig {
@@ -84,12 +71,6 @@ impl BackgroundConfig {
             activation: Activation::Relu,
             weight_norm: self.weight_norm,
         }
-    }
-}
-
-impl Default for BackgroundConfig {
-    fn default() -> Self {
-        Self::paper()
     }
 }
 

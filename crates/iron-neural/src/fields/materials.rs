@@ -23,8 +23,6 @@ use crate::params::{NamedVar, Parameters};
 pub struct MaterialHeadConfig {
     /// Frequencies of γ(x) (6).
     pub pos_freqs: usize,
-    /// Width of the SDF feature f (256).
-    pub feature_size: usize,
     /// Hidden layers (4).
     pub hidden_layers: usize,
     /// Hidden width (256).
@@ -42,34 +40,16 @@ pub struct MaterialHeadConfig {
 }
 
 impl MaterialHeadConfig {
-    fn paper(output_bias: f64, output_offset: f64) -> Self {
-        Self {
-            pos_freqs: 6,
-            feature_size: 256,
-            hidden_layers: 4,
-            width: 256,
-            skips: vec![],
-            weight_norm: true,
-            output_scale: 0.1,
-            output_bias,
-            output_offset,
-        }
+    /// Input width 3(1 + 2·pos_freqs) + 3 + F for an SDF feature of width F (298 for the
+    /// paper's F = 256).
+    pub fn input_dim(&self, feature_size: usize) -> usize {
+        PositionalEncoding::new(3, self.pos_freqs).out_dim() + 3 + feature_size
     }
 
-    /// The roughness head of docs/method.md §2: α = |0.1 (y + 0.1)| + 0.01.
-    pub fn paper_roughness() -> Self {
-        Self::paper(0.1, 0.01)
-    }
-
-    /// Input width 3(1 + 2·pos_freqs) + 3 + feature_size (298 for the paper).
-    pub fn input_dim(&self) -> usize {
-        PositionalEncoding::new(3, self.pos_freqs).out_dim() + 3 + self.feature_size
-    }
-
-    /// Shape of the head's MLP with `d_out` outputs.
-    pub fn mlp_config(&self, d_out: usize) -> MlpConfig {
+    /// Shape of the head's MLP with `d_out` outputs for an SDF feature of width `feature_size`.
+    pub fn mlp_config(&self, d_out: usize, feature_size: usize) -> MlpConfig {
         MlpConfig {
-            d_in: self.input_dim(),
+            d_in: self.input_dim(feature_size),
             d_out,
             hidden_layers: self.hidden_layers,
             width: self.width,
@@ -90,25 +70,10 @@ pub struct SpecularAlbedoConfig {
     pub metal: bool,
 }
 
-impl SpecularAlbedoConfig {
-    /// The reference configuration: κ = |0.1 (y + 0.4)|, grey.
-    pub fn paper() -> Self {
-        Self {
-            head: MaterialHeadConfig::paper(0.4, 0.0),
-            metal: false,
-        }
-    }
-}
-
-impl Default for SpecularAlbedoConfig {
-    fn default() -> Self {
-        Self::paper()
-    }
-}
-
-/// Shared body of both heads: the MLP and the output transform.
+/// Shared body of both heads: the MLP (`(outputs, SDF feature width)`) and the output transform.
 struct MaterialHead {
     cfg: MaterialHeadConfig,
+    feature_size: usize,
     pos_enc: PositionalEncoding,
     mlp: Mlp,
 }
@@ -117,7 +82,7 @@ impl MaterialHead {
     fn new(
         prefix: &str,
         cfg: &MaterialHeadConfig,
-        d_out: usize,
+        (d_out, feature_size): (usize, usize),
         backend: MlpBackend,
         seed: u64,
         dtype: DType,
@@ -125,7 +90,7 @@ impl MaterialHead {
     ) -> Result<Self> {
         let mlp = Mlp::new(
             prefix,
-            &cfg.mlp_config(d_out),
+            &cfg.mlp_config(d_out, feature_size),
             MlpInit::TorchDefault,
             backend,
             seed,
@@ -134,6 +99,7 @@ impl MaterialHead {
         )?;
         Ok(Self {
             cfg: cfg.clone(),
+            feature_size,
             pos_enc: PositionalEncoding::new(3, cfg.pos_freqs),
             mlp,
         })
@@ -148,12 +114,7 @@ impl MaterialHead {
     ) -> Result<Tensor> {
         let n = check_rows("material points", points, None, 3)?;
         check_rows("material normals", normals, Some(n), 3)?;
-        check_rows(
-            "material features",
-            features,
-            Some(n),
-            self.cfg.feature_size,
-        )?;
+        check_rows("material features", features, Some(n), self.feature_size)?;
         let input = Tensor::cat(&[&self.pos_enc.forward(points)?, normals, features], 1)?;
         let y = self.mlp.eval(params, &input, MlpRequest::all(&self.mlp))?.y;
         let c = &self.cfg;
@@ -170,19 +131,29 @@ pub struct SpecularAlbedoNetwork {
 }
 
 impl SpecularAlbedoNetwork {
-    /// Builds the head with parameters `<prefix>.lin<l>.{v,g,b}` initialized from `seed`,
-    /// evaluated by `backend`.
+    /// Builds the head for an SDF feature of width `feature_size`, with parameters
+    /// `<prefix>.lin<l>.{v,g,b}` initialized from `seed`, evaluated by `backend`.
     pub fn new(
         prefix: &str,
         cfg: &SpecularAlbedoConfig,
+        feature_size: usize,
         backend: MlpBackend,
         seed: u64,
         dtype: DType,
         device: &Device,
     ) -> Result<Self> {
+        let head = MaterialHead::new(
+            prefix,
+            &cfg.head,
+            (3, feature_size),
+            backend,
+            seed,
+            dtype,
+            device,
+        )?;
         Ok(Self {
             cfg: cfg.clone(),
-            head: MaterialHead::new(prefix, &cfg.head, 3, backend, seed, dtype, device)?,
+            head,
         })
     }
 
@@ -245,18 +216,19 @@ pub struct RoughnessNetwork {
 }
 
 impl RoughnessNetwork {
-    /// Builds the head with parameters `<prefix>.lin<l>.{v,g,b}` initialized from `seed`,
-    /// evaluated by `backend`.
+    /// Builds the head for an SDF feature of width `feature_size`, with parameters
+    /// `<prefix>.lin<l>.{v,g,b}` initialized from `seed`, evaluated by `backend`.
     pub fn new(
         prefix: &str,
         cfg: &MaterialHeadConfig,
+        feature_size: usize,
         backend: MlpBackend,
         seed: u64,
         dtype: DType,
         device: &Device,
     ) -> Result<Self> {
         Ok(Self {
-            head: MaterialHead::new(prefix, cfg, 1, backend, seed, dtype, device)?,
+            head: MaterialHead::new(prefix, cfg, (1, feature_size), backend, seed, dtype, device)?,
         })
     }
 

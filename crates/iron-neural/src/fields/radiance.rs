@@ -33,8 +33,6 @@ pub struct RadianceConfig {
     pub pos_freqs: usize,
     /// Frequencies of γ(n2) (4).
     pub dir_freqs: usize,
-    /// Width of the SDF feature f (256; must match [`crate::SdfConfig::feature_size`]).
-    pub feature_size: usize,
     /// Hidden layers (8).
     pub hidden_layers: usize,
     /// Hidden width (256).
@@ -46,31 +44,19 @@ pub struct RadianceConfig {
 }
 
 impl RadianceConfig {
-    /// The reference configuration of docs/method.md §2.
-    pub fn paper() -> Self {
-        Self {
-            pos_freqs: 10,
-            dir_freqs: 4,
-            feature_size: 256,
-            hidden_layers: 8,
-            width: 256,
-            skips: vec![4],
-            weight_norm: true,
-        }
-    }
-
-    /// Input width: 3(1+2·pos_freqs) + 3(1+2·dir_freqs) + 3 + feature_size (349 for the paper).
-    pub fn input_dim(&self) -> usize {
+    /// Input width 3(1+2·pos_freqs) + 3(1+2·dir_freqs) + 3 + F for an SDF feature of width F
+    /// (349 for the paper's F = 256).
+    pub fn input_dim(&self, feature_size: usize) -> usize {
         PositionalEncoding::new(3, self.pos_freqs).out_dim()
             + PositionalEncoding::new(3, self.dir_freqs).out_dim()
             + 3
-            + self.feature_size
+            + feature_size
     }
 
-    /// The MLP shape.
-    pub fn mlp_config(&self) -> MlpConfig {
+    /// The MLP shape for an SDF feature of width `feature_size`.
+    pub fn mlp_config(&self, feature_size: usize) -> MlpConfig {
         MlpConfig {
-            d_in: self.input_dim(),
+            d_in: self.input_dim(feature_size),
             d_out: 3,
             hidden_layers: self.hidden_layers,
             width: self.width,
@@ -82,15 +68,10 @@ impl RadianceConfig {
     }
 }
 
-impl Default for RadianceConfig {
-    fn default() -> Self {
-        Self::paper()
-    }
-}
-
 /// The radiance / diffuse-albedo network (module docs).
 pub struct RadianceNetwork {
     cfg: RadianceConfig,
+    feature_size: usize,
     pos_enc: PositionalEncoding,
     dir_enc: PositionalEncoding,
     mlp: Mlp,
@@ -108,11 +89,12 @@ pub struct SdfShading {
 }
 
 impl RadianceNetwork {
-    /// Builds the network with parameters `<prefix>.lin<l>.{v,g,b}` initialized from `seed`,
-    /// evaluated by `backend`.
+    /// Builds the network for an SDF feature of width `feature_size`, with parameters
+    /// `<prefix>.lin<l>.{v,g,b}` initialized from `seed`, evaluated by `backend`.
     pub fn new(
         prefix: &str,
         cfg: &RadianceConfig,
+        feature_size: usize,
         backend: MlpBackend,
         seed: u64,
         dtype: DType,
@@ -120,7 +102,7 @@ impl RadianceNetwork {
     ) -> Result<Self> {
         let mlp = Mlp::new(
             prefix,
-            &cfg.mlp_config(),
+            &cfg.mlp_config(feature_size),
             MlpInit::TorchDefault,
             backend,
             seed,
@@ -129,6 +111,7 @@ impl RadianceNetwork {
         )?;
         Ok(Self {
             cfg: cfg.clone(),
+            feature_size,
             pos_enc: PositionalEncoding::new(3, cfg.pos_freqs),
             dir_enc: PositionalEncoding::new(3, cfg.dir_freqs),
             mlp,
@@ -158,12 +141,7 @@ impl RadianceNetwork {
         let n = check_rows("radiance points", points, None, 3)?;
         check_rows("radiance normals", normals, Some(n), 3)?;
         check_rows("radiance directions", dirs, Some(n), 3)?;
-        check_rows(
-            "radiance features",
-            features,
-            Some(n),
-            self.cfg.feature_size,
-        )?;
+        check_rows("radiance features", features, Some(n), self.feature_size)?;
         let input = Tensor::cat(
             &[
                 &self.pos_enc.forward(points)?,
@@ -195,10 +173,10 @@ impl RadianceNetwork {
         let n = check_rows("shading points", x, None, 3)?;
         check_rows("shading directions", dirs, Some(n), 3)?;
         let f = sdf.config().feature_size;
-        if f != self.cfg.feature_size {
+        if f != self.feature_size {
             candle_core::bail!(
                 "SDF feature of {f} for a radiance network that takes {}",
-                self.cfg.feature_size
+                self.feature_size
             );
         }
         let (x, dirs) = (x.detach(), dirs.detach());

@@ -45,21 +45,6 @@ pub struct SdfConfig {
 }
 
 impl SdfConfig {
-    /// The reference configuration of docs/method.md §2.
-    pub fn paper() -> Self {
-        Self {
-            n_freqs: 6,
-            hidden_layers: 8,
-            width: 256,
-            skips: vec![4],
-            feature_size: 256,
-            softplus_beta: 100.0,
-            weight_norm: true,
-            geometric_init: true,
-            init_radius: 0.5,
-        }
-    }
-
     /// The positional encoding of the input points.
     pub fn encoding(&self) -> PositionalEncoding {
         PositionalEncoding::new(3, self.n_freqs)
@@ -79,12 +64,6 @@ impl SdfConfig {
             },
             weight_norm: self.weight_norm,
         }
-    }
-}
-
-impl Default for SdfConfig {
-    fn default() -> Self {
-        Self::paper()
     }
 }
 
@@ -235,6 +214,7 @@ impl Parameters for SdfNetwork {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::RunConfig;
     use crate::params::{HostRng, ParamCount};
 
     fn build(cfg: &SdfConfig, backend: MlpBackend, seed: u64, dtype: DType) -> Result<SdfNetwork> {
@@ -259,7 +239,7 @@ mod tests {
         )?;
         for backend in [MlpBackend::Fused, MlpBackend::Candle] {
             let fused = backend == MlpBackend::Fused;
-            let net = build(&SdfConfig::paper(), backend, 2, DType::F32)?;
+            let net = build(&RunConfig::paper().stage1.sdf, backend, 2, DType::F32)?;
             let (p, frozen) = (net.params()?, net.params_detached()?);
             let s = net.eval(&p, &x, SdfRequest::VALUE)?.sdf;
             let all = net.eval(&p, &x, SdfRequest::ALL)?;
@@ -286,7 +266,12 @@ mod tests {
 
     #[test]
     fn paper_parameter_counts() -> Result<()> {
-        let net = build(&SdfConfig::paper(), MlpBackend::Fused, 0, DType::F32)?;
+        let net = build(
+            &RunConfig::paper().stage1.sdf,
+            MlpBackend::Fused,
+            0,
+            DType::F32,
+        )?;
         let c = net.param_count();
         assert_eq!(
             c,
@@ -349,7 +334,12 @@ mod tests {
     /// fluctuation shrinking as 1/√width in the ReLU limit, which is what makes it a sphere.
     #[test]
     fn geometric_init_is_a_sphere() -> Result<()> {
-        let net = build(&SdfConfig::paper(), MlpBackend::Fused, 1, DType::F64)?;
+        let net = build(
+            &RunConfig::paper().stage1.sdf,
+            MlpBackend::Fused,
+            1,
+            DType::F64,
+        )?;
         let (rms, ratio, inner_max, outer_min) = sphere_stats(&net)?;
         eprintln!(
             "paper init: rms |S - (|x| - 0.5)| {rms:.3}, mean (S + 0.5)/|x| {ratio:.3}, max S(|x| < 0.3) {inner_max:.3}, min S(|x| > 0.8) {outer_min:.3}"
@@ -368,7 +358,7 @@ mod tests {
         let cfg = SdfConfig {
             width: 1024,
             softplus_beta: 1e5,
-            ..SdfConfig::paper()
+            ..RunConfig::paper().stage1.sdf
         };
         let net = build(&cfg, MlpBackend::Fused, 1, DType::F64)?;
         let (rms, ratio, _, _) = sphere_stats(&net)?;
@@ -385,7 +375,7 @@ mod tests {
             width: 48,
             skips: vec![2],
             feature_size: 8,
-            ..SdfConfig::paper()
+            ..RunConfig::paper().stage1.sdf
         };
         let a = build(&cfg, MlpBackend::Fused, 5, DType::F64)?;
         let b = build(&cfg, MlpBackend::Candle, 5, DType::F64)?;
@@ -417,7 +407,7 @@ mod tests {
             width: 48,
             skips: vec![1],
             feature_size: 4,
-            ..SdfConfig::paper()
+            ..RunConfig::paper().stage1.sdf
         };
         let net = build(&cfg, MlpBackend::Fused, 0, DType::F64)?;
         let p = net.params()?;

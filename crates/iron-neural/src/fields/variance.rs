@@ -16,22 +16,6 @@ pub struct VarianceConfig {
     pub scale: f64,
 }
 
-impl VarianceConfig {
-    /// The reference configuration.
-    pub fn paper() -> Self {
-        Self {
-            init: 0.3,
-            scale: 10.0,
-        }
-    }
-}
-
-impl Default for VarianceConfig {
-    fn default() -> Self {
-        Self::paper()
-    }
-}
-
 /// The NeuS variance (module docs); one scalar parameter `<prefix>.v` of shape `[1]`.
 pub struct VarianceNetwork {
     name: String,
@@ -76,12 +60,13 @@ impl Parameters for VarianceNetwork {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::RunConfig;
 
     #[test]
     fn starts_at_exp_3() -> Result<()> {
         let v = VarianceNetwork::new(
             "variance",
-            &VarianceConfig::paper(),
+            &RunConfig::paper().stage1.variance,
             DType::F64,
             &Device::Cpu,
         )?;

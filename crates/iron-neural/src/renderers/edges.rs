@@ -43,10 +43,10 @@ use crate::fields::{Sdf, SdfRequest};
 use crate::pixel_sampler::PatchDraw;
 use crate::renderers::surface::{SurfaceHits, check_points, eval_sdf_gradient, points_tensor};
 
-/// Settings of edge-aware sampling; [`EdgeConfig::paper`] is docs/method.md §4. Missing keys in a
-/// serialized config take the paper values.
+/// Settings of edge-aware sampling (docs/method.md §4; `stage2.edges` of the run's config, whose
+/// `paper` preset holds IRON's values).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
+#[serde(deny_unknown_fields)]
 pub struct EdgeConfig {
     /// Edge sampling on (true); `--no-edge-sampling` turns it off: every pixel is then shaded by
     /// its own centre ray only.
@@ -66,19 +66,6 @@ pub struct EdgeConfig {
 }
 
 impl EdgeConfig {
-    /// IRON's settings.
-    pub fn paper() -> Self {
-        Self {
-            enabled: true,
-            depth_threshold: 1e-2,
-            max_steps: 16,
-            tangency: 5e-2,
-            step: 1e-3,
-            disk_radius: 0.707,
-            max_points_per_eval: 1 << 16,
-        }
-    }
-
     /// Checks that the settings can run.
     pub fn validate(&self) -> Result<()> {
         ensure!(
@@ -106,12 +93,6 @@ impl EdgeConfig {
             "max_points_per_eval must be at least 1"
         );
         Ok(())
-    }
-}
-
-impl Default for EdgeConfig {
-    fn default() -> Self {
-        Self::paper()
     }
 }
 

@@ -68,10 +68,10 @@ pub trait NeusFields {
     fn inv_s(&self) -> Result<Tensor>;
 }
 
-/// Settings of the NeuS renderer (docs/method.md §3). [`NeusConfig::paper`] is IRON's
-/// configuration; missing keys in a serialized config take the paper values.
+/// Settings of the NeuS renderer (docs/method.md §3; `stage1.renderer` of the run's config, whose
+/// `paper` preset holds IRON's values).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
+#[serde(deny_unknown_fields)]
 pub struct NeusConfig {
     /// Stratified samples per ray in `[near, far]`.
     pub n_samples: usize,
@@ -98,22 +98,6 @@ pub struct NeusConfig {
 }
 
 impl NeusConfig {
-    /// IRON's stage-1 renderer: 64 + 4x16 inside samples, `inv_s` 64·2^i, 32 background
-    /// samples, cosine annealing over 50k iterations, jittered samples.
-    pub fn paper() -> Self {
-        Self {
-            n_samples: 64,
-            n_importance: 64,
-            up_sample_steps: 4,
-            up_sample_inv_s: 64.0,
-            n_outside: 32,
-            anneal_end: 50_000,
-            perturb: true,
-            importance_perturb: false,
-            near_min: 1e-3,
-        }
-    }
-
     /// Inside samples per ray: `n_samples + n_importance`.
     pub fn n_inside(&self) -> usize {
         self.n_samples + self.n_importance
@@ -161,12 +145,6 @@ impl NeusConfig {
         } else {
             (iteration as f64 / self.anneal_end as f64).min(1.0)
         }
-    }
-}
-
-impl Default for NeusConfig {
-    fn default() -> Self {
-        Self::paper()
     }
 }
 

@@ -118,10 +118,10 @@ pub(crate) fn check_points(what: &str, x: &Tensor) -> Result<usize> {
     }
 }
 
-/// Settings of the intersection; [`IntersectConfig::paper`] is docs/method.md §4. Missing keys in a
-/// serialized config take the paper values.
+/// Settings of the intersection (docs/method.md §4; `stage2.intersect` of the run's config, whose
+/// `paper` preset holds IRON's values).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
+#[serde(deny_unknown_fields)]
 pub struct IntersectConfig {
     /// Sphere-tracing steps `t ← t + S` at most (16).
     pub max_steps: usize,
@@ -145,18 +145,6 @@ pub struct IntersectConfig {
 }
 
 impl IntersectConfig {
-    /// IRON's settings: 16 steps, 5e-5, 128 samples, bisection to 1e-4.
-    pub fn paper() -> Self {
-        Self {
-            max_steps: 16,
-            converge_eps: 5e-5,
-            dense_samples: 128,
-            bisect_tol: 1e-4,
-            max_points_per_eval: 1 << 16,
-            exit_search: true,
-        }
-    }
-
     /// Checks that the settings can run.
     pub fn validate(&self) -> Result<()> {
         ensure!(
@@ -179,12 +167,6 @@ impl IntersectConfig {
             "max_points_per_eval must be at least 1"
         );
         Ok(())
-    }
-}
-
-impl Default for IntersectConfig {
-    fn default() -> Self {
-        Self::paper()
     }
 }
 

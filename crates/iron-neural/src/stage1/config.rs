@@ -1,34 +1,23 @@
 //! The stage-1 configuration: every knob of docs/method.md §2-§3 plus the trainer's own (intervals,
-//! resolutions, chunk sizes), with the `paper` and `cpu` presets as embedded TOML files.
-
-use std::path::Path;
+//! resolutions, chunk sizes): the `stage1` table of the run's config ([`crate::config::RunConfig`],
+//! whose `paper` preset holds every value).
 
 use anyhow::{Context, Result, ensure};
 use serde::{Deserialize, Serialize};
 
-use crate::config::Preset;
 use crate::optim::AdamConfig;
 use crate::renderers::neus::NeusConfig;
 use crate::schedule::LrSchedule;
 use crate::{BackgroundConfig, RadianceConfig, SdfConfig, VarianceConfig};
 
-/// The `paper` preset: every value of docs/method.md (IRON's stage 1).
-pub const PAPER_PRESET: &str = include_str!("../../presets/stage1_paper.toml");
-/// The `cpu` preset: sized for a 2-core machine (the file says what was reduced and why).
-pub const CPU_PRESET: &str = include_str!("../../presets/stage1_cpu.toml");
-/// Names of the built-in presets, for help texts and errors.
-pub const PRESET_NAMES: [&str; 2] = ["paper", "cpu"];
-
-/// The whole stage-1 configuration (`RUN/config.toml`). Every field is a key of the presets;
-/// unknown keys are errors.
+/// The stage-1 configuration (`[stage1]` of `RUN/config.toml`). Every field is a key of the
+/// presets; unknown keys are errors.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Stage1Config {
-    /// Seed of everything random: initial weights, pixel batches, sample jitter.
-    pub seed: u64,
     /// The SDF network S (with its feature f).
     pub sdf: SdfConfig,
-    /// The radiance network (stage 1's colour network).
+    /// The radiance network (stage 1's colour network; its feature input is the SDF's).
     pub radiance: RadianceConfig,
     /// The NeRF++ background field.
     pub background: BackgroundConfig,
@@ -40,8 +29,7 @@ pub struct Stage1Config {
     pub train: TrainConfig,
     /// Logging, checkpoints, validation and mesh extraction.
     pub output: OutputConfig,
-    /// How the networks are evaluated (`nn.fused`; absent in configs written before it: on).
-    #[serde(default)]
+    /// How the networks are evaluated (`nn.fused`).
     pub nn: crate::mlp::NnConfig,
 }
 
@@ -90,63 +78,13 @@ pub struct OutputConfig {
 }
 
 impl Stage1Config {
-    /// The built-in preset `name` (`paper` or `cpu`) as a TOML document.
-    pub fn builtin_preset(name: &str) -> Option<Preset> {
-        let text = match name {
-            "paper" => PAPER_PRESET,
-            "cpu" => CPU_PRESET,
-            _ => return None,
-        };
-        Some(Preset::parse(name, text).expect("built-in presets are valid TOML"))
-    }
-
-    /// `--preset` resolution: a built-in name, or a path to a TOML file (which must spell out
-    /// every key, like `RUN/config.toml`).
-    pub fn preset(name_or_file: &str) -> Result<Preset> {
-        if let Some(p) = Self::builtin_preset(name_or_file) {
-            return Ok(p);
-        }
-        let path = Path::new(name_or_file);
-        ensure!(
-            path.is_file(),
-            "--preset `{name_or_file}` is neither a built-in preset ({}) nor an existing TOML file",
-            PRESET_NAMES.join(", ")
-        );
-        Preset::from_file(path)
-    }
-
-    /// A built-in preset deserialized, e.g. `Stage1Config::named("paper")`.
-    pub fn named(name: &str) -> Result<Self> {
-        let p = Self::builtin_preset(name).with_context(|| {
-            format!(
-                "no built-in preset `{name}` (built-in: {})",
-                PRESET_NAMES.join(", ")
-            )
-        })?;
-        let cfg: Self = p.deserialize()?;
-        cfg.validate()?;
-        Ok(cfg)
-    }
-
-    /// Preset + `--set` overrides → a validated config.
-    pub fn resolve<S: AsRef<str>>(mut preset: Preset, overrides: &[S]) -> Result<Self> {
-        preset.apply_overrides(overrides)?;
-        let cfg: Self = preset.deserialize()?;
-        cfg.validate()
-            .with_context(|| format!("config `{}`", preset.name))?;
-        Ok(cfg)
-    }
-
     /// Checks the settings together; errors name the key to fix.
     pub fn validate(&self) -> Result<()> {
-        ensure!(
-            self.sdf.feature_size == self.radiance.feature_size,
-            "sdf.feature_size ({}) must equal radiance.feature_size ({})",
-            self.sdf.feature_size,
-            self.radiance.feature_size
-        );
         self.sdf.mlp_config().validate().context("sdf")?;
-        self.radiance.mlp_config().validate().context("radiance")?;
+        self.radiance
+            .mlp_config(self.sdf.feature_size)
+            .validate()
+            .context("radiance")?;
         self.renderer.validate().context("renderer")?;
         let t = &self.train;
         ensure!(t.iterations >= 1, "train.iterations must be at least 1");
@@ -191,10 +129,5 @@ impl Stage1Config {
             "output.chunk_points must be at least 1"
         );
         Ok(())
-    }
-
-    /// The resolved config as TOML text (what `RUN/config.toml` holds).
-    pub fn to_toml(&self) -> Result<String> {
-        crate::config::config_to_string(self)
     }
 }

@@ -4,7 +4,7 @@
 use anyhow::Result;
 use candle_core::{DType, Device, Tensor, Var};
 
-use super::config::Stage1Config;
+use crate::config::RunConfig;
 use crate::fields::background::{BackgroundOutput, BackgroundParams};
 use crate::fields::radiance::SdfShading;
 use crate::fields::{Field, SdfField, SdfRequest};
@@ -38,18 +38,21 @@ pub struct Stage1Params {
 }
 
 impl Stage1Model {
-    /// Builds every network of `cfg`, initialized from `cfg.seed` (each parameter draws from its
-    /// own named stream, so the networks do not depend on each other's construction), on the
-    /// backend of `cfg.nn`.
-    pub fn new(cfg: &Stage1Config, dtype: DType, device: &Device) -> Result<Self> {
+    /// Builds every network of the run's `stage1` config, initialized from its seed (each
+    /// parameter draws from its own named stream, so the networks do not depend on each other's
+    /// construction), on the backend of `stage1.nn`.
+    pub fn new(run: &RunConfig, dtype: DType, device: &Device) -> Result<Self> {
+        let (cfg, seed) = (&run.stage1, run.seed);
         let backend = MlpBackend::of(&cfg.nn);
+        let features = cfg.sdf.feature_size;
         Ok(Self {
-            sdf: SdfNetwork::new("sdf", &cfg.sdf, backend, cfg.seed, dtype, device)?,
+            sdf: SdfNetwork::new("sdf", &cfg.sdf, backend, seed, dtype, device)?,
             radiance: RadianceNetwork::new(
                 "radiance",
                 &cfg.radiance,
+                features,
                 backend,
-                cfg.seed,
+                seed,
                 dtype,
                 device,
             )?,
@@ -57,7 +60,7 @@ impl Stage1Model {
                 "background",
                 &cfg.background,
                 backend,
-                cfg.seed,
+                seed,
                 dtype,
                 device,
             )?,

@@ -1,36 +1,36 @@
-//! The stage-1 training loop, its run folder, validation renders and mesh extraction.
+//! Stage 1 as the engine drives it ([`crate::engine::Stage`]): one training step (random pixels,
+//! NeuS rendering, L1 colour + eikonal loss, Adam), checkpoints, validation renders and meshes.
 
-use std::collections::BTreeMap;
 use std::fs;
-use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::path::Path;
 use std::time::Instant;
 
-use anyhow::{Context, Result, anyhow, bail, ensure};
+use anyhow::{Context, Result, bail};
 use candle_core::{DType, Device, Tensor};
 use iron_core::camera::{Camera, Ray};
 use iron_core::dataset::{IronDataset, View};
-use iron_core::geometry::{Grid, TriMesh, largest_component, marching_cubes, write_ply};
+use iron_core::geometry::{TriMesh, write_ply};
 use iron_core::image::{Image, PngDepth, decode_gamma, encode_gamma, write_png};
 use iron_core::{DMat3, DVec3};
-use rand::SeedableRng;
 use rand_pcg::Pcg64;
 
-use super::config::Stage1Config;
 use super::model::Stage1Model;
-use crate::checkpoint::{Checkpoint, latest_checkpoint};
+use crate::checkpoint::Checkpoint;
+use crate::config::RunConfig;
+use crate::engine::run_folder::META_RUN_CONFIG;
+use crate::engine::{
+    RunFolder, Stage, StageSchedule, StepReport, Validation, model_checkpoint, training_views,
+};
 use crate::fields::{Field, SdfField};
-use crate::logging::{MetricsLog, MetricsRecord};
 use crate::optim::Adam;
 use crate::pixel_sampler::{PixelSampler, PixelSamplerState, TargetEncoding};
 use crate::renderers::neus::{NeusRenderer, ShadedSamples};
+use crate::rng::{STREAM_JITTER, stream_rng};
 
 /// Checkpoint metadata key of the pixel sampler's state (JSON).
 pub const META_SAMPLER: &str = "stage1.sampler";
 /// Checkpoint metadata key of the accumulated training seconds.
 pub const META_SECONDS: &str = "stage1.seconds";
-/// Checkpoint metadata key of the resolved config (TOML text), for readers.
-pub const META_CONFIG: &str = "stage1.config";
 
 /// What one training iteration measured.
 #[derive(Clone, Debug, PartialEq)]
@@ -58,46 +58,6 @@ pub struct StepStats {
     pub shaded: ShadedSamples,
 }
 
-/// What [`Stage1Trainer::train`] reports to its caller as it goes (progress bars, messages).
-pub trait Stage1Observer {
-    /// Training starts (or resumes) at `start` completed iterations out of `total`.
-    fn started(&mut self, _start: u64, _total: u64) {}
-    /// An iteration finished.
-    fn step(&mut self, _stats: &StepStats) {}
-    /// Something worth telling the user (checkpoint written, validation, mesh).
-    fn note(&mut self, _message: &str) {}
-}
-
-/// An observer that ignores everything.
-pub struct Silent;
-impl Stage1Observer for Silent {}
-
-/// How [`prepare_run`] treats an existing run folder.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum RunMode {
-    /// A new run: the folder must not hold a run already.
-    Fresh,
-    /// Continue the run in the folder from its latest checkpoint.
-    Resume,
-    /// Start over: the folder's stage-1 outputs and metrics are deleted.
-    Force,
-}
-
-/// How a call of [`Stage1Trainer::train`] ended.
-#[derive(Clone, Debug)]
-pub struct Stage1Outcome {
-    /// Completed iterations.
-    pub iterations: u64,
-    /// Stopped by the stop flag (Ctrl-C) before the end; a checkpoint was written.
-    pub interrupted: bool,
-    /// The final mesh (`RUN/stage1/mesh.ply`), when training finished.
-    pub mesh: Option<PathBuf>,
-    /// Accumulated training seconds (across resumes).
-    pub seconds: f64,
-    /// The last step's statistics, if any step ran.
-    pub last: Option<StepStats>,
-}
-
 /// One rendered view: gamma-space colour, world normals mapped to [0, 1], normalized depth.
 #[derive(Clone, Debug)]
 pub struct ViewRender {
@@ -113,7 +73,7 @@ pub struct ViewRender {
 
 /// The stage-1 trainer: model, renderer, optimizer, pixel sampler and the training views.
 pub struct Stage1Trainer {
-    config: Stage1Config,
+    config: RunConfig,
     model: Stage1Model,
     renderer: NeusRenderer,
     adam: Adam,
@@ -126,62 +86,27 @@ pub struct Stage1Trainer {
 }
 
 const DTYPE: DType = DType::F32;
-/// Stream selector of the renderer's jitter generator.
-const STREAM_JITTER: u64 = 0x6a69_7474_6572_3031;
-
-fn splitmix64(mut z: u64) -> u64 {
-    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    z ^ (z >> 31)
-}
 
 /// The renderer's jitter generator of iteration `iteration`: a function of `(seed, iteration)`
 /// only, so a resumed run jitters exactly as the uninterrupted one.
 pub fn jitter_rng(seed: u64, iteration: u64) -> Pcg64 {
-    Pcg64::seed_from_u64(splitmix64(splitmix64(seed ^ STREAM_JITTER) ^ iteration))
+    stream_rng(seed, STREAM_JITTER, iteration)
 }
 
 impl Stage1Trainer {
     /// A trainer at iteration 0 for `dataset`'s training views (validation on the test split's
-    /// view `output.val_view`, or the training split's when there is no test split).
-    pub fn new(config: Stage1Config, dataset: IronDataset) -> Result<Self> {
+    /// view `stage1.output.val_view`, or the training split's when there is no test split).
+    pub fn new(config: RunConfig, dataset: IronDataset) -> Result<Self> {
         config.validate()?;
+        let c = &config.stage1;
         let device = Device::Cpu;
         // Buffers pooled by the fused kernels for an earlier trainer are not needed any more.
         crate::fused::clear_pool();
         let model = Stage1Model::new(&config, DTYPE, &device).context("building the networks")?;
-        let renderer = NeusRenderer::new(config.renderer.clone())?;
-        let adam = Adam::single(model.named_pairs(), config.train.lr, config.train.adam)?;
-        let views = dataset.train.views;
-        ensure!(
-            !views.is_empty(),
-            "the dataset {} has no training views",
-            dataset.root.display()
-        );
-        for v in &views {
-            ensure!(
-                v.image.channels == 3,
-                "training image {} has {} channels, expected RGB",
-                v.name,
-                v.image.channels
-            );
-        }
-        let sampler = PixelSampler::for_views(&views, config.train.rays_per_batch, config.seed)?;
-        let val_split = match &dataset.test {
-            Some(t) if !t.is_empty() => &t.views,
-            _ => &views,
-        };
-        let k = config.output.val_view;
-        let val_view = val_split
-            .get(k)
-            .ok_or_else(|| {
-                anyhow!(
-                    "output.val_view = {k}, but the validation split has {} views",
-                    val_split.len()
-                )
-            })?
-            .clone();
+        let renderer = NeusRenderer::new(c.renderer.clone())?;
+        let adam = Adam::single(model.named_pairs(), c.train.lr, c.train.adam)?;
+        let (views, val_view) = training_views(dataset, c.output.val_view)?;
+        let sampler = PixelSampler::for_views(&views, c.train.rays_per_batch, config.seed)?;
         Ok(Self {
             config,
             model,
@@ -196,8 +121,8 @@ impl Stage1Trainer {
         })
     }
 
-    /// The configuration.
-    pub fn config(&self) -> &Stage1Config {
+    /// The run's configuration.
+    pub fn config(&self) -> &RunConfig {
         &self.config
     }
 
@@ -233,6 +158,7 @@ impl Stage1Trainer {
             .next_batch(&self.views, TargetEncoding::Gamma)?;
         let rays = batch.rays(&self.views[batch.image].camera);
         let mut rng = jitter_rng(self.config.seed, it);
+        let train = &self.config.stage1.train;
         let t_sample = Instant::now();
         // The parameter values of the step, built once: differentiable for the shading (the SDF
         // is evaluated with gradient twice, at the shaded samples and in the eikonal shell), and
@@ -251,7 +177,7 @@ impl Stage1Trainer {
         let target = batch.target_tensor(&self.device, DTYPE)?;
         let diff = (&out.color - &target)?;
         let color = diff.abs()?.sum_keepdim(1)?.mean_all()?;
-        let total = (&color + out.eikonal.affine(self.config.train.eikonal_weight, 0.0)?)?;
+        let total = (&color + out.eikonal.affine(train.eikonal_weight, 0.0)?)?;
         let scalar = |t: &Tensor| -> Result<f64> { Ok(t.to_dtype(DType::F64)?.to_scalar()?) };
         let (color_v, eik_v, total_v) = (scalar(&color)?, scalar(&out.eikonal)?, scalar(&total)?);
         if !total_v.is_finite() {
@@ -275,7 +201,7 @@ impl Stage1Trainer {
         let t_backward = Instant::now();
         let grads = total.backward()?;
         let t_optim = Instant::now();
-        let factor = self.config.train.schedule.factor(it);
+        let factor = train.schedule.factor(it);
         self.adam.step(&grads, factor)?;
         drop(grads);
         let t_end = Instant::now();
@@ -294,7 +220,7 @@ impl Stage1Trainer {
             color: color_v,
             eikonal: eik_v,
             psnr: -10.0 * mse.max(1e-20).log10(),
-            lr: self.config.train.lr * factor,
+            lr: train.lr * factor,
             inv_s,
             seconds,
             phases,
@@ -306,23 +232,10 @@ impl Stage1Trainer {
     /// Fails when a parameter is not finite (a checkpoint is never written from a diverged
     /// model).
     pub fn checkpoint(&self) -> Result<Checkpoint> {
-        for (name, var) in self.model.named_pairs() {
-            let s = var
-                .as_tensor()
-                .sum_all()?
-                .to_dtype(DType::F64)?
-                .to_scalar::<f64>()?;
-            ensure!(
-                s.is_finite(),
-                "parameter `{name}` is not finite at iteration {}; not writing a checkpoint",
-                self.iteration
-            );
-        }
-        let mut ck = Checkpoint::from_model(self.iteration, &self.model.named_pairs())?
-            .with_optimizer(&self.adam)?;
+        let mut ck = model_checkpoint(self.iteration, &self.model.named_pairs(), &self.adam)?;
         ck.set_meta_json(META_SAMPLER, &self.sampler.state())?;
         ck.set_meta(META_SECONDS, format!("{:?}", self.seconds))?;
-        ck.set_meta(META_CONFIG, self.config.to_toml()?)?;
+        ck.set_meta(META_RUN_CONFIG, self.config.to_toml()?)?;
         Ok(ck)
     }
 
@@ -361,7 +274,7 @@ impl Stage1Trainer {
         let params = self.model.params()?;
         let frozen = self.model.sdf.detached(&params.sdf)?;
         let (sdf, fields) = (self.model.sdf.bind(&frozen), self.model.fields(&params));
-        for chunk in rays.chunks(self.config.output.chunk_rays) {
+        for chunk in rays.chunks(self.config.stage1.output.chunk_rays) {
             let out = self
                 .renderer
                 .render(&sdf, &fields, chunk, self.iteration, None)?;
@@ -401,7 +314,7 @@ impl Stage1Trainer {
     /// `<dir>/<iter>_{color,normal,depth}.png` and returns the PSNR (gamma space) against the
     /// box-downscaled ground truth.
     pub fn validate_images(&self, dir: &Path) -> Result<f64> {
-        let ds = self.config.output.val_downscale;
+        let ds = self.config.stage1.output.val_downscale;
         let cam = downscaled_camera(&self.val_view.camera, ds);
         let r = self.render_view(&cam)?;
         fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -449,207 +362,113 @@ impl Stage1Trainer {
         Ok(-10.0 * mse.max(1e-20).log10())
     }
 
-    /// The SDF sampled on `resolution` points per axis over [-1, 1]³ (forward passes in chunks
-    /// of `output.chunk_points`, no gradient kept).
-    pub fn sdf_grid(&self, resolution: usize) -> Result<Grid> {
-        let n = resolution.max(2);
-        let spacing = 2.0 / (n - 1) as f64;
-        let total = n * n * n;
-        let chunk = self.config.output.chunk_points;
-        let mut values = Vec::with_capacity(total);
-        let mut pts = Vec::with_capacity(chunk.min(total));
-        let frozen = self.model.sdf.params_detached()?;
-        let mut start = 0;
-        while start < total {
-            let end = (start + chunk).min(total);
-            pts.clear();
-            for idx in start..end {
-                let (i, j, k) = (idx % n, (idx / n) % n, idx / (n * n));
-                pts.push([
-                    (-1.0 + spacing * i as f64) as f32,
-                    (-1.0 + spacing * j as f64) as f32,
-                    (-1.0 + spacing * k as f64) as f32,
-                ]);
-            }
-            values.extend(
-                self.model
-                    .sdf
-                    .sdf_values(&frozen, &pts, chunk)?
-                    .into_iter()
-                    .map(f64::from),
-            );
-            start = end;
-        }
-        Grid::new(DVec3::splat(-1.0), DVec3::splat(spacing), [n; 3], values)
-    }
-
     /// Marching cubes of the SDF at level 0 on a `resolution`³ grid over [-1, 1]³, largest
     /// connected component. Fails when the SDF has no zero crossing there.
     pub fn extract_mesh(&self, resolution: usize) -> Result<TriMesh> {
-        let grid = self.sdf_grid(resolution)?;
-        let mesh = largest_component(&marching_cubes(&grid, 0.0));
-        ensure!(
-            mesh.num_triangles() > 0,
-            "the SDF has no zero crossing in [-1, 1]³ at iteration {} (resolution {resolution}): no surface to extract",
-            self.iteration
-        );
-        Ok(mesh)
-    }
-
-    /// Writes a checkpoint into `RUN/stage1/`, keeping `output.checkpoints_kept` of them.
-    pub fn save_checkpoint(&self, run_dir: &Path) -> Result<PathBuf> {
-        self.checkpoint()?.save_in_dir(
-            stage_dir(run_dir),
-            Some(self.config.output.checkpoints_kept),
+        crate::meshing::extract_mesh(
+            &self.model.sdf,
+            resolution,
+            self.config.stage1.output.chunk_points,
+            &format!("iteration {}", self.iteration),
         )
-    }
-
-    /// Trains until `train.iterations` (from the latest checkpoint of `run_dir` with
-    /// `resume`), writing metrics, checkpoints, validation renders and meshes into `run_dir`
-    /// (which [`prepare_run`] set up). Checks `stop` before every iteration: when set, writes a
-    /// checkpoint and returns with `interrupted`. At the end writes `RUN/stage1/mesh.ply` and
-    /// copies it to `RUN/mesh.ply`.
-    pub fn train(
-        &mut self,
-        run_dir: &Path,
-        resume: bool,
-        stop: &AtomicBool,
-        observer: &mut dyn Stage1Observer,
-    ) -> Result<Stage1Outcome> {
-        let stage = stage_dir(run_dir);
-        fs::create_dir_all(&stage).with_context(|| format!("creating {}", stage.display()))?;
-        let metrics_path = run_dir.join("metrics.jsonl");
-        let mut metrics = if resume {
-            let (it, path) = latest_checkpoint(&stage)?.ok_or_else(|| {
-                anyhow!(
-                    "nothing to resume: no checkpoint in {} (start over with --force)",
-                    stage.display()
-                )
-            })?;
-            let ck = Checkpoint::load(&path, &self.device)?;
-            self.restore(&ck)
-                .with_context(|| format!("resuming from {}", path.display()))?;
-            observer.note(&format!(
-                "resuming from {} (iteration {it})",
-                path.display()
-            ));
-            MetricsLog::resume(&metrics_path, 1, self.iteration)?
-        } else {
-            MetricsLog::create(&metrics_path)?
-        };
-        let total = self.config.train.iterations;
-        let o = self.config.output.clone();
-        let mut last_saved = if resume { Some(self.iteration) } else { None };
-        let mut last_stats = None;
-        let due = |it: u64, every: u64| every > 0 && it.is_multiple_of(every);
-        observer.started(self.iteration, total);
-        while self.iteration < total {
-            if stop.load(Ordering::SeqCst) {
-                let path = if last_saved == Some(self.iteration) {
-                    latest_checkpoint(&stage)?.map(|(_, p)| p)
-                } else {
-                    Some(self.save_checkpoint(run_dir)?)
-                };
-                if let Some(p) = path {
-                    observer.note(&format!(
-                        "interrupted at iteration {}: checkpoint {} (continue with --resume)",
-                        self.iteration,
-                        p.display()
-                    ));
-                }
-                return Ok(Stage1Outcome {
-                    iterations: self.iteration,
-                    interrupted: true,
-                    mesh: None,
-                    seconds: self.seconds,
-                    last: last_stats,
-                });
-            }
-            let stats = match self.step() {
-                Ok(s) => s,
-                Err(e) => {
-                    let last = latest_checkpoint(&stage)?;
-                    let keep = match last {
-                        Some((it, p)) => {
-                            format!(
-                                "the last good checkpoint is {} (iteration {it})",
-                                p.display()
-                            )
-                        }
-                        None => "no checkpoint was written yet".to_string(),
-                    };
-                    return Err(e.context(format!("stage 1 stopped; {keep}")));
-                }
-            };
-            observer.step(&stats);
-            let it = self.iteration;
-            let mut val_psnr = None;
-            if due(it, o.validate_every) && it < total {
-                let val = stage.join("val");
-                val_psnr = Some(self.validate_images(&val)?);
-                match self.extract_mesh(o.val_mesh_resolution) {
-                    Ok(mesh) => write_ply(&val.join(format!("{it:06}_mesh.ply")), &mesh)?,
-                    Err(e) => observer.note(&format!("validation mesh skipped: {e}")),
-                }
-                observer.note(&format!(
-                    "validation at iteration {it}: PSNR {:.2} dB, images in {}",
-                    val_psnr.unwrap_or(f64::NAN),
-                    val.display()
-                ));
-            }
-            if due(it, o.log_every) || it == total || val_psnr.is_some() {
-                let mut rec = MetricsRecord::new(1, it, stats.lr, self.seconds)
-                    .with_loss("total", stats.loss)
-                    .with_loss("color", stats.color)
-                    .with_loss("eikonal", stats.eikonal)
-                    .with_psnr(stats.psnr);
-                rec.extra.insert("inv_s".into(), stats.inv_s.into());
-                rec.extra
-                    .insert("seconds_per_iter".into(), stats.seconds.into());
-                if let Some(p) = val_psnr {
-                    rec.extra.insert("val_psnr".into(), p.into());
-                }
-                metrics.log(&rec)?;
-            }
-            if due(it, o.checkpoint_every) || it == total {
-                self.save_checkpoint(run_dir)?;
-                last_saved = Some(it);
-            }
-            last_stats = Some(stats);
-        }
-        if last_saved != Some(self.iteration) {
-            self.save_checkpoint(run_dir)?;
-        }
-        observer.note(&format!(
-            "extracting the mesh (marching cubes at {}³)",
-            o.mesh_resolution
-        ));
-        let mesh = self.extract_mesh(o.mesh_resolution)?;
-        let mesh_path = stage.join("mesh.ply");
-        write_ply(&mesh_path, &mesh)?;
-        let top = run_dir.join("mesh.ply");
-        fs::copy(&mesh_path, &top)
-            .with_context(|| format!("copying {} to {}", mesh_path.display(), top.display()))?;
-        observer.note(&format!(
-            "mesh: {} ({} vertices, {} triangles), copied to {}",
-            mesh_path.display(),
-            mesh.num_vertices(),
-            mesh.num_triangles(),
-            top.display()
-        ));
-        Ok(Stage1Outcome {
-            iterations: self.iteration,
-            interrupted: false,
-            mesh: Some(mesh_path),
-            seconds: self.seconds,
-            last: last_stats,
-        })
     }
 }
 
-/// `RUN/stage1`.
-pub fn stage_dir(run_dir: &Path) -> PathBuf {
-    run_dir.join("stage1")
+impl StepReport for StepStats {
+    fn iteration(&self) -> u64 {
+        self.iteration
+    }
+
+    fn seconds(&self) -> f64 {
+        self.seconds
+    }
+
+    fn lr(&self) -> f64 {
+        self.lr
+    }
+
+    fn losses(&self) -> Vec<(&'static str, f64)> {
+        vec![
+            ("total", self.loss),
+            ("color", self.color),
+            ("eikonal", self.eikonal),
+        ]
+    }
+
+    fn psnr(&self) -> f64 {
+        self.psnr
+    }
+
+    fn metrics(&self) -> Vec<(&'static str, serde_json::Value)> {
+        vec![("inv_s", self.inv_s.into())]
+    }
+
+    fn summary(&self) -> String {
+        format!(
+            "loss {:.4} psnr {:.2} inv_s {:.0}",
+            self.loss, self.psnr, self.inv_s
+        )
+    }
+}
+
+impl Stage for Stage1Trainer {
+    type Stats = StepStats;
+
+    fn number(&self) -> u32 {
+        1
+    }
+
+    fn iteration(&self) -> u64 {
+        self.iteration
+    }
+
+    fn seconds(&self) -> f64 {
+        self.seconds
+    }
+
+    fn schedule(&self) -> StageSchedule {
+        let c = &self.config.stage1;
+        StageSchedule {
+            iterations: c.train.iterations,
+            log_every: c.output.log_every,
+            checkpoint_every: c.output.checkpoint_every,
+            checkpoints_kept: c.output.checkpoints_kept,
+            validate_every: c.output.validate_every,
+            mesh_resolution: c.output.mesh_resolution,
+        }
+    }
+
+    fn start(&mut self, _run: &RunFolder) -> Result<Option<String>> {
+        Ok(None)
+    }
+
+    fn step(&mut self) -> Result<StepStats> {
+        Stage1Trainer::step(self)
+    }
+
+    fn checkpoint(&self) -> Result<Checkpoint> {
+        Stage1Trainer::checkpoint(self)
+    }
+
+    fn restore(&mut self, ck: &Checkpoint) -> Result<()> {
+        Stage1Trainer::restore(self, ck)
+    }
+
+    /// The validation images, and a validation mesh at `output.val_mesh_resolution`
+    /// (`<iter>_mesh.ply`; skipped with a note when the SDF has no surface yet).
+    fn validate(&self, dir: &Path) -> Result<Validation> {
+        let psnr = self.validate_images(dir)?;
+        let mut notes = Vec::new();
+        match self.extract_mesh(self.config.stage1.output.val_mesh_resolution) {
+            Ok(mesh) => write_ply(&dir.join(format!("{:06}_mesh.ply", self.iteration)), &mesh)?,
+            Err(e) => notes.push(format!("validation mesh skipped: {e}")),
+        }
+        Ok(Validation { psnr, notes })
+    }
+
+    fn extract_mesh(&self, resolution: usize) -> Result<TriMesh> {
+        Stage1Trainer::extract_mesh(self, resolution)
+    }
 }
 
 /// `camera` with its image 1/`factor` as wide and high (pixel centres map to the same rays
@@ -687,105 +506,4 @@ pub(crate) fn box_downscale(img: &Image, factor: usize) -> Image {
         }
     }
     out
-}
-
-/// Sets up `run_dir` for a stage-1 run with `config` and writes `RUN/config.toml`:
-/// - [`RunMode::Fresh`]: fails when the folder already holds a run (its `config.toml`),
-///   saying whether the config differs and how to continue (`--resume`) or start over
-///   (`--force`), or when it is a non-empty folder that is not a run;
-/// - [`RunMode::Resume`]: the folder must hold a run; its config is replaced by `config`
-///   (the caller resolved it from the run's own `config.toml` plus overrides);
-/// - [`RunMode::Force`]: deletes `RUN/stage1/` and `RUN/metrics.jsonl`, then starts fresh.
-pub fn prepare_run(run_dir: &Path, config: &Stage1Config, mode: RunMode) -> Result<()> {
-    let config_path = run_dir.join("config.toml");
-    let text = config.to_toml()?;
-    let exists = config_path.is_file();
-    match mode {
-        RunMode::Fresh if exists => {
-            let old = fs::read_to_string(&config_path)
-                .with_context(|| format!("reading {}", config_path.display()))?;
-            let diff = config_diff(&old, &text);
-            if diff.is_empty() {
-                bail!(
-                    "{} already holds a run with this config: pass --resume to continue it, or --force to start over",
-                    run_dir.display()
-                );
-            }
-            bail!(
-                "{} already holds a run with a different config ({}): pass --resume to continue it \
-                 (with --set for the changes), --force to start over, or choose another --out",
-                run_dir.display(),
-                diff.join("; ")
-            );
-        }
-        RunMode::Fresh if run_dir.is_dir() && fs::read_dir(run_dir)?.next().is_some() => {
-            bail!(
-                "{} is not empty and is not an iron run (no config.toml): choose another --out, or pass --force to write into it",
-                run_dir.display()
-            );
-        }
-        RunMode::Resume if !exists => bail!(
-            "nothing to resume: {} does not exist (start a new run without --resume)",
-            config_path.display()
-        ),
-        RunMode::Force => {
-            let stage = stage_dir(run_dir);
-            if stage.is_dir() {
-                fs::remove_dir_all(&stage)
-                    .with_context(|| format!("removing {}", stage.display()))?;
-            }
-            let metrics = run_dir.join("metrics.jsonl");
-            if metrics.is_file() {
-                fs::remove_file(&metrics)
-                    .with_context(|| format!("removing {}", metrics.display()))?;
-            }
-        }
-        _ => {}
-    }
-    fs::create_dir_all(run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
-    crate::checkpoint::write_atomic(&config_path, text.as_bytes())
-}
-
-/// The leaf keys whose values differ between two config texts, as `key: old → new` (at most 6).
-fn config_diff(old: &str, new: &str) -> Vec<String> {
-    fn flatten(prefix: &str, v: &toml::Value, out: &mut BTreeMap<String, String>) {
-        match v {
-            toml::Value::Table(t) => {
-                for (k, v) in t {
-                    let p = if prefix.is_empty() {
-                        k.clone()
-                    } else {
-                        format!("{prefix}.{k}")
-                    };
-                    flatten(&p, v, out);
-                }
-            }
-            other => {
-                out.insert(prefix.to_string(), other.to_string());
-            }
-        }
-    }
-    let parse = |s: &str| -> BTreeMap<String, String> {
-        let mut out = BTreeMap::new();
-        if let Ok(t) = s.parse::<toml::Table>() {
-            flatten("", &toml::Value::Table(t), &mut out);
-        }
-        out
-    };
-    let (a, b) = (parse(old), parse(new));
-    let mut keys: Vec<&String> = a.keys().chain(b.keys()).collect();
-    keys.sort();
-    keys.dedup();
-    let none = "(none)".to_string();
-    keys.into_iter()
-        .filter(|k| a.get(*k) != b.get(*k))
-        .take(6)
-        .map(|k| {
-            format!(
-                "{k}: {} → {}",
-                a.get(k).unwrap_or(&none),
-                b.get(k).unwrap_or(&none)
-            )
-        })
-        .collect()
 }

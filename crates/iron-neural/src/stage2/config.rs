@@ -1,37 +1,25 @@
 //! The stage-2 configuration: every knob of docs/method.md §2 (material heads, light) and §4
 //! (intersection, edge sampling, losses, optimizer) plus the trainer's own (intervals,
-//! resolutions, chunk sizes), with the `paper` and `cpu` presets as embedded TOML files.
+//! resolutions, chunk sizes): the `stage2` table of the run's config
+//! ([`crate::config::RunConfig`], whose `paper` preset holds every value).
 //!
 //! The SDF and diffuse-albedo networks are **not** configured here: they are stage 1's SDF and
-//! radiance networks, so their shapes are those of the stage-1 run (read from the stage-1
-//! checkpoint's resolved config). The material heads' `feature_size` is likewise set to the
-//! stage-1 SDF's feature width when the model is built.
-
-use std::path::Path;
+//! radiance networks (`stage1.sdf`, `stage1.radiance`), and the material heads take the SDF
+//! feature of width `stage1.sdf.feature_size`.
 
 use anyhow::{Context, Result, ensure};
 use serde::{Deserialize, Serialize};
 
-use crate::config::Preset;
 use crate::optim::AdamConfig;
 use crate::renderers::edges::EdgeConfig;
 use crate::renderers::surface::IntersectConfig;
 use crate::{MaterialHeadConfig, SpecularAlbedoConfig};
 
-/// The `paper` preset: every value of docs/method.md (IRON's stage 2).
-pub const PAPER_PRESET: &str = include_str!("../../presets/stage2_paper.toml");
-/// The `cpu` preset: sized for a 2-core machine (the file says what was reduced and why).
-pub const CPU_PRESET: &str = include_str!("../../presets/stage2_cpu.toml");
-/// Names of the built-in presets, for help texts and errors.
-pub const PRESET_NAMES: [&str; 2] = ["paper", "cpu"];
-
-/// The whole stage-2 configuration (`RUN/stage2/config.toml`). Every field is a key of the
+/// The stage-2 configuration (`[stage2]` of `RUN/config.toml`). Every field is a key of the
 /// presets; unknown keys are errors.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Stage2Config {
-    /// Seed of everything random in stage 2: material-head weights, patches, eikonal points.
-    pub seed: u64,
     /// The specular-albedo head κ (`metal = true` keeps 3 coloured channels).
     pub specular: SpecularAlbedoConfig,
     /// The roughness head α.
@@ -46,8 +34,7 @@ pub struct Stage2Config {
     pub train: Stage2TrainConfig,
     /// Logging, checkpoints, validation and mesh extraction.
     pub output: Stage2OutputConfig,
-    /// How the networks are evaluated (`nn.fused`; absent in configs written before it: on).
-    #[serde(default)]
+    /// How the networks are evaluated (`nn.fused`).
     pub nn: crate::mlp::NnConfig,
 }
 
@@ -119,54 +106,6 @@ pub struct Stage2OutputConfig {
 }
 
 impl Stage2Config {
-    /// The built-in preset `name` (`paper` or `cpu`) as a TOML document.
-    pub fn builtin_preset(name: &str) -> Option<Preset> {
-        let text = match name {
-            "paper" => PAPER_PRESET,
-            "cpu" => CPU_PRESET,
-            _ => return None,
-        };
-        Some(Preset::parse(name, text).expect("built-in presets are valid TOML"))
-    }
-
-    /// `--preset` resolution: a built-in name, or a path to a TOML file spelling out every key
-    /// (like `RUN/stage2/config.toml`).
-    pub fn preset(name_or_file: &str) -> Result<Preset> {
-        if let Some(p) = Self::builtin_preset(name_or_file) {
-            return Ok(p);
-        }
-        let path = Path::new(name_or_file);
-        ensure!(
-            path.is_file(),
-            "stage-2 preset `{name_or_file}` is neither a built-in preset ({}) nor an existing TOML file",
-            PRESET_NAMES.join(", ")
-        );
-        Preset::from_file(path)
-    }
-
-    /// A built-in preset deserialized, e.g. `Stage2Config::named("paper")`.
-    pub fn named(name: &str) -> Result<Self> {
-        let p = Self::builtin_preset(name).with_context(|| {
-            format!(
-                "no built-in stage-2 preset `{name}` (built-in: {})",
-                PRESET_NAMES.join(", ")
-            )
-        })?;
-        let cfg: Self = p.deserialize()?;
-        cfg.validate()?;
-        Ok(cfg)
-    }
-
-    /// Preset + `--set` overrides (keys relative to this config, without a `stage2.` prefix)
-    /// → a validated config.
-    pub fn resolve<S: AsRef<str>>(mut preset: Preset, overrides: &[S]) -> Result<Self> {
-        preset.apply_overrides(overrides)?;
-        let cfg: Self = preset.deserialize()?;
-        cfg.validate()
-            .with_context(|| format!("stage-2 config `{}`", preset.name))?;
-        Ok(cfg)
-    }
-
     /// Checks the settings together; errors name the key to fix.
     pub fn validate(&self) -> Result<()> {
         self.intersect.validate().context("intersect")?;
@@ -220,63 +159,62 @@ impl Stage2Config {
         );
         Ok(())
     }
-
-    /// The resolved config as TOML text (what `RUN/stage2/config.toml` holds).
-    pub fn to_toml(&self) -> Result<String> {
-        crate::config::config_to_string(self)
-    }
 }
 
 #[cfg(test)]
 mod tests {
-    use super::*;
+    use crate::config::RunConfig;
 
+    /// The paper preset is docs/method.md §4, number by number.
     #[test]
     fn paper_preset_is_method_section_4() {
-        let c = Stage2Config::named("paper").unwrap();
+        let c = RunConfig::paper().stage2;
         let t = &c.train;
         assert_eq!((t.iterations, t.patch_size), (50_000, 128));
         assert_eq!((t.lr_sdf, t.lr_materials, t.lr_light), (1e-5, 1e-4, 1e-2));
         assert_eq!(
             (t.pyramid_weight, t.ssim_weight, t.eikonal_weight),
-            (
-                1.0,
-                crate::losses::SSIM_WEIGHT,
-                crate::losses::EIKONAL_WEIGHT
-            )
+            (1.0, 1.0, 0.1)
         );
-        assert_eq!(
-            t.roughness_range_weight,
-            crate::losses::ROUGHNESS_RANGE_WEIGHT
-        );
+        assert_eq!(t.roughness_range_weight, 0.1);
         assert_eq!(t.eikonal_points, 8192);
         assert_eq!(t.sdf_warmup, 0);
-        assert_eq!(c.edges, EdgeConfig::paper());
+        let e = &c.edges;
+        assert!(e.enabled);
         assert_eq!(
-            c.intersect,
-            IntersectConfig {
-                exit_search: false,
-                ..IntersectConfig::paper()
-            }
+            (
+                e.depth_threshold,
+                e.max_steps,
+                e.tangency,
+                e.step,
+                e.disk_radius
+            ),
+            (1e-2, 16, 5e-2, 1e-3, 0.707)
         );
-        assert_eq!(c.specular, SpecularAlbedoConfig::paper());
-        assert_eq!(c.roughness, MaterialHeadConfig::paper_roughness());
+        let i = &c.intersect;
+        assert_eq!(
+            (i.max_steps, i.converge_eps, i.dense_samples, i.bisect_tol),
+            (16, 5e-5, 128, 1e-4)
+        );
+        assert!(!i.exit_search);
+        let (k, a) = (&c.specular.head, &c.roughness);
+        assert!(!c.specular.metal);
+        for h in [k, a] {
+            assert_eq!((h.pos_freqs, h.hidden_layers, h.width), (6, 4, 256));
+            assert!(h.skips.is_empty() && h.weight_norm);
+            assert_eq!(h.output_scale, 0.1);
+        }
+        assert_eq!((k.output_bias, k.output_offset), (0.4, 0.0));
+        assert_eq!((a.output_bias, a.output_offset), (0.1, 0.01));
         assert_eq!(c.light.init_scale, 8.0);
-        assert_eq!(t.adam, AdamConfig::default());
+        assert_eq!(t.adam, crate::optim::AdamConfig::default());
     }
 
     #[test]
-    fn cpu_preset_is_valid_and_round_trips() {
-        let c = Stage2Config::named("cpu").unwrap();
-        assert!(c.edges.enabled && !c.specular.metal);
-        let back: Stage2Config = Preset::parse("rt", &c.to_toml().unwrap())
-            .unwrap()
-            .deserialize()
-            .unwrap();
-        assert_eq!(back, c);
-        let bad = Stage2Config::resolve(
-            Stage2Config::builtin_preset("cpu").unwrap(),
-            &["train.patch_size=8"],
+    fn a_bad_value_is_refused_naming_the_key() {
+        let bad = RunConfig::resolve(
+            RunConfig::builtin("cpu").unwrap(),
+            &["stage2.train.patch_size=8"],
         );
         assert!(format!("{:#}", bad.unwrap_err()).contains("patch_size"));
     }

@@ -1,25 +1,24 @@
 //! Stage 2 of IRON (docs/method.md §4): edge-aware physically based surface rendering of the SDF
 //! with spatially varying materials and a learned collocated light, trained on random patches.
 //!
-//! - [`config`]: [`Stage2Config`], every knob, with the embedded `paper` and `cpu` presets;
+//! - [`config`]: [`Stage2Config`], every knob (the `stage2` table of the run's config);
 //! - [`model`]: [`Stage2Model`], the SDF and diffuse albedo (initialized from stage 1), the
 //!   specular-albedo and roughness heads and the light, with collocated shading;
-//! - [`trainer`]: [`Stage2Trainer`], the loop (deterministic for a seed, resumable bit for bit),
-//!   validation grids, whole-view rendering ([`render_view`]) and mesh extraction.
+//! - [`trainer`]: [`Stage2Trainer`], the stage as the engine drives it ([`crate::engine::Stage`]:
+//!   deterministic for a seed, resumable bit for bit), validation grids, whole-view rendering
+//!   ([`render_view`]) and mesh extraction.
 //!
-//! Run folder: `RUN/stage2/config.toml` (the resolved stage-2 config; the SDF and diffuse
-//! shapes are stage 1's, in `RUN/config.toml`), stage-2 lines of `RUN/metrics.jsonl`
-//! (`"stage": 2`), `RUN/stage2/ckpt_<iter>.safetensors` (weights, Adam state, sampler state),
-//! `RUN/stage2/val/<iter>_grid.png`, `RUN/stage2/mesh.ply`, copied to `RUN/mesh.ply`.
+//! Its files in the run folder ([`crate::engine::run_folder`]): stage-2 lines of
+//! `RUN/metrics.jsonl` (`"stage": 2`), `RUN/stage2/ckpt_<iter>.safetensors` (weights, Adam
+//! state, sampler state), `RUN/stage2/val/<iter>_grid.png`, `RUN/stage2/mesh.ply`, copied to
+//! `RUN/mesh.ply`.
 
 pub mod config;
 pub mod model;
 pub mod trainer;
 
 pub use config::{LightConfig, Stage2Config, Stage2OutputConfig, Stage2TrainConfig};
-pub use model::{Stage2Model, SurfaceShading};
+pub use model::{Stage2Model, Stage2Params, SurfaceMaterials, SurfaceShading};
 pub use trainer::{
-    LoadedRun, RenderLight, RunMode, Silent2, Stage2Observer, Stage2Outcome, Stage2Render,
-    Stage2StepStats, Stage2Trainer, finished_stage1, load_run, prepare_stage2, render_view,
-    stage_dir,
+    LoadedRun, RenderLight, Stage2Render, Stage2StepStats, Stage2Trainer, load_run, render_view,
 };

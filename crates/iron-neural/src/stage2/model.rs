@@ -1,19 +1,17 @@
 //! The five learned parts of stage 2 and the collocated shading of surface points.
 
-use anyhow::{Context, Result, ensure};
+use anyhow::{Context, Result};
 use candle_core::{DType, Device, Tensor, Var};
 
 use super::config::Stage2Config;
 use crate::brdf::TensorRoughPlastic;
 use crate::checkpoint::Checkpoint;
+use crate::config::RunConfig;
 use crate::fields::{Field, SdfField, SdfRequest};
 use crate::mlp::{MlpBackend, MlpParams};
 use crate::optim::ParamGroup;
 use crate::params::{NamedVar, Parameters};
-use crate::{
-    PointLight, RadianceConfig, RadianceNetwork, RoughnessNetwork, SdfConfig, SdfNetwork,
-    SpecularAlbedoNetwork,
-};
+use crate::{PointLight, RadianceNetwork, RoughnessNetwork, SdfNetwork, SpecularAlbedoNetwork};
 
 /// Parameter-name prefix of the SDF network (the same as stage 1's, so its tensors load as is).
 pub const SDF_PREFIX: &str = "sdf";
@@ -101,46 +99,42 @@ pub struct SurfaceShading {
 }
 
 impl Stage2Model {
-    /// Builds the networks: the SDF and diffuse albedo with stage 1's shapes `sdf_cfg` and
-    /// `diffuse_cfg` (initialized from `cfg.seed`, to be overwritten by
-    /// [`Self::load_stage1`]), the material heads of `cfg` with their `feature_size` set to the
-    /// SDF's, and the light at `light_intensity`; every network on the backend of `cfg.nn`.
+    /// Builds the networks of the run's config: the SDF and diffuse albedo with stage 1's
+    /// shapes (`stage1.sdf`, `stage1.radiance`; initialized from the seed, to be overwritten by
+    /// [`Self::load_stage1`]), the material heads of `stage2` on the SDF's feature, and the light
+    /// at `light_intensity`; every network on the backend of `stage2.nn`.
     pub fn new(
-        sdf_cfg: &SdfConfig,
-        diffuse_cfg: &RadianceConfig,
-        cfg: &Stage2Config,
+        run: &RunConfig,
         light_intensity: f64,
         dtype: DType,
         device: &Device,
     ) -> Result<Self> {
-        ensure!(
-            sdf_cfg.feature_size == diffuse_cfg.feature_size,
-            "stage 1's sdf.feature_size ({}) differs from radiance.feature_size ({})",
-            sdf_cfg.feature_size,
-            diffuse_cfg.feature_size
-        );
-        let (spec_cfg, rough_cfg) = Self::head_configs(sdf_cfg, cfg);
+        let (s1, cfg, seed) = (&run.stage1, &run.stage2, run.seed);
         let b = MlpBackend::of(&cfg.nn);
-        let seed = cfg.seed;
+        let f = s1.sdf.feature_size;
         Ok(Self {
-            sdf: SdfNetwork::new(SDF_PREFIX, sdf_cfg, b, seed, dtype, device)?,
-            diffuse: RadianceNetwork::new(DIFFUSE_PREFIX, diffuse_cfg, b, seed, dtype, device)?,
-            specular: SpecularAlbedoNetwork::new("specular", &spec_cfg, b, seed, dtype, device)?,
-            roughness: RoughnessNetwork::new("roughness", &rough_cfg, b, seed, dtype, device)?,
+            sdf: SdfNetwork::new(SDF_PREFIX, &s1.sdf, b, seed, dtype, device)?,
+            diffuse: RadianceNetwork::new(DIFFUSE_PREFIX, &s1.radiance, f, b, seed, dtype, device)?,
+            specular: SpecularAlbedoNetwork::new(
+                "specular",
+                &cfg.specular,
+                f,
+                b,
+                seed,
+                dtype,
+                device,
+            )?,
+            roughness: RoughnessNetwork::new(
+                "roughness",
+                &cfg.roughness,
+                f,
+                b,
+                seed,
+                dtype,
+                device,
+            )?,
             light: PointLight::new("light", light_intensity, dtype, device)?,
         })
-    }
-
-    /// The material-head configs of `cfg` with `feature_size` set to the SDF's.
-    pub fn head_configs(
-        sdf_cfg: &SdfConfig,
-        cfg: &Stage2Config,
-    ) -> (crate::SpecularAlbedoConfig, crate::MaterialHeadConfig) {
-        let mut spec = cfg.specular.clone();
-        spec.head.feature_size = sdf_cfg.feature_size;
-        let mut rough = cfg.roughness.clone();
-        rough.feature_size = sdf_cfg.feature_size;
-        (spec, rough)
     }
 
     /// Copies the SDF (`sdf.…`) and the radiance network (`radiance.…` → `diffuse.…`) of a
@@ -293,7 +287,7 @@ impl Parameters for Stage2Model {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::stage1::{Stage1Config, Stage1Model};
+    use crate::stage1::Stage1Model;
 
     fn values(t: &Tensor) -> Vec<f32> {
         t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
@@ -302,12 +296,12 @@ mod tests {
     #[test]
     fn stage1_sdf_and_radiance_initialize_sdf_and_diffuse() {
         let dev = Device::Cpu;
-        let mut s1cfg = Stage1Config::named("cpu").unwrap();
+        let mut s1cfg = RunConfig::named("cpu").unwrap();
         s1cfg.seed = 7;
         let s1 = Stage1Model::new(&s1cfg, DType::F32, &dev).unwrap();
         let ck = Checkpoint::from_model(10, &s1.named_pairs()).unwrap();
-        let cfg = Stage2Config::named("cpu").unwrap();
-        let m = Stage2Model::new(&s1cfg.sdf, &s1cfg.radiance, &cfg, 3.0, DType::F32, &dev).unwrap();
+        let run = RunConfig::named("cpu").unwrap();
+        let m = Stage2Model::new(&run, 3.0, DType::F32, &dev).unwrap();
         // Seeds differ (7 vs 0): before loading the weights differ.
         let x = Tensor::new(&[[0.1f32, -0.2, 0.3], [0.4, 0.0, -0.1]], &dev).unwrap();
         let all = |net: &SdfNetwork| {
@@ -330,12 +324,12 @@ mod tests {
             values(&net.eval(&p, &x, g, &n2, f).unwrap())
         };
         assert_eq!(rgb(&m.diffuse, &g, &f), rgb(&s1.radiance, &g_ref, &f_ref));
-        // The heads take the SDF's feature width whatever the preset says; groups cover all.
-        assert_eq!(
-            m.specular.config().head.feature_size,
-            s1cfg.sdf.feature_size
-        );
-        let groups = m.param_groups(&cfg);
+        // The heads take the SDF's feature; the groups cover every parameter.
+        let f = run.stage1.sdf.feature_size;
+        let p = m.params().unwrap();
+        let feat = Tensor::zeros((2, f), DType::F32, &dev).unwrap();
+        assert!(m.specular.eval(&p.specular, &x, &n2, &feat).is_ok());
+        let groups = m.param_groups(&run.stage2);
         let n: usize = groups.iter().map(|g| g.params.len()).sum();
         assert_eq!(n, m.named_vars().len());
         assert_eq!(m.light_intensity().unwrap(), 3.0);
@@ -344,9 +338,8 @@ mod tests {
     #[test]
     fn collocated_shading_adds_the_lobes_with_a_grey_specular_albedo() {
         let dev = Device::Cpu;
-        let s1cfg = Stage1Config::named("cpu").unwrap();
-        let cfg = Stage2Config::named("cpu").unwrap();
-        let m = Stage2Model::new(&s1cfg.sdf, &s1cfg.radiance, &cfg, 8.0, DType::F32, &dev).unwrap();
+        let run = RunConfig::named("cpu").unwrap();
+        let m = Stage2Model::new(&run, 8.0, DType::F32, &dev).unwrap();
         let brdf = TensorRoughPlastic::iron(DType::F32, &dev).unwrap();
         // A point of the initial SDF (roughly the sphere of radius 0.5) seen from +z.
         let x = Tensor::new(&[[0.0f32, 0.0, 0.5]], &dev).unwrap();

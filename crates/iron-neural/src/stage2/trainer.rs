@@ -1,9 +1,9 @@
-//! The stage-2 training loop, its run folder, validation grids, whole-view rendering and mesh
-//! extraction.
+//! Stage 2 as the engine drives it ([`crate::engine::Stage`]): one training step (a random patch,
+//! intersection, edge-aware sampling, collocated shading, the losses, Adam), checkpoints,
+//! validation grids, whole-view rendering and mesh extraction.
 
 use std::fs;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use anyhow::{Context, Result, anyhow, bail, ensure};
@@ -11,19 +11,21 @@ use candle_core::{DType, Device, Tensor};
 use iron_core::DVec3;
 use iron_core::camera::{Camera, Ray};
 use iron_core::dataset::{IronDataset, View};
-use iron_core::geometry::{Grid, TriMesh, largest_component, marching_cubes, write_ply};
+use iron_core::geometry::TriMesh;
 use iron_core::image::{Image, PngDepth, decode_gamma, encode_gamma, write_png};
-use rand::{Rng, SeedableRng};
+use rand::Rng;
 use rand_pcg::Pcg64;
 
-use super::config::Stage2Config;
 use super::model::{Stage2Model, Stage2Params, SurfaceMaterials, SurfaceShading};
 use crate::PointLight;
 use crate::brdf::{TensorRoughPlastic, gamma_encode};
 use crate::checkpoint::{Checkpoint, latest_checkpoint};
-use crate::config::Preset;
+use crate::config::RunConfig;
+use crate::engine::run_folder::{META_RUN_CONFIG, checkpoint_config};
+use crate::engine::{
+    RunFolder, Stage, StageSchedule, StepReport, Validation, model_checkpoint, training_views,
+};
 use crate::fields::{Field, Sdf, SdfField, SdfRequest};
-use crate::logging::{MetricsLog, MetricsRecord};
 use crate::losses::{eikonal_loss, pyramid_l2_loss, roughness_range_loss, ssim_loss};
 use crate::optim::Adam;
 use crate::pixel_sampler::{PatchSampler, PatchSamplerState, TargetEncoding};
@@ -31,33 +33,19 @@ use crate::renderers::edges::{EdgeConfig, PixelWindow, blend, sample_edges};
 use crate::renderers::surface::{
     IntersectQueries, SurfaceHits, differentiable_surface_points, intersect, points_tensor,
 };
-use crate::stage1::Stage1Config;
-use crate::stage1::trainer::{META_CONFIG as STAGE1_META_CONFIG, box_downscale, downscaled_camera};
+use crate::rng::{STREAM_EIKONAL, stream_rng};
+use crate::stage1::trainer::{box_downscale, downscaled_camera};
 
 /// Checkpoint metadata key of the patch sampler's state (JSON).
 pub const META_SAMPLER: &str = "stage2.sampler";
 /// Checkpoint metadata key of the accumulated stage-2 training seconds.
 pub const META_SECONDS: &str = "stage2.seconds";
-/// Checkpoint metadata key of the resolved stage-2 config (TOML text), for readers.
-pub const META_CONFIG: &str = "stage2.config";
-/// Checkpoint metadata key of the stage-1 config the networks' shapes come from (TOML text).
-pub const META_STAGE1_CONFIG: &str = "stage2.stage1_config";
 
 const DTYPE: DType = DType::F32;
-/// Stream selector of the uniform eikonal points.
-const STREAM_EIKONAL: u64 = 0x6569_6b6f_6e61_6c32;
-
-fn splitmix64(mut z: u64) -> u64 {
-    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    z ^ (z >> 31)
-}
-
 /// The generator of iteration `iteration`'s uniform eikonal points: a function of
 /// `(seed, iteration)` only, so a resumed run draws exactly the points of the uninterrupted one.
 pub fn eikonal_rng(seed: u64, iteration: u64) -> Pcg64 {
-    Pcg64::seed_from_u64(splitmix64(splitmix64(seed ^ STREAM_EIKONAL) ^ iteration))
+    stream_rng(seed, STREAM_EIKONAL, iteration)
 }
 
 /// What one stage-2 iteration measured.
@@ -67,6 +55,12 @@ pub struct Stage2StepStats {
     pub iteration: u64,
     /// Total weighted loss.
     pub loss: f64,
+    /// The SDF's learning rate of the step (0 during `train.sdf_warmup`).
+    pub lr_sdf: f64,
+    /// The material networks' learning rate.
+    pub lr_materials: f64,
+    /// The light's learning rate.
+    pub lr_light: f64,
     /// Gaussian-pyramid L2 (unweighted).
     pub pyramid: f64,
     /// `1 − SSIM` over the hit/edge pixels (unweighted).
@@ -93,35 +87,6 @@ pub struct Stage2StepStats {
     /// SDF evaluations of the intersection of the edge pixels' inside/outside rays (empty
     /// without edge pixels). The edge walk's evaluations (S and ∇S) are not counted.
     pub edge_ray_queries: IntersectQueries,
-}
-
-/// What [`Stage2Trainer::train`] reports to its caller as it goes.
-pub trait Stage2Observer {
-    /// Training starts (or resumes) at `start` completed iterations out of `total`.
-    fn started(&mut self, _start: u64, _total: u64) {}
-    /// An iteration finished.
-    fn step(&mut self, _stats: &Stage2StepStats) {}
-    /// Something worth telling the user (checkpoint written, validation, mesh).
-    fn note(&mut self, _message: &str) {}
-}
-
-/// An observer that ignores everything.
-pub struct Silent2;
-impl Stage2Observer for Silent2 {}
-
-/// How a call of [`Stage2Trainer::train`] ended.
-#[derive(Clone, Debug)]
-pub struct Stage2Outcome {
-    /// Completed iterations.
-    pub iterations: u64,
-    /// Stopped by the stop flag (Ctrl-C) before the end; a checkpoint was written.
-    pub interrupted: bool,
-    /// The final mesh (`RUN/stage2/mesh.ply`), when training finished.
-    pub mesh: Option<PathBuf>,
-    /// Accumulated training seconds (across resumes).
-    pub seconds: f64,
-    /// The last step's statistics, if any step ran.
-    pub last: Option<Stage2StepStats>,
 }
 
 /// One view rendered by the stage-2 model (collocated flash, pixel-centre rays). Every image is
@@ -152,8 +117,7 @@ pub struct Stage2Render {
 
 /// The stage-2 trainer: model, BRDF tables, optimizer, patch sampler and the training views.
 pub struct Stage2Trainer {
-    config: Stage2Config,
-    stage1: Stage1Config,
+    config: RunConfig,
     model: Stage2Model,
     brdf: TensorRoughPlastic,
     adam: Adam,
@@ -166,62 +130,28 @@ pub struct Stage2Trainer {
 }
 
 impl Stage2Trainer {
-    /// A trainer at iteration 0 for `dataset`'s training views, with the networks' shapes of the
-    /// stage-1 config `stage1` (weights still at their initial values: call
-    /// [`Self::init_from_stage1`] or [`Self::restore`]). The light starts at
+    /// A trainer at iteration 0 for `dataset`'s training views, with the networks of the run's
+    /// config (weights still at their initial values: [`Stage::start`] loads stage 1's, or
+    /// [`Self::restore`] a stage-2 checkpoint). The light starts at
     /// `light.init_scale · median(‖camera centre‖)²` over the training cameras.
-    pub fn new(config: Stage2Config, stage1: Stage1Config, dataset: IronDataset) -> Result<Self> {
+    pub fn new(config: RunConfig, dataset: IronDataset) -> Result<Self> {
         config.validate()?;
+        let c = &config.stage2;
         let device = Device::Cpu;
-        let views = dataset.train.views;
-        ensure!(
-            !views.is_empty(),
-            "the dataset {} has no training views",
-            dataset.root.display()
-        );
-        for v in &views {
-            ensure!(
-                v.image.channels == 3,
-                "training image {} has {} channels, expected RGB",
-                v.name,
-                v.image.channels
-            );
-        }
+        let (views, val_view) = training_views(dataset, c.output.val_view)?;
         let cams: Vec<Camera> = views.iter().map(|v| v.camera.clone()).collect();
-        let light = PointLight::initial_intensity(&cams, config.light.init_scale)
+        let light = PointLight::initial_intensity(&cams, c.light.init_scale)
             .context("no training cameras for the light's initial intensity")?;
         // Buffers pooled by the fused kernels for an earlier trainer are not needed any more.
         crate::fused::clear_pool();
-        let model = Stage2Model::new(
-            &stage1.sdf,
-            &stage1.radiance,
-            &config,
-            light,
-            DTYPE,
-            &device,
-        )
-        .context("building the stage-2 networks")?;
+        let model = Stage2Model::new(&config, light, DTYPE, &device)
+            .context("building the stage-2 networks")?;
         let brdf = TensorRoughPlastic::iron(DTYPE, &device)?;
-        let adam = Adam::new(model.param_groups(&config), config.train.adam)?;
-        let sampler = PatchSampler::for_views(&views, config.train.patch_size, config.seed)
+        let adam = Adam::new(model.param_groups(c), c.train.adam)?;
+        let sampler = PatchSampler::for_views(&views, c.train.patch_size, config.seed)
             .context("train.patch_size")?;
-        let val_split = match &dataset.test {
-            Some(t) if !t.is_empty() => &t.views,
-            _ => &views,
-        };
-        let k = config.output.val_view;
-        let val_view = val_split
-            .get(k)
-            .ok_or_else(|| {
-                anyhow!(
-                    "output.val_view = {k}, but the validation split has {} views",
-                    val_split.len()
-                )
-            })?
-            .clone();
         Ok(Self {
             config,
-            stage1,
             model,
             brdf,
             adam,
@@ -239,24 +169,9 @@ impl Stage2Trainer {
         self.model.load_stage1(ck)
     }
 
-    /// Loads the SDF and diffuse networks from the final checkpoint of the finished stage 1 in
-    /// `run_dir` ([`finished_stage1`]); returns that checkpoint's path.
-    pub fn init_from_run(&mut self, run_dir: &Path) -> Result<PathBuf> {
-        let (_, path) = finished_stage1(run_dir)?;
-        let ck = Checkpoint::load(&path, &self.device)?;
-        self.init_from_stage1(&ck)
-            .with_context(|| format!("initializing from {}", path.display()))?;
-        Ok(path)
-    }
-
-    /// The configuration.
-    pub fn config(&self) -> &Stage2Config {
+    /// The run's configuration.
+    pub fn config(&self) -> &RunConfig {
         &self.config
-    }
-
-    /// The stage-1 configuration the SDF and diffuse shapes come from.
-    pub fn stage1_config(&self) -> &Stage1Config {
-        &self.stage1
     }
 
     /// The networks.
@@ -308,9 +223,10 @@ impl Stage2Trainer {
 
         // No-gradient phase: intersections and edge sampling.
         let rays = window.rays(&camera);
-        let hits = intersect(&frozen, &rays, &self.config.intersect)
+        let c = &self.config.stage2;
+        let hits = intersect(&frozen, &rays, &c.intersect)
             .with_context(|| format!("intersecting the patch of iteration {it}"))?;
-        let edges = sample_edges(&sdf, &frozen, &camera, &window, &hits, &self.config.edges)
+        let edges = sample_edges(&sdf, &frozen, &camera, &window, &hits, &c.edges)
             .with_context(|| format!("edge sampling at iteration {it}"))?;
         let extra_rays: Vec<Ray> = edges
             .inside_rays
@@ -321,7 +237,7 @@ impl Stage2Trainer {
         let extra_hits = if extra_rays.is_empty() {
             None
         } else {
-            Some(intersect(&frozen, &extra_rays, &self.config.intersect)?)
+            Some(intersect(&frozen, &extra_rays, &c.intersect)?)
         };
         // Shaded points: the centre hits, then the hits of the inside/outside rays. Bank row 0
         // is black (misses); row 1 + k is shaded point k.
@@ -400,7 +316,7 @@ impl Stage2Trainer {
             Some(s) if n_centre > 0 => roughness_range_loss(&s.roughness.narrow(0, 0, n_centre)?)?,
             _ => Tensor::zeros((), DTYPE, &dev)?,
         };
-        let t = &self.config.train;
+        let t = &c.train;
         let total = (((pyramid.affine(t.pyramid_weight, 0.0)?
             + ssim.affine(t.ssim_weight, 0.0)?)?
             + eikonal.affine(t.eikonal_weight, 0.0)?)?
@@ -426,11 +342,7 @@ impl Stage2Trainer {
         let t_backward = Instant::now();
         let grads = total.backward()?;
         let t_optim = Instant::now();
-        let lr_sdf = if it < self.config.train.sdf_warmup {
-            0.0
-        } else {
-            self.config.train.lr_sdf
-        };
+        let lr_sdf = if it < t.sdf_warmup { 0.0 } else { t.lr_sdf };
         self.adam.set_group_lr("sdf", lr_sdf)?;
         self.adam.step(&grads, 1.0)?;
         drop(grads);
@@ -447,6 +359,9 @@ impl Stage2Trainer {
         Ok(Stage2StepStats {
             iteration: self.iteration,
             loss: total_v,
+            lr_sdf,
+            lr_materials: t.lr_materials,
+            lr_light: t.lr_light,
             pyramid: pyr_v,
             ssim: ssim_v,
             eikonal: eik_v,
@@ -485,34 +400,20 @@ impl Stage2Trainer {
 
     /// `train.eikonal_points` points uniform in [-1, 1]³ for iteration `it`, `[N, 3]`.
     fn uniform_points(&self, it: u64) -> Result<Tensor> {
-        let n = self.config.train.eikonal_points;
+        let n = self.config.stage2.train.eikonal_points;
         let mut rng = eikonal_rng(self.config.seed, it);
         let v: Vec<f32> = (0..3 * n).map(|_| rng.random_range(-1.0f32..1.0)).collect();
         Ok(Tensor::from_vec(v, (n, 3), &self.device)?.to_dtype(DTYPE)?)
     }
 
-    /// The trainer's whole state: weights, Adam moments, sampler state, seconds and configs.
+    /// The trainer's whole state: weights, Adam moments, sampler state, seconds and config.
     /// Fails when a parameter is not finite (a checkpoint is never written from a diverged
     /// model).
     pub fn checkpoint(&self) -> Result<Checkpoint> {
-        for (name, var) in self.model.named_pairs() {
-            let s = var
-                .as_tensor()
-                .sum_all()?
-                .to_dtype(DType::F64)?
-                .to_scalar::<f64>()?;
-            ensure!(
-                s.is_finite(),
-                "parameter `{name}` is not finite at stage-2 iteration {}; not writing a checkpoint",
-                self.iteration
-            );
-        }
-        let mut ck = Checkpoint::from_model(self.iteration, &self.model.named_pairs())?
-            .with_optimizer(&self.adam)?;
+        let mut ck = model_checkpoint(self.iteration, &self.model.named_pairs(), &self.adam)?;
         ck.set_meta_json(META_SAMPLER, &self.sampler.state())?;
         ck.set_meta(META_SECONDS, format!("{:?}", self.seconds))?;
-        ck.set_meta(META_CONFIG, self.config.to_toml()?)?;
-        ck.set_meta(META_STAGE1_CONFIG, self.stage1.to_toml()?)?;
+        ck.set_meta(META_RUN_CONFIG, self.config.to_toml()?)?;
         Ok(ck)
     }
 
@@ -539,13 +440,14 @@ impl Stage2Trainer {
     /// blending), in chunks of `output.chunk_rays`, and marks the edge pixels that edge-aware
     /// sampling finds on the whole view (with `edges` settings; disabled: none).
     pub fn render_view(&self, camera: &Camera, edges: &EdgeConfig) -> Result<Stage2Render> {
+        let c = &self.config.stage2;
         render_view(
             &self.model,
             &self.brdf,
             camera,
-            &self.config.intersect,
+            &c.intersect,
             edges,
-            self.config.output.chunk_rays,
+            c.output.chunk_rays,
             RenderLight::Collocated,
         )
     }
@@ -555,9 +457,10 @@ impl Stage2Trainer {
     /// albedo, specular albedo, roughness; colours gamma-encoded) and returns the PSNR (gamma
     /// space, every pixel) against the box-downscaled ground truth.
     pub fn validate_images(&self, dir: &Path) -> Result<f64> {
-        let ds = self.config.output.val_downscale;
+        let c = &self.config.stage2;
+        let ds = c.output.val_downscale;
         let cam = downscaled_camera(&self.val_view.camera, ds);
-        let r = self.render_view(&cam, &self.config.edges)?;
+        let r = self.render_view(&cam, &c.edges)?;
         let gt = box_downscale(&self.val_view.image, ds as usize);
         let grid = validation_grid(&gt, &r)?;
         fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -571,195 +474,130 @@ impl Stage2Trainer {
         Ok(psnr_gamma(&r.color, &gt))
     }
 
-    /// The SDF sampled on `resolution` points per axis over [-1, 1]³.
-    pub fn sdf_grid(&self, resolution: usize) -> Result<Grid> {
-        sdf_grid(&self.model, resolution, self.config.output.chunk_points)
-    }
-
     /// Marching cubes of the SDF at level 0 on a `resolution`³ grid over [-1, 1]³, largest
     /// connected component. Fails when the SDF has no zero crossing there.
     pub fn extract_mesh(&self, resolution: usize) -> Result<TriMesh> {
-        let mesh = largest_component(&marching_cubes(&self.sdf_grid(resolution)?, 0.0));
-        ensure!(
-            mesh.num_triangles() > 0,
-            "the SDF has no zero crossing in [-1, 1]³ at stage-2 iteration {} (resolution {resolution}): no surface to extract",
-            self.iteration
-        );
-        Ok(mesh)
-    }
-
-    /// Writes a checkpoint into `RUN/stage2/`, keeping `output.checkpoints_kept` of them.
-    pub fn save_checkpoint(&self, run_dir: &Path) -> Result<PathBuf> {
-        self.checkpoint()?.save_in_dir(
-            stage_dir(run_dir),
-            Some(self.config.output.checkpoints_kept),
+        crate::meshing::extract_mesh(
+            &self.model.sdf,
+            resolution,
+            self.config.stage2.output.chunk_points,
+            &format!("stage-2 iteration {}", self.iteration),
         )
     }
+}
 
-    /// Trains until `train.iterations`. Fresh (`resume` false): the SDF and diffuse networks are
-    /// loaded from the finished stage 1 of `run_dir` ([`finished_stage1`]). With `resume`,
-    /// continues from the latest checkpoint of `RUN/stage2/`. Writes metrics (stage 2 lines of
-    /// `RUN/metrics.jsonl`, after stage 1's), checkpoints and validation grids. Checks `stop`
-    /// before every iteration: when set, writes a checkpoint and returns with `interrupted`.
-    /// At the end writes `RUN/stage2/mesh.ply` and copies it to `RUN/mesh.ply`.
-    pub fn train(
-        &mut self,
-        run_dir: &Path,
-        resume: bool,
-        stop: &AtomicBool,
-        observer: &mut dyn Stage2Observer,
-    ) -> Result<Stage2Outcome> {
-        let stage = stage_dir(run_dir);
-        fs::create_dir_all(&stage).with_context(|| format!("creating {}", stage.display()))?;
-        let metrics_path = run_dir.join("metrics.jsonl");
-        let mut metrics = if resume {
-            let (it, path) = latest_checkpoint(&stage)?.ok_or_else(|| {
-                anyhow!(
-                    "nothing to resume: no checkpoint in {} (start stage 2 over with --force)",
-                    stage.display()
-                )
-            })?;
-            let ck = Checkpoint::load(&path, &self.device)?;
-            self.restore(&ck)
-                .with_context(|| format!("resuming from {}", path.display()))?;
-            observer.note(&format!(
-                "resuming stage 2 from {} (iteration {it})",
-                path.display()
-            ));
-            MetricsLog::resume(&metrics_path, 2, self.iteration)?
-        } else {
-            let ck_path = self.init_from_run(run_dir)?;
-            observer.note(&format!(
-                "stage 2 starts from {} (light {:.3})",
-                ck_path.display(),
-                self.model.light_intensity()?
-            ));
-            MetricsLog::resume(&metrics_path, 2, 0)?
-        };
-        let total = self.config.train.iterations;
-        let o = self.config.output.clone();
-        let mut last_saved = if resume { Some(self.iteration) } else { None };
-        let mut last_stats = None;
-        let due = |it: u64, every: u64| every > 0 && it.is_multiple_of(every);
-        observer.started(self.iteration, total);
-        while self.iteration < total {
-            if stop.load(Ordering::SeqCst) {
-                let path = if last_saved == Some(self.iteration) {
-                    latest_checkpoint(&stage)?.map(|(_, p)| p)
-                } else {
-                    Some(self.save_checkpoint(run_dir)?)
-                };
-                if let Some(p) = path {
-                    observer.note(&format!(
-                        "interrupted at stage-2 iteration {}: checkpoint {} (continue with --resume)",
-                        self.iteration,
-                        p.display()
-                    ));
-                }
-                return Ok(Stage2Outcome {
-                    iterations: self.iteration,
-                    interrupted: true,
-                    mesh: None,
-                    seconds: self.seconds,
-                    last: last_stats,
-                });
-            }
-            let stats = match self.step() {
-                Ok(s) => s,
-                Err(e) => {
-                    let keep = match latest_checkpoint(&stage)? {
-                        Some((it, p)) => format!(
-                            "the last good checkpoint is {} (iteration {it})",
-                            p.display()
-                        ),
-                        None => "no stage-2 checkpoint was written yet".to_string(),
-                    };
-                    return Err(e.context(format!("stage 2 stopped; {keep}")));
-                }
-            };
-            observer.step(&stats);
-            let it = self.iteration;
-            let mut val_psnr = None;
-            if due(it, o.validate_every) && it < total {
-                let val = stage.join("val");
-                val_psnr = Some(self.validate_images(&val)?);
-                observer.note(&format!(
-                    "stage-2 validation at iteration {it}: PSNR {:.2} dB, grid in {}",
-                    val_psnr.unwrap_or(f64::NAN),
-                    val.display()
-                ));
-            }
-            if due(it, o.log_every) || it == total || val_psnr.is_some() {
-                let lr = if it <= self.config.train.sdf_warmup {
-                    0.0
-                } else {
-                    self.config.train.lr_sdf
-                };
-                let mut rec = MetricsRecord::new(2, it, lr, self.seconds)
-                    .with_loss("total", stats.loss)
-                    .with_loss("pyramid", stats.pyramid)
-                    .with_loss("ssim", stats.ssim)
-                    .with_loss("eikonal", stats.eikonal)
-                    .with_loss("roughness_range", stats.roughness_range)
-                    .with_psnr(stats.psnr);
-                // `lr` is the SDF's rate (0 during the warm-up); the other groups' are constant.
-                rec.extra
-                    .insert("lr_materials".into(), self.config.train.lr_materials.into());
-                rec.extra
-                    .insert("lr_light".into(), self.config.train.lr_light.into());
-                rec.extra.insert("light".into(), stats.light.into());
-                rec.extra
-                    .insert("hit_fraction".into(), stats.hit_fraction.into());
-                rec.extra
-                    .insert("edge_pixels".into(), (stats.edge_pixels as u64).into());
-                rec.extra
-                    .insert("seconds_per_iter".into(), stats.seconds.into());
-                if let Some(p) = val_psnr {
-                    rec.extra.insert("val_psnr".into(), p.into());
-                }
-                metrics.log(&rec)?;
-            }
-            if due(it, o.checkpoint_every) || it == total {
-                self.save_checkpoint(run_dir)?;
-                last_saved = Some(it);
-            }
-            last_stats = Some(stats);
+impl StepReport for Stage2StepStats {
+    fn iteration(&self) -> u64 {
+        self.iteration
+    }
+
+    fn seconds(&self) -> f64 {
+        self.seconds
+    }
+
+    /// The SDF's rate (0 during the warm-up); the other groups' are in [`Self::metrics`].
+    fn lr(&self) -> f64 {
+        self.lr_sdf
+    }
+
+    fn losses(&self) -> Vec<(&'static str, f64)> {
+        vec![
+            ("total", self.loss),
+            ("pyramid", self.pyramid),
+            ("ssim", self.ssim),
+            ("eikonal", self.eikonal),
+            ("roughness_range", self.roughness_range),
+        ]
+    }
+
+    fn psnr(&self) -> f64 {
+        self.psnr
+    }
+
+    fn metrics(&self) -> Vec<(&'static str, serde_json::Value)> {
+        vec![
+            ("lr_materials", self.lr_materials.into()),
+            ("lr_light", self.lr_light.into()),
+            ("light", self.light.into()),
+            ("hit_fraction", self.hit_fraction.into()),
+            ("edge_pixels", (self.edge_pixels as u64).into()),
+        ]
+    }
+
+    fn summary(&self) -> String {
+        format!(
+            "loss {:.4} psnr {:.2} hit {:.0}% edges {} L {:.2}",
+            self.loss,
+            self.psnr,
+            100.0 * self.hit_fraction,
+            self.edge_pixels,
+            self.light
+        )
+    }
+}
+
+impl Stage for Stage2Trainer {
+    type Stats = Stage2StepStats;
+
+    fn number(&self) -> u32 {
+        2
+    }
+
+    fn iteration(&self) -> u64 {
+        self.iteration
+    }
+
+    fn seconds(&self) -> f64 {
+        self.seconds
+    }
+
+    fn schedule(&self) -> StageSchedule {
+        let c = &self.config.stage2;
+        StageSchedule {
+            iterations: c.train.iterations,
+            log_every: c.output.log_every,
+            checkpoint_every: c.output.checkpoint_every,
+            checkpoints_kept: c.output.checkpoints_kept,
+            validate_every: c.output.validate_every,
+            mesh_resolution: c.output.mesh_resolution,
         }
-        if last_saved != Some(self.iteration) {
-            self.save_checkpoint(run_dir)?;
-        }
-        if o.validate_every > 0 {
-            let val = stage.join("val");
-            let p = self.validate_images(&val)?;
-            observer.note(&format!(
-                "stage-2 validation at the end: PSNR {p:.2} dB, grid in {}",
-                val.display()
-            ));
-        }
-        observer.note(&format!(
-            "extracting the mesh (marching cubes at {}³)",
-            o.mesh_resolution
-        ));
-        let mesh = self.extract_mesh(o.mesh_resolution)?;
-        let mesh_path = stage.join("mesh.ply");
-        write_ply(&mesh_path, &mesh)?;
-        let top = run_dir.join("mesh.ply");
-        fs::copy(&mesh_path, &top)
-            .with_context(|| format!("copying {} to {}", mesh_path.display(), top.display()))?;
-        observer.note(&format!(
-            "mesh: {} ({} vertices, {} triangles), copied to {}",
-            mesh_path.display(),
-            mesh.num_vertices(),
-            mesh.num_triangles(),
-            top.display()
-        ));
-        Ok(Stage2Outcome {
-            iterations: self.iteration,
-            interrupted: false,
-            mesh: Some(mesh_path),
-            seconds: self.seconds,
-            last: last_stats,
+    }
+
+    /// Loads the SDF and diffuse networks from the final checkpoint of the finished stage 1 in
+    /// `run`.
+    fn start(&mut self, run: &RunFolder) -> Result<Option<String>> {
+        let path = run.finished_stage1()?;
+        let ck = Checkpoint::load(&path, &self.device)?;
+        self.init_from_stage1(&ck)
+            .with_context(|| format!("initializing from {}", path.display()))?;
+        Ok(Some(format!(
+            "stage 2 starts from {} (light {:.3})",
+            path.display(),
+            self.model.light_intensity()?
+        )))
+    }
+
+    fn step(&mut self) -> Result<Stage2StepStats> {
+        Stage2Trainer::step(self)
+    }
+
+    fn checkpoint(&self) -> Result<Checkpoint> {
+        Stage2Trainer::checkpoint(self)
+    }
+
+    fn restore(&mut self, ck: &Checkpoint) -> Result<()> {
+        Stage2Trainer::restore(self, ck)
+    }
+
+    fn validate(&self, dir: &Path) -> Result<Validation> {
+        Ok(Validation {
+            psnr: self.validate_images(dir)?,
+            notes: Vec::new(),
         })
+    }
+
+    fn extract_mesh(&self, resolution: usize) -> Result<TriMesh> {
+        Stage2Trainer::extract_mesh(self, resolution)
     }
 }
 
@@ -965,8 +803,8 @@ fn shade_point_light(
 pub struct LoadedRun {
     /// The networks, with the checkpoint's weights.
     pub model: Stage2Model,
-    /// The stage-2 config the checkpoint was written with.
-    pub config: Stage2Config,
+    /// The run's config the checkpoint was written with.
+    pub config: RunConfig,
     /// The checkpoint's iteration.
     pub iteration: u64,
     /// The checkpoint file.
@@ -975,10 +813,10 @@ pub struct LoadedRun {
     pub brdf: TensorRoughPlastic,
 }
 
-/// Loads the latest stage-2 checkpoint of `run_dir` (networks shaped by the stage-1 and
-/// stage-2 configs stored in it). Fails with a message saying what to run when there is none.
+/// Loads the newest stage-2 checkpoint of `run_dir` (networks shaped by the config stored in
+/// it). Fails with a message saying what to run when there is none.
 pub fn load_run(run_dir: &Path) -> Result<LoadedRun> {
-    let dir = stage_dir(run_dir);
+    let dir = RunFolder::new(run_dir).stage_dir(2);
     let (iteration, path) = latest_checkpoint(&dir).unwrap_or(None).ok_or_else(|| {
         anyhow!(
             "no stage-2 checkpoint in {}: train stage 2 first (`iron train DATA --out {}`)",
@@ -987,22 +825,8 @@ pub fn load_run(run_dir: &Path) -> Result<LoadedRun> {
         )
     })?;
     let ck = Checkpoint::load(&path, &Device::Cpu)?;
-    let parse = |key: &str| -> Result<Preset> {
-        let text = ck
-            .meta(key)
-            .with_context(|| format!("{} has no `{key}` metadata", path.display()))?;
-        Preset::parse(&format!("{} ({key})", path.display()), text)
-    };
-    let stage1 = Stage1Config::resolve(parse(META_STAGE1_CONFIG)?, &[] as &[&str])?;
-    let config = Stage2Config::resolve(parse(META_CONFIG)?, &[] as &[&str])?;
-    let model = Stage2Model::new(
-        &stage1.sdf,
-        &stage1.radiance,
-        &config,
-        1.0,
-        DTYPE,
-        &Device::Cpu,
-    )?;
+    let config = checkpoint_config(&ck)?;
+    let model = Stage2Model::new(&config, 1.0, DTYPE, &Device::Cpu)?;
     ck.restore_model(&model.named_pairs())
         .with_context(|| format!("loading {}", path.display()))?;
     Ok(LoadedRun {
@@ -1079,107 +903,4 @@ pub fn validation_grid(gt: &Image, r: &Stage2Render) -> Result<Image> {
         }
     }
     Ok(grid)
-}
-
-/// The SDF of `model` on `resolution` points per axis over [-1, 1]³ (forward passes in chunks of
-/// `chunk` points, no gradient kept).
-pub fn sdf_grid(model: &Stage2Model, resolution: usize, chunk: usize) -> Result<Grid> {
-    let n = resolution.max(2);
-    let spacing = 2.0 / (n - 1) as f64;
-    let total = n * n * n;
-    let frozen = model.sdf.params_detached()?;
-    let mut values = Vec::with_capacity(total);
-    let mut start = 0;
-    while start < total {
-        let end = (start + chunk.max(1)).min(total);
-        let pts: Vec<[f32; 3]> = (start..end)
-            .map(|idx| {
-                let (i, j, k) = (idx % n, (idx / n) % n, idx / (n * n));
-                [
-                    (-1.0 + spacing * i as f64) as f32,
-                    (-1.0 + spacing * j as f64) as f32,
-                    (-1.0 + spacing * k as f64) as f32,
-                ]
-            })
-            .collect();
-        values.extend(
-            model
-                .sdf
-                .sdf_values(&frozen, &pts, chunk)?
-                .into_iter()
-                .map(f64::from),
-        );
-        start = end;
-    }
-    Grid::new(DVec3::splat(-1.0), DVec3::splat(spacing), [n; 3], values)
-}
-
-/// `RUN/stage2`.
-pub fn stage_dir(run_dir: &Path) -> PathBuf {
-    run_dir.join("stage2")
-}
-
-/// The finished stage 1 of `run_dir`: its config (from the final checkpoint's metadata) and the
-/// path of that checkpoint. Fails with a message saying what to run when stage 1 has not
-/// finished (no `RUN/stage1/mesh.ply`, no checkpoint, or fewer iterations than configured).
-pub fn finished_stage1(run_dir: &Path) -> Result<(Stage1Config, PathBuf)> {
-    let s1 = crate::stage1::trainer::stage_dir(run_dir);
-    let hint = format!(
-        "stage 2 starts from a finished stage 1 in {}: run `iron train DATA --out {} --stage 1` (or `--stage all`) first",
-        s1.display(),
-        run_dir.display()
-    );
-    let Some((it, path)) = latest_checkpoint(&s1).unwrap_or(None) else {
-        bail!("no stage-1 checkpoint in {}; {hint}", s1.display());
-    };
-    let text = Checkpoint::load(&path, &Device::Cpu)?
-        .meta(STAGE1_META_CONFIG)
-        .map(str::to_string)
-        .with_context(|| format!("{} holds no stage-1 config; {hint}", path.display()))?;
-    let cfg = Stage1Config::resolve(
-        Preset::parse(&path.display().to_string(), &text)?,
-        &[] as &[&str],
-    )?;
-    ensure!(
-        it >= cfg.train.iterations && s1.join("mesh.ply").is_file(),
-        "stage 1 has not finished ({} of {} iterations, mesh {}): continue it with `--stage 1 --resume`; {hint}",
-        it,
-        cfg.train.iterations,
-        if s1.join("mesh.ply").is_file() {
-            "written"
-        } else {
-            "not written yet"
-        }
-    );
-    Ok((cfg, path))
-}
-
-/// How [`prepare_stage2`] treats an existing `RUN/stage2`.
-pub use crate::stage1::RunMode;
-
-/// Sets up `RUN/stage2/` for a stage-2 run with `config` and writes `RUN/stage2/config.toml`:
-/// - [`RunMode::Fresh`]: fails when `RUN/stage2` already holds a run (pass `--resume` or
-///   `--force`);
-/// - [`RunMode::Resume`]: `RUN/stage2/config.toml` must exist; it is replaced by `config`;
-/// - [`RunMode::Force`]: deletes `RUN/stage2/` (stage 2's metrics lines are dropped when the
-///   trainer starts), then starts fresh.
-pub fn prepare_stage2(run_dir: &Path, config: &Stage2Config, mode: RunMode) -> Result<()> {
-    let dir = stage_dir(run_dir);
-    let path = dir.join("config.toml");
-    match mode {
-        RunMode::Fresh if path.is_file() => bail!(
-            "{} already holds a stage-2 run: pass --resume to continue it, or --force to start stage 2 over",
-            run_dir.display()
-        ),
-        RunMode::Resume if !path.is_file() => bail!(
-            "nothing to resume in stage 2: {} does not exist",
-            path.display()
-        ),
-        RunMode::Force if dir.is_dir() => {
-            fs::remove_dir_all(&dir).with_context(|| format!("removing {}", dir.display()))?;
-        }
-        _ => {}
-    }
-    fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    crate::checkpoint::write_atomic(&path, config.to_toml()?.as_bytes())
 }

@@ -2,6 +2,7 @@
 #![allow(dead_code)]
 
 use candle_core::{DType, Device, Result, Tensor, Var};
+use iron_neural::config::RunConfig;
 use iron_neural::params::HostRng;
 use iron_neural::{Field, Parameters, SdfConfig, SdfField, SdfNetwork, SdfRequest};
 
@@ -33,7 +34,7 @@ pub fn small_sdf_config() -> SdfConfig {
         width: 24,
         skips: vec![2],
         feature_size: 5,
-        ..SdfConfig::paper()
+        ..RunConfig::paper().stage1.sdf
     }
 }
 

@@ -8,9 +8,13 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use iron_core::dataset::IronDataset;
 use iron_core::synth::Layout;
+use iron_neural::checkpoint::Checkpoint;
+use iron_neural::config::RunConfig;
+use iron_neural::engine::RunFolder;
+use iron_neural::engine::run_folder::checkpoint_config;
 use iron_neural::renderers::surface::IntersectQueries;
-use iron_neural::stage1::{Stage1Config, Stage1Trainer};
-use iron_neural::stage2::{Stage2Config, Stage2Trainer, finished_stage1};
+use iron_neural::stage1::Stage1Trainer;
+use iron_neural::stage2::Stage2Trainer;
 use serde::Serialize;
 
 use super::synth::{SynthArgs, run as synth};
@@ -41,7 +45,7 @@ pub enum BenchCommand {
 /// Arguments of `iron bench mlp`.
 #[derive(clap::Args, Clone, Debug)]
 pub struct BenchMlpArgs {
-    /// Network shapes: the SDF network of the stage-1 preset `cpu`, `paper` or a TOML file.
+    /// Network shapes: the stage-1 SDF network of the preset `cpu`, `paper` or a TOML file.
     #[arg(long, default_value = "paper")]
     pub preset: String,
     /// Points per evaluation.
@@ -109,10 +113,11 @@ pub struct MlpBench {
 /// Arguments of `iron bench stage2`.
 #[derive(clap::Args, Clone, Debug)]
 pub struct BenchStage2Args {
-    /// Config of both stages: `cpu`, `paper` (stage 1's only gives the network shapes).
+    /// Config of both stages: `cpu`, `paper` or a TOML file (stage 1's only gives the network
+    /// shapes).
     #[arg(long, default_value = "cpu")]
     pub preset: String,
-    /// Override one stage-2 config key (repeatable, without the `stage2.` prefix).
+    /// Override one config key (repeatable), as for `iron train` (`stage2.train.patch_size=32`).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub overrides: Vec<String>,
     /// Timed iterations (after the warm-up ones).
@@ -187,7 +192,7 @@ pub struct BenchStage1Args {
     /// Config: `cpu`, `paper` or a TOML file.
     #[arg(long, default_value = "cpu")]
     pub preset: String,
-    /// Override one config key (repeatable), as for `iron train`.
+    /// Override one config key (repeatable), as for `iron train` (`stage1.sdf.width=48`).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub overrides: Vec<String>,
     /// Timed iterations (after the warm-up ones).
@@ -280,7 +285,7 @@ fn bench_stage1(a: &BenchStage1Args) -> Result<()> {
     if a.iters == 0 {
         bail!("--iters must be at least 1");
     }
-    let config = Stage1Config::resolve(Stage1Config::preset(&a.preset)?, &a.overrides)?;
+    let config = RunConfig::resolve(RunConfig::preset(&a.preset)?, &a.overrides)?;
     let tmp;
     let data = match &a.data {
         Some(d) => d.clone(),
@@ -313,7 +318,7 @@ fn bench_stage1(a: &BenchStage1Args) -> Result<()> {
     let mut report = time_stage1(a, config.clone(), dataset.clone())?;
     if !a.no_compare {
         let mut other = config;
-        other.nn.fused = !other.nn.fused;
+        other.stage1.nn.fused = !other.stage1.nn.fused;
         report.other_path = Some(Box::new(time_stage1(a, other, dataset)?));
     }
     if a.json {
@@ -339,12 +344,13 @@ fn bench_stage1(a: &BenchStage1Args) -> Result<()> {
 
 fn time_stage1(
     a: &BenchStage1Args,
-    config: Stage1Config,
+    config: RunConfig,
     dataset: IronDataset,
 ) -> Result<Stage1Bench> {
-    let fused = config.nn.fused;
-    let rays = config.train.rays_per_batch;
-    let samples = config.renderer.n_inside() + config.renderer.n_outside;
+    let c = &config.stage1;
+    let fused = c.nn.fused;
+    let rays = c.train.rays_per_batch;
+    let samples = c.renderer.n_inside() + c.renderer.n_outside;
     let mut trainer = Stage1Trainer::new(config, dataset)?;
     for _ in 0..a.warmup {
         trainer.step()?;
@@ -409,10 +415,19 @@ fn bench_stage2(a: &BenchStage2Args) -> Result<()> {
     if a.iters == 0 {
         bail!("--iters must be at least 1");
     }
-    let config = Stage2Config::resolve(Stage2Config::preset(&a.preset)?, &a.overrides)?;
+    let mut config = RunConfig::resolve(RunConfig::preset(&a.preset)?, &a.overrides)?;
+    // With --run, the networks (and their shapes) of that run's finished stage 1.
     let stage1 = match &a.run {
-        Some(run) => finished_stage1(run)?.0,
-        None => Stage1Config::named(if a.preset == "paper" { "paper" } else { "cpu" })?,
+        Some(run) => {
+            let ck = Checkpoint::load(
+                RunFolder::new(run).finished_stage1()?,
+                &candle_core::Device::Cpu,
+            )?;
+            let trained = checkpoint_config(&ck)?;
+            (config.stage1, config.seed) = (trained.stage1, trained.seed);
+            Some(ck)
+        }
+        None => None,
     };
     let tmp;
     let data = match &a.data {
@@ -442,11 +457,11 @@ fn bench_stage2(a: &BenchStage2Args) -> Result<()> {
     };
     let dataset = IronDataset::load(&data)
         .with_context(|| format!("loading the dataset {}", data.display()))?;
-    let mut report = time_stage2(a, config.clone(), stage1.clone(), dataset.clone())?;
+    let mut report = time_stage2(a, config.clone(), stage1.as_ref(), dataset.clone())?;
     if !a.no_compare {
         let mut other = config;
-        other.nn.fused = !other.nn.fused;
-        report.other_path = Some(Box::new(time_stage2(a, other, stage1, dataset)?));
+        other.stage2.nn.fused = !other.stage2.nn.fused;
+        report.other_path = Some(Box::new(time_stage2(a, other, stage1.as_ref(), dataset)?));
     }
     if a.json {
         println!("{}", serde_json::to_string(&report)?);
@@ -469,17 +484,18 @@ fn bench_stage2(a: &BenchStage2Args) -> Result<()> {
     Ok(())
 }
 
+/// Times stage 2 of `config`, starting from the stage-1 checkpoint `stage1` when given.
 fn time_stage2(
     a: &BenchStage2Args,
-    config: Stage2Config,
-    stage1: Stage1Config,
+    config: RunConfig,
+    stage1: Option<&Checkpoint>,
     dataset: IronDataset,
 ) -> Result<Stage2Bench> {
-    let fused = config.nn.fused;
-    let patch = config.train.patch_size;
-    let mut trainer = Stage2Trainer::new(config, stage1, dataset)?;
-    if let Some(run) = &a.run {
-        trainer.init_from_run(run)?;
+    let fused = config.stage2.nn.fused;
+    let patch = config.stage2.train.patch_size;
+    let mut trainer = Stage2Trainer::new(config, dataset)?;
+    if let Some(ck) = stage1 {
+        trainer.init_from_stage1(ck)?;
     }
     for _ in 0..a.warmup {
         trainer.step()?;
@@ -628,8 +644,8 @@ fn bench_mlp(a: &BenchMlpArgs) -> Result<()> {
     if a.points == 0 {
         bail!("--points must be at least 1");
     }
-    let config = Stage1Config::resolve(Stage1Config::preset(&a.preset)?, &[] as &[&str])?;
-    let cfg = config.sdf.mlp_config();
+    let config = RunConfig::resolve(RunConfig::preset(&a.preset)?, &[] as &[&str])?;
+    let cfg = config.stage1.sdf.mlp_config();
     let dev = Device::Cpu;
     let build = |backend| {
         iron_neural::Mlp::new(

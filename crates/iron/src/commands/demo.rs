@@ -32,7 +32,8 @@ pub struct DemoArgs {
     #[arg(long)]
     pub width: Option<u32>,
     /// Override a training config key on top of the demo's settings, as `iron train --set`
-    /// (e.g. `--set train.iterations=300`, `--set stage2.train.iterations=100`). Repeatable.
+    /// (e.g. `--set stage1.train.iterations=300`, `--set stage2.train.iterations=100`).
+    /// Repeatable.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub overrides: Vec<String>,
 }
@@ -60,14 +61,14 @@ impl DemoPlan {
                 train_views: 32,
                 width: a.width.unwrap_or(128),
                 overrides: set(&[
-                    "train.rays_per_batch=128",
-                    "train.iterations=500",
-                    "train.schedule.warm_up=50",
-                    "train.schedule.end=500",
-                    "renderer.anneal_end=200",
-                    "output.validate_every=250",
-                    "output.checkpoint_every=250",
-                    "output.mesh_resolution=96",
+                    "stage1.train.rays_per_batch=128",
+                    "stage1.train.iterations=500",
+                    "stage1.train.schedule.warm_up=50",
+                    "stage1.train.schedule.end=500",
+                    "stage1.renderer.anneal_end=200",
+                    "stage1.output.validate_every=250",
+                    "stage1.output.checkpoint_every=250",
+                    "stage1.output.mesh_resolution=96",
                     "stage2.train.iterations=150",
                     "stage2.train.patch_size=48",
                     "stage2.train.sdf_warmup=50",
@@ -83,10 +84,10 @@ impl DemoPlan {
                 train_views: 64,
                 width: a.width.unwrap_or(256),
                 overrides: set(&[
-                    "train.rays_per_batch=128",
-                    "train.iterations=2000",
-                    "train.schedule.end=2000",
-                    "output.validate_every=1000",
+                    "stage1.train.rays_per_batch=128",
+                    "stage1.train.iterations=2000",
+                    "stage1.train.schedule.end=2000",
+                    "stage1.output.validate_every=1000",
                     "stage2.train.iterations=700",
                     "stage2.output.validate_every=350",
                 ]),

@@ -102,13 +102,13 @@ fn open_source(run: &Path) -> Result<Source> {
         e.context(hint)
     })?;
     if let Source::Network(r) = &source
-        && r.iteration < r.config.train.iterations
+        && r.iteration < r.config.stage2.train.iterations
     {
         eprintln!(
             "warning: stage 2 of {} stopped at iteration {} of {}: evaluating that checkpoint (finish it with `iron train DATA --out {} --stage 2 --resume`)",
             run.display(),
             r.iteration,
-            r.config.train.iterations,
+            r.config.stage2.train.iterations,
             run.display()
         );
     }

@@ -226,12 +226,12 @@ impl Source {
                 &r.model,
                 &r.brdf,
                 cam,
-                &r.config.intersect,
+                &r.config.stage2.intersect,
                 &EdgeConfig {
                     enabled: false,
-                    ..EdgeConfig::paper()
+                    ..r.config.stage2.edges.clone()
                 },
-                r.config.output.chunk_rays,
+                r.config.stage2.output.chunk_rays,
                 light,
             ),
             Self::Asset {

@@ -280,15 +280,9 @@ impl Page {
         Ok(())
     }
 
-    /// The run's resolved configs (each file that exists).
-    pub fn config(&mut self, paths: &[&Path]) {
+    /// The run's config (`RUN/config.toml`).
+    pub fn config(&mut self, path: &Path) {
         self.h2("Config");
-        for path in paths.iter().filter(|p| p.is_file()) {
-            self.config_file(path);
-        }
-    }
-
-    fn config_file(&mut self, path: &Path) {
         match std::fs::read_to_string(path) {
             Ok(text) => {
                 let _ = writeln!(

@@ -201,11 +201,7 @@ pub fn run(a: &ReportArgs) -> Result<()> {
     write_png(&strip_path, &strip, PngDepth::Eight)?;
     page.turntable(&strip_path, &source.describe(), a.frames)?;
 
-    let (config1, config2) = (
-        a.run.join("config.toml"),
-        a.run.join("stage2").join("config.toml"),
-    );
-    page.config(&[&config1, &config2]);
+    page.config(&a.run.join("config.toml"));
     page.write(&out)?;
     println!(
         "report: {} (turntable: {})",

@@ -1,10 +1,12 @@
-//! Configuration presets and `--set key.path=value` overrides, for any serde config type.
+//! Configuration documents and `--set key.path=value` overrides, for any serde config type; the
+//! run's own config ([`run`]: [`RunConfig`], `RUN/config.toml`, and the built-in presets).
 //!
-//! A preset is a TOML document that spells out **every** key of the config (so that every
+//! A config document is a TOML table that spells out **every** key of the config (so that every
 //! number of docs/method.md is visible and overridable). A run's config is built by
 //!
-//! 1. loading a base preset ([`Preset::parse`] for text embedded with `include_str!`,
-//!    [`Preset::from_file`] for `--preset FILE.toml`),
+//! 1. loading the base document (the `paper` preset) and laying a preset over it
+//!    ([`Preset::overlay`]: a preset names only the keys it changes; [`Preset::parse`] for text
+//!    embedded with `include_str!`, [`Preset::from_file`] for `--preset FILE.toml`),
 //! 2. applying the command line's overrides in order ([`Preset::apply_overrides`]): each
 //!    `key.path=value` must name a key that exists in the preset (else the error names the key
 //!    and lists the valid keys at that level), and its value must have the preset value's type
@@ -33,6 +35,10 @@ use serde::de::DeserializeOwned;
 use toml::{Table, Value};
 
 use crate::checkpoint::write_atomic;
+
+pub mod run;
+
+pub use run::{PRESET_NAMES, RunConfig};
 
 /// A preset (or any config document) as a TOML table, with a name for error messages.
 #[derive(Clone, Debug, PartialEq)]
@@ -71,6 +77,45 @@ impl Preset {
             v = v.as_table()?.get(p)?;
         }
         Some(v)
+    }
+
+    /// Lays `top` over this document: every leaf of `top` replaces the value at the same path,
+    /// tables merge key by key. A key of `top` that this document lacks is an error naming it
+    /// (presets cannot invent keys). A table whose `kind` differs (an enum variant, e.g. another
+    /// learning-rate schedule) is replaced as a whole.
+    pub fn overlay(&mut self, top: &Preset) -> Result<()> {
+        fn merge(base: &mut Table, top: &Table, path: &str, name: &str) -> Result<()> {
+            for (k, v) in top {
+                let here = if path.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{path}.{k}")
+                };
+                let Some(slot) = base.get_mut(k) else {
+                    let level = if path.is_empty() {
+                        "the top level".to_string()
+                    } else {
+                        format!("`{path}`")
+                    };
+                    bail!(
+                        "{name}: unknown key `{here}`: {level} has no `{k}` (valid keys there: {})",
+                        base.keys().cloned().collect::<Vec<_>>().join(", ")
+                    );
+                };
+                match (slot, v) {
+                    (Value::Table(b), Value::Table(t))
+                        if t.get("kind").is_none() || b.get("kind") == t.get("kind") =>
+                    {
+                        merge(b, t, &here, name)?;
+                    }
+                    (slot, v) => *slot = v.clone(),
+                }
+            }
+            Ok(())
+        }
+        merge(&mut self.table, &top.table, "", &top.name)?;
+        self.name = format!("{} over {}", top.name, self.name);
+        Ok(())
     }
 
     /// Every leaf key (non-table value) as a dotted path, sorted.
@@ -113,8 +158,16 @@ impl Preset {
                 } else {
                     format!("`{here}`")
                 };
+                // A key that exists one level down (a stage's key without its `stage1.`).
+                let hint = self
+                    .table
+                    .iter()
+                    .filter(|(_, v)| depth == 0 && v.get(parts[0]).is_some())
+                    .map(|(k, _)| format!("; did you mean `{k}.{key}`?"))
+                    .next()
+                    .unwrap_or_default();
                 anyhow!(
-                    "--set `{spec}`: unknown key `{key}` (config `{}`): {level} has no `{}` (valid keys there: {})",
+                    "--set `{spec}`: unknown key `{key}` (config `{}`): {level} has no `{}` (valid keys there: {}){hint}",
                     self.name,
                     parts[depth],
                     valid.join(", ")
