@@ -31,10 +31,12 @@ use std::sync::{Arc, Mutex};
 use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::{
-    BLOCK, FusedPlan, HostForward, Real, Tape, TapeElem, Weights, Workspace, chunk_rows,
-    cpu_forward, sum_in_order, with_host_slice, worth_transposing,
-};
+use super::BLOCK;
+use super::kernels::{chunk_rows, sum_in_order};
+use super::math::Real;
+use super::op::{HostForward, Tape, TapeElem, cpu_forward, with_host_slice};
+use super::plan::{FusedPlan, Weights, worth_transposing};
+use super::workspace::Workspace;
 
 /// Where a column range of the second network's input comes from.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
