@@ -6,7 +6,7 @@
 
 use rayon::prelude::*;
 
-use super::gemm::mm;
+use super::gemm::{MatMut, MatRef, mm};
 use super::math::Real;
 use super::plan::{FusedPlan, Weights};
 use super::workspace::Workspace;
@@ -70,7 +70,6 @@ impl<T: Real> Workspace<T> {
         }
         for (l, lp) in plan.layers.iter().enumerate() {
             let (inp, out) = (lp.inp, lp.out);
-            let (wt, wt_rs, wt_cs) = wts.wt(lp);
             let b = &p[lp.b_off..lp.b_off + out];
             // y = a Wᵀ + b for the last layer; z = a Wᵀ for a hidden one, whose bias the
             // activation adds (one pass less over the block).
@@ -81,26 +80,15 @@ impl<T: Real> Workspace<T> {
                     dst[r * out..(r + 1) * out].copy_from_slice(b);
                 }
             }
-            mm(
-                rows,
-                out,
-                inp,
-                &mut dst[..rows * out],
-                out,
-                last,
-                &(if l == 0 {
-                    x
-                } else if tape {
-                    &self.a[l]
-                } else {
-                    &self.lean[l % 2]
-                })[..rows * inp],
-                inp,
-                1,
-                wt,
-                wt_rs,
-                wt_cs,
-            );
+            let a: &[T] = if l == 0 {
+                x
+            } else if tape {
+                &self.a[l]
+            } else {
+                &self.lean[l % 2]
+            };
+            let a = MatRef::row_major(a, rows, inp);
+            mm(MatMut::row_major(dst, rows, out), last, a, wts.wt(lp));
             if l == hc {
                 break;
             }
@@ -171,21 +159,8 @@ impl<T: Real> Workspace<T> {
             }
             // q_{l-1} = u_{l-1} W_{l-1}.
             let lp = &plan.layers[l - 1];
-            let w = wts.w(lp);
-            mm(
-                rows,
-                lp.inp,
-                lp.out,
-                &mut q_lo[l - 1][..rows * lp.inp],
-                lp.inp,
-                false,
-                &ul[..rows * lp.out],
-                lp.out,
-                1,
-                w,
-                lp.inp,
-                1,
-            );
+            let q = MatMut::row_major(&mut q_lo[l - 1], rows, lp.inp);
+            mm(q, false, MatRef::row_major(ul, rows, lp.out), wts.w(lp));
         }
         for (g, v) in gx.iter_mut().zip(&self.q[0][..rows * d_in]) {
             *g += *v;
@@ -230,37 +205,13 @@ impl<T: Real> Workspace<T> {
             for l in 0..hc {
                 let lp = &plan.layers[l];
                 let (inp, out) = (lp.inp, lp.out);
-                let (wt, wt_rs, wt_cs) = wts.wt(lp);
+                let qbar = MatRef::row_major(&self.qbar, rows, inp);
                 // W̄_l += u_lᵀ q̄_l.
-                mm(
-                    out,
-                    inp,
-                    rows,
-                    &mut pg[lp.w_off..lp.w_off + inp * out],
-                    inp,
-                    true,
-                    &t.u[l][..rows * out],
-                    1,
-                    out,
-                    &self.qbar[..rows * inp],
-                    inp,
-                    1,
-                );
+                let wbar = MatMut::row_major(&mut pg[lp.w_off..], out, inp);
+                mm(wbar, true, MatRef::row_major(&t.u[l], rows, out).t(), qbar);
                 // ū_l = q̄_l W_lᵀ.
-                mm(
-                    rows,
-                    out,
-                    inp,
-                    &mut self.ubar[..rows * out],
-                    out,
-                    false,
-                    &self.qbar[..rows * inp],
-                    inp,
-                    1,
-                    wt,
-                    wt_rs,
-                    wt_cs,
-                );
+                let ubar = MatMut::row_major(&mut self.ubar, rows, out);
+                mm(ubar, false, qbar, wts.wt(lp));
                 // r_{l+1} = s · h-part of q_{l+1}; r̄ = ū ⊙ φ'(z_l); injected z̄_l = ū ⊙ r ⊙ φ''.
                 let nl = &plan.layers[l + 1];
                 let ninp = nl.inp;
@@ -310,22 +261,10 @@ impl<T: Real> Workspace<T> {
         for l in (0..=hc).rev() {
             let lp = &plan.layers[l];
             let (inp, out) = (lp.inp, lp.out);
-            let w = wts.w(lp);
+            let zbar = MatRef::row_major(&self.zbar, rows, out);
             // W̄_l += z̄_lᵀ a_l; b̄_l += Σ z̄_l.
-            mm(
-                out,
-                inp,
-                rows,
-                &mut pg[lp.w_off..lp.w_off + inp * out],
-                inp,
-                true,
-                &self.zbar[..rows * out],
-                1,
-                out,
-                &t.a[l][..rows * inp],
-                inp,
-                1,
-            );
+            let wbar = MatMut::row_major(&mut pg[lp.w_off..], out, inp);
+            mm(wbar, true, zbar.t(), MatRef::row_major(&t.a[l], rows, inp));
             {
                 let bd = &mut pg[lp.b_off..lp.b_off + out];
                 for r in 0..rows {
@@ -338,20 +277,8 @@ impl<T: Real> Workspace<T> {
                 break;
             }
             // ā_l = z̄_l W_l.
-            mm(
-                rows,
-                inp,
-                out,
-                &mut self.abar[..rows * inp],
-                inp,
-                false,
-                &self.zbar[..rows * out],
-                out,
-                1,
-                w,
-                inp,
-                1,
-            );
+            let abar = MatMut::row_major(&mut self.abar, rows, inp);
+            mm(abar, false, zbar, wts.w(lp));
             if l == 0 {
                 for (xv, av) in xbar.iter_mut().zip(&self.abar[..rows * d_in]) {
                     *xv += *av;

@@ -60,7 +60,7 @@
 //! - `kernels.rs`: the block kernels (forward with the sweep, adjoint sweep and backward), the
 //!   rows of each block and chunk, and the ordered reduction of the chunks' gradients;
 //! - `workspace.rs`: the per-block buffers and their pool ([`clear_pool`], [`pool_stats`]);
-//! - `gemm.rs`: the product over the `gemm` crate ([`sgemm_gflops`]);
+//! - `gemm.rs`: the matrix views and the product over the `gemm` crate ([`sgemm_gflops`]);
 //! - `math.rs`: [`Real`], the activations row by row, and the f32 [`simd`] functions.
 
 pub mod chain;

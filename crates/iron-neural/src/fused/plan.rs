@@ -6,6 +6,7 @@
 use candle_core::{DType, Result, Tensor};
 
 use super::BLOCK;
+use super::gemm::MatRef;
 use super::op::with_host_slice;
 use crate::mlp::{Activation, MlpConfig, SkipStyle};
 
@@ -249,19 +250,23 @@ impl<'a, T: Copy + 'static> Weights<'a, T> {
         Self { p, t }
     }
 
-    /// Layer `lp`'s row-major weight `W` (`[out, in]`).
-    pub(super) fn w(&self, lp: &LayerPlan) -> &'a [T] {
-        &self.p[lp.w_off..lp.w_off + lp.inp * lp.out]
+    /// Layer `lp`'s weight `W` (`[out, in]`, row-major).
+    pub(super) fn w(&self, lp: &LayerPlan) -> MatRef<'a, T> {
+        MatRef::row_major(&self.p[lp.w_off..], lp.out, lp.inp)
     }
 
-    /// `Wᵀ` of layer `lp` as an `[in, out]` operand (slice, row stride, column stride), from
-    /// the transposed copy when there is one.
-    pub(super) fn wt(&self, lp: &LayerPlan) -> (&'a [T], usize, usize) {
+    /// `Wᵀ` of layer `lp` (`[in, out]`): rows of the transposed copy when there is one, else
+    /// the transposed view of [`Self::w`].
+    pub(super) fn wt(&self, lp: &LayerPlan) -> MatRef<'a, T> {
         match self.t {
-            Some(t) if lp.out >= TRANSPOSE_MIN_OUT => {
-                (&t[lp.w_off..lp.w_off + lp.inp * lp.w_rows], lp.w_rows, 1)
-            }
-            _ => (self.w(lp), 1, lp.inp),
+            Some(t) if lp.out >= TRANSPOSE_MIN_OUT => MatRef::strided(
+                &t[lp.w_off..lp.w_off + lp.inp * lp.w_rows],
+                lp.inp,
+                lp.out,
+                lp.w_rows,
+                1,
+            ),
+            _ => self.w(lp).t(),
         }
     }
 }
