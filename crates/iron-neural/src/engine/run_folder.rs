@@ -75,8 +75,7 @@ impl RunFolder {
 
     /// The run's config document, `None` when the folder holds no run. A config of the older
     /// layout ([`crate::config::run`]) is migrated, with `RUN/stage2/config.toml` as its stage 2
-    /// when there is one; the result then lacks `stage2` when stage 2 never started
-    /// ([`Self::config_has_stage2`]).
+    /// when there is one; the result then lacks `stage2` when stage 2 never started.
     pub fn read_document(&self) -> Result<Option<Preset>> {
         let path = self.config_path();
         if !path.is_file() {

@@ -178,8 +178,8 @@ pub fn transposed_weights<T: Copy>(plan: &FusedPlan, p: &[T]) -> Vec<T> {
 
 /// [`transposed_weights`] of one flat parameter tensor, built once and handed to many ops
 /// ([`FusedMlpOp::with_transposed_weights`](super::FusedMlpOp::with_transposed_weights)):
-/// the frozen snapshot of [`crate::mlp::Mlp::with_frozen_params`] keeps one for its dozens of
-/// small calls.
+/// a detached parameter snapshot ([`crate::mlp::MlpParams::detached`]) keeps one for the dozens
+/// of small calls it serves.
 #[derive(Clone)]
 pub struct TransposedWeights(std::sync::Arc<dyn std::any::Any + Send + Sync>);
 
