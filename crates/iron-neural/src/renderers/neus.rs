@@ -381,34 +381,19 @@ impl NeusRenderer {
         })
     }
 
-    /// Shades and composites placed samples (differentiable): NeuS opacity with the cosine
-    /// annealed at `iteration` inside the unit sphere, background opacity outside it, front to
-    /// back compositing. See the module documentation and [`NeusOutput`].
+    /// Shades and composites placed samples (differentiable): the samples are classified
+    /// ([`SampleLayout::classify`]), the foreground gets the NeuS opacity with the cosine
+    /// annealed at `iteration` ([`neus_alpha`]), the background the density opacity
+    /// ([`density_alpha`]), and both are composited front to back ([`composite`]). See the
+    /// module documentation and [`NeusOutput`].
     pub fn render_samples(
         &self,
         fields: &dyn NeusFields,
         samples: RaySamples,
         iteration: u64,
     ) -> Result<NeusOutput> {
-        let n_rays = samples.len();
-        let (n_in, n_out) = (samples.n_inside, samples.n_outside);
-        ensure!(n_rays > 0 && n_in > 0, "nothing to render");
-        ensure!(
-            samples.dirs.len() == n_rays
-                && samples.near.len() == n_rays
-                && samples.far.len() == n_rays
-                && samples.sample_dist.len() == n_rays
-                && samples.inside.len() == n_rays * n_in
-                && samples.outside.len() == n_rays * n_out,
-            "inconsistent RaySamples: lengths do not match {n_rays} rays of {n_in} + {n_out} samples"
-        );
-        let n_total = n_in + n_out;
-        let m = n_rays * n_in;
-        ensure!(
-            n_rays * n_total < BG as usize,
-            "too many samples in one batch"
-        );
-
+        let layout = SampleLayout::classify(&samples)?;
+        let (n_rays, n_in) = (samples.len(), samples.n_inside);
         let inv_s = fields.inv_s()?;
         ensure!(
             inv_s.elem_count() == 1,
@@ -417,117 +402,48 @@ impl NeusRenderer {
         );
         let (device, dtype) = (inv_s.device().clone(), inv_s.dtype());
         let inv_s = inv_s.reshape((1, 1))?.clamp(1e-6, 1e6)?;
-
-        // Host-side geometry of every sample: midpoints, section lengths, which field shades it:
-        // the foreground (‖p‖ < 1), the eikonal shell (1 <= ‖p‖ < 1.2, ∇ₓS only) or the
-        // background (module documentation, step 5).
-        let mut fg_x = Vec::new();
-        let mut fg_d = Vec::new();
-        let mut fg_half_delta = Vec::new();
-        let mut shell_x = Vec::new();
-        let mut t_mid = Vec::with_capacity(m);
-        // Per inside sample: its foreground row and its shell row, or NONE.
-        let mut fg_row = Vec::with_capacity(m);
-        let mut shell_row = Vec::with_capacity(m);
-        let mut bg_x = Vec::new();
-        let mut bg_d = Vec::new();
-        let mut bg_delta = Vec::new();
-        // Each sample's row in [foreground; background]; background rows carry the BG tag until
-        // the number of foreground rows is known.
-        let mut slot = Vec::with_capacity(n_rays * n_total);
-        for r in 0..n_rays {
-            let (o, d, last) = (samples.origins[r], samples.dirs[r], samples.sample_dist[r]);
-            let t = samples.inside_of(r);
-            for i in 0..n_in {
-                let delta = if i + 1 < n_in { t[i + 1] - t[i] } else { last };
-                let tm = t[i] + 0.5 * delta;
-                let p = o + d * tm;
-                t_mid.push(tm);
-                let norm = p.length();
-                if norm < 1.0 {
-                    fg_row.push(fg_half_delta.len() as u32);
-                    shell_row.push(NONE);
-                    slot.push(fg_half_delta.len() as u32);
-                    fg_x.extend_from_slice(&[p.x, p.y, p.z]);
-                    fg_d.extend_from_slice(&[d.x, d.y, d.z]);
-                    fg_half_delta.push(0.5 * delta);
-                } else {
-                    fg_row.push(NONE);
-                    if norm < 1.2 {
-                        shell_row.push((shell_x.len() / 3) as u32);
-                        shell_x.extend_from_slice(&[p.x, p.y, p.z]);
-                    } else {
-                        shell_row.push(NONE);
-                    }
-                    slot.push(BG | bg_delta.len() as u32);
-                    bg_x.extend_from_slice(&[p.x, p.y, p.z]);
-                    bg_d.extend_from_slice(&[d.x, d.y, d.z]);
-                    bg_delta.push(delta);
-                }
-            }
-            let t = samples.outside_of(r);
-            for j in 0..n_out {
-                let delta = if j + 1 < n_out { t[j + 1] - t[j] } else { last };
-                let p = o + d * (t[j] + 0.5 * delta);
-                slot.push(BG | bg_delta.len() as u32);
-                bg_x.extend_from_slice(&[p.x, p.y, p.z]);
-                bg_d.extend_from_slice(&[d.x, d.y, d.z]);
-                bg_delta.push(delta);
-            }
-        }
-        let (n_fg, n_shell, n_bg) = (fg_half_delta.len(), shell_x.len() / 3, bg_delta.len());
-        for s in &mut slot {
-            if *s & BG != 0 {
-                *s = (*s & !BG) + n_fg as u32;
-            }
-        }
+        let (n_fg, n_shell, n_bg) = (
+            layout.n_foreground(),
+            layout.n_shell(),
+            layout.n_background(),
+        );
 
         // Foreground: NeuS opacity from the SDF with the annealed cosine, and the colour.
         let fg = if n_fg > 0 {
-            let x = host_tensor(fg_x, (n_fg, 3), &device, dtype)?;
-            let dirs = host_tensor(fg_d, (n_fg, 3), &device, dtype)?;
+            let x = host_tensor(layout.fg_x.clone(), (n_fg, 3), &device, dtype)?;
+            let dirs = host_tensor(layout.fg_d.clone(), (n_fg, 3), &device, dtype)?;
             let SdfShading { sdf, gradient, rgb } = fields.shade(&x, &dirs)?;
             expect_dims(&sdf, &[n_fg, 1], "sdf")?;
             expect_dims(&gradient, &[n_fg, 3], "SDF gradient")?;
             expect_dims(&rgb, &[n_fg, 3], "radiance")?;
+            let half_delta = host_tensor(layout.fg_half_delta.clone(), (n_fg, 1), &device, dtype)?;
             let ratio = self.config.cos_anneal_ratio(iteration);
-            let cos = (&dirs * &gradient)?.sum_keepdim(1)?;
-            let relaxed = (cos.affine(-0.5, 0.5)?.relu()? * (1.0 - ratio))?;
-            let true_cos = (cos.neg()?.relu()? * ratio)?;
-            let iter_cos = (relaxed + true_cos)?.neg()?;
-            let half_delta = host_tensor(fg_half_delta, (n_fg, 1), &device, dtype)?;
-            let step = (iter_cos * half_delta)?;
-            let cdf_prev = candle_nn::ops::sigmoid(&(&sdf - &step)?.broadcast_mul(&inv_s)?)?;
-            let cdf_next = candle_nn::ops::sigmoid(&(&sdf + &step)?.broadcast_mul(&inv_s)?)?;
-            let alpha =
-                (((&cdf_prev - &cdf_next)? + 1e-5)? / (&cdf_prev + 1e-5)?)?.clamp(0.0, 1.0)?;
+            let alpha = neus_alpha(&sdf, &gradient, &dirs, &half_delta, &inv_s, ratio)?;
             Some((alpha, rgb, gradient))
         } else {
             None
         };
         // The shell: ∇ₓS only, for the eikonal term.
         let shell_gradient = if n_shell > 0 {
-            let x = host_tensor(shell_x, (n_shell, 3), &device, dtype)?;
+            let x = host_tensor(layout.shell_x.clone(), (n_shell, 3), &device, dtype)?;
             let gradient = fields.sdf_gradient(&x)?;
             expect_dims(&gradient, &[n_shell, 3], "SDF gradient")?;
             Some(gradient)
         } else {
             None
         };
-
         // Background: NeRF++ field at the samples outside the unit sphere.
         let bg = if n_bg > 0 {
-            let bx = host_tensor(bg_x, (n_bg, 3), &device, dtype)?;
-            let bd = host_tensor(bg_d, (n_bg, 3), &device, dtype)?;
+            let bx = host_tensor(layout.bg_x.clone(), (n_bg, 3), &device, dtype)?;
+            let bd = host_tensor(layout.bg_d.clone(), (n_bg, 3), &device, dtype)?;
             let BackgroundOutput {
                 density,
                 rgb: bg_rgb,
             } = fields.background(&bx, &bd)?;
             expect_dims(&density, &[n_bg, 1], "background density")?;
             expect_dims(&bg_rgb, &[n_bg, 3], "background rgb")?;
-            let delta = host_tensor(bg_delta, (n_bg, 1), &device, dtype)?;
-            let alpha_bg = (density * delta)?.neg()?.exp()?.affine(-1.0, 1.0)?;
-            Some((alpha_bg, bg_rgb))
+            let delta = host_tensor(layout.bg_delta.clone(), (n_bg, 1), &device, dtype)?;
+            Some((density_alpha(&density, &delta)?, bg_rgb))
         } else {
             None
         };
@@ -536,29 +452,20 @@ impl NeusRenderer {
             .map(|(a, c, _)| (a, c))
             .chain(bg.iter().map(|(a, c)| (a, c)))
             .unzip();
-        let slot = Tensor::from_vec(slot, n_rays * n_total, &device)?;
+        let n_total = layout.n_total();
+        let slot = Tensor::from_vec(layout.slots(), n_rays * n_total, &device)?;
         let alpha = Tensor::cat(&alphas, 0)?
             .index_select(&slot, 0)?
             .reshape((n_rays, n_total))?;
         let colors = Tensor::cat(&rgbs, 0)?
             .index_select(&slot, 0)?
             .reshape((n_rays, n_total, 3))?;
+        let Composite { weights, color } = composite(&alpha, &colors)?;
 
-        let weights = (&alpha * transmittance(&alpha)?)?;
-        let color = weights.unsqueeze(2)?.broadcast_mul(&colors)?.sum(1)?;
-        // 1 at the foreground samples and, for the eikonal mask, the shell samples too.
-        let mask = |with_shell: bool| -> Result<Tensor> {
-            let m01 = fg_row
-                .iter()
-                .zip(&shell_row)
-                .map(|(&f, &s)| f64::from(u8::from(f != NONE || (with_shell && s != NONE))))
-                .collect();
-            host_tensor(m01, (n_rays, n_in), &device, dtype)
-        };
-        let in_sphere = mask(false)?;
+        let in_sphere = layout.mask(false, &device, dtype)?;
         let w_fg = (weights.narrow(1, 0, n_in)? * in_sphere)?;
         let weight_sum = w_fg.sum_keepdim(1)?;
-        let t_mid = host_tensor(t_mid, (n_rays, n_in), &device, dtype)?;
+        let t_mid = host_tensor(layout.t_mid.clone(), (n_rays, n_in), &device, dtype)?;
         let depth = (&w_fg * t_mid)?.sum_keepdim(1)?;
 
         // ∇ₓS of the foreground and shell samples (a zero row last, for every other sample),
@@ -569,21 +476,9 @@ impl NeusRenderer {
         evaluated.push(&zero_row);
         let evaluated = Tensor::cat(&evaluated, 0)?;
         let grad_norm = (evaluated.sqr()?.sum_keepdim(1)? + 1e-12)?.sqrt()?;
-        // Each inside sample's row of `evaluated`: its foreground row, its shell row (when
-        // `with_shell`) or the zero row.
-        let rows = |with_shell: bool| -> Result<Tensor> {
-            let none = (n_fg + n_shell) as u32;
-            let ix: Vec<u32> = fg_row
-                .iter()
-                .zip(&shell_row)
-                .map(|(&f, &s)| match (f, s) {
-                    (f, _) if f != NONE => f,
-                    (_, s) if with_shell && s != NONE => n_fg as u32 + s,
-                    _ => none,
-                })
-                .collect();
-            Ok(Tensor::from_vec(ix, m, &device)?)
-        };
+        let m = n_rays * n_in;
+        let rows =
+            |with_shell: bool| Tensor::from_vec(layout.gradient_rows(with_shell), m, &device);
         let unit = evaluated
             .broadcast_div(&grad_norm)?
             .index_select(&rows(false)?, 0)?;
@@ -596,7 +491,7 @@ impl NeusRenderer {
             .index_select(&rows(true)?, 0)?
             .reshape((n_rays, n_in, 3))?;
 
-        let eikonal_mask = mask(true)?;
+        let eikonal_mask = layout.mask(true, &device, dtype)?;
         let n_relax = n_fg + n_shell;
         let eikonal = if n_relax > 0 {
             let err = (grad_norm.narrow(0, 0, n_relax)? - 1.0)?.sqr()?;
@@ -625,8 +520,244 @@ impl NeusRenderer {
     }
 }
 
+/// Where every sample of a batch goes (module documentation, step 5), computed on the host:
+/// the section midpoints and lengths, and which field shades each sample: the foreground
+/// (inside samples with `‖p‖ < 1`: S, ∇ₓS and the colour), the eikonal shell (inside samples
+/// with `1 <= ‖p‖ < 1.2`: ∇ₓS only) and the background (the other inside samples and every
+/// background sample).
+#[derive(Clone, Debug, PartialEq)]
+pub struct SampleLayout {
+    /// Rays.
+    pub n_rays: usize,
+    /// Inside samples per ray.
+    pub n_inside: usize,
+    /// Background samples per ray.
+    pub n_outside: usize,
+    /// Foreground midpoints, `3 x n_foreground` row-major.
+    pub fg_x: Vec<f64>,
+    /// Foreground ray directions, row-major.
+    pub fg_d: Vec<f64>,
+    /// Half the section length of every foreground sample.
+    pub fg_half_delta: Vec<f64>,
+    /// Shell midpoints, row-major.
+    pub shell_x: Vec<f64>,
+    /// Background midpoints (inside samples outside the unit sphere, then per ray its background
+    /// samples, in ray order), row-major.
+    pub bg_x: Vec<f64>,
+    /// Background ray directions, row-major.
+    pub bg_d: Vec<f64>,
+    /// Section length of every background sample.
+    pub bg_delta: Vec<f64>,
+    /// Midpoint depth of every inside sample, `[rays x n_inside]` row-major.
+    pub t_mid: Vec<f64>,
+    /// Per inside sample, its foreground row or [`NONE`].
+    pub fg_row: Vec<u32>,
+    /// Per inside sample, its shell row or [`NONE`].
+    pub shell_row: Vec<u32>,
+    /// Per sample (inside then background, ray by ray), its background row.
+    bg_row: Vec<u32>,
+}
+
+impl SampleLayout {
+    /// Classifies the samples of `samples`; fails when its lengths are inconsistent.
+    pub fn classify(samples: &RaySamples) -> Result<Self> {
+        let n_rays = samples.len();
+        let (n_in, n_out) = (samples.n_inside, samples.n_outside);
+        ensure!(n_rays > 0 && n_in > 0, "nothing to render");
+        ensure!(
+            samples.dirs.len() == n_rays
+                && samples.near.len() == n_rays
+                && samples.far.len() == n_rays
+                && samples.sample_dist.len() == n_rays
+                && samples.inside.len() == n_rays * n_in
+                && samples.outside.len() == n_rays * n_out,
+            "inconsistent RaySamples: lengths do not match {n_rays} rays of {n_in} + {n_out} samples"
+        );
+        ensure!(
+            n_rays * (n_in + n_out) < BG as usize,
+            "too many samples in one batch"
+        );
+        let m = n_rays * n_in;
+        let mut l = Self {
+            n_rays,
+            n_inside: n_in,
+            n_outside: n_out,
+            fg_x: Vec::new(),
+            fg_d: Vec::new(),
+            fg_half_delta: Vec::new(),
+            shell_x: Vec::new(),
+            bg_x: Vec::new(),
+            bg_d: Vec::new(),
+            bg_delta: Vec::new(),
+            t_mid: Vec::with_capacity(m),
+            fg_row: Vec::with_capacity(m),
+            shell_row: Vec::with_capacity(m),
+            bg_row: Vec::with_capacity(n_rays * (n_in + n_out)),
+        };
+        for r in 0..n_rays {
+            let (o, d, last) = (samples.origins[r], samples.dirs[r], samples.sample_dist[r]);
+            let t = samples.inside_of(r);
+            for i in 0..n_in {
+                let delta = if i + 1 < n_in { t[i + 1] - t[i] } else { last };
+                let tm = t[i] + 0.5 * delta;
+                let p = o + d * tm;
+                l.t_mid.push(tm);
+                let norm = p.length();
+                if norm < 1.0 {
+                    l.fg_row.push(l.fg_half_delta.len() as u32);
+                    l.shell_row.push(NONE);
+                    l.bg_row.push(NONE);
+                    l.fg_x.extend_from_slice(&[p.x, p.y, p.z]);
+                    l.fg_d.extend_from_slice(&[d.x, d.y, d.z]);
+                    l.fg_half_delta.push(0.5 * delta);
+                } else {
+                    l.fg_row.push(NONE);
+                    if norm < 1.2 {
+                        l.shell_row.push((l.shell_x.len() / 3) as u32);
+                        l.shell_x.extend_from_slice(&[p.x, p.y, p.z]);
+                    } else {
+                        l.shell_row.push(NONE);
+                    }
+                    l.push_background(p, d, delta);
+                }
+            }
+            let t = samples.outside_of(r);
+            for j in 0..n_out {
+                let delta = if j + 1 < n_out { t[j + 1] - t[j] } else { last };
+                l.push_background(o + d * (t[j] + 0.5 * delta), d, delta);
+            }
+        }
+        Ok(l)
+    }
+
+    fn push_background(&mut self, p: DVec3, d: DVec3, delta: f64) {
+        self.bg_row.push(self.bg_delta.len() as u32);
+        self.bg_x.extend_from_slice(&[p.x, p.y, p.z]);
+        self.bg_d.extend_from_slice(&[d.x, d.y, d.z]);
+        self.bg_delta.push(delta);
+    }
+
+    /// Samples per ray, inside and background.
+    pub fn n_total(&self) -> usize {
+        self.n_inside + self.n_outside
+    }
+
+    /// Foreground samples.
+    pub fn n_foreground(&self) -> usize {
+        self.fg_half_delta.len()
+    }
+
+    /// Shell samples.
+    pub fn n_shell(&self) -> usize {
+        self.shell_x.len() / 3
+    }
+
+    /// Background-field samples.
+    pub fn n_background(&self) -> usize {
+        self.bg_delta.len()
+    }
+
+    /// Each sample's row (ray by ray, inside samples then background samples) in the rows of the
+    /// foreground followed by the rows of the background.
+    pub fn slots(&self) -> Vec<u32> {
+        let n_fg = self.n_foreground() as u32;
+        let (n_in, n_total) = (self.n_inside, self.n_total());
+        (0..self.n_rays * n_total)
+            .map(|k| {
+                let (r, i) = (k / n_total, k % n_total);
+                let fg = if i < n_in {
+                    self.fg_row[r * n_in + i]
+                } else {
+                    NONE
+                };
+                if fg != NONE {
+                    fg
+                } else {
+                    n_fg + self.bg_row[k]
+                }
+            })
+            .collect()
+    }
+
+    /// Per inside sample, 1 where it is in the foreground (or, `with_shell`, in the shell too),
+    /// else 0, `[rays, n_inside]`.
+    pub fn mask(&self, with_shell: bool, device: &Device, dtype: DType) -> Result<Tensor> {
+        let m01 = self
+            .fg_row
+            .iter()
+            .zip(&self.shell_row)
+            .map(|(&f, &s)| f64::from(u8::from(f != NONE || (with_shell && s != NONE))))
+            .collect();
+        host_tensor(m01, (self.n_rays, self.n_inside), device, dtype)
+    }
+
+    /// Per inside sample, its row among the evaluated gradients (the foreground's, then the
+    /// shell's, then one zero row): its foreground row, its shell row (`with_shell`) or the
+    /// zero row.
+    pub fn gradient_rows(&self, with_shell: bool) -> Vec<u32> {
+        let (n_fg, none) = (
+            self.n_foreground() as u32,
+            (self.n_foreground() + self.n_shell()) as u32,
+        );
+        self.fg_row
+            .iter()
+            .zip(&self.shell_row)
+            .map(|(&f, &s)| match (f, s) {
+                (f, _) if f != NONE => f,
+                (_, s) if with_shell && s != NONE => n_fg + s,
+                _ => none,
+            })
+            .collect()
+    }
+}
+
+/// The NeuS opacity of sections with SDF `sdf` `[N, 1]` at their midpoints, gradient `gradient`
+/// `[N, 3]`, unit directions `dirs` `[N, 3]` and half lengths `half_delta` `[N, 1]`, for
+/// `inv_s` `[1, 1]` and the cosine annealing ratio `ratio` (docs/method.md §3):
+/// `c = d·∇S`, `ĉ = -(relu(-c/2 + 1/2)(1 - r) + relu(-c) r)`, `S_prev/next = S ∓ ĉ δ/2`,
+/// `α = clip((σ(s S_prev) - σ(s S_next) + 1e-5) / (σ(s S_prev) + 1e-5), 0, 1)`. `[N, 1]`.
+pub fn neus_alpha(
+    sdf: &Tensor,
+    gradient: &Tensor,
+    dirs: &Tensor,
+    half_delta: &Tensor,
+    inv_s: &Tensor,
+    ratio: f64,
+) -> Result<Tensor> {
+    let cos = (dirs * gradient)?.sum_keepdim(1)?;
+    let relaxed = (cos.affine(-0.5, 0.5)?.relu()? * (1.0 - ratio))?;
+    let true_cos = (cos.neg()?.relu()? * ratio)?;
+    let iter_cos = (relaxed + true_cos)?.neg()?;
+    let step = (iter_cos * half_delta)?;
+    let cdf_prev = candle_nn::ops::sigmoid(&(sdf - &step)?.broadcast_mul(inv_s)?)?;
+    let cdf_next = candle_nn::ops::sigmoid(&(sdf + &step)?.broadcast_mul(inv_s)?)?;
+    Ok((((&cdf_prev - &cdf_next)? + 1e-5)? / (&cdf_prev + 1e-5)?)?.clamp(0.0, 1.0)?)
+}
+
+/// The opacity `1 - exp(-σ δ)` of sections of density `density` and length `delta` (`[N, 1]`).
+pub fn density_alpha(density: &Tensor, delta: &Tensor) -> Result<Tensor> {
+    Ok((density * delta)?.neg()?.exp()?.affine(-1.0, 1.0)?)
+}
+
+/// Front-to-back compositing of one batch ([`composite`]).
+#[derive(Clone, Debug)]
+pub struct Composite {
+    /// `w_i = α_i Π_{j<i} (1 - α_j + 1e-7)` `[R, N]`.
+    pub weights: Tensor,
+    /// `Σ w_i c_i` `[R, 3]`.
+    pub color: Tensor,
+}
+
+/// Composites samples of opacity `alpha` `[R, N]` and colour `colors` `[R, N, 3]` front to back
+/// (docs/method.md §3; [`transmittance`]).
+pub fn composite(alpha: &Tensor, colors: &Tensor) -> Result<Composite> {
+    let weights = (alpha * transmittance(alpha)?)?;
+    let color = weights.unsqueeze(2)?.broadcast_mul(colors)?.sum(1)?;
+    Ok(Composite { weights, color })
+}
+
 /// No row: a sample that is not among the evaluated ones.
-const NONE: u32 = u32::MAX;
+pub const NONE: u32 = u32::MAX;
 /// Tag of a background row while the foreground rows are still being counted.
 const BG: u32 = 1 << 31;
 
@@ -709,4 +840,148 @@ fn eval_sdf_rows(
         offset += row.len();
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn t(v: Vec<f64>, shape: (usize, usize)) -> Tensor {
+        Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+    }
+
+    fn col(x: &Tensor) -> Vec<f64> {
+        x.flatten_all().unwrap().to_vec1::<f64>().unwrap()
+    }
+
+    /// Two rays of 4 inside and 2 background samples: one through the unit sphere, one past it.
+    fn samples() -> RaySamples {
+        let o = DVec3::new(0.0, 0.0, -3.0);
+        let (d1, d2) = (DVec3::Z, DVec3::new(0.45, 0.0, 1.0).normalize());
+        RaySamples {
+            origins: vec![o, o],
+            dirs: vec![d1, d2],
+            near: vec![2.0, 2.0],
+            far: vec![4.0, 4.0],
+            sample_dist: vec![0.5, 0.5],
+            n_inside: 4,
+            n_outside: 2,
+            inside: vec![1.6, 2.5, 3.0, 3.9, 1.6, 2.5, 3.0, 3.9],
+            outside: vec![5.0, 8.0, 5.0, 8.0],
+        }
+    }
+
+    /// Every sample goes to exactly one of the foreground and the background, by the norm of
+    /// its section midpoint; the shell is the inside samples with 1 <= ‖p‖ < 1.2; the slots
+    /// address each foreground and background row once.
+    #[test]
+    fn classification_follows_the_section_midpoints() {
+        let s = samples();
+        let l = SampleLayout::classify(&s).unwrap();
+        let mut fg = 0;
+        let mut shell = 0;
+        for r in 0..2 {
+            let t = s.inside_of(r);
+            for i in 0..4 {
+                let delta = if i < 3 { t[i + 1] - t[i] } else { 0.5 };
+                let tm = t[i] + 0.5 * delta;
+                let p = (s.origins[r] + s.dirs[r] * tm).length();
+                let k = r * 4 + i;
+                assert_eq!(l.t_mid[k], tm);
+                assert_eq!(l.fg_row[k] != NONE, p < 1.0, "ray {r} sample {i}: ‖p‖ {p}");
+                assert_eq!(l.shell_row[k] != NONE, (1.0..1.2).contains(&p), "‖p‖ {p}");
+                fg += usize::from(p < 1.0);
+                shell += usize::from((1.0..1.2).contains(&p));
+            }
+        }
+        assert!(fg > 0 && shell > 0, "the test rays must cross both regions");
+        assert_eq!((l.n_foreground(), l.n_shell()), (fg, shell));
+        assert_eq!(l.n_foreground() + l.n_background(), 2 * 6);
+        let mut slots = l.slots();
+        slots.sort();
+        assert_eq!(slots, (0..12).collect::<Vec<u32>>());
+        let rows = l.gradient_rows(true);
+        let zero = (fg + shell) as u32;
+        assert_eq!(rows.iter().filter(|&&r| r == zero).count(), 8 - fg - shell);
+        let mut bad = samples();
+        bad.inside.pop();
+        assert!(SampleLayout::classify(&bad).is_err());
+    }
+
+    /// The NeuS opacity against the scalar formula of docs/method.md §3, for every annealing
+    /// ratio and both orientations of the gradient.
+    #[test]
+    fn neus_alpha_is_the_formula() {
+        let sigmoid = |x: f64| 1.0 / (1.0 + (-x).exp());
+        let (s, g, d, h) = (
+            vec![0.02, -0.01, 0.3],
+            vec![0.0, 0.0, -1.2, 0.6, 0.0, 0.8, 0.0, -1.0, 0.0],
+            vec![0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 1.0, 0.0],
+            vec![0.01, 0.02, 0.05],
+        );
+        let inv_s = t(vec![40.0], (1, 1));
+        for ratio in [0.0, 0.3, 1.0] {
+            let a = neus_alpha(
+                &t(s.clone(), (3, 1)),
+                &t(g.clone(), (3, 3)),
+                &t(d.clone(), (3, 3)),
+                &t(h.clone(), (3, 1)),
+                &inv_s,
+                ratio,
+            )
+            .unwrap();
+            for (i, &got) in col(&a).iter().enumerate() {
+                let c: f64 = (0..3).map(|k| g[3 * i + k] * d[3 * i + k]).sum();
+                let relaxed = (-c / 2.0 + 0.5).max(0.0) * (1.0 - ratio);
+                let iter_cos = -(relaxed + (-c).max(0.0) * ratio);
+                let (prev, next) = (s[i] - iter_cos * h[i], s[i] + iter_cos * h[i]);
+                let (p, n) = (sigmoid(40.0 * prev), sigmoid(40.0 * next));
+                let want = ((p - n + 1e-5) / (p + 1e-5)).clamp(0.0, 1.0);
+                assert!(
+                    (got - want).abs() < 1e-12,
+                    "ratio {ratio}, {i}: {got} vs {want}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn density_alpha_is_one_minus_the_transmission() {
+        let a = density_alpha(
+            &t(vec![0.0, 2.0, 50.0], (3, 1)),
+            &t(vec![0.5, 0.25, 1.0], (3, 1)),
+        );
+        let want = [0.0, 1.0 - (-0.5f64).exp(), 1.0 - (-50.0f64).exp()];
+        for (got, want) in col(&a.unwrap()).iter().zip(want) {
+            assert!((got - want).abs() < 1e-15, "{got} vs {want}");
+        }
+    }
+
+    /// Weights are α times the exclusive product of (1 − α + 1e-7), the colour their weighted
+    /// sum; an opaque sample hides everything behind it.
+    #[test]
+    fn compositing_is_front_to_back() {
+        let alpha = [0.5, 0.25, 1.0, 0.7];
+        let colors: Vec<f64> = (0..12).map(|k| k as f64 / 12.0).collect();
+        let c = composite(
+            &t(alpha.to_vec(), (1, 4)),
+            &Tensor::from_vec(colors.clone(), (1, 4, 3), &Device::Cpu).unwrap(),
+        )
+        .unwrap();
+        let (mut keep, mut want_w, mut want_c) = (1.0, Vec::new(), [0.0; 3]);
+        for (i, &a) in alpha.iter().enumerate() {
+            want_w.push(a * keep);
+            for k in 0..3 {
+                want_c[k] += a * keep * colors[3 * i + k];
+            }
+            keep *= 1.0 - a + 1e-7;
+        }
+        for (got, want) in col(&c.weights).iter().zip(&want_w) {
+            assert!((got - want).abs() < 1e-12, "{got} vs {want}");
+        }
+        assert!(want_w[3] < 1e-6, "behind an opaque sample");
+        for (got, want) in col(&c.color).iter().zip(want_c) {
+            assert!((got - want).abs() < 1e-12, "{got} vs {want}");
+        }
+    }
 }

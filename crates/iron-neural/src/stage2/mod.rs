@@ -5,8 +5,9 @@
 //! - [`model`]: [`Stage2Model`], the SDF and diffuse albedo (initialized from stage 1), the
 //!   specular-albedo and roughness heads and the light, with collocated shading;
 //! - [`trainer`]: [`Stage2Trainer`], the stage as the engine drives it ([`crate::engine::Stage`]:
-//!   deterministic for a seed, resumable bit for bit), validation grids, whole-view rendering
-//!   ([`render_view`]) and mesh extraction.
+//!   deterministic for a seed, resumable bit for bit), validation grids and mesh extraction;
+//! - [`render`]: whole-view rendering under the flash or a point light ([`render_view`]) and
+//!   loading a trained run ([`load_run`]).
 //!
 //! Its files in the run folder ([`crate::engine::run_folder`]): stage-2 lines of
 //! `RUN/metrics.jsonl` (`"stage": 2`), `RUN/stage2/ckpt_<iter>.safetensors` (weights, Adam
@@ -15,10 +16,10 @@
 
 pub mod config;
 pub mod model;
+pub mod render;
 pub mod trainer;
 
 pub use config::{LightConfig, Stage2Config, Stage2OutputConfig, Stage2TrainConfig};
-pub use model::{Stage2Model, Stage2Params, SurfaceMaterials, SurfaceShading};
-pub use trainer::{
-    LoadedRun, RenderLight, Stage2Render, Stage2StepStats, Stage2Trainer, load_run, render_view,
-};
+pub use model::{CollocatedShader, Stage2Model, Stage2Params, SurfaceMaterials};
+pub use render::{LoadedRun, RenderLight, Stage2Render, load_run, render_view};
+pub use trainer::{Stage2StepStats, Stage2Trainer};

@@ -11,6 +11,7 @@ use crate::fields::{Field, SdfField, SdfRequest};
 use crate::mlp::{MlpBackend, MlpParams};
 use crate::optim::ParamGroup;
 use crate::params::{NamedVar, Parameters};
+use crate::renderers::patch::{SurfaceShader, SurfaceShading};
 use crate::{PointLight, RadianceNetwork, RoughnessNetwork, SdfNetwork, SpecularAlbedoNetwork};
 
 /// Parameter-name prefix of the SDF network (the same as stage 1's, so its tensors load as is).
@@ -76,26 +77,6 @@ impl Stage2Params {
             roughness: model.roughness.detached(&self.roughness)?,
         })
     }
-}
-
-/// Everything the shading of `N` surface points produces, `[N, ·]` tensors (differentiable).
-pub struct SurfaceShading {
-    /// Linear radiance towards the camera, diffuse + specular `[N, 3]`.
-    pub rgb: Tensor,
-    /// Diffuse lobe `[N, 3]` (linear).
-    pub diffuse: Tensor,
-    /// Specular lobe `[N, 3]` (linear).
-    pub specular: Tensor,
-    /// Diffuse albedo β `[N, 3]`.
-    pub albedo: Tensor,
-    /// Specular albedo κ `[N, 3]`.
-    pub specular_albedo: Tensor,
-    /// Roughness α `[N, 1]`.
-    pub roughness: Tensor,
-    /// Unit normal n̂ `[N, 3]`.
-    pub normal: Tensor,
-    /// Unnormalized ∇ₓS at the points `[N, 3]` (for the eikonal term).
-    pub gradient: Tensor,
 }
 
 impl Stage2Model {
@@ -270,6 +251,30 @@ impl Stage2Model {
     pub fn sdf_values(&self, x: &[[f32; 3]], chunk: usize) -> Result<Vec<f32>> {
         let frozen = self.sdf.params_detached()?;
         Ok(self.sdf.sdf_values(&frozen, x, chunk)?)
+    }
+}
+
+/// Shading under the learned flash at the camera centre ([`Stage2Model::shade_collocated`]):
+/// what training sees.
+pub struct CollocatedShader<'a> {
+    /// The networks.
+    pub model: &'a Stage2Model,
+    /// Their parameter values.
+    pub params: &'a Stage2Params,
+    /// The BRDF tables.
+    pub brdf: &'a TensorRoughPlastic,
+}
+
+impl SurfaceShader for CollocatedShader<'_> {
+    fn shade(
+        &self,
+        x: &Tensor,
+        _points: &[iron_core::DVec3],
+        dirs: &Tensor,
+        origins: &Tensor,
+    ) -> Result<SurfaceShading> {
+        self.model
+            .shade_collocated(self.params, self.brdf, x, dirs, origins)
     }
 }
 
