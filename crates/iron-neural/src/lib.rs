@@ -1,8 +1,20 @@
-//! Neural fields of IRON (CVPR 2022) on candle: positional encodings, weight-normalized MLPs,
-//! the SDF network with its exact, differentiable spatial gradient ∇ₓS, the radiance / diffuse
-//! albedo network, the specular-albedo and roughness heads, the NeRF++ background field, the
-//! NeuS variance and the point-light intensity (docs/method.md §2); the ray samplers and the NeuS
-//! volume renderer of stage 1 (§3) and its trainer ([`stage1`]).
+//! The neural method of IRON (CVPR 2022) on candle, by role:
+//!
+//! - networks: [`encodings`] (γ_L), [`mlp`] (weight-normalized MLPs with the reverse sweep for
+//!   ∇ₓS, on the [`fused`] CPU kernels or candle's ops), [`params`] (named, seeded parameters);
+//! - [`fields`]: the SDF with its exact, differentiable ∇ₓS, the radiance / diffuse-albedo
+//!   network, the specular-albedo and roughness heads, the NeRF++ background, the NeuS variance
+//!   and the light (docs/method.md §2), each a [`fields::Field`] whose parameter values for a
+//!   step are built once and passed explicitly;
+//! - [`samplers`] and [`pixel_sampler`]: samples along rays, pixels and patches of images;
+//! - [`renderers`]: the NeuS volume renderer of stage 1 (§3) and the stage-2 renderer with its
+//!   intersection and edge-aware sampling (§4); [`brdf`]: the differentiable rough plastic;
+//! - [`losses`], [`optim`], [`schedule`], [`rng`]: what a step minimizes and how;
+//! - [`stage1`], [`stage2`]: the two stages, each a model, a config and an
+//!   [`engine::Stage`];
+//! - [`engine`]: the one training loop of both stages, the run folder, `iron train` as a
+//!   library call; [`config`]: the run's one config and its presets; [`checkpoint`],
+//!   [`logging`], [`meshing`]: what a run writes.
 //!
 //! Conventions used throughout the crate:
 //! - Batches are rows: points are `[N, 3]` tensors, every per-point output is `[N, C]`.
