@@ -5,12 +5,11 @@ use anyhow::{Result, ensure};
 use iron_core::DVec3;
 use iron_core::geometry::{Grid, TriMesh, largest_component, marching_cubes};
 
-use crate::fields::Field;
-use crate::fields::sdf::SdfNetwork;
+use crate::fields::SdfField;
 
 /// The SDF sampled on `resolution` points per axis over [-1, 1]³, without gradient (one detached
 /// snapshot of the parameters, forward passes in chunks of `chunk` points).
-pub fn sdf_grid(sdf: &SdfNetwork, resolution: usize, chunk: usize) -> Result<Grid> {
+pub fn sdf_grid<S: SdfField>(sdf: &S, resolution: usize, chunk: usize) -> Result<Grid> {
     let n = resolution.max(2);
     let spacing = 2.0 / (n - 1) as f64;
     let total = n * n * n;
@@ -43,8 +42,8 @@ pub fn sdf_grid(sdf: &SdfNetwork, resolution: usize, chunk: usize) -> Result<Gri
 /// Marching cubes of the SDF at level 0 on a `resolution`³ grid over [-1, 1]³, largest
 /// connected component. Fails, naming `when` (e.g. "stage-2 iteration 300"), when the SDF has
 /// no zero crossing there.
-pub fn extract_mesh(
-    sdf: &SdfNetwork,
+pub fn extract_mesh<S: SdfField>(
+    sdf: &S,
     resolution: usize,
     chunk: usize,
     when: &str,

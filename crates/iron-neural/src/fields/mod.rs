@@ -8,7 +8,7 @@
 //! | NeRF++ background (outside the unit sphere) | [`background`] | density `[N,1]`, colour `[N,3]` |
 //! | NeuS variance inv_s | [`variance`] | `[1]` |
 //! | point-light intensity L | [`light`] | `[1]` |
-
+//!
 //! Every network implements [`Field`]: its trainable variables ([`Parameters`]) and the values of
 //! its parameters for one step ([`Field::params`], built once and passed to every evaluation of
 //! the step; [`Field::detached`] for the queries that need no gradient). An SDF also implements
@@ -26,7 +26,9 @@ pub mod variance;
 
 use candle_core::{DType, Device, Result, Tensor};
 
+use crate::mlp::MlpParams;
 use crate::params::Parameters;
+use radiance::{RadianceNetwork, SdfShading};
 
 /// A learned field: trainable variables, and the values of its parameters for one step.
 pub trait Field: Parameters {
@@ -115,6 +117,46 @@ pub trait SdfField: Field {
     /// differentiable with respect to the parameters (∇ₓS included, so losses of it train them),
     /// detached ones outputs without gradient.
     fn eval(&self, params: &Self::Params, x: &Tensor, request: SdfRequest) -> Result<SdfOutput>;
+
+    /// Stage 1's shading of points `x` `[N, 3]` seen along unit `dirs` `[N, 3]`: S, ∇ₓS and the
+    /// colour of `radiance` (parameter values `radiance_params`) fed with this field's feature
+    /// and gradient, differentiable with respect to both fields' parameters (not to `x` or
+    /// `dirs`). The default evaluates the two one after the other; a field may fuse them.
+    fn shade_radiance(
+        &self,
+        params: &Self::Params,
+        radiance: &RadianceNetwork,
+        radiance_params: &MlpParams,
+        x: &Tensor,
+        dirs: &Tensor,
+    ) -> Result<SdfShading> {
+        let (x, dirs) = (x.detach(), dirs.detach());
+        let out = self.eval(params, &x, SdfRequest::ALL)?;
+        let (feature, gradient) = match (out.feature, out.gradient) {
+            (Some(f), Some(g)) => (f, g),
+            _ => candle_core::bail!("the SDF did not return its feature and gradient"),
+        };
+        let rgb = radiance.eval(radiance_params, &x, &gradient, &dirs, &feature)?;
+        Ok(SdfShading {
+            sdf: out.sdf,
+            gradient,
+            rgb,
+        })
+    }
+
+    /// S at host points `x` with the (detached) parameter values `params`, evaluated in chunks
+    /// of `chunk` points (meshing).
+    fn sdf_values(&self, params: &Self::Params, x: &[[f32; 3]], chunk: usize) -> Result<Vec<f32>> {
+        let (dtype, device) = self.dtype_device();
+        let mut out = Vec::with_capacity(x.len());
+        for part in x.chunks(chunk.max(1)) {
+            let flat: Vec<f32> = part.iter().flatten().copied().collect();
+            let t = Tensor::from_vec(flat, (part.len(), 3), &device)?.to_dtype(dtype)?;
+            let s = self.eval(params, &t, SdfRequest::VALUE)?.sdf;
+            out.extend(s.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()?);
+        }
+        Ok(out)
+    }
 
     /// The field with the parameter values `params` bound, as the renderers query it.
     fn bind<'a>(&'a self, params: &'a Self::Params) -> BoundSdf<'a, Self>

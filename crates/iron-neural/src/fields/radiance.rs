@@ -17,9 +17,7 @@ use candle_core::{DType, Device, Result, Tensor};
 use serde::{Deserialize, Serialize};
 
 use crate::encodings::PositionalEncoding;
-use crate::fields::sdf::SdfNetwork;
-use crate::fields::{Field, SdfField, SdfRequest, check_rows};
-use crate::fused::chain::{ChainGradient, ChainInput, ChainLayout};
+use crate::fields::{Field, check_rows};
 use crate::mlp::{
     Activation, Mlp, MlpBackend, MlpConfig, MlpInit, MlpParams, MlpRequest, SkipStyle,
 };
@@ -77,7 +75,7 @@ pub struct RadianceNetwork {
     mlp: Mlp,
 }
 
-/// What stage 1 shades at a sample ([`RadianceNetwork::shade_sdf`]).
+/// What stage 1 shades at a sample ([`crate::fields::SdfField::shade_radiance`]).
 #[derive(Clone, Debug)]
 pub struct SdfShading {
     /// S `[N, 1]`.
@@ -128,6 +126,21 @@ impl RadianceNetwork {
         &self.mlp
     }
 
+    /// The encoding of the points.
+    pub fn pos_encoding(&self) -> &PositionalEncoding {
+        &self.pos_enc
+    }
+
+    /// The encoding of the directions n2.
+    pub fn dir_encoding(&self) -> &PositionalEncoding {
+        &self.dir_enc
+    }
+
+    /// Width of the SDF feature it takes.
+    pub fn feature_size(&self) -> usize {
+        self.feature_size
+    }
+
     /// Colour (or albedo) in (0, 1), `[N,3]`, from points `[N,3]`, normals `[N,3]`, directions
     /// n2 `[N,3]` and SDF features `[N,F]`, with the parameter values `params`.
     pub fn eval(
@@ -153,83 +166,6 @@ impl RadianceNetwork {
         )?;
         let y = self.mlp.eval(params, &input, MlpRequest::all(&self.mlp))?.y;
         candle_nn::ops::sigmoid(&y)
-    }
-
-    /// Stage 1's shading of points `x` `[N,3]` seen along unit `dirs` `[N,3]` with the SDF
-    /// `sdf` (parameter values `sdf_params`) and this network (`params`): S(x), the
-    /// unnormalized ∇ₓS and the colour, i.e. the SDF's [`SdfField::eval`] followed by
-    /// [`Self::eval`]`(x, ∇ₓS, dirs, f)`, differentiable with respect to both networks'
-    /// parameters. With both networks on the fused kernels this is one op
-    /// ([`crate::fused::chain`]): the feature and the 349-wide input never become tensors.
-    /// Gives no gradient with respect to `x` or `dirs`.
-    pub fn shade_sdf(
-        &self,
-        params: &MlpParams,
-        sdf: &SdfNetwork,
-        sdf_params: &MlpParams,
-        x: &Tensor,
-        dirs: &Tensor,
-    ) -> Result<SdfShading> {
-        let n = check_rows("shading points", x, None, 3)?;
-        check_rows("shading directions", dirs, Some(n), 3)?;
-        let f = sdf.config().feature_size;
-        if f != self.feature_size {
-            candle_core::bail!(
-                "SDF feature of {f} for a radiance network that takes {}",
-                self.feature_size
-            );
-        }
-        let (x, dirs) = (x.detach(), dirs.detach());
-        let (enc, jac) = sdf.config().encoding().forward_with_derivative(&x)?;
-        let (pos, dir) = (self.pos_enc.forward(&x)?, self.dir_enc.forward(&dirs)?);
-        let d1 = enc.dim(1)?;
-        let layout = ChainLayout {
-            consts: 2 * d1 + pos.dim(1)? + dir.dim(1)?,
-            first_input_off: 0,
-            gradient: Some(ChainGradient {
-                unit: 0,
-                jacobian_off: d1,
-                coords: 3,
-            }),
-            // The column order of Self::eval.
-            second_input: vec![
-                ChainInput::Const {
-                    off: 2 * d1,
-                    len: pos.dim(1)?,
-                },
-                ChainInput::Const {
-                    off: 2 * d1 + pos.dim(1)?,
-                    len: dir.dim(1)?,
-                },
-                ChainInput::Gradient,
-                ChainInput::First { off: 1, len: f },
-            ],
-            emit_first: (0, 1),
-        };
-        let consts = Tensor::cat(&[&enc, &jac, &pos, &dir], 1)?;
-        match sdf
-            .mlp()
-            .chain_into(sdf_params, &self.mlp, params, &consts, layout)?
-        {
-            Some(out) => Ok(SdfShading {
-                sdf: out.narrow(1, 0, 1)?,
-                gradient: out.narrow(1, 1, 3)?,
-                rgb: candle_nn::ops::sigmoid(&out.narrow(1, 4, 3)?)?,
-            }),
-            None => {
-                let out = sdf.eval(sdf_params, &x, SdfRequest::ALL)?;
-                let (feature, gradient) = match (out.feature, out.gradient) {
-                    (Some(f), Some(g)) => (f, g),
-                    _ => candle_core::bail!("the SDF did not return its feature and gradient"),
-                };
-                let rgb = self.eval(params, &x, &gradient, &dirs, &feature)?;
-                Ok(SdfShading {
-                    sdf: out.sdf,
-                    gradient,
-                    rgb,
-                })
-            }
-        }
     }
 }
 

@@ -14,7 +14,9 @@ use candle_core::{DType, Device, Result, Tensor};
 use serde::{Deserialize, Serialize};
 
 use crate::encodings::PositionalEncoding;
+use crate::fields::radiance::{RadianceNetwork, SdfShading};
 use crate::fields::{Field, SdfField, SdfOutput, SdfRequest, check_rows};
+use crate::fused::chain::{ChainGradient, ChainInput, ChainLayout};
 use crate::mlp::{
     Activation, Mlp, MlpBackend, MlpConfig, MlpInit, MlpParams, MlpRequest, SkipStyle,
 };
@@ -124,20 +126,6 @@ impl SdfNetwork {
     pub fn mlp(&self) -> &Mlp {
         &self.mlp
     }
-
-    /// S at host points `x` with the detached parameter values `params`, evaluated in chunks of
-    /// `chunk` points as tensors of the network's dtype (meshing).
-    pub fn sdf_values(&self, params: &MlpParams, x: &[[f32; 3]], chunk: usize) -> Result<Vec<f32>> {
-        let (dtype, device) = self.dtype_device();
-        let mut out = Vec::with_capacity(x.len());
-        for part in x.chunks(chunk.max(1)) {
-            let flat: Vec<f32> = part.iter().flatten().copied().collect();
-            let t = Tensor::from_vec(flat, (part.len(), 3), &device)?.to_dtype(dtype)?;
-            let s = self.eval(params, &t, SdfRequest::VALUE)?.sdf;
-            out.extend(s.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()?);
-        }
-        Ok(out)
-    }
 }
 
 impl Field for SdfNetwork {
@@ -202,6 +190,80 @@ impl SdfField for SdfNetwork {
             },
             gradient,
         })
+    }
+
+    /// With both networks on the fused kernels this is one op ([`crate::fused::chain`]): the
+    /// feature and the colour network's input never become tensors; otherwise the default's
+    /// two evaluations.
+    fn shade_radiance(
+        &self,
+        params: &MlpParams,
+        radiance: &RadianceNetwork,
+        radiance_params: &MlpParams,
+        x: &Tensor,
+        dirs: &Tensor,
+    ) -> Result<SdfShading> {
+        let n = check_rows("shading points", x, None, 3)?;
+        check_rows("shading directions", dirs, Some(n), 3)?;
+        let f = self.cfg.feature_size;
+        if f != radiance.feature_size() {
+            candle_core::bail!(
+                "SDF feature of {f} for a radiance network that takes {}",
+                radiance.feature_size()
+            );
+        }
+        let (x, dirs) = (x.detach(), dirs.detach());
+        let (enc, jac) = self.encoding.forward_with_derivative(&x)?;
+        let pos = radiance.pos_encoding().forward(&x)?;
+        let dir = radiance.dir_encoding().forward(&dirs)?;
+        let d1 = enc.dim(1)?;
+        let layout = ChainLayout {
+            consts: 2 * d1 + pos.dim(1)? + dir.dim(1)?,
+            first_input_off: 0,
+            gradient: Some(ChainGradient {
+                unit: 0,
+                jacobian_off: d1,
+                coords: 3,
+            }),
+            // The column order of RadianceNetwork::eval.
+            second_input: vec![
+                ChainInput::Const {
+                    off: 2 * d1,
+                    len: pos.dim(1)?,
+                },
+                ChainInput::Const {
+                    off: 2 * d1 + pos.dim(1)?,
+                    len: dir.dim(1)?,
+                },
+                ChainInput::Gradient,
+                ChainInput::First { off: 1, len: f },
+            ],
+            emit_first: (0, 1),
+        };
+        let consts = Tensor::cat(&[&enc, &jac, &pos, &dir], 1)?;
+        match self
+            .mlp
+            .chain_into(params, radiance.mlp(), radiance_params, &consts, layout)?
+        {
+            Some(out) => Ok(SdfShading {
+                sdf: out.narrow(1, 0, 1)?,
+                gradient: out.narrow(1, 1, 3)?,
+                rgb: candle_nn::ops::sigmoid(&out.narrow(1, 4, 3)?)?,
+            }),
+            None => {
+                let out = self.eval(params, &x, SdfRequest::ALL)?;
+                let (feature, gradient) = match (out.feature, out.gradient) {
+                    (Some(f), Some(g)) => (f, g),
+                    _ => candle_core::bail!("the SDF did not return its feature and gradient"),
+                };
+                let rgb = radiance.eval(radiance_params, &x, &gradient, &dirs, &feature)?;
+                Ok(SdfShading {
+                    sdf: out.sdf,
+                    gradient,
+                    rgb,
+                })
+            }
+        }
     }
 }
 

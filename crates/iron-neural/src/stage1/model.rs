@@ -13,11 +13,12 @@ use crate::params::{NamedVar, Parameters};
 use crate::renderers::neus::NeusFields;
 use crate::{BackgroundNetwork, RadianceNetwork, SdfNetwork, VarianceNetwork};
 
-/// Stage 1's model: the SDF network, the radiance (colour) network, the NeRF++ background and
-/// the NeuS variance. Parameter names are `sdf.…`, `radiance.…`, `background.…`, `variance.v`.
-pub struct Stage1Model {
+/// Stage 1's model: the SDF (any [`SdfField`]; IRON's is the [`SdfNetwork`]), the radiance
+/// (colour) network, the NeRF++ background and the NeuS variance. Parameter names are `sdf.…`,
+/// `radiance.…`, `background.…`, `variance.v`.
+pub struct Stage1Model<S = SdfNetwork> {
     /// S with its feature f and exact ∇ₓS.
-    pub sdf: SdfNetwork,
+    pub sdf: S,
     /// Colour of the samples inside the unit sphere.
     pub radiance: RadianceNetwork,
     /// Density and colour outside the unit sphere.
@@ -26,18 +27,18 @@ pub struct Stage1Model {
     pub variance: VarianceNetwork,
 }
 
-/// The parameter values of one stage-1 step ([`Stage1Model::params`]).
+/// The parameter values of one stage-1 step ([`Stage1Model::params`]); `P` the SDF's.
 #[derive(Clone)]
-pub struct Stage1Params {
+pub struct Stage1Params<P = MlpParams> {
     /// The SDF's.
-    pub sdf: MlpParams,
+    pub sdf: P,
     /// The radiance network's.
     pub radiance: MlpParams,
     /// The background field's.
     pub background: BackgroundParams,
 }
 
-impl Stage1Model {
+impl Stage1Model<SdfNetwork> {
     /// Builds every network of the run's `stage1` config, initialized from its seed (each
     /// parameter draws from its own named stream, so the networks do not depend on each other's
     /// construction), on the backend of `stage1.nn`.
@@ -67,7 +68,9 @@ impl Stage1Model {
             variance: VarianceNetwork::new("variance", &cfg.variance, dtype, device)?,
         })
     }
+}
 
+impl<S: SdfField> Stage1Model<S> {
     /// The named parameters as `(name, var)` pairs (for the optimizer and checkpoints).
     pub fn named_pairs(&self) -> Vec<(String, Var)> {
         self.named_vars()
@@ -77,7 +80,7 @@ impl Stage1Model {
     }
 
     /// The networks' current parameter values, differentiable: built once per step.
-    pub fn params(&self) -> Result<Stage1Params> {
+    pub fn params(&self) -> Result<Stage1Params<S::Params>> {
         Ok(Stage1Params {
             sdf: self.sdf.params()?,
             radiance: self.radiance.params()?,
@@ -86,7 +89,7 @@ impl Stage1Model {
     }
 
     /// The fields the NeuS renderer shades with, with the parameter values `params`.
-    pub fn fields<'a>(&'a self, params: &'a Stage1Params) -> Stage1Fields<'a> {
+    pub fn fields<'a>(&'a self, params: &'a Stage1Params<S::Params>) -> Stage1Fields<'a, S> {
         Stage1Fields {
             model: self,
             params,
@@ -101,7 +104,7 @@ impl Stage1Model {
     }
 }
 
-impl Parameters for Stage1Model {
+impl<S: SdfField> Parameters for Stage1Model<S> {
     fn named_vars(&self) -> Vec<NamedVar> {
         let mut v = self.sdf.named_vars();
         v.extend(self.radiance.named_vars());
@@ -113,17 +116,18 @@ impl Parameters for Stage1Model {
 
 /// Stage 1's networks with the parameter values of one step: what the NeuS renderer shades
 /// with ([`Stage1Model::fields`]).
-pub struct Stage1Fields<'a> {
-    model: &'a Stage1Model,
-    params: &'a Stage1Params,
+pub struct Stage1Fields<'a, S: SdfField = SdfNetwork> {
+    model: &'a Stage1Model<S>,
+    params: &'a Stage1Params<S::Params>,
 }
 
-impl NeusFields for Stage1Fields<'_> {
+impl<S: SdfField> NeusFields for Stage1Fields<'_, S> {
     /// docs/method.md §2: the radiance network sees the unnormalized gradient as its normal
     /// input and the unit ray direction as n2.
     fn shade(&self, x: &Tensor, dirs: &Tensor) -> Result<SdfShading> {
         let (m, p) = (self.model, self.params);
-        Ok(m.radiance.shade_sdf(&p.radiance, &m.sdf, &p.sdf, x, dirs)?)
+        Ok(m.sdf
+            .shade_radiance(&p.sdf, &m.radiance, &p.radiance, x, dirs)?)
     }
 
     fn sdf_gradient(&self, x: &Tensor) -> Result<Tensor> {

@@ -25,9 +25,9 @@ pub const STAGE1_RADIANCE_PREFIX: &str = "radiance";
 /// 1's radiance network, queried with n2 = −n̂), the specular albedo κ, the roughness α and the
 /// light intensity L. Parameter names: `sdf.…`, `diffuse.…`, `specular.…`, `roughness.…`,
 /// `light.intensity`.
-pub struct Stage2Model {
+pub struct Stage2Model<S = SdfNetwork> {
     /// S with its feature f and exact ∇ₓS.
-    pub sdf: SdfNetwork,
+    pub sdf: S,
     /// Diffuse albedo β in (0, 1), linear.
     pub diffuse: RadianceNetwork,
     /// Specular albedo κ (grey unless metal mode).
@@ -56,9 +56,9 @@ pub struct SurfaceMaterials {
 /// The parameter values of one stage-2 step ([`Stage2Model::params`]); the light intensity is
 /// read from its variable.
 #[derive(Clone)]
-pub struct Stage2Params {
+pub struct Stage2Params<P = MlpParams> {
     /// The SDF's.
-    pub sdf: MlpParams,
+    pub sdf: P,
     /// The diffuse-albedo network's.
     pub diffuse: MlpParams,
     /// The specular-albedo head's.
@@ -67,9 +67,9 @@ pub struct Stage2Params {
     pub roughness: MlpParams,
 }
 
-impl Stage2Params {
+impl<P: Clone> Stage2Params<P> {
     /// A snapshot without gradient, for rendering and export ([`Field::detached`]).
-    pub fn detached(&self, model: &Stage2Model) -> Result<Self> {
+    pub fn detached<S: SdfField<Params = P>>(&self, model: &Stage2Model<S>) -> Result<Self> {
         Ok(Self {
             sdf: model.sdf.detached(&self.sdf)?,
             diffuse: model.diffuse.detached(&self.diffuse)?,
@@ -79,7 +79,7 @@ impl Stage2Params {
     }
 }
 
-impl Stage2Model {
+impl Stage2Model<SdfNetwork> {
     /// Builds the networks of the run's config: the SDF and diffuse albedo with stage 1's
     /// shapes (`stage1.sdf`, `stage1.radiance`; initialized from the seed, to be overwritten by
     /// [`Self::load_stage1`]), the material heads of `stage2` on the SDF's feature, and the light
@@ -117,7 +117,9 @@ impl Stage2Model {
             light: PointLight::new("light", light_intensity, dtype, device)?,
         })
     }
+}
 
+impl<S: SdfField> Stage2Model<S> {
     /// Copies the SDF (`sdf.…`) and the radiance network (`radiance.…` → `diffuse.…`) of a
     /// stage-1 checkpoint into this model (the background and variance are dropped). Fails,
     /// changing nothing, when a tensor is missing or has another shape.
@@ -175,7 +177,7 @@ impl Stage2Model {
     }
 
     /// The networks' current parameter values, differentiable: built once per step.
-    pub fn params(&self) -> Result<Stage2Params> {
+    pub fn params(&self) -> Result<Stage2Params<S::Params>> {
         Ok(Stage2Params {
             sdf: self.sdf.params()?,
             diffuse: self.diffuse.params()?,
@@ -188,7 +190,7 @@ impl Stage2Model {
     /// [`crate::renderers::surface::differentiable_surface_points`]) with the parameter values
     /// `p`, without shading. β sees the unnormalized gradient as its normal and n2 = −n̂
     /// (docs/method.md §2); κ and α see n̂ (IRON's choice).
-    pub fn materials(&self, p: &Stage2Params, x: &Tensor) -> Result<SurfaceMaterials> {
+    pub fn materials(&self, p: &Stage2Params<S::Params>, x: &Tensor) -> Result<SurfaceMaterials> {
         let out = self.sdf.eval(&p.sdf, x, SdfRequest::ALL)?;
         let (feature, grad) = (out.feature()?, out.gradient()?);
         let len = grad.sqr()?.sum_keepdim(1)?.sqrt()?.maximum(1e-12)?;
@@ -212,7 +214,7 @@ impl Stage2Model {
     /// c = n̂·v, E = L / ‖x − o‖² (docs/method.md §4, [`TensorRoughPlastic::shade_collocated`]).
     pub fn shade_collocated(
         &self,
-        p: &Stage2Params,
+        p: &Stage2Params<S::Params>,
         brdf: &TensorRoughPlastic,
         x: &Tensor,
         dirs: &Tensor,
@@ -256,16 +258,16 @@ impl Stage2Model {
 
 /// Shading under the learned flash at the camera centre ([`Stage2Model::shade_collocated`]):
 /// what training sees.
-pub struct CollocatedShader<'a> {
+pub struct CollocatedShader<'a, S: SdfField = SdfNetwork> {
     /// The networks.
-    pub model: &'a Stage2Model,
+    pub model: &'a Stage2Model<S>,
     /// Their parameter values.
-    pub params: &'a Stage2Params,
+    pub params: &'a Stage2Params<S::Params>,
     /// The BRDF tables.
     pub brdf: &'a TensorRoughPlastic,
 }
 
-impl SurfaceShader for CollocatedShader<'_> {
+impl<S: SdfField> SurfaceShader for CollocatedShader<'_, S> {
     fn shade(
         &self,
         x: &Tensor,
@@ -278,7 +280,7 @@ impl SurfaceShader for CollocatedShader<'_> {
     }
 }
 
-impl Parameters for Stage2Model {
+impl<S: SdfField> Parameters for Stage2Model<S> {
     fn named_vars(&self) -> Vec<NamedVar> {
         let mut v = self.sdf.named_vars();
         v.extend(self.diffuse.named_vars());

@@ -16,6 +16,7 @@ use crate::checkpoint::{Checkpoint, latest_checkpoint};
 use crate::config::RunConfig;
 use crate::engine::RunFolder;
 use crate::engine::run_folder::checkpoint_config;
+use crate::fields::sdf::SdfNetwork;
 use crate::fields::{Field, Sdf, SdfField};
 use crate::renderers::edges::{EdgeConfig, PixelWindow};
 use crate::renderers::patch::{PatchOptions, SurfaceShader, SurfaceShading, render_patch};
@@ -170,11 +171,11 @@ pub fn render_view(
 /// Shading under a point light at `position` of intensity `intensity`, with shadow rays: a point
 /// is lit when the ray from `x + SHADOW_OFFSET n̂` towards the light meets no surface (of
 /// `frozen`, the SDF with detached parameters) before the light.
-pub struct PointLightShader<'a> {
+pub struct PointLightShader<'a, S: SdfField = SdfNetwork> {
     /// The networks.
-    pub model: &'a Stage2Model,
+    pub model: &'a Stage2Model<S>,
     /// Their parameter values.
-    pub params: &'a Stage2Params,
+    pub params: &'a Stage2Params<S::Params>,
     /// The SDF the shadow rays are traced through.
     pub frozen: &'a dyn Sdf,
     /// The BRDF tables.
@@ -187,7 +188,7 @@ pub struct PointLightShader<'a> {
     pub intensity: f64,
 }
 
-impl SurfaceShader for PointLightShader<'_> {
+impl<S: SdfField> SurfaceShader for PointLightShader<'_, S> {
     fn shade(
         &self,
         x: &Tensor,
