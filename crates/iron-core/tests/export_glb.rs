@@ -31,11 +31,13 @@ fn npm_prefix() -> PathBuf {
 fn glb_passes_the_khronos_validator() {
     // A small export of the frame scene (spatially varying specular and roughness).
     let scene = Frame;
-    let sdf = |p: &[DVec3]| p.iter().map(|&q| scene.sdf(q)).collect::<Vec<f64>>();
+    let sdf = |p: &[DVec3]| anyhow::Ok(p.iter().map(|&q| scene.sdf(q)).collect::<Vec<f64>>());
     let mats = |p: &[DVec3], _: &[DVec3]| {
-        p.iter()
-            .map(|&q| scene.material(q))
-            .collect::<Vec<Material>>()
+        anyhow::Ok(
+            p.iter()
+                .map(|&q| scene.material(q))
+                .collect::<Vec<Material>>(),
+        )
     };
     let ex = extract_mesh(
         &sdf,

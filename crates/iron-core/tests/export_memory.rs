@@ -21,11 +21,13 @@ fn vm_hwm_mib() -> f64 {
 #[ignore = "measurement at full resolution (about a minute on 2 cores); run with --ignored"]
 fn peak_memory_of_a_default_export() {
     let scene = Blob;
-    let sdf = |p: &[DVec3]| p.iter().map(|&q| scene.sdf(q)).collect::<Vec<f64>>();
+    let sdf = |p: &[DVec3]| anyhow::Ok(p.iter().map(|&q| scene.sdf(q)).collect::<Vec<f64>>());
     let mats = |p: &[DVec3], _: &[DVec3]| {
-        p.iter()
-            .map(|&q| scene.material(q))
-            .collect::<Vec<Material>>()
+        anyhow::Ok(
+            p.iter()
+                .map(|&q| scene.material(q))
+                .collect::<Vec<Material>>(),
+        )
     };
     let dir = tempfile::tempdir().unwrap();
     let camera = Camera::look_at(

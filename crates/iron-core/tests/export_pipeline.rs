@@ -17,14 +17,14 @@ use iron_core::synth::scenes::{Blob, Frame, Sphere, SyntheticScene};
 use iron_core::{DVec2, DVec3};
 use rand::{Rng, SeedableRng};
 
-fn sdf_of(scene: &dyn SyntheticScene) -> impl Fn(&[DVec3]) -> Vec<f64> + Sync + '_ {
-    move |p: &[DVec3]| p.iter().map(|&q| scene.sdf(q)).collect()
+fn sdf_of(scene: &dyn SyntheticScene) -> impl Fn(&[DVec3]) -> anyhow::Result<Vec<f64>> + Sync + '_ {
+    move |p: &[DVec3]| Ok(p.iter().map(|&q| scene.sdf(q)).collect())
 }
 
 fn materials_of(
     scene: &dyn SyntheticScene,
-) -> impl Fn(&[DVec3], &[DVec3]) -> Vec<Material> + Sync + '_ {
-    move |p: &[DVec3], _n: &[DVec3]| p.iter().map(|&q| scene.material(q)).collect()
+) -> impl Fn(&[DVec3], &[DVec3]) -> anyhow::Result<Vec<Material>> + Sync + '_ {
+    move |p: &[DVec3], _n: &[DVec3]| Ok(p.iter().map(|&q| scene.material(q)).collect())
 }
 
 fn small_extract(samples: usize) -> ExtractOptions {
@@ -80,7 +80,7 @@ fn narrow_band_extraction_equals_querying_every_sample() {
         let queries = AtomicUsize::new(0);
         let counted = |p: &[DVec3]| {
             queries.fetch_add(p.len(), Ordering::Relaxed);
-            p.iter().map(|&q| scene.sdf(q)).collect::<Vec<f64>>()
+            anyhow::Ok(p.iter().map(|&q| scene.sdf(q)).collect::<Vec<f64>>())
         };
         let banded = extract_mesh(&counted, &small_extract(96)).unwrap();
         let banded_queries = queries.swap(0, Ordering::Relaxed);
@@ -122,17 +122,17 @@ fn narrow_band_extraction_equals_querying_every_sample() {
 
 #[test]
 fn extraction_errors_are_clear() {
-    let empty = |p: &[DVec3]| vec![1.0; p.len()];
+    let empty = |p: &[DVec3]| anyhow::Ok(vec![1.0; p.len()]);
     let e = extract_mesh(&empty, &small_extract(32))
         .unwrap_err()
         .to_string();
     assert!(e.contains("no zero level set"), "{e}");
-    let big = |p: &[DVec3]| p.iter().map(|q| q.length() - 5.0).collect();
+    let big = |p: &[DVec3]| anyhow::Ok(p.iter().map(|q| q.length() - 5.0).collect::<Vec<_>>());
     let e = extract_mesh(&big, &small_extract(32))
         .unwrap_err()
         .to_string();
     assert!(e.contains("search bounds"), "{e}");
-    let short = |p: &[DVec3]| vec![0.0; p.len() / 2];
+    let short = |p: &[DVec3]| anyhow::Ok(vec![0.0; p.len() / 2]);
     let e = format!(
         "{:#}",
         extract_mesh(&short, &small_extract(32)).unwrap_err()
@@ -362,7 +362,7 @@ fn constant_material_bakes_exactly() {
     for (i, v) in baked.textures.diffuse.data.iter().enumerate() {
         assert!((*v as f64 - Sphere::MATERIAL.diffuse[i % 3]).abs() < 1e-6);
     }
-    let bad = |p: &[DVec3], _: &[DVec3]| vec![Material::default(); p.len() + 1];
+    let bad = |p: &[DVec3], _: &[DVec3]| anyhow::Ok(vec![Material::default(); p.len() + 1]);
     let e = format!(
         "{:#}",
         bake_textures(
@@ -515,4 +515,70 @@ fn end_to_end_asset_renders_like_the_ground_truth() {
     .unwrap();
     let e = export::read_asset(&foreign).unwrap_err().to_string();
     assert!(e.contains("not an iron asset manifest"), "{e}");
+}
+
+#[test]
+fn a_field_error_reaches_the_caller_and_leaves_no_asset_folder() {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    let scene = Sphere;
+    let mats = materials_of(&scene);
+    let dir = tempfile::tempdir().unwrap();
+    let light = Light::flash(20.0);
+    let opts = small_export_options(24, 64);
+
+    // The SDF fails: nothing is written and the error names the phase.
+    let out = dir.path().join("no_sdf");
+    let broken = |_: &[DVec3]| -> anyhow::Result<Vec<f64>> { anyhow::bail!("SDF network broke") };
+    let e = format!(
+        "{:#}",
+        export::export_asset(&broken, &mats, &light, None, &out, &opts).unwrap_err()
+    );
+    assert!(
+        e.contains("SDF network broke") && e.contains("evaluating the SDF for the mesh"),
+        "{e}"
+    );
+    assert!(!out.exists(), "{} left behind", out.display());
+
+    // The materials fail at their last call (the PLY's vertex materials), after the maps, the
+    // OBJ and the GLB were written: the folder is removed again.
+    let sdf = sdf_of(&scene);
+    let calls = AtomicUsize::new(0);
+    let counted = |p: &[DVec3], n: &[DVec3]| {
+        calls.fetch_add(1, Ordering::Relaxed);
+        mats(p, n)
+    };
+    let good = dir.path().join("good");
+    export::export_asset(&sdf, &counted, &light, None, &good, &opts).unwrap();
+    let total = calls.load(Ordering::Relaxed);
+    let call = AtomicUsize::new(0);
+    let late = |p: &[DVec3], n: &[DVec3]| {
+        if call.fetch_add(1, Ordering::Relaxed) + 1 >= total {
+            anyhow::bail!("material network broke");
+        }
+        mats(p, n)
+    };
+    let out = dir.path().join("no_materials");
+    let e = format!(
+        "{:#}",
+        export::export_asset(&sdf, &late, &light, None, &out, &opts).unwrap_err()
+    );
+    assert!(
+        e.contains("material network broke") && e.contains("materials at the mesh vertices"),
+        "{e}"
+    );
+    assert!(!out.exists(), "{} left behind", out.display());
+
+    // A failed forced export over an asset removes it, so the next --force can write there.
+    let forced = ExportOptions {
+        force: true,
+        ..opts.clone()
+    };
+    let e = format!(
+        "{:#}",
+        export::export_asset(&broken, &mats, &light, None, &good, &forced).unwrap_err()
+    );
+    assert!(e.contains("SDF network broke"), "{e}");
+    assert!(!good.exists());
+    export::export_asset(&sdf, &mats, &light, None, &good, &forced).unwrap();
+    assert!(good.join("asset.json").is_file());
 }

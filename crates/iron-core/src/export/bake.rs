@@ -19,14 +19,15 @@ use crate::brdf::Material;
 use crate::geometry::TriMesh;
 use crate::image::Image;
 use crate::render::MaterialTextures;
-use anyhow::{Result, bail, ensure};
+use anyhow::{Context, Result, bail, ensure};
 use glam::{DVec2, DVec3};
 use rayon::prelude::*;
 
 /// A material field evaluated on a batch of surface points and their unit outward normals
-/// (world units); it must return one [`Material`] per point (linear albedos, GGX alpha). The
+/// (world units); it must return one [`Material`] per point (linear albedos, GGX alpha), or an
+/// error (a network that failed): the first error stops the bake and reaches the caller. The
 /// material networks are wrapped this way.
-pub type MaterialBatch<'a> = &'a (dyn Fn(&[DVec3], &[DVec3]) -> Vec<Material> + Sync);
+pub type MaterialBatch<'a> = &'a (dyn Fn(&[DVec3], &[DVec3]) -> Result<Vec<Material>> + Sync);
 
 /// Options of [`bake_textures`].
 #[derive(Clone, Debug, PartialEq)]
@@ -139,7 +140,8 @@ fn texel_point(
     (pos, n)
 }
 
-/// Bakes the material field into `size`² maps for `mesh`'s UVs (see the module docs).
+/// Bakes the material field into `size`² maps for `mesh`'s UVs (see the module docs). Fails
+/// with the field's first error, or when it returns wrong batch sizes or non-finite values.
 pub fn bake_textures(
     mesh: &TriMesh,
     materials: MaterialBatch<'_>,
@@ -165,7 +167,8 @@ pub fn bake_textures(
     let chunk = options.chunk_points.max(1);
     let group = chunk * rayon::current_num_threads().max(1) * 2;
     for part in covered_idx.chunks(group) {
-        let results: Vec<Result<Vec<Material>>> = part
+        // Collecting into a `Result` stops the parallel loop at the first error.
+        let results: Vec<Vec<Material>> = part
             .par_chunks(chunk)
             .map(|c| {
                 let (pts, nrm): (Vec<DVec3>, Vec<DVec3>) = c
@@ -175,7 +178,7 @@ pub fn bake_textures(
                         texel_point(mesh, &normals, ids[i] as usize, i % size, i / size, size)
                     })
                     .unzip();
-                let m = materials(&pts, &nrm);
+                let m = materials(&pts, &nrm).context("baking the materials")?;
                 ensure!(
                     m.len() == pts.len(),
                     "the material field returned {} materials for {} points",
@@ -184,9 +187,9 @@ pub fn bake_textures(
                 );
                 Ok(m)
             })
-            .collect();
+            .collect::<Result<_>>()?;
         for (c, r) in part.chunks(chunk).zip(results) {
-            for (&i, m) in c.iter().zip(r?) {
+            for (&i, m) in c.iter().zip(r) {
                 let v = &mut values[i as usize * 7..i as usize * 7 + 7];
                 for k in 0..3 {
                     v[k] = m.diffuse[k] as f32;

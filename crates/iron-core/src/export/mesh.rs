@@ -28,9 +28,10 @@ use rayon::prelude::*;
 use std::collections::HashMap;
 
 /// A signed distance field evaluated on a batch of world points (negative inside, world units).
-/// It must return exactly one value per point. The neural SDF is wrapped this way; the batch
-/// size is [`ExtractOptions::chunk_points`] at most.
-pub type SdfBatch<'a> = &'a (dyn Fn(&[DVec3]) -> Vec<f64> + Sync);
+/// It must return exactly one value per point, or an error (a network that failed): the first
+/// error stops the extraction and reaches the caller. The neural SDF is wrapped this way; the
+/// batch size is [`ExtractOptions::chunk_points`] at most.
+pub type SdfBatch<'a> = &'a (dyn Fn(&[DVec3]) -> Result<Vec<f64>> + Sync);
 
 /// Options of [`extract_mesh`].
 #[derive(Clone, Debug, PartialEq)]
@@ -111,10 +112,15 @@ pub struct ExtractedMesh {
     pub boundary_inside_samples: usize,
 }
 
-/// Evaluates `sdf` on `points` in parallel chunks, checking the returned lengths and values.
+/// Evaluates `sdf` on `points` in parallel chunks, checking the returned lengths; the first
+/// error of the field stops the loop and is returned.
 pub(crate) fn eval_sdf(sdf: SdfBatch<'_>, points: &[DVec3], chunk: usize) -> Result<Vec<f64>> {
     let chunk = chunk.max(1);
-    let parts: Vec<Vec<f64>> = points.par_chunks(chunk).map(sdf).collect();
+    let parts: Vec<Vec<f64>> = points
+        .par_chunks(chunk)
+        .map(sdf)
+        .collect::<Result<_>>()
+        .context("evaluating the SDF for the mesh")?;
     let mut out = Vec::with_capacity(points.len());
     for (part, pts) in parts.into_iter().zip(points.chunks(chunk)) {
         ensure!(
@@ -229,7 +235,8 @@ pub fn principal_axes(mesh: &TriMesh) -> Result<(DVec3, DMat3)> {
 }
 
 /// Extracts the export mesh of `sdf` (see the module docs). Fails when the coarse pass finds no
-/// surface, when the surface touches `bounds`, or when the field returns wrong batch sizes.
+/// surface, when the surface touches `bounds`, when the field returns wrong batch sizes, or
+/// with the field's own first error.
 pub fn extract_mesh(sdf: SdfBatch<'_>, options: &ExtractOptions) -> Result<ExtractedMesh> {
     ensure!(
         options.samples_shortest >= 4,
@@ -346,7 +353,8 @@ pub fn extract_mesh(sdf: SdfBatch<'_>, options: &ExtractOptions) -> Result<Extra
         let guess: Vec<f64> = pts.iter().map(|p| trilinear(&coarse, *p)).collect();
         let near: Vec<usize> = (0..pts.len()).filter(|&i| guess[i].abs() <= band).collect();
         let near_pts: Vec<DVec3> = near.iter().map(|&i| pts[i]).collect();
-        let exact = eval_sdf(sdf, &near_pts, options.chunk_points)?;
+        let exact = eval_sdf(sdf, &near_pts, options.chunk_points)
+            .with_context(|| format!("fine grid, layer {k}"))?;
         let mut v = guess;
         for (&i, e) in near.iter().zip(exact) {
             v[i] = e;

@@ -156,6 +156,12 @@ fn prepare_folder(dir: &Path, force: bool) -> Result<()> {
 /// module docs for the files). `light` is the learned light; `camera` (a training or test
 /// view) places the Mitsuba sensor and, for the collocated flash, the light; without a
 /// camera no `scene.xml` is written.
+///
+/// The field callbacks may fail (a network error): the first error stops the export and is
+/// returned with the phase it happened in. On any failure after `out` was prepared, `out` is
+/// removed again (it was missing, empty, or an asset that `force` replaces), so that a failed
+/// export leaves no half-written folder without a manifest, which no later `force` could
+/// replace.
 pub fn export_asset(
     sdf: SdfBatch<'_>,
     materials: MaterialBatch<'_>,
@@ -165,6 +171,22 @@ pub fn export_asset(
     options: &ExportOptions,
 ) -> Result<ExportReport> {
     prepare_folder(out, options.force)?;
+    let result = write_asset(sdf, materials, light, camera, out, options);
+    if result.is_err() {
+        let _ = std::fs::remove_dir_all(out);
+    }
+    result
+}
+
+/// The work of [`export_asset`] once `out` is prepared.
+fn write_asset(
+    sdf: SdfBatch<'_>,
+    materials: MaterialBatch<'_>,
+    light: &Light,
+    camera: Option<&Camera>,
+    out: &Path,
+    options: &ExportOptions,
+) -> Result<ExportReport> {
     let t0 = Instant::now();
     let extracted = extract_mesh(sdf, &options.extract).context("mesh extraction")?;
     let t1 = Instant::now();
@@ -244,7 +266,8 @@ pub fn export_asset(
     })
 }
 
-/// Evaluates the material field at points in parallel chunks, checking the batch sizes.
+/// Evaluates the material field at points in parallel chunks, checking the batch sizes; the
+/// field's first error stops the loop and is returned.
 pub fn eval_materials(
     materials: MaterialBatch<'_>,
     points: &[glam::DVec3],
@@ -253,11 +276,13 @@ pub fn eval_materials(
 ) -> Result<Vec<Material>> {
     use rayon::prelude::*;
     let chunk = chunk.max(1);
+    // Collecting into a `Result` stops the parallel loop at the first error.
     let parts: Vec<Vec<Material>> = points
         .par_chunks(chunk)
         .zip(normals.par_chunks(chunk))
         .map(|(p, n)| materials(p, n))
-        .collect();
+        .collect::<Result<_>>()
+        .context("evaluating the materials at the mesh vertices")?;
     let mut out = Vec::with_capacity(points.len());
     for (part, p) in parts.into_iter().zip(points.chunks(chunk)) {
         if part.len() != p.len() {

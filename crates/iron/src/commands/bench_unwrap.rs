@@ -100,7 +100,7 @@ fn load_meshes(a: &BenchUnwrapArgs) -> Result<Vec<(String, TriMesh)>> {
     };
     for name in scenes {
         let scene = scene_by_name(&name)?;
-        let sdf = |p: &[DVec3]| p.iter().map(|&q| scene.sdf(q)).collect::<Vec<f64>>();
+        let sdf = |p: &[DVec3]| anyhow::Ok(p.iter().map(|&q| scene.sdf(q)).collect::<Vec<f64>>());
         let t = Instant::now();
         let ex = extract_mesh(
             &sdf,

@@ -4,10 +4,9 @@
 //! (`iron_core::export`).
 
 use std::path::PathBuf;
-use std::sync::Mutex;
 use std::time::Instant;
 
-use anyhow::{Result, anyhow, ensure};
+use anyhow::{Context, Result, anyhow, ensure};
 use candle_core::{DType, Tensor};
 use iron_core::DVec3;
 use iron_core::brdf::Material;
@@ -85,7 +84,7 @@ pub fn run(a: &ExportArgs) -> Result<()> {
         loaded.iteration,
         a.out.display()
     );
-    let fields = NetworkFields::new(&loaded);
+    let fields = NetworkFields { run: &loaded };
     let sdf = |p: &[DVec3]| fields.sdf(p);
     let materials = |p: &[DVec3], _n: &[DVec3]| fields.materials(p);
     let options = ExportOptions {
@@ -110,9 +109,7 @@ pub fn run(a: &ExportArgs) -> Result<()> {
         Some(&camera),
         &a.out,
         &options,
-    );
-    fields.check()?;
-    let report = report?;
+    )?;
     let m = &report.manifest;
     println!(
         "asset: {} ({} vertices, {} triangles, {}watertight; grid {:?}; UV packing {:.2}; {}² maps)",
@@ -138,60 +135,25 @@ pub fn run(a: &ExportArgs) -> Result<()> {
 }
 
 /// The trained networks as the host-side batch functions `export_asset` samples (called from
-/// several threads). Network errors cannot cross those signatures: the first one is kept and
-/// reported by [`NetworkFields::check`], and its batch is filled with NaN so nothing downstream
-/// mistakes it for a surface.
+/// several threads); a network error is returned through them and stops the export.
 struct NetworkFields<'a> {
     run: &'a LoadedRun,
-    error: Mutex<Option<anyhow::Error>>,
 }
 
-impl<'a> NetworkFields<'a> {
-    fn new(run: &'a LoadedRun) -> Self {
-        Self {
-            run,
-            error: Mutex::new(None),
-        }
-    }
-
-    fn keep(&self, e: anyhow::Error) {
-        let mut slot = self.error.lock().unwrap_or_else(|p| p.into_inner());
-        slot.get_or_insert(e);
-    }
-
-    fn check(&self) -> Result<()> {
-        match self.error.lock().unwrap_or_else(|p| p.into_inner()).take() {
-            Some(e) => Err(e.context("evaluating the trained networks")),
-            None => Ok(()),
-        }
-    }
-
-    fn sdf(&self, p: &[DVec3]) -> Vec<f64> {
+impl NetworkFields<'_> {
+    fn sdf(&self, p: &[DVec3]) -> Result<Vec<f64>> {
         let pts: Vec<[f32; 3]> = p.iter().map(|v| v.as_vec3().to_array()).collect();
-        match self.run.model.sdf_values(&pts, pts.len().max(1)) {
-            Ok(v) => v.into_iter().map(f64::from).collect(),
-            Err(e) => {
-                self.keep(e);
-                vec![f64::NAN; p.len()]
-            }
-        }
+        let values = self
+            .run
+            .model
+            .sdf_values(&pts, pts.len().max(1))
+            .context("evaluating the trained SDF network")?;
+        Ok(values.into_iter().map(f64::from).collect())
     }
 
-    fn materials(&self, p: &[DVec3]) -> Vec<Material> {
-        match self.try_materials(p) {
-            Ok(m) => m,
-            Err(e) => {
-                self.keep(e);
-                vec![
-                    Material {
-                        diffuse: [f64::NAN; 3],
-                        specular: [f64::NAN; 3],
-                        roughness: f64::NAN,
-                    };
-                    p.len()
-                ]
-            }
-        }
+    fn materials(&self, p: &[DVec3]) -> Result<Vec<Material>> {
+        self.try_materials(p)
+            .context("evaluating the trained material networks")
     }
 
     fn try_materials(&self, p: &[DVec3]) -> Result<Vec<Material>> {

@@ -221,7 +221,7 @@ mod tests {
     /// The frame scene at a low resolution: thin bars, sharp edges, windows.
     fn small_frame() -> TriMesh {
         use crate::synth::scenes::{Frame, SyntheticScene};
-        let sdf = |p: &[DVec3]| p.iter().map(|&q| Frame.sdf(q)).collect::<Vec<f64>>();
+        let sdf = |p: &[DVec3]| anyhow::Ok(p.iter().map(|&q| Frame.sdf(q)).collect::<Vec<f64>>());
         let options = crate::export::ExtractOptions {
             samples_shortest: 32,
             ..Default::default()
