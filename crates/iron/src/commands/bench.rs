@@ -15,6 +15,7 @@ use iron_neural::engine::run_folder::checkpoint_config;
 use iron_neural::renderers::surface::IntersectQueries;
 use iron_neural::stage1::Stage1Trainer;
 use iron_neural::stage2::Stage2Trainer;
+use iron_pipeline::memory::peak_rss_mb;
 use serde::Serialize;
 
 use super::synth::{SynthArgs, run as synth};
@@ -243,20 +244,6 @@ pub struct Stage1Bench {
     pub shaded_samples: Vec<iron_neural::renderers::ShadedSamples>,
     /// The same benchmark with the other path (`nn.fused` flipped), unless `--no-compare`.
     pub other_path: Option<Box<Stage1Bench>>,
-}
-
-/// Peak resident set size of this process in MiB (`VmHWM` of /proc/self/status; 0 where that
-/// file does not exist).
-pub fn peak_rss_mb() -> f64 {
-    std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("VmHWM:"))
-                .and_then(|l| l.split_whitespace().nth(1))
-                .and_then(|kb| kb.parse::<f64>().ok())
-        })
-        .map_or(0.0, |kb| kb / 1024.0)
 }
 
 /// Median of a non-empty slice.

@@ -1,10 +1,10 @@
-//! One module per subcommand: its clap arguments and its `run`.
+//! One module per subcommand: its clap arguments, one call of `iron_pipeline` (or
+//! `iron_neural`, `iron_core`) and what it prints.
 
 pub mod bench;
 pub mod bench_unwrap;
 pub mod chamfer;
 pub mod check;
-pub mod compare;
 pub mod demo;
 pub mod eval;
 pub mod export;
@@ -14,6 +14,5 @@ pub mod render;
 pub mod report;
 pub mod synth;
 pub mod train;
-pub mod visualize;
 #[cfg(feature = "xatlas-compare")]
 pub mod xatlas_ffi;

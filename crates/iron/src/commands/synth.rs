@@ -1,15 +1,12 @@
-//! `iron synth`: render a flash-photo dataset with ground truth.
+//! `iron synth`: render a flash-photo dataset with ground truth (`iron_pipeline::synth`).
 
-use super::progress::bar;
-use anyhow::{Context, Result, bail};
-use iron_core::brdf::Material;
-use iron_core::dataset::read_cam_dict;
-use iron_core::geometry::read_mesh;
-use iron_core::synth::{
-    CameraRig, GroundTruth, Layout, SynthSettings, scene_by_name, write_camera_split, write_dataset,
-};
-use std::path::{Path, PathBuf};
-use std::time::Instant;
+use std::path::PathBuf;
+
+use anyhow::Result;
+use iron_core::synth::Layout;
+use iron_pipeline::synth::{SynthOptions, synthesize};
+
+use super::progress::Bars;
 
 /// Arguments of `iron synth`.
 #[derive(clap::Args, Clone, Debug)]
@@ -85,144 +82,34 @@ fn parse_rgb(s: &str) -> Result<[f64; 3], String> {
     }
 }
 
-fn check_unit(name: &str, v: f64) -> Result<()> {
-    if !(0.0..=1.0).contains(&v) {
-        bail!("--{name} {v} is outside [0, 1]");
-    }
-    Ok(())
-}
-
-/// Validates numeric arguments with messages that say what to fix.
-fn validate(a: &SynthArgs) -> Result<()> {
-    if a.width == 0 || a.height == Some(0) {
-        bail!("--width and --height must be positive");
-    }
-    if !(a.fov > 0.0 && a.fov < 180.0) {
-        bail!("--fov {} must be between 0 and 180 degrees", a.fov);
-    }
-    if a.distance.is_nan() || a.distance <= 1.0 {
-        bail!(
-            "--distance {} must exceed 1 (cameras outside the unit sphere)",
-            a.distance
-        );
-    }
-    if !(a.light > 0.0 && a.light.is_finite()) {
-        bail!("--light {} must be a positive intensity", a.light);
-    }
-    if a.train_views == 0 && a.cameras.is_none() {
-        bail!("--train-views must be at least 1");
-    }
-    if a.supersample == 0 || a.supersample > 16 {
-        bail!("--supersample must be between 1 and 16");
-    }
-    if let Some(d) = a.diffuse {
-        d.iter().try_for_each(|&v| check_unit("diffuse", v))?;
-    }
-    if let Some(s) = a.specular {
-        check_unit("specular", s)?;
-    }
-    if let Some(r) = a.roughness
-        && !(r > 0.0 && r <= 4.0)
-    {
-        bail!("--roughness {r} must be in (0, 4] (GGX alpha)");
-    }
-    Ok(())
-}
-
-/// The ground truth the arguments describe. For `--mesh`: a mesh without materials gets one
-/// constant material from the flags (defaults: diffuse 0.5, specular 1, roughness 0.3); a mesh
-/// with per-vertex materials (PLY vertex colours) keeps them, `--specular` and `--roughness`
-/// override those channels, and `--diffuse` replaces them with a constant material.
-fn ground_truth(a: &SynthArgs) -> Result<GroundTruth> {
-    let Some(path) = &a.mesh else {
-        let scene = scene_by_name(&a.scene)?;
-        eprintln!(
-            "meshing scene '{}' (marching cubes at {}^3)...",
-            scene.name(),
-            scene.mesh_resolution()
-        );
-        return GroundTruth::builtin(scene.as_ref());
-    };
-    let mut mesh = read_mesh(path)?;
-    let source = path.display().to_string();
-    let defaults = Material::default();
-    let constant = Material {
-        diffuse: a.diffuse.unwrap_or([0.5; 3]),
-        specular: a.specular.map(|s| [s; 3]).unwrap_or(defaults.specular),
-        roughness: a.roughness.unwrap_or(defaults.roughness),
-    };
-    match mesh.materials.as_mut() {
-        Some(mats) if a.diffuse.is_none() => {
-            for m in mats.iter_mut() {
-                if let Some(s) = a.specular {
-                    m.specular = [s; 3];
-                }
-                if let Some(r) = a.roughness {
-                    m.roughness = r;
-                }
-            }
-            GroundTruth::from_mesh(mesh, None, &source)
+impl SynthArgs {
+    /// The library's options.
+    pub fn options(&self) -> SynthOptions {
+        SynthOptions {
+            scene: self.scene.clone(),
+            mesh: self.mesh.clone(),
+            diffuse: self.diffuse,
+            specular: self.specular,
+            roughness: self.roughness,
+            cameras: self.cameras.clone(),
+            out: self.out.clone(),
+            train_views: self.train_views,
+            test_views: self.test_views,
+            width: self.width,
+            height: self.height,
+            fov: self.fov,
+            distance: self.distance,
+            layout: self.layout,
+            light: self.light,
+            supersample: self.supersample,
+            force: self.force,
         }
-        _ => GroundTruth::from_mesh(mesh, Some(constant), &source),
     }
 }
 
 /// Runs `iron synth` and returns the output folder.
 pub fn run(a: &SynthArgs) -> Result<PathBuf> {
-    validate(a)?;
-    let start = Instant::now();
-    let gt = ground_truth(a)?;
-    iron_core::synth::generate::prepare_output(&a.out, a.force)?;
-    if let Some(dir) = &a.cameras {
-        let file = if dir.is_dir() {
-            dir.join("cam_dict_norm.json")
-        } else {
-            dir.clone()
-        };
-        let cams = read_cam_dict(&file)?;
-        let pb = bar(cams.len() as u64, "rendering");
-        write_camera_split(&a.out, &gt, &cams, a.light, a.supersample, &|| pb.inc(1))?;
-        pb.finish_and_clear();
-        eprintln!(
-            "rendered {} views of {} in {:.1} s into {}",
-            cams.len(),
-            file.display(),
-            start.elapsed().as_secs_f64(),
-            a.out.display()
-        );
-        return Ok(a.out.clone());
-    }
-    let settings = SynthSettings {
-        rig: CameraRig {
-            layout: a.layout,
-            distance: a.distance,
-            fov_x_deg: a.fov,
-            width: a.width,
-            height: a.height.unwrap_or(a.width),
-        },
-        train_views: a.train_views,
-        test_views: a.test_views,
-        light: a.light,
-        samples_per_axis: a.supersample,
-    };
-    let pb = bar((a.train_views + a.test_views) as u64, "rendering");
-    write_dataset(&a.out, &gt, &settings, &|| pb.inc(1))
-        .with_context(|| format!("cannot write dataset {}", a.out.display()))?;
-    pb.finish_and_clear();
-    eprintln!(
-        "wrote {} train + {} test views ({}x{}) of {} in {:.1} s into {}",
-        a.train_views,
-        a.test_views,
-        settings.rig.width,
-        settings.rig.height,
-        gt.source,
-        start.elapsed().as_secs_f64(),
-        a.out.display()
-    );
-    Ok(a.out.clone())
-}
-
-/// True when `dir` holds a finished synthetic dataset (its last file is written).
-pub fn is_complete(dir: &Path) -> bool {
-    dir.join("gt_materials.json").is_file()
+    let report = synthesize(&a.options(), &Bars::default())?;
+    eprintln!("{}", report.summary_line());
+    Ok(report.out)
 }

@@ -80,8 +80,18 @@ impl TrainArgs {
 }
 
 /// Progress bar and messages on stderr.
-struct BarObserver {
+#[derive(Default)]
+pub struct BarObserver {
     bar: Option<ProgressBar>,
+}
+
+impl BarObserver {
+    /// Clears the bar of the last stage (when training returned).
+    pub fn finish(&mut self) {
+        if let Some(bar) = self.bar.take() {
+            bar.finish_and_clear();
+        }
+    }
 }
 
 impl Observer for BarObserver {
@@ -132,35 +142,44 @@ pub fn run(a: &TrainArgs) -> Result<()> {
     // Resolve everything before the (possibly long) work, so that a typo fails at once.
     let plan = plan(&a.request()?)?;
     let dataset = load_dataset(&a.data)?;
-    let stop = Arc::new(AtomicBool::new(false));
-    {
-        let stop = stop.clone();
-        ctrlc::set_handler(move || {
-            if stop.swap(true, Ordering::SeqCst) {
-                // A second Ctrl-C: the user does not want to wait for the checkpoint.
-                std::process::exit(130);
-            }
-        })
-        .context("installing the Ctrl-C handler")?;
-    }
+    let stop = stop_on_ctrl_c()?;
     let start = Instant::now();
-    let mut observer = BarObserver { bar: None };
+    let mut observer = BarObserver::default();
     let outcome = train(&plan, dataset, &stop, &mut observer);
-    if let Some(bar) = observer.bar.take() {
-        bar.finish_and_clear();
-    }
+    observer.finish();
     let outcome = outcome?;
-    report(a, &outcome, start);
+    print_outcome(
+        &a.data,
+        &a.out,
+        &a.stage,
+        &outcome,
+        start.elapsed().as_secs_f64(),
+    );
     if outcome.interrupted() {
         std::process::exit(130);
     }
     Ok(())
 }
 
-/// The summary lines of what was trained (stdout), or how to continue an interrupted run.
-fn report(a: &TrainArgs, outcome: &TrainOutcome, start: Instant) {
-    let now = start.elapsed().as_secs_f64();
-    let mesh = a.out.join("mesh.ply");
+/// A flag set by Ctrl-C (training stops at its next checkpoint); a second Ctrl-C exits at
+/// once with status 130.
+pub fn stop_on_ctrl_c() -> Result<Arc<AtomicBool>> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    ctrlc::set_handler(move || {
+        if flag.swap(true, Ordering::SeqCst) {
+            // A second Ctrl-C: the user does not want to wait for the checkpoint.
+            std::process::exit(130);
+        }
+    })
+    .context("installing the Ctrl-C handler")?;
+    Ok(stop)
+}
+
+/// The summary lines of what was trained into `out` from `data` with `--stage stages`
+/// (stdout), or how to continue an interrupted run; `now`: seconds since training started.
+pub fn print_outcome(data: &Path, out: &Path, stages: &str, outcome: &TrainOutcome, now: f64) {
+    let mesh = out.join("mesh.ply");
     for (stage, iterations, seconds, interrupted, last) in [
         outcome.stage1.as_ref().map(|o| {
             let last = o.last.as_ref().map(|s| (s.loss, s.psnr, "batch"));
@@ -178,9 +197,9 @@ fn report(a: &TrainArgs, outcome: &TrainOutcome, start: Instant) {
             eprintln!(
                 "stage {stage} stopped at iteration {iterations} after {now:.1} s; continue with \
                  `iron train {} --out {} --stage {} --resume`",
-                a.data.display(),
-                a.out.display(),
-                a.stage
+                data.display(),
+                out.display(),
+                stages
             );
             continue;
         }
