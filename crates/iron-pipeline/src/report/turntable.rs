@@ -8,8 +8,8 @@ use iron_core::DVec3;
 use iron_core::camera::Camera;
 use iron_neural::stage2::RenderLight;
 
-use super::super::render::Source;
-use super::super::visualize::strip;
+use crate::render::Source;
+use crate::visualize::strip;
 
 /// The orbit of a turntable, derived from the cameras of a capture.
 #[derive(Clone, Copy, Debug, PartialEq)]

@@ -7,7 +7,9 @@ use plotters::prelude::*;
 
 /// One named line of a chart: (x, y) points in drawing order.
 pub struct Series {
+    /// The legend entry.
     pub name: String,
+    /// (x, y) points.
     pub points: Vec<(f64, f64)>,
 }
 

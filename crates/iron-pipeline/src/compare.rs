@@ -1,5 +1,6 @@
-//! Comparison of a render with the ground truth of a dataset split, shared by `iron render`
-//! (its summary) and `iron eval` (per-view table and `metrics.json`).
+//! The metrics of a render against the ground truth of a dataset split ([`Truth`],
+//! [`compare_view`], [`summarize`] into a [`Summary`]), shared by [`crate::render`] (its
+//! summary lines) and [`crate::eval`] (per-view table and `metrics.json`).
 //!
 //! Conventions (those of `iron synth` and `iron_core::render::Aovs`, and of the stage-2 render):
 //! - `image/<name>`: gamma-2.2 encoded photo, read back as linear; PSNR and SSIM compare the
@@ -393,32 +394,38 @@ pub fn summarize(views: &mut [ViewMetrics]) -> Summary {
 }
 
 impl Summary {
-    /// The few lines `iron render` prints after rendering a split with ground truth.
-    pub fn print_short(&self) {
+    /// The few lines `iron render` prints after rendering a split with ground truth (none
+    /// when nothing was compared).
+    pub fn short_lines(&self) -> Vec<String> {
+        let mut lines = Vec::new();
         if let Some(p) = self.scores.psnr {
-            println!(
-                "PSNR against the images (gamma space, whole image): mean {p:.2} dB over {} views{}; SSIM {:.4}",
+            lines.push(format!(
+                "PSNR against the images (gamma space, whole image): mean {p:.2} dB over {} \
+                 views{}; SSIM {:.4}",
                 self.views,
                 self.scores
                     .psnr_masked
                     .map(|m| format!(" ({m:.2} dB inside the true mask)"))
                     .unwrap_or_default(),
                 self.scores.ssim.unwrap_or(f64::NAN),
-            );
+            ));
         }
         if let (Some(scaled), Some(scale), Some(med)) = (
             self.scores.diffuse_albedo_psnr_scaled,
             self.diffuse_albedo_scale,
             self.scores.roughness_median_abs_error,
         ) {
-            println!(
-                "against the true materials ({} surface pixels): diffuse albedo PSNR {scaled:.2} dB after one global scale ({scale:.3}), roughness median |error| {med:.4}; silhouette IoU {:.4}",
+            lines.push(format!(
+                "against the true materials ({} surface pixels): diffuse albedo PSNR \
+                 {scaled:.2} dB after one global scale ({scale:.3}), roughness median |error| \
+                 {med:.4}; silhouette IoU {:.4}",
                 self.scores.surface_pixels,
                 self.scores.mask_iou.unwrap_or(f64::NAN)
-            );
+            ));
         } else if let Some(iou) = self.scores.mask_iou {
-            println!("silhouette IoU against the true masks: {iou:.4}");
+            lines.push(format!("silhouette IoU against the true masks: {iou:.4}"));
         }
+        lines
     }
 }
 
@@ -517,6 +524,38 @@ mod tests {
         assert!(iou > 0.2 && iou < 0.6, "IoU {iou}");
         assert!(v.scores.psnr.is_none() && v.scores.ssim.is_none());
         assert_eq!(v.scores.roughness_median_abs_error, Some(0.0));
+    }
+
+    #[test]
+    fn a_summary_pools_pixels_and_averages_image_scores() {
+        let gt = render(0.5, 1.0, 0.3, 5.0);
+        let truth = truth_of(&gt);
+        // Two views with smaller silhouettes (radius 4 and 3 inside radius 5).
+        let mut views = vec![
+            compare_view("a", &render(0.5, 1.0, 0.3, 4.0), &truth, true).unwrap(),
+            compare_view("b", &render(0.5, 1.0, 0.3, 3.0), &truth, true).unwrap(),
+        ];
+        let (ia, ib) = (views[0].mask_counts.unwrap(), views[1].mask_counts.unwrap());
+        let s = summarize(&mut views);
+        assert_eq!(s.views, 2);
+        // IoU over all pixels of both views, not the mean of the views' IoUs.
+        let pooled = (ia.0 + ib.0) / (ia.1 + ib.1);
+        assert!((s.scores.mask_iou.unwrap() - pooled).abs() < 1e-12);
+        assert_eq!(
+            s.scores.surface_pixels,
+            views[0].scores.surface_pixels + views[1].scores.surface_pixels
+        );
+        let psnrs = [views[0].scores.psnr.unwrap(), views[1].scores.psnr.unwrap()];
+        assert!((s.scores.psnr.unwrap() - 0.5 * (psnrs[0] + psnrs[1])).abs() < 1e-9);
+        // Same materials where both masks cover: scale 1, no material error.
+        assert!((s.diffuse_albedo_scale.unwrap() - 1.0).abs() < 1e-9);
+        assert_eq!(s.scores.roughness_median_abs_error, Some(0.0));
+        let lines = s.short_lines();
+        assert_eq!(lines.len(), 2, "{lines:?}");
+        assert!(lines[0].starts_with("PSNR against the images") && lines[0].contains("2 views"));
+        assert!(lines[1].contains("diffuse albedo PSNR") && lines[1].contains("(1.000)"));
+        // Nothing compared: no lines.
+        assert!(summarize(&mut []).short_lines().is_empty());
     }
 
     #[test]

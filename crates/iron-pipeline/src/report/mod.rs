@@ -1,11 +1,12 @@
-//! `iron report RUN`: one self-contained HTML page about a run (every image and chart inlined,
-//! no network access needed): the metrics table, test views next to the truth (images,
-//! normals, diffuse and specular albedo, roughness), loss and PSNR curves, a turntable of the
-//! result relit by a moving point light, and the config used.
+//! What `iron report RUN` does, as [`write_report`]: one self-contained HTML page about a run
+//! (every image and chart inlined, no network access needed): the metrics table, test views
+//! next to the truth (images, normals, diffuse and specular albedo, roughness), loss and PSNR
+//! curves, a turntable of the result relit by a moving point light, and the config used.
 //!
-//! The page is built from what the other commands wrote: `RUN/eval/` (`iron eval`),
+//! The page is built from what the other steps wrote: `RUN/eval/` ([`crate::eval`]),
 //! `RUN/metrics.jsonl` and `RUN/config.toml` (`iron train`); the turntable renders an exported
-//! asset (`--asset`) or, without one, the run's networks.
+//! asset or, without one, the run's networks. `html` builds the page, [`plots`] the charts,
+//! [`turntable`] the relit frames.
 
 mod html;
 pub mod plots;
@@ -18,32 +19,38 @@ use iron_core::dataset::read_cam_dict;
 use iron_core::image::{PngDepth, write_png};
 use iron_neural::logging::read_metrics;
 
-use super::render::Source;
+use crate::eval::{EvalOptions, EvalReport, evaluate};
+use crate::progress::Progress;
+use crate::render::Source;
 use html::Page;
 use plots::{Series, line_chart};
 use turntable::{Orbit, render_turntable};
 
-/// Arguments of `iron report`.
-#[derive(clap::Args, Clone, Debug)]
-pub struct ReportArgs {
+/// What [`write_report`] shows and where it writes it.
+#[derive(Clone, Debug)]
+pub struct ReportOptions {
     /// Run folder (trained with `iron train`, evaluated with `iron eval`).
     pub run: PathBuf,
-    /// Dataset to evaluate on when `RUN/eval/metrics.json` does not exist yet (runs `iron eval`
+    /// Dataset to evaluate on when `RUN/eval/metrics.json` does not exist yet (evaluated
     /// first); its test cameras also place the turntable.
-    #[arg(long)]
     pub data: Option<PathBuf>,
-    /// Exported asset (`iron export`) shown in the turntable [default: the run's networks].
-    #[arg(long)]
+    /// Exported asset shown in the turntable (`None`: the run's networks).
     pub asset: Option<PathBuf>,
-    /// The page to write [default: RUN/report.html]. `turntable.png` is written beside it.
-    #[arg(long)]
+    /// The page to write (`None`: `RUN/report.html`). `turntable.png` is written beside it.
     pub out: Option<PathBuf>,
-    /// Turntable frames.
-    #[arg(long, default_value_t = 8)]
+    /// Turntable frames (at least 1).
     pub frames: usize,
-    /// Turntable frame size in pixels (square).
-    #[arg(long, default_value_t = 160)]
+    /// Turntable frame size in pixels, square (at least 16).
     pub frame_size: u32,
+}
+
+/// The files [`write_report`] wrote.
+#[derive(Clone, Debug)]
+pub struct ReportFiles {
+    /// The HTML page.
+    pub page: PathBuf,
+    /// The turntable strip beside it.
+    pub turntable: PathBuf,
 }
 
 /// The parts of `RUN/eval/metrics.json` the page shows.
@@ -68,8 +75,16 @@ fn read_eval(run: &Path) -> Result<Option<Eval>> {
     Ok(Some(Eval { json, data, split }))
 }
 
-/// Runs `iron report`.
-pub fn run(a: &ReportArgs) -> Result<()> {
+/// Writes the report of `options.run` (module docs). A run without an evaluation is evaluated
+/// first on `options.data` (its test split), and `on_evaluated` gets that evaluation's report
+/// before the page is built (`iron report` prints its table then); status lines and the
+/// evaluation's progress go to `progress`.
+pub fn write_report(
+    options: &ReportOptions,
+    progress: &dyn Progress,
+    on_evaluated: &mut dyn FnMut(&EvalReport),
+) -> Result<ReportFiles> {
+    let a = options;
     ensure!(
         a.run.is_dir(),
         "{} is not a run folder (train one with `iron train DATA --out {}`)",
@@ -84,22 +99,27 @@ pub fn run(a: &ReportArgs) -> Result<()> {
     let eval = match (read_eval(&a.run)?, &a.data) {
         (Some(e), _) => e,
         (None, Some(data)) => {
-            eprintln!(
+            progress.note(&format!(
                 "{} is not evaluated yet: running `iron eval {} --data {}`",
                 a.run.display(),
                 a.run.display(),
                 data.display()
-            );
-            super::eval::run(&super::eval::EvalArgs {
-                run: a.run.clone(),
-                data: data.clone(),
-                gt_mesh: None,
-                split: "test".into(),
-            })?;
+            ));
+            let report = evaluate(
+                &EvalOptions {
+                    run: a.run.clone(),
+                    data: data.clone(),
+                    gt_mesh: None,
+                    split: "test".into(),
+                },
+                progress,
+            )?;
+            on_evaluated(&report);
             read_eval(&a.run)?.context("`iron eval` wrote no metrics.json")?
         }
         (None, None) => bail!(
-            "{} has no evaluation ({} is missing): run `iron eval {} --data DATA` first, or pass --data DATA",
+            "{} has no evaluation ({} is missing): run `iron eval {} --data DATA` first, or pass \
+             --data DATA",
             a.run.display(),
             a.run.join("eval").join("metrics.json").display(),
             a.run.display()
@@ -191,11 +211,11 @@ pub fn run(a: &ReportArgs) -> Result<()> {
         .collect();
     let orbit = Orbit::from_cameras(&cams)?;
     let source = Source::open(&source_path)?;
-    eprintln!(
+    progress.note(&format!(
         "rendering a {}-frame turntable of {}",
         a.frames,
         source.describe()
-    );
+    ));
     let strip = render_turntable(&source, &orbit, a.frames, a.frame_size)?;
     let strip_path = out_dir.join("turntable.png");
     write_png(&strip_path, &strip, PngDepth::Eight)?;
@@ -203,10 +223,8 @@ pub fn run(a: &ReportArgs) -> Result<()> {
 
     page.config(&a.run.join("config.toml"));
     page.write(&out)?;
-    println!(
-        "report: {} (turntable: {})",
-        out.display(),
-        strip_path.display()
-    );
-    Ok(())
+    Ok(ReportFiles {
+        page: out,
+        turntable: strip_path,
+    })
 }

@@ -8,7 +8,7 @@ use anyhow::{Context, Result};
 use base64::Engine as _;
 use iron_neural::logging::MetricsRecord;
 
-use super::super::eval::AOV_COMPARISONS;
+use crate::eval::AOV_COMPARISONS;
 
 /// Escapes text for HTML element content and attribute values.
 pub fn escape(s: &str) -> String {
@@ -38,7 +38,8 @@ fn png_img(path: &Path, alt: &str) -> Result<String> {
 
 const STYLE: &str = "body{font-family:system-ui,sans-serif;margin:24px;color:#222;max-width:1500px}\
 h1{font-size:22px}h2{font-size:18px;margin-top:32px;border-bottom:1px solid #ccc}\
-table{border-collapse:collapse;font-size:13px}td,th{border:1px solid #ddd;padding:3px 8px;text-align:right}\
+table{border-collapse:collapse;font-size:13px}\
+td,th{border:1px solid #ddd;padding:3px 8px;text-align:right}\
 th{background:#f3f3f3}td.l,th.l{text-align:left}.views img{width:256px;image-rendering:pixelated}\
 .views td{padding:2px;text-align:center}.charts svg{margin:4px}.turntable img{max-width:100%}\
 pre{background:#f7f7f7;padding:10px;font-size:12px;overflow:auto;max-height:480px}\
@@ -81,6 +82,7 @@ fn num(v: &serde_json::Value, digits: usize) -> String {
 }
 
 impl Page {
+    /// An empty page titled `title`.
     pub fn new(title: &str) -> Self {
         Self {
             body: String::new(),
@@ -112,8 +114,8 @@ impl Page {
         let s = |k: &str| escape(eval[k].as_str().unwrap_or("?"));
         let _ = writeln!(
             self.body,
-            "<p>Run <code>{}</code>; rendered: {}; evaluated on the <code>{}</code> split of <code>{}</code>. \
-             Written by iron {}.</p>",
+            "<p>Run <code>{}</code>; rendered: {}; evaluated on the <code>{}</code> split of \
+             <code>{}</code>. Written by iron {}.</p>",
             escape(&run.display().to_string()),
             s("source"),
             s("split"),
@@ -149,8 +151,9 @@ impl Page {
         );
         self.body.push_str(&t);
         self.body.push_str(
-            "<p class=\"cap\">PSNR and SSIM of the gamma-encoded images; material and normal errors over the pixels both \
-             masks cover; the scaled figures after one global scale of the diffuse albedo (the light–albedo ambiguity).</p>\n",
+            "<p class=\"cap\">PSNR and SSIM of the gamma-encoded images; material and normal \
+             errors over the pixels both masks cover; the scaled figures after one global scale \
+             of the diffuse albedo (the light–albedo ambiguity).</p>\n",
         );
         if let Some(notes) = eval["notes"].as_array() {
             for n in notes {
@@ -184,7 +187,8 @@ impl Page {
         self.h2("Test views: prediction | truth");
         let mut t = String::from(
             "<table class=\"views\"><tr><th class=\"l\">view</th><th>image</th><th>normals</th>\
-             <th>diffuse albedo (× global scale)</th><th>specular albedo</th><th>roughness α (black 0, white 1)</th></tr>\n",
+             <th>diffuse albedo (× global scale)</th><th>specular albedo</th><th>roughness α \
+             (black 0, white 1)</th></tr>\n",
         );
         let mut missing = Vec::new();
         for view in eval["views"].as_array().into_iter().flatten() {
@@ -214,7 +218,8 @@ impl Page {
         self.body.push_str(&t);
         if !missing.is_empty() {
             self.note(&format!(
-                "{} image(s) not in {} (the dataset lacks that ground truth, or the evaluation predates them: re-run `iron eval`): {}",
+                "{} image(s) not in {} (the dataset lacks that ground truth, or the evaluation \
+                 predates them: re-run `iron eval`): {}",
                 missing.len(),
                 eval_dir.display(),
                 missing.join(", ")
@@ -226,7 +231,8 @@ impl Page {
     /// Iterations and training time of each stage (the last logged record of each).
     pub fn timing(&mut self, records: &[MetricsRecord]) {
         let mut t = String::from(
-            "<table><tr><th class=\"l\">stage</th><th>iterations</th><th>training time (s)</th></tr>\n",
+            "<table><tr><th class=\"l\">stage</th><th>iterations</th><th>training time \
+             (s)</th></tr>\n",
         );
         let mut any = false;
         for (stage, what) in [(1, "1: NeuS volume rendering"), (2, "2: edge-aware PBR")] {
@@ -254,8 +260,9 @@ impl Page {
             return;
         }
         self.body.push_str(
-            "<p class=\"cap\">One point per logged step: the loss and PSNR of that step's batch (stage 2: one patch, so a \
-             patch that is mostly background scores high); dots: the validation view.</p>\n",
+            "<p class=\"cap\">One point per logged step: the loss and PSNR of that step's batch \
+             (stage 2: one patch, so a patch that is mostly background scores high); dots: the \
+             validation view.</p>\n",
         );
         self.body.push_str("<div class=\"charts\">\n");
         for svg in charts {
@@ -270,9 +277,9 @@ impl Page {
         self.h2("Turntable, relit by a moving point light");
         let _ = writeln!(
             self.body,
-            "<div class=\"turntable\">{}</div><p class=\"cap\">{} frames of {}: the camera circles the object about the \
-             capture's up axis; a point light with the learned flash's intensity, 40° up, sweeps from 55° left of the camera \
-             to 55° right.</p>",
+            "<div class=\"turntable\">{}</div><p class=\"cap\">{} frames of {}: the camera \
+             circles the object about the capture's up axis; a point light with the learned \
+             flash's intensity, 40° up, sweeps from 55° left of the camera to 55° right.</p>",
             png_img(strip, "turntable")?,
             frames,
             escape(what)
@@ -304,7 +311,8 @@ impl Page {
             .map(|(id, t)| format!("<a href=\"#{id}\">{}</a>", escape(t)))
             .collect();
         let html = format!(
-            "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>{t}</title><style>{STYLE}</style></head>\n\
+            "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">\
+             <title>{t}</title><style>{STYLE}</style></head>\n\
              <body><h1>{t}</h1>\n<p class=\"cap\">{}</p>\n{}</body></html>\n",
             contents.join(" · "),
             self.body,
