@@ -140,14 +140,14 @@ impl Image {
     }
 
     /// Whether both images have the same width, height and channel count.
-    pub fn same_shape(&self, other: &Image) -> bool {
+    pub fn same_shape(&self, other: &Self) -> bool {
         self.width == other.width && self.height == other.height && self.channels == other.channels
     }
 
     /// The same image with every value mapped through `f`.
-    pub fn map(&self, f: impl Fn(f32) -> f32) -> Image {
+    pub fn map(&self, f: impl Fn(f32) -> f32) -> Self {
         let data = self.data.iter().map(|&v| f(v)).collect();
-        Image {
+        Self {
             width: self.width,
             height: self.height,
             channels: self.channels,
@@ -156,7 +156,7 @@ impl Image {
     }
 
     /// Channel `c` as a one-channel image; fails when `c` is out of range.
-    pub fn channel(&self, c: usize) -> Result<Image> {
+    pub fn channel(&self, c: usize) -> Result<Self> {
         if c >= self.channels {
             bail!(
                 "channel {c} requested from an image with {} channels",
@@ -170,7 +170,7 @@ impl Image {
             .step_by(self.channels)
             .copied()
             .collect();
-        Ok(Image {
+        Ok(Self {
             width: self.width,
             height: self.height,
             channels: 1,
@@ -180,22 +180,22 @@ impl Image {
 
     /// A three-channel version: grey is replicated, RGB is kept, extra channels (alpha) are
     /// dropped; two channels (grey + alpha) keep the grey one.
-    pub fn to_rgb(&self) -> Image {
+    pub fn to_rgb(&self) -> Self {
         match self.channels {
             3 => self.clone(),
-            1 | 2 => Image::from_fn(self.width, self.height, 3, |x, y, _| self.get(x, y, 0)),
-            _ => Image::from_fn(self.width, self.height, 3, |x, y, c| self.get(x, y, c)),
+            1 | 2 => Self::from_fn(self.width, self.height, 3, |x, y, _| self.get(x, y, 0)),
+            _ => Self::from_fn(self.width, self.height, 3, |x, y, c| self.get(x, y, c)),
         }
     }
 
     /// The gamma-2.2 encoded values `clip(linear, 0, 1)^(1/2.2)` in [0, 1], as floats (what
     /// IRON compares its predictions against, and what PSNR on "the PNG" means). NaN becomes 0.
-    pub fn to_gamma(&self) -> Image {
+    pub fn to_gamma(&self) -> Self {
         self.map(encode_gamma)
     }
 
     /// The linear values of a gamma-encoded image: `max(v, 0)^2.2`.
-    pub fn from_gamma(&self) -> Image {
+    pub fn from_gamma(&self) -> Self {
         self.map(decode_gamma)
     }
 
@@ -471,24 +471,24 @@ pub fn read_exr(path: impl AsRef<Path>, mode: ChannelMode) -> Result<Image> {
     let base = |c: &AnyChannel<FlatSamples>| {
         let name = String::from_utf8_lossy(c.name.bytes()).into_owned();
         match name.rsplit_once('.') {
-            Some((_, b)) => b.to_string(),
+            Some((_, b)) => b.to_owned(),
             None => name,
         }
     };
     let names: Vec<String> = list.iter().map(base).collect();
     let find = |n: &str| names.iter().position(|m| m == n);
-    let picked: Vec<usize> = match (find("R"), find("G"), find("B")) {
-        (Some(r), Some(g), Some(b)) => vec![r, g, b],
-        _ => {
-            let non_alpha: Vec<usize> = (0..names.len()).filter(|&i| names[i] != "A").collect();
-            match find("Y") {
-                Some(y) => vec![y],
-                None if non_alpha.len() == 1 => non_alpha,
-                None => bail!(
-                    "EXR {} has channels {names:?}: expected R, G, B or a single channel (Y)",
-                    path.display()
-                ),
-            }
+    let picked: Vec<usize> = if let (Some(r), Some(g), Some(b)) = (find("R"), find("G"), find("B"))
+    {
+        vec![r, g, b]
+    } else {
+        let non_alpha: Vec<usize> = (0..names.len()).filter(|&i| names[i] != "A").collect();
+        match find("Y") {
+            Some(y) => vec![y],
+            None if non_alpha.len() == 1 => non_alpha,
+            None => bail!(
+                "EXR {} has channels {names:?}: expected R, G, B or a single channel (Y)",
+                path.display()
+            ),
         }
     };
     for &i in &picked {
@@ -627,7 +627,7 @@ mod tests {
         assert_eq!(rgb.channels, 3);
         assert_eq!(rgb.pixel(2, 1), &[12.0, 12.0, 12.0]);
         assert_eq!(rgb.channel(1).unwrap(), g);
-        let mut bad = rgb.clone();
+        let mut bad = rgb;
         bad.pixel_mut(1, 1)[2] = f32::INFINITY;
         assert_eq!(
             bad.first_non_finite().map(|t| (t.0, t.1, t.2)),

@@ -29,8 +29,7 @@ pub mod testing {
     /// checkout's files.
     pub fn crate_dir() -> PathBuf {
         std::env::var_os("CARGO_MANIFEST_DIR")
-            .map(PathBuf::from)
-            .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")))
+            .map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")), PathBuf::from)
     }
 
     /// The repository's `reference/` folder (Mitsuba conformance data and its provenance, see

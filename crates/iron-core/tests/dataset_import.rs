@@ -73,7 +73,7 @@ fn sample_points(n: usize) -> (Vec<DVec3>, Vec<DVec3>) {
     let mut pts = Vec::new();
     while pts.len() < n {
         let t = rng.random_range(0..mesh.num_triangles());
-        if rng.random::<f64>() * areas.iter().cloned().fold(0.0, f64::max) > areas[t] {
+        if rng.random::<f64>() * areas.iter().copied().fold(0.0, f64::max) > areas[t] {
             continue;
         }
         let [a, b, c] = mesh.triangle_positions(t);
@@ -253,9 +253,9 @@ fn colmap_round_trip(binary: bool) {
     let (model, names) = colmap_model(&sim);
     let sparse = tmp.path().join("sparse/0");
     if binary {
-        write_binary_model(&sparse, &model).unwrap()
+        write_binary_model(&sparse, &model).unwrap();
     } else {
-        write_text_model(&sparse, &model).unwrap()
+        write_text_model(&sparse, &model).unwrap();
     }
     let (back, fmt) = iron_core::dataset::colmap::read_model(&sparse).unwrap();
     assert_eq!(back, model, "{fmt:?} model round trip");
@@ -603,7 +603,7 @@ fn check_passes_a_good_dataset_and_fails_a_broken_one() {
         (960, 480)
     );
 
-    let mut broken = cams.clone();
+    let mut broken = cams;
     broken[3] = Camera::look_at(
         DVec3::new(0.0, 0.0, 0.5),
         DVec3::new(0.0, 0.0, 3.0),

@@ -33,7 +33,7 @@ fn view(name: &str, k: usize) -> View {
         if dx * dx + dy * dy < 16.0 { 1.0 } else { 0.0 }
     });
     View {
-        name: name.to_string(),
+        name: name.to_owned(),
         camera,
         image,
         mask: Some(mask),

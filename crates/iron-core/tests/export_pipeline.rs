@@ -493,7 +493,7 @@ fn end_to_end_asset_renders_like_the_ground_truth() {
     assert!(e.contains("--force"), "{e}");
     let forced = ExportOptions {
         force: true,
-        ..opts.clone()
+        ..opts
     };
     export::export_asset(&sdf, &mats, &light, None, &out, &forced).unwrap();
     assert!(!out.join("scene.xml").exists());
@@ -571,7 +571,7 @@ fn a_field_error_reaches_the_caller_and_leaves_no_asset_folder() {
     // A failed forced export over an asset removes it, so the next --force can write there.
     let forced = ExportOptions {
         force: true,
-        ..opts.clone()
+        ..opts
     };
     let e = format!(
         "{:#}",

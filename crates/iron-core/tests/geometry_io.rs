@@ -107,7 +107,7 @@ fn ply_round_trips_exactly_with_normals_uvs_and_materials() {
     let back = read_mesh(&path).unwrap();
     assert_same(&back, &m);
     // Without attributes.
-    let plain = TriMesh::new(m.positions.clone(), m.triangles.clone());
+    let plain = TriMesh::new(m.positions.clone(), m.triangles);
     write_ply(&path, &plain).unwrap();
     assert_same(&read_ply(&path).unwrap(), &plain);
 }
@@ -134,7 +134,7 @@ fn obj_round_trips_and_writes_material_lines() {
         m.num_triangles()
     );
     // Positions only.
-    let plain = TriMesh::new(m.positions.clone(), m.triangles.clone());
+    let plain = TriMesh::new(m.positions.clone(), m.triangles);
     write_mesh(&path, &plain).unwrap();
     assert_same_up_to_vertex_order(&plain, &read_mesh(&path).unwrap());
 }

@@ -301,7 +301,7 @@ fn mesh_utilities_on_a_unit_cube() {
     flipped.triangles[0].swap(1, 2);
     assert!(flipped.edge_topology().inconsistent > 0);
     assert!(!flipped.is_watertight());
-    let mut bad = cube.clone();
+    let mut bad = cube;
     bad.triangles[0][0] = 99;
     assert!(bad.validate().is_err());
 }

@@ -63,6 +63,17 @@ impl ShadedLobes {
     }
 }
 
+/// The directions at shading points of [`TensorRoughPlastic::shade`], `[N, 3]` unit vectors.
+#[derive(Clone, Copy, Debug)]
+pub struct ShadingDirections<'a> {
+    /// The surface normal.
+    pub n: &'a Tensor,
+    /// To the camera.
+    pub wi: &'a Tensor,
+    /// To the light.
+    pub wo: &'a Tensor,
+}
+
 /// The albedo-independent factors of an evaluation, `[N, 1]` each, both already including the
 /// light's cosine (BSDF · cos θ_o, Mitsuba's `eval`): radiance = `E · (kd · diffuse + ks ·
 /// specular)`.
@@ -475,22 +486,19 @@ impl TensorRoughPlastic {
 
     /// General-direction shading, for relighting: radiance towards the camera from a point light
     /// of intensity `light` (broadcastable to `[N, 1]`) at squared distance `dist2` `[N, 1]` from
-    /// the surface point, in direction `wo` (unit, to the light), seen from `wi` (unit, to the
-    /// camera), normal `n` (all `[N, 3]`); albedos `kd`, `ks` `[N, 3]`, roughness `alpha`
-    /// `[N, 1]`. Uses [`Self::factors`] and `E = L / (d² + 1e-10)`; linear RGB `[N, 3]` each.
-    /// Shadowing is the caller's business (multiply by visibility).
+    /// the surface point, with the shading directions `dirs`; albedos `kd`, `ks` `[N, 3]`,
+    /// roughness `alpha` `[N, 1]`. Uses [`Self::factors`] and `E = L / (d² + 1e-10)`; linear
+    /// RGB `[N, 3]` each. Shadowing is the caller's business (multiply by visibility).
     pub fn shade(
         &self,
-        n: &Tensor,
-        wi: &Tensor,
-        wo: &Tensor,
+        dirs: &ShadingDirections<'_>,
         kd: &Tensor,
         ks: &Tensor,
         alpha: &Tensor,
         light: &Tensor,
         dist2: &Tensor,
     ) -> Result<ShadedLobes> {
-        let f = self.factors(n, wi, wo, alpha)?;
+        let f = self.factors(dirs.n, dirs.wi, dirs.wo, alpha)?;
         self.apply(&f, kd, ks, light, dist2)
     }
 

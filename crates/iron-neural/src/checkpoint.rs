@@ -105,7 +105,7 @@ impl Checkpoint {
             !key.starts_with("iron."),
             "checkpoint metadata key `{key}` is reserved (keys starting with `iron.`)"
         );
-        self.metadata.insert(key.to_string(), value.into());
+        self.metadata.insert(key.to_owned(), value.into());
         Ok(())
     }
 
@@ -138,7 +138,7 @@ impl Checkpoint {
     fn origin(&self) -> String {
         match &self.source {
             Some(p) => format!("checkpoint {}", p.display()),
-            None => "checkpoint (in memory)".to_string(),
+            None => "checkpoint (in memory)".to_owned(),
         }
     }
 
@@ -208,9 +208,9 @@ impl Checkpoint {
                 .load(device)
                 .with_context(|| format!("checkpoint {file}: decoding tensor `{name}`"))?;
             if let Some(n) = name.strip_prefix(MODEL_PREFIX) {
-                ck.model.insert(n.to_string(), t);
+                ck.model.insert(n.to_owned(), t);
             } else if let Some(n) = name.strip_prefix(OPTIM_PREFIX) {
-                ck.optimizer.insert(n.to_string(), t);
+                ck.optimizer.insert(n.to_owned(), t);
             } else {
                 bail!(
                     "checkpoint {file}: tensor `{name}` is neither `{MODEL_PREFIX}…` nor `{OPTIM_PREFIX}…`"

@@ -28,19 +28,19 @@ trait Trig: WithDType {
 
 impl Trig for f32 {
     fn sin(self) -> Self {
-        f32::sin(self)
+        Self::sin(self)
     }
     fn cos(self) -> Self {
-        f32::cos(self)
+        Self::cos(self)
     }
 }
 
 impl Trig for f64 {
     fn sin(self) -> Self {
-        f64::sin(self)
+        Self::sin(self)
     }
     fn cos(self) -> Self {
-        f64::cos(self)
+        Self::cos(self)
     }
 }
 

@@ -81,7 +81,7 @@ impl MetricsRecord {
 
     /// Adds a loss term (builder style).
     pub fn with_loss(mut self, name: &str, value: f64) -> Self {
-        self.loss.insert(name.to_string(), value);
+        self.loss.insert(name.to_owned(), value);
         self
     }
 

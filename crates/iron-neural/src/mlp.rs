@@ -47,16 +47,16 @@ impl Activation {
     /// φ(z), elementwise.
     pub fn apply(&self, z: &Tensor) -> Result<Tensor> {
         match *self {
-            Activation::Relu => z.relu(),
-            Activation::Softplus { beta } => softplus(z, beta),
+            Self::Relu => z.relu(),
+            Self::Softplus { beta } => softplus(z, beta),
         }
     }
 
     /// φ'(z), elementwise, differentiable where φ' is (the ReLU mask is a constant).
     pub fn derivative(&self, z: &Tensor) -> Result<Tensor> {
         match *self {
-            Activation::Relu => z.ge(0.0)?.to_dtype(z.dtype()),
-            Activation::Softplus { beta } => candle_nn::ops::sigmoid(&z.affine(beta, 0.0)?),
+            Self::Relu => z.ge(0.0)?.to_dtype(z.dtype()),
+            Self::Softplus { beta } => candle_nn::ops::sigmoid(&z.affine(beta, 0.0)?),
         }
     }
 }
@@ -230,12 +230,12 @@ pub struct Linear {
 
 impl Linear {
     /// A layer named `name` (its variables are `name.v`, `name.g`, `name.b`, or `name.w`,
-    /// `name.b`) with host initial weights `w` (`[out, in]`, row-major) and bias `b`. With
+    /// `name.b`) of shape `(in, out)` with host initial weights `w` (`[out, in]`, row-major) and
+    /// bias `b`. With
     /// weight normalization `v = w` and `g = ‖w‖` per row, so the effective weight is `w`.
     pub fn from_host(
         name: &str,
-        in_dim: usize,
-        out_dim: usize,
+        (in_dim, out_dim): (usize, usize),
         w: Vec<f64>,
         b: Vec<f64>,
         weight_norm: bool,
@@ -259,7 +259,7 @@ impl Linear {
             None
         };
         Ok(Self {
-            name: name.to_string(),
+            name: name.to_owned(),
             in_dim,
             out_dim,
             weight: var_from_host(w, &[out_dim, in_dim], dtype, device)?,
@@ -505,8 +505,7 @@ impl Mlp {
             };
             layers.push(Linear::from_host(
                 &lname,
-                inp,
-                out,
+                (inp, out),
                 w,
                 b,
                 cfg.weight_norm,
@@ -661,7 +660,7 @@ impl Mlp {
     pub fn chain_into(
         &self,
         p1: &MlpParams,
-        second: &Mlp,
+        second: &Self,
         p2: &MlpParams,
         consts: &Tensor,
         layout: ChainLayout,
@@ -974,8 +973,7 @@ mod tests {
     fn weight_norm_starts_at_the_initial_weight() -> Result<()> {
         let l = Linear::from_host(
             "t",
-            2,
-            2,
+            (2, 2),
             vec![3.0, 4.0, 1.0, 0.0],
             vec![0.0, 0.0],
             true,

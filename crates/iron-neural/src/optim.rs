@@ -305,7 +305,7 @@ impl Adam {
                 vars.contains_key(name),
                 "Adam state: tensor `{key}` is for parameter `{name}`, which this optimizer does not have"
             );
-            let entry = parts.entry(name.to_string()).or_default();
+            let entry = parts.entry(name.to_owned()).or_default();
             ensure!(
                 entry[slot].is_none(),
                 "Adam state: tensor `{key}` appears twice"

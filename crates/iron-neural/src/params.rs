@@ -117,7 +117,7 @@ impl HostRng {
             h = h.wrapping_mul(0x0000_0100_0000_01b3);
         }
         let state = (u128::from(seed) << 64) | u128::from(seed ^ 0x9e37_79b9_7f4a_7c15);
-        HostRng(Pcg64::new(state, u128::from(h)))
+        Self(Pcg64::new(state, u128::from(h)))
     }
 
     /// Uniform sample in `[lo, hi)`.

@@ -51,8 +51,8 @@ impl TargetEncoding {
     /// Converts one linear value.
     pub fn encode(self, linear: f32) -> f32 {
         match self {
-            TargetEncoding::Gamma => encode_gamma(linear),
-            TargetEncoding::Linear => linear,
+            Self::Gamma => encode_gamma(linear),
+            Self::Linear => linear,
         }
     }
 }

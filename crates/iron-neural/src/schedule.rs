@@ -49,7 +49,7 @@ impl LrSchedule {
     /// NeuS's stage-1 schedule with the paper's warm-up (5k) and final factor (0.05), ending
     /// at `end` iterations.
     pub fn neus(end: u64) -> Self {
-        LrSchedule::WarmupCosine {
+        Self::WarmupCosine {
             warm_up: 5000,
             end,
             alpha: 0.05,
@@ -58,7 +58,7 @@ impl LrSchedule {
 
     /// Checks the parameters: `end > warm_up` and `0 ≤ alpha ≤ 1`.
     pub fn validate(&self) -> Result<()> {
-        if let LrSchedule::WarmupCosine {
+        if let Self::WarmupCosine {
             warm_up,
             end,
             alpha,
@@ -79,8 +79,8 @@ impl LrSchedule {
     /// The factor at iteration `it` (0-based), in [0, 1] for valid parameters.
     pub fn factor(&self, it: u64) -> f64 {
         match *self {
-            LrSchedule::Constant => 1.0,
-            LrSchedule::WarmupCosine {
+            Self::Constant => 1.0,
+            Self::WarmupCosine {
                 warm_up,
                 end,
                 alpha,

@@ -113,9 +113,9 @@ fn paper_parameter_counts() -> Result<()> {
         .keys()
         .cloned()
         .collect::<Vec<_>>();
-    assert!(names.contains(&"sdf.lin3.g".to_string()));
-    assert!(names.contains(&"background.trunk.lin5.w".to_string()));
-    assert!(names.contains(&"variance.v".to_string()));
+    assert!(names.contains(&"sdf.lin3.g".to_owned()));
+    assert!(names.contains(&"background.trunk.lin5.w".to_owned()));
+    assert!(names.contains(&"variance.v".to_owned()));
     Ok(())
 }
 

@@ -75,7 +75,7 @@ fn compare(
         .named_vars()
         .into_iter()
         .map(|v| v.name)
-        .chain(["x".to_string()])
+        .chain(["x".to_owned()])
         .collect();
     let mut worst_grad = (0.0, String::new());
     for ((a, b), nm) in df.iter().zip(&du).zip(&names) {

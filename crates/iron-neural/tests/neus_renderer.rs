@@ -70,9 +70,10 @@ impl Sdf for SphereFields {
         Ok(SdfOutput {
             sdf: self.sdf(x)?,
             feature: None,
-            gradient: match request.gradient {
-                true => Some(self.gradient(x)?),
-                false => None,
+            gradient: if request.gradient {
+                Some(self.gradient(x)?)
+            } else {
+                None
             },
         })
     }
@@ -244,7 +245,7 @@ fn up_sampled_samples_concentrate_near_the_surface() -> Result<()> {
     let r = 0.5;
     let fields = SphereFields::new(r, 1e4, DType::F64)?;
     let config = RunConfig::paper().stage1.renderer;
-    let renderer = NeusRenderer::new(config.clone())?;
+    let renderer = NeusRenderer::new(config)?;
     let rays = rays_through(&HITS);
     let samples = renderer.sample(&fields, &rays, None)?;
     for (k, ray) in rays.iter().enumerate() {

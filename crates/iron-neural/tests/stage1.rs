@@ -211,7 +211,7 @@ fn interrupted_and_resumed_equals_uninterrupted_bit_for_bit() {
     assert!(b.join("stage1/ckpt_3.safetensors").is_file());
     drop(tb);
     run_b.prepare_stage(1, RunMode::Resume).unwrap();
-    let mut tb = Stage1Trainer::new(cfg.clone(), data).unwrap();
+    let mut tb = Stage1Trainer::new(cfg, data).unwrap();
     let out = run_stage(&mut tb, &run_b, true, &never, &mut Silent).unwrap();
     assert_eq!((out.iterations, out.interrupted), (7, false));
 

@@ -5,7 +5,9 @@
 use anyhow::Result;
 use candle_core::{DType, Device, Tensor, Var};
 use iron_core::brdf::RoughPlastic;
-use iron_neural::brdf::{COS_MAX, COS_MIN, TensorRoughPlastic, gamma_encode, irradiance};
+use iron_neural::brdf::{
+    COS_MAX, COS_MIN, ShadingDirections, TensorRoughPlastic, gamma_encode, irradiance,
+};
 use iron_neural::params::HostRng;
 
 const DEV: Device = Device::Cpu;
@@ -466,10 +468,17 @@ fn general_errors(dtype: DType, seed: u64) -> Result<(f64, f64, usize)> {
         .map(|_| rng.uniform(1.0, 9.0) as f32 as f64)
         .collect();
     let light = 9.5;
+    let (n, wi, wo) = (
+        rows3(&dirs.n, dtype)?,
+        rows3(&dirs.wi, dtype)?,
+        rows3(&dirs.wo, dtype)?,
+    );
     let out = t.shade(
-        &rows3(&dirs.n, dtype)?,
-        &rows3(&dirs.wi, dtype)?,
-        &rows3(&dirs.wo, dtype)?,
+        &ShadingDirections {
+            n: &n,
+            wi: &wi,
+            wo: &wo,
+        },
         &rows3(&kd, dtype)?,
         &rows3(&ks, dtype)?,
         &col(&a, dtype)?,
@@ -535,13 +544,23 @@ fn general_gradients_match_finite_differences() -> Result<()> {
         col(&a, DType::F64)?,
     ];
     let per_row = |x: &[Tensor; 4]| -> Result<Vec<f64>> {
-        let out = t.shade(&x[0], &x[1], &x[2], &kd, &ks, &x[3], &l, &d2)?;
+        let dirs = ShadingDirections {
+            n: &x[0],
+            wi: &x[1],
+            wo: &x[2],
+        };
+        let out = t.shade(&dirs, &kd, &ks, &x[3], &l, &d2)?;
         host(&out.rgb()?.sum_keepdim(1)?)
     };
     let vars: Vec<Var> = x0.iter().map(Var::from_tensor).collect::<Result<_, _>>()?;
     let vt: [Tensor; 4] = std::array::from_fn(|k| vars[k].as_tensor().clone());
     let g = {
-        let out = t.shade(&vt[0], &vt[1], &vt[2], &kd, &ks, &vt[3], &l, &d2)?;
+        let dirs = ShadingDirections {
+            n: &vt[0],
+            wi: &vt[1],
+            wo: &vt[2],
+        };
+        let out = t.shade(&dirs, &kd, &ks, &vt[3], &l, &d2)?;
         out.rgb()?.sum_all()?.backward()?
     };
     let f0 = per_row(&x0)?;

@@ -297,9 +297,9 @@ fn blended_edge_pixel_derivative_matches_supersampled_fd() -> Result<()> {
             for _ in 0..60 {
                 let mid = 0.5 * (lo + hi);
                 if hits_sphere(&cam, e.center + mid * e.normal_2d, R) {
-                    lo = mid
+                    lo = mid;
                 } else {
-                    hi = mid
+                    hi = mid;
                 }
             }
             offset = offset.max((lo - dd[k]).abs());

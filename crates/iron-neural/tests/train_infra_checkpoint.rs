@@ -200,7 +200,7 @@ fn truncated_and_foreign_files_give_clear_errors() {
     let plain = dir.path().join("plain.safetensors");
     candle_core::safetensors::save(
         &[(
-            "w".to_string(),
+            "w".to_owned(),
             Tensor::zeros(2, DType::F32, &Device::Cpu).unwrap(),
         )]
         .into_iter()

@@ -74,7 +74,7 @@ fn base_preset_deserializes() {
     assert!(
         preset()
             .leaf_keys()
-            .contains(&"train.schedule.warm_up".to_string())
+            .contains(&"train.schedule.warm_up".to_owned())
     );
 }
 

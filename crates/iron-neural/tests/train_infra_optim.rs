@@ -338,7 +338,7 @@ fn invalid_setups_and_states_are_rejected() {
     let dup = Adam::new(
         vec![
             ParamGroup::new("a", 1e-3, vec![("p".into(), p.clone())]),
-            ParamGroup::new("b", 1e-3, vec![("p".into(), p.clone())]),
+            ParamGroup::new("b", 1e-3, vec![("p".into(), p)]),
         ],
         AdamConfig::default(),
     );
@@ -365,10 +365,7 @@ fn invalid_setups_and_states_are_rejected() {
         e.contains("m/q") && e.contains("[3]") && e.contains("[2]"),
         "{e}"
     );
-    let e = err(adam.import_state(vec![
-        ("m/q".into(), z(&[2])),
-        ("step/q".into(), one.clone()),
-    ]));
+    let e = err(adam.import_state(vec![("m/q".into(), z(&[2])), ("step/q".into(), one)]));
     assert!(e.contains("v/q") && e.contains("missing"), "{e}");
     let e = err(adam.import_state(vec![("w/q".into(), z(&[2]))]));
     assert!(e.contains("w/q"), "{e}");

@@ -52,17 +52,16 @@ impl Truth {
                 Ok(None)
             }
         };
-        let mask = match aov("mask")? {
-            Some(m) => Some(m),
-            None => {
-                let p = split_dir
-                    .join("mask")
-                    .join(Path::new(name).with_extension("png"));
-                if p.is_file() {
-                    Some(read_mask(&p)?)
-                } else {
-                    None
-                }
+        let mask = if let Some(m) = aov("mask")? {
+            Some(m)
+        } else {
+            let p = split_dir
+                .join("mask")
+                .join(Path::new(name).with_extension("png"));
+            if p.is_file() {
+                Some(read_mask(&p)?)
+            } else {
+                None
             }
         };
         let normal = aov("normal")?;
@@ -243,7 +242,7 @@ pub fn compare_view(
 ) -> Result<ViewMetrics> {
     let (w, h) = (r.mask.width, r.mask.height);
     let mut m = ViewMetrics {
-        name: name.to_string(),
+        name: name.to_owned(),
         ..ViewMetrics::default()
     };
     let sized = |img: &Image, what: &str| -> Result<()> {

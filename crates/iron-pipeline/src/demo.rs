@@ -277,7 +277,7 @@ pub fn run_demo(options: &DemoOptions, observer: &mut dyn DemoObserver) -> Resul
         }
         let stop = observer.stop_flag()?;
         let start = Instant::now();
-        let outcome = train(&plan, dataset, &stop, observer.training());
+        let outcome = train(&plan, &dataset, &stop, observer.training());
         observer.training_ended();
         let outcome = outcome?;
         observer.trained(&request, &outcome, start.elapsed().as_secs_f64());
@@ -366,8 +366,7 @@ fn stage_seconds(run: &Path) -> Result<[f64; 2]> {
         recs.iter()
             .rev()
             .find(|r| r.stage == stage)
-            .map(|r| r.seconds)
-            .unwrap_or(0.0)
+            .map_or(0.0, |r| r.seconds)
     };
     Ok([last(1), last(2)])
 }

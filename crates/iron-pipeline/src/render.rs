@@ -139,7 +139,7 @@ pub fn view_stem(name: &str) -> String {
         .file_stem()
         .and_then(|s| s.to_str())
         .unwrap_or(name)
-        .to_string()
+        .to_owned()
 }
 
 /// The camera file of a `--cameras` argument: a split folder's `cam_dict_norm.json`, or the

@@ -182,7 +182,7 @@ fn ground_truth(a: &SynthOptions, progress: &dyn Progress) -> Result<GroundTruth
     let defaults = Material::default();
     let constant = Material {
         diffuse: a.diffuse.unwrap_or([0.5; 3]),
-        specular: a.specular.map(|s| [s; 3]).unwrap_or(defaults.specular),
+        specular: a.specular.map_or(defaults.specular, |s| [s; 3]),
         roughness: a.roughness.unwrap_or(defaults.roughness),
     };
     match mesh.materials.as_mut() {
@@ -248,7 +248,7 @@ pub fn synthesize(a: &SynthOptions, progress: &dyn Progress) -> Result<SynthRepo
             test: a.test_views,
             width: settings.rig.width,
             height: settings.rig.height,
-            source: gt.source.clone(),
+            source: gt.source,
         },
         seconds: start.elapsed().as_secs_f64(),
     })

@@ -39,7 +39,7 @@ impl Progress for Counting {
         self.finished.fetch_add(1, Ordering::Relaxed);
     }
     fn note(&self, message: &str) {
-        self.notes.lock().unwrap().push(message.to_string());
+        self.notes.lock().unwrap().push(message.to_owned());
     }
 }
 
@@ -165,7 +165,7 @@ fn render_evaluate_and_report_an_asset_of_the_sphere() {
     let eval = evaluate(
         &EvalOptions {
             run: asset.clone(),
-            data: data.clone(),
+            data,
             gt_mesh: None,
             split: "test".into(),
         },

@@ -131,7 +131,7 @@ fn synth_renders_a_user_mesh_with_vertex_colours_and_rejects_bad_input() {
     let faces = [
         "0 2 4", "2 1 4", "1 3 4", "3 0 4", "2 0 5", "1 2 5", "3 1 5", "0 3 5",
     ];
-    let mut text = "ply\nformat ascii 1.0\nelement vertex 6\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nelement face 8\nproperty list uchar int vertex_indices\nend_header\n".to_string();
+    let mut text = "ply\nformat ascii 1.0\nelement vertex 6\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nelement face 8\nproperty list uchar int vertex_indices\nend_header\n".to_owned();
     for v in verts {
         text += &format!("{v} 255 0 0\n");
     }

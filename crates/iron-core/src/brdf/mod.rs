@@ -46,7 +46,7 @@ pub trait BrdfFloat: num_traits::Float + num_traits::FloatConst + Send + Sync + 
 impl BrdfFloat for f32 {
     #[inline]
     fn of(x: f64) -> Self {
-        x as f32
+        x as Self
     }
     #[inline]
     fn to64(self) -> f64 {

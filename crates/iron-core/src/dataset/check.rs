@@ -82,7 +82,7 @@ fn hits_unit_sphere(o: DVec3, d: DVec3) -> bool {
 }
 
 fn find_image(dir: &Path, key: &str) -> Option<PathBuf> {
-    let stem = key.rsplit_once('.').map(|s| s.0).unwrap_or(key);
+    let stem = key.rsplit_once('.').map_or(key, |s| s.0);
     ["png", "exr"]
         .iter()
         .map(|e| dir.join(format!("{stem}.{e}")))
@@ -392,7 +392,7 @@ pub fn draw_frusta(rep: &CheckReport, path: impl AsRef<Path>) -> Result<()> {
         let bad: std::collections::BTreeSet<String> = rep
             .errors
             .iter()
-            .filter_map(|e| e.split(':').next().map(str::to_string))
+            .filter_map(|e| e.split(':').next().map(str::to_owned))
             .collect();
         for v in &rep.views {
             let cam = &v.camera;

@@ -79,7 +79,7 @@ const MODELS: [(CameraModel, i32, &str, usize); 12] = [
 ];
 
 impl CameraModel {
-    fn entry(self) -> &'static (CameraModel, i32, &'static str, usize) {
+    fn entry(self) -> &'static (Self, i32, &'static str, usize) {
         MODELS
             .iter()
             .find(|m| m.0 == self)
@@ -468,7 +468,7 @@ pub fn parse_images_txt(text: &str, file: &Path) -> Result<Vec<ColmapImage>> {
             .map(str::trim)
             .filter(|s| !s.is_empty())
             .ok_or_else(|| anyhow!("{}:{ln}: missing NAME", file.display()))?
-            .to_string();
+            .to_owned();
         let qn = q.iter().map(|v| v * v).sum::<f64>().sqrt();
         if (qn - 1.0).abs() > 1e-3 {
             bail!(
@@ -788,7 +788,7 @@ pub fn parse_images_bin(data: &[u8], file: &Path) -> Result<Vec<ColmapImage>> {
         let id = r.u32("IMAGE_ID")?;
         let at = r.pos;
         let mut q = [0.0; 4];
-        for v in q.iter_mut() {
+        for v in &mut q {
             *v = r.f64("the quaternion")?;
         }
         let qn = q.iter().map(|v| v * v).sum::<f64>().sqrt();
@@ -799,7 +799,7 @@ pub fn parse_images_bin(data: &[u8], file: &Path) -> Result<Vec<ColmapImage>> {
             ));
         }
         let mut tv = [0.0; 3];
-        for v in tv.iter_mut() {
+        for v in &mut tv {
             *v = r.f64("the translation")?;
         }
         let camera_id = r.u32("CAMERA_ID")?;
@@ -810,7 +810,7 @@ pub fn parse_images_bin(data: &[u8], file: &Path) -> Result<Vec<ColmapImage>> {
             .ok_or_else(|| r.bad(at, "the image name has no terminating NUL byte"))?;
         let name = std::str::from_utf8(&data[r.pos..r.pos + end])
             .map_err(|e| r.bad(at, format!("the image name is not UTF-8 ({e})")))?
-            .to_string();
+            .to_owned();
         if name.is_empty() {
             return Err(r.bad(at, "empty image name"));
         }

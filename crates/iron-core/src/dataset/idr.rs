@@ -92,9 +92,7 @@ pub fn source_scene(input: &Path, images_dir: Option<&Path>) -> Result<SourceSce
     };
     let arrays = read_npz(&npz)?;
     let root = npz.parent().unwrap_or(Path::new("."));
-    let images_dir = images_dir
-        .map(Path::to_path_buf)
-        .unwrap_or_else(|| root.join("image"));
+    let images_dir = images_dir.map_or_else(|| root.join("image"), Path::to_path_buf);
     let mut photos: Vec<String> = std::fs::read_dir(&images_dir)
         .map_err(|e| anyhow!("cannot list images {}: {e}", images_dir.display()))?
         .filter_map(|e| e.ok())

@@ -150,14 +150,14 @@ pub fn choose_normalization(
     choice: &SphereChoice,
 ) -> Result<(Normalization, String)> {
     let (sphere, note) = match choice {
-        SphereChoice::Given(s) => (*s, "given by the user (--sphere)".to_string()),
+        SphereChoice::Given(s) => (*s, "given by the user (--sphere)".to_owned()),
         SphereChoice::Auto(o) => {
             if !scene.points.is_empty() {
                 robust_sphere(&scene.points, o)?
             } else if let Some(s) = scene.format_sphere {
                 (
                     s,
-                    "the input's own normalization (IDR/NeuS scale_mat)".to_string(),
+                    "the input's own normalization (IDR/NeuS scale_mat)".to_owned(),
                 )
             } else {
                 let cams: Vec<Camera> = scene.views.iter().map(|v| v.camera.clone()).collect();

@@ -39,10 +39,10 @@ impl Distortion {
     /// Whether the model is the identity.
     pub fn is_none(&self) -> bool {
         match *self {
-            Distortion::None => true,
-            Distortion::Radial { k1, k2 } => k1 == 0.0 && k2 == 0.0,
-            Distortion::OpenCv { k, p } => k.iter().chain(p.iter()).all(|&v| v == 0.0),
-            Distortion::Fisheye { .. } | Distortion::Fov { .. } => false,
+            Self::None => true,
+            Self::Radial { k1, k2 } => k1 == 0.0 && k2 == 0.0,
+            Self::OpenCv { k, p } => k.iter().chain(p.iter()).all(|&v| v == 0.0),
+            Self::Fisheye { .. } | Self::Fov { .. } => false,
         }
     }
 
@@ -51,9 +51,9 @@ impl Distortion {
         let (x, y) = (n.x, n.y);
         let r2 = x * x + y * y;
         match *self {
-            Distortion::None => n,
-            Distortion::Radial { k1, k2 } => n * (1.0 + k1 * r2 + k2 * r2 * r2),
-            Distortion::OpenCv { k, p } => {
+            Self::None => n,
+            Self::Radial { k1, k2 } => n * (1.0 + k1 * r2 + k2 * r2 * r2),
+            Self::OpenCv { k, p } => {
                 let r4 = r2 * r2;
                 let r6 = r4 * r2;
                 let radial = (1.0 + k[0] * r2 + k[1] * r4 + k[2] * r6)
@@ -64,7 +64,7 @@ impl Distortion {
                     y * radial + 2.0 * p[1] * xy + p[0] * (r2 + 2.0 * y * y),
                 )
             }
-            Distortion::Fisheye { k } => {
+            Self::Fisheye { k } => {
                 let r = r2.sqrt();
                 if r < 1e-12 {
                     return n;
@@ -74,7 +74,7 @@ impl Distortion {
                 let td = t * (1.0 + t2 * (k[0] + t2 * (k[1] + t2 * (k[2] + t2 * k[3]))));
                 n * (td / r)
             }
-            Distortion::Fov { omega } => {
+            Self::Fov { omega } => {
                 let r = r2.sqrt();
                 if omega.abs() < 1e-9 || r < 1e-12 {
                     return n;

@@ -103,7 +103,7 @@ impl Split {
 
     /// Loads and validates a split folder (`cam_dict_norm.json`, `image/`, optional `mask/`).
     /// Returns the split and its warnings (see the module documentation).
-    pub fn load(dir: impl AsRef<Path>) -> Result<(Split, Vec<String>)> {
+    pub fn load(dir: impl AsRef<Path>) -> Result<(Self, Vec<String>)> {
         load_split(dir.as_ref())
     }
 }
@@ -127,7 +127,7 @@ impl IronDataset {
     /// Loads a scene root (`train/` required, `test/` and `light.txt` optional) or a single split
     /// folder (one containing `cam_dict_norm.json`: it becomes `train`, `test` is `None`, and
     /// `light.txt` is looked up in the folder and then in its parent).
-    pub fn load(path: impl AsRef<Path>) -> Result<IronDataset> {
+    pub fn load(path: impl AsRef<Path>) -> Result<Self> {
         let root = path.as_ref();
         if !root.is_dir() {
             bail!("dataset {} is not a folder", root.display());
@@ -140,7 +140,7 @@ impl IronDataset {
                 .into_iter()
                 .find(|p| p.is_file());
             let light = light_file.map(read_light).transpose()?;
-            return Ok(IronDataset {
+            return Ok(Self {
                 root: root.to_path_buf(),
                 light,
                 train,
@@ -179,7 +179,7 @@ impl IronDataset {
         } else {
             None
         };
-        Ok(IronDataset {
+        Ok(Self {
             root: root.to_path_buf(),
             light,
             train,
@@ -271,11 +271,7 @@ fn list_images(dir: &Path) -> Result<Listing> {
         if !path.is_file() {
             continue;
         }
-        let Some(name) = path
-            .file_name()
-            .and_then(|n| n.to_str())
-            .map(str::to_string)
-        else {
+        let Some(name) = path.file_name().and_then(|n| n.to_str()).map(str::to_owned) else {
             others.push(path.display().to_string());
             continue;
         };
@@ -287,7 +283,7 @@ fn list_images(dir: &Path) -> Result<Listing> {
             path.file_stem().and_then(|s| s.to_str()),
         ) {
             (Some("png" | "exr"), Some(stem)) => {
-                by_stem.entry(stem.to_string()).or_default().push(name)
+                by_stem.entry(stem.to_owned()).or_default().push(name);
             }
             _ => others.push(name),
         }
@@ -362,7 +358,7 @@ fn load_split(dir: &Path) -> Result<(Split, Vec<String>)> {
     for (key, camera) in cams {
         let stem = check_key(&key)
             .with_context(|| format!("{}", dict_path.display()))?
-            .to_string();
+            .to_owned();
         if !stems.insert(stem.clone()) {
             bail!(
                 "{}: two keys have the same file stem \"{stem}\"",
@@ -608,7 +604,7 @@ pub fn write_split(dir: impl AsRef<Path>, views: &[View], options: &WriteOptions
             format!("{}.png", v.name)
         };
         let stem = check_key(&key).with_context(|| format!("cannot write {}", dir.display()))?;
-        if !stems.insert(stem.to_string()) {
+        if !stems.insert(stem.to_owned()) {
             bail!("cannot write {}: two views named \"{stem}\"", dir.display());
         }
         let size = (v.camera.width as usize, v.camera.height as usize);
@@ -661,7 +657,7 @@ pub fn write_split(dir: impl AsRef<Path>, views: &[View], options: &WriteOptions
     };
     let stems_vec: Vec<String> = keys
         .iter()
-        .map(|k| key_stem(k).unwrap_or(k).to_string())
+        .map(|k| key_stem(k).unwrap_or(k).to_owned())
         .collect();
     let image_dir = dir.join("image");
     let mask_dir = dir.join("mask");

@@ -92,9 +92,10 @@ pub fn source_scene(input: &Path, images_dir: Option<&Path>) -> Result<SourceSce
             .map_err(|e| anyhow!("cannot read {}: {e}", file.display()))?;
         let top: Value =
             serde_json::from_str(&text).map_err(|e| anyhow!("{}: {e}", file.display()))?;
-        let base = images_dir
-            .map(Path::to_path_buf)
-            .unwrap_or_else(|| file.parent().unwrap_or(Path::new(".")).to_path_buf());
+        let base = images_dir.map_or_else(
+            || file.parent().unwrap_or(Path::new(".")).to_path_buf(),
+            Path::to_path_buf,
+        );
         let frames = top
             .get("frames")
             .and_then(Value::as_array)

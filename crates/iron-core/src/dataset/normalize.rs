@@ -26,7 +26,7 @@ pub struct Sphere {
 
 impl Sphere {
     /// Parses `cx,cy,cz,r` (the `--sphere` flag).
-    pub fn parse(s: &str) -> Result<Sphere> {
+    pub fn parse(s: &str) -> Result<Self> {
         let v: Vec<f64> = s
             .split(',')
             .map(|x| {
@@ -38,7 +38,7 @@ impl Sphere {
         if v.len() != 4 || v.iter().any(|x| !x.is_finite()) || v[3] <= 0.0 {
             bail!("expected a sphere `cx,cy,cz,r` with four finite numbers and r > 0, got `{s}`");
         }
-        Ok(Sphere {
+        Ok(Self {
             center: DVec3::new(v[0], v[1], v[2]),
             radius: v[3],
         })
@@ -56,8 +56,8 @@ pub struct Normalization {
 
 impl Normalization {
     /// Maps `sphere` onto the unit sphere.
-    pub fn from_sphere(sphere: &Sphere) -> Normalization {
-        Normalization {
+    pub fn from_sphere(sphere: &Sphere) -> Self {
+        Self {
             center: sphere.center,
             scale: 1.0 / sphere.radius,
         }
@@ -121,7 +121,7 @@ pub struct NormalizationFile {
 impl NormalizationFile {
     /// The file contents for a normalization.
     pub fn new(n: &Normalization, source: &str, imported_from: &str) -> Self {
-        NormalizationFile {
+        Self {
             center: n.center.to_array(),
             scale: n.scale,
             formula: "x_normalized = (x_original - center) * scale".into(),
@@ -226,7 +226,7 @@ pub fn robust_sphere(
     } else {
         (
             points.iter().map(|p| p.0).collect(),
-            "all points (too few passed the track/error filter)".to_string(),
+            "all points (too few passed the track/error filter)".to_owned(),
         )
     };
     let med = |f: fn(&DVec3) -> f64| median(&mut pts.iter().map(f).collect::<Vec<_>>());

@@ -147,7 +147,7 @@ pub fn read_npz(path: impl AsRef<Path>) -> Result<BTreeMap<String, NpyArray>> {
         let mut bytes = Vec::new();
         file.read_to_end(&mut bytes)
             .map_err(|e| anyhow!("{}: cannot read {name}: {e}", path.display()))?;
-        let key = name.strip_suffix(".npy").unwrap_or(&name).to_string();
+        let key = name.strip_suffix(".npy").unwrap_or(&name).to_owned();
         out.insert(
             key,
             parse_npy(&bytes, &format!("{}: {name}", path.display()))?,
@@ -191,7 +191,7 @@ mod tests {
         assert_eq!((b.len() - a.data.len() * 8) % 64, 0);
         assert_eq!(parse_npy(&b, "t").unwrap(), a);
         // The same matrix stored column-major as float32.
-        let mut h = "{'descr': '<f4', 'fortran_order': True, 'shape': (2, 3), }".to_string();
+        let mut h = "{'descr': '<f4', 'fortran_order': True, 'shape': (2, 3), }".to_owned();
         h.push('\n');
         let mut f = b"\x93NUMPY\x01\x00".to_vec();
         f.extend((h.len() as u16).to_le_bytes());

@@ -335,7 +335,7 @@ impl Glb {
         align4(&mut json_bytes, b' ');
         let bin = self.bin;
         let total = 12 + 8 + json_bytes.len() + 8 + bin.len();
-        ensure!(total <= u32::MAX as usize, "GLB larger than 4 GiB");
+        ensure!(u32::try_from(total).is_ok(), "GLB larger than 4 GiB");
         let mut out = Vec::with_capacity(total);
         out.extend_from_slice(b"glTF");
         out.extend_from_slice(&2u32.to_le_bytes());

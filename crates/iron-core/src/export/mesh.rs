@@ -344,8 +344,7 @@ pub fn extract_mesh(sdf: SdfBatch<'_>, options: &ExtractOptions) -> Result<Extra
     let nudge = 1e-7 * spacing;
     let band = options
         .band_coarse_diagonals
-        .map(|b| b * cell.length())
-        .unwrap_or(f64::INFINITY);
+        .map_or(f64::INFINITY, |b| b * cell.length());
     let eval_layer = |k: usize| -> Result<Vec<f64>> {
         let pts: Vec<DVec3> = (0..layer_len)
             .map(|idx| grid.world(DVec3::new((idx % nx) as f64, (idx / nx) as f64, k as f64)))
@@ -393,13 +392,12 @@ pub fn extract_mesh(sdf: SdfBatch<'_>, options: &ExtractOptions) -> Result<Extra
     while k0 + 1 < nz {
         let k1 = (k0 + step).min(nz - 1);
         let mut values = Vec::with_capacity(layer_len * (k1 - k0 + 1));
-        match last_layer.take() {
-            Some(l) => values.extend(l),
-            None => {
-                let l = eval_layer(k0)?;
-                boundary_inside += count_boundary(&l, k0);
-                values.extend(l);
-            }
+        if let Some(l) = last_layer.take() {
+            values.extend(l);
+        } else {
+            let l = eval_layer(k0)?;
+            boundary_inside += count_boundary(&l, k0);
+            values.extend(l);
         }
         for k in k0 + 1..=k1 {
             let l = eval_layer(k)?;
@@ -421,12 +419,11 @@ pub fn extract_mesh(sdf: SdfBatch<'_>, options: &ExtractOptions) -> Result<Extra
         for p in &part.positions {
             let key = (p.x.to_bits(), p.y.to_bits());
             let id = if p.z == bottom {
-                match shared.get(&key) {
-                    Some(&id) => id,
-                    None => {
-                        positions.push(*p);
-                        (positions.len() - 1) as u32
-                    }
+                if let Some(&id) = shared.get(&key) {
+                    id
+                } else {
+                    positions.push(*p);
+                    (positions.len() - 1) as u32
                 }
             } else {
                 positions.push(*p);

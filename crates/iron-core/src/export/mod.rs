@@ -249,7 +249,7 @@ fn write_asset(
         vertices: uv.mesh.num_vertices(),
         triangles: uv.mesh.num_triangles(),
         watertight: extracted.watertight,
-        unwrap: uv.stats.clone(),
+        unwrap: uv.stats,
     };
     let path = out.join(FILE_MANIFEST);
     std::fs::write(&path, serde_json::to_string_pretty(&manifest)?)

@@ -74,14 +74,11 @@ impl MeshBvh {
             .context("cannot build a BVH on an invalid mesh")?;
         // Flat boxes (axis-aligned triangles) are fine for the traversal, but widen every box by
         // a hair so rounding in the slab test cannot reject a grazing hit.
-        let scale = mesh
-            .bounding_box()
-            .map(|(lo, hi)| {
-                (hi - lo)
-                    .max_element()
-                    .max(lo.abs().max(hi.abs()).max_element())
-            })
-            .unwrap_or(1.0);
+        let scale = mesh.bounding_box().map_or(1.0, |(lo, hi)| {
+            (hi - lo)
+                .max_element()
+                .max(lo.abs().max(hi.abs()).max_element())
+        });
         let pad = DVec3::splat(1e-12 * scale.max(f64::MIN_POSITIVE));
         let leaves: Vec<Aabb> = (0..mesh.triangles.len())
             .map(|t| {

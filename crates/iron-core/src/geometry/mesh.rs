@@ -253,7 +253,7 @@ impl TriMesh {
 
     /// The mesh made of the triangles `t` with `keep[t]`, without the vertices no kept triangle
     /// uses; attributes follow their vertices, relative order is preserved.
-    pub fn select_triangles(&self, keep: &[bool]) -> TriMesh {
+    pub fn select_triangles(&self, keep: &[bool]) -> Self {
         let triangles = self
             .triangles
             .iter()
@@ -261,7 +261,7 @@ impl TriMesh {
             .filter(|(_, k)| **k)
             .map(|(t, _)| *t)
             .collect();
-        TriMesh {
+        Self {
             triangles,
             ..self.clone()
         }
@@ -271,7 +271,7 @@ impl TriMesh {
     /// Drops the vertices that no triangle uses, renumbering the rest in their original order
     /// and keeping their attributes. Indices must be in range; an attribute array whose length
     /// differs from `positions` is dropped.
-    pub fn without_unused_vertices(mut self) -> TriMesh {
+    pub fn without_unused_vertices(mut self) -> Self {
         let n = self.positions.len();
         let mut remap = vec![u32::MAX; n];
         for tri in &self.triangles {
@@ -296,7 +296,7 @@ impl TriMesh {
         fn pick<T: Copy>(v: &[T], kept: &[usize]) -> Vec<T> {
             kept.iter().map(|&i| v[i]).collect()
         }
-        TriMesh {
+        Self {
             positions: pick(&self.positions, &kept),
             triangles: self.triangles,
             normals: self

@@ -148,7 +148,7 @@ fn parse_header(bytes: &[u8]) -> Result<Header> {
             continue;
         }
         match words.first().copied() {
-            None | Some("comment") | Some("obj_info") => {}
+            None | Some("comment" | "obj_info") => {}
             Some("format") => {
                 format = Some(match words.get(1).copied() {
                     Some("ascii") => Format::Ascii,
@@ -163,7 +163,7 @@ fn parse_header(bytes: &[u8]) -> Result<Header> {
                 };
                 let count = count.parse().map_err(|_| at("bad element count"))?;
                 elements.push(Element {
-                    name: name.to_string(),
+                    name: name.to_owned(),
                     count,
                     props: Vec::new(),
                 });
@@ -174,12 +174,12 @@ fn parse_header(bytes: &[u8]) -> Result<Header> {
                     .ok_or_else(|| at("property before any element"))?;
                 let prop = match words[..] {
                     [_, "list", count, item, name] => Property::List {
-                        name: name.to_string(),
+                        name: name.to_owned(),
                         count: Scalar::parse(count).ok_or_else(|| at("unknown list count type"))?,
                         item: Scalar::parse(item).ok_or_else(|| at("unknown list item type"))?,
                     },
                     [_, ty, name] => Property::Scalar {
-                        name: name.to_string(),
+                        name: name.to_owned(),
                         ty: Scalar::parse(ty).ok_or_else(|| at("unknown property type"))?,
                     },
                     _ => {

@@ -259,9 +259,7 @@ impl Scene {
                             centre_sample = Some(s);
                         }
                         out.color = if n == 1 {
-                            centre_sample
-                                .map(|s| s.diffuse + s.specular)
-                                .unwrap_or(DVec3::ZERO)
+                            centre_sample.map_or(DVec3::ZERO, |s| s.diffuse + s.specular)
                         } else {
                             let mut sum = DVec3::ZERO;
                             for sy in 0..n {

@@ -72,7 +72,7 @@ impl GroundTruth {
             scene: Scene::new(mesh, MaterialSource::PerVertex)?,
             materials: MaterialSource::PerVertex,
             source: format!("builtin:{}", scene.name()),
-            description: scene.description().to_string(),
+            description: scene.description().to_owned(),
         })
     }
 
@@ -91,7 +91,7 @@ impl GroundTruth {
         Ok(Self {
             scene: Scene::new(mesh, materials.clone())?,
             materials,
-            source: source.to_string(),
+            source: source.to_owned(),
             description,
         })
     }

@@ -56,7 +56,7 @@ impl Preset {
             .parse()
             .map_err(|e| anyhow!("preset `{name}` is not valid TOML: {e}"))?;
         Ok(Self {
-            name: name.to_string(),
+            name: name.to_owned(),
             table,
         })
     }
@@ -83,7 +83,7 @@ impl Preset {
     /// tables merge key by key. A key of `top` that this document lacks is an error naming it
     /// (presets cannot invent keys). A table whose `kind` differs (an enum variant, e.g. another
     /// learning-rate schedule) is replaced as a whole.
-    pub fn overlay(&mut self, top: &Preset) -> Result<()> {
+    pub fn overlay(&mut self, top: &Self) -> Result<()> {
         fn merge(base: &mut Table, top: &Table, path: &str, name: &str) -> Result<()> {
             for (k, v) in top {
                 let here = if path.is_empty() {
@@ -93,7 +93,7 @@ impl Preset {
                 };
                 let Some(slot) = base.get_mut(k) else {
                     let level = if path.is_empty() {
-                        "the top level".to_string()
+                        "the top level".to_owned()
                     } else {
                         format!("`{path}`")
                     };
@@ -154,7 +154,7 @@ impl Preset {
             PathError::Unknown { depth, valid } => {
                 let here = parts[..depth].join(".");
                 let level = if here.is_empty() {
-                    "the top level".to_string()
+                    "the top level".to_owned()
                 } else {
                     format!("`{here}`")
                 };
@@ -263,12 +263,12 @@ fn set_path(table: &mut Table, parts: &[&str], depth: usize, raw: &str) -> Resul
 fn converted(old: &Value, raw: &str) -> Result<Value> {
     let quoted = raw.starts_with(['"', '\'', '[', '{']);
     if old.is_str() && !quoted {
-        return Ok(Value::String(raw.to_string()));
+        return Ok(Value::String(raw.to_owned()));
     }
     let new = match raw.parse::<Value>() {
         Ok(v) => v,
         Err(e) if quoted => bail!("`{raw}` is not a TOML value: {e}"),
-        Err(_) => Value::String(raw.to_string()),
+        Err(_) => Value::String(raw.to_owned()),
     };
     Ok(match (old, new) {
         (Value::Float(_), Value::Integer(i)) => Value::Float(i as f64),
@@ -307,9 +307,9 @@ fn dotted_document(table: &Table) -> String {
             && k.bytes()
                 .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-');
         if bare {
-            k.to_string()
+            k.to_owned()
         } else {
-            Value::String(k.to_string()).to_string()
+            Value::String(k.to_owned()).to_string()
         }
     }
     fn walk(t: &Table, prefix: &str, out: &mut String) {

@@ -73,7 +73,7 @@ impl RunConfig {
         let top = Preset::parse(name, overlay).expect("the embedded presets are valid TOML");
         doc.overlay(&top)
             .expect("the embedded presets name keys of paper");
-        doc.name = name.to_string();
+        doc.name = name.to_owned();
         Some(doc)
     }
 
@@ -141,7 +141,7 @@ impl RunConfig {
             Some(migrated) => {
                 let mut full = Self::paper_document();
                 full.overlay(&migrated)?;
-                full.name = name.to_string();
+                full.name = name.to_owned();
                 full
             }
             None => doc,

@@ -192,7 +192,7 @@ pub fn checkpoint_config(ck: &Checkpoint) -> Result<RunConfig> {
     let source = ck
         .source
         .as_ref()
-        .map_or("checkpoint".to_string(), |p| p.display().to_string());
+        .map_or("checkpoint".to_owned(), |p| p.display().to_string());
     if let Some(text) = ck.meta(META_RUN_CONFIG) {
         return RunConfig::from_toml(&format!("{source} ({META_RUN_CONFIG})"), text);
     }

@@ -280,7 +280,7 @@ fn folder_has_entries(run: &RunFolder) -> Result<bool> {
 /// Returns early, with the stage's outcome marked interrupted, when `stop` is set.
 pub fn train(
     plan: &TrainPlan,
-    dataset: IronDataset,
+    dataset: &IronDataset,
     stop: &AtomicBool,
     observer: &mut dyn Observer,
 ) -> Result<TrainOutcome> {
@@ -357,7 +357,7 @@ fn document_diff(old: &Preset, new: &Preset) -> Vec<String> {
     let mut keys: Vec<&String> = a.keys().chain(b.keys()).collect();
     keys.sort();
     keys.dedup();
-    let none = "(none)".to_string();
+    let none = "(none)".to_owned();
     keys.into_iter()
         .filter(|k| a.get(*k) != b.get(*k))
         .take(6)

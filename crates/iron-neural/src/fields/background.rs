@@ -186,21 +186,20 @@ impl BackgroundNetwork {
             self.trunk
                 .chain_into(&params.trunk, &self.view, &params.view, &consts, layout)?
         };
-        let (density_raw, colour_raw) = match chained {
-            Some(out) => (out.narrow(1, 0, 1)?, out.narrow(1, 1, 3)?),
-            None => {
-                let out = self
-                    .trunk
-                    .eval(&params.trunk, &pos, MlpRequest::all(&self.trunk))?
-                    .y;
-                let feature = out.narrow(1, 1, self.cfg.width)?;
-                let view_in = Tensor::cat(&[&feature, &dir], 1)?;
-                let colour = self
-                    .view
-                    .eval(&params.view, &view_in, MlpRequest::all(&self.view))?
-                    .y;
-                (out.narrow(1, 0, 1)?, colour)
-            }
+        let (density_raw, colour_raw) = if let Some(out) = chained {
+            (out.narrow(1, 0, 1)?, out.narrow(1, 1, 3)?)
+        } else {
+            let out = self
+                .trunk
+                .eval(&params.trunk, &pos, MlpRequest::all(&self.trunk))?
+                .y;
+            let feature = out.narrow(1, 1, self.cfg.width)?;
+            let view_in = Tensor::cat(&[&feature, &dir], 1)?;
+            let colour = self
+                .view
+                .eval(&params.view, &view_in, MlpRequest::all(&self.view))?
+                .y;
+            (out.narrow(1, 0, 1)?, colour)
         };
         Ok(BackgroundOutput {
             density: softplus(&density_raw, 1.0)?,

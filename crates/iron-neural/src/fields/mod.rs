@@ -132,9 +132,8 @@ pub trait SdfField: Field {
     ) -> Result<SdfShading> {
         let (x, dirs) = (x.detach(), dirs.detach());
         let out = self.eval(params, &x, SdfRequest::ALL)?;
-        let (feature, gradient) = match (out.feature, out.gradient) {
-            (Some(f), Some(g)) => (f, g),
-            _ => candle_core::bail!("the SDF did not return its feature and gradient"),
+        let (Some(feature), Some(gradient)) = (out.feature, out.gradient) else {
+            candle_core::bail!("the SDF did not return its feature and gradient")
         };
         let rgb = radiance.eval(radiance_params, &x, &gradient, &dirs, &feature)?;
         Ok(SdfShading {

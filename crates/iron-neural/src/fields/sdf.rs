@@ -184,9 +184,10 @@ impl SdfField for SdfNetwork {
         };
         Ok(SdfOutput {
             sdf: out.narrow(1, 0, 1)?,
-            feature: match request.feature {
-                true => Some(out.narrow(1, 1, self.cfg.feature_size)?),
-                false => None,
+            feature: if request.feature {
+                Some(out.narrow(1, 1, self.cfg.feature_size)?)
+            } else {
+                None
             },
             gradient,
         })
@@ -241,28 +242,26 @@ impl SdfField for SdfNetwork {
             emit_first: (0, 1),
         };
         let consts = Tensor::cat(&[&enc, &jac, &pos, &dir], 1)?;
-        match self
-            .mlp
-            .chain_into(params, radiance.mlp(), radiance_params, &consts, layout)?
+        if let Some(out) =
+            self.mlp
+                .chain_into(params, radiance.mlp(), radiance_params, &consts, layout)?
         {
-            Some(out) => Ok(SdfShading {
+            Ok(SdfShading {
                 sdf: out.narrow(1, 0, 1)?,
                 gradient: out.narrow(1, 1, 3)?,
                 rgb: candle_nn::ops::sigmoid(&out.narrow(1, 4, 3)?)?,
-            }),
-            None => {
-                let out = self.eval(params, &x, SdfRequest::ALL)?;
-                let (feature, gradient) = match (out.feature, out.gradient) {
-                    (Some(f), Some(g)) => (f, g),
-                    _ => candle_core::bail!("the SDF did not return its feature and gradient"),
-                };
-                let rgb = radiance.eval(radiance_params, &x, &gradient, &dirs, &feature)?;
-                Ok(SdfShading {
-                    sdf: out.sdf,
-                    gradient,
-                    rgb,
-                })
-            }
+            })
+        } else {
+            let out = self.eval(params, &x, SdfRequest::ALL)?;
+            let (Some(feature), Some(gradient)) = (out.feature, out.gradient) else {
+                candle_core::bail!("the SDF did not return its feature and gradient")
+            };
+            let rgb = radiance.eval(radiance_params, &x, &gradient, &dirs, &feature)?;
+            Ok(SdfShading {
+                sdf: out.sdf,
+                gradient,
+                rgb,
+            })
         }
     }
 }

@@ -32,7 +32,7 @@ use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 use super::BLOCK;
-use super::kernels::{chunk_rows, sum_in_order};
+use super::kernels::{BlockCotangent, chunk_rows, sum_in_order};
 use super::math::Real;
 use super::op::{HostForward, Tape, TapeElem, cpu_forward, with_host_slice};
 use super::plan::{FusedPlan, Weights, worth_transposing};
@@ -259,15 +259,13 @@ impl FusedChainOp {
     }
 
     /// Both forwards of one block of `rows` points with constants `c`; ∇ lands in `s.grad`.
-    #[allow(clippy::too_many_arguments)]
     fn forward_block<T: Real>(
         &self,
         c: &[T],
         rows: usize,
         (p1, p2): (Weights<'_, T>, Weights<'_, T>),
         tape: bool,
-        w1: &mut Workspace<T>,
-        w2: &mut Workspace<T>,
+        (w1, w2): (&mut Workspace<T>, &mut Workspace<T>),
         s: &mut Scratch<T>,
     ) {
         let lay = &*self.layout;
@@ -347,7 +345,7 @@ impl FusedChainOp {
                         let rows = cb.len() / cw;
                         let mut w1 = Workspace::take(f, sweep, false);
                         let mut w2 = Workspace::take(s, false, false);
-                        self.forward_block(cb, rows, ps, true, &mut w1, &mut w2, sc);
+                        self.forward_block(cb, rows, ps, true, (&mut w1, &mut w2), sc);
                         self.write_out(o, rows, &w1, &w2, sc);
                         (w1, w2)
                     },
@@ -366,7 +364,7 @@ impl FusedChainOp {
                 },
                 |(w1, w2, sc), (o, cb)| {
                     let rows = cb.len() / cw;
-                    self.forward_block(cb, rows, ps, false, w1, w2, sc);
+                    self.forward_block(cb, rows, ps, false, (w1, w2), sc);
                     self.write_out(o, rows, w1, w2, sc);
                 },
             );
@@ -443,7 +441,7 @@ impl FusedChainOp {
                     let (t1, t2) = match (&tape, &mut fw) {
                         (Some((a, b)), _) => (&a[g0 / BLOCK], &b[g0 / BLOCK]),
                         (None, Some((w1, w2))) => {
-                            self.forward_block(cb, rows, ps, true, w1, w2, &mut sc);
+                            self.forward_block(cb, rows, ps, true, (w1, w2), &mut sc);
                             (&*w1, &*w2)
                         }
                         (None, None) => unreachable!("a chunk without tape recomputes"),
@@ -477,6 +475,8 @@ impl FusedChainOp {
 
     /// One block's backward: MLP₂ with its input gradient, x̄₂ routed onto y₁ and ∇, ∇̄ onto
     /// the sweep through D, then MLP₁.
+    // The block's inputs, and the two networks' operands in pairs: a struct would only rename
+    // them.
     #[allow(clippy::too_many_arguments)]
     fn backward_block<T: Real>(
         &self,
@@ -497,7 +497,14 @@ impl FusedChainOp {
         for r in 0..rows {
             s.g2[r * do2..(r + 1) * do2].copy_from_slice(&grad[r * oc + el + k..(r + 1) * oc]);
         }
-        b2.backward(t2, &self.second, p2, &s.g2, do2, rows, None, true, pg2);
+        let cot2 = BlockCotangent {
+            grad: &s.g2,
+            cols: do2,
+            rows,
+            unit: None,
+            want_x: true,
+        };
+        b2.backward(t2, &self.second, p2, &cot2, pg2);
         let g1 = &mut s.g1[..rows * oc1];
         g1.iter_mut().for_each(|v| *v = T::ZERO);
         for r in 0..rows {
@@ -533,17 +540,14 @@ impl FusedChainOp {
                 }
             }
         }
-        b1.backward(
-            t1,
-            &self.first,
-            p1,
-            &s.g1,
-            oc1,
+        let cot1 = BlockCotangent {
+            grad: &s.g1,
+            cols: oc1,
             rows,
-            self.unit(),
-            false,
-            pg1,
-        );
+            unit: self.unit(),
+            want_x: false,
+        };
+        b1.backward(t1, &self.first, p1, &cot1, pg1);
     }
 
     fn bwd_typed<T: TapeElem>(
@@ -696,7 +700,7 @@ mod tests {
         };
         assert!(!bad(&|_| {}));
         assert!(bad(&|l| l.consts = 10));
-        assert!(bad(&|l| l.second_input.pop().map(|_| ()).unwrap_or(())));
+        assert!(bad(&|l| l.second_input.pop().map_or((), |_| ())));
         assert!(bad(
             &|l| l.second_input[2] = ChainInput::First { off: 2, len: 5 }
         ));

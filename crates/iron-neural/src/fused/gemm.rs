@@ -89,6 +89,8 @@ impl<'a, T> MatMut<'a, T> {
 /// dst = [dst +] lhs · rhs: `dst` is `m` × `n`, `lhs` `m` × `k` and `rhs` `k` × `n`; with
 /// `accumulate` the product is added to dst's values, else it replaces them. One call of the
 /// `gemm` crate's kernel (alpha = beta = 1, no parallelism of its own).
+// The views are passed by value, as the `gemm` crate's own are: small, and `dst` borrows mutably.
+#[allow(clippy::needless_pass_by_value)]
 pub(super) fn mm<T: Real>(
     dst: MatMut<'_, T>,
     accumulate: bool,

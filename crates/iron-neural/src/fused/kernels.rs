@@ -43,6 +43,21 @@ pub(super) fn sum_in_order<T: Real>(parts: &[&[T]], len: usize) -> Vec<T> {
     sum
 }
 
+/// The cotangent of a block's output and what its backward computes ([`Workspace::backward`]).
+#[derive(Clone, Copy)]
+pub(super) struct BlockCotangent<'a, T> {
+    /// ∂L/∂(output) of the block, `rows` × `cols` row-major (`[ȳ | ḡ]` with the sweep).
+    pub grad: &'a [T],
+    /// Columns of `grad`.
+    pub cols: usize,
+    /// Rows (points) of the block.
+    pub rows: usize,
+    /// The output column the forward's sweep differentiated, if any.
+    pub unit: Option<usize>,
+    /// Whether x̄ is wanted.
+    pub want_x: bool,
+}
+
 impl<T: Real> Workspace<T> {
     /// Forward (and the sweep when `unit` is set) of `rows` points `x`. With `tape` every
     /// layer's input and φ' stay in the workspace for a backward; without, the layer inputs
@@ -168,20 +183,22 @@ impl<T: Real> Workspace<T> {
     }
 
     /// Backward of the block whose forward (and sweep) `t` holds, with `self` as scratch:
-    /// cotangent `grad` (`rows` × `oc`), parameter gradients accumulated into `pg`, x̄ into
-    /// `self.xbar`.
+    /// the cotangent `cot`, parameter gradients accumulated into `pg`, x̄ into `self.xbar`.
     pub(super) fn backward(
         &mut self,
-        t: &Workspace<T>,
+        t: &Self,
         plan: &FusedPlan,
         wts: Weights<'_, T>,
-        grad: &[T],
-        oc: usize,
-        rows: usize,
-        unit: Option<usize>,
-        want_x: bool,
+        cot: &BlockCotangent<'_, T>,
         pg: &mut [T],
     ) {
+        let BlockCotangent {
+            grad,
+            cols: oc,
+            rows,
+            unit,
+            want_x,
+        } = *cot;
         let hc = plan.hidden();
         let d_in = plan.d_in;
         let d_out = plan.d_out;

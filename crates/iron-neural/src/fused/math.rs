@@ -54,13 +54,20 @@ impl Real for f64 {
     const ZERO: Self = 0.0;
     const ONE: Self = 1.0;
     #[allow(private_interfaces)]
-    fn pool() -> &'static std::sync::Mutex<Vec<Workspace<f64>>> {
+    fn pool() -> &'static std::sync::Mutex<Vec<Workspace<Self>>> {
         &POOL_F64
     }
     fn from_f64(v: f64) -> Self {
         v
     }
-    fn activation_row(act: Activation, z: &[f64], b: &[f64], s: f64, h: &mut [f64], d: &mut [f64]) {
+    fn activation_row(
+        act: Activation,
+        z: &[Self],
+        b: &[Self],
+        s: Self,
+        h: &mut [Self],
+        d: &mut [Self],
+    ) {
         let n = z.len().min(b.len()).min(h.len()).min(d.len());
         match act {
             Activation::Relu => {
@@ -81,7 +88,7 @@ impl Real for f64 {
             }
         }
     }
-    fn activation_value_row(act: Activation, z: &[f64], b: &[f64], s: f64, h: &mut [f64]) {
+    fn activation_value_row(act: Activation, z: &[Self], b: &[Self], s: Self, h: &mut [Self]) {
         for ((hj, &zj), &bj) in h.iter_mut().zip(z).zip(b) {
             let zj = zj + bj;
             *hj = match act {
@@ -90,7 +97,7 @@ impl Real for f64 {
             };
         }
     }
-    fn second_derivative(act: Activation, d: f64) -> f64 {
+    fn second_derivative(act: Activation, d: Self) -> Self {
         match act {
             Activation::Relu => 0.0,
             Activation::Softplus { beta } => beta * d * (1.0 - d),
@@ -102,13 +109,20 @@ impl Real for f32 {
     const ZERO: Self = 0.0;
     const ONE: Self = 1.0;
     #[allow(private_interfaces)]
-    fn pool() -> &'static std::sync::Mutex<Vec<Workspace<f32>>> {
+    fn pool() -> &'static std::sync::Mutex<Vec<Workspace<Self>>> {
         &POOL_F32
     }
     fn from_f64(v: f64) -> Self {
-        v as f32
+        v as Self
     }
-    fn activation_row(act: Activation, z: &[f32], b: &[f32], s: f32, h: &mut [f32], d: &mut [f32]) {
+    fn activation_row(
+        act: Activation,
+        z: &[Self],
+        b: &[Self],
+        s: Self,
+        h: &mut [Self],
+        d: &mut [Self],
+    ) {
         match act {
             Activation::Relu => {
                 let n = z.len().min(b.len()).min(h.len()).min(d.len());
@@ -118,23 +132,23 @@ impl Real for f32 {
                     d[j] = if zj >= 0.0 { 1.0 } else { 0.0 };
                 }
             }
-            Activation::Softplus { beta } => simd::softplus_row(z, b, beta as f32, s, h, d),
+            Activation::Softplus { beta } => simd::softplus_row(z, b, beta as Self, s, h, d),
         }
     }
-    fn activation_value_row(act: Activation, z: &[f32], b: &[f32], s: f32, h: &mut [f32]) {
+    fn activation_value_row(act: Activation, z: &[Self], b: &[Self], s: Self, h: &mut [Self]) {
         match act {
             Activation::Relu => {
                 for ((hj, &zj), &bj) in h.iter_mut().zip(z).zip(b) {
                     *hj = s * (zj + bj).max(0.0);
                 }
             }
-            Activation::Softplus { beta } => simd::softplus_value_row(z, b, beta as f32, s, h),
+            Activation::Softplus { beta } => simd::softplus_value_row(z, b, beta as Self, s, h),
         }
     }
-    fn second_derivative(act: Activation, d: f32) -> f32 {
+    fn second_derivative(act: Activation, d: Self) -> Self {
         match act {
             Activation::Relu => 0.0,
-            Activation::Softplus { beta } => beta as f32 * d * (1.0 - d),
+            Activation::Softplus { beta } => beta as Self * d * (1.0 - d),
         }
     }
 }
@@ -250,7 +264,7 @@ pub mod simd {
         h: &mut [f32],
         d: &mut [f32],
     ) {
-        softplus_row_impl::<true, D>(z, bias, beta, s, h, d)
+        softplus_row_impl::<true, D>(z, bias, beta, s, h, d);
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -263,7 +277,7 @@ pub mod simd {
         h: &mut [f32],
         d: &mut [f32],
     ) {
-        softplus_row_impl::<true, D>(z, bias, beta, s, h, d)
+        softplus_row_impl::<true, D>(z, bias, beta, s, h, d);
     }
 
     /// [`softplus_row_impl`] with the best SIMD the CPU has.
@@ -290,19 +304,19 @@ pub mod simd {
                 return unsafe { softplus_row_avx2::<D>(z, bias, beta, s, h, d) };
             }
         }
-        softplus_row_impl::<false, D>(z, bias, beta, s, h, d)
+        softplus_row_impl::<false, D>(z, bias, beta, s, h, d);
     }
 
     /// h = s · softplus_β(z + bias), d = σ(β(z + bias)) for one row, with the best SIMD the
     /// CPU has.
     pub fn softplus_row(z: &[f32], bias: &[f32], beta: f32, s: f32, h: &mut [f32], d: &mut [f32]) {
-        softplus_dispatch::<true>(z, bias, beta, s, h, d)
+        softplus_dispatch::<true>(z, bias, beta, s, h, d);
     }
 
     /// h = s · softplus_β(z + bias) alone for one row: the h of [`softplus_row`], without the
     /// derivative's store (no-gradient forwards).
     pub fn softplus_value_row(z: &[f32], bias: &[f32], beta: f32, s: f32, h: &mut [f32]) {
-        softplus_dispatch::<false>(z, bias, beta, s, h, &mut [])
+        softplus_dispatch::<false>(z, bias, beta, s, h, &mut []);
     }
 }
 

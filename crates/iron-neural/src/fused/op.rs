@@ -7,7 +7,7 @@ use candle_core::{CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 use super::BLOCK;
-use super::kernels::{chunk_rows, lean_block_rows, sum_in_order};
+use super::kernels::{BlockCotangent, chunk_rows, lean_block_rows, sum_in_order};
 use super::math::Real;
 use super::plan::{FusedPlan, TransposedWeights, Weights, worth_transposing};
 use super::workspace::Workspace;
@@ -36,10 +36,10 @@ pub(super) trait TapeElem: Real {
 }
 
 impl TapeElem for f32 {
-    fn wrap(blocks: Vec<Workspace<f32>>) -> Tape {
+    fn wrap(blocks: Vec<Workspace<Self>>) -> Tape {
         Tape::F32(blocks)
     }
-    fn unwrap(tape: Tape) -> Option<Vec<Workspace<f32>>> {
+    fn unwrap(tape: Tape) -> Option<Vec<Workspace<Self>>> {
         match tape {
             Tape::F32(b) => Some(b),
             Tape::F64(_) => None,
@@ -48,10 +48,10 @@ impl TapeElem for f32 {
 }
 
 impl TapeElem for f64 {
-    fn wrap(blocks: Vec<Workspace<f64>>) -> Tape {
+    fn wrap(blocks: Vec<Workspace<Self>>) -> Tape {
         Tape::F64(blocks)
     }
-    fn unwrap(tape: Tape) -> Option<Vec<Workspace<f64>>> {
+    fn unwrap(tape: Tape) -> Option<Vec<Workspace<Self>>> {
         match tape {
             Tape::F64(b) => Some(b),
             Tape::F32(_) => None,
@@ -291,7 +291,14 @@ impl FusedMlpOp {
                         }
                         (None, None) => unreachable!("a chunk without tape recomputes"),
                     };
-                    ws.backward(t, plan, w, gb, oc, rows, unit, want_x, &mut pg);
+                    let cot = BlockCotangent {
+                        grad: gb,
+                        cols: oc,
+                        rows,
+                        unit,
+                        want_x,
+                    };
+                    ws.backward(t, plan, w, &cot, &mut pg);
                     if want_x {
                         xb_out[r0 * d_in..(r0 + rows) * d_in]
                             .copy_from_slice(&ws.xbar[..rows * d_in]);

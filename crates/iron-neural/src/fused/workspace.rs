@@ -120,7 +120,7 @@ impl<T: Real> Drop for Workspace<T> {
         POOL_BYTES.fetch_add(self.bytes, Ordering::Relaxed);
         let take = std::mem::take::<Vec<T>>;
         let take2 = std::mem::take::<Vec<Vec<T>>>;
-        let ws = Workspace {
+        let ws = Self {
             key: std::mem::take(&mut self.key),
             bytes: self.bytes,
             a: take2(&mut self.a),

@@ -68,8 +68,8 @@ impl SurfaceShading {
     }
 
     /// The rows of several shadings, in order.
-    pub fn cat(parts: &[SurfaceShading]) -> Result<Self> {
-        let field = |f: fn(&SurfaceShading) -> &Tensor| -> Result<Tensor> {
+    pub fn cat(parts: &[Self]) -> Result<Self> {
+        let field = |f: fn(&Self) -> &Tensor| -> Result<Tensor> {
             let ts: Vec<&Tensor> = parts.iter().map(f).collect();
             Ok(Tensor::cat(&ts, 0)?)
         };
@@ -220,7 +220,7 @@ pub fn render_patch(
     let zero = Tensor::zeros((1, 3), dtype, &dev)?;
     let bank = match &shading {
         Some(s) => Tensor::cat(&[&zero, &s.rgb], 0)?,
-        None => zero.clone(),
+        None => zero,
     };
     let bank_len = bank.dim(0)? as u32;
     let mut pixel_rows = centre_rows;

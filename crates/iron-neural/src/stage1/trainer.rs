@@ -443,15 +443,15 @@ impl Stage for Stage1Trainer {
     }
 
     fn step(&mut self) -> Result<StepStats> {
-        Stage1Trainer::step(self)
+        Self::step(self)
     }
 
     fn checkpoint(&self) -> Result<Checkpoint> {
-        Stage1Trainer::checkpoint(self)
+        Self::checkpoint(self)
     }
 
     fn restore(&mut self, ck: &Checkpoint) -> Result<()> {
-        Stage1Trainer::restore(self, ck)
+        Self::restore(self, ck)
     }
 
     /// The validation images, and a validation mesh at `output.val_mesh_resolution`
@@ -467,7 +467,7 @@ impl Stage for Stage1Trainer {
     }
 
     fn extract_mesh(&self, resolution: usize) -> Result<TriMesh> {
-        Stage1Trainer::extract_mesh(self, resolution)
+        Self::extract_mesh(self, resolution)
     }
 }
 

@@ -11,7 +11,7 @@ use iron_core::camera::{Camera, Ray};
 use iron_core::image::{Image, encode_gamma};
 
 use super::model::{CollocatedShader, Stage2Model, Stage2Params, SurfaceMaterials};
-use crate::brdf::TensorRoughPlastic;
+use crate::brdf::{ShadingDirections, TensorRoughPlastic};
 use crate::checkpoint::{Checkpoint, latest_checkpoint};
 use crate::config::RunConfig;
 use crate::engine::RunFolder;
@@ -228,10 +228,14 @@ impl<S: SdfField> SurfaceShader for PointLightShader<'_, S> {
         let lp = points_tensor(&[self.position], dtype, &dev)?;
         let dist2 = x.broadcast_sub(&lp)?.sqr()?.sum_keepdim(1)?;
         let l = Tensor::new(&[self.intensity], &dev)?.to_dtype(dtype)?;
+        let to_camera = dirs.neg()?;
+        let directions = ShadingDirections {
+            n: &normal,
+            wi: &to_camera,
+            wo: &wo,
+        };
         let lobes = self.brdf.shade(
-            &normal,
-            &dirs.neg()?,
-            &wo,
+            &directions,
             &albedo,
             &specular_albedo,
             &roughness,

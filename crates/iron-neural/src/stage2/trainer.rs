@@ -215,7 +215,7 @@ impl Stage2Trainer {
             .collect();
         let pred_lin = render.color.reshape((size, size, 3))?;
         let pred = gamma_encode(&pred_lin)?;
-        let gt = Tensor::from_vec(target.data.clone(), (size, size, 3), &dev)?.to_dtype(DTYPE)?;
+        let gt = Tensor::from_vec(target.data, (size, size, 3), &dev)?.to_dtype(DTYPE)?;
         let mask_t = Tensor::from_vec(mask, (size, size), &dev)?.to_dtype(DTYPE)?;
         let pyramid = pyramid_l2_loss(&pred, &gt)?;
         let ssim = ssim_loss(&pred, &gt, Some(&mask_t))?;
@@ -474,15 +474,15 @@ impl Stage for Stage2Trainer {
     }
 
     fn step(&mut self) -> Result<Stage2StepStats> {
-        Stage2Trainer::step(self)
+        Self::step(self)
     }
 
     fn checkpoint(&self) -> Result<Checkpoint> {
-        Stage2Trainer::checkpoint(self)
+        Self::checkpoint(self)
     }
 
     fn restore(&mut self, ck: &Checkpoint) -> Result<()> {
-        Stage2Trainer::restore(self, ck)
+        Self::restore(self, ck)
     }
 
     fn validate(&self, dir: &Path) -> Result<Validation> {
@@ -493,6 +493,6 @@ impl Stage for Stage2Trainer {
     }
 
     fn extract_mesh(&self, resolution: usize) -> Result<TriMesh> {
-        Stage2Trainer::extract_mesh(self, resolution)
+        Self::extract_mesh(self, resolution)
     }
 }

@@ -78,7 +78,7 @@ const METRICS: [(&str, &str, usize); 11] = [
 
 fn num(v: &serde_json::Value, digits: usize) -> String {
     v.as_f64()
-        .map_or_else(|| "–".to_string(), |x| format!("{x:.digits$}"))
+        .map_or_else(|| "–".to_owned(), |x| format!("{x:.digits$}"))
 }
 
 impl Page {
@@ -86,7 +86,7 @@ impl Page {
     pub fn new(title: &str) -> Self {
         Self {
             body: String::new(),
-            title: title.to_string(),
+            title: title.to_owned(),
             sections: Vec::new(),
         }
     }
@@ -101,7 +101,7 @@ impl Page {
             .collect::<Vec<_>>()
             .join("-");
         let _ = writeln!(self.body, "<h2 id=\"{id}\">{}</h2>", escape(t));
-        self.sections.push((id, t.to_string()));
+        self.sections.push((id, t.to_owned()));
     }
 
     /// A remark in the page (something that could not be shown, and why).

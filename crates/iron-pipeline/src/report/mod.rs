@@ -71,7 +71,7 @@ fn read_eval(run: &Path) -> Result<Option<Eval>> {
     )
     .with_context(|| format!("parsing {}", path.display()))?;
     let data = PathBuf::from(json["data"].as_str().unwrap_or_default());
-    let split = json["split"].as_str().unwrap_or("test").to_string();
+    let split = json["split"].as_str().unwrap_or("test").to_owned();
     Ok(Some(Eval { json, data, split }))
 }
 
@@ -129,8 +129,7 @@ pub fn write_report(
     let out_dir = out
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
-        .map(Path::to_path_buf)
-        .unwrap_or_else(|| PathBuf::from("."));
+        .map_or_else(|| PathBuf::from("."), Path::to_path_buf);
     std::fs::create_dir_all(&out_dir)
         .with_context(|| format!("cannot create the folder {}", out_dir.display()))?;
 

@@ -29,7 +29,7 @@ impl Series {
             .filter(|(_, v)| v.is_finite())
             .collect();
         Self {
-            name: name.to_string(),
+            name: name.to_owned(),
             points,
         }
     }

@@ -184,7 +184,7 @@ pub struct Stage2Bench {
     /// Whether the MLPs ran through the fused kernels (`nn.fused`).
     pub fused: bool,
     /// The same benchmark with the other path (`nn.fused` flipped), unless `--no-compare`.
-    pub other_path: Option<Box<Stage2Bench>>,
+    pub other_path: Option<Box<Self>>,
 }
 
 /// Arguments of `iron bench stage1`.
@@ -243,7 +243,7 @@ pub struct Stage1Bench {
     /// sphere, ∇ₓS alone in the eikonal shell, the background field elsewhere).
     pub shaded_samples: Vec<iron_neural::renderers::ShadedSamples>,
     /// The same benchmark with the other path (`nn.fused` flipped), unless `--no-compare`.
-    pub other_path: Option<Box<Stage1Bench>>,
+    pub other_path: Option<Box<Self>>,
 }
 
 /// Median of a non-empty slice.
@@ -274,31 +274,30 @@ fn bench_stage1(a: &BenchStage1Args) -> Result<()> {
     }
     let config = RunConfig::resolve(RunConfig::preset(&a.preset)?, &a.overrides)?;
     let tmp;
-    let data = match &a.data {
-        Some(d) => d.clone(),
-        None => {
-            tmp = tempfile::tempdir().context("creating a temporary folder")?;
-            let out = tmp.path().join("blob");
-            synth(&SynthArgs {
-                scene: "blob".into(),
-                mesh: None,
-                diffuse: None,
-                specular: None,
-                roughness: None,
-                cameras: None,
-                out,
-                train_views: 4,
-                test_views: 1,
-                width: 128,
-                height: None,
-                fov: 40.0,
-                distance: 2.5,
-                layout: Layout::Sphere,
-                light: 20.0,
-                supersample: 1,
-                force: false,
-            })?
-        }
+    let data = if let Some(d) = &a.data {
+        d.clone()
+    } else {
+        tmp = tempfile::tempdir().context("creating a temporary folder")?;
+        let out = tmp.path().join("blob");
+        synth(&SynthArgs {
+            scene: "blob".into(),
+            mesh: None,
+            diffuse: None,
+            specular: None,
+            roughness: None,
+            cameras: None,
+            out,
+            train_views: 4,
+            test_views: 1,
+            width: 128,
+            height: None,
+            fov: 40.0,
+            distance: 2.5,
+            layout: Layout::Sphere,
+            light: 20.0,
+            supersample: 1,
+            force: false,
+        })?
     };
     let dataset = IronDataset::load(&data)
         .with_context(|| format!("loading the dataset {}", data.display()))?;
@@ -417,30 +416,29 @@ fn bench_stage2(a: &BenchStage2Args) -> Result<()> {
         None => None,
     };
     let tmp;
-    let data = match &a.data {
-        Some(d) => d.clone(),
-        None => {
-            tmp = tempfile::tempdir().context("creating a temporary folder")?;
-            synth(&SynthArgs {
-                scene: "blob".into(),
-                mesh: None,
-                diffuse: None,
-                specular: None,
-                roughness: None,
-                cameras: None,
-                out: tmp.path().join("blob"),
-                train_views: 4,
-                test_views: 1,
-                width: a.width,
-                height: None,
-                fov: 40.0,
-                distance: a.distance,
-                layout: Layout::Sphere,
-                light: 20.0,
-                supersample: 1,
-                force: false,
-            })?
-        }
+    let data = if let Some(d) = &a.data {
+        d.clone()
+    } else {
+        tmp = tempfile::tempdir().context("creating a temporary folder")?;
+        synth(&SynthArgs {
+            scene: "blob".into(),
+            mesh: None,
+            diffuse: None,
+            specular: None,
+            roughness: None,
+            cameras: None,
+            out: tmp.path().join("blob"),
+            train_views: 4,
+            test_views: 1,
+            width: a.width,
+            height: None,
+            fov: 40.0,
+            distance: a.distance,
+            layout: Layout::Sphere,
+            light: 20.0,
+            supersample: 1,
+            force: false,
+        })?
     };
     let dataset = IronDataset::load(&data)
         .with_context(|| format!("loading the dataset {}", data.display()))?;

@@ -277,7 +277,7 @@ fn print_row(r: &UnwrapRow, header: bool) {
         m.stretch_l2,
         m.flipped,
         m.min_gap_texels
-            .map_or_else(|| "-".to_string(), |g| g.to_string()),
+            .map_or_else(|| "-".to_owned(), |g| g.to_string()),
         r.seconds
     );
 }
@@ -321,7 +321,7 @@ fn run_xatlas(
         );
     }
     let row = UnwrapRow {
-        mesh: label.to_string(),
+        mesh: label.to_owned(),
         vertices: mesh.num_vertices(),
         triangles: mesh.num_triangles(),
         unwrapper: "xatlas",

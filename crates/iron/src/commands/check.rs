@@ -99,7 +99,7 @@ pub fn run(args: &CheckArgs) -> Result<()> {
                 v.distance,
                 v.visibility,
                 v.coverage,
-                v.median.map(|m| format!("{m:.4}")).unwrap_or("-".into()),
+                v.median.map_or("-".into(), |m| format!("{m:.4}")),
                 v.saturated
             );
         }

@@ -45,7 +45,7 @@ pub fn run(a: &EvalArgs) -> Result<()> {
 }
 
 fn cell(v: Option<f64>, digits: usize) -> String {
-    v.map_or_else(|| "-".to_string(), |v| format!("{v:.digits$}"))
+    v.map_or_else(|| "-".to_owned(), |v| format!("{v:.digits$}"))
 }
 
 /// Prints what `iron eval` prints: the per-view table, the Chamfer distance, the notes and

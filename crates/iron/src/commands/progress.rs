@@ -13,7 +13,7 @@ pub fn bar(len: u64, what: &str) -> ProgressBar {
             .expect("valid template")
             .progress_chars("=> "),
     );
-    pb.set_message(what.to_string());
+    pb.set_message(what.to_owned());
     pb
 }
 

@@ -145,7 +145,7 @@ pub fn run(a: &TrainArgs) -> Result<()> {
     let stop = stop_on_ctrl_c()?;
     let start = Instant::now();
     let mut observer = BarObserver::default();
-    let outcome = train(&plan, dataset, &stop, &mut observer);
+    let outcome = train(&plan, &dataset, &stop, &mut observer);
     observer.finish();
     let outcome = outcome?;
     print_outcome(

@@ -215,11 +215,7 @@ impl<'a> Grower<'a> {
     /// projection, by triangle centroid (ties by index). Needs `scratch.local` from the
     /// projection of this chart.
     fn split_across_longer_side(&self, chart: Vec<u32>, projected: &Chart) -> [Vec<u32>; 2] {
-        let axis = if projected.size.x >= projected.size.y {
-            0
-        } else {
-            1
-        };
+        let axis = usize::from(projected.size.x < projected.size.y);
         let centroid = |t: u32| -> f64 {
             self.mesh.triangles[t as usize]
                 .iter()

@@ -361,7 +361,7 @@ mod tests {
         assert!((m.packing_efficiency - 0.06).abs() < 1e-12);
         assert!((m.area_stretch_max - 1.5).abs() < 1e-9, "{m:?}");
         // A triangle folded against its chart is a flip.
-        let mut fold = mesh.clone();
+        let mut fold = mesh;
         fold.uvs.as_mut().unwrap()[3] = DVec2::new(0.35, 0.0);
         assert_eq!(atlas_metrics(&fold, 10, 0).flipped, 1);
     }
