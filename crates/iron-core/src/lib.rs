@@ -13,6 +13,7 @@ pub mod export;
 pub mod geometry;
 pub mod image;
 pub mod metrics;
+pub mod paths;
 pub mod render;
 pub mod synth;
 
