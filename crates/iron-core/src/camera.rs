@@ -41,15 +41,15 @@ const RIGID_TOLERANCE: f64 = 1e-4;
 impl Camera {
     /// Builds a camera from IRON's row-major 4x4 `K` and `W2C` and the image size.
     ///
-    /// Fails when K is not an upper-triangular pinhole matrix with positive focal lengths, or
-    /// when W2C is not rigid (rotation orthonormal with determinant +1, last row 0 0 0 1).
+    /// Fails when the size is beyond [`crate::limits::check_image_size`], K is not an
+    /// upper-triangular pinhole matrix with focal lengths in pixels that make sense for the size
+    /// ([`crate::limits::MIN_FOCAL_FRACTION`] to [`crate::limits::MAX_FOCAL_MULTIPLE`] times the
+    /// longer side), or W2C is not rigid (rotation orthonormal with determinant +1, last row 0 0 0 1).
     pub fn from_iron(k: &[f64; 16], w2c: &[f64; 16], width: u32, height: u32) -> Result<Self> {
         if let Some(v) = k.iter().chain(w2c.iter()).find(|v| !v.is_finite()) {
             bail!("K or W2C contains a non-finite value ({v})");
         }
-        if width == 0 || height == 0 {
-            bail!("img_size {width}x{height} is empty");
-        }
+        crate::limits::check_image_size(u64::from(width), u64::from(height), "img_size")?;
         let kk = DMat4::from_cols_array(k).transpose();
         let m = DMat4::from_cols_array(w2c).transpose();
         let kmat = DMat3::from_mat4(kk);
@@ -65,6 +65,20 @@ impl Camera {
                 kmat.x_axis.x,
                 kmat.y_axis.y
             );
+        }
+        let side = f64::from(width.max(height));
+        let (lo, hi) = (
+            crate::limits::MIN_FOCAL_FRACTION * side,
+            crate::limits::MAX_FOCAL_MULTIPLE * side,
+        );
+        for (name, f) in [("fx", kmat.x_axis.x), ("fy", kmat.y_axis.y)] {
+            if !(lo..=hi).contains(&f) {
+                bail!(
+                    "K has a degenerate focal length {name} = {f:e} pixels for a {width}x{height} \
+                     image (expected {lo:.3} to {hi:.0}: a field of view between 0.006° and \
+                     170°); K must be in pixels"
+                );
+            }
         }
         let last = m.row(3);
         if (last - DVec4::new(0.0, 0.0, 0.0, 1.0)).abs().max_element() > 1e-9 {

@@ -447,6 +447,56 @@ pub fn write_png(path: impl AsRef<Path>, img: &Image, depth: PngDepth) -> Result
     }
 }
 
+/// Writes 8-bit RGB pixels (`width * height * 3` bytes, row-major) as a PNG whose `Software`
+/// text chunk is `software`, so that [`png_software`] can tell the file apart from one iron did
+/// not write (a picture iron may overwrite, [`crate::paths::ensure_writable_file`]).
+pub fn write_tagged_rgb8_png(
+    path: &Path,
+    width: u32,
+    height: u32,
+    rgb: &[u8],
+    software: &str,
+) -> Result<()> {
+    let err = |e: &dyn std::fmt::Display| anyhow!("cannot write PNG {}: {e}", path.display());
+    let file = std::fs::File::create(path).map_err(|e| err(&e))?;
+    let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), width, height);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    encoder
+        .add_text_chunk("Software".into(), software.into())
+        .map_err(|e| err(&e))?;
+    let mut writer = encoder.write_header().map_err(|e| err(&e))?;
+    writer.write_image_data(rgb).map_err(|e| err(&e))?;
+    writer.finish().map_err(|e| err(&e))
+}
+
+/// Writes a linear image as an 8-bit gamma-2.2 RGB PNG (grey replicated) tagged like
+/// [`write_tagged_rgb8_png`].
+pub fn write_tagged_png(path: &Path, img: &Image, software: &str) -> Result<()> {
+    let (w, h) = dims_u32(img, path)?;
+    let rgb = if img.channels == 3 {
+        img.clone()
+    } else {
+        img.to_rgb()
+    };
+    let bytes: Vec<u8> = rgb.data.iter().map(|&v| encode_u8(v)).collect();
+    write_tagged_rgb8_png(path, w, h, &bytes, software)
+}
+
+/// The `Software` text of a PNG file, when it is a readable PNG that has one.
+pub fn png_software(path: &Path) -> Option<String> {
+    let file = std::fs::File::open(path).ok()?;
+    let reader = png::Decoder::new(std::io::BufReader::new(file))
+        .read_info()
+        .ok()?;
+    reader
+        .info()
+        .uncompressed_latin1_text
+        .iter()
+        .find(|t| t.keyword == "Software")
+        .map(|t| t.text.clone())
+}
+
 /// Reads a linear EXR (half, float or uint samples; first valid layer, its data window).
 ///
 /// Channels are found by name, ignoring a layer prefix (`"diffuse.R"` counts as `R`): R, G, B

@@ -12,6 +12,7 @@ pub mod dataset;
 pub mod export;
 pub mod geometry;
 pub mod image;
+pub mod limits;
 pub mod metrics;
 pub mod paths;
 pub mod render;

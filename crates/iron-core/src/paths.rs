@@ -270,9 +270,9 @@ pub fn check_relative_name(name: &str) -> Result<()> {
     for c in Path::new(name).components() {
         match c {
             Component::Normal(_) | Component::CurDir => {}
-            Component::ParentDir => bail!(
-                "the name {name:?} contains `..`; names must stay inside their folder"
-            ),
+            Component::ParentDir => {
+                bail!("the name {name:?} contains `..`; names must stay inside their folder")
+            }
             Component::RootDir | Component::Prefix(_) => bail!(
                 "the name {name:?} is an absolute path; names must be relative to their folder"
             ),

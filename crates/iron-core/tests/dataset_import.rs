@@ -170,6 +170,7 @@ fn options(out: &Path, sphere: SphereChoice) -> ImportOptions {
         max_size: None,
         sphere,
         force: false,
+        inputs: Vec::new(),
     }
 }
 

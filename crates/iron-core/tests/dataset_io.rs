@@ -406,7 +406,8 @@ fn error_not_a_dataset() {
     );
 }
 
-fn load_warnings(cams: &[(usize, Camera)]) -> Vec<String> {
+/// A training split with these cameras (each with a valid image and mask) in a new folder.
+fn dataset_with(cams: &[(usize, Camera)]) -> tempfile::TempDir {
     let dir = tempfile::tempdir().unwrap();
     let vs: Vec<View> = cams
         .iter()
@@ -416,51 +417,68 @@ fn load_warnings(cams: &[(usize, Camera)]) -> Vec<String> {
         })
         .collect();
     write_split(dir.path().join("train"), &vs, &WriteOptions::default()).unwrap();
-    IronDataset::load(dir.path()).unwrap().warnings
+    dir
+}
+
+fn load_warnings(cams: &[(usize, Camera)]) -> Vec<String> {
+    IronDataset::load(dataset_with(cams).path())
+        .unwrap()
+        .warnings
+}
+
+/// Loading (what `iron train` does) fails with `parts`, and `iron check` reports the same
+/// problem (the last of `parts`) for the view `key`.
+fn assert_refused_by_train_and_check(cams: &[(usize, Camera)], key: &str, parts: &[&str]) {
+    let dir = dataset_with(cams);
+    assert_has(&load_err(dir.path()), parts);
+    let rep = iron_core::dataset::check::check_dataset(dir.path()).unwrap();
+    assert!(!rep.ok(), "check passed what train refuses");
+    let problem = parts[parts.len() - 1];
+    assert!(
+        rep.errors
+            .iter()
+            .any(|e| e.contains(&format!("train/{key}")) && e.contains(problem)),
+        "{:?}",
+        rep.errors
+    );
 }
 
 #[test]
-fn warning_camera_inside_unit_sphere() {
-    let w = load_warnings(&[
-        (0, view("0.png", 0).camera),
-        (1, cam_at(DVec3::new(0.0, 0.0, 0.5), DVec3::ZERO)),
-    ]);
-    assert_eq!(w.len(), 1, "{w:?}");
-    assert_has(
-        &w[0],
+fn error_camera_inside_unit_sphere_in_train_and_check() {
+    assert_refused_by_train_and_check(
+        &[
+            (0, view("0.png", 0).camera),
+            (1, cam_at(DVec3::new(0.0, 0.0, 0.5), DVec3::ZERO)),
+        ],
+        "1.png",
         &[
             "train/cam_dict_norm.json",
             "camera \"1.png\"",
-            "distance 0.5000",
+            "distance 0.500",
             "inside the unit sphere",
         ],
     );
 }
 
 #[test]
-fn warning_origin_behind_camera() {
-    let w = load_warnings(&[(
-        3,
-        cam_at(DVec3::new(0.0, 0.0, 3.0), DVec3::new(0.0, 0.0, 6.0)),
-    )]);
-    assert_eq!(w.len(), 1, "{w:?}");
-    assert_has(
-        &w[0],
-        &[
-            "train/cam_dict_norm.json",
-            "camera \"3.png\"",
-            "behind the camera",
-        ],
+fn error_camera_that_does_not_see_the_sphere_in_train_and_check() {
+    assert_refused_by_train_and_check(
+        &[(
+            3,
+            cam_at(DVec3::new(0.0, 0.0, 3.0), DVec3::new(0.0, 0.0, 6.0)),
+        )],
+        "3.png",
+        &["train/cam_dict_norm.json", "does not see the unit sphere"],
     );
 }
 
 #[test]
 fn warning_origin_outside_image() {
-    // 56 degrees off axis with a 40 degree field of view: in front of the camera, outside the frame.
-    let w = load_warnings(&[(
-        4,
-        cam_at(DVec3::new(0.0, 0.0, 3.0), DVec3::new(3.0, 0.0, 1.0)),
-    )]);
+    // 25 degrees off axis with a 40 x 30 degree field of view: the sphere (19.5 degrees across
+    // from distance 3) is partly in view, its centre is not.
+    let dir = DVec3::new(25f64.to_radians().sin(), 0.0, -25f64.to_radians().cos());
+    let eye = DVec3::new(0.0, 0.0, 3.0);
+    let w = load_warnings(&[(4, cam_at(eye, eye + 3.0 * dir))]);
     assert_eq!(w.len(), 1, "{w:?}");
     assert_has(
         &w[0],

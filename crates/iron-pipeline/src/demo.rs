@@ -11,8 +11,9 @@ use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use iron_core::dataset::IronDataset;
+use iron_core::paths::{Made, is_empty_folder, made_by_iron, mark_folder, prepare_output_folder};
 use iron_core::synth::Layout;
 use iron_neural::engine::Observer;
 use iron_neural::engine::train::{Stages, TrainOutcome, TrainRequest, plan, train};
@@ -199,9 +200,42 @@ pub struct DemoSummary {
     pub report: PathBuf,
 }
 
+/// What the demo writes in its folder: a folder holding nothing else is an earlier demo's.
+const DEMO_ENTRIES: [&str; 5] = ["data", "run", "asset", "report.html", "turntable.png"];
+
+/// Makes `dir` the demo's folder: created (and marked) when missing or empty, reused when an
+/// earlier demo made it (its marker, or only the entries a demo writes), refused otherwise,
+/// before anything is written: the demo never writes into a folder it did not make.
+fn prepare_demo_folder(dir: &Path) -> Result<()> {
+    if !dir.exists() || (dir.is_dir() && is_empty_folder(dir)?) {
+        return prepare_output_folder(dir, Made::Demo, false);
+    }
+    if made_by_iron(dir) == Some(Made::Demo) {
+        return Ok(());
+    }
+    let names: Vec<String> = std::fs::read_dir(dir)
+        .with_context(|| format!("cannot read {}", dir.display()))?
+        .map(|e| e.map(|e| e.file_name().to_string_lossy().into_owned()))
+        .collect::<std::io::Result<_>>()
+        .with_context(|| format!("cannot read {}", dir.display()))?;
+    if dir.is_dir() && names.iter().all(|n| DEMO_ENTRIES.contains(&n.as_str())) {
+        return mark_folder(dir, Made::Demo);
+    }
+    bail!(
+        "{} is not a demo folder (it holds files the demo did not write, e.g. \"{}\"); the demo \
+         never writes into a folder it did not make: choose a new --out",
+        dir.display(),
+        names
+            .iter()
+            .find(|n| !DEMO_ENTRIES.contains(&n.as_str()))
+            .map_or("", String::as_str)
+    )
+}
+
 /// Runs the demo (module docs).
 pub fn run_demo(options: &DemoOptions, observer: &mut dyn DemoObserver) -> Result<DemoOutcome> {
     let settings = DemoSettings::of(options);
+    prepare_demo_folder(&options.out)?;
     let start = Instant::now();
     let data = options.out.join("data");
     let run = options.out.join("run");

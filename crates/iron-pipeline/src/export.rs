@@ -15,6 +15,8 @@ use iron_core::brdf::Material;
 use iron_core::camera::Camera;
 use iron_core::dataset::read_cam_dict;
 use iron_core::export::{BakeOptions, ExportOptions, ExtractOptions, export_asset};
+use iron_core::limits::{MAX_GRID_RESOLUTION, MAX_TEXTURE_SIZE, check_memory};
+use iron_core::paths::{NamedPath, ensure_disjoint};
 use iron_core::render::Light;
 use iron_neural::stage2::{LoadedRun, load_run};
 
@@ -73,19 +75,40 @@ fn sensor_camera(cameras: Option<&Path>) -> Result<Camera> {
     })
 }
 
+/// Memory of the mesh extraction per sample of a grid slice (`resolution²`): the slab of field
+/// values and the mesh of a surface crossing the grid (an upper estimate).
+const BYTES_PER_GRID_SLICE_SAMPLE: u64 = 400;
+/// Memory of the bake per texel: the maps, their coverage and chart indices (an upper estimate).
+const BYTES_PER_TEXEL: u64 = 64;
+
 /// Exports the run's latest stage-2 checkpoint into `options.out` (module docs); reports
 /// `exporting … into …` through `progress`.
 pub fn export_run(options: &ExportRunOptions, progress: &dyn Progress) -> Result<ExportReport> {
     ensure!(
-        options.resolution >= 16,
-        "--resolution {} is too small (at least 16)",
+        (16..=MAX_GRID_RESOLUTION).contains(&options.resolution),
+        "--resolution {} is out of range: it must be between 16 and {MAX_GRID_RESOLUTION}",
         options.resolution
     );
     ensure!(
-        options.texture_size >= 64,
-        "--texture-size {} is too small (at least 64)",
+        (64..=MAX_TEXTURE_SIZE).contains(&options.texture_size),
+        "--texture-size {} is out of range: it must be between 64 and {MAX_TEXTURE_SIZE}",
         options.texture_size
     );
+    let (res, tex) = (options.resolution as u64, options.texture_size as u64);
+    check_memory(
+        res * res * BYTES_PER_GRID_SLICE_SAMPLE,
+        "extracting the mesh",
+        "--resolution",
+    )?;
+    check_memory(
+        tex * tex * BYTES_PER_TEXEL,
+        "baking the textures",
+        "--texture-size",
+    )?;
+    ensure_disjoint(
+        NamedPath::new("--out", &options.out),
+        &[NamedPath::new("RUN", &options.run)],
+    )?;
     let camera = sensor_camera(options.cameras.as_deref())?;
     let loaded = load_run(&options.run)?;
     let intensity = loaded.model.light_intensity()?;

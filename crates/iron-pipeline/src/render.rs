@@ -9,9 +9,11 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, ensure};
 use iron_core::camera::Camera;
-use iron_core::dataset::read_cam_dict;
+use iron_core::dataset::{output_stems, read_cam_dict};
 use iron_core::export::{FILE_MANIFEST, read_asset};
 use iron_core::image::{ExrPrecision, Image, PngDepth, write_exr, write_png};
+use iron_core::limits::check_memory;
+use iron_core::paths::{Made, NamedPath, ensure_disjoint, prepare_output_folder};
 use iron_core::render::{Light, MaterialSource, RenderSettings, Scene};
 use iron_neural::renderers::edges::EdgeConfig;
 use iron_neural::stage2::{LoadedRun, RenderLight, Stage2Render, load_run, render_view};
@@ -152,6 +154,9 @@ pub fn camera_file(path: &Path) -> PathBuf {
     }
 }
 
+/// Largest `--downscale` of [`render_cameras`].
+pub const MAX_DOWNSCALE: u32 = 64;
+
 /// What [`render_cameras`] renders.
 #[derive(Clone, Debug)]
 pub struct RenderOptions {
@@ -165,7 +170,13 @@ pub struct RenderOptions {
     pub light: RenderLight,
     /// Render at 1/N of the cameras' resolution (no comparison with the truth unless 1).
     pub downscale: u32,
+    /// Replace `out` when it holds renders iron made (never another folder).
+    pub force: bool,
 }
+
+/// Memory one rendered pixel takes until its files are written: colour and six AOVs as f32,
+/// plus the per-pixel state of the surface renderer (an upper estimate).
+const BYTES_PER_RENDERED_PIXEL: u64 = 512;
 
 /// What [`render_cameras`] did.
 #[derive(Clone, Debug)]
@@ -183,10 +194,34 @@ pub struct RenderReport {
 /// Renders every camera of `options.cameras` into `options.out` (module docs): reports
 /// `rendering N cameras of … with …, light …` and one step per camera through `progress`.
 pub fn render_cameras(options: &RenderOptions, progress: &dyn Progress) -> Result<RenderReport> {
-    ensure!(options.downscale >= 1, "--downscale must be at least 1");
+    ensure!(
+        (1..=MAX_DOWNSCALE).contains(&options.downscale),
+        "--downscale {} is out of range: it must be between 1 and {MAX_DOWNSCALE}",
+        options.downscale
+    );
     let file = camera_file(&options.cameras);
     let cams = read_cam_dict(&file)?;
     ensure!(!cams.is_empty(), "{} holds no cameras", file.display());
+    let stems = output_stems(cams.iter().map(|(k, _)| k.as_str()))
+        .with_context(|| format!("{}: camera names name the output files", file.display()))?;
+    let largest = cams
+        .iter()
+        .map(|(_, c)| u64::from(c.width) * u64::from(c.height))
+        .max()
+        .unwrap_or(0);
+    check_memory(
+        largest * BYTES_PER_RENDERED_PIXEL / u64::from(options.downscale).pow(2),
+        "rendering the largest camera",
+        "--downscale",
+    )?;
+    let split_dir = file.parent().map(Path::to_path_buf).unwrap_or_default();
+    ensure_disjoint(
+        NamedPath::new("--out", &options.out),
+        &[
+            NamedPath::new("RUN", &options.source),
+            NamedPath::new("--cameras", &split_dir),
+        ],
+    )?;
     let source = Source::open(&options.source)?;
     let light = options.light;
     progress.note(&format!(
@@ -205,20 +240,19 @@ pub fn render_cameras(options: &RenderOptions, progress: &dyn Progress) -> Resul
             ),
         }
     ));
+    prepare_output_folder(&options.out, Made::Renders, options.force)?;
     let (img_dir, aov_dir) = (options.out.join("image"), options.out.join("aov"));
     for d in [&img_dir, &aov_dir] {
         std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
     }
-    let split_dir = file.parent().map(Path::to_path_buf).unwrap_or_default();
     let mut views = Vec::new();
     let start = Instant::now();
     progress.start("rendering", cams.len());
-    for (name, cam) in &cams {
+    for ((name, cam), stem) in cams.iter().zip(&stems) {
         let cam = iron_neural::stage1::trainer::downscaled_camera(cam, options.downscale);
         let r = source
             .render(&cam, light)
             .with_context(|| format!("rendering camera `{name}`"))?;
-        let stem = view_stem(name);
         write_png(
             img_dir.join(format!("{stem}.png")),
             &r.color.map(|v| v.clamp(0.0, 1.0)),
@@ -239,7 +273,7 @@ pub fn render_cameras(options: &RenderOptions, progress: &dyn Progress) -> Resul
             )?;
         }
         if options.downscale == 1 {
-            let truth = Truth::load(&split_dir, name, &stem)?;
+            let truth = Truth::load(&split_dir, name, stem)?;
             views.push(compare_view(
                 name,
                 &r,

@@ -10,6 +10,7 @@ use anyhow::{Context, Result, bail};
 use iron_core::brdf::Material;
 use iron_core::dataset::read_cam_dict;
 use iron_core::geometry::read_mesh;
+use iron_core::paths::{Made, NamedPath, ensure_disjoint, prepare_output_folder};
 use iron_core::synth::{
     CameraRig, GroundTruth, Layout, SynthSettings, scene_by_name, write_camera_split, write_dataset,
 };
@@ -53,7 +54,7 @@ pub struct SynthOptions {
     pub light: f64,
     /// Supersampling: N x N rays per pixel for the colour images.
     pub supersample: u32,
-    /// Overwrite a non-empty output folder.
+    /// Replace the output folder when it holds a dataset iron made (never another folder).
     pub force: bool,
 }
 
@@ -127,10 +128,34 @@ fn check_unit(name: &str, v: f64) -> Result<()> {
 }
 
 /// Validates numeric options with messages that say what to fix.
+/// Most views of one split `iron synth` writes.
+pub const MAX_VIEWS: usize = 10_000;
+/// Memory a synthesized view holds per pixel until its split is written (colour and the test
+/// views' AOVs as f32, masks, the linear copy): an upper estimate.
+const BYTES_PER_RENDERED_PIXEL: u64 = 96;
+
 fn validate(a: &SynthOptions) -> Result<()> {
-    if a.width == 0 || a.height == Some(0) {
-        bail!("--width and --height must be positive");
+    iron_core::limits::check_image_size(
+        u64::from(a.width),
+        u64::from(a.height.unwrap_or(a.width)),
+        "--width/--height",
+    )?;
+    for (option, n) in [
+        ("--train-views", a.train_views),
+        ("--test-views", a.test_views),
+    ] {
+        if n > MAX_VIEWS {
+            bail!("{option} {n} is out of range: at most {MAX_VIEWS} views");
+        }
     }
+    // The renders of a split are held in memory until written: colour, AOVs, supersampling.
+    let pixels = u64::from(a.width) * u64::from(a.height.unwrap_or(a.width));
+    let views = (a.train_views + a.test_views).max(1) as u64;
+    iron_core::limits::check_memory(
+        views * pixels * BYTES_PER_RENDERED_PIXEL,
+        "rendering the dataset",
+        "--width or the number of views",
+    )?;
     if !(a.fov > 0.0 && a.fov < 180.0) {
         bail!("--fov {} must be between 0 and 180 degrees", a.fov);
     }
@@ -207,7 +232,15 @@ pub fn synthesize(a: &SynthOptions, progress: &dyn Progress) -> Result<SynthRepo
     validate(a)?;
     let start = Instant::now();
     let gt = ground_truth(a, progress)?;
-    iron_core::synth::generate::prepare_output(&a.out, a.force)?;
+    let mut inputs = Vec::new();
+    if let Some(m) = &a.mesh {
+        inputs.push(NamedPath::new("--mesh", m));
+    }
+    if let Some(c) = &a.cameras {
+        inputs.push(NamedPath::new("--cameras", c));
+    }
+    ensure_disjoint(NamedPath::new("--out", &a.out), &inputs)?;
+    prepare_output_folder(&a.out, Made::Dataset, a.force)?;
     let tick = || progress.advance();
     if let Some(dir) = &a.cameras {
         let file = camera_file(dir);

@@ -140,6 +140,7 @@ fn render_evaluate_and_report_an_asset_of_the_sphere() {
             out: out.clone(),
             light: RenderLight::Collocated,
             downscale: 1,
+            force: false,
         },
         &progress,
     )

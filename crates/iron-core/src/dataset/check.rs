@@ -1,39 +1,32 @@
 //! `iron check`: what can be told about a dataset before hours of training.
 //!
-//! Per view: image size, intrinsics, camera distance, whether the camera sees the unit sphere
-//! (whole, partly, not at all), the fraction of the image the sphere covers, the median linear
-//! luminance inside the sphere's footprint (scaled by the squared camera distance, since a
-//! collocated flash falls off as 1/d²: what remains should be constant when exposure, ISO and
-//! white balance were fixed) and the fraction of saturated pixels.
+//! **Errors** are exactly what `iron train` refuses: check runs the same validation
+//! ([`super::validate`]: the layout, each split's cameras and files, each view's image and mask,
+//! each camera's geometry, `light.txt`), but reports every problem instead of stopping at the
+//! first, so the dataset passes check if and only if train accepts it.
 //!
-//! **Errors** (the dataset cannot work): no training view, an unreadable or missing image or
-//! camera file, an image whose size differs from its camera, non-finite pixels, a camera inside
-//! the unit sphere, a camera that does not see the sphere at all. **Warnings**: the sphere only
-//! partly in view, a tiny footprint, exposure outliers (a factor 2 from the median: auto-exposure
-//! was probably on), saturation, few views. Images are read one at a time per thread.
+//! **Analysis** per view on top: image size, intrinsics, camera distance, whether the camera
+//! sees the unit sphere (whole, partly), the fraction of the image the sphere covers, the median
+//! linear luminance inside the sphere's footprint (scaled by the squared camera distance, since
+//! a collocated flash falls off as 1/d²: what remains should be constant when exposure, ISO and
+//! white balance were fixed) and the fraction of saturated pixels. **Warnings**: those of the
+//! validation, the sphere only partly in view, a tiny footprint, exposure outliers (a factor 2
+//! from the median: auto-exposure was probably on), saturation, few views. Images are read one
+//! at a time per thread.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use anyhow::{Result, anyhow};
 use glam::{DVec2, DVec3};
 use rayon::prelude::*;
 
 use crate::camera::Camera;
-use crate::image::{ChannelMode, read_image};
 
-use super::normalize::frustum_inradius;
-use super::{CAM_DICT, read_cam_dict};
-
-/// How much of the unit sphere a camera sees.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Visibility {
-    /// The whole sphere is inside the view frustum.
-    Full,
-    /// Part of it.
-    Partial,
-    /// None of it (or the camera is inside it).
-    None,
-}
+use super::read_light;
+pub use super::validate::Visibility;
+use super::validate::{
+    ViewFiles, camera_error, dataset_layout, load_view, scan_split, sphere_footprint,
+};
 
 /// The findings for one view.
 #[derive(Clone, Debug)]
@@ -49,7 +42,7 @@ pub struct ViewCheck {
     /// Fraction of pixel centres whose ray hits the unit sphere.
     pub coverage: f64,
     /// Median linear luminance of the lit pixels (luminance > 1e-3: the dark room's background
-    /// is black) inside the sphere's footprint (None without image or such pixels).
+    /// is black) inside the sphere's footprint (None without a readable image or such pixels).
     pub median: Option<f64>,
     /// `median · distance²`, the flash-falloff-corrected brightness.
     pub exposure: Option<f64>,
@@ -61,7 +54,7 @@ pub struct ViewCheck {
 #[derive(Clone, Debug, Default)]
 pub struct CheckReport {
     pub views: Vec<ViewCheck>,
-    /// Reasons the dataset cannot work (non-empty: `iron check` fails).
+    /// Reasons the dataset cannot work (non-empty: `iron check` fails, and `iron train` would).
     pub errors: Vec<String>,
     /// Things to look at.
     pub warnings: Vec<String>,
@@ -74,97 +67,51 @@ impl CheckReport {
     }
 }
 
-/// Whether the ray from `o` along unit `d` hits the unit sphere at the origin in front of `o`.
-fn hits_unit_sphere(o: DVec3, d: DVec3) -> bool {
-    let m = -o.dot(d);
-    let closest2 = (o + d * m).length_squared();
-    closest2 < 1.0 && (m > 0.0 || o.length_squared() < 1.0)
-}
-
-fn find_image(dir: &Path, key: &str) -> Option<PathBuf> {
-    let stem = key.rsplit_once('.').map_or(key, |s| s.0);
-    ["png", "exr"]
-        .iter()
-        .map(|e| dir.join(format!("{stem}.{e}")))
-        .find(|p| p.is_file())
-}
-
-fn check_view(
-    split: &str,
-    name: &str,
-    cam: &Camera,
-    image: Option<PathBuf>,
-) -> (ViewCheck, Vec<String>) {
+/// Validates one view as training does ([`load_view`], [`camera_error`]) and analyses it;
+/// returns its findings and its errors, each starting with `split/key:`.
+fn check_view(split: &str, files: &ViewFiles) -> (ViewCheck, Vec<String>) {
+    let cam = &files.camera;
+    let id = format!("{split}/{}", files.key);
     let mut errors = Vec::new();
+    if let Some(e) = camera_error(cam) {
+        errors.push(format!("{id}: {e}"));
+    }
+    let footprint = sphere_footprint(cam);
     let distance = cam.center().length();
-    let (w, h) = (cam.width as usize, cam.height as usize);
-    let stride = (w.max(h) / 256).max(1);
-    let mut inside = Vec::new();
-    let mut samples = 0usize;
-    for j in (0..h).step_by(stride) {
-        for i in (0..w).step_by(stride) {
-            samples += 1;
-            if hits_unit_sphere(cam.center(), cam.pixel_ray(i as u32, j as u32).dir) {
-                inside.push((i, j));
+    let (mut median, mut saturated) = (None, 0.0);
+    match load_view(files) {
+        Err(e) => errors.push(format!("{id}: {e:#}")),
+        Ok(view) => {
+            let img = &view.image;
+            let (w, h) = img.size();
+            let sat = (0..h)
+                .flat_map(|y| (0..w).map(move |x| (x, y)))
+                .filter(|&(x, y)| img.pixel(x, y).iter().any(|&v| v >= 0.999))
+                .count();
+            saturated = sat as f64 / (w * h) as f64;
+            let mut lum: Vec<f64> = footprint
+                .pixels
+                .iter()
+                .map(|&(x, y)| {
+                    let p = img.pixel(x, y);
+                    0.2126 * f64::from(p[0]) + 0.7152 * f64::from(p[1]) + 0.0722 * f64::from(p[2])
+                })
+                // The dark room's background is black: the object is what the flash lit.
+                .filter(|&l| l > 1e-3)
+                .collect();
+            if !lum.is_empty() {
+                lum.sort_by(f64::total_cmp);
+                median = Some(lum[lum.len() / 2]);
             }
         }
     }
-    let coverage = inside.len() as f64 / samples.max(1) as f64;
-    let visibility = if distance > 1.0 && frustum_inradius(cam, DVec3::ZERO) >= 1.0 {
-        Visibility::Full
-    } else if coverage > 0.0 && distance > 1.0 {
-        Visibility::Partial
-    } else {
-        Visibility::None
-    };
-    let (mut median, mut saturated) = (None, 0.0);
-    match image {
-        None => errors.push(format!(
-            "{split}/{name}: no image {split}/image/<stem>.png or .exr"
-        )),
-        Some(p) => match read_image(&p, ChannelMode::Rgb) {
-            Err(e) => errors.push(format!("{split}/{name}: {e:#}")),
-            Ok(img) if img.size() != (w, h) => errors.push(format!(
-                "{}: image is {}x{} but the camera says {w}x{h}",
-                p.display(),
-                img.width,
-                img.height
-            )),
-            Ok(img) => {
-                if let Some((x, y, c, v)) = img.first_non_finite() {
-                    errors.push(format!(
-                        "{}: non-finite value {v} at ({x}, {y}) channel {c}",
-                        p.display()
-                    ));
-                }
-                let sat = (0..h)
-                    .flat_map(|y| (0..w).map(move |x| (x, y)))
-                    .filter(|&(x, y)| img.pixel(x, y).iter().any(|&v| v >= 0.999))
-                    .count();
-                saturated = sat as f64 / (w * h) as f64;
-                let mut lum: Vec<f64> = inside
-                    .iter()
-                    .map(|&(x, y)| {
-                        let p = img.pixel(x, y);
-                        0.2126 * p[0] as f64 + 0.7152 * p[1] as f64 + 0.0722 * p[2] as f64
-                    })
-                    // The dark room's background is black: the object is what the flash lit.
-                    .filter(|&l| l > 1e-3)
-                    .collect();
-                if !lum.is_empty() {
-                    lum.sort_by(f64::total_cmp);
-                    median = Some(lum[lum.len() / 2]);
-                }
-            }
-        },
-    }
     let v = ViewCheck {
         split: split.into(),
-        name: name.into(),
+        name: files.key.clone(),
         camera: cam.clone(),
         distance,
-        visibility,
-        coverage,
+        visibility: footprint.visibility,
+        coverage: footprint.coverage,
         median,
         exposure: median.map(|m| m * distance * distance),
         saturated,
@@ -180,30 +127,32 @@ pub fn check_dataset(root: impl AsRef<Path>) -> Result<CheckReport> {
         return Err(anyhow!("{} is not a folder", root.display()));
     }
     let mut rep = CheckReport::default();
-    let splits: Vec<(String, PathBuf)> = if root.join(CAM_DICT).is_file() {
-        vec![("train".into(), root.to_path_buf())]
-    } else {
-        ["train", "test"]
-            .iter()
-            .map(|s| (s.to_string(), root.join(s)))
-            .filter(|(s, d)| s == "train" || d.join(CAM_DICT).is_file())
-            .collect()
+    let layout = match dataset_layout(root) {
+        Ok(l) => l,
+        Err(e) => {
+            rep.errors.push(format!("{e:#}"));
+            return Ok(rep);
+        }
     };
+    rep.warnings.extend(layout.warnings);
+    if let Some(light) = &layout.light
+        && let Err(e) = read_light(light)
+    {
+        rep.errors.push(format!("{e:#}"));
+    }
     let mut jobs = Vec::new();
-    for (split, dir) in &splits {
-        match read_cam_dict(dir.join(CAM_DICT)) {
+    for (split, dir) in &layout.splits {
+        match scan_split(dir) {
             Err(e) => rep.errors.push(format!("{e:#}")),
-            Ok(cams) => {
-                for (k, c) in cams {
-                    let img = find_image(&dir.join("image"), &k);
-                    jobs.push((split.clone(), k, c, img));
-                }
+            Ok(files) => {
+                rep.warnings.extend(files.warnings);
+                jobs.extend(files.views.into_iter().map(|v| (split.clone(), v)));
             }
         }
     }
     let results: Vec<(ViewCheck, Vec<String>)> = jobs
-        .into_par_iter()
-        .map(|(s, k, c, i)| check_view(&s, &k, &c, i))
+        .par_iter()
+        .map(|(s, files)| check_view(s, files))
         .collect();
     for (v, e) in results {
         rep.errors.extend(e);
@@ -219,17 +168,6 @@ pub fn check_dataset(root: impl AsRef<Path>) -> Result<CheckReport> {
     }
     for v in &rep.views {
         let id = format!("{}/{}", v.split, v.name);
-        if v.distance <= 1.0 {
-            rep.errors.push(format!(
-                "{id}: the camera is inside the unit sphere (distance {:.3}); the object's bounding \
-                 sphere must leave every camera outside (re-import with a smaller --radius-scale or --sphere)",
-                v.distance
-            ));
-        } else if v.visibility == Visibility::None {
-            rep.errors.push(format!(
-                "{id}: the camera does not see the unit sphere at all"
-            ));
-        }
         if v.visibility != Visibility::None && v.coverage < 0.02 {
             rep.warnings.push(format!(
                 "{id}: the sphere covers only {:.2}% of the image",
@@ -318,6 +256,15 @@ pub fn check_dataset(root: impl AsRef<Path>) -> Result<CheckReport> {
             .push(format!("{} different image sizes: {sizes:?}", sizes.len()));
     }
     Ok(rep)
+}
+
+/// The `Software` text of the camera picture: what marks a PNG as one `iron check` wrote
+/// (and may overwrite, [`is_camera_picture`]).
+pub const PICTURE_SOFTWARE: &str = "iron check: camera picture";
+
+/// Whether `path` is a camera picture written by [`draw_frusta`].
+pub fn is_camera_picture(path: &Path) -> bool {
+    crate::image::png_software(path).as_deref() == Some(PICTURE_SOFTWARE)
 }
 
 /// Draws the camera frusta around the unit sphere from two orthographic views side by side
@@ -425,9 +372,11 @@ pub fn draw_frusta(rep: &CheckReport, path: impl AsRef<Path>) -> Result<()> {
         let i = (y * 2 * S + S) * 3;
         px[i..i + 3].copy_from_slice(&[0, 0, 0]);
     }
-    let path = path.as_ref();
-    image::RgbImage::from_raw(2 * S as u32, S as u32, px)
-        .ok_or_else(|| anyhow!("frusta image buffer has the wrong size"))?
-        .save(path)
-        .map_err(|e| anyhow!("cannot write {}: {e}", path.display()))
+    crate::image::write_tagged_rgb8_png(
+        path.as_ref(),
+        2 * S as u32,
+        S as u32,
+        &px,
+        PICTURE_SOFTWARE,
+    )
 }

@@ -939,13 +939,17 @@ pub fn source_scene(sparse_dir: &Path, images_dir: &Path) -> Result<super::impor
         .cameras_of_images()
         .map_err(|e| anyhow!("{}: {e}", sparse_dir.display()))?
         .into_iter()
-        .map(|(im, camera, distortion)| super::import::SourceView {
-            name: im.name.clone(),
-            image: images_dir.join(&im.name),
-            camera,
-            distortion,
+        .map(|(im, camera, distortion)| {
+            Ok(super::import::SourceView {
+                name: im.name.clone(),
+                image: crate::paths::join_inside(images_dir, &im.name).map_err(|e| {
+                    anyhow!("{}: image \"{}\": {e:#}", sparse_dir.display(), im.name)
+                })?,
+                camera,
+                distortion,
+            })
         })
-        .collect();
+        .collect::<Result<Vec<_>>>()?;
     let points = model
         .points
         .iter()

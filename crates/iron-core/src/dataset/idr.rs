@@ -155,7 +155,8 @@ pub fn source_scene(input: &Path, images_dir: Option<&Path>) -> Result<SourceSce
         let w = mat(&arrays[&key], &key).map_err(|e| anyhow!("{}: {e}", npz.display()))?;
         let (k, r, t) = decompose_projection([w[0], w[1], w[2]])
             .map_err(|e| anyhow!("{}: {key}: {e}", npz.display()))?;
-        let path = images_dir.join(name);
+        let path = crate::paths::join_inside(&images_dir, name)
+            .map_err(|e| anyhow!("{}: {e:#}", images_dir.display()))?;
         let (wd, ht) = image::image_dimensions(&path)
             .or_else(|_| {
                 crate::image::read_image(&path, crate::image::ChannelMode::Rgb)

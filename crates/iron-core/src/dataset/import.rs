@@ -71,8 +71,11 @@ pub struct ImportOptions {
     /// Longer image side at most this many pixels (area downscaling, K scaled accordingly).
     pub max_size: Option<u32>,
     pub sphere: SphereChoice,
-    /// Overwrite a non-empty output folder.
+    /// Replace the output folder when it holds a dataset iron made (never another folder).
     pub force: bool,
+    /// The folders and files the import reads (`--images`, the camera files...), each named by
+    /// its option, besides the photos and masks themselves: the output may not overlap them.
+    pub inputs: Vec<(String, PathBuf)>,
 }
 
 /// What [`write_import`] did.
@@ -124,8 +127,8 @@ pub fn read_photo(path: &Path) -> Result<Image> {
     )
 }
 
-/// Reads the mask of a view from `dir`: `<stem>.png` or `<name>.png`.
-fn find_mask(dir: &Path, view: &SourceView) -> Option<PathBuf> {
+/// The mask of a view in `dir`: `<stem>.png` or `<name>.png`, names kept inside `dir`.
+fn find_mask(dir: &Path, view: &SourceView) -> Result<Option<PathBuf>> {
     let base = Path::new(&view.name)
         .file_name()
         .map(|s| s.to_string_lossy().to_string())
@@ -134,14 +137,76 @@ fn find_mask(dir: &Path, view: &SourceView) -> Option<PathBuf> {
         .file_stem()
         .map(|s| s.to_string_lossy().to_string())
         .unwrap_or_default();
-    [
+    for name in [
         format!("{stem}.png"),
         format!("{base}.png"),
         view.name.clone() + ".png",
-    ]
-    .into_iter()
-    .map(|n| dir.join(n))
-    .find(|p| p.is_file())
+    ] {
+        let p = crate::paths::join_inside(dir, &name)
+            .with_context(|| format!("the mask of \"{}\"", view.name))?;
+        if p.is_file() {
+            return Ok(Some(p));
+        }
+    }
+    Ok(None)
+}
+
+/// Fails unless `cam` is a camera a dataset may hold ([`Camera::from_iron`]'s checks: the size
+/// bound, sensible focal lengths, a rigid pose).
+fn check_camera(cam: &Camera, what: &str) -> Result<()> {
+    Camera::from_iron(
+        &cam.k_row_major(),
+        &cam.w2c_row_major(),
+        cam.width,
+        cam.height,
+    )
+    .map(drop)
+    .with_context(|| what.to_owned())
+}
+
+/// Refuses an output that overlaps what the import reads: the named inputs, the photos'
+/// folders and the mask folder.
+fn check_output(scene: &SourceScene, o: &ImportOptions) -> Result<()> {
+    let mut folders: Vec<(String, PathBuf)> = o.inputs.clone();
+    let mut parents: Vec<PathBuf> = scene
+        .views
+        .iter()
+        .filter_map(|v| v.image.parent().map(Path::to_path_buf))
+        .collect();
+    parents.sort();
+    parents.dedup();
+    folders.extend(
+        parents
+            .into_iter()
+            .map(|p| ("the photos' folder".to_owned(), p)),
+    );
+    if let Some(m) = &o.masks {
+        folders.push(("--masks".into(), m.clone()));
+    }
+    let named: Vec<crate::paths::NamedPath<'_>> = folders
+        .iter()
+        .map(|(role, p)| crate::paths::NamedPath::new(role, p))
+        .collect();
+    crate::paths::ensure_disjoint(crate::paths::NamedPath::new("--out", &o.out), &named)
+}
+
+/// The cameras of the output: normalized, scaled to the output size.
+fn output_cameras(
+    views: &[&SourceView],
+    norm: &Normalization,
+    max_size: Option<u32>,
+) -> Vec<Camera> {
+    views
+        .iter()
+        .map(|v| {
+            let c = &v.camera;
+            let to = fit_size(c.width, c.height, max_size);
+            let mut n = norm.apply_camera(c);
+            n.k = scale_intrinsics(c.k, (c.width, c.height), to);
+            (n.width, n.height) = to;
+            n
+        })
+        .collect()
 }
 
 /// Chooses the normalization of a scene (see [`SphereChoice`]).
@@ -188,7 +253,9 @@ pub fn write_import(scene: &SourceScene, o: &ImportOptions) -> Result<ImportRepo
             }
         }
     }
+    check_output(scene, o)?;
     for v in &views {
+        check_camera(&v.camera, &format!("the camera of \"{}\"", v.name))?;
         if !v.image.is_file() {
             bail!("image \"{}\" not found at {}", v.name, v.image.display());
         }
@@ -199,11 +266,17 @@ pub fn write_import(scene: &SourceScene, o: &ImportOptions) -> Result<ImportRepo
             if !d.is_dir() {
                 bail!("mask folder {} does not exist", d.display());
             }
-            views.iter().map(|v| find_mask(d, v)).collect()
+            views
+                .iter()
+                .map(|v| find_mask(d, v))
+                .collect::<Result<_>>()?
         }
     };
     let (norm, sphere_source) = choose_normalization(scene, &o.sphere)?;
-    crate::synth::generate::prepare_output(&o.out, o.force)?;
+    for (v, c) in views.iter().zip(&output_cameras(&views, &norm, o.max_size)) {
+        check_camera(c, &format!("the imported camera of \"{}\"", v.name))?;
+    }
+    crate::paths::prepare_output_folder(&o.out, crate::paths::Made::Dataset, o.force)?;
 
     let mut notes = Vec::new();
     let undistorted = views.iter().filter(|v| !v.distortion.is_none()).count();
@@ -245,18 +318,7 @@ pub fn write_import(scene: &SourceScene, o: &ImportOptions) -> Result<ImportRepo
             }
         }
     }
-    // Cameras of the output: normalized, scaled to the output size.
-    let cams: Vec<Camera> = views
-        .iter()
-        .map(|v| {
-            let c = &v.camera;
-            let to = fit_size(c.width, c.height, o.max_size);
-            let mut n = norm.apply_camera(c);
-            n.k = scale_intrinsics(c.k, (c.width, c.height), to);
-            (n.width, n.height) = to;
-            n
-        })
-        .collect();
+    let cams = output_cameras(&views, &norm, o.max_size);
     views
         .par_iter()
         .enumerate()

@@ -40,8 +40,9 @@ mod natural;
 pub mod nerf;
 pub mod normalize;
 pub mod npy;
+pub mod validate;
 
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, anyhow, bail};
@@ -49,9 +50,14 @@ use rayon::prelude::*;
 
 pub use cam_dict::{format_cam_dict, parse_cam_dict, read_cam_dict, write_cam_dict};
 pub use natural::natural_cmp;
+pub use validate::{
+    SplitFiles, ViewFiles, camera_error, camera_warnings, check_cameras, dataset_layout,
+    load_split, load_view, output_stems, scan_split,
+};
+use validate::{check_key, key_stem, list_images, list_names};
 
 use crate::camera::Camera;
-use crate::image::{ChannelMode, ExrPrecision, Image, PngDepth, extension_lower};
+use crate::image::{ExrPrecision, Image, PngDepth};
 
 /// File name of the camera dictionary inside a split folder.
 pub const CAM_DICT: &str = "cam_dict_norm.json";
@@ -129,61 +135,22 @@ impl IronDataset {
     /// `light.txt` is looked up in the folder and then in its parent).
     pub fn load(path: impl AsRef<Path>) -> Result<Self> {
         let root = path.as_ref();
-        if !root.is_dir() {
-            bail!("dataset {} is not a folder", root.display());
-        }
-        let mut warnings = Vec::new();
-        if root.join(CAM_DICT).is_file() {
-            let (train, w) = load_split(root)?;
+        let layout = dataset_layout(root)?;
+        let mut warnings = layout.warnings;
+        let mut splits = Vec::with_capacity(layout.splits.len());
+        for (_, dir) in &layout.splits {
+            let (split, w) = load_split(dir)?;
             warnings.extend(w);
-            let light_file = [root.join(LIGHT_FILE), root.join("..").join(LIGHT_FILE)]
-                .into_iter()
-                .find(|p| p.is_file());
-            let light = light_file.map(read_light).transpose()?;
-            return Ok(Self {
-                root: root.to_path_buf(),
-                light,
-                train,
-                test: None,
-                warnings,
-            });
+            splits.push(split);
         }
-        let train_dir = root.join("train");
-        if !train_dir.join(CAM_DICT).is_file() {
-            bail!(
-                "{} is not an IRON dataset: neither {} nor {} exists",
-                root.display(),
-                root.join(CAM_DICT).display(),
-                train_dir.join(CAM_DICT).display()
-            );
-        }
-        let (train, w) = load_split(&train_dir)?;
-        warnings.extend(w);
-        let test_dir = root.join("test");
-        let test = if test_dir.join(CAM_DICT).is_file() {
-            let (t, w) = load_split(&test_dir)?;
-            warnings.extend(w);
-            Some(t)
-        } else {
-            if test_dir.is_dir() {
-                warnings.push(format!(
-                    "{}: folder without {CAM_DICT}; no test split loaded",
-                    test_dir.display()
-                ));
-            }
-            None
-        };
-        let light_path = root.join(LIGHT_FILE);
-        let light = if light_path.exists() {
-            Some(read_light(&light_path)?)
-        } else {
-            None
-        };
+        let light = layout.light.map(read_light).transpose()?;
+        let mut splits = splits.into_iter();
+        let train = splits.next().unwrap_or_default();
         Ok(Self {
             root: root.to_path_buf(),
             light,
             train,
-            test,
+            test: splits.next(),
             warnings,
         })
     }
@@ -238,322 +205,6 @@ pub fn write_light(root: impl AsRef<Path>, light: f64) -> Result<()> {
     let path = root.join(LIGHT_FILE);
     std::fs::write(&path, format!("{light}\n"))
         .map_err(|e| anyhow!("cannot write {}: {e}", path.display()))
-}
-
-/// `<stem>` of a key `<stem>.png` / `<stem>.exr` (extension case-insensitive).
-fn key_stem(key: &str) -> Option<&str> {
-    let (stem, ext) = key.rsplit_once('.')?;
-    (matches!(ext.to_ascii_lowercase().as_str(), "png" | "exr") && !stem.is_empty()).then_some(stem)
-}
-
-fn check_key(key: &str) -> Result<&str> {
-    let stem = key_stem(key)
-        .ok_or_else(|| anyhow!("key \"{key}\" must be an image name ending in .png (or .exr)"))?;
-    if key.contains(['/', '\\']) || stem == "." || stem == ".." {
-        bail!("key \"{key}\" must be a plain file name, not a path");
-    }
-    Ok(stem)
-}
-
-/// Files of a folder by stem: stem → file names with a png/exr extension; plus other files.
-struct Listing {
-    by_stem: BTreeMap<String, Vec<String>>,
-    others: Vec<String>,
-}
-
-fn list_images(dir: &Path) -> Result<Listing> {
-    let mut by_stem: BTreeMap<String, Vec<String>> = BTreeMap::new();
-    let mut others = Vec::new();
-    let rd = std::fs::read_dir(dir).map_err(|e| anyhow!("cannot list {}: {e}", dir.display()))?;
-    for entry in rd {
-        let entry = entry.map_err(|e| anyhow!("cannot list {}: {e}", dir.display()))?;
-        let path = entry.path();
-        if !path.is_file() {
-            continue;
-        }
-        let Some(name) = path.file_name().and_then(|n| n.to_str()).map(str::to_owned) else {
-            others.push(path.display().to_string());
-            continue;
-        };
-        if name.starts_with('.') {
-            continue;
-        }
-        match (
-            extension_lower(&path).as_deref(),
-            path.file_stem().and_then(|s| s.to_str()),
-        ) {
-            (Some("png" | "exr"), Some(stem)) => {
-                by_stem.entry(stem.to_owned()).or_default().push(name);
-            }
-            _ => others.push(name),
-        }
-    }
-    Ok(Listing { by_stem, others })
-}
-
-impl Listing {
-    /// File names whose stem is not among `stems` (files without a camera).
-    fn without_camera(&self, stems: &BTreeSet<String>) -> Vec<String> {
-        self.by_stem
-            .iter()
-            .filter(|(s, _)| !stems.contains(*s))
-            .flat_map(|(_, v)| v.iter().cloned())
-            .collect()
-    }
-}
-
-fn list_names(v: &[String]) -> String {
-    const SHOWN: usize = 5;
-    let mut s = v
-        .iter()
-        .take(SHOWN)
-        .map(|n| format!("\"{n}\""))
-        .collect::<Vec<_>>()
-        .join(", ");
-    if v.len() > SHOWN {
-        s.push_str(&format!(" and {} more", v.len() - SHOWN));
-    }
-    s
-}
-
-struct Pending {
-    key: String,
-    camera: Camera,
-    image: PathBuf,
-    mask: Option<PathBuf>,
-}
-
-fn load_split(dir: &Path) -> Result<(Split, Vec<String>)> {
-    let dict_path = dir.join(CAM_DICT);
-    let cams = read_cam_dict(&dict_path)?;
-    let mut warnings = Vec::new();
-
-    let image_dir = dir.join("image");
-    if !image_dir.is_dir() {
-        bail!(
-            "{}: missing image folder {}",
-            dir.display(),
-            image_dir.display()
-        );
-    }
-    let images = list_images(&image_dir)?;
-    for o in &images.others {
-        warnings.push(format!(
-            "{}: ignored file \"{o}\" (not .png or .exr)",
-            image_dir.display()
-        ));
-    }
-    let mask_dir = dir.join("mask");
-    let masks = if mask_dir.is_dir() {
-        Some(list_images(&mask_dir)?)
-    } else {
-        None
-    };
-
-    let mut stems = BTreeSet::new();
-    let mut missing = Vec::new();
-    let mut ambiguous = Vec::new();
-    let mut missing_masks = Vec::new();
-    let mut pending = Vec::with_capacity(cams.len());
-    for (key, camera) in cams {
-        let stem = check_key(&key)
-            .with_context(|| format!("{}", dict_path.display()))?
-            .to_owned();
-        if !stems.insert(stem.clone()) {
-            bail!(
-                "{}: two keys have the same file stem \"{stem}\"",
-                dict_path.display()
-            );
-        }
-        let candidates: Vec<&String> = images
-            .by_stem
-            .get(&stem)
-            .map(|v| {
-                v.iter()
-                    .filter(|n| matches!(ext_of(n).as_str(), "png" | "exr"))
-                    .collect()
-            })
-            .unwrap_or_default();
-        let image = match candidates.as_slice() {
-            [] => {
-                missing.push(key.clone());
-                continue;
-            }
-            [one] => image_dir.join(one),
-            _ => {
-                ambiguous.push(key.clone());
-                continue;
-            }
-        };
-        let mask = match &masks {
-            None => None,
-            Some(m) => {
-                let file = m
-                    .by_stem
-                    .get(&stem)
-                    .and_then(|v| v.iter().find(|n| ext_of(n) == "png"))
-                    .map(|n| mask_dir.join(n));
-                if file.is_none() {
-                    missing_masks.push(key.clone());
-                }
-                file
-            }
-        };
-        pending.push(Pending {
-            key,
-            camera,
-            image,
-            mask,
-        });
-    }
-    if !missing.is_empty() {
-        bail!(
-            "{}: {} camera key(s) without an image in {} (expected <name>.png or <name>.exr): {}",
-            dict_path.display(),
-            missing.len(),
-            image_dir.display(),
-            list_names(&missing)
-        );
-    }
-    if !ambiguous.is_empty() {
-        bail!(
-            "{}: both a .png and an .exr image exist for key(s) {}; keep one",
-            image_dir.display(),
-            list_names(&ambiguous)
-        );
-    }
-    let extra = images.without_camera(&stems);
-    if !extra.is_empty() {
-        bail!(
-            "{}: {} image(s) without a camera in {}: {}",
-            image_dir.display(),
-            extra.len(),
-            dict_path.display(),
-            list_names(&extra)
-        );
-    }
-    if let Some(m) = &masks {
-        if !missing_masks.is_empty() {
-            warnings.push(format!(
-                "{}: no mask for {} of {} views: {}",
-                mask_dir.display(),
-                missing_masks.len(),
-                pending.len(),
-                list_names(&missing_masks)
-            ));
-        }
-        let extra = m.without_camera(&stems);
-        if !extra.is_empty() {
-            warnings.push(format!(
-                "{}: ignored {} mask(s) without a camera: {}",
-                mask_dir.display(),
-                extra.len(),
-                list_names(&extra)
-            ));
-        }
-    }
-
-    let loaded: Vec<Result<View>> = pending.into_par_iter().map(load_view).collect();
-    let mut views = Vec::with_capacity(loaded.len());
-    let mut errors = Vec::new();
-    for r in loaded {
-        match r {
-            Ok(v) => views.push(v),
-            Err(e) => errors.push(e),
-        }
-    }
-    if let Some(first) = errors.first() {
-        let more = if errors.len() > 1 {
-            format!(" (and {} more view(s) failed)", errors.len() - 1)
-        } else {
-            String::new()
-        };
-        bail!("{first:#}{more}");
-    }
-    for v in &views {
-        warnings.extend(camera_warnings(&dict_path, &v.name, &v.camera));
-    }
-    Ok((Split { views }, warnings))
-}
-
-fn ext_of(name: &str) -> String {
-    extension_lower(Path::new(name)).unwrap_or_default()
-}
-
-fn load_view(p: Pending) -> Result<View> {
-    let (w, h) = (p.camera.width as usize, p.camera.height as usize);
-    let image = crate::image::read_image(&p.image, ChannelMode::Rgb)?;
-    if image.size() != (w, h) {
-        bail!(
-            "{}: image is {}x{} but img_size of \"{}\" is {w}x{h}",
-            p.image.display(),
-            image.width,
-            image.height,
-            p.key
-        );
-    }
-    if let Some((x, y, c, v)) = image.first_non_finite() {
-        bail!(
-            "{}: non-finite value {v} at pixel ({x}, {y}) channel {c}",
-            p.image.display()
-        );
-    }
-    let mask = match &p.mask {
-        None => None,
-        Some(path) => {
-            let m = crate::image::read_mask(path)?;
-            if m.size() != (w, h) {
-                bail!(
-                    "{}: mask is {}x{} but img_size of \"{}\" is {w}x{h}",
-                    path.display(),
-                    m.width,
-                    m.height,
-                    p.key
-                );
-            }
-            Some(m)
-        }
-    };
-    Ok(View {
-        name: p.key,
-        camera: p.camera,
-        image,
-        mask,
-    })
-}
-
-/// Geometry warnings for one camera: its centre inside the unit sphere (the object's bound), or
-/// the origin (the object's centre) behind it or projecting outside the image.
-pub fn camera_warnings(file: &Path, key: &str, cam: &Camera) -> Vec<String> {
-    let mut w = Vec::new();
-    let d = cam.center().length();
-    if d < 1.0 {
-        w.push(format!(
-            "{}: camera \"{key}\" has its centre at distance {d:.4} from the origin, inside the \
-             unit sphere that should bound the object",
-            file.display()
-        ));
-    }
-    match cam.project(glam::DVec3::ZERO) {
-        None => w.push(format!(
-            "{}: camera \"{key}\" does not see the origin (it lies behind the camera)",
-            file.display()
-        )),
-        Some((q, _)) => {
-            if !(q.x >= 0.0 && q.y >= 0.0 && q.x < cam.width as f64 && q.y < cam.height as f64) {
-                w.push(format!(
-                    "{}: camera \"{key}\" does not see the origin (it projects to ({:.1}, {:.1}), \
-                     outside the {}x{} image)",
-                    file.display(),
-                    q.x,
-                    q.y,
-                    cam.width,
-                    cam.height
-                ));
-            }
-        }
-    }
-    w
 }
 
 /// How [`write_split`] stores images.

@@ -32,15 +32,20 @@ fn get(frame: &Value, top: &Value, key: &str) -> Option<f64> {
         .or_else(|| top.get(key).and_then(Value::as_f64))
 }
 
-fn resolve(base: &Path, file_path: &str) -> Option<PathBuf> {
-    let p = base.join(file_path);
+/// The photo of a frame: `base/file_path`, or that name with an image extension added (NeRF's
+/// synthetic scenes omit it). The name must stay inside `base` ([`crate::paths::join_inside`]).
+fn resolve(base: &Path, file_path: &str) -> Result<Option<PathBuf>> {
+    let p = crate::paths::join_inside(base, file_path)?;
     if p.is_file() {
-        return Some(p);
+        return Ok(Some(p));
     }
-    ["png", "jpg", "jpeg", "exr", "PNG", "JPG", "JPEG"]
-        .iter()
-        .map(|e| PathBuf::from(format!("{}.{e}", p.display())))
-        .find(|c| c.is_file())
+    for e in ["png", "jpg", "jpeg", "exr", "PNG", "JPG", "JPEG"] {
+        let c = crate::paths::join_inside(base, &format!("{file_path}.{e}"))?;
+        if c.is_file() {
+            return Ok(Some(c));
+        }
+    }
+    Ok(None)
 }
 
 /// OpenGL camera-to-world → OpenCV world-to-camera `(R, t)`.
@@ -106,12 +111,14 @@ pub fn source_scene(input: &Path, images_dir: Option<&Path>) -> Result<SourceSce
                 .get("file_path")
                 .and_then(Value::as_str)
                 .ok_or_else(|| ctx("no \"file_path\"".into()))?;
-            let path = resolve(&base, fp).ok_or_else(|| {
-                ctx(format!(
-                    "image \"{fp}\" not found under {} (with or without .png/.jpg/.exr)",
-                    base.display()
-                ))
-            })?;
+            let path = resolve(&base, fp)
+                .map_err(|e| ctx(format!("{e:#}")))?
+                .ok_or_else(|| {
+                    ctx(format!(
+                        "image \"{fp}\" not found under {} (with or without .png/.jpg/.exr)",
+                        base.display()
+                    ))
+                })?;
             let rows = f
                 .get("transform_matrix")
                 .and_then(Value::as_array)

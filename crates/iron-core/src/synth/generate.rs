@@ -181,34 +181,6 @@ fn named(cameras: Vec<Camera>) -> Vec<(String, Camera)> {
         .collect()
 }
 
-/// Refuses to write into a folder that already holds files unless `force`; with `force`,
-/// removes what a previous synth run wrote there.
-pub fn prepare_output(out: &Path, force: bool) -> Result<()> {
-    if out.exists() {
-        if !out.is_dir() {
-            bail!("{} exists and is not a folder", out.display());
-        }
-        let non_empty = std::fs::read_dir(out)
-            .with_context(|| format!("cannot read {}", out.display()))?
-            .next()
-            .is_some();
-        if non_empty && !force {
-            bail!(
-                "{} already exists and is not empty (pass --force to overwrite it)",
-                out.display()
-            );
-        }
-        for sub in ["train", "test", "image", "mask", "aov", "image_linear"] {
-            let p = out.join(sub);
-            if p.is_dir() {
-                std::fs::remove_dir_all(&p)
-                    .with_context(|| format!("cannot remove {}", p.display()))?;
-            }
-        }
-    }
-    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))
-}
-
 /// Writes a complete IRON dataset: `train/` and `test/` splits (images, masks, cameras),
 /// linear EXR copies and ground-truth AOVs of the test views, `light.txt`, `gt_mesh.ply`
 /// (with per-vertex materials when the ground truth has them) and `gt_materials.json`.

@@ -312,7 +312,7 @@ impl Page {
             .collect();
         let html = format!(
             "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">\
-             <title>{t}</title><style>{STYLE}</style></head>\n\
+             <meta name=\"generator\" content=\"{GENERATOR}\"><title>{t}</title><style>{STYLE}</style></head>\n\
              <body><h1>{t}</h1>\n<p class=\"cap\">{}</p>\n{}</body></html>\n",
             contents.join(" · "),
             self.body,
@@ -323,6 +323,22 @@ impl Page {
         std::fs::rename(&tmp, out).with_context(|| format!("cannot write {}", out.display()))?;
         Ok(())
     }
+}
+
+/// The `generator` of the page's `<meta>`: what marks an HTML file as a report iron wrote (and
+/// may overwrite).
+pub const GENERATOR: &str = "iron report";
+
+/// Whether `path` is a page [`Page::write`] wrote: its head names [`GENERATOR`].
+pub fn is_report_page(path: &Path) -> bool {
+    let Ok(mut file) = std::fs::File::open(path) else {
+        return false;
+    };
+    let mut head = vec![0u8; 4096];
+    let n = std::io::Read::read(&mut file, &mut head).unwrap_or(0);
+    String::from_utf8_lossy(&head[..n]).contains(&format!(
+        "<meta name=\"generator\" content=\"{GENERATOR}\">"
+    ))
 }
 
 #[cfg(test)]

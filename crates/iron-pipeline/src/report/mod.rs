@@ -16,7 +16,9 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail, ensure};
 use iron_core::dataset::read_cam_dict;
-use iron_core::image::{PngDepth, write_png};
+use iron_core::image::{png_software, write_tagged_png};
+use iron_core::limits::{MAX_FRAME_SIZE, check_memory};
+use iron_core::paths::ensure_writable_file;
 use iron_neural::logging::read_metrics;
 
 use crate::eval::{EvalOptions, EvalReport, evaluate};
@@ -25,6 +27,12 @@ use crate::render::Source;
 use html::Page;
 use plots::{Series, line_chart};
 use turntable::{Orbit, render_turntable};
+
+/// Most frames of the turntable.
+pub const MAX_FRAMES: usize = 360;
+/// The `Software` text of the turntable PNG: what marks it as one iron wrote (and may
+/// overwrite).
+pub const TURNTABLE_SOFTWARE: &str = "iron report: turntable";
 
 /// What [`write_report`] shows and where it writes it.
 #[derive(Clone, Debug)]
@@ -91,11 +99,28 @@ pub fn write_report(
         a.run.display(),
         a.run.display()
     );
-    ensure!(a.frames >= 1, "--frames must be at least 1");
     ensure!(
-        a.frame_size >= 16,
-        "--frame-size must be at least 16 pixels"
+        (1..=MAX_FRAMES).contains(&a.frames),
+        "--frames {} is out of range: it must be between 1 and {MAX_FRAMES}",
+        a.frames
     );
+    ensure!(
+        (16..=MAX_FRAME_SIZE).contains(&a.frame_size),
+        "--frame-size {} is out of range: it must be between 16 and {MAX_FRAME_SIZE} pixels",
+        a.frame_size
+    );
+    let out = a.out.clone().unwrap_or_else(|| a.run.join("report.html"));
+    let strip_path = out.with_file_name("turntable.png");
+    ensure_writable_file("--out", &out, "a report page", html::is_report_page)?;
+    ensure_writable_file("the turntable", &strip_path, "a turntable", |p| {
+        png_software(p).as_deref() == Some(TURNTABLE_SOFTWARE)
+    })?;
+    let strip_pixels = u64::from(a.frame_size).pow(2) * a.frames as u64;
+    check_memory(
+        strip_pixels * 64,
+        "the turntable",
+        "--frames or --frame-size",
+    )?;
     let eval = match (read_eval(&a.run)?, &a.data) {
         (Some(e), _) => e,
         (None, Some(data)) => {
@@ -125,7 +150,6 @@ pub fn write_report(
             a.run.display()
         ),
     };
-    let out = a.out.clone().unwrap_or_else(|| a.run.join("report.html"));
     let out_dir = out
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
@@ -216,8 +240,7 @@ pub fn write_report(
         source.describe()
     ));
     let strip = render_turntable(&source, &orbit, a.frames, a.frame_size)?;
-    let strip_path = out_dir.join("turntable.png");
-    write_png(&strip_path, &strip, PngDepth::Eight)?;
+    write_tagged_png(&strip_path, &strip, TURNTABLE_SOFTWARE)?;
     page.turntable(&strip_path, &source.describe(), a.frames)?;
 
     page.config(&a.run.join("config.toml"));

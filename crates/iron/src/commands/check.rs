@@ -1,7 +1,8 @@
 //! `iron check DATA`: a report on a dataset before training; fails when it cannot work.
 
 use anyhow::{Result, bail};
-use iron_core::dataset::check::{Visibility, check_dataset, draw_frusta};
+use iron_core::dataset::check::{Visibility, check_dataset, draw_frusta, is_camera_picture};
+use iron_core::paths::ensure_writable_file;
 use std::path::PathBuf;
 
 /// Arguments of `iron check`.
@@ -9,7 +10,8 @@ use std::path::PathBuf;
 pub struct CheckArgs {
     /// The dataset (scene root with train/ and test/, or one split folder).
     pub data: PathBuf,
-    /// Where to write the picture of the camera frusta (default: DATA/check_cameras.png).
+    /// Where to write the picture of the camera frusta (default: DATA/check_cameras.png). An
+    /// existing file there is replaced only when it is an earlier camera picture.
     #[arg(long)]
     pub picture: Option<PathBuf>,
     /// Print every view, not only the summary.
@@ -108,7 +110,9 @@ pub fn run(args: &CheckArgs) -> Result<()> {
         .picture
         .clone()
         .unwrap_or_else(|| args.data.join("check_cameras.png"));
-    match draw_frusta(&rep, &pic) {
+    let picture = ensure_writable_file("--picture", &pic, "a camera picture", is_camera_picture)
+        .and_then(|()| draw_frusta(&rep, &pic));
+    match picture {
         Ok(()) => println!(
             "  camera picture: {} (left: from above, right: from the side; blue train, orange test, red broken)",
             pic.display()

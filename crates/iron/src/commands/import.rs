@@ -76,7 +76,8 @@ pub struct OutputArgs {
     /// Sparse points: keep those with a reprojection error of at most this many pixels.
     #[arg(long, default_value_t = 2.0)]
     pub max_error: f64,
-    /// Overwrite a non-empty output folder.
+    /// Replace --out when it holds a dataset iron made (a folder iron did not make is never
+    /// touched).
     #[arg(long)]
     pub force: bool,
 }
@@ -87,15 +88,33 @@ fn parse_sphere(s: &str) -> Result<Sphere, String> {
 
 /// Reads the input, normalizes, writes the dataset and prints what it did.
 pub fn run(args: &ImportArgs) -> Result<()> {
+    let mut inputs: Vec<(String, PathBuf)> = Vec::new();
     let (scene, o): (SourceScene, &OutputArgs) = match &args.source {
         Source::Colmap {
             sparse_dir,
             images,
             out,
-        } => (colmap::source_scene(sparse_dir, images)?, out),
-        Source::Idr { input, images, out } => (idr::source_scene(input, images.as_deref())?, out),
-        Source::Nerf { input, images, out } => (nerf::source_scene(input, images.as_deref())?, out),
+        } => {
+            inputs.push(("SPARSE_DIR".into(), sparse_dir.clone()));
+            inputs.push(("--images".into(), images.clone()));
+            (colmap::source_scene(sparse_dir, images)?, out)
+        }
+        Source::Idr { input, images, out } | Source::Nerf { input, images, out } => {
+            inputs.push(("INPUT".into(), input.clone()));
+            if let Some(i) = images {
+                inputs.push(("--images".into(), i.clone()));
+            }
+            let scene = if matches!(args.source, Source::Idr { .. }) {
+                idr::source_scene(input, images.as_deref())?
+            } else {
+                nerf::source_scene(input, images.as_deref())?
+            };
+            (scene, out)
+        }
     };
+    if o.max_size == Some(0) {
+        anyhow::bail!("--max-size must be at least 1 pixel");
+    }
     if !(o.radius_scale.is_finite() && o.radius_scale > 0.0) {
         anyhow::bail!("--radius-scale must be positive, got {}", o.radius_scale);
     }
@@ -115,6 +134,7 @@ pub fn run(args: &ImportArgs) -> Result<()> {
         max_size: o.max_size,
         sphere,
         force: o.force,
+        inputs,
     };
     println!("read {}: {} images", scene.description, scene.views.len());
     let rep = write_import(&scene, &opts)?;

@@ -31,6 +31,10 @@ pub struct RenderArgs {
     /// Render at 1/N of the cameras' resolution.
     #[arg(long, default_value_t = 1)]
     pub downscale: u32,
+    /// Replace --out when it holds renders iron made (a folder iron did not make is never
+    /// touched).
+    #[arg(long)]
+    pub force: bool,
 }
 
 /// Parses `--light`.
@@ -75,6 +79,7 @@ pub fn run(a: &RenderArgs) -> Result<()> {
             source: a.run.clone(),
             cameras: a.cameras.clone(),
             out: a.out.clone(),
+            force: a.force,
             light: parse_light(&a.light)?,
             downscale: a.downscale,
         },

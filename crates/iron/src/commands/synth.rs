@@ -61,7 +61,8 @@ pub struct SynthArgs {
     /// Supersampling: N x N rays per pixel for the colour images.
     #[arg(long, default_value_t = 2)]
     pub supersample: u32,
-    /// Overwrite a non-empty output folder.
+    /// Replace --out when it holds a dataset iron made (a folder iron did not make is never
+    /// touched).
     #[arg(long)]
     pub force: bool,
 }
