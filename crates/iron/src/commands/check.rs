@@ -34,6 +34,11 @@ fn stats(v: &mut [f64]) -> String {
 
 /// Prints the report, writes the picture, exits non-zero (an error) when the dataset cannot work.
 pub fn run(args: &CheckArgs) -> Result<()> {
+    // An explicit --picture that would replace a file iron did not write is refused before any
+    // work; the default path is skipped with a note instead (the dataset is still checked).
+    if let Some(pic) = &args.picture {
+        ensure_writable_file("--picture", pic, "a camera picture", is_camera_picture)?;
+    }
     let rep = check_dataset(&args.data)?;
     let count = |s: &str| rep.views.iter().filter(|v| v.split == s).count();
     println!(

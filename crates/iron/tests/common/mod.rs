@@ -3,9 +3,12 @@
 
 use std::process::{Command, Output};
 
-/// Runs the `iron` binary built for these tests with `args`.
+/// Runs the `iron` binary built for these tests with `args` (or the binary named by
+/// `IRON_PROBE_BIN`, to run the same cases against another build).
 pub fn iron(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_iron"))
+    let bin =
+        std::env::var_os("IRON_PROBE_BIN").unwrap_or_else(|| env!("CARGO_BIN_EXE_iron").into());
+    Command::new(bin)
         .args(args)
         .output()
         .expect("running the iron binary")
