@@ -262,6 +262,32 @@ pub enum ExrPrecision {
 }
 
 /// Raw samples of a PNG, before any transfer curve: values, bit depth max (255 or 65535).
+/// The decoder limits of every image iron reads: [`crate::limits::MAX_IMAGE_SIDE`] a side and
+/// the memory of [`crate::limits::MAX_IMAGE_PIXELS`] 16-bit RGBA pixels, checked from the
+/// file's header before the pixels are allocated.
+pub fn decode_limits() -> image::Limits {
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(crate::limits::MAX_IMAGE_SIDE);
+    limits.max_image_height = Some(crate::limits::MAX_IMAGE_SIDE);
+    limits.max_alloc = Some(crate::limits::MAX_IMAGE_PIXELS * 8);
+    limits
+}
+
+/// The error of a failed decode, saying so when the file is beyond iron's size bound.
+pub fn decode_error(format: &str, path: &Path, e: &image::ImageError) -> anyhow::Error {
+    if matches!(e, image::ImageError::Limits(_)) {
+        anyhow!(
+            "cannot decode {format} {}: it is larger than iron reads ({} pixels a side, {} \
+             megapixels); downscale it",
+            path.display(),
+            crate::limits::MAX_IMAGE_SIDE,
+            crate::limits::MAX_IMAGE_PIXELS >> 20
+        )
+    } else {
+        anyhow!("cannot decode {format} {}: {e}", path.display())
+    }
+}
+
 struct RawPng {
     width: usize,
     height: usize,
@@ -278,9 +304,8 @@ fn read_png_raw(path: &Path, mode: ChannelMode) -> Result<RawPng> {
         .with_guessed_format()
         .with_context(|| format!("cannot read image {}", path.display()))?;
     reader.set_format(image::ImageFormat::Png);
-    let img = reader
-        .decode()
-        .map_err(|e| anyhow!("cannot decode PNG {}: {e}", path.display()))?;
+    reader.limits(decode_limits());
+    let img = reader.decode().map_err(|e| decode_error("PNG", path, &e))?;
     let (width, height) = (img.width() as usize, img.height() as usize);
     let color = img.color();
     let grey = matches!(
@@ -506,6 +531,16 @@ pub fn png_software(path: &Path) -> Option<String> {
 pub fn read_exr(path: impl AsRef<Path>, mode: ChannelMode) -> Result<Image> {
     use exr::prelude::*;
     let path = path.as_ref();
+    let meta = exr::meta::MetaData::read_from_file(path, false)
+        .map_err(|e| anyhow!("cannot read EXR {}: {e}", path.display()))?;
+    for header in meta.headers.iter() {
+        let size = header.layer_size;
+        crate::limits::check_image_size(
+            size.width() as u64,
+            size.height() as u64,
+            &format!("EXR {}", path.display()),
+        )?;
+    }
     let image = read()
         .no_deep_data()
         .largest_resolution_level()
@@ -653,6 +688,25 @@ pub(crate) fn extension_lower(path: &Path) -> Option<String> {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn images_beyond_the_size_bound_are_refused_from_their_header() {
+        let dir = tempfile::tempdir().unwrap();
+        let wide = dir.path().join("wide.png");
+        image::GrayImage::new(crate::limits::MAX_IMAGE_SIDE + 1, 1)
+            .save(&wide)
+            .unwrap();
+        let err = read_mask(&wide).unwrap_err().to_string();
+        assert!(err.contains("larger than iron reads"), "{err}");
+        let wide_exr = dir.path().join("wide.exr");
+        let img = Image::new(crate::limits::MAX_IMAGE_SIDE as usize + 1, 1, 3);
+        write_exr(&wide_exr, &img, ExrPrecision::F16).unwrap();
+        let err = read_exr(&wide_exr, ChannelMode::Rgb)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("exceeds iron's bound"), "{err}");
+    }
+
     use super::*;
 
     #[test]

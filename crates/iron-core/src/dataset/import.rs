@@ -105,12 +105,14 @@ pub fn read_photo(path: &Path) -> Result<Image> {
     if ext == "png" || ext == "exr" {
         return crate::image::read_image(path, ChannelMode::Rgb);
     }
-    let img = image::ImageReader::open(path)
+    let mut reader = image::ImageReader::open(path)
         .map_err(|e| anyhow!("cannot open {}: {e}", path.display()))?
         .with_guessed_format()
-        .map_err(|e| anyhow!("cannot read {}: {e}", path.display()))?
+        .map_err(|e| anyhow!("cannot read {}: {e}", path.display()))?;
+    reader.limits(crate::image::decode_limits());
+    let img = reader
         .decode()
-        .map_err(|e| anyhow!("cannot decode {}: {e}", path.display()))?
+        .map_err(|e| crate::image::decode_error("the photo", path, &e))?
         .to_rgb8();
     let lut: Vec<f32> = (0..256)
         .map(|v| (v as f64 / 255.0).powf(2.2) as f32)
