@@ -533,7 +533,7 @@ pub fn read_exr(path: impl AsRef<Path>, mode: ChannelMode) -> Result<Image> {
     let path = path.as_ref();
     let meta = exr::meta::MetaData::read_from_file(path, false)
         .map_err(|e| anyhow!("cannot read EXR {}: {e}", path.display()))?;
-    for header in meta.headers.iter() {
+    for header in &meta.headers {
         let size = header.layer_size;
         crate::limits::check_image_size(
             size.width() as u64,
