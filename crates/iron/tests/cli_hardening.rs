@@ -396,6 +396,9 @@ fn check_and_train_refuse(data: &Path, run: &Path, part: &str) {
     refused(&o, &[part]);
 }
 
+/// A broken-dataset case: its folder name, how it breaks a split, what the refusals name.
+type Breakage<'a> = (&'a str, &'a dyn Fn(&Path), &'a str);
+
 #[test]
 fn check_and_train_agree_on_broken_datasets() {
     let tmp = tempfile::tempdir().unwrap();
@@ -432,7 +435,7 @@ fn check_and_train_agree_on_broken_datasets() {
         );
         iron_core::dataset::write_cam_dict(&p, cams.iter().map(|(k, c)| (k.as_str(), c))).unwrap();
     };
-    let cases: [(&str, &dyn Fn(&Path), &str); 5] = [
+    let cases: [Breakage<'_>; 5] = [
         ("key", &rename_key, "sub/4.png"),
         ("mask", &small_mask, "3.png"),
         ("trunc", &truncated_mask, "2.png"),
