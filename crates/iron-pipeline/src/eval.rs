@@ -14,14 +14,15 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail, ensure};
-use iron_core::dataset::read_cam_dict;
+use iron_core::dataset::{output_stems, read_cam_dict};
 use iron_core::geometry::{ChamferReport, chamfer_l1, read_mesh};
 use iron_core::image::{PngDepth, write_png};
+use iron_core::paths::{NamedPath, ensure_disjoint, join_inside};
 use iron_neural::stage2::{RenderLight, Stage2Render};
 
 use crate::compare::{Summary, Truth, ViewMetrics, compare_view, summarize};
 use crate::progress::Progress;
-use crate::render::{Source, view_stem};
+use crate::render::Source;
 use crate::visualize::{grey_display, linear_display, normal_display, side_by_side};
 
 /// What [`evaluate`] evaluates.
@@ -139,7 +140,13 @@ fn open_source(run: &Path, progress: &dyn Progress) -> Result<Source> {
 /// images, reports `evaluating … on N views of …` and one step per view through `progress`, and
 /// returns the scores.
 pub fn evaluate(options: &EvalOptions, progress: &dyn Progress) -> Result<EvalReport> {
-    let split_dir = options.data.join(&options.split);
+    ensure!(
+        !options.split.contains(['/', '\\']),
+        "--split {:?} must name a split folder of the dataset (train, test), not a path",
+        options.split
+    );
+    let split_dir = join_inside(&options.data, &options.split)
+        .with_context(|| format!("--split {:?}", options.split))?;
     let cam_file = split_dir.join("cam_dict_norm.json");
     if !cam_file.is_file() {
         bail!(
@@ -152,6 +159,8 @@ pub fn evaluate(options: &EvalOptions, progress: &dyn Progress) -> Result<EvalRe
     }
     let cams = read_cam_dict(&cam_file)?;
     ensure!(!cams.is_empty(), "{} holds no cameras", cam_file.display());
+    let stems = output_stems(cams.iter().map(|(k, _)| k.as_str()))
+        .with_context(|| format!("{}: camera names name the output files", cam_file.display()))?;
     let gt_mesh = match &options.gt_mesh {
         Some(m) => {
             ensure!(m.is_file(), "--gt-mesh {} does not exist", m.display());
@@ -161,6 +170,10 @@ pub fn evaluate(options: &EvalOptions, progress: &dyn Progress) -> Result<EvalRe
     };
     let source = open_source(&options.run, progress)?;
     let out = options.run.join("eval");
+    ensure_disjoint(
+        NamedPath::new("RUN/eval", &out),
+        &[NamedPath::new("--data", &options.data)],
+    )?;
     writable_dir(&out)?;
     progress.note(&format!(
         "evaluating {} on {} views of {}",
@@ -210,9 +223,8 @@ pub fn evaluate(options: &EvalOptions, progress: &dyn Progress) -> Result<EvalRe
     progress.start("evaluating", cams.len());
     let mut views = Vec::with_capacity(cams.len());
     let mut renders = Vec::with_capacity(cams.len());
-    for (name, cam) in &cams {
-        let stem = view_stem(name);
-        let truth = Truth::load(&split_dir, name, &stem)?;
+    for ((name, cam), stem) in cams.iter().zip(&stems) {
+        let truth = Truth::load(&split_dir, name, stem)?;
         let Some(gt_image) = &truth.image else {
             bail!(
                 "{} has no photo for camera `{name}` ({} is missing)",

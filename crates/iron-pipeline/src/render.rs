@@ -135,15 +135,6 @@ impl Source {
     }
 }
 
-/// The file stem of a camera name (`0.png` → `0`), the stem of its output files.
-pub fn view_stem(name: &str) -> String {
-    Path::new(name)
-        .file_stem()
-        .and_then(|s| s.to_str())
-        .unwrap_or(name)
-        .to_owned()
-}
-
 /// The camera file of a `--cameras` argument: a split folder's `cam_dict_norm.json`, or the
 /// file itself.
 pub fn camera_file(path: &Path) -> PathBuf {
