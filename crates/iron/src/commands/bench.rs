@@ -7,6 +7,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use iron_core::dataset::IronDataset;
+use iron_core::limits::{MAX_IMAGE_SIDE, check_size};
 use iron_core::synth::Layout;
 use iron_neural::checkpoint::Checkpoint;
 use iron_neural::config::RunConfig;
@@ -247,6 +248,21 @@ pub struct Stage1Bench {
 }
 
 /// Median of a non-empty slice.
+/// Most timed (and warm-up) iterations or repetitions of a benchmark.
+const MAX_BENCH_ITERS: usize = 100_000;
+/// Most points of `iron bench mlp` (16M points of the paper's SDF network: about 17 GB of
+/// activations).
+const MAX_BENCH_POINTS: usize = 1 << 24;
+
+/// Checks the iteration counts of a training benchmark.
+fn check_loop(iters: usize, warmup: usize) -> Result<()> {
+    check_size("--iters", iters, MAX_BENCH_ITERS)?;
+    if warmup > MAX_BENCH_ITERS {
+        bail!("--warmup {warmup} is out of range: at most {MAX_BENCH_ITERS}");
+    }
+    Ok(())
+}
+
 fn median(v: &[f64]) -> f64 {
     let mut s = v.to_vec();
     s.sort_by(f64::total_cmp);
@@ -269,9 +285,7 @@ pub fn run(a: &BenchArgs) -> Result<()> {
 }
 
 fn bench_stage1(a: &BenchStage1Args) -> Result<()> {
-    if a.iters == 0 {
-        bail!("--iters must be at least 1");
-    }
+    check_loop(a.iters, a.warmup)?;
     let config = RunConfig::resolve(RunConfig::preset(&a.preset)?, &a.overrides)?;
     let tmp;
     let data = if let Some(d) = &a.data {
@@ -398,9 +412,8 @@ fn time_stage1(
 }
 
 fn bench_stage2(a: &BenchStage2Args) -> Result<()> {
-    if a.iters == 0 {
-        bail!("--iters must be at least 1");
-    }
+    check_loop(a.iters, a.warmup)?;
+    check_size("--width", a.width as usize, MAX_IMAGE_SIDE as usize)?;
     let mut config = RunConfig::resolve(RunConfig::preset(&a.preset)?, &a.overrides)?;
     // With --run, the networks (and their shapes) of that run's finished stage 1.
     let stage1 = match &a.run {
@@ -626,9 +639,8 @@ fn time_mlp_path(
 fn bench_mlp(a: &BenchMlpArgs) -> Result<()> {
     use candle_core::{DType, Device};
     use iron_neural::params::HostRng;
-    if a.points == 0 {
-        bail!("--points must be at least 1");
-    }
+    check_size("--points", a.points, MAX_BENCH_POINTS)?;
+    check_size("--reps", a.reps, MAX_BENCH_ITERS)?;
     let config = RunConfig::resolve(RunConfig::preset(&a.preset)?, &[] as &[&str])?;
     let cfg = config.stage1.sdf.mlp_config();
     let dev = Device::Cpu;

@@ -128,9 +128,18 @@ pub fn run(a: &BenchUnwrapArgs) -> Result<()> {
     let defaults = UnwrapOptions::default();
     let gutter = a.gutter.unwrap_or(defaults.gutter_texels);
     let padding = a.xatlas_padding.unwrap_or(gutter.div_ceil(2) as u32);
-    if a.texture_size < 16 {
-        bail!("--texture-size must be at least 16");
+    if !(16..=iron_core::limits::MAX_TEXTURE_SIZE).contains(&a.texture_size) {
+        bail!(
+            "--texture-size {} is out of range: it must be between 16 and {}",
+            a.texture_size,
+            iron_core::limits::MAX_TEXTURE_SIZE
+        );
     }
+    iron_core::limits::check_size(
+        "--samples",
+        a.samples,
+        iron_core::limits::MAX_GRID_RESOLUTION,
+    )?;
     let use_xatlas = cfg!(feature = "xatlas-compare") && !a.no_xatlas;
     // The gap is searched up to a bit past both gutters.
     let gap_radius = 2 * gutter.max(2 * padding as usize) + 2;
