@@ -15,11 +15,23 @@
 //! # Atomicity
 //! [`write_atomic`] writes a temporary file in the destination folder, fsyncs it, renames it
 //! over the destination and fsyncs the folder, so a crash or Ctrl-C leaves either the old file
-//! or the complete new one, never a torn file, and no temporary file survives an error.
+//! or the complete new one, never a torn file, and no temporary file survives an error. A
+//! process killed in the middle of a write (`kill -9`, a power cut) leaves its temporary file
+//! `.<name>.tmp-<pid>-<n>` behind; [`remove_orphaned_temp_files`] removes those of processes
+//! that are gone (the engine calls it when a stage starts in a folder).
 //!
 //! # Names and iterations
 //! `ckpt_<iter>.safetensors` with `<iter>` in decimal without padding;
 //! [`latest_checkpoint`] compares the numbers, not the names.
+//!
+//! # Checkpoints that do not load
+//! A checkpoint file can still be damaged after it was written (a full disk, a copy cut short,
+//! a hand edit). Everything that continues from or reads a run's newest checkpoint goes through
+//! [`latest_valid_checkpoint`]: the newest file that [`Checkpoint::load`] accepts, with the
+//! newer ones that it refused and why, for the caller to report (the training engine, which
+//! resumes from the valid one, renames the refused ones `….damaged`). [`Checkpoint::save_in_dir`]'s
+//! retention never deletes the checkpoint it has just written, nor counts files of higher
+//! iterations above it ([`prune_checkpoints_up_to`]).
 
 use std::borrow::Cow;
 use std::collections::{BTreeMap, HashMap};
@@ -230,15 +242,17 @@ impl Checkpoint {
     }
 
     /// Writes the checkpoint to `dir/ckpt_<iteration>.safetensors` (creating `dir`), then, with
-    /// `keep = Some(k)`, deletes all but the `k` highest-iteration checkpoints of `dir`
-    /// ([`prune_checkpoints`]). Returns the written path.
+    /// `keep = Some(k)`, deletes all but the `k` highest-iteration checkpoints of `dir` up to
+    /// this one ([`prune_checkpoints_up_to`]: this one is always kept, and files of higher
+    /// iterations, which only a run resumed past unreadable checkpoints leaves there, are left
+    /// for it to overwrite). Returns the written path.
     pub fn save_in_dir(&self, dir: impl AsRef<Path>, keep: Option<usize>) -> Result<PathBuf> {
         let dir = dir.as_ref();
         fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         let path = checkpoint_path(dir, self.iteration);
         self.save(&path)?;
         if let Some(k) = keep {
-            prune_checkpoints(dir, k.max(1))?;
+            prune_checkpoints_up_to(dir, self.iteration, k.max(1))?;
         }
         Ok(path)
     }
@@ -400,7 +414,25 @@ pub fn latest_checkpoint(dir: impl AsRef<Path>) -> Result<Option<(u64, PathBuf)>
 /// Deletes all but the `keep` highest-iteration checkpoints of `dir`; returns the deleted
 /// paths. `keep = 0` deletes them all.
 pub fn prune_checkpoints(dir: impl AsRef<Path>, keep: usize) -> Result<Vec<PathBuf>> {
-    let list = list_checkpoints(dir)?;
+    prune_checkpoints_up_to(dir, u64::MAX, keep)
+}
+
+/// Deletes all but the `keep` highest-iteration checkpoints of `dir` among those of iteration
+/// at most `newest`; checkpoints above `newest` are left alone. Returns the deleted paths.
+///
+/// The retention of a training run: `newest` is the checkpoint just written, so it is always
+/// kept (with `keep ≥ 1`) even when files of higher iterations are there, which happens only
+/// when those did not load and the run resumed from an older one ([`latest_valid_checkpoint`]);
+/// counting them would delete the run's only loadable checkpoints.
+pub fn prune_checkpoints_up_to(
+    dir: impl AsRef<Path>,
+    newest: u64,
+    keep: usize,
+) -> Result<Vec<PathBuf>> {
+    let list: Vec<_> = list_checkpoints(dir)?
+        .into_iter()
+        .filter(|(it, _)| *it <= newest)
+        .collect();
     let n = list.len().saturating_sub(keep);
     let mut removed = Vec::with_capacity(n);
     for (_, path) in list.into_iter().take(n) {
@@ -410,9 +442,101 @@ pub fn prune_checkpoints(dir: impl AsRef<Path>, keep: usize) -> Result<Vec<PathB
     Ok(removed)
 }
 
+/// A checkpoint file that [`Checkpoint::load`] refused.
+#[derive(Clone, Debug)]
+pub struct InvalidCheckpoint {
+    /// The iteration its name claims.
+    pub iteration: u64,
+    /// The file.
+    pub path: PathBuf,
+    /// Why it does not load (the error of [`Checkpoint::load`], which names the file).
+    pub reason: String,
+}
+
+/// The newest checkpoint of a folder that loads ([`latest_valid_checkpoint`]).
+#[derive(Clone, Debug)]
+pub struct ValidCheckpoint {
+    /// Its iteration.
+    pub iteration: u64,
+    /// The file.
+    pub path: PathBuf,
+    /// The checkpoint, loaded.
+    pub checkpoint: Checkpoint,
+}
+
+/// What [`latest_valid_checkpoint`] found in a folder.
+#[derive(Clone, Debug, Default)]
+pub struct CheckpointSearch {
+    /// The newest checkpoint that loads, if any.
+    pub valid: Option<ValidCheckpoint>,
+    /// The newer checkpoints that do not load, newest first (all of them when `valid` is
+    /// `None`).
+    pub skipped: Vec<InvalidCheckpoint>,
+}
+
+impl CheckpointSearch {
+    /// One warning per skipped file: which file, why it does not load, and what is used
+    /// instead.
+    pub fn warnings(&self) -> Vec<String> {
+        let instead = match &self.valid {
+            Some(v) => format!(
+                "using the newest checkpoint that loads, {} (iteration {})",
+                v.path.display(),
+                v.iteration
+            ),
+            None => "no checkpoint of that folder loads".to_owned(),
+        };
+        self.skipped
+            .iter()
+            .map(|s| format!("skipping a damaged checkpoint: {}; {instead}", s.reason))
+            .collect()
+    }
+
+    /// The skipped files and why, on one line (for errors when no checkpoint loads).
+    pub fn skipped_summary(&self) -> String {
+        self.skipped
+            .iter()
+            .map(|s| s.reason.clone())
+            .collect::<Vec<_>>()
+            .join("; ")
+    }
+
+    /// The iteration and path of the checkpoint found.
+    pub fn found(&self) -> Option<(u64, &Path)> {
+        self.valid.as_ref().map(|v| (v.iteration, v.path.as_path()))
+    }
+}
+
+/// The newest checkpoint of `dir` that loads onto `device` ([`Checkpoint::load`]: a complete
+/// safetensors file with iron's metadata), and the newer ones that do not (damaged files are
+/// reported, not fatal: an older valid checkpoint is used). Empty when `dir` holds no
+/// checkpoint or does not exist. Fails only when `dir` cannot be listed.
+pub fn latest_valid_checkpoint(dir: impl AsRef<Path>, device: &Device) -> Result<CheckpointSearch> {
+    let mut search = CheckpointSearch::default();
+    for (iteration, path) in list_checkpoints(dir)?.into_iter().rev() {
+        match Checkpoint::load(&path, device) {
+            Ok(checkpoint) => {
+                search.valid = Some(ValidCheckpoint {
+                    iteration,
+                    path,
+                    checkpoint,
+                });
+                break;
+            }
+            Err(e) => search.skipped.push(InvalidCheckpoint {
+                iteration,
+                path,
+                reason: format!("{e:#}"),
+            }),
+        }
+    }
+    Ok(search)
+}
+
 /// Writes `bytes` to `path` atomically: a temporary file `.<name>.tmp-<pid>-<n>` in the same
 /// folder, fsync, rename over `path`, fsync of the folder. On error the temporary file is
-/// removed and `path` is unchanged.
+/// removed and `path` is unchanged (a process killed during the write leaves it behind:
+/// [`remove_orphaned_temp_files`]).
 pub fn write_atomic(path: impl AsRef<Path>, bytes: &[u8]) -> Result<()> {
     static COUNTER: AtomicU64 = AtomicU64::new(0);
     let path = path.as_ref();
@@ -443,4 +567,67 @@ pub fn write_atomic(path: impl AsRef<Path>, bytes: &[u8]) -> Result<()> {
         return Err(e).with_context(|| format!("writing {}", path.display()));
     }
     Ok(())
+}
+
+/// The process id in the name of a temporary file of [`write_atomic`],
+/// `.<name>.tmp-<pid>-<n>` (`<name>` not empty, `<pid>` and `<n>` decimal), else `None`.
+pub fn temp_file_pid(file_name: &str) -> Option<u32> {
+    let rest = file_name.strip_prefix('.')?;
+    let (head, n) = rest.rsplit_once('-')?;
+    let (name, pid) = head.rsplit_once(".tmp-")?;
+    let decimal = |s: &str| !s.is_empty() && s.bytes().all(|b| b.is_ascii_digit());
+    if name.is_empty() || !decimal(pid) || !decimal(n) {
+        return None;
+    }
+    pid.parse().ok()
+}
+
+/// How old a temporary file must be to count as orphaned where the system cannot say whether
+/// its process runs (no `/proc`): no write of iron takes this long.
+pub const ORPHAN_AGE: std::time::Duration = std::time::Duration::from_secs(3600);
+
+/// Removes the temporary files that [`write_atomic`] left in `dir` (not in its subfolders) when
+/// its process was killed during a write; returns the removed paths. A file counts as orphaned
+/// when its name has [`write_atomic`]'s pattern ([`temp_file_pid`]), its process id is not this
+/// process's, and that process is gone: on systems with `/proc` (Linux) when `/proc/<pid>` does
+/// not exist, elsewhere when the file was last modified more than [`ORPHAN_AGE`] ago. A live
+/// writer's file is never touched (a process id reused since only delays the removal to a later
+/// start). Nothing else is removed; a missing `dir` is not an error.
+pub fn remove_orphaned_temp_files(dir: impl AsRef<Path>) -> Result<Vec<PathBuf>> {
+    let dir = dir.as_ref();
+    let entries = match fs::read_dir(dir) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(e).with_context(|| format!("listing {}", dir.display())),
+    };
+    let own = std::process::id();
+    let proc_fs = Path::new("/proc/self").exists();
+    let mut removed = Vec::new();
+    for entry in entries {
+        let entry = entry.with_context(|| format!("listing {}", dir.display()))?;
+        let Some(pid) = entry.file_name().to_str().and_then(temp_file_pid) else {
+            continue;
+        };
+        let Ok(meta) = entry.metadata() else { continue };
+        if pid == own || !meta.is_file() {
+            continue;
+        }
+        let gone = if proc_fs {
+            !Path::new(&format!("/proc/{pid}")).exists()
+        } else {
+            meta.modified()
+                .ok()
+                .and_then(|m| m.elapsed().ok())
+                .is_some_and(|age| age > ORPHAN_AGE)
+        };
+        if gone {
+            let path = entry.path();
+            fs::remove_file(&path).with_context(|| {
+                format!("removing the orphaned temporary file {}", path.display())
+            })?;
+            removed.push(path);
+        }
+    }
+    removed.sort();
+    Ok(removed)
 }

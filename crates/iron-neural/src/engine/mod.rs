@@ -3,7 +3,12 @@
 //! step, what its state is (checkpoint and restore), how to validate and how to extract its mesh;
 //! the loop owns everything around that, the same way for every stage:
 //!
-//! - resume from the newest checkpoint of `RUN/stage<N>/`, or start fresh ([`Stage::start`]);
+//! - resume from the newest checkpoint of `RUN/stage<N>/` that loads, or start fresh
+//!   ([`Stage::start`]); damaged newer checkpoints are reported and renamed
+//!   `ckpt_<iter>.safetensors.damaged` (kept for inspection, out of the way of the checkpoints
+//!   the resumed run writes);
+//! - the temporary files that writes killed midway left in `RUN/` and `RUN/stage<N>/` are
+//!   removed when the stage starts ([`crate::checkpoint::remove_orphaned_temp_files`]);
 //! - the stop flag (Ctrl-C): a checkpoint, then an interrupted [`StageOutcome`];
 //! - a step that fails (a non-finite loss) stops the stage with an error naming the last good
 //!   checkpoint, which the parameters' state still matches;
@@ -26,7 +31,7 @@ use candle_core::{DType, Var};
 use iron_core::dataset::{IronDataset, View};
 use iron_core::geometry::{TriMesh, write_ply};
 
-use crate::checkpoint::{Checkpoint, latest_checkpoint};
+use crate::checkpoint::{Checkpoint, latest_valid_checkpoint, remove_orphaned_temp_files};
 use crate::logging::{MetricsLog, MetricsRecord};
 use crate::optim::Adam;
 
@@ -127,6 +132,11 @@ pub trait Observer {
     fn step(&mut self, _stage: u32, _report: &dyn StepReport) {}
     /// Something worth telling the user (checkpoint written, validation, mesh).
     fn note(&mut self, _message: &str) {}
+    /// Something wrong that training works around (a damaged checkpoint skipped); by default
+    /// a note starting `warning: `.
+    fn warning(&mut self, message: &str) {
+        self.note(&format!("warning: {message}"));
+    }
 }
 
 /// An observer that ignores everything.
@@ -169,42 +179,63 @@ pub fn run_stage<S: Stage>(
     let n = stage.number();
     let dir = run.stage_dir(n);
     fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    for folder in [run.root(), dir.as_path()] {
+        for removed in remove_orphaned_temp_files(folder)? {
+            observer.note(&format!(
+                "removed {}, the temporary file of a write that was cut short",
+                removed.display()
+            ));
+        }
+    }
+    // The newest checkpoint written or resumed from, with its iteration: what a stop or a
+    // failed step points the user to.
+    let mut last_saved: Option<(u64, PathBuf)> = None;
     if resume {
-        let (it, path) = latest_checkpoint(&dir)?.ok_or_else(|| {
-            anyhow!(
-                "nothing to resume: no checkpoint in {} (start stage {n} over with --force)",
-                dir.display()
-            )
-        })?;
-        let ck = Checkpoint::load(&path, &candle_core::Device::Cpu)?;
+        let search = latest_valid_checkpoint(&dir, &candle_core::Device::Cpu)?;
+        for w in search.warnings() {
+            observer.warning(&w);
+        }
+        let Some(found) = search.valid.as_ref() else {
+            return Err(anyhow!("{}", run.no_checkpoint_message(n, &search)));
+        };
+        for damaged in &search.skipped {
+            let aside = set_aside(&damaged.path)?;
+            observer.note(&format!(
+                "renamed the damaged {} to {} (delete it when you no longer need it)",
+                damaged.path.display(),
+                aside.display()
+            ));
+        }
         stage
-            .restore(&ck)
-            .with_context(|| format!("resuming from {}", path.display()))?;
+            .restore(&found.checkpoint)
+            .with_context(|| format!("resuming from {}", found.path.display()))?;
         observer.note(&format!(
-            "resuming stage {n} from {} (iteration {it})",
-            path.display()
+            "resuming stage {n} from {} (iteration {})",
+            found.path.display(),
+            found.iteration
         ));
+        last_saved = Some((stage.iteration(), found.path.clone()));
     } else if let Some(message) = stage.start(run)? {
         observer.note(&message);
     }
     let mut metrics = MetricsLog::resume(run.metrics_path(), n, stage.iteration())?;
     let sched = stage.schedule();
     let total = sched.iterations;
-    let mut last_saved = resume.then(|| stage.iteration());
     let mut last = None;
     let due = |it: u64, every: u64| every > 0 && it.is_multiple_of(every);
+    let saved_now =
+        |saved: &Option<(u64, PathBuf)>, it: u64| saved.as_ref().is_some_and(|(at, _)| *at == it);
     observer.started(n, stage.iteration(), total);
     while stage.iteration() < total {
         if stop.load(Ordering::SeqCst) {
-            let path = if last_saved == Some(stage.iteration()) {
-                latest_checkpoint(&dir)?.map(|(_, p)| p)
-            } else {
-                Some(save_checkpoint(stage, run)?)
-            };
-            if let Some(p) = path {
+            let it = stage.iteration();
+            if !saved_now(&last_saved, it) {
+                last_saved = Some((it, save_checkpoint(stage, run)?));
+            }
+            if let Some((_, p)) = &last_saved {
                 observer.note(&format!(
-                    "stage {n} interrupted at iteration {}: checkpoint {} (continue with --resume)",
-                    stage.iteration(),
+                    "stage {n} interrupted at iteration {it}: checkpoint {} (continue with \
+                     --resume)",
                     p.display()
                 ));
             }
@@ -219,12 +250,15 @@ pub fn run_stage<S: Stage>(
         let stats = match stage.step() {
             Ok(s) => s,
             Err(e) => {
-                let keep = match latest_checkpoint(&dir)? {
+                let keep = match &last_saved {
                     Some((it, p)) => format!(
                         "the last good checkpoint is {} (iteration {it})",
                         p.display()
                     ),
-                    None => format!("no stage-{n} checkpoint was written yet"),
+                    None => format!(
+                        "no stage-{n} checkpoint was written yet (`--resume` starts stage {n} \
+                         over; change the config with --set)"
+                    ),
                 };
                 return Err(e.context(format!("stage {n} stopped; {keep}")));
             }
@@ -249,12 +283,11 @@ pub fn run_stage<S: Stage>(
             metrics.log(&record(n, &stats, stage.seconds(), val_psnr))?;
         }
         if due(it, sched.checkpoint_every) || it == total {
-            save_checkpoint(stage, run)?;
-            last_saved = Some(it);
+            last_saved = Some((it, save_checkpoint(stage, run)?));
         }
         last = Some(stats);
     }
-    if last_saved != Some(stage.iteration()) {
+    if !saved_now(&last_saved, stage.iteration()) {
         save_checkpoint(stage, run)?;
     }
     let mesh = write_final_mesh(stage, run, sched.mesh_resolution, observer)?;
@@ -265,6 +298,22 @@ pub fn run_stage<S: Stage>(
         seconds: stage.seconds(),
         last,
     })
+}
+
+/// Renames the damaged checkpoint `path` to `<path>.damaged` (no longer a checkpoint name:
+/// listing, retention and resume ignore it); returns the new path.
+fn set_aside(path: &Path) -> Result<PathBuf> {
+    let mut name = path.as_os_str().to_owned();
+    name.push(".damaged");
+    let aside = PathBuf::from(name);
+    fs::rename(path, &aside).with_context(|| {
+        format!(
+            "renaming the damaged checkpoint {} to {}",
+            path.display(),
+            aside.display()
+        )
+    })?;
+    Ok(aside)
 }
 
 /// The `metrics.jsonl` line of a step of stage `n`, with the accumulated `seconds`.

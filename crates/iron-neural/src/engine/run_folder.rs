@@ -7,14 +7,32 @@
 //! RUN/stage<N>/val/                    validation images (and stage 1's validation meshes)
 //! RUN/stage<N>/mesh.ply                the stage's final mesh
 //! RUN/mesh.ply                         the newest stage's final mesh
+//! RUN/.iron-made                       the marker: iron made this folder as a run
 //! ```
+//!
+//! # Whose folder it is
+//! `iron train` creates a new run folder with the marker [`iron_core::paths::MARKER_FILE`]
+//! ([`Made::Run`], [`RunFolder::claim`]) and never writes into a non-empty folder that is not a
+//! run (a dataset, photos): [`RunFolder::state`] tells them apart. `--force` starts stages over
+//! (deleting their folders, [`RunFolder::prepare_stage`]) only in a folder with the marker; run
+//! folders of earlier versions have none: they resume as before, and `--force` on them asks the
+//! user to delete the folder by hand or choose another `--out`.
+//!
+//! # Damaged checkpoints
+//! The newest checkpoint of a stage is the newest one that loads
+//! ([`crate::checkpoint::latest_valid_checkpoint`]); damaged newer files are reported and skipped
+//! by resume, by stage 2's start ([`RunFolder::finished_stage1`]) and by everything that loads a
+//! trained run.
 
 use std::fs;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
+use iron_core::paths::{MARKER_FILE, Made, made_by_iron, mark_folder};
 
-use crate::checkpoint::{Checkpoint, latest_checkpoint, write_atomic};
+use crate::checkpoint::{
+    Checkpoint, CheckpointSearch, ValidCheckpoint, latest_valid_checkpoint, write_atomic,
+};
 use crate::config::run::legacy_document;
 use crate::config::{Preset, RunConfig};
 
@@ -40,6 +58,41 @@ pub enum RunMode {
 #[derive(Clone, Debug)]
 pub struct RunFolder {
     root: PathBuf,
+}
+
+/// What the folder of a [`RunFolder`] holds ([`RunFolder::state`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct FolderState {
+    /// The folder exists and holds something besides a run marker.
+    pub occupied: bool,
+    /// What its marker says iron made there (`None`: no marker).
+    pub marker: Option<Made>,
+    /// It holds a run (its `config.toml`).
+    pub has_config: bool,
+}
+
+impl FolderState {
+    /// A folder iron may start a new run in: missing, empty, or holding only a run marker.
+    pub fn is_new(&self) -> bool {
+        !self.occupied && matches!(self.marker, None | Some(Made::Run))
+    }
+
+    /// A run folder that iron marked as its own ([`Made::Run`]): `--force` may replace its
+    /// stages.
+    pub fn is_marked_run(&self) -> bool {
+        self.marker == Some(Made::Run)
+    }
+}
+
+/// Stage 1's final checkpoint, which stage 2 starts from ([`RunFolder::finished_stage1_checkpoint`]).
+#[derive(Clone, Debug)]
+pub struct FinishedStage1 {
+    /// The checkpoint, loaded.
+    pub checkpoint: ValidCheckpoint,
+    /// The run config it was written with.
+    pub config: RunConfig,
+    /// Damaged newer checkpoints that were skipped, as warnings.
+    pub warnings: Vec<String>,
 }
 
 impl RunFolder {
@@ -71,6 +124,54 @@ impl RunFolder {
     /// Whether the folder holds a run (its `config.toml`).
     pub fn exists(&self) -> bool {
         self.config_path().is_file()
+    }
+
+    /// What the folder holds (module docs): whether it is occupied, its marker, its config.
+    /// Fails when the path is a file or cannot be read.
+    pub fn state(&self) -> Result<FolderState> {
+        let root = &self.root;
+        if !root.exists() {
+            return Ok(FolderState {
+                occupied: false,
+                marker: None,
+                has_config: false,
+            });
+        }
+        if !root.is_dir() {
+            bail!(
+                "{} exists and is not a folder: choose a folder path for the run (--out)",
+                root.display()
+            );
+        }
+        let marker = made_by_iron(root);
+        let mut occupied = false;
+        for entry in fs::read_dir(root).with_context(|| format!("reading {}", root.display()))? {
+            let entry = entry.with_context(|| format!("reading {}", root.display()))?;
+            if entry.file_name() != MARKER_FILE || marker != Some(Made::Run) {
+                occupied = true;
+                break;
+            }
+        }
+        Ok(FolderState {
+            occupied,
+            marker,
+            has_config: self.exists(),
+        })
+    }
+
+    /// Creates the folder of a new run with its marker ([`Made::Run`]); a folder that holds
+    /// anything already (a run, marked or of an earlier version) is left as it is. Called when
+    /// training starts, after [`crate::engine::train::plan`] has checked the folder.
+    pub fn claim(&self) -> Result<()> {
+        let state = self.state()?;
+        if state.is_new() {
+            fs::create_dir_all(&self.root)
+                .with_context(|| format!("creating {}", self.root.display()))?;
+            if state.marker.is_none() {
+                mark_folder(&self.root, Made::Run)?;
+            }
+        }
+        Ok(())
     }
 
     /// The run's config document, `None` when the folder holds no run. A config of the older
@@ -123,14 +224,16 @@ impl RunFolder {
         self.stage_dir(stage).is_dir()
     }
 
-    /// The newest checkpoint of stage `stage`, if any.
-    pub fn latest_checkpoint(&self, stage: u32) -> Result<Option<(u64, PathBuf)>> {
-        latest_checkpoint(self.stage_dir(stage))
+    /// The newest checkpoint of stage `stage` that loads, and the damaged newer ones
+    /// ([`latest_valid_checkpoint`]).
+    pub fn latest_checkpoint(&self, stage: u32) -> Result<CheckpointSearch> {
+        latest_valid_checkpoint(self.stage_dir(stage), &candle_core::Device::Cpu)
     }
 
     /// Prepares stage `stage` for a run in `mode`: [`RunMode::Fresh`] fails when the stage has
     /// started (saying how to continue or start over); [`RunMode::Resume`] fails when it has no
-    /// checkpoint; [`RunMode::Force`] deletes the folders of this stage and the later ones.
+    /// checkpoint that loads; [`RunMode::Force`] deletes the folders of this stage and the later
+    /// ones.
     pub fn prepare_stage(&self, stage: u32, mode: RunMode) -> Result<()> {
         match mode {
             RunMode::Fresh if self.stage_started(stage) => bail!(
@@ -138,11 +241,12 @@ impl RunFolder {
                  to start stage {stage} over",
                 self.root.display()
             ),
-            RunMode::Resume if self.latest_checkpoint(stage)?.is_none() => bail!(
-                "nothing to resume: no stage-{stage} checkpoint in {} (start it without \
-                 --resume)",
-                self.stage_dir(stage).display()
-            ),
+            RunMode::Resume => {
+                let search = self.latest_checkpoint(stage)?;
+                if search.valid.is_none() {
+                    bail!("{}", self.no_checkpoint_message(stage, &search));
+                }
+            }
             RunMode::Force => {
                 for s in stage..=2 {
                     let dir = self.stage_dir(s);
@@ -152,15 +256,35 @@ impl RunFolder {
                     }
                 }
             }
-            _ => {}
+            RunMode::Fresh => {}
         }
         Ok(())
     }
 
-    /// The checkpoint stage 2 starts from: the final checkpoint of the finished stage 1. Fails
-    /// with a message saying what to run when stage 1 has not finished (no checkpoint, fewer
-    /// iterations than configured, or no `RUN/stage1/mesh.ply`).
-    pub fn finished_stage1(&self) -> Result<PathBuf> {
+    /// Why stage `stage` cannot be resumed from `search`, which found no checkpoint that
+    /// loads: none was written, or every one is damaged (named, with what to do).
+    pub fn no_checkpoint_message(&self, stage: u32, search: &CheckpointSearch) -> String {
+        let dir = self.stage_dir(stage);
+        if search.skipped.is_empty() {
+            format!(
+                "nothing to resume: no stage-{stage} checkpoint in {} (start it without --resume)",
+                dir.display()
+            )
+        } else {
+            format!(
+                "cannot resume stage {stage}: no checkpoint in {} loads ({}); move the damaged \
+                 files away, or start stage {stage} over with --force",
+                dir.display(),
+                search.skipped_summary()
+            )
+        }
+    }
+
+    /// The checkpoint stage 2 starts from: the final checkpoint of the finished stage 1 (the
+    /// newest that loads), with its config. Fails with a message saying what to run when stage 1
+    /// has not finished (no checkpoint that loads, fewer iterations than configured, or no
+    /// `RUN/stage1/mesh.ply`).
+    pub fn finished_stage1_checkpoint(&self) -> Result<FinishedStage1> {
         let s1 = self.stage_dir(1);
         let hint = format!(
             "stage 2 starts from a finished stage 1 in {}: run `iron train DATA --out {} --stage 1` \
@@ -168,21 +292,41 @@ impl RunFolder {
             s1.display(),
             self.root.display()
         );
-        let Some((it, path)) = latest_checkpoint(&s1).unwrap_or(None) else {
-            bail!("no stage-1 checkpoint in {}; {hint}", s1.display());
+        let search = self.latest_checkpoint(1).unwrap_or_default();
+        let damaged = if search.skipped.is_empty() {
+            String::new()
+        } else {
+            format!(" (skipped as damaged: {})", search.skipped_summary())
         };
-        let cfg = checkpoint_config(&Checkpoint::load(&path, &candle_core::Device::Cpu)?)
-            .with_context(|| format!("{}; {hint}", path.display()))?;
-        let mesh = s1.join("mesh.ply").is_file();
-        if it < cfg.stage1.train.iterations || !mesh {
+        let warnings = search.warnings();
+        let Some(checkpoint) = search.valid else {
             bail!(
-                "stage 1 has not finished ({it} of {} iterations, mesh {}): continue it with \
-                 `--stage 1 --resume`; {hint}",
-                cfg.stage1.train.iterations,
+                "no stage-1 checkpoint that loads in {}{damaged}; {hint}",
+                s1.display()
+            );
+        };
+        let it = checkpoint.iteration;
+        let config = checkpoint_config(&checkpoint.checkpoint)
+            .with_context(|| format!("{}; {hint}", checkpoint.path.display()))?;
+        let mesh = s1.join("mesh.ply").is_file();
+        if it < config.stage1.train.iterations || !mesh {
+            bail!(
+                "stage 1 has not finished ({it} of {} iterations, mesh {}){damaged}: continue it \
+                 with `--stage 1 --resume`; {hint}",
+                config.stage1.train.iterations,
                 if mesh { "written" } else { "not written yet" }
             );
         }
-        Ok(path)
+        Ok(FinishedStage1 {
+            checkpoint,
+            config,
+            warnings,
+        })
+    }
+
+    /// The path of [`Self::finished_stage1_checkpoint`].
+    pub fn finished_stage1(&self) -> Result<PathBuf> {
+        Ok(self.finished_stage1_checkpoint()?.checkpoint.path)
     }
 }
 

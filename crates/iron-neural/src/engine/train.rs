@@ -2,6 +2,18 @@
 //! `config.toml`), the overrides and the flags; decide what each stage does with what the run
 //! folder holds ([`plan`], before anything is loaded, so that a typo fails at once); then train
 //! the stages through the engine ([`train`]).
+//!
+//! # What the run folder may be
+//! [`plan`] refuses, before anything is written: a run folder that overlaps the dataset (is it,
+//! lies inside it, or contains it); a non-empty folder that is not a run (no `config.toml`, no
+//! run marker: a dataset, photos), with or without `--force`; and `--force` on a run folder
+//! without iron's marker (made by an earlier version). See [`super::run_folder`].
+//!
+//! # Resuming
+//! `RUN/config.toml` holds the whole resolved config of both stages from the first start, so
+//! `--resume` needs no flag repeated: `--stage all --set stage2.…` killed during stage 1
+//! resumes with the same stage-2 settings. A stage resumes from its newest checkpoint that
+//! loads; a stage that wrote none (killed or failed before its first checkpoint) starts over.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -9,10 +21,9 @@ use std::sync::atomic::AtomicBool;
 
 use anyhow::{Context, Result, bail};
 use iron_core::dataset::IronDataset;
+use iron_core::paths::{MARKER_FILE, NamedPath, ensure_disjoint};
 
-use super::run_folder::checkpoint_config;
 use super::{Observer, RunFolder, RunMode, StageOutcome, run_stage};
-use crate::checkpoint::Checkpoint;
 use crate::config::{Preset, RunConfig};
 use crate::stage1::{Stage1Trainer, StepStats};
 use crate::stage2::{Stage2StepStats, Stage2Trainer};
@@ -118,6 +129,27 @@ impl TrainOutcome {
 pub fn plan(req: &TrainRequest) -> Result<TrainPlan> {
     let run = RunFolder::new(&req.out);
     let stages = req.stages;
+    ensure_disjoint(
+        NamedPath::new("--out", &req.out),
+        &[NamedPath::new("DATA", &req.data)],
+    )?;
+    let folder = run.state()?;
+    if let Some(kind) = folder.marker.filter(|_| !folder.is_marked_run()) {
+        bail!(
+            "{} holds an iron {}, not a run (its {MARKER_FILE} file says so): choose another \
+             --out for the run",
+            run.root().display(),
+            kind.name()
+        );
+    }
+    if req.force && folder.has_config && !folder.is_marked_run() {
+        bail!(
+            "{} holds a run made by an earlier version of iron (it has no {MARKER_FILE} file), \
+             and --force replaces only folders that iron marked as its own: --resume still \
+             continues it; to start over, delete the folder by hand or choose another --out",
+            run.root().display()
+        );
+    }
     if stages == Stages::Two
         && let Some(k) = req
             .overrides
@@ -184,12 +216,22 @@ pub fn plan(req: &TrainRequest) -> Result<TrainPlan> {
                     }
                 );
             }
-            if existing.is_none() && !req.force && folder_has_entries(&run)? {
-                bail!(
-                    "{} is not empty and is not an iron run (no config.toml): choose another \
-                     --out, or pass --force to write into it",
-                    run.root().display()
-                );
+            if existing.is_none() && folder.occupied {
+                if !folder.is_marked_run() {
+                    bail!(
+                        "{} is not empty and is not an iron run (no config.toml, no {MARKER_FILE} \
+                         file): iron train never writes into a folder it did not make, even \
+                         with --force; choose a new or empty folder for --out",
+                        run.root().display()
+                    );
+                }
+                if !req.force {
+                    bail!(
+                        "{} is an iron run folder without config.toml (a run that stopped before \
+                         it began): pass --force to start it over, or choose another --out",
+                        run.root().display()
+                    );
+                }
             }
             RunConfig::preset(req.preset.as_deref().unwrap_or(DEFAULT_PRESET))?
         }
@@ -230,8 +272,12 @@ fn mode_of(
     notes: &mut Vec<String>,
 ) -> Result<RunMode> {
     Ok(if req.resume {
-        if run.latest_checkpoint(stage)?.is_some() {
+        // Damaged checkpoints are reported when the stage resumes (run_stage).
+        let search = run.latest_checkpoint(stage)?;
+        if search.valid.is_some() {
             RunMode::Resume
+        } else if !search.skipped.is_empty() {
+            bail!("{}", run.no_checkpoint_message(stage, &search));
         } else {
             if run.stage_started(stage) {
                 notes.push(format!(
@@ -267,15 +313,6 @@ fn flag_overrides(req: &TrainRequest) -> Vec<String> {
     out
 }
 
-/// Whether the run folder exists and holds anything.
-fn folder_has_entries(run: &RunFolder) -> Result<bool> {
-    Ok(run.root().is_dir()
-        && std::fs::read_dir(run.root())
-            .with_context(|| format!("reading {}", run.root().display()))?
-            .next()
-            .is_some())
-}
-
 /// Trains the stages of `plan` on `dataset` (module docs). Writes `RUN/config.toml` first.
 /// Returns early, with the stage's outcome marked interrupted, when `stop` is set.
 pub fn train(
@@ -288,6 +325,7 @@ pub fn train(
     for n in &plan.notes {
         observer.note(n);
     }
+    run.claim()?;
     for (stage, mode) in [(1, plan.stage1), (2, plan.stage2)] {
         if let Some(mode) = mode {
             run.prepare_stage(stage, mode)?;
@@ -313,10 +351,11 @@ pub fn train(
         }
     }
     if let Some(mode) = plan.stage2 {
-        let trained = checkpoint_config(&Checkpoint::load(
-            &run.finished_stage1()?,
-            &candle_core::Device::Cpu,
-        )?)?;
+        let finished = run.finished_stage1_checkpoint()?;
+        for w in &finished.warnings {
+            observer.warning(w);
+        }
+        let trained = finished.config;
         if trained.stage1 != plan.config.stage1 || trained.seed != plan.config.seed {
             bail!(
                 "{}: the stage-1 config or the seed differs from those stage 1 was trained with; \
@@ -324,7 +363,14 @@ pub fn train(
                 run.config_path().display()
             );
         }
-        let mut trainer = Stage2Trainer::new(plan.config.clone(), dataset.clone())?;
+        let mut trainer =
+            Stage2Trainer::new(plan.config.clone(), dataset.clone()).with_context(|| {
+                format!(
+                    "stage 2 cannot start with the config in {} (continue with --resume, \
+                     changing keys with --set stage2.KEY=VALUE)",
+                    run.config_path().display()
+                )
+            })?;
         let c = &plan.config.stage2;
         observer.note(&format!(
             "stage 2: {} training views, {} iterations of {}x{} patches, edge sampling {}, {} \

@@ -12,7 +12,7 @@ use iron_core::image::{Image, encode_gamma};
 
 use super::model::{CollocatedShader, Stage2Model, Stage2Params, SurfaceMaterials};
 use crate::brdf::{ShadingDirections, TensorRoughPlastic};
-use crate::checkpoint::{Checkpoint, latest_checkpoint};
+use crate::checkpoint::latest_valid_checkpoint;
 use crate::config::RunConfig;
 use crate::engine::RunFolder;
 use crate::engine::run_folder::checkpoint_config;
@@ -269,20 +269,40 @@ pub struct LoadedRun {
     pub checkpoint: PathBuf,
     /// The BRDF tables, in the model's dtype.
     pub brdf: TensorRoughPlastic,
+    /// Damaged newer checkpoints that were skipped (one message each, naming the file, why it
+    /// does not load and which checkpoint is used instead), for the caller to show as warnings.
+    pub warnings: Vec<String>,
 }
 
-/// Loads the newest stage-2 checkpoint of `run_dir` (networks shaped by the config stored in
-/// it). Fails with a message saying what to run when there is none.
+/// Loads the newest stage-2 checkpoint of `run_dir` that loads (networks shaped by the config
+/// stored in it); damaged newer ones are skipped and listed in [`LoadedRun::warnings`]. Fails
+/// with a message saying what to run when there is none.
 pub fn load_run(run_dir: &Path) -> Result<LoadedRun> {
     let dir = RunFolder::new(run_dir).stage_dir(2);
-    let (iteration, path) = latest_checkpoint(&dir).unwrap_or(None).ok_or_else(|| {
+    let search = latest_valid_checkpoint(&dir, &Device::Cpu).unwrap_or_default();
+    let warnings = search.warnings();
+    let found = search.valid.ok_or_else(|| {
+        let damaged = if search.skipped.is_empty() {
+            String::new()
+        } else {
+            format!(
+                " (skipped as damaged: {})",
+                search
+                    .skipped
+                    .iter()
+                    .map(|s| s.reason.as_str())
+                    .collect::<Vec<_>>()
+                    .join("; ")
+            )
+        };
         anyhow!(
-            "no stage-2 checkpoint in {}: train stage 2 first (`iron train DATA --out {}`)",
+            "no stage-2 checkpoint that loads in {}{damaged}: train stage 2 first (`iron train \
+             DATA --out {}`, with --resume to continue it)",
             dir.display(),
             run_dir.display()
         )
     })?;
-    let ck = Checkpoint::load(&path, &Device::Cpu)?;
+    let (ck, path) = (found.checkpoint, found.path);
     let config = checkpoint_config(&ck)?;
     let model = Stage2Model::new(&config, 1.0, DTYPE, &Device::Cpu)?;
     ck.restore_model(&model.named_pairs())
@@ -290,9 +310,10 @@ pub fn load_run(run_dir: &Path) -> Result<LoadedRun> {
     Ok(LoadedRun {
         model,
         config,
-        iteration,
+        iteration: found.iteration,
         checkpoint: path,
         brdf: TensorRoughPlastic::iron(DTYPE, &Device::Cpu)?,
+        warnings,
     })
 }
 

@@ -19,7 +19,8 @@ pub struct TrainArgs {
     /// Dataset folder (IRON layout: train/, test/, cam_dict_norm.json).
     pub data: PathBuf,
     /// Run folder: config.toml, metrics.jsonl, stage1/ and stage2/ (checkpoints, validation),
-    /// mesh.ply.
+    /// mesh.ply, and the marker .iron-made. A new or empty folder, or a run folder; never inside
+    /// or around DATA.
     #[arg(long)]
     pub out: PathBuf,
     /// Config of a new run: `cpu` (sized for a 2-core machine), `paper` (every value of the
@@ -50,12 +51,15 @@ pub struct TrainArgs {
     /// otherwise.
     #[arg(long)]
     pub metal: bool,
-    /// Continue the run in --out from its newest checkpoints, with its config.toml plus the
-    /// --set/--iters/--seed given now. With --stage all a finished stage 1 is not retrained.
+    /// Continue the run in --out from its newest checkpoints (the newest that load: damaged
+    /// ones are reported and set aside), with its config.toml, which holds both stages' config
+    /// from the first start, plus the --set/--iters/--seed given now. With --stage all a
+    /// finished stage 1 is not retrained; a stage that wrote no checkpoint starts over.
     #[arg(long, conflicts_with = "force")]
     pub resume: bool,
     /// Start over in --out, deleting the checkpoints and metrics of the stages trained (and of
-    /// the later stage, which starts from them).
+    /// the later stage, which starts from them). Only in a run folder iron marked as its own
+    /// (.iron-made); never in a folder that is not a run.
     #[arg(long)]
     pub force: bool,
 }
