@@ -36,6 +36,7 @@ use toml::{Table, Value};
 
 use crate::checkpoint::write_atomic;
 
+pub mod bounds;
 pub mod run;
 
 pub use run::{PRESET_NAMES, RunConfig};

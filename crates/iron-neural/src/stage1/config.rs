@@ -1,10 +1,19 @@
 //! The stage-1 configuration: every knob of docs/method.md §2-§3 plus the trainer's own (intervals,
 //! resolutions, chunk sizes): the `stage1` table of the run's config ([`crate::config::RunConfig`],
 //! whose `paper` preset holds every value).
+//!
+//! Every size has an upper bound ([`crate::config::bounds`], named next to each key below and
+//! for the networks and the renderer in [`Stage1Config`]'s fields), checked by
+//! [`Stage1Config::validate`] when the config is resolved.
 
 use anyhow::{Context, Result, ensure};
 use serde::{Deserialize, Serialize};
 
+use crate::config::bounds::{
+    MAX_CHUNK_POINTS, MAX_CHUNK_RAYS, MAX_ITERATIONS, MAX_MESH_RESOLUTION, MAX_RAYS_PER_BATCH,
+    MAX_SAMPLES, MAX_VAL_DOWNSCALE, MAX_WIDTH, ensure_at_most, ensure_network_bounds,
+    ensure_size_at_most,
+};
 use crate::optim::AdamConfig;
 use crate::renderers::neus::NeusConfig;
 use crate::schedule::LrSchedule;
@@ -15,15 +24,20 @@ use crate::{BackgroundConfig, RadianceConfig, SdfConfig, VarianceConfig};
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Stage1Config {
-    /// The SDF network S (with its feature f).
+    /// The SDF network S (with its feature f). `width` and `feature_size` at most
+    /// [`MAX_WIDTH`], `hidden_layers` at most [`crate::config::bounds::MAX_HIDDEN_LAYERS`],
+    /// `n_freqs` at most [`crate::config::bounds::MAX_FREQS`].
     pub sdf: SdfConfig,
-    /// The radiance network (stage 1's colour network; its feature input is the SDF's).
+    /// The radiance network (stage 1's colour network; its feature input is the SDF's). Its
+    /// shape has the SDF's bounds (`pos_freqs` and `dir_freqs` those of `n_freqs`).
     pub radiance: RadianceConfig,
-    /// The NeRF++ background field.
+    /// The NeRF++ background field. Its shape has the SDF's bounds (`view_width` that of
+    /// `width`).
     pub background: BackgroundConfig,
     /// The NeuS variance `inv_s = exp(scale · v)`.
     pub variance: VarianceConfig,
-    /// The NeuS volume renderer (samples, up-sampling, annealing).
+    /// The NeuS volume renderer (samples, up-sampling, annealing). `n_samples`,
+    /// `n_importance` and `n_outside` at most [`MAX_SAMPLES`] each.
     pub renderer: NeusConfig,
     /// Optimization.
     pub train: TrainConfig,
@@ -37,9 +51,9 @@ pub struct Stage1Config {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TrainConfig {
-    /// Total training iterations (100k in the paper).
+    /// Total training iterations (100k in the paper; at most [`MAX_ITERATIONS`]).
     pub iterations: u64,
-    /// Random pixels (rays) of one image per iteration (512).
+    /// Random pixels (rays) of one image per iteration (512; at most [`MAX_RAYS_PER_BATCH`]).
     pub rays_per_batch: usize,
     /// Adam base learning rate (5e-4), multiplied by the schedule's factor.
     pub lr: f64,
@@ -65,21 +79,25 @@ pub struct OutputConfig {
     pub validate_every: u64,
     /// Index of the validation view in the test split (the train split when there is none).
     pub val_view: usize,
-    /// The validation view is rendered at 1/`val_downscale` of its resolution.
+    /// The validation view is rendered at 1/`val_downscale` of its resolution (at most
+    /// [`MAX_VAL_DOWNSCALE`]; at least one pixel remains).
     pub val_downscale: u32,
-    /// Marching-cubes resolution (samples per axis over [-1, 1]³) of the validation meshes.
+    /// Marching-cubes resolution (samples per axis over [-1, 1]³) of the validation meshes
+    /// (2 to [`MAX_MESH_RESOLUTION`]).
     pub val_mesh_resolution: usize,
-    /// Marching-cubes resolution of the final `mesh.ply`.
+    /// Marching-cubes resolution of the final `mesh.ply` (2 to [`MAX_MESH_RESOLUTION`]).
     pub mesh_resolution: usize,
-    /// Rays per chunk when rendering validation images.
+    /// Rays per chunk when rendering validation images (at most [`MAX_CHUNK_RAYS`]).
     pub chunk_rays: usize,
-    /// Points per chunk when sampling the SDF on a grid.
+    /// Points per chunk when sampling the SDF on a grid (at most [`MAX_CHUNK_POINTS`]).
     pub chunk_points: usize,
 }
 
 impl Stage1Config {
-    /// Checks the settings together; errors name the key to fix.
+    /// Checks the settings together, and every size against its upper bound
+    /// ([`crate::config::bounds`]); errors name the key to fix.
     pub fn validate(&self) -> Result<()> {
+        self.check_bounds()?;
         self.sdf.mlp_config().validate().context("sdf")?;
         self.radiance
             .mlp_config(self.sdf.feature_size)
@@ -113,21 +131,69 @@ impl Stage1Config {
             o.val_downscale >= 1,
             "output.val_downscale must be at least 1"
         );
-        ensure!(
-            (2..=2048).contains(&o.mesh_resolution),
-            "output.mesh_resolution must be in 2..=2048, got {}",
-            o.mesh_resolution
-        );
-        ensure!(
-            (2..=2048).contains(&o.val_mesh_resolution),
-            "output.val_mesh_resolution must be in 2..=2048, got {}",
-            o.val_mesh_resolution
-        );
+        for (key, r) in [
+            ("output.mesh_resolution", o.mesh_resolution),
+            ("output.val_mesh_resolution", o.val_mesh_resolution),
+        ] {
+            ensure!(
+                r >= 2,
+                "{key} must be at least 2 (samples per axis), got {r}"
+            );
+        }
         ensure!(o.chunk_rays >= 1, "output.chunk_rays must be at least 1");
         ensure!(
             o.chunk_points >= 1,
             "output.chunk_points must be at least 1"
         );
+        Ok(())
+    }
+
+    /// Every size against its upper bound ([`crate::config::bounds`]).
+    fn check_bounds(&self) -> Result<()> {
+        let (s, r, b) = (&self.sdf, &self.radiance, &self.background);
+        ensure_network_bounds("sdf", s.width, s.hidden_layers, &[("n_freqs", s.n_freqs)])?;
+        ensure_size_at_most("sdf.feature_size", s.feature_size, MAX_WIDTH)?;
+        ensure_network_bounds(
+            "radiance",
+            r.width,
+            r.hidden_layers,
+            &[("pos_freqs", r.pos_freqs), ("dir_freqs", r.dir_freqs)],
+        )?;
+        ensure_network_bounds(
+            "background",
+            b.width,
+            b.hidden_layers,
+            &[("pos_freqs", b.pos_freqs), ("dir_freqs", b.dir_freqs)],
+        )?;
+        ensure_size_at_most("background.view_width", b.view_width, MAX_WIDTH)?;
+        let n = &self.renderer;
+        for (key, v) in [
+            ("renderer.n_samples", n.n_samples),
+            ("renderer.n_importance", n.n_importance),
+            ("renderer.n_outside", n.n_outside),
+        ] {
+            ensure_size_at_most(key, v, MAX_SAMPLES)?;
+        }
+        let (t, o) = (&self.train, &self.output);
+        ensure_at_most("train.iterations", t.iterations, MAX_ITERATIONS)?;
+        ensure_size_at_most("train.rays_per_batch", t.rays_per_batch, MAX_RAYS_PER_BATCH)?;
+        ensure_at_most("output.val_downscale", o.val_downscale, MAX_VAL_DOWNSCALE)?;
+        for (key, v, max) in [
+            (
+                "output.mesh_resolution",
+                o.mesh_resolution,
+                MAX_MESH_RESOLUTION,
+            ),
+            (
+                "output.val_mesh_resolution",
+                o.val_mesh_resolution,
+                MAX_MESH_RESOLUTION,
+            ),
+            ("output.chunk_rays", o.chunk_rays, MAX_CHUNK_RAYS),
+            ("output.chunk_points", o.chunk_points, MAX_CHUNK_POINTS),
+        ] {
+            ensure_size_at_most(key, v, max)?;
+        }
         Ok(())
     }
 }

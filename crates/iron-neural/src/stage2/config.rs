@@ -6,10 +6,19 @@
 //! The SDF and diffuse-albedo networks are **not** configured here: they are stage 1's SDF and
 //! radiance networks (`stage1.sdf`, `stage1.radiance`), and the material heads take the SDF
 //! feature of width `stage1.sdf.feature_size`.
+//!
+//! Every size has an upper bound ([`crate::config::bounds`], named next to each key below and
+//! for the heads, the intersection and the edge search in [`Stage2Config`]'s fields), checked by
+//! [`Stage2Config::validate`] when the config is resolved.
 
 use anyhow::{Context, Result, ensure};
 use serde::{Deserialize, Serialize};
 
+use crate::config::bounds::{
+    MAX_CHUNK_POINTS, MAX_CHUNK_RAYS, MAX_EIKONAL_POINTS, MAX_ITERATIONS, MAX_MESH_RESOLUTION,
+    MAX_PATCH_SIZE, MAX_POINTS_PER_EVAL, MAX_SAMPLES, MAX_STEPS, MAX_VAL_DOWNSCALE, ensure_at_most,
+    ensure_network_bounds, ensure_size_at_most,
+};
 use crate::optim::AdamConfig;
 use crate::renderers::edges::EdgeConfig;
 use crate::renderers::surface::IntersectConfig;
@@ -20,15 +29,21 @@ use crate::{MaterialHeadConfig, SpecularAlbedoConfig};
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Stage2Config {
-    /// The specular-albedo head κ (`metal = true` keeps 3 coloured channels).
+    /// The specular-albedo head κ (`metal = true` keeps 3 coloured channels). `width` at most
+    /// [`crate::config::bounds::MAX_WIDTH`], `hidden_layers` at most
+    /// [`crate::config::bounds::MAX_HIDDEN_LAYERS`], `pos_freqs` at most
+    /// [`crate::config::bounds::MAX_FREQS`].
     pub specular: SpecularAlbedoConfig,
-    /// The roughness head α.
+    /// The roughness head α (the bounds of the specular head).
     pub roughness: MaterialHeadConfig,
     /// The learned collocated point light.
     pub light: LightConfig,
-    /// Ray–surface intersection (no gradient).
+    /// Ray–surface intersection (no gradient). `max_steps` at most [`MAX_STEPS`],
+    /// `dense_samples` at most [`MAX_SAMPLES`], `max_points_per_eval` at most
+    /// [`MAX_POINTS_PER_EVAL`].
     pub intersect: IntersectConfig,
-    /// Edge-aware sampling (`enabled = false` is `--no-edge-sampling`).
+    /// Edge-aware sampling (`enabled = false` is `--no-edge-sampling`). `max_steps` at most
+    /// [`MAX_STEPS`], `max_points_per_eval` at most [`MAX_POINTS_PER_EVAL`].
     pub edges: EdgeConfig,
     /// Optimization.
     pub train: Stage2TrainConfig,
@@ -51,9 +66,10 @@ pub struct LightConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Stage2TrainConfig {
-    /// Total stage-2 iterations (50k in the paper).
+    /// Total stage-2 iterations (50k in the paper; at most [`MAX_ITERATIONS`]).
     pub iterations: u64,
-    /// Side of the square patch rendered per iteration, in pixels (128).
+    /// Side of the square patch rendered per iteration, in pixels (128; 16 to
+    /// [`MAX_PATCH_SIZE`], and at most the training images' width and height).
     pub patch_size: u32,
     /// Adam learning rate of the SDF network (1e-5).
     pub lr_sdf: f64,
@@ -73,7 +89,8 @@ pub struct Stage2TrainConfig {
     pub ssim_weight: f64,
     /// Weight of the eikonal term on uniform + surface points (0.1).
     pub eikonal_weight: f64,
-    /// Uniform eikonal points in [-1, 1]³ per iteration (8192).
+    /// Uniform eikonal points in [-1, 1]³ per iteration (8192; at most
+    /// [`MAX_EIKONAL_POINTS`]).
     pub eikonal_points: usize,
     /// Weight of the roughness range term `mean relu(α − 0.5)` (0.1).
     pub roughness_range_weight: f64,
@@ -95,19 +112,23 @@ pub struct Stage2OutputConfig {
     pub validate_every: u64,
     /// Index of the validation view in the test split (the train split when there is none).
     pub val_view: usize,
-    /// The validation view is rendered at 1/`val_downscale` of its resolution.
+    /// The validation view is rendered at 1/`val_downscale` of its resolution (at most
+    /// [`MAX_VAL_DOWNSCALE`]; at least one pixel remains).
     pub val_downscale: u32,
-    /// Marching-cubes resolution (samples per axis over [-1, 1]³) of the final `mesh.ply`.
+    /// Marching-cubes resolution (samples per axis over [-1, 1]³) of the final `mesh.ply` (2 to
+    /// [`MAX_MESH_RESOLUTION`]).
     pub mesh_resolution: usize,
-    /// Rays per chunk when rendering whole views.
+    /// Rays per chunk when rendering whole views (at most [`MAX_CHUNK_RAYS`]).
     pub chunk_rays: usize,
-    /// Points per chunk when sampling the SDF on a grid.
+    /// Points per chunk when sampling the SDF on a grid (at most [`MAX_CHUNK_POINTS`]).
     pub chunk_points: usize,
 }
 
 impl Stage2Config {
-    /// Checks the settings together; errors name the key to fix.
+    /// Checks the settings together, and every size against its upper bound
+    /// ([`crate::config::bounds`]); errors name the key to fix.
     pub fn validate(&self) -> Result<()> {
+        self.check_bounds()?;
         self.intersect.validate().context("intersect")?;
         self.edges.validate().context("edges")?;
         let l = &self.light;
@@ -148,8 +169,8 @@ impl Stage2Config {
             "output.val_downscale must be at least 1"
         );
         ensure!(
-            (2..=2048).contains(&o.mesh_resolution),
-            "output.mesh_resolution must be in 2..=2048, got {}",
+            o.mesh_resolution >= 2,
+            "output.mesh_resolution must be at least 2 (samples per axis), got {}",
             o.mesh_resolution
         );
         ensure!(o.chunk_rays >= 1, "output.chunk_rays must be at least 1");
@@ -157,6 +178,56 @@ impl Stage2Config {
             o.chunk_points >= 1,
             "output.chunk_points must be at least 1"
         );
+        Ok(())
+    }
+
+    /// Every size against its upper bound ([`crate::config::bounds`]).
+    fn check_bounds(&self) -> Result<()> {
+        for (name, h) in [
+            ("specular.head", &self.specular.head),
+            ("roughness", &self.roughness),
+        ] {
+            ensure_network_bounds(
+                name,
+                h.width,
+                h.hidden_layers,
+                &[("pos_freqs", h.pos_freqs)],
+            )?;
+        }
+        let (i, e) = (&self.intersect, &self.edges);
+        for (key, v, max) in [
+            ("intersect.max_steps", i.max_steps, MAX_STEPS),
+            ("intersect.dense_samples", i.dense_samples, MAX_SAMPLES),
+            (
+                "intersect.max_points_per_eval",
+                i.max_points_per_eval,
+                MAX_POINTS_PER_EVAL,
+            ),
+            ("edges.max_steps", e.max_steps, MAX_STEPS),
+            (
+                "edges.max_points_per_eval",
+                e.max_points_per_eval,
+                MAX_POINTS_PER_EVAL,
+            ),
+        ] {
+            ensure_size_at_most(key, v, max)?;
+        }
+        let (t, o) = (&self.train, &self.output);
+        ensure_at_most("train.iterations", t.iterations, MAX_ITERATIONS)?;
+        ensure_at_most("train.patch_size", t.patch_size, MAX_PATCH_SIZE)?;
+        ensure_size_at_most("train.eikonal_points", t.eikonal_points, MAX_EIKONAL_POINTS)?;
+        ensure_at_most("output.val_downscale", o.val_downscale, MAX_VAL_DOWNSCALE)?;
+        for (key, v, max) in [
+            (
+                "output.mesh_resolution",
+                o.mesh_resolution,
+                MAX_MESH_RESOLUTION,
+            ),
+            ("output.chunk_rays", o.chunk_rays, MAX_CHUNK_RAYS),
+            ("output.chunk_points", o.chunk_points, MAX_CHUNK_POINTS),
+        ] {
+            ensure_size_at_most(key, v, max)?;
+        }
         Ok(())
     }
 }

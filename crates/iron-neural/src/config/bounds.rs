@@ -1,0 +1,96 @@
+//! Upper bounds of the training sizes a user can set (`--set`, a preset file, a run's
+//! `config.toml`), checked when the config is resolved ([`crate::config::RunConfig::resolve`],
+//! through the stages' `validate`), before anything is allocated: a size above its bound is an
+//! error naming the key, instead of an allocation failure or a run that cannot end.
+//!
+//! Each bound lies far above what the paper (`paper` preset) and big machines use, and below
+//! sizes that ask for more memory than a machine has even with the smallest networks:
+//!
+//! | keys | bound | paper |
+//! |---|---|---|
+//! | `stage{1,2}.train.iterations` | [`MAX_ITERATIONS`] | 100k, 50k |
+//! | `stage1.train.rays_per_batch` | [`MAX_RAYS_PER_BATCH`] | 512 |
+//! | `stage1.renderer.{n_samples, n_importance, n_outside}` | [`MAX_SAMPLES`] each | 64, 64, 32 |
+//! | `stage2.train.patch_size` | [`MAX_PATCH_SIZE`] | 128 |
+//! | `stage2.train.eikonal_points` | [`MAX_EIKONAL_POINTS`] | 8192 |
+//! | `stage2.intersect.dense_samples` | [`MAX_SAMPLES`] | 128 |
+//! | `stage2.{intersect,edges}.max_steps` | [`MAX_STEPS`] | 16 |
+//! | `stage2.{intersect,edges}.max_points_per_eval` | [`MAX_POINTS_PER_EVAL`] | 65536 |
+//! | every network's `width`, `view_width`, `stage1.sdf.feature_size` | [`MAX_WIDTH`] | 256 |
+//! | every network's `hidden_layers` | [`MAX_HIDDEN_LAYERS`] | 8, 4 |
+//! | every network's `n_freqs`, `pos_freqs`, `dir_freqs` | [`MAX_FREQS`] | 4–10 |
+//! | `stage{1,2}.output.{mesh_resolution, val_mesh_resolution}` | [`MAX_MESH_RESOLUTION`] | 512, 64 |
+//! | `stage{1,2}.output.chunk_rays` | [`MAX_CHUNK_RAYS`] | 512, 4096 |
+//! | `stage{1,2}.output.chunk_points` | [`MAX_CHUNK_POINTS`] | 32768, 65536 |
+//! | `stage{1,2}.output.val_downscale` | [`MAX_VAL_DOWNSCALE`] | 4, 2 |
+
+use anyhow::{Result, ensure};
+
+/// Iterations of a stage: 100 times the paper's stage 1 (at a second an iteration, months).
+pub const MAX_ITERATIONS: u64 = 10_000_000;
+/// Rays of one stage-1 batch: 32 times the paper's 512 (which already needs about 7 GB with the
+/// paper's networks).
+pub const MAX_RAYS_PER_BATCH: u64 = 16_384;
+/// Samples along a ray, per kind (stage 1's stratified, importance and background samples,
+/// stage 2's dense intersection samples): 16 times the paper's 64.
+pub const MAX_SAMPLES: u64 = 1024;
+/// Side of stage 2's square patch in pixels: 4 times the paper's 128 (16 times the pixels).
+pub const MAX_PATCH_SIZE: u64 = 512;
+/// Uniform eikonal points of a stage-2 iteration: 128 times the paper's 8192.
+pub const MAX_EIKONAL_POINTS: u64 = 1 << 20;
+/// Sphere-tracing and edge-search steps: 64 times the paper's 16.
+pub const MAX_STEPS: u64 = 1024;
+/// Points of one network evaluation during intersection and edge search: 64 times the
+/// paper's 65536.
+pub const MAX_POINTS_PER_EVAL: u64 = 1 << 22;
+/// Width of a network's hidden layers (and of the SDF feature): 16 times the paper's 256.
+pub const MAX_WIDTH: u64 = 4096;
+/// Hidden layers of a network: 8 times the paper's 8.
+pub const MAX_HIDDEN_LAYERS: u64 = 64;
+/// Frequencies of a positional encoding: beyond about 24, `2^k · x` in f32 is noise.
+pub const MAX_FREQS: u64 = 32;
+/// Marching-cubes samples per axis: the grid of 1024³ SDF values takes 8 GB (f64), the
+/// paper's 512³ 1 GB.
+pub const MAX_MESH_RESOLUTION: u64 = 1024;
+/// Rays rendered at once outside training: 32 times stage 1's 512, 4 times stage 2's 4096.
+pub const MAX_CHUNK_RAYS: u64 = 16_384;
+/// SDF points evaluated at once outside training: 16 times the paper's 65536.
+pub const MAX_CHUNK_POINTS: u64 = 1 << 20;
+/// Downscale factor of the validation view (an image 64 times smaller is a few pixels).
+pub const MAX_VAL_DOWNSCALE: u64 = 64;
+
+/// Checks that the size `key = value` is at most `max`, the key's upper bound (module docs).
+pub fn ensure_at_most(key: &str, value: impl Into<u64>, max: u64) -> Result<()> {
+    let value = value.into();
+    ensure!(
+        value <= max,
+        "{key} = {value} is above its upper bound {max} (larger sizes ask for more memory or \
+         time than a run can have): lower it"
+    );
+    Ok(())
+}
+
+/// [`ensure_at_most`] for a `usize` value.
+pub fn ensure_size_at_most(key: &str, value: usize, max: u64) -> Result<()> {
+    ensure_at_most(key, u64::try_from(value).unwrap_or(u64::MAX), max)
+}
+
+/// The bounds of a network's shape: `{prefix}.width`, `.hidden_layers` and the frequency
+/// counts named in `freqs` (key suffix, value).
+pub fn ensure_network_bounds(
+    prefix: &str,
+    width: usize,
+    hidden_layers: usize,
+    freqs: &[(&str, usize)],
+) -> Result<()> {
+    ensure_size_at_most(&format!("{prefix}.width"), width, MAX_WIDTH)?;
+    ensure_size_at_most(
+        &format!("{prefix}.hidden_layers"),
+        hidden_layers,
+        MAX_HIDDEN_LAYERS,
+    )?;
+    for (name, n) in freqs {
+        ensure_size_at_most(&format!("{prefix}.{name}"), *n, MAX_FREQS)?;
+    }
+    Ok(())
+}
