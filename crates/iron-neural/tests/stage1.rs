@@ -261,7 +261,7 @@ fn non_finite_loss_stops_with_a_clear_message() {
 /// A request to train stage 1 into `run` with `overrides` on the tiny config's keys.
 fn request(run: &Path, iterations: u64, resume: bool, force: bool) -> TrainRequest {
     TrainRequest {
-        data: run.join("unused"),
+        data: run.with_extension("data"),
         out: run.to_path_buf(),
         preset: None,
         overrides: vec![format!("stage1.train.iterations={iterations}")],
@@ -282,6 +282,8 @@ fn run_folder_is_not_overwritten_by_accident() {
     let folder = RunFolder::new(&run);
     let first = plan(&request(&run, 4, false, false)).unwrap();
     assert_eq!(first.stage1, Some(RunMode::Fresh));
+    // What train() does first: the folder is made and marked as a run, then the config written.
+    folder.claim().unwrap();
     folder.write_config(&first.config).unwrap();
     // The same config again, or another one: refused, saying what to do and what differs.
     let e = plan(&request(&run, 4, false, false)).unwrap_err();
@@ -299,6 +301,13 @@ fn run_folder_is_not_overwritten_by_accident() {
     assert!(format!("{e}").contains("--force"), "{e}");
     let forced = plan(&request(&run, 9, false, true)).unwrap();
     assert_eq!(forced.stage1, Some(RunMode::Force));
+    // ... but only in a run folder iron marked (one of an earlier version has no marker).
+    let marker = run.join(iron_core::paths::MARKER_FILE);
+    let kept = std::fs::read(&marker).unwrap();
+    std::fs::remove_file(&marker).unwrap();
+    let e = plan(&request(&run, 9, false, true)).unwrap_err();
+    assert!(format!("{e}").contains("delete the folder by hand"), "{e}");
+    std::fs::write(&marker, kept).unwrap();
     folder.prepare_stage(1, RunMode::Force).unwrap();
     assert!(!run.join("stage1").exists() && !run.join("stage2").exists());
     // Nothing to resume in a folder without a run.
