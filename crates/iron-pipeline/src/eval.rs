@@ -121,6 +121,7 @@ fn open_source(run: &Path, progress: &dyn Progress) -> Result<Source> {
         };
         e.context(hint)
     })?;
+    source.note_warnings(progress);
     if let Source::Network(r) = &source
         && r.iteration < r.config.stage2.train.iterations
     {

@@ -111,6 +111,9 @@ pub fn export_run(options: &ExportRunOptions, progress: &dyn Progress) -> Result
     )?;
     let camera = sensor_camera(options.cameras.as_deref())?;
     let loaded = load_run(&options.run)?;
+    for w in &loaded.warnings {
+        progress.note(&format!("warning: {w}"));
+    }
     let intensity = loaded.model.light_intensity()?;
     progress.note(&format!(
         "exporting {} (stage-2 iteration {}, light {intensity:.4}) into {}",

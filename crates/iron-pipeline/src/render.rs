@@ -48,6 +48,22 @@ pub enum Source {
 }
 
 impl Source {
+    /// What opening the source warned about (damaged newer checkpoints that were skipped), for
+    /// the caller to show.
+    pub fn warnings(&self) -> &[String] {
+        match self {
+            Self::Network(run) => &run.warnings,
+            Self::Asset { .. } => &[],
+        }
+    }
+
+    /// Shows [`Self::warnings`] through `progress`.
+    pub fn note_warnings(&self, progress: &dyn Progress) {
+        for w in self.warnings() {
+            progress.note(&format!("warning: {w}"));
+        }
+    }
+
     /// An ASSET folder when it holds `asset.json`, otherwise a run folder.
     pub fn open(path: &Path) -> Result<Self> {
         if path.join(FILE_MANIFEST).is_file() {
@@ -214,6 +230,7 @@ pub fn render_cameras(options: &RenderOptions, progress: &dyn Progress) -> Resul
         ],
     )?;
     let source = Source::open(&options.source)?;
+    source.note_warnings(progress);
     let light = options.light;
     progress.note(&format!(
         "rendering {} cameras of {} with {}, light {}",

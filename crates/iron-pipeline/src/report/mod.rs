@@ -234,6 +234,7 @@ pub fn write_report(
         .collect();
     let orbit = Orbit::from_cameras(&cams)?;
     let source = Source::open(&source_path)?;
+    source.note_warnings(progress);
     progress.note(&format!(
         "rendering a {}-frame turntable of {}",
         a.frames,
