@@ -512,4 +512,21 @@ fn user_sizes_are_bounded_before_allocating() {
     ]);
     refused(&o, &["--width", "exceeds iron's bound"]);
     assert!(!asset.exists() && !tmp.path().join("big").exists());
+    // Within every bound, but far more memory than a machine has (about 800 GB).
+    let big_run = tmp.path().join("big_run");
+    let o = iron(&[
+        "train",
+        s(&tmp.path().join("data")),
+        "--out",
+        s(&big_run),
+        "--set",
+        "stage1.train.rays_per_batch=16384",
+        "--set",
+        "stage1.sdf.width=4096",
+    ]);
+    refused(
+        &o,
+        &["stage-1 training iteration needs about", "rays_per_batch"],
+    );
+    assert!(!big_run.exists());
 }

@@ -94,3 +94,60 @@ pub fn ensure_network_bounds(
     }
     Ok(())
 }
+
+/// Bytes of activations, their derivatives and gradients kept per point and per hidden unit
+/// through a training step (forward values, φ', the ∇ₓS sweep, the backward): measured about
+/// 7 GB for the paper's stage 1 at 512 rays, which this factor reproduces.
+const BYTES_PER_POINT_UNIT: u64 = 4 * 6;
+
+/// An estimate of the memory a training iteration of stage `stage` of `config` needs, in
+/// bytes: the points a batch evaluates times the hidden units of the networks that see them.
+/// Checked against what the machine has ([`iron_core::limits::check_memory`]) when a run is
+/// planned, so that a batch too large for the machine is refused with the keys to lower instead
+/// of ending in an allocation failure.
+pub fn training_memory(config: &crate::config::RunConfig, stage: u32) -> u64 {
+    let units = |layers: usize, width: usize| (layers * width) as u64;
+    let s1 = &config.stage1;
+    let sdf = units(s1.sdf.hidden_layers, s1.sdf.width);
+    let radiance = units(s1.radiance.hidden_layers, s1.radiance.width);
+    if stage == 1 {
+        let rays = s1.train.rays_per_batch as u64;
+        let inside = rays * (s1.renderer.n_samples + s1.renderer.n_importance) as u64;
+        let outside = rays * s1.renderer.n_outside as u64;
+        let background = units(s1.background.hidden_layers, s1.background.width);
+        (inside * (sdf + radiance) + outside * background) * BYTES_PER_POINT_UNIT
+    } else {
+        let s2 = &config.stage2;
+        // Surface points of the patch, the inside and outside rays of its edge pixels (at most
+        // one each per pixel), and the eikonal points.
+        let pixels = u64::from(s2.train.patch_size).pow(2);
+        let heads = units(s2.specular.head.hidden_layers, s2.specular.head.width)
+            + units(s2.roughness.hidden_layers, s2.roughness.width);
+        let shaded = 3 * pixels * (sdf + radiance + heads);
+        let eikonal = s2.train.eikonal_points as u64 * sdf;
+        (shaded + eikonal) * BYTES_PER_POINT_UNIT
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::RunConfig;
+
+    fn config(preset: &str, overrides: &[&str]) -> RunConfig {
+        RunConfig::resolve(RunConfig::preset(preset).unwrap(), overrides).unwrap()
+    }
+
+    #[test]
+    fn training_memory_matches_the_measured_paper_stage1_and_grows_with_the_batch() {
+        let gib = |b: u64| b as f64 / f64::from(1u32 << 30);
+        let paper = gib(training_memory(&config("paper", &[]), 1));
+        assert!((5.0..9.0).contains(&paper), "paper stage 1: {paper:.2} GiB");
+        let cpu = gib(training_memory(&config("cpu", &[]), 1));
+        assert!(cpu < 0.5, "cpu stage 1: {cpu:.2} GiB");
+        let big = config("paper", &["stage1.train.rays_per_batch=16384"]);
+        assert!(gib(training_memory(&big, 1)) > 30.0 * paper);
+        let s2 = gib(training_memory(&config("paper", &[]), 2));
+        assert!((0.5..10.0).contains(&s2), "paper stage 2: {s2:.2} GiB");
+    }
+}

@@ -237,6 +237,21 @@ pub fn plan(req: &TrainRequest) -> Result<TrainPlan> {
         }
     };
     let config = RunConfig::resolve(base, &flag_overrides(req))?;
+    for (stage, keys) in [
+        (
+            1,
+            "stage1.train.rays_per_batch or the stage-1 sample counts",
+        ),
+        (2, "stage2.train.patch_size or stage2.train.eikonal_points"),
+    ] {
+        if stages.has(stage) {
+            iron_core::limits::check_memory(
+                crate::config::bounds::training_memory(&config, stage),
+                &format!("a stage-{stage} training iteration"),
+                keys,
+            )?;
+        }
+    }
     let stage1 = if !stages.has(1) {
         None
     } else if req.resume && stages == Stages::All && run.finished_stage1().is_ok() {
