@@ -204,6 +204,21 @@ impl Checkpoint {
         ck.metadata = metadata;
         ck.source = Some(origin.to_path_buf());
         for (name, view) in st.tensors() {
+            // safetensors checks that the data fits the shape, but a tensor with a zero
+            // dimension passes whatever the others are; candle's strides multiply them all
+            // (an arithmetic overflow).
+            let dims = view.shape();
+            if dims
+                .iter()
+                .filter(|&&d| d != 0)
+                .try_fold(1usize, |a, &d| a.checked_mul(d))
+                .is_none()
+            {
+                bail!(
+                    "checkpoint {file}: tensor `{name}` has shape {dims:?}, whose dimensions \
+                     multiply past the largest possible size (corrupt header)"
+                );
+            }
             let t = view
                 .load(device)
                 .with_context(|| format!("checkpoint {file}: decoding tensor `{name}`"))?;

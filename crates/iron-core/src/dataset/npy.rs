@@ -7,7 +7,7 @@
 //! (read as f64).
 
 use std::collections::BTreeMap;
-use std::io::{Read, Write};
+use std::io::{Read, Seek, Write};
 use std::path::Path;
 
 use anyhow::{Result, anyhow, bail};
@@ -69,7 +69,10 @@ pub fn parse_npy(bytes: &[u8], what: &str) -> Result<NpyArray> {
                 .map_err(|e| anyhow!("{what}: bad shape ({shape_s}): {e}"))
         })
         .collect::<Result<Vec<_>>>()?;
-    let n: usize = shape.iter().product();
+    let n = shape
+        .iter()
+        .try_fold(1usize, |n, &d| n.checked_mul(d))
+        .ok_or_else(|| anyhow!("{what}: shape {shape:?} has more elements than memory can hold"))?;
     let (size, conv): (usize, fn(&[u8]) -> f64) = match descr {
         "<f8" => (8, |b| f64::from_le_bytes(b.try_into().expect("8 bytes"))),
         "<f4" => (4, |b| {
@@ -84,14 +87,18 @@ pub fn parse_npy(bytes: &[u8], what: &str) -> Result<NpyArray> {
         d => bail!("{what}: unsupported dtype '{d}' (expected little-endian float64/float32)"),
     };
     let body = &bytes[start + hlen..];
-    if body.len() < n * size {
-        bail!(
-            "{what}: {} data bytes for shape {shape:?} of '{descr}', need {}",
-            body.len(),
-            n * size
-        );
-    }
-    let mut data: Vec<f64> = body[..n * size].chunks_exact(size).map(conv).collect();
+    let need = n
+        .checked_mul(size)
+        .filter(|&b| b <= body.len())
+        .ok_or_else(|| {
+            anyhow!(
+                "{what}: {} data bytes for shape {shape:?} of '{descr}', need {} (truncated, or a \
+             wrong shape)",
+                body.len(),
+                n as u128 * size as u128
+            )
+        })?;
+    let mut data: Vec<f64> = body[..need].chunks_exact(size).map(conv).collect();
     if fortran && shape.len() == 2 {
         let (r, c) = (shape[0], shape[1]);
         data = (0..r * c).map(|i| data[(i % c) * r + i / c]).collect();
@@ -128,25 +135,56 @@ pub fn format_npy(a: &NpyArray) -> Vec<u8> {
     out
 }
 
+/// The largest `.npy` member of an `.npz` archive read, uncompressed (camera files hold a few
+/// 4x4 matrices per image: 64 MiB is some 400 000 cameras). Bounds what a deflated member (or a
+/// lying size field) can make the reader allocate.
+pub const MAX_NPZ_MEMBER_BYTES: u64 = 64 << 20;
+
 /// Reads every array of an `.npz` archive; keys are the member names without `.npy`.
 pub fn read_npz(path: impl AsRef<Path>) -> Result<BTreeMap<String, NpyArray>> {
     let path = path.as_ref();
     let f =
         std::fs::File::open(path).map_err(|e| anyhow!("cannot open {}: {e}", path.display()))?;
-    let mut z = zip::ZipArchive::new(f)
+    npz_from_reader(f, path)
+}
+
+/// Parses the bytes of an `.npz` archive ([`read_npz`]); `file` names it in errors.
+pub fn parse_npz(bytes: &[u8], file: &Path) -> Result<BTreeMap<String, NpyArray>> {
+    npz_from_reader(std::io::Cursor::new(bytes), file)
+}
+
+fn npz_from_reader<R: Read + Seek>(reader: R, path: &Path) -> Result<BTreeMap<String, NpyArray>> {
+    let mut z = zip::ZipArchive::new(reader)
         .map_err(|e| anyhow!("{}: not an .npz (zip) archive: {e}", path.display()))?;
     let mut out = BTreeMap::new();
     for i in 0..z.len() {
-        let mut file = z
+        let file = z
             .by_index(i)
             .map_err(|e| anyhow!("{}: member {i}: {e}", path.display()))?;
         let name = file
             .name()
             .map_err(|e| anyhow!("{}: member {i}: {e}", path.display()))?
             .to_string();
+        if file.size() > MAX_NPZ_MEMBER_BYTES {
+            bail!(
+                "{}: member {name} is {} bytes uncompressed, more than the {MAX_NPZ_MEMBER_BYTES} \
+                 bytes a camera array may take",
+                path.display(),
+                file.size()
+            );
+        }
         let mut bytes = Vec::new();
-        file.read_to_end(&mut bytes)
+        file.take(MAX_NPZ_MEMBER_BYTES + 1)
+            .read_to_end(&mut bytes)
             .map_err(|e| anyhow!("{}: cannot read {name}: {e}", path.display()))?;
+        if bytes.len() as u64 > MAX_NPZ_MEMBER_BYTES {
+            bail!(
+                "{}: member {name} inflates to more than {MAX_NPZ_MEMBER_BYTES} bytes (its \
+                 header says {})",
+                path.display(),
+                z.by_index(i).map(|f| f.size()).unwrap_or_default()
+            );
+        }
         let key = name.strip_suffix(".npy").unwrap_or(&name).to_owned();
         out.insert(
             key,

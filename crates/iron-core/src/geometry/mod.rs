@@ -20,8 +20,8 @@ pub use chamfer::{ChamferReport, chamfer_l1, chamfer_l1_with};
 pub use components::{largest_component, triangle_components};
 pub use marching_cubes::{Grid, marching_cubes, sample_grid, sample_grid_dims};
 pub use mesh::{EdgeTopology, TriMesh};
-pub use obj::{ObjVertices, ObjWriteOptions, read_obj, read_obj_with, write_obj};
-pub use ply::{read_ply, write_ply};
+pub use obj::{ObjVertices, ObjWriteOptions, obj_from_bytes, read_obj, read_obj_with, write_obj};
+pub use ply::{ply_from_bytes, read_ply, write_ply};
 pub use primitives::icosphere;
 
 use anyhow::{Result, bail};

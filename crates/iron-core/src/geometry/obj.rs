@@ -45,7 +45,13 @@ pub fn read_obj(path: &Path) -> Result<TriMesh> {
 /// Reads an OBJ file, choosing how corners become vertices. Errors name the file.
 pub fn read_obj_with(path: &Path, vertices: ObjVertices) -> Result<TriMesh> {
     let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
-    parse_obj(&bytes, vertices).with_context(|| format!("invalid OBJ file {}", path.display()))
+    obj_from_bytes(&bytes, path, vertices)
+}
+
+/// Parses the bytes of an OBJ file (what [`read_obj_with`] does after reading it); `file` names
+/// it in errors.
+pub fn obj_from_bytes(bytes: &[u8], file: &Path, vertices: ObjVertices) -> Result<TriMesh> {
+    parse_obj(bytes, vertices).with_context(|| format!("invalid OBJ file {}", file.display()))
 }
 
 fn parse_obj(bytes: &[u8], vertices: ObjVertices) -> Result<TriMesh> {
@@ -57,14 +63,36 @@ fn parse_obj(bytes: &[u8], vertices: ObjVertices) -> Result<TriMesh> {
     };
     // One model for the whole file: drop the lines that would start a new tobj model.
     let text = std::str::from_utf8(bytes).map_err(|e| anyhow!("not UTF-8 text ({e})"))?;
-    let filtered: String = text
-        .lines()
-        .map(|l| match l.split_whitespace().next() {
-            Some("o" | "g" | "usemtl" | "mtllib") => "",
-            _ => l,
-        })
-        .flat_map(|l| [l, "\n"])
-        .collect();
+    // Numbers of `v`, `vt` and `vn` lines: in the whole file and so far.
+    let kind = |l: &str| match l.split_whitespace().next() {
+        Some("v") => Some(0),
+        Some("vt") => Some(1),
+        Some("vn") => Some(2),
+        _ => None,
+    };
+    let mut total = [0usize; 3];
+    for k in text.lines().filter_map(kind) {
+        total[k] += 1;
+    }
+    let mut so_far = [0usize; 3];
+    let mut filtered = String::with_capacity(text.len() + 1);
+    for (i, l) in text.lines().enumerate() {
+        let mut words = l.split_whitespace();
+        match words.next() {
+            Some("o" | "g" | "usemtl" | "mtllib") => {}
+            Some("f") => {
+                check_face(words, total, so_far).map_err(|e| anyhow!("line {}: {e}", i + 1))?;
+                filtered.push_str(l);
+            }
+            _ => {
+                if let Some(k) = kind(l) {
+                    so_far[k] += 1;
+                }
+                filtered.push_str(l);
+            }
+        }
+        filtered.push('\n');
+    }
     let mut reader = std::io::BufReader::new(filtered.as_bytes());
     let (models, _materials) = tobj::load_obj_buf(&mut reader, &options, |_| {
         Err(tobj::LoadError::GenericFailure)
@@ -136,6 +164,47 @@ fn parse_obj(bytes: &[u8], vertices: ObjVertices) -> Result<TriMesh> {
     }
     mesh.validate()?;
     Ok(mesh)
+}
+
+/// Checks the `v/vt/vn` corners of a face line: an index `i >= 1` must be at most the number of
+/// positions, texture coordinates or normals in the file (`total`), a negative one counts back
+/// from the last defined before the face (`so_far`); 0 is no index. tobj would wrap an
+/// out-of-range index around `usize` (an arithmetic overflow).
+fn check_face<'a>(
+    corners: impl Iterator<Item = &'a str>,
+    total: [usize; 3],
+    so_far: [usize; 3],
+) -> Result<()> {
+    const KINDS: [&str; 3] = ["position", "texture coordinate", "normal"];
+    for corner in corners {
+        for (k, idx) in corner.split('/').enumerate() {
+            if idx.is_empty() {
+                continue;
+            }
+            if k >= 3 {
+                return Err(anyhow!(
+                    "face corner `{corner}` has more than three indices"
+                ));
+            }
+            let v: i64 = idx
+                .parse()
+                .map_err(|_| anyhow!("face corner `{corner}`: `{idx}` is not an integer"))?;
+            let (count, when) = if v < 0 {
+                (so_far[k], "before the face")
+            } else {
+                (total[k], "in the file")
+            };
+            let in_range = usize::try_from(v.unsigned_abs()).is_ok_and(|a| v != 0 && a <= count);
+            if !in_range {
+                return Err(anyhow!(
+                    "face corner `{corner}` refers to {} {v}, but {count} are defined {when} \
+                     (indices start at 1, negative ones count back from the last)",
+                    KINDS[k]
+                ));
+            }
+        }
+    }
+    Ok(())
 }
 
 /// Appends to `acc` one attribute per position of a model, if every corner that uses a position

@@ -35,7 +35,13 @@ use std::path::Path;
 /// Reads a PLY mesh (see the module docs for what is understood). Errors name the file.
 pub fn read_ply(path: &Path) -> Result<TriMesh> {
     let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
-    parse_ply(&bytes).with_context(|| format!("invalid PLY file {}", path.display()))
+    ply_from_bytes(&bytes, path)
+}
+
+/// Parses the bytes of a PLY file (what [`read_ply`] does after reading it); `file` names it in
+/// errors.
+pub fn ply_from_bytes(bytes: &[u8], file: &Path) -> Result<TriMesh> {
+    parse_ply(bytes).with_context(|| format!("invalid PLY file {}", file.display()))
 }
 
 /// Writes `mesh` as binary little-endian PLY (see the module docs).
