@@ -168,7 +168,7 @@ fn parse_obj(bytes: &[u8], vertices: ObjVertices) -> Result<TriMesh> {
 
 /// Checks the `v/vt/vn` corners of a face line: an index `i >= 1` must be at most the number of
 /// positions, texture coordinates or normals in the file (`total`), a negative one counts back
-/// from the last defined before the face (`so_far`); 0 is no index. tobj would wrap an
+/// from the last defined before the face (`so_far`); 0 is invalid. tobj would wrap an
 /// out-of-range index around `usize` (an arithmetic overflow).
 fn check_face<'a>(
     corners: impl Iterator<Item = &'a str>,
