@@ -80,6 +80,23 @@ impl Camera {
                 );
             }
         }
+        let margin = crate::limits::PRINCIPAL_POINT_MARGIN;
+        for (name, c, size) in [
+            ("cx", kmat.z_axis.x, f64::from(width)),
+            ("cy", kmat.z_axis.y, f64::from(height)),
+        ] {
+            if !(-margin * size..=(1.0 + margin) * size).contains(&c) {
+                bail!(
+                    "K has its principal point {name} = {c:e} pixels far outside the \
+                     {width}x{height} image (at most {margin} image sizes away); K must be in \
+                     pixels"
+                );
+            }
+        }
+        let skew = kmat.y_axis.x;
+        if skew.abs() > crate::limits::MAX_SKEW_RATIO * kmat.x_axis.x {
+            bail!("K has a skew of {skew:e} pixels, more than fx: not a camera's intrinsics");
+        }
         let last = m.row(3);
         if (last - DVec4::new(0.0, 0.0, 0.0, 1.0)).abs().max_element() > 1e-9 {
             bail!("W2C last row must be [0, 0, 0, 1], found {last:?}");

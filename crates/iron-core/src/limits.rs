@@ -18,6 +18,11 @@ pub const MIN_FOCAL_FRACTION: f64 = 0.04;
 /// Largest focal length, as a multiple of the longer image side: a field of view of about
 /// 0.006°, beyond any lens.
 pub const MAX_FOCAL_MULTIPLE: f64 = 10_000.0;
+/// How far the principal point may lie outside the image, in image sides: a crop of a larger
+/// sensor can move it off the image, but not by ten times its size.
+pub const PRINCIPAL_POINT_MARGIN: f64 = 10.0;
+/// Largest skew of K relative to fx (a 45° shear of the pixel grid).
+pub const MAX_SKEW_RATIO: f64 = 1.0;
 /// Largest marching-cubes grid per axis (`iron export --resolution`, `mesh_resolution`): 2048³
 /// samples of the SDF.
 pub const MAX_GRID_RESOLUTION: usize = 2048;

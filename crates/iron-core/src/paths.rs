@@ -221,7 +221,7 @@ pub fn ensure_writable_file(
     }
     if path.is_dir() {
         bail!(
-            "{role} {} is a folder: give the path of the {what} file to write",
+            "{role} {} is a folder: give the path of a file to write ({what})",
             path.display()
         );
     }

@@ -453,12 +453,13 @@ fn check_and_train_agree_on_broken_datasets() {
 fn degenerate_cameras_fail_fast_in_check_and_train() {
     let tmp = tempfile::tempdir().unwrap();
     let run = tmp.path().join("run");
-    let edits: [(&str, &str, &str); 3] = [
-        ("fx", "K", "degenerate focal length fx"),
-        ("size", "img_size", "exceeds iron's bound"),
-        ("wide", "img_size", "exceeds iron's bound"),
+    let edits: [(&str, &str); 4] = [
+        ("fx", "degenerate focal length fx"),
+        ("cx", "principal point cx"),
+        ("size", "exceeds iron's bound"),
+        ("wide", "exceeds iron's bound"),
     ];
-    for (name, _, part) in edits {
+    for (name, part) in edits {
         let data = broken_dataset(tmp.path(), name, |split| {
             let p = split.join("cam_dict_norm.json");
             let mut v: serde_json::Value =
@@ -466,6 +467,7 @@ fn degenerate_cameras_fail_fast_in_check_and_train() {
             let e = &mut v["0.png"];
             match name {
                 "fx" => e["K"][0] = serde_json::json!(1e-12),
+                "cx" => e["K"][2] = serde_json::json!(1e308),
                 "size" => e["img_size"] = serde_json::json!([4e9, 4e9]),
                 _ => e["img_size"] = serde_json::json!([2_000_000, 32]),
             }
