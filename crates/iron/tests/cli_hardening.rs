@@ -18,25 +18,11 @@ use iron_core::dataset::colmap::{
 use iron_core::dataset::read_cam_dict;
 
 mod common;
-use common::{TINY_STAGE1, iron, ok};
+use common::{TINY_STAGE1, iron, ok, synth_sphere};
 
 /// A tiny dataset (8 + 1 views of the sphere at 32 px) in `dir`.
 fn synth(dir: &Path) {
-    ok(&iron(&[
-        "synth",
-        "--scene",
-        "sphere",
-        "--out",
-        dir.to_str().unwrap(),
-        "--train-views",
-        "8",
-        "--test-views",
-        "1",
-        "--width",
-        "32",
-        "--supersample",
-        "1",
-    ]));
+    synth_sphere(dir, 8, 32);
 }
 
 /// Every file under `dir` with its bytes.

@@ -12,7 +12,7 @@ use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
 mod common;
-use common::{TINY_STAGE1, fails, iron, ok};
+use common::{TINY_STAGE1, fails, iron, ok, synth_sphere};
 
 /// On top of [`TINY_STAGE1`]: a stage 1 of 30 iterations (checkpoints every 10), a tiny stage 2
 /// of 4 iterations on 16x16 patches, no validation, coarse meshes.
@@ -45,21 +45,7 @@ fn dataset() -> &'static Path {
     DATA.get_or_init(|| {
         let dir = tempfile::tempdir().unwrap().keep();
         let data = dir.join("sphere");
-        ok(&iron(&[
-            "synth",
-            "--scene",
-            "sphere",
-            "--out",
-            data.to_str().unwrap(),
-            "--train-views",
-            "6",
-            "--test-views",
-            "1",
-            "--width",
-            "32",
-            "--supersample",
-            "1",
-        ]));
+        synth_sphere(&data, 6, 32);
         data
     })
 }

@@ -7,7 +7,7 @@ use std::path::Path;
 use std::process::Output;
 
 mod common;
-use common::{TINY_STAGE1, fails, iron, ok};
+use common::{TINY_STAGE1, fails, iron, ok, synth_sphere};
 
 /// On top of [`TINY_STAGE1`]: 200 iterations with validation and checkpoints.
 const TINY: &[&str] = &[
@@ -57,21 +57,7 @@ fn model(run: &Path, iteration: u64) -> Vec<(String, Vec<f32>)> {
 fn stage1_trains_a_sphere_end_to_end() {
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("sphere");
-    ok(&iron(&[
-        "synth",
-        "--scene",
-        "sphere",
-        "--out",
-        data.to_str().unwrap(),
-        "--train-views",
-        "8",
-        "--test-views",
-        "1",
-        "--width",
-        "32",
-        "--supersample",
-        "1",
-    ]));
+    synth_sphere(&data, 8, 32);
     let run = tmp.path().join("run");
     ok(&train(&data, &run, &["--iters", "200"]));
 

@@ -12,7 +12,7 @@ use std::path::Path;
 use std::process::Output;
 
 mod common;
-use common::{TINY_STAGE1, fails, iron, ok};
+use common::{TINY_STAGE1, fails, iron, ok, synth_sphere};
 
 /// Stage 1 on top of [`TINY_STAGE1`]: 150 iterations, no validation.
 const TINY1: &[&str] = &[
@@ -42,21 +42,7 @@ const TINY2: &[&str] = &[
 ];
 
 fn synth(dir: &Path) {
-    ok(&iron(&[
-        "synth",
-        "--scene",
-        "sphere",
-        "--out",
-        dir.to_str().unwrap(),
-        "--train-views",
-        "8",
-        "--test-views",
-        "1",
-        "--width",
-        "48",
-        "--supersample",
-        "1",
-    ]));
+    synth_sphere(dir, 8, 48);
 }
 
 fn train(data: &Path, run: &Path, stage: &str, extra: &[&str]) -> Output {

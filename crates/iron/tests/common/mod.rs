@@ -1,6 +1,7 @@
 //! Helpers shared by the CLI tests: run the `iron` binary and check how it ended.
 #![allow(dead_code)] // each test file uses its own subset
 
+use std::path::Path;
 use std::process::{Command, Output};
 
 /// Runs the `iron` binary built for these tests with `args` (or the binary named by
@@ -50,3 +51,23 @@ pub const TINY_STAGE1: &[&str] = &[
     "stage1.train.lr=2e-3",
     "stage1.train.schedule.warm_up=20",
 ];
+
+/// Synthesizes the sphere scene into `dir`: `train_views` training views and one test view,
+/// `width` pixels square, no supersampling (a dataset the CLI tests make in well under a second).
+pub fn synth_sphere(dir: &Path, train_views: usize, width: u32) {
+    ok(&iron(&[
+        "synth",
+        "--scene",
+        "sphere",
+        "--out",
+        dir.to_str().unwrap(),
+        "--train-views",
+        &train_views.to_string(),
+        "--test-views",
+        "1",
+        "--width",
+        &width.to_string(),
+        "--supersample",
+        "1",
+    ]));
+}
