@@ -630,8 +630,10 @@ fn obj_never_panics_or_overallocates() {
         seeds: obj_seeds(),
         tokens: OBJ_TOKENS,
         default_cases: CI_CASES,
-        // tobj's f64 arrays and index lists, ours, and the per-position attribute tables.
-        alloc_per_byte: 64,
+        // tobj keeps a 104-byte face record for every `f` or `l` line, even an empty 2-byte
+        // one (`l\n`), so its face list grows to 104 bytes per input byte (found by a long run:
+        // 1025 `l` lines made a 212992-byte list, linear in the input, not an unchecked count).
+        alloc_per_byte: 128,
         alloc_slack: 1 << 16,
     };
     let file = Path::new("scan/mesh.obj");
