@@ -50,8 +50,18 @@ pub fn check_image_size(width: u64, height: u64, what: &str) -> Result<()> {
 
 /// Checks a user-set size `value` of `option` against `1..=max`.
 pub fn check_size(option: &str, value: usize, max: usize) -> Result<()> {
-    if value == 0 || value > max {
-        bail!("{option} {value} is out of range: it must be between 1 and {max}");
+    check_range(option, value, 1, max)
+}
+
+/// Checks a user-set value `value` of `option` against `min..=max`.
+pub fn check_range<T: PartialOrd + std::fmt::Display + Copy>(
+    option: &str,
+    value: T,
+    min: T,
+    max: T,
+) -> Result<()> {
+    if !(min <= value && value <= max) {
+        bail!("{option} {value} is out of range: it must be between {min} and {max}");
     }
     Ok(())
 }

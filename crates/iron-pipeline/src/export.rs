@@ -15,7 +15,7 @@ use iron_core::brdf::Material;
 use iron_core::camera::Camera;
 use iron_core::dataset::read_cam_dict;
 use iron_core::export::{BakeOptions, ExportOptions, ExtractOptions, export_asset};
-use iron_core::limits::{MAX_GRID_RESOLUTION, MAX_TEXTURE_SIZE, check_memory};
+use iron_core::limits::{MAX_GRID_RESOLUTION, MAX_TEXTURE_SIZE, check_memory, check_range};
 use iron_core::paths::{NamedPath, ensure_disjoint};
 use iron_core::render::Light;
 use iron_neural::stage2::{LoadedRun, load_run};
@@ -84,16 +84,8 @@ const BYTES_PER_TEXEL: u64 = 64;
 /// Exports the run's latest stage-2 checkpoint into `options.out` (module docs); reports
 /// `exporting … into …` through `progress`.
 pub fn export_run(options: &ExportRunOptions, progress: &dyn Progress) -> Result<ExportReport> {
-    ensure!(
-        (16..=MAX_GRID_RESOLUTION).contains(&options.resolution),
-        "--resolution {} is out of range: it must be between 16 and {MAX_GRID_RESOLUTION}",
-        options.resolution
-    );
-    ensure!(
-        (64..=MAX_TEXTURE_SIZE).contains(&options.texture_size),
-        "--texture-size {} is out of range: it must be between 64 and {MAX_TEXTURE_SIZE}",
-        options.texture_size
-    );
+    check_range("--resolution", options.resolution, 16, MAX_GRID_RESOLUTION)?;
+    check_range("--texture-size", options.texture_size, 64, MAX_TEXTURE_SIZE)?;
     let (res, tex) = (options.resolution as u64, options.texture_size as u64);
     check_memory(
         res * res * BYTES_PER_GRID_SLICE_SAMPLE,

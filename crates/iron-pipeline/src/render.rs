@@ -12,7 +12,7 @@ use iron_core::camera::Camera;
 use iron_core::dataset::{output_stems, read_cam_dict};
 use iron_core::export::{FILE_MANIFEST, read_asset};
 use iron_core::image::{ExrPrecision, Image, PngDepth, write_exr, write_png};
-use iron_core::limits::check_memory;
+use iron_core::limits::{check_memory, check_range};
 use iron_core::paths::{Made, NamedPath, ensure_disjoint, prepare_output_folder};
 use iron_core::render::{Light, MaterialSource, RenderSettings, Scene};
 use iron_neural::renderers::edges::EdgeConfig;
@@ -201,11 +201,7 @@ pub struct RenderReport {
 /// Renders every camera of `options.cameras` into `options.out` (module docs): reports
 /// `rendering N cameras of … with …, light …` and one step per camera through `progress`.
 pub fn render_cameras(options: &RenderOptions, progress: &dyn Progress) -> Result<RenderReport> {
-    ensure!(
-        (1..=MAX_DOWNSCALE).contains(&options.downscale),
-        "--downscale {} is out of range: it must be between 1 and {MAX_DOWNSCALE}",
-        options.downscale
-    );
+    check_range("--downscale", options.downscale, 1, MAX_DOWNSCALE)?;
     let file = camera_file(&options.cameras);
     let cams = read_cam_dict(&file)?;
     ensure!(!cams.is_empty(), "{} holds no cameras", file.display());

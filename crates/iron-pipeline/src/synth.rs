@@ -144,9 +144,7 @@ fn validate(a: &SynthOptions) -> Result<()> {
         ("--train-views", a.train_views),
         ("--test-views", a.test_views),
     ] {
-        if n > MAX_VIEWS {
-            bail!("{option} {n} is out of range: at most {MAX_VIEWS} views");
-        }
+        iron_core::limits::check_range(option, n, 0, MAX_VIEWS)?;
     }
     // The renders of a split are held in memory until written: colour, AOVs, supersampling.
     let pixels = u64::from(a.width) * u64::from(a.height.unwrap_or(a.width));

@@ -17,7 +17,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail, ensure};
 use iron_core::dataset::read_cam_dict;
 use iron_core::image::{png_software, write_tagged_png};
-use iron_core::limits::{MAX_FRAME_SIZE, check_memory};
+use iron_core::limits::{MAX_FRAME_SIZE, check_memory, check_range};
 use iron_core::paths::ensure_writable_file;
 use iron_neural::logging::read_metrics;
 
@@ -99,16 +99,8 @@ pub fn write_report(
         a.run.display(),
         a.run.display()
     );
-    ensure!(
-        (1..=MAX_FRAMES).contains(&a.frames),
-        "--frames {} is out of range: it must be between 1 and {MAX_FRAMES}",
-        a.frames
-    );
-    ensure!(
-        (16..=MAX_FRAME_SIZE).contains(&a.frame_size),
-        "--frame-size {} is out of range: it must be between 16 and {MAX_FRAME_SIZE} pixels",
-        a.frame_size
-    );
+    check_range("--frames", a.frames, 1, MAX_FRAMES)?;
+    check_range("--frame-size", a.frame_size, 16, MAX_FRAME_SIZE)?;
     let out = a.out.clone().unwrap_or_else(|| a.run.join("report.html"));
     let strip_path = out.with_file_name("turntable.png");
     ensure_writable_file("--out", &out, "a report page", html::is_report_page)?;

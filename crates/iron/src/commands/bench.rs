@@ -2,12 +2,12 @@
 //! the UV unwrapper against xatlas (`bench_unwrap.rs`).
 
 use std::collections::BTreeMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 use iron_core::dataset::IronDataset;
-use iron_core::limits::{MAX_IMAGE_SIDE, check_size};
+use iron_core::limits::{MAX_IMAGE_SIDE, check_range, check_size};
 use iron_core::synth::Layout;
 use iron_neural::checkpoint::Checkpoint;
 use iron_neural::config::RunConfig;
@@ -257,10 +257,7 @@ const MAX_BENCH_POINTS: usize = 1 << 24;
 /// Checks the iteration counts of a training benchmark.
 fn check_loop(iters: usize, warmup: usize) -> Result<()> {
     check_size("--iters", iters, MAX_BENCH_ITERS)?;
-    if warmup > MAX_BENCH_ITERS {
-        bail!("--warmup {warmup} is out of range: at most {MAX_BENCH_ITERS}");
-    }
-    Ok(())
+    check_range("--warmup", warmup, 0, MAX_BENCH_ITERS)
 }
 
 fn median(v: &[f64]) -> f64 {
@@ -284,15 +281,14 @@ pub fn run(a: &BenchArgs) -> Result<()> {
     }
 }
 
-fn bench_stage1(a: &BenchStage1Args) -> Result<()> {
-    check_loop(a.iters, a.warmup)?;
-    let config = RunConfig::resolve(RunConfig::preset(&a.preset)?, &a.overrides)?;
+/// The dataset a training benchmark runs on: `data`, or a synthetic blob of 4 + 1 views,
+/// `width` pixels wide with the cameras at `distance`, written to a temporary folder and loaded.
+fn bench_dataset(data: Option<&Path>, width: u32, distance: f64) -> Result<IronDataset> {
     let tmp;
-    let data = if let Some(d) = &a.data {
-        d.clone()
+    let data = if let Some(d) = data {
+        d.to_path_buf()
     } else {
         tmp = tempfile::tempdir().context("creating a temporary folder")?;
-        let out = tmp.path().join("blob");
         synth(&SynthArgs {
             scene: "blob".into(),
             mesh: None,
@@ -300,21 +296,26 @@ fn bench_stage1(a: &BenchStage1Args) -> Result<()> {
             specular: None,
             roughness: None,
             cameras: None,
-            out,
+            out: tmp.path().join("blob"),
             train_views: 4,
             test_views: 1,
-            width: 128,
+            width,
             height: None,
             fov: 40.0,
-            distance: 2.5,
+            distance,
             layout: Layout::Sphere,
             light: 20.0,
             supersample: 1,
             force: false,
         })?
     };
-    let dataset = IronDataset::load(&data)
-        .with_context(|| format!("loading the dataset {}", data.display()))?;
+    IronDataset::load(&data).with_context(|| format!("loading the dataset {}", data.display()))
+}
+
+fn bench_stage1(a: &BenchStage1Args) -> Result<()> {
+    check_loop(a.iters, a.warmup)?;
+    let config = RunConfig::resolve(RunConfig::preset(&a.preset)?, &a.overrides)?;
+    let dataset = bench_dataset(a.data.as_deref(), 128, 2.5)?;
     let mut report = time_stage1(a, config.clone(), dataset.clone())?;
     if !a.no_compare {
         let mut other = config;
@@ -428,33 +429,7 @@ fn bench_stage2(a: &BenchStage2Args) -> Result<()> {
         }
         None => None,
     };
-    let tmp;
-    let data = if let Some(d) = &a.data {
-        d.clone()
-    } else {
-        tmp = tempfile::tempdir().context("creating a temporary folder")?;
-        synth(&SynthArgs {
-            scene: "blob".into(),
-            mesh: None,
-            diffuse: None,
-            specular: None,
-            roughness: None,
-            cameras: None,
-            out: tmp.path().join("blob"),
-            train_views: 4,
-            test_views: 1,
-            width: a.width,
-            height: None,
-            fov: 40.0,
-            distance: a.distance,
-            layout: Layout::Sphere,
-            light: 20.0,
-            supersample: 1,
-            force: false,
-        })?
-    };
-    let dataset = IronDataset::load(&data)
-        .with_context(|| format!("loading the dataset {}", data.display()))?;
+    let dataset = bench_dataset(a.data.as_deref(), a.width, a.distance)?;
     let mut report = time_stage2(a, config.clone(), stage1.as_ref(), dataset.clone())?;
     if !a.no_compare {
         let mut other = config;

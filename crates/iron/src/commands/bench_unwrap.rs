@@ -128,13 +128,12 @@ pub fn run(a: &BenchUnwrapArgs) -> Result<()> {
     let defaults = UnwrapOptions::default();
     let gutter = a.gutter.unwrap_or(defaults.gutter_texels);
     let padding = a.xatlas_padding.unwrap_or(gutter.div_ceil(2) as u32);
-    if !(16..=iron_core::limits::MAX_TEXTURE_SIZE).contains(&a.texture_size) {
-        bail!(
-            "--texture-size {} is out of range: it must be between 16 and {}",
-            a.texture_size,
-            iron_core::limits::MAX_TEXTURE_SIZE
-        );
-    }
+    iron_core::limits::check_range(
+        "--texture-size",
+        a.texture_size,
+        16,
+        iron_core::limits::MAX_TEXTURE_SIZE,
+    )?;
     iron_core::limits::check_size(
         "--samples",
         a.samples,
