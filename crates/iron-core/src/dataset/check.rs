@@ -25,7 +25,7 @@ use crate::camera::Camera;
 use super::read_light;
 pub use super::validate::Visibility;
 use super::validate::{
-    ViewFiles, camera_error, dataset_layout, load_view, scan_split, sphere_footprint,
+    ViewFiles, camera_error_in, dataset_layout, load_view, scan_split, sphere_footprint,
 };
 
 /// The findings for one view.
@@ -67,16 +67,16 @@ impl CheckReport {
     }
 }
 
-/// Validates one view as training does ([`load_view`], [`camera_error`]) and analyses it;
+/// Validates one view as training does ([`load_view`], [`camera_error_in`]) and analyses it;
 /// returns its findings and its errors, each starting with `split/key:`.
 fn check_view(split: &str, files: &ViewFiles) -> (ViewCheck, Vec<String>) {
     let cam = &files.camera;
     let id = format!("{split}/{}", files.key);
     let mut errors = Vec::new();
-    if let Some(e) = camera_error(cam) {
+    let footprint = sphere_footprint(cam);
+    if let Some(e) = camera_error_in(cam, &footprint) {
         errors.push(format!("{id}: {e}"));
     }
-    let footprint = sphere_footprint(cam);
     let distance = cam.center().length();
     let (mut median, mut saturated) = (None, 0.0);
     match load_view(files) {

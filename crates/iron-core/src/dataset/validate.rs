@@ -137,6 +137,11 @@ pub fn sphere_footprint(cam: &Camera) -> Footprint {
 /// object's bound: NeuS samples would start behind the camera), or a view that misses the unit
 /// sphere entirely (no pixel of it sees the object).
 pub fn camera_error(cam: &Camera) -> Option<String> {
+    camera_error_in(cam, &sphere_footprint(cam))
+}
+
+/// [`camera_error`] of `cam` with its already computed [`sphere_footprint`].
+pub fn camera_error_in(cam: &Camera, footprint: &Footprint) -> Option<String> {
     let d = cam.center().length();
     if d <= 1.0 {
         return Some(format!(
@@ -145,7 +150,7 @@ pub fn camera_error(cam: &Camera) -> Option<String> {
              --radius-scale or --sphere)"
         ));
     }
-    if sphere_footprint(cam).visibility == Visibility::None {
+    if footprint.visibility == Visibility::None {
         return Some("the camera does not see the unit sphere (the object's bound) at all".into());
     }
     None
