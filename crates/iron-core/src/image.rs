@@ -16,6 +16,8 @@ use std::path::Path;
 
 use anyhow::{Context, Result, anyhow, bail};
 
+use crate::samples::SampleData;
+
 /// The display gamma of IRON's PNG files: `linear = encoded^GAMMA`.
 pub const GAMMA: f32 = 2.2;
 
@@ -261,7 +263,6 @@ pub enum ExrPrecision {
     F32,
 }
 
-/// Raw samples of a PNG, before any transfer curve: values, bit depth max (255 or 65535).
 /// The decoder limits of every image iron reads: [`crate::limits::MAX_IMAGE_SIDE`] a side and
 /// the memory of [`crate::limits::MAX_IMAGE_PIXELS`] 16-bit RGBA pixels, checked from the
 /// file's header before the pixels are allocated.
@@ -288,88 +289,10 @@ pub fn decode_error(format: &str, path: &Path, e: &image::ImageError) -> anyhow:
     }
 }
 
-struct RawPng {
-    width: usize,
-    height: usize,
-    channels: usize,
-    max: u32,
-    values: Vec<u16>,
-}
-
-fn read_png_raw(path: &Path, mode: ChannelMode) -> Result<RawPng> {
-    use image::ColorType;
-    let reader = image::ImageReader::open(path)
-        .with_context(|| format!("cannot open image {}", path.display()))?;
-    let mut reader = reader
-        .with_guessed_format()
-        .with_context(|| format!("cannot read image {}", path.display()))?;
-    reader.set_format(image::ImageFormat::Png);
-    reader.limits(decode_limits());
-    let img = reader.decode().map_err(|e| decode_error("PNG", path, &e))?;
-    let (width, height) = (img.width() as usize, img.height() as usize);
-    let color = img.color();
-    let grey = matches!(
-        color,
-        ColorType::L8 | ColorType::La8 | ColorType::L16 | ColorType::La16
-    );
-    let sixteen = matches!(
-        color,
-        ColorType::L16 | ColorType::La16 | ColorType::Rgb16 | ColorType::Rgba16
-    );
-    let eight = matches!(
-        color,
-        ColorType::L8 | ColorType::La8 | ColorType::Rgb8 | ColorType::Rgba8
-    );
-    if !sixteen && !eight {
-        bail!(
-            "PNG {} has an unsupported pixel format {color:?}",
-            path.display()
-        );
-    }
-    let keep_grey = grey && mode == ChannelMode::AsStored;
-    let (channels, max, values): (usize, u32, Vec<u16>) = match (keep_grey, sixteen) {
-        (true, false) => (
-            1,
-            255,
-            img.to_luma8()
-                .into_raw()
-                .into_iter()
-                .map(u16::from)
-                .collect(),
-        ),
-        (true, true) => (1, 65535, img.to_luma16().into_raw()),
-        (false, false) => (
-            3,
-            255,
-            img.to_rgb8()
-                .into_raw()
-                .into_iter()
-                .map(u16::from)
-                .collect(),
-        ),
-        (false, true) => (3, 65535, img.to_rgb16().into_raw()),
-    };
-    Ok(RawPng {
-        width,
-        height,
-        channels,
-        max,
-        values,
-    })
-}
-
 /// Reads a PNG (8- or 16-bit; grey, grey+alpha, RGB or RGBA; alpha dropped) and decodes the
 /// gamma-2.2 values to linear: `linear = (v / max)^2.2` with max = 255 or 65535.
 pub fn read_png(path: impl AsRef<Path>, mode: ChannelMode) -> Result<Image> {
-    let path = path.as_ref();
-    let raw = read_png_raw(path, mode)?;
-    // Computed in f64 (2.2 exactly, not the f32 GAMMA) and rounded once.
-    let lut: Vec<f32> = (0..=raw.max)
-        .map(|v| ((v as f64 / raw.max as f64).powf(2.2f64)) as f32)
-        .collect();
-    let data = raw.values.iter().map(|&v| lut[v as usize]).collect();
-    Image::from_data(raw.width, raw.height, raw.channels, data)
-        .with_context(|| format!("PNG {}", path.display()))
+    Ok(crate::samples::read_png_samples(path.as_ref(), mode)?.to_image())
 }
 
 /// Reads a mask PNG (8- or 16-bit, any channel layout): one channel `v / max` with **no** gamma
@@ -377,12 +300,16 @@ pub fn read_png(path: impl AsRef<Path>, mode: ChannelMode) -> Result<Image> {
 /// treat values > 0.5 as inside.
 pub fn read_mask(path: impl AsRef<Path>) -> Result<Image> {
     let path = path.as_ref();
-    let raw = read_png_raw(path, ChannelMode::AsStored)?;
-    let scale = 1.0 / raw.max as f32;
-    let data = raw
-        .values
+    let raw = crate::samples::read_png_samples(path, ChannelMode::AsStored)?;
+    let (codes, max): (Vec<f32>, f32) = match raw.data {
+        SampleData::U8(v) => (v.into_iter().map(f32::from).collect(), 255.0),
+        SampleData::U16(v) => (v.into_iter().map(f32::from).collect(), 65535.0),
+        SampleData::F16(_) | SampleData::F32(_) => unreachable!("PNG holds integer codes"),
+    };
+    let scale = 1.0 / max;
+    let data = codes
         .chunks_exact(raw.channels)
-        .map(|p| p.iter().map(|&v| v as f32).sum::<f32>() / raw.channels as f32 * scale)
+        .map(|p| p.iter().sum::<f32>() / raw.channels as f32 * scale)
         .collect();
     Image::from_data(raw.width, raw.height, 1, data)
         .with_context(|| format!("mask {}", path.display()))
@@ -529,88 +456,7 @@ pub fn png_software(path: &Path) -> Option<String> {
 /// [`ChannelMode::Rgb`] grey is replicated. Values are returned as stored: NaN and inf are not
 /// rejected here (use [`Image::first_non_finite`]); the dataset loader rejects them.
 pub fn read_exr(path: impl AsRef<Path>, mode: ChannelMode) -> Result<Image> {
-    use exr::prelude::*;
-    let path = path.as_ref();
-    let meta = exr::meta::MetaData::read_from_file(path, false)
-        .map_err(|e| anyhow!("cannot read EXR {}: {e}", path.display()))?;
-    for header in &meta.headers {
-        let size = header.layer_size;
-        crate::limits::check_image_size(
-            size.width() as u64,
-            size.height() as u64,
-            &format!("EXR {}", path.display()),
-        )?;
-    }
-    let image = read()
-        .no_deep_data()
-        .largest_resolution_level()
-        .all_channels()
-        .first_valid_layer()
-        .all_attributes()
-        .non_parallel()
-        .from_file(path)
-        .map_err(|e| anyhow!("cannot read EXR {}: {e}", path.display()))?;
-    let layer = &image.layer_data;
-    let (width, height) = (layer.size.width(), layer.size.height());
-    let list = &layer.channel_data.list;
-    let base = |c: &AnyChannel<FlatSamples>| {
-        let name = String::from_utf8_lossy(c.name.bytes()).into_owned();
-        match name.rsplit_once('.') {
-            Some((_, b)) => b.to_owned(),
-            None => name,
-        }
-    };
-    let names: Vec<String> = list.iter().map(base).collect();
-    let find = |n: &str| names.iter().position(|m| m == n);
-    let picked: Vec<usize> = if let (Some(r), Some(g), Some(b)) = (find("R"), find("G"), find("B"))
-    {
-        vec![r, g, b]
-    } else {
-        let non_alpha: Vec<usize> = (0..names.len()).filter(|&i| names[i] != "A").collect();
-        match find("Y") {
-            Some(y) => vec![y],
-            None if non_alpha.len() == 1 => non_alpha,
-            None => bail!(
-                "EXR {} has channels {names:?}: expected R, G, B or a single channel (Y)",
-                path.display()
-            ),
-        }
-    };
-    for &i in &picked {
-        let ch = &list[i];
-        if ch.sampling != Vec2(1, 1) {
-            bail!(
-                "EXR {}: channel {} is subsampled, not supported",
-                path.display(),
-                names[i]
-            );
-        }
-        if ch.sample_data.len() != width * height {
-            bail!(
-                "EXR {}: channel {} has {} samples for {width}x{height}",
-                path.display(),
-                names[i],
-                ch.sample_data.len()
-            );
-        }
-    }
-    let planes: Vec<Vec<f32>> = picked
-        .iter()
-        .map(|&i| list[i].sample_data.values_as_f32().collect())
-        .collect();
-    let out_channels = if planes.len() == 1 && mode == ChannelMode::Rgb {
-        3
-    } else {
-        planes.len()
-    };
-    let mut data = Vec::with_capacity(width * height * out_channels);
-    for p in 0..width * height {
-        for c in 0..out_channels {
-            data.push(planes[c.min(planes.len() - 1)][p]);
-        }
-    }
-    crate::image::Image::from_data(width, height, out_channels, data)
-        .with_context(|| format!("EXR {}", path.display()))
+    Ok(crate::samples::read_exr_samples(path.as_ref(), mode)?.to_image())
 }
 
 /// Writes a linear EXR (ZIP-compressed scan lines): one channel is written as `Y` (depth,
@@ -653,18 +499,10 @@ pub fn write_exr(path: impl AsRef<Path>, img: &Image, precision: ExrPrecision) -
         .map_err(|e| anyhow!("cannot write EXR {}: {e}", path.display()))
 }
 
-/// Reads a colour image by extension: `.png` (gamma-decoded, [`read_png`]) or `.exr` (linear,
-/// [`read_exr`]); the result is linear.
+/// Reads a colour image by extension: `.png` or `.jpg` / `.jpeg` (gamma-decoded) or `.exr`
+/// (linear), through [`crate::samples::read_samples`]; the result is linear.
 pub fn read_image(path: impl AsRef<Path>, mode: ChannelMode) -> Result<Image> {
-    let path = path.as_ref();
-    match extension_lower(path).as_deref() {
-        Some("png") => read_png(path, mode),
-        Some("exr") => read_exr(path, mode),
-        _ => bail!(
-            "{}: unsupported image extension (expected .png or .exr)",
-            path.display()
-        ),
-    }
+    Ok(crate::samples::read_samples(path.as_ref(), mode)?.to_image())
 }
 
 /// Writes a linear image by extension: `.png` (8-bit gamma 2.2) or `.exr` (half float).

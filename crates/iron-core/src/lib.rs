@@ -16,6 +16,7 @@ pub mod limits;
 pub mod metrics;
 pub mod paths;
 pub mod render;
+pub mod samples;
 pub mod synth;
 
 pub use glam::{DMat3, DMat4, DVec2, DVec3};

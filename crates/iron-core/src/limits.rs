@@ -30,6 +30,8 @@ pub const MAX_GRID_RESOLUTION: usize = 2048;
 pub const MAX_TEXTURE_SIZE: usize = 16_384;
 /// Largest frame side of the report's pictures and turntable (`iron report --frame-size`).
 pub const MAX_FRAME_SIZE: u32 = 4096;
+/// Largest `--image-memory` (MiB) of the training image store: 1 TiB.
+pub const MAX_IMAGE_MEMORY_MIB: usize = 1 << 20;
 
 /// Checks an image size (`what` names it in the message: a camera, a file) against
 /// [`MAX_IMAGE_SIDE`] and [`MAX_IMAGE_PIXELS`].

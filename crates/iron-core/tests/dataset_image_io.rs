@@ -185,9 +185,9 @@ fn errors_name_the_file_and_the_problem() {
     );
     let e = format!(
         "{:#}",
-        read_image(dir.path().join("x.jpg"), ChannelMode::Rgb).unwrap_err()
+        read_image(dir.path().join("x.tif"), ChannelMode::Rgb).unwrap_err()
     );
-    assert!(e.contains("x.jpg") && e.contains("unsupported"), "{e}");
+    assert!(e.contains("x.tif") && e.contains("unsupported"), "{e}");
     let e = write_exr(
         dir.path().join("e.exr"),
         &Image::new(0, 3, 3),

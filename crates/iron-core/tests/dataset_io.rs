@@ -223,7 +223,11 @@ fn error_png_and_exr_for_one_key() {
     .unwrap();
     assert_has(
         &load_err(dir.path()),
-        &["train/image", "both a .png and an .exr", "\"2.png\""],
+        &[
+            "train/image",
+            "more than one image (.png, .jpg, .exr)",
+            "\"2.png\"",
+        ],
     );
 }
 

@@ -20,15 +20,16 @@
 //!
 //! # Targets
 //! Pixels are `[column, row]` (`[i, j]`, OpenCV: row 0 at the top), the same as
-//! [`Camera::pixel_ray`]'s arguments. Target colours are gathered from the view's linear RGB
-//! [`Image`] and converted by [`TargetEncoding`]: stage 1 and stage 2 compare in gamma space,
+//! [`Camera::pixel_ray`]'s arguments. Target colours are read from the training photos' linear
+//! RGB in the [`ImageStore`] (which pixels are drawn depends on the photos' sizes only, never on
+//! where the store keeps them) and converted by [`TargetEncoding`]: stage 1 and stage 2 compare in gamma space,
 //! target = `clip(linear, 0, 1)^(1/2.2)` ([`iron_core::image::encode_gamma`]), which for
 //! IRON's 8-bit PNG inputs is exactly IRON's `image / 255`.
 
 use anyhow::{Result, bail, ensure};
 use candle_core::{DType, Device, Tensor};
 use iron_core::camera::{Camera, Ray};
-use iron_core::dataset::View;
+use iron_core::dataset::store::ImageStore;
 use iron_core::image::{Image, encode_gamma};
 use rand::Rng;
 use rand::seq::SliceRandom;
@@ -64,31 +65,13 @@ fn cycle_order(seed: u64, n: usize, cycle: u64) -> Vec<usize> {
     order
 }
 
-/// Gathers the RGB targets of `pixels` (`[column, row]`) from a 3-channel image, converted by
-/// `encoding`: `3 * pixels.len()` values, pixel-major. Fails for out-of-range pixels or an
-/// image that is not RGB.
-pub fn gather_rgb(
-    image: &Image,
-    pixels: &[[u32; 2]],
-    encoding: TargetEncoding,
-) -> Result<Vec<f32>> {
-    ensure!(
-        image.channels == 3,
-        "expected an RGB image, got {} channels",
-        image.channels
-    );
-    let mut out = Vec::with_capacity(3 * pixels.len());
-    for &[i, j] in pixels {
-        let (i, j) = (i as usize, j as usize);
-        ensure!(
-            i < image.width && j < image.height,
-            "pixel ({i}, {j}) is outside the {}x{} image",
-            image.width,
-            image.height
-        );
-        out.extend(image.pixel(i, j).iter().map(|&v| encoding.encode(v)));
+/// Converts linear values in place by `encoding`.
+fn encode_all(values: &mut [f32], encoding: TargetEncoding) {
+    if encoding != TargetEncoding::Linear {
+        for v in values {
+            *v = encoding.encode(*v);
+        }
     }
-    Ok(out)
 }
 
 /// The rays through the centres of `pixels` (`[column, row]`) of `camera`.
@@ -186,16 +169,9 @@ impl PixelSampler {
         })
     }
 
-    /// A sampler over the images of `views` (in their order).
-    pub fn for_views(views: &[View], batch: usize, seed: u64) -> Result<Self> {
-        Self::new(
-            views
-                .iter()
-                .map(|v| (v.image.width as u32, v.image.height as u32))
-                .collect(),
-            batch,
-            seed,
-        )
+    /// A sampler over the photos of `store` (in their order).
+    pub fn for_store(store: &ImageStore, batch: usize, seed: u64) -> Result<Self> {
+        Self::new(store.sizes(), batch, seed)
     }
 
     /// Pixels per draw.
@@ -235,18 +211,24 @@ impl PixelSampler {
         (image, pixels)
     }
 
-    /// The next batch with its targets gathered from `views[image].image` (the views the
-    /// sampler was made for). Fails when `views` does not match the sampler's images.
-    pub fn next_batch(&mut self, views: &[View], encoding: TargetEncoding) -> Result<PixelBatch> {
+    /// The next batch with its targets read from photo `image` of `store` (the store the
+    /// sampler was made for). Fails when `store` does not match the sampler's images.
+    pub fn next_batch(
+        &mut self,
+        store: &ImageStore,
+        encoding: TargetEncoding,
+    ) -> Result<PixelBatch> {
         ensure!(
-            views.len() == self.sizes.len(),
-            "pixel sampler: made for {} images, given {} views",
+            store.sizes() == self.sizes,
+            "pixel sampler: made for {} images, given a store of {} other ones",
             self.sizes.len(),
-            views.len()
+            store.len()
         );
         let (image, pixels) = self.next_pixels();
-        let target = gather_rgb(&views[image].image, &pixels, encoding)
-            .map_err(|e| anyhow::anyhow!("pixel sampler: view `{}`: {e}", views[image].name))?;
+        let mut target = store
+            .gather(image, &pixels)
+            .map_err(|e| anyhow::anyhow!("pixel sampler: image {image}: {e:#}"))?;
+        encode_all(&mut target, encoding);
         Ok(PixelBatch {
             image,
             pixels,
@@ -316,10 +298,13 @@ impl PatchDraw {
         out
     }
 
-    /// The window of `image` as a `size x size` RGB image, converted by `encoding`.
-    pub fn crop(&self, image: &Image, encoding: TargetEncoding) -> Result<Image> {
+    /// The window of photo `self.image` of `store` as a `size x size` RGB image, converted by
+    /// `encoding`.
+    pub fn crop(&self, store: &ImageStore, encoding: TargetEncoding) -> Result<Image> {
         let s = self.size as usize;
-        Image::from_data(s, s, 3, gather_rgb(image, &self.pixels(), encoding)?)
+        let mut window = store.window(self.image, self.x0 as usize, self.y0 as usize, s, s)?;
+        encode_all(&mut window.data, encoding);
+        Ok(window)
     }
 }
 
@@ -367,16 +352,9 @@ impl PatchSampler {
         })
     }
 
-    /// A sampler over the images of `views` (in their order).
-    pub fn for_views(views: &[View], patch: u32, seed: u64) -> Result<Self> {
-        Self::new(
-            views
-                .iter()
-                .map(|v| (v.image.width as u32, v.image.height as u32))
-                .collect(),
-            patch,
-            seed,
-        )
+    /// A sampler over the photos of `store` (in their order).
+    pub fn for_store(store: &ImageStore, patch: u32, seed: u64) -> Result<Self> {
+        Self::new(store.sizes(), patch, seed)
     }
 
     /// Patches drawn so far.
@@ -401,22 +379,22 @@ impl PatchSampler {
         }
     }
 
-    /// The next window and its target crop from `views[image].image`.
+    /// The next window and its target crop from photo `image` of `store`.
     pub fn next_batch(
         &mut self,
-        views: &[View],
+        store: &ImageStore,
         encoding: TargetEncoding,
     ) -> Result<(PatchDraw, Image)> {
         ensure!(
-            views.len() == self.sizes.len(),
-            "patch sampler: made for {} images, given {} views",
+            store.sizes() == self.sizes,
+            "patch sampler: made for {} images, given a store of {} other ones",
             self.sizes.len(),
-            views.len()
+            store.len()
         );
         let p = self.next_patch();
         let crop = p
-            .crop(&views[p.image].image, encoding)
-            .map_err(|e| anyhow::anyhow!("patch sampler: view `{}`: {e}", views[p.image].name))?;
+            .crop(store, encoding)
+            .map_err(|e| anyhow::anyhow!("patch sampler: image {}: {e:#}", p.image))?;
         Ok((p, crop))
     }
 

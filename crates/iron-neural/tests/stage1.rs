@@ -4,6 +4,8 @@ use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
+use iron_core::dataset::store::StoreOptions;
+use iron_core::dataset::training::TrainingViews;
 use iron_core::dataset::{IronDataset, Split, View};
 use iron_core::synth::{CameraRig, GroundTruth, Layout, scene_by_name};
 use iron_neural::checkpoint::{Checkpoint, latest_checkpoint};
@@ -48,6 +50,16 @@ fn sphere_dataset(n: usize, w: u32) -> IronDataset {
         test: None,
         warnings: Vec::new(),
     }
+}
+
+/// The training views of `data` with `budget` bytes of photos in memory (0: all in the spill
+/// file).
+fn views(data: &IronDataset, budget: u64) -> Arc<TrainingViews> {
+    let options = StoreOptions {
+        memory_budget: budget,
+        spill_dir: None,
+    };
+    Arc::new(TrainingViews::from_dataset(data, &options).unwrap())
 }
 
 /// A config small enough that a few iterations take milliseconds.
@@ -180,6 +192,8 @@ fn bytes(t: &candle_core::Tensor) -> Vec<u8> {
     }
 }
 
+/// The interrupted run and its resumption also keep another share of the photos in memory than
+/// the uninterrupted one (all, none, one of three): the store never changes what is trained.
 #[test]
 fn interrupted_and_resumed_equals_uninterrupted_bit_for_bit() {
     let data = sphere_dataset(3, 16);
@@ -190,7 +204,7 @@ fn interrupted_and_resumed_equals_uninterrupted_bit_for_bit() {
 
     let (run_a, run_b) = (RunFolder::new(&a), RunFolder::new(&b));
     run_a.write_config(&cfg).unwrap();
-    let mut ta = Stage1Trainer::new(cfg.clone(), data.clone()).unwrap();
+    let mut ta = Stage1Trainer::new(cfg.clone(), views(&data, u64::MAX)).unwrap();
     let out = run_stage(&mut ta, &run_a, false, &never, &mut Silent).unwrap();
     assert_eq!((out.iterations, out.interrupted), (7, false));
     assert!(a.join("mesh.ply").is_file() && a.join("stage1/mesh.ply").is_file());
@@ -205,13 +219,15 @@ fn interrupted_and_resumed_equals_uninterrupted_bit_for_bit() {
         at: 3,
         flag: flag.clone(),
     };
-    let mut tb = Stage1Trainer::new(cfg.clone(), data.clone()).unwrap();
+    let mut tb = Stage1Trainer::new(cfg.clone(), views(&data, 0)).unwrap();
     let out = run_stage(&mut tb, &run_b, false, &flag, &mut stop).unwrap();
     assert_eq!((out.iterations, out.interrupted), (3, true));
     assert!(b.join("stage1/ckpt_3.safetensors").is_file());
     drop(tb);
     run_b.prepare_stage(1, RunMode::Resume).unwrap();
-    let mut tb = Stage1Trainer::new(cfg, data).unwrap();
+    let partial = views(&data, 16 * 16 * 3 * 4);
+    assert_eq!(partial.store.stats().resident_images, 1);
+    let mut tb = Stage1Trainer::new(cfg, partial).unwrap();
     let out = run_stage(&mut tb, &run_b, true, &never, &mut Silent).unwrap();
     assert_eq!((out.iterations, out.interrupted), (7, false));
 
@@ -243,7 +259,7 @@ fn interrupted_and_resumed_equals_uninterrupted_bit_for_bit() {
 #[test]
 fn non_finite_loss_stops_with_a_clear_message() {
     let data = sphere_dataset(2, 8);
-    let mut t = Stage1Trainer::new(tiny_config(5), data).unwrap();
+    let mut t = Stage1Trainer::new(tiny_config(5), views(&data, u64::MAX)).unwrap();
     t.step().unwrap();
     let v = &t.model().variance;
     for p in iron_neural::Parameters::named_vars(v) {
@@ -272,6 +288,7 @@ fn request(run: &Path, iterations: u64, resume: bool, force: bool) -> TrainReque
         metal: false,
         resume,
         force,
+        image_memory_mib: 64,
     }
 }
 

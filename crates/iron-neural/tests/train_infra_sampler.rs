@@ -6,11 +6,20 @@ use candle_core::{DType, Device};
 use iron_core::DVec3;
 use iron_core::camera::Camera;
 use iron_core::dataset::View;
+use iron_core::dataset::store::{ImageStore, StoreOptions};
 use iron_core::image::Image;
 use iron_neural::pixel_sampler::{
-    PatchSampler, PatchSamplerState, PixelSampler, PixelSamplerState, TargetEncoding, gather_rgb,
-    ray_tensors,
+    PatchSampler, PatchSamplerState, PixelSampler, PixelSamplerState, TargetEncoding, ray_tensors,
 };
+
+/// The views' images in a store keeping `budget` bytes in memory (0: all in the spill file).
+fn store(views: &[View], budget: u64) -> ImageStore {
+    let options = StoreOptions {
+        memory_budget: budget,
+        spill_dir: None,
+    };
+    ImageStore::from_images(views.iter().map(|v| &v.image), &options).unwrap()
+}
 
 fn sizes() -> Vec<(u32, u32)> {
     vec![
@@ -123,35 +132,49 @@ fn batches_gather_gamma_and_linear_targets() {
         .enumerate()
         .map(|(k, &(w, h))| view(k, w, h))
         .collect();
-    let mut s = PixelSampler::for_views(&views, 10, 5).unwrap();
-    let mut lin = s.clone();
-    for _ in 0..9 {
-        let b = s.next_batch(&views, TargetEncoding::Gamma).unwrap();
-        let l = lin.next_batch(&views, TargetEncoding::Linear).unwrap();
-        assert_eq!((b.image, &b.pixels), (l.image, &l.pixels));
-        for (p, &[i, j]) in b.pixels.iter().enumerate() {
-            let want = [i as f32 / 100.0, j as f32 / 100.0, b.image as f32 / 100.0];
-            for c in 0..3 {
-                assert_eq!(l.target[3 * p + c], want[c]);
-                assert_eq!(b.target[3 * p + c], want[c].powf(1.0 / 2.2));
+    // In memory, half in the spill file, all in it: the same draws and targets.
+    for budget in [u64::MAX, 3000, 0] {
+        let store = store(&views, budget);
+        assert_eq!(
+            store.stats().resident_images == views.len(),
+            budget == u64::MAX
+        );
+        let mut s = PixelSampler::for_store(&store, 10, 5).unwrap();
+        let mut lin = s.clone();
+        for _ in 0..9 {
+            let b = s.next_batch(&store, TargetEncoding::Gamma).unwrap();
+            let l = lin.next_batch(&store, TargetEncoding::Linear).unwrap();
+            assert_eq!((b.image, &b.pixels), (l.image, &l.pixels));
+            for (p, &[i, j]) in b.pixels.iter().enumerate() {
+                let want = [i as f32 / 100.0, j as f32 / 100.0, b.image as f32 / 100.0];
+                for c in 0..3 {
+                    assert_eq!(l.target[3 * p + c], want[c]);
+                    assert_eq!(b.target[3 * p + c], want[c].powf(1.0 / 2.2));
+                }
             }
+            let t = b.target_tensor(&Device::Cpu, DType::F32).unwrap();
+            assert_eq!(t.dims(), &[10, 3]);
+            let rays = b.rays(&views[b.image].camera);
+            let (o, d) = ray_tensors(&rays, &Device::Cpu, DType::F32).unwrap();
+            assert_eq!((o.dims(), d.dims()), (&[10usize, 3][..], &[10usize, 3][..]));
+            let r0 = views[b.image]
+                .camera
+                .pixel_ray(b.pixels[0][0], b.pixels[0][1]);
+            assert_eq!(rays[0], r0);
         }
-        let t = b.target_tensor(&Device::Cpu, DType::F32).unwrap();
-        assert_eq!(t.dims(), &[10, 3]);
-        let rays = b.rays(&views[b.image].camera);
-        let (o, d) = ray_tensors(&rays, &Device::Cpu, DType::F32).unwrap();
-        assert_eq!((o.dims(), d.dims()), (&[10usize, 3][..], &[10usize, 3][..]));
-        let r0 = views[b.image]
-            .camera
-            .pixel_ray(b.pixels[0][0], b.pixels[0][1]);
-        assert_eq!(rays[0], r0);
+        let fewer = self::store(&views[..2], budget);
+        assert!(s.next_batch(&fewer, TargetEncoding::Gamma).is_err());
     }
-    assert!(s.next_batch(&views[..2], TargetEncoding::Gamma).is_err());
     // Gamma targets clip like an 8-bit PNG would.
-    let bright = Image::filled(1, 1, &[2.0, -1.0, 0.25]);
-    let g = gather_rgb(&bright, &[[0, 0]], TargetEncoding::Gamma).unwrap();
+    let bright = View {
+        image: Image::filled(1, 1, &[2.0, -1.0, 0.25]),
+        ..view(0, 1, 1)
+    };
+    let one = store(&[bright], 0);
+    let mut s = PixelSampler::new(vec![(1, 1)], 1, 0).unwrap();
+    let g = s.next_batch(&one, TargetEncoding::Gamma).unwrap().target;
     assert_eq!(g, [1.0, 0.0, 0.25f32.powf(1.0 / 2.2)]);
-    assert!(gather_rgb(&bright, &[[1, 0]], TargetEncoding::Gamma).is_err());
+    assert!(one.gather(0, &[[1, 0]]).is_err());
 }
 
 #[test]
@@ -200,14 +223,23 @@ fn patch_sampler_determinism_bounds_state_and_crop() {
         .enumerate()
         .map(|(k, &(w, h))| view(k, w, h))
         .collect();
-    let (p, crop) = d.next_batch(&views, TargetEncoding::Linear).unwrap();
-    assert_eq!((crop.width, crop.height), (16, 16));
-    assert_eq!(
-        crop.pixel(3, 5),
-        views[p.image]
-            .image
-            .pixel((p.x0 + 3) as usize, (p.y0 + 5) as usize)
-    );
+    for budget in [u64::MAX, 0] {
+        let store = store(&views, budget);
+        let mut d = d.clone();
+        let (p, crop) = d.next_batch(&store, TargetEncoding::Linear).unwrap();
+        assert_eq!((crop.width, crop.height), (16, 16));
+        for (x, y) in [(0, 0), (3, 5), (15, 15)] {
+            assert_eq!(
+                crop.pixel(x, y),
+                views[p.image]
+                    .image
+                    .pixel(p.x0 as usize + x, p.y0 as usize + y)
+            );
+        }
+    }
+    let (p, _) = d
+        .next_batch(&store(&views, 0), TargetEncoding::Linear)
+        .unwrap();
     assert_eq!(p.pixels()[16 * 5 + 3], [p.x0 + 3, p.y0 + 5]);
 
     // Images smaller than the patch are refused, naming the image.

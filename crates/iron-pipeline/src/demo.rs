@@ -12,11 +12,12 @@ use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
-use iron_core::dataset::IronDataset;
 use iron_core::paths::{Made, is_empty_folder, made_by_iron, mark_folder, prepare_output_folder};
 use iron_core::synth::Layout;
 use iron_neural::engine::Observer;
-use iron_neural::engine::train::{Stages, TrainOutcome, TrainRequest, plan, train};
+use iron_neural::engine::train::{
+    Stages, TrainOutcome, TrainRequest, open_training_views, plan, train,
+};
 use iron_neural::logging::read_metrics;
 
 use crate::eval::{EvalOptions, EvalReport, evaluate};
@@ -302,10 +303,10 @@ pub fn run_demo(options: &DemoOptions, observer: &mut dyn DemoObserver) -> Resul
             metal: false,
             resume,
             force: false,
+            image_memory_mib: (iron_core::dataset::store::DEFAULT_MEMORY_BUDGET >> 20) as usize,
         };
         let plan = plan(&request)?;
-        let dataset = IronDataset::load(&data)
-            .with_context(|| format!("loading the dataset {}", data.display()))?;
+        let dataset = open_training_views(&plan, &data)?;
         for w in &dataset.warnings {
             observer.progress().note(&format!("warning: {w}"));
         }

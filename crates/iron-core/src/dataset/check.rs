@@ -23,10 +23,10 @@ use rayon::prelude::*;
 use crate::camera::Camera;
 
 use super::read_light;
+use super::store::{StoreSource, load_samples};
 pub use super::validate::Visibility;
-use super::validate::{
-    ViewFiles, camera_error_in, dataset_layout, load_view, scan_split, sphere_footprint,
-};
+use super::validate::{ViewFiles, camera_error_in, dataset_layout, scan_split, sphere_footprint};
+use crate::samples::SampleKind;
 
 /// The findings for one view.
 #[derive(Clone, Debug)]
@@ -48,6 +48,20 @@ pub struct ViewCheck {
     pub exposure: Option<f64>,
     /// Fraction of pixels with a channel at or above 0.999 (8-bit 255).
     pub saturated: f64,
+    /// The sample type of its photo (None without a readable one): what the training image
+    /// store keeps of it.
+    pub sample_kind: Option<SampleKind>,
+    /// Its photo and mask as the image store reads them.
+    pub source: StoreSource,
+}
+
+impl ViewCheck {
+    /// Bytes the training image store keeps of the photo (0 without a readable one).
+    pub fn store_bytes(&self) -> u64 {
+        self.sample_kind.map_or(0, |k| {
+            u64::from(self.camera.width) * u64::from(self.camera.height) * 3 * k.bytes() as u64
+        })
+    }
 }
 
 /// The whole report.
@@ -67,7 +81,7 @@ impl CheckReport {
     }
 }
 
-/// Validates one view as training does ([`load_view`], [`camera_error_in`]) and analyses it;
+/// Validates one view as training does ([`load_samples`], [`camera_error_in`]) and analyses it;
 /// returns its findings and its errors, each starting with `split/key:`.
 fn check_view(split: &str, files: &ViewFiles) -> (ViewCheck, Vec<String>) {
     let cam = &files.camera;
@@ -78,11 +92,13 @@ fn check_view(split: &str, files: &ViewFiles) -> (ViewCheck, Vec<String>) {
         errors.push(format!("{id}: {e}"));
     }
     let distance = cam.center().length();
-    let (mut median, mut saturated) = (None, 0.0);
-    match load_view(files) {
+    let (mut median, mut saturated, mut sample_kind) = (None, 0.0, None);
+    let source = StoreSource::of_view(files);
+    match load_samples(&source) {
         Err(e) => errors.push(format!("{id}: {e:#}")),
-        Ok(view) => {
-            let img = &view.image;
+        Ok(samples) => {
+            sample_kind = Some(samples.kind());
+            let img = &samples.to_image();
             let (w, h) = img.size();
             let sat = (0..h)
                 .flat_map(|y| (0..w).map(move |x| (x, y)))
@@ -115,6 +131,8 @@ fn check_view(split: &str, files: &ViewFiles) -> (ViewCheck, Vec<String>) {
         median,
         exposure: median.map(|m| m * distance * distance),
         saturated,
+        sample_kind,
+        source,
     };
     (v, errors)
 }

@@ -102,31 +102,12 @@ fn output_stem(name: &str) -> String {
 /// gamma 2.2, EXR is taken as linear.
 pub fn read_photo(path: &Path) -> Result<Image> {
     let ext = crate::image::extension_lower(path).unwrap_or_default();
-    if ext == "png" || ext == "exr" {
-        return crate::image::read_image(path, ChannelMode::Rgb);
-    }
-    let mut reader = image::ImageReader::open(path)
-        .map_err(|e| anyhow!("cannot open {}: {e}", path.display()))?
-        .with_guessed_format()
-        .map_err(|e| anyhow!("cannot read {}: {e}", path.display()))?;
-    reader.limits(crate::image::decode_limits());
-    let img = reader
-        .decode()
-        .map_err(|e| crate::image::decode_error("the photo", path, &e))?
-        .to_rgb8();
-    let lut: Vec<f32> = (0..256)
-        .map(|v| (v as f64 / 255.0).powf(2.2) as f32)
-        .collect();
-    let (w, h) = (img.width() as usize, img.height() as usize);
-    Image::from_data(
-        w,
-        h,
-        3,
-        img.into_raw()
-            .into_iter()
-            .map(|v| lut[v as usize])
-            .collect(),
-    )
+    let samples = if matches!(ext.as_str(), "png" | "jpg" | "jpeg" | "exr") {
+        crate::samples::read_samples(path, ChannelMode::Rgb)?
+    } else {
+        crate::samples::read_any_as_rgb8(path)?
+    };
+    Ok(samples.to_image())
 }
 
 /// The mask of a view in `dir`: `<stem>.png` or `<name>.png`, names kept inside `dir`.

@@ -5,11 +5,12 @@
 //! SCENE/{train,test}/cam_dict_norm.json   {"<name>.png": {"K": [16], "W2C": [16], "img_size": [W, H]}}
 //! SCENE/{train,test}/image/<name>.png     8- or 16-bit, gamma 2.2 (linear = (v/max)^2.2)
 //! SCENE/{train,test}/image/<name>.exr     or: linear EXR (half or float)
+//! SCENE/{train,test}/image/<name>.jpg     or: 8-bit JPEG (.jpeg too), gamma 2.2 like PNG
 //! SCENE/{train,test}/mask/<name>.png      optional: 255 = object
 //! ```
 //!
 //! **File rule.** A cam_dict key is `<name>.png` (or `<name>.exr`); its image is
-//! `image/<name>.png` or `image/<name>.exr`, exactly one of the two must exist. Its mask, if the
+//! `image/<name>.png`, `.jpg`, `.jpeg` or `.exr`, exactly one of them must exist. Its mask, if the
 //! split has a `mask/` folder, is `mask/<name>.png`. Other folders (e.g. the reference data's
 //! `image_linear/`) are ignored. The key, unchanged, is the view's [`View::name`].
 //!
@@ -40,6 +41,8 @@ mod natural;
 pub mod nerf;
 pub mod normalize;
 pub mod npy;
+pub mod store;
+pub mod training;
 pub mod validate;
 
 use std::collections::BTreeSet;
@@ -246,79 +249,98 @@ impl Default for WriteOptions {
 /// overwritten (they would make the dataset invalid: remove them first).
 pub fn write_split(dir: impl AsRef<Path>, views: &[View], options: &WriteOptions) -> Result<()> {
     let dir = dir.as_ref();
-    let mut keys = Vec::with_capacity(views.len());
-    let mut stems = BTreeSet::new();
-    for v in views {
-        let key = if key_stem(&v.name).is_some() {
-            v.name.clone()
-        } else {
-            format!("{}.png", v.name)
-        };
-        let stem = check_key(&key).with_context(|| format!("cannot write {}", dir.display()))?;
-        if !stems.insert(stem.to_owned()) {
-            bail!("cannot write {}: two views named \"{stem}\"", dir.display());
-        }
-        let size = (v.camera.width as usize, v.camera.height as usize);
-        if v.image.size() != size {
-            bail!(
-                "cannot write {}: view \"{key}\" has a {}x{} image for a {}x{} camera",
-                dir.display(),
-                v.image.width,
-                v.image.height,
-                size.0,
-                size.1
-            );
-        }
-        if !matches!(v.image.channels, 1 | 3) {
-            bail!(
-                "cannot write {}: view \"{key}\" has {} channels (expected 1 or 3)",
-                dir.display(),
-                v.image.channels
-            );
-        }
-        if let Some(m) = &v.mask
-            && m.size() != size
-        {
-            bail!(
-                "cannot write {}: view \"{key}\" has a {}x{} mask for a {}x{} camera",
-                dir.display(),
-                m.width,
-                m.height,
-                size.0,
-                size.1
-            );
-        }
-        let needs_finite =
-            matches!(options.image, ImageFileFormat::Exr(_)) || options.linear_copy.is_some();
-        if needs_finite && let Some((x, y, c, val)) = v.image.first_non_finite() {
-            bail!(
-                "cannot write {}: view \"{key}\" has non-finite value {val} at ({x}, {y}) \
-                 channel {c}",
-                dir.display()
-            );
-        }
-        keys.push(key);
-    }
     if views.is_empty() {
         bail!("cannot write {}: no views", dir.display());
     }
-    let image_ext = match options.image {
-        ImageFileFormat::Png(_) => "png",
-        ImageFileFormat::Exr(_) => "exr",
-    };
-    let stems_vec: Vec<String> = keys
+    let cameras: Vec<(String, Camera)> = views
         .iter()
-        .map(|k| key_stem(k).unwrap_or(k).to_owned())
+        .map(|v| (v.name.clone(), v.camera.clone()))
         .collect();
-    let image_dir = dir.join("image");
-    let mask_dir = dir.join("mask");
-    let linear_dir = dir.join("image_linear");
-    for (folder, ext, wanted) in [
-        (&image_dir, image_ext, true),
-        (&mask_dir, "png", views.iter().any(|v| v.mask.is_some())),
-    ] {
-        if folder.is_dir() {
-            let listing = list_images(folder)?;
+    let masks = views.iter().any(|v| v.mask.is_some());
+    let writer = SplitWriter::plan(dir, &cameras, masks, options)?;
+    for (k, v) in views.iter().enumerate() {
+        writer.check_view(k, &v.image, v.mask.as_ref())?;
+    }
+    writer.create()?;
+    views
+        .par_iter()
+        .enumerate()
+        .try_for_each(|(k, v)| writer.write_view(k, &v.image, v.mask.as_ref()))
+}
+
+/// A split folder written view by view ([`write_split`]'s rules), so that a split of any size
+/// is written with one view's images in memory at a time: [`SplitWriter::plan`] checks the
+/// names and the folder, [`SplitWriter::create`] makes the folders and the camera dictionary,
+/// [`SplitWriter::write_view`] writes one view's files.
+#[derive(Debug)]
+pub struct SplitWriter {
+    dir: PathBuf,
+    keys: Vec<String>,
+    stems: Vec<String>,
+    cameras: Vec<Camera>,
+    masks: bool,
+    options: WriteOptions,
+}
+
+impl SplitWriter {
+    /// Checks the view names (`"<stem>.png"`; a name without `.png`/`.exr` gets `.png`
+    /// appended) and that `image/` and `mask/` hold no image file this split would not
+    /// overwrite. Writes nothing.
+    pub fn plan(
+        dir: &Path,
+        cameras: &[(String, Camera)],
+        masks: bool,
+        options: &WriteOptions,
+    ) -> Result<Self> {
+        let mut keys = Vec::with_capacity(cameras.len());
+        let mut stems = Vec::with_capacity(cameras.len());
+        let mut seen = BTreeSet::new();
+        for (name, _) in cameras {
+            let key = if key_stem(name).is_some() {
+                name.clone()
+            } else {
+                format!("{name}.png")
+            };
+            let stem = check_key(&key)
+                .with_context(|| format!("cannot write {}", dir.display()))?
+                .to_owned();
+            if !seen.insert(stem.clone()) {
+                bail!("cannot write {}: two views named \"{stem}\"", dir.display());
+            }
+            keys.push(key);
+            stems.push(stem);
+        }
+        if cameras.is_empty() {
+            bail!("cannot write {}: no views", dir.display());
+        }
+        let writer = Self {
+            dir: dir.to_path_buf(),
+            keys,
+            stems,
+            cameras: cameras.iter().map(|(_, c)| c.clone()).collect(),
+            masks,
+            options: *options,
+        };
+        writer.refuse_stray_files(&seen)?;
+        Ok(writer)
+    }
+
+    fn image_ext(&self) -> &'static str {
+        match self.options.image {
+            ImageFileFormat::Png(_) => "png",
+            ImageFileFormat::Exr(_) => "exr",
+        }
+    }
+
+    fn refuse_stray_files(&self, stems: &BTreeSet<String>) -> Result<()> {
+        for (folder, ext, wanted) in [
+            (self.dir.join("image"), self.image_ext(), true),
+            (self.dir.join("mask"), "png", self.masks),
+        ] {
+            if !folder.is_dir() {
+                continue;
+            }
+            let listing = list_images(&folder)?;
             let stray: Vec<String> = listing
                 .by_stem
                 .iter()
@@ -334,51 +356,110 @@ pub fn write_split(dir: impl AsRef<Path>, views: &[View], options: &WriteOptions
                 bail!(
                     "cannot write {}: {} already holds image file(s) this split would not \
                      overwrite: {}",
-                    dir.display(),
+                    self.dir.display(),
                     folder.display(),
                     list_names(&stray)
                 );
             }
         }
+        Ok(())
     }
-    let mut folders = vec![&image_dir];
-    if views.iter().any(|v| v.mask.is_some()) {
-        folders.push(&mask_dir);
+
+    /// Makes the folders and writes `cam_dict_norm.json`.
+    pub fn create(&self) -> Result<()> {
+        let mut folders = vec![self.dir.join("image")];
+        if self.masks {
+            folders.push(self.dir.join("mask"));
+        }
+        if self.options.linear_copy.is_some() {
+            folders.push(self.dir.join("image_linear"));
+        }
+        for f in &folders {
+            std::fs::create_dir_all(f)
+                .map_err(|e| anyhow!("cannot create {}: {e}", f.display()))?;
+        }
+        write_cam_dict(
+            self.dir.join(CAM_DICT),
+            self.keys.iter().map(String::as_str).zip(&self.cameras),
+        )
     }
-    if options.linear_copy.is_some() {
-        folders.push(&linear_dir);
-    }
-    for f in folders {
-        std::fs::create_dir_all(f).map_err(|e| anyhow!("cannot create {}: {e}", f.display()))?;
-    }
-    write_cam_dict(
-        dir.join(CAM_DICT),
-        keys.iter()
-            .map(String::as_str)
-            .zip(views.iter().map(|v| &v.camera)),
-    )?;
-    views
-        .par_iter()
-        .zip(stems_vec.par_iter())
-        .try_for_each(|(v, stem)| -> Result<()> {
-            let rgb;
-            let img = if v.image.channels == 3 {
-                &v.image
-            } else {
-                rgb = v.image.to_rgb();
-                &rgb
-            };
-            let path = image_dir.join(format!("{stem}.{image_ext}"));
-            match options.image {
-                ImageFileFormat::Png(depth) => crate::image::write_png(&path, img, depth)?,
-                ImageFileFormat::Exr(p) => crate::image::write_exr(&path, img, p)?,
+
+    /// Checks view `k`'s image and mask against its camera: the size, 1 or 3 channels, finite
+    /// values where an EXR is written, a mask only when the split has masks.
+    pub fn check_view(&self, k: usize, image: &Image, mask: Option<&Image>) -> Result<()> {
+        let (dir, key) = (self.dir.display(), &self.keys[k]);
+        let camera = &self.cameras[k];
+        let size = (camera.width as usize, camera.height as usize);
+        if image.size() != size {
+            bail!(
+                "cannot write {dir}: view \"{key}\" has a {}x{} image for a {}x{} camera",
+                image.width,
+                image.height,
+                size.0,
+                size.1
+            );
+        }
+        if !matches!(image.channels, 1 | 3) {
+            bail!(
+                "cannot write {dir}: view \"{key}\" has {} channels (expected 1 or 3)",
+                image.channels
+            );
+        }
+        if let Some(m) = mask {
+            if !self.masks {
+                bail!("cannot write {dir}: view \"{key}\" has a mask, the split has none");
             }
-            if let Some(m) = &v.mask {
-                crate::image::write_mask(mask_dir.join(format!("{stem}.png")), m)?;
+            if m.size() != size {
+                bail!(
+                    "cannot write {dir}: view \"{key}\" has a {}x{} mask for a {}x{} camera",
+                    m.width,
+                    m.height,
+                    size.0,
+                    size.1
+                );
             }
-            if let Some(p) = options.linear_copy {
-                crate::image::write_exr(linear_dir.join(format!("{stem}.exr")), img, p)?;
-            }
-            Ok(())
-        })
+        }
+        let needs_finite = matches!(self.options.image, ImageFileFormat::Exr(_))
+            || self.options.linear_copy.is_some();
+        if needs_finite && let Some((x, y, c, val)) = image.first_non_finite() {
+            bail!(
+                "cannot write {dir}: view \"{key}\" has non-finite value {val} at ({x}, {y}) \
+                 channel {c}"
+            );
+        }
+        Ok(())
+    }
+
+    /// Writes view `k`'s files (after [`Self::check_view`]): its image, its mask, its linear
+    /// copy.
+    pub fn write_view(&self, k: usize, image: &Image, mask: Option<&Image>) -> Result<()> {
+        self.check_view(k, image, mask)?;
+        let stem = &self.stems[k];
+        let rgb;
+        let img = if image.channels == 3 {
+            image
+        } else {
+            rgb = image.to_rgb();
+            &rgb
+        };
+        let path = self
+            .dir
+            .join("image")
+            .join(format!("{stem}.{}", self.image_ext()));
+        match self.options.image {
+            ImageFileFormat::Png(depth) => crate::image::write_png(&path, img, depth)?,
+            ImageFileFormat::Exr(p) => crate::image::write_exr(&path, img, p)?,
+        }
+        if let Some(m) = mask {
+            crate::image::write_mask(self.dir.join("mask").join(format!("{stem}.png")), m)?;
+        }
+        if let Some(p) = self.options.linear_copy {
+            crate::image::write_exr(
+                self.dir.join("image_linear").join(format!("{stem}.exr")),
+                img,
+                p,
+            )?;
+        }
+        Ok(())
+    }
 }

@@ -12,7 +12,8 @@ use glam::DVec3;
 use rayon::prelude::*;
 
 use crate::camera::Camera;
-use crate::image::{ChannelMode, extension_lower};
+use crate::image::{ChannelMode, Image, extension_lower};
+use crate::samples::Samples;
 
 use super::normalize::frustum_inradius;
 use super::{CAM_DICT, LIGHT_FILE, Split, View, read_cam_dict};
@@ -171,7 +172,8 @@ pub(super) fn check_key(key: &str) -> Result<&str> {
     Ok(stem)
 }
 
-/// Files of a folder by stem: stem → file names with a png/exr extension; plus other files.
+/// Files of a folder by stem: stem → file names with a png/jpg/jpeg/exr extension; plus other
+/// files.
 pub(super) struct Listing {
     pub(super) by_stem: BTreeMap<String, Vec<String>>,
     pub(super) others: Vec<String>,
@@ -198,7 +200,7 @@ pub(super) fn list_images(dir: &Path) -> Result<Listing> {
             extension_lower(&path).as_deref(),
             path.file_stem().and_then(|s| s.to_str()),
         ) {
-            (Some("png" | "exr"), Some(stem)) => {
+            (Some("png" | "exr" | "jpg" | "jpeg"), Some(stem)) => {
                 by_stem.entry(stem.to_owned()).or_default().push(name);
             }
             _ => others.push(name),
@@ -239,7 +241,7 @@ pub struct ViewFiles {
     pub key: String,
     /// Its camera.
     pub camera: Camera,
-    /// Its image, `image/<stem>.png` or `.exr`.
+    /// Its image, `image/<stem>.png`, `.jpg` / `.jpeg` or `.exr`.
     pub image: PathBuf,
     /// Its mask, `mask/<stem>.png`, when the split has masks.
     pub mask: Option<PathBuf>,
@@ -275,7 +277,7 @@ pub fn scan_split(dir: &Path) -> Result<SplitFiles> {
     let images = list_images(&image_dir)?;
     for o in &images.others {
         warnings.push(format!(
-            "{}: ignored file \"{o}\" (not .png or .exr)",
+            "{}: ignored file \"{o}\" (not .png, .jpg or .exr)",
             image_dir.display()
         ));
     }
@@ -306,7 +308,7 @@ pub fn scan_split(dir: &Path) -> Result<SplitFiles> {
             .get(&stem)
             .map(|v| {
                 v.iter()
-                    .filter(|n| matches!(ext_of(n).as_str(), "png" | "exr"))
+                    .filter(|n| matches!(ext_of(n).as_str(), "png" | "exr" | "jpg" | "jpeg"))
                     .collect()
             })
             .unwrap_or_default();
@@ -344,7 +346,7 @@ pub fn scan_split(dir: &Path) -> Result<SplitFiles> {
     }
     if !missing.is_empty() {
         bail!(
-            "{}: {} camera key(s) without an image in {} (expected <name>.png or <name>.exr): {}",
+            "{}: {} camera key(s) without an image in {} (expected <name>.png, <name>.jpg or <name>.exr): {}",
             dict_path.display(),
             missing.len(),
             image_dir.display(),
@@ -353,7 +355,7 @@ pub fn scan_split(dir: &Path) -> Result<SplitFiles> {
     }
     if !ambiguous.is_empty() {
         bail!(
-            "{}: both a .png and an .exr image exist for key(s) {}; keep one",
+            "{}: more than one image (.png, .jpg, .exr) exists for key(s) {}; keep one",
             image_dir.display(),
             list_names(&ambiguous)
         );
@@ -454,45 +456,57 @@ fn ext_of(name: &str) -> String {
 /// Reads one view's image and mask and checks them against its camera: the size, finite
 /// values, a readable (not truncated) mask of the same size.
 pub fn load_view(p: &ViewFiles) -> Result<View> {
-    let (w, h) = (p.camera.width as usize, p.camera.height as usize);
-    let image = crate::image::read_image(&p.image, ChannelMode::Rgb)?;
-    if image.size() != (w, h) {
-        bail!(
-            "{}: image is {}x{} but img_size of \"{}\" is {w}x{h}",
-            p.image.display(),
-            image.width,
-            image.height,
-            p.key
-        );
-    }
-    if let Some((x, y, c, v)) = image.first_non_finite() {
-        bail!(
-            "{}: non-finite value {v} at pixel ({x}, {y}) channel {c}",
-            p.image.display()
-        );
-    }
-    let mask = match &p.mask {
-        None => None,
-        Some(path) => {
-            let m = crate::image::read_mask(path)?;
-            if m.size() != (w, h) {
-                bail!(
-                    "{}: mask is {}x{} but img_size of \"{}\" is {w}x{h}",
-                    path.display(),
-                    m.width,
-                    m.height,
-                    p.key
-                );
-            }
-            Some(m)
-        }
-    };
+    let size = (p.camera.width as usize, p.camera.height as usize);
+    let image = load_photo(&p.image, size, &p.key)?.to_image();
+    let mask = p
+        .mask
+        .as_deref()
+        .map(|m| read_view_mask(m, size, &p.key))
+        .transpose()?;
     Ok(View {
         name: p.key.clone(),
         camera: p.camera.clone(),
         image,
         mask,
     })
+}
+
+/// Reads the photo of view `key` as RGB in its file's sample type and checks it: `size` pixels,
+/// finite values.
+pub fn load_photo(path: &Path, size: (usize, usize), key: &str) -> Result<Samples> {
+    let samples = crate::samples::read_samples(path, ChannelMode::Rgb)?;
+    let (w, h) = size;
+    if (samples.width, samples.height) != size {
+        bail!(
+            "{}: image is {}x{} but img_size of \"{key}\" is {w}x{h}",
+            path.display(),
+            samples.width,
+            samples.height
+        );
+    }
+    if let Some((x, y, c, v)) = samples.first_non_finite() {
+        bail!(
+            "{}: non-finite value {v} at pixel ({x}, {y}) channel {c}",
+            path.display()
+        );
+    }
+    Ok(samples)
+}
+
+/// Reads the mask of view `key` and checks that it is readable and `size` pixels.
+pub fn read_view_mask(path: &Path, size: (usize, usize), key: &str) -> Result<Image> {
+    let m = crate::image::read_mask(path)?;
+    if m.size() != size {
+        bail!(
+            "{}: mask is {}x{} but img_size of \"{key}\" is {}x{}",
+            path.display(),
+            m.width,
+            m.height,
+            size.0,
+            size.1
+        );
+    }
+    Ok(m)
 }
 
 /// Geometry warnings for one camera: the origin (the object's centre) behind it or projecting

@@ -5,7 +5,7 @@ use super::cameras::CameraRig;
 use super::scenes::SyntheticScene;
 use crate::brdf::Material;
 use crate::camera::Camera;
-use crate::dataset::{View, WriteOptions, write_light, write_split};
+use crate::dataset::{SplitWriter, WriteOptions, write_light};
 use crate::geometry::TriMesh;
 use crate::geometry::components::largest_component;
 use crate::geometry::marching_cubes::{marching_cubes, sample_grid};
@@ -128,17 +128,32 @@ pub fn render_views(
         .collect()
 }
 
-fn views_of(cameras: &[(String, Camera)], renders: &[Rendering]) -> Vec<View> {
-    cameras
-        .iter()
-        .zip(renders)
-        .map(|((name, camera), r)| View {
-            name: name.clone(),
-            camera: camera.clone(),
-            image: r.color.clone(),
-            mask: Some(r.aovs.mask.clone()),
-        })
-        .collect()
+/// Renders `cameras` into the split folder `dir` (images, masks, cameras; the ground-truth AOVs
+/// too when `aovs`), as many views at a time as there are threads: memory holds a few views'
+/// renderings whatever the number and size of the views.
+fn render_split(
+    dir: &Path,
+    gt: &GroundTruth,
+    cameras: &[(String, Camera)],
+    settings: (f64, u32),
+    options: &WriteOptions,
+    aovs: bool,
+    progress: &(dyn Fn() + Sync),
+) -> Result<()> {
+    let (light, samples_per_axis) = settings;
+    let writer = SplitWriter::plan(dir, cameras, true, options)?;
+    writer.create()?;
+    let group = rayon::current_num_threads().max(1);
+    for (g, cams) in cameras.chunks(group).enumerate() {
+        let renders = render_views(gt, cams, light, samples_per_axis, progress);
+        renders.par_iter().enumerate().try_for_each(|(i, r)| {
+            writer.write_view(g * group + i, &r.color, Some(&r.aovs.mask))
+        })?;
+        if aovs {
+            write_aovs(dir, cams, &renders)?;
+        }
+    }
+    Ok(())
 }
 
 /// Writes the per-view ground-truth AOVs of a split as linear EXR files `aov/<stem>_<aov>.exr`.
@@ -192,36 +207,29 @@ pub fn write_dataset(
 ) -> Result<()> {
     let train = named(settings.rig.cameras(settings.train_views, 0.0));
     let test = named(settings.rig.cameras(settings.test_views, 0.5));
-    let train_renders = render_views(
+    let render = (settings.light, settings.samples_per_axis);
+    render_split(
+        &out.join("train"),
         gt,
         &train,
-        settings.light,
-        settings.samples_per_axis,
-        progress,
-    );
-    write_split(
-        out.join("train"),
-        &views_of(&train, &train_renders),
+        render,
         &WriteOptions::default(),
-    )?;
-    drop(train_renders);
-    let test_renders = render_views(
-        gt,
-        &test,
-        settings.light,
-        settings.samples_per_axis,
+        false,
         progress,
-    );
+    )?;
     let test_options = WriteOptions {
         linear_copy: Some(ExrPrecision::F32),
         ..WriteOptions::default()
     };
-    write_split(
-        out.join("test"),
-        &views_of(&test, &test_renders),
+    render_split(
+        &out.join("test"),
+        gt,
+        &test,
+        render,
         &test_options,
+        true,
+        progress,
     )?;
-    write_aovs(&out.join("test"), &test, &test_renders)?;
     write_light(out, settings.light)?;
     let mut mesh = gt.scene.mesh().clone();
     if let MaterialSource::Constant(m) = &gt.materials {
@@ -270,7 +278,14 @@ pub fn write_camera_split(
     samples_per_axis: u32,
     progress: &(dyn Fn() + Sync),
 ) -> Result<()> {
-    let renders = render_views(gt, cameras, light, samples_per_axis, progress);
-    write_split(out, &views_of(cameras, &renders), &WriteOptions::default())?;
+    render_split(
+        out,
+        gt,
+        cameras,
+        (light, samples_per_axis),
+        &WriteOptions::default(),
+        false,
+        progress,
+    )?;
     write_light(out, light)
 }

@@ -28,7 +28,6 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{Context, Result, anyhow, ensure};
 use candle_core::{DType, Var};
-use iron_core::dataset::{IronDataset, View};
 use iron_core::geometry::{TriMesh, write_ply};
 
 use crate::checkpoint::{Checkpoint, latest_valid_checkpoint, remove_orphaned_temp_files};
@@ -359,39 +358,6 @@ fn write_final_mesh<S: Stage>(
         top.display()
     ));
     Ok(path)
-}
-
-/// The views a stage trains on: the training split's (RGB, at least one), and the validation
-/// view `val_view` of the test split (of the training split when there is no test split).
-pub fn training_views(dataset: IronDataset, val_view: usize) -> Result<(Vec<View>, View)> {
-    let views = dataset.train.views;
-    ensure!(
-        !views.is_empty(),
-        "the dataset {} has no training views",
-        dataset.root.display()
-    );
-    for v in &views {
-        ensure!(
-            v.image.channels == 3,
-            "training image {} has {} channels, expected RGB",
-            v.name,
-            v.image.channels
-        );
-    }
-    let val_split = match &dataset.test {
-        Some(t) if !t.is_empty() => &t.views,
-        _ => &views,
-    };
-    let val = val_split
-        .get(val_view)
-        .ok_or_else(|| {
-            anyhow!(
-                "output.val_view = {val_view}, but the validation split has {} views",
-                val_split.len()
-            )
-        })?
-        .clone();
-    Ok((views, val))
 }
 
 /// A checkpoint at `iteration` of the parameters `pairs` and `adam`'s state. Fails, naming the

@@ -16,11 +16,14 @@
 //! loads; a stage that wrote none (killed or failed before its first checkpoint) starts over.
 
 use std::collections::BTreeMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 
 use anyhow::{Context, Result, bail};
-use iron_core::dataset::IronDataset;
+use std::sync::Arc;
+
+use iron_core::dataset::store::StoreOptions;
+use iron_core::dataset::training::TrainingViews;
 use iron_core::paths::{MARKER_FILE, NamedPath, ensure_disjoint};
 
 use super::{Observer, RunFolder, RunMode, StageOutcome, run_stage};
@@ -88,6 +91,9 @@ pub struct TrainRequest {
     pub resume: bool,
     /// Start the stages over.
     pub force: bool,
+    /// MiB of training photos the image store keeps in memory (`--image-memory`; the rest is
+    /// read from a spill file in the run folder).
+    pub image_memory_mib: usize,
 }
 
 /// What [`train`] will do: the resolved config and, per stage, its mode (`None`: not trained).
@@ -103,6 +109,8 @@ pub struct TrainPlan {
     pub stage2: Option<RunMode>,
     /// Things worth telling the user before training starts.
     pub notes: Vec<String>,
+    /// How the training photos are kept (spill file in the run folder).
+    pub store: StoreOptions,
 }
 
 /// How [`train`] ended.
@@ -268,12 +276,15 @@ pub fn plan(req: &TrainRequest) -> Result<TrainPlan> {
     } else {
         None
     };
+    let store =
+        StoreOptions::with_budget_mib(req.image_memory_mib, Some(run.root().to_path_buf()))?;
     Ok(TrainPlan {
         run,
         config,
         stage1,
         stage2,
         notes,
+        store,
     })
 }
 
@@ -308,6 +319,25 @@ fn mode_of(
     })
 }
 
+/// Opens the training views of the dataset `data` for `plan`, the photos in an image store
+/// made with `plan.store`: its spill file lives in the run folder, on the disk chosen for the
+/// run, which the store creates when a photo first goes there. When the dataset is refused,
+/// a run folder that did not exist before is removed again if it is empty (nothing but the
+/// store's anonymous spill file was ever in it).
+pub fn open_training_views(plan: &TrainPlan, data: &Path) -> Result<Arc<TrainingViews>> {
+    let existed = plan.run.root().exists();
+    match TrainingViews::open(data, &plan.store) {
+        Ok(views) => Ok(Arc::new(views)),
+        Err(e) => {
+            if !existed {
+                // Fails, leaving the folder, unless it is empty.
+                let _ = std::fs::remove_dir(plan.run.root());
+            }
+            Err(e.context(format!("loading the dataset {}", data.display())))
+        }
+    }
+}
+
 /// The `--set` overrides followed by those of the flags.
 fn flag_overrides(req: &TrainRequest) -> Vec<String> {
     let mut out = req.overrides.clone();
@@ -328,11 +358,12 @@ fn flag_overrides(req: &TrainRequest) -> Vec<String> {
     out
 }
 
-/// Trains the stages of `plan` on `dataset` (module docs). Writes `RUN/config.toml` first.
+/// Trains the stages of `plan` on the training views `data` (module docs). Writes
+/// `RUN/config.toml` first.
 /// Returns early, with the stage's outcome marked interrupted, when `stop` is set.
 pub fn train(
     plan: &TrainPlan,
-    dataset: &IronDataset,
+    data: &Arc<TrainingViews>,
     stop: &AtomicBool,
     observer: &mut dyn Observer,
 ) -> Result<TrainOutcome> {
@@ -349,11 +380,11 @@ pub fn train(
     run.write_config(&plan.config)?;
     let mut outcome = TrainOutcome::default();
     if let Some(mode) = plan.stage1 {
-        let mut trainer = Stage1Trainer::new(plan.config.clone(), dataset.clone())?;
+        let mut trainer = Stage1Trainer::new(plan.config.clone(), data.clone())?;
         let c = &plan.config.stage1;
         observer.note(&format!(
             "stage 1: {} training views, {} iterations of {} rays, run folder {}",
-            dataset.train.len(),
+            data.len(),
             c.train.iterations,
             c.train.rays_per_batch,
             run.root().display()
@@ -379,7 +410,7 @@ pub fn train(
             );
         }
         let mut trainer =
-            Stage2Trainer::new(plan.config.clone(), dataset.clone()).with_context(|| {
+            Stage2Trainer::new(plan.config.clone(), data.clone()).with_context(|| {
                 format!(
                     "stage 2 cannot start with the config in {} (continue with --resume, \
                      changing keys with --set stage2.KEY=VALUE)",
@@ -390,7 +421,7 @@ pub fn train(
         observer.note(&format!(
             "stage 2: {} training views, {} iterations of {}x{} patches, edge sampling {}, {} \
              specular albedo, run folder {}",
-            dataset.train.len(),
+            data.len(),
             c.train.iterations,
             c.train.patch_size,
             c.train.patch_size,

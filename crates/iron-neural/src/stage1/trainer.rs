@@ -8,7 +8,10 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use candle_core::{DType, Device, Tensor};
 use iron_core::camera::{Camera, Ray};
-use iron_core::dataset::{IronDataset, View};
+use std::sync::Arc;
+
+use iron_core::dataset::View;
+use iron_core::dataset::training::TrainingViews;
 use iron_core::geometry::{TriMesh, write_ply};
 use iron_core::image::{Image, PngDepth, decode_gamma, encode_gamma, write_png};
 use iron_core::{DMat3, DVec3};
@@ -18,9 +21,7 @@ use super::model::Stage1Model;
 use crate::checkpoint::Checkpoint;
 use crate::config::RunConfig;
 use crate::engine::run_folder::META_RUN_CONFIG;
-use crate::engine::{
-    RunFolder, Stage, StageSchedule, StepReport, Validation, model_checkpoint, training_views,
-};
+use crate::engine::{RunFolder, Stage, StageSchedule, StepReport, Validation, model_checkpoint};
 use crate::fields::{Field, SdfField};
 use crate::optim::Adam;
 use crate::pixel_sampler::{PixelSampler, PixelSamplerState, TargetEncoding};
@@ -51,6 +52,8 @@ pub struct StepStats {
     pub inv_s: f64,
     /// Wall-clock seconds of the step.
     pub seconds: f64,
+    /// Seconds of it spent reading the batch's target colours from the image store.
+    pub store_seconds: f64,
     /// Seconds of its phases: sample placement (up-sampling SDF queries, no gradient),
     /// shading and loss (forward), backward pass, optimizer update.
     pub phases: [f64; 4],
@@ -78,7 +81,7 @@ pub struct Stage1Trainer {
     renderer: NeusRenderer,
     adam: Adam,
     sampler: PixelSampler,
-    views: Vec<View>,
+    views: Arc<TrainingViews>,
     val_view: View,
     device: Device,
     iteration: u64,
@@ -96,7 +99,7 @@ pub fn jitter_rng(seed: u64, iteration: u64) -> Pcg64 {
 impl Stage1Trainer {
     /// A trainer at iteration 0 for `dataset`'s training views (validation on the test split's
     /// view `stage1.output.val_view`, or the training split's when there is no test split).
-    pub fn new(config: RunConfig, dataset: IronDataset) -> Result<Self> {
+    pub fn new(config: RunConfig, views: Arc<TrainingViews>) -> Result<Self> {
         config.validate()?;
         let c = &config.stage1;
         let device = Device::Cpu;
@@ -105,8 +108,8 @@ impl Stage1Trainer {
         let model = Stage1Model::new(&config, DTYPE, &device).context("building the networks")?;
         let renderer = NeusRenderer::new(c.renderer.clone())?;
         let adam = Adam::single(model.named_pairs(), c.train.lr, c.train.adam)?;
-        let (views, val_view) = training_views(dataset, c.output.val_view)?;
-        let sampler = PixelSampler::for_views(&views, c.train.rays_per_batch, config.seed)?;
+        let val_view = views.validation_view(c.output.val_view, "stage1.output.val_view")?;
+        let sampler = PixelSampler::for_store(&views.store, c.train.rays_per_batch, config.seed)?;
         Ok(Self {
             config,
             model,
@@ -155,8 +158,9 @@ impl Stage1Trainer {
         let it = self.iteration;
         let batch = self
             .sampler
-            .next_batch(&self.views, TargetEncoding::Gamma)?;
-        let rays = batch.rays(&self.views[batch.image].camera);
+            .next_batch(&self.views.store, TargetEncoding::Gamma)?;
+        let store_seconds = start.elapsed().as_secs_f64();
+        let rays = batch.rays(&self.views.cameras[batch.image]);
         let mut rng = jitter_rng(self.config.seed, it);
         let train = &self.config.stage1.train;
         let t_sample = Instant::now();
@@ -223,6 +227,7 @@ impl Stage1Trainer {
             lr: train.lr * factor,
             inv_s,
             seconds,
+            store_seconds,
             phases,
             shaded: out.shaded,
         })
@@ -400,7 +405,10 @@ impl StepReport for StepStats {
     }
 
     fn metrics(&self) -> Vec<(&'static str, serde_json::Value)> {
-        vec![("inv_s", self.inv_s.into())]
+        vec![
+            ("inv_s", self.inv_s.into()),
+            ("store_seconds", self.store_seconds.into()),
+        ]
     }
 
     fn summary(&self) -> String {

@@ -9,7 +9,10 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use candle_core::{DType, Device, Tensor};
 use iron_core::camera::Camera;
-use iron_core::dataset::{IronDataset, View};
+use std::sync::Arc;
+
+use iron_core::dataset::View;
+use iron_core::dataset::training::TrainingViews;
 use iron_core::geometry::TriMesh;
 use iron_core::image::{PngDepth, decode_gamma, write_png};
 use rand::Rng;
@@ -22,9 +25,7 @@ use crate::brdf::{TensorRoughPlastic, gamma_encode};
 use crate::checkpoint::Checkpoint;
 use crate::config::RunConfig;
 use crate::engine::run_folder::META_RUN_CONFIG;
-use crate::engine::{
-    RunFolder, Stage, StageSchedule, StepReport, Validation, model_checkpoint, training_views,
-};
+use crate::engine::{RunFolder, Stage, StageSchedule, StepReport, Validation, model_checkpoint};
 use crate::fields::{Field, Sdf, SdfField, SdfRequest};
 use crate::losses::{eikonal_loss, pyramid_l2_loss, roughness_range_loss, ssim_loss};
 use crate::optim::Adam;
@@ -77,6 +78,8 @@ pub struct Stage2StepStats {
     pub light: f64,
     /// Wall-clock seconds of the step.
     pub seconds: f64,
+    /// Seconds of it spent reading the batch's target colours from the image store.
+    pub store_seconds: f64,
     /// Seconds of its phases: intersection and edge sampling (no gradient), shading and loss
     /// (forward), backward pass, optimizer update.
     pub phases: [f64; 4],
@@ -94,7 +97,7 @@ pub struct Stage2Trainer {
     brdf: TensorRoughPlastic,
     adam: Adam,
     sampler: PatchSampler,
-    views: Vec<View>,
+    views: Arc<TrainingViews>,
     val_view: View,
     device: Device,
     iteration: u64,
@@ -106,13 +109,12 @@ impl Stage2Trainer {
     /// config (weights still at their initial values: [`Stage::start`] loads stage 1's, or
     /// [`Self::restore`] a stage-2 checkpoint). The light starts at
     /// `light.init_scale · median(‖camera centre‖)²` over the training cameras.
-    pub fn new(config: RunConfig, dataset: IronDataset) -> Result<Self> {
+    pub fn new(config: RunConfig, views: Arc<TrainingViews>) -> Result<Self> {
         config.validate()?;
         let c = &config.stage2;
         let device = Device::Cpu;
-        let (views, val_view) = training_views(dataset, c.output.val_view)?;
-        let cams: Vec<Camera> = views.iter().map(|v| v.camera.clone()).collect();
-        let light = PointLight::initial_intensity(&cams, c.light.init_scale)
+        let val_view = views.validation_view(c.output.val_view, "stage2.output.val_view")?;
+        let light = PointLight::initial_intensity(&views.cameras, c.light.init_scale)
             .context("no training cameras for the light's initial intensity")?;
         // Buffers pooled by the fused kernels for an earlier trainer are not needed any more.
         crate::fused::clear_pool();
@@ -120,7 +122,7 @@ impl Stage2Trainer {
             .context("building the stage-2 networks")?;
         let brdf = TensorRoughPlastic::iron(DTYPE, &device)?;
         let adam = Adam::new(model.param_groups(c), c.train.adam)?;
-        let sampler = PatchSampler::for_views(&views, c.train.patch_size, config.seed)
+        let sampler = PatchSampler::for_store(&views.store, c.train.patch_size, config.seed)
             .context("train.patch_size")?;
         Ok(Self {
             config,
@@ -178,8 +180,9 @@ impl Stage2Trainer {
         let dev = self.device.clone();
         let (patch, target) = self
             .sampler
-            .next_batch(&self.views, TargetEncoding::Gamma)?;
-        let camera = self.views[patch.image].camera.clone();
+            .next_batch(&self.views.store, TargetEncoding::Gamma)?;
+        let store_seconds = start.elapsed().as_secs_f64();
+        let camera = self.views.cameras[patch.image].clone();
         let window = PixelWindow::from(&patch);
         let size = patch.size as usize;
         let n_pix = window.len();
@@ -288,6 +291,7 @@ impl Stage2Trainer {
             edge_pixels: e,
             light,
             seconds,
+            store_seconds,
             phases,
             queries: render.hits.queries.clone(),
             edge_ray_queries: render.edge_ray_queries.clone(),
@@ -417,6 +421,7 @@ impl StepReport for Stage2StepStats {
             ("light", self.light.into()),
             ("hit_fraction", self.hit_fraction.into()),
             ("edge_pixels", (self.edge_pixels as u64).into()),
+            ("store_seconds", self.store_seconds.into()),
         ]
     }
 

@@ -6,7 +6,10 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use iron_core::dataset::IronDataset;
+use std::sync::Arc;
+
+use iron_core::dataset::store::{StoreOptions, StoreStats};
+use iron_core::dataset::training::TrainingViews;
 use iron_core::limits::{MAX_IMAGE_SIDE, check_range, check_size};
 use iron_core::synth::Layout;
 use iron_neural::checkpoint::Checkpoint;
@@ -146,6 +149,10 @@ pub struct BenchStage2Args {
     /// radius 0.5).
     #[arg(long)]
     pub run: Option<PathBuf>,
+    /// MiB of training photos kept in memory, as `iron train --image-memory` (the others are
+    /// read from a spill file in the system's temporary folder).
+    #[arg(long, value_name = "MIB", default_value_t = super::train::DEFAULT_IMAGE_MEMORY_MIB)]
+    pub image_memory: usize,
     /// Time only the path the config chooses (`nn.fused`), not both.
     #[arg(long)]
     pub no_compare: bool,
@@ -180,6 +187,12 @@ pub struct Stage2Bench {
     pub patch_size: u32,
     /// Peak resident memory of the process (VmHWM) in MiB.
     pub peak_rss_mb: f64,
+    /// Mean seconds per timed iteration reading the batch from the image store.
+    pub store_seconds_mean: f64,
+    /// The store's share of the timed iterations' seconds.
+    pub store_share: f64,
+    /// What the image store holds (photos in memory and in the spill file).
+    pub store: StoreStats,
     /// Threads of the compute pool.
     pub threads: usize,
     /// Whether the MLPs ran through the fused kernels (`nn.fused`).
@@ -207,6 +220,10 @@ pub struct BenchStage1Args {
     /// the cost of an iteration does not depend on the image size).
     #[arg(long)]
     pub data: Option<PathBuf>,
+    /// MiB of training photos kept in memory, as `iron train --image-memory` (the others are
+    /// read from a spill file in the system's temporary folder).
+    #[arg(long, value_name = "MIB", default_value_t = super::train::DEFAULT_IMAGE_MEMORY_MIB)]
+    pub image_memory: usize,
     /// Time only the path the config chooses (`nn.fused`), not both.
     #[arg(long)]
     pub no_compare: bool,
@@ -232,6 +249,12 @@ pub struct Stage1Bench {
     pub phase_seconds_mean: BTreeMap<&'static str, f64>,
     /// Peak resident memory of the process (VmHWM) in MiB.
     pub peak_rss_mb: f64,
+    /// Mean seconds per timed iteration reading the batch from the image store.
+    pub store_seconds_mean: f64,
+    /// The store's share of the timed iterations' seconds.
+    pub store_share: f64,
+    /// What the image store holds (photos in memory and in the spill file).
+    pub store: StoreStats,
     /// Rays per iteration.
     pub rays_per_batch: usize,
     /// Samples per ray: inside (stratified + importance) + background.
@@ -281,14 +304,28 @@ pub fn run(a: &BenchArgs) -> Result<()> {
     }
 }
 
-/// The dataset a training benchmark runs on: `data`, or a synthetic blob of 4 + 1 views,
-/// `width` pixels wide with the cameras at `distance`, written to a temporary folder and loaded.
-fn bench_dataset(data: Option<&Path>, width: u32, distance: f64) -> Result<IronDataset> {
-    let tmp;
+/// The training views of a benchmark, with the temporary folder of a generated dataset (kept
+/// while the views are: the validation view is read from it when a trainer starts).
+struct BenchData {
+    views: Arc<TrainingViews>,
+    _folder: Option<tempfile::TempDir>,
+}
+
+/// The training views a benchmark runs on: those of `data`, or of a synthetic blob of 4 + 1
+/// views, `width` pixels wide with the cameras at `distance`, written to a temporary folder;
+/// the photos in a store keeping `image_memory_mib` MiB in memory.
+fn bench_dataset(
+    data: Option<&Path>,
+    width: u32,
+    distance: f64,
+    image_memory_mib: usize,
+) -> Result<BenchData> {
+    let options = StoreOptions::with_budget_mib(image_memory_mib, None)?;
+    let mut folder = None;
     let data = if let Some(d) = data {
         d.to_path_buf()
     } else {
-        tmp = tempfile::tempdir().context("creating a temporary folder")?;
+        let tmp = folder.insert(tempfile::tempdir().context("creating a temporary folder")?);
         synth(&SynthArgs {
             scene: "blob".into(),
             mesh: None,
@@ -309,13 +346,26 @@ fn bench_dataset(data: Option<&Path>, width: u32, distance: f64) -> Result<IronD
             force: false,
         })?
     };
-    IronDataset::load(&data).with_context(|| format!("loading the dataset {}", data.display()))
+    let views = TrainingViews::open(&data, &options)
+        .with_context(|| format!("loading the dataset {}", data.display()))?;
+    Ok(BenchData {
+        views: Arc::new(views),
+        _folder: folder,
+    })
+}
+
+/// Mean store seconds and their share of the iterations' seconds.
+fn store_share(store_seconds: &[f64], times: &[f64]) -> (f64, f64) {
+    let total: f64 = store_seconds.iter().sum();
+    let n = store_seconds.len().max(1) as f64;
+    (total / n, total / times.iter().sum::<f64>().max(1e-12))
 }
 
 fn bench_stage1(a: &BenchStage1Args) -> Result<()> {
     check_loop(a.iters, a.warmup)?;
     let config = RunConfig::resolve(RunConfig::preset(&a.preset)?, &a.overrides)?;
-    let dataset = bench_dataset(a.data.as_deref(), 128, 2.5)?;
+    let data = bench_dataset(a.data.as_deref(), 128, 2.5, a.image_memory)?;
+    let dataset = data.views.clone();
     let mut report = time_stage1(a, config.clone(), dataset.clone())?;
     if !a.no_compare {
         let mut other = config;
@@ -327,7 +377,7 @@ fn bench_stage1(a: &BenchStage1Args) -> Result<()> {
     } else {
         for r in std::iter::once(&report).chain(report.other_path.as_deref()) {
             println!(
-                "stage 1 ({} preset, {} rays x {} samples, {} threads, {}): {:.3} s/iteration (median of {}, min {:.3}), peak RSS {:.0} MiB",
+                "stage 1 ({} preset, {} rays x {} samples, {} threads, {}): {:.3} s/iteration (median of {}, min {:.3}), peak RSS {:.0} MiB; {}",
                 r.preset,
                 r.rays_per_batch,
                 r.samples_per_ray,
@@ -336,7 +386,8 @@ fn bench_stage1(a: &BenchStage1Args) -> Result<()> {
                 r.seconds_per_iter_median,
                 r.seconds_per_iter.len(),
                 r.seconds_per_iter_min,
-                r.peak_rss_mb
+                r.peak_rss_mb,
+                describe_store(&r.store, r.store_seconds_mean, r.store_share)
             );
         }
     }
@@ -346,12 +397,13 @@ fn bench_stage1(a: &BenchStage1Args) -> Result<()> {
 fn time_stage1(
     a: &BenchStage1Args,
     config: RunConfig,
-    dataset: IronDataset,
+    dataset: Arc<TrainingViews>,
 ) -> Result<Stage1Bench> {
     let c = &config.stage1;
     let fused = c.nn.fused;
     let rays = c.train.rays_per_batch;
     let samples = c.renderer.n_inside() + c.renderer.n_outside;
+    let store = dataset.store.stats();
     let mut trainer = Stage1Trainer::new(config, dataset)?;
     for _ in 0..a.warmup {
         trainer.step()?;
@@ -359,10 +411,12 @@ fn time_stage1(
     let mut times = Vec::with_capacity(a.iters);
     let mut phases = [0.0; 4];
     let mut shaded = Vec::with_capacity(a.iters);
+    let mut store_seconds = Vec::with_capacity(a.iters);
     for k in 0..a.iters {
         let t = Instant::now();
         let s = trainer.step()?;
         times.push(t.elapsed().as_secs_f64());
+        store_seconds.push(s.store_seconds);
         for (acc, p) in phases.iter_mut().zip(s.phases) {
             *acc += p / a.iters as f64;
         }
@@ -390,6 +444,7 @@ fn time_stage1(
             );
         }
     }
+    let (store_seconds_mean, store_share) = store_share(&store_seconds, &times);
     Ok(Stage1Bench {
         preset: a.preset.clone(),
         seconds_per_iter_median: median(&times),
@@ -403,6 +458,9 @@ fn time_stage1(
             ("optimizer", phases[3]),
         ]),
         peak_rss_mb: peak_rss_mb(),
+        store_seconds_mean,
+        store_share,
+        store,
         rays_per_batch: rays,
         samples_per_ray: samples,
         threads: rayon::current_num_threads(),
@@ -429,7 +487,8 @@ fn bench_stage2(a: &BenchStage2Args) -> Result<()> {
         }
         None => None,
     };
-    let dataset = bench_dataset(a.data.as_deref(), a.width, a.distance)?;
+    let data = bench_dataset(a.data.as_deref(), a.width, a.distance, a.image_memory)?;
+    let dataset = data.views.clone();
     let mut report = time_stage2(a, config.clone(), stage1.as_ref(), dataset.clone())?;
     if !a.no_compare {
         let mut other = config;
@@ -441,7 +500,7 @@ fn bench_stage2(a: &BenchStage2Args) -> Result<()> {
     } else {
         for r in std::iter::once(&report).chain(report.other_path.as_deref()) {
             println!(
-                "stage 2 ({} preset, {p}x{p} patches, {} threads, {}): {:.3} s/iteration (median of {}, mean {:.3}), {:.0}% of patch pixels hit the object, peak RSS {:.0} MiB",
+                "stage 2 ({} preset, {p}x{p} patches, {} threads, {}): {:.3} s/iteration (median of {}, mean {:.3}), {:.0}% of patch pixels hit the object, peak RSS {:.0} MiB; {}",
                 r.preset,
                 r.threads,
                 if r.fused { "fused" } else { "unfused" },
@@ -450,6 +509,7 @@ fn bench_stage2(a: &BenchStage2Args) -> Result<()> {
                 r.seconds_per_iter_mean,
                 100.0 * r.hit_fraction_mean,
                 r.peak_rss_mb,
+                describe_store(&r.store, r.store_seconds_mean, r.store_share),
                 p = r.patch_size,
             );
         }
@@ -462,10 +522,11 @@ fn time_stage2(
     a: &BenchStage2Args,
     config: RunConfig,
     stage1: Option<&Checkpoint>,
-    dataset: IronDataset,
+    dataset: Arc<TrainingViews>,
 ) -> Result<Stage2Bench> {
     let fused = config.stage2.nn.fused;
     let patch = config.stage2.train.patch_size;
+    let store = dataset.store.stats();
     let mut trainer = Stage2Trainer::new(config, dataset)?;
     if let Some(ck) = stage1 {
         trainer.init_from_stage1(ck)?;
@@ -477,10 +538,12 @@ fn time_stage2(
     let mut hits = Vec::with_capacity(a.iters);
     let mut phases = [0.0; 4];
     let (mut queries, mut edge_queries) = (Vec::new(), Vec::new());
+    let mut store_seconds = Vec::with_capacity(a.iters);
     for k in 0..a.iters {
         let t = Instant::now();
         let s = trainer.step()?;
         times.push(t.elapsed().as_secs_f64());
+        store_seconds.push(s.store_seconds);
         hits.push(s.hit_fraction);
         for (acc, p) in phases.iter_mut().zip(s.phases) {
             *acc += p / a.iters as f64;
@@ -506,6 +569,7 @@ fn time_stage2(
         queries.push(s.queries);
         edge_queries.push(s.edge_ray_queries);
     }
+    let (store_seconds_mean, store_share) = store_share(&store_seconds, &times);
     Ok(Stage2Bench {
         preset: a.preset.clone(),
         seconds_per_iter_median: median(&times),
@@ -523,10 +587,28 @@ fn time_stage2(
         edge_ray_queries: edge_queries,
         patch_size: patch,
         peak_rss_mb: peak_rss_mb(),
+        store_seconds_mean,
+        store_share,
+        store,
         threads: rayon::current_num_threads(),
         fused,
         other_path: None,
     })
+}
+
+/// The image store of a benchmark in words: what is where, and its share of an iteration.
+fn describe_store(store: &StoreStats, seconds: f64, share: f64) -> String {
+    let mib = |b: u64| b as f64 / 1048576.0;
+    format!(
+        "image store: {} of {} photos in memory ({:.0} MiB), {:.0} MiB in the spill file, {:.2} ms \
+         ({:.2}%) of an iteration",
+        store.resident_images,
+        store.images,
+        mib(store.resident_bytes),
+        mib(store.spilled_bytes),
+        1e3 * seconds,
+        100.0 * share
+    )
 }
 
 /// One line on an iteration's intersection queries: `patch` for the pixel-centre rays, `edges`

@@ -1,8 +1,13 @@
 //! `iron check DATA`: a report on a dataset before training; fails when it cannot work.
 
 use anyhow::{Result, bail};
-use iron_core::dataset::check::{Visibility, check_dataset, draw_frusta, is_camera_picture};
+use iron_core::dataset::check::{
+    CheckReport, ViewCheck, Visibility, check_dataset, draw_frusta, is_camera_picture,
+};
+use iron_core::dataset::store::StoreOptions;
 use iron_core::paths::ensure_writable_file;
+use iron_neural::config::RunConfig;
+use iron_pipeline::memory::{time_store, training_memory_estimate};
 use std::path::PathBuf;
 
 /// Arguments of `iron check`.
@@ -17,6 +22,70 @@ pub struct CheckArgs {
     /// Print every view, not only the summary.
     #[arg(long)]
     pub verbose: bool,
+    /// The training config whose memory is estimated: `cpu`, `paper` or a TOML file, as for
+    /// `iron train`.
+    #[arg(long, default_value = iron_neural::engine::train::DEFAULT_PRESET)]
+    pub preset: String,
+    /// Override one config key (repeatable), as for `iron train`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub overrides: Vec<String>,
+    /// MiB of training photos kept in memory, as `iron train --image-memory`.
+    #[arg(long, value_name = "MIB", default_value_t = super::train::DEFAULT_IMAGE_MEMORY_MIB)]
+    pub image_memory: usize,
+}
+
+/// Prints what training on the checked views takes: memory at the peak and the image store's
+/// time per iteration.
+fn print_training_cost(
+    args: &CheckArgs,
+    config: &RunConfig,
+    budget: u64,
+    rep: &CheckReport,
+) -> Result<()> {
+    let train: Vec<&ViewCheck> = rep.views.iter().filter(|v| v.split == "train").collect();
+    let Some(first) = train.iter().find(|v| v.sample_kind.is_some()) else {
+        return Ok(());
+    };
+    let test: Vec<&ViewCheck> = rep.views.iter().filter(|v| v.split == "test").collect();
+    let val_split = if test.is_empty() { &train } else { &test };
+    let val = val_split
+        .get(config.stage1.output.val_view)
+        .or(val_split.first())
+        .map_or((0, 0), |v| (v.camera.width, v.camera.height));
+    let m = training_memory_estimate(&train, val, config, budget);
+    let mib = |b: u64| b as f64 / 1048576.0;
+    println!(
+        "  training memory ({} preset, --image-memory {}): photos {:.0} MiB compact, {} of {} \
+         ({:.0} MiB) kept in memory, {:.0} MiB read from a spill file in the run folder; \
+         validation view {:.0} MiB; activations of an iteration: stage 1 {:.0} MiB, stage 2 {:.0} \
+         MiB; about {:.0} MiB at the peak",
+        args.preset,
+        args.image_memory,
+        mib(m.photos_bytes),
+        m.resident_images,
+        train.len(),
+        mib(m.resident_bytes),
+        mib(m.spilled_bytes),
+        mib(m.validation_bytes),
+        mib(m.stage_bytes[0]),
+        mib(m.stage_bytes[1]),
+        mib(m.peak_bytes)
+    );
+    let timing = time_store(&first.source, config)?;
+    let [s1, s2] = timing.per_iteration(m.resident_images, train.len());
+    println!(
+        "  image store time per iteration: stage 1 {:.3} ms ({} pixels; {:.3} ms from memory, \
+         {:.3} ms from the spill file), stage 2 {:.3} ms ({p}x{p} patch; {:.3} / {:.3} ms)",
+        1e3 * s1,
+        config.stage1.train.rays_per_batch,
+        1e3 * timing.pixels_resident,
+        1e3 * timing.pixels_spilled,
+        1e3 * s2,
+        1e3 * timing.patch_resident,
+        1e3 * timing.patch_spilled,
+        p = config.stage2.train.patch_size
+    );
+    Ok(())
 }
 
 fn stats(v: &mut [f64]) -> String {
@@ -39,6 +108,9 @@ pub fn run(args: &CheckArgs) -> Result<()> {
     if let Some(pic) = &args.picture {
         ensure_writable_file("--picture", pic, "a camera picture", is_camera_picture)?;
     }
+    // The training settings are checked before the (possibly long) look at every photo.
+    let config = RunConfig::resolve(RunConfig::preset(&args.preset)?, &args.overrides)?;
+    let budget = StoreOptions::with_budget_mib(args.image_memory, None)?.memory_budget;
     let rep = check_dataset(&args.data)?;
     let count = |s: &str| rep.views.iter().filter(|v| v.split == s).count();
     println!(
@@ -111,6 +183,7 @@ pub fn run(args: &CheckArgs) -> Result<()> {
             );
         }
     }
+    print_training_cost(args, &config, budget, &rep)?;
     let pic = args
         .picture
         .clone()

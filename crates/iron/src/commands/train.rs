@@ -9,8 +9,9 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
-use iron_core::dataset::IronDataset;
-use iron_neural::engine::train::{Stages, TrainOutcome, TrainRequest, plan, train};
+use iron_neural::engine::train::{
+    Stages, TrainOutcome, TrainRequest, open_training_views, plan, train,
+};
 use iron_neural::engine::{Observer, StepReport};
 
 /// Arguments of `iron train`.
@@ -62,7 +63,16 @@ pub struct TrainArgs {
     /// (.iron-made); never in a folder that is not a run.
     #[arg(long)]
     pub force: bool,
+    /// MiB of training photos kept in memory, compact (3 bytes a pixel for 8-bit photos); the
+    /// others are read from a temporary spill file in --out, which the system removes when iron
+    /// ends. Changes where the photos are, never the results.
+    #[arg(long, value_name = "MIB", default_value_t = DEFAULT_IMAGE_MEMORY_MIB)]
+    pub image_memory: usize,
 }
+
+/// The default of `--image-memory`, [`iron_core::dataset::store::DEFAULT_MEMORY_BUDGET`].
+pub const DEFAULT_IMAGE_MEMORY_MIB: usize =
+    (iron_core::dataset::store::DEFAULT_MEMORY_BUDGET >> 20) as usize;
 
 impl TrainArgs {
     /// The library's request.
@@ -79,6 +89,7 @@ impl TrainArgs {
             metal: self.metal,
             resume: self.resume,
             force: self.force,
+            image_memory_mib: self.image_memory,
         })
     }
 }
@@ -132,24 +143,18 @@ impl Observer for BarObserver {
     }
 }
 
-fn load_dataset(data: &Path) -> Result<IronDataset> {
-    let dataset = IronDataset::load(data)
-        .with_context(|| format!("loading the dataset {}", data.display()))?;
-    for w in &dataset.warnings {
-        eprintln!("warning: {w}");
-    }
-    Ok(dataset)
-}
-
 /// Runs `iron train`.
 pub fn run(a: &TrainArgs) -> Result<()> {
     // Resolve everything before the (possibly long) work, so that a typo fails at once.
     let plan = plan(&a.request()?)?;
-    let dataset = load_dataset(&a.data)?;
+    let data = open_training_views(&plan, &a.data)?;
+    for w in &data.warnings {
+        eprintln!("warning: {w}");
+    }
     let stop = stop_on_ctrl_c()?;
     let start = Instant::now();
     let mut observer = BarObserver::default();
-    let outcome = train(&plan, &dataset, &stop, &mut observer);
+    let outcome = train(&plan, &data, &stop, &mut observer);
     observer.finish();
     let outcome = outcome?;
     print_outcome(
