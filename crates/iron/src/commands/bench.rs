@@ -364,8 +364,11 @@ fn store_share(store_seconds: &[f64], times: &[f64]) -> (f64, f64) {
 fn bench_stage1(a: &BenchStage1Args) -> Result<()> {
     check_loop(a.iters, a.warmup)?;
     let config = RunConfig::resolve(RunConfig::preset(&a.preset)?, &a.overrides)?;
-    let data = bench_dataset(a.data.as_deref(), 128, 2.5, a.image_memory)?;
-    let dataset = data.views.clone();
+    // `_folder` keeps a generated dataset until the end of the benchmark.
+    let BenchData {
+        views: dataset,
+        _folder,
+    } = bench_dataset(a.data.as_deref(), 128, 2.5, a.image_memory)?;
     let mut report = time_stage1(a, config.clone(), dataset.clone())?;
     if !a.no_compare {
         let mut other = config;
@@ -487,8 +490,11 @@ fn bench_stage2(a: &BenchStage2Args) -> Result<()> {
         }
         None => None,
     };
-    let data = bench_dataset(a.data.as_deref(), a.width, a.distance, a.image_memory)?;
-    let dataset = data.views.clone();
+    // `_folder` keeps a generated dataset until the end of the benchmark.
+    let BenchData {
+        views: dataset,
+        _folder,
+    } = bench_dataset(a.data.as_deref(), a.width, a.distance, a.image_memory)?;
     let mut report = time_stage2(a, config.clone(), stage1.as_ref(), dataset.clone())?;
     if !a.no_compare {
         let mut other = config;
