@@ -16,7 +16,7 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail, ensure};
 use iron_core::dataset::{output_stems, read_cam_dict};
 use iron_core::geometry::{ChamferReport, chamfer_l1, read_mesh};
-use iron_core::image::{PngDepth, write_png};
+use iron_core::image::{ChannelMode, ExrPrecision, PngDepth, read_exr, write_exr, write_png};
 use iron_core::paths::{NamedPath, ensure_disjoint, join_inside};
 use iron_neural::stage2::{RenderLight, Stage2Render};
 
@@ -223,7 +223,14 @@ pub fn evaluate(options: &EvalOptions, progress: &dyn Progress) -> Result<EvalRe
     let start = Instant::now();
     progress.start("evaluating", cams.len());
     let mut views = Vec::with_capacity(cams.len());
-    let mut renders = Vec::with_capacity(cams.len());
+    // Views are evaluated one at a time and their pictures written at once, except the
+    // diffuse-albedo comparison, which needs the split's albedo scale (known after the last
+    // view): its two halves wait as float EXR (exact) in a temporary folder inside RUN/eval.
+    let pending = tempfile::Builder::new()
+        .prefix(".iron-eval-")
+        .tempdir_in(&out)
+        .with_context(|| format!("creating a temporary folder in {}", out.display()))?;
+    let mut albedo_stems = Vec::new();
     for ((name, cam), stem) in cams.iter().zip(&stems) {
         let truth = Truth::load(&split_dir, name, stem)?;
         let Some(gt_image) = &truth.image else {
@@ -249,15 +256,18 @@ pub fn evaluate(options: &EvalOptions, progress: &dyn Progress) -> Result<EvalRe
             write_png(out.join(file), img, PngDepth::Eight)?;
         }
         views.push(compare_view(name, &r, &truth, true)?);
-        renders.push((stem, r, truth));
+        if write_aov_comparisons(&out, pending.path(), stem, &r, &truth)? {
+            albedo_stems.push(stem);
+        }
         progress.advance();
     }
     progress.finish();
     let summary = summarize(&mut views);
     let scale = summary.diffuse_albedo_scale.unwrap_or(1.0) as f32;
-    for (stem, r, truth) in &renders {
-        write_aov_comparisons(&out, stem, r, truth, scale)?;
+    for stem in albedo_stems {
+        write_albedo_comparison(&out, pending.path(), stem, scale)?;
     }
+    drop(pending);
     if summary.scores.diffuse_albedo_psnr.is_none() {
         notes.push(format!(
             "material errors skipped: {} has no ground-truth material AOVs \
@@ -301,18 +311,19 @@ pub fn evaluate(options: &EvalOptions, progress: &dyn Progress) -> Result<EvalRe
 /// The AOVs written as `<stem>_<kind>_side_by_side.png` (prediction | truth), in order.
 pub const AOV_COMPARISONS: [&str; 4] = ["normal", "diffuse_albedo", "specular_albedo", "roughness"];
 
-/// Writes `<stem>_<kind>_side_by_side.png` for each AOV the truth has. The predicted diffuse
-/// albedo is shown times the split's global scale `albedo_scale` (what the scaled albedo PSNR
-/// compares), the specular albedo as it is; normals as `(n + 1) / 2`, roughness α as grey.
+/// Writes `<stem>_<kind>_side_by_side.png` for each AOV the truth has, but the diffuse albedo:
+/// its halves (prediction at scale 1, truth) go to `pending` as `<stem>_{pred,truth}.exr` for
+/// [`write_albedo_comparison`]; returns whether they did. Normals are shown as `(n + 1) / 2`,
+/// the specular albedo as it is, roughness α as grey.
 fn write_aov_comparisons(
     out: &Path,
+    pending: &Path,
     stem: &str,
     r: &Stage2Render,
     truth: &Truth,
-    albedo_scale: f32,
-) -> Result<()> {
+) -> Result<bool> {
     let Some(mask) = &truth.mask else {
-        return Ok(());
+        return Ok(false);
     };
     let mut pairs = Vec::new();
     if let Some(n) = &truth.normal {
@@ -323,11 +334,16 @@ fn write_aov_comparisons(
         ));
     }
     if let Some((kd, ks, rough)) = &truth.materials {
-        pairs.push((
-            "diffuse_albedo",
-            linear_display(&r.albedo, &r.mask, albedo_scale),
-            linear_display(kd, mask, 1.0),
-        ));
+        for (half, img) in [
+            ("pred", linear_display(&r.albedo, &r.mask, 1.0)),
+            ("truth", linear_display(kd, mask, 1.0)),
+        ] {
+            write_exr(
+                pending.join(format!("{stem}_{half}.exr")),
+                &img,
+                ExrPrecision::F32,
+            )?;
+        }
         pairs.push((
             "specular_albedo",
             linear_display(&r.specular_albedo, &r.mask, 1.0),
@@ -346,5 +362,23 @@ fn write_aov_comparisons(
             PngDepth::Eight,
         )?;
     }
-    Ok(())
+    Ok(truth.materials.is_some())
+}
+
+/// Writes `<stem>_diffuse_albedo_side_by_side.png` from the halves [`write_aov_comparisons`]
+/// left in `pending`: the predicted albedo times the split's global scale `albedo_scale` (what
+/// the scaled albedo PSNR compares) next to the truth.
+fn write_albedo_comparison(
+    out: &Path,
+    pending: &Path,
+    stem: &str,
+    albedo_scale: f32,
+) -> Result<()> {
+    let half = |h: &str| read_exr(pending.join(format!("{stem}_{h}.exr")), ChannelMode::Rgb);
+    let pred = half("pred")?.map(|v| albedo_scale * v);
+    write_png(
+        out.join(format!("{stem}_diffuse_albedo_side_by_side.png")),
+        &side_by_side(&pred, &half("truth")?),
+        PngDepth::Eight,
+    )
 }

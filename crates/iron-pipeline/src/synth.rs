@@ -130,7 +130,7 @@ fn check_unit(name: &str, v: f64) -> Result<()> {
 /// Validates numeric options with messages that say what to fix.
 /// Most views of one split `iron synth` writes.
 pub const MAX_VIEWS: usize = 10_000;
-/// Memory a synthesized view holds per pixel until its split is written (colour and the test
+/// Memory a synthesized view holds per pixel until its files are written (colour and the test
 /// views' AOVs as f32, masks, the linear copy): an upper estimate.
 const BYTES_PER_RENDERED_PIXEL: u64 = 96;
 
@@ -146,9 +146,11 @@ fn validate(a: &SynthOptions) -> Result<()> {
     ] {
         iron_core::limits::check_range(option, n, 0, MAX_VIEWS)?;
     }
-    // The renders of a split are held in memory until written: colour, AOVs, supersampling.
+    // A split is rendered one view per thread at a time, each held until its files are
+    // written: colour, AOVs, supersampling.
     let pixels = u64::from(a.width) * u64::from(a.height.unwrap_or(a.width));
-    let views = (a.train_views + a.test_views).max(1) as u64;
+    let views = (a.train_views + a.test_views)
+        .clamp(1, iron_core::synth::generate::views_in_flight()) as u64;
     iron_core::limits::check_memory(
         views * pixels * BYTES_PER_RENDERED_PIXEL,
         "rendering the dataset",

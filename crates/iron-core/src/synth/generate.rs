@@ -128,6 +128,11 @@ pub fn render_views(
         .collect()
 }
 
+/// How many views the dataset generator holds in memory at once: one per thread.
+pub fn views_in_flight() -> usize {
+    rayon::current_num_threads().max(1)
+}
+
 /// Renders `cameras` into the split folder `dir` (images, masks, cameras; the ground-truth AOVs
 /// too when `aovs`), as many views at a time as there are threads: memory holds a few views'
 /// renderings whatever the number and size of the views.
@@ -143,7 +148,7 @@ fn render_split(
     let (light, samples_per_axis) = settings;
     let writer = SplitWriter::plan(dir, cameras, true, options)?;
     writer.create()?;
-    let group = rayon::current_num_threads().max(1);
+    let group = views_in_flight();
     for (g, cams) in cameras.chunks(group).enumerate() {
         let renders = render_views(gt, cams, light, samples_per_axis, progress);
         renders.par_iter().enumerate().try_for_each(|(i, r)| {
