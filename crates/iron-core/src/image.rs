@@ -50,19 +50,7 @@ impl Image {
     /// An image from existing interleaved data; fails when `data.len()` is not
     /// `width * height * channels` or `channels` is 0.
     pub fn from_data(width: usize, height: usize, channels: usize, data: Vec<f32>) -> Result<Self> {
-        if channels == 0 {
-            bail!("an image needs at least one channel");
-        }
-        let expected = width
-            .checked_mul(height)
-            .and_then(|n| n.checked_mul(channels))
-            .ok_or_else(|| anyhow!("image size {width}x{height}x{channels} overflows"))?;
-        if data.len() != expected {
-            bail!(
-                "image data has {} values, expected {width}x{height}x{channels} = {expected}",
-                data.len()
-            );
-        }
+        check_value_count(width, height, channels, data.len())?;
         Ok(Self {
             width,
             height,
@@ -208,6 +196,22 @@ impl Image {
         let p = i / self.channels;
         Some((p % self.width, p / self.width, c, self.data[i]))
     }
+}
+
+/// Checks that `len` interleaved values make a `width x height` image of `channels` (at least
+/// one) channels.
+pub fn check_value_count(width: usize, height: usize, channels: usize, len: usize) -> Result<()> {
+    if channels == 0 {
+        bail!("an image needs at least one channel");
+    }
+    let expected = width
+        .checked_mul(height)
+        .and_then(|n| n.checked_mul(channels))
+        .ok_or_else(|| anyhow!("image size {width}x{height}x{channels} overflows"))?;
+    if len != expected {
+        bail!("image data has {len} values, expected {width}x{height}x{channels} = {expected}");
+    }
+    Ok(())
 }
 
 /// Gamma-2.2 decoding of one value in [0, 1]: `max(v, 0)^2.2`.

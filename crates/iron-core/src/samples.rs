@@ -185,12 +185,7 @@ pub struct Samples {
 impl Samples {
     /// Checks the value count against the size (the decoders' output, or caller data).
     pub fn new(width: usize, height: usize, channels: usize, data: SampleData) -> Result<Self> {
-        if data.len() != width * height * channels || channels == 0 {
-            bail!(
-                "{} values for a {width}x{height} image with {channels} channel(s)",
-                data.len()
-            );
-        }
+        crate::image::check_value_count(width, height, channels, data.len())?;
         Ok(Self {
             width,
             height,

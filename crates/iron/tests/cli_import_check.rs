@@ -100,8 +100,20 @@ fn import_colmap_then_check_passes() {
         "{text}"
     );
     assert!(out.join("check_cameras.png").is_file());
+    assert!(
+        text.contains("9 of 9 (") && text.contains("image store time per iteration"),
+        "{text}"
+    );
+    // The training cost with every photo in the spill file.
+    let o = iron(&["check", out.to_str().unwrap(), "--image-memory", "0"]);
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success() && text.contains("0 of 9 (0 MiB)"),
+        "{text}"
+    );
 
-    // The imported dataset trains: a few stage-1 iterations with a coarse final mesh.
+    // The imported dataset trains: a few stage-1 iterations with a coarse final mesh, every
+    // photo read from the spill file in the run folder (which leaves no file behind).
     let run = tmp.path().join("run");
     let o = iron(&[
         "train",
@@ -116,9 +128,26 @@ fn import_colmap_then_check_passes() {
         "3",
         "--set",
         "stage1.output.mesh_resolution=24",
+        "--image-memory",
+        "0",
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(run.join("stage1/mesh.ply").is_file() && run.join("metrics.jsonl").is_file());
+    let mut top: Vec<String> = std::fs::read_dir(&run)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    top.sort();
+    assert_eq!(
+        top,
+        [
+            ".iron-made",
+            "config.toml",
+            "mesh.ply",
+            "metrics.jsonl",
+            "stage1"
+        ]
+    );
 }
 
 #[test]

@@ -31,10 +31,10 @@ use std::fs::File;
 use std::io::{BufWriter, Seek, Write};
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result, anyhow, bail, ensure};
+use anyhow::{Context, Result, anyhow, ensure};
 use rayon::prelude::*;
 
-use super::validate::{ViewFiles, load_photo, read_view_mask};
+use super::validate::{ViewFiles, first_failure, load_photo, read_view_mask};
 use crate::image::Image;
 use crate::samples::{SampleData, SampleKind, Samples, extend_linear_le};
 
@@ -263,14 +263,7 @@ impl ImageStore {
                 }
             }
         }
-        if let Some(first) = errors.first() {
-            let more = if errors.len() > 1 {
-                format!(" (and {} more view(s) failed)", errors.len() - 1)
-            } else {
-                String::new()
-            };
-            bail!("{first:#}{more}");
-        }
+        first_failure(&errors)?;
         builder.finish()
     }
 

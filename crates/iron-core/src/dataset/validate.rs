@@ -432,6 +432,12 @@ pub fn load_split_files(files: SplitFiles) -> Result<(Split, Vec<String>)> {
             Err(e) => errors.push(e),
         }
     }
+    first_failure(&errors)?;
+    Ok((Split { views }, files.warnings))
+}
+
+/// Fails with the first of the views' `errors` and the count of the others; `Ok` without any.
+pub(super) fn first_failure(errors: &[anyhow::Error]) -> Result<()> {
     if let Some(first) = errors.first() {
         let more = if errors.len() > 1 {
             format!(" (and {} more view(s) failed)", errors.len() - 1)
@@ -440,7 +446,7 @@ pub fn load_split_files(files: SplitFiles) -> Result<(Split, Vec<String>)> {
         };
         bail!("{first:#}{more}");
     }
-    Ok((Split { views }, files.warnings))
+    Ok(())
 }
 
 /// Loads and validates a split folder: [`scan_split`], then [`load_split_files`] (which checks
