@@ -7,7 +7,7 @@ use anyhow::{Result, ensure};
 use iron_core::dataset::check::ViewCheck;
 use iron_core::dataset::store::{ImageStore, StoreOptions, StoreSource, resident_share};
 use iron_neural::config::RunConfig;
-use iron_neural::config::bounds::training_memory;
+use iron_neural::config::bounds::{render_memory, training_memory};
 
 /// Peak resident set size of this process in MiB (`VmHWM` of /proc/self/status; 0 where that
 /// file does not exist).
@@ -23,11 +23,12 @@ pub fn peak_rss_mb() -> f64 {
         .map_or(0.0, |kb| kb / 1024.0)
 }
 
-/// Resident memory of the process before any photo or batch: code, thread pools, the networks'
-/// parameters and Adam moments of the `cpu` preset, the BRDF tables. Measured with
-/// `iron bench stage1 --image-memory 0` on 1024² photos: about 300 MiB at the peak, of which
-/// this is what neither the validation view nor the stage-1 estimate accounts for.
-const BASE_BYTES: u64 = 150 << 20;
+/// Resident memory of the process besides the photos, the validation view and the activations:
+/// code, thread pools, the networks' parameters and Adam moments, the BRDF tables, allocator
+/// slack. Measured: `iron train --stage 1 --iters 1 --image-memory 0 --set
+/// stage1.output.chunk_rays=256` on 1024² photos peaks at 424 MiB, of which the validation view
+/// is 16 MiB and the render chunk's estimate 171 MiB.
+const BASE_BYTES: u64 = 240 << 20;
 
 /// What a training run will take, estimated before it starts (`iron check`).
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
@@ -45,7 +46,10 @@ pub struct TrainingMemory {
     /// The activations of one training iteration of stage 1 and of stage 2
     /// ([`training_memory`]).
     pub stage_bytes: [u64; 2],
-    /// Everything at the peak: base, resident photos, validation view, the larger stage.
+    /// The activations of one chunk of a validation render of each stage ([`render_memory`]).
+    pub render_bytes: [u64; 2],
+    /// Everything at the peak: base, resident photos, validation view, the largest of the
+    /// stages' iterations and renders.
     pub peak_bytes: u64,
 }
 
@@ -63,6 +67,12 @@ pub fn training_memory_estimate(
     let (resident_images, resident_bytes) = resident_share(bytes.iter().copied(), budget);
     let validation_bytes = u64::from(validation.0) * u64::from(validation.1) * 16;
     let stage_bytes = [training_memory(config, 1), training_memory(config, 2)];
+    let render_bytes = [render_memory(config, 1), render_memory(config, 2)];
+    let activations = stage_bytes
+        .into_iter()
+        .chain(render_bytes)
+        .max()
+        .unwrap_or(0);
     TrainingMemory {
         photos_bytes,
         resident_images,
@@ -70,10 +80,8 @@ pub fn training_memory_estimate(
         spilled_bytes: photos_bytes - resident_bytes,
         validation_bytes,
         stage_bytes,
-        peak_bytes: BASE_BYTES
-            + resident_bytes
-            + validation_bytes
-            + stage_bytes[0].max(stage_bytes[1]),
+        render_bytes,
+        peak_bytes: BASE_BYTES + resident_bytes + validation_bytes + activations,
     }
 }
 

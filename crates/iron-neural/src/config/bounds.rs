@@ -106,27 +106,56 @@ const BYTES_PER_POINT_UNIT: u64 = 4 * 6;
 /// planned, so that a batch too large for the machine is refused with the keys to lower instead
 /// of ending in an allocation failure.
 pub fn training_memory(config: &crate::config::RunConfig, stage: u32) -> u64 {
-    let units = |layers: usize, width: usize| (layers * width) as u64;
-    let s1 = &config.stage1;
-    let sdf = units(s1.sdf.hidden_layers, s1.sdf.width);
-    let radiance = units(s1.radiance.hidden_layers, s1.radiance.width);
     if stage == 1 {
-        let rays = s1.train.rays_per_batch as u64;
-        let inside = rays * (s1.renderer.n_samples + s1.renderer.n_importance) as u64;
-        let outside = rays * s1.renderer.n_outside as u64;
-        let background = units(s1.background.hidden_layers, s1.background.width);
-        (inside * (sdf + radiance) + outside * background) * BYTES_PER_POINT_UNIT
+        stage1_rays_memory(config, config.stage1.train.rays_per_batch)
     } else {
         let s2 = &config.stage2;
         // Surface points of the patch, the inside and outside rays of its edge pixels (at most
         // one each per pixel), and the eikonal points.
         let pixels = u64::from(s2.train.patch_size).pow(2);
-        let heads = units(s2.specular.head.hidden_layers, s2.specular.head.width)
-            + units(s2.roughness.hidden_layers, s2.roughness.width);
-        let shaded = 3 * pixels * (sdf + radiance + heads);
-        let eikonal = s2.train.eikonal_points as u64 * sdf;
-        (shaded + eikonal) * BYTES_PER_POINT_UNIT
+        let eikonal = s2.train.eikonal_points as u64 * sdf_units(config);
+        (3 * pixels * stage2_units(config) + eikonal) * BYTES_PER_POINT_UNIT
     }
+}
+
+/// An estimate of the memory a validation (or eval) render of stage `stage` needs, in bytes:
+/// one chunk of `output.chunk_rays` rays evaluated as a training batch is (the normals need the
+/// same sweep), the stage-2 rays without their edge rays.
+pub fn render_memory(config: &crate::config::RunConfig, stage: u32) -> u64 {
+    if stage == 1 {
+        stage1_rays_memory(config, config.stage1.output.chunk_rays)
+    } else {
+        config.stage2.output.chunk_rays as u64 * stage2_units(config) * BYTES_PER_POINT_UNIT
+    }
+}
+
+fn units(layers: usize, width: usize) -> u64 {
+    (layers * width) as u64
+}
+
+fn sdf_units(config: &crate::config::RunConfig) -> u64 {
+    units(config.stage1.sdf.hidden_layers, config.stage1.sdf.width)
+}
+
+/// Hidden units a stage-2 surface point meets: SDF, diffuse albedo, specular and roughness heads.
+fn stage2_units(config: &crate::config::RunConfig) -> u64 {
+    let (s1, s2) = (&config.stage1, &config.stage2);
+    sdf_units(config)
+        + units(s1.radiance.hidden_layers, s1.radiance.width)
+        + units(s2.specular.head.hidden_layers, s2.specular.head.width)
+        + units(s2.roughness.hidden_layers, s2.roughness.width)
+}
+
+/// Bytes of `rays` stage-1 rays: their samples inside the unit sphere through the SDF and
+/// colour networks, outside it through the background network.
+fn stage1_rays_memory(config: &crate::config::RunConfig, rays: usize) -> u64 {
+    let s1 = &config.stage1;
+    let rays = rays as u64;
+    let inside = rays * (s1.renderer.n_samples + s1.renderer.n_importance) as u64;
+    let outside = rays * s1.renderer.n_outside as u64;
+    let radiance = units(s1.radiance.hidden_layers, s1.radiance.width);
+    let background = units(s1.background.hidden_layers, s1.background.width);
+    (inside * (sdf_units(config) + radiance) + outside * background) * BYTES_PER_POINT_UNIT
 }
 
 #[cfg(test)]
@@ -149,5 +178,13 @@ mod tests {
         assert!(gib(training_memory(&big, 1)) > 30.0 * paper);
         let s2 = gib(training_memory(&config("paper", &[]), 2));
         assert!((0.5..10.0).contains(&s2), "paper stage 2: {s2:.2} GiB");
+        // The cpu preset's stage-1 validation chunk of 1024 rays: measured about 0.55 GiB more
+        // at the peak than a chunk of 256 (`iron train --stage 1` on 1024² photos).
+        let chunk = |n: usize| {
+            let c = config("cpu", &[&format!("stage1.output.chunk_rays={n}")]);
+            gib(render_memory(&c, 1))
+        };
+        let measured = chunk(1024) - chunk(256);
+        assert!((0.4..0.7).contains(&measured), "{measured:.2} GiB");
     }
 }

@@ -258,6 +258,11 @@ pub fn plan(req: &TrainRequest) -> Result<TrainPlan> {
                 &format!("a stage-{stage} training iteration"),
                 keys,
             )?;
+            iron_core::limits::check_memory(
+                crate::config::bounds::render_memory(&config, stage),
+                &format!("a stage-{stage} validation render"),
+                &format!("stage{stage}.output.chunk_rays"),
+            )?;
         }
     }
     let stage1 = if !stages.has(1) {

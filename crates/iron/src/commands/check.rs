@@ -58,7 +58,8 @@ fn print_training_cost(
         "  training memory ({} preset, --image-memory {}): photos {:.0} MiB compact, {} of {} \
          ({:.0} MiB) kept in memory, {:.0} MiB read from a spill file in the run folder; \
          validation view {:.0} MiB; activations of an iteration: stage 1 {:.0} MiB, stage 2 {:.0} \
-         MiB; about {:.0} MiB at the peak",
+         MiB, of a validation render chunk: stage 1 {:.0} MiB, stage 2 {:.0} MiB \
+         (output.chunk_rays); about {:.0} MiB at the peak",
         args.preset,
         args.image_memory,
         mib(m.photos_bytes),
@@ -69,6 +70,8 @@ fn print_training_cost(
         mib(m.validation_bytes),
         mib(m.stage_bytes[0]),
         mib(m.stage_bytes[1]),
+        mib(m.render_bytes[0]),
+        mib(m.render_bytes[1]),
         mib(m.peak_bytes)
     );
     let timing = time_store(&first.source, config)?;
