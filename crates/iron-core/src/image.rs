@@ -403,6 +403,30 @@ pub fn write_png(path: impl AsRef<Path>, img: &Image, depth: PngDepth) -> Result
     }
 }
 
+/// Writes a linear image as an 8-bit gamma-2.2 JPEG of `quality` (1-100; grey replicated to
+/// RGB), the codes of [`encode_u8`].
+pub fn write_jpeg(path: impl AsRef<Path>, img: &Image, quality: u8) -> Result<()> {
+    let path = path.as_ref();
+    let (w, h) = dims_u32(img, path)?;
+    if !(1..=100).contains(&quality) {
+        bail!(
+            "cannot write JPEG {}: quality {quality} is outside 1-100",
+            path.display()
+        );
+    }
+    let rgb = if img.channels == 3 {
+        img.clone()
+    } else {
+        img.to_rgb()
+    };
+    let bytes: Vec<u8> = rgb.data.iter().map(|&v| encode_u8(v)).collect();
+    let file = std::fs::File::create(path)
+        .map_err(|e| anyhow!("cannot write JPEG {}: {e}", path.display()))?;
+    image::codecs::jpeg::JpegEncoder::new_with_quality(std::io::BufWriter::new(file), quality)
+        .encode(&bytes, w, h, image::ExtendedColorType::Rgb8)
+        .map_err(|e| anyhow!("cannot write JPEG {}: {e}", path.display()))
+}
+
 /// Writes 8-bit RGB pixels (`width * height * 3` bytes, row-major) as a PNG whose `Software`
 /// text chunk is `software`, so that [`png_software`] can tell the file apart from one iron did
 /// not write (a picture iron may overwrite, [`crate::paths::ensure_writable_file`]).

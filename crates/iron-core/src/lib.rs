@@ -16,6 +16,7 @@ pub mod limits;
 pub mod metrics;
 pub mod paths;
 pub mod render;
+pub mod rng;
 pub mod samples;
 pub mod synth;
 

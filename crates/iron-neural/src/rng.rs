@@ -2,9 +2,9 @@
 //! of `(seed, stream, counter)` only, so a resumed run draws exactly what the uninterrupted one
 //! does, and the streams do not depend on each other (adding draws to one leaves the others as
 //! they were). Initial weights have their own per-parameter streams ([`crate::params::HostRng`]).
+//! The generator is [`iron_core::rng::stream_rng`]; the streams of training are named here.
 
-use rand::SeedableRng;
-use rand_pcg::Pcg64;
+pub use iron_core::rng::stream_rng;
 
 /// The shuffled order of the training images, per cycle through them (both stages).
 pub const STREAM_ORDER: u64 = 0x6f72_6465_7273_6875;
@@ -16,19 +16,6 @@ pub const STREAM_PATCH: u64 = 0x7061_7463_6865_7332;
 pub const STREAM_JITTER: u64 = 0x6a69_7474_6572_3031;
 /// Stage 2's uniform eikonal points, per iteration.
 pub const STREAM_EIKONAL: u64 = 0x6569_6b6f_6e61_6c32;
-
-/// SplitMix64's finalizer: a bijective mix of 64 bits.
-fn splitmix64(mut z: u64) -> u64 {
-    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    z ^ (z >> 31)
-}
-
-/// The generator of draw `counter` of `stream` for `seed`.
-pub fn stream_rng(seed: u64, stream: u64, counter: u64) -> Pcg64 {
-    Pcg64::seed_from_u64(splitmix64(splitmix64(seed ^ stream) ^ counter))
-}
 
 #[cfg(test)]
 mod tests {

@@ -271,6 +271,7 @@ pub fn run_demo(options: &DemoOptions, observer: &mut dyn DemoObserver) -> Resul
                 supersample: settings.supersample,
                 // An incomplete dataset of an interrupted demo is written again.
                 force: true,
+                capture: iron_core::synth::CaptureEffects::default(),
             },
             observer.progress(),
         )?;

@@ -12,7 +12,8 @@ use iron_core::dataset::read_cam_dict;
 use iron_core::geometry::read_mesh;
 use iron_core::paths::{Made, NamedPath, ensure_disjoint, prepare_output_folder};
 use iron_core::synth::{
-    CameraRig, GroundTruth, Layout, SynthSettings, scene_by_name, write_camera_split, write_dataset,
+    CameraRig, CaptureEffects, GroundTruth, Layout, SynthSettings, scene_by_name,
+    write_camera_split, write_dataset,
 };
 
 use crate::progress::Progress;
@@ -56,6 +57,8 @@ pub struct SynthOptions {
     pub supersample: u32,
     /// Replace the output folder when it holds a dataset iron made (never another folder).
     pub force: bool,
+    /// What the simulated capture does to the photos (default: IRON's ideal capture).
+    pub capture: CaptureEffects,
 }
 
 /// What [`synthesize`] wrote.
@@ -185,6 +188,45 @@ fn validate(a: &SynthOptions) -> Result<()> {
     {
         bail!("--roughness {r} must be in (0, 4] (GGX alpha)");
     }
+    validate_capture(a)
+}
+
+/// Bounds of the simulated capture's effects: beyond them a capture is not a flash capture any
+/// more (a flash half a scene unit from the lens, exposures 4x apart, noise above the signal).
+fn validate_capture(a: &SynthOptions) -> Result<()> {
+    let c = &a.capture;
+    if a.cameras.is_some() && !c.is_ideal() {
+        bail!(
+            "--cameras renders given cameras as they are: the capture effects (--light-offset, \
+             --exposure-jitter, --noise, --jpeg, --pose-noise) apply to a whole dataset only"
+        );
+    }
+    if !c
+        .light_offset
+        .iter()
+        .all(|v| v.is_finite() && v.abs() <= 0.5)
+    {
+        bail!(
+            "--light-offset {:?}: each component must be within ±0.5 scene units (the object's \
+             bound has radius 1; a phone's flash sits about 0.01-0.05 from the lens)",
+            c.light_offset
+        );
+    }
+    for (option, v, max) in [
+        ("--exposure-jitter", c.exposure_jitter, 2.0),
+        ("--noise", c.noise, 0.5),
+        ("--pose-noise (degrees)", c.pose_noise_deg, 10.0),
+        ("--pose-noise (translation)", c.pose_noise_t, 0.5),
+    ] {
+        if !(v.is_finite() && (0.0..=max).contains(&v)) {
+            bail!("{option} {v} must be between 0 and {max}");
+        }
+    }
+    if let Some(q) = c.jpeg
+        && !(1..=100).contains(&q)
+    {
+        bail!("--jpeg {q} must be a quality between 1 and 100");
+    }
     Ok(())
 }
 
@@ -269,6 +311,7 @@ pub fn synthesize(a: &SynthOptions, progress: &dyn Progress) -> Result<SynthRepo
         test_views: a.test_views,
         light: a.light,
         samples_per_axis: a.supersample,
+        capture: a.capture,
     };
     progress.start("rendering", a.train_views + a.test_views);
     write_dataset(&a.out, &gt, &settings, &tick)

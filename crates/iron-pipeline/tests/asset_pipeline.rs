@@ -78,6 +78,7 @@ fn render_evaluate_and_report_an_asset_of_the_sphere() {
             light: 20.0,
             supersample: 1,
             force: false,
+            capture: iron_core::synth::CaptureEffects::default(),
         },
         &progress,
     )

@@ -198,3 +198,93 @@ fn synth_renders_a_user_mesh_with_vertex_colours_and_rejects_bad_input() {
     ]);
     assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("missing.obj"));
 }
+
+/// A capture with every simulated effect: JPEG training photos that load, cameras written with
+/// the asked pose error and the true ones beside them, exposures recorded, test photos clean.
+#[test]
+fn synth_simulates_a_real_capture() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (ideal, real) = (tmp.path().join("ideal"), tmp.path().join("real"));
+    let args = |out: &Path| -> Vec<String> {
+        [
+            "synth",
+            "--scene",
+            "sphere",
+            "--out",
+            out.to_str().unwrap(),
+            "--train-views",
+            "6",
+            "--test-views",
+            "1",
+            "--width",
+            "32",
+            "--supersample",
+            "1",
+        ]
+        .map(String::from)
+        .to_vec()
+    };
+    let run = |v: Vec<String>| ok(&iron(&v.iter().map(String::as_str).collect::<Vec<_>>()));
+    run(args(&ideal));
+    let mut with = args(&real);
+    with.extend(
+        [
+            "--light-offset",
+            "0.04,-0.05,0",
+            "--exposure-jitter",
+            "0.2",
+            "--noise",
+            "0.005",
+            "--jpeg",
+            "90",
+            "--pose-noise",
+            "0.15,0.003",
+            "--seed",
+            "3",
+        ]
+        .map(String::from),
+    );
+    run(with);
+    let (a, b) = (
+        IronDataset::load(&ideal).unwrap(),
+        IronDataset::load(&real).unwrap(),
+    );
+    assert!(real.join("train/image/0.jpg").is_file() && real.join("test/image/0.png").is_file());
+    // Written cameras: off by the pose error; the true ones are the ideal capture's.
+    let truth = read_cam_dict(real.join("train/cam_dict_true.json")).unwrap();
+    for (k, v) in b.train.views.iter().enumerate() {
+        assert_eq!(truth[k].1, a.train.views[k].camera);
+        let deg = iron_core::synth::capture::rotation_error_deg(&v.camera, &truth[k].1);
+        let shift = (v.camera.center() - truth[k].1.center()).length();
+        assert!(
+            deg < 1.0 && shift < 0.02 && (deg > 0.0 || shift > 0.0),
+            "{deg} {shift}"
+        );
+    }
+    // Exposures recorded per view; the photos differ from the ideal ones (light, gain, noise).
+    let text = std::fs::read_to_string(real.join("train/capture_truth.json")).unwrap();
+    let json: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let gains = json["exposure_gain"].as_object().unwrap();
+    assert_eq!(gains.len(), 6);
+    assert!(
+        gains
+            .values()
+            .all(|g| (0.4..2.5).contains(&g.as_f64().unwrap()))
+    );
+    assert_ne!(a.train.views[0].image, b.train.views[0].image);
+    // The test split has the same cameras, the offset flash, no sensor effects.
+    let (ta, tb) = (
+        &a.test.as_ref().unwrap().views[0],
+        &b.test.as_ref().unwrap().views[0],
+    );
+    assert_eq!(ta.camera, tb.camera);
+    assert!(!real.join("test/cam_dict_true.json").exists());
+    // The ideal capture records no capture settings.
+    let gt = std::fs::read_to_string(ideal.join("gt_materials.json")).unwrap();
+    assert!(!gt.contains("\"capture\"") && !ideal.join("train/capture_truth.json").exists());
+    // Effects beyond their bounds are refused, naming the flag.
+    let mut bad = args(&tmp.path().join("bad"));
+    bad.extend(["--jpeg", "0"].map(String::from));
+    let o = iron(&bad.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--jpeg"));
+}

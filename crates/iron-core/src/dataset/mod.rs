@@ -217,6 +217,8 @@ pub enum ImageFileFormat {
     Png(PngDepth),
     /// `image/<name>.exr`, linear.
     Exr(ExrPrecision),
+    /// `image/<name>.jpg`, 8-bit gamma 2.2 of the given quality (1-100).
+    Jpeg(u8),
 }
 
 /// Options of [`write_split`].
@@ -239,7 +241,7 @@ impl Default for WriteOptions {
 }
 
 /// Writes one split folder in IRON's layout: `cam_dict_norm.json` (views in the given order),
-/// `image/<stem>.png|exr`, `mask/<stem>.png` for views that have a mask, and optional
+/// `image/<stem>.png|exr|jpg`, `mask/<stem>.png` for views that have a mask, and optional
 /// `image_linear/<stem>.exr`. Creates the folders; files are written in parallel.
 ///
 /// A view's name is its cam_dict key: `"<stem>.png"` (a name without `.png`/`.exr` gets `.png`
@@ -265,13 +267,14 @@ pub fn write_split(dir: impl AsRef<Path>, views: &[View], options: &WriteOptions
     views
         .par_iter()
         .enumerate()
-        .try_for_each(|(k, v)| writer.write_view(k, &v.image, v.mask.as_ref()))
+        .try_for_each(|(k, v)| writer.write_view(k, &v.image, v.mask.as_ref()))?;
+    writer.finish()
 }
 
 /// A split folder written view by view ([`write_split`]'s rules), so that a split of any size
 /// is written with one view's images in memory at a time: [`SplitWriter::plan`] checks the
-/// names and the folder, [`SplitWriter::create`] makes the folders and the camera dictionary,
-/// [`SplitWriter::write_view`] writes one view's files.
+/// names and the folder, [`SplitWriter::create`] makes the folders, [`SplitWriter::write_view`]
+/// writes one view's files and [`SplitWriter::finish`] the camera dictionary.
 #[derive(Debug)]
 pub struct SplitWriter {
     dir: PathBuf,
@@ -329,6 +332,7 @@ impl SplitWriter {
         match self.options.image {
             ImageFileFormat::Png(_) => "png",
             ImageFileFormat::Exr(_) => "exr",
+            ImageFileFormat::Jpeg(_) => "jpg",
         }
     }
 
@@ -365,7 +369,7 @@ impl SplitWriter {
         Ok(())
     }
 
-    /// Makes the folders and writes `cam_dict_norm.json`.
+    /// Makes the folders.
     pub fn create(&self) -> Result<()> {
         let mut folders = vec![self.dir.join("image")];
         if self.masks {
@@ -378,6 +382,12 @@ impl SplitWriter {
             std::fs::create_dir_all(f)
                 .map_err(|e| anyhow!("cannot create {}: {e}", f.display()))?;
         }
+        Ok(())
+    }
+
+    /// Writes `cam_dict_norm.json`, after every view's files: a split whose writing stopped
+    /// midway has no camera dictionary, so it is never taken for a complete one.
+    pub fn finish(&self) -> Result<()> {
         write_cam_dict(
             self.dir.join(CAM_DICT),
             self.keys.iter().map(String::as_str).zip(&self.cameras),
@@ -387,8 +397,13 @@ impl SplitWriter {
     /// Checks view `k`'s image and mask against its camera: the size, 1 or 3 channels, finite
     /// values where an EXR is written, a mask only when the split has masks.
     pub fn check_view(&self, k: usize, image: &Image, mask: Option<&Image>) -> Result<()> {
-        let (dir, key) = (self.dir.display(), &self.keys[k]);
-        let camera = &self.cameras[k];
+        let dir = self.dir.display();
+        let (Some(key), Some(camera)) = (self.keys.get(k), self.cameras.get(k)) else {
+            bail!(
+                "cannot write {dir}: view {k} of a split of {} views",
+                self.keys.len()
+            );
+        };
         let size = (camera.width as usize, camera.height as usize);
         if image.size() != size {
             bail!(
@@ -449,6 +464,7 @@ impl SplitWriter {
         match self.options.image {
             ImageFileFormat::Png(depth) => crate::image::write_png(&path, img, depth)?,
             ImageFileFormat::Exr(p) => crate::image::write_exr(&path, img, p)?,
+            ImageFileFormat::Jpeg(q) => crate::image::write_jpeg(&path, img, q)?,
         }
         if let Some(m) = mask {
             crate::image::write_mask(self.dir.join("mask").join(format!("{stem}.png")), m)?;

@@ -2,16 +2,17 @@
 //! flash-photo datasets rendered from them with the reference renderer.
 
 use super::cameras::CameraRig;
+use super::capture::CaptureEffects;
 use super::scenes::SyntheticScene;
 use crate::brdf::Material;
 use crate::camera::Camera;
-use crate::dataset::{SplitWriter, WriteOptions, write_light};
+use crate::dataset::{ImageFileFormat, SplitWriter, WriteOptions, write_cam_dict, write_light};
 use crate::geometry::TriMesh;
 use crate::geometry::components::largest_component;
 use crate::geometry::marching_cubes::{marching_cubes, sample_grid};
 use crate::geometry::ply::write_ply;
 use crate::image::{ExrPrecision, Image, write_exr};
-use crate::render::{Light, MaterialSource, RenderSettings, Rendering, Scene};
+use crate::render::{MaterialSource, RenderSettings, Rendering, Scene};
 use anyhow::{Context, Result, bail};
 use glam::DVec3;
 use rayon::prelude::*;
@@ -107,9 +108,19 @@ pub struct SynthSettings {
     pub light: f64,
     /// Supersampling per axis of the colour images (AOVs use the pixel centre).
     pub samples_per_axis: u32,
+    /// What the simulated capture does to the photos ([`super::capture`]); not written to
+    /// `gt_materials.json` for the ideal capture.
+    #[serde(skip_serializing_if = "CaptureEffects::is_ideal")]
+    pub capture: CaptureEffects,
 }
 
-/// Renders a set of cameras with the flash; calls `progress` after each view.
+/// The true training cameras of a capture with pose noise, next to the written
+/// `cam_dict_norm.json` ([`super::capture`]).
+pub const TRUE_CAM_DICT: &str = "cam_dict_true.json";
+/// The true exposure gains and flash offset of a simulated capture, in the training split.
+pub const CAPTURE_TRUTH: &str = "capture_truth.json";
+
+/// Renders a set of cameras with the collocated flash; calls `progress` after each view.
 pub fn render_views(
     gt: &GroundTruth,
     cameras: &[(String, Camera)],
@@ -117,11 +128,24 @@ pub fn render_views(
     samples_per_axis: u32,
     progress: &(dyn Fn() + Sync),
 ) -> Vec<Rendering> {
+    let ideal = CaptureEffects::default();
+    render_captured(gt, cameras, (light, samples_per_axis), &ideal, progress)
+}
+
+/// Renders a set of cameras with the flash of `capture` (its light offset); calls `progress`
+/// after each view.
+fn render_captured(
+    gt: &GroundTruth,
+    cameras: &[(String, Camera)],
+    (light, samples_per_axis): (f64, u32),
+    capture: &CaptureEffects,
+    progress: &(dyn Fn() + Sync),
+) -> Vec<Rendering> {
     let settings = RenderSettings { samples_per_axis };
     cameras
         .iter()
         .map(|(_, c)| {
-            let r = gt.scene.render(c, &Light::flash(light), &settings);
+            let r = gt.scene.render(c, &capture.flash(c, light), &settings);
             progress();
             r
         })
@@ -133,24 +157,66 @@ pub fn views_in_flight() -> usize {
     rayon::current_num_threads().max(1)
 }
 
+/// How a split is rendered: flash intensity and supersampling, the simulated capture, and
+/// whether it is the training split (the one the capture's sensor effects and pose errors
+/// apply to).
+#[derive(Clone, Copy)]
+struct SplitRender<'a> {
+    light: f64,
+    samples_per_axis: u32,
+    capture: &'a CaptureEffects,
+    training: bool,
+}
+
 /// Renders `cameras` into the split folder `dir` (images, masks, cameras; the ground-truth AOVs
 /// too when `aovs`), as many views at a time as there are threads: memory holds a few views'
-/// renderings whatever the number and size of the views.
+/// renderings whatever the number and size of the views. The camera dictionary is written last,
+/// so that a split whose rendering was interrupted is not a valid split. A training split of a
+/// simulated capture gets its sensor effects, JPEG and written cameras ([`super::capture`]),
+/// with the truth in `cam_dict_true.json` and `capture_truth.json`.
 fn render_split(
     dir: &Path,
     gt: &GroundTruth,
     cameras: &[(String, Camera)],
-    settings: (f64, u32),
+    how: SplitRender<'_>,
     options: &WriteOptions,
     aovs: bool,
     progress: &(dyn Fn() + Sync),
 ) -> Result<()> {
-    let (light, samples_per_axis) = settings;
-    let writer = SplitWriter::plan(dir, cameras, true, options)?;
+    let capture = how.capture;
+    let sensor = how.training && !capture.is_ideal();
+    let written: Vec<(String, Camera)> = cameras
+        .iter()
+        .enumerate()
+        .map(|(k, (name, c))| {
+            let c = if sensor {
+                capture.written_camera(c, k)
+            } else {
+                c.clone()
+            };
+            (name.clone(), c)
+        })
+        .collect();
+    let mut options = *options;
+    if let (true, Some(q)) = (sensor, capture.jpeg) {
+        options.image = ImageFileFormat::Jpeg(q);
+    }
+    let writer = SplitWriter::plan(dir, &written, true, &options)?;
     writer.create()?;
     let group = views_in_flight();
     for (g, cams) in cameras.chunks(group).enumerate() {
-        let renders = render_views(gt, cams, light, samples_per_axis, progress);
+        let mut renders = render_captured(
+            gt,
+            cams,
+            (how.light, how.samples_per_axis),
+            capture,
+            progress,
+        );
+        if sensor {
+            for (i, r) in renders.iter_mut().enumerate() {
+                capture.expose(&mut r.color, g * group + i);
+            }
+        }
         renders.par_iter().enumerate().try_for_each(|(i, r)| {
             writer.write_view(g * group + i, &r.color, Some(&r.aovs.mask))
         })?;
@@ -158,7 +224,38 @@ fn render_split(
             write_aovs(dir, cams, &renders)?;
         }
     }
-    Ok(())
+    if sensor {
+        write_capture_truth(dir, cameras, capture)?;
+    }
+    writer.finish()
+}
+
+/// Writes the truth of a simulated capture's training split: `cam_dict_true.json` (the true
+/// cameras, when the written ones have pose errors) and `capture_truth.json` (the flash offset
+/// and each view's exposure gain).
+fn write_capture_truth(
+    dir: &Path,
+    cameras: &[(String, Camera)],
+    capture: &CaptureEffects,
+) -> Result<()> {
+    if capture.has_pose_noise() {
+        write_cam_dict(
+            dir.join(TRUE_CAM_DICT),
+            cameras.iter().map(|(k, c)| (k.as_str(), c)),
+        )?;
+    }
+    let gains: serde_json::Map<String, serde_json::Value> = cameras
+        .iter()
+        .enumerate()
+        .map(|(k, (name, _))| (name.clone(), capture.exposure(k).into()))
+        .collect();
+    let json = serde_json::json!({
+        "capture": capture,
+        "exposure_gain": gains,
+    });
+    let path = dir.join(CAPTURE_TRUTH);
+    std::fs::write(&path, serde_json::to_string_pretty(&json)? + "\n")
+        .with_context(|| format!("cannot write {}", path.display()))
 }
 
 /// Writes the per-view ground-truth AOVs of a split as linear EXR files `aov/<stem>_<aov>.exr`.
@@ -212,12 +309,17 @@ pub fn write_dataset(
 ) -> Result<()> {
     let train = named(settings.rig.cameras(settings.train_views, 0.0));
     let test = named(settings.rig.cameras(settings.test_views, 0.5));
-    let render = (settings.light, settings.samples_per_axis);
+    let how = SplitRender {
+        light: settings.light,
+        samples_per_axis: settings.samples_per_axis,
+        capture: &settings.capture,
+        training: true,
+    };
     render_split(
         &out.join("train"),
         gt,
         &train,
-        render,
+        how,
         &WriteOptions::default(),
         false,
         progress,
@@ -226,11 +328,15 @@ pub fn write_dataset(
         linear_copy: Some(ExrPrecision::F32),
         ..WriteOptions::default()
     };
+    let test_how = SplitRender {
+        training: false,
+        ..how
+    };
     render_split(
         &out.join("test"),
         gt,
         &test,
-        render,
+        test_how,
         &test_options,
         true,
         progress,
@@ -283,11 +389,18 @@ pub fn write_camera_split(
     samples_per_axis: u32,
     progress: &(dyn Fn() + Sync),
 ) -> Result<()> {
+    let ideal = CaptureEffects::default();
+    let how = SplitRender {
+        light,
+        samples_per_axis,
+        capture: &ideal,
+        training: false,
+    };
     render_split(
         out,
         gt,
         cameras,
-        (light, samples_per_axis),
+        how,
         &WriteOptions::default(),
         false,
         progress,

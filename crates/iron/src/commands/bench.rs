@@ -344,6 +344,7 @@ fn bench_dataset(
             light: 20.0,
             supersample: 1,
             force: false,
+            capture: super::synth::CaptureArgs::default(),
         })?
     };
     let views = TrainingViews::open(&data, &options)

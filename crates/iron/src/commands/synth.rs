@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::Result;
+use iron_core::synth::CaptureEffects;
 use iron_core::synth::Layout;
 use iron_pipeline::synth::{SynthOptions, synthesize};
 
@@ -65,18 +66,79 @@ pub struct SynthArgs {
     /// touched).
     #[arg(long)]
     pub force: bool,
+    /// What a real capture does to the photos (default: none of it).
+    #[command(flatten)]
+    pub capture: CaptureArgs,
 }
 
-fn parse_rgb(s: &str) -> Result<[f64; 3], String> {
-    let v: Vec<f64> = s
-        .split(',')
+/// The simulated capture's effects (`iron_core::synth::capture`): each off by default.
+#[derive(clap::Args, Clone, Debug, Default)]
+pub struct CaptureArgs {
+    /// Flash position in the camera frame `x,y,z` (OpenCV axes: x right, y down, z forward;
+    /// scene units), every view: a phone's LED beside its lens, e.g. 0.04,-0.05,0.
+    #[arg(long, value_parser = parse_vec3, value_name = "X,Y,Z")]
+    pub light_offset: Option<[f64; 3]>,
+    /// Per-photo exposure of the training views: gain 2^(STOPS·z), z standard normal.
+    #[arg(long, value_name = "STOPS", default_value_t = 0.0)]
+    pub exposure_jitter: f64,
+    /// Sensor noise on the training views' linear values: read noise SIGMA plus shot noise of
+    /// variance SIGMA·value.
+    #[arg(long, value_name = "SIGMA", default_value_t = 0.0)]
+    pub noise: f64,
+    /// Write the training photos as JPEG of this quality (1-100) instead of PNG.
+    #[arg(long, value_name = "Q")]
+    pub jpeg: Option<u8>,
+    /// Errors of the written training cameras `DEG,T`: rotations of |N(0, DEG)| degrees and
+    /// shifts of |N(0, T)| scene units; the true cameras go to train/cam_dict_true.json.
+    #[arg(long, value_parser = parse_pair, value_name = "DEG,T")]
+    pub pose_noise: Option<[f64; 2]>,
+    /// Seed of the capture's random draws (exposures, noise, pose errors).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+impl CaptureArgs {
+    /// The library's capture effects.
+    pub fn effects(&self) -> CaptureEffects {
+        let [pose_noise_deg, pose_noise_t] = self.pose_noise.unwrap_or([0.0; 2]);
+        CaptureEffects {
+            light_offset: self.light_offset.unwrap_or([0.0; 3]),
+            exposure_jitter: self.exposure_jitter,
+            noise: self.noise,
+            jpeg: self.jpeg,
+            pose_noise_deg,
+            pose_noise_t,
+            seed: self.seed,
+        }
+    }
+}
+
+fn numbers(s: &str) -> Result<Vec<f64>, String> {
+    s.split(',')
         .map(|x| {
             x.trim()
                 .parse::<f64>()
                 .map_err(|e| format!("'{x}' is not a number: {e}"))
         })
-        .collect::<Result<_, _>>()?;
-    match v.as_slice() {
+        .collect()
+}
+
+fn parse_vec3(s: &str) -> Result<[f64; 3], String> {
+    match numbers(s)?.as_slice() {
+        [x, y, z] => Ok([*x, *y, *z]),
+        _ => Err(format!("expected x,y,z (three numbers), got '{s}'")),
+    }
+}
+
+fn parse_pair(s: &str) -> Result<[f64; 2], String> {
+    match numbers(s)?.as_slice() {
+        [a, b] => Ok([*a, *b]),
+        _ => Err(format!("expected DEG,T (two numbers), got '{s}'")),
+    }
+}
+
+fn parse_rgb(s: &str) -> Result<[f64; 3], String> {
+    match numbers(s)?.as_slice() {
         [r, g, b] => Ok([*r, *g, *b]),
         [g] => Ok([*g; 3]),
         _ => Err(format!("expected r,g,b (three numbers), got '{s}'")),
@@ -104,6 +166,7 @@ impl SynthArgs {
             light: self.light,
             supersample: self.supersample,
             force: self.force,
+            capture: self.capture.effects(),
         }
     }
 }
