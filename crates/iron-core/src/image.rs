@@ -1,9 +1,10 @@
 //! Images in memory: row-major, interleaved channels, **linear** f32 values; and their files.
 //!
-//! Files on disk are gamma-2.2 encoded PNG (`linear = (v / max)^2.2`, IRON's convention: a pure
-//! power law, *not* the piecewise sRGB curve) or linear EXR; decoding happens once, at load time,
-//! so everything in memory is linear radiance (colour images), 0/1 coverage (masks) or world
-//! units (depth).
+//! Files on disk are gamma-2.2 encoded PNG or JPEG (`linear = (v / max)^2.2`, IRON's convention:
+//! a pure power law, *not* the piecewise sRGB curve) or linear EXR, decoded by
+//! [`crate::samples`]; an [`Image`] holds linear radiance (colour images), 0/1 coverage (masks) or
+//! world units (depth). Training keeps its photos compact instead
+//! ([`crate::dataset::store`]).
 //!
 //! Encoding to 8-bit PNG is exactly the one the reference data uses:
 //! `uint8(clip(linear^(1/2.2), 0, 1) * 255 + 0.5)` (see [`encode_u8`]).

@@ -44,6 +44,11 @@ impl SampleKind {
         }
     }
 
+    /// Bytes of a `width x height` RGB image of this type.
+    pub fn rgb_bytes(self, width: usize, height: usize) -> u64 {
+        width as u64 * height as u64 * 3 * self.bytes() as u64
+    }
+
     /// A short name for messages: `8-bit`, `16-bit`, `half`, `float`.
     pub fn name(self) -> &'static str {
         match self {
@@ -251,18 +256,33 @@ pub fn read_png_samples(path: &Path, mode: ChannelMode) -> Result<Samples> {
 /// Reads any image the `image` crate decodes (the format guessed from the content) as 8-bit
 /// RGB codes: the photos of an import in other formats.
 pub fn read_any_as_rgb8(path: &Path) -> Result<Samples> {
-    let reader = image::ImageReader::open(path)
-        .map_err(|e| anyhow!("cannot open {}: {e}", path.display()))?;
-    let mut reader = reader
-        .with_guessed_format()
-        .map_err(|e| anyhow!("cannot read {}: {e}", path.display()))?;
-    reader.limits(decode_limits());
-    let img = reader
-        .decode()
-        .map_err(|e| decode_error("the photo", path, &e))?;
+    let img = decode_file(path, None, "the photo")?;
     let (w, h) = (img.width() as usize, img.height() as usize);
     Samples::new(w, h, 3, SampleData::U8(img.to_rgb8().into_raw()))
         .with_context(|| path.display().to_string())
+}
+
+/// Decodes a file with the `image` crate within iron's size bounds: as `format`, or as the
+/// format its content says when `None`. `name` names the format in messages.
+fn decode_file(
+    path: &Path,
+    format: Option<image::ImageFormat>,
+    name: &str,
+) -> Result<image::DynamicImage> {
+    let reader = image::ImageReader::open(path)
+        .with_context(|| format!("cannot open image {}", path.display()))?;
+    let mut reader = match format {
+        Some(f) => {
+            let mut r = reader;
+            r.set_format(f);
+            r
+        }
+        None => reader
+            .with_guessed_format()
+            .with_context(|| format!("cannot read image {}", path.display()))?,
+    };
+    reader.limits(decode_limits());
+    reader.decode().map_err(|e| decode_error(name, path, &e))
 }
 
 fn read_decoded(
@@ -272,14 +292,7 @@ fn read_decoded(
     mode: ChannelMode,
 ) -> Result<Samples> {
     use image::ColorType;
-    let reader = image::ImageReader::open(path)
-        .with_context(|| format!("cannot open image {}", path.display()))?;
-    let mut reader = reader
-        .with_guessed_format()
-        .with_context(|| format!("cannot read image {}", path.display()))?;
-    reader.set_format(format);
-    reader.limits(decode_limits());
-    let img = reader.decode().map_err(|e| decode_error(name, path, &e))?;
+    let img = decode_file(path, Some(format), name)?;
     let (width, height) = (img.width() as usize, img.height() as usize);
     let color = img.color();
     let grey = matches!(

@@ -52,6 +52,31 @@ fn files(dir: &Path, w: usize, h: usize) -> Vec<(PathBuf, SampleKind)> {
     let float = dir.join("e.exr");
     write_exr(&float, &picture(w, h, 4), ExrPrecision::F32).unwrap();
     out.push((float, SampleKind::F32));
+    // Grey (replicated to RGB), grey 16-bit, RGBA (alpha dropped), a single-channel EXR (Y).
+    let code = |x: u32, y: u32| ((x * 37 + y * 11) % 256) as u8;
+    let grey = dir.join("f.png");
+    image::GrayImage::from_fn(w as u32, h as u32, |x, y| image::Luma([code(x, y)]))
+        .save(&grey)
+        .unwrap();
+    out.push((grey, SampleKind::U8));
+    let grey16 = dir.join("g.png");
+    image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_fn(w as u32, h as u32, |x, y| {
+        image::Luma([u16::from(code(x, y)) * 257 + 3])
+    })
+    .save(&grey16)
+    .unwrap();
+    out.push((grey16, SampleKind::U16));
+    let rgba = dir.join("h.png");
+    image::RgbaImage::from_fn(w as u32, h as u32, |x, y| {
+        image::Rgba([code(x, y), code(y, x), 7, code(x + 1, y)])
+    })
+    .save(&rgba)
+    .unwrap();
+    out.push((rgba, SampleKind::U8));
+    let y_only = dir.join("i.exr");
+    let depth = Image::from_fn(w, h, 1, |x, y, _| (x * 3 + y) as f32 * 0.01);
+    write_exr(&y_only, &depth, ExrPrecision::F16).unwrap();
+    out.push((y_only, SampleKind::F16));
     out
 }
 

@@ -219,7 +219,7 @@ impl PixelSampler {
         encoding: TargetEncoding,
     ) -> Result<PixelBatch> {
         ensure!(
-            store.sizes() == self.sizes,
+            store.has_sizes(&self.sizes),
             "pixel sampler: made for {} images, given a store of {} other ones",
             self.sizes.len(),
             store.len()
@@ -227,7 +227,7 @@ impl PixelSampler {
         let (image, pixels) = self.next_pixels();
         let mut target = store
             .gather(image, &pixels)
-            .map_err(|e| anyhow::anyhow!("pixel sampler: image {image}: {e:#}"))?;
+            .map_err(|e| anyhow::anyhow!("pixel sampler: {e:#}"))?;
         encode_all(&mut target, encoding);
         Ok(PixelBatch {
             image,
@@ -386,7 +386,7 @@ impl PatchSampler {
         encoding: TargetEncoding,
     ) -> Result<(PatchDraw, Image)> {
         ensure!(
-            store.sizes() == self.sizes,
+            store.has_sizes(&self.sizes),
             "patch sampler: made for {} images, given a store of {} other ones",
             self.sizes.len(),
             store.len()
@@ -394,7 +394,7 @@ impl PatchSampler {
         let p = self.next_patch();
         let crop = p
             .crop(store, encoding)
-            .map_err(|e| anyhow::anyhow!("patch sampler: image {}: {e:#}", p.image))?;
+            .map_err(|e| anyhow::anyhow!("patch sampler: {e:#}"))?;
         Ok((p, crop))
     }
 

@@ -351,7 +351,13 @@ fn demo_never_writes_into_a_folder_it_did_not_make() {
 fn broken_dataset(tmp: &Path, name: &str, breaker: impl Fn(&Path)) -> PathBuf {
     let data = tmp.join(name);
     synth(&data);
-    breaker(&data.join("train"));
+    // A case named `test-…` breaks the test split, the others the training split.
+    let split = if name.starts_with("test-") {
+        "test"
+    } else {
+        "train"
+    };
+    breaker(&data.join(split));
     data
 }
 
@@ -421,9 +427,21 @@ fn check_and_train_agree_on_broken_datasets() {
         );
         iron_core::dataset::write_cam_dict(&p, cams.iter().map(|(k, c)| (k.as_str(), c))).unwrap();
     };
-    let cases: [Breakage<'_>; 5] = [
+    let small_photo = |split: &Path| {
+        image::RgbImage::new(8, 8)
+            .save(split.join("image/0.png"))
+            .unwrap();
+    };
+    let truncated_test_mask = |split: &Path| {
+        let p = split.join("mask/0.png");
+        let bytes = std::fs::read(&p).unwrap();
+        std::fs::write(&p, &bytes[..bytes.len() / 2]).unwrap();
+    };
+    let cases: [Breakage<'_>; 7] = [
         ("key", &rename_key, "sub/4.png"),
         ("mask", &small_mask, "3.png"),
+        ("test-mask", &truncated_test_mask, "mask/0.png"),
+        ("test-photo", &small_photo, "img_size"),
         ("trunc", &truncated_mask, "2.png"),
         ("extra", &photo_without_camera, "99.png"),
         ("inside", &camera_inside, "inside the unit sphere"),

@@ -59,7 +59,7 @@ impl ViewCheck {
     /// Bytes the training image store keeps of the photo (0 without a readable one).
     pub fn store_bytes(&self) -> u64 {
         self.sample_kind.map_or(0, |k| {
-            u64::from(self.camera.width) * u64::from(self.camera.height) * 3 * k.bytes() as u64
+            k.rgb_bytes(self.camera.width as usize, self.camera.height as usize)
         })
     }
 }

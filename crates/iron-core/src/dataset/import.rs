@@ -102,7 +102,9 @@ fn output_stem(name: &str) -> String {
 /// gamma 2.2, EXR is taken as linear.
 pub fn read_photo(path: &Path) -> Result<Image> {
     let ext = crate::image::extension_lower(path).unwrap_or_default();
-    let samples = if matches!(ext.as_str(), "png" | "jpg" | "jpeg" | "exr") {
+    // PNG and EXR by their decoders (16-bit PNG kept); anything else, JPEG included, by the
+    // format its content says (a photo named .jpg that holds a PNG still imports).
+    let samples = if matches!(ext.as_str(), "png" | "exr") {
         crate::samples::read_samples(path, ChannelMode::Rgb)?
     } else {
         crate::samples::read_any_as_rgb8(path)?

@@ -18,7 +18,7 @@
 //! system's to reclaim, not the process's).
 //!
 //! Why a fixed placement rather than a cache that evicts: stage 1 visits every photo once per
-//! cycle in a fresh random order ([`crate`]'s samplers live in `iron-neural`), a pattern for
+//! cycle in a fresh random order (the samplers of `iron_neural::pixel_sampler`), a pattern for
 //! which a least-recently-used cache smaller than the capture hits far less often than a
 //! fixed resident share (which hits a fraction `budget / capture` of the draws, the best any
 //! cache can do without knowing the order), and a resident photo never moves, so reads need no
@@ -90,6 +90,8 @@ enum Place {
 /// One photo of the store.
 #[derive(Debug)]
 struct Entry {
+    /// How messages name the photo (its cam_dict key, or `image <k>`).
+    name: String,
     width: usize,
     height: usize,
     kind: SampleKind,
@@ -98,7 +100,7 @@ struct Entry {
 
 impl Entry {
     fn bytes(&self) -> u64 {
-        (self.width * self.height * 3 * self.kind.bytes()) as u64
+        self.kind.rgb_bytes(self.width, self.height)
     }
 }
 
@@ -156,7 +158,7 @@ impl Builder {
         }
     }
 
-    fn push(&mut self, samples: Samples) -> Result<()> {
+    fn push(&mut self, name: String, samples: Samples) -> Result<()> {
         debug_assert_eq!(samples.channels, 3);
         let bytes = samples.bytes();
         let (width, height, kind) = (samples.width, samples.height, samples.kind());
@@ -178,6 +180,7 @@ impl Builder {
             Place::Spilled { offset }
         };
         self.entries.push(Entry {
+            name,
             width,
             height,
             kind,
@@ -255,9 +258,9 @@ impl ImageStore {
         // that of a few decoded photos whatever the capture.
         for group in sources.chunks(rayon::current_num_threads().max(1)) {
             let decoded: Vec<Result<Samples>> = group.par_iter().map(load_samples).collect();
-            for d in decoded {
+            for (source, d) in group.iter().zip(decoded) {
                 match d {
-                    Ok(s) if errors.is_empty() => builder.push(s)?,
+                    Ok(s) if errors.is_empty() => builder.push(source.key.clone(), s)?,
                     Ok(_) => {}
                     Err(e) => errors.push(e),
                 }
@@ -280,12 +283,10 @@ impl ImageStore {
                 "image {k} has {} channels, expected RGB",
                 img.channels
             );
-            builder.push(Samples::new(
-                img.width,
-                img.height,
-                3,
-                SampleData::F32(img.data.clone()),
-            )?)?;
+            builder.push(
+                format!("image {k}"),
+                Samples::new(img.width, img.height, 3, SampleData::F32(img.data.clone()))?,
+            )?;
         }
         builder.finish()
     }
@@ -312,6 +313,17 @@ impl ImageStore {
             .iter()
             .map(|e| (e.width as u32, e.height as u32))
             .collect()
+    }
+
+    /// Whether the store holds photos of exactly these `(width, height)`, in order (what a
+    /// sampler was made for).
+    pub fn has_sizes(&self, sizes: &[(u32, u32)]) -> bool {
+        self.entries.len() == sizes.len()
+            && self
+                .entries
+                .iter()
+                .zip(sizes)
+                .all(|(e, &(w, h))| (e.width, e.height) == (w as usize, h as usize))
     }
 
     /// The sample type of photo `k`.
@@ -354,14 +366,26 @@ impl ImageStore {
             Place::Resident(data) => data.extend_linear(a..a + n, out),
             Place::Spilled { offset } => {
                 let b = e.kind.bytes();
-                let mut buf = vec![0u8; n * b];
+                // One pixel (stage 1 reads them one by one) needs no allocation.
+                let mut one = [0u8; 12];
+                let mut many = Vec::new();
+                let buf = if n * b <= one.len() {
+                    &mut one[..n * b]
+                } else {
+                    many.resize(n * b, 0);
+                    &mut many[..]
+                };
                 let file = self
                     .spill
                     .as_ref()
                     .expect("spilled entries have a spill file");
-                read_exact_at(file, &mut buf, offset + (a * b) as u64)
-                    .context("reading the image store's spill file")?;
-                extend_linear_le(e.kind, &buf, out);
+                read_exact_at(file, buf, offset + (a * b) as u64).with_context(|| {
+                    format!(
+                        "reading photo `{}` from the image store's spill file",
+                        e.name
+                    )
+                })?;
+                extend_linear_le(e.kind, buf, out);
             }
         }
         Ok(())
@@ -376,9 +400,10 @@ impl ImageStore {
             let (i, j) = (i as usize, j as usize);
             ensure!(
                 i < e.width && j < e.height,
-                "pixel ({i}, {j}) is outside the {}x{} image",
+                "pixel ({i}, {j}) is outside the {}x{} photo `{}`",
                 e.width,
-                e.height
+                e.height,
+                e.name
             );
             self.read_run(e, j * e.width + i, 1, &mut out)?;
         }
@@ -397,10 +422,12 @@ impl ImageStore {
     ) -> Result<Image> {
         let e = self.entry(k)?;
         ensure!(
-            x0 + width <= e.width && y0 + height <= e.height,
-            "the {width}x{height} window at ({x0}, {y0}) is outside the {}x{} image",
+            x0.checked_add(width).is_some_and(|x| x <= e.width)
+                && y0.checked_add(height).is_some_and(|y| y <= e.height),
+            "the {width}x{height} window at ({x0}, {y0}) is outside the {}x{} photo `{}`",
             e.width,
-            e.height
+            e.height,
+            e.name
         );
         let mut data = Vec::with_capacity(3 * width * height);
         for y in y0..y0 + height {

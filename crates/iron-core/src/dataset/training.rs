@@ -1,19 +1,19 @@
 //! What a training stage reads of a dataset: the training cameras, their photos in an
 //! [`ImageStore`] (compact, bounded memory) and a validation view decoded when asked for.
 //!
-//! [`TrainingViews::open`] validates exactly what [`super::IronDataset::load`] validates of the
-//! training split's cameras and photos (layout, cameras, image sizes, finite values, the light
-//! file) and the test split's cameras, but decodes each training photo once into the store and
-//! the test photos not at all. Masks are read only to check them (training never uses them:
-//! IRON trains on the photos alone), so that `iron check` and `iron train` accept the same
-//! datasets.
+//! [`TrainingViews::open`] validates exactly what [`super::IronDataset::load`] and `iron check`
+//! validate (layout, cameras, every photo's size and values, every mask, the light file), so
+//! that check and train accept the same datasets; it keeps each training photo, decoded once,
+//! in the store, and of the test split nothing but the files: a validation view is decoded when
+//! a stage asks for it. Masks are read only to check them: training never uses them (IRON
+//! trains on the photos alone).
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{Result, anyhow, ensure};
 
 use super::store::{ImageStore, StoreOptions, StoreSource};
-use super::validate::{ViewFiles, check_cameras, dataset_layout, scan_split};
+use super::validate::{ViewFiles, check_cameras, check_photos, dataset_layout, scan_split};
 use super::{IronDataset, View, load_view, read_light};
 use crate::camera::Camera;
 
@@ -69,7 +69,10 @@ impl TrainingViews {
         let sources: Vec<StoreSource> = train.iter().map(StoreSource::of_view).collect();
         let store = ImageStore::from_files(&sources, options)?;
         let validation = match splits.next() {
-            Some(test) if !test.is_empty() => test,
+            Some(test) if !test.is_empty() => {
+                check_photos(&test)?;
+                test
+            }
             _ => train.clone(),
         };
         Ok(Self {

@@ -325,22 +325,33 @@ fn mode_of(
 }
 
 /// Opens the training views of the dataset `data` for `plan`, the photos in an image store
-/// made with `plan.store`: its spill file lives in the run folder, on the disk chosen for the
-/// run, which the store creates when a photo first goes there. When the dataset is refused,
-/// a run folder that did not exist before is removed again if it is empty (nothing but the
-/// store's anonymous spill file was ever in it).
+/// made with `plan.store`, whose spill file lives in the run folder, on the disk chosen for the
+/// run: the folder is claimed first ([`RunFolder::claim`]). When the dataset is refused, a run
+/// folder this call created is removed again (its marker, then the folder if it is empty).
 pub fn open_training_views(plan: &TrainPlan, data: &Path) -> Result<Arc<TrainingViews>> {
-    let existed = plan.run.root().exists();
+    let root = plan.run.root();
+    let existed = root.exists();
+    plan.run.claim()?;
     match TrainingViews::open(data, &plan.store) {
         Ok(views) => Ok(Arc::new(views)),
         Err(e) => {
             if !existed {
-                // Fails, leaving the folder, unless it is empty.
-                let _ = std::fs::remove_dir(plan.run.root());
+                remove_unused_run_folder(root);
             }
             Err(e.context(format!("loading the dataset {}", data.display())))
         }
     }
+}
+
+/// Removes a run folder [`open_training_views`] created and nothing used: its marker, then the
+/// folder, which fails (leaving it) unless it is empty. Best effort: the error being reported is
+/// the dataset's.
+fn remove_unused_run_folder(root: &Path) {
+    let marker = root.join(MARKER_FILE);
+    if marker.is_file() {
+        let _ = std::fs::remove_file(&marker);
+    }
+    let _ = std::fs::remove_dir(root);
 }
 
 /// The `--set` overrides followed by those of the flags.

@@ -97,7 +97,7 @@ pub fn jitter_rng(seed: u64, iteration: u64) -> Pcg64 {
 }
 
 impl Stage1Trainer {
-    /// A trainer at iteration 0 for `dataset`'s training views (validation on the test split's
+    /// A trainer at iteration 0 for the training views `views` (validation on the test split's
     /// view `stage1.output.val_view`, or the training split's when there is no test split).
     pub fn new(config: RunConfig, views: Arc<TrainingViews>) -> Result<Self> {
         config.validate()?;

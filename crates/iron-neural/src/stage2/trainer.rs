@@ -105,7 +105,7 @@ pub struct Stage2Trainer {
 }
 
 impl Stage2Trainer {
-    /// A trainer at iteration 0 for `dataset`'s training views, with the networks of the run's
+    /// A trainer at iteration 0 for the training views `views`, with the networks of the run's
     /// config (weights still at their initial values: [`Stage::start`] loads stage 1's, or
     /// [`Self::restore`] a stage-2 checkpoint). The light starts at
     /// `light.init_scale · median(‖camera centre‖)²` over the training cameras.

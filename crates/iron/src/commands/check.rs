@@ -48,10 +48,24 @@ fn print_training_cost(
     };
     let test: Vec<&ViewCheck> = rep.views.iter().filter(|v| v.split == "test").collect();
     let val_split = if test.is_empty() { &train } else { &test };
-    let val = val_split
-        .get(config.stage1.output.val_view)
-        .or(val_split.first())
-        .map_or((0, 0), |v| (v.camera.width, v.camera.height));
+    // The validation views of both stages, refused as `iron train` refuses them.
+    let mut val = (0, 0);
+    for (key, index) in [
+        ("stage1.output.val_view", config.stage1.output.val_view),
+        ("stage2.output.val_view", config.stage2.output.val_view),
+    ] {
+        let Some(v) = val_split.get(index) else {
+            bail!(
+                "{key} = {index}, but the validation split has {} views",
+                val_split.len()
+            );
+        };
+        if u64::from(v.camera.width) * u64::from(v.camera.height)
+            > u64::from(val.0) * u64::from(val.1)
+        {
+            val = (v.camera.width, v.camera.height);
+        }
+    }
     let m = training_memory_estimate(&train, val, config, budget);
     let mib = |b: u64| b as f64 / 1048576.0;
     println!(
@@ -74,7 +88,15 @@ fn print_training_cost(
         mib(m.render_bytes[1]),
         mib(m.peak_bytes)
     );
-    let timing = time_store(&first.source, config)?;
+    // The timing is a measurement on top of the report: when it cannot be made (no writable
+    // temporary folder for its spill file), say so and go on.
+    let timing = match time_store(&first.source, config) {
+        Ok(t) => t,
+        Err(e) => {
+            println!("  (image store time per iteration not measured: {e:#})");
+            return Ok(());
+        }
+    };
     let [s1, s2] = timing.per_iteration(m.resident_images, train.len());
     println!(
         "  image store time per iteration: stage 1 {:.3} ms ({} pixels; {:.3} ms from memory, \
@@ -186,7 +208,6 @@ pub fn run(args: &CheckArgs) -> Result<()> {
             );
         }
     }
-    print_training_cost(args, &config, budget, &rep)?;
     let pic = args
         .picture
         .clone()
@@ -213,6 +234,8 @@ pub fn run(args: &CheckArgs) -> Result<()> {
             rep.errors.len()
         );
     }
+    // What training takes, once the dataset is known to be usable.
+    print_training_cost(args, &config, budget, &rep)?;
     println!("ok: the dataset looks usable");
     Ok(())
 }
