@@ -231,6 +231,8 @@ fn synth_simulates_a_real_capture() {
         [
             "--light-offset",
             "0.04,-0.05,0",
+            "--flash-cone",
+            "40",
             "--exposure-jitter",
             "0.2",
             "--noise",

@@ -170,12 +170,24 @@ pub fn export_asset(
     out: &Path,
     options: &ExportOptions,
 ) -> Result<ExportReport> {
+    check_export_light(light)?;
     prepare_folder(out, options.force)?;
     let result = write_asset(sdf, materials, light, camera, out, options);
     if result.is_err() {
         let _ = std::fs::remove_dir_all(out);
     }
     result
+}
+
+/// An asset's light is the collocated flash or a point light (what its manifest and Mitsuba
+/// scene can say); a spot's beam has no place there.
+fn check_export_light(light: &Light) -> Result<()> {
+    if matches!(light, Light::Spot { .. }) {
+        anyhow::bail!(
+            "an asset is exported under the collocated flash or a point light, not a spot light"
+        );
+    }
+    Ok(())
 }
 
 /// The work of [`export_asset`] once `out` is prepared.
@@ -231,7 +243,7 @@ fn write_asset(
 
     let (intensity, collocated) = match *light {
         Light::Collocated { intensity } => (intensity, true),
-        Light::Point { intensity, .. } => (intensity, false),
+        Light::Point { intensity, .. } | Light::Spot { intensity, .. } => (intensity, false),
     };
     let manifest = AssetManifest {
         format: ASSET_FORMAT.into(),

@@ -167,9 +167,15 @@ fn v3(v: DVec3) -> String {
 pub fn mitsuba_xml(camera: &Camera, light: &Light, mean_alpha: f64) -> String {
     let (position, intensity) = match *light {
         Light::Collocated { intensity } => (camera.center(), intensity),
+        // `export` refuses a spot before writing anything (`check_export_light`).
         Light::Point {
             position,
             intensity,
+        }
+        | Light::Spot {
+            position,
+            intensity,
+            ..
         } => (position, intensity),
     };
     let origin = camera.center();

@@ -40,6 +40,16 @@ pub enum Light {
         position: DVec3,
         intensity: [f64; 3],
     },
+    /// A point light whose beam falls off away from its unit `axis` (a flash's LED, in the
+    /// synthetic captures of [`crate::synth::capture`]): the intensity towards a point is
+    /// `intensity · max(cos θ, 0)^exponent`, θ the angle between `axis` and the direction from
+    /// the light to the point. Occlusion as for `Point`.
+    Spot {
+        position: DVec3,
+        axis: DVec3,
+        intensity: [f64; 3],
+        exponent: f64,
+    },
 }
 
 impl Light {
@@ -205,36 +215,60 @@ impl Scene {
             Light::Point {
                 position,
                 intensity,
+            } => self.point_sample(x, ng, n, v, &material, position, DVec3::from(intensity)),
+            Light::Spot {
+                position,
+                axis,
+                intensity,
+                exponent,
             } => {
-                let to_light = position - x;
-                let d2 = to_light.length_squared();
-                let wi = to_light / d2.sqrt();
-                let origin = x + ng * SHADOW_EPSILON * if ng.dot(wi) >= 0.0 { 1.0 } else { -1.0 };
-                let shadow = Ray { origin, dir: wi };
-                if ng.dot(wi) <= 0.0
-                    || self
-                        .bvh
-                        .occluded(&shadow, (position - origin).length() * (1.0 - 1e-9))
-                {
-                    Sample::default()
-                } else {
-                    let e = DVec3::from(intensity) / (d2 + 1e-10);
-                    let f = self.brdf.eval(
-                        n,
-                        v,
-                        wi,
-                        material.diffuse,
-                        material.specular,
-                        material.roughness,
-                    );
-                    Sample {
-                        diffuse: e * DVec3::from(f.diffuse),
-                        specular: e * DVec3::from(f.specular),
-                    }
-                }
+                let beam = axis.dot((x - position).normalize_or_zero()).max(0.0);
+                let towards = DVec3::from(intensity) * beam.powf(exponent);
+                self.point_sample(x, ng, n, v, &material, position, towards)
             }
         };
         (sample, n, material)
+    }
+
+    /// The light a point light at `position` sends towards `x` with radiant intensity
+    /// `intensity` (per channel), reflected towards `v`; black when `x` faces away or is in
+    /// shadow.
+    #[allow(clippy::too_many_arguments)]
+    fn point_sample(
+        &self,
+        x: DVec3,
+        ng: DVec3,
+        n: DVec3,
+        v: DVec3,
+        material: &Material,
+        position: DVec3,
+        intensity: DVec3,
+    ) -> Sample {
+        let to_light = position - x;
+        let d2 = to_light.length_squared();
+        let wi = to_light / d2.sqrt();
+        let origin = x + ng * SHADOW_EPSILON * if ng.dot(wi) >= 0.0 { 1.0 } else { -1.0 };
+        let shadow = Ray { origin, dir: wi };
+        if ng.dot(wi) <= 0.0
+            || self
+                .bvh
+                .occluded(&shadow, (position - origin).length() * (1.0 - 1e-9))
+        {
+            return Sample::default();
+        }
+        let e = intensity / (d2 + 1e-10);
+        let f = self.brdf.eval(
+            n,
+            v,
+            wi,
+            material.diffuse,
+            material.specular,
+            material.roughness,
+        );
+        Sample {
+            diffuse: e * DVec3::from(f.diffuse),
+            specular: e * DVec3::from(f.specular),
+        }
     }
 
     /// Renders one view: linear colour (black background) and the AOVs.
@@ -478,6 +512,38 @@ mod tests {
         assert_eq!(flash.aovs.mask, point.aovs.mask);
         let covered = flash.aovs.mask.data.iter().filter(|&&m| m > 0.5).count();
         assert!(covered > 500);
+
+        // A spot at the camera centre along its axis: the point light times cos(θ)^k, θ the
+        // angle of each pixel's ray from the axis.
+        let exponent = 3.5;
+        let spot = scene.render(
+            &camera,
+            &Light::Spot {
+                position: camera.center(),
+                axis: camera.forward(),
+                intensity: [7.0; 3],
+                exponent,
+            },
+            &RenderSettings::default(),
+        );
+        let mut checked = 0;
+        for j in 0..48 {
+            for i in 0..48 {
+                let (p, s) = (point.color.pixel(i, j)[1], spot.color.pixel(i, j)[1]);
+                if p > 1e-3 {
+                    let cos = camera
+                        .forward()
+                        .dot(camera.pixel_ray(i as u32, j as u32).dir);
+                    let want = f64::from(p) * cos.powf(exponent);
+                    assert!(
+                        (f64::from(s) / want - 1.0).abs() < 1e-5,
+                        "({i}, {j}): {s} vs {want}"
+                    );
+                    checked += 1;
+                }
+            }
+        }
+        assert!(checked > 500);
     }
 
     #[test]

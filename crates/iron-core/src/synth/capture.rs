@@ -6,6 +6,9 @@
 //! - **Light offset**: the flash is a point light at `C + Rᵀ·offset` (the camera centre `C`
 //!   plus the offset given in the camera frame, OpenCV axes: x right, y down, z forward, scene
 //!   units), for every view; with an offset the object can shadow itself.
+//! - **Flash cone**: the flash's beam falls off with the angle θ from the camera's axis as
+//!   `cos(θ)^k`, `k` such that the intensity halves at the given angle (a phone's LED lights the
+//!   centre of the picture more than its corners).
 //! - **Exposure jitter**: training photo `k` is multiplied by `2^(σ·z_k)`, `z_k` a standard
 //!   normal draw and `σ` the jitter in stops (auto exposure left on).
 //! - **Noise**: each linear training value `v` gets `v + n`, `n` normal with variance
@@ -42,6 +45,9 @@ pub const STREAM_POSE: u64 = 0x706f_7365_6e6f_6973;
 pub struct CaptureEffects {
     /// Flash position in the camera frame (OpenCV axes, scene units).
     pub light_offset: [f64; 3],
+    /// Angle from the camera's axis at which the flash's intensity halves, in degrees (0: a
+    /// uniform point light).
+    pub flash_cone_deg: f64,
     /// Deviation of the per-photo exposure, in stops.
     pub exposure_jitter: f64,
     /// Read-noise deviation σ on linear values (shot-noise variance σ·v).
@@ -85,17 +91,32 @@ impl CaptureEffects {
         self.pose_noise_deg > 0.0 || self.pose_noise_t > 0.0
     }
 
-    /// The flash of a view seen by `camera`: collocated without an offset, else a point light
-    /// at `C + Rᵀ·offset`.
+    /// The flash of a view seen by `camera`: collocated without an offset or cone, else a point
+    /// light at `C + Rᵀ·offset`, with the cone's falloff about the camera's axis when there is
+    /// one.
     pub fn flash(&self, camera: &Camera, intensity: f64) -> Light {
         let offset = DVec3::from(self.light_offset);
+        let position = camera.center() + camera.rotation.transpose() * offset;
+        if self.flash_cone_deg > 0.0 {
+            return Light::Spot {
+                position,
+                axis: camera.forward(),
+                intensity: [intensity; 3],
+                exponent: self.cone_exponent(),
+            };
+        }
         if offset == DVec3::ZERO {
             return Light::flash(intensity);
         }
         Light::Point {
-            position: camera.center() + camera.rotation.transpose() * offset,
+            position,
             intensity: [intensity; 3],
         }
+    }
+
+    /// The exponent `k` of the flash's `cos(θ)^k` falloff: `cos(cone)^k = 1/2`.
+    pub fn cone_exponent(&self) -> f64 {
+        0.5f64.ln() / self.flash_cone_deg.to_radians().cos().ln()
     }
 
     /// The exposure gain of training view `view`: `2^(σ·z)`.
@@ -201,6 +222,28 @@ mod tests {
             (local - DVec3::new(0.04, -0.05, 0.0)).length() < 1e-12,
             "{local}"
         );
+    }
+
+    #[test]
+    fn the_flash_cone_halves_the_intensity_at_its_angle() {
+        let cam = camera();
+        let c = CaptureEffects {
+            flash_cone_deg: 30.0,
+            ..CaptureEffects::default()
+        };
+        let Light::Spot {
+            position,
+            axis,
+            exponent,
+            ..
+        } = c.flash(&cam, 20.0)
+        else {
+            panic!("a spot light expected");
+        };
+        assert!((position - cam.center()).length() < 1e-12);
+        assert!((axis - cam.forward()).length() < 1e-12);
+        let half = 30f64.to_radians().cos().powf(exponent);
+        assert!((half - 0.5).abs() < 1e-12, "{half}");
     }
 
     #[test]

@@ -78,6 +78,10 @@ pub struct CaptureArgs {
     /// scene units), every view: a phone's LED beside its lens, e.g. 0.04,-0.05,0.
     #[arg(long, value_parser = parse_vec3, value_name = "X,Y,Z")]
     pub light_offset: Option<[f64; 3]>,
+    /// The flash's beam: its intensity halves at DEG degrees from the camera's axis
+    /// (cos(θ)^k falloff), every view.
+    #[arg(long, value_name = "DEG", default_value_t = 0.0)]
+    pub flash_cone: f64,
     /// Per-photo exposure of the training views: gain 2^(STOPS·z), z standard normal.
     #[arg(long, value_name = "STOPS", default_value_t = 0.0)]
     pub exposure_jitter: f64,
@@ -103,6 +107,7 @@ impl CaptureArgs {
         let [pose_noise_deg, pose_noise_t] = self.pose_noise.unwrap_or([0.0; 2]);
         CaptureEffects {
             light_offset: self.light_offset.unwrap_or([0.0; 3]),
+            flash_cone_deg: self.flash_cone,
             exposure_jitter: self.exposure_jitter,
             noise: self.noise,
             jpeg: self.jpeg,
