@@ -198,8 +198,8 @@ fn validate_capture(a: &SynthOptions) -> Result<()> {
     if a.cameras.is_some() && !c.is_ideal() {
         bail!(
             "--cameras renders given cameras as they are: the capture effects (--light-offset, \
-             --flash-cone, --exposure-jitter, --noise, --jpeg, --pose-noise) apply to a whole \
-             dataset only"
+             --flash-cone, --ambient, --exposure-jitter, --noise, --jpeg, --pose-noise) apply \
+             to a whole dataset only"
         );
     }
     if !c
@@ -215,6 +215,7 @@ fn validate_capture(a: &SynthOptions) -> Result<()> {
     }
     for (option, v, max) in [
         ("--flash-cone", c.flash_cone_deg, 89.0),
+        ("--ambient", c.ambient, 100.0),
         ("--exposure-jitter", c.exposure_jitter, 2.0),
         ("--noise", c.noise, 0.5),
         ("--pose-noise (degrees)", c.pose_noise_deg, 10.0),

@@ -233,6 +233,8 @@ fn synth_simulates_a_real_capture() {
             "0.04,-0.05,0",
             "--flash-cone",
             "40",
+            "--ambient",
+            "0.03",
             "--exposure-jitter",
             "0.2",
             "--noise",

@@ -162,6 +162,8 @@ impl MeshBvh {
         if t_max.is_nan() || t_max <= 0.0 || !ray.origin.is_finite() || !ray.dir.is_finite() {
             return false;
         }
+        // An unbounded ray: parry reports a missed box as f64::MAX, which must prune.
+        let t_max = t_max.min(f64::MAX);
         let pray = parry3d_f64::query::Ray::new(ray.origin, ray.dir);
         let mut hit = false;
         self.bvh.traverse(|node| {

@@ -67,15 +67,27 @@ pub struct RenderSettings {
     /// Supersampling: `n` x `n` stratified sub-pixel rays averaged (box filter). 1 means one ray
     /// through the pixel centre. AOVs always come from the pixel-centre ray.
     pub samples_per_axis: u32,
+    /// Radiance of a constant environment lighting the object besides the light (a dim room;
+    /// 0: a dark room). Rays that miss the object stay black: the environment is seen only
+    /// through what it lights.
+    pub ambient: f64,
+    /// Directions sampled per shading point for the environment (cosine-weighted, with shadow
+    /// rays).
+    pub ambient_samples: u32,
 }
 
 impl Default for RenderSettings {
     fn default() -> Self {
         Self {
             samples_per_axis: 1,
+            ambient: 0.0,
+            ambient_samples: 64,
         }
     }
 }
+
+/// The draws of the environment's directions at a shading point.
+const STREAM_AMBIENT: u64 = 0x616d_6269_656e_7431;
 
 /// Per-pixel ground truth from the pixel-centre ray; zero where it misses.
 #[derive(Clone, Debug)]
@@ -188,7 +200,72 @@ impl Scene {
         (n, material)
     }
 
-    fn shade(&self, ray: &Ray, hit: &Hit, light: &Light) -> (Sample, DVec3, Material) {
+    /// What a constant environment of radiance `radiance` reflects from `x` towards `v`:
+    /// `radiance · ∫ f(v, w) cos θ_w V(w) dw` over the hemisphere of `n`, estimated with
+    /// `samples` cosine-weighted directions (seeded by the point, so a render is reproducible)
+    /// and shadow rays for the visibility `V`.
+    #[allow(clippy::too_many_arguments)]
+    fn ambient_sample(
+        &self,
+        x: DVec3,
+        ng: DVec3,
+        n: DVec3,
+        v: DVec3,
+        material: &Material,
+        radiance: f64,
+        samples: u32,
+    ) -> Sample {
+        use rand::Rng;
+        let seed = x.x.to_bits() ^ x.y.to_bits().rotate_left(21) ^ x.z.to_bits().rotate_left(42);
+        let mut rng = crate::rng::stream_rng(seed, STREAM_AMBIENT, 0);
+        // An orthonormal frame around n.
+        let t = if n.x.abs() < 0.9 { DVec3::X } else { DVec3::Y };
+        let b1 = n.cross(t).normalize();
+        let b2 = n.cross(b1);
+        let mut sum = Sample::default();
+        for _ in 0..samples.max(1) {
+            let (u1, u2): (f64, f64) = (rng.random(), rng.random());
+            let r = u1.sqrt();
+            let phi = std::f64::consts::TAU * u2;
+            let cos = (1.0 - u1).max(0.0).sqrt();
+            let w = (b1 * (r * phi.cos()) + b2 * (r * phi.sin()) + n * cos).normalize();
+            if cos <= 1e-8 || ng.dot(w) <= 0.0 {
+                continue;
+            }
+            let shadow = Ray {
+                origin: x + ng * SHADOW_EPSILON,
+                dir: w,
+            };
+            if self.bvh.occluded(&shadow, f64::INFINITY) {
+                continue;
+            }
+            let f = self.brdf.eval(
+                n,
+                v,
+                w,
+                material.diffuse,
+                material.specular,
+                material.roughness,
+            );
+            // eval is f·cos; the pdf of a cosine-weighted direction is cos/π.
+            let scale = std::f64::consts::PI / cos;
+            sum.diffuse += DVec3::from(f.diffuse) * scale;
+            sum.specular += DVec3::from(f.specular) * scale;
+        }
+        let k = radiance / f64::from(samples.max(1));
+        Sample {
+            diffuse: sum.diffuse * k,
+            specular: sum.specular * k,
+        }
+    }
+
+    fn shade(
+        &self,
+        ray: &Ray,
+        hit: &Hit,
+        light: &Light,
+        settings: &RenderSettings,
+    ) -> (Sample, DVec3, Material) {
         let (mut n, material) = self.surface(hit);
         let x = ray.at(hit.t);
         let v = -ray.dir;
@@ -226,6 +303,23 @@ impl Scene {
                 let towards = DVec3::from(intensity) * beam.powf(exponent);
                 self.point_sample(x, ng, n, v, &material, position, towards)
             }
+        };
+        let sample = if settings.ambient > 0.0 {
+            let a = self.ambient_sample(
+                x,
+                ng,
+                n,
+                v,
+                &material,
+                settings.ambient,
+                settings.ambient_samples,
+            );
+            Sample {
+                diffuse: sample.diffuse + a.diffuse,
+                specular: sample.specular + a.specular,
+            }
+        } else {
+            sample
         };
         (sample, n, material)
     }
@@ -284,7 +378,7 @@ impl Scene {
                         let mut out = PixelOut::default();
                         let mut centre_sample = None;
                         if let Some(hit) = self.intersect(&centre_ray) {
-                            let (s, normal, m) = self.shade(&centre_ray, &hit, light);
+                            let (s, normal, m) = self.shade(&centre_ray, &hit, light, settings);
                             out.hit = true;
                             out.depth = camera.depth(centre_ray.at(hit.t));
                             out.normal = normal;
@@ -302,7 +396,7 @@ impl Scene {
                                     let v = j as f64 + (sy as f64 + 0.5) / n as f64;
                                     let ray = camera.ray(u, v);
                                     if let Some(hit) = self.intersect(&ray) {
-                                        let (s, _, _) = self.shade(&ray, &hit, light);
+                                        let (s, _, _) = self.shade(&ray, &hit, light, settings);
                                         sum += s.diffuse + s.specular;
                                     }
                                 }
@@ -546,6 +640,67 @@ mod tests {
         assert!(checked > 500);
     }
 
+    /// The environment's light on a convex sphere (nothing occludes it) against an independent
+    /// quadrature of the BRDF over the hemisphere; linear in the radiance; black background.
+    #[test]
+    fn ambient_light_matches_a_quadrature_of_the_brdf() {
+        let scene = Scene::new(icosphere(0.7, 5), MaterialSource::Constant(material())).unwrap();
+        let camera = Camera::look_at(
+            DVec3::new(0.0, 0.0, 3.0),
+            DVec3::ZERO,
+            DVec3::Y,
+            40.0,
+            24,
+            24,
+        );
+        let settings = |ambient| RenderSettings {
+            ambient,
+            ambient_samples: 1024,
+            ..RenderSettings::default()
+        };
+        let dark = Light::flash(0.0);
+        let one = scene.render(&camera, &dark, &settings(0.5));
+        let two = scene.render(&camera, &dark, &settings(1.0));
+        let brdf = RoughPlastic::iron();
+        let m = material();
+        let mut checked = 0;
+        for (i, j) in [(12, 12), (8, 14), (15, 9)] {
+            let ray = camera.pixel_ray(i, j);
+            let hit = scene.intersect(&ray).unwrap();
+            let (n, _) = scene.surface(&hit);
+            let v = -ray.dir;
+            // Midpoint rule over (θ, φ) of the hemisphere of n: ∫ f·cos dω.
+            let t = if n.x.abs() < 0.9 { DVec3::X } else { DVec3::Y };
+            let (b1, b2) = (n.cross(t).normalize(), n.cross(n.cross(t).normalize()));
+            let (nt, np) = (400, 400);
+            let mut reference = 0.0;
+            for a in 0..nt {
+                let theta = (a as f64 + 0.5) / nt as f64 * std::f64::consts::FRAC_PI_2;
+                for b in 0..np {
+                    let phi = (b as f64 + 0.5) / np as f64 * std::f64::consts::TAU;
+                    let w = b1 * (theta.sin() * phi.cos())
+                        + b2 * (theta.sin() * phi.sin())
+                        + n * theta.cos();
+                    let f = brdf.eval(n, v, w, m.diffuse, m.specular, m.roughness);
+                    let d_omega = theta.sin()
+                        * (std::f64::consts::FRAC_PI_2 / nt as f64)
+                        * (std::f64::consts::TAU / np as f64);
+                    reference += (f.diffuse[1] + f.specular[1]) * d_omega;
+                }
+            }
+            let got = f64::from(two.color.pixel(i as usize, j as usize)[1]);
+            assert!(
+                (got / reference - 1.0).abs() < 0.05,
+                "({i}, {j}): {got} vs {reference}"
+            );
+            let half = f64::from(one.color.pixel(i as usize, j as usize)[1]);
+            assert!((2.0 * half / got - 1.0).abs() < 1e-6);
+            checked += 1;
+        }
+        assert_eq!(checked, 3);
+        assert_eq!(two.color.pixel(0, 0), &[0.0; 3]);
+    }
+
     #[test]
     fn supersampling_blends_silhouette_pixels_and_keeps_the_interior() {
         let scene = Scene::new(icosphere(0.7, 5), MaterialSource::Constant(material())).unwrap();
@@ -562,6 +717,7 @@ mod tests {
             &Light::flash(10.0),
             &RenderSettings {
                 samples_per_axis: 1,
+                ..RenderSettings::default()
             },
         );
         let four = scene.render(
@@ -569,6 +725,7 @@ mod tests {
             &Light::flash(10.0),
             &RenderSettings {
                 samples_per_axis: 4,
+                ..RenderSettings::default()
             },
         );
         let centre = |img: &Image| img.pixel(20, 20)[0];

@@ -9,6 +9,8 @@
 //! - **Flash cone**: the flash's beam falls off with the angle θ from the camera's axis as
 //!   `cos(θ)^k`, `k` such that the intensity halves at the given angle (a phone's LED lights the
 //!   centre of the picture more than its corners).
+//! - **Ambient light**: a constant environment of radiance `R` lights the object besides the
+//!   flash (a dim room), with its occlusion; the background stays dark.
 //! - **Exposure jitter**: training photo `k` is multiplied by `2^(σ·z_k)`, `z_k` a standard
 //!   normal draw and `σ` the jitter in stops (auto exposure left on).
 //! - **Noise**: each linear training value `v` gets `v + n`, `n` normal with variance
@@ -48,6 +50,8 @@ pub struct CaptureEffects {
     /// Angle from the camera's axis at which the flash's intensity halves, in degrees (0: a
     /// uniform point light).
     pub flash_cone_deg: f64,
+    /// Radiance of a constant environment lighting the object (0: a dark room).
+    pub ambient: f64,
     /// Deviation of the per-photo exposure, in stops.
     pub exposure_jitter: f64,
     /// Read-noise deviation σ on linear values (shot-noise variance σ·v).

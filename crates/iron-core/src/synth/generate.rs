@@ -141,7 +141,11 @@ fn render_captured(
     capture: &CaptureEffects,
     progress: &(dyn Fn() + Sync),
 ) -> Vec<Rendering> {
-    let settings = RenderSettings { samples_per_axis };
+    let settings = RenderSettings {
+        samples_per_axis,
+        ambient: capture.ambient,
+        ..RenderSettings::default()
+    };
     cameras
         .iter()
         .map(|(_, c)| {

@@ -82,6 +82,10 @@ pub struct CaptureArgs {
     /// (cos(θ)^k falloff), every view.
     #[arg(long, value_name = "DEG", default_value_t = 0.0)]
     pub flash_cone: f64,
+    /// A constant environment of radiance R lights the object besides the flash (a dim room;
+    /// the background stays dark), every view.
+    #[arg(long, value_name = "R", default_value_t = 0.0)]
+    pub ambient: f64,
     /// Per-photo exposure of the training views: gain 2^(STOPS·z), z standard normal.
     #[arg(long, value_name = "STOPS", default_value_t = 0.0)]
     pub exposure_jitter: f64,
@@ -108,6 +112,7 @@ impl CaptureArgs {
         CaptureEffects {
             light_offset: self.light_offset.unwrap_or([0.0; 3]),
             flash_cone_deg: self.flash_cone,
+            ambient: self.ambient,
             exposure_jitter: self.exposure_jitter,
             noise: self.noise,
             jpeg: self.jpeg,
