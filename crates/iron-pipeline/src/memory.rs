@@ -5,7 +5,9 @@ use std::time::Instant;
 
 use anyhow::{Result, ensure};
 use iron_core::dataset::check::ViewCheck;
-use iron_core::dataset::store::{ImageStore, StoreOptions, StoreSource, resident_share};
+use iron_core::dataset::store::{
+    ImageStore, StoreOptions, StoreSource, load_samples, resident_share,
+};
 use iron_neural::config::RunConfig;
 use iron_neural::config::bounds::{render_memory, training_memory};
 
@@ -110,8 +112,8 @@ impl StoreTiming {
     }
 }
 
-/// Times the store's reads of `config`'s batches on the photo `source`: decoded once into a
-/// store in memory and once into one whose spill file is in the system's temporary folder
+/// Times the store's reads of `config`'s batches on the photo `source`: decoded once, then
+/// placed in a store in memory and in one whose spill file is in the system's temporary folder
 /// (an anonymous file, gone when the call returns); the median of 21 reads each.
 pub fn time_store(source: &StoreSource, config: &RunConfig) -> Result<StoreTiming> {
     let (w, h) = source.size;
@@ -140,13 +142,15 @@ pub fn time_store(source: &StoreSource, config: &RunConfig) -> Result<StoreTimin
         t.sort_by(f64::total_cmp);
         Ok(t[10])
     };
+    // Decoded once, placed in both stores.
+    let samples = load_samples(source)?;
     let mut out = [0.0; 4];
     for (k, budget) in [u64::MAX, 0].into_iter().enumerate() {
         let options = StoreOptions {
             memory_budget: budget,
             spill_dir: None,
         };
-        let store = ImageStore::from_files(std::slice::from_ref(source), &options)?;
+        let store = ImageStore::from_samples([(source.key.clone(), samples.clone())], &options)?;
         out[k] = median(Box::new(|| store.gather(0, &pixels).map(drop)))?;
         let (pw, ph) = (patch.min(w), patch.min(h));
         out[2 + k] = median(Box::new(|| store.window(0, 0, 0, pw, ph).map(drop)))?;

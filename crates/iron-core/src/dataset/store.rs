@@ -276,17 +276,30 @@ impl ImageStore {
         images: impl IntoIterator<Item = &'a Image>,
         options: &StoreOptions,
     ) -> Result<Self> {
-        let mut builder = Builder::new(options, 0);
+        let mut photos = Vec::new();
         for (k, img) in images.into_iter().enumerate() {
-            ensure!(
-                img.channels == 3,
-                "image {k} has {} channels, expected RGB",
-                img.channels
-            );
-            builder.push(
+            let data = SampleData::F32(img.data.clone());
+            photos.push((
                 format!("image {k}"),
-                Samples::new(img.width, img.height, 3, SampleData::F32(img.data.clone()))?,
-            )?;
+                Samples::new(img.width, img.height, img.channels, data)?,
+            ));
+        }
+        Self::from_samples(photos, options)
+    }
+
+    /// A store of photos already decoded (`(name, samples)`, RGB), placed in their order.
+    pub fn from_samples(
+        photos: impl IntoIterator<Item = (String, Samples)>,
+        options: &StoreOptions,
+    ) -> Result<Self> {
+        let mut builder = Builder::new(options, 0);
+        for (name, samples) in photos {
+            ensure!(
+                samples.channels == 3,
+                "{name} has {} channels, expected RGB",
+                samples.channels
+            );
+            builder.push(name, samples)?;
         }
         builder.finish()
     }
@@ -453,6 +466,16 @@ impl StoreSource {
             mask: v.mask.clone(),
         }
     }
+}
+
+/// Checks every view's photo and mask as [`load_samples`] does, one view per thread at a time,
+/// keeping nothing: fails with the first failure and the count of the others.
+pub fn check_photos(views: &[ViewFiles]) -> Result<()> {
+    let errors: Vec<anyhow::Error> = views
+        .par_iter()
+        .filter_map(|v| load_samples(&StoreSource::of_view(v)).err())
+        .collect();
+    first_failure(&errors)
 }
 
 /// Decodes one photo as RGB samples and checks it as [`super::load_view`] checks a view: its

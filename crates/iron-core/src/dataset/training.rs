@@ -12,8 +12,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Result, anyhow, ensure};
 
-use super::store::{ImageStore, StoreOptions, StoreSource};
-use super::validate::{ViewFiles, check_cameras, check_photos, dataset_layout, scan_split};
+use super::store::{ImageStore, StoreOptions, StoreSource, check_photos};
+use super::validate::{ViewFiles, check_cameras, dataset_layout, scan_split};
 use super::{IronDataset, View, load_view, read_light};
 use crate::camera::Camera;
 

@@ -437,24 +437,6 @@ pub fn load_split_files(files: SplitFiles) -> Result<(Split, Vec<String>)> {
     Ok((Split { views }, files.warnings))
 }
 
-/// Reads every view's photo and mask and checks them as [`load_view`] does, one view per thread
-/// at a time, keeping nothing: fails with the first failure and the count of the others.
-pub fn check_photos(views: &[ViewFiles]) -> Result<()> {
-    let errors: Vec<anyhow::Error> = views
-        .par_iter()
-        .filter_map(|p| {
-            let size = (p.camera.width as usize, p.camera.height as usize);
-            let photo = load_photo(&p.image, size, &p.key).map(drop);
-            let mask = || match p.mask.as_deref() {
-                Some(m) => read_view_mask(m, size, &p.key).map(drop),
-                None => Ok(()),
-            };
-            photo.and_then(|()| mask()).err()
-        })
-        .collect();
-    first_failure(&errors)
-}
-
 /// Fails with the first of the views' `errors` and the count of the others; `Ok` without any.
 pub(super) fn first_failure(errors: &[anyhow::Error]) -> Result<()> {
     if let Some(first) = errors.first() {
