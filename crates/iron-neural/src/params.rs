@@ -28,6 +28,8 @@ pub enum ParamKind {
     Gain,
     /// Any other learned quantity (NeuS variance, light intensity), usually shape `[1]`.
     Scalar,
+    /// The feature table of a hash encoding, `[E, F]` (its own learning rate).
+    Table,
 }
 
 /// One trainable variable with its stable name.
@@ -49,7 +51,7 @@ pub struct ParamCount {
     pub weights_and_biases: usize,
     /// Entries of weight-norm gains `g` (one per output unit of every normalized layer).
     pub gains: usize,
-    /// Entries of other parameters ([`ParamKind::Scalar`]).
+    /// Entries of other parameters ([`ParamKind::Scalar`], [`ParamKind::Table`]).
     pub other: usize,
 }
 
@@ -79,7 +81,7 @@ pub trait Parameters {
             match p.kind {
                 ParamKind::Weight | ParamKind::Bias => count.weights_and_biases += n,
                 ParamKind::Gain => count.gains += n,
-                ParamKind::Scalar => count.other += n,
+                ParamKind::Scalar | ParamKind::Table => count.other += n,
             }
         }
         count

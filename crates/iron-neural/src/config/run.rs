@@ -29,8 +29,10 @@ pub const PAPER_PRESET: &str = include_str!("../../presets/paper.toml");
 /// The `cpu` preset: an overlay on `paper` sized for a 2-core machine (the file says what is
 /// reduced and why).
 pub const CPU_PRESET: &str = include_str!("../../presets/cpu.toml");
+/// The `fast` preset: an overlay on `cpu` (hash-grid SDF, docs/architecture.md).
+pub const FAST_PRESET: &str = include_str!("../../presets/fast.toml");
 /// Names of the built-in presets, for help texts and errors.
-pub const PRESET_NAMES: [&str; 2] = ["paper", "cpu"];
+pub const PRESET_NAMES: [&str; 3] = ["paper", "cpu", "fast"];
 
 /// Stage-1 tables that mark a document of the older layout (stage-1 keys at the top level).
 const LEGACY_STAGE1_TABLES: [&str; 4] = ["sdf", "radiance", "renderer", "background"];
@@ -62,17 +64,21 @@ impl RunConfig {
             .expect("the embedded paper preset is a valid config")
     }
 
-    /// The built-in preset `name` (`paper`, `cpu`) as a complete document.
+    /// The built-in preset `name` (`paper`, `cpu`, `fast`) as a complete document: `paper`
+    /// with the preset's overlays laid on it in order (`fast` is an overlay on `cpu`).
     pub fn builtin(name: &str) -> Option<Preset> {
-        let overlay = match name {
+        let overlays: &[(&str, &str)] = match name {
             "paper" => return Some(Self::paper_document()),
-            "cpu" => CPU_PRESET,
+            "cpu" => &[("cpu", CPU_PRESET)],
+            "fast" => &[("cpu", CPU_PRESET), ("fast", FAST_PRESET)],
             _ => return None,
         };
         let mut doc = Self::paper_document();
-        let top = Preset::parse(name, overlay).expect("the embedded presets are valid TOML");
-        doc.overlay(&top)
-            .expect("the embedded presets name keys of paper");
+        for (layer, text) in overlays {
+            let top = Preset::parse(layer, text).expect("the embedded presets are valid TOML");
+            doc.overlay(&top)
+                .expect("the embedded presets name keys of paper");
+        }
         doc.name = name.to_owned();
         Some(doc)
     }
@@ -233,23 +239,24 @@ mod tests {
         assert_eq!(RunConfig::paper(), RunConfig::named("paper").unwrap());
     }
 
-    /// The cpu preset names only keys of paper, and changes each of them (an overlay that
-    /// restated a paper value would hide where the numbers live).
+    /// Each overlay names only keys of paper, and changes each of them from the document it is
+    /// laid on (an overlay that restated a value would hide where the numbers live).
     #[test]
-    fn the_cpu_preset_is_an_overlay_of_changed_keys() {
-        let overlay = Preset::parse("cpu", CPU_PRESET).unwrap();
-        let paper = RunConfig::paper_document();
-        let keys = overlay.leaf_keys();
-        assert!(keys.len() > 20, "{keys:?}");
-        for k in keys {
-            let base = paper
-                .get(&k)
-                .unwrap_or_else(|| panic!("paper has no `{k}`"));
-            assert_ne!(
-                Some(base),
-                overlay.get(&k),
-                "`{k}` restates the paper value"
-            );
+    fn the_presets_are_overlays_of_changed_keys() {
+        let cpu = RunConfig::builtin("cpu").unwrap();
+        for (name, text, base, min_keys) in [
+            ("cpu", CPU_PRESET, RunConfig::paper_document(), 20),
+            ("fast", FAST_PRESET, cpu, 5),
+        ] {
+            let overlay = Preset::parse(name, text).unwrap();
+            let keys = overlay.leaf_keys();
+            assert!(keys.len() > min_keys, "{name}: {keys:?}");
+            for k in keys {
+                let was = base
+                    .get(&k)
+                    .unwrap_or_else(|| panic!("paper has no `{k}`"));
+                assert_ne!(Some(was), overlay.get(&k), "{name}: `{k}` restates a value");
+            }
         }
     }
 

@@ -3,6 +3,8 @@
 //! | field | file | output |
 //! |---|---|---|
 //! | SDF S with feature f and exact ∇ₓS | [`sdf`] | `[N,1]`, `[N,F]`, `[N,3]` |
+//! | hash-grid SDF, ∇ₓS by central differences | [`hash_sdf`] | as [`sdf`] |
+//! | the SDF a config names (either of the two) | [`any_sdf`] | as [`sdf`] |
 //! | radiance (stage 1) / diffuse albedo β (stage 2) | [`radiance`] | `[N,3]` in (0, 1) |
 //! | specular albedo κ, roughness α | [`materials`] | `[N,3]`, `[N,1]` |
 //! | NeRF++ background (outside the unit sphere) | [`background`] | density `[N,1]`, colour `[N,3]` |
@@ -17,7 +19,9 @@
 //! ([`BoundSdf`]) or an analytic SDF of the tests. A new SDF (say, on a hash grid) is added by
 //! implementing [`Field`] and [`SdfField`] for it (docs/architecture.md).
 
+pub mod any_sdf;
 pub mod background;
+pub mod hash_sdf;
 pub mod light;
 pub mod materials;
 pub mod radiance;
@@ -29,6 +33,10 @@ use candle_core::{DType, Device, Result, Tensor};
 use crate::mlp::MlpParams;
 use crate::params::Parameters;
 use radiance::{RadianceNetwork, SdfShading};
+
+pub use any_sdf::{AnySdf, AnySdfParams};
+pub use hash_sdf::{HashSdf, HashSdfParams};
+pub use sdf::SdfFieldKind;
 
 /// A learned field: trainable variables, and the values of its parameters for one step.
 pub trait Field: Parameters {
@@ -111,6 +119,11 @@ pub trait SdfField: Field {
 
     /// The dtype and device of the field's tensors (and of the points it takes).
     fn dtype_device(&self) -> (DType, Device);
+
+    /// Tells the field the training iteration it is at (a field whose shape follows training,
+    /// as the hash SDF's coarse-to-fine levels); the default does nothing. Fields are built
+    /// fully opened, so what loads a finished run sees the whole field.
+    fn set_iteration(&mut self, _iteration: u64) {}
 
     /// S, and the feature and gradient `request` asks for, at points `x` `[N, 3]` with the
     /// parameter values `params`: differentiable ones ([`Field::params`]) give outputs that are

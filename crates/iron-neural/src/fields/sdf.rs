@@ -13,7 +13,7 @@
 use candle_core::{DType, Device, Result, Tensor};
 use serde::{Deserialize, Serialize};
 
-use crate::encodings::PositionalEncoding;
+use crate::encodings::{HashGridConfig, PositionalEncoding};
 use crate::fields::radiance::{RadianceNetwork, SdfShading};
 use crate::fields::{Field, SdfField, SdfOutput, SdfRequest, check_rows};
 use crate::fused::chain::{ChainGradient, ChainInput, ChainLayout};
@@ -22,10 +22,25 @@ use crate::mlp::{
 };
 use crate::params::{NamedVar, Parameters};
 
+/// Which SDF field a run trains (`stage1.sdf.field`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SdfFieldKind {
+    /// IRON's [`SdfNetwork`]: an MLP on the positional encoding γ(x).
+    Mlp,
+    /// [`crate::fields::hash_sdf::HashSdf`]: a small MLP on [x, hash encoding of x].
+    Hash,
+}
+
 /// Shape and initialization of the SDF network; every field is a config key.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SdfConfig {
+    /// The field: `"mlp"` (the paper's) or `"hash"` (the `fast` preset's). The MLP keys below
+    /// shape the network of either; `n_freqs` is the `mlp` field's, `hash` the `hash` field's.
+    pub field: SdfFieldKind,
+    /// The hash encoding of the `hash` field.
+    pub hash: HashGridConfig,
     /// Frequencies L of the positional encoding γ_L(x) (6).
     pub n_freqs: usize,
     /// Hidden layers (8).
@@ -52,10 +67,14 @@ impl SdfConfig {
         PositionalEncoding::new(3, self.n_freqs)
     }
 
-    /// The MLP shape: γ(x) → 1 + F outputs.
+    /// The MLP shape: γ(x) (the `mlp` field) or [x, h(x)] (the `hash` field) → 1 + F outputs.
     pub fn mlp_config(&self) -> MlpConfig {
+        let d_in = match self.field {
+            SdfFieldKind::Mlp => self.encoding().out_dim(),
+            SdfFieldKind::Hash => 3 + self.hash.levels * self.hash.features,
+        };
         MlpConfig {
-            d_in: self.encoding().out_dim(),
+            d_in,
             d_out: 1 + self.feature_size,
             hidden_layers: self.hidden_layers,
             width: self.width,

@@ -67,7 +67,7 @@ pub mod chain;
 mod gemm;
 mod kernels;
 mod math;
-mod op;
+pub(crate) mod op;
 mod plan;
 mod workspace;
 

@@ -338,7 +338,7 @@ impl FusedMlpOp {
 
 /// Runs `f` on a CPU tensor's contiguous elements in place, or on a copy when the tensor is
 /// strided.
-pub(super) fn with_host_slice<T: Real, R>(
+pub(crate) fn with_host_slice<T: Real, R>(
     t: &Tensor,
     f: impl FnOnce(&[T]) -> Result<R>,
 ) -> Result<R> {
@@ -354,7 +354,7 @@ pub(super) fn with_host_slice<T: Real, R>(
 }
 
 /// The elements of CPU storage `s` under the contiguous layout `l`.
-fn host_slice<'a, T: candle_core::WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
+pub(crate) fn host_slice<'a, T: candle_core::WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
     let v = s.as_slice::<T>()?;
     match l.contiguous_offsets() {
         Some((a, b)) => Ok(&v[a..b]),

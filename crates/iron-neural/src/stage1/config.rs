@@ -57,6 +57,9 @@ pub struct TrainConfig {
     pub rays_per_batch: usize,
     /// Adam base learning rate (5e-4), multiplied by the schedule's factor.
     pub lr: f64,
+    /// The learning rate of a hash-grid SDF's table (instant-NGP's 1e-2), with the same
+    /// schedule; the other parameters take `lr`. The paper's field has no table.
+    pub lr_grid: f64,
     /// Weight of the eikonal term in the loss (0.1).
     pub eikonal_weight: f64,
     /// Learning-rate schedule (NeuS: 5k warm-up, cosine to 0.05x at 100k).
@@ -98,6 +101,7 @@ impl Stage1Config {
     /// ([`crate::config::bounds`]); errors name the key to fix.
     pub fn validate(&self) -> Result<()> {
         self.check_bounds()?;
+        self.sdf.hash.validate("sdf.hash")?;
         self.sdf.mlp_config().validate().context("sdf")?;
         self.radiance
             .mlp_config(self.sdf.feature_size)
@@ -114,6 +118,11 @@ impl Stage1Config {
             t.lr.is_finite() && t.lr > 0.0,
             "train.lr must be positive, got {}",
             t.lr
+        );
+        ensure!(
+            t.lr_grid.is_finite() && t.lr_grid > 0.0,
+            "train.lr_grid must be positive, got {}",
+            t.lr_grid
         );
         ensure!(
             t.eikonal_weight.is_finite() && t.eikonal_weight >= 0.0,

@@ -9,14 +9,16 @@ use crate::fields::background::{BackgroundOutput, BackgroundParams};
 use crate::fields::radiance::SdfShading;
 use crate::fields::{Field, SdfField, SdfRequest};
 use crate::mlp::{MlpBackend, MlpParams};
-use crate::params::{NamedVar, Parameters};
+use crate::optim::ParamGroup;
+use crate::params::{NamedVar, ParamKind, Parameters};
 use crate::renderers::neus::NeusFields;
-use crate::{BackgroundNetwork, RadianceNetwork, SdfNetwork, VarianceNetwork};
+use crate::fields::{AnySdf, AnySdfParams};
+use crate::{BackgroundNetwork, RadianceNetwork, VarianceNetwork};
 
-/// Stage 1's model: the SDF (any [`SdfField`]; IRON's is the [`SdfNetwork`]), the radiance
+/// Stage 1's model: the SDF (any [`SdfField`]; the config's is an [`AnySdf`]), the radiance
 /// (colour) network, the NeRF++ background and the NeuS variance. Parameter names are `sdf.…`,
 /// `radiance.…`, `background.…`, `variance.v`.
-pub struct Stage1Model<S = SdfNetwork> {
+pub struct Stage1Model<S = AnySdf> {
     /// S with its feature f and exact ∇ₓS.
     pub sdf: S,
     /// Colour of the samples inside the unit sphere.
@@ -29,7 +31,7 @@ pub struct Stage1Model<S = SdfNetwork> {
 
 /// The parameter values of one stage-1 step ([`Stage1Model::params`]); `P` the SDF's.
 #[derive(Clone)]
-pub struct Stage1Params<P = MlpParams> {
+pub struct Stage1Params<P = AnySdfParams> {
     /// The SDF's.
     pub sdf: P,
     /// The radiance network's.
@@ -38,7 +40,7 @@ pub struct Stage1Params<P = MlpParams> {
     pub background: BackgroundParams,
 }
 
-impl Stage1Model<SdfNetwork> {
+impl Stage1Model<AnySdf> {
     /// Builds every network of the run's `stage1` config, initialized from its seed (each
     /// parameter draws from its own named stream, so the networks do not depend on each other's
     /// construction), on the backend of `stage1.nn`.
@@ -47,7 +49,7 @@ impl Stage1Model<SdfNetwork> {
         let backend = MlpBackend::of(&cfg.nn);
         let features = cfg.sdf.feature_size;
         Ok(Self {
-            sdf: SdfNetwork::new("sdf", &cfg.sdf, backend, seed, dtype, device)?,
+            sdf: AnySdf::new("sdf", &cfg.sdf, backend, seed, dtype, device)?,
             radiance: RadianceNetwork::new(
                 "radiance",
                 &cfg.radiance,
@@ -77,6 +79,21 @@ impl<S: SdfField> Stage1Model<S> {
             .into_iter()
             .map(|n| (n.name, n.var))
             .collect()
+    }
+
+    /// The optimizer's groups: `all` at `lr`, and the hash tables ([`ParamKind::Table`]) in
+    /// `grid` at `lr_grid` when the SDF has any.
+    pub fn param_groups(&self, lr: f64, lr_grid: f64) -> Vec<ParamGroup> {
+        let (grid, rest): (Vec<NamedVar>, Vec<NamedVar>) = self
+            .named_vars()
+            .into_iter()
+            .partition(|n| n.kind == ParamKind::Table);
+        let pairs = |v: Vec<NamedVar>| v.into_iter().map(|n| (n.name, n.var)).collect();
+        let mut groups = vec![ParamGroup::new("all", lr, pairs(rest))];
+        if !grid.is_empty() {
+            groups.push(ParamGroup::new("grid", lr_grid, pairs(grid)));
+        }
+        groups
     }
 
     /// The networks' current parameter values, differentiable: built once per step.
@@ -116,7 +133,7 @@ impl<S: SdfField> Parameters for Stage1Model<S> {
 
 /// Stage 1's networks with the parameter values of one step: what the NeuS renderer shades
 /// with ([`Stage1Model::fields`]).
-pub struct Stage1Fields<'a, S: SdfField = SdfNetwork> {
+pub struct Stage1Fields<'a, S: SdfField = AnySdf> {
     model: &'a Stage1Model<S>,
     params: &'a Stage1Params<S::Params>,
 }

@@ -105,9 +105,12 @@ impl Stage1Trainer {
         let device = Device::Cpu;
         // Buffers pooled by the fused kernels for an earlier trainer are not needed any more.
         crate::fused::clear_pool();
-        let model = Stage1Model::new(&config, DTYPE, &device).context("building the networks")?;
+        let mut model =
+            Stage1Model::new(&config, DTYPE, &device).context("building the networks")?;
+        model.sdf.set_iteration(0);
         let renderer = NeusRenderer::new(c.renderer.clone())?;
-        let adam = Adam::single(model.named_pairs(), c.train.lr, c.train.adam)?;
+        let groups = model.param_groups(c.train.lr, c.train.lr_grid);
+        let adam = Adam::new(groups, c.train.adam)?;
         let val_view = views.validation_view(c.output.val_view, "stage1.output.val_view")?;
         let sampler = PixelSampler::for_store(&views.store, c.train.rays_per_batch, config.seed)?;
         Ok(Self {
@@ -216,6 +219,7 @@ impl Stage1Trainer {
             (t_end - t_optim).as_secs_f64(),
         ];
         self.iteration += 1;
+        self.model.sdf.set_iteration(self.iteration);
         let seconds = start.elapsed().as_secs_f64();
         self.seconds += seconds;
         Ok(StepStats {
@@ -257,6 +261,7 @@ impl Stage1Trainer {
         )?;
         ck.restore_optimizer(&mut self.adam)?;
         self.iteration = ck.iteration;
+        self.model.sdf.set_iteration(self.iteration);
         self.seconds = ck
             .meta(META_SECONDS)
             .and_then(|s| s.parse().ok())

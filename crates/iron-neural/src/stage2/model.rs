@@ -12,7 +12,8 @@ use crate::mlp::{MlpBackend, MlpParams};
 use crate::optim::ParamGroup;
 use crate::params::{NamedVar, Parameters};
 use crate::renderers::patch::{SurfaceShader, SurfaceShading};
-use crate::{PointLight, RadianceNetwork, RoughnessNetwork, SdfNetwork, SpecularAlbedoNetwork};
+use crate::fields::{AnySdf, AnySdfParams};
+use crate::{PointLight, RadianceNetwork, RoughnessNetwork, SpecularAlbedoNetwork};
 
 /// Parameter-name prefix of the SDF network (the same as stage 1's, so its tensors load as is).
 pub const SDF_PREFIX: &str = "sdf";
@@ -25,7 +26,7 @@ pub const STAGE1_RADIANCE_PREFIX: &str = "radiance";
 /// 1's radiance network, queried with n2 = −n̂), the specular albedo κ, the roughness α and the
 /// light intensity L. Parameter names: `sdf.…`, `diffuse.…`, `specular.…`, `roughness.…`,
 /// `light.intensity`.
-pub struct Stage2Model<S = SdfNetwork> {
+pub struct Stage2Model<S = AnySdf> {
     /// S with its feature f and exact ∇ₓS.
     pub sdf: S,
     /// Diffuse albedo β in (0, 1), linear.
@@ -56,7 +57,7 @@ pub struct SurfaceMaterials {
 /// The parameter values of one stage-2 step ([`Stage2Model::params`]); the light intensity is
 /// read from its variable.
 #[derive(Clone)]
-pub struct Stage2Params<P = MlpParams> {
+pub struct Stage2Params<P = AnySdfParams> {
     /// The SDF's.
     pub sdf: P,
     /// The diffuse-albedo network's.
@@ -79,7 +80,7 @@ impl<P: Clone> Stage2Params<P> {
     }
 }
 
-impl Stage2Model<SdfNetwork> {
+impl Stage2Model<AnySdf> {
     /// Builds the networks of the run's config: the SDF and diffuse albedo with stage 1's
     /// shapes (`stage1.sdf`, `stage1.radiance`; initialized from the seed, to be overwritten by
     /// [`Self::load_stage1`]), the material heads of `stage2` on the SDF's feature, and the light
@@ -94,7 +95,7 @@ impl Stage2Model<SdfNetwork> {
         let b = MlpBackend::of(&cfg.nn);
         let f = s1.sdf.feature_size;
         Ok(Self {
-            sdf: SdfNetwork::new(SDF_PREFIX, &s1.sdf, b, seed, dtype, device)?,
+            sdf: AnySdf::new(SDF_PREFIX, &s1.sdf, b, seed, dtype, device)?,
             diffuse: RadianceNetwork::new(DIFFUSE_PREFIX, &s1.radiance, f, b, seed, dtype, device)?,
             specular: SpecularAlbedoNetwork::new(
                 "specular",
@@ -258,7 +259,7 @@ impl<S: SdfField> Stage2Model<S> {
 
 /// Shading under the learned flash at the camera centre ([`Stage2Model::shade_collocated`]):
 /// what training sees.
-pub struct CollocatedShader<'a, S: SdfField = SdfNetwork> {
+pub struct CollocatedShader<'a, S: SdfField = AnySdf> {
     /// The networks.
     pub model: &'a Stage2Model<S>,
     /// Their parameter values.
@@ -311,7 +312,7 @@ mod tests {
         let m = Stage2Model::new(&run, 3.0, DType::F32, &dev).unwrap();
         // Seeds differ (7 vs 0): before loading the weights differ.
         let x = Tensor::new(&[[0.1f32, -0.2, 0.3], [0.4, 0.0, -0.1]], &dev).unwrap();
-        let all = |net: &SdfNetwork| {
+        let all = |net: &AnySdf| {
             let o = net
                 .eval(&net.params().unwrap(), &x, SdfRequest::ALL)
                 .unwrap();

@@ -16,7 +16,7 @@ use crate::checkpoint::latest_valid_checkpoint;
 use crate::config::RunConfig;
 use crate::engine::RunFolder;
 use crate::engine::run_folder::checkpoint_config;
-use crate::fields::sdf::SdfNetwork;
+use crate::fields::AnySdf;
 use crate::fields::{Field, Sdf, SdfField};
 use crate::renderers::edges::{EdgeConfig, PixelWindow};
 use crate::renderers::patch::{PatchOptions, SurfaceShader, SurfaceShading, render_patch};
@@ -171,7 +171,7 @@ pub fn render_view(
 /// Shading under a point light at `position` of intensity `intensity`, with shadow rays: a point
 /// is lit when the ray from `x + SHADOW_OFFSET n̂` towards the light meets no surface (of
 /// `frozen`, the SDF with detached parameters) before the light.
-pub struct PointLightShader<'a, S: SdfField = SdfNetwork> {
+pub struct PointLightShader<'a, S: SdfField = AnySdf> {
     /// The networks.
     pub model: &'a Stage2Model<S>,
     /// Their parameter values.

@@ -1,0 +1,380 @@
+//! The hash-grid SDF: instant-NGP's multiresolution hash encoding of x ([`crate::encodings::hash`])
+//! with the raw position, [x, h(x)] (3 + L·F), decoded by a small MLP into S and the geometry
+//! feature f (the `fast` preset: 1 hidden layer of 64, Softplus β = 100). The MLP's shape,
+//! activation, weight normalization and geometric initialization are the `stage1.sdf` keys the
+//! [`crate::SdfNetwork`] uses; the encoding's are `stage1.sdf.hash`.
+//!
+//! **Initialization.** Geometric initialization on the x columns and zeros on the encoding's
+//! (the IDR rule of [`crate::mlp::MlpInit::Geometric`]), so S starts as ‖x‖ − r whatever the
+//! table holds: the sphere start of NeuS2 and instant-nsr-pl.
+//!
+//! **∇ₓS by central differences** (Neuralangelo, Li et al. 2023, §3.1):
+//! `∂S/∂x_d ≈ (S(x + h e_d) − S(x − h e_d)) / 2h` with `h = 1/N_a`, half a cell of the finest
+//! active level N_a in world units (cells are 2/N_a wide across [−1, 1]). The six extra
+//! evaluations are ordinary differentiable evaluations, so a first-order backward of a loss of
+//! ∇ₓS (eikonal, NeuS's cosine, the normals the colour network sees) trains the table and the
+//! MLP, and the step's back-propagated gradient reaches the neighbouring cells, which smooths
+//! the surface while the fine levels are young. As levels open (coarse to fine,
+//! [`crate::encodings::HashGridConfig::active_levels`]) h shrinks with N_a. The analytic
+//! second-order path of NeuS2 was not implemented.
+
+use candle_core::{DType, Device, Result, Tensor, Var};
+
+use crate::encodings::HashGrid;
+use crate::fields::{Field, SdfField, SdfOutput, SdfRequest, check_rows};
+use crate::mlp::{Mlp, MlpBackend, MlpInit, MlpParams, MlpRequest};
+use crate::params::{NamedVar, ParamKind, Parameters};
+use crate::SdfConfig;
+
+/// The hash-grid SDF (module docs).
+pub struct HashSdf {
+    cfg: SdfConfig,
+    grid: HashGrid,
+    /// The table `[E, F]`, parameter `<prefix>.hash.table`.
+    table: Var,
+    table_name: String,
+    mlp: Mlp,
+    /// Levels in use ([`SdfField::set_iteration`]); all of them until a trainer sets it.
+    active: usize,
+}
+
+/// The parameter values of one step of a [`HashSdf`].
+#[derive(Clone)]
+pub struct HashSdfParams {
+    /// The table's values.
+    pub table: Tensor,
+    /// The decoder's.
+    pub mlp: MlpParams,
+    /// The levels in use.
+    pub active: usize,
+}
+
+impl HashSdf {
+    /// Builds the field with parameters `<prefix>.hash.table` and `<prefix>.lin<l>.…`, initialized
+    /// from `seed`, its decoder evaluated by `backend`.
+    pub fn new(
+        prefix: &str,
+        cfg: &SdfConfig,
+        backend: MlpBackend,
+        seed: u64,
+        dtype: DType,
+        device: &Device,
+    ) -> anyhow::Result<Self> {
+        anyhow::ensure!(
+            cfg.softplus_beta > 0.0 && cfg.softplus_beta.is_finite(),
+            "SDF softplus beta must be positive, got {}",
+            cfg.softplus_beta
+        );
+        let grid = HashGrid::new(&cfg.hash)?;
+        let table_name = format!("{prefix}.hash.table");
+        let table = Var::from_tensor(&grid.init_table(&table_name, seed, dtype, device)?)?;
+        let init = if cfg.geometric_init {
+            MlpInit::Geometric {
+                radius: cfg.init_radius,
+                xyz_dims: 3,
+            }
+        } else {
+            MlpInit::TorchDefault
+        };
+        let mlp = Mlp::new(prefix, &cfg.mlp_config(), init, backend, seed, dtype, device)?;
+        Ok(Self {
+            active: cfg.hash.levels,
+            cfg: cfg.clone(),
+            grid,
+            table,
+            table_name,
+            mlp,
+        })
+    }
+
+    /// The encoding's geometry.
+    pub fn grid(&self) -> &HashGrid {
+        &self.grid
+    }
+
+    /// The levels in use.
+    pub fn active_levels(&self) -> usize {
+        self.active
+    }
+
+    /// The central-difference step h of `params` (module docs), in world units.
+    pub fn gradient_step(&self, params: &HashSdfParams) -> f64 {
+        let res = self.grid.resolutions();
+        1.0 / f64::from(res[params.active.clamp(1, res.len()) - 1])
+    }
+
+    /// The decoder's input [x, h(x)] `[N, 3 + L·F]`.
+    fn input(&self, params: &HashSdfParams, x: &Tensor) -> Result<Tensor> {
+        let enc = self.grid.encode(x, &params.table, params.active)?;
+        Tensor::cat(&[&x.detach(), &enc], 1)
+    }
+}
+
+impl Field for HashSdf {
+    type Params = HashSdfParams;
+
+    fn params(&self) -> Result<HashSdfParams> {
+        Ok(HashSdfParams {
+            table: self.table.as_tensor().clone(),
+            mlp: self.mlp.params()?,
+            active: self.active,
+        })
+    }
+
+    fn detached(&self, params: &HashSdfParams) -> Result<HashSdfParams> {
+        Ok(HashSdfParams {
+            table: params.table.detach(),
+            mlp: params.mlp.detached(&self.mlp)?,
+            active: params.active,
+        })
+    }
+}
+
+impl SdfField for HashSdf {
+    fn feature_size(&self) -> usize {
+        self.cfg.feature_size
+    }
+
+    fn dtype_device(&self) -> (DType, Device) {
+        self.mlp.dtype_device()
+    }
+
+    /// S (and f) at x; ∇ₓS by central differences: one evaluation of the 7N points
+    /// [x, x ± h e_d] (module docs).
+    fn eval(&self, params: &HashSdfParams, x: &Tensor, request: SdfRequest) -> Result<SdfOutput> {
+        let n = check_rows("SDF input", x, None, 3)?;
+        let x = x.detach();
+        let outputs = if request.feature {
+            1 + self.cfg.feature_size
+        } else {
+            1
+        };
+        let mlp_request = MlpRequest {
+            outputs,
+            input_grad: None,
+        };
+        if !request.gradient {
+            let y = self.mlp.eval(&params.mlp, &self.input(params, &x)?, mlp_request)?.y;
+            return Ok(SdfOutput {
+                sdf: y.narrow(1, 0, 1)?,
+                feature: request
+                    .feature
+                    .then(|| y.narrow(1, 1, self.cfg.feature_size))
+                    .transpose()?,
+                gradient: None,
+            });
+        }
+        let h = self.gradient_step(params);
+        let (dtype, device) = (x.dtype(), x.device().clone());
+        let mut points = vec![x.clone()];
+        for d in 0..3 {
+            let mut e = [0.0f64; 3];
+            e[d] = h;
+            let step = Tensor::from_vec(e.to_vec(), (1, 3), &device)?.to_dtype(dtype)?;
+            points.push(x.broadcast_add(&step)?);
+            points.push(x.broadcast_sub(&step)?);
+        }
+        let all = Tensor::cat(&points, 0)?;
+        let y = self.mlp.eval(&params.mlp, &self.input(params, &all)?, mlp_request)?.y;
+        let s = y.narrow(1, 0, 1)?;
+        let diffs: Vec<Tensor> = (0..3)
+            .map(|d| s.narrow(0, (1 + 2 * d) * n, n)? - s.narrow(0, (2 + 2 * d) * n, n)?)
+            .collect::<Result<_>>()?;
+        let gradient = (Tensor::cat(&diffs, 1)? * (0.5 / h))?;
+        Ok(SdfOutput {
+            sdf: s.narrow(0, 0, n)?,
+            feature: request
+                .feature
+                .then(|| y.narrow(0, 0, n)?.narrow(1, 1, self.cfg.feature_size))
+                .transpose()?,
+            gradient: Some(gradient),
+        })
+    }
+
+    fn set_iteration(&mut self, iteration: u64) {
+        self.active = self.cfg.hash.active_levels(iteration);
+    }
+}
+
+impl Parameters for HashSdf {
+    fn named_vars(&self) -> Vec<NamedVar> {
+        let mut v = vec![NamedVar {
+            name: self.table_name.clone(),
+            var: self.table.clone(),
+            kind: ParamKind::Table,
+        }];
+        v.extend(self.mlp.named_vars());
+        v
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::RunConfig;
+    use crate::fields::SdfFieldKind;
+    use crate::params::HostRng;
+
+    fn config() -> SdfConfig {
+        let mut cfg = RunConfig::paper().stage1.sdf;
+        cfg.field = SdfFieldKind::Hash;
+        cfg.hidden_layers = 1;
+        cfg.width = 16;
+        cfg.skips = vec![];
+        cfg.feature_size = 4;
+        cfg.hash.levels = 4;
+        cfg.hash.log2_table = 10;
+        cfg.hash.min_resolution = 4;
+        cfg.hash.max_resolution = 32;
+        cfg.hash.init_scale = 0.3;
+        cfg.hash.start_levels = 2;
+        cfg.hash.level_every = 100;
+        cfg
+    }
+
+    fn field(dtype: DType) -> HashSdf {
+        HashSdf::new("sdf", &config(), MlpBackend::Fused, 3, dtype, &Device::Cpu).unwrap()
+    }
+
+    #[test]
+    fn starts_as_a_sphere_and_opens_levels_coarse_to_fine() {
+        // The `fast` preset's decoder width; the table's ±1e-4 cannot move S.
+        let cfg = SdfConfig {
+            width: 64,
+            hash: crate::encodings::HashGridConfig {
+                init_scale: 1e-4,
+                ..config().hash
+            },
+            ..config()
+        };
+        let mut f = HashSdf::new("sdf", &cfg, MlpBackend::Fused, 3, DType::F64, &Device::Cpu)
+            .unwrap();
+        let x = HostRng::for_param(1, "x")
+            .uniform_tensor(&[400, 3], -0.9, 0.9, DType::F64, &Device::Cpu)
+            .unwrap();
+        let s: Vec<f64> = f
+            .eval(&f.params_detached().unwrap(), &x, SdfRequest::VALUE)
+            .unwrap()
+            .sdf
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let xs: Vec<Vec<f64>> = x.to_vec2().unwrap();
+        let mut sq = 0.0;
+        for (p, s) in xs.iter().zip(&s) {
+            let norm = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
+            sq += (s - (norm - cfg.init_radius)).powi(2);
+            if norm < 0.3 {
+                assert!(*s < 0.0, "inside at |x| = {norm}: S = {s}");
+            }
+            if norm > 0.8 {
+                assert!(*s > 0.0, "outside at |x| = {norm}: S = {s}");
+            }
+        }
+        let rms = (sq / s.len() as f64).sqrt();
+        assert!(rms < 0.2, "rms deviation from the sphere {rms}");
+        assert_eq!(f.active_levels(), 4);
+        f.set_iteration(0);
+        assert_eq!(f.active_levels(), 2);
+        f.set_iteration(250);
+        assert_eq!(f.active_levels(), 4);
+    }
+
+    /// ∇ₓS is the central difference of S with the documented step.
+    #[test]
+    fn gradient_is_the_central_difference() {
+        let mut f = field(DType::F64);
+        f.set_iteration(0);
+        let p = f.params_detached().unwrap();
+        let h = f.gradient_step(&p);
+        assert_eq!(h, 1.0 / f64::from(f.grid().resolutions()[1]));
+        let x = HostRng::for_param(2, "x")
+            .uniform_tensor(&[50, 3], -0.8, 0.8, DType::F64, &Device::Cpu)
+            .unwrap();
+        let out = f.eval(&p, &x, SdfRequest::ALL).unwrap();
+        let g: Vec<Vec<f64>> = out.gradient.unwrap().to_vec2().unwrap();
+        let s_at = |pts: &Tensor| -> Vec<f64> {
+            f.eval(&p, pts, SdfRequest::VALUE)
+                .unwrap()
+                .sdf
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap()
+        };
+        let s0 = s_at(&x);
+        let s_ref: Vec<f64> = out.sdf.flatten_all().unwrap().to_vec1().unwrap();
+        for (a, b) in s0.iter().zip(&s_ref) {
+            // S alone and S with the feature take different product blockings.
+            assert!((a - b).abs() < 1e-12, "{a} vs {b}");
+        }
+        for d in 0..3 {
+            let mut e = [0.0; 3];
+            e[d] = h;
+            let step = Tensor::from_vec(e.to_vec(), (1, 3), &Device::Cpu).unwrap();
+            let plus = s_at(&x.broadcast_add(&step).unwrap());
+            let minus = s_at(&x.broadcast_sub(&step).unwrap());
+            for i in 0..50 {
+                let fd = (plus[i] - minus[i]) / (2.0 * h);
+                assert!((g[i][d] - fd).abs() < 1e-10, "{i} {d}: {} vs {fd}", g[i][d]);
+            }
+        }
+        let feature = out.feature.unwrap();
+        assert_eq!(feature.dims(), &[50, 4]);
+    }
+
+    /// The parameter gradients of a loss of S, f and ∇ₓS (eikonal-like) against finite
+    /// differences of the loss, for table entries and decoder weights.
+    #[test]
+    fn parameter_gradients_match_finite_differences() {
+        let mut f = field(DType::F64);
+        f.set_iteration(150);
+        let x = HostRng::for_param(4, "x")
+            .uniform_tensor(&[30, 3], -0.7, 0.7, DType::F64, &Device::Cpu)
+            .unwrap();
+        let loss = |f: &HashSdf| -> Tensor {
+            let out = f.eval(&f.params().unwrap(), &x, SdfRequest::ALL).unwrap();
+            let g = out.gradient.unwrap();
+            let norm = g.sqr().unwrap().sum_keepdim(1).unwrap().sqrt().unwrap();
+            let eik = (norm - 1.0).unwrap().sqr().unwrap().sum_all().unwrap();
+            let s = out.sdf.sqr().unwrap().sum_all().unwrap();
+            let feat = out.feature.unwrap().sum_all().unwrap();
+            ((eik + s).unwrap() + feat).unwrap()
+        };
+        let grads = loss(&f).backward().unwrap();
+        let mut checked = 0;
+        for nv in f.named_vars() {
+            let g: Vec<f64> = grads
+                .get(&nv.var)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap();
+            let base: Vec<f64> = nv.var.flatten_all().unwrap().to_vec1().unwrap();
+            let stride = (base.len() / 12).max(1);
+            for k in (0..base.len()).step_by(stride) {
+                let at = |v: f64| -> f64 {
+                    let mut b = base.clone();
+                    b[k] = v;
+                    nv.var
+                        .set(&Tensor::from_vec(b, nv.var.shape(), &Device::Cpu).unwrap())
+                        .unwrap();
+                    loss(&f).to_scalar::<f64>().unwrap()
+                };
+                let eps = 1e-6;
+                let fd = (at(base[k] + eps) - at(base[k] - eps)) / (2.0 * eps);
+                at(base[k]);
+                assert!(
+                    (fd - g[k]).abs() < 1e-5 * (1.0 + fd.abs()),
+                    "{}[{k}]: fd {fd} vs {}",
+                    nv.name,
+                    g[k]
+                );
+                checked += usize::from(g[k] != 0.0);
+            }
+        }
+        assert!(checked > 20, "{checked} non-zero gradients checked");
+    }
+}
