@@ -39,6 +39,7 @@ pub mod logging;
 pub mod losses;
 pub mod meshing;
 pub mod mlp;
+pub mod occupancy;
 pub mod optim;
 pub mod params;
 pub mod pixel_sampler;

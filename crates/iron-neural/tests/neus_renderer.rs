@@ -709,6 +709,7 @@ fn check_shaded_samples(rays: &[Ray]) -> Result<(usize, usize)> {
         foreground: inside,
         shell,
         background: n_inside - inside + rays.len() * config.n_outside,
+        skipped: 0,
     };
     assert_eq!(out.shaded, expected);
     let shaded = fields.shaded.borrow();
@@ -814,5 +815,66 @@ fn invalid_input_is_an_error() -> Result<()> {
         ..RunConfig::paper().stage1.renderer
     };
     assert!(NeusRenderer::new(config).is_err());
+    Ok(())
+}
+
+/// Empty-space skipping: a grid with every cell occupied changes nothing; the grid of the
+/// sphere itself skips most samples in the unit sphere, shades none of them, and leaves the
+/// colour, opacity and depth as they were up to the NeuS opacity floor: α ≥ ~1e-5 for every
+/// sample (the `+ 1e-5` of docs/method.md §3), ~1e-3 of weight over a ray's ~100 samples,
+/// which the skipped ones no longer add.
+#[test]
+fn skipping_empty_cells_keeps_the_image() -> Result<()> {
+    use iron_neural::occupancy::OccupancyGrid;
+    use std::sync::Arc;
+    let inv_s = 400.0;
+    let fields = SphereFields::new(0.5, inv_s, DType::F64)?;
+    let config = NeusConfig {
+        n_samples: 64,
+        n_importance: 32,
+        ..small_config(4)
+    };
+    let renderer = NeusRenderer::new(config)?;
+    let rays = rays_through(&[(0.0, 0.0), (0.2, 0.1), (0.45, 0.0), (0.7, 0.2), (1.3, 0.0)]);
+    let samples = renderer.sample(&fields, &rays, None)?;
+    let plain = renderer.render_samples(&fields, samples.clone(), 20_000)?;
+    let res = 64;
+    let centres = OccupancyGrid::cell_centres(res);
+    let everywhere = OccupancyGrid::from_sdf(res, &vec![0.0; centres.len()], 1.0, 0)?;
+    let sphere: Vec<f32> = centres
+        .iter()
+        .map(|c| (DVec3::new(c[0].into(), c[1].into(), c[2].into()).length() - 0.5) as f32)
+        .collect();
+    let grid = OccupancyGrid::from_sdf(res, &sphere, OccupancyGrid::margin(res, inv_s), 1)?;
+    let full = renderer.render_samples(
+        &fields,
+        iron_neural::renderers::neus::RaySamples {
+            skip: Some(Arc::new(everywhere)),
+            ..samples.clone()
+        },
+        20_000,
+    )?;
+    assert_eq!(col(&full.color)?, col(&plain.color)?);
+    assert_eq!(full.shaded, plain.shaded);
+    let skipped = renderer.render_samples(
+        &fields,
+        iron_neural::renderers::neus::RaySamples {
+            skip: Some(Arc::new(grid)),
+            ..samples
+        },
+        20_000,
+    )?;
+    let s = skipped.shaded;
+    assert!(s.skipped > 0, "{s:?}");
+    assert_eq!(s.foreground + s.skipped, plain.shaded.foreground);
+    for (a, b) in [
+        (col(&skipped.color)?, col(&plain.color)?),
+        (col(&skipped.weight_sum)?, col(&plain.weight_sum)?),
+        (col(&skipped.depth)?, col(&plain.depth)?),
+    ] {
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x - y).abs() < 5e-3, "{x} vs {y}");
+        }
+    }
     Ok(())
 }

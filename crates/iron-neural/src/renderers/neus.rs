@@ -39,6 +39,7 @@ use serde::{Deserialize, Serialize};
 use crate::fields::background::BackgroundOutput;
 use crate::fields::radiance::SdfShading;
 use crate::fields::{Sdf, SdfRequest};
+use crate::occupancy::OccupancyGrid;
 use crate::samplers;
 
 /// The fields the NeuS renderer shades its samples with, their parameter values bound:
@@ -171,6 +172,10 @@ pub struct RaySamples {
     pub inside: Vec<f64>,
     /// Sorted background depths, `[rays x n_outside]` row-major, sections as for `inside`.
     pub outside: Vec<f64>,
+    /// Empty-space skipping: inside samples in the unit sphere whose midpoint lies in an empty
+    /// cell of this grid are neither shaded nor given opacity ([`crate::occupancy`]). `None`
+    /// (what [`NeusRenderer::sample`] returns) shades every sample.
+    pub skip: Option<std::sync::Arc<OccupancyGrid>>,
 }
 
 impl RaySamples {
@@ -205,6 +210,9 @@ pub struct ShadedSamples {
     /// Background-field samples: the inside samples outside the unit sphere and every
     /// background sample.
     pub background: usize,
+    /// Inside samples in the unit sphere skipped in empty cells ([`RaySamples::skip`]): no
+    /// field evaluated, no opacity.
+    pub skipped: usize,
 }
 
 /// What the renderer returns for a batch of `R` rays with `N_in` inside and `N_out` background
@@ -378,6 +386,7 @@ impl NeusRenderer {
             n_outside: c.n_outside,
             inside: t_rows.concat(),
             outside,
+            skip: None,
         })
     }
 
@@ -447,10 +456,20 @@ impl NeusRenderer {
         } else {
             None
         };
+        // Skipped samples read a last row of zero opacity and colour.
+        let empty = if layout.skipped > 0 {
+            Some((
+                Tensor::zeros((1, 1), dtype, &device)?,
+                Tensor::zeros((1, 3), dtype, &device)?,
+            ))
+        } else {
+            None
+        };
         let (alphas, rgbs): (Vec<&Tensor>, Vec<&Tensor>) = fg
             .iter()
             .map(|(a, c, _)| (a, c))
             .chain(bg.iter().map(|(a, c)| (a, c)))
+            .chain(empty.iter().map(|(a, c)| (a, c)))
             .unzip();
         let n_total = layout.n_total();
         let slot = Tensor::from_vec(layout.slots(), n_rays * n_total, &device)?;
@@ -515,6 +534,7 @@ impl NeusRenderer {
                 foreground: n_fg,
                 shell: n_shell,
                 background: n_bg,
+                skipped: layout.skipped,
             },
         })
     }
@@ -554,9 +574,15 @@ pub struct SampleLayout {
     pub fg_row: Vec<u32>,
     /// Per inside sample, its shell row or [`NONE`].
     pub shell_row: Vec<u32>,
-    /// Per sample (inside then background, ray by ray), its background row.
+    /// Per sample (inside then background, ray by ray), its background row ([`SKIPPED`] for an
+    /// inside sample in an empty cell).
     bg_row: Vec<u32>,
+    /// Inside samples skipped in empty cells.
+    pub skipped: usize,
 }
+
+/// The background row of a skipped sample: it reads the zero row after the background's.
+const SKIPPED: u32 = u32::MAX - 1;
 
 impl SampleLayout {
     /// Classifies the samples of `samples`; fails when its lengths are inconsistent.
@@ -593,7 +619,9 @@ impl SampleLayout {
             fg_row: Vec::with_capacity(m),
             shell_row: Vec::with_capacity(m),
             bg_row: Vec::with_capacity(n_rays * (n_in + n_out)),
+            skipped: 0,
         };
+        let skip = samples.skip.as_deref();
         for r in 0..n_rays {
             let (o, d, last) = (samples.origins[r], samples.dirs[r], samples.sample_dist[r]);
             let t = samples.inside_of(r);
@@ -603,7 +631,12 @@ impl SampleLayout {
                 let p = o + d * tm;
                 l.t_mid.push(tm);
                 let norm = p.length();
-                if norm < 1.0 {
+                if norm < 1.0 && skip.is_some_and(|g| !g.is_occupied(p)) {
+                    l.fg_row.push(NONE);
+                    l.shell_row.push(NONE);
+                    l.bg_row.push(SKIPPED);
+                    l.skipped += 1;
+                } else if norm < 1.0 {
                     l.fg_row.push(l.fg_half_delta.len() as u32);
                     l.shell_row.push(NONE);
                     l.bg_row.push(NONE);
@@ -670,10 +703,10 @@ impl SampleLayout {
                 } else {
                     NONE
                 };
-                if fg != NONE {
-                    fg
-                } else {
-                    n_fg + self.bg_row[k]
+                match (fg, self.bg_row[k]) {
+                    (fg, _) if fg != NONE => fg,
+                    (_, SKIPPED) => n_fg + self.n_background() as u32,
+                    (_, bg) => n_fg + bg,
                 }
             })
             .collect()
@@ -866,6 +899,7 @@ mod tests {
             sample_dist: vec![0.5, 0.5],
             n_inside: 4,
             n_outside: 2,
+            skip: None,
             inside: vec![1.6, 2.5, 3.0, 3.9, 1.6, 2.5, 3.0, 3.9],
             outside: vec![5.0, 8.0, 5.0, 8.0],
         }

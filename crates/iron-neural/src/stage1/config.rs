@@ -14,6 +14,7 @@ use crate::config::bounds::{
     MAX_SAMPLES, MAX_VAL_DOWNSCALE, MAX_WIDTH, ensure_at_most, ensure_network_bounds,
     ensure_size_at_most,
 };
+use crate::occupancy::OccupancyConfig;
 use crate::optim::AdamConfig;
 use crate::renderers::neus::NeusConfig;
 use crate::schedule::LrSchedule;
@@ -39,6 +40,8 @@ pub struct Stage1Config {
     /// The NeuS volume renderer (samples, up-sampling, annealing). `n_samples`,
     /// `n_importance` and `n_outside` at most [`MAX_SAMPLES`] each.
     pub renderer: NeusConfig,
+    /// Empty-space skipping by an occupancy grid of the SDF ([`crate::occupancy`]).
+    pub occupancy: OccupancyConfig,
     /// Optimization.
     pub train: TrainConfig,
     /// Logging, checkpoints, validation and mesh extraction.
@@ -108,6 +111,7 @@ impl Stage1Config {
             .validate()
             .context("radiance")?;
         self.renderer.validate().context("renderer")?;
+        self.occupancy.validate("occupancy")?;
         let t = &self.train;
         ensure!(t.iterations >= 1, "train.iterations must be at least 1");
         ensure!(

@@ -18,6 +18,7 @@ use iron_core::{DMat3, DVec3};
 use rand_pcg::Pcg64;
 
 use super::model::Stage1Model;
+use crate::occupancy::OccupancyGrid;
 use crate::checkpoint::Checkpoint;
 use crate::config::RunConfig;
 use crate::engine::run_folder::META_RUN_CONFIG;
@@ -30,6 +31,8 @@ use crate::rng::{STREAM_JITTER, stream_rng};
 
 /// Checkpoint metadata key of the pixel sampler's state (JSON).
 pub const META_SAMPLER: &str = "stage1.sampler";
+/// Checkpoint metadata key of the occupancy grid in use (JSON), when skipping is on.
+pub const META_OCCUPANCY: &str = "stage1.occupancy";
 /// Checkpoint metadata key of the accumulated training seconds.
 pub const META_SECONDS: &str = "stage1.seconds";
 
@@ -59,6 +62,8 @@ pub struct StepStats {
     pub phases: [f64; 4],
     /// How many samples of the batch each field shaded.
     pub shaded: ShadedSamples,
+    /// Rays of the batch.
+    pub rays: usize,
 }
 
 /// One rendered view: gamma-space colour, world normals mapped to [0, 1], normalized depth.
@@ -84,6 +89,9 @@ pub struct Stage1Trainer {
     views: Arc<TrainingViews>,
     val_view: View,
     device: Device,
+    /// The grid of empty-space skipping, when `stage1.occupancy.enabled` (rebuilt every
+    /// `refresh_every` iterations).
+    occupancy: Option<Arc<OccupancyGrid>>,
     iteration: u64,
     seconds: f64,
 }
@@ -122,6 +130,7 @@ impl Stage1Trainer {
             views,
             val_view,
             device,
+            occupancy: None,
             iteration: 0,
             seconds: 0.0,
         })
@@ -159,6 +168,7 @@ impl Stage1Trainer {
     pub fn step(&mut self) -> Result<StepStats> {
         let start = Instant::now();
         let it = self.iteration;
+        self.refresh_occupancy()?;
         let batch = self
             .sampler
             .next_batch(&self.views.store, TargetEncoding::Gamma)?;
@@ -172,10 +182,11 @@ impl Stage1Trainer {
         // the SDF's detached snapshot for the up-sampling rounds.
         let params = self.model.params()?;
         let frozen = self.model.sdf.detached(&params.sdf)?;
-        let samples = self
+        let mut samples = self
             .renderer
             .sample(&self.model.sdf.bind(&frozen), &rays, Some(&mut rng))
             .with_context(|| format!("placing the samples of iteration {it}"))?;
+        samples.skip = self.occupancy.clone();
         let t_render = Instant::now();
         let out = self
             .renderer
@@ -234,7 +245,43 @@ impl Stage1Trainer {
             store_seconds,
             phases,
             shaded: out.shaded,
+            rays: rays.len(),
         })
+    }
+
+    /// Rebuilds the occupancy grid from the current SDF and inv_s when skipping is on and the
+    /// iteration is a multiple of `refresh_every` (or there is none yet).
+    fn refresh_occupancy(&mut self) -> Result<()> {
+        let c = &self.config.stage1;
+        let occ = &c.occupancy;
+        if !occ.enabled || (self.occupancy.is_some() && self.iteration % occ.refresh_every != 0) {
+            return Ok(());
+        }
+        let res = occ.resolution;
+        let sdf = self
+            .model
+            .sdf_values(&OccupancyGrid::cell_centres(res), c.output.chunk_points)
+            .context("evaluating the SDF for the occupancy grid")?;
+        let inv_s = self
+            .model
+            .variance
+            .inv_s()?
+            .flatten_all()?
+            .to_dtype(DType::F64)?
+            .to_vec1::<f64>()?[0];
+        let margin = OccupancyGrid::margin(res, inv_s);
+        self.occupancy = Some(Arc::new(OccupancyGrid::from_sdf(
+            res,
+            &sdf,
+            margin,
+            occ.dilation,
+        )?));
+        Ok(())
+    }
+
+    /// The occupancy grid in use, when skipping is on.
+    pub fn occupancy(&self) -> Option<&OccupancyGrid> {
+        self.occupancy.as_deref()
     }
 
     /// The trainer's whole state: weights, Adam moments, sampler state, seconds and config.
@@ -243,6 +290,9 @@ impl Stage1Trainer {
     pub fn checkpoint(&self) -> Result<Checkpoint> {
         let mut ck = model_checkpoint(self.iteration, &self.model.named_pairs(), &self.adam)?;
         ck.set_meta_json(META_SAMPLER, &self.sampler.state())?;
+        if let Some(grid) = &self.occupancy {
+            ck.set_meta_json(META_OCCUPANCY, grid.as_ref())?;
+        }
         ck.set_meta(META_SECONDS, format!("{:?}", self.seconds))?;
         ck.set_meta(META_RUN_CONFIG, self.config.to_toml()?)?;
         Ok(ck)
@@ -260,6 +310,21 @@ impl Stage1Trainer {
             "the checkpoint's networks do not fit this config (were network sizes changed?)",
         )?;
         ck.restore_optimizer(&mut self.adam)?;
+        // A grid saved with the checkpoint is the one the uninterrupted run was using; without
+        // one (skipping off then) the next step builds it.
+        self.occupancy = match ck.meta(META_OCCUPANCY) {
+            Some(_) if self.config.stage1.occupancy.enabled => {
+                let grid: OccupancyGrid = ck.meta_json(META_OCCUPANCY)?;
+                anyhow::ensure!(
+                    grid.resolution() == self.config.stage1.occupancy.resolution,
+                    "the checkpoint's occupancy grid has {} cells per axis, the config {}",
+                    grid.resolution(),
+                    self.config.stage1.occupancy.resolution
+                );
+                Some(Arc::new(grid))
+            }
+            _ => None,
+        };
         self.iteration = ck.iteration;
         self.model.sdf.set_iteration(self.iteration);
         self.seconds = ck
@@ -413,6 +478,15 @@ impl StepReport for StepStats {
         vec![
             ("inv_s", self.inv_s.into()),
             ("store_seconds", self.store_seconds.into()),
+            // Samples per ray in the unit sphere shaded, and skipped in empty cells.
+            (
+                "shaded_per_ray",
+                (self.shaded.foreground as f64 / self.rays.max(1) as f64).into(),
+            ),
+            (
+                "skipped_per_ray",
+                (self.shaded.skipped as f64 / self.rays.max(1) as f64).into(),
+            ),
         ]
     }
 

@@ -45,6 +45,9 @@ pub enum BenchCommand {
     /// GFLOP/s of the SDF network's forward, normals (∇ₓS sweep) and backward, fused and
     /// unfused, next to the measured single-precision matmul peak.
     Mlp(BenchMlpArgs),
+    /// The hash encoding alone (forward, table gradient) against the bytes it moves and the
+    /// machine's copy bandwidth.
+    Encoding(super::bench_encoding::BenchEncodingArgs),
 }
 
 /// Arguments of `iron bench mlp`.
@@ -272,10 +275,10 @@ pub struct Stage1Bench {
 
 /// Median of a non-empty slice.
 /// Most timed (and warm-up) iterations or repetitions of a benchmark.
-const MAX_BENCH_ITERS: usize = 100_000;
+pub(super) const MAX_BENCH_ITERS: usize = 100_000;
 /// Most points of `iron bench mlp` (16M points of the paper's SDF network: about 17 GB of
 /// activations).
-const MAX_BENCH_POINTS: usize = 1 << 24;
+pub(super) const MAX_BENCH_POINTS: usize = 1 << 24;
 
 /// Checks the iteration counts of a training benchmark.
 fn check_loop(iters: usize, warmup: usize) -> Result<()> {
@@ -301,6 +304,7 @@ pub fn run(a: &BenchArgs) -> Result<()> {
         BenchCommand::Stage2(b) => bench_stage2(b),
         BenchCommand::Unwrap(b) => super::bench_unwrap::run(b),
         BenchCommand::Mlp(b) => bench_mlp(b),
+        BenchCommand::Encoding(b) => super::bench_encoding::run(b),
     }
 }
 
@@ -443,8 +447,12 @@ fn time_stage1(
             );
             let n = s.shaded;
             eprintln!(
-                "  shaded samples: {} in the unit sphere (SDF + colour), {} in the eikonal shell (∇S only), {} by the background field",
-                n.foreground, n.shell, n.background
+                "  shaded samples: {} in the unit sphere (SDF + colour), {} in the eikonal shell (∇S only), {} by the background field; {} skipped in empty cells ({:.1} a ray)",
+                n.foreground,
+                n.shell,
+                n.background,
+                n.skipped,
+                n.skipped as f64 / s.rays.max(1) as f64
             );
         }
     }
@@ -635,7 +643,7 @@ fn describe_queries(patch: &IntersectQueries, edges: &IntersectQueries) -> Strin
 }
 
 /// Best wall time of `reps` runs of `f`.
-fn best_of(reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
+pub(super) fn best_of(reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
     let mut best = f64::INFINITY;
     for _ in 0..reps.max(1) {
         let t = Instant::now();

@@ -2,6 +2,7 @@
 //! `iron_neural`, `iron_core`) and what it prints.
 
 pub mod bench;
+pub mod bench_encoding;
 pub mod bench_unwrap;
 pub mod chamfer;
 pub mod check;
