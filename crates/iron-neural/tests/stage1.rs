@@ -64,6 +64,11 @@ fn views(data: &IronDataset, budget: u64) -> Arc<TrainingViews> {
 
 /// A config small enough that a few iterations take milliseconds.
 fn tiny_config(iterations: u64) -> RunConfig {
+    RunConfig::resolve(RunConfig::builtin("cpu").unwrap(), &tiny_overrides(iterations)).unwrap()
+}
+
+/// The overrides of [`tiny_config`] on `cpu`.
+fn tiny_overrides(iterations: u64) -> Vec<String> {
     let over = [
         "stage1.sdf.hidden_layers=2",
         "stage1.sdf.width=16",
@@ -97,7 +102,7 @@ fn tiny_config(iterations: u64) -> RunConfig {
     ];
     let mut over: Vec<String> = over.iter().map(|s| s.to_string()).collect();
     over.push(format!("stage1.train.iterations={iterations}"));
-    RunConfig::resolve(RunConfig::builtin("cpu").unwrap(), &over).unwrap()
+    over
 }
 
 #[test]
@@ -196,10 +201,39 @@ fn bytes(t: &candle_core::Tensor) -> Vec<u8> {
 /// the uninterrupted one (all, none, one of three): the store never changes what is trained.
 #[test]
 fn interrupted_and_resumed_equals_uninterrupted_bit_for_bit() {
+    check_resume_is_bit_exact(tiny_config(7));
+}
+
+/// The same with the hash-grid SDF opening levels and the occupancy grid refreshed between
+/// the checkpoints (the grid in use is saved with each).
+#[test]
+fn hash_sdf_with_skipping_resumes_bit_for_bit() {
+    let over = [
+        "stage1.sdf.field=\"hash\"",
+        "stage1.sdf.skips=[]",
+        "stage1.sdf.hidden_layers=1",
+        "stage1.sdf.hash.levels=4",
+        "stage1.sdf.hash.log2_table=10",
+        "stage1.sdf.hash.min_resolution=4",
+        "stage1.sdf.hash.max_resolution=32",
+        "stage1.sdf.hash.start_levels=2",
+        "stage1.sdf.hash.level_every=2",
+        "stage1.occupancy.enabled=true",
+        "stage1.occupancy.resolution=16",
+        "stage1.occupancy.refresh_every=2",
+    ];
+    let mut all = tiny_overrides(7);
+    all.extend(over.iter().map(|s| s.to_string()));
+    let cfg = RunConfig::resolve(RunConfig::builtin("cpu").unwrap(), &all).unwrap();
+    assert!(cfg.stage1.occupancy.enabled);
+    check_resume_is_bit_exact(cfg);
+}
+
+fn check_resume_is_bit_exact(cfg: RunConfig) {
+    let cfg_skips = cfg.stage1.occupancy.enabled;
     let data = sphere_dataset(3, 16);
     let tmp = tempfile::tempdir().unwrap();
     let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
-    let cfg = tiny_config(7);
     let never = AtomicBool::new(false);
 
     let (run_a, run_b) = (RunFolder::new(&a), RunFolder::new(&b));
@@ -249,6 +283,12 @@ fn interrupted_and_resumed_equals_uninterrupted_bit_for_bit() {
     assert_eq!(
         ca.meta("stage1.sampler").unwrap(),
         cb.meta("stage1.sampler").unwrap()
+    );
+    assert_eq!(ca.meta("stage1.occupancy"), cb.meta("stage1.occupancy"));
+    assert_eq!(
+        ca.meta("stage1.occupancy").is_some(),
+        cfg_skips,
+        "the occupancy grid is saved exactly when skipping is on"
     );
     // The metrics of the resumed run have one line per iteration, no duplicates.
     let recs = iron_neural::logging::read_metrics(b.join("metrics.jsonl")).unwrap();
