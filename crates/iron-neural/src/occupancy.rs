@@ -96,7 +96,9 @@ impl OccupancyGrid {
         );
         let mut core = vec![false; n];
         for (c, s) in core.iter_mut().zip(sdf) {
-            *c = !(f64::from(s.abs()) >= margin);
+            // NaN counts as occupied.
+            let far = f64::from(s.abs()) >= margin;
+            *c = !far;
         }
         for _ in 0..dilation {
             core = dilate(&core, resolution);

@@ -64,7 +64,11 @@ fn views(data: &IronDataset, budget: u64) -> Arc<TrainingViews> {
 
 /// A config small enough that a few iterations take milliseconds.
 fn tiny_config(iterations: u64) -> RunConfig {
-    RunConfig::resolve(RunConfig::builtin("cpu").unwrap(), &tiny_overrides(iterations)).unwrap()
+    RunConfig::resolve(
+        RunConfig::builtin("cpu").unwrap(),
+        &tiny_overrides(iterations),
+    )
+    .unwrap()
 }
 
 /// The overrides of [`tiny_config`] on `cpu`.

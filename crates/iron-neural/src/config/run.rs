@@ -252,9 +252,7 @@ mod tests {
             let keys = overlay.leaf_keys();
             assert!(keys.len() > min_keys, "{name}: {keys:?}");
             for k in keys {
-                let was = base
-                    .get(&k)
-                    .unwrap_or_else(|| panic!("paper has no `{k}`"));
+                let was = base.get(&k).unwrap_or_else(|| panic!("paper has no `{k}`"));
                 assert_ne!(Some(was), overlay.get(&k), "{name}: `{k}` restates a value");
             }
         }

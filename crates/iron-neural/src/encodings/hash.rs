@@ -254,7 +254,13 @@ impl HashGrid {
     }
 
     /// The initial table: uniform in ±`init_scale`, from the seeded stream of parameter `name`.
-    pub fn init_table(&self, name: &str, seed: u64, dtype: DType, device: &Device) -> Result<Tensor> {
+    pub fn init_table(
+        &self,
+        name: &str,
+        seed: u64,
+        dtype: DType,
+        device: &Device,
+    ) -> Result<Tensor> {
         let s = self.cfg.init_scale;
         let (e, f) = self.table_shape();
         HostRng::for_param(seed, name).uniform_tensor(&[e, f], -s, s, dtype, device)
@@ -315,18 +321,21 @@ impl HashGrid {
             parts.push((level, part));
             rest = tail;
         }
-        parts.into_par_iter().enumerate().for_each(|(l, (level, part))| {
-            for (p, g) in x.chunks(3).zip(grad.chunks(width)) {
-                let g = &g[l * f..][..f];
-                let (idx, w) = level.vertices(unit(p));
-                for (i, wv) in idx.iter().zip(w) {
-                    let wv = <T as Real>::from_f64(wv);
-                    for (o, gv) in part[i * f..][..f].iter_mut().zip(g) {
-                        *o += wv * *gv;
+        parts
+            .into_par_iter()
+            .enumerate()
+            .for_each(|(l, (level, part))| {
+                for (p, g) in x.chunks(3).zip(grad.chunks(width)) {
+                    let g = &g[l * f..][..f];
+                    let (idx, w) = level.vertices(unit(p));
+                    for (i, wv) in idx.iter().zip(w) {
+                        let wv = <T as Real>::from_f64(wv);
+                        for (o, gv) in part[i * f..][..f].iter_mut().zip(g) {
+                            *o += wv * *gv;
+                        }
                     }
                 }
-            }
-        });
+            });
         out
     }
 }
@@ -439,7 +448,10 @@ mod tests {
             let side = n as u64 + 1;
             let size = (side.pow(3)).min(1 << cfg.log2_table);
             let dense = side.pow(3) <= 1 << cfg.log2_table;
-            let p: Vec<f64> = x.iter().map(|v| ((v + 1.0) / 2.0).clamp(0.0, 1.0) * n).collect();
+            let p: Vec<f64> = x
+                .iter()
+                .map(|v| ((v + 1.0) / 2.0).clamp(0.0, 1.0) * n)
+                .collect();
             let c: Vec<f64> = p.iter().map(|v| v.floor().min(n - 1.0)).collect();
             for dz in 0..2u64 {
                 for dy in 0..2u64 {
@@ -530,21 +542,38 @@ mod tests {
     fn table_gradient_matches_finite_differences() {
         let cfg = small();
         let g = HashGrid::new(&cfg).unwrap();
-        let table = Var::from_tensor(&g.init_table("t", 5, DType::F64, &Device::Cpu).unwrap())
-            .unwrap();
+        let table =
+            Var::from_tensor(&g.init_table("t", 5, DType::F64, &Device::Cpu).unwrap()).unwrap();
         let pts = points(40);
         let x = Tensor::from_vec(pts.concat(), (pts.len(), 3), &Device::Cpu).unwrap();
         let wts = HostRng::for_param(1, "w")
-            .uniform_tensor(&[pts.len(), g.out_dim()], -1.0, 1.0, DType::F64, &Device::Cpu)
+            .uniform_tensor(
+                &[pts.len(), g.out_dim()],
+                -1.0,
+                1.0,
+                DType::F64,
+                &Device::Cpu,
+            )
             .unwrap();
         let loss = |t: &Tensor| -> f64 {
             let y = g.encode(&x, t, 3).unwrap();
-            (y.sqr().unwrap() * &wts).unwrap().sum_all().unwrap().to_scalar().unwrap()
+            (y.sqr().unwrap() * &wts)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar()
+                .unwrap()
         };
         let y = g.encode(&x, table.as_tensor(), 3).unwrap();
         let l = (y.sqr().unwrap() * &wts).unwrap().sum_all().unwrap();
         let grads = l.backward().unwrap();
-        let gt: Vec<f64> = grads.get(&table).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let gt: Vec<f64> = grads
+            .get(&table)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
         let base: Vec<f64> = table.flatten_all().unwrap().to_vec1().unwrap();
         let shape = table.shape().clone();
         let (e, _) = g.table_shape();
@@ -558,10 +587,17 @@ mod tests {
             let tp = Tensor::from_vec(plus, &shape, &Device::Cpu).unwrap();
             let tm = Tensor::from_vec(minus, &shape, &Device::Cpu).unwrap();
             let fd = (loss(&tp) - loss(&tm)) / (2.0 * h);
-            assert!((fd - gt[k]).abs() < 1e-6 * (1.0 + fd.abs()), "entry {k}: {fd} vs {}", gt[k]);
+            assert!(
+                (fd - gt[k]).abs() < 1e-6 * (1.0 + fd.abs()),
+                "entry {k}: {fd} vs {}",
+                gt[k]
+            );
             checked += usize::from(gt[k] != 0.0);
         }
-        assert!(checked > 20, "too few entries received a gradient ({checked})");
+        assert!(
+            checked > 20,
+            "too few entries received a gradient ({checked})"
+        );
         // The inactive level's entries get none.
         let last = (e - 256) * 2;
         assert!(gt[last..].iter().all(|v| *v == 0.0));
@@ -575,19 +611,28 @@ mod tests {
             ..small()
         };
         let g = HashGrid::new(&cfg).unwrap();
-        let table = Var::from_tensor(&g.init_table("t", 5, DType::F32, &Device::Cpu).unwrap())
-            .unwrap();
+        let table =
+            Var::from_tensor(&g.init_table("t", 5, DType::F32, &Device::Cpu).unwrap()).unwrap();
         let pts = points(5000);
         let x = Tensor::from_vec(pts.concat(), (pts.len(), 3), &Device::Cpu)
             .unwrap()
             .to_dtype(DType::F32)
             .unwrap();
         let grad = |threads: usize| -> Vec<f32> {
-            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
             pool.install(|| {
                 let y = g.encode(&x, table.as_tensor(), 8).unwrap();
                 let grads = y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
-                grads.get(&table).unwrap().flatten_all().unwrap().to_vec1().unwrap()
+                grads
+                    .get(&table)
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1()
+                    .unwrap()
             })
         };
         let one = grad(1);

@@ -20,11 +20,11 @@
 
 use candle_core::{DType, Device, Result, Tensor, Var};
 
+use crate::SdfConfig;
 use crate::encodings::HashGrid;
 use crate::fields::{Field, SdfField, SdfOutput, SdfRequest, check_rows};
 use crate::mlp::{Mlp, MlpBackend, MlpInit, MlpParams, MlpRequest};
 use crate::params::{NamedVar, ParamKind, Parameters};
-use crate::SdfConfig;
 
 /// The hash-grid SDF (module docs).
 pub struct HashSdf {
@@ -76,7 +76,15 @@ impl HashSdf {
         } else {
             MlpInit::TorchDefault
         };
-        let mlp = Mlp::new(prefix, &cfg.mlp_config(), init, backend, seed, dtype, device)?;
+        let mlp = Mlp::new(
+            prefix,
+            &cfg.mlp_config(),
+            init,
+            backend,
+            seed,
+            dtype,
+            device,
+        )?;
         Ok(Self {
             active: cfg.hash.levels,
             cfg: cfg.clone(),
@@ -154,7 +162,10 @@ impl SdfField for HashSdf {
             input_grad: None,
         };
         if !request.gradient {
-            let y = self.mlp.eval(&params.mlp, &self.input(params, &x)?, mlp_request)?.y;
+            let y = self
+                .mlp
+                .eval(&params.mlp, &self.input(params, &x)?, mlp_request)?
+                .y;
             return Ok(SdfOutput {
                 sdf: y.narrow(1, 0, 1)?,
                 feature: request
@@ -175,7 +186,10 @@ impl SdfField for HashSdf {
             points.push(x.broadcast_sub(&step)?);
         }
         let all = Tensor::cat(&points, 0)?;
-        let y = self.mlp.eval(&params.mlp, &self.input(params, &all)?, mlp_request)?.y;
+        let y = self
+            .mlp
+            .eval(&params.mlp, &self.input(params, &all)?, mlp_request)?
+            .y;
         let s = y.narrow(1, 0, 1)?;
         let diffs: Vec<Tensor> = (0..3)
             .map(|d| s.narrow(0, (1 + 2 * d) * n, n)? - s.narrow(0, (2 + 2 * d) * n, n)?)
@@ -247,8 +261,8 @@ mod tests {
             },
             ..config()
         };
-        let mut f = HashSdf::new("sdf", &cfg, MlpBackend::Fused, 3, DType::F64, &Device::Cpu)
-            .unwrap();
+        let mut f =
+            HashSdf::new("sdf", &cfg, MlpBackend::Fused, 3, DType::F64, &Device::Cpu).unwrap();
         let x = HostRng::for_param(1, "x")
             .uniform_tensor(&[400, 3], -0.9, 0.9, DType::F64, &Device::Cpu)
             .unwrap();

@@ -354,7 +354,10 @@ pub(crate) fn with_host_slice<T: Real, R>(
 }
 
 /// The elements of CPU storage `s` under the contiguous layout `l`.
-pub(crate) fn host_slice<'a, T: candle_core::WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
+pub(crate) fn host_slice<'a, T: candle_core::WithDType>(
+    s: &'a CpuStorage,
+    l: &Layout,
+) -> Result<&'a [T]> {
     let v = s.as_slice::<T>()?;
     match l.contiguous_offsets() {
         Some((a, b)) => Ok(&v[a..b]),

@@ -7,12 +7,12 @@ use candle_core::{DType, Device, Tensor, Var};
 use crate::config::RunConfig;
 use crate::fields::background::{BackgroundOutput, BackgroundParams};
 use crate::fields::radiance::SdfShading;
+use crate::fields::{AnySdf, AnySdfParams};
 use crate::fields::{Field, SdfField, SdfRequest};
 use crate::mlp::{MlpBackend, MlpParams};
 use crate::optim::ParamGroup;
 use crate::params::{NamedVar, ParamKind, Parameters};
 use crate::renderers::neus::NeusFields;
-use crate::fields::{AnySdf, AnySdfParams};
 use crate::{BackgroundNetwork, RadianceNetwork, VarianceNetwork};
 
 /// Stage 1's model: the SDF (any [`SdfField`]; the config's is an [`AnySdf`]), the radiance

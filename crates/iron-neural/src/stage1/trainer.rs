@@ -18,12 +18,12 @@ use iron_core::{DMat3, DVec3};
 use rand_pcg::Pcg64;
 
 use super::model::Stage1Model;
-use crate::occupancy::OccupancyGrid;
 use crate::checkpoint::Checkpoint;
 use crate::config::RunConfig;
 use crate::engine::run_folder::META_RUN_CONFIG;
 use crate::engine::{RunFolder, Stage, StageSchedule, StepReport, Validation, model_checkpoint};
 use crate::fields::{Field, SdfField};
+use crate::occupancy::OccupancyGrid;
 use crate::optim::Adam;
 use crate::pixel_sampler::{PixelSampler, PixelSamplerState, TargetEncoding};
 use crate::renderers::neus::{NeusRenderer, ShadedSamples};
@@ -254,7 +254,9 @@ impl Stage1Trainer {
     fn refresh_occupancy(&mut self) -> Result<()> {
         let c = &self.config.stage1;
         let occ = &c.occupancy;
-        if !occ.enabled || (self.occupancy.is_some() && self.iteration % occ.refresh_every != 0) {
+        if !occ.enabled
+            || (self.occupancy.is_some() && !self.iteration.is_multiple_of(occ.refresh_every))
+        {
             return Ok(());
         }
         let res = occ.resolution;

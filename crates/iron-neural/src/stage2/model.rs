@@ -7,12 +7,12 @@ use super::config::Stage2Config;
 use crate::brdf::TensorRoughPlastic;
 use crate::checkpoint::Checkpoint;
 use crate::config::RunConfig;
+use crate::fields::{AnySdf, AnySdfParams};
 use crate::fields::{Field, SdfField, SdfRequest};
 use crate::mlp::{MlpBackend, MlpParams};
 use crate::optim::ParamGroup;
 use crate::params::{NamedVar, Parameters};
 use crate::renderers::patch::{SurfaceShader, SurfaceShading};
-use crate::fields::{AnySdf, AnySdfParams};
 use crate::{PointLight, RadianceNetwork, RoughnessNetwork, SpecularAlbedoNetwork};
 
 /// Parameter-name prefix of the SDF network (the same as stage 1's, so its tensors load as is).
