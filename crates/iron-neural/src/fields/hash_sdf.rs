@@ -8,9 +8,12 @@
 //! (the IDR rule of [`crate::mlp::MlpInit::Geometric`]), so S starts as ‖x‖ − r whatever the
 //! table holds: the sphere start of NeuS2 and instant-nsr-pl.
 //!
-//! **∇ₓS by central differences** (Neuralangelo, Li et al. 2023, §3.1):
-//! `∂S/∂x_d ≈ (S(x + h e_d) − S(x − h e_d)) / 2h` with `h = 1/N_a`, half a cell of the finest
-//! active level N_a in world units (cells are 2/N_a wide across [−1, 1]). The six extra
+//! **∇ₓS by finite differences** (Neuralangelo, Li et al. 2023, §3.1, with the tetrahedral
+//! stencil of instant-nsr-pl instead of central differences: four evaluations instead of six):
+//! `∇ₓS ≈ Σ_i v_i S(x + h v_i) / 4h` over the tetrahedron v ∈ {(1,−1,−1), (−1,−1,1), (−1,1,−1),
+//! (1,1,1)} (Σ v_i = 0 and Σ v_i v_iᵀ = 4I make it exact for linear S, error O(h²)), with
+//! `h = 1/N_a`, half a cell of the finest active level N_a in world units (cells are 2/N_a wide
+//! across [−1, 1]). The four extra
 //! evaluations are ordinary differentiable evaluations, so a first-order backward of a loss of
 //! ∇ₓS (eikonal, NeuS's cosine, the normals the colour network sees) trains the table and the
 //! MLP, and the step's back-propagated gradient reaches the neighbouring cells, which smooths
@@ -25,6 +28,14 @@ use crate::encodings::HashGrid;
 use crate::fields::{Field, SdfField, SdfOutput, SdfRequest, check_rows};
 use crate::mlp::{Mlp, MlpBackend, MlpInit, MlpParams, MlpRequest};
 use crate::params::{NamedVar, ParamKind, Parameters};
+
+/// The stencil of the finite-difference ∇ₓS (module docs).
+pub const TETRAHEDRON: [[f64; 3]; 4] = [
+    [1.0, -1.0, -1.0],
+    [-1.0, -1.0, 1.0],
+    [-1.0, 1.0, -1.0],
+    [1.0, 1.0, 1.0],
+];
 
 /// The hash-grid SDF (module docs).
 pub struct HashSdf {
@@ -147,8 +158,8 @@ impl SdfField for HashSdf {
         self.mlp.dtype_device()
     }
 
-    /// S (and f) at x; ∇ₓS by central differences: one evaluation of the 7N points
-    /// [x, x ± h e_d] (module docs).
+    /// S (and f) at x; ∇ₓS by finite differences: one evaluation of the 5N points
+    /// [x, x + h v_i] (module docs).
     fn eval(&self, params: &HashSdfParams, x: &Tensor, request: SdfRequest) -> Result<SdfOutput> {
         let n = check_rows("SDF input", x, None, 3)?;
         let x = x.detach();
@@ -178,23 +189,22 @@ impl SdfField for HashSdf {
         let h = self.gradient_step(params);
         let (dtype, device) = (x.dtype(), x.device().clone());
         let mut points = vec![x.clone()];
-        for d in 0..3 {
-            let mut e = [0.0f64; 3];
-            e[d] = h;
-            let step = Tensor::from_vec(e.to_vec(), (1, 3), &device)?.to_dtype(dtype)?;
-            points.push(x.broadcast_add(&step)?);
-            points.push(x.broadcast_sub(&step)?);
+        for v in TETRAHEDRON {
+            let step = Tensor::from_vec(v.map(|c| c * h).to_vec(), (1, 3), &device)?;
+            points.push(x.broadcast_add(&step.to_dtype(dtype)?)?);
         }
         let all = Tensor::cat(&points, 0)?;
-        let y = self
-            .mlp
-            .eval(&params.mlp, &self.input(params, &all)?, mlp_request)?
-            .y;
+        let y = self.mlp.eval(&params.mlp, &self.input(params, &all)?, mlp_request)?.y;
         let s = y.narrow(1, 0, 1)?;
-        let diffs: Vec<Tensor> = (0..3)
-            .map(|d| s.narrow(0, (1 + 2 * d) * n, n)? - s.narrow(0, (2 + 2 * d) * n, n)?)
-            .collect::<Result<_>>()?;
-        let gradient = (Tensor::cat(&diffs, 1)? * (0.5 / h))?;
+        // Σ_i v_i S_i as one product: [S_0 … S_3] `[N, 4]` times V `[4, 3]`.
+        let corners = Tensor::cat(
+            &(1..=4)
+                .map(|i| s.narrow(0, i * n, n))
+                .collect::<Result<Vec<_>>>()?,
+            1,
+        )?;
+        let v = Tensor::from_vec(TETRAHEDRON.concat(), (4, 3), &device)?.to_dtype(dtype)?;
+        let gradient = (corners.matmul(&v)? * (0.25 / h))?;
         Ok(SdfOutput {
             sdf: s.narrow(0, 0, n)?,
             feature: request
@@ -295,9 +305,10 @@ mod tests {
         assert_eq!(f.active_levels(), 4);
     }
 
-    /// ∇ₓS is the central difference of S with the documented step.
+    /// ∇ₓS is the tetrahedral difference of S with the documented step, and it is exact for a
+    /// linear S.
     #[test]
-    fn gradient_is_the_central_difference() {
+    fn gradient_is_the_tetrahedral_difference() {
         let mut f = field(DType::F64);
         f.set_iteration(0);
         let p = f.params_detached().unwrap();
@@ -323,16 +334,30 @@ mod tests {
             // S alone and S with the feature take different product blockings.
             assert!((a - b).abs() < 1e-12, "{a} vs {b}");
         }
-        for d in 0..3 {
-            let mut e = [0.0; 3];
-            e[d] = h;
-            let step = Tensor::from_vec(e.to_vec(), (1, 3), &Device::Cpu).unwrap();
-            let plus = s_at(&x.broadcast_add(&step).unwrap());
-            let minus = s_at(&x.broadcast_sub(&step).unwrap());
+        let mut expected = vec![[0.0; 3]; 50];
+        for v in TETRAHEDRON {
+            let step = Tensor::from_vec(v.map(|c| c * h).to_vec(), (1, 3), &Device::Cpu).unwrap();
+            let sv = s_at(&x.broadcast_add(&step).unwrap());
             for i in 0..50 {
-                let fd = (plus[i] - minus[i]) / (2.0 * h);
-                assert!((g[i][d] - fd).abs() < 1e-10, "{i} {d}: {} vs {fd}", g[i][d]);
+                for d in 0..3 {
+                    expected[i][d] += v[d] * sv[i] / (4.0 * h);
+                }
             }
+        }
+        for i in 0..50 {
+            for d in 0..3 {
+                let e = expected[i][d];
+                assert!((g[i][d] - e).abs() < 1e-9, "{i} {d}: {} vs {e}", g[i][d]);
+            }
+        }
+        // The stencil is exact for a linear function: Σ v_i (a·v_i) / 4 = a.
+        let a = [0.3, -1.2, 0.7];
+        for d in 0..3 {
+            let sum: f64 = TETRAHEDRON
+                .iter()
+                .map(|v| v[d] * (a[0] * v[0] + a[1] * v[1] + a[2] * v[2]))
+                .sum();
+            assert!((sum / 4.0 - a[d]).abs() < 1e-15);
         }
         let feature = out.feature.unwrap();
         assert_eq!(feature.dims(), &[50, 4]);
