@@ -62,7 +62,8 @@ pub struct HashGridConfig {
     pub max_resolution: usize,
     /// Initial table entries are uniform in ±`init_scale` (instant-NGP: 1e-4).
     pub init_scale: f64,
-    /// Levels active at iteration 0 (coarse to fine; at least 1).
+    /// Levels active at iteration 0 (coarse to fine; at least 1; more than `levels` opens them
+    /// all).
     pub start_levels: usize,
     /// One more level opens every this many iterations (0: every level from the start).
     pub level_every: u64,
@@ -101,9 +102,8 @@ impl HashGridConfig {
             self.init_scale
         );
         ensure!(
-            (1..=self.levels).contains(&self.start_levels),
-            "{prefix}.start_levels must be 1 to levels ({}), got {}",
-            self.levels,
+            self.start_levels >= 1,
+            "{prefix}.start_levels must be at least 1, got {}",
             self.start_levels
         );
         Ok(())
@@ -140,41 +140,39 @@ impl Level {
     fn vertices(&self, u: [f64; 3]) -> ([usize; 8], [f64; 8]) {
         let n = self.resolution;
         let mut cell = [0u32; 3];
-        let mut t = [0f64; 3];
+        // Per axis the weights of the lower and the upper vertex.
+        let mut w = [[0f64; 2]; 3];
         for d in 0..3 {
             let p = u[d].clamp(0.0, 1.0) * f64::from(n);
-            // `as` saturates; a clamped p is within [0, n].
-            let c = (p.floor() as u32).min(n - 1);
+            // p ≥ 0, so truncation is the floor; the cell of p = n is the last one.
+            let c = (p as u32).min(n - 1);
+            let t = p - f64::from(c);
             cell[d] = c;
-            t[d] = p - f64::from(c);
+            w[d] = [1.0 - t, t];
         }
         let mut index = [0usize; 8];
         let mut weight = [0f64; 8];
-        for (v, (idx, w)) in index.iter_mut().zip(weight.iter_mut()).enumerate() {
-            let mut corner = [0u32; 3];
-            let mut wv = 1.0;
-            for d in 0..3 {
-                let up = (v >> d) & 1 == 1;
-                corner[d] = cell[d] + u32::from(up);
-                wv *= if up { t[d] } else { 1.0 - t[d] };
+        if self.dense {
+            let side = n as usize + 1;
+            let base = cell[0] as usize + side * (cell[1] as usize + side * cell[2] as usize);
+            for v in 0..8 {
+                let (dx, dy, dz) = (v & 1, (v >> 1) & 1, (v >> 2) & 1);
+                index[v] = base + dx + side * (dy + side * dz);
+                weight[v] = w[0][dx] * w[1][dy] * w[2][dz];
             }
-            *idx = self.entry(corner);
-            *w = wv;
+        } else {
+            let hx = [cell[0], cell[0] + 1];
+            let hy = [cell[1], cell[1] + 1].map(|c| c.wrapping_mul(2_654_435_761));
+            let hz = [cell[2], cell[2] + 1].map(|c| c.wrapping_mul(805_459_861));
+            // `entries` is the power of two 2^T for a hashed level.
+            let mask = self.entries - 1;
+            for v in 0..8 {
+                let (dx, dy, dz) = (v & 1, (v >> 1) & 1, (v >> 2) & 1);
+                index[v] = (hx[dx] ^ hy[dy] ^ hz[dz]) as usize & mask;
+                weight[v] = w[0][dx] * w[1][dy] * w[2][dz];
+            }
         }
         (index, weight)
-    }
-
-    /// The entry of vertex `c` within the level.
-    #[inline]
-    fn entry(&self, c: [u32; 3]) -> usize {
-        if self.dense {
-            let side = self.resolution as usize + 1;
-            c[0] as usize + side * (c[1] as usize + side * c[2] as usize)
-        } else {
-            let h = c[0] ^ c[1].wrapping_mul(2_654_435_761) ^ c[2].wrapping_mul(805_459_861);
-            // `entries` is the power of two 2^T for a hashed level.
-            h as usize & (self.entries - 1)
-        }
     }
 }
 

@@ -105,18 +105,25 @@ impl MaterialHead {
         })
     }
 
+    /// The head's output transform of y (+ `offset` `[N, 1]`, broadcast over the channels, when
+    /// given: the texture's, [`crate::fields::texture`]).
     fn eval(
         &self,
         params: &MlpParams,
         points: &Tensor,
         normals: &Tensor,
         features: &Tensor,
+        offset: Option<&Tensor>,
     ) -> Result<Tensor> {
         let n = check_rows("material points", points, None, 3)?;
         check_rows("material normals", normals, Some(n), 3)?;
         check_rows("material features", features, Some(n), self.feature_size)?;
         let input = Tensor::cat(&[&self.pos_enc.forward(points)?, normals, features], 1)?;
         let y = self.mlp.eval(params, &input, MlpRequest::all(&self.mlp))?.y;
+        let y = match offset {
+            Some(r) => y.broadcast_add(r)?,
+            None => y,
+        };
         let c = &self.cfg;
         y.affine(c.output_scale, c.output_scale * c.output_bias)?
             .abs()?
@@ -163,15 +170,17 @@ impl SpecularAlbedoNetwork {
     }
 
     /// κ `[N,3]` (equal channels unless metal mode) from points, normals `[N,3]` and features
-    /// `[N,F]`, with the parameter values `params`.
+    /// `[N,F]`, with the parameter values `params`, and the texture's offset `[N, 1]` of the
+    /// raw output when given.
     pub fn eval(
         &self,
         params: &MlpParams,
         points: &Tensor,
         normals: &Tensor,
         features: &Tensor,
+        offset: Option<&Tensor>,
     ) -> Result<Tensor> {
-        let k = self.head.eval(params, points, normals, features)?;
+        let k = self.head.eval(params, points, normals, features, offset)?;
         if self.cfg.metal {
             Ok(k)
         } else {
@@ -238,15 +247,16 @@ impl RoughnessNetwork {
     }
 
     /// α `[N,1]` from points, normals `[N,3]` and features `[N,F]`, with the parameter values
-    /// `params`.
+    /// `params`, and the texture's offset `[N, 1]` of the raw output when given.
     pub fn eval(
         &self,
         params: &MlpParams,
         points: &Tensor,
         normals: &Tensor,
         features: &Tensor,
+        offset: Option<&Tensor>,
     ) -> Result<Tensor> {
-        self.head.eval(params, points, normals, features)
+        self.head.eval(params, points, normals, features, offset)
     }
 }
 

@@ -8,6 +8,7 @@
 //! | radiance (stage 1) / diffuse albedo β (stage 2) | [`radiance`] | `[N,3]` in (0, 1) |
 //! | specular albedo κ, roughness α | [`materials`] | `[N,3]`, `[N,1]` |
 //! | NeRF++ background (outside the unit sphere) | [`background`] | density `[N,1]`, colour `[N,3]` |
+//! | stage 2's hash-grid offsets of the materials | [`texture`] | `[N,3]`, `[N,1]`, `[N,1]` |
 //! | NeuS variance inv_s | [`variance`] | `[1]` |
 //! | point-light intensity L | [`light`] | `[1]` |
 //!
@@ -26,6 +27,7 @@ pub mod light;
 pub mod materials;
 pub mod radiance;
 pub mod sdf;
+pub mod texture;
 pub mod variance;
 
 use candle_core::{DType, Device, Result, Tensor};

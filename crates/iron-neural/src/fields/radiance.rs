@@ -151,6 +151,34 @@ impl RadianceNetwork {
         dirs: &Tensor,
         features: &Tensor,
     ) -> Result<Tensor> {
+        candle_nn::ops::sigmoid(&self.logits(params, points, normals, dirs, features)?)
+    }
+
+    /// [`RadianceNetwork::eval`] with `offset` `[N, 3]` added to the logits before the sigmoid
+    /// (stage 2's texture, [`crate::fields::texture`]).
+    pub fn eval_with_offset(
+        &self,
+        params: &MlpParams,
+        points: &Tensor,
+        normals: &Tensor,
+        dirs: &Tensor,
+        features: &Tensor,
+        offset: &Tensor,
+    ) -> Result<Tensor> {
+        let y = self.logits(params, points, normals, dirs, features)?;
+        check_rows("radiance offsets", offset, Some(y.dim(0)?), 3)?;
+        candle_nn::ops::sigmoid(&(y + offset)?)
+    }
+
+    /// The network's output before the sigmoid, `[N, 3]`.
+    fn logits(
+        &self,
+        params: &MlpParams,
+        points: &Tensor,
+        normals: &Tensor,
+        dirs: &Tensor,
+        features: &Tensor,
+    ) -> Result<Tensor> {
         let n = check_rows("radiance points", points, None, 3)?;
         check_rows("radiance normals", normals, Some(n), 3)?;
         check_rows("radiance directions", dirs, Some(n), 3)?;
@@ -164,8 +192,7 @@ impl RadianceNetwork {
             ],
             1,
         )?;
-        let y = self.mlp.eval(params, &input, MlpRequest::all(&self.mlp))?.y;
-        candle_nn::ops::sigmoid(&y)
+        Ok(self.mlp.eval(params, &input, MlpRequest::all(&self.mlp))?.y)
     }
 }
 

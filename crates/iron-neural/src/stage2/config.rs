@@ -14,6 +14,8 @@
 use anyhow::{Context, Result, ensure};
 use serde::{Deserialize, Serialize};
 
+use crate::fields::texture::TextureConfig;
+
 use crate::config::bounds::{
     MAX_CHUNK_POINTS, MAX_CHUNK_RAYS, MAX_EIKONAL_POINTS, MAX_ITERATIONS, MAX_MESH_RESOLUTION,
     MAX_PATCH_SIZE, MAX_POINTS_PER_EVAL, MAX_SAMPLES, MAX_STEPS, MAX_VAL_DOWNSCALE, ensure_at_most,
@@ -36,6 +38,8 @@ pub struct Stage2Config {
     pub specular: SpecularAlbedoConfig,
     /// The roughness head α (the bounds of the specular head).
     pub roughness: MaterialHeadConfig,
+    /// The hash-grid texture of the materials (`enabled = false`: the paper's materials).
+    pub texture: TextureConfig,
     /// The learned collocated point light.
     pub light: LightConfig,
     /// Ray–surface intersection (no gradient). `max_steps` at most [`MAX_STEPS`],
@@ -131,6 +135,12 @@ impl Stage2Config {
         self.check_bounds()?;
         self.intersect.validate().context("intersect")?;
         self.edges.validate().context("edges")?;
+        self.texture.hash.validate("texture.hash")?;
+        ensure!(
+            self.texture.lr.is_finite() && self.texture.lr > 0.0,
+            "texture.lr must be positive, got {}",
+            self.texture.lr
+        );
         let l = &self.light;
         ensure!(
             l.init_scale.is_finite() && l.init_scale > 0.0,

@@ -7,6 +7,7 @@ use super::config::Stage2Config;
 use crate::brdf::TensorRoughPlastic;
 use crate::checkpoint::Checkpoint;
 use crate::config::RunConfig;
+use crate::fields::texture::{HashTexture, TextureParams};
 use crate::fields::{AnySdf, AnySdfParams};
 use crate::fields::{Field, SdfField, SdfRequest};
 use crate::mlp::{MlpBackend, MlpParams};
@@ -19,6 +20,8 @@ use crate::{PointLight, RadianceNetwork, RoughnessNetwork, SpecularAlbedoNetwork
 pub const SDF_PREFIX: &str = "sdf";
 /// Parameter-name prefix of the diffuse-albedo network β in stage 2.
 pub const DIFFUSE_PREFIX: &str = "diffuse";
+/// Parameter-name prefix of the materials' hash-grid texture.
+pub const TEXTURE_PREFIX: &str = "texture";
 /// Parameter-name prefix of stage 1's radiance network, which initializes β.
 pub const STAGE1_RADIANCE_PREFIX: &str = "radiance";
 
@@ -37,6 +40,8 @@ pub struct Stage2Model<S = AnySdf> {
     pub roughness: RoughnessNetwork,
     /// The learned flash intensity L (collocated with the camera).
     pub light: PointLight,
+    /// The hash-grid offsets of the materials, when `stage2.texture.enabled`.
+    pub texture: Option<HashTexture>,
 }
 
 /// The materials at `N` surface points ([`Stage2Model::materials`]), `[N, ·]` tensors.
@@ -66,6 +71,8 @@ pub struct Stage2Params<P = AnySdfParams> {
     pub specular: MlpParams,
     /// The roughness head's.
     pub roughness: MlpParams,
+    /// The texture's, when the model has one.
+    pub texture: Option<TextureParams>,
 }
 
 impl<P: Clone> Stage2Params<P> {
@@ -76,6 +83,10 @@ impl<P: Clone> Stage2Params<P> {
             diffuse: model.diffuse.detached(&self.diffuse)?,
             specular: model.specular.detached(&self.specular)?,
             roughness: model.roughness.detached(&self.roughness)?,
+            texture: match (&model.texture, &self.texture) {
+                (Some(t), Some(p)) => Some(t.detached(p)?),
+                _ => None,
+            },
         })
     }
 }
@@ -116,6 +127,17 @@ impl Stage2Model<AnySdf> {
                 device,
             )?,
             light: PointLight::new("light", light_intensity, dtype, device)?,
+            texture: if cfg.texture.enabled {
+                Some(HashTexture::new(
+                    TEXTURE_PREFIX,
+                    &cfg.texture,
+                    seed,
+                    dtype,
+                    device,
+                )?)
+            } else {
+                None
+            },
         })
     }
 }
@@ -152,7 +174,7 @@ impl<S: SdfField> Stage2Model<S> {
     }
 
     /// Adam's parameter groups: `sdf` (`lr_sdf`), `materials` (diffuse, specular, roughness;
-    /// `lr_materials`) and `light` (`lr_light`).
+    /// `lr_materials`), `light` (`lr_light`) and, with a texture, `texture` (`texture.lr`).
     pub fn param_groups(&self, cfg: &Stage2Config) -> Vec<ParamGroup> {
         let pairs = |v: Vec<NamedVar>| -> Vec<(String, Var)> {
             v.into_iter().map(|n| (n.name, n.var)).collect()
@@ -160,11 +182,19 @@ impl<S: SdfField> Stage2Model<S> {
         let mut materials = pairs(self.diffuse.named_vars());
         materials.extend(pairs(self.specular.named_vars()));
         materials.extend(pairs(self.roughness.named_vars()));
-        vec![
+        let mut groups = vec![
             ParamGroup::new("sdf", cfg.train.lr_sdf, pairs(self.sdf.named_vars())),
             ParamGroup::new("materials", cfg.train.lr_materials, materials),
             ParamGroup::new("light", cfg.train.lr_light, pairs(self.light.named_vars())),
-        ]
+        ];
+        if let Some(t) = &self.texture {
+            groups.push(ParamGroup::new(
+                "texture",
+                cfg.texture.lr,
+                pairs(t.named_vars()),
+            ));
+        }
+        groups
     }
 
     /// The current light intensity L.
@@ -184,6 +214,7 @@ impl<S: SdfField> Stage2Model<S> {
             diffuse: self.diffuse.params()?,
             specular: self.specular.params()?,
             roughness: self.roughness.params()?,
+            texture: self.texture.as_ref().map(|t| t.params()).transpose()?,
         })
     }
 
@@ -196,11 +227,32 @@ impl<S: SdfField> Stage2Model<S> {
         let (feature, grad) = (out.feature()?, out.gradient()?);
         let len = grad.sqr()?.sum_keepdim(1)?.sqrt()?.maximum(1e-12)?;
         let normal = grad.broadcast_div(&len)?;
-        let albedo = self
-            .diffuse
-            .eval(&p.diffuse, x, grad, &normal.neg()?, feature)?;
-        let specular_albedo = self.specular.eval(&p.specular, x, &normal, feature)?;
-        let roughness = self.roughness.eval(&p.roughness, x, &normal, feature)?;
+        let offsets = match (&self.texture, &p.texture) {
+            (Some(t), Some(tp)) => Some(t.eval(tp, x)?),
+            (None, None) => None,
+            _ => anyhow::bail!("texture parameters without a texture, or the reverse"),
+        };
+        let n2 = normal.neg()?;
+        let albedo = match &offsets {
+            Some(o) => self
+                .diffuse
+                .eval_with_offset(&p.diffuse, x, grad, &n2, feature, &o.diffuse)?,
+            None => self.diffuse.eval(&p.diffuse, x, grad, &n2, feature)?,
+        };
+        let specular_albedo = self.specular.eval(
+            &p.specular,
+            x,
+            &normal,
+            feature,
+            offsets.as_ref().map(|o| &o.specular),
+        )?;
+        let roughness = self.roughness.eval(
+            &p.roughness,
+            x,
+            &normal,
+            feature,
+            offsets.as_ref().map(|o| &o.roughness),
+        )?;
         Ok(SurfaceMaterials {
             normal,
             gradient: grad.clone(),
@@ -288,6 +340,9 @@ impl<S: SdfField> Parameters for Stage2Model<S> {
         v.extend(self.specular.named_vars());
         v.extend(self.roughness.named_vars());
         v.extend(self.light.named_vars());
+        if let Some(t) = &self.texture {
+            v.extend(t.named_vars());
+        }
         v
     }
 }
@@ -336,7 +391,7 @@ mod tests {
         let f = run.stage1.sdf.feature_size;
         let p = m.params().unwrap();
         let feat = Tensor::zeros((2, f), DType::F32, &dev).unwrap();
-        assert!(m.specular.eval(&p.specular, &x, &n2, &feat).is_ok());
+        assert!(m.specular.eval(&p.specular, &x, &n2, &feat, None).is_ok());
         let groups = m.param_groups(&run.stage2);
         let n: usize = groups.iter().map(|g| g.params.len()).sum();
         assert_eq!(n, m.named_vars().len());
