@@ -232,24 +232,27 @@ impl Adam {
                     theta.dtype(),
                     theta.dims()
                 );
-                let update = || -> candle_core::Result<(Tensor, Tensor, Tensor, u64)> {
-                    let (m, v, t) = match self.state.get(name) {
-                        Some(s) => (s.m.clone(), s.v.clone(), s.step),
-                        None => (theta.zeros_like()?, theta.zeros_like()?, 0),
-                    };
-                    let t = t + 1;
-                    let m = (m.affine(beta1, 0.0)? + grad.affine(1.0 - beta1, 0.0)?)?;
-                    let v = (v.affine(beta2, 0.0)? + grad.sqr()?.affine(1.0 - beta2, 0.0)?)?;
-                    let bias1 = 1.0 - beta1.powf(t as f64);
-                    let bias2 = 1.0 - beta2.powf(t as f64);
-                    let step_size = lr / bias1;
-                    let denom = v.sqrt()?.affine(1.0 / bias2.sqrt(), eps)?;
-                    let delta = (m.affine(step_size, 0.0)? / denom)?;
-                    let next = (theta.clone() - delta)?;
-                    Ok((m, v, next, t))
+                let (m0, v0, t) = match self.state.get(name) {
+                    Some(s) => (Some(s.m.clone()), Some(s.v.clone()), s.step),
+                    None => (None, None, 0),
                 };
-                let (m, v, next, t) =
-                    update().with_context(|| format!("Adam: updating `{name}`"))?;
+                let t = t + 1;
+                let k = StepConstants {
+                    beta1,
+                    beta2,
+                    eps,
+                    step_size: lr / (1.0 - beta1.powf(t as f64)),
+                    inv_sqrt_bias2: 1.0 / (1.0 - beta2.powf(t as f64)).sqrt(),
+                };
+                let update = || -> candle_core::Result<(Tensor, Tensor, Tensor)> {
+                    let m = m0.map_or_else(|| theta.zeros_like(), Ok)?;
+                    let v = v0.map_or_else(|| theta.zeros_like(), Ok)?;
+                    match host_update(&theta, &grad, &m, &v, &k)? {
+                        Some(out) => Ok(out),
+                        None => tensor_update(&theta, &grad, &m, &v, &k),
+                    }
+                };
+                let (m, v, next) = update().with_context(|| format!("Adam: updating `{name}`"))?;
                 var.set(&next)
                     .with_context(|| format!("Adam: writing `{name}`"))?;
                 self.state
@@ -366,4 +369,118 @@ fn check_lr(lr: f64) -> Result<()> {
         "learning rate must be finite and non-negative, got {lr}"
     );
     Ok(())
+}
+
+/// The per-step constants of one parameter's update (module docs).
+struct StepConstants {
+    beta1: f64,
+    beta2: f64,
+    eps: f64,
+    /// lr / (1 − β1^t).
+    step_size: f64,
+    /// 1 / √(1 − β2^t).
+    inv_sqrt_bias2: f64,
+}
+
+/// The update as candle tensor ops: `(m, v, θ)` after the step.
+fn tensor_update(
+    theta: &Tensor,
+    grad: &Tensor,
+    m: &Tensor,
+    v: &Tensor,
+    k: &StepConstants,
+) -> candle_core::Result<(Tensor, Tensor, Tensor)> {
+    let m = (m.affine(k.beta1, 0.0)? + grad.affine(1.0 - k.beta1, 0.0)?)?;
+    let v = (v.affine(k.beta2, 0.0)? + grad.sqr()?.affine(1.0 - k.beta2, 0.0)?)?;
+    let denom = v.sqrt()?.affine(k.inv_sqrt_bias2, k.eps)?;
+    let delta = (m.affine(k.step_size, 0.0)? / denom)?;
+    let next = (theta - delta)?;
+    Ok((m, v, next))
+}
+
+/// Elements per parallel task of [`host_update`].
+const HOST_CHUNK: usize = 1 << 14;
+
+/// The same update in one parallel pass over f32 CPU tensors, op for op in the order and
+/// precision of [`tensor_update`] (candle's `affine(a, b)` is `x·a + b` with a and b rounded to
+/// f32), so the bits are the same; `None` for other tensors. The tensor ops allocate a new
+/// tensor per op, which for a hash table of millions of entries costs more than the arithmetic.
+fn host_update(
+    theta: &Tensor,
+    grad: &Tensor,
+    m: &Tensor,
+    v: &Tensor,
+    k: &StepConstants,
+) -> candle_core::Result<Option<(Tensor, Tensor, Tensor)>> {
+    use rayon::prelude::*;
+    let all_f32 = [theta, grad, m, v]
+        .iter()
+        .all(|t| t.dtype() == DType::F32 && t.device().is_cpu());
+    if !all_f32 {
+        return Ok(None);
+    }
+    let host = |t: &Tensor| -> candle_core::Result<Vec<f32>> { t.flatten_all()?.to_vec1::<f32>() };
+    let (th, g) = (host(theta)?, host(grad)?);
+    let (mut mv, mut vv) = (host(m)?, host(v)?);
+    let mut next = vec![0f32; th.len()];
+    let c = |x: f64| x as f32;
+    let (b1, nb1, b2, nb2) = (c(k.beta1), c(1.0 - k.beta1), c(k.beta2), c(1.0 - k.beta2));
+    let (inv_b2, eps, step) = (c(k.inv_sqrt_bias2), c(k.eps), c(k.step_size));
+    next.par_chunks_mut(HOST_CHUNK)
+        .zip(mv.par_chunks_mut(HOST_CHUNK))
+        .zip(vv.par_chunks_mut(HOST_CHUNK))
+        .zip(th.par_chunks(HOST_CHUNK).zip(g.par_chunks(HOST_CHUNK)))
+        .for_each(|(((n, m), v), (th, g))| {
+            for i in 0..n.len() {
+                let gi = g[i];
+                m[i] = (m[i] * b1 + 0.0) + (gi * nb1 + 0.0);
+                v[i] = (v[i] * b2 + 0.0) + ((gi * gi) * nb2 + 0.0);
+                let denom = v[i].sqrt() * inv_b2 + eps;
+                n[i] = th[i] - (m[i] * step + 0.0) / denom;
+            }
+        });
+    let (shape, dev) = (theta.shape(), theta.device());
+    Ok(Some((
+        Tensor::from_vec(mv, shape, dev)?,
+        Tensor::from_vec(vv, shape, dev)?,
+        Tensor::from_vec(next, shape, dev)?,
+    )))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::params::HostRng;
+
+    /// The one-pass host update gives the bits of the tensor ops.
+    #[test]
+    fn host_update_is_the_tensor_update_bit_for_bit() {
+        let dev = candle_core::Device::Cpu;
+        let mut rng = HostRng::for_param(3, "adam");
+        let mut t = |scale: f64| {
+            rng.normal_tensor(&[70_001], 0.0, scale, DType::F32, &dev)
+                .unwrap()
+        };
+        let (theta, grad, m) = (t(1.0), t(1e-3), t(1e-4));
+        let v = t(1e-6).sqr().unwrap();
+        let constants = |step: u64, eps: f64| StepConstants {
+            beta1: 0.9,
+            beta2: 0.999,
+            eps,
+            step_size: 1e-2 / (1.0 - 0.9f64.powf(step as f64)),
+            inv_sqrt_bias2: 1.0 / (1.0 - 0.999f64.powf(step as f64)).sqrt(),
+        };
+        for (step, eps) in [(1u64, 1e-8), (2, 1e-15), (1000, 1e-8)] {
+            let k = constants(step, eps);
+            let a = tensor_update(&theta, &grad, &m, &v, &k).unwrap();
+            let b = host_update(&theta, &grad, &m, &v, &k).unwrap().unwrap();
+            for (x, y) in [(&a.0, &b.0), (&a.1, &b.1), (&a.2, &b.2)] {
+                let (x, y): (Vec<f32>, Vec<f32>) = (x.to_vec1().unwrap(), y.to_vec1().unwrap());
+                assert!(x.iter().zip(&y).all(|(p, q)| p.to_bits() == q.to_bits()));
+            }
+        }
+        let f64s = theta.to_dtype(DType::F64).unwrap();
+        let k = constants(1, 1e-8);
+        assert!(host_update(&f64s, &f64s, &f64s, &f64s, &k).unwrap().is_none());
+    }
 }

@@ -223,6 +223,12 @@ pub struct BenchStage1Args {
     /// the cost of an iteration does not depend on the image size).
     #[arg(long)]
     pub data: Option<PathBuf>,
+    /// A run folder whose newest stage-1 checkpoint to start from (its config's stage 1, its
+    /// networks, optimizer and occupancy grid): an iteration of a trained model, where empty
+    /// space skipping skips (with `--data`, the run's dataset). Default: the preset's networks
+    /// at their initialization.
+    #[arg(long)]
+    pub run: Option<PathBuf>,
     /// MiB of training photos kept in memory, as `iron train --image-memory` (the others are
     /// read from a spill file in the system's temporary folder).
     #[arg(long, value_name = "MIB", default_value_t = super::train::DEFAULT_IMAGE_MEMORY_MIB)]
@@ -269,6 +275,14 @@ pub struct Stage1Bench {
     /// Per timed iteration, how many samples each field shaded (colour and SDF in the unit
     /// sphere, ∇ₓS alone in the eikonal shell, the background field elsewhere).
     pub shaded_samples: Vec<iron_neural::renderers::ShadedSamples>,
+    /// SDF samples (unit sphere and eikonal shell, each with forward, ∇ₓS and backward) per
+    /// second of a median iteration.
+    pub field_samples_per_second: f64,
+    /// Mean samples per ray in the unit sphere shaded, and skipped in empty cells.
+    pub shaded_per_ray: f64,
+    pub skipped_per_ray: f64,
+    /// The stage-1 iteration the benchmark started from (`--run`), else 0.
+    pub start_iteration: u64,
     /// The same benchmark with the other path (`nn.fused` flipped), unless `--no-compare`.
     pub other_path: Option<Box<Self>>,
 }
@@ -368,32 +382,53 @@ fn store_share(store_seconds: &[f64], times: &[f64]) -> (f64, f64) {
 
 fn bench_stage1(a: &BenchStage1Args) -> Result<()> {
     check_loop(a.iters, a.warmup)?;
-    let config = RunConfig::resolve(RunConfig::preset(&a.preset)?, &a.overrides)?;
+    let mut config = RunConfig::resolve(RunConfig::preset(&a.preset)?, &a.overrides)?;
+    let start = match &a.run {
+        Some(run) => {
+            let dir = RunFolder::new(run).stage_dir(1);
+            let (_, path) = iron_neural::checkpoint::latest_checkpoint(&dir)?
+                .with_context(|| format!("no stage-1 checkpoint in {}", dir.display()))?;
+            let ck = Checkpoint::load(path, &candle_core::Device::Cpu)?;
+            let trained = checkpoint_config(&ck)?;
+            (config.stage1, config.seed) = (trained.stage1, trained.seed);
+            Some(ck)
+        }
+        None => None,
+    };
     // `_folder` keeps a generated dataset until the end of the benchmark.
     let BenchData {
         views: dataset,
         _folder,
     } = bench_dataset(a.data.as_deref(), 128, 2.5, a.image_memory)?;
-    let mut report = time_stage1(a, config.clone(), dataset.clone())?;
+    let mut report = time_stage1(a, config.clone(), start.as_ref(), dataset.clone())?;
     if !a.no_compare {
         let mut other = config;
         other.stage1.nn.fused = !other.stage1.nn.fused;
-        report.other_path = Some(Box::new(time_stage1(a, other, dataset)?));
+        report.other_path = Some(Box::new(time_stage1(
+            a,
+            other,
+            start.as_ref(),
+            dataset,
+        )?));
     }
     if a.json {
         println!("{}", serde_json::to_string(&report)?);
     } else {
         for r in std::iter::once(&report).chain(report.other_path.as_deref()) {
             println!(
-                "stage 1 ({} preset, {} rays x {} samples, {} threads, {}): {:.3} s/iteration (median of {}, min {:.3}), peak RSS {:.0} MiB; {}",
+                "stage 1 ({} preset, {} rays x {} samples, {} threads, {}, from iteration {}): {:.3} s/iteration (median of {}, min {:.3}), {:.0} SDF samples/s (forward, ∇S, backward), {:.1} samples a ray shaded in the unit sphere and {:.1} skipped, peak RSS {:.0} MiB; {}",
                 r.preset,
                 r.rays_per_batch,
                 r.samples_per_ray,
                 r.threads,
                 if r.fused { "fused" } else { "unfused" },
+                r.start_iteration,
                 r.seconds_per_iter_median,
                 r.seconds_per_iter.len(),
                 r.seconds_per_iter_min,
+                r.field_samples_per_second,
+                r.shaded_per_ray,
+                r.skipped_per_ray,
                 r.peak_rss_mb,
                 describe_store(&r.store, r.store_seconds_mean, r.store_share)
             );
@@ -405,6 +440,7 @@ fn bench_stage1(a: &BenchStage1Args) -> Result<()> {
 fn time_stage1(
     a: &BenchStage1Args,
     config: RunConfig,
+    start: Option<&Checkpoint>,
     dataset: Arc<TrainingViews>,
 ) -> Result<Stage1Bench> {
     let c = &config.stage1;
@@ -413,6 +449,10 @@ fn time_stage1(
     let samples = c.renderer.n_inside() + c.renderer.n_outside;
     let store = dataset.store.stats();
     let mut trainer = Stage1Trainer::new(config, dataset)?;
+    if let Some(ck) = start {
+        trainer.restore(ck).context("the run's stage 1 does not fit this dataset")?;
+    }
+    let start_iteration = trainer.iteration();
     for _ in 0..a.warmup {
         trainer.step()?;
     }
@@ -457,7 +497,16 @@ fn time_stage1(
         }
     }
     let (store_seconds_mean, store_share) = store_share(&store_seconds, &times);
+    let per_iter = |f: fn(&iron_neural::renderers::ShadedSamples) -> usize| {
+        shaded.iter().map(|s| f(s) as f64).sum::<f64>() / shaded.len().max(1) as f64
+    };
+    let field_samples = per_iter(|s| s.foreground + s.shell);
+    let (shaded_in, skipped) = (per_iter(|s| s.foreground), per_iter(|s| s.skipped));
     Ok(Stage1Bench {
+        field_samples_per_second: field_samples / median(&times).max(1e-12),
+        shaded_per_ray: shaded_in / rays.max(1) as f64,
+        skipped_per_ray: skipped / rays.max(1) as f64,
+        start_iteration,
         preset: a.preset.clone(),
         seconds_per_iter_median: median(&times),
         seconds_per_iter_min: times.iter().copied().fold(f64::INFINITY, f64::min),
