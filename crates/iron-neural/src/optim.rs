@@ -481,6 +481,10 @@ mod tests {
         }
         let f64s = theta.to_dtype(DType::F64).unwrap();
         let k = constants(1, 1e-8);
-        assert!(host_update(&f64s, &f64s, &f64s, &f64s, &k).unwrap().is_none());
+        assert!(
+            host_update(&f64s, &f64s, &f64s, &f64s, &k)
+                .unwrap()
+                .is_none()
+        );
     }
 }

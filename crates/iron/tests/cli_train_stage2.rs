@@ -594,3 +594,78 @@ fn bench_stage2_prints_json() {
     );
     assert!(v["edge_ray_queries"][0]["tracing"].is_array(), "{v}");
 }
+
+/// The `fast` preset end to end at a tiny size: a hash-grid SDF with empty-space skipping, the
+/// hash texture in stage 2 (its tensors in the checkpoint), a stage 2 that resumes bit for
+/// bit, and an export that bakes the textured materials.
+#[test]
+fn fast_preset_trains_resumes_and_exports() {
+    const FAST: &[&str] = &[
+        "--preset",
+        "fast",
+        "--set",
+        "stage1.sdf.hash.levels=4",
+        "--set",
+        "stage1.sdf.hash.log2_table=10",
+        "--set",
+        "stage1.sdf.hash.max_resolution=32",
+        "--set",
+        "stage1.sdf.hash.level_every=30",
+        "--set",
+        "stage1.occupancy.resolution=32",
+        "--set",
+        "stage1.occupancy.refresh_every=25",
+        "--set",
+        "stage2.texture.hash.levels=4",
+        "--set",
+        "stage2.texture.hash.log2_table=10",
+        "--set",
+        "stage2.texture.hash.max_resolution=64",
+    ];
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("sphere");
+    synth(&data);
+    let straight = tmp.path().join("straight");
+    let mut args = FAST.to_vec();
+    args.extend(["--set", "stage2.train.iterations=30"]);
+    ok(&train(&data, &straight, "all", &args));
+    let cfg = iron_neural::config::RunConfig::from_toml(
+        "run",
+        &std::fs::read_to_string(straight.join("config.toml")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(
+        cfg.stage1.sdf.field,
+        iron_neural::fields::SdfFieldKind::Hash
+    );
+    assert!(cfg.stage1.occupancy.enabled && cfg.stage2.texture.enabled);
+    let a = tensors(&straight.join("stage2/ckpt_30.safetensors"));
+    for name in ["sdf.hash.table", "texture.hash.table", "texture.head.w"] {
+        assert!(a.iter().any(|(n, _)| n == name), "no {name}");
+    }
+    // Stage 2 stopped at 10 and resumed to 30 equals 30 straight.
+    let half = tmp.path().join("half");
+    copy_dir(&straight, &half);
+    std::fs::remove_dir_all(half.join("stage2")).unwrap();
+    ok(&train(&data, &half, "2", &["--iters", "10"]));
+    ok(&train(&data, &half, "2", &["--resume", "--iters", "30"]));
+    let b = tensors(&half.join("stage2/ckpt_30.safetensors"));
+    assert_eq!(a.len(), b.len());
+    for ((na, va), (nb, vb)) in a.iter().zip(&b) {
+        assert_eq!(na, nb);
+        assert!(va == vb, "tensor {na} differs after resume");
+    }
+    // The export bakes the textured materials.
+    let asset = tmp.path().join("asset");
+    ok(&iron(&[
+        "export",
+        straight.to_str().unwrap(),
+        "--out",
+        asset.to_str().unwrap(),
+        "--resolution",
+        "32",
+        "--texture-size",
+        "64",
+    ]));
+    assert!(asset.join("model.glb").is_file());
+}

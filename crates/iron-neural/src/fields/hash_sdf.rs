@@ -194,7 +194,10 @@ impl SdfField for HashSdf {
             points.push(x.broadcast_add(&step.to_dtype(dtype)?)?);
         }
         let all = Tensor::cat(&points, 0)?;
-        let y = self.mlp.eval(&params.mlp, &self.input(params, &all)?, mlp_request)?.y;
+        let y = self
+            .mlp
+            .eval(&params.mlp, &self.input(params, &all)?, mlp_request)?
+            .y;
         let s = y.narrow(1, 0, 1)?;
         // Σ_i v_i S_i as one product: [S_0 … S_3] `[N, 4]` times V `[4, 3]`.
         let corners = Tensor::cat(

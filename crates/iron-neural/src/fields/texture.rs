@@ -203,7 +203,11 @@ mod tests {
                 };
                 let fd = (at(base[k] + 1e-6) - at(base[k] - 1e-6)) / 2e-6;
                 at(base[k]);
-                assert!((fd - g[k]).abs() < 1e-6 * (1.0 + fd.abs()), "{} {k}", nv.name);
+                assert!(
+                    (fd - g[k]).abs() < 1e-6 * (1.0 + fd.abs()),
+                    "{} {k}",
+                    nv.name
+                );
             }
         }
     }

@@ -404,12 +404,7 @@ fn bench_stage1(a: &BenchStage1Args) -> Result<()> {
     if !a.no_compare {
         let mut other = config;
         other.stage1.nn.fused = !other.stage1.nn.fused;
-        report.other_path = Some(Box::new(time_stage1(
-            a,
-            other,
-            start.as_ref(),
-            dataset,
-        )?));
+        report.other_path = Some(Box::new(time_stage1(a, other, start.as_ref(), dataset)?));
     }
     if a.json {
         println!("{}", serde_json::to_string(&report)?);
@@ -450,7 +445,9 @@ fn time_stage1(
     let store = dataset.store.stats();
     let mut trainer = Stage1Trainer::new(config, dataset)?;
     if let Some(ck) = start {
-        trainer.restore(ck).context("the run's stage 1 does not fit this dataset")?;
+        trainer
+            .restore(ck)
+            .context("the run's stage 1 does not fit this dataset")?;
     }
     let start_iteration = trainer.iteration();
     for _ in 0..a.warmup {
