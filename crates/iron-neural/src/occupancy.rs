@@ -6,8 +6,11 @@
 //! covers the cell when S is a distance (|∇S| ≈ 1, which the eikonal term keeps), and NeuS's
 //! density s·e^{−s|S|}/(1 + e^{−s|S|})² falls below 1/1000 of its peak beyond ln(1000)/s. The
 //! occupied set is then dilated by `dilation` cells in each direction (the 26-neighbourhood,
-//! repeated), which covers the surface moving between refreshes. The stage-1 trainer rebuilds
-//! the grid from the current SDF every `refresh_every` iterations; samples inside the unit
+//! repeated), which covers the surface moving between refreshes. From iteration `start` on, the
+//! stage-1 trainer rebuilds the grid from the current SDF every `refresh_every` iterations; a
+//! cell judged empty gets no samples, hence no gradient of its own, and becomes occupied again
+//! only when the SDF at its centre moves through the field's other updates (an MLP's global
+//! weights do that; a hash table's untouched entries do not). Samples inside the unit
 //! sphere whose midpoint falls in an empty cell are neither shaded nor given opacity
 //! ([`crate::renderers::neus`]): no network evaluation there. The grid is saved in the
 //! checkpoint, so a resumed run skips exactly what the uninterrupted one did.
@@ -25,6 +28,11 @@ pub const MAX_OCCUPANCY_RESOLUTION: usize = 512;
 pub struct OccupancyConfig {
     /// Skip empty cells (false: every sample is shaded, as NeuS does).
     pub enabled: bool,
+    /// Skipping starts at this iteration; before it every sample is shaded. A cell judged empty
+    /// is not sampled, so the surface cannot grow into it: the SDF must first have found the
+    /// object's extent (from the initial sphere, parts of a thin object far from it were lost
+    /// when skipping started at 0).
+    pub start: u64,
     /// Cells per axis over [−1, 1] (128; at most [`MAX_OCCUPANCY_RESOLUTION`]).
     pub resolution: usize,
     /// The grid is rebuilt from the SDF every this many iterations (at least 1).
@@ -214,6 +222,7 @@ mod tests {
     fn bad_settings_and_sizes_are_refused() {
         let cfg = OccupancyConfig {
             enabled: true,
+            start: 0,
             resolution: 1,
             refresh_every: 10,
             dilation: 1,

@@ -181,3 +181,55 @@ pub(crate) fn var_from_host(
         .to_device(device)?;
     Var::from_tensor(&t)
 }
+
+/// Test support: parameter gradients against finite differences.
+#[cfg(test)]
+pub(crate) mod testing {
+    use candle_core::{Device, Tensor};
+
+    use super::NamedVar;
+
+    /// Checks the gradient of the scalar `loss()` with respect to every variable of `vars`
+    /// (f64 tensors) against central differences with step `eps`, at about `samples` entries
+    /// of each, within `tol · (1 + |fd|)`; returns how many checked entries had a non-zero
+    /// gradient. The variables are set back to their values.
+    pub fn check_gradients(
+        vars: &[NamedVar],
+        loss: impl Fn() -> Tensor,
+        samples: usize,
+        eps: f64,
+        tol: f64,
+    ) -> usize {
+        let grads = loss().backward().unwrap();
+        let mut nonzero = 0;
+        for nv in vars {
+            let g: Vec<f64> = grads
+                .get(&nv.var)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap();
+            let base: Vec<f64> = nv.var.flatten_all().unwrap().to_vec1().unwrap();
+            let at = |k: usize, v: f64| -> f64 {
+                let mut b = base.clone();
+                b[k] = v;
+                let t = Tensor::from_vec(b, nv.var.shape(), &Device::Cpu).unwrap();
+                nv.var.set(&t).unwrap();
+                loss().to_scalar::<f64>().unwrap()
+            };
+            for k in (0..base.len()).step_by((base.len() / samples.max(1)).max(1)) {
+                let fd = (at(k, base[k] + eps) - at(k, base[k] - eps)) / (2.0 * eps);
+                at(k, base[k]);
+                assert!(
+                    (fd - g[k]).abs() < tol * (1.0 + fd.abs()),
+                    "{}[{k}]: finite difference {fd}, gradient {}",
+                    nv.name,
+                    g[k]
+                );
+                nonzero += usize::from(g[k] != 0.0);
+            }
+        }
+        nonzero
+    }
+}

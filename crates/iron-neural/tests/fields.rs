@@ -177,7 +177,7 @@ fn field_outputs_have_their_shapes_and_ranges() -> Result<()> {
         &dev,
     )?;
     let k = spec
-        .eval(&spec.params()?, &p, &nrm, &feat)?
+        .eval(&spec.params()?, &p, &nrm, &feat, None)?
         .to_vec2::<f32>()?;
     assert!(
         k.iter()
@@ -197,7 +197,7 @@ fn field_outputs_have_their_shapes_and_ranges() -> Result<()> {
         &dev,
     )?;
     let km = metal
-        .eval(&metal.params()?, &p, &nrm, &feat)?
+        .eval(&metal.params()?, &p, &nrm, &feat, None)?
         .to_vec2::<f32>()?;
     for (g, c) in k.iter().zip(&km) {
         assert!(
@@ -206,7 +206,7 @@ fn field_outputs_have_their_shapes_and_ranges() -> Result<()> {
         );
     }
     let rough = RoughnessNetwork::new("roughness", &head, f, MlpBackend::Fused, 3, dt, &dev)?;
-    let a = rough.eval(&rough.params()?, &p, &nrm, &feat)?;
+    let a = rough.eval(&rough.params()?, &p, &nrm, &feat, None)?;
     assert_eq!(a.dims(), [n, 1]);
     assert!(
         a.flatten_all()?
@@ -305,9 +305,9 @@ fn empty_batches() -> Result<()> {
         dt,
         &dev,
     )?;
-    assert_eq!(s.eval(&s.params()?, &e3, &e3, &ef)?.dims(), [0, 3]);
+    assert_eq!(s.eval(&s.params()?, &e3, &e3, &ef, None)?.dims(), [0, 3]);
     let a = RoughnessNetwork::new("roughness", &head, f, MlpBackend::Fused, 0, dt, &dev)?;
-    assert_eq!(a.eval(&a.params()?, &e3, &e3, &ef)?.dims(), [0, 1]);
+    assert_eq!(a.eval(&a.params()?, &e3, &e3, &ef, None)?.dims(), [0, 1]);
     let bc = BackgroundConfig {
         hidden_layers: 2,
         width: 8,

@@ -223,6 +223,7 @@ fn hash_sdf_with_skipping_resumes_bit_for_bit() {
         "stage1.sdf.hash.start_levels=2",
         "stage1.sdf.hash.level_every=2",
         "stage1.occupancy.enabled=true",
+        "stage1.occupancy.start=2",
         "stage1.occupancy.resolution=16",
         "stage1.occupancy.refresh_every=2",
     ];

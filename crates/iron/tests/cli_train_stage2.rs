@@ -614,6 +614,8 @@ fn fast_preset_trains_resumes_and_exports() {
         "--set",
         "stage1.occupancy.resolution=32",
         "--set",
+        "stage1.occupancy.start=50",
+        "--set",
         "stage1.occupancy.refresh_every=25",
         "--set",
         "stage2.texture.hash.levels=4",
@@ -665,7 +667,7 @@ fn fast_preset_trains_resumes_and_exports() {
         "--resolution",
         "32",
         "--texture-size",
-        "64",
+        "256",
     ]));
     assert!(asset.join("model.glb").is_file());
 }

@@ -26,7 +26,7 @@ use candle_core::{DType, Device, Result, Tensor, Var};
 use crate::SdfConfig;
 use crate::encodings::HashGrid;
 use crate::fields::{Field, SdfField, SdfOutput, SdfRequest, check_rows};
-use crate::mlp::{Mlp, MlpBackend, MlpInit, MlpParams, MlpRequest};
+use crate::mlp::{Mlp, MlpBackend, MlpParams, MlpRequest};
 use crate::params::{NamedVar, ParamKind, Parameters};
 
 /// The stencil of the finite-difference ∇ₓS (module docs).
@@ -71,31 +71,10 @@ impl HashSdf {
         dtype: DType,
         device: &Device,
     ) -> anyhow::Result<Self> {
-        anyhow::ensure!(
-            cfg.softplus_beta > 0.0 && cfg.softplus_beta.is_finite(),
-            "SDF softplus beta must be positive, got {}",
-            cfg.softplus_beta
-        );
         let grid = HashGrid::new(&cfg.hash)?;
         let table_name = format!("{prefix}.hash.table");
         let table = Var::from_tensor(&grid.init_table(&table_name, seed, dtype, device)?)?;
-        let init = if cfg.geometric_init {
-            MlpInit::Geometric {
-                radius: cfg.init_radius,
-                xyz_dims: 3,
-            }
-        } else {
-            MlpInit::TorchDefault
-        };
-        let mlp = Mlp::new(
-            prefix,
-            &cfg.mlp_config(),
-            init,
-            backend,
-            seed,
-            dtype,
-            device,
-        )?;
+        let mlp = cfg.build_mlp(prefix, backend, seed, dtype, device)?;
         Ok(Self {
             active: cfg.hash.levels,
             cfg: cfg.clone(),
@@ -241,6 +220,7 @@ mod tests {
     use crate::config::RunConfig;
     use crate::fields::SdfFieldKind;
     use crate::params::HostRng;
+    use crate::params::testing::check_gradients;
 
     fn config() -> SdfConfig {
         let mut cfg = RunConfig::paper().stage1.sdf;
@@ -384,39 +364,7 @@ mod tests {
             let feat = out.feature.unwrap().sum_all().unwrap();
             ((eik + s).unwrap() + feat).unwrap()
         };
-        let grads = loss(&f).backward().unwrap();
-        let mut checked = 0;
-        for nv in f.named_vars() {
-            let g: Vec<f64> = grads
-                .get(&nv.var)
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1()
-                .unwrap();
-            let base: Vec<f64> = nv.var.flatten_all().unwrap().to_vec1().unwrap();
-            let stride = (base.len() / 12).max(1);
-            for k in (0..base.len()).step_by(stride) {
-                let at = |v: f64| -> f64 {
-                    let mut b = base.clone();
-                    b[k] = v;
-                    nv.var
-                        .set(&Tensor::from_vec(b, nv.var.shape(), &Device::Cpu).unwrap())
-                        .unwrap();
-                    loss(&f).to_scalar::<f64>().unwrap()
-                };
-                let eps = 1e-6;
-                let fd = (at(base[k] + eps) - at(base[k] - eps)) / (2.0 * eps);
-                at(base[k]);
-                assert!(
-                    (fd - g[k]).abs() < 1e-5 * (1.0 + fd.abs()),
-                    "{}[{k}]: fd {fd} vs {}",
-                    nv.name,
-                    g[k]
-                );
-                checked += usize::from(g[k] != 0.0);
-            }
-        }
+        let checked = check_gradients(&f.named_vars(), || loss(&f), 12, 1e-6, 1e-5);
         assert!(checked > 20, "{checked} non-zero gradients checked");
     }
 }

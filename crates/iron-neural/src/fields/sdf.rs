@@ -67,6 +67,42 @@ impl SdfConfig {
         PositionalEncoding::new(3, self.n_freqs)
     }
 
+    /// The MLP of either field (`<prefix>.lin<l>.…`, initialized from `seed`, evaluated by
+    /// `backend`): the shape of [`SdfConfig::mlp_config`], geometric initialization on the x
+    /// columns (the first three inputs of both fields) when `geometric_init`.
+    pub fn build_mlp(
+        &self,
+        prefix: &str,
+        backend: MlpBackend,
+        seed: u64,
+        dtype: DType,
+        device: &Device,
+    ) -> Result<Mlp> {
+        if !(self.softplus_beta > 0.0 && self.softplus_beta.is_finite()) {
+            candle_core::bail!(
+                "SDF softplus beta must be positive, got {}",
+                self.softplus_beta
+            );
+        }
+        let init = if self.geometric_init {
+            MlpInit::Geometric {
+                radius: self.init_radius,
+                xyz_dims: 3,
+            }
+        } else {
+            MlpInit::TorchDefault
+        };
+        Mlp::new(
+            prefix,
+            &self.mlp_config(),
+            init,
+            backend,
+            seed,
+            dtype,
+            device,
+        )
+    }
+
     /// The MLP shape: γ(x) (the `mlp` field) or [x, h(x)] (the `hash` field) → 1 + F outputs.
     pub fn mlp_config(&self) -> MlpConfig {
         let d_in = match self.field {
@@ -106,29 +142,7 @@ impl SdfNetwork {
         dtype: DType,
         device: &Device,
     ) -> Result<Self> {
-        if !(cfg.softplus_beta > 0.0 && cfg.softplus_beta.is_finite()) {
-            candle_core::bail!(
-                "SDF softplus beta must be positive, got {}",
-                cfg.softplus_beta
-            );
-        }
-        let init = if cfg.geometric_init {
-            MlpInit::Geometric {
-                radius: cfg.init_radius,
-                xyz_dims: 3,
-            }
-        } else {
-            MlpInit::TorchDefault
-        };
-        let mlp = Mlp::new(
-            prefix,
-            &cfg.mlp_config(),
-            init,
-            backend,
-            seed,
-            dtype,
-            device,
-        )?;
+        let mlp = cfg.build_mlp(prefix, backend, seed, dtype, device)?;
         Ok(Self {
             cfg: cfg.clone(),
             encoding: cfg.encoding(),

@@ -143,6 +143,7 @@ impl Parameters for HashTexture {
 mod tests {
     use super::*;
     use crate::config::RunConfig;
+    use crate::params::testing::check_gradients;
 
     fn texture() -> HashTexture {
         let mut cfg = RunConfig::paper().stage2.texture;
@@ -181,34 +182,7 @@ mod tests {
             let c = o.roughness.sqr().unwrap().sum_all().unwrap();
             ((a + b).unwrap() + c).unwrap()
         };
-        let grads = loss(&t).backward().unwrap();
-        for nv in t.named_vars() {
-            let g: Vec<f64> = grads
-                .get(&nv.var)
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1()
-                .unwrap();
-            let base: Vec<f64> = nv.var.flatten_all().unwrap().to_vec1().unwrap();
-            for k in (0..base.len()).step_by((base.len() / 15).max(1)) {
-                let at = |v: f64| -> f64 {
-                    let mut b = base.clone();
-                    b[k] = v;
-                    let shape = nv.var.shape().clone();
-                    nv.var
-                        .set(&Tensor::from_vec(b, shape, &Device::Cpu).unwrap())
-                        .unwrap();
-                    loss(&t).to_scalar::<f64>().unwrap()
-                };
-                let fd = (at(base[k] + 1e-6) - at(base[k] - 1e-6)) / 2e-6;
-                at(base[k]);
-                assert!(
-                    (fd - g[k]).abs() < 1e-6 * (1.0 + fd.abs()),
-                    "{} {k}",
-                    nv.name
-                );
-            }
-        }
+        let checked = check_gradients(&t.named_vars(), || loss(&t), 15, 1e-6, 1e-6);
+        assert!(checked > 10, "{checked} non-zero gradients checked");
     }
 }

@@ -249,14 +249,17 @@ impl Stage1Trainer {
         })
     }
 
-    /// Rebuilds the occupancy grid from the current SDF and inv_s when skipping is on and the
-    /// iteration is a multiple of `refresh_every` (or there is none yet).
+    /// Rebuilds the occupancy grid from the current SDF and inv_s when skipping is on, the
+    /// iteration is at least `start`, and it is a multiple of `refresh_every` or there is no
+    /// grid yet.
     fn refresh_occupancy(&mut self) -> Result<()> {
         let c = &self.config.stage1;
         let occ = &c.occupancy;
-        if !occ.enabled
-            || (self.occupancy.is_some() && !self.iteration.is_multiple_of(occ.refresh_every))
-        {
+        if !occ.enabled || self.iteration < occ.start {
+            self.occupancy = None;
+            return Ok(());
+        }
+        if self.occupancy.is_some() && !self.iteration.is_multiple_of(occ.refresh_every) {
             return Ok(());
         }
         let res = occ.resolution;
