@@ -142,28 +142,14 @@ impl SdfField for HashSdf {
     fn eval(&self, params: &HashSdfParams, x: &Tensor, request: SdfRequest) -> Result<SdfOutput> {
         let n = check_rows("SDF input", x, None, 3)?;
         let x = x.detach();
-        let outputs = if request.feature {
-            1 + self.cfg.feature_size
-        } else {
-            1
-        };
         let mlp_request = MlpRequest {
-            outputs,
+            outputs: self.cfg.head_outputs(request),
             input_grad: None,
         };
         if !request.gradient {
-            let y = self
-                .mlp
-                .eval(&params.mlp, &self.input(params, &x)?, mlp_request)?
-                .y;
-            return Ok(SdfOutput {
-                sdf: y.narrow(1, 0, 1)?,
-                feature: request
-                    .feature
-                    .then(|| y.narrow(1, 1, self.cfg.feature_size))
-                    .transpose()?,
-                gradient: None,
-            });
+            let input = self.input(params, &x)?;
+            let y = self.mlp.eval(&params.mlp, &input, mlp_request)?.y;
+            return SdfOutput::from_head(&y, self.cfg.feature_size, request, None);
         }
         let h = self.gradient_step(params);
         let (dtype, device) = (x.dtype(), x.device().clone());
@@ -187,14 +173,12 @@ impl SdfField for HashSdf {
         )?;
         let v = Tensor::from_vec(TETRAHEDRON.concat(), (4, 3), &device)?.to_dtype(dtype)?;
         let gradient = (corners.matmul(&v)? * (0.25 / h))?;
-        Ok(SdfOutput {
-            sdf: s.narrow(0, 0, n)?,
-            feature: request
-                .feature
-                .then(|| y.narrow(0, 0, n)?.narrow(1, 1, self.cfg.feature_size))
-                .transpose()?,
-            gradient: Some(gradient),
-        })
+        SdfOutput::from_head(
+            &y.narrow(0, 0, n)?,
+            self.cfg.feature_size,
+            request,
+            Some(gradient),
+        )
     }
 
     fn set_iteration(&mut self, iteration: u64) {

@@ -98,6 +98,24 @@ pub struct SdfOutput {
 }
 
 impl SdfOutput {
+    /// The output of an SDF whose network returns the rows `[S | f]` (`y` `[N, 1]` or
+    /// `[N, 1 + feature_size]`): S, f when `request.feature`, and `gradient`.
+    pub fn from_head(
+        y: &Tensor,
+        feature_size: usize,
+        request: SdfRequest,
+        gradient: Option<Tensor>,
+    ) -> Result<Self> {
+        Ok(Self {
+            sdf: y.narrow(1, 0, 1)?,
+            feature: request
+                .feature
+                .then(|| y.narrow(1, 1, feature_size))
+                .transpose()?,
+            gradient,
+        })
+    }
+
     /// ∇ₓS; an error when it was not requested.
     pub fn gradient(&self) -> anyhow::Result<&Tensor> {
         self.gradient

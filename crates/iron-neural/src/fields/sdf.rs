@@ -103,6 +103,15 @@ impl SdfConfig {
         )
     }
 
+    /// The network outputs an evaluation for `request` reads: S, and f when asked for.
+    pub fn head_outputs(&self, request: SdfRequest) -> usize {
+        if request.feature {
+            1 + self.feature_size
+        } else {
+            1
+        }
+    }
+
     /// The MLP shape: γ(x) (the `mlp` field) or [x, h(x)] (the `hash` field) → 1 + F outputs.
     pub fn mlp_config(&self) -> MlpConfig {
         let d_in = match self.field {
@@ -191,13 +200,8 @@ impl SdfField for SdfNetwork {
         } else {
             x.detach()
         };
-        let outputs = if request.feature {
-            1 + self.cfg.feature_size
-        } else {
-            1
-        };
         let mlp_request = MlpRequest {
-            outputs,
+            outputs: self.cfg.head_outputs(request),
             input_grad: request.gradient.then_some(0),
         };
         let (out, gradient) = if request.gradient {
@@ -215,15 +219,7 @@ impl SdfField for SdfNetwork {
                 .eval(params, &self.encoding.forward(&x)?, mlp_request)?;
             (out.y, None)
         };
-        Ok(SdfOutput {
-            sdf: out.narrow(1, 0, 1)?,
-            feature: if request.feature {
-                Some(out.narrow(1, 1, self.cfg.feature_size)?)
-            } else {
-                None
-            },
-            gradient,
-        })
+        SdfOutput::from_head(&out, self.cfg.feature_size, request, gradient)
     }
 
     /// With both networks on the fused kernels this is one op ([`crate::fused::chain`]): the
