@@ -283,7 +283,20 @@ impl Checkpoint {
     /// Copies the model tensors into `vars`. Strict: the checkpoint must hold exactly these
     /// names, each with the variable's shape and dtype; nothing is written unless all match.
     pub fn restore_model(&self, vars: &[(String, Var)]) -> Result<()> {
-        let ignored = self.restore_model_partial(vars)?;
+        self.restore_model_except(vars, &[])
+    }
+
+    /// The model tensor `name` (a parameter name, without the checkpoint's prefix), if any.
+    pub fn tensor(&self, name: &str) -> Option<&Tensor> {
+        self.model.get(name)
+    }
+
+    /// Like [`Checkpoint::restore_model`], but the checkpoint may also hold the tensors named in
+    /// `extra`, which are left alone (a stage-2 checkpoint's exposure gains, which belong to the
+    /// trainer, when only the model is loaded).
+    pub fn restore_model_except(&self, vars: &[(String, Var)], extra: &[&str]) -> Result<()> {
+        let mut ignored = self.restore_model_partial(vars)?;
+        ignored.retain(|n| !extra.contains(&n.as_str()));
         ensure!(
             ignored.is_empty(),
             "{}: tensors not in the model: {} (the model has: {})",

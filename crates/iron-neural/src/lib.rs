@@ -29,6 +29,7 @@
 //!   of candle.
 
 pub mod brdf;
+pub mod calibration;
 pub mod checkpoint;
 pub mod config;
 pub mod encodings;

@@ -20,6 +20,7 @@ use iron_core::image::{ChannelMode, ExrPrecision, PngDepth, read_exr, write_exr,
 use iron_core::paths::{NamedPath, ensure_disjoint, join_inside};
 use iron_neural::stage2::{RenderLight, Stage2Render};
 
+use crate::calibration::CalibrationReport;
 use crate::compare::{Summary, Truth, ViewMetrics, compare_view, summarize};
 use crate::progress::Progress;
 use crate::render::Source;
@@ -49,6 +50,9 @@ pub struct EvalReport {
     pub summary: Summary,
     /// Chamfer L1 (IRON protocol) of `RUN/mesh.ply` to the true mesh, scene units.
     pub chamfer_l1: Option<f64>,
+    /// What the run learned about the capture, with its errors when the dataset has the truth
+    /// (`None`: no calibration learned, or an exported asset).
+    pub calibration: Option<CalibrationReport>,
     /// Why something was not measured.
     pub notes: Vec<String>,
     /// `RUN/eval/metrics.json`.
@@ -77,6 +81,8 @@ struct MetricsFile<'a> {
     /// Chamfer L1 (IRON protocol) of `RUN/mesh.ply` to the true mesh, scene units.
     chamfer_l1: Option<f64>,
     chamfer: Option<ChamferEntry>,
+    /// What the run learned about the capture.
+    calibration: Option<CalibrationReport>,
     /// Why something was not measured.
     notes: Vec<String>,
     summary: &'a Summary,
@@ -241,7 +247,7 @@ pub fn evaluate(options: &EvalOptions, progress: &dyn Progress) -> Result<EvalRe
             );
         };
         let r = source
-            .render(cam, RenderLight::Collocated)
+            .render(cam, RenderLight::Flash)
             .with_context(|| format!("rendering camera `{name}`"))?;
         let pred = r.color.map(|v| v.clamp(0.0, 1.0));
         let truth_img = gt_image.map(|v| v.clamp(0.0, 1.0));
@@ -282,6 +288,10 @@ pub fn evaluate(options: &EvalOptions, progress: &dyn Progress) -> Result<EvalRe
             split_dir.display()
         ));
     }
+    let calibration = match &source {
+        Source::Network(r) => CalibrationReport::gather(r, &options.data)?,
+        Source::Asset { .. } => None,
+    };
     let chamfer_l1 = chamfer.as_ref().map(|c| c.report.chamfer_l1);
     let file = MetricsFile {
         run: options.run.display().to_string(),
@@ -290,6 +300,7 @@ pub fn evaluate(options: &EvalOptions, progress: &dyn Progress) -> Result<EvalRe
         source: source.describe(),
         chamfer_l1,
         chamfer,
+        calibration: calibration.clone(),
         notes,
         summary: &summary,
         views: &views,
@@ -302,6 +313,7 @@ pub fn evaluate(options: &EvalOptions, progress: &dyn Progress) -> Result<EvalRe
         views,
         summary,
         chamfer_l1,
+        calibration,
         notes,
         metrics_path,
         seconds: start.elapsed().as_secs_f64(),

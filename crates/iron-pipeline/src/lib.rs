@@ -16,6 +16,7 @@
 //! Nothing here prints: long loops report through a [`progress::Progress`], and every call
 //! returns what the command prints.
 
+pub mod calibration;
 pub mod compare;
 pub mod demo;
 pub mod eval;

@@ -122,7 +122,7 @@ impl Source {
                 scene, intensity, ..
             } => {
                 let light = match light {
-                    RenderLight::Collocated => Light::flash(*intensity),
+                    RenderLight::Flash => Light::flash(*intensity),
                     RenderLight::Point {
                         position,
                         intensity,
@@ -234,7 +234,7 @@ pub fn render_cameras(options: &RenderOptions, progress: &dyn Progress) -> Resul
         file.display(),
         source.describe(),
         match light {
-            RenderLight::Collocated => format!("collocated flash L = {:.4}", source.flash()?),
+            RenderLight::Flash => format!("collocated flash L = {:.4}", source.flash()?),
             RenderLight::Point {
                 position,
                 intensity,
@@ -278,12 +278,7 @@ pub fn render_cameras(options: &RenderOptions, progress: &dyn Progress) -> Resul
         }
         if options.downscale == 1 {
             let truth = Truth::load(&split_dir, name, stem)?;
-            views.push(compare_view(
-                name,
-                &r,
-                &truth,
-                light == RenderLight::Collocated,
-            )?);
+            views.push(compare_view(name, &r, &truth, light == RenderLight::Flash)?);
         }
         progress.advance();
     }

@@ -139,7 +139,7 @@ fn render_evaluate_and_report_an_asset_of_the_sphere() {
             source: asset.clone(),
             cameras: data.join("test"),
             out: out.clone(),
-            light: RenderLight::Collocated,
+            light: RenderLight::Flash,
             downscale: 1,
             force: false,
         },

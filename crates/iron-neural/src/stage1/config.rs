@@ -6,6 +6,7 @@
 //! for the networks and the renderer in [`Stage1Config`]'s fields), checked by
 //! [`Stage1Config::validate`] when the config is resolved.
 
+use crate::calibration::ExposureConfig;
 use anyhow::{Context, Result, ensure};
 use serde::{Deserialize, Serialize};
 
@@ -42,6 +43,8 @@ pub struct Stage1Config {
     pub renderer: NeusConfig,
     /// Empty-space skipping by an occupancy grid of the SDF ([`crate::occupancy`]).
     pub occupancy: OccupancyConfig,
+    /// Per-image exposure gains ([`crate::calibration::exposure`]).
+    pub exposure: ExposureConfig,
     /// Optimization.
     pub train: TrainConfig,
     /// Logging, checkpoints, validation and mesh extraction.
@@ -112,6 +115,7 @@ impl Stage1Config {
             .context("radiance")?;
         self.renderer.validate().context("renderer")?;
         self.occupancy.validate("occupancy")?;
+        self.exposure.validate()?;
         let t = &self.train;
         ensure!(t.iterations >= 1, "train.iterations must be at least 1");
         ensure!(

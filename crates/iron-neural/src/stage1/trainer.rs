@@ -18,6 +18,7 @@ use iron_core::{DMat3, DVec3};
 use rand_pcg::Pcg64;
 
 use super::model::Stage1Model;
+use crate::calibration::ExposureGains;
 use crate::checkpoint::Checkpoint;
 use crate::config::RunConfig;
 use crate::engine::run_folder::META_RUN_CONFIG;
@@ -83,6 +84,8 @@ pub struct ViewRender {
 pub struct Stage1Trainer {
     config: RunConfig,
     model: Stage1Model,
+    /// The per-image exposure gains, when `stage1.exposure.enabled`.
+    exposure: Option<ExposureGains>,
     renderer: NeusRenderer,
     adam: Adam,
     sampler: PixelSampler,
@@ -117,13 +120,16 @@ impl Stage1Trainer {
             Stage1Model::new(&config, DTYPE, &device).context("building the networks")?;
         model.sdf.set_iteration(0);
         let renderer = NeusRenderer::new(c.renderer.clone())?;
-        let groups = model.param_groups(c.train.lr, c.train.lr_grid);
+        let exposure = ExposureGains::of_config(&c.exposure, views.cameras.len(), DTYPE, &device)?;
+        let mut groups = model.param_groups(c.train.lr, c.train.lr_grid);
+        groups.extend(exposure.as_ref().map(|e| e.param_group(c.exposure.lr)));
         let adam = Adam::new(groups, c.train.adam)?;
         let val_view = views.validation_view(c.output.val_view, "stage1.output.val_view")?;
         let sampler = PixelSampler::for_store(&views.store, c.train.rays_per_batch, config.seed)?;
         Ok(Self {
             config,
             model,
+            exposure,
             renderer,
             adam,
             sampler,
@@ -144,6 +150,20 @@ impl Stage1Trainer {
     /// The networks.
     pub fn model(&self) -> &Stage1Model {
         &self.model
+    }
+
+    /// The learned exposure gains, when stage 1 learns them.
+    pub fn exposure(&self) -> Option<&ExposureGains> {
+        self.exposure.as_ref()
+    }
+
+    /// Every trained variable with its checkpoint name: the model's and the exposure gains'.
+    fn named_pairs(&self) -> Vec<(String, candle_core::Var)> {
+        let mut pairs = self.model.named_pairs();
+        if let Some(e) = &self.exposure {
+            pairs.extend(e.named_pairs());
+        }
+        pairs
     }
 
     /// Completed iterations.
@@ -193,7 +213,12 @@ impl Stage1Trainer {
             .render_samples(&self.model.fields(&params), samples, it)
             .with_context(|| format!("rendering the batch of iteration {it}"))?;
         let target = batch.target_tensor(&self.device, DTYPE)?;
-        let diff = (&out.color - &target)?;
+        // The image's exposure on the display colours (calibration/exposure.rs).
+        let color = match &self.exposure {
+            Some(e) => out.color.broadcast_mul(&e.display_gain(batch.image)?)?,
+            None => out.color.clone(),
+        };
+        let diff = (&color - &target)?;
         let color = diff.abs()?.sum_keepdim(1)?.mean_all()?;
         let total = (&color + out.eikonal.affine(train.eikonal_weight, 0.0)?)?;
         let scalar = |t: &Tensor| -> Result<f64> { Ok(t.to_dtype(DType::F64)?.to_scalar()?) };
@@ -293,7 +318,7 @@ impl Stage1Trainer {
     /// Fails when a parameter is not finite (a checkpoint is never written from a diverged
     /// model).
     pub fn checkpoint(&self) -> Result<Checkpoint> {
-        let mut ck = model_checkpoint(self.iteration, &self.model.named_pairs(), &self.adam)?;
+        let mut ck = model_checkpoint(self.iteration, &self.named_pairs(), &self.adam)?;
         ck.set_meta_json(META_SAMPLER, &self.sampler.state())?;
         if let Some(grid) = &self.occupancy {
             ck.set_meta_json(META_OCCUPANCY, grid.as_ref())?;
@@ -311,7 +336,7 @@ impl Stage1Trainer {
         self.sampler
             .restore(&state)
             .context("the checkpoint's pixel sampler does not fit this dataset and config")?;
-        ck.restore_model(&self.model.named_pairs()).context(
+        ck.restore_model(&self.named_pairs()).context(
             "the checkpoint's networks do not fit this config (were network sizes changed?)",
         )?;
         ck.restore_optimizer(&mut self.adam)?;

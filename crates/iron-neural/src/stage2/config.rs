@@ -14,6 +14,7 @@
 use anyhow::{Context, Result, ensure};
 use serde::{Deserialize, Serialize};
 
+use crate::calibration::{AmbientConfig, ExposureConfig, FlashConfig};
 use crate::fields::texture::TextureConfig;
 
 use crate::config::bounds::{
@@ -42,6 +43,13 @@ pub struct Stage2Config {
     pub texture: TextureConfig,
     /// The learned collocated point light.
     pub light: LightConfig,
+    /// Per-image exposure gains ([`crate::calibration::exposure`]; they start from stage 1's
+    /// when it learned them).
+    pub exposure: ExposureConfig,
+    /// The flash's offset from the camera centre and its falloff ([`crate::calibration::flash`]).
+    pub flash: FlashConfig,
+    /// A constant ambient light shading the diffuse albedo ([`crate::calibration::ambient`]).
+    pub ambient: AmbientConfig,
     /// Ray–surface intersection (no gradient). `max_steps` at most [`MAX_STEPS`],
     /// `dense_samples` at most [`MAX_SAMPLES`], `max_points_per_eval` at most
     /// [`MAX_POINTS_PER_EVAL`].
@@ -141,6 +149,9 @@ impl Stage2Config {
             "texture.lr must be positive, got {}",
             self.texture.lr
         );
+        self.exposure.validate()?;
+        self.flash.validate()?;
+        self.ambient.validate()?;
         let l = &self.light;
         ensure!(
             l.init_scale.is_finite() && l.init_scale > 0.0,

@@ -20,6 +20,6 @@ pub mod render;
 pub mod trainer;
 
 pub use config::{LightConfig, Stage2Config, Stage2OutputConfig, Stage2TrainConfig};
-pub use model::{CollocatedShader, Stage2Model, Stage2Params, SurfaceMaterials};
+pub use model::{FlashShader, ShadedRays, Stage2Model, Stage2Params, SurfaceMaterials, ViewLight};
 pub use render::{LoadedRun, RenderLight, Stage2Render, load_run, render_view};
 pub use trainer::{Stage2StepStats, Stage2Trainer};

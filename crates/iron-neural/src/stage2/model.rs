@@ -4,7 +4,8 @@ use anyhow::{Context, Result};
 use candle_core::{DType, Device, Tensor, Var};
 
 use super::config::Stage2Config;
-use crate::brdf::TensorRoughPlastic;
+use crate::brdf::{ShadedLobes, ShadingDirections, TensorRoughPlastic};
+use crate::calibration::{AmbientLight, FlashModel};
 use crate::checkpoint::Checkpoint;
 use crate::config::RunConfig;
 use crate::fields::texture::{HashTexture, TextureParams};
@@ -14,6 +15,8 @@ use crate::mlp::{MlpBackend, MlpParams};
 use crate::optim::ParamGroup;
 use crate::params::{NamedVar, Parameters};
 use crate::renderers::patch::{SurfaceShader, SurfaceShading};
+use iron_core::camera::Camera;
+
 use crate::{PointLight, RadianceNetwork, RoughnessNetwork, SpecularAlbedoNetwork};
 
 /// Parameter-name prefix of the SDF network (the same as stage 1's, so its tensors load as is).
@@ -27,8 +30,9 @@ pub const STAGE1_RADIANCE_PREFIX: &str = "radiance";
 
 /// Stage 2's model (docs/method.md §2, §4): the SDF S (from stage 1), the diffuse albedo β (stage
 /// 1's radiance network, queried with n2 = −n̂), the specular albedo κ, the roughness α and the
-/// light intensity L. Parameter names: `sdf.…`, `diffuse.…`, `specular.…`, `roughness.…`,
-/// `light.intensity`.
+/// light intensity L; and, when calibration asks for them (docs/method.md §9), the flash's offset
+/// and falloff and the ambient light. Parameter names: `sdf.…`, `diffuse.…`, `specular.…`,
+/// `roughness.…`, `light.intensity`, `texture.…`, `flash.…`, `ambient.radiance`.
 pub struct Stage2Model<S = AnySdf> {
     /// S with its feature f and exact ∇ₓS.
     pub sdf: S,
@@ -42,6 +46,10 @@ pub struct Stage2Model<S = AnySdf> {
     pub light: PointLight,
     /// The hash-grid offsets of the materials, when `stage2.texture.enabled`.
     pub texture: Option<HashTexture>,
+    /// The flash's learned offset and falloff, when `stage2.flash` learns either.
+    pub flash: Option<FlashModel>,
+    /// The learned ambient light, when `stage2.ambient.enabled`.
+    pub ambient: Option<AmbientLight>,
 }
 
 /// The materials at `N` surface points ([`Stage2Model::materials`]), `[N, ·]` tensors.
@@ -138,6 +146,16 @@ impl Stage2Model<AnySdf> {
             } else {
                 None
             },
+            flash: if cfg.flash.enabled() {
+                Some(FlashModel::new(&cfg.flash, dtype, device)?)
+            } else {
+                None
+            },
+            ambient: if cfg.ambient.enabled {
+                Some(AmbientLight::new(dtype, device)?)
+            } else {
+                None
+            },
         })
     }
 }
@@ -174,7 +192,8 @@ impl<S: SdfField> Stage2Model<S> {
     }
 
     /// Adam's parameter groups: `sdf` (`lr_sdf`), `materials` (diffuse, specular, roughness;
-    /// `lr_materials`), `light` (`lr_light`) and, with a texture, `texture` (`texture.lr`).
+    /// `lr_materials`), `light` (`lr_light`) and, when the model has them, `texture`
+    /// (`texture.lr`), `flash` (`flash.lr`) and `ambient` (`ambient.lr`).
     pub fn param_groups(&self, cfg: &Stage2Config) -> Vec<ParamGroup> {
         let pairs = |v: Vec<NamedVar>| -> Vec<(String, Var)> {
             v.into_iter().map(|n| (n.name, n.var)).collect()
@@ -192,6 +211,20 @@ impl<S: SdfField> Stage2Model<S> {
                 "texture",
                 cfg.texture.lr,
                 pairs(t.named_vars()),
+            ));
+        }
+        if let Some(f) = &self.flash {
+            groups.push(ParamGroup::new(
+                "flash",
+                cfg.flash.lr,
+                pairs(f.named_vars()),
+            ));
+        }
+        if let Some(a) = &self.ambient {
+            groups.push(ParamGroup::new(
+                "ambient",
+                cfg.ambient.lr,
+                pairs(a.named_vars()),
             ));
         }
         groups
@@ -262,9 +295,87 @@ impl<S: SdfField> Stage2Model<S> {
         })
     }
 
-    /// Collocated shading (the flash at the camera centre) of surface points `x` `[N, 3]` seen
-    /// along unit ray directions `dirs` `[N, 3]` from `origins` `[N, 3]`: with v = −d,
-    /// c = n̂·v, E = L / ‖x − o‖² (docs/method.md §4, [`TensorRoughPlastic::shade_collocated`]).
+    /// Shading of surface points `x` `[N, 3]` (differentiable, e.g. from
+    /// [`crate::renderers::surface::differentiable_surface_points`]) seen along unit ray
+    /// directions `dirs` `[N, 3]` from `origins` `[N, 3]` by `view`'s camera, under the learned
+    /// flash (docs/method.md §4, §9):
+    /// - without a learned flash, at the camera centre: with v = −d, c = n̂·v,
+    ///   E = L / ‖x − o‖² ([`TensorRoughPlastic::shade_collocated`]);
+    /// - with one, at `p = C + Rᵀ·o`: wi = v, wo = (p − x)/‖p − x‖, E = L·falloff / ‖x − p‖²
+    ///   ([`TensorRoughPlastic::shade`]), without shadows;
+    ///
+    /// plus the ambient `β·A` in the diffuse lobe, all times `view.gain` when there is one.
+    pub fn shade(
+        &self,
+        p: &Stage2Params<S::Params>,
+        brdf: &TensorRoughPlastic,
+        rays: &ShadedRays<'_>,
+        view: &ViewLight<'_>,
+    ) -> Result<SurfaceShading> {
+        let ShadedRays { x, dirs, origins } = *rays;
+        let SurfaceMaterials {
+            normal,
+            gradient,
+            albedo,
+            specular_albedo,
+            roughness,
+        } = self.materials(p, x)?;
+        let to_camera = dirs.neg()?;
+        let light = self.light.intensity();
+        let ShadedLobes {
+            mut diffuse,
+            mut specular,
+        } = match (&self.flash, view.camera) {
+            (Some(flash), Some(camera)) => {
+                let f = flash.of_camera(camera)?;
+                let to_light = f.position.broadcast_sub(x)?;
+                let dist2 = to_light.sqr()?.sum_keepdim(1)?;
+                let wo = to_light.broadcast_div(&dist2.sqrt()?.maximum(1e-12)?)?;
+                let l = match f.falloff(x)? {
+                    Some(fall) => fall.broadcast_mul(light)?,
+                    None => light.clone(),
+                };
+                let directions = ShadingDirections {
+                    n: &normal,
+                    wi: &to_camera,
+                    wo: &wo,
+                };
+                brdf.shade(
+                    &directions,
+                    &albedo,
+                    &specular_albedo,
+                    &roughness,
+                    &l,
+                    &dist2,
+                )?
+            }
+            _ => {
+                let cos = normal.mul(&to_camera)?.sum_keepdim(1)?;
+                let dist2 = (x - origins)?.sqr()?.sum_keepdim(1)?;
+                brdf.shade_collocated(&cos, &albedo, &specular_albedo, &roughness, light, &dist2)?
+            }
+        };
+        if let Some(a) = &self.ambient {
+            diffuse = (diffuse + a.reflected(&albedo)?)?;
+        }
+        if let Some(g) = view.gain {
+            diffuse = diffuse.broadcast_mul(g)?;
+            specular = specular.broadcast_mul(g)?;
+        }
+        Ok(SurfaceShading {
+            rgb: (&diffuse + &specular)?,
+            diffuse,
+            specular,
+            albedo,
+            specular_albedo,
+            roughness,
+            normal,
+            gradient,
+        })
+    }
+
+    /// Shading under IRON's flash at the camera centre, without calibration: [`Self::shade`]
+    /// for a model without a learned flash, ambient light or exposure.
     pub fn shade_collocated(
         &self,
         p: &Stage2Params<S::Params>,
@@ -273,33 +384,8 @@ impl<S: SdfField> Stage2Model<S> {
         dirs: &Tensor,
         origins: &Tensor,
     ) -> Result<SurfaceShading> {
-        let SurfaceMaterials {
-            normal,
-            gradient,
-            albedo,
-            specular_albedo,
-            roughness,
-        } = self.materials(p, x)?;
-        let cos = normal.mul(&dirs.neg()?)?.sum_keepdim(1)?;
-        let dist2 = (x - origins)?.sqr()?.sum_keepdim(1)?;
-        let lobes = brdf.shade_collocated(
-            &cos,
-            &albedo,
-            &specular_albedo,
-            &roughness,
-            self.light.intensity(),
-            &dist2,
-        )?;
-        Ok(SurfaceShading {
-            rgb: lobes.rgb()?,
-            diffuse: lobes.diffuse,
-            specular: lobes.specular,
-            albedo,
-            specular_albedo,
-            roughness,
-            normal,
-            gradient,
-        })
+        let rays = ShadedRays { x, dirs, origins };
+        self.shade(p, brdf, &rays, &ViewLight::default())
     }
 
     /// The SDF at host points `x`, without gradient, in chunks of `chunk` points.
@@ -309,18 +395,41 @@ impl<S: SdfField> Stage2Model<S> {
     }
 }
 
-/// Shading under the learned flash at the camera centre ([`Stage2Model::shade_collocated`]):
-/// what training sees.
-pub struct CollocatedShader<'a, S: SdfField = AnySdf> {
+/// Surface points to shade and the rays that found them, `[N, 3]` each: the points `x`
+/// (differentiable), the unit ray directions and the ray origins.
+#[derive(Clone, Copy)]
+pub struct ShadedRays<'a> {
+    /// The surface points.
+    pub x: &'a Tensor,
+    /// The unit directions of the rays.
+    pub dirs: &'a Tensor,
+    /// The rays' origins (the camera centre).
+    pub origins: &'a Tensor,
+}
+
+/// What the flash of one view needs besides the model ([`Stage2Model::shade`]).
+#[derive(Clone, Copy, Default)]
+pub struct ViewLight<'a> {
+    /// The camera, for a learned flash offset and falloff (`None`: the flash at the rays'
+    /// origins, without falloff).
+    pub camera: Option<&'a Camera>,
+    /// The image's exposure gain `[1]` (`None`: the reference exposure, the first image's).
+    pub gain: Option<&'a Tensor>,
+}
+
+/// Shading under the learned flash ([`Stage2Model::shade`]): what training sees.
+pub struct FlashShader<'a, S: SdfField = AnySdf> {
     /// The networks.
     pub model: &'a Stage2Model<S>,
     /// Their parameter values.
     pub params: &'a Stage2Params<S::Params>,
     /// The BRDF tables.
     pub brdf: &'a TensorRoughPlastic,
+    /// The view's camera and exposure.
+    pub view: ViewLight<'a>,
 }
 
-impl<S: SdfField> SurfaceShader for CollocatedShader<'_, S> {
+impl<S: SdfField> SurfaceShader for FlashShader<'_, S> {
     fn shade(
         &self,
         x: &Tensor,
@@ -328,8 +437,8 @@ impl<S: SdfField> SurfaceShader for CollocatedShader<'_, S> {
         dirs: &Tensor,
         origins: &Tensor,
     ) -> Result<SurfaceShading> {
-        self.model
-            .shade_collocated(self.params, self.brdf, x, dirs, origins)
+        let rays = ShadedRays { x, dirs, origins };
+        self.model.shade(self.params, self.brdf, &rays, &self.view)
     }
 }
 
@@ -342,6 +451,12 @@ impl<S: SdfField> Parameters for Stage2Model<S> {
         v.extend(self.light.named_vars());
         if let Some(t) = &self.texture {
             v.extend(t.named_vars());
+        }
+        if let Some(f) = &self.flash {
+            v.extend(f.named_vars());
+        }
+        if let Some(a) = &self.ambient {
+            v.extend(a.named_vars());
         }
         v
     }

@@ -10,8 +10,9 @@ use iron_core::DVec3;
 use iron_core::camera::{Camera, Ray};
 use iron_core::image::{Image, encode_gamma};
 
-use super::model::{CollocatedShader, Stage2Model, Stage2Params, SurfaceMaterials};
+use super::model::{FlashShader, Stage2Model, Stage2Params, SurfaceMaterials, ViewLight};
 use crate::brdf::{ShadingDirections, TensorRoughPlastic};
+use crate::calibration::exposure::EXPOSURE_PARAM;
 use crate::checkpoint::latest_valid_checkpoint;
 use crate::config::RunConfig;
 use crate::engine::RunFolder;
@@ -54,8 +55,10 @@ pub struct Stage2Render {
 /// The light of a render.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum RenderLight {
-    /// The learned flash at the camera centre (what training sees); no shadows are possible.
-    Collocated,
+    /// The learned flash (what training sees): at the camera centre, or at its learned offset
+    /// with its falloff, plus the learned ambient light; at the reference exposure, without
+    /// shadows.
+    Flash,
     /// A point light at `position` (scene units) of intensity `intensity` (the same units as
     /// the learned L: radiance scales as `intensity / d²`), with shadow rays traced through the
     /// SDF.
@@ -94,14 +97,18 @@ pub fn render_view(
     let params = model.params()?;
     let frozen_sdf = model.sdf.detached(&params.sdf)?;
     let (sdf, frozen) = (model.sdf.bind(&params.sdf), model.sdf.bind(&frozen_sdf));
-    let collocated = CollocatedShader {
+    let flash = FlashShader {
         model,
         params: &params,
         brdf,
+        view: ViewLight {
+            camera: Some(camera),
+            gain: None,
+        },
     };
     let point;
     let shader: &dyn SurfaceShader = match light {
-        RenderLight::Collocated => &collocated,
+        RenderLight::Flash => &flash,
         RenderLight::Point {
             position,
             intensity,
@@ -269,6 +276,9 @@ pub struct LoadedRun {
     pub checkpoint: PathBuf,
     /// The BRDF tables, in the model's dtype.
     pub brdf: TensorRoughPlastic,
+    /// The learned exposure of each training image in stops (the first 0), when stage 2
+    /// learned them.
+    pub exposure_stops: Option<Vec<f64>>,
     /// Damaged newer checkpoints that were skipped (one message each, naming the file, why it
     /// does not load and which checkpoint is used instead), for the caller to show as warnings.
     pub warnings: Vec<String>,
@@ -305,14 +315,25 @@ pub fn load_run(run_dir: &Path) -> Result<LoadedRun> {
     let (ck, path) = (found.checkpoint, found.path);
     let config = checkpoint_config(&ck)?;
     let model = Stage2Model::new(&config, 1.0, DTYPE, &Device::Cpu)?;
-    ck.restore_model(&model.named_pairs())
+    ck.restore_model_except(&model.named_pairs(), &[EXPOSURE_PARAM])
         .with_context(|| format!("loading {}", path.display()))?;
+    let exposure_stops = match ck.tensor(EXPOSURE_PARAM) {
+        Some(t) => {
+            let mut v = t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?;
+            if let Some(first) = v.first_mut() {
+                *first = 0.0;
+            }
+            Some(v)
+        }
+        None => None,
+    };
     Ok(LoadedRun {
         model,
         config,
         iteration: found.iteration,
         checkpoint: path,
         brdf: TensorRoughPlastic::iron(DTYPE, &Device::Cpu)?,
+        exposure_stops,
         warnings,
     })
 }

@@ -18,10 +18,12 @@ use iron_core::image::{PngDepth, decode_gamma, write_png};
 use rand::Rng;
 use rand_pcg::Pcg64;
 
-use super::model::{CollocatedShader, Stage2Model};
+use super::model::{FlashShader, Stage2Model, ViewLight};
 use super::render::{DTYPE, RenderLight, Stage2Render, psnr_gamma, render_view, validation_grid};
 use crate::PointLight;
 use crate::brdf::{TensorRoughPlastic, gamma_encode};
+use crate::calibration::ExposureGains;
+use crate::calibration::exposure::EXPOSURE_PARAM;
 use crate::checkpoint::Checkpoint;
 use crate::config::RunConfig;
 use crate::engine::run_folder::META_RUN_CONFIG;
@@ -76,6 +78,9 @@ pub struct Stage2StepStats {
     pub edge_pixels: usize,
     /// The light intensity L used by the step.
     pub light: f64,
+    /// The learned calibration after the step (the parts stage 2 learns), as metrics:
+    /// `flash_offset` `[x, y, z]`, `flash_cone` `k`, `ambient` `[r, g, b]`.
+    pub calibration: Vec<(&'static str, serde_json::Value)>,
     /// Wall-clock seconds of the step.
     pub seconds: f64,
     /// Seconds of it spent reading the batch's target colours from the image store.
@@ -90,10 +95,12 @@ pub struct Stage2StepStats {
     pub edge_ray_queries: IntersectQueries,
 }
 
-/// The stage-2 trainer: model, BRDF tables, optimizer, patch sampler and the training views.
+/// The stage-2 trainer: model, exposure gains, BRDF tables, optimizer, patch sampler and the
+/// training views.
 pub struct Stage2Trainer {
     config: RunConfig,
     model: Stage2Model,
+    exposure: Option<ExposureGains>,
     brdf: TensorRoughPlastic,
     adam: Adam,
     sampler: PatchSampler,
@@ -120,13 +127,17 @@ impl Stage2Trainer {
         crate::fused::clear_pool();
         let model = Stage2Model::new(&config, light, DTYPE, &device)
             .context("building the stage-2 networks")?;
+        let exposure = ExposureGains::of_config(&c.exposure, views.cameras.len(), DTYPE, &device)?;
         let brdf = TensorRoughPlastic::iron(DTYPE, &device)?;
-        let adam = Adam::new(model.param_groups(c), c.train.adam)?;
+        let mut groups = model.param_groups(c);
+        groups.extend(exposure.as_ref().map(|e| e.param_group(c.exposure.lr)));
+        let adam = Adam::new(groups, c.train.adam)?;
         let sampler = PatchSampler::for_store(&views.store, c.train.patch_size, config.seed)
             .context("train.patch_size")?;
         Ok(Self {
             config,
             model,
+            exposure,
             brdf,
             adam,
             sampler,
@@ -138,9 +149,31 @@ impl Stage2Trainer {
         })
     }
 
-    /// Copies the SDF and radiance (→ diffuse albedo) networks of a stage-1 checkpoint.
+    /// Copies the SDF and radiance (→ diffuse albedo) networks of a stage-1 checkpoint, and its
+    /// exposure gains when both stages learn them.
     pub fn init_from_stage1(&mut self, ck: &Checkpoint) -> Result<()> {
-        self.model.load_stage1(ck)
+        self.model.load_stage1(ck)?;
+        if let Some(e) = &self.exposure
+            && ck.tensor(EXPOSURE_PARAM).is_some()
+        {
+            ck.restore_model_partial(&e.named_pairs())
+                .context("the stage-1 exposure gains do not fit these training images")?;
+        }
+        Ok(())
+    }
+
+    /// Every trained variable with its checkpoint name: the model's and the exposure gains'.
+    fn named_pairs(&self) -> Vec<(String, candle_core::Var)> {
+        let mut pairs = self.model.named_pairs();
+        if let Some(e) = &self.exposure {
+            pairs.extend(e.named_pairs());
+        }
+        pairs
+    }
+
+    /// The learned exposure gains, when stage 2 learns them.
+    pub fn exposure(&self) -> Option<&ExposureGains> {
+        self.exposure.as_ref()
     }
 
     /// The run's configuration.
@@ -196,10 +229,18 @@ impl Stage2Trainer {
             self.model.sdf.bind(&frozen_sdf),
         );
         let c = &self.config.stage2;
-        let shader = CollocatedShader {
+        let gain = match &self.exposure {
+            Some(e) => Some(e.gain(patch.image, 1.0)?),
+            None => None,
+        };
+        let shader = FlashShader {
             model: &self.model,
             params: &params,
             brdf: &self.brdf,
+            view: ViewLight {
+                camera: Some(&camera),
+                gain: gain.as_ref(),
+            },
         };
         let options = PatchOptions {
             intersect: &c.intersect,
@@ -274,6 +315,7 @@ impl Stage2Trainer {
             (t_end - t_optim).as_secs_f64(),
         ];
         self.iteration += 1;
+        let calibration = self.calibration_metrics()?;
         let seconds = start.elapsed().as_secs_f64();
         self.seconds += seconds;
         Ok(Stage2StepStats {
@@ -290,12 +332,27 @@ impl Stage2Trainer {
             hit_fraction: n_centre as f64 / n_pix.max(1) as f64,
             edge_pixels: e,
             light,
+            calibration,
             seconds,
             store_seconds,
             phases,
             queries: render.hits.queries.clone(),
             edge_ray_queries: render.edge_ray_queries.clone(),
         })
+    }
+
+    /// The learned flash and ambient light as metrics ([`Stage2StepStats::calibration`]).
+    fn calibration_metrics(&self) -> Result<Vec<(&'static str, serde_json::Value)>> {
+        let mut m = Vec::new();
+        if let Some(f) = &self.model.flash {
+            let o = f.offset()?;
+            m.push(("flash_offset", serde_json::json!([o.x, o.y, o.z])));
+            m.push(("flash_cone", f.cone_exponent()?.into()));
+        }
+        if let Some(a) = &self.model.ambient {
+            m.push(("ambient", serde_json::json!(a.rgb()?)));
+        }
+        Ok(m)
     }
 
     /// `train.eikonal_points` points uniform in [-1, 1]³ for iteration `it`, `[N, 3]`.
@@ -310,7 +367,7 @@ impl Stage2Trainer {
     /// Fails when a parameter is not finite (a checkpoint is never written from a diverged
     /// model).
     pub fn checkpoint(&self) -> Result<Checkpoint> {
-        let mut ck = model_checkpoint(self.iteration, &self.model.named_pairs(), &self.adam)?;
+        let mut ck = model_checkpoint(self.iteration, &self.named_pairs(), &self.adam)?;
         ck.set_meta_json(META_SAMPLER, &self.sampler.state())?;
         ck.set_meta(META_SECONDS, format!("{:?}", self.seconds))?;
         ck.set_meta(META_RUN_CONFIG, self.config.to_toml()?)?;
@@ -324,7 +381,7 @@ impl Stage2Trainer {
         self.sampler
             .restore(&state)
             .context("the checkpoint's patch sampler does not fit this dataset and config")?;
-        ck.restore_model(&self.model.named_pairs()).context(
+        ck.restore_model(&self.named_pairs()).context(
             "the checkpoint's networks do not fit this config (were network sizes changed?)",
         )?;
         ck.restore_optimizer(&mut self.adam)?;
@@ -348,7 +405,7 @@ impl Stage2Trainer {
             &c.intersect,
             edges,
             c.output.chunk_rays,
-            RenderLight::Collocated,
+            RenderLight::Flash,
         )
     }
 
@@ -423,6 +480,9 @@ impl StepReport for Stage2StepStats {
             ("edge_pixels", (self.edge_pixels as u64).into()),
             ("store_seconds", self.store_seconds.into()),
         ]
+        .into_iter()
+        .chain(self.calibration.iter().cloned())
+        .collect()
     }
 
     fn summary(&self) -> String {

@@ -8,6 +8,7 @@ use anyhow::{Context, Result};
 use base64::Engine as _;
 use iron_neural::logging::MetricsRecord;
 
+use crate::calibration::CalibrationReport;
 use crate::eval::AOV_COMPARISONS;
 
 /// Escapes text for HTML element content and attribute values.
@@ -124,6 +125,23 @@ impl Page {
         );
     }
 
+    /// The learned capture calibration and its errors (`iron eval`'s `calibration`), when the
+    /// run learned one.
+    fn calibration(&mut self, c: &serde_json::Value) {
+        if c.is_null() {
+            return;
+        }
+        let Ok(r) = serde_json::from_value::<CalibrationReport>(c.clone()) else {
+            return;
+        };
+        let mut t = String::from("<table><tr><th class=\"l\">calibration (learned)</th></tr>\n");
+        for line in r.lines() {
+            let _ = writeln!(t, "<tr><td class=\"l\">{}</td></tr>", escape(&line));
+        }
+        t.push_str("</table>\n");
+        self.body.push_str(&t);
+    }
+
     /// The summary table (with Chamfer) and the per-view table.
     pub fn metrics(&mut self, eval: &serde_json::Value) {
         self.h2("Metrics");
@@ -155,6 +173,7 @@ impl Page {
              errors over the pixels both masks cover; the scaled figures after one global scale \
              of the diffuse albedo (the light–albedo ambiguity).</p>\n",
         );
+        self.calibration(&eval["calibration"]);
         if let Some(notes) = eval["notes"].as_array() {
             for n in notes {
                 self.note(n.as_str().unwrap_or_default());

@@ -86,6 +86,9 @@ pub fn print_report(report: &EvalReport) {
     if let Some(c) = report.chamfer_l1 {
         println!("Chamfer L1 (IRON protocol) of RUN/mesh.ply to the true mesh: {c:.6e}");
     }
+    for line in report.calibration.iter().flat_map(|c| c.lines()) {
+        println!("calibration: {line}");
+    }
     for n in &report.notes {
         println!("note: {n}");
     }

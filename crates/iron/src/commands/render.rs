@@ -40,7 +40,7 @@ pub struct RenderArgs {
 /// Parses `--light`.
 pub fn parse_light(s: &str) -> Result<RenderLight> {
     if s == "collocated" {
-        return Ok(RenderLight::Collocated);
+        return Ok(RenderLight::Flash);
     }
     let Some(rest) = s.strip_prefix("point:") else {
         bail!("--light `{s}`: expected `collocated` or `point:x,y,z:intensity`");

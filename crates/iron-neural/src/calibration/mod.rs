@@ -1,0 +1,93 @@
+//! Capture calibration: what a real flash photo does that IRON's image model (a point light at
+//! the camera centre, a dark room, one exposure) leaves out, modelled with a few learned
+//! parameters so that the geometry and the materials do not absorb it (docs/method.md §9).
+//!
+//! - [`exposure`]: a gain per training image (auto exposure), both stages;
+//! - [`flash`]: the flash's position in the camera frame and its angular falloff, stage 2;
+//! - [`ambient`]: a constant ambient radiance shading the diffuse albedo, stage 2.
+//!
+//! Each part is off by default and starts at the ideal value (gain 1, offset 0, no falloff, no
+//! ambient), so a run with it switched on starts where a run without it does; with every part
+//! off the renders are those of the uncalibrated model bit for bit.
+
+pub mod ambient;
+pub mod exposure;
+pub mod flash;
+
+use anyhow::{Result, ensure};
+use serde::{Deserialize, Serialize};
+
+pub use ambient::AmbientLight;
+pub use exposure::ExposureGains;
+pub use flash::FlashModel;
+
+/// Largest learning rate a calibration group accepts: the parameters are stops, scene units and
+/// radiances of order 1, which a larger Adam step would throw about.
+pub const MAX_CALIBRATION_LR: f64 = 1.0;
+
+fn ensure_lr(lr: f64, key: &str) -> Result<()> {
+    ensure!(
+        lr.is_finite() && lr > 0.0 && lr <= MAX_CALIBRATION_LR,
+        "{key} must be in (0, {MAX_CALIBRATION_LR}], got {lr}"
+    );
+    Ok(())
+}
+
+/// The per-image exposure gains (`stage1.exposure`, `stage2.exposure`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExposureConfig {
+    /// Learn a gain per training image (log2 scale, the first image's fixed at 1).
+    pub enabled: bool,
+    /// Adam learning rate of the log2 gains (stops per step).
+    pub lr: f64,
+}
+
+impl ExposureConfig {
+    /// Checks the learning rate.
+    pub fn validate(&self) -> Result<()> {
+        ensure_lr(self.lr, "exposure.lr")
+    }
+}
+
+/// The flash's model (`stage2.flash`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FlashConfig {
+    /// Learn the flash's position as an offset from the camera centre, in the camera frame
+    /// (OpenCV axes, scene units), shared by every view.
+    pub offset: bool,
+    /// Learn an angular falloff `cos(θ)^k` about the camera's axis (`k` from 0).
+    pub cone: bool,
+    /// Adam learning rate of the offset (scene units per step) and of `k`.
+    pub lr: f64,
+}
+
+impl FlashConfig {
+    /// Whether the flash differs from IRON's collocated point light.
+    pub fn enabled(&self) -> bool {
+        self.offset || self.cone
+    }
+
+    /// Checks the learning rate.
+    pub fn validate(&self) -> Result<()> {
+        ensure_lr(self.lr, "flash.lr")
+    }
+}
+
+/// The ambient light (`stage2.ambient`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AmbientConfig {
+    /// Learn a constant RGB ambient radiance `A`, adding `β · A` to every shaded point.
+    pub enabled: bool,
+    /// Adam learning rate of `A`.
+    pub lr: f64,
+}
+
+impl AmbientConfig {
+    /// Checks the learning rate.
+    pub fn validate(&self) -> Result<()> {
+        ensure_lr(self.lr, "ambient.lr")
+    }
+}
