@@ -69,12 +69,12 @@ fn calibration_gradients_match_finite_differences() -> Result<()> {
     };
     let flash = m.flash.as_ref().unwrap();
     let ambient = m.ambient.as_ref().unwrap();
-    let start = [0.03, -0.04, 0.01, 1.5, 0.05, 0.03, 0.02, 0.2];
+    let start = [0.03, -0.04, 1.5, 0.05, 0.03, 0.02, 0.2];
     let set = |v: &[f64]| -> Result<()> {
-        flash.set_offset(DVec3::new(v[0], v[1], v[2]))?;
-        flash.set_cone_exponent(v[3])?;
-        ambient.set_rgb([v[4], v[5], v[6]])?;
-        gains.set_stops(&[0.0, v[7]])?;
+        flash.set_offset(DVec3::new(v[0], v[1], 0.0))?;
+        flash.set_cone_exponent(v[2])?;
+        ambient.set_rgb([v[3], v[4], v[5]])?;
+        gains.set_stops(&[0.0, v[6]])?;
         Ok(())
     };
     set(&start)?;

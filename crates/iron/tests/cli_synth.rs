@@ -283,6 +283,25 @@ fn synth_simulates_a_real_capture() {
     );
     assert_eq!(ta.camera, tb.camera);
     assert!(!real.join("test/cam_dict_true.json").exists());
+    // `iron check`'s brightness is the object's, not the noise's (the noisy black background
+    // stays below the floor of what counts as lit), and neither background looks lit.
+    let (ca, cb) = (
+        iron_core::dataset::check::check_dataset(&ideal).unwrap(),
+        iron_core::dataset::check::check_dataset(&real).unwrap(),
+    );
+    for (va, vb) in ca
+        .views
+        .iter()
+        .zip(&cb.views)
+        .filter(|(v, _)| v.split == "train")
+    {
+        let gain = gains[&va.name].as_f64().unwrap();
+        let ratio = vb.median.unwrap() / va.median.unwrap() / gain;
+        assert!((0.8..1.25).contains(&ratio), "{}: {ratio}", va.name);
+    }
+    for w in ca.warnings.iter().chain(&cb.warnings) {
+        assert!(!w.contains("background"), "{w}");
+    }
     // The ideal capture records no capture settings.
     let gt = std::fs::read_to_string(ideal.join("gt_materials.json")).unwrap();
     assert!(!gt.contains("\"capture\"") && !ideal.join("train/capture_truth.json").exists());

@@ -22,6 +22,7 @@ use rayon::prelude::*;
 
 use crate::camera::Camera;
 
+use super::normalize::{NormalizationFile, ReprojectionSpread};
 use super::read_light;
 use super::store::{StoreSource, load_samples};
 pub use super::validate::Visibility;
@@ -41,13 +42,17 @@ pub struct ViewCheck {
     pub visibility: Visibility,
     /// Fraction of pixel centres whose ray hits the unit sphere.
     pub coverage: f64,
-    /// Median linear luminance of the lit pixels (luminance > 1e-3: the dark room's background
-    /// is black) inside the sphere's footprint (None without a readable image or such pixels).
+    /// Median linear luminance of the lit pixels (luminance above 1e-3 and above twice the
+    /// 99th percentile of the background outside the footprint: the dark room's background is
+    /// black but for the sensor's noise) inside the sphere's footprint (None without a readable image or such pixels).
     pub median: Option<f64>,
     /// `median · distance²`, the flash-falloff-corrected brightness.
     pub exposure: Option<f64>,
     /// Fraction of pixels with a channel at or above 0.999 (8-bit 255).
     pub saturated: f64,
+    /// Mean linear luminance of the pixels outside the unit sphere's footprint, which only the
+    /// room can light (None without a readable image or such pixels).
+    pub background: Option<f64>,
     /// The sample type of its photo (None without a readable one): what the training image
     /// store keeps of it.
     pub sample_kind: Option<SampleKind>,
@@ -72,7 +77,55 @@ pub struct CheckReport {
     pub errors: Vec<String>,
     /// Things to look at.
     pub warnings: Vec<String>,
+    /// The spread of the training photos' exposure, in stops ([`exposure_spread_stops`]).
+    pub exposure_spread: Option<f64>,
+    /// The sparse points' reprojection errors of an imported dataset (`normalization.json`).
+    pub reprojection: Option<ReprojectionSpread>,
 }
+
+/// Above this median reprojection error of an import's sparse points (pixels), `iron check`
+/// warns: the poses are then off by more than the sub-pixel errors IRON's method assumes.
+pub const REPROJECTION_WARNING_PX: f64 = 1.0;
+
+/// Spread of the exposure across training views, in stops, from each view's camera centre and
+/// flash-corrected brightness (`median · d²`): for each view, the log2 ratio of its
+/// flash-corrected brightness (`median · d²`) to that of the view nearest in direction, which
+/// sees nearly the same surface; the spread is the robust deviation (1.4826 · median |ratio|)
+/// divided by √2 (a ratio holds two views' errors). The object's own look changes between views
+/// too: the built-in blob with a locked exposure measures 0.18 stops (64 views), and 0.31 with
+/// 0.2 stops of jitter and sensor noise. `None` under 3 views.
+pub fn exposure_spread_stops(views: &[(DVec3, f64)]) -> Option<f64> {
+    let v: Vec<(DVec3, f64)> = views
+        .iter()
+        .filter(|(_, e)| *e > 0.0)
+        .map(|(c, e)| (c.normalize_or_zero(), e.log2()))
+        .collect();
+    if v.len() < 3 {
+        return None;
+    }
+    let mut ratios: Vec<f64> = v
+        .iter()
+        .enumerate()
+        .map(|(i, (d, e))| {
+            let (_, near) = v
+                .iter()
+                .enumerate()
+                .filter(|(j, _)| *j != i)
+                .map(|(_, (d2, e2))| (d.dot(*d2), *e2))
+                .fold((f64::NEG_INFINITY, 0.0), |best, c| {
+                    if c.0 > best.0 { c } else { best }
+                });
+            (e - near).abs()
+        })
+        .collect();
+    ratios.sort_by(f64::total_cmp);
+    Some(1.4826 * ratios[ratios.len() / 2] / std::f64::consts::SQRT_2)
+}
+
+/// Above this spread of the training photos' exposure (stops), `iron check` warns.
+pub const EXPOSURE_SPREAD_WARNING: f64 = 0.25;
+/// Above this background brightness, as a fraction of the object's median, `iron check` warns.
+pub const BACKGROUND_WARNING: f64 = 0.05;
 
 impl CheckReport {
     /// Whether the dataset can be trained on.
@@ -93,6 +146,7 @@ fn check_view(split: &str, files: &ViewFiles) -> (ViewCheck, Vec<String>) {
     }
     let distance = cam.center().length();
     let (mut median, mut saturated, mut sample_kind) = (None, 0.0, None);
+    let mut background = None;
     let source = StoreSource::of_view(files);
     match load_samples(&source) {
         Err(e) => errors.push(format!("{id}: {e:#}")),
@@ -105,15 +159,33 @@ fn check_view(split: &str, files: &ViewFiles) -> (ViewCheck, Vec<String>) {
                 .filter(|&(x, y)| img.pixel(x, y).iter().any(|&v| v >= 0.999))
                 .count();
             saturated = sat as f64 / (w * h) as f64;
+            let luminance = |x: usize, y: usize| {
+                let p = img.pixel(x, y);
+                0.2126 * f64::from(p[0]) + 0.7152 * f64::from(p[1]) + 0.0722 * f64::from(p[2])
+            };
+            let mut inside = vec![false; w * h];
+            for &(x, y) in &footprint.pixels {
+                inside[y * w + x] = true;
+            }
+            let outside: Vec<f64> = (0..w * h)
+                .filter(|&k| !inside[k])
+                .map(|k| luminance(k % w, k / w))
+                .collect();
+            // The floor of what counts as lit: above the background's noise (its 99th
+            // percentile, twice), since sensor noise lifts the black room above 0.
+            let mut floor = 1e-3f64;
+            if !outside.is_empty() {
+                background = Some(outside.iter().sum::<f64>() / outside.len() as f64);
+                let mut sorted = outside.clone();
+                sorted.sort_by(f64::total_cmp);
+                floor = floor.max(2.0 * sorted[(sorted.len() - 1) * 99 / 100]);
+            }
             let mut lum: Vec<f64> = footprint
                 .pixels
                 .iter()
-                .map(|&(x, y)| {
-                    let p = img.pixel(x, y);
-                    0.2126 * f64::from(p[0]) + 0.7152 * f64::from(p[1]) + 0.0722 * f64::from(p[2])
-                })
+                .map(|&(x, y)| luminance(x, y))
                 // The dark room's background is black: the object is what the flash lit.
-                .filter(|&l| l > 1e-3)
+                .filter(|&l| l > floor)
                 .collect();
             if !lum.is_empty() {
                 lum.sort_by(f64::total_cmp);
@@ -131,6 +203,7 @@ fn check_view(split: &str, files: &ViewFiles) -> (ViewCheck, Vec<String>) {
         median,
         exposure: median.map(|m| m * distance * distance),
         saturated,
+        background,
         sample_kind,
         source,
     };
@@ -263,6 +336,65 @@ pub fn check_dataset(root: impl AsRef<Path>) -> Result<CheckReport> {
                     .join(", ")
             ));
         }
+    }
+    let train_views: Vec<(DVec3, f64)> = rep
+        .views
+        .iter()
+        .filter(|v| v.split == "train")
+        .filter_map(|v| Some((v.camera.center(), v.exposure?)))
+        .collect();
+    rep.exposure_spread = exposure_spread_stops(&train_views);
+    if let Some(s) = rep.exposure_spread.filter(|s| *s > EXPOSURE_SPREAD_WARNING) {
+        rep.warnings.push(format!(
+            "the training photos' exposure varies by about {s:.2} stops between neighbouring \
+             views (after the 1/d² flash falloff; the object's own look changes between views \
+             too: a locked exposure measures about 0.18 on the built-in blob): lock exposure, \
+             ISO and white balance when capturing, or learn a gain per photo (--set \
+             stage1.exposure.enabled=true --set stage2.exposure.enabled=true)"
+        ));
+    }
+    let bright: Vec<String> = rep
+        .views
+        .iter()
+        .filter_map(|v| {
+            let ratio = v.background? / v.median.filter(|m| *m > 0.0)?;
+            (ratio > BACKGROUND_WARNING)
+                .then(|| format!("{}/{} ({:.0}%)", v.split, v.name, 100.0 * ratio))
+        })
+        .collect();
+    if !bright.is_empty() {
+        rep.warnings.push(format!(
+            "{} view(s) have a background brighter than {:.0}% of the object (outside the unit \
+             sphere, where only the room's light can come from): darken the room and keep walls \
+             away from the flash, or the model will take room light for the object's: {}",
+            bright.len(),
+            100.0 * BACKGROUND_WARNING,
+            bright
+                .iter()
+                .take(8)
+                .cloned()
+                .collect::<Vec<_>>()
+                .join(", ")
+        ));
+    }
+    let norm = root.join("normalization.json");
+    if norm.is_file() {
+        match NormalizationFile::read(&norm) {
+            Ok(f) => rep.reprojection = f.reprojection_error_px,
+            Err(e) => rep.warnings.push(format!("{e:#}")),
+        }
+    }
+    if let Some(r) = rep
+        .reprojection
+        .filter(|r| r.median > REPROJECTION_WARNING_PX)
+    {
+        rep.warnings.push(format!(
+            "the imported cameras reproject their {} sparse points with a median error of \
+             {:.2} px (90%: {:.2} px): the poses are probably off by more than the method \
+             tolerates; rerun the reconstruction with more overlapping, sharper photos (locked \
+             focus, a textured surface under the object) before training",
+            r.points, r.median, r.p90
+        ));
     }
     let sizes: std::collections::BTreeSet<(u32, u32)> = rep
         .views
@@ -397,4 +529,40 @@ pub fn draw_frusta(rep: &CheckReport, path: impl AsRef<Path>) -> Result<()> {
         &px,
         PICTURE_SOFTWARE,
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `n` directions spread over the sphere (a Fibonacci lattice).
+    fn directions(n: usize) -> Vec<DVec3> {
+        (0..n)
+            .map(|k| {
+                let z = 1.0 - 2.0 * (k as f64 + 0.5) / n as f64;
+                let phi = k as f64 * std::f64::consts::PI * (3.0 - 5f64.sqrt());
+                let r = (1.0 - z * z).sqrt();
+                3.0 * DVec3::new(r * phi.cos(), r * phi.sin(), z)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_exposure_spread_measures_per_view_gains_not_smooth_changes() {
+        let dirs = directions(200);
+        // Brightness that changes smoothly with the view (the object's look): little spread.
+        let smooth: Vec<(DVec3, f64)> = dirs.iter().map(|d| (*d, 1.0 + 0.1 * d.x / 3.0)).collect();
+        let s = exposure_spread_stops(&smooth).unwrap();
+        assert!(s < 0.05, "{s}");
+        // Gains of ±0.3 stops alternating between views: each neighbour pair differs by 0 or
+        // 0.6 stops.
+        let jitter: Vec<(DVec3, f64)> = dirs
+            .iter()
+            .enumerate()
+            .map(|(k, d)| (*d, 2f64.powf(if k % 2 == 0 { 0.3 } else { -0.3 })))
+            .collect();
+        let s = exposure_spread_stops(&jitter).unwrap();
+        assert!(s > 0.2, "{s}");
+        assert!(exposure_spread_stops(&smooth[..2]).is_none());
+    }
 }

@@ -18,7 +18,8 @@ use crate::image::{ChannelMode, Image, PngDepth};
 use super::lens::{Distortion, fit_size, resize_area, scale_intrinsics, undistort};
 use super::natural::natural_cmp;
 use super::normalize::{
-    Normalization, NormalizationFile, Sphere, SphereOptions, robust_sphere, sphere_from_cameras,
+    Normalization, NormalizationFile, ReprojectionSpread, Sphere, SphereOptions, robust_sphere,
+    sphere_from_cameras,
 };
 use super::{CAM_DICT, write_cam_dict};
 
@@ -367,8 +368,9 @@ pub fn write_import(scene: &SourceScene, o: &ImportOptions) -> Result<ImportRepo
             ));
         }
     }
-    NormalizationFile::new(&norm, &sphere_source, &scene.description)
-        .write(o.out.join("normalization.json"))
+    let mut file = NormalizationFile::new(&norm, &sphere_source, &scene.description);
+    file.reprojection_error_px = ReprojectionSpread::of(scene.points.iter().map(|p| p.2));
+    file.write(o.out.join("normalization.json"))
         .context("writing normalization.json")?;
     stems.clear();
     let test = splits.iter().filter(|s| **s == "test").count();

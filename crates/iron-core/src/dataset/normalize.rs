@@ -116,6 +116,38 @@ pub struct NormalizationFile {
     pub imported_from: String,
     /// Camera axes of `cam_dict_norm.json`: always OpenCV.
     pub camera_axes: String,
+    /// How well the imported cameras explain the sparse points (COLMAP's per-point mean
+    /// reprojection errors), when the import had points.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reprojection_error_px: Option<ReprojectionSpread>,
+}
+
+/// The spread of the sparse points' reprojection errors, in pixels.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ReprojectionSpread {
+    /// Number of points.
+    pub points: usize,
+    /// Median of their mean reprojection errors.
+    pub median: f64,
+    /// 90th percentile.
+    pub p90: f64,
+}
+
+impl ReprojectionSpread {
+    /// The spread of `errors` (pixels; non-finite ones dropped); `None` without any.
+    pub fn of(errors: impl IntoIterator<Item = f64>) -> Option<Self> {
+        let mut e: Vec<f64> = errors.into_iter().filter(|e| e.is_finite()).collect();
+        if e.is_empty() {
+            return None;
+        }
+        e.sort_by(f64::total_cmp);
+        let at = |q: f64| e[((e.len() - 1) as f64 * q).round() as usize];
+        Some(Self {
+            points: e.len(),
+            median: at(0.5),
+            p90: at(0.9),
+        })
+    }
 }
 
 impl NormalizationFile {
@@ -132,6 +164,7 @@ impl NormalizationFile {
             source: source.into(),
             imported_from: imported_from.into(),
             camera_axes: "OpenCV (x right, y down, z forward), W2C world to camera".into(),
+            reprojection_error_px: None,
         }
     }
 

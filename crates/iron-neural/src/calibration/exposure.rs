@@ -1,7 +1,12 @@
 //! Per-image exposure gains (docs/method.md §9): training image `k` is modelled as the render
-//! times `g_k = 2^{e_k}`, with `e_k` learned in stops and `e_0 = 0` fixed (the first image sets
-//! the exposure every render is made at; with the learned light intensity free, only ratios of
-//! gains can be known).
+//! times `g_k = 2^{e_k}`, `e_k = u_k − mean(u)` in stops with `u` learned. With the light
+//! intensity learned too, only ratios of gains can be known, so their level is fixed: the
+//! exposures average 0 and renders are made at the photos' mean exposure. Exposures are
+//! reported relative to the first photo's (`u_k − u_0`).
+//!
+//! Fixing the first photo's gain at 1 instead leaves the level of the other gains to that one
+//! photo: on the built-in blob (64 views, 0.2 stops of jitter) the other 63 drifted together by
+//! about 0.14 stops, which one photo in 64 pulled back too slowly.
 //!
 //! Stage 2 multiplies the linear radiance by `g_k`; stage 1, whose colours are display values
 //! `c^{1/2.2}`, multiplies them by `g_k^{1/2.2}` — the same model, as the display curve is a
@@ -17,8 +22,8 @@ use crate::params::{NamedVar, ParamKind, Parameters, var_from_host};
 /// Name of the gains' tensor in checkpoints, `[views]` log2 gains.
 pub const EXPOSURE_PARAM: &str = "exposure.log2_gain";
 
-/// The log2 gains `e_k` of `views` training images, all starting at 0 (parameter
-/// [`EXPOSURE_PARAM`], shape `[views]`).
+/// The exposures `u_k` of `views` training images in stops, all starting at 0 (parameter
+/// [`EXPOSURE_PARAM`], shape `[views]`; module docs).
 pub struct ExposureGains {
     log2_gain: Var,
     views: usize,
@@ -66,8 +71,8 @@ impl ExposureGains {
         self.views
     }
 
-    /// `g_view^power` as a `[1]` tensor (differentiable in `e_view`; the constant 1 for view 0,
-    /// whose gain is fixed): `power` 1 for linear radiance, [`GAMMA`] for display values.
+    /// `g_view^power = 2^{power · (u_view − mean(u))}` as a `[1]` tensor, differentiable in
+    /// `u`: `power` 1 for linear radiance, [`GAMMA`] for display values.
     pub fn gain(&self, view: usize, power: f64) -> Result<Tensor> {
         if view >= self.views {
             candle_core::bail!(
@@ -75,10 +80,8 @@ impl ExposureGains {
                 self.views
             );
         }
-        let e = self.log2_gain.as_tensor().narrow(0, view, 1)?;
-        if view == 0 {
-            return Tensor::ones(1, e.dtype(), e.device());
-        }
+        let u = self.log2_gain.as_tensor();
+        let e = u.narrow(0, view, 1)?.broadcast_sub(&u.mean_keepdim(0)?)?;
         e.affine(power * std::f64::consts::LN_2, 0.0)?.exp()
     }
 
@@ -87,28 +90,31 @@ impl ExposureGains {
         self.gain(view, GAMMA)
     }
 
-    /// Sets every `e_k` (`stops[0]` is ignored: the first image's gain stays 1).
+    /// Sets the exposures from stops relative to any level (only differences matter).
     pub fn set_stops(&self, stops: &[f64]) -> Result<()> {
         if stops.len() != self.views {
             candle_core::bail!("{} exposures given for {} images", stops.len(), self.views);
         }
-        let mut v = stops.to_vec();
-        v[0] = 0.0;
         let t = self.log2_gain.as_tensor();
         self.log2_gain
-            .set(&Tensor::new(v, t.device())?.to_dtype(t.dtype())?)
+            .set(&Tensor::new(stops, t.device())?.to_dtype(t.dtype())?)
     }
 
-    /// The current `e_k` in stops, one per image (`e_0 = 0`).
+    /// The current exposures in stops relative to the first image's (`u_k − u_0`).
     pub fn stops(&self) -> Result<Vec<f64>> {
-        let mut v = self
+        let v = self
             .log2_gain
             .as_tensor()
             .to_dtype(DType::F64)?
             .to_vec1::<f64>()?;
-        v[0] = 0.0;
-        Ok(v)
+        Ok(stops_from_first(&v))
     }
+}
+
+/// Exposures `u` (stops, any level) relative to the first: `u_k − u_0`.
+pub fn stops_from_first(u: &[f64]) -> Vec<f64> {
+    let first = u.first().copied().unwrap_or(0.0);
+    u.iter().map(|x| x - first).collect()
 }
 
 impl Parameters for ExposureGains {
@@ -126,29 +132,28 @@ mod tests {
     use super::*;
 
     #[test]
-    fn gains_are_powers_of_two_and_the_first_is_fixed() {
+    fn gains_are_powers_of_two_about_the_mean_exposure() {
         let dev = Device::Cpu;
         let g = ExposureGains::new(3, DType::F64, &dev).unwrap();
-        g.log2_gain
-            .set(&Tensor::new(&[0.7f64, 0.5, -0.25], &dev).unwrap())
-            .unwrap();
+        g.set_stops(&[0.7, 0.5, -0.3]).unwrap();
+        let mean = 0.3;
         let v = |t: Tensor| t.to_vec1::<f64>().unwrap()[0];
-        assert_eq!(v(g.gain(0, 1.0).unwrap()), 1.0);
-        assert!((v(g.gain(1, 1.0).unwrap()) - 2f64.powf(0.5)).abs() < 1e-12);
-        assert!((v(g.display_gain(2).unwrap()) - 2f64.powf(-0.25 / 2.2)).abs() < 1e-12);
-        assert_eq!(g.stops().unwrap(), vec![0.0, 0.5, -0.25]);
+        assert!((v(g.gain(0, 1.0).unwrap()) - 2f64.powf(0.7 - mean)).abs() < 1e-12);
+        assert!((v(g.gain(1, 1.0).unwrap()) - 2f64.powf(0.5 - mean)).abs() < 1e-12);
+        assert!((v(g.display_gain(2).unwrap()) - 2f64.powf((-0.3 - mean) / 2.2)).abs() < 1e-12);
+        let s = g.stops().unwrap();
+        assert!(s[0] == 0.0 && (s[1] + 0.2).abs() < 1e-12 && (s[2] + 1.0).abs() < 1e-12);
         assert!(g.gain(3, 1.0).is_err());
+        assert!(g.set_stops(&[0.0; 2]).is_err());
         assert!(ExposureGains::new(0, DType::F64, &dev).is_err());
     }
 
     #[test]
     fn the_gain_gradient_matches_finite_differences() {
         let dev = Device::Cpu;
-        let g = ExposureGains::new(2, DType::F64, &dev).unwrap();
-        let e = 0.3;
-        g.log2_gain
-            .set(&Tensor::new(&[0.0f64, e], &dev).unwrap())
-            .unwrap();
+        let g = ExposureGains::new(3, DType::F64, &dev).unwrap();
+        let u = [0.1, 0.3, -0.2];
+        g.set_stops(&u).unwrap();
         let grads = g
             .display_gain(1)
             .unwrap()
@@ -161,10 +166,14 @@ mod tests {
             .unwrap()
             .to_vec1::<f64>()
             .unwrap();
-        let f = |e: f64| 2f64.powf(e * GAMMA);
+        let f = |u: [f64; 3]| 2f64.powf((u[1] - (u[0] + u[1] + u[2]) / 3.0) * GAMMA);
         let h = 1e-6;
-        let fd = (f(e + h) - f(e - h)) / (2.0 * h);
-        assert!((d[1] - fd).abs() < 1e-8, "{} vs {fd}", d[1]);
-        assert_eq!(d[0], 0.0);
+        for i in 0..3 {
+            let (mut a, mut b) = (u, u);
+            a[i] += h;
+            b[i] -= h;
+            let fd = (f(a) - f(b)) / (2.0 * h);
+            assert!((d[i] - fd).abs() < 1e-8, "{i}: {} vs {fd}", d[i]);
+        }
     }
 }

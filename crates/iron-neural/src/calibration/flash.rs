@@ -1,10 +1,16 @@
 //! The flash as a phone has it (docs/method.md §9): a point light at `C + Rᵀ·o`, the camera
-//! centre `C` plus an offset `o` in the camera frame (OpenCV axes: x right, y down, z forward;
-//! scene units) shared by every view, whose intensity towards a point falls off with the angle θ
-//! from the camera's axis as `max(cos θ, 0)^k`. IRON's flash is `o = 0`, `k = 0`.
+//! centre `C` plus an offset `o = (x, y, 0)` in the camera frame (OpenCV axes: x right, y down,
+//! z forward; scene units) shared by every view, whose intensity towards a point falls off with
+//! the angle θ from the camera's axis as `max(cos θ, 0)^k`. IRON's flash is `o = 0`, `k = 0`.
 //!
-//! Parameters: `flash.offset` `[3]` (with `stage2.flash.offset`) and `flash.cone` `[1]`, the
-//! exponent `k` (with `stage2.flash.cone`), both starting at 0. What is not learned stays at 0.
+//! The offset lies in the camera's plane: a phone's LED sits beside the lens in its back. Its
+//! z is not learned because it is nearly degenerate with the light intensity L (moving the light
+//! along the axis scales the irradiance `L / d²` much as L does): learned on the built-in blob,
+//! it drifted to −0.057 against a true 0 while x and y approached the truth.
+//!
+//! Parameters: `flash.offset` `[2]` (x, y; with `stage2.flash.offset`) and `flash.cone` `[1]`,
+//! the exponent `k` (with `stage2.flash.cone`), both starting at 0. What is not learned stays
+//! at 0.
 
 use anyhow::Result;
 use candle_core::{DType, Device, Tensor, Var};
@@ -45,30 +51,34 @@ impl FlashModel {
     pub fn new(cfg: &FlashConfig, dtype: DType, device: &Device) -> Result<Self> {
         let zero = |n: usize| var_from_host(vec![0.0; n], &[n], dtype, device);
         Ok(Self {
-            offset: cfg.offset.then(|| zero(3)).transpose()?,
+            offset: cfg.offset.then(|| zero(2)).transpose()?,
             cone: cfg.cone.then(|| zero(1)).transpose()?,
             dtype,
             device: device.clone(),
         })
     }
 
-    /// The offset `o` in the camera frame (zero when it is not learned).
+    /// The offset `o` in the camera frame (zero when it is not learned; z always 0).
     pub fn offset(&self) -> Result<DVec3> {
         Ok(match &self.offset {
             Some(v) => {
                 let o = v.as_tensor().to_dtype(DType::F64)?.to_vec1::<f64>()?;
-                DVec3::new(o[0], o[1], o[2])
+                DVec3::new(o[0], o[1], 0.0)
             }
             None => DVec3::ZERO,
         })
     }
 
-    /// Sets the learned offset (an error when it is not learned).
+    /// Sets the learned offset (an error when it is not learned, or when `o.z` is not 0).
     pub fn set_offset(&self, o: DVec3) -> Result<()> {
+        anyhow::ensure!(
+            o.z == 0.0,
+            "the flash offset lies in the camera's plane (z = 0)"
+        );
         let v = self.offset.as_ref().ok_or_else(|| {
             anyhow::anyhow!("the flash offset is not learned (stage2.flash.offset)")
         })?;
-        v.set(&Tensor::new(&[o.x, o.y, o.z], &self.device)?.to_dtype(self.dtype)?)?;
+        v.set(&Tensor::new(&[o.x, o.y], &self.device)?.to_dtype(self.dtype)?)?;
         Ok(())
     }
 
@@ -95,13 +105,14 @@ impl FlashModel {
         let centre = row(camera.center())?;
         let position = match &self.offset {
             Some(o) => {
-                // (Rᵀ o)ᵀ = oᵀ R: the rows of R are the camera's axes in the world frame.
+                // (Rᵀ o)ᵀ = oᵀ R: the rows of R are the camera's axes in the world frame, and
+                // the offset's (x, y) weigh the first two.
                 let r = &camera.rotation;
-                let m: Vec<f64> = (0..3)
+                let m: Vec<f64> = (0..2)
                     .flat_map(|j| (0..3).map(move |i| r.col(i)[j]))
                     .collect();
-                let r = Tensor::from_vec(m, (3, 3), &self.device)?.to_dtype(self.dtype)?;
-                (centre + o.as_tensor().reshape((1, 3))?.matmul(&r)?)?
+                let r = Tensor::from_vec(m, (2, 3), &self.device)?.to_dtype(self.dtype)?;
+                (centre + o.as_tensor().reshape((1, 2))?.matmul(&r)?)?
             }
             None => centre,
         };
@@ -175,12 +186,9 @@ mod tests {
     fn the_light_sits_at_the_offset_in_the_camera_frame() {
         let dev = Device::Cpu;
         let f = FlashModel::new(&cfg(true, false), DType::F64, &dev).unwrap();
-        let o = DVec3::new(0.04, -0.05, 0.01);
-        f.offset
-            .as_ref()
-            .unwrap()
-            .set(&Tensor::new(&[o.x, o.y, o.z], &dev).unwrap())
-            .unwrap();
+        let o = DVec3::new(0.04, -0.05, 0.0);
+        f.set_offset(o).unwrap();
+        assert!(f.set_offset(DVec3::new(0.0, 0.0, 0.01)).is_err());
         let cam = camera();
         let p = row(&f.of_camera(&cam).unwrap().position);
         let p = DVec3::new(p[0], p[1], p[2]);
@@ -232,17 +240,17 @@ mod tests {
             let b = v.falloff(&x).unwrap().unwrap().sum_all().unwrap();
             (a + b).unwrap()
         };
-        let start = [0.02f64, -0.03, 0.01, 2.0];
+        let start = [0.02f64, -0.03, 2.0];
         let set = |p: &[f64]| {
             f.offset
                 .as_ref()
                 .unwrap()
-                .set(&Tensor::new(&p[..3], &dev).unwrap())
+                .set(&Tensor::new(&p[..2], &dev).unwrap())
                 .unwrap();
             f.cone
                 .as_ref()
                 .unwrap()
-                .set(&Tensor::new(&p[3..], &dev).unwrap())
+                .set(&Tensor::new(&p[2..], &dev).unwrap())
                 .unwrap();
         };
         set(&start);
@@ -252,7 +260,7 @@ mod tests {
             .get(f.cone.as_ref().unwrap().as_tensor())
             .unwrap()));
         let h = 1e-6;
-        for i in 0..4 {
+        for i in 0..3 {
             let (mut p, mut m) = (start, start);
             p[i] += h;
             m[i] -= h;

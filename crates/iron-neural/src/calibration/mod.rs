@@ -37,7 +37,7 @@ fn ensure_lr(lr: f64, key: &str) -> Result<()> {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ExposureConfig {
-    /// Learn a gain per training image (log2 scale, the first image's fixed at 1).
+    /// Learn a gain per training image (log2 scale, their mean fixed at 0 stops).
     pub enabled: bool,
     /// Adam learning rate of the log2 gains (stops per step).
     pub lr: f64,
@@ -54,8 +54,8 @@ impl ExposureConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FlashConfig {
-    /// Learn the flash's position as an offset from the camera centre, in the camera frame
-    /// (OpenCV axes, scene units), shared by every view.
+    /// Learn the flash's position as an offset `(x, y, 0)` from the camera centre in the
+    /// camera's plane (OpenCV axes, scene units), shared by every view.
     pub offset: bool,
     /// Learn an angular falloff `cos(θ)^k` about the camera's axis (`k` from 0).
     pub cone: bool,

@@ -413,7 +413,7 @@ pub struct ViewLight<'a> {
     /// The camera, for a learned flash offset and falloff (`None`: the flash at the rays'
     /// origins, without falloff).
     pub camera: Option<&'a Camera>,
-    /// The image's exposure gain `[1]` (`None`: the reference exposure, the first image's).
+    /// The image's exposure gain `[1]` (`None`: the reference exposure, the photos' mean).
     pub gain: Option<&'a Tensor>,
 }
 

@@ -12,7 +12,7 @@ use iron_core::image::{Image, encode_gamma};
 
 use super::model::{FlashShader, Stage2Model, Stage2Params, SurfaceMaterials, ViewLight};
 use crate::brdf::{ShadingDirections, TensorRoughPlastic};
-use crate::calibration::exposure::EXPOSURE_PARAM;
+use crate::calibration::exposure::{EXPOSURE_PARAM, stops_from_first};
 use crate::checkpoint::latest_valid_checkpoint;
 use crate::config::RunConfig;
 use crate::engine::RunFolder;
@@ -276,8 +276,8 @@ pub struct LoadedRun {
     pub checkpoint: PathBuf,
     /// The BRDF tables, in the model's dtype.
     pub brdf: TensorRoughPlastic,
-    /// The learned exposure of each training image in stops (the first 0), when stage 2
-    /// learned them.
+    /// The learned exposure of each training image in stops relative to the first (whose entry
+    /// is 0), when stage 2 learned them.
     pub exposure_stops: Option<Vec<f64>>,
     /// Damaged newer checkpoints that were skipped (one message each, naming the file, why it
     /// does not load and which checkpoint is used instead), for the caller to show as warnings.
@@ -318,13 +318,9 @@ pub fn load_run(run_dir: &Path) -> Result<LoadedRun> {
     ck.restore_model_except(&model.named_pairs(), &[EXPOSURE_PARAM])
         .with_context(|| format!("loading {}", path.display()))?;
     let exposure_stops = match ck.tensor(EXPOSURE_PARAM) {
-        Some(t) => {
-            let mut v = t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?;
-            if let Some(first) = v.first_mut() {
-                *first = 0.0;
-            }
-            Some(v)
-        }
+        Some(t) => Some(stops_from_first(
+            &t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?,
+        )),
         None => None,
     };
     Ok(LoadedRun {

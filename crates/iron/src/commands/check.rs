@@ -183,7 +183,24 @@ pub fn run(args: &CheckArgs) -> Result<()> {
         "  ... times distance² (flash falloff removed): {}",
         col(&|v| v.exposure)
     );
+    if let Some(spread) = rep.exposure_spread {
+        println!(
+            "  exposure spread between neighbouring training views: {spread:.3} stops \
+             (warned above {:.2}; the object's own look adds some)",
+            iron_core::dataset::check::EXPOSURE_SPREAD_WARNING
+        );
+    }
+    if let Some(r) = rep.reprojection {
+        println!(
+            "  reprojection error of the import's {} sparse points: median {:.2} px, 90% {:.2} px",
+            r.points, r.median, r.p90
+        );
+    }
     println!("  saturated fraction: {}", col(&|v| Some(v.saturated)));
+    println!(
+        "  background brightness outside the sphere (linear): {}",
+        col(&|v| v.background)
+    );
     let vis = |x: Visibility| rep.views.iter().filter(|v| v.visibility == x).count();
     println!(
         "  sees the unit sphere: whole {}, partly {}, not at all {}",
