@@ -671,3 +671,94 @@ fn fast_preset_trains_resumes_and_exports() {
     ]));
     assert!(asset.join("model.glb").is_file());
 }
+
+/// Capture calibration end to end at a tiny size: a capture with a flash offset and exposure
+/// jitter, both stages learning the exposures and stage 2 the flash offset and the ambient
+/// light (their tensors in the checkpoint), a stage 2 that resumes bit for bit, and `iron eval`
+/// reporting the learned values against the capture's truth.
+#[test]
+fn calibration_trains_resumes_and_is_reported_against_the_truth() {
+    const CALIBRATED: &[&str] = &[
+        "--set",
+        "stage1.exposure.enabled=true",
+        "--set",
+        "stage2.exposure.enabled=true",
+        "--set",
+        "stage2.flash.offset=true",
+        "--set",
+        "stage2.ambient.enabled=true",
+    ];
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("capture");
+    let d = data.to_str().unwrap();
+    ok(&iron(&[
+        "synth",
+        "--scene",
+        "sphere",
+        "--out",
+        d,
+        "--train-views",
+        "8",
+        "--test-views",
+        "1",
+        "--width",
+        "48",
+        "--supersample",
+        "1",
+        "--light-offset",
+        "0.04,-0.05,0",
+        "--exposure-jitter",
+        "0.2",
+        "--seed",
+        "2",
+    ]));
+    let straight = tmp.path().join("straight");
+    let mut args = CALIBRATED.to_vec();
+    args.extend(["--set", "stage2.train.iterations=30"]);
+    ok(&train(&data, &straight, "all", &args));
+    let s1 = tensors(&straight.join("stage1/ckpt_150.safetensors"));
+    assert!(s1.iter().any(|(n, _)| n == "exposure.log2_gain"));
+    let a = tensors(&straight.join("stage2/ckpt_30.safetensors"));
+    for name in ["exposure.log2_gain", "flash.offset", "ambient.radiance"] {
+        let (_, v) = a.iter().find(|(n, _)| n == name).expect(name);
+        assert!(
+            v.iter().any(|&b| f32::from_bits(b) != 0.0),
+            "{name} did not move"
+        );
+    }
+    // Stage 2 stopped at 10 and resumed to 30 equals 30 straight.
+    let half = tmp.path().join("half");
+    copy_dir(&straight, &half);
+    std::fs::remove_dir_all(half.join("stage2")).unwrap();
+    ok(&train(&data, &half, "2", &["--iters", "10"]));
+    ok(&train(&data, &half, "2", &["--resume", "--iters", "30"]));
+    let b = tensors(&half.join("stage2/ckpt_30.safetensors"));
+    assert_eq!(a.len(), b.len());
+    for ((na, va), (nb, vb)) in a.iter().zip(&b) {
+        assert_eq!(na, nb);
+        assert!(va == vb, "tensor {na} differs after resume");
+    }
+    // iron eval prints the calibration with the truth and writes it to metrics.json.
+    let text = ok(&iron(&["eval", straight.to_str().unwrap(), "--data", d]));
+    assert!(
+        text.contains("calibration: flash offset")
+            && text.contains("true (0.0400, -0.0500, 0.0000)"),
+        "{text}"
+    );
+    assert!(
+        text.contains("calibration: exposures of 8 training images"),
+        "{text}"
+    );
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(straight.join("eval/metrics.json")).unwrap())
+            .unwrap();
+    let c = &m["calibration"];
+    assert_eq!(c["exposure_truth_stops"].as_array().unwrap().len(), 8);
+    assert!(
+        c["flash_offset_relative_error"]
+            .as_f64()
+            .unwrap()
+            .is_finite()
+    );
+    assert_eq!(c["ambient_truth"].as_f64(), Some(0.0));
+}
