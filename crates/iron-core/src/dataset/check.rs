@@ -176,7 +176,7 @@ fn check_view(split: &str, files: &ViewFiles) -> (ViewCheck, Vec<String>) {
             let mut floor = 1e-3f64;
             if !outside.is_empty() {
                 background = Some(outside.iter().sum::<f64>() / outside.len() as f64);
-                let mut sorted = outside.clone();
+                let mut sorted = outside;
                 sorted.sort_by(f64::total_cmp);
                 floor = floor.max(2.0 * sorted[(sorted.len() - 1) * 99 / 100]);
             }

@@ -325,35 +325,32 @@ impl<S: SdfField> Stage2Model<S> {
         let ShadedLobes {
             mut diffuse,
             mut specular,
-        } = match (&self.flash, view.camera) {
-            (Some(flash), Some(camera)) => {
-                let f = flash.of_camera(camera)?;
-                let to_light = f.position.broadcast_sub(x)?;
-                let dist2 = to_light.sqr()?.sum_keepdim(1)?;
-                let wo = to_light.broadcast_div(&dist2.sqrt()?.maximum(1e-12)?)?;
-                let l = match f.falloff(x)? {
-                    Some(fall) => fall.broadcast_mul(light)?,
-                    None => light.clone(),
-                };
-                let directions = ShadingDirections {
-                    n: &normal,
-                    wi: &to_camera,
-                    wo: &wo,
-                };
-                brdf.shade(
-                    &directions,
-                    &albedo,
-                    &specular_albedo,
-                    &roughness,
-                    &l,
-                    &dist2,
-                )?
-            }
-            _ => {
-                let cos = normal.mul(&to_camera)?.sum_keepdim(1)?;
-                let dist2 = (x - origins)?.sqr()?.sum_keepdim(1)?;
-                brdf.shade_collocated(&cos, &albedo, &specular_albedo, &roughness, light, &dist2)?
-            }
+        } = if let (Some(flash), Some(camera)) = (&self.flash, view.camera) {
+            let f = flash.of_camera(camera)?;
+            let to_light = f.position.broadcast_sub(x)?;
+            let dist2 = to_light.sqr()?.sum_keepdim(1)?;
+            let wo = to_light.broadcast_div(&dist2.sqrt()?.maximum(1e-12)?)?;
+            let l = match f.falloff(x)? {
+                Some(fall) => fall.broadcast_mul(light)?,
+                None => light.clone(),
+            };
+            let directions = ShadingDirections {
+                n: &normal,
+                wi: &to_camera,
+                wo: &wo,
+            };
+            brdf.shade(
+                &directions,
+                &albedo,
+                &specular_albedo,
+                &roughness,
+                &l,
+                &dist2,
+            )?
+        } else {
+            let cos = normal.mul(&to_camera)?.sum_keepdim(1)?;
+            let dist2 = (x - origins)?.sqr()?.sum_keepdim(1)?;
+            brdf.shade_collocated(&cos, &albedo, &specular_albedo, &roughness, light, &dist2)?
         };
         if let Some(a) = &self.ambient {
             diffuse = (diffuse + a.reflected(&albedo)?)?;
