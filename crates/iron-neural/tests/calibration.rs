@@ -187,6 +187,25 @@ fn fit(
     Ok(())
 }
 
+/// Renders targets with the truth set (`truth`), goes back to the ideal value (`ideal`) and fits
+/// `group` alone ([`fit`]).
+#[allow(clippy::too_many_arguments)]
+fn recover(
+    m: &Stage2Model,
+    brdf: &TensorRoughPlastic,
+    cams: &[Camera],
+    gains: Option<&ExposureGains>,
+    truth: impl Fn() -> Result<()>,
+    ideal: impl Fn() -> Result<()>,
+    group: ParamGroup,
+    steps: usize,
+) -> Result<()> {
+    truth()?;
+    let targets = render_all(m, brdf, cams, gains)?;
+    ideal()?;
+    fit(m, brdf, cams, gains, &targets, group, steps)
+}
+
 fn cameras() -> Vec<Camera> {
     [
         DVec3::new(0.4, -2.5, 0.8),
@@ -217,15 +236,13 @@ fn each_calibration_is_recovered_from_renders_that_have_it() -> Result<()> {
     let m = Stage2Model::new(&c, 8.0, DType::F32, &dev)?;
     let flash = m.flash.as_ref().unwrap();
     let truth = DVec3::new(0.04, -0.05, 0.0);
-    flash.set_offset(truth)?;
-    let targets = render_all(&m, &brdf, &cams, None)?;
-    flash.set_offset(DVec3::ZERO)?;
-    fit(
+    recover(
         &m,
         &brdf,
         &cams,
         None,
-        &targets,
+        || flash.set_offset(truth),
+        || flash.set_offset(DVec3::ZERO),
         ParamGroup::new("flash", 2e-3, pairs(flash)),
         160,
     )?;
@@ -243,15 +260,13 @@ fn each_calibration_is_recovered_from_renders_that_have_it() -> Result<()> {
     let m = Stage2Model::new(&c, 8.0, DType::F32, &dev)?;
     let flash = m.flash.as_ref().unwrap();
     let k = 0.5f64.ln() / 30f64.to_radians().cos().ln();
-    flash.set_cone_exponent(k)?;
-    let targets = render_all(&m, &brdf, &cams, None)?;
-    flash.set_cone_exponent(0.0)?;
-    fit(
+    recover(
         &m,
         &brdf,
         &cams,
         None,
-        &targets,
+        || flash.set_cone_exponent(k),
+        || flash.set_cone_exponent(0.0),
         ParamGroup::new("flash", 5e-2, pairs(flash)),
         160,
     )?;
@@ -268,15 +283,13 @@ fn each_calibration_is_recovered_from_renders_that_have_it() -> Result<()> {
     let m = Stage2Model::new(&c, 8.0, DType::F32, &dev)?;
     let ambient = m.ambient.as_ref().unwrap();
     let truth = [0.04, 0.03, 0.05];
-    ambient.set_rgb(truth)?;
-    let targets = render_all(&m, &brdf, &cams, None)?;
-    ambient.set_rgb([0.0; 3])?;
-    fit(
+    recover(
         &m,
         &brdf,
         &cams,
         None,
-        &targets,
+        || ambient.set_rgb(truth),
+        || ambient.set_rgb([0.0; 3]),
         ParamGroup::new("ambient", 2e-3, pairs(ambient)),
         120,
     )?;
@@ -292,15 +305,13 @@ fn each_calibration_is_recovered_from_renders_that_have_it() -> Result<()> {
     let m = Stage2Model::new(&RunConfig::named("cpu")?, 8.0, DType::F32, &dev)?;
     let gains = ExposureGains::new(cams.len(), DType::F32, &dev)?;
     let truth = [0.0, 0.2, -0.15, 0.25];
-    gains.set_stops(&truth)?;
-    let targets = render_all(&m, &brdf, &cams, Some(&gains))?;
-    gains.set_stops(&[0.0; 4])?;
-    fit(
+    recover(
         &m,
         &brdf,
         &cams,
         Some(&gains),
-        &targets,
+        || Ok(gains.set_stops(&truth)?),
+        || Ok(gains.set_stops(&[0.0; 4])?),
         gains.param_group(1e-2),
         160,
     )?;

@@ -595,6 +595,26 @@ fn bench_stage2_prints_json() {
     assert!(v["edge_ray_queries"][0]["tracing"].is_array(), "{v}");
 }
 
+/// Asserts that stage 2 of a copy of `straight` (whose stage-2 checkpoint at 30 holds
+/// `tensors_30`), stopped at 10 and resumed to 30 in `half`, equals it bit for bit.
+fn assert_stage2_resumes_bit_for_bit(
+    data: &Path,
+    straight: &Path,
+    tensors_30: &[(String, Vec<u32>)],
+    half: &Path,
+) {
+    copy_dir(straight, half);
+    std::fs::remove_dir_all(half.join("stage2")).unwrap();
+    ok(&train(data, half, "2", &["--iters", "10"]));
+    ok(&train(data, half, "2", &["--resume", "--iters", "30"]));
+    let b = tensors(&half.join("stage2/ckpt_30.safetensors"));
+    assert_eq!(tensors_30.len(), b.len());
+    for ((na, va), (nb, vb)) in tensors_30.iter().zip(&b) {
+        assert_eq!(na, nb);
+        assert!(va == vb, "tensor {na} differs after resume");
+    }
+}
+
 /// The `fast` preset end to end at a tiny size: a hash-grid SDF with empty-space skipping, the
 /// hash texture in stage 2 (its tensors in the checkpoint), a stage 2 that resumes bit for
 /// bit, and an export that bakes the textured materials.
@@ -645,18 +665,7 @@ fn fast_preset_trains_resumes_and_exports() {
     for name in ["sdf.hash.table", "texture.hash.table", "texture.head.w"] {
         assert!(a.iter().any(|(n, _)| n == name), "no {name}");
     }
-    // Stage 2 stopped at 10 and resumed to 30 equals 30 straight.
-    let half = tmp.path().join("half");
-    copy_dir(&straight, &half);
-    std::fs::remove_dir_all(half.join("stage2")).unwrap();
-    ok(&train(&data, &half, "2", &["--iters", "10"]));
-    ok(&train(&data, &half, "2", &["--resume", "--iters", "30"]));
-    let b = tensors(&half.join("stage2/ckpt_30.safetensors"));
-    assert_eq!(a.len(), b.len());
-    for ((na, va), (nb, vb)) in a.iter().zip(&b) {
-        assert_eq!(na, nb);
-        assert!(va == vb, "tensor {na} differs after resume");
-    }
+    assert_stage2_resumes_bit_for_bit(&data, &straight, &a, &tmp.path().join("half"));
     // The export bakes the textured materials.
     let asset = tmp.path().join("asset");
     ok(&iron(&[
@@ -726,18 +735,7 @@ fn calibration_trains_resumes_and_is_reported_against_the_truth() {
             "{name} did not move"
         );
     }
-    // Stage 2 stopped at 10 and resumed to 30 equals 30 straight.
-    let half = tmp.path().join("half");
-    copy_dir(&straight, &half);
-    std::fs::remove_dir_all(half.join("stage2")).unwrap();
-    ok(&train(&data, &half, "2", &["--iters", "10"]));
-    ok(&train(&data, &half, "2", &["--resume", "--iters", "30"]));
-    let b = tensors(&half.join("stage2/ckpt_30.safetensors"));
-    assert_eq!(a.len(), b.len());
-    for ((na, va), (nb, vb)) in a.iter().zip(&b) {
-        assert_eq!(na, nb);
-        assert!(va == vb, "tensor {na} differs after resume");
-    }
+    assert_stage2_resumes_bit_for_bit(&data, &straight, &a, &tmp.path().join("half"));
     // iron eval prints the calibration with the truth and writes it to metrics.json.
     let text = ok(&iron(&["eval", straight.to_str().unwrap(), "--data", d]));
     assert!(
