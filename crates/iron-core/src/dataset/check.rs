@@ -43,8 +43,9 @@ pub struct ViewCheck {
     /// Fraction of pixel centres whose ray hits the unit sphere.
     pub coverage: f64,
     /// Median linear luminance of the lit pixels (luminance above 1e-3 and above twice the
-    /// 99th percentile of the background outside the footprint: the dark room's background is
-    /// black but for the sensor's noise) inside the sphere's footprint (None without a readable image or such pixels).
+    /// 99th percentile of the background outside the footprint, at most [`LIT_FLOOR_MAX`]: the
+    /// dark room's background is black but for the sensor's noise) inside the sphere's
+    /// footprint (None without a readable image or such pixels).
     pub median: Option<f64>,
     /// `median · distance²`, the flash-falloff-corrected brightness.
     pub exposure: Option<f64>,
@@ -122,6 +123,10 @@ pub fn exposure_spread_stops(views: &[(DVec3, f64)]) -> Option<f64> {
     Some(1.4826 * ratios[ratios.len() / 2] / std::f64::consts::SQRT_2)
 }
 
+/// Largest floor of the linear luminance that counts as lit: twice the background's noise,
+/// but never above this (a 0.005 read noise puts the floor near 0.03).
+pub const LIT_FLOOR_MAX: f64 = 0.05;
+
 /// Above this spread of the training photos' exposure (stops), `iron check` warns.
 pub const EXPOSURE_SPREAD_WARNING: f64 = 0.25;
 /// Above this background brightness, as a fraction of the object's median, `iron check` warns.
@@ -172,13 +177,14 @@ fn check_view(split: &str, files: &ViewFiles) -> (ViewCheck, Vec<String>) {
                 .map(|k| luminance(k % w, k / w))
                 .collect();
             // The floor of what counts as lit: above the background's noise (its 99th
-            // percentile, twice), since sensor noise lifts the black room above 0.
+            // percentile, twice), since sensor noise lifts the black room above 0; at most
+            // LIT_FLOOR_MAX, so that a lit background does not hide the object.
             let mut floor = 1e-3f64;
             if !outside.is_empty() {
                 background = Some(outside.iter().sum::<f64>() / outside.len() as f64);
                 let mut sorted = outside;
                 sorted.sort_by(f64::total_cmp);
-                floor = floor.max(2.0 * sorted[(sorted.len() - 1) * 99 / 100]);
+                floor = floor.max((2.0 * sorted[(sorted.len() - 1) * 99 / 100]).min(LIT_FLOOR_MAX));
             }
             let mut lum: Vec<f64> = footprint
                 .pixels
