@@ -6,7 +6,7 @@
 //! The offset lies in the camera's plane: a phone's LED sits beside the lens in its back. Its
 //! z is not learned because it is nearly degenerate with the light intensity L (moving the light
 //! along the axis scales the irradiance `L / d²` much as L does): learned on the built-in blob,
-//! it drifted to −0.057 against a true 0 while x and y approached the truth.
+//! it drifted to −0.078 against a true 0 while x and y came within 7% of the truth.
 //!
 //! Parameters: `flash.offset` `[2]` (x, y; with `stage2.flash.offset`) and `flash.cone` `[1]`,
 //! the exponent `k` (with `stage2.flash.cone`), both starting at 0. What is not learned stays
