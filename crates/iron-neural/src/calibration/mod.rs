@@ -91,3 +91,25 @@ impl AmbientConfig {
         ensure_lr(self.lr, "ambient.lr")
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use crate::config::RunConfig;
+
+    #[test]
+    fn learning_rates_out_of_bounds_are_refused_naming_the_key() {
+        let cpu = || RunConfig::builtin("cpu").unwrap();
+        for (key, name) in [
+            ("stage1.exposure.lr=0", "exposure.lr"),
+            ("stage2.exposure.lr=-1", "exposure.lr"),
+            ("stage2.flash.lr=2", "flash.lr"),
+            ("stage2.ambient.lr=nan", "ambient.lr"),
+        ] {
+            let e = RunConfig::resolve(cpu(), &[key]).unwrap_err();
+            let msg = format!("{e:#}");
+            assert!(msg.contains(name), "{key}: {msg}");
+        }
+        let ok = RunConfig::resolve(cpu(), &["stage2.flash.offset=true", "stage2.flash.lr=1e-2"]);
+        assert!(ok.unwrap().stage2.flash.enabled());
+    }
+}
