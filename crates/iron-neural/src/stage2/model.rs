@@ -371,8 +371,9 @@ impl<S: SdfField> Stage2Model<S> {
         })
     }
 
-    /// Shading under IRON's flash at the camera centre, without calibration: [`Self::shade`]
-    /// for a model without a learned flash, ambient light or exposure.
+    /// [`Self::shade`] without a camera or an exposure: the flash at the rays' origins, without
+    /// a learned offset or falloff (the model's ambient light, if it has one, is still added).
+    /// IRON's collocated shading for a model without calibration.
     pub fn shade_collocated(
         &self,
         p: &Stage2Params<S::Params>,
