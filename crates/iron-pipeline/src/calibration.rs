@@ -7,6 +7,7 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 use iron_core::dataset::read_cam_dict;
+use iron_core::synth::CaptureEffects;
 use iron_core::synth::generate::CAPTURE_TRUTH;
 use serde::{Deserialize, Serialize};
 
@@ -63,7 +64,11 @@ fn read_truth(data: &Path) -> Result<Option<CaptureTruth>> {
     let o = &c["light_offset"];
     let cone_deg = f(&c["flash_cone_deg"]);
     let cone_exponent = if cone_deg > 0.0 {
-        0.5f64.ln() / cone_deg.to_radians().cos().ln()
+        CaptureEffects {
+            flash_cone_deg: cone_deg,
+            ..CaptureEffects::default()
+        }
+        .cone_exponent()
     } else {
         0.0
     };

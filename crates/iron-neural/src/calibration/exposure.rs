@@ -111,6 +111,17 @@ impl ExposureGains {
     }
 }
 
+/// A trainer's checkpoint pairs: its model's `pairs`, then the gains' when it learns them.
+pub fn with_gains(
+    mut pairs: Vec<(String, Var)>,
+    gains: Option<&ExposureGains>,
+) -> Vec<(String, Var)> {
+    if let Some(g) = gains {
+        pairs.extend(g.named_pairs());
+    }
+    pairs
+}
+
 /// Exposures `u` (stops, any level) relative to the first: `u_k − u_0`.
 pub fn stops_from_first(u: &[f64]) -> Vec<f64> {
     let first = u.first().copied().unwrap_or(0.0);

@@ -124,16 +124,31 @@ impl FlashModel {
     }
 }
 
+/// The light's direction and squared distance from surface points ([`ViewFlash::towards`]).
+pub struct ToLight {
+    /// Unit vectors from the points to the light `[N, 3]`.
+    pub dir: Tensor,
+    /// Squared distances `[N, 1]`.
+    pub dist2: Tensor,
+}
+
 impl ViewFlash {
-    /// The falloff `max(cos θ, 1e-6)^k` `[N, 1]` towards points `x` `[N, 3]` (`None` without a
-    /// learned cone), θ between the axis and the direction from the light to the point.
-    pub fn falloff(&self, x: &Tensor) -> Result<Option<Tensor>> {
+    /// The direction to the light and its squared distance from points `x` `[N, 3]`.
+    pub fn towards(&self, x: &Tensor) -> Result<ToLight> {
+        let d = self.position.broadcast_sub(x)?;
+        let dist2 = d.sqr()?.sum_keepdim(1)?;
+        let dir = d.broadcast_div(&dist2.sqrt()?.maximum(1e-12)?)?;
+        Ok(ToLight { dir, dist2 })
+    }
+
+    /// The falloff `max(cos θ, 1e-6)^k` `[N, 1]` towards points whose unit directions to the
+    /// light are `to_light` `[N, 3]` (`None` without a learned cone), θ between the axis and the
+    /// direction from the light to the point.
+    pub fn falloff(&self, to_light: &Tensor) -> Result<Option<Tensor>> {
         let Some(k) = &self.cone else {
             return Ok(None);
         };
-        let d = x.broadcast_sub(&self.position)?;
-        let len = d.sqr()?.sum_keepdim(1)?.sqrt()?.maximum(1e-12)?;
-        let cos = d.broadcast_mul(&self.axis)?.sum_keepdim(1)?.div(&len)?;
+        let cos = to_light.broadcast_mul(&self.axis)?.sum_keepdim(1)?.neg()?;
         let log = cos.maximum(COS_FLOOR)?.log()?;
         Ok(Some(log.broadcast_mul(k)?.exp()?))
     }
@@ -200,7 +215,7 @@ mod tests {
         let v = none.of_camera(&cam).unwrap();
         let c = row(&v.position);
         assert!((DVec3::new(c[0], c[1], c[2]) - cam.center()).length() < 1e-12);
-        assert!(v.falloff(&v.position).unwrap().is_none());
+        assert!(v.falloff(&v.axis).unwrap().is_none());
         assert!(none.named_vars().is_empty());
     }
 
@@ -222,7 +237,8 @@ mod tests {
         let th = 30f64.to_radians();
         let x = cam.center() + 2.0 * (axis * th.cos() + side * th.sin());
         let xt = Tensor::new(&[[x.x, x.y, x.z]], &dev).unwrap();
-        let got = row(&v.falloff(&xt).unwrap().unwrap())[0];
+        let to_light = v.towards(&xt).unwrap().dir;
+        let got = row(&v.falloff(&to_light).unwrap().unwrap())[0];
         assert!((got - th.cos().powf(k)).abs() < 1e-12, "{got}");
     }
 
@@ -237,7 +253,8 @@ mod tests {
         let value = |f: &FlashModel| -> Tensor {
             let v = f.of_camera(&cam).unwrap();
             let a = v.position.mul(&w).unwrap().sum_all().unwrap();
-            let b = v.falloff(&x).unwrap().unwrap().sum_all().unwrap();
+            let to_light = v.towards(&x).unwrap().dir;
+            let b = v.falloff(&to_light).unwrap().unwrap().sum_all().unwrap();
             (a + b).unwrap()
         };
         let start = [0.02f64, -0.03, 2.0];

@@ -19,6 +19,7 @@ use rand_pcg::Pcg64;
 
 use super::model::Stage1Model;
 use crate::calibration::ExposureGains;
+use crate::calibration::exposure::with_gains;
 use crate::checkpoint::Checkpoint;
 use crate::config::RunConfig;
 use crate::engine::run_folder::META_RUN_CONFIG;
@@ -152,18 +153,9 @@ impl Stage1Trainer {
         &self.model
     }
 
-    /// The learned exposure gains, when stage 1 learns them.
-    pub fn exposure(&self) -> Option<&ExposureGains> {
-        self.exposure.as_ref()
-    }
-
     /// Every trained variable with its checkpoint name: the model's and the exposure gains'.
     fn named_pairs(&self) -> Vec<(String, candle_core::Var)> {
-        let mut pairs = self.model.named_pairs();
-        if let Some(e) = &self.exposure {
-            pairs.extend(e.named_pairs());
-        }
-        pairs
+        with_gains(self.model.named_pairs(), self.exposure.as_ref())
     }
 
     /// Completed iterations.

@@ -5,6 +5,7 @@ use candle_core::{DType, Device, Tensor, Var};
 
 use super::config::Stage2Config;
 use crate::brdf::{ShadedLobes, ShadingDirections, TensorRoughPlastic};
+use crate::calibration::flash::ToLight;
 use crate::calibration::{AmbientLight, FlashModel};
 use crate::checkpoint::Checkpoint;
 use crate::config::RunConfig;
@@ -327,10 +328,8 @@ impl<S: SdfField> Stage2Model<S> {
             mut specular,
         } = if let (Some(flash), Some(camera)) = (&self.flash, view.camera) {
             let f = flash.of_camera(camera)?;
-            let to_light = f.position.broadcast_sub(x)?;
-            let dist2 = to_light.sqr()?.sum_keepdim(1)?;
-            let wo = to_light.broadcast_div(&dist2.sqrt()?.maximum(1e-12)?)?;
-            let l = match f.falloff(x)? {
+            let ToLight { dir: wo, dist2 } = f.towards(x)?;
+            let l = match f.falloff(&wo)? {
                 Some(fall) => fall.broadcast_mul(light)?,
                 None => light.clone(),
             };

@@ -24,6 +24,7 @@ use crate::PointLight;
 use crate::brdf::{TensorRoughPlastic, gamma_encode};
 use crate::calibration::ExposureGains;
 use crate::calibration::exposure::EXPOSURE_PARAM;
+use crate::calibration::exposure::with_gains;
 use crate::checkpoint::Checkpoint;
 use crate::config::RunConfig;
 use crate::engine::run_folder::META_RUN_CONFIG;
@@ -164,16 +165,7 @@ impl Stage2Trainer {
 
     /// Every trained variable with its checkpoint name: the model's and the exposure gains'.
     fn named_pairs(&self) -> Vec<(String, candle_core::Var)> {
-        let mut pairs = self.model.named_pairs();
-        if let Some(e) = &self.exposure {
-            pairs.extend(e.named_pairs());
-        }
-        pairs
-    }
-
-    /// The learned exposure gains, when stage 2 learns them.
-    pub fn exposure(&self) -> Option<&ExposureGains> {
-        self.exposure.as_ref()
+        with_gains(self.model.named_pairs(), self.exposure.as_ref())
     }
 
     /// The run's configuration.
