@@ -205,6 +205,20 @@ impl Camera {
         Some((DVec2::new(q.x, q.y), pc.z))
     }
 
+    /// This camera turned about its own centre by `turn` (a rotation of world directions) and
+    /// its centre moved by `shift`: `R' = R·turnᵀ`, `C' = C + shift`, so that the ray of a pixel
+    /// has direction `turn·d` from `C + shift`. Pose noise and pose corrections are both this
+    /// change.
+    pub fn with_pose_change(&self, turn: DMat3, shift: DVec3) -> Camera {
+        let rotation = self.rotation * turn.transpose();
+        let center = self.center() + shift;
+        Camera {
+            rotation,
+            translation: -(rotation * center),
+            ..self.clone()
+        }
+    }
+
     /// Camera-space depth (z) of a world point.
     pub fn depth(&self, p: DVec3) -> f64 {
         (self.rotation * p + self.translation).z

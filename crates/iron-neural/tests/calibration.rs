@@ -59,6 +59,7 @@ fn calibration_gradients_match_finite_differences() -> Result<()> {
         let view = ViewLight {
             camera: Some(&cam),
             gain: Some(&g),
+            motion: None,
         };
         let rays = ShadedRays {
             x: &x,
@@ -142,6 +143,7 @@ fn render(
         view: ViewLight {
             camera: Some(cam),
             gain: g.as_ref(),
+            motion: None,
         },
     };
     let window = PixelWindow {
@@ -155,6 +157,7 @@ fn render(
         edges: &edges,
         blend_edges: false,
         chunk: None,
+        pose: None,
     };
     let r = render_patch(
         &m.sdf.bind(&params.sdf),

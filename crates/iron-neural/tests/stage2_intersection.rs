@@ -284,7 +284,7 @@ fn autodiff(field: &dyn Sdf, rays: &[Ray], dir: &[(Var, Tensor)]) -> Result<Vec<
         DType::F64,
         &dev,
     )?;
-    let x = differentiable_surface_points(field, &x0, &d)?;
+    let x = differentiable_surface_points(field, &x0, &d, None)?;
     // The value of x_θ is x0.
     let back = tensor_points(&x)?;
     for (a, b) in back.iter().zip(&hits.points) {

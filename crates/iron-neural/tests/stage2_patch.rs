@@ -68,6 +68,7 @@ fn render(field: &SphereField, blend: bool, chunk: Option<usize>) -> Result<Patc
         edges: &cfg.edges,
         blend_edges: blend,
         chunk,
+        pose: None,
     };
     render_patch(field, field, &Height, &cam, &window, &options)
 }

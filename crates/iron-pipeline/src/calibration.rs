@@ -1,14 +1,18 @@
 //! What a run learned about the capture (docs/method.md §9) and, for a capture simulated by
 //! `iron synth`, how far that is from the truth (`DATA/train/capture_truth.json`): the flash
-//! offset and falloff, the ambient light and the exposure of each training image. `iron eval`
+//! offset and falloff, the ambient light, the exposure of each training image and the
+//! corrections of the training cameras' poses (against `DATA/train/cam_dict_true.json`). `iron eval`
 //! writes it to `metrics.json` (`calibration`) and prints it; `iron report` shows it.
 
 use std::path::Path;
 
 use anyhow::{Context, Result};
+use iron_core::camera::Camera;
 use iron_core::dataset::read_cam_dict;
 use iron_core::synth::CaptureEffects;
-use iron_core::synth::generate::CAPTURE_TRUTH;
+use iron_core::synth::capture::rotation_error_deg;
+use iron_core::synth::generate::{CAPTURE_TRUTH, TRUE_CAM_DICT};
+use iron_neural::calibration::pose::{PoseCorrection, PoseSpread};
 use serde::{Deserialize, Serialize};
 
 use iron_neural::stage2::LoadedRun;
@@ -39,6 +43,12 @@ pub struct CalibrationReport {
     pub exposure_max_error: Option<f64>,
     /// Root-mean-square exposure error, stops.
     pub exposure_rms_error: Option<f64>,
+    /// Size of the learned corrections of the training cameras' poses.
+    pub pose_corrections: Option<PoseSpread>,
+    /// The written cameras' errors against the true ones (before refinement).
+    pub pose_error_before: Option<PoseSpread>,
+    /// The corrected cameras' errors against the true ones.
+    pub pose_error_after: Option<PoseSpread>,
 }
 
 /// The true capture of `DATA/train/capture_truth.json`.
@@ -48,6 +58,10 @@ struct CaptureTruth {
     ambient: f64,
     /// Stops of each training image (cam_dict order) relative to the first.
     exposure_stops: Vec<f64>,
+    /// The training cameras as written (cam_dict order).
+    written_cameras: Vec<Camera>,
+    /// The true training cameras, when the written ones have errors.
+    true_cameras: Option<Vec<Camera>>,
 }
 
 fn read_truth(data: &Path) -> Result<Option<CaptureTruth>> {
@@ -78,11 +92,25 @@ fn read_truth(data: &Path) -> Result<Option<CaptureTruth>> {
         .map(|(name, _)| json["exposure_gain"][name].as_f64().unwrap_or(1.0))
         .collect();
     let first = gains.first().copied().unwrap_or(1.0);
+    let true_path = data.join("train").join(TRUE_CAM_DICT);
+    let true_cameras = if true_path.is_file() {
+        let t = read_cam_dict(&true_path)?;
+        anyhow::ensure!(
+            t.len() == cams.len() && t.iter().zip(&cams).all(|(a, b)| a.0 == b.0),
+            "{} does not list the images of cam_dict_norm.json in the same order",
+            true_path.display()
+        );
+        Some(t.into_iter().map(|(_, c)| c).collect())
+    } else {
+        None
+    };
     Ok(Some(CaptureTruth {
         light_offset: [f(&o[0]), f(&o[1]), f(&o[2])],
         cone_exponent,
         ambient: f(&c["ambient"]),
         exposure_stops: gains.iter().map(|g| (g / first).log2()).collect(),
+        written_cameras: cams.into_iter().map(|(_, c)| c).collect(),
+        true_cameras,
     }))
 }
 
@@ -104,11 +132,16 @@ impl CalibrationReport {
             r.ambient = Some(a.rgb()?);
         }
         r.exposure_stops = run.exposure_stops.clone();
+        let poses = run.pose_corrections.as_deref();
+        r.pose_corrections = poses.map(PoseSpread::of);
         if r == Self::default() {
             return Ok(None);
         }
         if let Some(t) = read_truth(data)? {
             r.compare(&t);
+            if let Some(p) = poses {
+                r.compare_poses(p, &t);
+            }
         }
         Ok(Some(r))
     }
@@ -144,6 +177,37 @@ impl CalibrationReport {
                 Some((err.iter().map(|x| x * x).sum::<f64>() / err.len().max(1) as f64).sqrt());
             self.exposure_truth_stops = Some(t.exposure_stops.clone());
         }
+    }
+
+    /// The written and the corrected training cameras against the true ones, when the capture
+    /// has them and the corrections are one per camera.
+    fn compare_poses(&mut self, corrections: &[PoseCorrection], t: &CaptureTruth) {
+        let Some(truth) = &t.true_cameras else {
+            return;
+        };
+        if corrections.len() != truth.len() {
+            return;
+        }
+        let spread = |cams: &[Camera]| {
+            let angles: Vec<f64> = cams
+                .iter()
+                .zip(truth)
+                .map(|(c, t)| rotation_error_deg(c, t))
+                .collect();
+            let moves: Vec<f64> = cams
+                .iter()
+                .zip(truth)
+                .map(|(c, t)| (c.center() - t.center()).length())
+                .collect();
+            PoseSpread::of_sizes(&angles, &moves)
+        };
+        let corrected: Vec<Camera> = corrections
+            .iter()
+            .zip(&t.written_cameras)
+            .map(|(p, c)| p.apply(c))
+            .collect();
+        self.pose_error_before = Some(spread(&t.written_cameras));
+        self.pose_error_after = Some(spread(&corrected));
     }
 
     /// One line per learned part, with its error where the truth is known (what `iron eval`
@@ -190,6 +254,24 @@ impl CalibrationReport {
             }
             out.push(l);
         }
+        if let Some(c) = self.pose_corrections {
+            let mut l = format!(
+                "camera poses corrected by {:.3}° and {:.4} RMS ({:.3}°, {:.4} at most)",
+                c.rotation_rms_deg, c.translation_rms, c.rotation_max_deg, c.translation_max
+            );
+            if let (Some(b), Some(a)) = (self.pose_error_before, self.pose_error_after) {
+                l += &format!(
+                    "; error against the true cameras {:.3}° -> {:.3}° RMS ({:.3}° at most), \
+                     centres {:.4} -> {:.4} RMS",
+                    b.rotation_rms_deg,
+                    a.rotation_rms_deg,
+                    a.rotation_max_deg,
+                    b.translation_rms,
+                    a.translation_rms
+                );
+            }
+            out.push(l);
+        }
         out
     }
 }
@@ -210,6 +292,8 @@ mod tests {
             cone_exponent: 0.0,
             ambient: 0.02,
             exposure_stops: vec![0.0, 0.12, -0.25],
+            written_cameras: Vec::new(),
+            true_cameras: None,
         });
         let rel = r.flash_offset_relative_error.unwrap();
         assert!((rel - 0.01 / 0.04f64.hypot(0.05)).abs() < 1e-12, "{rel}");
@@ -221,5 +305,46 @@ mod tests {
         let lines = r.lines();
         assert_eq!(lines.len(), 2, "{lines:?}");
         assert!(lines[0].contains("error 15.6%"), "{}", lines[0]);
+    }
+
+    /// A correction that undoes a camera's error leaves none; none leaves the error.
+    #[test]
+    fn pose_errors_before_and_after_the_corrections() {
+        use iron_core::{DMat3, DVec3};
+        let cam = |from| Camera::look_at(from, DVec3::ZERO, DVec3::Z, 30.0, 32, 32);
+        let truth = vec![
+            cam(DVec3::new(0.0, -3.0, 1.0)),
+            cam(DVec3::new(2.0, 2.0, 0.5)),
+        ];
+        let axis = DVec3::new(0.3, -0.5, 0.8).normalize();
+        let (angle, shift) = (0.2f64.to_radians(), DVec3::new(0.003, 0.0, -0.004));
+        let turn = DMat3::from_axis_angle(axis, angle);
+        let written: Vec<Camera> = truth
+            .iter()
+            .map(|c| c.with_pose_change(turn, shift))
+            .collect();
+        let undo = PoseCorrection {
+            rotation: -axis * angle,
+            translation: -shift,
+        };
+        let mut r = CalibrationReport::default();
+        r.compare_poses(
+            &[undo, PoseCorrection::default()],
+            &CaptureTruth {
+                light_offset: [0.0; 3],
+                cone_exponent: 0.0,
+                ambient: 0.0,
+                exposure_stops: vec![0.0, 0.0],
+                written_cameras: written,
+                true_cameras: Some(truth),
+            },
+        );
+        let (b, a) = (r.pose_error_before.unwrap(), r.pose_error_after.unwrap());
+        assert!((b.rotation_max_deg - 0.2).abs() < 1e-9, "{b:?}");
+        assert!((b.translation_max - 0.005).abs() < 1e-12, "{b:?}");
+        // Camera 0 is exact, camera 1 keeps its error: the RMS is that of one error in two.
+        let half = 0.5f64.sqrt();
+        assert!((a.rotation_rms_deg - 0.2 * half).abs() < 1e-6, "{a:?}");
+        assert!((a.translation_rms - 0.005 * half).abs() < 1e-9, "{a:?}");
     }
 }

@@ -161,16 +161,7 @@ impl CaptureEffects {
         let axis = unit_vector(&mut rng);
         let angle = (self.pose_noise_deg * normal(&mut rng)).abs().to_radians();
         let shift = unit_vector(&mut rng) * (self.pose_noise_t * normal(&mut rng)).abs();
-        // The camera turns about its own centre and the centre moves: R' = R·Δᵀ, C' = C + shift
-        // (Δ turns world directions, so the camera's view of a direction d is R·Δᵀ·d).
-        let delta = DMat3::from_axis_angle(axis, angle);
-        let rotation = camera.rotation * delta.transpose();
-        let center = camera.center() + shift;
-        Camera {
-            rotation,
-            translation: -(rotation * center),
-            ..camera.clone()
-        }
+        camera.with_pose_change(DMat3::from_axis_angle(axis, angle), shift)
     }
 }
 

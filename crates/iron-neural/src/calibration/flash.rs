@@ -18,6 +18,7 @@ use iron_core::DVec3;
 use iron_core::camera::Camera;
 
 use super::FlashConfig;
+use super::pose::PoseMotion;
 use crate::params::{NamedVar, ParamKind, Parameters, var_from_host};
 
 /// Name of the offset's tensor in checkpoints.
@@ -133,6 +134,18 @@ pub struct ToLight {
 }
 
 impl ViewFlash {
+    /// The flash carried along by the pose correction of its camera (centre `centre`): its
+    /// position moves by `τ + ω × (p − C)` (zero-valued, [`PoseMotion`]).
+    pub fn moved(self, centre: DVec3, motion: &PoseMotion) -> Result<Self> {
+        let c = Tensor::new(&[[centre.x, centre.y, centre.z]], self.position.device())?
+            .to_dtype(self.position.dtype())?;
+        let arm = (&self.position - c)?;
+        Ok(Self {
+            position: (&self.position + motion.of_attached_points(&arm)?)?,
+            ..self
+        })
+    }
+
     /// The direction to the light and its squared distance from points `x` `[N, 3]`.
     pub fn towards(&self, x: &Tensor) -> Result<ToLight> {
         let d = self.position.broadcast_sub(x)?;

@@ -4,15 +4,17 @@
 //!
 //! - [`exposure`]: a gain per training image (auto exposure), both stages;
 //! - [`flash`]: the flash's position in the camera frame and its angular falloff, stage 2;
-//! - [`ambient`]: a constant ambient radiance shading the diffuse albedo, stage 2.
+//! - [`ambient`]: a constant ambient radiance shading the diffuse albedo, stage 2;
+//! - [`pose`]: a correction of every training camera's pose, stage 2.
 //!
 //! Each part is off by default and starts at the ideal value (gain 1, offset 0, no falloff, no
-//! ambient), so a run with it switched on starts where a run without it does; with every part
+//! ambient, no pose correction), so a run with it switched on starts where a run without it does; with every part
 //! off the renders are those of the uncalibrated model bit for bit.
 
 pub mod ambient;
 pub mod exposure;
 pub mod flash;
+pub mod pose;
 
 use anyhow::{Result, ensure};
 use serde::{Deserialize, Serialize};
@@ -20,6 +22,7 @@ use serde::{Deserialize, Serialize};
 pub use ambient::AmbientLight;
 pub use exposure::ExposureGains;
 pub use flash::FlashModel;
+pub use pose::PoseCorrections;
 
 /// Largest learning rate a calibration group accepts: the parameters are stops, scene units and
 /// radiances of order 1, which a larger Adam step would throw about.
@@ -92,6 +95,42 @@ impl AmbientConfig {
     }
 }
 
+/// Camera refinement (`stage2.pose`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PoseConfig {
+    /// Learn a rotation and a translation of every training camera, from 0.
+    pub enabled: bool,
+    /// Adam learning rate of the corrections (radians and scene units per step).
+    pub lr: f64,
+    /// Iterations of the stage before the corrections move (learning rate 0 until then), so
+    /// that the materials first fit the images.
+    pub warmup: u64,
+}
+
+impl Default for PoseConfig {
+    /// Refinement off, with paper.toml's learning rate and warm-up (a test checks they agree).
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            lr: 1e-4,
+            warmup: 300,
+        }
+    }
+}
+
+impl PoseConfig {
+    /// Checks the learning rate.
+    pub fn validate(&self) -> Result<()> {
+        ensure_lr(self.lr, "pose.lr")
+    }
+
+    /// The learning rate at iteration `it` of the stage: 0 during the warm-up.
+    pub fn lr_at(&self, it: u64) -> f64 {
+        if it < self.warmup { 0.0 } else { self.lr }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use crate::config::RunConfig;
@@ -104,6 +143,7 @@ mod tests {
             ("stage2.exposure.lr=-1", "exposure.lr"),
             ("stage2.flash.lr=2", "flash.lr"),
             ("stage2.ambient.lr=nan", "ambient.lr"),
+            ("stage2.pose.lr=0", "pose.lr"),
         ] {
             let e = RunConfig::resolve(cpu(), &[key]).unwrap_err();
             let msg = format!("{e:#}");
@@ -111,5 +151,12 @@ mod tests {
         }
         let ok = RunConfig::resolve(cpu(), &["stage2.flash.offset=true", "stage2.flash.lr=1e-2"]);
         assert!(ok.unwrap().stage2.flash.enabled());
+    }
+
+    /// A config without `stage2.pose` (written before it existed) is paper.toml's, off.
+    #[test]
+    fn the_default_pose_config_is_the_papers() {
+        let paper = RunConfig::builtin("paper").unwrap();
+        assert_eq!(paper.stage2.pose, super::PoseConfig::default());
     }
 }

@@ -23,6 +23,7 @@ use candle_core::{DType, Device, Tensor};
 use iron_core::DVec3;
 use iron_core::camera::{Camera, Ray};
 
+use crate::calibration::pose::PoseMotion;
 use crate::fields::Sdf;
 use crate::renderers::edges::{EdgeConfig, EdgeSamples, PixelWindow, blend, sample_edges};
 use crate::renderers::surface::{
@@ -112,6 +113,11 @@ pub struct PatchOptions<'a> {
     /// Shade at most this many points per call, detaching each chunk (renders without
     /// gradient); `None`: one differentiable call.
     pub chunk: Option<usize>,
+    /// The derivatives of the camera's pose correction, when it is learned (the camera passed
+    /// to [`render_patch`] is then the corrected one): the shaded points slide on the surface
+    /// as the rays move, and the shader sees the moving directions and origins. Edge pixels'
+    /// blend weights do not follow the camera. Ignored with `chunk`.
+    pub pose: Option<&'a PoseMotion>,
 }
 
 /// What [`render_patch`] returns for a window of `P` pixels (row-major).
@@ -209,13 +215,7 @@ pub fn render_patch(
     let shading = if shade_x0.is_empty() {
         None
     } else {
-        Some(shade_points(
-            sdf,
-            shader,
-            &shade_rays,
-            &shade_x0,
-            options.chunk,
-        )?)
+        Some(shade_points(sdf, shader, &shade_rays, &shade_x0, options)?)
     };
     let zero = Tensor::zeros((1, 3), dtype, &dev)?;
     let bank = match &shading {
@@ -250,22 +250,38 @@ pub fn render_patch(
     })
 }
 
-/// Shading of hits `x0` of `rays`: at the differentiable surface points, in one call; with
-/// `chunk`, at the hits themselves (the same values; no gradient is kept) in detached chunks of
-/// at most that many points.
+/// Shading of hits `x0` of `rays`: at the differentiable surface points (moving with the
+/// camera's `options.pose`), in one call; with `options.chunk`, at the hits themselves (the same
+/// values; no gradient is kept) in detached chunks of at most that many points.
 fn shade_points(
     sdf: &dyn Sdf,
     shader: &dyn SurfaceShader,
     rays: &[Ray],
     x0: &[DVec3],
-    chunk: Option<usize>,
+    options: &PatchOptions<'_>,
 ) -> Result<SurfaceShading> {
     let (dtype, dev) = (sdf.dtype(), sdf.device());
-    match chunk {
+    match options.chunk {
         None => {
             let (origins, dirs) = ray_tensors(rays, dtype, &dev)?;
-            let x = differentiable_surface_points(sdf, &points_tensor(x0, dtype, &dev)?, &dirs)?;
-            shader.shade(&x, x0, &dirs, &origins)
+            let x0_t = points_tensor(x0, dtype, &dev)?;
+            match options.pose {
+                None => {
+                    let x = differentiable_surface_points(sdf, &x0_t, &dirs, None)?;
+                    shader.shade(&x, x0, &dirs, &origins)
+                }
+                Some(motion) => {
+                    let turn = motion.of_directions(&dirs)?;
+                    let depth = (&x0_t - &origins)?.mul(&dirs)?.sum_keepdim(1)?;
+                    let ray_motion = turn
+                        .broadcast_mul(&depth)?
+                        .broadcast_add(&motion.translation)?;
+                    let x = differentiable_surface_points(sdf, &x0_t, &dirs, Some(&ray_motion))?;
+                    let dirs = (&dirs + turn)?;
+                    let origins = origins.broadcast_add(&motion.translation)?;
+                    shader.shade(&x, x0, &dirs, &origins)
+                }
+            }
         }
         Some(c) => {
             let c = c.max(1);

@@ -529,10 +529,17 @@ fn first_sign_changes(
 /// The denominator is detached: it multiplies a term whose value is 0, so it would not change the
 /// first derivative. Evaluate normals and materials at the returned points (so that they also
 /// follow the moving point).
+///
+/// `ray_motion` `[N, 3]`, when the rays themselves move (camera refinement,
+/// [`crate::calibration::pose`]), is the zero-valued motion `m = δo + t·δd` of each ray's point
+/// at the hit's depth `t`. The hit then slides on the surface's tangent plane:
+/// `x += m + d (∇S·m) / max(−d·∇S, 1e-4)`, the first-order motion of the crossing of the moved
+/// ray (`S(x0 + m + d δt) = 0` gives `δt = −∇S·m / (d·∇S)`).
 pub fn differentiable_surface_points(
     field: &dyn Sdf,
     x0: &Tensor,
     dirs: &Tensor,
+    ray_motion: Option<&Tensor>,
 ) -> Result<Tensor> {
     let n = check_points("surface points", x0)?;
     ensure!(
@@ -545,10 +552,20 @@ pub fn differentiable_surface_points(
     let out = field
         .eval(&x0, SdfRequest::GRADIENT)
         .context("SDF at the surface points")?;
-    let (s, g) = (&out.sdf, out.gradient()?);
-    let cos = (dirs.mul(&g.detach())?.sum_keepdim(1)?.neg()?).maximum(MIN_RAY_COS)?;
-    let shift = (s - s.detach())?.broadcast_div(&cos)?;
-    Ok((x0 + dirs.broadcast_mul(&shift)?)?)
+    let (s, g) = (&out.sdf, out.gradient()?.detach());
+    let cos = (dirs.mul(&g)?.sum_keepdim(1)?.neg()?).maximum(MIN_RAY_COS)?;
+    let mut shift = (s - s.detach())?;
+    let mut x = x0;
+    if let Some(m) = ray_motion {
+        ensure!(
+            m.dims() == [n, 3],
+            "ray motion: expected [{n}, 3], got {:?}",
+            m.dims()
+        );
+        shift = (shift + m.mul(&g)?.sum_keepdim(1)?)?;
+        x = (x + m)?;
+    }
+    Ok((x + dirs.broadcast_mul(&shift.broadcast_div(&cos)?)?)?)
 }
 
 #[cfg(test)]

@@ -14,7 +14,7 @@
 use anyhow::{Context, Result, ensure};
 use serde::{Deserialize, Serialize};
 
-use crate::calibration::{AmbientConfig, ExposureConfig, FlashConfig};
+use crate::calibration::{AmbientConfig, ExposureConfig, FlashConfig, PoseConfig};
 use crate::fields::texture::TextureConfig;
 
 use crate::config::bounds::{
@@ -50,6 +50,11 @@ pub struct Stage2Config {
     pub flash: FlashConfig,
     /// A constant ambient light shading the diffuse albedo ([`crate::calibration::ambient`]).
     pub ambient: AmbientConfig,
+    /// Camera refinement: a rotation and a translation of every training camera
+    /// ([`crate::calibration::pose`]). A config written before the key existed (checkpoints
+    /// of earlier runs) reads as refinement off.
+    #[serde(default)]
+    pub pose: PoseConfig,
     /// Ray–surface intersection (no gradient). `max_steps` at most [`MAX_STEPS`],
     /// `dense_samples` at most [`MAX_SAMPLES`], `max_points_per_eval` at most
     /// [`MAX_POINTS_PER_EVAL`].
@@ -152,6 +157,7 @@ impl Stage2Config {
         self.exposure.validate()?;
         self.flash.validate()?;
         self.ambient.validate()?;
+        self.pose.validate()?;
         let l = &self.light;
         ensure!(
             l.init_scale.is_finite() && l.init_scale > 0.0,

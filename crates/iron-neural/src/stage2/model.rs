@@ -6,6 +6,7 @@ use candle_core::{DType, Device, Tensor, Var};
 use super::config::Stage2Config;
 use crate::brdf::{ShadedLobes, ShadingDirections, TensorRoughPlastic};
 use crate::calibration::flash::ToLight;
+use crate::calibration::pose::PoseMotion;
 use crate::calibration::{AmbientLight, FlashModel};
 use crate::checkpoint::Checkpoint;
 use crate::config::RunConfig;
@@ -327,7 +328,10 @@ impl<S: SdfField> Stage2Model<S> {
             mut diffuse,
             mut specular,
         } = if let (Some(flash), Some(camera)) = (&self.flash, view.camera) {
-            let f = flash.of_camera(camera)?;
+            let mut f = flash.of_camera(camera)?;
+            if let Some(m) = view.motion {
+                f = f.moved(camera.center(), m)?;
+            }
             let ToLight { dir: wo, dist2 } = f.towards(x)?;
             let l = match f.falloff(&wo)? {
                 Some(fall) => fall.broadcast_mul(light)?,
@@ -412,6 +416,9 @@ pub struct ViewLight<'a> {
     pub camera: Option<&'a Camera>,
     /// The image's exposure gain `[1]` (`None`: the reference exposure, the photos' mean).
     pub gain: Option<&'a Tensor>,
+    /// The derivatives of the camera's pose correction (`camera` is then the corrected
+    /// camera), which carry the learned flash along.
+    pub motion: Option<&'a PoseMotion>,
 }
 
 /// Shading under the learned flash ([`Stage2Model::shade`]): what training sees.

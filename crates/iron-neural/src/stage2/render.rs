@@ -12,7 +12,9 @@ use iron_core::image::{Image, encode_gamma};
 
 use super::model::{FlashShader, Stage2Model, Stage2Params, SurfaceMaterials, ViewLight};
 use crate::brdf::{ShadingDirections, TensorRoughPlastic};
+use crate::calibration::PoseCorrections;
 use crate::calibration::exposure::{EXPOSURE_PARAM, stops_from_first};
+use crate::calibration::pose::{POSE_PARAM, PoseCorrection};
 use crate::checkpoint::latest_valid_checkpoint;
 use crate::config::RunConfig;
 use crate::engine::RunFolder;
@@ -104,6 +106,7 @@ pub fn render_view(
         view: ViewLight {
             camera: Some(camera),
             gain: None,
+            motion: None,
         },
     };
     let point;
@@ -130,6 +133,7 @@ pub fn render_view(
         edges,
         blend_edges: false,
         chunk: Some(chunk),
+        pose: None,
     };
     let r = render_patch(&sdf, &frozen, shader, camera, &window, &options)?;
     let mut out = Stage2Render {
@@ -279,6 +283,8 @@ pub struct LoadedRun {
     /// The learned exposure of each training image in stops relative to the first (whose entry
     /// is 0), when stage 2 learned them.
     pub exposure_stops: Option<Vec<f64>>,
+    /// The learned pose correction of each training camera, when stage 2 learned them.
+    pub pose_corrections: Option<Vec<PoseCorrection>>,
     /// Damaged newer checkpoints that were skipped (one message each, naming the file, why it
     /// does not load and which checkpoint is used instead), for the caller to show as warnings.
     pub warnings: Vec<String>,
@@ -315,12 +321,22 @@ pub fn load_run(run_dir: &Path) -> Result<LoadedRun> {
     let (ck, path) = (found.checkpoint, found.path);
     let config = checkpoint_config(&ck)?;
     let model = Stage2Model::new(&config, 1.0, DTYPE, &Device::Cpu)?;
-    ck.restore_model_except(&model.named_pairs(), &[EXPOSURE_PARAM])
+    ck.restore_model_except(&model.named_pairs(), &[EXPOSURE_PARAM, POSE_PARAM])
         .with_context(|| format!("loading {}", path.display()))?;
     let exposure_stops = match ck.tensor(EXPOSURE_PARAM) {
         Some(t) => Some(stops_from_first(
             &t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?,
         )),
+        None => None,
+    };
+    let pose_corrections = match ck.tensor(POSE_PARAM) {
+        Some(t) => {
+            let views = t.dim(0)?;
+            let poses = PoseCorrections::new(views, DTYPE, &Device::Cpu)?;
+            ck.restore_model_partial(&poses.named_pairs())
+                .with_context(|| format!("the pose corrections of {}", path.display()))?;
+            Some(poses.corrections()?)
+        }
         None => None,
     };
     Ok(LoadedRun {
@@ -330,6 +346,7 @@ pub fn load_run(run_dir: &Path) -> Result<LoadedRun> {
         checkpoint: path,
         brdf: TensorRoughPlastic::iron(DTYPE, &Device::Cpu)?,
         exposure_stops,
+        pose_corrections,
         warnings,
     })
 }

@@ -22,9 +22,10 @@ use super::model::{FlashShader, Stage2Model, ViewLight};
 use super::render::{DTYPE, RenderLight, Stage2Render, psnr_gamma, render_view, validation_grid};
 use crate::PointLight;
 use crate::brdf::{TensorRoughPlastic, gamma_encode};
-use crate::calibration::ExposureGains;
 use crate::calibration::exposure::EXPOSURE_PARAM;
 use crate::calibration::exposure::with_gains;
+use crate::calibration::pose::{PoseCorrection, PoseSpread};
+use crate::calibration::{ExposureGains, PoseCorrections};
 use crate::checkpoint::Checkpoint;
 use crate::config::RunConfig;
 use crate::engine::run_folder::META_RUN_CONFIG;
@@ -102,6 +103,7 @@ pub struct Stage2Trainer {
     config: RunConfig,
     model: Stage2Model,
     exposure: Option<ExposureGains>,
+    poses: Option<PoseCorrections>,
     brdf: TensorRoughPlastic,
     adam: Adam,
     sampler: PatchSampler,
@@ -129,9 +131,12 @@ impl Stage2Trainer {
         let model = Stage2Model::new(&config, light, DTYPE, &device)
             .context("building the stage-2 networks")?;
         let exposure = ExposureGains::of_config(&c.exposure, views.cameras.len(), DTYPE, &device)?;
+        let poses =
+            PoseCorrections::of_config(c.pose.enabled, views.cameras.len(), DTYPE, &device)?;
         let brdf = TensorRoughPlastic::iron(DTYPE, &device)?;
         let mut groups = model.param_groups(c);
         groups.extend(exposure.as_ref().map(|e| e.param_group(c.exposure.lr)));
+        groups.extend(poses.as_ref().map(|p| p.param_group(c.pose.lr)));
         let adam = Adam::new(groups, c.train.adam)?;
         let sampler = PatchSampler::for_store(&views.store, c.train.patch_size, config.seed)
             .context("train.patch_size")?;
@@ -139,6 +144,7 @@ impl Stage2Trainer {
             config,
             model,
             exposure,
+            poses,
             brdf,
             adam,
             sampler,
@@ -163,9 +169,17 @@ impl Stage2Trainer {
         Ok(())
     }
 
-    /// Every trained variable with its checkpoint name: the model's and the exposure gains'.
+    /// Every trained variable with its checkpoint name: the model's, the exposure gains' and
+    /// the pose corrections'.
     fn named_pairs(&self) -> Vec<(String, candle_core::Var)> {
-        with_gains(self.model.named_pairs(), self.exposure.as_ref())
+        let mut pairs = with_gains(self.model.named_pairs(), self.exposure.as_ref());
+        pairs.extend(self.poses.iter().flat_map(|p| p.named_pairs()));
+        pairs
+    }
+
+    /// The learned pose corrections of the training cameras (`None` when they are not learned).
+    pub fn pose_corrections(&self) -> Result<Option<Vec<PoseCorrection>>> {
+        self.poses.as_ref().map(|p| p.corrections()).transpose()
     }
 
     /// The run's configuration.
@@ -207,7 +221,14 @@ impl Stage2Trainer {
             .sampler
             .next_batch(&self.views.store, TargetEncoding::Gamma)?;
         let store_seconds = start.elapsed().as_secs_f64();
-        let camera = self.views.cameras[patch.image].clone();
+        let corrected = match &self.poses {
+            Some(p) => Some(p.view(patch.image, &self.views.cameras[patch.image])?),
+            None => None,
+        };
+        let (camera, motion) = match &corrected {
+            Some(v) => (v.camera.clone(), Some(&v.motion)),
+            None => (self.views.cameras[patch.image].clone(), None),
+        };
         let window = PixelWindow::from(&patch);
         let size = patch.size as usize;
         let n_pix = window.len();
@@ -232,6 +253,7 @@ impl Stage2Trainer {
             view: ViewLight {
                 camera: Some(&camera),
                 gain: gain.as_ref(),
+                motion,
             },
         };
         let options = PatchOptions {
@@ -239,6 +261,7 @@ impl Stage2Trainer {
             edges: &c.edges,
             blend_edges: true,
             chunk: None,
+            pose: motion,
         };
         let render = render_patch(&sdf, &frozen, &shader, &camera, &window, &options)
             .with_context(|| format!("rendering the patch of iteration {it}"))?;
@@ -297,6 +320,9 @@ impl Stage2Trainer {
         let t_optim = Instant::now();
         let lr_sdf = if it < t.sdf_warmup { 0.0 } else { t.lr_sdf };
         self.adam.set_group_lr("sdf", lr_sdf)?;
+        if self.poses.is_some() {
+            self.adam.set_group_lr("pose", c.pose.lr_at(it))?;
+        }
         self.adam.step(&grads, 1.0)?;
         drop(grads);
         let t_end = Instant::now();
@@ -343,6 +369,11 @@ impl Stage2Trainer {
         }
         if let Some(a) = &self.model.ambient {
             m.push(("ambient", serde_json::json!(a.rgb()?)));
+        }
+        if let Some(c) = self.pose_corrections()? {
+            let s = PoseSpread::of(&c);
+            m.push(("pose_rotation_rms_deg", s.rotation_rms_deg.into()));
+            m.push(("pose_translation_rms", s.translation_rms.into()));
         }
         Ok(m)
     }
