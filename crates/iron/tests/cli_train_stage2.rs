@@ -696,6 +696,10 @@ fn calibration_trains_resumes_and_is_reported_against_the_truth() {
         "stage2.flash.offset=true",
         "--set",
         "stage2.ambient.enabled=true",
+        "--set",
+        "stage2.pose.enabled=true",
+        "--set",
+        "stage2.pose.warmup=0",
     ];
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("capture");
@@ -718,6 +722,8 @@ fn calibration_trains_resumes_and_is_reported_against_the_truth() {
         "0.04,-0.05,0",
         "--exposure-jitter",
         "0.2",
+        "--pose-noise",
+        "0.2,0.003",
         "--seed",
         "2",
     ]));
@@ -728,7 +734,12 @@ fn calibration_trains_resumes_and_is_reported_against_the_truth() {
     let s1 = tensors(&straight.join("stage1/ckpt_150.safetensors"));
     assert!(s1.iter().any(|(n, _)| n == "exposure.log2_gain"));
     let a = tensors(&straight.join("stage2/ckpt_30.safetensors"));
-    for name in ["exposure.log2_gain", "flash.offset", "ambient.radiance"] {
+    for name in [
+        "exposure.log2_gain",
+        "flash.offset",
+        "ambient.radiance",
+        "pose.correction",
+    ] {
         let (_, v) = a.iter().find(|(n, _)| n == name).expect(name);
         assert!(
             v.iter().any(|&b| f32::from_bits(b) != 0.0),
@@ -747,6 +758,11 @@ fn calibration_trains_resumes_and_is_reported_against_the_truth() {
         text.contains("calibration: exposures of 8 training images"),
         "{text}"
     );
+    assert!(
+        text.contains("calibration: camera poses corrected by")
+            && text.contains("error against the true cameras"),
+        "{text}"
+    );
     let m: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(straight.join("eval/metrics.json")).unwrap())
             .unwrap();
@@ -759,4 +775,6 @@ fn calibration_trains_resumes_and_is_reported_against_the_truth() {
             .is_finite()
     );
     assert_eq!(c["ambient_truth"].as_f64(), Some(0.0));
+    let before = c["pose_error_before"]["rotation_max_deg"].as_f64().unwrap();
+    assert!(before > 0.0 && before < 1.0, "{before}");
 }
