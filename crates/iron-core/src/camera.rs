@@ -209,10 +209,10 @@ impl Camera {
     /// its centre moved by `shift`: `R' = R·turnᵀ`, `C' = C + shift`, so that the ray of a pixel
     /// has direction `turn·d` from `C + shift`. Pose noise and pose corrections are both this
     /// change.
-    pub fn with_pose_change(&self, turn: DMat3, shift: DVec3) -> Camera {
+    pub fn with_pose_change(&self, turn: DMat3, shift: DVec3) -> Self {
         let rotation = self.rotation * turn.transpose();
         let center = self.center() + shift;
-        Camera {
+        Self {
             rotation,
             translation: -(rotation * center),
             ..self.clone()

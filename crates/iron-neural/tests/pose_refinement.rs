@@ -227,7 +227,10 @@ fn reprojection_px(a: &Camera, b: &Camera) -> f64 {
     let mut worst: f64 = 0.0;
     for i in 0..12 {
         for j in 0..6 {
-            let (phi, theta) = (i as f64 * 0.5236, 0.3 + j as f64 * 0.45);
+            let (phi, theta) = (
+                i as f64 * std::f64::consts::FRAC_PI_6,
+                0.3 + j as f64 * 0.45,
+            );
             let u = DVec3::new(
                 theta.sin() * phi.cos(),
                 theta.sin() * phi.sin(),

@@ -156,7 +156,7 @@ mod tests {
     /// A config without `stage2.pose` (written before it existed) is paper.toml's, off.
     #[test]
     fn the_default_pose_config_is_the_papers() {
-        let paper = RunConfig::builtin("paper").unwrap();
+        let paper = RunConfig::named("paper").unwrap();
         assert_eq!(paper.stage2.pose, super::PoseConfig::default());
     }
 }
