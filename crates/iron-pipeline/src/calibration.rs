@@ -7,6 +7,7 @@
 use std::path::Path;
 
 use anyhow::{Context, Result};
+use iron_core::DVec3;
 use iron_core::camera::Camera;
 use iron_core::dataset::read_cam_dict;
 use iron_core::synth::CaptureEffects;
@@ -49,6 +50,36 @@ pub struct CalibrationReport {
     pub pose_error_before: Option<PoseSpread>,
     /// The corrected cameras' errors against the true ones.
     pub pose_error_after: Option<PoseSpread>,
+    /// Mean distance in pixels between where a written camera and its true one see points of
+    /// the object's scale (module [`reprojection_px`]), over the cameras.
+    pub reprojection_before_px: Option<f64>,
+    /// The same for the corrected cameras.
+    pub reprojection_after_px: Option<f64>,
+}
+
+/// Mean distance in pixels between the projections by `a` and by `b` of points on the sphere of
+/// radius 0.5 about the origin (the scale of an object normalized into the unit sphere) that
+/// face `b`'s centre: what a camera error does to the image, where a turn and a shift of the
+/// camera that nearly cancel on the object count as the little they change.
+pub fn reprojection_px(a: &Camera, b: &Camera) -> f64 {
+    let towards = b.center().normalize_or_zero();
+    let (mut sum, mut n) = (0.0, 0usize);
+    for i in 0..24 {
+        for j in 0..12 {
+            let phi = i as f64 * std::f64::consts::TAU / 24.0;
+            let z = -1.0 + (j as f64 + 0.5) / 6.0;
+            let r = (1.0 - z * z).sqrt();
+            let u = DVec3::new(r * phi.cos(), r * phi.sin(), z);
+            if u.dot(towards) < 0.2 {
+                continue;
+            }
+            if let (Some((pa, _)), Some((pb, _))) = (a.project(u * 0.5), b.project(u * 0.5)) {
+                sum += (pa - pb).length();
+                n += 1;
+            }
+        }
+    }
+    if n == 0 { 0.0 } else { sum / n as f64 }
 }
 
 /// The true capture of `DATA/train/capture_truth.json`.
@@ -208,6 +239,15 @@ impl CalibrationReport {
             .collect();
         self.pose_error_before = Some(spread(&t.written_cameras));
         self.pose_error_after = Some(spread(&corrected));
+        let mean_px = |cams: &[Camera]| {
+            cams.iter()
+                .zip(truth)
+                .map(|(c, t)| reprojection_px(c, t))
+                .sum::<f64>()
+                / truth.len().max(1) as f64
+        };
+        self.reprojection_before_px = Some(mean_px(&t.written_cameras));
+        self.reprojection_after_px = Some(mean_px(&corrected));
     }
 
     /// One line per learned part, with its error where the truth is known (what `iron eval`
@@ -270,6 +310,9 @@ impl CalibrationReport {
                     a.translation_rms
                 );
             }
+            if let (Some(b), Some(a)) = (self.reprojection_before_px, self.reprojection_after_px) {
+                l += &format!(", object reprojected {b:.3} -> {a:.3} px on average");
+            }
             out.push(l);
         }
         out
@@ -323,6 +366,7 @@ mod tests {
             .iter()
             .map(|c| c.with_pose_change(turn, shift))
             .collect();
+        let cams = written.clone();
         let undo = PoseCorrection {
             rotation: -axis * angle,
             translation: -shift,
@@ -335,8 +379,8 @@ mod tests {
                 cone_exponent: 0.0,
                 ambient: 0.0,
                 exposure_stops: vec![0.0, 0.0],
-                written_cameras: written,
-                true_cameras: Some(truth),
+                written_cameras: cams,
+                true_cameras: Some(truth.clone()),
             },
         );
         let (b, a) = (r.pose_error_before.unwrap(), r.pose_error_after.unwrap());
@@ -346,5 +390,20 @@ mod tests {
         let half = 0.5f64.sqrt();
         assert!((a.rotation_rms_deg - 0.2 * half).abs() < 1e-6, "{a:?}");
         assert!((a.translation_rms - 0.005 * half).abs() < 1e-9, "{a:?}");
+        // Camera 0 reprojects exactly now, camera 1 as before.
+        let px: Vec<f64> = written
+            .iter()
+            .zip(&truth)
+            .map(|(w, t)| reprojection_px(w, t))
+            .collect();
+        let (pb, pa) = (
+            r.reprojection_before_px.unwrap(),
+            r.reprojection_after_px.unwrap(),
+        );
+        assert!(
+            px[0] > 0.05 && (pb - (px[0] + px[1]) / 2.0).abs() < 1e-9,
+            "{pb} {px:?}"
+        );
+        assert!((pa - px[1] / 2.0).abs() < 1e-6 * px[1], "{pa} {px:?}");
     }
 }
