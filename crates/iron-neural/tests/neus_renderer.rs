@@ -386,7 +386,7 @@ fn rendering_matches_a_scalar_implementation_of_method_section_3() -> Result<()>
     let samples = renderer.sample(&fields, &rays, Some(&mut rng))?;
     let iteration = 15_000; // annealing ratio 0.3
     let ratio = 0.3;
-    let out = renderer.render_samples(&fields, samples.clone(), iteration)?;
+    let out = renderer.render_samples(&fields, samples.clone(), iteration, None)?;
     let (color, depth) = (rows3(&out.color)?, col(&out.depth)?);
     let (wsum, normal) = (col(&out.weight_sum)?, rows3(&out.normal)?);
     let sigmoid = |x: f64| 1.0 / (1.0 + (-x).exp());
@@ -541,12 +541,14 @@ fn depth_gradient_wrt_radius_matches_finite_differences() -> Result<()> {
     let samples = renderer.sample(&fields, &rays, None)?;
     let depth_at = |r: f64| -> Result<Vec<f64>> {
         let f = SphereFields::new(r, 40.0, DType::F64)?;
-        col(&renderer.render_samples(&f, samples.clone(), 20_000)?.depth)
+        col(&renderer
+            .render_samples(&f, samples.clone(), 20_000, None)?
+            .depth)
     };
     let h = 1e-5;
     let (dp, dm) = (depth_at(r0 + h)?, depth_at(r0 - h)?);
     for k in 0..rays.len() {
-        let out = renderer.render_samples(&fields, samples.clone(), 20_000)?;
+        let out = renderer.render_samples(&fields, samples.clone(), 20_000, None)?;
         let d_k = out.depth.narrow(0, k, 1)?.sum_all()?;
         let g = col(d_k.backward()?.get(&fields.radius).unwrap())?[0];
         let fd = (dp[k] - dm[k]) / (2.0 * h);
@@ -682,7 +684,7 @@ fn check_shaded_samples(rays: &[Ray]) -> Result<(usize, usize)> {
     let config = small_config(4);
     let renderer = NeusRenderer::new(config.clone())?;
     let samples = renderer.sample(&fields, rays, None)?;
-    let out = renderer.render_samples(&fields, samples.clone(), 0)?;
+    let out = renderer.render_samples(&fields, samples.clone(), 0, None)?;
     let gradients = rows3(&out.gradients)?;
     // Σ (‖∇S‖ - 1)² and its derivative in k over the eikonal mask.
     let (mut inside, mut shell, mut err_sum, mut d_err_sum) = (0, 0, 0.0, 0.0);
@@ -837,7 +839,7 @@ fn skipping_empty_cells_keeps_the_image() -> Result<()> {
     let renderer = NeusRenderer::new(config)?;
     let rays = rays_through(&[(0.0, 0.0), (0.2, 0.1), (0.45, 0.0), (0.7, 0.2), (1.3, 0.0)]);
     let samples = renderer.sample(&fields, &rays, None)?;
-    let plain = renderer.render_samples(&fields, samples.clone(), 20_000)?;
+    let plain = renderer.render_samples(&fields, samples.clone(), 20_000, None)?;
     let res = 64;
     let centres = OccupancyGrid::cell_centres(res);
     let everywhere = OccupancyGrid::from_sdf(res, &vec![0.0; centres.len()], 1.0, 0)?;
@@ -853,6 +855,7 @@ fn skipping_empty_cells_keeps_the_image() -> Result<()> {
             ..samples.clone()
         },
         20_000,
+        None,
     )?;
     assert_eq!(col(&full.color)?, col(&plain.color)?);
     assert_eq!(full.shaded, plain.shaded);
@@ -863,6 +866,7 @@ fn skipping_empty_cells_keeps_the_image() -> Result<()> {
             ..samples
         },
         20_000,
+        None,
     )?;
     let s = skipped.shaded;
     assert!(s.skipped > 0, "{s:?}");

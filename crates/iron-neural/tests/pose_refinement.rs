@@ -1,6 +1,8 @@
 //! Camera refinement (docs/method.md §9, `calibration/pose.rs`): the gradient of a stage-2
 //! render with respect to a camera's correction against finite differences of renders of the
-//! corrected camera (new intersections), and poses recovered from renders of the true cameras.
+//! corrected camera (new intersections), poses recovered from renders of the true cameras, and
+//! the gradient of stage 1's volume render (opacity and depth) against finite differences on a
+//! plane, whose SDF the first-order motion of the samples follows exactly.
 
 use anyhow::Result;
 use candle_core::{DType, Device, Tensor};
@@ -15,7 +17,9 @@ use iron_neural::fields::{Field, SdfField};
 use iron_neural::optim::{Adam, AdamConfig};
 use iron_neural::renderers::edges::PixelWindow;
 use iron_neural::renderers::patch::{PatchOptions, render_patch};
+use iron_neural::renderers::{NeusFields, NeusRenderer};
 use iron_neural::stage2::{FlashShader, Stage2Model, ViewLight};
+use iron_neural::{BackgroundOutput, Sdf, SdfOutput, SdfRequest, SdfShading};
 
 fn camera(from: DVec3, size: u32) -> Camera {
     Camera::look_at(from, DVec3::ZERO, DVec3::Z, 30.0, size, size)
@@ -246,4 +250,145 @@ fn reprojection_px(a: &Camera, b: &Camera) -> f64 {
         }
     }
     worst
+}
+
+/// The plane `S(x) = n·x − c` (unit `n`), a constant colour and an empty background.
+struct PlaneFields {
+    normal: DVec3,
+    offset: f64,
+}
+
+impl PlaneFields {
+    fn sdf(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let n = self.row(x)?;
+        x.broadcast_mul(&n)?
+            .sum_keepdim(1)?
+            .affine(1.0, -self.offset)
+    }
+
+    fn row(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let n = self.normal;
+        Tensor::new(&[[n.x, n.y, n.z]], x.device())?.to_dtype(x.dtype())
+    }
+
+    fn gradient(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        self.row(x)?.broadcast_as(x.shape())?.contiguous()
+    }
+}
+
+impl Sdf for PlaneFields {
+    fn eval(&self, x: &Tensor, request: SdfRequest) -> Result<SdfOutput> {
+        Ok(SdfOutput {
+            sdf: self.sdf(x)?,
+            feature: None,
+            gradient: request.gradient.then(|| self.gradient(x)).transpose()?,
+        })
+    }
+
+    fn dtype(&self) -> DType {
+        DType::F64
+    }
+
+    fn device(&self) -> Device {
+        Device::Cpu
+    }
+}
+
+impl NeusFields for PlaneFields {
+    fn shade(&self, x: &Tensor, _dirs: &Tensor) -> Result<SdfShading> {
+        Ok(SdfShading {
+            sdf: self.sdf(x)?,
+            gradient: self.gradient(x)?,
+            rgb: Tensor::full(0.6f64, (x.dim(0)?, 3), x.device())?,
+        })
+    }
+
+    fn sdf_gradient(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(self.gradient(x)?)
+    }
+
+    fn background(&self, x: &Tensor, _dirs: &Tensor) -> Result<BackgroundOutput> {
+        let n = x.dim(0)?;
+        Ok(BackgroundOutput {
+            density: Tensor::zeros((n, 1), DType::F64, x.device())?,
+            rgb: Tensor::zeros((n, 3), DType::F64, x.device())?,
+        })
+    }
+
+    fn inv_s(&self) -> Result<Tensor> {
+        Ok(Tensor::new(&[[20.0f64]], &Device::Cpu)?)
+    }
+}
+
+/// Stage 1: the gradient of `Σ a · opacity + Σ b · depth` of a volume render with respect to the
+/// camera's correction, against central differences of renders of the corrected camera at the
+/// same sample depths.
+#[test]
+fn the_volume_render_gradient_of_a_pose_correction_matches_finite_differences() -> Result<()> {
+    let dev = Device::Cpu;
+    let plane = PlaneFields {
+        normal: DVec3::new(0.3, -0.2, 0.9).normalize(),
+        offset: 0.1,
+    };
+    let cam = Camera::look_at(
+        plane.normal * 2.6 + DVec3::new(0.2, 0.1, 0.0),
+        DVec3::ZERO,
+        DVec3::Z,
+        30.0,
+        16,
+        16,
+    );
+    let rays: Vec<_> = (0..16u32)
+        .flat_map(|j| (0..16u32).map(move |i| (i, j)))
+        .filter(|(i, j)| (i + j) % 5 == 0)
+        .map(|(i, j)| cam.pixel_ray(i, j))
+        .collect();
+    let renderer = NeusRenderer::new(RunConfig::named("cpu")?.stage1.renderer)?;
+    let base = renderer.sample(&plane, &rays, None)?;
+    let n = rays.len();
+    let weights = |k: usize| -> Result<Tensor> {
+        let v: Vec<f64> = (0..n)
+            .map(|r| ((r * 31 + k) % 7) as f64 / 7.0 - 0.3)
+            .collect();
+        Ok(Tensor::from_vec(v, (n, 1), &dev)?)
+    };
+    let (a, b) = (weights(1)?, weights(4)?);
+    let loss = |view: &CorrectedView| -> Result<Tensor> {
+        let mut samples = base.clone();
+        for (r, s) in rays.iter().enumerate() {
+            let (i, j) = {
+                let (p, _) = cam.project(s.at(1.0)).expect("in front of the camera");
+                (p.x - 0.5, p.y - 0.5)
+            };
+            let moved = view.camera.ray(i + 0.5, j + 0.5);
+            samples.origins[r] = moved.origin;
+            samples.dirs[r] = moved.dir;
+        }
+        let out = renderer.render_samples(&plane, samples, 1_000_000, Some(&view.motion))?;
+        Ok(((out.weight_sum * &a)?.sum_all()? + (out.depth * &b)?.sum_all()?)?)
+    };
+    let poses = PoseCorrections::new(1, DType::F64, &dev)?;
+    let grads = loss(&poses.view(0, &cam)?)?.backward()?;
+    let var = &poses.named_pairs()[0].1;
+    let analytic = grads.get(var).expect("a pose gradient").to_vec2::<f64>()?[0].clone();
+    let eps = 1e-6;
+    for i in 0..6 {
+        let at = |h: f64| -> Result<f64> {
+            let mut v = [0.0; 6];
+            v[i] = h;
+            poses.set(&[PoseCorrection {
+                rotation: DVec3::new(v[0], v[1], v[2]),
+                translation: DVec3::new(v[3], v[4], v[5]),
+            }])?;
+            Ok(loss(&poses.view(0, &cam)?)?.to_scalar::<f64>()?)
+        };
+        let fd = (at(eps)? - at(-eps)?) / (2.0 * eps);
+        assert!(
+            (analytic[i] - fd).abs() <= 1e-5 * (1.0 + fd.abs()),
+            "component {i}: analytic {} vs finite differences {fd}",
+            analytic[i]
+        );
+        assert!(fd.abs() > 1e-3, "component {i} has no effect on the render");
+    }
+    Ok(())
 }

@@ -134,14 +134,11 @@ pub struct ToLight {
 }
 
 impl ViewFlash {
-    /// The flash carried along by the pose correction of its camera (centre `centre`): its
-    /// position moves by `τ + ω × (p − C)` (zero-valued, [`PoseMotion`]).
-    pub fn moved(self, centre: DVec3, motion: &PoseMotion) -> Result<Self> {
-        let c = Tensor::new(&[[centre.x, centre.y, centre.z]], self.position.device())?
-            .to_dtype(self.position.dtype())?;
-        let arm = (&self.position - c)?;
+    /// The flash carried along by the pose correction of its camera: its position moves by
+    /// `τ + ω × (p − C)` (zero-valued, [`PoseMotion`]).
+    pub fn moved(self, motion: &PoseMotion) -> Result<Self> {
         Ok(Self {
-            position: (&self.position + motion.of_attached_points(&arm)?)?,
+            position: (&self.position + motion.of_ray_points(&self.position)?)?,
             ..self
         })
     }

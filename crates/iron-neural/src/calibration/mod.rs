@@ -5,7 +5,7 @@
 //! - [`exposure`]: a gain per training image (auto exposure), both stages;
 //! - [`flash`]: the flash's position in the camera frame and its angular falloff, stage 2;
 //! - [`ambient`]: a constant ambient radiance shading the diffuse albedo, stage 2;
-//! - [`pose`]: a correction of every training camera's pose, stage 2.
+//! - [`pose`]: a correction of every training camera's pose, both stages.
 //!
 //! Each part is off by default and starts at the ideal value (gain 1, offset 0, no falloff, no
 //! ambient, no pose correction), so a run with it switched on starts where a run without it does; with every part
@@ -95,7 +95,7 @@ impl AmbientConfig {
     }
 }
 
-/// Camera refinement (`stage2.pose`).
+/// Camera refinement (`stage1.pose`, `stage2.pose`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PoseConfig {
@@ -109,7 +109,8 @@ pub struct PoseConfig {
 }
 
 impl Default for PoseConfig {
-    /// Refinement off, with paper.toml's learning rate and warm-up (a test checks they agree).
+    /// Refinement off, with paper.toml's learning rate and stage 2's warm-up (a test checks
+    /// they agree).
     fn default() -> Self {
         Self {
             enabled: false,

@@ -110,6 +110,8 @@ pub struct PoseMotion {
     pub rotation: Tensor,
     /// `τ − sg[τ]` `[1, 3]`.
     pub translation: Tensor,
+    /// The corrected camera's centre `C + τ` (host value).
+    pub centre: DVec3,
 }
 
 impl PoseMotion {
@@ -122,6 +124,14 @@ impl PoseMotion {
     /// from its centre: `τ + ω × r` (zero-valued).
     pub fn of_attached_points(&self, r: &Tensor) -> candle_core::Result<Tensor> {
         cross(&self.rotation, r)?.broadcast_add(&self.translation)
+    }
+
+    /// The motion of points `x` `[N, 3]` at fixed depths along the camera's rays (the samples of
+    /// a volume renderer): `τ + ω × (x − C)` (zero-valued).
+    pub fn of_ray_points(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let c = Tensor::new(&[[self.centre.x, self.centre.y, self.centre.z]], x.device())?
+            .to_dtype(x.dtype())?;
+        self.of_attached_points(&x.broadcast_sub(&c)?)
     }
 }
 
@@ -258,12 +268,14 @@ impl PoseCorrections {
         let correction = self.correction(view)?;
         let row = self.correction.as_tensor().narrow(0, view, 1)?;
         let zero = (&row - row.detach())?;
+        let camera = correction.apply(camera);
         Ok(CorrectedView {
-            camera: correction.apply(camera),
             motion: PoseMotion {
                 rotation: zero.narrow(1, 0, 3)?,
                 translation: zero.narrow(1, 3, 3)?,
+                centre: camera.center(),
             },
+            camera,
         })
     }
 }

@@ -36,6 +36,7 @@ use iron_core::camera::Ray;
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
+use crate::calibration::pose::PoseMotion;
 use crate::fields::background::BackgroundOutput;
 use crate::fields::radiance::SdfShading;
 use crate::fields::{Sdf, SdfRequest};
@@ -281,7 +282,7 @@ impl NeusRenderer {
         rng: Option<&mut dyn RngCore>,
     ) -> Result<NeusOutput> {
         let samples = self.sample(sdf, rays, rng)?;
-        self.render_samples(fields, samples, iteration)
+        self.render_samples(fields, samples, iteration, None)
     }
 
     /// Places the samples of a batch of rays (no gradient): bounds, stratified samples,
@@ -400,6 +401,7 @@ impl NeusRenderer {
         fields: &dyn NeusFields,
         samples: RaySamples,
         iteration: u64,
+        pose: Option<&PoseMotion>,
     ) -> Result<NeusOutput> {
         let layout = SampleLayout::classify(&samples)?;
         let (n_rays, n_in) = (samples.len(), samples.n_inside);
@@ -425,6 +427,10 @@ impl NeusRenderer {
             expect_dims(&sdf, &[n_fg, 1], "sdf")?;
             expect_dims(&gradient, &[n_fg, 3], "SDF gradient")?;
             expect_dims(&rgb, &[n_fg, 3], "radiance")?;
+            let (sdf, dirs) = match pose {
+                Some(m) => moved_samples(m, &x, &dirs, &sdf, &gradient)?,
+                None => (sdf, dirs),
+            };
             let half_delta = host_tensor(layout.fg_half_delta.clone(), (n_fg, 1), &device, dtype)?;
             let ratio = self.config.cos_anneal_ratio(iteration);
             let alpha = neus_alpha(&sdf, &gradient, &dirs, &half_delta, &inv_s, ratio)?;
@@ -765,6 +771,26 @@ pub fn neus_alpha(
     let cdf_prev = candle_nn::ops::sigmoid(&(sdf - &step)?.broadcast_mul(inv_s)?)?;
     let cdf_next = candle_nn::ops::sigmoid(&(sdf + &step)?.broadcast_mul(inv_s)?)?;
     Ok((((&cdf_prev - &cdf_next)? + 1e-5)? / (&cdf_prev + 1e-5)?)?.clamp(0.0, 1.0)?)
+}
+
+/// The SDF values and directions of samples `x` `[N, 3]` along rays `dirs` of a camera whose
+/// pose correction has the derivatives `motion` ([`crate::calibration::pose`]): the samples move
+/// with the rays by `δx = τ + ω × (x − C)`, S to first order `S + ∇S·δx`, and the directions by
+/// `ω × d` (all zero-valued). The change of ∇S along `δx` (the surface's curvature) is left
+/// out, and so is the colour's dependence on `x` and `d`: the radiance network sees its inputs
+/// as constants. The pose then learns from where the rays cross the surface (depth and
+/// silhouette), not from the texture.
+fn moved_samples(
+    motion: &PoseMotion,
+    x: &Tensor,
+    dirs: &Tensor,
+    sdf: &Tensor,
+    gradient: &Tensor,
+) -> Result<(Tensor, Tensor)> {
+    let dx = motion.of_ray_points(x)?;
+    let sdf = (sdf + dx.mul(&gradient.detach())?.sum_keepdim(1)?)?;
+    let dirs = (dirs + motion.of_directions(dirs)?)?;
+    Ok((sdf, dirs))
 }
 
 /// The opacity `1 - exp(-σ δ)` of sections of density `density` and length `delta` (`[N, 1]`).

@@ -6,7 +6,7 @@
 //! for the networks and the renderer in [`Stage1Config`]'s fields), checked by
 //! [`Stage1Config::validate`] when the config is resolved.
 
-use crate::calibration::ExposureConfig;
+use crate::calibration::{ExposureConfig, PoseConfig};
 use anyhow::{Context, Result, ensure};
 use serde::{Deserialize, Serialize};
 
@@ -45,6 +45,11 @@ pub struct Stage1Config {
     pub occupancy: OccupancyConfig,
     /// Per-image exposure gains ([`crate::calibration::exposure`]).
     pub exposure: ExposureConfig,
+    /// Camera refinement ([`crate::calibration::pose`]; stage 2 starts from stage 1's
+    /// corrections when both learn them). A config written before the key existed reads as
+    /// refinement off.
+    #[serde(default)]
+    pub pose: PoseConfig,
     /// Optimization.
     pub train: TrainConfig,
     /// Logging, checkpoints, validation and mesh extraction.
@@ -116,6 +121,7 @@ impl Stage1Config {
         self.renderer.validate().context("renderer")?;
         self.occupancy.validate("occupancy")?;
         self.exposure.validate()?;
+        self.pose.validate()?;
         let t = &self.train;
         ensure!(t.iterations >= 1, "train.iterations must be at least 1");
         ensure!(

@@ -18,8 +18,8 @@ use iron_core::{DMat3, DVec3};
 use rand_pcg::Pcg64;
 
 use super::model::Stage1Model;
-use crate::calibration::ExposureGains;
 use crate::calibration::exposure::with_gains;
+use crate::calibration::{ExposureGains, PoseCorrections};
 use crate::checkpoint::Checkpoint;
 use crate::config::RunConfig;
 use crate::engine::run_folder::META_RUN_CONFIG;
@@ -87,6 +87,7 @@ pub struct Stage1Trainer {
     model: Stage1Model,
     /// The per-image exposure gains, when `stage1.exposure.enabled`.
     exposure: Option<ExposureGains>,
+    poses: Option<PoseCorrections>,
     renderer: NeusRenderer,
     adam: Adam,
     sampler: PixelSampler,
@@ -122,8 +123,11 @@ impl Stage1Trainer {
         model.sdf.set_iteration(0);
         let renderer = NeusRenderer::new(c.renderer.clone())?;
         let exposure = ExposureGains::of_config(&c.exposure, views.cameras.len(), DTYPE, &device)?;
+        let poses =
+            PoseCorrections::of_config(c.pose.enabled, views.cameras.len(), DTYPE, &device)?;
         let mut groups = model.param_groups(c.train.lr, c.train.lr_grid);
         groups.extend(exposure.as_ref().map(|e| e.param_group(c.exposure.lr)));
+        groups.extend(poses.as_ref().map(|p| p.param_group(c.pose.lr)));
         let adam = Adam::new(groups, c.train.adam)?;
         let val_view = views.validation_view(c.output.val_view, "stage1.output.val_view")?;
         let sampler = PixelSampler::for_store(&views.store, c.train.rays_per_batch, config.seed)?;
@@ -131,6 +135,7 @@ impl Stage1Trainer {
             config,
             model,
             exposure,
+            poses,
             renderer,
             adam,
             sampler,
@@ -153,9 +158,12 @@ impl Stage1Trainer {
         &self.model
     }
 
-    /// Every trained variable with its checkpoint name: the model's and the exposure gains'.
+    /// Every trained variable with its checkpoint name: the model's, the exposure gains' and
+    /// the pose corrections'.
     fn named_pairs(&self) -> Vec<(String, candle_core::Var)> {
-        with_gains(self.model.named_pairs(), self.exposure.as_ref())
+        let mut pairs = with_gains(self.model.named_pairs(), self.exposure.as_ref());
+        pairs.extend(self.poses.iter().flat_map(|p| p.named_pairs()));
+        pairs
     }
 
     /// Completed iterations.
@@ -185,7 +193,14 @@ impl Stage1Trainer {
             .sampler
             .next_batch(&self.views.store, TargetEncoding::Gamma)?;
         let store_seconds = start.elapsed().as_secs_f64();
-        let rays = batch.rays(&self.views.cameras[batch.image]);
+        let corrected = match &self.poses {
+            Some(p) => Some(p.view(batch.image, &self.views.cameras[batch.image])?),
+            None => None,
+        };
+        let rays = match &corrected {
+            Some(v) => batch.rays(&v.camera),
+            None => batch.rays(&self.views.cameras[batch.image]),
+        };
         let mut rng = jitter_rng(self.config.seed, it);
         let train = &self.config.stage1.train;
         let t_sample = Instant::now();
@@ -202,7 +217,12 @@ impl Stage1Trainer {
         let t_render = Instant::now();
         let out = self
             .renderer
-            .render_samples(&self.model.fields(&params), samples, it)
+            .render_samples(
+                &self.model.fields(&params),
+                samples,
+                it,
+                corrected.as_ref().map(|v| &v.motion),
+            )
             .with_context(|| format!("rendering the batch of iteration {it}"))?;
         let target = batch.target_tensor(&self.device, DTYPE)?;
         // The image's exposure on the display colours (calibration/exposure.rs).
@@ -237,6 +257,10 @@ impl Stage1Trainer {
         let grads = total.backward()?;
         let t_optim = Instant::now();
         let factor = train.schedule.factor(it);
+        if self.poses.is_some() {
+            self.adam
+                .set_group_lr("pose", self.config.stage1.pose.lr_at(it))?;
+        }
         self.adam.step(&grads, factor)?;
         drop(grads);
         let t_end = Instant::now();

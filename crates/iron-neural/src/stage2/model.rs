@@ -330,7 +330,7 @@ impl<S: SdfField> Stage2Model<S> {
         } = if let (Some(flash), Some(camera)) = (&self.flash, view.camera) {
             let mut f = flash.of_camera(camera)?;
             if let Some(m) = view.motion {
-                f = f.moved(camera.center(), m)?;
+                f = f.moved(m)?;
             }
             let ToLight { dir: wo, dist2 } = f.towards(x)?;
             let l = match f.falloff(&wo)? {

@@ -24,7 +24,7 @@ use crate::PointLight;
 use crate::brdf::{TensorRoughPlastic, gamma_encode};
 use crate::calibration::exposure::EXPOSURE_PARAM;
 use crate::calibration::exposure::with_gains;
-use crate::calibration::pose::{PoseCorrection, PoseSpread};
+use crate::calibration::pose::{POSE_PARAM, PoseCorrection, PoseSpread};
 use crate::calibration::{ExposureGains, PoseCorrections};
 use crate::checkpoint::Checkpoint;
 use crate::config::RunConfig;
@@ -157,7 +157,7 @@ impl Stage2Trainer {
     }
 
     /// Copies the SDF and radiance (→ diffuse albedo) networks of a stage-1 checkpoint, and its
-    /// exposure gains when both stages learn them.
+    /// exposure gains and pose corrections when both stages learn them.
     pub fn init_from_stage1(&mut self, ck: &Checkpoint) -> Result<()> {
         self.model.load_stage1(ck)?;
         if let Some(e) = &self.exposure
@@ -165,6 +165,12 @@ impl Stage2Trainer {
         {
             ck.restore_model_partial(&e.named_pairs())
                 .context("the stage-1 exposure gains do not fit these training images")?;
+        }
+        if let Some(p) = &self.poses
+            && ck.tensor(POSE_PARAM).is_some()
+        {
+            ck.restore_model_partial(&p.named_pairs())
+                .context("the stage-1 pose corrections do not fit these training cameras")?;
         }
         Ok(())
     }
