@@ -108,14 +108,23 @@ pub struct PoseConfig {
     pub warmup: u64,
 }
 
-impl Default for PoseConfig {
-    /// Refinement off, with paper.toml's learning rate and stage 2's warm-up (a test checks
-    /// they agree).
-    fn default() -> Self {
+impl PoseConfig {
+    /// Stage 1's config when a run's config has none (written before the key existed):
+    /// refinement off, with paper.toml's `stage1.pose` values (a test checks they agree), so that
+    /// such a run's stage 1 still matches its config.
+    pub fn stage1_default() -> Self {
         Self {
             enabled: false,
             lr: 1e-4,
+            warmup: 1000,
+        }
+    }
+
+    /// Stage 2's, as [`Self::stage1_default`] for `stage2.pose`.
+    pub fn stage2_default() -> Self {
+        Self {
             warmup: 300,
+            ..Self::stage1_default()
         }
     }
 }
@@ -154,10 +163,38 @@ mod tests {
         assert!(ok.unwrap().stage2.flash.enabled());
     }
 
-    /// A config without `stage2.pose` (written before it existed) is paper.toml's, off.
+    /// A config without `stage1.pose` or `stage2.pose` (written before they existed) reads as
+    /// paper.toml's, off.
     #[test]
-    fn the_default_pose_config_is_the_papers() {
+    fn the_default_pose_configs_are_the_papers() {
         let paper = RunConfig::named("paper").unwrap();
-        assert_eq!(paper.stage2.pose, super::PoseConfig::default());
+        assert_eq!(paper.stage1.pose, super::PoseConfig::stage1_default());
+        assert_eq!(paper.stage2.pose, super::PoseConfig::stage2_default());
+    }
+
+    /// A run config written before camera refinement existed (no pose tables) reads back as the
+    /// same config with refinement off.
+    #[test]
+    fn a_config_without_pose_tables_reads_as_refinement_off() {
+        let cpu = RunConfig::named("cpu").unwrap();
+        let text = cpu.to_toml().unwrap();
+        let mut kept = Vec::new();
+        let mut skipping = false;
+        for line in text.lines() {
+            if line.starts_with('[') {
+                skipping = line == "[stage1.pose]" || line == "[stage2.pose]";
+            }
+            if !skipping {
+                kept.push(line);
+            }
+        }
+        let old = kept.join("\n");
+        assert!(
+            !old.contains("pose") && text.contains("[stage1.pose]"),
+            "{text}"
+        );
+        let back = RunConfig::from_toml("old", &old).unwrap();
+        assert_eq!(back.stage1, cpu.stage1);
+        assert_eq!(back.stage2, cpu.stage2);
     }
 }

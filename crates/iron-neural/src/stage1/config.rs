@@ -48,7 +48,7 @@ pub struct Stage1Config {
     /// Camera refinement ([`crate::calibration::pose`]; stage 2 starts from stage 1's
     /// corrections when both learn them). A config written before the key existed reads as
     /// refinement off.
-    #[serde(default)]
+    #[serde(default = "PoseConfig::stage1_default")]
     pub pose: PoseConfig,
     /// Optimization.
     pub train: TrainConfig,

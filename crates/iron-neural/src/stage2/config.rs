@@ -53,7 +53,7 @@ pub struct Stage2Config {
     /// Camera refinement: a rotation and a translation of every training camera
     /// ([`crate::calibration::pose`]). A config written before the key existed (checkpoints
     /// of earlier runs) reads as refinement off.
-    #[serde(default)]
+    #[serde(default = "PoseConfig::stage2_default")]
     pub pose: PoseConfig,
     /// Ray–surface intersection (no gradient). `max_steps` at most [`MAX_STEPS`],
     /// `dense_samples` at most [`MAX_SAMPLES`], `max_points_per_eval` at most
