@@ -95,39 +95,10 @@ fn the_render_gradient_of_a_pose_correction_matches_finite_differences() -> Resu
         .map(|i| ((i * 7919) % 13) as f64 / 13.0 - 0.4)
         .collect();
     let w = Tensor::from_vec(w, (window.len(), 3), &dev)?;
-    let poses = PoseCorrections::new(1, DType::F64, &dev)?;
-    let loss = |poses: &PoseCorrections| -> Result<Tensor> {
-        let view = poses.view(0, &cam)?;
-        Ok((render(&m, &brdf, &view, &window)? * &w)?.sum_all()?)
+    let loss = |view: &CorrectedView| -> Result<Tensor> {
+        Ok((render(&m, &brdf, view, &window)? * &w)?.sum_all()?)
     };
-    let grads = loss(&poses)?.backward()?;
-    let var = &poses
-        .named_pairs()
-        .into_iter()
-        .next()
-        .expect("the corrections' variable")
-        .1;
-    let analytic = grads.get(var).expect("a pose gradient").to_vec2::<f64>()?[0].clone();
-    let eps = 1e-6;
-    for i in 0..6 {
-        let at = |h: f64| -> Result<f64> {
-            let mut v = [0.0; 6];
-            v[i] = h;
-            poses.set(&[PoseCorrection {
-                rotation: DVec3::new(v[0], v[1], v[2]),
-                translation: DVec3::new(v[3], v[4], v[5]),
-            }])?;
-            Ok(loss(&poses)?.to_scalar::<f64>()?)
-        };
-        let fd = (at(eps)? - at(-eps)?) / (2.0 * eps);
-        assert!(
-            (analytic[i] - fd).abs() <= 1e-5 * (1.0 + fd.abs()),
-            "component {i}: analytic {} vs finite differences {fd}",
-            analytic[i]
-        );
-        assert!(fd.abs() > 1e-4, "component {i} has no effect on the render");
-    }
-    Ok(())
+    assert_pose_gradient(&cam, loss, 1e-4)
 }
 
 /// Training cameras written with errors of 0.15-0.3° and 0.003-0.006 units, from renders by the
@@ -367,8 +338,19 @@ fn the_volume_render_gradient_of_a_pose_correction_matches_finite_differences() 
         let out = renderer.render_samples(&plane, samples, 1_000_000, Some(&view.motion))?;
         Ok(((out.weight_sum * &a)?.sum_all()? + (out.depth * &b)?.sum_all()?)?)
     };
-    let poses = PoseCorrections::new(1, DType::F64, &dev)?;
-    let grads = loss(&poses.view(0, &cam)?)?.backward()?;
+    assert_pose_gradient(&cam, loss, 1e-3)
+}
+
+/// The gradient of `loss` of camera `cam`'s corrected view with respect to the correction, at 0,
+/// against central differences of `loss` at corrections of ±1e-6 in each component (relative
+/// tolerance 1e-5); each component must change the loss by more than `min_effect` per unit.
+fn assert_pose_gradient(
+    cam: &Camera,
+    loss: impl Fn(&CorrectedView) -> Result<Tensor>,
+    min_effect: f64,
+) -> Result<()> {
+    let poses = PoseCorrections::new(1, DType::F64, &Device::Cpu)?;
+    let grads = loss(&poses.view(0, cam)?)?.backward()?;
     let var = &poses.named_pairs()[0].1;
     let analytic = grads.get(var).expect("a pose gradient").to_vec2::<f64>()?[0].clone();
     let eps = 1e-6;
@@ -380,7 +362,7 @@ fn the_volume_render_gradient_of_a_pose_correction_matches_finite_differences() 
                 rotation: DVec3::new(v[0], v[1], v[2]),
                 translation: DVec3::new(v[3], v[4], v[5]),
             }])?;
-            Ok(loss(&poses.view(0, &cam)?)?.to_scalar::<f64>()?)
+            Ok(loss(&poses.view(0, cam)?)?.to_scalar::<f64>()?)
         };
         let fd = (at(eps)? - at(-eps)?) / (2.0 * eps);
         assert!(
@@ -388,7 +370,10 @@ fn the_volume_render_gradient_of_a_pose_correction_matches_finite_differences() 
             "component {i}: analytic {} vs finite differences {fd}",
             analytic[i]
         );
-        assert!(fd.abs() > 1e-3, "component {i} has no effect on the render");
+        assert!(
+            fd.abs() > min_effect,
+            "component {i} has no effect on the render"
+        );
     }
     Ok(())
 }
