@@ -115,7 +115,7 @@ impl PoseConfig {
     pub fn stage1_default() -> Self {
         Self {
             enabled: false,
-            lr: 1e-4,
+            lr: 1e-5,
             warmup: 1000,
         }
     }
