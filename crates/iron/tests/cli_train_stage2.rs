@@ -697,6 +697,10 @@ fn calibration_trains_resumes_and_is_reported_against_the_truth() {
         "--set",
         "stage2.ambient.enabled=true",
         "--set",
+        "stage1.pose.enabled=true",
+        "--set",
+        "stage1.pose.warmup=0",
+        "--set",
         "stage2.pose.enabled=true",
         "--set",
         "stage2.pose.warmup=0",
@@ -733,6 +737,17 @@ fn calibration_trains_resumes_and_is_reported_against_the_truth() {
     ok(&train(&data, &straight, "all", &args));
     let s1 = tensors(&straight.join("stage1/ckpt_150.safetensors"));
     assert!(s1.iter().any(|(n, _)| n == "exposure.log2_gain"));
+    assert!(s1.iter().any(|(n, _)| n == "pose.correction"));
+    // Both stages log the size of the corrections.
+    let log = std::fs::read_to_string(straight.join("metrics.jsonl")).unwrap();
+    for stage in [1, 2] {
+        let tag = format!("\"stage\":{stage},");
+        assert!(
+            log.lines()
+                .any(|l| l.contains(&tag) && l.contains("pose_rotation_rms_deg")),
+            "stage {stage} logs no pose metrics"
+        );
+    }
     let a = tensors(&straight.join("stage2/ckpt_30.safetensors"));
     for name in [
         "exposure.log2_gain",

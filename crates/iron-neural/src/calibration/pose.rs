@@ -102,6 +102,15 @@ impl PoseSpread {
     }
 }
 
+/// The size of `corrections` as step metrics: `pose_rotation_rms_deg`, `pose_translation_rms`.
+pub fn pose_metrics(corrections: &[PoseCorrection]) -> Vec<(&'static str, serde_json::Value)> {
+    let s = PoseSpread::of(corrections);
+    vec![
+        ("pose_rotation_rms_deg", s.rotation_rms_deg.into()),
+        ("pose_translation_rms", s.translation_rms.into()),
+    ]
+}
+
 /// The derivatives of one view's correction as zero-valued tensors `[1, 3]` (module docs): a
 /// ray's origin moves by `translation`, its direction `d` by `rotation × d`.
 #[derive(Debug)]

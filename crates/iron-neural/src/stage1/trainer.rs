@@ -19,6 +19,7 @@ use rand_pcg::Pcg64;
 
 use super::model::Stage1Model;
 use crate::calibration::exposure::with_gains;
+use crate::calibration::pose::pose_metrics;
 use crate::calibration::{ExposureGains, PoseCorrections};
 use crate::checkpoint::Checkpoint;
 use crate::config::RunConfig;
@@ -66,6 +67,9 @@ pub struct StepStats {
     pub shaded: ShadedSamples,
     /// Rays of the batch.
     pub rays: usize,
+    /// The size of the pose corrections after the step, when they are learned
+    /// ([`pose_metrics`]).
+    pub calibration: Vec<(&'static str, serde_json::Value)>,
 }
 
 /// One rendered view: gamma-space colour, world normals mapped to [0, 1], normalized depth.
@@ -272,6 +276,10 @@ impl Stage1Trainer {
         ];
         self.iteration += 1;
         self.model.sdf.set_iteration(self.iteration);
+        let calibration = match &self.poses {
+            Some(p) => pose_metrics(&p.corrections()?),
+            None => Vec::new(),
+        };
         let seconds = start.elapsed().as_secs_f64();
         self.seconds += seconds;
         Ok(StepStats {
@@ -287,6 +295,7 @@ impl Stage1Trainer {
             phases,
             shaded: out.shaded,
             rays: rays.len(),
+            calibration,
         })
     }
 
@@ -534,6 +543,9 @@ impl StepReport for StepStats {
                 (self.shaded.skipped as f64 / self.rays.max(1) as f64).into(),
             ),
         ]
+        .into_iter()
+        .chain(self.calibration.iter().cloned())
+        .collect()
     }
 
     fn summary(&self) -> String {

@@ -24,7 +24,7 @@ use crate::PointLight;
 use crate::brdf::{TensorRoughPlastic, gamma_encode};
 use crate::calibration::exposure::EXPOSURE_PARAM;
 use crate::calibration::exposure::with_gains;
-use crate::calibration::pose::{POSE_PARAM, PoseCorrection, PoseSpread};
+use crate::calibration::pose::{POSE_PARAM, PoseCorrection, pose_metrics};
 use crate::calibration::{ExposureGains, PoseCorrections};
 use crate::checkpoint::Checkpoint;
 use crate::config::RunConfig;
@@ -81,7 +81,8 @@ pub struct Stage2StepStats {
     /// The light intensity L used by the step.
     pub light: f64,
     /// The learned calibration after the step (the parts stage 2 learns), as metrics:
-    /// `flash_offset` `[x, y, z]`, `flash_cone` `k`, `ambient` `[r, g, b]`.
+    /// `flash_offset` `[x, y, z]`, `flash_cone` `k`, `ambient` `[r, g, b]`, and the size of the
+    /// pose corrections ([`pose_metrics`]).
     pub calibration: Vec<(&'static str, serde_json::Value)>,
     /// Wall-clock seconds of the step.
     pub seconds: f64,
@@ -377,9 +378,7 @@ impl Stage2Trainer {
             m.push(("ambient", serde_json::json!(a.rgb()?)));
         }
         if let Some(c) = self.pose_corrections()? {
-            let s = PoseSpread::of(&c);
-            m.push(("pose_rotation_rms_deg", s.rotation_rms_deg.into()));
-            m.push(("pose_translation_rms", s.translation_rms.into()));
+            m.extend(pose_metrics(&c));
         }
         Ok(m)
     }
