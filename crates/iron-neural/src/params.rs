@@ -73,6 +73,15 @@ pub trait Parameters {
         self.named_vars().into_iter().map(|n| n.var).collect()
     }
 
+    /// The variables as `(name, var)` pairs, in the order of [`Parameters::named_vars`] (for the
+    /// optimizer and checkpoints).
+    fn named_pairs(&self) -> Vec<(String, Var)> {
+        self.named_vars()
+            .into_iter()
+            .map(|n| (n.name, n.var))
+            .collect()
+    }
+
     /// Scalar counts by kind.
     fn param_count(&self) -> ParamCount {
         let mut count = ParamCount::default();

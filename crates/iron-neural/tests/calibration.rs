@@ -220,13 +220,6 @@ fn cameras() -> Vec<Camera> {
     .to_vec()
 }
 
-fn pairs(p: &dyn Parameters) -> Vec<(String, candle_core::Var)> {
-    p.named_vars()
-        .into_iter()
-        .map(|n| (n.name, n.var))
-        .collect()
-}
-
 #[test]
 fn each_calibration_is_recovered_from_renders_that_have_it() -> Result<()> {
     let dev = Device::Cpu;
@@ -246,7 +239,7 @@ fn each_calibration_is_recovered_from_renders_that_have_it() -> Result<()> {
         None,
         || flash.set_offset(truth),
         || flash.set_offset(DVec3::ZERO),
-        ParamGroup::new("flash", 2e-3, pairs(flash)),
+        ParamGroup::new("flash", 2e-3, flash.named_pairs()),
         160,
     )?;
     let got = flash.offset()?;
@@ -270,7 +263,7 @@ fn each_calibration_is_recovered_from_renders_that_have_it() -> Result<()> {
         None,
         || flash.set_cone_exponent(k),
         || flash.set_cone_exponent(0.0),
-        ParamGroup::new("flash", 5e-2, pairs(flash)),
+        ParamGroup::new("flash", 5e-2, flash.named_pairs()),
         160,
     )?;
     let got = flash.cone_exponent()?;
@@ -293,7 +286,7 @@ fn each_calibration_is_recovered_from_renders_that_have_it() -> Result<()> {
         None,
         || ambient.set_rgb(truth),
         || ambient.set_rgb([0.0; 3]),
-        ParamGroup::new("ambient", 2e-3, pairs(ambient)),
+        ParamGroup::new("ambient", 2e-3, ambient.named_pairs()),
         120,
     )?;
     let got = ambient.rgb()?;

@@ -15,6 +15,7 @@ use iron_neural::calibration::pose::{CorrectedView, PoseCorrection};
 use iron_neural::config::RunConfig;
 use iron_neural::fields::{Field, SdfField};
 use iron_neural::optim::{Adam, AdamConfig};
+use iron_neural::params::Parameters;
 use iron_neural::renderers::edges::PixelWindow;
 use iron_neural::renderers::patch::{PatchOptions, render_patch};
 use iron_neural::renderers::{NeusFields, NeusRenderer};

@@ -58,14 +58,6 @@ impl ExposureGains {
         ParamGroup::new("exposure", lr, self.named_pairs())
     }
 
-    /// The gains as `(name, var)` pairs (for checkpoints).
-    pub fn named_pairs(&self) -> Vec<(String, Var)> {
-        self.named_vars()
-            .into_iter()
-            .map(|n| (n.name, n.var))
-            .collect()
-    }
-
     /// The number of images.
     pub fn views(&self) -> usize {
         self.views
@@ -109,17 +101,6 @@ impl ExposureGains {
             .to_vec1::<f64>()?;
         Ok(stops_from_first(&v))
     }
-}
-
-/// A trainer's checkpoint pairs: its model's `pairs`, then the gains' when it learns them.
-pub fn with_gains(
-    mut pairs: Vec<(String, Var)>,
-    gains: Option<&ExposureGains>,
-) -> Vec<(String, Var)> {
-    if let Some(g) = gains {
-        pairs.extend(g.named_pairs());
-    }
-    pairs
 }
 
 /// Exposures `u` (stops, any level) relative to the first: `u_k − u_0`.

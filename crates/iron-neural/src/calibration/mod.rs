@@ -17,12 +17,31 @@ pub mod flash;
 pub mod pose;
 
 use anyhow::{Result, ensure};
+use candle_core::Var;
+
+use crate::params::Parameters;
 use serde::{Deserialize, Serialize};
 
 pub use ambient::AmbientLight;
 pub use exposure::ExposureGains;
 pub use flash::FlashModel;
 pub use pose::PoseCorrections;
+
+/// A trainer's checkpoint pairs: its model's `pairs`, then the exposure gains' and the pose
+/// corrections' when it learns them.
+pub fn with_calibration(
+    mut pairs: Vec<(String, Var)>,
+    gains: Option<&ExposureGains>,
+    poses: Option<&PoseCorrections>,
+) -> Vec<(String, Var)> {
+    if let Some(g) = gains {
+        pairs.extend(g.named_pairs());
+    }
+    if let Some(p) = poses {
+        pairs.extend(p.named_pairs());
+    }
+    pairs
+}
 
 /// Largest learning rate a calibration group accepts: the parameters are stops, scene units and
 /// radiances of order 1, which a larger Adam step would throw about.

@@ -189,14 +189,6 @@ impl PoseCorrections {
         ParamGroup::new("pose", lr, self.named_pairs())
     }
 
-    /// The corrections as `(name, var)` pairs (for checkpoints).
-    pub fn named_pairs(&self) -> Vec<(String, Var)> {
-        self.named_vars()
-            .into_iter()
-            .map(|n| (n.name, n.var))
-            .collect()
-    }
-
     /// The number of cameras.
     pub fn views(&self) -> usize {
         self.views

@@ -2,7 +2,7 @@
 //! renderer shades with ([`NeusFields`]).
 
 use anyhow::Result;
-use candle_core::{DType, Device, Tensor, Var};
+use candle_core::{DType, Device, Tensor};
 
 use crate::config::RunConfig;
 use crate::fields::background::{BackgroundOutput, BackgroundParams};
@@ -73,14 +73,6 @@ impl Stage1Model<AnySdf> {
 }
 
 impl<S: SdfField> Stage1Model<S> {
-    /// The named parameters as `(name, var)` pairs (for the optimizer and checkpoints).
-    pub fn named_pairs(&self) -> Vec<(String, Var)> {
-        self.named_vars()
-            .into_iter()
-            .map(|n| (n.name, n.var))
-            .collect()
-    }
-
     /// The optimizer's groups: `all` at `lr`, and the hash tables ([`ParamKind::Table`]) in
     /// `grid` at `lr_grid` when the SDF has any.
     pub fn param_groups(&self, lr: f64, lr_grid: f64) -> Vec<ParamGroup> {

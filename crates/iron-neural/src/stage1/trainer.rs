@@ -18,9 +18,8 @@ use iron_core::{DMat3, DVec3};
 use rand_pcg::Pcg64;
 
 use super::model::Stage1Model;
-use crate::calibration::exposure::with_gains;
 use crate::calibration::pose::pose_metrics;
-use crate::calibration::{ExposureGains, PoseCorrections};
+use crate::calibration::{ExposureGains, PoseCorrections, with_calibration};
 use crate::checkpoint::Checkpoint;
 use crate::config::RunConfig;
 use crate::engine::run_folder::META_RUN_CONFIG;
@@ -28,6 +27,7 @@ use crate::engine::{RunFolder, Stage, StageSchedule, StepReport, Validation, mod
 use crate::fields::{Field, SdfField};
 use crate::occupancy::OccupancyGrid;
 use crate::optim::Adam;
+use crate::params::Parameters;
 use crate::pixel_sampler::{PixelSampler, PixelSamplerState, TargetEncoding};
 use crate::renderers::neus::{NeusRenderer, ShadedSamples};
 use crate::rng::{STREAM_JITTER, stream_rng};
@@ -165,9 +165,11 @@ impl Stage1Trainer {
     /// Every trained variable with its checkpoint name: the model's, the exposure gains' and
     /// the pose corrections'.
     fn named_pairs(&self) -> Vec<(String, candle_core::Var)> {
-        let mut pairs = with_gains(self.model.named_pairs(), self.exposure.as_ref());
-        pairs.extend(self.poses.iter().flat_map(|p| p.named_pairs()));
-        pairs
+        with_calibration(
+            self.model.named_pairs(),
+            self.exposure.as_ref(),
+            self.poses.as_ref(),
+        )
     }
 
     /// Completed iterations.

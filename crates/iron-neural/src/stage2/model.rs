@@ -185,14 +185,6 @@ impl<S: SdfField> Stage2Model<S> {
         Ok(())
     }
 
-    /// The named parameters as `(name, var)` pairs (for checkpoints).
-    pub fn named_pairs(&self) -> Vec<(String, Var)> {
-        self.named_vars()
-            .into_iter()
-            .map(|n| (n.name, n.var))
-            .collect()
-    }
-
     /// Adam's parameter groups: `sdf` (`lr_sdf`), `materials` (diffuse, specular, roughness;
     /// `lr_materials`), `light` (`lr_light`) and, when the model has them, `texture`
     /// (`texture.lr`), `flash` (`flash.lr`) and `ambient` (`ambient.lr`).

@@ -21,6 +21,7 @@ use crate::engine::RunFolder;
 use crate::engine::run_folder::checkpoint_config;
 use crate::fields::AnySdf;
 use crate::fields::{Field, Sdf, SdfField};
+use crate::params::Parameters;
 use crate::renderers::edges::{EdgeConfig, PixelWindow};
 use crate::renderers::patch::{PatchOptions, SurfaceShader, SurfaceShading, render_patch};
 use crate::renderers::surface::{IntersectConfig, intersect, points_tensor};

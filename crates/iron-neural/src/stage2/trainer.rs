@@ -23,9 +23,8 @@ use super::render::{DTYPE, RenderLight, Stage2Render, psnr_gamma, render_view, v
 use crate::PointLight;
 use crate::brdf::{TensorRoughPlastic, gamma_encode};
 use crate::calibration::exposure::EXPOSURE_PARAM;
-use crate::calibration::exposure::with_gains;
 use crate::calibration::pose::{POSE_PARAM, PoseCorrection, pose_metrics};
-use crate::calibration::{ExposureGains, PoseCorrections};
+use crate::calibration::{ExposureGains, PoseCorrections, with_calibration};
 use crate::checkpoint::Checkpoint;
 use crate::config::RunConfig;
 use crate::engine::run_folder::META_RUN_CONFIG;
@@ -33,6 +32,7 @@ use crate::engine::{RunFolder, Stage, StageSchedule, StepReport, Validation, mod
 use crate::fields::{Field, Sdf, SdfField, SdfRequest};
 use crate::losses::{eikonal_loss, pyramid_l2_loss, roughness_range_loss, ssim_loss};
 use crate::optim::Adam;
+use crate::params::Parameters;
 use crate::pixel_sampler::{PatchSampler, PatchSamplerState, TargetEncoding};
 use crate::renderers::edges::{EdgeConfig, PixelWindow};
 use crate::renderers::patch::{PatchOptions, render_patch};
@@ -179,9 +179,11 @@ impl Stage2Trainer {
     /// Every trained variable with its checkpoint name: the model's, the exposure gains' and
     /// the pose corrections'.
     fn named_pairs(&self) -> Vec<(String, candle_core::Var)> {
-        let mut pairs = with_gains(self.model.named_pairs(), self.exposure.as_ref());
-        pairs.extend(self.poses.iter().flat_map(|p| p.named_pairs()));
-        pairs
+        with_calibration(
+            self.model.named_pairs(),
+            self.exposure.as_ref(),
+            self.poses.as_ref(),
+        )
     }
 
     /// The learned pose corrections of the training cameras (`None` when they are not learned).
