@@ -113,6 +113,7 @@ fn round_trip_png16_exr_and_linear_copies() {
     let opts16 = WriteOptions {
         image: ImageFileFormat::Png(PngDepth::Sixteen),
         linear_copy: Some(ExrPrecision::F32),
+        noflash: false,
     };
     write_split(dir.path().join("a"), &views(), &opts16).unwrap();
     let (split, warnings) = Split::load(dir.path().join("a")).unwrap();
@@ -135,6 +136,7 @@ fn round_trip_png16_exr_and_linear_copies() {
     let exr = WriteOptions {
         image: ImageFileFormat::Exr(ExrPrecision::F16),
         linear_copy: None,
+        noflash: false,
     };
     write_split(dir.path().join("b"), &views(), &exr).unwrap();
     assert!(dir.path().join("b/image/10.exr").is_file());

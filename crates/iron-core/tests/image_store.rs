@@ -6,7 +6,9 @@ use std::path::{Path, PathBuf};
 
 use iron_core::dataset::store::{ImageStore, StoreOptions, StoreSource};
 use iron_core::dataset::training::TrainingViews;
-use iron_core::dataset::{IronDataset, View, WriteOptions, write_split};
+use iron_core::dataset::{
+    ImageFileFormat, IronDataset, NoFlash, SplitWriter, View, WriteOptions, write_split,
+};
 use iron_core::image::{
     ChannelMode, ExrPrecision, Image, PngDepth, read_image, write_exr, write_png,
 };
@@ -88,6 +90,7 @@ fn sources(files: &[(PathBuf, SampleKind)], w: usize, h: usize) -> Vec<StoreSour
             size: (w, h),
             key: p.file_name().unwrap().to_string_lossy().into_owned(),
             mask: None,
+            noflash: None,
         })
         .collect()
 }
@@ -162,6 +165,7 @@ fn photos_that_do_not_fit_their_camera_or_hold_non_finite_values_are_refused() {
         size: (8, 6),
         key: "nan.png".into(),
         mask: None,
+        noflash: None,
     }];
     let e = format!(
         "{:#}",
@@ -200,7 +204,7 @@ fn training_views_of_a_folder_match_the_loaded_dataset() {
     .unwrap();
     let loaded = IronDataset::load(dir.path()).unwrap();
     for budget in [u64::MAX, 0] {
-        let views = TrainingViews::open(dir.path(), &options(budget)).unwrap();
+        let views = TrainingViews::open(dir.path(), &options(budget), NoFlash::Subtract).unwrap();
         assert_eq!(views.len(), 3);
         for (k, v) in loaded.train.views.iter().enumerate() {
             assert_eq!(views.keys[k], v.name);
@@ -219,7 +223,70 @@ fn training_views_of_a_folder_match_the_loaded_dataset() {
     write_png(dir.path().join("train/image/1.png"), &bad, PngDepth::Eight).unwrap();
     let e = format!(
         "{:#}",
-        TrainingViews::open(dir.path(), &options(0)).unwrap_err()
+        TrainingViews::open(dir.path(), &options(0), NoFlash::Subtract).unwrap_err()
     );
     assert!(e.contains("1.png") && e.contains("img_size"), "{e}");
+}
+
+/// A split with no-flash photos: the store and the validation views hold each photo minus its
+/// no-flash photo (exactly, in float EXR), or the photos as they are with `NoFlash::Ignore`.
+#[test]
+fn training_views_subtract_the_noflash_photos_unless_told_not_to() {
+    let dir = tempfile::tempdir().unwrap();
+    let rig = CameraRig {
+        layout: Layout::Sphere,
+        distance: 2.5,
+        fov_x_deg: 40.0,
+        width: 12,
+        height: 10,
+    };
+    let cameras: Vec<(String, _)> = rig
+        .cameras(3, 0.0)
+        .into_iter()
+        .enumerate()
+        .map(|(k, c)| (format!("{k}.png"), c))
+        .collect();
+    let exr = WriteOptions {
+        image: ImageFileFormat::Exr(ExrPrecision::F32),
+        linear_copy: None,
+        noflash: true,
+    };
+    let split = dir.path().join("train");
+    let writer = SplitWriter::plan(&split, &cameras, false, &exr).unwrap();
+    writer.create().unwrap();
+    let dark = |k: usize| picture(12, 10, k + 5).map(|v| 0.25 * v);
+    for k in 0..3 {
+        writer.write_view(k, &picture(12, 10, k), None).unwrap();
+        writer.write_noflash(k, &dark(k)).unwrap();
+    }
+    writer.finish().unwrap();
+    for (policy, subtracted) in [(NoFlash::Subtract, true), (NoFlash::Ignore, false)] {
+        let views = TrainingViews::open(dir.path(), &options(0), policy).unwrap();
+        assert_eq!(views.noflash_subtracted, subtracted);
+        for k in 0..3 {
+            let want = if subtracted {
+                iron_core::dataset::subtract_noflash(&picture(12, 10, k), &dark(k)).unwrap()
+            } else {
+                picture(12, 10, k)
+            };
+            assert_eq!(views.store.image(k).unwrap(), want, "{policy:?} view {k}");
+            assert_eq!(views.validation_view(k, "val_view").unwrap().image, want);
+        }
+    }
+    // A no-flash photo of another size than its camera is refused, naming it.
+    write_exr(
+        split.join("image_noflash/2.exr"),
+        &Image::new(5, 5, 3),
+        ExrPrecision::F32,
+    )
+    .unwrap();
+    let e = format!(
+        "{:#}",
+        TrainingViews::open(dir.path(), &options(0), NoFlash::Subtract).unwrap_err()
+    );
+    assert!(
+        e.contains("image_noflash/2.exr") && e.contains("img_size"),
+        "{e}"
+    );
+    TrainingViews::open(dir.path(), &options(0), NoFlash::Ignore).unwrap();
 }

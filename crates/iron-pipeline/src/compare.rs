@@ -17,10 +17,37 @@
 
 use std::path::Path;
 
-use anyhow::{Context, Result, ensure};
+use anyhow::{Context, Result, bail, ensure};
+use iron_core::dataset::{NOFLASH_DIR, NoFlash, subtract_noflash};
 use iron_core::image::{ChannelMode, Image, read_exr, read_image, read_mask};
 use iron_core::metrics::{psnr, ssim};
 use iron_neural::stage2::Stage2Render;
+
+/// The no-flash photo of view `stem` in `split_dir/image_noflash/`, when the split has that
+/// folder and `noflash` says to subtract it; an error when the folder lacks it.
+fn noflash_photo(split_dir: &Path, stem: &str, noflash: NoFlash) -> Result<Option<Image>> {
+    let dir = split_dir.join(NOFLASH_DIR);
+    if noflash == NoFlash::Ignore || !dir.is_dir() {
+        return Ok(None);
+    }
+    let found: Vec<_> = ["png", "jpg", "jpeg", "exr"]
+        .iter()
+        .map(|ext| dir.join(format!("{stem}.{ext}")))
+        .filter(|p| p.is_file())
+        .collect();
+    match found.as_slice() {
+        [one] => Ok(Some(read_image(one, ChannelMode::Rgb)?)),
+        [] => bail!(
+            "{} has no no-flash photo for view `{stem}` (every view needs one there, or set \
+             noflash = \"ignore\")",
+            dir.display()
+        ),
+        _ => bail!(
+            "{} has more than one no-flash photo for view `{stem}`",
+            dir.display()
+        ),
+    }
+}
 
 /// The ground truth of one view found in a split folder; each part is optional.
 pub struct Truth {
@@ -36,11 +63,22 @@ pub struct Truth {
 
 impl Truth {
     /// Reads what exists of the ground truth of view `name` (file stem `stem`) in `split_dir`;
-    /// files that exist but cannot be read are errors.
-    pub fn load(split_dir: &Path, name: &str, stem: &str) -> Result<Self> {
+    /// files that exist but cannot be read are errors. With [`NoFlash::Subtract`], a split with
+    /// no-flash photos (`image_noflash/`) has the view's one subtracted from its photo, as
+    /// training does; the view must then have one.
+    pub fn load(split_dir: &Path, name: &str, stem: &str, noflash: NoFlash) -> Result<Self> {
         let image_path = split_dir.join("image").join(name);
         let image = if image_path.is_file() {
-            Some(read_image(&image_path, ChannelMode::Rgb)?)
+            let photo = read_image(&image_path, ChannelMode::Rgb)?;
+            Some(match noflash_photo(split_dir, stem, noflash)? {
+                Some(dark) => subtract_noflash(&photo, &dark).with_context(|| {
+                    format!(
+                        "subtracting the no-flash photo of `{name}` in {}",
+                        split_dir.display()
+                    )
+                })?,
+                None => photo,
+            })
         } else {
             None
         };
@@ -566,5 +604,28 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("8x8"), "{err}");
+    }
+
+    /// The photo of a split with no-flash photos is compared minus its no-flash photo, as
+    /// training reads it, unless the run ignored them; a missing one is an error.
+    #[test]
+    fn the_truth_subtracts_the_noflash_photo_as_training_does() {
+        use iron_core::image::{ExrPrecision, write_exr};
+        let dir = tempfile::tempdir().unwrap();
+        let split = dir.path();
+        let photo = Image::from_fn(4, 3, 3, |x, y, c| 0.1 * (x + y + c) as f32);
+        let dark = Image::filled(4, 3, &[0.05, 0.1, 0.02]);
+        std::fs::create_dir_all(split.join("image")).unwrap();
+        write_exr(split.join("image/0.exr"), &photo, ExrPrecision::F32).unwrap();
+        let load = |p| Truth::load(split, "0.exr", "0", p);
+        // Without the folder, nothing to subtract.
+        assert_eq!(load(NoFlash::Subtract).unwrap().image.unwrap(), photo);
+        std::fs::create_dir_all(split.join(NOFLASH_DIR)).unwrap();
+        let e = format!("{:#}", load(NoFlash::Subtract).err().unwrap());
+        assert!(e.contains("no no-flash photo") && e.contains("`0`"), "{e}");
+        write_exr(split.join("image_noflash/0.exr"), &dark, ExrPrecision::F32).unwrap();
+        let want = subtract_noflash(&photo, &dark).unwrap();
+        assert_eq!(load(NoFlash::Subtract).unwrap().image.unwrap(), want);
+        assert_eq!(load(NoFlash::Ignore).unwrap().image.unwrap(), photo);
     }
 }

@@ -238,7 +238,7 @@ pub fn evaluate(options: &EvalOptions, progress: &dyn Progress) -> Result<EvalRe
         .with_context(|| format!("creating a temporary folder in {}", out.display()))?;
     let mut albedo_stems = Vec::new();
     for ((name, cam), stem) in cams.iter().zip(&stems) {
-        let truth = Truth::load(&split_dir, name, stem)?;
+        let truth = Truth::load(&split_dir, name, stem, source.noflash())?;
         let Some(gt_image) = &truth.image else {
             bail!(
                 "{} has no photo for camera `{name}` ({} is missing)",

@@ -9,7 +9,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, ensure};
 use iron_core::camera::Camera;
-use iron_core::dataset::{output_stems, read_cam_dict};
+use iron_core::dataset::{NoFlash, output_stems, read_cam_dict};
 use iron_core::export::{FILE_MANIFEST, read_asset};
 use iron_core::image::{ExrPrecision, Image, PngDepth, write_exr, write_png};
 use iron_core::limits::{check_memory, check_range};
@@ -54,6 +54,15 @@ impl Source {
         match self {
             Self::Network(run) => &run.warnings,
             Self::Asset { .. } => &[],
+        }
+    }
+
+    /// What the comparisons do with the split's no-flash photos: what the run trained with (an
+    /// ASSET subtracts them, the default).
+    pub fn noflash(&self) -> NoFlash {
+        match self {
+            Self::Network(run) => run.config.noflash,
+            Self::Asset { .. } => NoFlash::default(),
         }
     }
 
@@ -277,7 +286,7 @@ pub fn render_cameras(options: &RenderOptions, progress: &dyn Progress) -> Resul
             )?;
         }
         if options.downscale == 1 {
-            let truth = Truth::load(&split_dir, name, stem)?;
+            let truth = Truth::load(&split_dir, name, stem, source.noflash())?;
             views.push(compare_view(name, &r, &truth, light == RenderLight::Flash)?);
         }
         progress.advance();

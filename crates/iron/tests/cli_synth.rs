@@ -311,3 +311,109 @@ fn synth_simulates_a_real_capture() {
     let o = iron(&bad.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--jpeg"));
 }
+
+/// `--noflash` writes every view twice, flash on and off; loading subtracts the second from
+/// the first, which takes the room's light away again: the photos of a dim room become those
+/// of a dark one, up to the 8-bit coding. A split missing one no-flash photo is refused.
+#[test]
+fn synth_noflash_photos_subtract_the_room() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (dark, room) = (tmp.path().join("dark"), tmp.path().join("room"));
+    let args = |out: &Path, extra: &[&str]| {
+        let mut v = vec![
+            "synth",
+            "--scene",
+            "sphere",
+            "--out",
+            out.to_str().unwrap(),
+            "--train-views",
+            "3",
+            "--test-views",
+            "1",
+            "--width",
+            "32",
+            "--supersample",
+            "1",
+        ];
+        v.extend_from_slice(extra);
+        ok(&iron(&v));
+    };
+    args(&dark, &[]);
+    args(&room, &["--ambient", "0.1", "--noflash"]);
+    for split in ["train", "test"] {
+        assert!(room.join(split).join("image_noflash/0.png").is_file());
+    }
+    let (a, b) = (
+        IronDataset::load(&dark).unwrap(),
+        IronDataset::load(&room).unwrap(),
+    );
+    let mean_abs = |x: &iron_core::image::Image, y: &iron_core::image::Image| {
+        x.data
+            .iter()
+            .zip(&y.data)
+            .map(|(p, q)| f64::from((p - q).abs()))
+            .sum::<f64>()
+            / x.data.len() as f64
+    };
+    let scanned = iron_core::dataset::scan_split(&room.join("train")).unwrap();
+    assert!(scanned.has_noflash());
+    let (raw, _) = iron_core::dataset::validate::load_split_files(
+        scanned.with_noflash(iron_core::dataset::NoFlash::Ignore),
+    )
+    .unwrap();
+    for (k, (va, vb)) in a.train.views.iter().zip(&b.train.views).enumerate() {
+        let (subtracted, ignored) = (
+            mean_abs(&va.image, &vb.image),
+            mean_abs(&va.image, &raw.views[k].image),
+        );
+        assert!(
+            subtracted < 1e-3 && ignored > 10.0 * subtracted,
+            "view {k}: {subtracted} subtracted, {ignored} as photographed"
+        );
+    }
+    let (ta, tb) = (
+        &a.test.as_ref().unwrap().views[0],
+        &b.test.as_ref().unwrap().views[0],
+    );
+    assert!(mean_abs(&ta.image, &tb.image) < 1e-3);
+    // `iron check` reports the room's share of the light on the object: the no-flash photo's
+    // luminance over the photo's, summed over the unit sphere's footprint.
+    let lum = |i: &iron_core::image::Image, x: usize, y: usize| {
+        let p = i.pixel(x, y);
+        0.2126 * f64::from(p[0]) + 0.7152 * f64::from(p[1]) + 0.0722 * f64::from(p[2])
+    };
+    let report = iron_core::dataset::check::check_dataset(&room).unwrap();
+    for (k, view) in b.train.views.iter().enumerate() {
+        let fp = iron_core::dataset::validate::sphere_footprint(&view.camera);
+        let (taken, flash) = fp.pixels.iter().fold((0.0, 0.0), |(t, f), &(x, y)| {
+            (
+                t + lum(&raw.views[k].image, x, y),
+                f + lum(&view.image, x, y),
+            )
+        });
+        let expected = (taken - flash) / taken;
+        let found = report
+            .views
+            .iter()
+            .find(|v| v.split == "train" && v.name == view.name);
+        let share = found.and_then(|v| v.ambient_share).unwrap();
+        assert!(
+            expected > 0.01 && (share - expected).abs() < 1e-6,
+            "view {k}: share {share}, expected {expected}"
+        );
+    }
+    let dark_report = iron_core::dataset::check::check_dataset(&dark).unwrap();
+    assert!(dark_report.views.iter().all(|v| v.ambient_share.is_none()));
+    // Every view needs its no-flash photo; stray ones are refused too.
+    let noflash = room.join("train/image_noflash");
+    std::fs::rename(noflash.join("1.png"), tmp.path().join("1.png")).unwrap();
+    let e = format!("{:#}", IronDataset::load(&room).unwrap_err());
+    assert!(
+        e.contains("no no-flash photo") && e.contains("\"1.png\""),
+        "{e}"
+    );
+    std::fs::rename(tmp.path().join("1.png"), noflash.join("1.png")).unwrap();
+    std::fs::copy(noflash.join("1.png"), noflash.join("7.png")).unwrap();
+    let e = format!("{:#}", IronDataset::load(&room).unwrap_err());
+    assert!(e.contains("without a camera") && e.contains("7.png"), "{e}");
+}

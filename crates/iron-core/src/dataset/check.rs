@@ -9,9 +9,13 @@
 //! sees the unit sphere (whole, partly), the fraction of the image the sphere covers, the median
 //! linear luminance inside the sphere's footprint (scaled by the squared camera distance, since
 //! a collocated flash falls off as 1/d²: what remains should be constant when exposure, ISO and
-//! white balance were fixed) and the fraction of saturated pixels. **Warnings**: those of the
+//! white balance were fixed), the fraction of saturated pixels and, with no-flash photos, the
+//! share of the object's light that the room gives. The brightness and the background are
+//! measured on what training reads (each photo minus its no-flash photo), the saturation on
+//! the photo as taken. **Warnings**: those of the
 //! validation, the sphere only partly in view, a tiny footprint, exposure outliers (a factor 2
-//! from the median: auto-exposure was probably on), saturation, few views. Images are read one
+//! from the median: auto-exposure was probably on), saturation, a room giving most of the
+//! light, few views. Images are read one
 //! at a time per thread.
 
 use std::path::Path;
@@ -26,7 +30,10 @@ use super::normalize::{NormalizationFile, ReprojectionSpread};
 use super::read_light;
 use super::store::{StoreSource, load_samples};
 pub use super::validate::Visibility;
-use super::validate::{ViewFiles, camera_error_in, dataset_layout, scan_split, sphere_footprint};
+use super::validate::{
+    ViewFiles, camera_error_in, dataset_layout, load_photo, scan_split, sphere_footprint,
+};
+use crate::image::Image;
 use crate::samples::SampleKind;
 
 /// The findings for one view.
@@ -49,8 +56,12 @@ pub struct ViewCheck {
     pub median: Option<f64>,
     /// `median · distance²`, the flash-falloff-corrected brightness.
     pub exposure: Option<f64>,
-    /// Fraction of pixels with a channel at or above 0.999 (8-bit 255).
+    /// Fraction of pixels with a channel at or above 0.999 (8-bit 255), in the photo as taken
+    /// (before a no-flash photo is subtracted).
     pub saturated: f64,
+    /// With a no-flash photo: the share of the light on the object (the sphere's footprint)
+    /// that the room gives, the no-flash photo's mean luminance there over the photo's.
+    pub ambient_share: Option<f64>,
     /// Mean linear luminance of the pixels outside the unit sphere's footprint, which only the
     /// room can light (None without a readable image or such pixels).
     pub background: Option<f64>,
@@ -129,6 +140,9 @@ pub const LIT_FLOOR_MAX: f64 = 0.05;
 
 /// Above this spread of the training photos' exposure (stops), `iron check` warns.
 pub const EXPOSURE_SPREAD_WARNING: f64 = 0.25;
+/// Above this share of the object's light coming from the room (no-flash photos), `iron check`
+/// warns.
+pub const AMBIENT_SHARE_WARNING: f64 = 0.5;
 /// Above this background brightness, as a fraction of the object's median, `iron check` warns.
 pub const BACKGROUND_WARNING: f64 = 0.05;
 
@@ -137,6 +151,22 @@ impl CheckReport {
     pub fn ok(&self) -> bool {
         self.errors.is_empty()
     }
+}
+
+/// Linear luminance (Rec. 709) of pixel `(x, y)` of an RGB image.
+fn luminance(img: &Image, x: usize, y: usize) -> f64 {
+    let p = img.pixel(x, y);
+    0.2126 * f64::from(p[0]) + 0.7152 * f64::from(p[1]) + 0.0722 * f64::from(p[2])
+}
+
+/// Fraction of the pixels with a channel at or above 0.999 (8-bit 255).
+fn saturated_fraction(img: &Image) -> f64 {
+    let (w, h) = img.size();
+    let sat = (0..h)
+        .flat_map(|y| (0..w).map(move |x| (x, y)))
+        .filter(|&(x, y)| img.pixel(x, y).iter().any(|&v| v >= 0.999))
+        .count();
+    sat as f64 / (w * h) as f64
 }
 
 /// Validates one view as training does ([`load_samples`], [`camera_error_in`]) and analyses it;
@@ -151,7 +181,7 @@ fn check_view(split: &str, files: &ViewFiles) -> (ViewCheck, Vec<String>) {
     }
     let distance = cam.center().length();
     let (mut median, mut saturated, mut sample_kind) = (None, 0.0, None);
-    let mut background = None;
+    let (mut background, mut ambient_share) = (None, None);
     let source = StoreSource::of_view(files);
     match load_samples(&source) {
         Err(e) => errors.push(format!("{id}: {e:#}")),
@@ -159,15 +189,31 @@ fn check_view(split: &str, files: &ViewFiles) -> (ViewCheck, Vec<String>) {
             sample_kind = Some(samples.kind());
             let img = &samples.to_image();
             let (w, h) = img.size();
-            let sat = (0..h)
-                .flat_map(|y| (0..w).map(move |x| (x, y)))
-                .filter(|&(x, y)| img.pixel(x, y).iter().any(|&v| v >= 0.999))
-                .count();
-            saturated = sat as f64 / (w * h) as f64;
-            let luminance = |x: usize, y: usize| {
-                let p = img.pixel(x, y);
-                0.2126 * f64::from(p[0]) + 0.7152 * f64::from(p[1]) + 0.0722 * f64::from(p[2])
+            let size = (w, h);
+            // Saturation is the photo's as taken; the room's share compares the two photos.
+            let taken = match &files.noflash {
+                None => None,
+                Some(_) => match load_photo(&files.image, size, &files.key) {
+                    Ok(p) => Some(p.to_image()),
+                    Err(e) => {
+                        errors.push(format!("{id}: {e:#}"));
+                        None
+                    }
+                },
             };
+            saturated = saturated_fraction(taken.as_ref().unwrap_or(img));
+            if let Some(t) = &taken {
+                let on_object = |i: &Image| {
+                    footprint
+                        .pixels
+                        .iter()
+                        .map(|&(x, y)| luminance(i, x, y))
+                        .sum::<f64>()
+                };
+                let (all, flash) = (on_object(t), on_object(img));
+                ambient_share = (all > 0.0).then(|| ((all - flash) / all).clamp(0.0, 1.0));
+            }
+            let luminance = |x: usize, y: usize| luminance(img, x, y);
             let mut inside = vec![false; w * h];
             for &(x, y) in &footprint.pixels {
                 inside[y * w + x] = true;
@@ -209,6 +255,7 @@ fn check_view(split: &str, files: &ViewFiles) -> (ViewCheck, Vec<String>) {
         median,
         exposure: median.map(|m| m * distance * distance),
         saturated,
+        ambient_share,
         background,
         sample_kind,
         source,
@@ -381,6 +428,26 @@ pub fn check_dataset(root: impl AsRef<Path>) -> Result<CheckReport> {
                 .cloned()
                 .collect::<Vec<_>>()
                 .join(", ")
+        ));
+    }
+    let roomy: Vec<String> = rep
+        .views
+        .iter()
+        .filter_map(|v| {
+            let share = v.ambient_share?;
+            (share > AMBIENT_SHARE_WARNING)
+                .then(|| format!("{}/{} ({:.0}%)", v.split, v.name, 100.0 * share))
+        })
+        .collect();
+    if !roomy.is_empty() {
+        rep.warnings.push(format!(
+            "in {} view(s) the room gives more than {:.0}% of the light on the object (the \
+             no-flash photo against the photo): what is left after the subtraction is the \
+             flash's light with both photos' noise and 8-bit steps; darken the room or bring \
+             the flash closer: {}",
+            roomy.len(),
+            100.0 * AMBIENT_SHARE_WARNING,
+            roomy.iter().take(8).cloned().collect::<Vec<_>>().join(", ")
         ));
     }
     let norm = root.join("normalization.json");

@@ -7,11 +7,15 @@
 //! SCENE/{train,test}/image/<name>.exr     or: linear EXR (half or float)
 //! SCENE/{train,test}/image/<name>.jpg     or: 8-bit JPEG (.jpeg too), gamma 2.2 like PNG
 //! SCENE/{train,test}/mask/<name>.png      optional: 255 = object
+//! SCENE/{train,test}/image_noflash/<name>.png   optional: the same view without the flash
 //! ```
 //!
 //! **File rule.** A cam_dict key is `<name>.png` (or `<name>.exr`); its image is
 //! `image/<name>.png`, `.jpg`, `.jpeg` or `.exr`, exactly one of them must exist. Its mask, if the
-//! split has a `mask/` folder, is `mask/<name>.png`. Other folders (e.g. the reference data's
+//! split has a `mask/` folder, is `mask/<name>.png`. When the split has an `image_noflash/`
+//! folder, every view has a no-flash photo there (same stem, any image extension, taken with
+//! the same exposure), and the view's image is its photo minus that one in linear values: the
+//! flash's light alone, without the room's (config key `noflash`, [`NoFlash`]). Other folders (e.g. the reference data's
 //! `image_linear/`) are ignored. The key, unchanged, is the view's [`View::name`].
 //!
 //! K and W2C are row-major; W2C maps world to camera in the OpenCV convention (x right, y down,
@@ -54,8 +58,9 @@ use rayon::prelude::*;
 pub use cam_dict::{format_cam_dict, parse_cam_dict, read_cam_dict, write_cam_dict};
 pub use natural::natural_cmp;
 pub use validate::{
-    SplitFiles, ViewFiles, camera_error, camera_warnings, check_cameras, dataset_layout,
-    load_split, load_view, output_stems, scan_split,
+    NOFLASH_DIR, NoFlash, SplitFiles, ViewFiles, camera_error, camera_warnings, check_cameras,
+    dataset_layout, load_flash_photo, load_split, load_view, output_stems, scan_split,
+    subtract_noflash,
 };
 use validate::{check_key, key_stem, list_images, list_names};
 
@@ -229,6 +234,9 @@ pub struct WriteOptions {
     /// Also write linear copies `image_linear/<name>.exr` (the reference data's convention; the
     /// loader ignores that folder). Default: none.
     pub linear_copy: Option<ExrPrecision>,
+    /// Whether the split has no-flash photos, `image_noflash/<name>.<ext>` in the format of
+    /// `image` ([`SplitWriter::write_noflash`]). Default: no.
+    pub noflash: bool,
 }
 
 impl Default for WriteOptions {
@@ -236,6 +244,7 @@ impl Default for WriteOptions {
         Self {
             image: ImageFileFormat::Png(PngDepth::Eight),
             linear_copy: None,
+            noflash: false,
         }
     }
 }
@@ -340,6 +349,11 @@ impl SplitWriter {
         for (folder, ext, wanted) in [
             (self.dir.join("image"), self.image_ext(), true),
             (self.dir.join("mask"), "png", self.masks),
+            (
+                self.dir.join(NOFLASH_DIR),
+                self.image_ext(),
+                self.options.noflash,
+            ),
         ] {
             if !folder.is_dir() {
                 continue;
@@ -377,6 +391,9 @@ impl SplitWriter {
         }
         if self.options.linear_copy.is_some() {
             folders.push(self.dir.join("image_linear"));
+        }
+        if self.options.noflash {
+            folders.push(self.dir.join(NOFLASH_DIR));
         }
         for f in &folders {
             std::fs::create_dir_all(f)
@@ -457,15 +474,7 @@ impl SplitWriter {
             rgb = image.to_rgb();
             &rgb
         };
-        let path = self
-            .dir
-            .join("image")
-            .join(format!("{stem}.{}", self.image_ext()));
-        match self.options.image {
-            ImageFileFormat::Png(depth) => crate::image::write_png(&path, img, depth)?,
-            ImageFileFormat::Exr(p) => crate::image::write_exr(&path, img, p)?,
-            ImageFileFormat::Jpeg(q) => crate::image::write_jpeg(&path, img, q)?,
-        }
+        self.write_photo("image", stem, img)?;
         if let Some(m) = mask {
             crate::image::write_mask(self.dir.join("mask").join(format!("{stem}.png")), m)?;
         }
@@ -477,5 +486,31 @@ impl SplitWriter {
             )?;
         }
         Ok(())
+    }
+
+    /// Writes view `k`'s no-flash photo, `image_noflash/<stem>.<ext>` (a split planned with
+    /// [`WriteOptions::noflash`]), checked as [`Self::check_view`] checks its image.
+    pub fn write_noflash(&self, k: usize, image: &Image) -> Result<()> {
+        if !self.options.noflash {
+            bail!(
+                "cannot write {}: the split has no no-flash photos",
+                self.dir.display()
+            );
+        }
+        self.check_view(k, image, None)?;
+        self.write_photo(NOFLASH_DIR, &self.stems[k], &image.to_rgb())
+    }
+
+    /// Writes `folder/<stem>.<ext>` in the split's image format.
+    fn write_photo(&self, folder: &str, stem: &str, img: &Image) -> Result<()> {
+        let path = self
+            .dir
+            .join(folder)
+            .join(format!("{stem}.{}", self.image_ext()));
+        match self.options.image {
+            ImageFileFormat::Png(depth) => crate::image::write_png(&path, img, depth),
+            ImageFileFormat::Exr(p) => crate::image::write_exr(&path, img, p),
+            ImageFileFormat::Jpeg(q) => crate::image::write_jpeg(&path, img, q),
+        }
     }
 }

@@ -34,7 +34,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, anyhow, ensure};
 use rayon::prelude::*;
 
-use super::validate::{ViewFiles, first_failure, load_photo, read_view_mask};
+use super::validate::{ViewFiles, first_failure, load_flash_photo, read_view_mask};
 use crate::image::Image;
 use crate::samples::{SampleData, SampleKind, Samples, extend_linear_le};
 
@@ -129,6 +129,8 @@ pub struct StoreSource {
     /// Its mask, read to check it (readable, the camera's size) and not kept: training never
     /// uses masks.
     pub mask: Option<PathBuf>,
+    /// Its no-flash photo, subtracted from it (the store then keeps float samples).
+    pub noflash: Option<PathBuf>,
 }
 
 /// Compact RGB photos read by pixel, window or whole image (module docs).
@@ -464,6 +466,7 @@ impl StoreSource {
             size: (v.camera.width as usize, v.camera.height as usize),
             key: v.key.clone(),
             mask: v.mask.clone(),
+            noflash: v.noflash.clone(),
         }
     }
 }
@@ -479,9 +482,10 @@ pub fn check_photos(views: &[ViewFiles]) -> Result<()> {
 }
 
 /// Decodes one photo as RGB samples and checks it as [`super::load_view`] checks a view: its
-/// size against its camera's, finite values, a readable mask of the same size.
+/// size against its camera's, finite values, a readable mask of the same size; minus its
+/// no-flash photo when it has one ([`load_flash_photo`]).
 pub fn load_samples(s: &StoreSource) -> Result<Samples> {
-    let samples = load_photo(&s.path, s.size, &s.key)?;
+    let samples = load_flash_photo(&s.path, s.noflash.as_deref(), s.size, &s.key)?;
     if let Some(mask) = &s.mask {
         read_view_mask(mask, s.size, &s.key)?;
     }

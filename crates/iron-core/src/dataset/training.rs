@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Result, anyhow, ensure};
 
 use super::store::{ImageStore, StoreOptions, StoreSource, check_photos};
-use super::validate::{ViewFiles, check_cameras, dataset_layout, scan_split};
+use super::validate::{NoFlash, ViewFiles, check_cameras, dataset_layout, scan_split};
 use super::{IronDataset, View, load_view, read_light};
 use crate::camera::Camera;
 
@@ -39,19 +39,22 @@ pub struct TrainingViews {
     pub store: ImageStore,
     /// Non-fatal findings of the loading, for the caller to print.
     pub warnings: Vec<String>,
+    /// Whether the photos are differences of flash and no-flash photos (`image_noflash/`).
+    pub noflash_subtracted: bool,
     validation: Validation,
 }
 
 impl TrainingViews {
     /// Opens a dataset folder (a scene root or a split folder, as [`IronDataset::load`]) and
     /// decodes its training photos into a store made with `options`. The validation views are
-    /// those of the test split, or of the training split when there is none.
-    pub fn open(root: &Path, options: &StoreOptions) -> Result<Self> {
+    /// those of the test split, or of the training split when there is none. `noflash` says
+    /// what becomes of no-flash photos (`image_noflash/`) in both.
+    pub fn open(root: &Path, options: &StoreOptions, noflash: NoFlash) -> Result<Self> {
         let layout = dataset_layout(root)?;
         let mut warnings = layout.warnings;
         let mut splits = Vec::with_capacity(layout.splits.len());
         for (_, dir) in &layout.splits {
-            let files = scan_split(dir)?;
+            let files = scan_split(dir)?.with_noflash(noflash);
             check_cameras(&files)?;
             warnings.extend(files.warnings.iter().cloned());
             splits.push(files.views);
@@ -68,6 +71,7 @@ impl TrainingViews {
         );
         let sources: Vec<StoreSource> = train.iter().map(StoreSource::of_view).collect();
         let store = ImageStore::from_files(&sources, options)?;
+        let noflash_subtracted = sources.iter().any(|s| s.noflash.is_some());
         let validation = match splits.next() {
             Some(test) if !test.is_empty() => {
                 check_photos(&test)?;
@@ -81,6 +85,7 @@ impl TrainingViews {
             cameras: train.into_iter().map(|v| v.camera).collect(),
             store,
             warnings,
+            noflash_subtracted,
             validation: Validation::Files(validation),
         })
     }
@@ -106,6 +111,7 @@ impl TrainingViews {
             cameras: views.iter().map(|v| v.camera.clone()).collect(),
             store,
             warnings: dataset.warnings.clone(),
+            noflash_subtracted: false,
             validation: Validation::Views(validation),
         })
     }

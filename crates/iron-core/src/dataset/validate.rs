@@ -14,7 +14,7 @@ use rayon::prelude::*;
 
 use crate::camera::Camera;
 use crate::image::{ChannelMode, Image, extension_lower};
-use crate::samples::Samples;
+use crate::samples::{SampleData, Samples};
 
 use super::normalize::frustum_inradius;
 use super::{CAM_DICT, LIGHT_FILE, Split, View, read_cam_dict};
@@ -246,6 +246,10 @@ pub struct ViewFiles {
     pub image: PathBuf,
     /// Its mask, `mask/<stem>.png`, when the split has masks.
     pub mask: Option<PathBuf>,
+    /// Its no-flash photo, `image_noflash/<stem>.png`, `.jpg` / `.jpeg` or `.exr`, when the
+    /// split has that folder (then every view has one): subtracted from the photo
+    /// ([`load_flash_photo`]).
+    pub noflash: Option<PathBuf>,
 }
 
 /// One split folder with every view's files found and its cameras validated; images not read.
@@ -257,6 +261,63 @@ pub struct SplitFiles {
     pub views: Vec<ViewFiles>,
     /// Non-fatal findings (ignored files, missing masks, cameras that do not see the origin).
     pub warnings: Vec<String>,
+}
+
+impl SplitFiles {
+    /// Whether the split's views have no-flash photos (`image_noflash/`).
+    pub fn has_noflash(&self) -> bool {
+        self.views.iter().any(|v| v.noflash.is_some())
+    }
+
+    /// The split as [`NoFlash`] says to read it: with [`NoFlash::Ignore`] the no-flash photos
+    /// are forgotten (neither read nor subtracted).
+    pub fn with_noflash(mut self, policy: NoFlash) -> Self {
+        if policy == NoFlash::Ignore {
+            for v in &mut self.views {
+                v.noflash = None;
+            }
+        }
+        self
+    }
+}
+
+/// What to do with a split's no-flash photos (`image_noflash/`, docs/method.md §1): the config
+/// key `noflash`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum NoFlash {
+    /// Each photo minus its no-flash photo, in linear values: the flash's light alone.
+    #[default]
+    Subtract,
+    /// The photos as they are; the no-flash photos are not read.
+    Ignore,
+}
+
+/// The folder of a split's no-flash photos.
+pub const NOFLASH_DIR: &str = "image_noflash";
+
+/// The image of `stem` in a folder listing: none, the one file, or several (ambiguous).
+enum Found {
+    Missing,
+    One(PathBuf),
+    Ambiguous,
+}
+
+fn find_image(listing: &Listing, dir: &Path, stem: &str) -> Found {
+    let candidates: Vec<&String> = listing
+        .by_stem
+        .get(stem)
+        .map(|v| {
+            v.iter()
+                .filter(|n| matches!(ext_of(n).as_str(), "png" | "exr" | "jpg" | "jpeg"))
+                .collect()
+        })
+        .unwrap_or_default();
+    match candidates.as_slice() {
+        [] => Found::Missing,
+        [one] => Found::One(dir.join(one)),
+        _ => Found::Ambiguous,
+    }
 }
 
 /// Reads a split's cameras and finds each view's files (the file rule of the module docs),
@@ -293,6 +354,13 @@ pub fn scan_split(dir: &Path) -> Result<SplitFiles> {
     let mut missing = Vec::new();
     let mut ambiguous = Vec::new();
     let mut missing_masks = Vec::new();
+    let mut missing_noflash = Vec::new();
+    let noflash_dir = dir.join(NOFLASH_DIR);
+    let noflash_images = if noflash_dir.is_dir() {
+        Some(list_images(&noflash_dir)?)
+    } else {
+        None
+    };
     let mut pending = Vec::with_capacity(cams.len());
     for (key, camera) in cams {
         let stem = check_key(&key)
@@ -304,25 +372,30 @@ pub fn scan_split(dir: &Path) -> Result<SplitFiles> {
                 dict_path.display()
             );
         }
-        let candidates: Vec<&String> = images
-            .by_stem
-            .get(&stem)
-            .map(|v| {
-                v.iter()
-                    .filter(|n| matches!(ext_of(n).as_str(), "png" | "exr" | "jpg" | "jpeg"))
-                    .collect()
-            })
-            .unwrap_or_default();
-        let image = match candidates.as_slice() {
-            [] => {
+        let image = match find_image(&images, &image_dir, &stem) {
+            Found::Missing => {
                 missing.push(key.clone());
                 continue;
             }
-            [one] => image_dir.join(one),
-            _ => {
+            Found::One(path) => path,
+            Found::Ambiguous => {
                 ambiguous.push(key.clone());
                 continue;
             }
+        };
+        let noflash = match &noflash_images {
+            None => None,
+            Some(listing) => match find_image(listing, &noflash_dir, &stem) {
+                Found::One(path) => Some(path),
+                Found::Missing => {
+                    missing_noflash.push(key.clone());
+                    None
+                }
+                Found::Ambiguous => {
+                    ambiguous.push(format!("{NOFLASH_DIR}/{stem}"));
+                    None
+                }
+            },
         };
         let mask = match &masks {
             None => None,
@@ -343,6 +416,7 @@ pub fn scan_split(dir: &Path) -> Result<SplitFiles> {
             camera,
             image,
             mask,
+            noflash,
         });
     }
     if !missing.is_empty() {
@@ -361,15 +435,30 @@ pub fn scan_split(dir: &Path) -> Result<SplitFiles> {
             list_names(&ambiguous)
         );
     }
-    let extra = images.without_camera(&stems);
-    if !extra.is_empty() {
+    if !missing_noflash.is_empty() {
         bail!(
-            "{}: {} image(s) without a camera in {}: {}",
-            image_dir.display(),
-            extra.len(),
-            dict_path.display(),
-            list_names(&extra)
+            "{}: {} of {} views have no no-flash photo (expected <name>.png, <name>.jpg or \
+             <name>.exr): {}; give every view one, or move the folder away to train on the \
+             photos as they are",
+            noflash_dir.display(),
+            missing_noflash.len(),
+            missing_noflash.len() + pending.len(),
+            list_names(&missing_noflash)
         );
+    }
+    for (dir, listing) in std::iter::once((&image_dir, &images))
+        .chain(noflash_images.as_ref().map(|l| (&noflash_dir, l)))
+    {
+        let extra = listing.without_camera(&stems);
+        if !extra.is_empty() {
+            bail!(
+                "{}: {} image(s) without a camera in {}: {}",
+                dir.display(),
+                extra.len(),
+                dict_path.display(),
+                list_names(&extra)
+            );
+        }
     }
     if let Some(m) = &masks {
         if !missing_masks.is_empty() {
@@ -464,7 +553,7 @@ fn ext_of(name: &str) -> String {
 /// values, a readable (not truncated) mask of the same size.
 pub fn load_view(p: &ViewFiles) -> Result<View> {
     let size = (p.camera.width as usize, p.camera.height as usize);
-    let image = load_photo(&p.image, size, &p.key)?.to_image();
+    let image = load_flash_photo(&p.image, p.noflash.as_deref(), size, &p.key)?.to_image();
     let mask = p
         .mask
         .as_deref()
@@ -498,6 +587,51 @@ pub fn load_photo(path: &Path, size: (usize, usize), key: &str) -> Result<Sample
         );
     }
     Ok(samples)
+}
+
+/// Reads the photo of view `key` as [`load_photo`] does and, when it has a no-flash photo,
+/// subtracts that one from it ([`subtract_noflash`]): the light of the flash alone, as float
+/// samples.
+pub fn load_flash_photo(
+    path: &Path,
+    noflash: Option<&Path>,
+    size: (usize, usize),
+    key: &str,
+) -> Result<Samples> {
+    let photo = load_photo(path, size, key)?;
+    match noflash {
+        None => Ok(photo),
+        Some(n) => {
+            let dark = load_photo(n, size, key)?.to_image();
+            let image = subtract_noflash(&photo.to_image(), &dark)
+                .with_context(|| format!("{}", n.display()))?;
+            Samples::new(image.width, image.height, 3, SampleData::F32(image.data))
+        }
+    }
+}
+
+/// `photo − noflash`, linear RGB images of one size. Negative differences are kept: where the
+/// flash adds nothing the two photos differ by their noise only, and clipping it at 0 would
+/// brighten the dark parts on average (stage 2 compares gamma-encoded values, which clamp at 0
+/// anyway).
+pub fn subtract_noflash(photo: &Image, noflash: &Image) -> Result<Image> {
+    anyhow::ensure!(
+        photo.size() == noflash.size() && photo.channels == noflash.channels,
+        "the no-flash photo is {}x{} with {} channels, the photo {}x{} with {}",
+        noflash.width,
+        noflash.height,
+        noflash.channels,
+        photo.width,
+        photo.height,
+        photo.channels
+    );
+    let data = photo
+        .data
+        .iter()
+        .zip(&noflash.data)
+        .map(|(a, b)| a - b)
+        .collect();
+    Image::from_data(photo.width, photo.height, photo.channels, data)
 }
 
 /// Reads the mask of view `key` and checks that it is readable and `size` pixels.

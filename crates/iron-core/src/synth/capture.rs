@@ -23,6 +23,10 @@
 //!   the true cameras, which are kept in `train/cam_dict_true.json` (the camera dictionary format)
 //!   for tests and `iron eval`.
 //!
+//! - **No-flash photos**: every view is also written without the flash (`image_noflash/`, the
+//!   ambient light alone), with the same exposure and JPEG and noise of its own, as a capture
+//!   that takes each photo twice, flash on and off, with a locked exposure.
+//!
 //! Every draw comes from a named stream ([`crate::rng::stream_rng`]) of the capture's seed and the
 //! view's index, so a dataset is reproducible and one effect's draws do not move another's.
 
@@ -39,6 +43,8 @@ use crate::rng::stream_rng;
 pub const STREAM_EXPOSURE: u64 = 0x6578_706f_7375_7265;
 /// Sensor noise, per training view.
 pub const STREAM_NOISE: u64 = 0x6e6f_6973_6573_6e73;
+/// Sensor noise of the no-flash photos, per training view.
+pub const STREAM_NOISE_NOFLASH: u64 = 0x6e6f_666c_6173_686e;
 /// Pose errors, per training view.
 pub const STREAM_POSE: u64 = 0x706f_7365_6e6f_6973;
 
@@ -62,6 +68,8 @@ pub struct CaptureEffects {
     pub pose_noise_deg: f64,
     /// Deviation of the written cameras' translation error, in scene units.
     pub pose_noise_t: f64,
+    /// Whether every view also gets a no-flash photo (`image_noflash/`).
+    pub noflash: bool,
     /// Seed of every draw.
     pub seed: u64,
 }
@@ -135,6 +143,16 @@ impl CaptureEffects {
     /// What the sensor makes of training view `view`'s linear photo: the exposure gain, then
     /// the noise (module docs).
     pub fn expose(&self, image: &mut Image, view: usize) {
+        self.expose_with(image, view, STREAM_NOISE);
+    }
+
+    /// What the sensor makes of training view `view`'s no-flash photo: the same gain as its
+    /// photo, noise of its own.
+    pub fn expose_noflash(&self, image: &mut Image, view: usize) {
+        self.expose_with(image, view, STREAM_NOISE_NOFLASH);
+    }
+
+    fn expose_with(&self, image: &mut Image, view: usize, noise_stream: u64) {
         let gain = self.exposure(view);
         if gain != 1.0 {
             for v in &mut image.data {
@@ -142,7 +160,7 @@ impl CaptureEffects {
             }
         }
         if self.noise > 0.0 {
-            let mut rng = stream_rng(self.seed, STREAM_NOISE, view as u64);
+            let mut rng = stream_rng(self.seed, noise_stream, view as u64);
             let s = self.noise;
             for v in &mut image.data {
                 let x = f64::from(*v).max(0.0);

@@ -205,6 +205,7 @@ fn render_split(
     if let (true, Some(q)) = (sensor, capture.jpeg) {
         options.image = ImageFileFormat::Jpeg(q);
     }
+    options.noflash = capture.noflash;
     let writer = SplitWriter::plan(dir, &written, true, &options)?;
     writer.create()?;
     let group = views_in_flight();
@@ -224,6 +225,18 @@ fn render_split(
         renders.par_iter().enumerate().try_for_each(|(i, r)| {
             writer.write_view(g * group + i, &r.color, Some(&r.aovs.mask))
         })?;
+        if capture.noflash {
+            // The same views with the flash off: the room's light alone.
+            let dark = render_captured(gt, cams, (0.0, how.samples_per_axis), capture, &|| {});
+            dark.into_par_iter()
+                .enumerate()
+                .try_for_each(|(i, mut r)| {
+                    if sensor {
+                        capture.expose_noflash(&mut r.color, g * group + i);
+                    }
+                    writer.write_noflash(g * group + i, &r.color)
+                })?;
+        }
         if aovs {
             write_aovs(dir, cams, &renders)?;
         }

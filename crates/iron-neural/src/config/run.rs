@@ -23,6 +23,7 @@ use toml::{Table, Value};
 use super::Preset;
 use crate::stage1::Stage1Config;
 use crate::stage2::Stage2Config;
+use iron_core::dataset::NoFlash;
 
 /// The `paper` preset: every key, with IRON's values (docs/method.md).
 pub const PAPER_PRESET: &str = include_str!("../../presets/paper.toml");
@@ -45,6 +46,11 @@ pub struct RunConfig {
     /// Seed of everything random in both stages: initial weights, pixel batches and patches,
     /// sample jitter, eikonal points (each from its own named stream, [`crate::rng`]).
     pub seed: u64,
+    /// What becomes of the dataset's no-flash photos (`image_noflash/`, docs/method.md §1):
+    /// `"subtract"` them from the photos, in both stages and in `iron eval` (the default), or
+    /// `"ignore"` them. A dataset without them is read as it is either way.
+    #[serde(default)]
+    pub noflash: NoFlash,
     /// Stage 1: NeuS volume rendering (docs/method.md §3).
     pub stage1: Stage1Config,
     /// Stage 2: edge-aware physically based surface rendering (docs/method.md §4).
@@ -318,6 +324,31 @@ mod tests {
             legacy_document(&RunConfig::paper_document(), None)
                 .unwrap()
                 .is_none()
+        );
+    }
+
+    /// `noflash`: subtract by default, `ignore` by `--set`, anything else refused naming the
+    /// key; a run's config of a version without the key reads as subtracting.
+    #[test]
+    fn the_noflash_key_defaults_to_subtract_and_takes_ignore() {
+        assert_eq!(RunConfig::paper().noflash, NoFlash::Subtract);
+        let ignore = RunConfig::resolve(RunConfig::paper_document(), &["noflash=ignore"]).unwrap();
+        assert_eq!(ignore.noflash, NoFlash::Ignore);
+        let e = format!(
+            "{:#}",
+            RunConfig::resolve(RunConfig::paper_document(), &["noflash=always"]).unwrap_err()
+        );
+        assert!(e.contains("noflash") && e.contains("subtract"), "{e}");
+        let text = ignore.to_toml().unwrap();
+        assert_eq!(RunConfig::from_toml("run", &text).unwrap(), ignore);
+        let old: String = text
+            .lines()
+            .filter(|l| !l.starts_with("noflash"))
+            .map(|l| format!("{l}\n"))
+            .collect();
+        assert_eq!(
+            RunConfig::from_toml("old run", &old).unwrap().noflash,
+            NoFlash::Subtract
         );
     }
 }

@@ -332,8 +332,19 @@ pub fn open_training_views(plan: &TrainPlan, data: &Path) -> Result<Arc<Training
     let root = plan.run.root();
     let existed = root.exists();
     plan.run.claim()?;
-    match TrainingViews::open(data, &plan.store) {
-        Ok(views) => Ok(Arc::new(views)),
+    match TrainingViews::open(data, &plan.store, plan.config.noflash) {
+        Ok(mut views) => {
+            if views.noflash_subtracted && plan.config.stage2.ambient.enabled {
+                views.warnings.push(
+                    "stage2.ambient is enabled, but the photos have their no-flash photos \
+                     subtracted: no ambient light is left for it to learn (set \
+                     stage2.ambient.enabled=false, or noflash=\"ignore\" to model the room \
+                     instead)"
+                        .into(),
+                );
+            }
+            Ok(Arc::new(views))
+        }
         Err(e) => {
             if !existed {
                 remove_unused_run_folder(root);

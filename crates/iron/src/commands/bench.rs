@@ -8,6 +8,7 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use std::sync::Arc;
 
+use iron_core::dataset::NoFlash;
 use iron_core::dataset::store::{StoreOptions, StoreStats};
 use iron_core::dataset::training::TrainingViews;
 use iron_core::limits::{MAX_IMAGE_SIDE, check_range, check_size};
@@ -365,7 +366,7 @@ fn bench_dataset(
             capture: super::synth::CaptureArgs::default(),
         })?
     };
-    let views = TrainingViews::open(&data, &options)
+    let views = TrainingViews::open(&data, &options, NoFlash::Subtract)
         .with_context(|| format!("loading the dataset {}", data.display()))?;
     Ok(BenchData {
         views: Arc::new(views),

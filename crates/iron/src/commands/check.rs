@@ -197,6 +197,13 @@ pub fn run(args: &CheckArgs) -> Result<()> {
         );
     }
     println!("  saturated fraction: {}", col(&|v| Some(v.saturated)));
+    if rep.views.iter().any(|v| v.ambient_share.is_some()) {
+        println!(
+            "  share of the light on the object from the room (no-flash photos, subtracted in \
+             training): {}",
+            col(&|v| v.ambient_share)
+        );
+    }
     println!(
         "  background brightness outside the sphere (linear): {}",
         col(&|v| v.background)

@@ -100,6 +100,10 @@ pub struct CaptureArgs {
     /// shifts of |N(0, T)| scene units; the true cameras go to train/cam_dict_true.json.
     #[arg(long, value_parser = parse_pair, value_name = "DEG,T")]
     pub pose_noise: Option<[f64; 2]>,
+    /// Also write a no-flash photo of every view, `image_noflash/` (the room's light alone,
+    /// with the view's exposure, JPEG and its own noise), which training subtracts.
+    #[arg(long)]
+    pub noflash: bool,
     /// Seed of the capture's random draws (exposures, noise, pose errors).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -118,6 +122,7 @@ impl CaptureArgs {
             jpeg: self.jpeg,
             pose_noise_deg,
             pose_noise_t,
+            noflash: self.noflash,
             seed: self.seed,
         }
     }

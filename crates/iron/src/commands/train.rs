@@ -151,6 +151,12 @@ pub fn run(a: &TrainArgs) -> Result<()> {
     for w in &data.warnings {
         eprintln!("warning: {w}");
     }
+    if data.noflash_subtracted {
+        eprintln!(
+            "training on each photo minus its no-flash photo (image_noflash/; --set \
+             noflash=ignore trains on the photos as they are)"
+        );
+    }
     let stop = stop_on_ctrl_c()?;
     let start = Instant::now();
     let mut observer = BarObserver::default();
