@@ -17,37 +17,11 @@
 
 use std::path::Path;
 
-use anyhow::{Context, Result, bail, ensure};
-use iron_core::dataset::{NOFLASH_DIR, NoFlash, subtract_noflash};
+use anyhow::{Context, Result, ensure};
+use iron_core::dataset::{NoFlash, find_noflash_photo, subtract_noflash};
 use iron_core::image::{ChannelMode, Image, read_exr, read_image, read_mask};
 use iron_core::metrics::{psnr, ssim};
 use iron_neural::stage2::Stage2Render;
-
-/// The no-flash photo of view `stem` in `split_dir/image_noflash/`, when the split has that
-/// folder and `noflash` says to subtract it; an error when the folder lacks it.
-fn noflash_photo(split_dir: &Path, stem: &str, noflash: NoFlash) -> Result<Option<Image>> {
-    let dir = split_dir.join(NOFLASH_DIR);
-    if noflash == NoFlash::Ignore || !dir.is_dir() {
-        return Ok(None);
-    }
-    let found: Vec<_> = ["png", "jpg", "jpeg", "exr"]
-        .iter()
-        .map(|ext| dir.join(format!("{stem}.{ext}")))
-        .filter(|p| p.is_file())
-        .collect();
-    match found.as_slice() {
-        [one] => Ok(Some(read_image(one, ChannelMode::Rgb)?)),
-        [] => bail!(
-            "{} has no no-flash photo for view `{stem}` (every view needs one there, or set \
-             noflash = \"ignore\")",
-            dir.display()
-        ),
-        _ => bail!(
-            "{} has more than one no-flash photo for view `{stem}`",
-            dir.display()
-        ),
-    }
-}
 
 /// The ground truth of one view found in a split folder; each part is optional.
 pub struct Truth {
@@ -70,13 +44,18 @@ impl Truth {
         let image_path = split_dir.join("image").join(name);
         let image = if image_path.is_file() {
             let photo = read_image(&image_path, ChannelMode::Rgb)?;
-            Some(match noflash_photo(split_dir, stem, noflash)? {
-                Some(dark) => subtract_noflash(&photo, &dark).with_context(|| {
-                    format!(
-                        "subtracting the no-flash photo of `{name}` in {}",
-                        split_dir.display()
-                    )
-                })?,
+            let dark = match noflash {
+                NoFlash::Ignore => None,
+                NoFlash::Subtract => find_noflash_photo(split_dir, stem)?,
+            };
+            Some(match dark {
+                Some(dark) => subtract_noflash(&photo, &read_image(&dark, ChannelMode::Rgb)?)
+                    .with_context(|| {
+                        format!(
+                            "subtracting the no-flash photo of `{name}` in {}",
+                            split_dir.display()
+                        )
+                    })?,
                 None => photo,
             })
         } else {
@@ -610,6 +589,7 @@ mod tests {
     /// training reads it, unless the run ignored them; a missing one is an error.
     #[test]
     fn the_truth_subtracts_the_noflash_photo_as_training_does() {
+        use iron_core::dataset::NOFLASH_DIR;
         use iron_core::image::{ExrPrecision, write_exr};
         let dir = tempfile::tempdir().unwrap();
         let split = dir.path();

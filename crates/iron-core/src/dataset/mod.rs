@@ -59,8 +59,8 @@ pub use cam_dict::{format_cam_dict, parse_cam_dict, read_cam_dict, write_cam_dic
 pub use natural::natural_cmp;
 pub use validate::{
     NOFLASH_DIR, NoFlash, SplitFiles, ViewFiles, camera_error, camera_warnings, check_cameras,
-    dataset_layout, load_flash_photo, load_split, load_view, output_stems, scan_split,
-    subtract_noflash,
+    dataset_layout, find_noflash_photo, load_flash_photo, load_split, load_view, output_stems,
+    scan_split, subtract_noflash,
 };
 use validate::{check_key, key_stem, list_images, list_names};
 

@@ -320,6 +320,28 @@ fn find_image(listing: &Listing, dir: &Path, stem: &str) -> Found {
     }
 }
 
+/// The no-flash photo of view `stem` of the split folder `split_dir` (the file rule of the
+/// module docs), for readers of one view: None when the split has no `image_noflash/`; an
+/// error when the folder lacks the view's one or holds several.
+pub fn find_noflash_photo(split_dir: &Path, stem: &str) -> Result<Option<PathBuf>> {
+    let dir = split_dir.join(NOFLASH_DIR);
+    if !dir.is_dir() {
+        return Ok(None);
+    }
+    match find_image(&list_images(&dir)?, &dir, stem) {
+        Found::One(path) => Ok(Some(path)),
+        Found::Missing => bail!(
+            "{} has no no-flash photo of view `{stem}`: every view needs one there, or set \
+             noflash = \"ignore\"",
+            dir.display()
+        ),
+        Found::Ambiguous => bail!(
+            "{} has more than one no-flash photo of view `{stem}`; keep one",
+            dir.display()
+        ),
+    }
+}
+
 /// Reads a split's cameras and finds each view's files (the file rule of the module docs),
 /// without reading an image: fails on bad keys, images without a camera or cameras without an
 /// image, ambiguous files. The cameras' geometry is checked apart ([`check_cameras`]).
