@@ -214,31 +214,20 @@ impl PoseCorrections {
             .to_vec2::<f64>()?;
         v.iter()
             .enumerate()
-            .map(|(k, r)| {
-                let c = PoseCorrection {
-                    rotation: DVec3::new(r[0], r[1], r[2]),
-                    translation: DVec3::new(r[3], r[4], r[5]),
-                };
-                let (a, t) = (c.rotation.length(), c.translation.length());
-                ensure!(
-                    a.is_finite()
-                        && t.is_finite()
-                        && a <= MAX_POSE_CORRECTION
-                        && t <= MAX_POSE_CORRECTION,
-                    "the pose correction of training camera {k} grew to {:.3}° and {t:.4} scene \
-                     units (at most {MAX_POSE_CORRECTION} rad and units): the camera is wrong by \
-                     more than refinement mends; check the capture's poses or lower pose.lr",
-                    a.to_degrees()
-                );
-                Ok(c)
-            })
+            .map(|(k, r)| checked_correction(k, r))
             .collect()
     }
 
-    /// Camera `view`'s correction.
+    /// Camera `view`'s correction (only its row is read), checked as [`Self::corrections`].
     pub fn correction(&self, view: usize) -> Result<PoseCorrection> {
         self.check_view(view)?;
-        Ok(self.corrections()?[view])
+        let r = self
+            .correction
+            .as_tensor()
+            .get(view)?
+            .to_dtype(DType::F64)?
+            .to_vec1::<f64>()?;
+        checked_correction(view, &r)
     }
 
     /// Sets every camera's correction.
@@ -279,6 +268,24 @@ impl PoseCorrections {
             camera,
         })
     }
+}
+
+/// The correction of training camera `k` from its row `[ω, τ]`; an error naming the camera
+/// when it is not finite or exceeds [`MAX_POSE_CORRECTION`].
+fn checked_correction(k: usize, r: &[f64]) -> Result<PoseCorrection> {
+    let c = PoseCorrection {
+        rotation: DVec3::new(r[0], r[1], r[2]),
+        translation: DVec3::new(r[3], r[4], r[5]),
+    };
+    let (a, t) = (c.rotation.length(), c.translation.length());
+    ensure!(
+        a.is_finite() && t.is_finite() && a <= MAX_POSE_CORRECTION && t <= MAX_POSE_CORRECTION,
+        "the pose correction of training camera {k} grew to {:.3}° and {t:.4} scene units (at \
+         most {MAX_POSE_CORRECTION} rad and units): the camera is wrong by more than refinement \
+         mends; check the capture's poses or lower pose.lr",
+        a.to_degrees()
+    );
+    Ok(c)
 }
 
 /// A training camera corrected ([`PoseCorrections::view`]).
