@@ -49,7 +49,7 @@ fn render(
         view: ViewLight {
             camera: Some(&view.camera),
             gain: None,
-            motion: Some(&view.motion),
+            motion: view.motion.as_ref(),
         },
     };
     let options = PatchOptions {
@@ -57,7 +57,7 @@ fn render(
         edges: &edges,
         blend_edges: false,
         chunk: None,
-        pose: Some(&view.motion),
+        pose: view.motion.as_ref(),
     };
     let r = render_patch(
         &m.sdf.bind(&params.sdf),
@@ -336,7 +336,7 @@ fn the_volume_render_gradient_of_a_pose_correction_matches_finite_differences() 
             samples.origins[r] = moved.origin;
             samples.dirs[r] = moved.dir;
         }
-        let out = renderer.render_samples(&plane, samples, 1_000_000, Some(&view.motion))?;
+        let out = renderer.render_samples(&plane, samples, 1_000_000, view.motion.as_ref())?;
         Ok(((out.weight_sum * &a)?.sum_all()? + (out.depth * &b)?.sum_all()?)?)
     };
     assert_pose_gradient(&cam, loss, 1e-3)

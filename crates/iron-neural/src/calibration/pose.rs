@@ -260,11 +260,11 @@ impl PoseCorrections {
         let zero = (&row - row.detach())?;
         let camera = correction.apply(camera);
         Ok(CorrectedView {
-            motion: PoseMotion {
+            motion: Some(PoseMotion {
                 rotation: zero.narrow(1, 0, 3)?,
                 translation: zero.narrow(1, 3, 3)?,
                 centre: camera.center(),
-            },
+            }),
             camera,
         })
     }
@@ -288,12 +288,27 @@ fn checked_correction(k: usize, r: &[f64]) -> Result<PoseCorrection> {
     Ok(c)
 }
 
-/// A training camera corrected ([`PoseCorrections::view`]).
+/// The camera a training step traces for one photo ([`PoseCorrections::view`],
+/// [`CorrectedView::of`]).
 pub struct CorrectedView {
-    /// The corrected camera (host values), to trace.
+    /// The camera to trace (host values): corrected when poses are learned.
     pub camera: Camera,
-    /// The derivatives of the correction.
-    pub motion: PoseMotion,
+    /// The derivatives of the correction; None when poses are not learned.
+    pub motion: Option<PoseMotion>,
+}
+
+impl CorrectedView {
+    /// Photo `view`'s camera for a training step: its written `camera` corrected by `poses`
+    /// when they are learned, the written camera (no motion) otherwise.
+    pub fn of(poses: Option<&PoseCorrections>, view: usize, camera: &Camera) -> Result<Self> {
+        match poses {
+            Some(p) => p.view(view, camera),
+            None => Ok(Self {
+                camera: camera.clone(),
+                motion: None,
+            }),
+        }
+    }
 }
 
 impl Parameters for PoseCorrections {
@@ -344,7 +359,7 @@ mod tests {
         let v = poses.view(1, &cam).unwrap();
         assert_eq!(v.camera.rotation, moved.rotation);
         let d = Tensor::new(&[[a.dir.x, a.dir.y, a.dir.z]], &dev).unwrap();
-        let m = v.motion.of_directions(&d).unwrap();
+        let m = v.motion.as_ref().unwrap().of_directions(&d).unwrap();
         assert!(
             m.abs()
                 .unwrap()
@@ -365,7 +380,7 @@ mod tests {
         let v = poses.view(0, &camera()).unwrap();
         let d = Tensor::new(&[[0.3, -0.4, 0.5]], &dev).unwrap();
         let w = Tensor::new(&[[2.0, 1.0, -3.0]], &dev).unwrap();
-        let loss = (v.motion.of_directions(&d).unwrap() * &w)
+        let loss = (v.motion.as_ref().unwrap().of_directions(&d).unwrap() * &w)
             .unwrap()
             .sum_all()
             .unwrap();
@@ -378,7 +393,14 @@ mod tests {
             assert_eq!(g[0][3 + i], 0.0);
         }
         let r = Tensor::new(&[[0.1, 0.2, 0.3]], &dev).unwrap();
-        let loss = v.motion.of_attached_points(&r).unwrap().sum_all().unwrap();
+        let loss = v
+            .motion
+            .as_ref()
+            .unwrap()
+            .of_attached_points(&r)
+            .unwrap()
+            .sum_all()
+            .unwrap();
         let g = loss.backward().unwrap();
         let g = g.get(&poses.correction).unwrap().to_vec2::<f64>().unwrap();
         let expect = DVec3::new(0.1, 0.2, 0.3).cross(DVec3::ONE);

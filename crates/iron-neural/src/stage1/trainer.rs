@@ -18,7 +18,7 @@ use iron_core::{DMat3, DVec3};
 use rand_pcg::Pcg64;
 
 use super::model::Stage1Model;
-use crate::calibration::pose::pose_metrics;
+use crate::calibration::pose::{CorrectedView, pose_metrics};
 use crate::calibration::{ExposureGains, PoseCorrections, with_calibration};
 use crate::checkpoint::Checkpoint;
 use crate::config::RunConfig;
@@ -199,14 +199,12 @@ impl Stage1Trainer {
             .sampler
             .next_batch(&self.views.store, TargetEncoding::Gamma)?;
         let store_seconds = start.elapsed().as_secs_f64();
-        let corrected = match &self.poses {
-            Some(p) => Some(p.view(batch.image, &self.views.cameras[batch.image])?),
-            None => None,
-        };
-        let rays = match &corrected {
-            Some(v) => batch.rays(&v.camera),
-            None => batch.rays(&self.views.cameras[batch.image]),
-        };
+        let corrected = CorrectedView::of(
+            self.poses.as_ref(),
+            batch.image,
+            &self.views.cameras[batch.image],
+        )?;
+        let rays = batch.rays(&corrected.camera);
         let mut rng = jitter_rng(self.config.seed, it);
         let train = &self.config.stage1.train;
         let t_sample = Instant::now();
@@ -227,7 +225,7 @@ impl Stage1Trainer {
                 &self.model.fields(&params),
                 samples,
                 it,
-                corrected.as_ref().map(|v| &v.motion),
+                corrected.motion.as_ref(),
             )
             .with_context(|| format!("rendering the batch of iteration {it}"))?;
         let target = batch.target_tensor(&self.device, DTYPE)?;

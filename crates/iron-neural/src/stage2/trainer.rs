@@ -23,7 +23,7 @@ use super::render::{DTYPE, RenderLight, Stage2Render, psnr_gamma, render_view, v
 use crate::PointLight;
 use crate::brdf::{TensorRoughPlastic, gamma_encode};
 use crate::calibration::exposure::EXPOSURE_PARAM;
-use crate::calibration::pose::{POSE_PARAM, PoseCorrection, pose_metrics};
+use crate::calibration::pose::{CorrectedView, POSE_PARAM, PoseCorrection, pose_metrics};
 use crate::calibration::{ExposureGains, PoseCorrections, with_calibration};
 use crate::checkpoint::Checkpoint;
 use crate::config::RunConfig;
@@ -230,14 +230,12 @@ impl Stage2Trainer {
             .sampler
             .next_batch(&self.views.store, TargetEncoding::Gamma)?;
         let store_seconds = start.elapsed().as_secs_f64();
-        let corrected = match &self.poses {
-            Some(p) => Some(p.view(patch.image, &self.views.cameras[patch.image])?),
-            None => None,
-        };
-        let (camera, motion) = match &corrected {
-            Some(v) => (v.camera.clone(), Some(&v.motion)),
-            None => (self.views.cameras[patch.image].clone(), None),
-        };
+        let corrected = CorrectedView::of(
+            self.poses.as_ref(),
+            patch.image,
+            &self.views.cameras[patch.image],
+        )?;
+        let (camera, motion) = (&corrected.camera, corrected.motion.as_ref());
         let window = PixelWindow::from(&patch);
         let size = patch.size as usize;
         let n_pix = window.len();
@@ -260,7 +258,7 @@ impl Stage2Trainer {
             params: &params,
             brdf: &self.brdf,
             view: ViewLight {
-                camera: Some(&camera),
+                camera: Some(camera),
                 gain: gain.as_ref(),
                 motion,
             },
@@ -272,7 +270,7 @@ impl Stage2Trainer {
             chunk: None,
             pose: motion,
         };
-        let render = render_patch(&sdf, &frozen, &shader, &camera, &window, &options)
+        let render = render_patch(&sdf, &frozen, &shader, camera, &window, &options)
             .with_context(|| format!("rendering the patch of iteration {it}"))?;
         let t_forward = start + std::time::Duration::from_secs_f64(render.trace_seconds);
         let (shading, n_centre, e) = (&render.shading, render.centre_hits, render.edges.len());
