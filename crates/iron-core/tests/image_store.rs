@@ -174,16 +174,21 @@ fn photos_that_do_not_fit_their_camera_or_hold_non_finite_values_are_refused() {
     assert!(e.contains("non-finite") && e.contains("(2, 3)"), "{e}");
 }
 
-#[test]
-fn training_views_of_a_folder_match_the_loaded_dataset() {
-    let dir = tempfile::tempdir().unwrap();
-    let rig = CameraRig {
+/// Cameras on a sphere around the origin, 12x10 pixels.
+fn small_rig() -> CameraRig {
+    CameraRig {
         layout: Layout::Sphere,
         distance: 2.5,
         fov_x_deg: 40.0,
         width: 12,
         height: 10,
-    };
+    }
+}
+
+#[test]
+fn training_views_of_a_folder_match_the_loaded_dataset() {
+    let dir = tempfile::tempdir().unwrap();
+    let rig = small_rig();
     let views: Vec<View> = rig
         .cameras(3, 0.0)
         .into_iter()
@@ -233,13 +238,7 @@ fn training_views_of_a_folder_match_the_loaded_dataset() {
 #[test]
 fn training_views_subtract_the_noflash_photos_unless_told_not_to() {
     let dir = tempfile::tempdir().unwrap();
-    let rig = CameraRig {
-        layout: Layout::Sphere,
-        distance: 2.5,
-        fov_x_deg: 40.0,
-        width: 12,
-        height: 10,
-    };
+    let rig = small_rig();
     let cameras: Vec<(String, _)> = rig
         .cameras(3, 0.0)
         .into_iter()

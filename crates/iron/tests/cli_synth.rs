@@ -199,31 +199,36 @@ fn synth_renders_a_user_mesh_with_vertex_colours_and_rejects_bad_input() {
     assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("missing.obj"));
 }
 
+/// The arguments of `iron synth` for a tiny sphere dataset in `out`: `train` training views
+/// and one test view of 32 pixels, without supersampling.
+fn tiny_sphere_synth(out: &Path, train: usize) -> Vec<String> {
+    let train = train.to_string();
+    [
+        "synth",
+        "--scene",
+        "sphere",
+        "--out",
+        out.to_str().unwrap(),
+        "--train-views",
+        &train,
+        "--test-views",
+        "1",
+        "--width",
+        "32",
+        "--supersample",
+        "1",
+    ]
+    .map(String::from)
+    .to_vec()
+}
+
 /// A capture with every simulated effect: JPEG training photos that load, cameras written with
 /// the asked pose error and the true ones beside them, exposures recorded, test photos clean.
 #[test]
 fn synth_simulates_a_real_capture() {
     let tmp = tempfile::tempdir().unwrap();
     let (ideal, real) = (tmp.path().join("ideal"), tmp.path().join("real"));
-    let args = |out: &Path| -> Vec<String> {
-        [
-            "synth",
-            "--scene",
-            "sphere",
-            "--out",
-            out.to_str().unwrap(),
-            "--train-views",
-            "6",
-            "--test-views",
-            "1",
-            "--width",
-            "32",
-            "--supersample",
-            "1",
-        ]
-        .map(String::from)
-        .to_vec()
-    };
+    let args = |out: &Path| tiny_sphere_synth(out, 6);
     let run = |v: Vec<String>| ok(&iron(&v.iter().map(String::as_str).collect::<Vec<_>>()));
     run(args(&ideal));
     let mut with = args(&real);
@@ -320,23 +325,9 @@ fn synth_noflash_photos_subtract_the_room() {
     let tmp = tempfile::tempdir().unwrap();
     let (dark, room) = (tmp.path().join("dark"), tmp.path().join("room"));
     let args = |out: &Path, extra: &[&str]| {
-        let mut v = vec![
-            "synth",
-            "--scene",
-            "sphere",
-            "--out",
-            out.to_str().unwrap(),
-            "--train-views",
-            "3",
-            "--test-views",
-            "1",
-            "--width",
-            "32",
-            "--supersample",
-            "1",
-        ];
-        v.extend_from_slice(extra);
-        ok(&iron(&v));
+        let mut v = tiny_sphere_synth(out, 3);
+        v.extend(extra.iter().map(|s| s.to_string()));
+        ok(&iron(&v.iter().map(String::as_str).collect::<Vec<_>>()));
     };
     args(&dark, &[]);
     args(&room, &["--ambient", "0.1", "--noflash"]);
