@@ -615,6 +615,39 @@ fn assert_stage2_resumes_bit_for_bit(
     }
 }
 
+/// Each stage of `run` wrote its corrected cameras: every centre moved by the checkpoint's `τ`
+/// and every rotation turned by `|ω|` from the written camera.
+fn assert_corrected_cameras(data: &Path, run: &Path, stages: &[(u32, &Vec<(String, Vec<u32>)>)]) {
+    let written = iron_core::dataset::read_cam_dict(data.join("train/cam_dict_norm.json")).unwrap();
+    // Training order is the natural order of the keys.
+    let mut keys: Vec<&String> = written.iter().map(|(k, _)| k).collect();
+    keys.sort_by_key(|k| k.trim_end_matches(".png").parse::<u32>().unwrap());
+    for &(stage, ckpt) in stages {
+        let path = run.join(format!("stage{stage}/cam_dict_corrected.json"));
+        let corrected = iron_core::dataset::read_cam_dict(&path).unwrap();
+        let (_, bits) = ckpt.iter().find(|(n, _)| n == "pose.correction").unwrap();
+        let rows: Vec<f64> = bits.iter().map(|&b| f64::from(f32::from_bits(b))).collect();
+        assert_eq!(corrected.len(), keys.len());
+        for (row, key) in keys.iter().enumerate() {
+            let w = &written.iter().find(|(k, _)| k == *key).unwrap().1;
+            let c = &corrected.iter().find(|(k, _)| k == *key).unwrap().1;
+            let r = &rows[6 * row..6 * row + 6];
+            let tau = iron_core::DVec3::new(r[3], r[4], r[5]);
+            let omega = iron_core::DVec3::new(r[0], r[1], r[2]).length();
+            let turn = c.rotation * w.rotation.transpose();
+            let angle = ((turn.x_axis.x + turn.y_axis.y + turn.z_axis.z - 1.0) / 2.0)
+                .clamp(-1.0, 1.0)
+                .acos();
+            assert!(
+                (c.center() - w.center() - tau).length() < 1e-5 && (angle - omega).abs() < 1e-4,
+                "stage {stage} {key}: {} vs {tau}, {angle} vs {omega}",
+                c.center() - w.center()
+            );
+        }
+        assert!(rows.iter().any(|&v| v != 0.0));
+    }
+}
+
 /// The `fast` preset end to end at a tiny size: a hash-grid SDF with empty-space skipping, the
 /// hash texture in stage 2 (its tensors in the checkpoint), a stage 2 that resumes bit for
 /// bit, and an export that bakes the textured materials.
@@ -665,6 +698,8 @@ fn fast_preset_trains_resumes_and_exports() {
     for name in ["sdf.hash.table", "texture.hash.table", "texture.head.w"] {
         assert!(a.iter().any(|(n, _)| n == name), "no {name}");
     }
+    // No pose refinement, no corrected cameras.
+    assert!(!straight.join("stage1/cam_dict_corrected.json").exists());
     assert_stage2_resumes_bit_for_bit(&data, &straight, &a, &tmp.path().join("half"));
     // The export bakes the textured materials.
     let asset = tmp.path().join("asset");
@@ -761,6 +796,7 @@ fn calibration_trains_resumes_and_is_reported_against_the_truth() {
             "{name} did not move"
         );
     }
+    assert_corrected_cameras(&data, &straight, &[(1, &s1), (2, &a)]);
     assert_stage2_resumes_bit_for_bit(&data, &straight, &a, &tmp.path().join("half"));
     // iron eval prints the calibration with the truth and writes it to metrics.json.
     let text = ok(&iron(&["eval", straight.to_str().unwrap(), "--data", d]));

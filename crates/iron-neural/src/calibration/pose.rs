@@ -10,14 +10,21 @@
 //! ray's origin moves by `τ` and its direction by `ω × d`, the first-order motion of
 //! `exp([ω]×)·d` (its error, relative, is below `|ω|/2`: under 1% for corrections up to 1°).
 //!
-//! Parameter: `pose.correction` `[views, 6]`, the rows `(ω_x, ω_y, ω_z, τ_x, τ_y, τ_z)`.
+//! Parameter: `pose.correction` `[views, 6]`, the rows `(ω_x, ω_y, ω_z, τ_x, τ_y, τ_z)`. A
+//! stage that learned them and finished writes the corrected cameras to
+//! `RUN/stage<N>/`[`CORRECTED_CAM_DICT`] ([`write_corrected_cameras`]), a `cam_dict_norm.json`
+//! that `iron render` and other tools read.
+
+use std::path::{Path, PathBuf};
 
 use anyhow::{Result, ensure};
 use candle_core::{D, DType, Device, Tensor, Var};
 use iron_core::camera::Camera;
+use iron_core::dataset::format_cam_dict;
 use iron_core::{DMat3, DVec3};
 use serde::{Deserialize, Serialize};
 
+use crate::checkpoint::write_atomic;
 use crate::optim::ParamGroup;
 use crate::params::{NamedVar, ParamKind, Parameters, var_from_host};
 
@@ -286,6 +293,36 @@ fn checked_correction(k: usize, r: &[f64]) -> Result<PoseCorrection> {
         a.to_degrees()
     );
     Ok(c)
+}
+
+/// File name of a finished stage's corrected training cameras in `RUN/stage<N>/`.
+pub const CORRECTED_CAM_DICT: &str = "cam_dict_corrected.json";
+
+/// Writes the training cameras (`keys` and the written `cameras`, in training order) corrected
+/// by `poses` to `dir/`[`CORRECTED_CAM_DICT`], atomically; returns its path.
+pub fn write_corrected_cameras(
+    dir: &Path,
+    keys: &[String],
+    cameras: &[Camera],
+    poses: &PoseCorrections,
+) -> Result<PathBuf> {
+    let corrections = poses.corrections()?;
+    ensure!(
+        keys.len() == cameras.len() && cameras.len() == corrections.len(),
+        "{} keys, {} cameras and {} pose corrections",
+        keys.len(),
+        cameras.len(),
+        corrections.len()
+    );
+    let corrected: Vec<Camera> = cameras
+        .iter()
+        .zip(&corrections)
+        .map(|(camera, c)| c.apply(camera))
+        .collect();
+    let path = dir.join(CORRECTED_CAM_DICT);
+    let text = format_cam_dict(keys.iter().map(String::as_str).zip(&corrected))?;
+    write_atomic(&path, text.as_bytes())?;
+    Ok(path)
 }
 
 /// The camera a training step traces for one photo ([`PoseCorrections::view`],

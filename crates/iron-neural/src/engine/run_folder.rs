@@ -6,6 +6,7 @@
 //! RUN/stage<N>/ckpt_<iter>.safetensors weights, optimizer and sampler state, config
 //! RUN/stage<N>/val/                    validation images (and stage 1's validation meshes)
 //! RUN/stage<N>/mesh.ply                the stage's final mesh
+//! RUN/stage<N>/cam_dict_corrected.json the training cameras the stage corrected (pose refinement)
 //! RUN/mesh.ply                         the newest stage's final mesh
 //! RUN/.iron-made                       the marker: iron made this folder as a run
 //! ```

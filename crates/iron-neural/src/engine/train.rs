@@ -27,6 +27,8 @@ use iron_core::dataset::training::TrainingViews;
 use iron_core::paths::{MARKER_FILE, NamedPath, ensure_disjoint};
 
 use super::{Observer, RunFolder, RunMode, StageOutcome, run_stage};
+use crate::calibration::PoseCorrections;
+use crate::calibration::pose::write_corrected_cameras;
 use crate::config::{Preset, RunConfig};
 use crate::stage1::{Stage1Trainer, StepStats};
 use crate::stage2::{Stage2StepStats, Stage2Trainer};
@@ -385,6 +387,26 @@ fn flag_overrides(req: &TrainRequest) -> Vec<String> {
     out
 }
 
+/// After stage `stage` finished: its corrected training cameras, when it learned them
+/// (`RUN/stage<N>/cam_dict_corrected.json`).
+fn write_cameras_of(
+    stage: u32,
+    poses: Option<&PoseCorrections>,
+    run: &RunFolder,
+    data: &TrainingViews,
+    observer: &mut dyn Observer,
+) -> Result<()> {
+    if let Some(poses) = poses {
+        let path =
+            write_corrected_cameras(&run.stage_dir(stage), &data.keys, &data.cameras, poses)?;
+        observer.note(&format!(
+            "stage {stage}'s corrected training cameras: {}",
+            path.display()
+        ));
+    }
+    Ok(())
+}
+
 /// Trains the stages of `plan` on the training views `data` (module docs). Writes
 /// `RUN/config.toml` first.
 /// Returns early, with the stage's outcome marked interrupted, when `stop` is set.
@@ -417,6 +439,9 @@ pub fn train(
             run.root().display()
         ));
         let o = run_stage(&mut trainer, run, mode == RunMode::Resume, stop, observer)?;
+        if !o.interrupted {
+            write_cameras_of(1, trainer.poses(), run, data, observer)?;
+        }
         let interrupted = o.interrupted;
         outcome.stage1 = Some(o);
         if interrupted {
@@ -457,6 +482,9 @@ pub fn train(
             run.root().display()
         ));
         let o = run_stage(&mut trainer, run, mode == RunMode::Resume, stop, observer)?;
+        if !o.interrupted {
+            write_cameras_of(2, trainer.poses(), run, data, observer)?;
+        }
         outcome.light = Some(trainer.model().light_intensity()?);
         outcome.stage2 = Some(o);
     }

@@ -162,6 +162,11 @@ impl Stage1Trainer {
         &self.model
     }
 
+    /// The training cameras' pose corrections, when this stage learns them.
+    pub fn poses(&self) -> Option<&PoseCorrections> {
+        self.poses.as_ref()
+    }
+
     /// Every trained variable with its checkpoint name: the model's, the exposure gains' and
     /// the pose corrections'.
     fn named_pairs(&self) -> Vec<(String, candle_core::Var)> {

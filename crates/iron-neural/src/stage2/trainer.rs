@@ -201,6 +201,11 @@ impl Stage2Trainer {
         &self.model
     }
 
+    /// The training cameras' pose corrections, when this stage learns them.
+    pub fn poses(&self) -> Option<&PoseCorrections> {
+        self.poses.as_ref()
+    }
+
     /// Completed iterations.
     pub fn iteration(&self) -> u64 {
         self.iteration
