@@ -615,9 +615,12 @@ fn assert_stage2_resumes_bit_for_bit(
     }
 }
 
+/// A checkpoint's tensors by name, as raw `f32` bits ([`tensors`]).
+type Tensors = Vec<(String, Vec<u32>)>;
+
 /// Each stage of `run` wrote its corrected cameras: every centre moved by the checkpoint's `τ`
 /// and every rotation turned by `|ω|` from the written camera.
-fn assert_corrected_cameras(data: &Path, run: &Path, stages: &[(u32, &Vec<(String, Vec<u32>)>)]) {
+fn assert_corrected_cameras(data: &Path, run: &Path, stages: &[(u32, &Tensors)]) {
     let written = iron_core::dataset::read_cam_dict(data.join("train/cam_dict_norm.json")).unwrap();
     // Training order is the natural order of the keys.
     let mut keys: Vec<&String> = written.iter().map(|(k, _)| k).collect();
