@@ -44,6 +44,14 @@ pub struct CalibrationReport {
     pub exposure_max_error: Option<f64>,
     /// Root-mean-square exposure error, stops.
     pub exposure_rms_error: Option<f64>,
+    /// Mean signed exposure error, stops. The exposures are learned relative to the first
+    /// image's, so a misfit of the first image alone shifts every other image's error by the
+    /// same amount; this is that common part.
+    pub exposure_common_error: Option<f64>,
+    /// Largest and RMS exposure error once that common scale is removed: how well the images'
+    /// exposures are told apart.
+    pub exposure_max_error_relative: Option<f64>,
+    pub exposure_rms_error_relative: Option<f64>,
     /// Size of the learned corrections of the training cameras' poses.
     pub pose_corrections: Option<PoseSpread>,
     /// The written cameras' errors against the true ones (before refinement).
@@ -145,6 +153,16 @@ fn read_truth(data: &Path) -> Result<Option<CaptureTruth>> {
     }))
 }
 
+/// Largest absolute value and root mean square of `errors` (`None` for none).
+fn max_and_rms(errors: &[f64]) -> (Option<f64>, Option<f64>) {
+    if errors.is_empty() {
+        return (None, None);
+    }
+    let max = errors.iter().map(|x| x.abs()).fold(0.0, f64::max);
+    let rms = (errors.iter().map(|x| x * x).sum::<f64>() / errors.len() as f64).sqrt();
+    (Some(max), Some(rms))
+}
+
 impl CalibrationReport {
     /// What `run` learned, compared with the truth of `data` when it has one. `None` when the
     /// run learned no calibration.
@@ -198,14 +216,20 @@ impl CalibrationReport {
         if let Some(e) = &self.exposure_stops
             && e.len() == t.exposure_stops.len()
         {
-            let err: Vec<f64> = e
+            let signed: Vec<f64> = e
                 .iter()
                 .zip(&t.exposure_stops)
-                .map(|(a, b)| (a - b).abs())
+                .map(|(a, b)| a - b)
                 .collect();
-            self.exposure_max_error = err.iter().copied().reduce(f64::max);
-            self.exposure_rms_error =
-                Some((err.iter().map(|x| x * x).sum::<f64>() / err.len().max(1) as f64).sqrt());
+            let common = signed.iter().sum::<f64>() / signed.len().max(1) as f64;
+            let relative: Vec<f64> = signed.iter().map(|s| s - common).collect();
+            let (max, rms) = max_and_rms(&signed);
+            self.exposure_max_error = max;
+            self.exposure_rms_error = rms;
+            self.exposure_common_error = Some(common);
+            let (max, rms) = max_and_rms(&relative);
+            self.exposure_max_error_relative = max;
+            self.exposure_rms_error_relative = rms;
             self.exposure_truth_stops = Some(t.exposure_stops.clone());
         }
     }
@@ -292,6 +316,13 @@ impl CalibrationReport {
             if let (Some(m), Some(r)) = (self.exposure_max_error, self.exposure_rms_error) {
                 l += &format!(", error {r:.3} stops RMS, {m:.3} at most");
             }
+            if let (Some(c), Some(m), Some(r)) = (
+                self.exposure_common_error,
+                self.exposure_max_error_relative,
+                self.exposure_rms_error_relative,
+            ) {
+                l += &format!(" ({c:+.3} common to all; without it {r:.3} RMS, {m:.3} at most)");
+            }
             out.push(l);
         }
         if let Some(c) = self.pose_corrections {
@@ -343,6 +374,11 @@ mod tests {
         assert!((r.exposure_max_error.unwrap() - 0.05).abs() < 1e-12);
         let rms = ((0.02f64.powi(2) + 0.05f64.powi(2)) / 3.0).sqrt();
         assert!((r.exposure_rms_error.unwrap() - rms).abs() < 1e-12);
+        // Signed errors 0, -0.02, +0.05: common +0.01, then -0.01, -0.03, +0.04.
+        assert!((r.exposure_common_error.unwrap() - 0.01).abs() < 1e-12);
+        assert!((r.exposure_max_error_relative.unwrap() - 0.04).abs() < 1e-12);
+        let rel_rms = ((0.01f64.powi(2) + 0.03f64.powi(2) + 0.04f64.powi(2)) / 3.0).sqrt();
+        assert!((r.exposure_rms_error_relative.unwrap() - rel_rms).abs() < 1e-12);
         // Parts not learned get no truth.
         assert!(r.ambient_truth.is_none() && r.flash_cone_truth.is_none());
         let lines = r.lines();
