@@ -15,6 +15,8 @@
 //!   (`iron_core::metrics::ssim`: 11x11 Gaussian window σ 1.5, 'valid' border, masked by window
 //!   centre).
 //! - [`eikonal_loss`] and [`roughness_range_loss`].
+//! - [`saturation_bound`]: a photo's clipped pixels as lower bounds (docs/method.md §9), for both
+//!   stages' colour terms when `stage<N>.train.saturation_bound` is on.
 //!
 //! The weights of the terms in the total loss are config keys (`stage2.train.*_weight`).
 
@@ -276,4 +278,25 @@ pub fn roughness_range_loss(alpha: &Tensor) -> Result<Tensor> {
         .affine(1.0, -ROUGHNESS_RANGE_MAX)?
         .relu()?
         .mean_all()?)
+}
+
+/// Display value (gamma-encoded, in `[0, 1]`) at and above which a photo's pixel counts as
+/// clipped by the sensor: 252/255 and up, a margin for JPEG's ringing about 255.
+pub const SATURATED: f64 = 252.0 / 255.0;
+
+/// `pred` with its excess over the photo's clipped pixels removed (docs/method.md §9):
+/// `pred − s·relu(pred − gt)` with `s = [gt ≥ SATURATED]` per value, no gradient through `s`. A
+/// clipped pixel says only that the light was at least that bright, so a prediction above it
+/// matches it and gets no gradient, while one below it is pulled up as before. `pred` and `gt`
+/// have the same shape and are in the same (display) space.
+pub fn saturation_bound(pred: &Tensor, gt: &Tensor) -> Result<Tensor> {
+    ensure!(
+        pred.dims() == gt.dims(),
+        "saturation bound: prediction {:?} and photo {:?} differ in shape",
+        pred.dims(),
+        gt.dims()
+    );
+    let clipped = gt.ge(SATURATED)?.to_dtype(pred.dtype())?;
+    let excess = (pred - gt)?.relu()?;
+    Ok((pred - (excess * clipped)?)?)
 }

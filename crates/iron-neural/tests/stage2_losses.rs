@@ -6,7 +6,8 @@ use candle_core::{DType, Device, Tensor, Var};
 use iron_core::image::Image;
 use iron_core::metrics::{SsimOptions, ssim};
 use iron_neural::losses::{
-    eikonal_loss, masked_ssim, pyramid_l2_loss, roughness_range_loss, ssim_loss,
+    SATURATED, eikonal_loss, masked_ssim, pyramid_l2_loss, roughness_range_loss, saturation_bound,
+    ssim_loss,
 };
 use iron_neural::params::HostRng;
 
@@ -295,5 +296,44 @@ fn eikonal_and_roughness_match_direct_formulas() -> Result<()> {
         0.0
     );
     assert!(roughness_range_loss(&Tensor::zeros((4, 3), DType::F32, &DEV)?).is_err());
+    Ok(())
+}
+
+/// The saturation bound against its definition: a prediction above a clipped photo value
+/// matches it and gets no gradient; below it, or at an unclipped value, the residual and its
+/// gradient are as without the bound. Gradients of `Σ (bound(p) − g)²` against central
+/// differences of the scalar definition.
+#[test]
+fn saturation_bound_treats_clipped_pixels_as_lower_bounds() -> Result<()> {
+    let gt = [0.6, 1.0, 1.0, 0.95, SATURATED, SATURATED - 1e-3];
+    let pred = [0.5, 1.2, 0.9, 1.1, SATURATED + 0.05, SATURATED + 0.05];
+    let bound = |p: f64, g: f64| if g >= SATURATED && p > g { g } else { p };
+    let loss = |p: &[f64]| -> f64 {
+        p.iter()
+            .zip(&gt)
+            .map(|(&p, &g)| (bound(p, g) - g).powi(2))
+            .sum()
+    };
+    let var = Var::from_tensor(&Tensor::from_vec(pred.to_vec(), (2, 3), &DEV)?)?;
+    let g = Tensor::from_vec(gt.to_vec(), (2, 3), &DEV)?;
+    let b = saturation_bound(var.as_tensor(), &g)?;
+    let want: Vec<f64> = pred.iter().zip(&gt).map(|(&p, &g)| bound(p, g)).collect();
+    assert_eq!(host(&b)?, want);
+    assert_eq!(want, [0.5, 1.0, 0.9, 1.1, SATURATED, SATURATED + 0.05]);
+    let grads = (&b - &g)?.sqr()?.sum_all()?.backward()?;
+    let got = host(grads.get(&var).unwrap())?;
+    for k in 0..pred.len() {
+        let h = 1e-6;
+        let (mut up, mut down) = (pred, pred);
+        up[k] += h;
+        down[k] -= h;
+        let fd = (loss(&up) - loss(&down)) / (2.0 * h);
+        assert!((got[k] - fd).abs() < 1e-6, "value {k}: {} vs {fd}", got[k]);
+    }
+    assert_eq!(got[1], 0.0);
+    assert_eq!(got[4], 0.0);
+    assert!(got[0] < 0.0 && got[2] < 0.0 && got[3] > 0.0 && got[5] > 0.0);
+    // Shapes must agree.
+    assert!(saturation_bound(var.as_tensor(), &g.reshape(6)?).is_err());
     Ok(())
 }

@@ -729,6 +729,8 @@ fn calibration_trains_resumes_and_is_reported_against_the_truth() {
         "--set",
         "stage1.exposure.enabled=true",
         "--set",
+        "stage1.exposure.warmup=150",
+        "--set",
         "stage2.exposure.enabled=true",
         "--set",
         "stage2.flash.offset=true",
@@ -774,7 +776,9 @@ fn calibration_trains_resumes_and_is_reported_against_the_truth() {
     args.extend(["--set", "stage2.train.iterations=30"]);
     ok(&train(&data, &straight, "all", &args));
     let s1 = tensors(&straight.join("stage1/ckpt_150.safetensors"));
-    assert!(s1.iter().any(|(n, _)| n == "exposure.log2_gain"));
+    // Stage 1's gains wait out their warm-up (the whole stage here) exactly at 0.
+    let (_, gains) = s1.iter().find(|(n, _)| n == "exposure.log2_gain").unwrap();
+    assert!(gains.iter().all(|&b| f32::from_bits(b) == 0.0));
     assert!(s1.iter().any(|(n, _)| n == "pose.correction"));
     // Both stages log the size of the corrections.
     let log = std::fs::read_to_string(straight.join("metrics.jsonl")).unwrap();

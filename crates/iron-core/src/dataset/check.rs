@@ -346,7 +346,7 @@ pub fn check_dataset(root: impl AsRef<Path>) -> Result<CheckReport> {
         .collect();
     if !sat.is_empty() {
         rep.warnings.push(format!(
-            "{} view(s) have more than 2% saturated pixels (lower the exposure or the flash): {}",
+            "{} view(s) have more than 2% saturated pixels (lower the exposure or the flash, or train with --set stage1.train.saturation_bound=true --set stage2.train.saturation_bound=true): {}",
             sat.len(),
             sat.iter().take(8).cloned().collect::<Vec<_>>().join(", ")
         ));

@@ -63,12 +63,22 @@ pub struct ExposureConfig {
     pub enabled: bool,
     /// Adam learning rate of the log2 gains (stops per step).
     pub lr: f64,
+    /// Iterations of the stage before the gains move (learning rate 0 until then), so that the
+    /// surface forms before the gains can absorb what it does not yet explain (0 in configs
+    /// written before the key existed).
+    #[serde(default)]
+    pub warmup: u64,
 }
 
 impl ExposureConfig {
     /// Checks the learning rate.
     pub fn validate(&self) -> Result<()> {
         ensure_lr(self.lr, "exposure.lr")
+    }
+
+    /// The learning rate at iteration `it` of the stage: 0 during the warm-up.
+    pub fn lr_at(&self, it: u64) -> f64 {
+        if it < self.warmup { 0.0 } else { self.lr }
     }
 }
 
@@ -163,6 +173,29 @@ impl PoseConfig {
 #[cfg(test)]
 mod tests {
     use crate::config::RunConfig;
+
+    #[test]
+    fn exposure_and_pose_learning_rates_are_0_during_their_warm_up() {
+        let cfg = RunConfig::resolve(RunConfig::builtin("cpu").unwrap(), &[] as &[&str]).unwrap();
+        let e = &cfg.stage1.exposure;
+        assert!(e.warmup > 0);
+        assert_eq!(e.lr_at(0), 0.0);
+        assert_eq!(e.lr_at(e.warmup - 1), 0.0);
+        assert_eq!(e.lr_at(e.warmup), e.lr);
+        let p = &cfg.stage2.pose;
+        assert_eq!(p.lr_at(p.warmup - 1), 0.0);
+        assert_eq!(p.lr_at(p.warmup), p.lr);
+        // A config written before the key existed learns the gains from the start.
+        let old = super::ExposureConfig {
+            warmup: 0,
+            ..e.clone()
+        };
+        let text = toml::to_string(&old).unwrap().replace("warmup = 0\n", "");
+        assert!(!text.contains("warmup"), "{text}");
+        let read: super::ExposureConfig = toml::from_str(&text).unwrap();
+        assert_eq!(read, old);
+        assert_eq!(read.lr_at(0), read.lr);
+    }
 
     #[test]
     fn learning_rates_out_of_bounds_are_refused_naming_the_key() {

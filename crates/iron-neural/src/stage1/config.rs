@@ -73,6 +73,11 @@ pub struct TrainConfig {
     pub lr_grid: f64,
     /// Weight of the eikonal term in the loss (0.1).
     pub eikonal_weight: f64,
+    /// The photos' clipped pixels count as lower bounds in the colour term
+    /// ([`crate::losses::saturation_bound`]; not in the paper, off by default and in configs
+    /// written before the key existed).
+    #[serde(default)]
+    pub saturation_bound: bool,
     /// Learning-rate schedule (NeuS: 5k warm-up, cosine to 0.05x at 100k).
     pub schedule: LrSchedule,
     /// Adam's betas and epsilon (PyTorch defaults).

@@ -25,6 +25,7 @@ use crate::config::RunConfig;
 use crate::engine::run_folder::META_RUN_CONFIG;
 use crate::engine::{RunFolder, Stage, StageSchedule, StepReport, Validation, model_checkpoint};
 use crate::fields::{Field, SdfField};
+use crate::losses::saturation_bound;
 use crate::occupancy::OccupancyGrid;
 use crate::optim::Adam;
 use crate::params::Parameters;
@@ -239,6 +240,11 @@ impl Stage1Trainer {
             Some(e) => out.color.broadcast_mul(&e.display_gain(batch.image)?)?,
             None => out.color.clone(),
         };
+        let color = if train.saturation_bound {
+            saturation_bound(&color, &target)?
+        } else {
+            color
+        };
         let diff = (&color - &target)?;
         let color = diff.abs()?.sum_keepdim(1)?.mean_all()?;
         let total = (&color + out.eikonal.affine(train.eikonal_weight, 0.0)?)?;
@@ -269,6 +275,10 @@ impl Stage1Trainer {
         if self.poses.is_some() {
             self.adam
                 .set_group_lr("pose", self.config.stage1.pose.lr_at(it))?;
+        }
+        if self.exposure.is_some() {
+            self.adam
+                .set_group_lr("exposure", self.config.stage1.exposure.lr_at(it))?;
         }
         self.adam.step(&grads, factor)?;
         drop(grads);

@@ -111,6 +111,11 @@ pub struct Stage2TrainConfig {
     pub eikonal_points: usize,
     /// Weight of the roughness range term `mean relu(α − 0.5)` (0.1).
     pub roughness_range_weight: f64,
+    /// The photos' clipped pixels count as lower bounds in the pyramid and SSIM terms
+    /// ([`crate::losses::saturation_bound`]; not in the paper, off by default and in configs
+    /// written before the key existed).
+    #[serde(default)]
+    pub saturation_bound: bool,
     /// Adam's betas and epsilon (PyTorch defaults).
     pub adam: AdamConfig,
 }

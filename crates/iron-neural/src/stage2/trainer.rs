@@ -30,7 +30,9 @@ use crate::config::RunConfig;
 use crate::engine::run_folder::META_RUN_CONFIG;
 use crate::engine::{RunFolder, Stage, StageSchedule, StepReport, Validation, model_checkpoint};
 use crate::fields::{Field, Sdf, SdfField, SdfRequest};
-use crate::losses::{eikonal_loss, pyramid_l2_loss, roughness_range_loss, ssim_loss};
+use crate::losses::{
+    eikonal_loss, pyramid_l2_loss, roughness_range_loss, saturation_bound, ssim_loss,
+};
 use crate::optim::Adam;
 use crate::params::Parameters;
 use crate::pixel_sampler::{PatchSampler, PatchSamplerState, TargetEncoding};
@@ -285,8 +287,13 @@ impl Stage2Trainer {
             .map(|&c| f32::from(u8::from(c)))
             .collect();
         let pred_lin = render.color.reshape((size, size, 3))?;
-        let pred = gamma_encode(&pred_lin)?;
         let gt = Tensor::from_vec(target.data, (size, size, 3), &dev)?.to_dtype(DTYPE)?;
+        let pred = gamma_encode(&pred_lin)?;
+        let pred = if c.train.saturation_bound {
+            saturation_bound(&pred, &gt)?
+        } else {
+            pred
+        };
         let mask_t = Tensor::from_vec(mask, (size, size), &dev)?.to_dtype(DTYPE)?;
         let pyramid = pyramid_l2_loss(&pred, &gt)?;
         let ssim = ssim_loss(&pred, &gt, Some(&mask_t))?;
@@ -334,6 +341,9 @@ impl Stage2Trainer {
         self.adam.set_group_lr("sdf", lr_sdf)?;
         if self.poses.is_some() {
             self.adam.set_group_lr("pose", c.pose.lr_at(it))?;
+        }
+        if self.exposure.is_some() {
+            self.adam.set_group_lr("exposure", c.exposure.lr_at(it))?;
         }
         self.adam.step(&grads, 1.0)?;
         drop(grads);
