@@ -317,3 +317,64 @@ fn each_calibration_is_recovered_from_renders_that_have_it() -> Result<()> {
     }
     Ok(())
 }
+
+/// A negative ambient radiance, which the learned `A` may reach, darkens the diffuse lobe down
+/// to 0 and no further: the shading stays finite and non-negative, so the gamma curve of the
+/// loss never sees a negative value (a NaN), and a moderate `A` still shades as `β·A` adds.
+#[test]
+fn a_negative_ambient_never_makes_negative_light() -> Result<()> {
+    let dev = Device::Cpu;
+    let m = Stage2Model::new(&config(), 8.0, DType::F64, &dev)?;
+    let brdf = TensorRoughPlastic::iron(DType::F64, &dev)?;
+    let p = m.params()?;
+    let cam = camera(DVec3::new(0.4, -2.5, 0.8), 64);
+    let targets = [DVec3::new(0.1, -0.45, 0.15), DVec3::new(-0.2, -0.4, -0.1)];
+    let c = cam.center();
+    let rows = |v: &[DVec3]| {
+        let flat: Vec<f64> = v.iter().flat_map(|p| [p.x, p.y, p.z]).collect();
+        Tensor::from_vec(flat, (v.len(), 3), &dev)
+    };
+    let (x, origins) = (rows(&targets)?, rows(&[c, c])?);
+    let dirs = rows(&targets.map(|t| (t - c).normalize()))?;
+    let view = ViewLight {
+        camera: Some(&cam),
+        gain: None,
+        motion: None,
+    };
+    let rays = ShadedRays {
+        x: &x,
+        dirs: &dirs,
+        origins: &origins,
+    };
+    let ambient = m.ambient.as_ref().unwrap();
+    let diffuse = |a: f64| -> Result<Vec<f64>> {
+        ambient.set_rgb([a; 3])?;
+        let s = m.shade(&p, &brdf, &rays, &view)?;
+        Ok(s.diffuse.flatten_all()?.to_vec1::<f64>()?)
+    };
+    let dark = diffuse(0.0)?;
+    let lit = diffuse(0.01)?;
+    assert!(
+        dark.iter().zip(&lit).all(|(d, l)| l > d),
+        "{dark:?} {lit:?}"
+    );
+    let s = {
+        ambient.set_rgb([-10.0; 3])?;
+        m.shade(&p, &brdf, &rays, &view)?
+    };
+    assert!(
+        s.diffuse
+            .flatten_all()?
+            .to_vec1::<f64>()?
+            .iter()
+            .all(|&v| v == 0.0)
+    );
+    let rgb = s.rgb.flatten_all()?.to_vec1::<f64>()?;
+    let spec = s.specular.flatten_all()?.to_vec1::<f64>()?;
+    assert!(
+        rgb.iter()
+            .zip(&spec)
+            .all(|(r, s)| r.is_finite() && r == s && *r >= 0.0)
+    );
+    Ok(())
+}

@@ -6,7 +6,8 @@
 //!
 //! Parameter: `ambient.radiance` `[3]`, starting at 0 (a dark room). It is not constrained to be
 //! positive, so that its gradient is never cut off; a negative value means the model found no
-//! ambient light (report it as such).
+//! ambient light (report it as such). The diffuse lobe with it is clamped at 0
+//! (`Stage2Model::shade`): a negative `A` darkens a point down to black, never below.
 
 use anyhow::Result;
 use candle_core::{DType, Device, Tensor, Var};

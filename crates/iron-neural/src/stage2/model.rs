@@ -348,7 +348,8 @@ impl<S: SdfField> Stage2Model<S> {
             brdf.shade_collocated(&cos, &albedo, &specular_albedo, &roughness, light, &dist2)?
         };
         if let Some(a) = &self.ambient {
-            diffuse = (diffuse + a.reflected(&albedo)?)?;
+            // A may be negative (calibration/ambient.rs); the light leaving a point may not.
+            diffuse = (diffuse + a.reflected(&albedo)?)?.relu()?;
         }
         if let Some(g) = view.gain {
             diffuse = diffuse.broadcast_mul(g)?;
