@@ -34,39 +34,65 @@ fn scalar(t: &Tensor) -> f64 {
     t.to_dtype(DType::F64).unwrap().to_scalar::<f64>().unwrap()
 }
 
+/// The initial model of [`config`] in f64, and one camera with two points of the initial SDF
+/// (about the sphere of radius 0.5) that it sees and their rays.
+struct ShadingScene {
+    m: Stage2Model,
+    brdf: TensorRoughPlastic,
+    cam: Camera,
+    x: Tensor,
+    dirs: Tensor,
+    origins: Tensor,
+}
+
+impl ShadingScene {
+    fn new(dev: &Device) -> Result<Self> {
+        let cam = camera(DVec3::new(0.4, -2.5, 0.8), 64);
+        let targets = [DVec3::new(0.1, -0.45, 0.15), DVec3::new(-0.2, -0.4, -0.1)];
+        let c = cam.center();
+        let rows = |v: &[DVec3]| {
+            let flat: Vec<f64> = v.iter().flat_map(|p| [p.x, p.y, p.z]).collect();
+            Tensor::from_vec(flat, (v.len(), 3), dev)
+        };
+        Ok(Self {
+            m: Stage2Model::new(&config(), 8.0, DType::F64, dev)?,
+            brdf: TensorRoughPlastic::iron(DType::F64, dev)?,
+            x: rows(&targets)?,
+            dirs: rows(&targets.map(|t| (t - c).normalize()))?,
+            origins: rows(&[c, c])?,
+            cam,
+        })
+    }
+
+    /// The scene's rays.
+    fn rays(&self) -> ShadedRays<'_> {
+        ShadedRays {
+            x: &self.x,
+            dirs: &self.dirs,
+            origins: &self.origins,
+        }
+    }
+}
+
 #[test]
 fn calibration_gradients_match_finite_differences() -> Result<()> {
     let dev = Device::Cpu;
-    let m = Stage2Model::new(&config(), 8.0, DType::F64, &dev)?;
-    let brdf = TensorRoughPlastic::iron(DType::F64, &dev)?;
+    let scene = ShadingScene::new(&dev)?;
+    let (m, brdf, cam) = (&scene.m, &scene.brdf, &scene.cam);
     let p = m.params()?;
-    let cam = camera(DVec3::new(0.4, -2.5, 0.8), 64);
-    // Points of the initial SDF (about the sphere of radius 0.5) that the camera sees, with
-    // their rays.
-    let targets = [DVec3::new(0.1, -0.45, 0.15), DVec3::new(-0.2, -0.4, -0.1)];
-    let c = cam.center();
-    let rows = |v: &[DVec3]| {
-        let flat: Vec<f64> = v.iter().flat_map(|p| [p.x, p.y, p.z]).collect();
-        Tensor::from_vec(flat, (v.len(), 3), &dev)
-    };
-    let x = rows(&targets)?;
-    let dirs = rows(&targets.map(|t| (t - c).normalize()))?;
-    let origins = rows(&[c, c])?;
     let gains = ExposureGains::new(2, DType::F64, &dev)?;
     let w = Tensor::new(&[[0.3f64, -0.2, 0.5], [0.7, 0.1, -0.4]], &dev)?;
     let loss = || -> Result<Tensor> {
         let g = gains.gain(1, 1.0)?;
         let view = ViewLight {
-            camera: Some(&cam),
+            camera: Some(cam),
             gain: Some(&g),
             motion: None,
         };
-        let rays = ShadedRays {
-            x: &x,
-            dirs: &dirs,
-            origins: &origins,
-        };
-        Ok(m.shade(&p, &brdf, &rays, &view)?.rgb.mul(&w)?.sum_all()?)
+        Ok(m.shade(&p, brdf, &scene.rays(), &view)?
+            .rgb
+            .mul(&w)?
+            .sum_all()?)
     };
     let flash = m.flash.as_ref().unwrap();
     let ambient = m.ambient.as_ref().unwrap();
@@ -324,32 +350,19 @@ fn each_calibration_is_recovered_from_renders_that_have_it() -> Result<()> {
 #[test]
 fn a_negative_ambient_never_makes_negative_light() -> Result<()> {
     let dev = Device::Cpu;
-    let m = Stage2Model::new(&config(), 8.0, DType::F64, &dev)?;
-    let brdf = TensorRoughPlastic::iron(DType::F64, &dev)?;
+    let scene = ShadingScene::new(&dev)?;
+    let (m, brdf) = (&scene.m, &scene.brdf);
     let p = m.params()?;
-    let cam = camera(DVec3::new(0.4, -2.5, 0.8), 64);
-    let targets = [DVec3::new(0.1, -0.45, 0.15), DVec3::new(-0.2, -0.4, -0.1)];
-    let c = cam.center();
-    let rows = |v: &[DVec3]| {
-        let flat: Vec<f64> = v.iter().flat_map(|p| [p.x, p.y, p.z]).collect();
-        Tensor::from_vec(flat, (v.len(), 3), &dev)
-    };
-    let (x, origins) = (rows(&targets)?, rows(&[c, c])?);
-    let dirs = rows(&targets.map(|t| (t - c).normalize()))?;
     let view = ViewLight {
-        camera: Some(&cam),
+        camera: Some(&scene.cam),
         gain: None,
         motion: None,
     };
-    let rays = ShadedRays {
-        x: &x,
-        dirs: &dirs,
-        origins: &origins,
-    };
+    let rays = scene.rays();
     let ambient = m.ambient.as_ref().unwrap();
     let diffuse = |a: f64| -> Result<Vec<f64>> {
         ambient.set_rgb([a; 3])?;
-        let s = m.shade(&p, &brdf, &rays, &view)?;
+        let s = m.shade(&p, brdf, &rays, &view)?;
         Ok(s.diffuse.flatten_all()?.to_vec1::<f64>()?)
     };
     let dark = diffuse(0.0)?;
@@ -360,7 +373,7 @@ fn a_negative_ambient_never_makes_negative_light() -> Result<()> {
     );
     let s = {
         ambient.set_rgb([-10.0; 3])?;
-        m.shade(&p, &brdf, &rays, &view)?
+        m.shade(&p, brdf, &rays, &view)?
     };
     assert!(
         s.diffuse
