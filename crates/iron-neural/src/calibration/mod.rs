@@ -19,6 +19,7 @@ pub mod pose;
 use anyhow::{Result, ensure};
 use candle_core::Var;
 
+use crate::optim::Adam;
 use crate::params::Parameters;
 use serde::{Deserialize, Serialize};
 
@@ -41,6 +42,24 @@ pub fn with_calibration(
         pairs.extend(p.named_pairs());
     }
     pairs
+}
+
+/// Sets, for iteration `it`, the learning rates of a trainer's Adam groups that wait out a
+/// warm-up: `exposure` with `exposure`'s config when the trainer learns gains, `pose` with
+/// `pose`'s when it learns poses (each 0 until its `warmup`).
+pub fn set_warmup_rates(
+    adam: &mut Adam,
+    it: u64,
+    exposure: Option<&ExposureConfig>,
+    pose: Option<&PoseConfig>,
+) -> Result<()> {
+    if let Some(e) = exposure {
+        adam.set_group_lr("exposure", e.lr_at(it))?;
+    }
+    if let Some(p) = pose {
+        adam.set_group_lr("pose", p.lr_at(it))?;
+    }
+    Ok(())
 }
 
 /// Largest learning rate a calibration group accepts: the parameters are stops, scene units and

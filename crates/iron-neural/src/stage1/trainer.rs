@@ -19,7 +19,7 @@ use rand_pcg::Pcg64;
 
 use super::model::Stage1Model;
 use crate::calibration::pose::{CorrectedView, pose_metrics};
-use crate::calibration::{ExposureGains, PoseCorrections, with_calibration};
+use crate::calibration::{ExposureGains, PoseCorrections, set_warmup_rates, with_calibration};
 use crate::checkpoint::Checkpoint;
 use crate::config::RunConfig;
 use crate::engine::run_folder::META_RUN_CONFIG;
@@ -272,14 +272,13 @@ impl Stage1Trainer {
         let grads = total.backward()?;
         let t_optim = Instant::now();
         let factor = train.schedule.factor(it);
-        if self.poses.is_some() {
-            self.adam
-                .set_group_lr("pose", self.config.stage1.pose.lr_at(it))?;
-        }
-        if self.exposure.is_some() {
-            self.adam
-                .set_group_lr("exposure", self.config.stage1.exposure.lr_at(it))?;
-        }
+        let s1 = &self.config.stage1;
+        set_warmup_rates(
+            &mut self.adam,
+            it,
+            self.exposure.as_ref().map(|_| &s1.exposure),
+            self.poses.as_ref().map(|_| &s1.pose),
+        )?;
         self.adam.step(&grads, factor)?;
         drop(grads);
         let t_end = Instant::now();

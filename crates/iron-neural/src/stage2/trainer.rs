@@ -24,7 +24,7 @@ use crate::PointLight;
 use crate::brdf::{TensorRoughPlastic, gamma_encode};
 use crate::calibration::exposure::EXPOSURE_PARAM;
 use crate::calibration::pose::{CorrectedView, POSE_PARAM, PoseCorrection, pose_metrics};
-use crate::calibration::{ExposureGains, PoseCorrections, with_calibration};
+use crate::calibration::{ExposureGains, PoseCorrections, set_warmup_rates, with_calibration};
 use crate::checkpoint::Checkpoint;
 use crate::config::RunConfig;
 use crate::engine::run_folder::META_RUN_CONFIG;
@@ -339,12 +339,12 @@ impl Stage2Trainer {
         let t_optim = Instant::now();
         let lr_sdf = if it < t.sdf_warmup { 0.0 } else { t.lr_sdf };
         self.adam.set_group_lr("sdf", lr_sdf)?;
-        if self.poses.is_some() {
-            self.adam.set_group_lr("pose", c.pose.lr_at(it))?;
-        }
-        if self.exposure.is_some() {
-            self.adam.set_group_lr("exposure", c.exposure.lr_at(it))?;
-        }
+        set_warmup_rates(
+            &mut self.adam,
+            it,
+            self.exposure.as_ref().map(|_| &c.exposure),
+            self.poses.as_ref().map(|_| &c.pose),
+        )?;
         self.adam.step(&grads, 1.0)?;
         drop(grads);
         let t_end = Instant::now();
