@@ -17,6 +17,8 @@
 
 use anyhow::{Result, ensure};
 use iron_core::DVec3;
+
+use crate::checkpoint::Checkpoint;
 use serde::{Deserialize, Serialize};
 
 /// Largest grid resolution.
@@ -42,6 +44,45 @@ pub struct OccupancyConfig {
 }
 
 impl OccupancyConfig {
+    /// Stage 2's skipping of configs written before `[stage2.occupancy]` existed: off.
+    pub fn stage2_default() -> Self {
+        Self {
+            enabled: false,
+            start: 0,
+            resolution: 128,
+            refresh_every: 500,
+            dilation: 1,
+        }
+    }
+
+    /// Whether iteration `iteration` skips (on, and from `start`).
+    pub fn active_at(&self, iteration: u64) -> bool {
+        self.enabled && iteration >= self.start
+    }
+
+    /// Whether iteration `iteration` rebuilds the grid: when skipping and there is no grid
+    /// yet, or at a multiple of `refresh_every`.
+    pub fn rebuild_at(&self, iteration: u64, have_grid: bool) -> bool {
+        self.active_at(iteration) && (!have_grid || iteration.is_multiple_of(self.refresh_every))
+    }
+
+    /// The grid saved under `key` in checkpoint `ck` (the one the uninterrupted run was
+    /// using), when skipping is on and the checkpoint holds one; errors when its resolution is
+    /// not this config's.
+    pub fn saved_grid(&self, ck: &Checkpoint, key: &str) -> Result<Option<OccupancyGrid>> {
+        if !self.enabled || ck.meta(key).is_none() {
+            return Ok(None);
+        }
+        let grid: OccupancyGrid = ck.meta_json(key)?;
+        ensure!(
+            grid.resolution() == self.resolution,
+            "the checkpoint's occupancy grid has {} cells per axis, the config {}",
+            grid.resolution(),
+            self.resolution
+        );
+        Ok(Some(grid))
+    }
+
     /// Checks the settings; errors name the key under `prefix`.
     pub fn validate(&self, prefix: &str) -> Result<()> {
         ensure!(
@@ -147,6 +188,87 @@ impl OccupancyGrid {
     }
 }
 
+/// A stretch `[start, end]` of depths along a ray (unit direction), in scene units.
+pub type Span = (f64, f64);
+
+impl OccupancyGrid {
+    /// The stretches of `[t0, t1]` along the ray `origin + t dir` that lie in occupied cells,
+    /// in order, adjacent ones merged; the parts outside [−1, 1]³ count as occupied. The cells
+    /// are walked one by one in the ray's order (Amanatides and Woo's traversal, from the
+    /// ray's entry into the cube), so a cell the ray only grazes is visited too.
+    pub fn occupied_spans(&self, origin: DVec3, dir: DVec3, t0: f64, t1: f64) -> Vec<Span> {
+        let mut spans: Vec<Span> = Vec::new();
+        let mut push = |a: f64, b: f64| match spans.last_mut() {
+            Some(last) if last.1 >= a => last.1 = last.1.max(b),
+            _ => spans.push((a, b)),
+        };
+        if !(t1 > t0) {
+            return spans;
+        }
+        let (pa, da) = (origin.to_array(), dir.to_array());
+        // The part of [t0, t1] inside the cube (slabs); the rest is occupied.
+        let (mut c0, mut c1) = (t0, t1);
+        for a in 0..3 {
+            if da[a] == 0.0 {
+                if pa[a].abs() > 1.0 {
+                    (c0, c1) = (t1, t1);
+                }
+                continue;
+            }
+            let (u, v) = ((-1.0 - pa[a]) / da[a], (1.0 - pa[a]) / da[a]);
+            c0 = c0.max(u.min(v));
+            c1 = c1.min(u.max(v));
+        }
+        if c0 >= c1 {
+            push(t0, t1);
+            return spans;
+        }
+        if c0 > t0 {
+            push(t0, c0);
+        }
+        let r = self.resolution as i64;
+        let cell = 2.0 / self.resolution as f64;
+        let mut idx = [0i64; 3];
+        let mut step = [0i64; 3];
+        let mut t_max = [f64::INFINITY; 3];
+        let mut t_delta = [f64::INFINITY; 3];
+        for a in 0..3 {
+            let p = pa[a] + da[a] * c0;
+            idx[a] = (((p + 1.0) / cell).floor() as i64).clamp(0, r - 1);
+            if da[a] > 0.0 {
+                step[a] = 1;
+                t_max[a] = ((idx[a] + 1) as f64 * cell - 1.0 - pa[a]) / da[a];
+                t_delta[a] = cell / da[a];
+            } else if da[a] < 0.0 {
+                step[a] = -1;
+                t_max[a] = (idx[a] as f64 * cell - 1.0 - pa[a]) / da[a];
+                t_delta[a] = -cell / da[a];
+            }
+        }
+        let mut t = c0;
+        loop {
+            let a = (0..3)
+                .min_by(|&i, &j| t_max[i].total_cmp(&t_max[j]))
+                .unwrap_or(0);
+            let t_next = t_max[a].clamp(t, c1);
+            let flat = (idx[0] + r * (idx[1] + r * idx[2])) as usize;
+            if self.bits[flat / 64] >> (flat % 64) & 1 == 1 {
+                push(t, t_next);
+            }
+            idx[a] += step[a];
+            t = t_next;
+            if t >= c1 || !(0..r).contains(&idx[a]) {
+                break;
+            }
+            t_max[a] += t_delta[a];
+        }
+        if t1 > c1 {
+            push(c1, t1);
+        }
+        spans
+    }
+}
+
 /// One step of dilation over the 26-neighbourhood.
 fn dilate(cells: &[bool], r: usize) -> Vec<bool> {
     let mut out = vec![false; cells.len()];
@@ -216,6 +338,45 @@ mod tests {
         assert!(sphere_grid(32, 0.5, 10.0, 0).is_occupied(DVec3::splat(0.01)));
         // Outside the cube is never skipped.
         assert!(sphere_grid(32, 0.5, 1e6, 0).is_occupied(DVec3::new(1.5, 0.0, 0.0)));
+    }
+
+    /// The stretches of a ray in occupied cells are exactly the depths whose points
+    /// `is_occupied` says are, checked on a fine sampling of random rays through a sphere's
+    /// grid (samples within 1e-9 of a stretch's end are left out: the cell walk and the point
+    /// lookup may round a boundary differently); outside the cube counts as occupied.
+    #[test]
+    fn occupied_spans_are_the_occupied_depths() {
+        let g = sphere_grid(32, 0.5, 1e6, 0);
+        let mut rng = crate::params::HostRng::for_param(2, "rays");
+        let mut u = || rng.normal(0.0, 1.0);
+        for _ in 0..300 {
+            let origin = DVec3::new(u(), u(), u()) * 0.6;
+            let dir = DVec3::new(u(), u(), u()).normalize();
+            let (t0, t1) = (0.1, 2.4);
+            let spans = g.occupied_spans(origin, dir, t0, t1);
+            for w in spans.windows(2) {
+                assert!(w[0].1 < w[1].0, "unsorted or unmerged {spans:?}");
+            }
+            for k in 0..=4000 {
+                let t = t0 + (t1 - t0) * k as f64 / 4000.0;
+                if spans
+                    .iter()
+                    .any(|&(a, b)| (t - a).abs() < 1e-9 || (t - b).abs() < 1e-9)
+                {
+                    continue;
+                }
+                let inside = spans.iter().any(|&(a, b)| a <= t && t <= b);
+                assert_eq!(
+                    inside,
+                    g.is_occupied(origin + dir * t),
+                    "t {t} on {origin} + t {dir}: {spans:?}"
+                );
+            }
+        }
+        // A start outside the cube: the whole segment.
+        let far = DVec3::new(0.0, 0.0, -3.0);
+        assert_eq!(g.occupied_spans(far, DVec3::Z, 0.0, 1.0), vec![(0.0, 1.0)]);
+        assert!(g.occupied_spans(DVec3::ZERO, DVec3::Z, 0.5, 0.5).is_empty());
     }
 
     #[test]

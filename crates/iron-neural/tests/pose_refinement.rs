@@ -54,6 +54,7 @@ fn render(
     };
     let options = PatchOptions {
         intersect: &cfg.intersect,
+        skip: None,
         edges: &edges,
         blend_edges: false,
         chunk: None,

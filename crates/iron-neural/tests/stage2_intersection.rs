@@ -10,10 +10,11 @@ use candle_core::{DType, Device, Tensor, Var};
 use iron_core::DVec3;
 use iron_core::camera::{Camera, Ray};
 use iron_neural::config::RunConfig;
+use iron_neural::occupancy::OccupancyGrid;
 use iron_neural::params::HostRng;
 use iron_neural::renderers::surface::{
     HitKind, IntersectConfig, SphereField, SurfaceHits, differentiable_surface_points, intersect,
-    points_tensor, tensor_points,
+    intersect_skipping, points_tensor, tensor_points,
 };
 use iron_neural::{
     Field, MlpBackend, Parameters, Sdf, SdfField, SdfNetwork, SdfOutput, SdfRequest,
@@ -116,6 +117,77 @@ fn gradient(field: &dyn Sdf, x: &Tensor) -> Result<Tensor> {
     Ok(field.eval(x, SdfRequest::GRADIENT)?.gradient()?.clone())
 }
 
+/// What [`check_hits`] counted.
+struct HitCounts {
+    traced: usize,
+    bisected: usize,
+    grazing_missed: usize,
+}
+
+/// Checks `hits` of `rays` against the analytic first hits `truth` (depth and chord length of
+/// the object along the ray) of the SDF `sdf` (the traced field, maybe overestimating): the
+/// mask exactly except grazing chords shorter than two dense-sampling intervals, traced hits
+/// within `converge_eps` of S = 0, bisected ones within half the bisection bracket.
+fn check_hits(
+    name: &str,
+    hits: &SurfaceHits,
+    rays: &[Ray],
+    truth: impl Fn(&Ray) -> Option<(f64, f64)>,
+    sdf: impl Fn(DVec3) -> f64,
+    cfg: &IntersectConfig,
+) -> HitCounts {
+    let mut n = HitCounts {
+        traced: 0,
+        bisected: 0,
+        grazing_missed: 0,
+    };
+    let (mut max_err_t, mut max_err_b) = (0.0f64, 0.0f64);
+    for (k, ray) in rays.iter().enumerate() {
+        let truth = truth(ray);
+        if hits.is_hit(k) != truth.is_some() {
+            // Only a grazing chord shorter than two dense-sampling intervals may be missed
+            // (after an overshoot the fallback cannot see a sign change it steps over).
+            let chord = truth.map_or(0.0, |(_, c)| c);
+            let spacing = unit_chord(ray) / (cfg.dense_samples - 1) as f64;
+            assert!(
+                !hits.is_hit(k) && chord < 2.0 * spacing,
+                "{name}: ray {k} mask {} vs chord {chord:.2e} (spacing {spacing:.2e})",
+                hits.is_hit(k)
+            );
+            n.grazing_missed += 1;
+            continue;
+        }
+        let Some((t, _)) = truth else { continue };
+        let err = (hits.t[k] - t).abs();
+        assert!((hits.points[k] - ray.at(hits.t[k])).length() < 1e-12);
+        match hits.kind[k] {
+            HitKind::Traced => {
+                n.traced += 1;
+                let s = sdf(ray.at(hits.t[k]));
+                assert!(s.abs() <= cfg.converge_eps, "{name}: |S| = {s}");
+                max_err_t = max_err_t.max(err);
+            }
+            HitKind::Bisected => {
+                n.bisected += 1;
+                assert!(
+                    err <= 0.5 * cfg.bisect_tol + 1e-12,
+                    "{name}: ray {k} err {err}"
+                );
+                max_err_b = max_err_b.max(err);
+            }
+            HitKind::Miss => unreachable!(),
+        }
+    }
+    eprintln!(
+        "{name}: {} traced (max |t - t*| {max_err_t:.2e}), {} bisected (max {max_err_b:.2e}), {} misses, of which {} grazing hits missed",
+        n.traced,
+        n.bisected,
+        rays.len() - n.traced - n.bisected,
+        n.grazing_missed
+    );
+    n
+}
+
 /// Paper settings: hits agree with the analytic sphere (mask exactly, depth within the
 /// tolerances: |S| ≤ 5e-5 for traced hits, half the bisection bracket for bisected ones).
 #[test]
@@ -128,53 +200,112 @@ fn paper_intersection_matches_analytic_sphere() -> Result<()> {
     for (name, scale) in [("exact", 1.0), ("overestimating x3", 3.0)] {
         let field = Overestimating(SphereField::new(CENTER, r, DType::F64, &dev)?, scale);
         let hits = intersect(&field, &rays, &cfg)?;
-        let (mut traced, mut bisected, mut max_err_t, mut max_err_b) = (0, 0, 0.0f64, 0.0f64);
-        let mut grazing_missed = 0;
-        for (k, ray) in rays.iter().enumerate() {
-            let truth = sphere_hit(ray, CENTER, r);
-            if hits.is_hit(k) != truth.is_some() {
-                // Only a grazing chord shorter than two dense-sampling intervals may be missed
-                // (after an overshoot the fallback cannot see a sign change it steps over).
-                let chord = sphere_chord(ray, CENTER, r);
-                let spacing = unit_chord(ray) / (cfg.dense_samples - 1) as f64;
-                assert!(
-                    !hits.is_hit(k) && chord < 2.0 * spacing,
-                    "{name}: ray {k} mask {} vs chord {chord:.2e} (spacing {spacing:.2e})",
-                    hits.is_hit(k)
-                );
-                grazing_missed += 1;
-                continue;
-            }
-            let Some(t) = truth else { continue };
-            let err = (hits.t[k] - t).abs();
-            assert!((hits.points[k] - ray.at(hits.t[k])).length() < 1e-12);
-            match hits.kind[k] {
-                HitKind::Traced => {
-                    traced += 1;
-                    let s = ((ray.at(hits.t[k]) - CENTER).length() - r) * scale;
-                    assert!(s.abs() <= cfg.converge_eps, "{name}: |S| = {s}");
-                    max_err_t = max_err_t.max(err);
-                }
-                HitKind::Bisected => {
-                    bisected += 1;
-                    assert!(
-                        err <= 0.5 * cfg.bisect_tol + 1e-12,
-                        "{name}: ray {k} err {err}"
-                    );
-                    max_err_b = max_err_b.max(err);
-                }
-                HitKind::Miss => unreachable!(),
-            }
-        }
-        eprintln!(
-            "{name}: {traced} traced (max |t - t*| {max_err_t:.2e}), {bisected} bisected (max {max_err_b:.2e}), {} misses, of which {grazing_missed} grazing hits missed",
-            rays.len() - traced - bisected
+        let n = check_hits(
+            name,
+            &hits,
+            &rays,
+            |ray| sphere_hit(ray, CENTER, r).map(|t| (t, sphere_chord(ray, CENTER, r))),
+            |x| ((x - CENTER).length() - r) * scale,
+            &cfg,
         );
-        assert!(grazing_missed <= 3);
-        assert!(traced + bisected > 200);
+        assert!(n.grazing_missed <= 3);
+        assert!(n.traced + n.bisected > 200);
         if scale > 1.0 {
-            assert!(bisected > 0, "the overestimating SDF must use the fallback");
+            assert!(
+                n.bisected > 0,
+                "the overestimating SDF must use the fallback"
+            );
         }
+    }
+    Ok(())
+}
+
+/// Two spheres apart, S = the smaller of their distances (exact outside), scaled by `scale`.
+struct TwoSpheres {
+    a: (DVec3, f64),
+    b: (DVec3, f64),
+    scale: f64,
+}
+
+impl TwoSpheres {
+    fn at(&self, x: DVec3) -> f64 {
+        let d = |(c, r): (DVec3, f64)| (x - c).length() - r;
+        d(self.a).min(d(self.b)) * self.scale
+    }
+
+    /// The first hit and the chord of the sphere hit first.
+    fn truth(&self, ray: &Ray) -> Option<(f64, f64)> {
+        [self.a, self.b]
+            .into_iter()
+            .filter_map(|(c, r)| sphere_hit(ray, c, r).map(|t| (t, sphere_chord(ray, c, r))))
+            .min_by(|p, q| p.0.total_cmp(&q.0))
+    }
+}
+
+impl Sdf for TwoSpheres {
+    fn eval(&self, x: &Tensor, request: SdfRequest) -> Result<SdfOutput> {
+        anyhow::ensure!(!request.gradient && !request.feature, "values only");
+        let v: Vec<f64> = tensor_points(x)?.into_iter().map(|p| self.at(p)).collect();
+        let n = v.len();
+        Ok(SdfOutput {
+            sdf: Tensor::from_vec(v, (n, 1), &Device::Cpu)?,
+            feature: None,
+            gradient: None,
+        })
+    }
+    fn dtype(&self) -> DType {
+        DType::F64
+    }
+    fn device(&self) -> Device {
+        Device::Cpu
+    }
+}
+
+/// Empty-space skipping (stage 2's grid: half-diagonal margin, one cell of dilation, from the
+/// exact SDF) finds the analytic hits of two spheres apart, with the gap between them and the
+/// space around them skipped, for an exact and an overestimating SDF, with and without the
+/// search of traces that leave the unit sphere; it evaluates far fewer points, and rays that
+/// cross no occupied cell get no evaluation.
+#[test]
+fn skipping_empty_cells_finds_the_same_hits() -> Result<()> {
+    let cam = camera(48);
+    let rays = all_rays(&cam);
+    let exact = TwoSpheres {
+        a: (DVec3::new(-0.45, 0.1, 0.0), 0.3),
+        b: (DVec3::new(0.4, -0.1, 0.1), 0.25),
+        scale: 1.0,
+    };
+    let res = 64;
+    let values: Vec<f32> = OccupancyGrid::cell_centres(res)
+        .iter()
+        .map(|c| exact.at(DVec3::new(c[0].into(), c[1].into(), c[2].into())) as f32)
+        .collect();
+    let grid = OccupancyGrid::from_sdf(res, &values, OccupancyGrid::margin(res, f64::INFINITY), 1)?;
+    // An overestimating trace that leaves the unit sphere may have jumped over a part: only
+    // the exhaustive search finds every hit then.
+    let cases = [
+        (1.0, RunConfig::paper().stage2.intersect),
+        (1.0, exhaustive()),
+        (3.0, exhaustive()),
+    ];
+    for (scale, cfg) in cases {
+        let field = TwoSpheres { scale, ..exact };
+        let name = format!("x{scale}, exit search {}", cfg.exit_search);
+        let all = intersect(&field, &rays, &cfg)?;
+        let skipped = intersect_skipping(&field, &rays, &cfg, Some(&grid))?;
+        let truth = |ray: &Ray| field.truth(ray);
+        let a = check_hits(&name, &all, &rays, truth, |x| field.at(x), &cfg);
+        let b = check_hits(&name, &skipped, &rays, truth, |x| field.at(x), &cfg);
+        assert!(a.grazing_missed <= 3 && b.grazing_missed <= 3);
+        assert!(b.traced + b.bisected > 200);
+        let (na, nb) = (all.queries.total(), skipped.queries.total());
+        eprintln!(
+            "{name}: {na} points without skipping, {nb} with ({} rays without an evaluation)",
+            skipped.queries.empty_rays
+        );
+        assert!(skipped.queries.empty_rays > 100, "{name}");
+        assert!((nb as f64) < 0.7 * na as f64, "{name}: {nb} vs {na}");
+        assert_eq!(all.queries.empty_rays, 0);
     }
     Ok(())
 }

@@ -65,6 +65,7 @@ fn render(field: &SphereField, blend: bool, chunk: Option<usize>) -> Result<Patc
     };
     let options = PatchOptions {
         intersect: &cfg.intersect,
+        skip: None,
         edges: &cfg.edges,
         blend_edges: blend,
         chunk,

@@ -12,8 +12,8 @@
 //! stencil of instant-nsr-pl instead of central differences: four evaluations instead of six):
 //! `∇ₓS ≈ Σ_i v_i S(x + h v_i) / 4h` over the tetrahedron v ∈ {(1,−1,−1), (−1,−1,1), (−1,1,−1),
 //! (1,1,1)} (Σ v_i = 0 and Σ v_i v_iᵀ = 4I make it exact for linear S, error O(h²)), with
-//! `h = 1/N_a`, half a cell of the finest active level N_a in world units (cells are 2/N_a wide
-//! across [−1, 1]). The four extra
+//! `h = 2c/N_a` in world units, `c` cells (`stage1.sdf.gradient_step`, 0.5 by default: half a
+//! cell) of the finest active level N_a (cells are 2/N_a wide across [−1, 1]). The four extra
 //! evaluations are ordinary differentiable evaluations, so a first-order backward of a loss of
 //! ∇ₓS (eikonal, NeuS's cosine, the normals the colour network sees) trains the table and the
 //! MLP, and the step's back-propagated gradient reaches the neighbouring cells, which smooths
@@ -71,6 +71,11 @@ impl HashSdf {
         dtype: DType,
         device: &Device,
     ) -> anyhow::Result<Self> {
+        anyhow::ensure!(
+            cfg.gradient_step.is_finite() && cfg.gradient_step > 0.0,
+            "stage1.sdf.gradient_step must be a positive number of cells, got {}",
+            cfg.gradient_step
+        );
         let grid = HashGrid::new(&cfg.hash)?;
         let table_name = format!("{prefix}.hash.table");
         let table = Var::from_tensor(&grid.init_table(&table_name, seed, dtype, device)?)?;
@@ -95,10 +100,11 @@ impl HashSdf {
         self.active
     }
 
-    /// The central-difference step h of `params` (module docs), in world units.
+    /// The finite-difference step h of `params` (module docs), in world units: `gradient_step`
+    /// cells of the finest active level, whose cells are 2/N_a wide.
     pub fn gradient_step(&self, params: &HashSdfParams) -> f64 {
         let res = self.grid.resolutions();
-        1.0 / f64::from(res[params.active.clamp(1, res.len()) - 1])
+        2.0 * self.cfg.gradient_step / f64::from(res[params.active.clamp(1, res.len()) - 1])
     }
 
     /// The decoder's input [x, h(x)] `[N, 3 + L·F]`.
@@ -281,6 +287,29 @@ mod tests {
         let p = f.params_detached().unwrap();
         let h = f.gradient_step(&p);
         assert_eq!(h, 1.0 / f64::from(f.grid().resolutions()[1]));
+        // `gradient_step` cells of the finest active level (cells 2/N_a wide).
+        let whole = SdfConfig {
+            gradient_step: 1.0,
+            ..config()
+        };
+        let mut g1 = HashSdf::new(
+            "sdf",
+            &whole,
+            MlpBackend::Fused,
+            3,
+            DType::F64,
+            &Device::Cpu,
+        )
+        .unwrap();
+        g1.set_iteration(0);
+        assert_eq!(g1.gradient_step(&g1.params_detached().unwrap()), 2.0 * h);
+        let zero = SdfConfig {
+            gradient_step: 0.0,
+            ..config()
+        };
+        assert!(
+            HashSdf::new("sdf", &zero, MlpBackend::Fused, 3, DType::F64, &Device::Cpu).is_err()
+        );
         let x = HostRng::for_param(2, "x")
             .uniform_tensor(&[50, 3], -0.8, 0.8, DType::F64, &Device::Cpu)
             .unwrap();

@@ -59,6 +59,15 @@ pub struct SdfConfig {
     pub geometric_init: bool,
     /// Radius of the initial sphere (0.5).
     pub init_radius: f64,
+    /// Step h of the `hash` field's finite-difference ∇ₓS, in cells of the finest active level
+    /// (0.5: half a cell; Neuralangelo uses a whole one). Configs written before the key read 0.5.
+    #[serde(default = "default_gradient_step")]
+    pub gradient_step: f64,
+}
+
+/// The `hash` field's finite-difference step of configs written before the key existed.
+fn default_gradient_step() -> f64 {
+    0.5
 }
 
 impl SdfConfig {

@@ -25,10 +25,11 @@ use iron_core::camera::{Camera, Ray};
 
 use crate::calibration::pose::PoseMotion;
 use crate::fields::Sdf;
+use crate::occupancy::OccupancyGrid;
 use crate::renderers::edges::{EdgeConfig, EdgeSamples, PixelWindow, blend, sample_edges};
 use crate::renderers::surface::{
-    IntersectConfig, IntersectQueries, SurfaceHits, differentiable_surface_points, intersect,
-    points_tensor,
+    IntersectConfig, IntersectQueries, SurfaceHits, differentiable_surface_points,
+    intersect_skipping, points_tensor,
 };
 
 /// Everything the shading of `N` surface points produces, `[N, ·]` tensors (differentiable
@@ -105,6 +106,8 @@ pub trait SurfaceShader {
 pub struct PatchOptions<'a> {
     /// The intersection.
     pub intersect: &'a IntersectConfig,
+    /// Empty-space skipping of the intersections ([`intersect_skipping`]; `None`: none).
+    pub skip: Option<&'a OccupancyGrid>,
     /// Edge-aware sampling (disabled: no edge pixels).
     pub edges: &'a EdgeConfig,
     /// Whether edge pixels take the blend of their inside and outside rays (training), or keep
@@ -167,7 +170,8 @@ pub fn render_patch(
     let (dtype, dev) = (sdf.dtype(), sdf.device());
     let n_pix = window.len();
     let rays = window.rays(camera);
-    let hits = intersect(frozen, &rays, options.intersect).context("intersecting the pixels")?;
+    let hits = intersect_skipping(frozen, &rays, options.intersect, options.skip)
+        .context("intersecting the pixels")?;
     let edges = sample_edges(sdf, frozen, camera, window, &hits, options.edges)
         .context("edge-aware sampling")?;
     let extra_rays: Vec<Ray> = if options.blend_edges {
@@ -183,7 +187,12 @@ pub fn render_patch(
     let extra_hits = if extra_rays.is_empty() {
         None
     } else {
-        Some(intersect(frozen, &extra_rays, options.intersect)?)
+        Some(intersect_skipping(
+            frozen,
+            &extra_rays,
+            options.intersect,
+            options.skip,
+        )?)
     };
     // Shaded points: the centre hits, then the hits of the inside/outside rays. Bank row 0 is
     // black (misses); row 1 + k is shaded point k.

@@ -40,6 +40,7 @@ use iron_core::camera::Ray;
 use serde::{Deserialize, Serialize};
 
 use crate::fields::{Sdf, SdfOutput, SdfRequest};
+use crate::occupancy::{OccupancyGrid, Span};
 
 /// Smallest value of the denominator `−d·∇S` of the differentiable intersection (docs/method.md
 /// §4): keeps grazing hits from producing huge derivatives.
@@ -195,6 +196,9 @@ pub struct IntersectQueries {
     pub dense_points: usize,
     /// Points of each bisection step: the brackets still open.
     pub bisection: Vec<usize>,
+    /// Rays through the unit sphere whose path crosses no occupied cell of the skipping grid:
+    /// background without an evaluation ([`intersect_skipping`]).
+    pub empty_rays: usize,
 }
 
 impl IntersectQueries {
@@ -355,6 +359,25 @@ pub fn unit_sphere_segment(ray: &Ray) -> Option<(f64, f64)> {
 /// small calls of the trace then share one snapshot). Errors when a configuration is invalid, a
 /// ray direction is not of unit length, or the field fails or returns values of the wrong shape.
 pub fn intersect(field: &dyn Sdf, rays: &[Ray], cfg: &IntersectConfig) -> Result<SurfaceHits> {
+    intersect_skipping(field, rays, cfg, None)
+}
+
+/// [`intersect`] that evaluates S only in the occupied cells of `skip` (stage 2's empty-space
+/// skipping; `None`: everywhere, exactly [`intersect`]). Along each ray the stretches in
+/// occupied cells are found first ([`OccupancyGrid::occupied_spans`]): a ray with none is
+/// background without an evaluation, sphere tracing starts at the first stretch and a step
+/// that lands in empty space jumps to the next one, and the dense search evaluates only its
+/// samples inside the stretches, a sign change being looked for between consecutive evaluated
+/// samples. When every cell the surface passes through is occupied and S > 0 in the empty
+/// cells a ray crosses before reaching the surface, the hits are those of [`intersect`] (the
+/// dense search's bracket may be longer, so bisection may take more steps to the same
+/// tolerance).
+pub fn intersect_skipping(
+    field: &dyn Sdf,
+    rays: &[Ray],
+    cfg: &IntersectConfig,
+    skip: Option<&OccupancyGrid>,
+) -> Result<SurfaceHits> {
     cfg.validate()?;
     for (r, ray) in rays.iter().enumerate() {
         ensure!(
@@ -362,11 +385,16 @@ pub fn intersect(field: &dyn Sdf, rays: &[Ray], cfg: &IntersectConfig) -> Result
             "ray {r}: direction must be of unit length and the origin finite ({ray:?})"
         );
     }
-    intersect_checked(field, rays, cfg)
+    intersect_checked(field, rays, cfg, skip)
 }
 
-/// [`intersect`] on checked rays.
-fn intersect_checked(field: &dyn Sdf, rays: &[Ray], cfg: &IntersectConfig) -> Result<SurfaceHits> {
+/// [`intersect_skipping`] on checked rays.
+fn intersect_checked(
+    field: &dyn Sdf,
+    rays: &[Ray],
+    cfg: &IntersectConfig,
+    skip: Option<&OccupancyGrid>,
+) -> Result<SurfaceHits> {
     let n = rays.len();
     let mut hits = SurfaceHits {
         kind: vec![HitKind::Miss; n],
@@ -375,24 +403,45 @@ fn intersect_checked(field: &dyn Sdf, rays: &[Ray], cfg: &IntersectConfig) -> Re
         queries: IntersectQueries::default(),
     };
     let segments: Vec<Option<(f64, f64)>> = rays.iter().map(unit_sphere_segment).collect();
+    // Where S may be evaluated along each ray: everywhere without a grid.
+    let spans: Vec<Vec<Span>> = rays
+        .iter()
+        .zip(&segments)
+        .map(|(ray, seg)| match (seg, skip) {
+            (None, _) => Vec::new(),
+            (Some((t0, t1)), Some(grid)) => grid.occupied_spans(ray.origin, ray.dir, *t0, *t1),
+            (Some(_), None) => vec![(f64::NEG_INFINITY, f64::INFINITY)],
+        })
+        .collect();
     let chunk = cfg.max_points_per_eval;
 
-    // Sphere tracing: (ray, current t, last evaluated t with S > 0).
-    let mut active: Vec<(usize, f64, f64)> = (0..n)
-        .filter_map(|r| segments[r].map(|(t0, _)| (r, t0, t0)))
-        .collect();
+    // Sphere tracing: (ray, current t, last evaluated t with S > 0, its stretch).
+    let mut active: Vec<(usize, f64, f64, usize)> = Vec::new();
+    for (r, seg) in segments.iter().enumerate() {
+        match (*seg, spans[r].first()) {
+            (Some((t0, _)), Some(&(start, _))) => {
+                let t = t0.max(start);
+                active.push((r, t, t, 0));
+            }
+            (Some(_), None) => hits.queries.empty_rays += 1,
+            (None, _) => {}
+        }
+    }
     // Rays left for dense sampling, with the start of their remaining segment.
     let mut unconverged: Vec<(usize, f64)> = Vec::new();
     for step in 0..=cfg.max_steps {
         if active.is_empty() {
             break;
         }
-        let pts: Vec<DVec3> = active.iter().map(|&(r, t, _)| rays[r].at(t)).collect();
+        let pts: Vec<DVec3> = active.iter().map(|&(r, t, _, _)| rays[r].at(t)).collect();
         let s = eval_sdf(field, &pts, chunk)?;
         hits.queries.tracing.push(pts.len());
         let mut next = Vec::with_capacity(active.len());
-        for (i, (&(r, t, t_pos), &sv)) in active.iter().zip(&s).enumerate() {
+        for (i, (&(r, t, t_pos, span), &sv)) in active.iter().zip(&s).enumerate() {
             let far = segments[r].map_or(t, |seg| seg.1);
+            // The stretch the next point falls in or before: steps through empty cells jump.
+            let ahead = &spans[r];
+            let next_span = span + ahead[span..].partition_point(|&(_, end)| end <= t + sv);
             ensure!(sv.is_finite(), "SDF is not finite at {:?}", pts[i]);
             if sv.abs() <= cfg.converge_eps {
                 hits.kind[r] = HitKind::Traced;
@@ -403,7 +452,7 @@ fn intersect_checked(field: &dyn Sdf, rays: &[Ray], cfg: &IntersectConfig) -> Re
                 unconverged.push((r, t_pos));
             } else if step == cfg.max_steps {
                 unconverged.push((r, t));
-            } else if t + sv >= far {
+            } else if t + sv >= far || next_span == ahead.len() {
                 // Leaving the unit sphere without a crossing: with an SDF that overestimates
                 // distances (a learned one) the trace may have jumped over a thin part, so the
                 // whole chord is searched (`exit_search`). For an exact SDF nothing is there to
@@ -412,7 +461,7 @@ fn intersect_checked(field: &dyn Sdf, rays: &[Ray], cfg: &IntersectConfig) -> Re
                     unconverged.push((r, segments[r].map_or(t, |seg| seg.0)));
                 }
             } else {
-                next.push((r, t + sv, t));
+                next.push((r, (t + sv).max(ahead[next_span].0), t, next_span));
             }
         }
         active = next;
@@ -425,7 +474,7 @@ fn intersect_checked(field: &dyn Sdf, rays: &[Ray], cfg: &IntersectConfig) -> Re
     let ns = cfg.dense_samples;
     hits.queries.dense_rays = unconverged.len();
     let (mut brackets, dense_points) =
-        first_sign_changes(field, rays, &segments, &unconverged, ns, chunk)?;
+        first_sign_changes(field, rays, &segments, &spans, &unconverged, ns, chunk)?;
     hits.queries.dense_points = dense_points;
     // Batched bisection: S(lo) > 0, S(hi) ≤ 0.
     while !brackets.is_empty() {
@@ -465,53 +514,87 @@ type Bracket = (usize, f64, f64);
 /// Samples evaluated per ray and round of the dense search.
 const DENSE_ROUND: usize = 16;
 
-/// For each `(ray, a)`, the first pair of consecutive samples `k, k+1` among the `ns` uniform
-/// samples of `[a, sphere exit]` with `S(k) > 0 ≥ S(k+1)`, as `(ray, t_k, t_{k+1})`; rays without
-/// one are left out, and the number of points evaluated. Rounds of [`DENSE_ROUND`] samples go
-/// front to back over the rays still searching, so each ray is evaluated only up to its first
-/// sign change.
+/// For each `(ray, a)`, the first pair of consecutive evaluated samples among the `ns` uniform
+/// samples of `[a, sphere exit]` with `S > 0 ≥ S(next)`, as `(ray, t, t_next)`; only the
+/// samples inside the ray's `spans` are evaluated (all of them with the unbounded span). Rays
+/// without a sign change are left out; also returns the number of points evaluated. Rounds of
+/// [`DENSE_ROUND`] evaluated samples go front to back over the rays still searching, so each
+/// ray is evaluated only up to its first sign change.
 fn first_sign_changes(
     field: &dyn Sdf,
     rays: &[Ray],
     segments: &[Option<(f64, f64)>],
+    spans: &[Vec<Span>],
     starts: &[(usize, f64)],
     ns: usize,
     chunk: usize,
 ) -> Result<(Vec<Bracket>, usize)> {
-    // (ray, a, b, next sample index, S of the previous sample).
-    let mut open: Vec<(usize, f64, f64, usize, f64)> = starts
+    /// A ray still searching: samples `k..` of `[a, b]` are left, `span` is the first stretch
+    /// that may hold them, `prev` the last evaluated sample `(t, S)`.
+    struct Search {
+        r: usize,
+        a: f64,
+        b: f64,
+        k: usize,
+        span: usize,
+        prev: Option<(f64, f64)>,
+    }
+    let mut open: Vec<Search> = starts
         .iter()
-        .map(|&(r, a)| (r, a, segments[r].map_or(a, |seg| seg.1).max(a), 0, f64::NAN))
+        .map(|&(r, a)| Search {
+            r,
+            a,
+            b: segments[r].map_or(a, |seg| seg.1).max(a),
+            k: 0,
+            span: 0,
+            prev: None,
+        })
         .collect();
     let tk = |a: f64, b: f64, k: usize| a + (b - a) * k as f64 / (ns - 1) as f64;
     let mut found = Vec::new();
     let mut evaluated = 0;
     while !open.is_empty() {
+        // This round's samples of each ray: up to DENSE_ROUND inside its stretches.
         let mut pts = Vec::new();
-        let mut counts = Vec::with_capacity(open.len());
-        for &(r, a, b, k0, _) in &open {
-            let k1 = (k0 + DENSE_ROUND).min(ns);
-            counts.push(k1 - k0);
-            pts.extend((k0..k1).map(|k| rays[r].at(tk(a, b, k))));
+        let mut round_t: Vec<Vec<f64>> = Vec::with_capacity(open.len());
+        for q in &mut open {
+            let ahead = &spans[q.r];
+            let mut ts = Vec::with_capacity(DENSE_ROUND);
+            while q.k < ns && ts.len() < DENSE_ROUND {
+                let t = tk(q.a, q.b, q.k);
+                q.span += ahead[q.span..].partition_point(|&(_, end)| end < t);
+                if q.span == ahead.len() {
+                    q.k = ns;
+                    break;
+                }
+                if t >= ahead[q.span].0 {
+                    ts.push(t);
+                }
+                q.k += 1;
+            }
+            pts.extend(ts.iter().map(|&t| rays[q.r].at(t)));
+            round_t.push(ts);
         }
         let s = eval_sdf(field, &pts, chunk)?;
         evaluated += pts.len();
         let mut next = Vec::with_capacity(open.len());
         let mut off = 0;
-        for (&(r, a, b, k0, mut prev), &c) in open.iter().zip(&counts) {
+        for (mut q, ts) in open.into_iter().zip(round_t) {
             let mut hit = None;
-            for (j, &sv) in s[off..off + c].iter().enumerate() {
-                let k = k0 + j;
-                if k > 0 && prev > 0.0 && sv <= 0.0 {
-                    hit = Some(k - 1);
+            for (&t, &sv) in ts.iter().zip(&s[off..off + ts.len()]) {
+                if let Some((tp, sp)) = q.prev
+                    && sp > 0.0
+                    && sv <= 0.0
+                {
+                    hit = Some((tp, t));
                     break;
                 }
-                prev = sv;
+                q.prev = Some((t, sv));
             }
-            off += c;
+            off += ts.len();
             match hit {
-                Some(k) => found.push((r, tk(a, b, k), tk(a, b, k + 1))),
-                None if k0 + c < ns => next.push((r, a, b, k0 + c, prev)),
+                Some((lo, hi)) => found.push((q.r, lo, hi)),
+                None if q.k < ns => next.push(q),
                 None => {}
             }
         }
@@ -593,9 +676,10 @@ mod tests {
         let starts: Vec<(usize, f64)> = (0..rays.len())
             .filter_map(|r| segments[r].map(|(a, b)| (r, a + (b - a) * (r % 5) as f64 / 8.0)))
             .collect();
+        let unbounded = vec![vec![(f64::NEG_INFINITY, f64::INFINITY)]; rays.len()];
         for ns in [2, 17, 40, 128] {
             let (found, evaluated) =
-                first_sign_changes(&field, &rays, &segments, &starts, ns, 1000)?;
+                first_sign_changes(&field, &rays, &segments, &unbounded, &starts, ns, 1000)?;
             let mut reference = Vec::new();
             // A ray is evaluated in whole rounds, up to the round holding sample k + 1 of its
             // first sign change (k, k + 1), or to the last sample.

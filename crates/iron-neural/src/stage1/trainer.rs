@@ -319,11 +319,11 @@ impl Stage1Trainer {
     fn refresh_occupancy(&mut self) -> Result<()> {
         let c = &self.config.stage1;
         let occ = &c.occupancy;
-        if !occ.enabled || self.iteration < occ.start {
+        if !occ.active_at(self.iteration) {
             self.occupancy = None;
             return Ok(());
         }
-        if self.occupancy.is_some() && !self.iteration.is_multiple_of(occ.refresh_every) {
+        if !occ.rebuild_at(self.iteration, self.occupancy.is_some()) {
             return Ok(());
         }
         let res = occ.resolution;
@@ -381,19 +381,12 @@ impl Stage1Trainer {
         ck.restore_optimizer(&mut self.adam)?;
         // A grid saved with the checkpoint is the one the uninterrupted run was using; without
         // one (skipping off then) the next step builds it.
-        self.occupancy = match ck.meta(META_OCCUPANCY) {
-            Some(_) if self.config.stage1.occupancy.enabled => {
-                let grid: OccupancyGrid = ck.meta_json(META_OCCUPANCY)?;
-                anyhow::ensure!(
-                    grid.resolution() == self.config.stage1.occupancy.resolution,
-                    "the checkpoint's occupancy grid has {} cells per axis, the config {}",
-                    grid.resolution(),
-                    self.config.stage1.occupancy.resolution
-                );
-                Some(Arc::new(grid))
-            }
-            _ => None,
-        };
+        self.occupancy = self
+            .config
+            .stage1
+            .occupancy
+            .saved_grid(ck, META_OCCUPANCY)?
+            .map(Arc::new);
         self.iteration = ck.iteration;
         self.model.sdf.set_iteration(self.iteration);
         self.seconds = ck

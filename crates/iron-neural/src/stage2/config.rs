@@ -16,6 +16,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::calibration::{AmbientConfig, ExposureConfig, FlashConfig, PoseConfig};
 use crate::fields::texture::TextureConfig;
+use crate::occupancy::OccupancyConfig;
 
 use crate::config::bounds::{
     MAX_CHUNK_POINTS, MAX_CHUNK_RAYS, MAX_EIKONAL_POINTS, MAX_ITERATIONS, MAX_MESH_RESOLUTION,
@@ -55,6 +56,11 @@ pub struct Stage2Config {
     /// of earlier runs) reads as refinement off.
     #[serde(default = "PoseConfig::stage2_default")]
     pub pose: PoseConfig,
+    /// Empty-space skipping of the training intersections by an occupancy grid of the SDF
+    /// ([`crate::occupancy`], [`crate::renderers::surface::intersect_skipping`]); a config
+    /// written before the key existed reads as off.
+    #[serde(default = "OccupancyConfig::stage2_default")]
+    pub occupancy: OccupancyConfig,
     /// Ray–surface intersection (no gradient). `max_steps` at most [`MAX_STEPS`],
     /// `dense_samples` at most [`MAX_SAMPLES`], `max_points_per_eval` at most
     /// [`MAX_POINTS_PER_EVAL`].
@@ -152,6 +158,7 @@ impl Stage2Config {
     pub fn validate(&self) -> Result<()> {
         self.check_bounds()?;
         self.intersect.validate().context("intersect")?;
+        self.occupancy.validate("occupancy")?;
         self.edges.validate().context("edges")?;
         self.texture.hash.validate("texture.hash")?;
         ensure!(

@@ -131,6 +131,7 @@ pub fn render_view(
     };
     let options = PatchOptions {
         intersect: intersect_cfg,
+        skip: None,
         edges,
         blend_edges: false,
         chunk: Some(chunk),

@@ -33,6 +33,7 @@ use crate::fields::{Field, Sdf, SdfField, SdfRequest};
 use crate::losses::{
     eikonal_loss, pyramid_l2_loss, roughness_range_loss, saturation_bound, ssim_loss,
 };
+use crate::occupancy::OccupancyGrid;
 use crate::optim::Adam;
 use crate::params::Parameters;
 use crate::pixel_sampler::{PatchSampler, PatchSamplerState, TargetEncoding};
@@ -46,6 +47,8 @@ use crate::stage1::trainer::{box_downscale, downscaled_camera};
 pub const META_SAMPLER: &str = "stage2.sampler";
 /// Checkpoint metadata key of the accumulated stage-2 training seconds.
 pub const META_SECONDS: &str = "stage2.seconds";
+/// Checkpoint metadata key of the occupancy grid in use (JSON), when skipping is on.
+pub const META_OCCUPANCY: &str = "stage2.occupancy";
 
 /// The generator of iteration `iteration`'s uniform eikonal points: a function of
 /// `(seed, iteration)` only, so a resumed run draws exactly the points of the uninterrupted one.
@@ -113,6 +116,9 @@ pub struct Stage2Trainer {
     views: Arc<TrainingViews>,
     val_view: View,
     device: Device,
+    /// The grid of the training intersections' empty-space skipping, when
+    /// `stage2.occupancy.enabled` (rebuilt every `refresh_every` iterations).
+    occupancy: Option<Arc<OccupancyGrid>>,
     iteration: u64,
     seconds: f64,
 }
@@ -154,6 +160,7 @@ impl Stage2Trainer {
             views,
             val_view,
             device,
+            occupancy: None,
             iteration: 0,
             seconds: 0.0,
         })
@@ -223,6 +230,42 @@ impl Stage2Trainer {
         &self.val_view
     }
 
+    /// The occupancy grid in use, when skipping is on.
+    pub fn occupancy(&self) -> Option<&OccupancyGrid> {
+        self.occupancy.as_deref()
+    }
+
+    /// Rebuilds the occupancy grid from the current SDF when skipping is on and
+    /// [`OccupancyConfig::rebuild_at`] says so. A cell is occupied when |S| at its centre is
+    /// within its half diagonal (the surface is a hard zero crossing here, so stage 1's inv_s
+    /// term is 0); the dilation covers gradient norms above 1 and the surface's motion between
+    /// rebuilds.
+    ///
+    /// [`OccupancyConfig::rebuild_at`]: crate::occupancy::OccupancyConfig::rebuild_at
+    fn refresh_occupancy(&mut self) -> Result<()> {
+        let c = &self.config.stage2;
+        let occ = &c.occupancy;
+        if !occ.active_at(self.iteration) {
+            self.occupancy = None;
+            return Ok(());
+        }
+        if !occ.rebuild_at(self.iteration, self.occupancy.is_some()) {
+            return Ok(());
+        }
+        let res = occ.resolution;
+        let sdf = self
+            .model
+            .sdf_values(&OccupancyGrid::cell_centres(res), c.output.chunk_points)
+            .context("evaluating the SDF for the occupancy grid")?;
+        self.occupancy = Some(Arc::new(OccupancyGrid::from_sdf(
+            res,
+            &sdf,
+            OccupancyGrid::margin(res, f64::INFINITY),
+            occ.dilation,
+        )?));
+        Ok(())
+    }
+
     /// One training iteration (docs/method.md §4): the next random patch; intersection of its pixel
     /// rays (no gradient); edge-aware sampling; differentiable surface points of every hit of
     /// the centre, inside and outside rays; collocated shading; edge pixels blended; gamma
@@ -231,6 +274,7 @@ impl Stage2Trainer {
     /// the terms; the parameters are then left as they were.
     pub fn step(&mut self) -> Result<Stage2StepStats> {
         let start = Instant::now();
+        self.refresh_occupancy()?;
         let it = self.iteration;
         let dev = self.device.clone();
         let (patch, target) = self
@@ -272,6 +316,7 @@ impl Stage2Trainer {
         };
         let options = PatchOptions {
             intersect: &c.intersect,
+            skip: self.occupancy.as_deref(),
             edges: &c.edges,
             blend_edges: true,
             chunk: None,
@@ -412,6 +457,9 @@ impl Stage2Trainer {
     pub fn checkpoint(&self) -> Result<Checkpoint> {
         let mut ck = model_checkpoint(self.iteration, &self.named_pairs(), &self.adam)?;
         ck.set_meta_json(META_SAMPLER, &self.sampler.state())?;
+        if let Some(grid) = &self.occupancy {
+            ck.set_meta_json(META_OCCUPANCY, grid.as_ref())?;
+        }
         ck.set_meta(META_SECONDS, format!("{:?}", self.seconds))?;
         ck.set_meta(META_RUN_CONFIG, self.config.to_toml()?)?;
         Ok(ck)
@@ -428,6 +476,12 @@ impl Stage2Trainer {
             "the checkpoint's networks do not fit this config (were network sizes changed?)",
         )?;
         ck.restore_optimizer(&mut self.adam)?;
+        self.occupancy = self
+            .config
+            .stage2
+            .occupancy
+            .saved_grid(ck, META_OCCUPANCY)?
+            .map(Arc::new);
         self.iteration = ck.iteration;
         self.seconds = ck
             .meta(META_SECONDS)
@@ -521,6 +575,8 @@ impl StepReport for Stage2StepStats {
             ("light", self.light.into()),
             ("hit_fraction", self.hit_fraction.into()),
             ("edge_pixels", (self.edge_pixels as u64).into()),
+            ("intersect_points", (self.queries.total() as u64).into()),
+            ("empty_rays", (self.queries.empty_rays as u64).into()),
             ("store_seconds", self.store_seconds.into()),
         ]
         .into_iter()
