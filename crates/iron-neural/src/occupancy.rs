@@ -202,7 +202,7 @@ impl OccupancyGrid {
             Some(last) if last.1 >= a => last.1 = last.1.max(b),
             _ => spans.push((a, b)),
         };
-        if !(t1 > t0) {
+        if t1.partial_cmp(&t0) != Some(std::cmp::Ordering::Greater) {
             return spans;
         }
         let (pa, da) = (origin.to_array(), dir.to_array());
