@@ -9,7 +9,7 @@ use iron_core::dataset::store::{
     ImageStore, StoreOptions, StoreSource, load_samples, resident_share,
 };
 use iron_neural::config::RunConfig;
-use iron_neural::config::bounds::{render_memory, training_memory};
+use iron_neural::config::bounds::{render_memory, table_memory, training_memory};
 
 /// Peak resident set size of this process in MiB (`VmHWM` of /proc/self/status; 0 where that
 /// file does not exist).
@@ -50,8 +50,10 @@ pub struct TrainingMemory {
     pub stage_bytes: [u64; 2],
     /// The activations of one chunk of a validation render of each stage ([`render_memory`]).
     pub render_bytes: [u64; 2],
-    /// Everything at the peak: base, resident photos, validation view, the largest of the
-    /// stages' iterations and renders.
+    /// The hash tables of each stage with their gradients and Adam moments ([`table_memory`]).
+    pub table_bytes: [u64; 2],
+    /// Everything at the peak: base, resident photos, validation view, and the largest of the
+    /// stages' tables plus their iterations or renders.
     pub peak_bytes: u64,
 }
 
@@ -70,11 +72,9 @@ pub fn training_memory_estimate(
     let validation_bytes = u64::from(validation.0) * u64::from(validation.1) * 16;
     let stage_bytes = [training_memory(config, 1), training_memory(config, 2)];
     let render_bytes = [render_memory(config, 1), render_memory(config, 2)];
-    let activations = stage_bytes
-        .into_iter()
-        .chain(render_bytes)
-        .max()
-        .unwrap_or(0);
+    let table_bytes = [table_memory(config, 1), table_memory(config, 2)];
+    let stage_peak = |s: usize| table_bytes[s] + stage_bytes[s].max(render_bytes[s]);
+    let activations = stage_peak(0).max(stage_peak(1));
     TrainingMemory {
         photos_bytes,
         resident_images,
@@ -83,6 +83,7 @@ pub fn training_memory_estimate(
         validation_bytes,
         stage_bytes,
         render_bytes,
+        table_bytes,
         peak_bytes: BASE_BYTES + resident_bytes + validation_bytes + activations,
     }
 }

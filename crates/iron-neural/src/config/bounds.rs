@@ -129,6 +129,30 @@ pub fn render_memory(config: &crate::config::RunConfig, stage: u32) -> u64 {
     }
 }
 
+/// The bytes the hash tables of stage `stage` of `config` hold while training: each f32 entry
+/// with its gradient and two Adam moments (4 × 4 bytes), for the hash SDF's table (both stages)
+/// and the material texture's (stage 2). 0 without hash fields.
+pub fn table_memory(config: &crate::config::RunConfig, stage: u32) -> u64 {
+    use crate::encodings::HashGrid;
+    use crate::fields::SdfFieldKind;
+    let bytes = |cfg: &crate::encodings::HashGridConfig| {
+        HashGrid::new(cfg).map_or(0, |g| {
+            let (entries, features) = g.table_shape();
+            (entries * features) as u64 * 16
+        })
+    };
+    let sdf = match config.stage1.sdf.field {
+        SdfFieldKind::Hash => bytes(&config.stage1.sdf.hash),
+        SdfFieldKind::Mlp => 0,
+    };
+    let texture = &config.stage2.texture;
+    if stage == 2 && texture.enabled {
+        sdf + bytes(&texture.hash)
+    } else {
+        sdf
+    }
+}
+
 fn units(layers: usize, width: usize) -> u64 {
     (layers * width) as u64
 }
@@ -186,5 +210,43 @@ mod tests {
         };
         let measured = chunk(1024) - chunk(256);
         assert!((0.4..0.7).contains(&measured), "{measured:.2} GiB");
+    }
+
+    /// The tables' bytes are 16 per entry of the variables of kind `Table` the stage-2 model of
+    /// the config builds (the SDF's table, and the texture's when it is on), and 0 without.
+    #[test]
+    fn table_memory_counts_the_models_tables() {
+        use crate::params::{ParamKind, Parameters};
+        let tables = |c: &RunConfig| -> u64 {
+            let m = crate::stage2::Stage2Model::new(
+                c,
+                1.0,
+                candle_core::DType::F32,
+                &candle_core::Device::Cpu,
+            )
+            .unwrap();
+            m.named_vars()
+                .iter()
+                .filter(|v| v.kind == ParamKind::Table)
+                .map(|v| v.var.elem_count() as u64 * 16)
+                .sum()
+        };
+        let small = [
+            "stage1.sdf.hash.log2_table=12",
+            "stage2.texture.hash.log2_table=12",
+        ];
+        let fast = config("fast", &small);
+        let sdf_only = config(
+            "fast",
+            &[&small[..], &["stage2.texture.enabled=false"]].concat(),
+        );
+        let texture_only = config("cpu", &["stage2.texture.enabled=true"]);
+        assert_eq!(table_memory(&fast, 2), tables(&fast));
+        assert_eq!(table_memory(&sdf_only, 2), tables(&sdf_only));
+        assert_eq!(table_memory(&fast, 1), tables(&sdf_only));
+        assert_eq!(table_memory(&texture_only, 2), tables(&texture_only));
+        assert_eq!(table_memory(&texture_only, 1), 0);
+        assert!(table_memory(&sdf_only, 1) > 0);
+        assert_eq!(table_memory(&config("cpu", &[]), 2), 0);
     }
 }

@@ -73,7 +73,8 @@ fn print_training_cost(
          ({:.0} MiB) kept in memory, {:.0} MiB read from a spill file in the run folder; \
          validation view {:.0} MiB; activations of an iteration: stage 1 {:.0} MiB, stage 2 {:.0} \
          MiB, of a validation render chunk: stage 1 {:.0} MiB, stage 2 {:.0} MiB \
-         (output.chunk_rays); about {:.0} MiB at the peak",
+         (output.chunk_rays); hash tables with their gradients and Adam moments: stage 1 {:.0} \
+         MiB, stage 2 {:.0} MiB; about {:.0} MiB at the peak",
         args.preset,
         args.image_memory,
         mib(m.photos_bytes),
@@ -86,6 +87,8 @@ fn print_training_cost(
         mib(m.stage_bytes[1]),
         mib(m.render_bytes[0]),
         mib(m.render_bytes[1]),
+        mib(m.table_bytes[0]),
+        mib(m.table_bytes[1]),
         mib(m.peak_bytes)
     );
     // The timing is a measurement on top of the report: when it cannot be made (no writable
