@@ -102,12 +102,6 @@ pub struct Stage2TrainConfig {
     /// initial light, and until the materials have absorbed that, the photometric loss pulls
     /// the silhouette inward.
     pub sdf_warmup: u64,
-    /// The hash SDF's finite-difference step in stage 2, in cells of its finest level (0:
-    /// stage 1's `stage1.sdf.gradient_step`). Stage 2's shading needs the normals at the
-    /// images' scale, which a step wide enough to smooth stage 1's young surface blurs.
-    /// Configs written before the key read 0.
-    #[serde(default)]
-    pub sdf_gradient_step: f64,
     /// Adam learning rate of the material networks: diffuse, specular, roughness (1e-4).
     pub lr_materials: f64,
     /// Adam learning rate of the light intensity (1e-2).
@@ -165,11 +159,6 @@ impl Stage2Config {
         self.check_bounds()?;
         self.intersect.validate().context("intersect")?;
         self.occupancy.validate("occupancy")?;
-        ensure!(
-            self.train.sdf_gradient_step.is_finite() && self.train.sdf_gradient_step >= 0.0,
-            "train.sdf_gradient_step must be 0 (stage 1's) or a positive number of cells, got {}",
-            self.train.sdf_gradient_step
-        );
         self.edges.validate().context("edges")?;
         self.texture.hash.validate("texture.hash")?;
         ensure!(

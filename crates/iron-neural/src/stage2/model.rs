@@ -4,7 +4,6 @@ use anyhow::{Context, Result};
 use candle_core::{DType, Device, Tensor, Var};
 
 use super::config::Stage2Config;
-use crate::SdfConfig;
 use crate::brdf::{ShadedLobes, ShadingDirections, TensorRoughPlastic};
 use crate::calibration::flash::ToLight;
 use crate::calibration::pose::PoseMotion;
@@ -116,16 +115,8 @@ impl Stage2Model<AnySdf> {
         let (s1, cfg, seed) = (&run.stage1, &run.stage2, run.seed);
         let b = MlpBackend::of(&cfg.nn);
         let f = s1.sdf.feature_size;
-        let sdf = SdfConfig {
-            gradient_step: if cfg.train.sdf_gradient_step == 0.0 {
-                s1.sdf.gradient_step
-            } else {
-                cfg.train.sdf_gradient_step
-            },
-            ..s1.sdf.clone()
-        };
         Ok(Self {
-            sdf: AnySdf::new(SDF_PREFIX, &sdf, b, seed, dtype, device)?,
+            sdf: AnySdf::new(SDF_PREFIX, &s1.sdf, b, seed, dtype, device)?,
             diffuse: RadianceNetwork::new(DIFFUSE_PREFIX, &s1.radiance, f, b, seed, dtype, device)?,
             specular: SpecularAlbedoNetwork::new(
                 "specular",
@@ -475,33 +466,6 @@ mod tests {
 
     fn values(t: &Tensor) -> Vec<f32> {
         t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
-    }
-
-    /// `stage2.train.sdf_gradient_step` sets the hash SDF's step of stage 2; 0 keeps stage 1's.
-    #[test]
-    fn stage2_gradient_step_overrides_stage1s() {
-        let step = |sets: &[&str]| {
-            let small = [
-                "stage1.sdf.hash.log2_table=12",
-                "stage2.texture.enabled=false",
-                "stage1.sdf.gradient_step=2.0",
-            ];
-            let run = RunConfig::resolve(
-                RunConfig::preset("fast").unwrap(),
-                &[&small[..], sets].concat(),
-            )
-            .unwrap();
-            let m = Stage2Model::new(&run, 1.0, DType::F32, &Device::Cpu).unwrap();
-            let (AnySdf::Hash(h), AnySdfParams::Hash(p)) = (&m.sdf, m.sdf.params().unwrap()) else {
-                panic!("the fast preset's SDF is the hash field");
-            };
-            let finest = f64::from(*h.grid().resolutions().last().unwrap());
-            h.gradient_step(&p) * finest / 2.0
-        };
-        assert_eq!(step(&[]), 2.0);
-        assert_eq!(step(&["stage2.train.sdf_gradient_step=0.5"]), 0.5);
-        let bad = ["stage2.train.sdf_gradient_step=-1"];
-        assert!(RunConfig::resolve(RunConfig::preset("fast").unwrap(), &bad).is_err());
     }
 
     #[test]
