@@ -60,14 +60,22 @@ pub const QUICK_OVERRIDES: [&str; 14] = [
     "stage2.output.mesh_resolution=96",
 ];
 
-/// The training overrides of the full demo, on top of the `cpu` preset.
-pub const FULL_OVERRIDES: [&str; 6] = [
+/// The training overrides of the full demo, on top of the `cpu` preset: half its stage 1 with
+/// smaller batches, a third of its stage 2 with the hash-grid material texture (detail at the
+/// images' scale; the `fast` preset's 2^17 entries per level up to N = 1024, whose dense Adam
+/// update costs a quarter of instant-NGP's 2^19) and empty-space skipping of the intersections
+/// (a fifth less time per iteration).
+pub const FULL_OVERRIDES: [&str; 10] = [
     "stage1.train.rays_per_batch=128",
-    "stage1.train.iterations=2000",
-    "stage1.train.schedule.end=2000",
-    "stage1.output.validate_every=1000",
-    "stage2.train.iterations=700",
-    "stage2.output.validate_every=350",
+    "stage1.train.iterations=3500",
+    "stage1.train.schedule.end=3500",
+    "stage1.output.validate_every=1750",
+    "stage2.train.iterations=1100",
+    "stage2.output.validate_every=550",
+    "stage2.texture.enabled=true",
+    "stage2.texture.hash.log2_table=17",
+    "stage2.texture.hash.max_resolution=1024",
+    "stage2.occupancy.enabled=true",
 ];
 
 /// The sizes of one demo configuration: the dataset, the training config, the export and the

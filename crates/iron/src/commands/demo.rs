@@ -32,7 +32,7 @@ pub struct DemoArgs {
     #[arg(long, default_value = "blob")]
     pub scene: String,
     /// A coarse but recognizable result in about 1 minute on 2 cores (fewer, smaller views; fewer
-    /// iterations) instead of about 2.5.
+    /// iterations) instead of about 4.5.
     #[arg(long)]
     pub quick: bool,
     /// Image width and height of the synthesized views (default 256, or 128 with --quick).
