@@ -15,7 +15,9 @@
 //! ([`crate::renderers::neus`]): no network evaluation there. The grid is saved in the
 //! checkpoint, so a resumed run skips exactly what the uninterrupted one did.
 
-use anyhow::{Result, ensure};
+use std::sync::Arc;
+
+use anyhow::{Context, Result, ensure};
 use iron_core::DVec3;
 
 use crate::checkpoint::Checkpoint;
@@ -64,6 +66,35 @@ impl OccupancyConfig {
     /// yet, or at a multiple of `refresh_every`.
     pub fn rebuild_at(&self, iteration: u64, have_grid: bool) -> bool {
         self.active_at(iteration) && (!have_grid || iteration.is_multiple_of(self.refresh_every))
+    }
+
+    /// Brings `grid` up to date for iteration `iteration`: `None` while not skipping; rebuilt
+    /// when [`Self::rebuild_at`] says so, from `sdf_at` (S at the given cell centres) with the
+    /// occupancy margin `margin(resolution)`; kept otherwise.
+    pub fn refresh(
+        &self,
+        iteration: u64,
+        grid: &mut Option<Arc<OccupancyGrid>>,
+        sdf_at: impl FnOnce(&[[f32; 3]]) -> Result<Vec<f32>>,
+        margin: impl FnOnce(usize) -> Result<f64>,
+    ) -> Result<()> {
+        if !self.active_at(iteration) {
+            *grid = None;
+            return Ok(());
+        }
+        if !self.rebuild_at(iteration, grid.is_some()) {
+            return Ok(());
+        }
+        let res = self.resolution;
+        let sdf = sdf_at(&OccupancyGrid::cell_centres(res))
+            .context("evaluating the SDF for the occupancy grid")?;
+        *grid = Some(Arc::new(OccupancyGrid::from_sdf(
+            res,
+            &sdf,
+            margin(res)?,
+            self.dilation,
+        )?));
+        Ok(())
     }
 
     /// The grid saved under `key` in checkpoint `ck` (the one the uninterrupted run was

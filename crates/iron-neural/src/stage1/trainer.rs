@@ -318,34 +318,21 @@ impl Stage1Trainer {
     /// grid yet.
     fn refresh_occupancy(&mut self) -> Result<()> {
         let c = &self.config.stage1;
-        let occ = &c.occupancy;
-        if !occ.active_at(self.iteration) {
-            self.occupancy = None;
-            return Ok(());
-        }
-        if !occ.rebuild_at(self.iteration, self.occupancy.is_some()) {
-            return Ok(());
-        }
-        let res = occ.resolution;
-        let sdf = self
-            .model
-            .sdf_values(&OccupancyGrid::cell_centres(res), c.output.chunk_points)
-            .context("evaluating the SDF for the occupancy grid")?;
-        let inv_s = self
-            .model
-            .variance
-            .inv_s()?
-            .flatten_all()?
-            .to_dtype(DType::F64)?
-            .to_vec1::<f64>()?[0];
-        let margin = OccupancyGrid::margin(res, inv_s);
-        self.occupancy = Some(Arc::new(OccupancyGrid::from_sdf(
-            res,
-            &sdf,
-            margin,
-            occ.dilation,
-        )?));
-        Ok(())
+        let model = &self.model;
+        c.occupancy.refresh(
+            self.iteration,
+            &mut self.occupancy,
+            |x| model.sdf_values(x, c.output.chunk_points),
+            |res| {
+                let inv_s = model
+                    .variance
+                    .inv_s()?
+                    .flatten_all()?
+                    .to_dtype(DType::F64)?
+                    .to_vec1::<f64>()?[0];
+                Ok(OccupancyGrid::margin(res, inv_s))
+            },
+        )
     }
 
     /// The occupancy grid in use, when skipping is on.

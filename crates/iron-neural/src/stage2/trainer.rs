@@ -244,26 +244,13 @@ impl Stage2Trainer {
     /// [`OccupancyConfig::rebuild_at`]: crate::occupancy::OccupancyConfig::rebuild_at
     fn refresh_occupancy(&mut self) -> Result<()> {
         let c = &self.config.stage2;
-        let occ = &c.occupancy;
-        if !occ.active_at(self.iteration) {
-            self.occupancy = None;
-            return Ok(());
-        }
-        if !occ.rebuild_at(self.iteration, self.occupancy.is_some()) {
-            return Ok(());
-        }
-        let res = occ.resolution;
-        let sdf = self
-            .model
-            .sdf_values(&OccupancyGrid::cell_centres(res), c.output.chunk_points)
-            .context("evaluating the SDF for the occupancy grid")?;
-        self.occupancy = Some(Arc::new(OccupancyGrid::from_sdf(
-            res,
-            &sdf,
-            OccupancyGrid::margin(res, f64::INFINITY),
-            occ.dilation,
-        )?));
-        Ok(())
+        let model = &self.model;
+        c.occupancy.refresh(
+            self.iteration,
+            &mut self.occupancy,
+            |x| model.sdf_values(x, c.output.chunk_points),
+            |res| Ok(OccupancyGrid::margin(res, f64::INFINITY)),
+        )
     }
 
     /// One training iteration (docs/method.md §4): the next random patch; intersection of its pixel
