@@ -57,20 +57,10 @@ impl OccupancyConfig {
         }
     }
 
-    /// Whether iteration `iteration` skips (on, and from `start`).
-    pub fn active_at(&self, iteration: u64) -> bool {
-        self.enabled && iteration >= self.start
-    }
-
-    /// Whether iteration `iteration` rebuilds the grid: when skipping and there is no grid
-    /// yet, or at a multiple of `refresh_every`.
-    pub fn rebuild_at(&self, iteration: u64, have_grid: bool) -> bool {
-        self.active_at(iteration) && (!have_grid || iteration.is_multiple_of(self.refresh_every))
-    }
-
-    /// Brings `grid` up to date for iteration `iteration`: `None` while not skipping; rebuilt
-    /// when [`Self::rebuild_at`] says so, from `sdf_at` (S at the given cell centres) with the
-    /// occupancy margin `margin(resolution)`; kept otherwise.
+    /// Brings `grid` up to date for iteration `iteration`: `None` while not skipping (off, or
+    /// before `start`); rebuilt when there is no grid yet or at a multiple of `refresh_every`,
+    /// from `sdf_at` (S at the given cell centres) with the occupancy margin
+    /// `margin(resolution)`; kept otherwise.
     pub fn refresh(
         &self,
         iteration: u64,
@@ -78,11 +68,11 @@ impl OccupancyConfig {
         sdf_at: impl FnOnce(&[[f32; 3]]) -> Result<Vec<f32>>,
         margin: impl FnOnce(usize) -> Result<f64>,
     ) -> Result<()> {
-        if !self.active_at(iteration) {
+        if !self.enabled || iteration < self.start {
             *grid = None;
             return Ok(());
         }
-        if !self.rebuild_at(iteration, grid.is_some()) {
+        if grid.is_some() && !iteration.is_multiple_of(self.refresh_every) {
             return Ok(());
         }
         let res = self.resolution;
@@ -210,12 +200,14 @@ impl OccupancyGrid {
             (0.0..r as f64).contains(&u).then_some(u as usize)
         };
         match (cell(p.x), cell(p.y), cell(p.z)) {
-            (Some(i), Some(j), Some(k)) => {
-                let idx = i + r * (j + r * k);
-                self.bits[idx / 64] >> (idx % 64) & 1 == 1
-            }
+            (Some(i), Some(j), Some(k)) => self.bit(i + r * (j + r * k)),
             _ => true,
         }
+    }
+
+    /// Whether the cell of flat index `idx` (x fastest) is occupied.
+    fn bit(&self, idx: usize) -> bool {
+        self.bits[idx / 64] >> (idx % 64) & 1 == 1
     }
 }
 
@@ -282,8 +274,7 @@ impl OccupancyGrid {
                 .min_by(|&i, &j| t_max[i].total_cmp(&t_max[j]))
                 .unwrap_or(0);
             let t_next = t_max[a].clamp(t, c1);
-            let flat = (idx[0] + r * (idx[1] + r * idx[2])) as usize;
-            if self.bits[flat / 64] >> (flat % 64) & 1 == 1 {
+            if self.bit((idx[0] + r * (idx[1] + r * idx[2])) as usize) {
                 push(t, t_next);
             }
             idx[a] += step[a];

@@ -230,18 +230,12 @@ impl Stage2Trainer {
         &self.val_view
     }
 
-    /// The occupancy grid in use, when skipping is on.
-    pub fn occupancy(&self) -> Option<&OccupancyGrid> {
-        self.occupancy.as_deref()
-    }
-
-    /// Rebuilds the occupancy grid from the current SDF when skipping is on and
-    /// [`OccupancyConfig::rebuild_at`] says so. A cell is occupied when |S| at its centre is
-    /// within its half diagonal (the surface is a hard zero crossing here, so stage 1's inv_s
-    /// term is 0); the dilation covers gradient norms above 1 and the surface's motion between
-    /// rebuilds.
+    /// Keeps, rebuilds or drops the occupancy grid for this iteration
+    /// ([`OccupancyConfig::refresh`]). A cell is occupied when |S| at its centre is within its
+    /// half diagonal (the surface is a hard zero crossing here, so stage 1's inv_s term is 0);
+    /// the dilation covers gradient norms above 1 and the surface's motion between rebuilds.
     ///
-    /// [`OccupancyConfig::rebuild_at`]: crate::occupancy::OccupancyConfig::rebuild_at
+    /// [`OccupancyConfig::refresh`]: crate::occupancy::OccupancyConfig::refresh
     fn refresh_occupancy(&mut self) -> Result<()> {
         let c = &self.config.stage2;
         let model = &self.model;
