@@ -71,11 +71,7 @@ impl HashSdf {
         dtype: DType,
         device: &Device,
     ) -> anyhow::Result<Self> {
-        anyhow::ensure!(
-            cfg.gradient_step.is_finite() && cfg.gradient_step > 0.0,
-            "stage1.sdf.gradient_step must be a positive number of cells, got {}",
-            cfg.gradient_step
-        );
+        cfg.validate_gradient_step("stage1.sdf")?;
         let grid = HashGrid::new(&cfg.hash)?;
         let table_name = format!("{prefix}.hash.table");
         let table = Var::from_tensor(&grid.init_table(&table_name, seed, dtype, device)?)?;
@@ -310,6 +306,10 @@ mod tests {
         assert!(
             HashSdf::new("sdf", &zero, MlpBackend::Fused, 3, DType::F64, &Device::Cpu).is_err()
         );
+        // A config with such a step is refused when it is resolved, naming the key.
+        let e = RunConfig::resolve(RunConfig::paper_document(), &["stage1.sdf.gradient_step=0"])
+            .unwrap_err();
+        assert!(format!("{e:#}").contains("sdf.gradient_step"), "{e:#}");
         let x = HostRng::for_param(2, "x")
             .uniform_tensor(&[50, 3], -0.8, 0.8, DType::F64, &Device::Cpu)
             .unwrap();

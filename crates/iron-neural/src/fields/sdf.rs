@@ -71,6 +71,17 @@ fn default_gradient_step() -> f64 {
 }
 
 impl SdfConfig {
+    /// Checks `gradient_step` (a positive number of cells); the error names the key under
+    /// `prefix` (e.g. `stage1.sdf`).
+    pub fn validate_gradient_step(&self, prefix: &str) -> anyhow::Result<()> {
+        anyhow::ensure!(
+            self.gradient_step.is_finite() && self.gradient_step > 0.0,
+            "{prefix}.gradient_step must be a positive number of cells, got {}",
+            self.gradient_step
+        );
+        Ok(())
+    }
+
     /// The positional encoding of the input points.
     pub fn encoding(&self) -> PositionalEncoding {
         PositionalEncoding::new(3, self.n_freqs)

@@ -118,6 +118,7 @@ impl Stage1Config {
     pub fn validate(&self) -> Result<()> {
         self.check_bounds()?;
         self.sdf.hash.validate("sdf.hash")?;
+        self.sdf.validate_gradient_step("sdf")?;
         self.sdf.mlp_config().validate().context("sdf")?;
         self.radiance
             .mlp_config(self.sdf.feature_size)
