@@ -64,7 +64,7 @@ pub const QUICK_OVERRIDES: [&str; 14] = [
 /// smaller batches, a third of its stage 2 with the hash-grid material texture (detail at the
 /// images' scale; the `fast` preset's 2^17 entries per level up to N = 1024, whose dense Adam
 /// update costs a quarter of instant-NGP's 2^19) and empty-space skipping of the intersections
-/// (a fifth less time per iteration).
+/// (about a third less time in the intersection, an eighth less in all on the blob).
 pub const FULL_OVERRIDES: [&str; 10] = [
     "stage1.train.rays_per_batch=128",
     "stage1.train.iterations=3500",
