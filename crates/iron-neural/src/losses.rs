@@ -14,7 +14,7 @@
 //! - [`ssim_map`], [`masked_ssim`], [`ssim_loss`]: SSIM with the scalar metric's conventions
 //!   (`iron_core::metrics::ssim`: 11x11 Gaussian window σ 1.5, 'valid' border, masked by window
 //!   centre).
-//! - [`eikonal_loss`] and [`roughness_range_loss`].
+//! - [`eikonal_loss`], [`curvature_loss`] and [`roughness_range_loss`].
 //! - [`saturation_bound`]: a photo's clipped pixels as lower bounds (docs/method.md §9), for both
 //!   stages' colour terms when `stage<N>.train.saturation_bound` is on.
 //!
@@ -260,6 +260,23 @@ pub fn eikonal_loss(grad: &Tensor) -> Result<Tensor> {
     }
     let norm = grad.sqr()?.sum_keepdim(1)?.sqrt()?;
     Ok(norm.affine(1.0, -1.0)?.sqr()?.mean_all()?)
+}
+
+/// Neuralangelo's curvature regularizer `mean over rows of |ΔS|` of SDF Laplacians `laplacian`
+/// `[N, 1]` (the hash SDF's finite-difference ΔS at the surface points,
+/// [`crate::fields::SdfOutput::laplacian`]): it penalizes the bumps a hash table can hold at
+/// the scale of its cells. A scalar (rank-0) tensor; 0 for `N = 0`. Weighted by
+/// `stage2.train.curvature_weight`.
+pub fn curvature_loss(laplacian: &Tensor) -> Result<Tensor> {
+    let dims = laplacian.dims();
+    ensure!(
+        dims.len() == 2 && dims[1] == 1,
+        "curvature: Laplacians must be [N, 1], got {dims:?}"
+    );
+    if dims[0] == 0 {
+        return Ok(Tensor::zeros((), laplacian.dtype(), laplacian.device())?);
+    }
+    Ok(laplacian.abs()?.mean_all()?)
 }
 
 /// Roughness range regularizer `mean over surface pixels of relu(α - 0.5)`, `alpha` `[N, 1]` or

@@ -75,6 +75,7 @@ impl Sdf for SphereFields {
             } else {
                 None
             },
+            laplacian: None,
         })
     }
 
@@ -638,6 +639,7 @@ impl Sdf for RecordingFields {
             sdf: self.sdf(x)?,
             feature: None,
             gradient: None,
+            laplacian: None,
         })
     }
 

@@ -255,6 +255,7 @@ impl Sdf for PlaneFields {
             sdf: self.sdf(x)?,
             feature: None,
             gradient: request.gradient.then(|| self.gradient(x)).transpose()?,
+            laplacian: None,
         })
     }
 

@@ -77,6 +77,7 @@ impl Sdf for Overestimating {
                 Some(g) => Some(g.affine(self.1, 0.0)?),
                 None => None,
             },
+            laplacian: None,
         })
     }
     fn dtype(&self) -> DType {
@@ -251,6 +252,7 @@ impl Sdf for TwoSpheres {
             sdf: Tensor::from_vec(v, (n, 1), &Device::Cpu)?,
             feature: None,
             gradient: None,
+            laplacian: None,
         })
     }
     fn dtype(&self) -> DType {

@@ -6,8 +6,8 @@ use candle_core::{DType, Device, Tensor, Var};
 use iron_core::image::Image;
 use iron_core::metrics::{SsimOptions, ssim};
 use iron_neural::losses::{
-    SATURATED, eikonal_loss, masked_ssim, pyramid_l2_loss, roughness_range_loss, saturation_bound,
-    ssim_loss,
+    SATURATED, curvature_loss, eikonal_loss, masked_ssim, pyramid_l2_loss, roughness_range_loss,
+    saturation_bound, ssim_loss,
 };
 use iron_neural::params::HostRng;
 
@@ -252,7 +252,7 @@ fn ssim_loss_gradient_matches_finite_differences() -> Result<()> {
 }
 
 #[test]
-fn eikonal_and_roughness_match_direct_formulas() -> Result<()> {
+fn eikonal_roughness_and_curvature_match_direct_formulas() -> Result<()> {
     let n = 40;
     let gv = values(31, 3 * n, -2.0, 2.0);
     let g = Var::from_tensor(&Tensor::from_vec(gv.clone(), (n, 3), &DEV)?)?;
@@ -296,6 +296,22 @@ fn eikonal_and_roughness_match_direct_formulas() -> Result<()> {
         0.0
     );
     assert!(roughness_range_loss(&Tensor::zeros((4, 3), DType::F32, &DEV)?).is_err());
+
+    // Curvature: mean |ΔS|, derivative sign(ΔS)/n.
+    let lv = values(33, n, -3.0, 3.0);
+    let l = Var::from_tensor(&Tensor::from_vec(lv.clone(), (n, 1), &DEV)?)?;
+    let loss = curvature_loss(l.as_tensor())?;
+    let grad = host(loss.backward()?.get(l.as_tensor()).unwrap())?;
+    let direct: f64 = lv.iter().map(|x| x.abs()).sum::<f64>() / n as f64;
+    assert!((scalar(&loss)? - direct).abs() < 1e-14);
+    for (gk, &x) in grad.iter().zip(&lv) {
+        assert!((gk - x.signum() / n as f64).abs() < 1e-15);
+    }
+    assert_eq!(
+        scalar(&curvature_loss(&Tensor::zeros((0, 1), DType::F32, &DEV)?)?)?,
+        0.0
+    );
+    assert!(curvature_loss(&Tensor::zeros((4, 3), DType::F32, &DEV)?).is_err());
     Ok(())
 }
 

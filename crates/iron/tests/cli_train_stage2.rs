@@ -679,6 +679,12 @@ fn fast_preset_trains_resumes_and_exports() {
         "stage2.texture.hash.log2_table=10",
         "--set",
         "stage2.texture.hash.max_resolution=64",
+        "--set",
+        "stage2.train.curvature_weight=1e-3",
+        "--set",
+        "stage2.train.schedule.end=30",
+        "--set",
+        "stage2.train.schedule.alpha=0.05",
     ];
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("sphere");
@@ -697,6 +703,19 @@ fn fast_preset_trains_resumes_and_exports() {
         iron_neural::fields::SdfFieldKind::Hash
     );
     assert!(cfg.stage1.occupancy.enabled && cfg.stage2.texture.enabled);
+    // The curvature term is in the loss, and the schedule decays the rates to 5% at the end.
+    let recs = iron_neural::logging::read_metrics(straight.join("metrics.jsonl")).unwrap();
+    let s2: Vec<_> = recs.iter().filter(|r| r.stage == 2).collect();
+    assert!(s2.iter().all(|r| r.loss["curvature"] > 0.0), "no curvature");
+    let t = &cfg.stage2.train;
+    for r in &s2 {
+        // A record follows its iteration's step, made at 0-based iteration `iteration - 1`.
+        let want = t.lr_materials * t.schedule.factor(r.iteration - 1);
+        let got = r.extra["lr_materials"].as_f64().unwrap();
+        assert!((got - want).abs() <= 1e-12 * want, "{got} vs {want}");
+    }
+    let end = s2.last().unwrap().extra["lr_materials"].as_f64().unwrap();
+    assert!(end < 0.06 * t.lr_materials, "{end}");
     let a = tensors(&straight.join("stage2/ckpt_30.safetensors"));
     for name in ["sdf.hash.table", "texture.hash.table", "texture.head.w"] {
         assert!(a.iter().any(|(n, _)| n == name), "no {name}");

@@ -20,6 +20,13 @@
 //! the surface while the fine levels are young. As levels open (coarse to fine,
 //! [`crate::encodings::HashGridConfig::active_levels`]) h shrinks with N_a. The analytic
 //! second-order path of NeuS2 was not implemented.
+//!
+//! **ΔS from the same stencil**, for Neuralangelo's curvature term
+//! ([`crate::losses::curvature_loss`]): Taylor-expanding, `Σ_i S(x + h v_i) = 4 S(x) +
+//! h ∇S·Σ v_i + (h²/2) Σ v_iᵀ H v_i + O(h³) = 4 S(x) + 2h² tr H + O(h³)`, so `ΔS ≈ (Σ_i S_i −
+//! 4 S_0) / 2h²`, exact for a quadratic S; the error is O(h) (the tetrahedron's third moment
+//! Σ v_x v_y v_z does not vanish), which a regularizer tolerates. It costs nothing: the five
+//! values are those of ∇ₓS.
 
 use candle_core::{DType, Device, Result, Tensor, Var};
 
@@ -175,12 +182,14 @@ impl SdfField for HashSdf {
         )?;
         let v = Tensor::from_vec(TETRAHEDRON.concat(), (4, 3), &device)?.to_dtype(dtype)?;
         let gradient = (corners.matmul(&v)? * (0.25 / h))?;
-        SdfOutput::from_head(
-            &y.narrow(0, 0, n)?,
-            self.cfg.feature_size,
-            request,
-            Some(gradient),
-        )
+        let centre = y.narrow(0, 0, n)?;
+        // ΔS ≈ (Σ_i S_i − 4 S_0) / 2h² (module docs).
+        let laplacian =
+            ((corners.sum_keepdim(1)? - (s.narrow(0, 0, n)? * 4.0)?)? * (0.5 / (h * h)))?;
+        Ok(SdfOutput {
+            laplacian: Some(laplacian),
+            ..SdfOutput::from_head(&centre, self.cfg.feature_size, request, Some(gradient))?
+        })
     }
 
     fn set_iteration(&mut self, iteration: u64) {
@@ -359,7 +368,76 @@ mod tests {
         assert_eq!(feature.dims(), &[50, 4]);
     }
 
-    /// The parameter gradients of a loss of S, f and ∇ₓS (eikonal-like) against finite
+    /// ΔS is `(Σ_i S(x + h v_i) − 4 S(x)) / 2h²` of the field's own values, and that stencil is
+    /// exact for a quadratic.
+    #[test]
+    fn laplacian_is_the_tetrahedral_second_difference() {
+        let mut f = field(DType::F64);
+        f.set_iteration(150);
+        let p = f.params_detached().unwrap();
+        let h = f.gradient_step(&p);
+        let x = HostRng::for_param(5, "x")
+            .uniform_tensor(&[40, 3], -0.8, 0.8, DType::F64, &Device::Cpu)
+            .unwrap();
+        let s_at = |pts: &Tensor| -> Vec<f64> {
+            f.eval(&p, pts, SdfRequest::VALUE)
+                .unwrap()
+                .sdf
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap()
+        };
+        let out = f.eval(&p, &x, SdfRequest::GRADIENT).unwrap();
+        let lap: Vec<f64> = out
+            .laplacian()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let mut expected: Vec<f64> = s_at(&x).iter().map(|s| -4.0 * s).collect();
+        for v in TETRAHEDRON {
+            let step = Tensor::from_vec(v.map(|c| c * h).to_vec(), (1, 3), &Device::Cpu).unwrap();
+            for (e, s) in expected
+                .iter_mut()
+                .zip(s_at(&x.broadcast_add(&step).unwrap()))
+            {
+                *e += s;
+            }
+        }
+        for (l, e) in lap.iter().zip(&expected) {
+            let e = e / (2.0 * h * h);
+            assert!((l - e).abs() < 1e-6 * e.abs().max(1.0), "{l} vs {e}");
+        }
+        // Exact for S = xᵀAx/2 + b·x + c, whose Laplacian is tr A.
+        let a = [[0.7, 0.2, -0.4], [0.2, -1.1, 0.3], [-0.4, 0.3, 2.5]];
+        let quad = |p: [f64; 3]| -> f64 {
+            let mut q = 0.4 * p[0] - 0.2 * p[1] + 0.9 * p[2] + 0.3;
+            for i in 0..3 {
+                for j in 0..3 {
+                    q += 0.5 * a[i][j] * p[i] * p[j];
+                }
+            }
+            q
+        };
+        let (x0, hq) = ([0.3, -0.2, 0.5], 0.05);
+        let sum: f64 = TETRAHEDRON
+            .iter()
+            .map(|v| quad([x0[0] + hq * v[0], x0[1] + hq * v[1], x0[2] + hq * v[2]]))
+            .sum();
+        let estimate = (sum - 4.0 * quad(x0)) / (2.0 * hq * hq);
+        assert!((estimate - (0.7 - 1.1 + 2.5)).abs() < 1e-9, "{estimate}");
+        // No Laplacian without the gradient.
+        assert!(
+            f.eval(&p, &x, SdfRequest::VALUE)
+                .unwrap()
+                .laplacian
+                .is_none()
+        );
+    }
+
+    /// The parameter gradients of a loss of S, f, ∇ₓS (eikonal-like) and ΔS against finite
     /// differences of the loss, for table entries and decoder weights.
     #[test]
     fn parameter_gradients_match_finite_differences() {
@@ -375,7 +453,8 @@ mod tests {
             let eik = (norm - 1.0).unwrap().sqr().unwrap().sum_all().unwrap();
             let s = out.sdf.sqr().unwrap().sum_all().unwrap();
             let feat = out.feature.unwrap().sum_all().unwrap();
-            ((eik + s).unwrap() + feat).unwrap()
+            let lap = out.laplacian.unwrap().sqr().unwrap().sum_all().unwrap();
+            (((eik + s).unwrap() + feat).unwrap() + lap.affine(1e-4, 0.0).unwrap()).unwrap()
         };
         let checked = check_gradients(&f.named_vars(), || loss(&f), 12, 1e-6, 1e-5);
         assert!(checked > 20, "{checked} non-zero gradients checked");

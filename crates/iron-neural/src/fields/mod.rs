@@ -95,6 +95,11 @@ pub struct SdfOutput {
     pub feature: Option<Tensor>,
     /// ∇ₓS `[N, 3]` (unnormalized), when requested.
     pub gradient: Option<Tensor>,
+    /// The Laplacian ΔS `[N, 1]` from the same finite-difference stencil as ∇ₓS, when the
+    /// gradient was requested of a field that differences S (the hash SDF,
+    /// [`hash_sdf::HashSdf`]); `None` for fields with an exact gradient and no second
+    /// derivatives.
+    pub laplacian: Option<Tensor>,
 }
 
 impl SdfOutput {
@@ -113,6 +118,7 @@ impl SdfOutput {
                 .then(|| y.narrow(1, 1, feature_size))
                 .transpose()?,
             gradient,
+            laplacian: None,
         })
     }
 
@@ -121,6 +127,15 @@ impl SdfOutput {
         self.gradient
             .as_ref()
             .ok_or_else(|| anyhow::anyhow!("the SDF gradient was not requested"))
+    }
+
+    /// ΔS; an error when the field does not compute it.
+    pub fn laplacian(&self) -> anyhow::Result<&Tensor> {
+        self.laplacian.as_ref().ok_or_else(|| {
+            anyhow::anyhow!(
+                "the SDF's Laplacian is only computed by the hash-grid SDF (stage1.sdf.field = \"hash\")"
+            )
+        })
     }
 
     /// f; an error when it was not requested.

@@ -99,6 +99,7 @@ impl Sdf for SphereField {
             sdf: len.broadcast_sub(&self.radius_row()?)?,
             feature: None,
             gradient,
+            laplacian: None,
         })
     }
 

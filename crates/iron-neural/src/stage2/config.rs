@@ -26,6 +26,7 @@ use crate::config::bounds::{
 use crate::optim::AdamConfig;
 use crate::renderers::edges::EdgeConfig;
 use crate::renderers::surface::IntersectConfig;
+use crate::schedule::LrSchedule;
 use crate::{MaterialHeadConfig, SpecularAlbedoConfig};
 
 /// The stage-2 configuration (`[stage2]` of `RUN/config.toml`). Every field is a key of the
@@ -85,7 +86,8 @@ pub struct LightConfig {
     pub init_scale: f64,
 }
 
-/// Optimization settings of stage 2 (constant learning rates, docs/method.md §4).
+/// Optimization settings of stage 2 (docs/method.md §4: constant learning rates, unless
+/// `schedule` decays them).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Stage2TrainConfig {
@@ -117,6 +119,12 @@ pub struct Stage2TrainConfig {
     pub eikonal_points: usize,
     /// Weight of the roughness range term `mean relu(α − 0.5)` (0.1).
     pub roughness_range_weight: f64,
+    /// Weight of Neuralangelo's curvature term, mean |ΔS| at the patch's surface points
+    /// ([`crate::losses::curvature_loss`]; not in the paper: 0, also in configs written before
+    /// the key existed). Only the hash-grid SDF computes ΔS, so a positive weight needs
+    /// `stage1.sdf.field = "hash"`.
+    #[serde(default)]
+    pub curvature_weight: f64,
     /// The photos' clipped pixels count as lower bounds in the pyramid and SSIM terms
     /// ([`crate::losses::saturation_bound`]; not in the paper, off by default and in configs
     /// written before the key existed).
@@ -124,6 +132,20 @@ pub struct Stage2TrainConfig {
     pub saturation_bound: bool,
     /// Adam's betas and epsilon (PyTorch defaults).
     pub adam: AdamConfig,
+    /// The factor on every group's learning rate ([`LrSchedule`]; not in the paper, whose
+    /// rates are constant: paper.toml holds a cosine with `alpha = 1`, a factor of exactly 1,
+    /// and configs written before the key existed read [`LrSchedule::Constant`]). A decay to
+    /// `alpha < 1` at `end` settles the materials and the light, which at a constant rate keep
+    /// moving with each patch drawn.
+    #[serde(default = "Stage2TrainConfig::constant_schedule")]
+    pub schedule: LrSchedule,
+}
+
+impl Stage2TrainConfig {
+    /// The schedule of configs written before `train.schedule` existed: IRON's constant rates.
+    fn constant_schedule() -> LrSchedule {
+        LrSchedule::Constant
+    }
 }
 
 /// What the stage-2 trainer writes and how it evaluates the networks outside training.
@@ -191,6 +213,7 @@ impl Stage2Config {
             ("train.ssim_weight", t.ssim_weight),
             ("train.eikonal_weight", t.eikonal_weight),
             ("train.roughness_range_weight", t.roughness_range_weight),
+            ("train.curvature_weight", t.curvature_weight),
         ] {
             ensure!(
                 v.is_finite() && v >= 0.0,
@@ -198,6 +221,7 @@ impl Stage2Config {
             );
         }
         t.adam.validate().context("train.adam")?;
+        t.schedule.validate().context("train.schedule")?;
         let o = &self.output;
         ensure!(
             o.checkpoints_kept >= 1,
@@ -327,5 +351,43 @@ mod tests {
             &["stage2.train.patch_size=8"],
         );
         assert!(format!("{:#}", bad.unwrap_err()).contains("patch_size"));
+    }
+
+    /// The paper's rates are constant: its schedule's factor is exactly 1 at every iteration,
+    /// as is that of a config written before `train.schedule` and `train.curvature_weight`
+    /// existed, which has no curvature term either.
+    #[test]
+    fn the_paper_schedule_is_constant_and_old_configs_read_it() {
+        let t = RunConfig::paper().stage2.train;
+        assert!(
+            (0..60_000)
+                .step_by(7)
+                .all(|it| t.schedule.factor(it) == 1.0)
+        );
+        assert_eq!(t.curvature_weight, 0.0);
+        let text = RunConfig::paper().to_toml().unwrap();
+        let mut doc: toml::Table = toml::from_str(&text).unwrap();
+        let mut train = doc["stage2"]["train"].as_table().unwrap().clone();
+        assert!(train.remove("schedule").is_some());
+        assert!(train.remove("curvature_weight").is_some());
+        doc.get_mut("stage2").unwrap().as_table_mut().unwrap()["train"] = train.into();
+        let old = RunConfig::from_toml("old", &toml::to_string(&doc).unwrap()).unwrap();
+        assert_eq!(
+            old.stage2.train.schedule,
+            crate::schedule::LrSchedule::Constant
+        );
+        assert_eq!(old.stage2.train.curvature_weight, 0.0);
+    }
+
+    /// Only the hash-grid SDF computes the Laplacian of the curvature term: a positive weight
+    /// with the MLP SDF is refused, naming the key.
+    #[test]
+    fn the_curvature_term_needs_the_hash_sdf() {
+        let key = ["stage2.train.curvature_weight=1e-3"];
+        let bad = RunConfig::resolve(RunConfig::builtin("cpu").unwrap(), &key);
+        let e = format!("{:#}", bad.unwrap_err());
+        assert!(e.contains("curvature_weight") && e.contains("hash"), "{e}");
+        let fast = RunConfig::resolve(RunConfig::builtin("fast").unwrap(), &key).unwrap();
+        assert_eq!(fast.stage2.train.curvature_weight, 1e-3);
     }
 }

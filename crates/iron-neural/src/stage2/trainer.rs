@@ -31,7 +31,8 @@ use crate::engine::run_folder::META_RUN_CONFIG;
 use crate::engine::{RunFolder, Stage, StageSchedule, StepReport, Validation, model_checkpoint};
 use crate::fields::{Field, Sdf, SdfField, SdfRequest};
 use crate::losses::{
-    eikonal_loss, pyramid_l2_loss, roughness_range_loss, saturation_bound, ssim_loss,
+    curvature_loss, eikonal_loss, pyramid_l2_loss, roughness_range_loss, saturation_bound,
+    ssim_loss,
 };
 use crate::occupancy::OccupancyGrid;
 use crate::optim::Adam;
@@ -39,7 +40,7 @@ use crate::params::Parameters;
 use crate::pixel_sampler::{PatchSampler, PatchSamplerState, TargetEncoding};
 use crate::renderers::edges::{EdgeConfig, PixelWindow};
 use crate::renderers::patch::{PatchOptions, render_patch};
-use crate::renderers::surface::IntersectQueries;
+use crate::renderers::surface::{IntersectQueries, points_tensor};
 use crate::rng::{STREAM_EIKONAL, stream_rng};
 use crate::stage1::trainer::{box_downscale, downscaled_camera};
 
@@ -63,11 +64,12 @@ pub struct Stage2StepStats {
     pub iteration: u64,
     /// Total weighted loss.
     pub loss: f64,
-    /// The SDF's learning rate of the step (0 during `train.sdf_warmup`).
+    /// The SDF's learning rate of the step (0 during `train.sdf_warmup`), the schedule's
+    /// factor included.
     pub lr_sdf: f64,
-    /// The material networks' learning rate.
+    /// The material networks' learning rate, the schedule's factor included.
     pub lr_materials: f64,
-    /// The light's learning rate.
+    /// The light's learning rate, the schedule's factor included.
     pub lr_light: f64,
     /// Gaussian-pyramid L2 (unweighted).
     pub pyramid: f64,
@@ -77,6 +79,8 @@ pub struct Stage2StepStats {
     pub eikonal: f64,
     /// Roughness range term (unweighted).
     pub roughness_range: f64,
+    /// Curvature term (unweighted; 0 when `train.curvature_weight` is 0).
+    pub curvature: f64,
     /// PSNR of the patch in dB (gamma space, every pixel).
     pub psnr: f64,
     /// Fraction of the patch's pixel-centre rays that hit the surface.
@@ -333,27 +337,40 @@ impl Stage2Trainer {
             None => g_uniform,
         };
         let eikonal = eikonal_loss(&grads)?;
+        let curvature = if c.train.curvature_weight > 0.0 && n_centre > 0 {
+            let hit_points: Vec<_> = render
+                .centre_hit_pixels()
+                .iter()
+                .map(|&p| render.hits.points[p])
+                .collect();
+            let x = points_tensor(&hit_points, DTYPE, &dev)?;
+            curvature_loss(sdf.eval(&x, SdfRequest::GRADIENT)?.laplacian()?)?
+        } else {
+            Tensor::zeros((), DTYPE, &dev)?
+        };
         let rough = match shading {
             Some(s) if n_centre > 0 => roughness_range_loss(&s.roughness.narrow(0, 0, n_centre)?)?,
             _ => Tensor::zeros((), DTYPE, &dev)?,
         };
         let t = &c.train;
-        let total = (((pyramid.affine(t.pyramid_weight, 0.0)?
+        let total = ((((pyramid.affine(t.pyramid_weight, 0.0)?
             + ssim.affine(t.ssim_weight, 0.0)?)?
             + eikonal.affine(t.eikonal_weight, 0.0)?)?
-            + rough.affine(t.roughness_range_weight, 0.0)?)?;
+            + rough.affine(t.roughness_range_weight, 0.0)?)?
+            + curvature.affine(t.curvature_weight, 0.0)?)?;
         let scalar = |t: &Tensor| -> Result<f64> { Ok(t.to_dtype(DType::F64)?.to_scalar()?) };
-        let (pyr_v, ssim_v, eik_v, rough_v, total_v) = (
+        let (pyr_v, ssim_v, eik_v, rough_v, curv_v, total_v) = (
             scalar(&pyramid)?,
             scalar(&ssim)?,
             scalar(&eikonal)?,
             scalar(&rough)?,
+            scalar(&curvature)?,
             scalar(&total)?,
         );
         if !total_v.is_finite() {
             bail!(
                 "the stage-2 loss became {total_v} at iteration {it} (pyramid L2 {pyr_v}, 1 - SSIM \
-                 {ssim_v}, eikonal {eik_v}, roughness range {rough_v}); training stopped, the \
+                 {ssim_v}, eikonal {eik_v}, roughness range {rough_v}, curvature {curv_v}); training stopped, the \
                  parameters were not updated. Lower the learning rates (stage2.train.lr_*) or \
                  resume from the last checkpoint"
             );
@@ -371,7 +388,8 @@ impl Stage2Trainer {
             self.exposure.as_ref().map(|_| &c.exposure),
             self.poses.as_ref().map(|_| &c.pose),
         )?;
-        self.adam.step(&grads, 1.0)?;
+        let lr_scale = t.schedule.factor(it);
+        self.adam.step(&grads, lr_scale)?;
         drop(grads);
         let t_end = Instant::now();
         let phases = [
@@ -387,13 +405,14 @@ impl Stage2Trainer {
         Ok(Stage2StepStats {
             iteration: self.iteration,
             loss: total_v,
-            lr_sdf,
-            lr_materials: t.lr_materials,
-            lr_light: t.lr_light,
+            lr_sdf: lr_sdf * lr_scale,
+            lr_materials: t.lr_materials * lr_scale,
+            lr_light: t.lr_light * lr_scale,
             pyramid: pyr_v,
             ssim: ssim_v,
             eikonal: eik_v,
             roughness_range: rough_v,
+            curvature: curv_v,
             psnr: -10.0 * mse.max(1e-20).log10(),
             hit_fraction: n_centre as f64 / n_pix.max(1) as f64,
             edge_pixels: e,
@@ -542,6 +561,7 @@ impl StepReport for Stage2StepStats {
             ("ssim", self.ssim),
             ("eikonal", self.eikonal),
             ("roughness_range", self.roughness_range),
+            ("curvature", self.curvature),
         ]
     }
 
