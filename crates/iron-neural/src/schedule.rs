@@ -1,13 +1,15 @@
 //! Learning-rate schedules, as factors applied to every parameter group's base rate.
 //!
 //! Stage 1 uses NeuS's schedule ([`LrSchedule::WarmupCosine`]): a linear warm-up from 0 over
-//! `warm_up` iterations, then a cosine decay from 1 to `alpha` at iteration `end`. Stage 2 uses
-//! [`LrSchedule::Constant`]. In a config file:
+//! `warm_up` iterations, then a cosine decay from 1 to `alpha` at iteration `end`. Stage 2's
+//! rates are constant in IRON (`alpha = 1`); a `hold` at 1 before the cosine lets a decay
+//! start late. In a config file:
 //!
 //! ```toml
 //! [train.schedule]
 //! kind = "warmup_cosine"
 //! warm_up = 5000
+//! hold = 0
 //! end = 100000
 //! alpha = 0.05
 //! ```
@@ -28,17 +30,21 @@ use serde::{Deserialize, Serialize};
 pub enum LrSchedule {
     /// Factor 1 at every iteration (stage 2).
     Constant,
-    /// NeuS: `it / warm_up` for `it < warm_up`, then
+    /// NeuS: `it / warm_up` for `it < warm_up`, then 1 for `hold` iterations (0 in NeuS), then
     /// `(cos(π·progress) + 1)/2 · (1 − alpha) + alpha` with
-    /// `progress = (it − warm_up) / (end − warm_up)`.
+    /// `progress = (it − warm_up − hold) / (end − warm_up − hold)`.
     ///
     /// Iterations past `end` keep the final factor `alpha` (NeuS would let the cosine rise
     /// again; training there only happens when resuming with more iterations).
     WarmupCosine {
         /// Warm-up length in iterations (5000 in the paper); 0 disables the warm-up.
         warm_up: u64,
+        /// Iterations at factor 1 between the warm-up and the decay (0 in the paper, and in
+        /// configs written before the key existed).
+        #[serde(default)]
+        hold: u64,
         /// Iteration at which the decay reaches `alpha` (the total iterations, 100k in the
-        /// paper); must exceed `warm_up`.
+        /// paper); must exceed `warm_up + hold`.
         end: u64,
         /// Final factor (0.05 in the paper), in [0, 1].
         alpha: f64,
@@ -51,22 +57,25 @@ impl LrSchedule {
     pub fn neus(end: u64) -> Self {
         Self::WarmupCosine {
             warm_up: 5000,
+            hold: 0,
             end,
             alpha: 0.05,
         }
     }
 
-    /// Checks the parameters: `end > warm_up` and `0 ≤ alpha ≤ 1`.
+    /// Checks the parameters: `end > warm_up + hold` and `0 ≤ alpha ≤ 1`.
     pub fn validate(&self) -> Result<()> {
         if let Self::WarmupCosine {
             warm_up,
+            hold,
             end,
             alpha,
         } = *self
         {
             ensure!(
-                end > warm_up,
-                "learning-rate schedule: end ({end}) must be greater than warm_up ({warm_up})"
+                warm_up.checked_add(hold).is_some_and(|start| end > start),
+                "learning-rate schedule: end ({end}) must be greater than warm_up + hold \
+                 ({warm_up} + {hold})"
             );
             ensure!(
                 (0.0..=1.0).contains(&alpha),
@@ -82,14 +91,18 @@ impl LrSchedule {
             Self::Constant => 1.0,
             Self::WarmupCosine {
                 warm_up,
+                hold,
                 end,
                 alpha,
             } => {
+                let start = warm_up.saturating_add(hold);
                 if it < warm_up {
                     it as f64 / warm_up as f64
+                } else if it < start {
+                    1.0
                 } else {
-                    let span = end.saturating_sub(warm_up).max(1) as f64;
-                    let progress = ((it - warm_up) as f64 / span).min(1.0);
+                    let span = end.saturating_sub(start).max(1) as f64;
+                    let progress = ((it - start) as f64 / span).min(1.0);
                     ((PI * progress).cos() + 1.0) * 0.5 * (1.0 - alpha) + alpha
                 }
             }

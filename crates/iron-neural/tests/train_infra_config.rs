@@ -101,6 +101,7 @@ fn nested_overrides() {
         c.train.schedule,
         LrSchedule::WarmupCosine {
             warm_up: 100,
+            hold: 0,
             end: 2000,
             alpha: 0.05
         }

@@ -39,6 +39,7 @@ fn neus_warmup_cosine_closed_form() {
 fn no_warm_up_and_constant() {
     let s = LrSchedule::WarmupCosine {
         warm_up: 0,
+        hold: 0,
         end: 10,
         alpha: 0.0,
     };
@@ -49,16 +50,48 @@ fn no_warm_up_and_constant() {
     assert_eq!(LrSchedule::Constant.lr(1e-2, 49_999), 1e-2);
 }
 
+/// `hold` iterations at 1 between the warm-up and the cosine, which then runs over what is
+/// left up to `end`.
+#[test]
+fn hold_then_cosine() {
+    let s = LrSchedule::WarmupCosine {
+        warm_up: 10,
+        hold: 20,
+        end: 50,
+        alpha: 0.2,
+    };
+    assert!(close(s.factor(5), 0.5));
+    assert!((10..30).all(|it| s.factor(it) == 1.0));
+    assert!(close(s.factor(40), 0.6));
+    assert!(close(s.factor(50), 0.2) && close(s.factor(70), 0.2));
+    let bad = LrSchedule::WarmupCosine {
+        warm_up: 10,
+        hold: 40,
+        end: 50,
+        alpha: 0.2,
+    };
+    assert!(format!("{}", bad.validate().unwrap_err()).contains("warm_up + hold"));
+    let overflow = LrSchedule::WarmupCosine {
+        warm_up: u64::MAX,
+        hold: 1,
+        end: 50,
+        alpha: 0.2,
+    };
+    assert!(overflow.validate().is_err());
+}
+
 #[test]
 fn validation() {
     let bad = LrSchedule::WarmupCosine {
         warm_up: 10,
+        hold: 0,
         end: 10,
         alpha: 0.05,
     };
     assert!(format!("{}", bad.validate().unwrap_err()).contains("end (10)"));
     let bad = LrSchedule::WarmupCosine {
         warm_up: 1,
+        hold: 0,
         end: 10,
         alpha: 1.5,
     };
