@@ -43,7 +43,7 @@ pub struct DemoOptions {
 }
 
 /// The training overrides of the quick demo, on top of the `cpu` preset.
-pub const QUICK_OVERRIDES: [&str; 16] = [
+pub const QUICK_OVERRIDES: [&str; 15] = [
     "stage1.train.rays_per_batch=128",
     "stage1.train.iterations=500",
     "stage1.train.schedule.warm_up=50",
@@ -53,8 +53,7 @@ pub const QUICK_OVERRIDES: [&str; 16] = [
     "stage1.output.checkpoint_every=250",
     "stage1.output.mesh_resolution=96",
     "stage2.train.iterations=150",
-    "stage2.train.schedule.hold=100",
-    "stage2.train.schedule.end=150",
+    "stage2.train.schedule.alpha=1",
     "stage2.train.patch_size=48",
     "stage2.train.sdf_warmup=50",
     "stage2.output.validate_every=150",
@@ -63,19 +62,20 @@ pub const QUICK_OVERRIDES: [&str; 16] = [
 ];
 
 /// The training overrides of the full demo, on top of the `cpu` preset: half its stage 1 with
-/// smaller batches, a third of its stage 2 (its rates decaying over the last 400 iterations, as
-/// the preset's over its last third) with the hash-grid material texture (detail at the
+/// smaller batches, a third of its stage 2 at constant rates (the preset's decay over the last
+/// 400 of these iterations cost roughness: error 0.048 → 0.061 on the blob, 0.099 → 0.174 on
+/// the frame, for 1.3 and 0.2 dB of test PSNR; docs/architecture.md, "Stage-2 schedule") with
+/// the hash-grid material texture (detail at the
 /// images' scale; the `fast` preset's 2^17 entries per level up to N = 1024, whose dense Adam
 /// update costs a quarter of instant-NGP's 2^19) and empty-space skipping of the intersections
 /// (about a third less time in the intersection, an eighth less in all on the blob).
-pub const FULL_OVERRIDES: [&str; 12] = [
+pub const FULL_OVERRIDES: [&str; 11] = [
     "stage1.train.rays_per_batch=128",
     "stage1.train.iterations=3500",
     "stage1.train.schedule.end=3500",
     "stage1.output.validate_every=1750",
     "stage2.train.iterations=1100",
-    "stage2.train.schedule.hold=700",
-    "stage2.train.schedule.end=1100",
+    "stage2.train.schedule.alpha=1",
     "stage2.output.validate_every=550",
     "stage2.texture.enabled=true",
     "stage2.texture.hash.log2_table=17",
