@@ -682,6 +682,8 @@ fn fast_preset_trains_resumes_and_exports() {
         "--set",
         "stage2.train.curvature_weight=1e-3",
         "--set",
+        "stage2.train.schedule.hold=15",
+        "--set",
         "stage2.train.schedule.end=30",
         "--set",
         "stage2.train.schedule.alpha=0.05",
@@ -703,7 +705,8 @@ fn fast_preset_trains_resumes_and_exports() {
         iron_neural::fields::SdfFieldKind::Hash
     );
     assert!(cfg.stage1.occupancy.enabled && cfg.stage2.texture.enabled);
-    // The curvature term is in the loss, and the schedule decays the rates to 5% at the end.
+    // The curvature term is in the loss, and the schedule holds the rates for 15 iterations,
+    // then decays them to 5% at the end.
     let recs = iron_neural::logging::read_metrics(straight.join("metrics.jsonl")).unwrap();
     let s2: Vec<_> = recs.iter().filter(|r| r.stage == 2).collect();
     assert!(s2.iter().all(|r| r.loss["curvature"] > 0.0), "no curvature");
@@ -715,7 +718,7 @@ fn fast_preset_trains_resumes_and_exports() {
         assert!((got - want).abs() <= 1e-12 * want, "{got} vs {want}");
     }
     let end = s2.last().unwrap().extra["lr_materials"].as_f64().unwrap();
-    assert!(end < 0.06 * t.lr_materials, "{end}");
+    assert!(end < 0.07 * t.lr_materials, "{end}");
     let a = tensors(&straight.join("stage2/ckpt_30.safetensors"));
     for name in ["sdf.hash.table", "texture.hash.table", "texture.head.w"] {
         assert!(a.iter().any(|(n, _)| n == name), "no {name}");
