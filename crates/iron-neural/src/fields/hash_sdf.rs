@@ -238,6 +238,23 @@ mod tests {
         HashSdf::new("sdf", &config(), MlpBackend::Fused, 3, dtype, &Device::Cpu).unwrap()
     }
 
+    /// S of `f` at `pts` with the values `p`, alone (no stencil).
+    fn values(f: &HashSdf, p: &HashSdfParams, pts: &Tensor) -> Vec<f64> {
+        f.eval(p, pts, SdfRequest::VALUE)
+            .unwrap()
+            .sdf
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap()
+    }
+
+    /// `pts + h v` for the stencil's direction `v`.
+    fn shifted(pts: &Tensor, v: [f64; 3], h: f64) -> Tensor {
+        let step = Tensor::from_vec(v.map(|c| c * h).to_vec(), (1, 3), &Device::Cpu).unwrap();
+        pts.broadcast_add(&step).unwrap()
+    }
+
     #[test]
     fn starts_as_a_sphere_and_opens_levels_coarse_to_fine() {
         // The `fast` preset's decoder width; the table's ±1e-4 cannot move S.
@@ -324,15 +341,7 @@ mod tests {
             .unwrap();
         let out = f.eval(&p, &x, SdfRequest::ALL).unwrap();
         let g: Vec<Vec<f64>> = out.gradient.unwrap().to_vec2().unwrap();
-        let s_at = |pts: &Tensor| -> Vec<f64> {
-            f.eval(&p, pts, SdfRequest::VALUE)
-                .unwrap()
-                .sdf
-                .flatten_all()
-                .unwrap()
-                .to_vec1()
-                .unwrap()
-        };
+        let s_at = |pts: &Tensor| values(&f, &p, pts);
         let s0 = s_at(&x);
         let s_ref: Vec<f64> = out.sdf.flatten_all().unwrap().to_vec1().unwrap();
         for (a, b) in s0.iter().zip(&s_ref) {
@@ -341,8 +350,7 @@ mod tests {
         }
         let mut expected = vec![[0.0; 3]; 50];
         for v in TETRAHEDRON {
-            let step = Tensor::from_vec(v.map(|c| c * h).to_vec(), (1, 3), &Device::Cpu).unwrap();
-            let sv = s_at(&x.broadcast_add(&step).unwrap());
+            let sv = s_at(&shifted(&x, v, h));
             for i in 0..50 {
                 for d in 0..3 {
                     expected[i][d] += v[d] * sv[i] / (4.0 * h);
@@ -379,15 +387,7 @@ mod tests {
         let x = HostRng::for_param(5, "x")
             .uniform_tensor(&[40, 3], -0.8, 0.8, DType::F64, &Device::Cpu)
             .unwrap();
-        let s_at = |pts: &Tensor| -> Vec<f64> {
-            f.eval(&p, pts, SdfRequest::VALUE)
-                .unwrap()
-                .sdf
-                .flatten_all()
-                .unwrap()
-                .to_vec1()
-                .unwrap()
-        };
+        let s_at = |pts: &Tensor| values(&f, &p, pts);
         let out = f.eval(&p, &x, SdfRequest::GRADIENT).unwrap();
         let lap: Vec<f64> = out
             .laplacian()
@@ -398,11 +398,7 @@ mod tests {
             .unwrap();
         let mut expected: Vec<f64> = s_at(&x).iter().map(|s| -4.0 * s).collect();
         for v in TETRAHEDRON {
-            let step = Tensor::from_vec(v.map(|c| c * h).to_vec(), (1, 3), &Device::Cpu).unwrap();
-            for (e, s) in expected
-                .iter_mut()
-                .zip(s_at(&x.broadcast_add(&step).unwrap()))
-            {
+            for (e, s) in expected.iter_mut().zip(s_at(&shifted(&x, v, h))) {
                 *e += s;
             }
         }
