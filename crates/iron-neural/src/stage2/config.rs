@@ -135,8 +135,8 @@ pub struct Stage2TrainConfig {
     /// The factor on every group's learning rate ([`LrSchedule`]; not in the paper, whose
     /// rates are constant: paper.toml holds a cosine with `alpha = 1`, a factor of exactly 1,
     /// and configs written before the key existed read [`LrSchedule::Constant`]). A decay to
-    /// `alpha < 1` at `end` settles the materials and the light, which at a constant rate keep
-    /// moving with each patch drawn.
+    /// `alpha < 1` at `end`, after `hold` iterations at 1, settles the networks and the light,
+    /// which at a constant rate keep moving with each patch drawn (`cpu`: hold 2000 of 3000).
     #[serde(default = "Stage2TrainConfig::constant_schedule")]
     pub schedule: LrSchedule,
 }
