@@ -447,4 +447,14 @@ mod tests {
         assert_eq!((full.export_resolution, full.texture_size), (256, 1024));
         assert_eq!(full.overrides[..FULL_OVERRIDES.len()], FULL_OVERRIDES);
     }
+
+    /// Both demos' configs resolve on their preset, and their schedules end with their stages.
+    #[test]
+    fn the_demo_configs_resolve_without_warnings() {
+        for overrides in [&QUICK_OVERRIDES[..], &FULL_OVERRIDES[..]] {
+            let doc = iron_neural::config::RunConfig::builtin("cpu").unwrap();
+            let cfg = iron_neural::config::RunConfig::resolve(doc, overrides).unwrap();
+            assert!(cfg.warnings().is_empty(), "{:?}", cfg.warnings());
+        }
+    }
 }

@@ -21,6 +21,7 @@ use serde::{Deserialize, Serialize};
 use toml::{Table, Value};
 
 use super::Preset;
+use crate::schedule::LrSchedule;
 use crate::stage1::Stage1Config;
 use crate::stage2::Stage2Config;
 use iron_core::dataset::NoFlash;
@@ -147,6 +148,31 @@ impl RunConfig {
         Ok(())
     }
 
+    /// Settings that are valid but likely not meant, one sentence each: a decaying
+    /// learning-rate schedule whose `end` is not its stage's iteration count, so that the rates
+    /// reach `alpha` early and train on there, or never reach it (`--set
+    /// stage2.train.iterations=N` alone leaves `cpu`'s decay at iteration 3000).
+    pub fn warnings(&self) -> Vec<String> {
+        let stages = [
+            (1, self.stage1.train.iterations, &self.stage1.train.schedule),
+            (2, self.stage2.train.iterations, &self.stage2.train.schedule),
+        ];
+        stages
+            .into_iter()
+            .filter_map(|(stage, iterations, schedule)| match *schedule {
+                LrSchedule::WarmupCosine { end, alpha, .. } if alpha < 1.0 && end != iterations => {
+                    Some(format!(
+                        "stage {stage} trains {iterations} iterations, but its learning rates \
+                         decay to {alpha}x at iteration {end} (stage{stage}.train.schedule.end); \
+                         set --set stage{stage}.train.schedule.end={iterations} (and its hold) \
+                         for a decay over the whole run"
+                    ))
+                }
+                _ => None,
+            })
+            .collect()
+    }
+
     /// The config as TOML text (what `RUN/config.toml` holds).
     pub fn to_toml(&self) -> Result<String> {
         super::config_to_string(self)
@@ -242,6 +268,39 @@ fn drop_key(t: &mut Table, path: &[&str]) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A decaying schedule that does not end with its stage is pointed out, naming the key;
+    /// the presets' own are not.
+    #[test]
+    fn a_schedule_that_ends_elsewhere_is_a_warning() {
+        for name in PRESET_NAMES {
+            assert!(
+                RunConfig::named(name).unwrap().warnings().is_empty(),
+                "{name}"
+            );
+        }
+        let cpu = || RunConfig::builtin("cpu").unwrap();
+        let longer = RunConfig::resolve(cpu(), &["stage2.train.iterations=6000"]).unwrap();
+        let w = longer.warnings();
+        assert_eq!(w.len(), 1, "{w:?}");
+        assert!(w[0].contains("stage2.train.schedule.end=6000"), "{}", w[0]);
+        let fixed = RunConfig::resolve(
+            cpu(),
+            &[
+                "stage2.train.iterations=6000",
+                "stage2.train.schedule.end=6000",
+            ],
+        )
+        .unwrap();
+        assert!(fixed.warnings().is_empty());
+        // A constant schedule (alpha = 1) ends nowhere.
+        let paper =
+            RunConfig::resolve(RunConfig::paper_document(), &["stage2.train.iterations=10"])
+                .unwrap();
+        assert!(paper.warnings().is_empty());
+        let short = RunConfig::resolve(cpu(), &["stage1.train.iterations=100"]).unwrap();
+        assert!(short.warnings()[0].contains("stage1.train.schedule.end"));
+    }
 
     #[test]
     fn every_preset_is_valid_and_round_trips() {

@@ -267,6 +267,7 @@ pub fn plan(req: &TrainRequest) -> Result<TrainPlan> {
             )?;
         }
     }
+    notes.extend(config.warnings().iter().map(|w| format!("warning: {w}")));
     let stage1 = if !stages.has(1) {
         None
     } else if req.resume && stages == Stages::All && run.finished_stage1().is_ok() {
