@@ -454,7 +454,9 @@ mod tests {
         for overrides in [&QUICK_OVERRIDES[..], &FULL_OVERRIDES[..]] {
             let doc = iron_neural::config::RunConfig::builtin("cpu").unwrap();
             let cfg = iron_neural::config::RunConfig::resolve(doc, overrides).unwrap();
-            assert!(cfg.warnings().is_empty(), "{:?}", cfg.warnings());
+            for stage in [1, 2] {
+                assert_eq!(cfg.schedule_warning(stage), None);
+            }
         }
     }
 }

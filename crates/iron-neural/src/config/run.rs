@@ -148,29 +148,26 @@ impl RunConfig {
         Ok(())
     }
 
-    /// Settings that are valid but likely not meant, one sentence each: a decaying
-    /// learning-rate schedule whose `end` is not its stage's iteration count, so that the rates
-    /// reach `alpha` early and train on there, or never reach it (`--set
+    /// A sentence for stage `stage` (1 or 2) when its settings are valid but likely not meant:
+    /// a decaying learning-rate schedule whose `end` is not the stage's iteration count, so
+    /// that the rates reach `alpha` early and train on there, or never reach it (`--set
     /// stage2.train.iterations=N` alone leaves `cpu`'s decay at iteration 3000).
-    pub fn warnings(&self) -> Vec<String> {
-        let stages = [
-            (1, self.stage1.train.iterations, &self.stage1.train.schedule),
-            (2, self.stage2.train.iterations, &self.stage2.train.schedule),
-        ];
-        stages
-            .into_iter()
-            .filter_map(|(stage, iterations, schedule)| match *schedule {
-                LrSchedule::WarmupCosine { end, alpha, .. } if alpha < 1.0 && end != iterations => {
-                    Some(format!(
-                        "stage {stage} trains {iterations} iterations, but its learning rates \
-                         decay to {alpha}x at iteration {end} (stage{stage}.train.schedule.end); \
-                         set --set stage{stage}.train.schedule.end={iterations} (and its hold) \
-                         for a decay over the whole run"
-                    ))
-                }
-                _ => None,
-            })
-            .collect()
+    pub fn schedule_warning(&self, stage: u32) -> Option<String> {
+        let (iterations, schedule) = match stage {
+            1 => (self.stage1.train.iterations, &self.stage1.train.schedule),
+            _ => (self.stage2.train.iterations, &self.stage2.train.schedule),
+        };
+        match *schedule {
+            LrSchedule::WarmupCosine { end, alpha, .. } if alpha < 1.0 && end != iterations => {
+                Some(format!(
+                    "stage {stage} trains {iterations} iterations, but its learning rates \
+                     decay to {alpha}x at iteration {end} (stage{stage}.train.schedule.end); \
+                     set --set stage{stage}.train.schedule.end={iterations} (and its hold) \
+                     for a decay over the whole run"
+                ))
+            }
+            _ => None,
+        }
     }
 
     /// The config as TOML text (what `RUN/config.toml` holds).
@@ -273,17 +270,15 @@ mod tests {
     /// the presets' own are not.
     #[test]
     fn a_schedule_that_ends_elsewhere_is_a_warning() {
+        let none = |c: &RunConfig| [1, 2].iter().all(|&s| c.schedule_warning(s).is_none());
         for name in PRESET_NAMES {
-            assert!(
-                RunConfig::named(name).unwrap().warnings().is_empty(),
-                "{name}"
-            );
+            assert!(none(&RunConfig::named(name).unwrap()), "{name}");
         }
         let cpu = || RunConfig::builtin("cpu").unwrap();
         let longer = RunConfig::resolve(cpu(), &["stage2.train.iterations=6000"]).unwrap();
-        let w = longer.warnings();
-        assert_eq!(w.len(), 1, "{w:?}");
-        assert!(w[0].contains("stage2.train.schedule.end=6000"), "{}", w[0]);
+        assert_eq!(longer.schedule_warning(1), None);
+        let w = longer.schedule_warning(2).unwrap();
+        assert!(w.contains("stage2.train.schedule.end=6000"), "{w}");
         let fixed = RunConfig::resolve(
             cpu(),
             &[
@@ -292,14 +287,19 @@ mod tests {
             ],
         )
         .unwrap();
-        assert!(fixed.warnings().is_empty());
+        assert!(none(&fixed));
         // A constant schedule (alpha = 1) ends nowhere.
         let paper =
             RunConfig::resolve(RunConfig::paper_document(), &["stage2.train.iterations=10"])
                 .unwrap();
-        assert!(paper.warnings().is_empty());
+        assert!(none(&paper));
         let short = RunConfig::resolve(cpu(), &["stage1.train.iterations=100"]).unwrap();
-        assert!(short.warnings()[0].contains("stage1.train.schedule.end"));
+        assert!(
+            short
+                .schedule_warning(1)
+                .unwrap()
+                .contains("stage1.train.schedule.end")
+        );
     }
 
     #[test]

@@ -267,7 +267,6 @@ pub fn plan(req: &TrainRequest) -> Result<TrainPlan> {
             )?;
         }
     }
-    notes.extend(config.warnings().iter().map(|w| format!("warning: {w}")));
     let stage1 = if !stages.has(1) {
         None
     } else if req.resume && stages == Stages::All && run.finished_stage1().is_ok() {
@@ -284,6 +283,12 @@ pub fn plan(req: &TrainRequest) -> Result<TrainPlan> {
     } else {
         None
     };
+    // Only the stages this run trains.
+    for (stage, mode) in [(1, &stage1), (2, &stage2)] {
+        if let Some(w) = mode.and_then(|_| config.schedule_warning(stage)) {
+            notes.push(format!("warning: {w}"));
+        }
+    }
     let store =
         StoreOptions::with_budget_mib(req.image_memory_mib, Some(run.root().to_path_buf()))?;
     Ok(TrainPlan {
