@@ -25,6 +25,7 @@ fn run(model: &Stage1Model, x: &Tensor, d: &Tensor, bx: &Tensor) -> Result<Vec<T
         sdf: s,
         gradient: g,
         rgb,
+        ..
     } = fields.shade(x, d).map_err(to)?;
     let BackgroundOutput {
         density,

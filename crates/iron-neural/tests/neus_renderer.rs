@@ -94,6 +94,7 @@ impl NeusFields for SphereFields {
             sdf: self.sdf(x)?,
             gradient: self.gradient(x)?,
             rgb: self.radiance(x)?,
+            laplacian: None,
         })
     }
 
@@ -660,7 +661,15 @@ impl NeusFields for RecordingFields {
     fn shade(&self, x: &Tensor, _dirs: &Tensor) -> Result<SdfShading> {
         let (sdf, gradient) = self.quadratic(x, &self.shaded)?;
         let rgb = self.inner.radiance(x)?;
-        Ok(SdfShading { sdf, gradient, rgb })
+        // A stand-in ΔS that varies with the point and the parameter, k (x₀ − 0.1), for the
+        // curvature term's mean and derivative (the quadratic's own ΔS = 6k is constant).
+        let laplacian = Some((x.narrow(1, 0, 1)? - 0.1)?.broadcast_mul(self.k.as_tensor())?);
+        Ok(SdfShading {
+            sdf,
+            gradient,
+            rgb,
+            laplacian,
+        })
     }
 
     fn background(&self, x: &Tensor, dirs: &Tensor) -> Result<BackgroundOutput> {
@@ -747,6 +756,22 @@ fn check_shaded_samples(rays: &[Ray]) -> Result<(usize, usize)> {
         (d_k - expected).abs() < 1e-10,
         "d eikonal / dk {d_k} vs {expected}"
     );
+    // The curvature term: mean |ΔS| over the samples in the unit sphere, and its derivative.
+    match &out.curvature {
+        Some(c) => {
+            let n = shaded.len() as f64;
+            let expected = shaded.iter().map(|p| (k * (p.x - 0.1)).abs()).sum::<f64>() / n;
+            let d_expected = shaded.iter().map(|p| (p.x - 0.1).abs()).sum::<f64>() / n;
+            let value = c.to_scalar::<f64>()?;
+            assert!(
+                (value - expected).abs() < 1e-12,
+                "curvature {value} vs {expected}"
+            );
+            let d_k = c.backward()?.get(&fields.k).unwrap().to_vec2::<f64>()?[0][0];
+            assert!((d_k - d_expected).abs() < 1e-12, "d curvature / dk {d_k}");
+        }
+        None => assert_eq!(inside, 0, "no curvature term with samples in the sphere"),
+    }
     if inside == 0 {
         assert!(col(&out.weight_sum)?.iter().all(|&w| w == 0.0));
         assert!(col(&out.normal)?.iter().all(|&n| n == 0.0));

@@ -274,6 +274,7 @@ impl NeusFields for PlaneFields {
             sdf: self.sdf(x)?,
             gradient: self.gradient(x)?,
             rgb: Tensor::full(0.6f64, (x.dim(0)?, 3), x.device())?,
+            laplacian: None,
         })
     }
 

@@ -680,6 +680,8 @@ fn fast_preset_trains_resumes_and_exports() {
         "--set",
         "stage2.texture.hash.max_resolution=64",
         "--set",
+        "stage1.train.curvature_weight=1e-3",
+        "--set",
         "stage2.train.curvature_weight=1e-3",
         "--set",
         "stage2.train.schedule.hold=15",
@@ -705,11 +707,14 @@ fn fast_preset_trains_resumes_and_exports() {
         iron_neural::fields::SdfFieldKind::Hash
     );
     assert!(cfg.stage1.occupancy.enabled && cfg.stage2.texture.enabled);
-    // The curvature term is in the loss, and the schedule holds the rates for 15 iterations,
-    // then decays them to 5% at the end.
+    // The curvature term is in both stages' losses, and stage 2's schedule holds the rates
+    // for 15 iterations, then decays them to 5% at the end.
     let recs = iron_neural::logging::read_metrics(straight.join("metrics.jsonl")).unwrap();
+    assert!(
+        recs.iter().all(|r| r.loss["curvature"] > 0.0),
+        "no curvature"
+    );
     let s2: Vec<_> = recs.iter().filter(|r| r.stage == 2).collect();
-    assert!(s2.iter().all(|r| r.loss["curvature"] > 0.0), "no curvature");
     let t = &cfg.stage2.train;
     for r in &s2 {
         // A record follows its iteration's step, made at 0-based iteration `iteration - 1`.

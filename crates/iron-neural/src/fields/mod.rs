@@ -188,6 +188,7 @@ pub trait SdfField: Field {
             sdf: out.sdf,
             gradient,
             rgb,
+            laplacian: out.laplacian,
         })
     }
 

@@ -84,6 +84,9 @@ pub struct SdfShading {
     pub gradient: Tensor,
     /// The colour `[N, 3]` in (0, 1).
     pub rgb: Tensor,
+    /// ΔS `[N, 1]` where the field computes it ([`crate::fields::SdfOutput::laplacian`]: the
+    /// hash-grid SDF), for the curvature term; `None` for the others.
+    pub laplacian: Option<Tensor>,
 }
 
 impl RadianceNetwork {

@@ -299,6 +299,7 @@ impl SdfField for SdfNetwork {
                 sdf: out.narrow(1, 0, 1)?,
                 gradient: out.narrow(1, 1, 3)?,
                 rgb: candle_nn::ops::sigmoid(&out.narrow(1, 4, 3)?)?,
+                laplacian: None,
             })
         } else {
             let out = self.eval(params, &x, SdfRequest::ALL)?;
@@ -310,6 +311,7 @@ impl SdfField for SdfNetwork {
                 sdf: out.sdf,
                 gradient,
                 rgb,
+                laplacian: None,
             })
         }
     }

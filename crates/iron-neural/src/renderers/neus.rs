@@ -40,6 +40,7 @@ use crate::calibration::pose::PoseMotion;
 use crate::fields::background::BackgroundOutput;
 use crate::fields::radiance::SdfShading;
 use crate::fields::{Sdf, SdfRequest};
+use crate::losses::curvature_loss;
 use crate::occupancy::OccupancyGrid;
 use crate::samplers;
 
@@ -241,6 +242,10 @@ pub struct NeusOutput {
     /// The eikonal term of docs/method.md §3, a scalar: mean of `(‖∇S‖ - 1)²` over the samples of
     /// `eikonal_mask` (0 when there are none).
     pub eikonal: Tensor,
+    /// Neuralangelo's curvature term ([`crate::losses::curvature_loss`]), a scalar: mean |ΔS|
+    /// over the samples in the unit sphere. `None` when the SDF does not compute ΔS (only the
+    /// hash-grid SDF does) or no sample lay in the sphere.
+    pub curvature: Option<Tensor>,
     /// The clamped `inv_s` used for the opacity `[1, 1]` (NeuS clamps to [1e-6, 1e6]).
     pub inv_s: Tensor,
     /// The sample depths.
@@ -423,7 +428,12 @@ impl NeusRenderer {
         let fg = if n_fg > 0 {
             let x = host_tensor(layout.fg_x.clone(), (n_fg, 3), &device, dtype)?;
             let dirs = host_tensor(layout.fg_d.clone(), (n_fg, 3), &device, dtype)?;
-            let SdfShading { sdf, gradient, rgb } = fields.shade(&x, &dirs)?;
+            let SdfShading {
+                sdf,
+                gradient,
+                rgb,
+                laplacian,
+            } = fields.shade(&x, &dirs)?;
             expect_dims(&sdf, &[n_fg, 1], "sdf")?;
             expect_dims(&gradient, &[n_fg, 3], "SDF gradient")?;
             expect_dims(&rgb, &[n_fg, 3], "radiance")?;
@@ -434,7 +444,8 @@ impl NeusRenderer {
             let half_delta = host_tensor(layout.fg_half_delta.clone(), (n_fg, 1), &device, dtype)?;
             let ratio = self.config.cos_anneal_ratio(iteration);
             let alpha = neus_alpha(&sdf, &gradient, &dirs, &half_delta, &inv_s, ratio)?;
-            Some((alpha, rgb, gradient))
+            let curvature = laplacian.as_ref().map(curvature_loss).transpose()?;
+            Some((alpha, rgb, gradient, curvature))
         } else {
             None
         };
@@ -473,7 +484,7 @@ impl NeusRenderer {
         };
         let (alphas, rgbs): (Vec<&Tensor>, Vec<&Tensor>) = fg
             .iter()
-            .map(|(a, c, _)| (a, c))
+            .map(|(a, c, _, _)| (a, c))
             .chain(bg.iter().map(|(a, c)| (a, c)))
             .chain(empty.iter().map(|(a, c)| (a, c)))
             .unzip();
@@ -496,7 +507,7 @@ impl NeusRenderer {
         // ∇ₓS of the foreground and shell samples (a zero row last, for every other sample),
         // and its norm.
         let zero_row = Tensor::zeros((1, 3), dtype, &device)?;
-        let mut evaluated: Vec<&Tensor> = fg.iter().map(|(_, _, g)| g).collect();
+        let mut evaluated: Vec<&Tensor> = fg.iter().map(|(_, _, g, _)| g).collect();
         evaluated.extend(shell_gradient.iter());
         evaluated.push(&zero_row);
         let evaluated = Tensor::cat(&evaluated, 0)?;
@@ -534,6 +545,7 @@ impl NeusRenderer {
             gradients,
             eikonal_mask,
             eikonal,
+            curvature: fg.and_then(|(_, _, _, c)| c),
             inv_s,
             samples,
             shaded: ShadedSamples {

@@ -73,6 +73,12 @@ pub struct TrainConfig {
     pub lr_grid: f64,
     /// Weight of the eikonal term in the loss (0.1).
     pub eikonal_weight: f64,
+    /// Weight of Neuralangelo's curvature term, mean |ΔS| over the samples in the unit sphere
+    /// ([`crate::losses::curvature_loss`]; not in the paper: 0, also in configs written before
+    /// the key existed). Only the hash-grid SDF computes ΔS, so a positive weight needs
+    /// `sdf.field = "hash"`.
+    #[serde(default)]
+    pub curvature_weight: f64,
     /// The photos' clipped pixels count as lower bounds in the colour term
     /// ([`crate::losses::saturation_bound`]; not in the paper, off by default and in configs
     /// written before the key existed).
@@ -144,10 +150,20 @@ impl Stage1Config {
             "train.lr_grid must be positive, got {}",
             t.lr_grid
         );
+        for (k, v) in [
+            ("train.eikonal_weight", t.eikonal_weight),
+            ("train.curvature_weight", t.curvature_weight),
+        ] {
+            ensure!(
+                v.is_finite() && v >= 0.0,
+                "{k} must be finite and non-negative, got {v}"
+            );
+        }
         ensure!(
-            t.eikonal_weight.is_finite() && t.eikonal_weight >= 0.0,
-            "train.eikonal_weight must be non-negative, got {}",
-            t.eikonal_weight
+            t.curvature_weight == 0.0 || self.sdf.field == crate::fields::SdfFieldKind::Hash,
+            "train.curvature_weight is {}, but only the hash-grid SDF computes the Laplacian it \
+             needs: set stage1.sdf.field = \"hash\" (the `fast` preset) or the weight to 0",
+            t.curvature_weight
         );
         t.schedule.validate().context("train.schedule")?;
         t.adam.validate().context("train.adam")?;

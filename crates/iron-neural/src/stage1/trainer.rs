@@ -45,12 +45,14 @@ pub const META_SECONDS: &str = "stage1.seconds";
 pub struct StepStats {
     /// Completed iterations after this step (the step trained iteration `iteration - 1`).
     pub iteration: u64,
-    /// Total loss: colour + eikonal_weight · eikonal.
+    /// Total loss: colour + eikonal_weight · eikonal + curvature_weight · curvature.
     pub loss: f64,
     /// L1 colour term (mean over rays of the sum over channels, gamma space).
     pub color: f64,
     /// Eikonal term (unweighted).
     pub eikonal: f64,
+    /// Curvature term (unweighted; 0 when its weight is 0).
+    pub curvature: f64,
     /// PSNR of the batch in dB (gamma space).
     pub psnr: f64,
     /// Learning rate of the step (base × schedule factor).
@@ -194,7 +196,7 @@ impl Stage1Trainer {
     }
 
     /// One training iteration: a batch of random pixels of one image, NeuS rendering with the
-    /// jitter of `(seed, iteration)`, L1 colour + weighted eikonal loss, one Adam step with the
+    /// jitter of `(seed, iteration)`, L1 colour + weighted eikonal (and curvature) loss, one Adam step with the
     /// scheduled learning rate. A non-finite loss is an error naming the iteration and the
     /// term; the parameters are then left as they were before the step.
     pub fn step(&mut self) -> Result<StepStats> {
@@ -247,17 +249,28 @@ impl Stage1Trainer {
         };
         let diff = (&color - &target)?;
         let color = diff.abs()?.sum_keepdim(1)?.mean_all()?;
-        let total = (&color + out.eikonal.affine(train.eikonal_weight, 0.0)?)?;
+        let mut total = (&color + out.eikonal.affine(train.eikonal_weight, 0.0)?)?;
         let scalar = |t: &Tensor| -> Result<f64> { Ok(t.to_dtype(DType::F64)?.to_scalar()?) };
+        // Only with a positive weight: a zero weight leaves the step exactly as without it.
+        let mut curv_v = 0.0;
+        if train.curvature_weight > 0.0
+            && let Some(curvature) = &out.curvature
+        {
+            total = (total + curvature.affine(train.curvature_weight, 0.0)?)?;
+            curv_v = scalar(curvature)?;
+        }
         let (color_v, eik_v, total_v) = (scalar(&color)?, scalar(&out.eikonal)?, scalar(&total)?);
         if !total_v.is_finite() {
             let term = if !color_v.is_finite() {
                 "the colour (L1) term"
-            } else {
+            } else if !eik_v.is_finite() {
                 "the eikonal term"
+            } else {
+                "the curvature term"
             };
             bail!(
-                "the loss became {total_v} at iteration {it} ({term}: colour {color_v}, eikonal {eik_v}); \
+                "the loss became {total_v} at iteration {it} ({term}: colour {color_v}, eikonal \
+                 {eik_v}, curvature {curv_v}); \
                  training stopped, the parameters were not updated. Lower train.lr or resume from \
                  the last checkpoint"
             );
@@ -301,6 +314,7 @@ impl Stage1Trainer {
             loss: total_v,
             color: color_v,
             eikonal: eik_v,
+            curvature: curv_v,
             psnr: -10.0 * mse.max(1e-20).log10(),
             lr: train.lr * factor,
             inv_s,
@@ -516,6 +530,7 @@ impl StepReport for StepStats {
             ("total", self.loss),
             ("color", self.color),
             ("eikonal", self.eikonal),
+            ("curvature", self.curvature),
         ]
     }
 

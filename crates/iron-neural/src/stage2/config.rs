@@ -383,11 +383,34 @@ mod tests {
     /// with the MLP SDF is refused, naming the key.
     #[test]
     fn the_curvature_term_needs_the_hash_sdf() {
-        let key = ["stage2.train.curvature_weight=1e-3"];
-        let bad = RunConfig::resolve(RunConfig::builtin("cpu").unwrap(), &key);
-        let e = format!("{:#}", bad.unwrap_err());
-        assert!(e.contains("curvature_weight") && e.contains("hash"), "{e}");
-        let fast = RunConfig::resolve(RunConfig::builtin("fast").unwrap(), &key).unwrap();
-        assert_eq!(fast.stage2.train.curvature_weight, 1e-3);
+        for stage in [1, 2] {
+            let key = [format!("stage{stage}.train.curvature_weight=1e-3")];
+            let bad = RunConfig::resolve(RunConfig::builtin("cpu").unwrap(), &key);
+            let e = format!("{:#}", bad.unwrap_err());
+            assert!(
+                e.contains(&format!("stage{stage}"))
+                    && e.contains("train.curvature_weight")
+                    && e.contains("hash"),
+                "{e}"
+            );
+            let fast = RunConfig::resolve(RunConfig::builtin("fast").unwrap(), &key).unwrap();
+            let weight = match stage {
+                1 => fast.stage1.train.curvature_weight,
+                _ => fast.stage2.train.curvature_weight,
+            };
+            assert_eq!(weight, 1e-3);
+        }
+        // Stage 1's key reads 0 in a config written before it existed.
+        let fast = RunConfig::resolve(RunConfig::builtin("fast").unwrap(), &[] as &[&str]).unwrap();
+        let text = fast.to_toml().unwrap();
+        let mut doc: toml::Table = toml::from_str(&text).unwrap();
+        let stage1 = doc.get_mut("stage1").unwrap().as_table_mut().unwrap();
+        let train = stage1.get_mut("train").unwrap().as_table_mut().unwrap();
+        assert!(train.remove("curvature_weight").is_some());
+        let old = RunConfig::from_toml("old", &toml::to_string(&doc).unwrap()).unwrap();
+        assert_eq!(old.stage1.train.curvature_weight, 0.0);
+        let negative = ["stage1.train.curvature_weight=-1"];
+        let e = RunConfig::resolve(RunConfig::builtin("fast").unwrap(), &negative).unwrap_err();
+        assert!(format!("{e:#}").contains("non-negative"), "{e:#}");
     }
 }
