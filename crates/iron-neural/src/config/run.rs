@@ -137,15 +137,10 @@ impl RunConfig {
     pub fn validate(&self) -> Result<()> {
         self.stage1.validate().context("stage1")?;
         self.stage2.validate().context("stage2")?;
-        ensure!(
-            self.stage2.train.curvature_weight == 0.0
-                || self.stage1.sdf.field == crate::fields::SdfFieldKind::Hash,
-            "stage2.train.curvature_weight is {}, but only the hash-grid SDF computes the \
-             Laplacian it needs: set stage1.sdf.field = \"hash\" (the `fast` preset) or the \
-             weight to 0",
-            self.stage2.train.curvature_weight
-        );
-        Ok(())
+        self.stage1.sdf.field.check_curvature_weight(
+            "stage2.train.curvature_weight",
+            self.stage2.train.curvature_weight,
+        )
     }
 
     /// A sentence for stage `stage` (1 or 2) when its settings are valid but likely not meant:

@@ -32,6 +32,20 @@ pub enum SdfFieldKind {
     Hash,
 }
 
+impl SdfFieldKind {
+    /// Refuses a positive weight `weight` of the curvature term (config key `key`) for a field
+    /// that does not compute the Laplacian ΔS it needs ([`crate::fields::SdfOutput::laplacian`]:
+    /// only the hash-grid SDF does).
+    pub fn check_curvature_weight(self, key: &str, weight: f64) -> anyhow::Result<()> {
+        anyhow::ensure!(
+            weight == 0.0 || self == Self::Hash,
+            "{key} is {weight}, but only the hash-grid SDF computes the Laplacian it needs: set \
+             stage1.sdf.field = \"hash\" (the `fast` preset) or the weight to 0"
+        );
+        Ok(())
+    }
+}
+
 /// Shape and initialization of the SDF network; every field is a config key.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

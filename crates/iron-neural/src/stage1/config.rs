@@ -159,12 +159,9 @@ impl Stage1Config {
                 "{k} must be finite and non-negative, got {v}"
             );
         }
-        ensure!(
-            t.curvature_weight == 0.0 || self.sdf.field == crate::fields::SdfFieldKind::Hash,
-            "train.curvature_weight is {}, but only the hash-grid SDF computes the Laplacian it \
-             needs: set stage1.sdf.field = \"hash\" (the `fast` preset) or the weight to 0",
-            t.curvature_weight
-        );
+        self.sdf
+            .field
+            .check_curvature_weight("train.curvature_weight", t.curvature_weight)?;
         t.schedule.validate().context("train.schedule")?;
         t.adam.validate().context("train.adam")?;
         let o = &self.output;

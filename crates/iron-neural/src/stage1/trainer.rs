@@ -197,8 +197,8 @@ impl Stage1Trainer {
 
     /// One training iteration: a batch of random pixels of one image, NeuS rendering with the
     /// jitter of `(seed, iteration)`, L1 colour + weighted eikonal (and curvature) loss, one
-    /// Adam step with the scheduled learning rate. A non-finite loss is an error naming the iteration and the
-    /// term; the parameters are then left as they were before the step.
+    /// Adam step with the scheduled learning rate. A non-finite loss is an error naming the
+    /// iteration and the term; the parameters are then left as they were before the step.
     pub fn step(&mut self) -> Result<StepStats> {
         let start = Instant::now();
         let it = self.iteration;
