@@ -757,8 +757,9 @@ fn check_shaded_samples(rays: &[Ray]) -> Result<(usize, usize)> {
         "d eikonal / dk {d_k} vs {expected}"
     );
     // The curvature term: mean |ΔS| over the samples in the unit sphere, and its derivative.
-    match &out.curvature {
-        Some(c) => {
+    match &out.laplacian {
+        Some(l) => {
+            let c = iron_neural::losses::curvature_loss(l)?;
             let n = shaded.len() as f64;
             let expected = shaded.iter().map(|p| (k * (p.x - 0.1)).abs()).sum::<f64>() / n;
             let d_expected = shaded.iter().map(|p| (p.x - 0.1).abs()).sum::<f64>() / n;

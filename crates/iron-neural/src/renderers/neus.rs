@@ -40,7 +40,6 @@ use crate::calibration::pose::PoseMotion;
 use crate::fields::background::BackgroundOutput;
 use crate::fields::radiance::SdfShading;
 use crate::fields::{Sdf, SdfRequest};
-use crate::losses::curvature_loss;
 use crate::occupancy::OccupancyGrid;
 use crate::samplers;
 
@@ -242,10 +241,10 @@ pub struct NeusOutput {
     /// The eikonal term of docs/method.md §3, a scalar: mean of `(‖∇S‖ - 1)²` over the samples of
     /// `eikonal_mask` (0 when there are none).
     pub eikonal: Tensor,
-    /// Neuralangelo's curvature term ([`crate::losses::curvature_loss`]), a scalar: mean |ΔS|
-    /// over the samples in the unit sphere. `None` when the SDF does not compute ΔS (only the
+    /// ΔS `[N_fg, 1]` at the samples in the unit sphere, for the curvature term
+    /// ([`crate::losses::curvature_loss`]). `None` when the SDF does not compute ΔS (only the
     /// hash-grid SDF does) or no sample lay in the sphere.
-    pub curvature: Option<Tensor>,
+    pub laplacian: Option<Tensor>,
     /// The clamped `inv_s` used for the opacity `[1, 1]` (NeuS clamps to [1e-6, 1e6]).
     pub inv_s: Tensor,
     /// The sample depths.
@@ -444,8 +443,7 @@ impl NeusRenderer {
             let half_delta = host_tensor(layout.fg_half_delta.clone(), (n_fg, 1), &device, dtype)?;
             let ratio = self.config.cos_anneal_ratio(iteration);
             let alpha = neus_alpha(&sdf, &gradient, &dirs, &half_delta, &inv_s, ratio)?;
-            let curvature = laplacian.as_ref().map(curvature_loss).transpose()?;
-            Some((alpha, rgb, gradient, curvature))
+            Some((alpha, rgb, gradient, laplacian))
         } else {
             None
         };
@@ -545,7 +543,7 @@ impl NeusRenderer {
             gradients,
             eikonal_mask,
             eikonal,
-            curvature: fg.and_then(|(_, _, _, c)| c),
+            laplacian: fg.and_then(|(_, _, _, l)| l),
             inv_s,
             samples,
             shaded: ShadedSamples {

@@ -25,7 +25,7 @@ use crate::config::RunConfig;
 use crate::engine::run_folder::META_RUN_CONFIG;
 use crate::engine::{RunFolder, Stage, StageSchedule, StepReport, Validation, model_checkpoint};
 use crate::fields::{Field, SdfField};
-use crate::losses::saturation_bound;
+use crate::losses::{curvature_loss, saturation_bound};
 use crate::occupancy::OccupancyGrid;
 use crate::optim::Adam;
 use crate::params::Parameters;
@@ -254,10 +254,11 @@ impl Stage1Trainer {
         // Only with a positive weight: a zero weight leaves the step exactly as without it.
         let mut curv_v = 0.0;
         if train.curvature_weight > 0.0
-            && let Some(curvature) = &out.curvature
+            && let Some(laplacian) = &out.laplacian
         {
+            let curvature = curvature_loss(laplacian)?;
             total = (total + curvature.affine(train.curvature_weight, 0.0)?)?;
-            curv_v = scalar(curvature)?;
+            curv_v = scalar(&curvature)?;
         }
         let (color_v, eik_v, total_v) = (scalar(&color)?, scalar(&out.eikonal)?, scalar(&total)?);
         if !total_v.is_finite() {
