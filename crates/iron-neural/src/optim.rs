@@ -28,12 +28,27 @@
 //! `None` (the default since `zero_grad(set_to_none=True)`); in candle a parameter that did not
 //! take part in the loss simply has no entry in the [`GradStore`]. Each parameter therefore has
 //! its own step count `t`, as in PyTorch's per-parameter `state["step"]`.
+//!
+//! **Hash tables may be updated sparsely** ([`AdamConfig::sparse_tables`]): in a table's
+//! parameter ([`ParamKind::Table`], named in [`ParamGroup::tables`]) an entry whose gradient is
+//! exactly 0 (no sample read it this step) keeps its value and its moments, as tiny-cuda-nn's
+//! Adam does for encoding parameters and PyTorch's `SparseAdam` for sparse gradients. The bias
+//! correction uses the parameter's step count, as `SparseAdam` does (tiny-cuda-nn counts per
+//! entry). Entries with a gradient get exactly the dense update.
+//!
+//! f32 parameters on the CPU (the trainers' case) keep their moments in host memory and are
+//! updated in place in one parallel pass: a hash table has millions of entries, and copies of
+//! the parameter, its moments and the result cost more than the arithmetic.
 
-use std::collections::{BTreeMap, HashSet};
+use std::cell::RefCell;
+use std::collections::{BTreeMap, BTreeSet, HashSet};
 
 use anyhow::{Context, Result, anyhow, bail, ensure};
-use candle_core::{DType, Tensor, Var, backprop::GradStore};
+use candle_core::{CpuStorage, DType, InplaceOp1, Layout, Tensor, Var, backprop::GradStore};
 use serde::{Deserialize, Serialize};
+
+use crate::fused::op::with_host_slice;
+use crate::params::{NamedVar, ParamKind};
 
 /// Adam's hyper-parameters other than the learning rate (PyTorch's defaults).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -45,6 +60,11 @@ pub struct AdamConfig {
     pub beta2: f64,
     /// Added to `√v̂` in the denominator; default 1e-8.
     pub eps: f64,
+    /// Update a hash table's entries only where their gradient is not 0 (module docs);
+    /// default false, every entry of every parameter (PyTorch's `Adam`). Only parameters of
+    /// kind [`ParamKind::Table`] are affected.
+    #[serde(default)]
+    pub sparse_tables: bool,
 }
 
 impl Default for AdamConfig {
@@ -53,6 +73,7 @@ impl Default for AdamConfig {
             beta1: 0.9,
             beta2: 0.999,
             eps: 1e-8,
+            sparse_tables: false,
         }
     }
 }
@@ -85,6 +106,9 @@ pub struct ParamGroup {
     pub lr: f64,
     /// The parameters, by unique name (the same names as in the checkpoint's model tensors).
     pub params: Vec<(String, Var)>,
+    /// The names of the parameters that are hash tables ([`ParamKind::Table`]), which
+    /// [`AdamConfig::sparse_tables`] updates sparsely.
+    pub tables: BTreeSet<String>,
 }
 
 impl ParamGroup {
@@ -94,17 +118,84 @@ impl ParamGroup {
             name: name.into(),
             lr,
             params,
+            tables: BTreeSet::new(),
         }
     }
+
+    /// A group of named variables, the hash tables among them recorded in [`Self::tables`].
+    pub fn of_vars(name: impl Into<String>, lr: f64, vars: Vec<NamedVar>) -> Self {
+        let tables = vars
+            .iter()
+            .filter(|v| v.kind == ParamKind::Table)
+            .map(|v| v.name.clone())
+            .collect();
+        let params = vars.into_iter().map(|v| (v.name, v.var)).collect();
+        Self {
+            tables,
+            ..Self::new(name, lr, params)
+        }
+    }
+}
+
+/// Adam's moments of one parameter, same shape and dtype as the parameter.
+#[derive(Clone, Debug)]
+enum Moments {
+    /// An f32 parameter on the CPU: row-major host values, updated in place.
+    Host { m: Vec<f32>, v: Vec<f32> },
+    /// Any other parameter: tensors, replaced at every update.
+    Tensors { m: Tensor, v: Tensor },
+}
+
+impl Moments {
+    /// Zero moments for `theta`.
+    fn zeros(theta: &Tensor) -> candle_core::Result<Self> {
+        if is_host_f32(theta) {
+            let n = theta.elem_count();
+            return Ok(Self::Host {
+                m: vec![0.0; n],
+                v: vec![0.0; n],
+            });
+        }
+        Ok(Self::Tensors {
+            m: theta.zeros_like()?,
+            v: theta.zeros_like()?,
+        })
+    }
+
+    /// The moments `m`, `v` given as tensors, kept in the form [`Self::zeros`] picks for
+    /// `theta`.
+    fn of_tensors(theta: &Tensor, m: Tensor, v: Tensor) -> candle_core::Result<Self> {
+        if is_host_f32(theta) {
+            let host = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
+            return Ok(Self::Host {
+                m: host(&m)?,
+                v: host(&v)?,
+            });
+        }
+        Ok(Self::Tensors { m, v })
+    }
+
+    /// `(m, v)` as tensors shaped like `theta`.
+    fn to_tensors(&self, theta: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
+        match self {
+            Self::Host { m, v } => Ok((
+                Tensor::from_slice(m, theta.shape(), theta.device())?,
+                Tensor::from_slice(v, theta.shape(), theta.device())?,
+            )),
+            Self::Tensors { m, v } => Ok((m.clone(), v.clone())),
+        }
+    }
+}
+
+/// Whether `t` is an f32 tensor on the CPU (the host update's case).
+fn is_host_f32(t: &Tensor) -> bool {
+    t.dtype() == DType::F32 && t.device().is_cpu()
 }
 
 /// Adam's state for one parameter.
 #[derive(Clone, Debug)]
 struct ParamState {
-    /// First moment, same shape and dtype as the parameter.
-    m: Tensor,
-    /// Second moment, same shape and dtype as the parameter.
-    v: Tensor,
+    moments: Moments,
     /// Number of updates this parameter received (PyTorch's `state["step"]`).
     step: u64,
 }
@@ -208,22 +299,27 @@ impl Adam {
 
     /// One Adam update of every parameter that has a gradient in `grads`, with learning rate
     /// `group.lr * lr_scale` (`lr_scale` ≥ 0, typically [`crate::schedule::LrSchedule::factor`]).
-    /// Parameters without a gradient are skipped entirely (module documentation). Fails when
-    /// a gradient's shape or dtype differs from its parameter's.
+    /// Parameters without a gradient are skipped entirely, and with
+    /// [`AdamConfig::sparse_tables`] so are a table's entries whose gradient is 0 (module
+    /// documentation). Fails when a gradient's shape or dtype differs from its parameter's.
     pub fn step(&mut self, grads: &GradStore, lr_scale: f64) -> Result<()> {
         ensure!(
             lr_scale.is_finite() && lr_scale >= 0.0,
             "Adam: lr_scale must be finite and non-negative, got {lr_scale}"
         );
-        let AdamConfig { beta1, beta2, eps } = self.config;
+        let AdamConfig {
+            beta1,
+            beta2,
+            eps,
+            sparse_tables,
+        } = self.config;
         for group in &self.groups {
             let lr = group.lr * lr_scale;
             for (name, var) in &group.params {
                 let Some(grad) = grads.get(var.as_tensor()) else {
                     continue;
                 };
-                let grad = grad.detach();
-                let theta = var.as_tensor().detach();
+                let theta = var.as_tensor();
                 ensure!(
                     grad.dims() == theta.dims() && grad.dtype() == theta.dtype(),
                     "Adam: gradient of `{name}` is {:?} {:?}, the parameter is {:?} {:?}",
@@ -232,31 +328,24 @@ impl Adam {
                     theta.dtype(),
                     theta.dims()
                 );
-                let (m0, v0, t) = match self.state.get(name) {
-                    Some(s) => (Some(s.m.clone()), Some(s.v.clone()), s.step),
-                    None => (None, None, 0),
-                };
-                let t = t + 1;
+                let t = self.state.get(name).map_or(0, |s| s.step) + 1;
                 let k = StepConstants {
                     beta1,
                     beta2,
                     eps,
                     step_size: lr / (1.0 - beta1.powf(t as f64)),
                     inv_sqrt_bias2: 1.0 / (1.0 - beta2.powf(t as f64)).sqrt(),
+                    sparse: sparse_tables && group.tables.contains(name),
                 };
-                let update = || -> candle_core::Result<(Tensor, Tensor, Tensor)> {
-                    let m = m0.map_or_else(|| theta.zeros_like(), Ok)?;
-                    let v = v0.map_or_else(|| theta.zeros_like(), Ok)?;
-                    match host_update(&theta, &grad, &m, &v, &k)? {
-                        Some(out) => Ok(out),
-                        None => tensor_update(&theta, &grad, &m, &v, &k),
-                    }
+                let moments = match self.state.remove(name) {
+                    Some(s) => s.moments,
+                    None => Moments::zeros(theta)
+                        .with_context(|| format!("Adam: moments of `{name}`"))?,
                 };
-                let (m, v, next) = update().with_context(|| format!("Adam: updating `{name}`"))?;
-                var.set(&next)
-                    .with_context(|| format!("Adam: writing `{name}`"))?;
+                let moments = update(var, &grad.detach(), moments, &k)
+                    .with_context(|| format!("Adam: updating `{name}`"))?;
                 self.state
-                    .insert(name.clone(), ParamState { m, v, step: t });
+                    .insert(name.clone(), ParamState { moments, step: t });
             }
         }
         Ok(())
@@ -267,15 +356,18 @@ impl Adam {
     /// `step/<name>` (an I64 scalar). Learning rates and betas are configuration, not state,
     /// and are not included. The tensors are snapshots: later steps do not change them.
     pub fn export_state(&self) -> Result<Vec<(String, Tensor)>> {
+        let vars: BTreeMap<&str, &Var> = self.params().collect();
         let mut out = Vec::with_capacity(3 * self.state.len());
         for (name, s) in &self.state {
             let step = i64::try_from(s.step)
                 .map_err(|_| anyhow!("Adam: step count of `{name}` overflows i64"))?;
-            out.push((format!("{STATE_M}{name}"), s.m.clone()));
-            out.push((format!("{STATE_V}{name}"), s.v.clone()));
+            let theta = vars[name.as_str()].as_tensor();
+            let (m, v) = s.moments.to_tensors(theta)?;
+            out.push((format!("{STATE_M}{name}"), m));
+            out.push((format!("{STATE_V}{name}"), v));
             out.push((
                 format!("{STATE_STEP}{name}"),
-                Tensor::new(step, s.m.device())?,
+                Tensor::new(step, theta.device())?,
             ));
         }
         Ok(out)
@@ -349,11 +441,11 @@ impl Adam {
                 count >= 1,
                 "Adam state: `{STATE_STEP}{name}` is {count}, expected ≥ 1"
             );
+            let moments = Moments::of_tensors(p, m, v)?;
             state.insert(
                 name,
                 ParamState {
-                    m,
-                    v,
+                    moments,
                     step: count as u64,
                 },
             );
@@ -380,6 +472,36 @@ struct StepConstants {
     step_size: f64,
     /// 1 / √(1 − β2^t).
     inv_sqrt_bias2: f64,
+    /// Entries with a zero gradient are left as they are ([`AdamConfig::sparse_tables`]).
+    sparse: bool,
+}
+
+/// One update of `var` from `grad`: in place on the host for [`Moments::Host`], by tensor ops
+/// otherwise. Returns the new moments.
+fn update(
+    var: &Var,
+    grad: &Tensor,
+    moments: Moments,
+    k: &StepConstants,
+) -> candle_core::Result<Moments> {
+    match moments {
+        Moments::Host { mut m, mut v } => {
+            with_host_slice::<f32, _>(grad, |g| {
+                var.as_tensor().inplace_op1(&HostStep {
+                    grad: g,
+                    m: RefCell::new(&mut m),
+                    v: RefCell::new(&mut v),
+                    k,
+                })
+            })?;
+            Ok(Moments::Host { m, v })
+        }
+        Moments::Tensors { m, v } => {
+            let (m, v, next) = tensor_update(var.as_tensor(), grad, &m, &v, k)?;
+            var.set(&next)?;
+            Ok(Moments::Tensors { m, v })
+        }
+    }
 }
 
 /// The update as candle tensor ops: `(m, v, θ)` after the step.
@@ -390,61 +512,77 @@ fn tensor_update(
     v: &Tensor,
     k: &StepConstants,
 ) -> candle_core::Result<(Tensor, Tensor, Tensor)> {
-    let m = (m.affine(k.beta1, 0.0)? + grad.affine(1.0 - k.beta1, 0.0)?)?;
-    let v = (v.affine(k.beta2, 0.0)? + grad.sqr()?.affine(1.0 - k.beta2, 0.0)?)?;
-    let denom = v.sqrt()?.affine(k.inv_sqrt_bias2, k.eps)?;
-    let delta = (m.affine(k.step_size, 0.0)? / denom)?;
-    let next = (theta - delta)?;
-    Ok((m, v, next))
+    let theta = theta.detach();
+    let m1 = (m.affine(k.beta1, 0.0)? + grad.affine(1.0 - k.beta1, 0.0)?)?;
+    let v1 = (v.affine(k.beta2, 0.0)? + grad.sqr()?.affine(1.0 - k.beta2, 0.0)?)?;
+    let denom = v1.sqrt()?.affine(k.inv_sqrt_bias2, k.eps)?;
+    let delta = (m1.affine(k.step_size, 0.0)? / denom)?;
+    let next = (&theta - delta)?;
+    if !k.sparse {
+        return Ok((m1, v1, next));
+    }
+    let touched = grad.ne(0.0)?;
+    Ok((
+        touched.where_cond(&m1, m)?,
+        touched.where_cond(&v1, v)?,
+        touched.where_cond(&next, &theta)?,
+    ))
 }
 
-/// Elements per parallel task of [`host_update`].
+/// Elements per parallel task of [`HostStep`].
 const HOST_CHUNK: usize = 1 << 14;
 
-/// The same update in one parallel pass over f32 CPU tensors, op for op in the order and
-/// precision of [`tensor_update`] (candle's `affine(a, b)` is `x·a + b` with a and b rounded to
-/// f32), so the bits are the same; `None` for other tensors. The tensor ops allocate a new
-/// tensor per op, which for a hash table of millions of entries costs more than the arithmetic.
-fn host_update(
-    theta: &Tensor,
-    grad: &Tensor,
-    m: &Tensor,
-    v: &Tensor,
-    k: &StepConstants,
-) -> candle_core::Result<Option<(Tensor, Tensor, Tensor)>> {
-    use rayon::prelude::*;
-    let all_f32 = [theta, grad, m, v]
-        .iter()
-        .all(|t| t.dtype() == DType::F32 && t.device().is_cpu());
-    if !all_f32 {
-        return Ok(None);
+/// The update of an f32 CPU parameter in place, in one parallel pass, op for op in the order
+/// and precision of [`tensor_update`] (candle's `affine(a, b)` is `x·a + b` with a and b
+/// rounded to f32), so the bits are the same.
+struct HostStep<'a> {
+    grad: &'a [f32],
+    m: RefCell<&'a mut Vec<f32>>,
+    v: RefCell<&'a mut Vec<f32>>,
+    k: &'a StepConstants,
+}
+
+impl InplaceOp1 for HostStep<'_> {
+    fn name(&self) -> &'static str {
+        "adam-step"
     }
-    let host = |t: &Tensor| -> candle_core::Result<Vec<f32>> { t.flatten_all()?.to_vec1::<f32>() };
-    let (th, g) = (host(theta)?, host(grad)?);
-    let (mut mv, mut vv) = (host(m)?, host(v)?);
-    let mut next = vec![0f32; th.len()];
-    let c = |x: f64| x as f32;
-    let (b1, nb1, b2, nb2) = (c(k.beta1), c(1.0 - k.beta1), c(k.beta2), c(1.0 - k.beta2));
-    let (inv_b2, eps, step) = (c(k.inv_sqrt_bias2), c(k.eps), c(k.step_size));
-    next.par_chunks_mut(HOST_CHUNK)
-        .zip(mv.par_chunks_mut(HOST_CHUNK))
-        .zip(vv.par_chunks_mut(HOST_CHUNK))
-        .zip(th.par_chunks(HOST_CHUNK).zip(g.par_chunks(HOST_CHUNK)))
-        .for_each(|(((n, m), v), (th, g))| {
-            for i in 0..n.len() {
-                let gi = g[i];
-                m[i] = (m[i] * b1 + 0.0) + (gi * nb1 + 0.0);
-                v[i] = (v[i] * b2 + 0.0) + ((gi * gi) * nb2 + 0.0);
-                let denom = v[i].sqrt() * inv_b2 + eps;
-                n[i] = th[i] - (m[i] * step + 0.0) / denom;
-            }
-        });
-    let (shape, dev) = (theta.shape(), theta.device());
-    Ok(Some((
-        Tensor::from_vec(mv, shape, dev)?,
-        Tensor::from_vec(vv, shape, dev)?,
-        Tensor::from_vec(next, shape, dev)?,
-    )))
+
+    fn cpu_fwd(&self, storage: &mut CpuStorage, layout: &Layout) -> candle_core::Result<()> {
+        use rayon::prelude::*;
+        let CpuStorage::F32(all) = storage else {
+            candle_core::bail!("Adam: the host update needs an f32 parameter");
+        };
+        let Some((start, end)) = layout.contiguous_offsets() else {
+            candle_core::bail!("Adam: the host update needs a contiguous parameter");
+        };
+        let theta = &mut all[start..end];
+        let (mut m, mut v) = (self.m.borrow_mut(), self.v.borrow_mut());
+        if theta.len() != self.grad.len() || m.len() != theta.len() || v.len() != theta.len() {
+            candle_core::bail!("Adam: parameter, gradient and moments differ in size");
+        }
+        let k = self.k;
+        let c = |x: f64| x as f32;
+        let (b1, nb1, b2, nb2) = (c(k.beta1), c(1.0 - k.beta1), c(k.beta2), c(1.0 - k.beta2));
+        let (inv_b2, eps, step, sparse) = (c(k.inv_sqrt_bias2), c(k.eps), c(k.step_size), k.sparse);
+        theta
+            .par_chunks_mut(HOST_CHUNK)
+            .zip(m.par_chunks_mut(HOST_CHUNK))
+            .zip(v.par_chunks_mut(HOST_CHUNK))
+            .zip(self.grad.par_chunks(HOST_CHUNK))
+            .for_each(|(((th, m), v), g)| {
+                for i in 0..th.len() {
+                    let gi = g[i];
+                    if sparse && gi == 0.0 {
+                        continue;
+                    }
+                    m[i] = (m[i] * b1 + 0.0) + (gi * nb1 + 0.0);
+                    v[i] = (v[i] * b2 + 0.0) + ((gi * gi) * nb2 + 0.0);
+                    let denom = v[i].sqrt() * inv_b2 + eps;
+                    th[i] -= (m[i] * step + 0.0) / denom;
+                }
+            });
+        Ok(())
+    }
 }
 
 #[cfg(test)]
@@ -452,7 +590,8 @@ mod tests {
     use super::*;
     use crate::params::HostRng;
 
-    /// The one-pass host update gives the bits of the tensor ops.
+    /// The in-place host update gives the bits of the tensor ops, dense and sparse, and the
+    /// sparse one leaves the entries without a gradient exactly as they were.
     #[test]
     fn host_update_is_the_tensor_update_bit_for_bit() {
         let dev = candle_core::Device::Cpu;
@@ -461,30 +600,61 @@ mod tests {
             rng.normal_tensor(&[70_001], 0.0, scale, DType::F32, &dev)
                 .unwrap()
         };
-        let (theta, grad, m) = (t(1.0), t(1e-3), t(1e-4));
+        let (theta, g, m) = (t(1.0), t(1e-3), t(1e-4));
         let v = t(1e-6).sqr().unwrap();
-        let constants = |step: u64, eps: f64| StepConstants {
+        // A third of the entries without a gradient, as a table's untouched entries.
+        let mut gh: Vec<f32> = g.to_vec1().unwrap();
+        for (i, x) in gh.iter_mut().enumerate() {
+            if i % 3 == 1 {
+                *x = 0.0;
+            }
+        }
+        let grad = Tensor::from_vec(gh.clone(), 70_001, &dev).unwrap();
+        let constants = |step: u64, eps: f64, sparse: bool| StepConstants {
             beta1: 0.9,
             beta2: 0.999,
             eps,
             step_size: 1e-2 / (1.0 - 0.9f64.powf(step as f64)),
             inv_sqrt_bias2: 1.0 / (1.0 - 0.999f64.powf(step as f64)).sqrt(),
+            sparse,
         };
-        for (step, eps) in [(1u64, 1e-8), (2, 1e-15), (1000, 1e-8)] {
-            let k = constants(step, eps);
-            let a = tensor_update(&theta, &grad, &m, &v, &k).unwrap();
-            let b = host_update(&theta, &grad, &m, &v, &k).unwrap().unwrap();
-            for (x, y) in [(&a.0, &b.0), (&a.1, &b.1), (&a.2, &b.2)] {
-                let (x, y): (Vec<f32>, Vec<f32>) = (x.to_vec1().unwrap(), y.to_vec1().unwrap());
-                assert!(x.iter().zip(&y).all(|(p, q)| p.to_bits() == q.to_bits()));
+        let bits = |t: &Tensor| -> Vec<u32> {
+            t.to_vec1::<f32>().unwrap().iter().map(|x| x.to_bits()).collect()
+        };
+        for (step, eps, sparse) in [
+            (1u64, 1e-8, false),
+            (2, 1e-15, false),
+            (1000, 1e-8, false),
+            (1, 1e-8, true),
+            (1000, 1e-15, true),
+        ] {
+            let k = constants(step, eps, sparse);
+            let (em, ev, etheta) = tensor_update(&theta, &grad, &m, &v, &k).unwrap();
+            let var = Var::from_tensor(&theta).unwrap();
+            let moments = Moments::of_tensors(&theta, m.clone(), v.clone()).unwrap();
+            assert!(matches!(moments, Moments::Host { .. }));
+            let (hm, hv) = update(&var, &grad, moments, &k)
+                .unwrap()
+                .to_tensors(&theta)
+                .unwrap();
+            assert_eq!(bits(&em), bits(&hm));
+            assert_eq!(bits(&ev), bits(&hv));
+            assert_eq!(bits(&etheta), bits(var.as_tensor()));
+            let (before, after) = (bits(&theta), bits(var.as_tensor()));
+            let (mb, ma) = (bits(&m), bits(&hm));
+            for i in (1..70_001).step_by(3) {
+                if sparse {
+                    assert_eq!((before[i], mb[i]), (after[i], ma[i]), "entry {i}");
+                } else {
+                    assert_ne!(mb[i], ma[i], "entry {i}: the dense update decays m");
+                }
             }
         }
+        // Other dtypes keep tensor moments.
         let f64s = theta.to_dtype(DType::F64).unwrap();
-        let k = constants(1, 1e-8);
-        assert!(
-            host_update(&f64s, &f64s, &f64s, &f64s, &k)
-                .unwrap()
-                .is_none()
-        );
+        assert!(matches!(
+            Moments::zeros(&f64s).unwrap(),
+            Moments::Tensors { .. }
+        ));
     }
 }

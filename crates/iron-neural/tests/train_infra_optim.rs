@@ -376,3 +376,136 @@ fn invalid_setups_and_states_are_rejected() {
     adam.set_group_lr("g2", 0.5).unwrap();
     assert_eq!(adam.group_lr("g2"), Some(0.5));
 }
+
+/// `sparse_tables`: in a hash table ([`ParamKind::Table`]) an entry whose gradient is 0 keeps
+/// its value and moments, and the others follow the scalar reference with the parameter's
+/// step count, bit for bit in f64; a weight in the same group is updated densely; without the
+/// flag the table is dense too. f32 (the host path) keeps the skipped entries' bits and
+/// follows the f64 run to f32 precision.
+#[test]
+fn sparse_tables_skip_the_entries_without_gradient() {
+    use iron_neural::params::{NamedVar, ParamKind};
+    let named = |name: &str, var: &Var, kind| NamedVar {
+        name: name.into(),
+        var: var.clone(),
+        kind,
+    };
+    // Table entry i has no gradient when i % 3 == 0, and entry 1 none on even steps.
+    let g_at = |k: usize, i: usize| {
+        if i % 3 == 0 || (i == 1 && k % 2 == 0) {
+            0.0
+        } else {
+            grad_value(k, i)
+        }
+    };
+    let run = |dtype: DType, sparse: bool| -> (Vec<f64>, Vec<f64>) {
+        let dev = Device::Cpu;
+        let t0: Vec<f64> = (0..12).map(|i| 0.1 * i as f64 - 0.4).collect();
+        let table = Var::from_tensor(
+            &Tensor::from_slice(&t0, (6, 2), &dev)
+                .unwrap()
+                .to_dtype(dtype)
+                .unwrap(),
+        )
+        .unwrap();
+        let weight = Var::from_tensor(
+            &Tensor::from_slice(&[0.5f64, -0.25, 2.0], 3, &dev)
+                .unwrap()
+                .to_dtype(dtype)
+                .unwrap(),
+        )
+        .unwrap();
+        let group = ParamGroup::of_vars(
+            "g",
+            1e-2,
+            vec![
+                named("t", &table, ParamKind::Table),
+                named("w", &weight, ParamKind::Weight),
+            ],
+        );
+        assert_eq!(group.tables.iter().collect::<Vec<_>>(), ["t"]);
+        let config = AdamConfig {
+            sparse_tables: sparse,
+            ..Default::default()
+        };
+        let mut adam = Adam::new(vec![group], config).unwrap();
+        for k in 0..30 {
+            let gt: Vec<f64> = (0..12).map(|i| g_at(k, i)).collect();
+            let gw: Vec<f64> = (0..3)
+                .map(|i| if i == 0 { 0.0 } else { grad_value(k, i + 20) })
+                .collect();
+            let mut grads = GradStore::default();
+            let t = |v: &[f64], shape: &[usize]| {
+                Tensor::from_slice(v, shape, &dev)
+                    .unwrap()
+                    .to_dtype(dtype)
+                    .unwrap()
+            };
+            grads.insert(table.as_tensor(), t(&gt, &[6, 2]));
+            grads.insert(weight.as_tensor(), t(&gw, &[3]));
+            adam.step(&grads, 1.0).unwrap();
+        }
+        (values(&table), values(&weight))
+    };
+    // The references: the table's entries skip their gradient-free steps (but count them),
+    // the weight's are dense.
+    let reference = |sparse: bool| -> (Vec<f64>, Vec<f64>) {
+        let t0: Vec<f64> = (0..12).map(|i| 0.1 * i as f64 - 0.4).collect();
+        let mut tab: Vec<Scalar> = t0
+            .iter()
+            .map(|&theta| Scalar {
+                theta,
+                ..Default::default()
+            })
+            .collect();
+        let mut w: Vec<Scalar> = [0.5, -0.25, 2.0]
+            .iter()
+            .map(|&theta| Scalar {
+                theta,
+                ..Default::default()
+            })
+            .collect();
+        for k in 0..30 {
+            for (i, s) in tab.iter_mut().enumerate() {
+                let g = g_at(k, i);
+                if sparse && g == 0.0 {
+                    s.t += 1;
+                } else {
+                    scalar_step(s, g, 1e-2);
+                }
+            }
+            for (i, s) in w.iter_mut().enumerate() {
+                scalar_step(s, if i == 0 { 0.0 } else { grad_value(k, i + 20) }, 1e-2);
+            }
+        }
+        (
+            tab.iter().map(|s| s.theta).collect(),
+            w.iter().map(|s| s.theta).collect(),
+        )
+    };
+    let t0: Vec<f64> = (0..12).map(|i| 0.1 * i as f64 - 0.4).collect();
+    for sparse in [true, false] {
+        let (tab, w) = run(DType::F64, sparse);
+        let (rt, rw) = reference(sparse);
+        let same = |a: &[f64], b: &[f64]| a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
+        assert!(same(&tab, &rt), "sparse {sparse}: {tab:?} vs {rt:?}");
+        assert!(same(&w, &rw), "sparse {sparse}: {w:?} vs {rw:?}");
+        for i in (0..12).step_by(3) {
+            // Never a gradient: untouched when sparse; moved by nothing when dense either
+            // (m stays 0), so the skipped entry 1 is the one that tells them apart.
+            assert_eq!(tab[i], t0[i]);
+        }
+        let moved_on_skipped_steps = tab[1] != reference(true).0[1];
+        assert_eq!(moved_on_skipped_steps, !sparse, "entry 1");
+        // The weight's element 0 has no gradient either, and is updated densely (m = 0).
+        assert_eq!(w[0], 0.5);
+
+        let (t32, w32) = run(DType::F32, sparse);
+        for (a, b) in t32.iter().zip(&tab).chain(w32.iter().zip(&w)) {
+            assert!((a - b).abs() <= 1e-5 * b.abs().max(1.0), "f32 {a} vs f64 {b}");
+        }
+        for i in (0..12).step_by(3) {
+            assert_eq!(t32[i], t0[i] as f32 as f64);
+        }
+    }
+}

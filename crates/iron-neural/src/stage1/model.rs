@@ -80,10 +80,9 @@ impl<S: SdfField> Stage1Model<S> {
             .named_vars()
             .into_iter()
             .partition(|n| n.kind == ParamKind::Table);
-        let pairs = |v: Vec<NamedVar>| v.into_iter().map(|n| (n.name, n.var)).collect();
-        let mut groups = vec![ParamGroup::new("all", lr, pairs(rest))];
+        let mut groups = vec![ParamGroup::of_vars("all", lr, rest)];
         if !grid.is_empty() {
-            groups.push(ParamGroup::new("grid", lr_grid, pairs(grid)));
+            groups.push(ParamGroup::of_vars("grid", lr_grid, grid));
         }
         groups
     }

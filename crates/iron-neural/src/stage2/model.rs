@@ -189,37 +189,22 @@ impl<S: SdfField> Stage2Model<S> {
     /// `lr_materials`), `light` (`lr_light`) and, when the model has them, `texture`
     /// (`texture.lr`), `flash` (`flash.lr`) and `ambient` (`ambient.lr`).
     pub fn param_groups(&self, cfg: &Stage2Config) -> Vec<ParamGroup> {
-        let pairs = |v: Vec<NamedVar>| -> Vec<(String, Var)> {
-            v.into_iter().map(|n| (n.name, n.var)).collect()
-        };
-        let mut materials = pairs(self.diffuse.named_vars());
-        materials.extend(pairs(self.specular.named_vars()));
-        materials.extend(pairs(self.roughness.named_vars()));
+        let mut materials = self.diffuse.named_vars();
+        materials.extend(self.specular.named_vars());
+        materials.extend(self.roughness.named_vars());
         let mut groups = vec![
-            ParamGroup::new("sdf", cfg.train.lr_sdf, pairs(self.sdf.named_vars())),
-            ParamGroup::new("materials", cfg.train.lr_materials, materials),
-            ParamGroup::new("light", cfg.train.lr_light, pairs(self.light.named_vars())),
+            ParamGroup::of_vars("sdf", cfg.train.lr_sdf, self.sdf.named_vars()),
+            ParamGroup::of_vars("materials", cfg.train.lr_materials, materials),
+            ParamGroup::of_vars("light", cfg.train.lr_light, self.light.named_vars()),
         ];
         if let Some(t) = &self.texture {
-            groups.push(ParamGroup::new(
-                "texture",
-                cfg.texture.lr,
-                pairs(t.named_vars()),
-            ));
+            groups.push(ParamGroup::of_vars("texture", cfg.texture.lr, t.named_vars()));
         }
         if let Some(f) = &self.flash {
-            groups.push(ParamGroup::new(
-                "flash",
-                cfg.flash.lr,
-                pairs(f.named_vars()),
-            ));
+            groups.push(ParamGroup::of_vars("flash", cfg.flash.lr, f.named_vars()));
         }
         if let Some(a) = &self.ambient {
-            groups.push(ParamGroup::new(
-                "ambient",
-                cfg.ambient.lr,
-                pairs(a.named_vars()),
-            ));
+            groups.push(ParamGroup::of_vars("ambient", cfg.ambient.lr, a.named_vars()));
         }
         groups
     }
