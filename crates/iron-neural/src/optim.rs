@@ -37,8 +37,9 @@
 //! entry). Entries with a gradient get exactly the dense update.
 //!
 //! f32 parameters on the CPU (the trainers' case) keep their moments in host memory and are
-//! updated in place in one parallel pass: a hash table has millions of entries, and copies of
-//! the parameter, its moments and the result cost more than the arithmetic.
+//! updated in place in one parallel pass, so that a sparse update writes only the entries it
+//! changes: on `fast`'s stage 2 (a texture table of 4.2M values) the update took 20 ms densely
+//! and 6.5 ms sparsely (`iron bench stage2 --preset fast`).
 
 use std::cell::RefCell;
 use std::collections::{BTreeMap, BTreeSet, HashSet};
@@ -619,7 +620,11 @@ mod tests {
             sparse,
         };
         let bits = |t: &Tensor| -> Vec<u32> {
-            t.to_vec1::<f32>().unwrap().iter().map(|x| x.to_bits()).collect()
+            t.to_vec1::<f32>()
+                .unwrap()
+                .iter()
+                .map(|x| x.to_bits())
+                .collect()
         };
         for (step, eps, sparse) in [
             (1u64, 1e-8, false),

@@ -502,7 +502,10 @@ fn sparse_tables_skip_the_entries_without_gradient() {
 
         let (t32, w32) = run(DType::F32, sparse);
         for (a, b) in t32.iter().zip(&tab).chain(w32.iter().zip(&w)) {
-            assert!((a - b).abs() <= 1e-5 * b.abs().max(1.0), "f32 {a} vs f64 {b}");
+            assert!(
+                (a - b).abs() <= 1e-5 * b.abs().max(1.0),
+                "f32 {a} vs f64 {b}"
+            );
         }
         for i in (0..12).step_by(3) {
             assert_eq!(t32[i], t0[i] as f32 as f64);

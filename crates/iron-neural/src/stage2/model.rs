@@ -198,13 +198,21 @@ impl<S: SdfField> Stage2Model<S> {
             ParamGroup::of_vars("light", cfg.train.lr_light, self.light.named_vars()),
         ];
         if let Some(t) = &self.texture {
-            groups.push(ParamGroup::of_vars("texture", cfg.texture.lr, t.named_vars()));
+            groups.push(ParamGroup::of_vars(
+                "texture",
+                cfg.texture.lr,
+                t.named_vars(),
+            ));
         }
         if let Some(f) = &self.flash {
             groups.push(ParamGroup::of_vars("flash", cfg.flash.lr, f.named_vars()));
         }
         if let Some(a) = &self.ambient {
-            groups.push(ParamGroup::of_vars("ambient", cfg.ambient.lr, a.named_vars()));
+            groups.push(ParamGroup::of_vars(
+                "ambient",
+                cfg.ambient.lr,
+                a.named_vars(),
+            ));
         }
         groups
     }
