@@ -338,15 +338,24 @@ impl Adam {
                     inv_sqrt_bias2: 1.0 / (1.0 - beta2.powf(t as f64)).sqrt(),
                     sparse: sparse_tables && group.tables.contains(name),
                 };
-                let moments = match self.state.remove(name) {
-                    Some(s) => s.moments,
-                    None => Moments::zeros(theta)
-                        .with_context(|| format!("Adam: moments of `{name}`"))?,
+                // A parameter's state exists once its first update succeeded.
+                let mut fresh = None;
+                let moments = match self.state.get_mut(name) {
+                    Some(s) => &mut s.moments,
+                    None => fresh.insert(
+                        Moments::zeros(theta)
+                            .with_context(|| format!("Adam: moments of `{name}`"))?,
+                    ),
                 };
-                let moments = update(var, &grad.detach(), moments, &k)
+                update(var, &grad.detach(), moments, &k)
                     .with_context(|| format!("Adam: updating `{name}`"))?;
-                self.state
-                    .insert(name.clone(), ParamState { moments, step: t });
+                match fresh {
+                    Some(moments) => {
+                        let s = ParamState { moments, step: t };
+                        self.state.insert(name.clone(), s);
+                    }
+                    None => self.state.get_mut(name).expect("updated above").step = t,
+                }
             }
         }
         Ok(())
@@ -477,30 +486,28 @@ struct StepConstants {
     sparse: bool,
 }
 
-/// One update of `var` from `grad`: in place on the host for [`Moments::Host`], by tensor ops
-/// otherwise. Returns the new moments.
+/// One update of `var` and its `moments` from `grad`: in place on the host for
+/// [`Moments::Host`], by tensor ops otherwise. On an error nothing has changed.
 fn update(
     var: &Var,
     grad: &Tensor,
-    moments: Moments,
+    moments: &mut Moments,
     k: &StepConstants,
-) -> candle_core::Result<Moments> {
+) -> candle_core::Result<()> {
     match moments {
-        Moments::Host { mut m, mut v } => {
-            with_host_slice::<f32, _>(grad, |g| {
-                var.as_tensor().inplace_op1(&HostStep {
-                    grad: g,
-                    m: RefCell::new(&mut m),
-                    v: RefCell::new(&mut v),
-                    k,
-                })
-            })?;
-            Ok(Moments::Host { m, v })
-        }
+        Moments::Host { m, v } => with_host_slice::<f32, _>(grad, |g| {
+            var.as_tensor().inplace_op1(&HostStep {
+                grad: g,
+                m: RefCell::new(m),
+                v: RefCell::new(v),
+                k,
+            })
+        }),
         Moments::Tensors { m, v } => {
-            let (m, v, next) = tensor_update(var.as_tensor(), grad, &m, &v, k)?;
+            let (m1, v1, next) = tensor_update(var.as_tensor(), grad, m, v, k)?;
             var.set(&next)?;
-            Ok(Moments::Tensors { m, v })
+            (*m, *v) = (m1, v1);
+            Ok(())
         }
     }
 }
@@ -636,12 +643,10 @@ mod tests {
             let k = constants(step, eps, sparse);
             let (em, ev, etheta) = tensor_update(&theta, &grad, &m, &v, &k).unwrap();
             let var = Var::from_tensor(&theta).unwrap();
-            let moments = Moments::of_tensors(&theta, m.clone(), v.clone()).unwrap();
+            let mut moments = Moments::of_tensors(&theta, m.clone(), v.clone()).unwrap();
             assert!(matches!(moments, Moments::Host { .. }));
-            let (hm, hv) = update(&var, &grad, moments, &k)
-                .unwrap()
-                .to_tensors(&theta)
-                .unwrap();
+            update(&var, &grad, &mut moments, &k).unwrap();
+            let (hm, hv) = moments.to_tensors(&theta).unwrap();
             assert_eq!(bits(&em), bits(&hm));
             assert_eq!(bits(&ev), bits(&hv));
             assert_eq!(bits(&etheta), bits(var.as_tensor()));
