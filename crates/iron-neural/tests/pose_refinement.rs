@@ -4,14 +4,14 @@
 //! the gradient of stage 1's volume render (opacity and depth) against finite differences on a
 //! plane, whose SDF the first-order motion of the samples follows exactly.
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use candle_core::{DType, Device, Tensor};
 use iron_core::camera::Camera;
 use iron_core::synth::capture::rotation_error_deg;
 use iron_core::{DMat3, DVec3};
 use iron_neural::brdf::TensorRoughPlastic;
 use iron_neural::calibration::PoseCorrections;
-use iron_neural::calibration::pose::{CorrectedView, PoseCorrection, PoseParametrization};
+use iron_neural::calibration::pose::{CorrectedView, PoseCorrection};
 use iron_neural::config::RunConfig;
 use iron_neural::fields::{Field, SdfField};
 use iron_neural::optim::{Adam, AdamConfig};
@@ -105,7 +105,7 @@ fn the_render_gradient_of_a_pose_correction_matches_finite_differences() -> Resu
 
 /// Training cameras written with errors of 0.15-0.3° and 0.003-0.006 units, from renders by the
 /// true cameras of a fixed scene (the initial stage-2 model): refinement alone brings them
-/// back, in either parametrization.
+/// back.
 #[test]
 fn poses_are_recovered_from_renders_of_the_true_cameras() -> Result<()> {
     let dev = Device::Cpu;
@@ -165,37 +165,35 @@ fn poses_are_recovered_from_renders_of_the_true_cameras() -> Result<()> {
         .iter()
         .map(|cam| Ok(render(&m, &brdf, &none.view(0, cam)?, &window)?.detach()))
         .collect::<Result<_>>()?;
-    for parametrization in [PoseParametrization::Centre, PoseParametrization::Orbit] {
-        let poses = PoseCorrections::of_cameras(&written, parametrization, DType::F32, &dev)?;
-        let mut adam = Adam::new(vec![poses.param_group(2e-4)], AdamConfig::default())?;
-        for s in 0..600 {
-            let k = s % truth.len();
-            let pred = render(&m, &brdf, &poses.view(k, &written[k])?, &window)?;
-            let loss = (pred - &targets[k])?.sqr()?.mean_all()?;
-            adam.step(&loss.backward()?, 1.0)?;
-        }
-        let corrected: Vec<Camera> = (0..truth.len())
-            .map(|k| Ok(poses.view(k, &written[k])?.camera))
-            .collect::<Result<_>>()?;
-        for (k, (c, t)) in corrected.iter().zip(&truth).enumerate() {
-            let (before, after) = (rotation_error_deg(&written[k], t), rotation_error_deg(c, t));
-            let (px_before, px_after) = (reprojection_px(&written[k], t), reprojection_px(c, t));
-            let moved = (c.center() - t.center()).length();
-            eprintln!(
-                "{parametrization:?}, camera {k}: {before:.3}° -> {after:.3}°, centre {moved:.4}, \
-                 reprojection {px_before:.3} -> {px_after:.3} px"
-            );
-            // What the images pin down is where the camera sees the object: a turn of the camera and
-            // a shift across its view nearly cancel there, and the pair is only partly recovered.
-            assert!(
-                px_after < 0.03 && px_after < 0.2 * px_before,
-                "{parametrization:?}, camera {k}: reprojection {px_before:.3} -> {px_after:.3} px"
-            );
-            assert!(
-                after < 0.6 * before,
-                "{parametrization:?}, camera {k}: {before:.3}° -> {after:.3}°"
-            );
-        }
+    let poses = PoseCorrections::new(truth.len(), DType::F32, &dev)?;
+    let mut adam = Adam::new(vec![poses.param_group(2e-4)], AdamConfig::default())?;
+    for s in 0..600 {
+        let k = s % truth.len();
+        let pred = render(&m, &brdf, &poses.view(k, &written[k])?, &window)?;
+        let loss = (pred - &targets[k])?.sqr()?.mean_all()?;
+        adam.step(&loss.backward()?, 1.0)?;
+    }
+    let corrected: Vec<Camera> = (0..truth.len())
+        .map(|k| Ok(poses.view(k, &written[k])?.camera))
+        .collect::<Result<_>>()?;
+    for (k, (c, t)) in corrected.iter().zip(&truth).enumerate() {
+        let (before, after) = (rotation_error_deg(&written[k], t), rotation_error_deg(c, t));
+        let (px_before, px_after) = (reprojection_px(&written[k], t), reprojection_px(c, t));
+        let moved = (c.center() - t.center()).length();
+        eprintln!(
+            "camera {k}: {before:.3}° -> {after:.3}°, centre {moved:.4}, reprojection \
+             {px_before:.3} -> {px_after:.3} px"
+        );
+        // What the images pin down is where the camera sees the object: a turn of the camera and
+        // a shift across its view nearly cancel there, and the pair is only partly recovered.
+        assert!(
+            px_after < 0.03 && px_after < 0.2 * px_before,
+            "camera {k}: reprojection {px_before:.3} -> {px_after:.3} px"
+        );
+        assert!(
+            after < 0.6 * before,
+            "camera {k}: {before:.3}° -> {after:.3}°"
+        );
     }
     Ok(())
 }
@@ -349,28 +347,13 @@ fn the_volume_render_gradient_of_a_pose_correction_matches_finite_differences() 
 
 /// The gradient of `loss` of camera `cam`'s corrected view with respect to the correction, at 0,
 /// against central differences of `loss` at corrections of ±1e-6 in each component (relative
-/// tolerance 1e-5), in both parametrizations; each component must change the loss by more than
-/// `min_effect` per unit.
+/// tolerance 1e-5); each component must change the loss by more than `min_effect` per unit.
 fn assert_pose_gradient(
     cam: &Camera,
     loss: impl Fn(&CorrectedView) -> Result<Tensor>,
     min_effect: f64,
 ) -> Result<()> {
-    for p in [PoseParametrization::Centre, PoseParametrization::Orbit] {
-        assert_pose_gradient_in(cam, &loss, min_effect, p)
-            .with_context(|| format!("parametrization {p:?}"))?;
-    }
-    Ok(())
-}
-
-fn assert_pose_gradient_in(
-    cam: &Camera,
-    loss: &impl Fn(&CorrectedView) -> Result<Tensor>,
-    min_effect: f64,
-    parametrization: PoseParametrization,
-) -> Result<()> {
-    let poses =
-        PoseCorrections::of_cameras(&[cam.clone()], parametrization, DType::F64, &Device::Cpu)?;
+    let poses = PoseCorrections::new(1, DType::F64, &Device::Cpu)?;
     let grads = loss(&poses.view(0, cam)?)?.backward()?;
     let var = &poses.named_pairs()[0].1;
     let analytic = grads.get(var).expect("a pose gradient").to_vec2::<f64>()?[0].clone();

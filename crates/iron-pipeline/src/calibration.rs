@@ -181,17 +181,7 @@ impl CalibrationReport {
             r.ambient = Some(a.rgb()?);
         }
         r.exposure_stops = run.exposure_stops.clone();
-        let poses = match &run.pose_rows {
-            Some(_) => {
-                let path = data.join("train").join("cam_dict_norm.json");
-                let written: Vec<Camera> =
-                    read_cam_dict(&path)?.into_iter().map(|(_, c)| c).collect();
-                run.pose_corrections(&written)
-                    .with_context(|| format!("the run's pose corrections of {}", path.display()))?
-            }
-            None => None,
-        };
-        let poses = poses.as_deref();
+        let poses = run.pose_corrections.as_deref();
         r.pose_corrections = poses.map(PoseSpread::of);
         if r == Self::default() {
             return Ok(None);

@@ -154,11 +154,6 @@ pub struct PoseConfig {
     /// Iterations of the stage before the corrections move (learning rate 0 until then), so
     /// that the materials first fit the images.
     pub warmup: u64,
-    /// What a correction's six numbers mean ([`pose::PoseParametrization`]); configs written
-    /// before the key existed read `centre`. Stage 2 continues stage 1's rows, so both stages
-    /// must agree when both learn poses.
-    #[serde(default)]
-    pub parametrization: pose::PoseParametrization,
 }
 
 impl PoseConfig {
@@ -170,7 +165,6 @@ impl PoseConfig {
             enabled: false,
             lr: 1e-5,
             warmup: 1000,
-            parametrization: pose::PoseParametrization::Centre,
         }
     }
 

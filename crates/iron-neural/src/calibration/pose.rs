@@ -10,15 +10,6 @@
 //! ray's origin moves by `τ` and its direction by `ω × d`, the first-order motion of
 //! `exp([ω]×)·d` (its error, relative, is below `|ω|/2`: under 1% for corrections up to 1°).
 //!
-//! With `pose.parametrization = "orbit"` ([`PoseParametrization::Orbit`]) a row `(a, b)` is
-//! given in the written camera's own axes (OpenCV: x right, y down, z forward) and turns the
-//! camera about the scene's origin, the centre of the normalized object: `ω = Rᵀa` and
-//! `τ = (exp([ω]×) − I)·C + Rᵀb` in the terms above. Each of the weakly seen motions then has
-//! a coordinate of its own, which Adam scales on its own: `a_x`, `a_y` orbit the camera
-//! around the object (seen only through parallax), `a_z` rolls it, `b_x`, `b_y` shift the
-//! image and `b_z` moves the camera closer. In the default parametrization the roll and the
-//! orbit are mixtures of all six world coordinates.
-//!
 //! Parameter: `pose.correction` `[views, 6]`, the rows `(ω_x, ω_y, ω_z, τ_x, τ_y, τ_z)`. A
 //! stage that learned them and finished writes the corrected cameras to
 //! `RUN/stage<N>/`[`CORRECTED_CAM_DICT`] ([`write_corrected_cameras`]), a `cam_dict_norm.json`
@@ -44,85 +35,10 @@ pub const POSE_PARAM: &str = "pose.correction";
 /// this is not "a small error" and the correction is an error instead of a silent clamp.
 pub const MAX_POSE_CORRECTION: f64 = 0.2;
 
-/// How a row of [`POSE_PARAM`] moves its camera (`stage1.pose.parametrization`, the same in
-/// `stage2.pose`; module docs).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum PoseParametrization {
-    /// `(ω, τ)` in world axes, turning the camera about its own centre (nerfstudio, BARF).
-    #[default]
-    Centre,
-    /// `(a, b)` in the written camera's axes, turning the camera about the scene's origin.
-    Orbit,
-}
-
-/// The written camera's axes and centre, for [`PoseParametrization::Orbit`].
-#[derive(Clone, Copy, Debug)]
-struct ViewFrame {
-    /// `Rᵀ`: camera axes to world axes.
-    to_world: DMat3,
-    /// The written centre `C`.
-    centre: DVec3,
-}
-
-impl ViewFrame {
-    fn of(camera: &Camera) -> Self {
-        Self {
-            to_world: camera.rotation.transpose(),
-            centre: camera.center(),
-        }
-    }
-
-    /// The camera-centred correction `(ω, τ)` of the orbit row `(a, b)`.
-    fn centred(&self, row: PoseCorrection) -> PoseCorrection {
-        let rotation = self.to_world * row.rotation;
-        let turn = turn_of(rotation);
-        PoseCorrection {
-            rotation,
-            translation: (turn - DMat3::IDENTITY) * self.centre + self.to_world * row.translation,
-        }
-    }
-}
-
-/// `exp([ω]×)`.
-fn turn_of(omega: DVec3) -> DMat3 {
-    let angle = omega.length();
-    if angle > 0.0 {
-        DMat3::from_axis_angle(omega / angle, angle)
-    } else {
-        DMat3::IDENTITY
-    }
-}
-
-/// The camera-centred corrections ([`PoseCorrection`], which [`PoseCorrection::apply`] applies)
-/// of the learned `rows` of the written `cameras` (training order) in `parametrization`.
-pub fn centred_corrections(
-    rows: &[PoseCorrection],
-    parametrization: PoseParametrization,
-    cameras: &[Camera],
-) -> Result<Vec<PoseCorrection>> {
-    ensure!(
-        rows.len() == cameras.len(),
-        "{} pose corrections for {} training cameras",
-        rows.len(),
-        cameras.len()
-    );
-    Ok(match parametrization {
-        PoseParametrization::Centre => rows.to_vec(),
-        PoseParametrization::Orbit => rows
-            .iter()
-            .zip(cameras)
-            .map(|(r, c)| ViewFrame::of(c).centred(*r))
-            .collect(),
-    })
-}
-
 /// The learned pose corrections of `views` training cameras (module docs).
 pub struct PoseCorrections {
     correction: Var,
     views: usize,
-    /// The written cameras' frames when the rows are [`PoseParametrization::Orbit`].
-    frames: Option<Vec<ViewFrame>>,
 }
 
 /// One camera's correction, host values.
@@ -142,7 +58,13 @@ impl PoseCorrection {
 
     /// `camera` corrected: turned by `exp([ω]×)` about its centre, moved by `τ`.
     pub fn apply(&self, camera: &Camera) -> Camera {
-        camera.with_pose_change(turn_of(self.rotation), self.translation)
+        let angle = self.rotation.length();
+        let turn = if angle > 0.0 {
+            DMat3::from_axis_angle(self.rotation / angle, angle)
+        } else {
+            DMat3::IDENTITY
+        };
+        camera.with_pose_change(turn, self.translation)
     }
 }
 
@@ -256,38 +178,17 @@ impl PoseCorrections {
         Ok(Self {
             correction: var_from_host(vec![0.0; views * 6], &[views, 6], dtype, device)?,
             views,
-            frames: None,
         })
     }
 
-    /// Corrections of the written `cameras` (training order), all 0, in `parametrization`.
-    pub fn of_cameras(
-        cameras: &[Camera],
-        parametrization: PoseParametrization,
-        dtype: DType,
-        device: &Device,
-    ) -> Result<Self> {
-        let frames = match parametrization {
-            PoseParametrization::Centre => None,
-            PoseParametrization::Orbit => Some(cameras.iter().map(ViewFrame::of).collect()),
-        };
-        Ok(Self {
-            frames,
-            ..Self::new(cameras.len(), dtype, device)?
-        })
-    }
-
-    /// The corrections of `config` for the written `cameras`: `None` when they are not learned.
+    /// The corrections of `enabled` for `views` cameras: `None` when they are not learned.
     pub fn of_config(
-        config: &super::PoseConfig,
-        cameras: &[Camera],
+        enabled: bool,
+        views: usize,
         dtype: DType,
         device: &Device,
     ) -> Result<Option<Self>> {
-        config
-            .enabled
-            .then(|| Self::of_cameras(cameras, config.parametrization, dtype, device))
-            .transpose()
+        enabled.then(|| Self::new(views, dtype, device)).transpose()
     }
 
     /// Adam's group `pose` of the corrections, at learning rate `lr`.
@@ -309,11 +210,10 @@ impl PoseCorrections {
         Ok(())
     }
 
-    /// The learned rows as stored, in the run's parametrization; an error naming the camera
-    /// when one is not finite or exceeds [`MAX_POSE_CORRECTION`] (the capture's cameras are
-    /// then wrong by more than refinement can mend, or the learning rate `pose.lr` is too
-    /// large).
-    pub fn rows(&self) -> Result<Vec<PoseCorrection>> {
+    /// Every camera's correction; an error naming the camera when one is not finite or exceeds
+    /// [`MAX_POSE_CORRECTION`] (the capture's cameras are then wrong by more than refinement can
+    /// mend, or the learning rate `pose.lr` is too large).
+    pub fn corrections(&self) -> Result<Vec<PoseCorrection>> {
         let v = self
             .correction
             .as_tensor()
@@ -325,18 +225,7 @@ impl PoseCorrections {
             .collect()
     }
 
-    /// Every camera's correction as a turn about its centre and a move ([`PoseCorrection`]),
-    /// whatever the parametrization; the rows checked as [`Self::rows`].
-    pub fn corrections(&self) -> Result<Vec<PoseCorrection>> {
-        let rows = self.rows()?;
-        Ok(rows
-            .into_iter()
-            .enumerate()
-            .map(|(k, r)| self.centred(k, r))
-            .collect())
-    }
-
-    /// Camera `view`'s correction (only its row is read), as [`Self::corrections`].
+    /// Camera `view`'s correction (only its row is read), checked as [`Self::corrections`].
     pub fn correction(&self, view: usize) -> Result<PoseCorrection> {
         self.check_view(view)?;
         let r = self
@@ -345,18 +234,10 @@ impl PoseCorrections {
             .get(view)?
             .to_dtype(DType::F64)?
             .to_vec1::<f64>()?;
-        Ok(self.centred(view, checked_correction(view, &r)?))
+        checked_correction(view, &r)
     }
 
-    /// Row `row` of camera `view` as a camera-centred correction.
-    fn centred(&self, view: usize, row: PoseCorrection) -> PoseCorrection {
-        match &self.frames {
-            Some(f) => f[view].centred(row),
-            None => row,
-        }
-    }
-
-    /// Sets every camera's row (in the run's parametrization).
+    /// Sets every camera's correction.
     pub fn set(&self, corrections: &[PoseCorrection]) -> Result<()> {
         ensure!(
             corrections.len() == self.views,
@@ -384,25 +265,11 @@ impl PoseCorrections {
         let correction = self.correction(view)?;
         let row = self.correction.as_tensor().narrow(0, view, 1)?;
         let zero = (&row - row.detach())?;
-        let (mut rotation, mut translation) = (zero.narrow(1, 0, 3)?, zero.narrow(1, 3, 3)?);
-        if let Some(f) = &self.frames {
-            // A row vector times the matrix whose rows are Rᵀ's columns (that is, R) is Rᵀ
-            // applied to it: camera axes to world. The centre turns by ω × C to first order.
-            let f = f[view];
-            let host = |v: Vec<f64>, shape: &[usize]| {
-                Tensor::from_vec(v, shape, row.device())?.to_dtype(row.dtype())
-            };
-            let r_rows: Vec<f64> = (0..3).flat_map(|i| f.to_world.col(i).to_array()).collect();
-            let r = host(r_rows, &[3, 3])?;
-            let centre = host(f.centre.to_array().to_vec(), &[1, 3])?;
-            rotation = rotation.matmul(&r)?;
-            translation = (translation.matmul(&r)? + cross(&rotation, &centre)?)?;
-        }
         let camera = correction.apply(camera);
         Ok(CorrectedView {
             motion: Some(PoseMotion {
-                rotation,
-                translation,
+                rotation: zero.narrow(1, 0, 3)?,
+                translation: zero.narrow(1, 3, 3)?,
                 centre: camera.center(),
             }),
             camera,
@@ -504,59 +371,6 @@ mod tests {
             64,
             48,
         )
-    }
-
-    /// An orbit row in the camera's axes: `a_x` turns the camera about the origin (same
-    /// distance, the origin still at the same pixel, the centre moved by |C|·|a|), `a_z` rolls
-    /// it in place, `b_z` moves it along its view; the centre parametrization passes rows
-    /// through unchanged.
-    #[test]
-    fn an_orbit_row_turns_the_camera_about_the_origin() {
-        let cam = camera();
-        let row = |a: DVec3, b: DVec3| PoseCorrection {
-            rotation: a,
-            translation: b,
-        };
-        let moved = |r: PoseCorrection| {
-            centred_corrections(&[r], PoseParametrization::Orbit, std::slice::from_ref(&cam))
-                .unwrap()[0]
-                .apply(&cam)
-        };
-        let origin_px = |c: &Camera| c.project(DVec3::ZERO).unwrap().0;
-        let c0 = cam.center();
-
-        let orbit = moved(row(DVec3::new(0.01, 0.0, 0.0), DVec3::ZERO));
-        assert!((orbit.center().length() - c0.length()).abs() < 1e-12);
-        assert!((origin_px(&orbit) - origin_px(&cam)).length() < 1e-9);
-        let arc = (orbit.center() - c0).length();
-        assert!(
-            (arc - 0.01 * c0.length()).abs() < 1e-5 * c0.length(),
-            "{arc}"
-        );
-        // The camera's x axis is the turn's axis, so the centre moves across its y axis.
-        assert!((orbit.center() - c0).dot(cam.rotation.row(0)).abs() < 1e-12);
-
-        let roll = moved(row(DVec3::new(0.0, 0.0, 0.02), DVec3::ZERO));
-        assert!((roll.center() - c0).length() < 1e-12);
-        let p = DVec3::new(0.3, 0.2, -0.1);
-        let (q0, q1) = (cam.project(p).unwrap().0, roll.project(p).unwrap().0);
-        let (r0, r1) = (q0 - origin_px(&cam), q1 - origin_px(&roll));
-        assert!((r0.length() - r1.length()).abs() < 1e-9);
-        assert!((r0.angle_to(r1).abs() - 0.02).abs() < 1e-9);
-
-        let closer = moved(row(DVec3::ZERO, DVec3::new(0.0, 0.0, 0.02)));
-        assert!((closer.center() - (c0 + 0.02 * cam.forward())).length() < 1e-12);
-
-        let r = row(
-            DVec3::new(0.01, -0.02, 0.03),
-            DVec3::new(0.001, 0.0, -0.002),
-        );
-        let cams = [cam.clone()];
-        assert_eq!(
-            centred_corrections(&[r], PoseParametrization::Centre, &cams).unwrap(),
-            vec![r]
-        );
-        assert!(centred_corrections(&[r, r], PoseParametrization::Orbit, &cams).is_err());
     }
 
     /// The corrected camera's rays leave `C + τ` along `exp([ω]×)·d`, and the first-order

@@ -140,16 +140,7 @@ impl RunConfig {
         self.stage1.sdf.field.check_curvature_weight(
             "stage2.train.curvature_weight",
             self.stage2.train.curvature_weight,
-        )?;
-        let (p1, p2) = (&self.stage1.pose, &self.stage2.pose);
-        ensure!(
-            !(p1.enabled && p2.enabled) || p1.parametrization == p2.parametrization,
-            "stage2.pose.parametrization is {:?} but stage1.pose.parametrization is {:?}: stage 2 \
-             continues stage 1's corrections, so set both to the same value",
-            p2.parametrization,
-            p1.parametrization
-        );
-        Ok(())
+        )
     }
 
     /// A sentence for stage `stage` (1 or 2) when its settings are valid but likely not meant:

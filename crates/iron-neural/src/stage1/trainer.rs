@@ -130,7 +130,8 @@ impl Stage1Trainer {
         model.sdf.set_iteration(0);
         let renderer = NeusRenderer::new(c.renderer.clone())?;
         let exposure = ExposureGains::of_config(&c.exposure, views.cameras.len(), DTYPE, &device)?;
-        let poses = PoseCorrections::of_config(&c.pose, &views.cameras, DTYPE, &device)?;
+        let poses =
+            PoseCorrections::of_config(c.pose.enabled, views.cameras.len(), DTYPE, &device)?;
         let mut groups = model.param_groups(c.train.lr, c.train.lr_grid);
         groups.extend(exposure.as_ref().map(|e| e.param_group(c.exposure.lr)));
         groups.extend(poses.as_ref().map(|p| p.param_group(c.pose.lr)));

@@ -379,45 +379,6 @@ mod tests {
         assert_eq!(old.stage2.train.curvature_weight, 0.0);
     }
 
-    /// The two stages' pose parametrizations must agree when both learn poses (stage 2 starts
-    /// from stage 1's rows); either alone may use either; an old config reads `centre`.
-    #[test]
-    fn the_stages_pose_parametrizations_must_agree() {
-        use crate::calibration::pose::PoseParametrization;
-        let resolve = |keys: &[&str]| RunConfig::resolve(RunConfig::builtin("cpu").unwrap(), keys);
-        let both = ["stage1.pose.enabled=true", "stage2.pose.enabled=true"];
-        let e = format!(
-            "{:#}",
-            resolve(&[both[0], both[1], "stage1.pose.parametrization=orbit"]).unwrap_err()
-        );
-        assert!(
-            e.contains("stage2.pose.parametrization") && e.contains("same"),
-            "{e}"
-        );
-        let ok = resolve(&[
-            both[0],
-            both[1],
-            "stage1.pose.parametrization=orbit",
-            "stage2.pose.parametrization=orbit",
-        ])
-        .unwrap();
-        assert_eq!(ok.stage2.pose.parametrization, PoseParametrization::Orbit);
-        assert!(
-            resolve(&[
-                "stage2.pose.enabled=true",
-                "stage2.pose.parametrization=orbit"
-            ])
-            .is_ok()
-        );
-        let text = resolve(&[]).unwrap().to_toml().unwrap();
-        let mut doc: toml::Table = toml::from_str(&text).unwrap();
-        let pose = doc["stage1"].as_table_mut().unwrap();
-        let pose = pose.get_mut("pose").unwrap().as_table_mut().unwrap();
-        assert!(pose.remove("parametrization").is_some());
-        let old = RunConfig::from_toml("old", &toml::to_string(&doc).unwrap()).unwrap();
-        assert_eq!(old.stage1.pose.parametrization, PoseParametrization::Centre);
-    }
-
     /// Only the hash-grid SDF computes the Laplacian of the curvature term: a positive weight
     /// with the MLP SDF is refused, naming the key.
     #[test]

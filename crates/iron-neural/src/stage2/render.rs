@@ -14,7 +14,7 @@ use super::model::{FlashShader, Stage2Model, Stage2Params, SurfaceMaterials, Vie
 use crate::brdf::{ShadingDirections, TensorRoughPlastic};
 use crate::calibration::PoseCorrections;
 use crate::calibration::exposure::{EXPOSURE_PARAM, stops_from_first};
-use crate::calibration::pose::{POSE_PARAM, PoseCorrection, centred_corrections};
+use crate::calibration::pose::{POSE_PARAM, PoseCorrection};
 use crate::checkpoint::latest_valid_checkpoint;
 use crate::config::RunConfig;
 use crate::engine::RunFolder;
@@ -285,10 +285,8 @@ pub struct LoadedRun {
     /// The learned exposure of each training image in stops relative to the first (whose entry
     /// is 0), when stage 2 learned them.
     pub exposure_stops: Option<Vec<f64>>,
-    /// The learned pose rows of the training cameras as stored (in
-    /// `config.stage2.pose.parametrization`), when stage 2 learned them; see
-    /// [`LoadedRun::pose_corrections`].
-    pub pose_rows: Option<Vec<PoseCorrection>>,
+    /// The learned pose correction of each training camera, when stage 2 learned them.
+    pub pose_corrections: Option<Vec<PoseCorrection>>,
     /// Damaged newer checkpoints that were skipped (one message each, naming the file, why it
     /// does not load and which checkpoint is used instead), for the caller to show as warnings.
     pub warnings: Vec<String>,
@@ -333,13 +331,13 @@ pub fn load_run(run_dir: &Path) -> Result<LoadedRun> {
         )),
         None => None,
     };
-    let pose_rows = match ck.tensor(POSE_PARAM) {
+    let pose_corrections = match ck.tensor(POSE_PARAM) {
         Some(t) => {
             let views = t.dim(0)?;
             let poses = PoseCorrections::new(views, DTYPE, &Device::Cpu)?;
             ck.restore_model_partial(&poses.named_pairs())
                 .with_context(|| format!("the pose corrections of {}", path.display()))?;
-            Some(poses.rows()?)
+            Some(poses.corrections()?)
         }
         None => None,
     };
@@ -350,21 +348,9 @@ pub fn load_run(run_dir: &Path) -> Result<LoadedRun> {
         checkpoint: path,
         brdf: TensorRoughPlastic::iron(DTYPE, &Device::Cpu)?,
         exposure_stops,
-        pose_rows,
+        pose_corrections,
         warnings,
     })
-}
-
-impl LoadedRun {
-    /// The learned correction of each training camera as a turn about its centre and a move
-    /// ([`PoseCorrection::apply`]), given the written training `cameras` (training order);
-    /// `None` when stage 2 learned none.
-    pub fn pose_corrections(&self, cameras: &[Camera]) -> Result<Option<Vec<PoseCorrection>>> {
-        self.pose_rows
-            .as_deref()
-            .map(|rows| centred_corrections(rows, self.config.stage2.pose.parametrization, cameras))
-            .transpose()
-    }
 }
 
 /// PSNR in dB of the gamma-encoded, clamped linear `pred` against the gamma-encoded `gt`

@@ -144,7 +144,8 @@ impl Stage2Trainer {
         let model = Stage2Model::new(&config, light, DTYPE, &device)
             .context("building the stage-2 networks")?;
         let exposure = ExposureGains::of_config(&c.exposure, views.cameras.len(), DTYPE, &device)?;
-        let poses = PoseCorrections::of_config(&c.pose, &views.cameras, DTYPE, &device)?;
+        let poses =
+            PoseCorrections::of_config(c.pose.enabled, views.cameras.len(), DTYPE, &device)?;
         let brdf = TensorRoughPlastic::iron(DTYPE, &device)?;
         let mut groups = model.param_groups(c);
         groups.extend(exposure.as_ref().map(|e| e.param_group(c.exposure.lr)));
