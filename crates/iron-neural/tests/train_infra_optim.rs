@@ -392,7 +392,7 @@ fn sparse_tables_skip_the_entries_without_gradient() {
     };
     // Table entry i has no gradient when i % 3 == 0, and entry 1 none on even steps.
     let g_at = |k: usize, i: usize| {
-        if i % 3 == 0 || (i == 1 && k % 2 == 0) {
+        if i.is_multiple_of(3) || (i == 1 && k.is_multiple_of(2)) {
             0.0
         } else {
             grad_value(k, i)
