@@ -42,6 +42,7 @@
 //! and 6.5 ms sparsely (`iron bench stage2 --preset fast`).
 
 use std::cell::RefCell;
+use std::collections::btree_map::Entry;
 use std::collections::{BTreeMap, BTreeSet, HashSet};
 
 use anyhow::{Context, Result, anyhow, bail, ensure};
@@ -329,8 +330,7 @@ impl Adam {
                     theta.dtype(),
                     theta.dims()
                 );
-                let t = self.state.get(name).map_or(0, |s| s.step) + 1;
-                let k = StepConstants {
+                let constants = |t: u64| StepConstants {
                     beta1,
                     beta2,
                     eps,
@@ -338,23 +338,22 @@ impl Adam {
                     inv_sqrt_bias2: 1.0 / (1.0 - beta2.powf(t as f64)).sqrt(),
                     sparse: sparse_tables && group.tables.contains(name),
                 };
-                // A parameter's state exists once its first update succeeded.
-                let mut fresh = None;
-                let moments = match self.state.get_mut(name) {
-                    Some(s) => &mut s.moments,
-                    None => fresh.insert(
-                        Moments::zeros(theta)
-                            .with_context(|| format!("Adam: moments of `{name}`"))?,
-                    ),
-                };
-                update(var, &grad.detach(), moments, &k)
-                    .with_context(|| format!("Adam: updating `{name}`"))?;
-                match fresh {
-                    Some(moments) => {
-                        let s = ParamState { moments, step: t };
-                        self.state.insert(name.clone(), s);
+                let grad = grad.detach();
+                let updating = || format!("Adam: updating `{name}`");
+                match self.state.entry(name.clone()) {
+                    Entry::Occupied(mut e) => {
+                        let s = e.get_mut();
+                        let t = s.step + 1;
+                        update(var, &grad, &mut s.moments, &constants(t)).with_context(updating)?;
+                        s.step = t;
                     }
-                    None => self.state.get_mut(name).expect("updated above").step = t,
+                    Entry::Vacant(e) => {
+                        // The state is stored only once the first update succeeded.
+                        let mut moments = Moments::zeros(theta)
+                            .with_context(|| format!("Adam: moments of `{name}`"))?;
+                        update(var, &grad, &mut moments, &constants(1)).with_context(updating)?;
+                        e.insert(ParamState { moments, step: 1 });
+                    }
                 }
             }
         }
@@ -617,7 +616,7 @@ mod tests {
                 *x = 0.0;
             }
         }
-        let grad = Tensor::from_vec(gh.clone(), 70_001, &dev).unwrap();
+        let grad = Tensor::from_vec(gh, 70_001, &dev).unwrap();
         let constants = |step: u64, eps: f64, sparse: bool| StepConstants {
             beta1: 0.9,
             beta2: 0.999,
