@@ -398,9 +398,9 @@ fn sparse_tables_skip_the_entries_without_gradient() {
             grad_value(k, i)
         }
     };
+    let t0: Vec<f64> = (0..12).map(|i| 0.1 * i as f64 - 0.4).collect();
     let run = |dtype: DType, sparse: bool| -> (Vec<f64>, Vec<f64>) {
         let dev = Device::Cpu;
-        let t0: Vec<f64> = (0..12).map(|i| 0.1 * i as f64 - 0.4).collect();
         let table = Var::from_tensor(
             &Tensor::from_slice(&t0, (6, 2), &dev)
                 .unwrap()
@@ -450,7 +450,6 @@ fn sparse_tables_skip_the_entries_without_gradient() {
     // The references: the table's entries skip their gradient-free steps (but count them),
     // the weight's are dense.
     let reference = |sparse: bool| -> (Vec<f64>, Vec<f64>) {
-        let t0: Vec<f64> = (0..12).map(|i| 0.1 * i as f64 - 0.4).collect();
         let mut tab: Vec<Scalar> = t0
             .iter()
             .map(|&theta| Scalar {
@@ -483,7 +482,6 @@ fn sparse_tables_skip_the_entries_without_gradient() {
             w.iter().map(|s| s.theta).collect(),
         )
     };
-    let t0: Vec<f64> = (0..12).map(|i| 0.1 * i as f64 - 0.4).collect();
     for sparse in [true, false] {
         let (tab, w) = run(DType::F64, sparse);
         let (rt, rw) = reference(sparse);
