@@ -212,6 +212,23 @@ fn interrupted_and_resumed_equals_uninterrupted_bit_for_bit() {
 /// the checkpoints (the grid in use is saved with each).
 #[test]
 fn hash_sdf_with_skipping_resumes_bit_for_bit() {
+    let all = hash_sdf_overrides(
+        7,
+        &[
+            "stage1.occupancy.enabled=true",
+            "stage1.occupancy.start=2",
+            "stage1.occupancy.resolution=16",
+            "stage1.occupancy.refresh_every=2",
+        ],
+    );
+    let cfg = RunConfig::resolve(RunConfig::builtin("cpu").unwrap(), &all).unwrap();
+    assert!(cfg.stage1.occupancy.enabled);
+    check_resume_is_bit_exact(cfg);
+}
+
+/// [`tiny_overrides`] with a hash SDF, then `extra`: levels of resolution 4, 8, 16, 32, two
+/// open at iteration 0 and one more every 2 iterations.
+fn hash_sdf_overrides(iterations: u64, extra: &[&str]) -> Vec<String> {
     let over = [
         "stage1.sdf.field=\"hash\"",
         "stage1.sdf.skips=[]",
@@ -222,16 +239,47 @@ fn hash_sdf_with_skipping_resumes_bit_for_bit() {
         "stage1.sdf.hash.max_resolution=32",
         "stage1.sdf.hash.start_levels=2",
         "stage1.sdf.hash.level_every=2",
-        "stage1.occupancy.enabled=true",
-        "stage1.occupancy.start=2",
-        "stage1.occupancy.resolution=16",
-        "stage1.occupancy.refresh_every=2",
     ];
-    let mut all = tiny_overrides(7);
-    all.extend(over.iter().map(|s| s.to_string()));
-    let cfg = RunConfig::resolve(RunConfig::builtin("cpu").unwrap(), &all).unwrap();
-    assert!(cfg.stage1.occupancy.enabled);
-    check_resume_is_bit_exact(cfg);
+    let mut all = tiny_overrides(iterations);
+    all.extend(over.iter().chain(extra).map(|s| s.to_string()));
+    all
+}
+
+/// With `train.curvature_decay` the curvature weight is divided by N_a / N_0 (2, 4, 8 as the
+/// levels open), and the loss is the sum of the weighted terms; without it the weight stays.
+#[test]
+fn curvature_weight_decays_as_levels_open() {
+    let data = sphere_dataset(3, 16);
+    for (decay, divisors) in [(true, [2.0, 2.0, 4.0, 4.0, 8.0, 8.0]), (false, [1.0; 6])] {
+        let decay_key = format!("stage1.train.curvature_decay={decay}");
+        let over = hash_sdf_overrides(6, &["stage1.train.curvature_weight=1e-3", &decay_key]);
+        let cfg = RunConfig::resolve(RunConfig::builtin("cpu").unwrap(), &over).unwrap();
+        let eikonal_weight = cfg.stage1.train.eikonal_weight;
+        let mut t = Stage1Trainer::new(cfg, views(&data, u64::MAX)).unwrap();
+        for d in divisors {
+            let s = t.step().unwrap();
+            assert_eq!(s.curvature_weight, 1e-3 / d, "iteration {}", s.iteration);
+            assert!(s.curvature > 0.0, "iteration {}", s.iteration);
+            let sum = s.color + eikonal_weight * s.eikonal + s.curvature_weight * s.curvature;
+            assert!(
+                (s.loss - sum).abs() <= 1e-6 * sum,
+                "iteration {}: loss {} against the weighted terms' {sum}",
+                s.iteration,
+                s.loss
+            );
+        }
+    }
+    // A decaying weight needs one to decay.
+    let over = hash_sdf_overrides(
+        6,
+        &[
+            "stage1.train.curvature_decay=true",
+            "stage1.train.curvature_weight=0",
+        ],
+    );
+    let e = RunConfig::resolve(RunConfig::builtin("cpu").unwrap(), &over).unwrap_err();
+    let e = format!("{e:#}");
+    assert!(e.contains("train.curvature_decay"), "{e}");
 }
 
 fn check_resume_is_bit_exact(cfg: RunConfig) {

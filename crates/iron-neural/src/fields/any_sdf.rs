@@ -121,6 +121,13 @@ impl SdfField for AnySdf {
             Self::Hash(f) => f.set_iteration(iteration),
         }
     }
+
+    fn level_refinement(&self) -> f64 {
+        match self {
+            Self::Mlp(f) => f.level_refinement(),
+            Self::Hash(f) => f.level_refinement(),
+        }
+    }
 }
 
 impl Parameters for AnySdf {

@@ -195,6 +195,11 @@ impl SdfField for HashSdf {
     fn set_iteration(&mut self, iteration: u64) {
         self.active = self.cfg.hash.active_levels(iteration);
     }
+
+    fn level_refinement(&self) -> f64 {
+        let res = self.grid.resolutions();
+        f64::from(res[self.active.clamp(1, res.len()) - 1]) / f64::from(res[0])
+    }
 }
 
 impl Parameters for HashSdf {
@@ -294,10 +299,16 @@ mod tests {
         let rms = (sq / s.len() as f64).sqrt();
         assert!(rms < 0.2, "rms deviation from the sphere {rms}");
         assert_eq!(f.active_levels(), 4);
+        // Resolutions 4, 8, 16, 32 (growth 2): N_a / N_0 is 2^(active − 1).
+        assert_eq!(f.level_refinement(), 8.0);
         f.set_iteration(0);
         assert_eq!(f.active_levels(), 2);
+        assert_eq!(f.level_refinement(), 2.0);
+        f.set_iteration(150);
+        assert_eq!((f.active_levels(), f.level_refinement()), (3, 4.0));
         f.set_iteration(250);
         assert_eq!(f.active_levels(), 4);
+        assert_eq!(f.level_refinement(), 8.0);
     }
 
     /// ∇ₓS is the tetrahedral difference of S with the documented step, and it is exact for a

@@ -160,6 +160,13 @@ pub trait SdfField: Field {
     /// fully opened, so what loads a finished run sees the whole field.
     fn set_iteration(&mut self, _iteration: u64) {}
 
+    /// How many times finer the finest level in use is than the coarsest, N_a / N_0, for a
+    /// field whose levels open as training goes (the hash SDF); 1 for a field without levels.
+    /// Neuralangelo divides the curvature weight by it (`stage1.train.curvature_decay`).
+    fn level_refinement(&self) -> f64 {
+        1.0
+    }
+
     /// S, and the feature and gradient `request` asks for, at points `x` `[N, 3]` with the
     /// parameter values `params`: differentiable ones ([`Field::params`]) give outputs that are
     /// differentiable with respect to the parameters (∇ₓS included, so losses of it train them),

@@ -79,6 +79,13 @@ pub struct TrainConfig {
     /// `sdf.field = "hash"`.
     #[serde(default)]
     pub curvature_weight: f64,
+    /// Neuralangelo's decay of the curvature weight as levels open (§3.2 of its paper): the
+    /// weight used is `curvature_weight / (N_a / N_0)`, N_a the resolution of the finest active
+    /// level and N_0 the coarsest's, so that it shrinks with the finite-difference step that
+    /// measures ΔS ([`crate::fields::SdfField::level_refinement`]). Needs a positive weight.
+    /// Off (a constant weight) by default and in configs written before the key existed.
+    #[serde(default)]
+    pub curvature_decay: bool,
     /// The photos' clipped pixels count as lower bounds in the colour term
     /// ([`crate::losses::saturation_bound`]; not in the paper, off by default and in configs
     /// written before the key existed).
@@ -162,6 +169,11 @@ impl Stage1Config {
         self.sdf
             .field
             .check_curvature_weight("train.curvature_weight", t.curvature_weight)?;
+        ensure!(
+            !t.curvature_decay || t.curvature_weight > 0.0,
+            "train.curvature_decay is true but train.curvature_weight is 0: set a positive \
+             weight for it to decay, or curvature_decay = false"
+        );
         t.schedule.validate().context("train.schedule")?;
         t.adam.validate().context("train.adam")?;
         let o = &self.output;

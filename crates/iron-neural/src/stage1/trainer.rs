@@ -45,7 +45,8 @@ pub const META_SECONDS: &str = "stage1.seconds";
 pub struct StepStats {
     /// Completed iterations after this step (the step trained iteration `iteration - 1`).
     pub iteration: u64,
-    /// Total loss: colour + eikonal_weight · eikonal + curvature_weight · curvature.
+    /// Total loss: colour + eikonal_weight · eikonal + curvature_weight · curvature (the step's
+    /// curvature weight, [`Self::curvature_weight`]).
     pub loss: f64,
     /// L1 colour term (mean over rays of the sum over channels, gamma space).
     pub color: f64,
@@ -53,6 +54,9 @@ pub struct StepStats {
     pub eikonal: f64,
     /// Curvature term (unweighted; 0 when its weight is 0).
     pub curvature: f64,
+    /// The curvature term's weight in this step (`train.curvature_weight`, divided by the
+    /// level refinement with `train.curvature_decay`).
+    pub curvature_weight: f64,
     /// PSNR of the batch in dB (gamma space).
     pub psnr: f64,
     /// Learning rate of the step (base × schedule factor).
@@ -253,11 +257,16 @@ impl Stage1Trainer {
         let scalar = |t: &Tensor| -> Result<f64> { Ok(t.to_dtype(DType::F64)?.to_scalar()?) };
         // Only with a positive weight: a zero weight leaves the step exactly as without it.
         let mut curv_v = 0.0;
-        if train.curvature_weight > 0.0
+        let curvature_weight = if train.curvature_decay {
+            train.curvature_weight / self.model.sdf.level_refinement()
+        } else {
+            train.curvature_weight
+        };
+        if curvature_weight > 0.0
             && let Some(laplacian) = &out.laplacian
         {
             let curvature = curvature_loss(laplacian)?;
-            total = (total + curvature.affine(train.curvature_weight, 0.0)?)?;
+            total = (total + curvature.affine(curvature_weight, 0.0)?)?;
             curv_v = scalar(&curvature)?;
         }
         let (color_v, eik_v, total_v) = (scalar(&color)?, scalar(&out.eikonal)?, scalar(&total)?);
@@ -316,6 +325,7 @@ impl Stage1Trainer {
             color: color_v,
             eikonal: eik_v,
             curvature: curv_v,
+            curvature_weight,
             psnr: -10.0 * mse.max(1e-20).log10(),
             lr: train.lr * factor,
             inv_s,
@@ -542,6 +552,7 @@ impl StepReport for StepStats {
     fn metrics(&self) -> Vec<(&'static str, serde_json::Value)> {
         vec![
             ("inv_s", self.inv_s.into()),
+            ("curvature_weight", self.curvature_weight.into()),
             ("store_seconds", self.store_seconds.into()),
             // Samples per ray in the unit sphere shaded, and skipped in empty cells.
             (

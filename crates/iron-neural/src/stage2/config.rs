@@ -400,15 +400,17 @@ mod tests {
             };
             assert_eq!(weight, 1e-3);
         }
-        // Stage 1's key reads 0 in a config written before it existed.
+        // Stage 1's keys read 0 and false in a config written before they existed.
         let fast = RunConfig::resolve(RunConfig::builtin("fast").unwrap(), &[] as &[&str]).unwrap();
         let text = fast.to_toml().unwrap();
         let mut doc: toml::Table = toml::from_str(&text).unwrap();
         let stage1 = doc.get_mut("stage1").unwrap().as_table_mut().unwrap();
         let train = stage1.get_mut("train").unwrap().as_table_mut().unwrap();
         assert!(train.remove("curvature_weight").is_some());
+        assert!(train.remove("curvature_decay").is_some());
         let old = RunConfig::from_toml("old", &toml::to_string(&doc).unwrap()).unwrap();
         assert_eq!(old.stage1.train.curvature_weight, 0.0);
+        assert!(!old.stage1.train.curvature_decay);
         let negative = ["stage1.train.curvature_weight=-1"];
         let e = RunConfig::resolve(RunConfig::builtin("fast").unwrap(), &negative).unwrap_err();
         assert!(format!("{e:#}").contains("non-negative"), "{e:#}");
