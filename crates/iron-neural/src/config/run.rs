@@ -137,7 +137,7 @@ impl RunConfig {
     pub fn validate(&self) -> Result<()> {
         self.stage1.validate().context("stage1")?;
         self.stage2.validate().context("stage2")?;
-        self.stage1.sdf.field.check_curvature_weight(
+        self.stage1.sdf.check_curvature_weight(
             "stage2.train.curvature_weight",
             self.stage2.train.curvature_weight,
         )

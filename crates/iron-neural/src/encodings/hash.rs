@@ -21,10 +21,17 @@
 //! [`HashEncodeOp`] is a candle custom op of the points `[N, 3]` and the table `[E, F]` (every
 //! level's entries one after the other). Its forward splits the points into blocks in parallel.
 //! Its backward, the gradient of the table (the points get none: the encoding is used on sample
-//! points that need no gradient, and the SDF's ∇ₓS is taken by central differences,
-//! [`crate::fields::hash_sdf`]), is a scatter-add that runs the levels in parallel, each level
+//! points that need no gradient), is a scatter-add that runs the levels in parallel, each level
 //! adding its points' contributions in point order into its own part of the table's gradient:
 //! no two threads write one entry and the sums do not depend on the thread count.
+//!
+//! # Position gradient
+//! For the hash SDF's analytic ∇ₓS ([`crate::fields::hash_sdf`]), [`HashPositionVjpOp`] (points,
+//! table, cotangent g `[N, L·F]`) gives Σ_j g_j ∂h_j/∂x `[N, 3]`: per level and vertex v,
+//! ∂w_v/∂x_d = ±(N_l/2) Π_{e≠d} w_e (the sign that of the vertex's side along d; 0 along an
+//! axis where x is clamped) times T_v·g_l. Its backward gives the table's gradient, a
+//! scatter-add run as the encoding's, and g's, points in parallel; it is not differentiable
+//! again, which the eikonal term and the normals do not need.
 
 use std::sync::Arc;
 
@@ -134,14 +141,15 @@ struct Level {
 }
 
 impl Level {
-    /// Table entries (within the level) and trilinear weights of the 8 vertices of the cell
-    /// holding `u` ∈ [0, 1]³ (module docs), vertex δ = (bit 0, bit 1, bit 2) of its index.
+    /// The cell holding `u` ∈ [0, 1]³ (module docs), per axis the weights of its lower and
+    /// upper vertex, and per axis dt/dx (N_l/2 inside the unit cube, 0 where the coordinate
+    /// is clamped).
     #[inline]
-    fn vertices(&self, u: [f64; 3]) -> ([usize; 8], [f64; 8]) {
+    fn locate(&self, u: [f64; 3]) -> ([u32; 3], [[f64; 2]; 3], [f64; 3]) {
         let n = self.resolution;
         let mut cell = [0u32; 3];
-        // Per axis the weights of the lower and the upper vertex.
         let mut w = [[0f64; 2]; 3];
+        let mut slope = [0f64; 3];
         for d in 0..3 {
             let p = u[d].clamp(0.0, 1.0) * f64::from(n);
             // p ≥ 0, so truncation is the floor; the cell of p = n is the last one.
@@ -149,16 +157,24 @@ impl Level {
             let t = p - f64::from(c);
             cell[d] = c;
             w[d] = [1.0 - t, t];
+            if (0.0..=1.0).contains(&u[d]) {
+                slope[d] = 0.5 * f64::from(n);
+            }
         }
+        (cell, w, slope)
+    }
+
+    /// Table entries (within the level) of the 8 vertices of `cell`, vertex δ = (bit 0, bit 1,
+    /// bit 2) of its index.
+    #[inline]
+    fn indices(&self, cell: [u32; 3]) -> [usize; 8] {
         let mut index = [0usize; 8];
-        let mut weight = [0f64; 8];
         if self.dense {
-            let side = n as usize + 1;
+            let side = self.resolution as usize + 1;
             let base = cell[0] as usize + side * (cell[1] as usize + side * cell[2] as usize);
-            for v in 0..8 {
+            for (v, i) in index.iter_mut().enumerate() {
                 let (dx, dy, dz) = (v & 1, (v >> 1) & 1, (v >> 2) & 1);
-                index[v] = base + dx + side * (dy + side * dz);
-                weight[v] = w[0][dx] * w[1][dy] * w[2][dz];
+                *i = base + dx + side * (dy + side * dz);
             }
         } else {
             let hx = [cell[0], cell[0] + 1];
@@ -166,13 +182,41 @@ impl Level {
             let hz = [cell[2], cell[2] + 1].map(|c| c.wrapping_mul(805_459_861));
             // `entries` is the power of two 2^T for a hashed level.
             let mask = self.entries - 1;
-            for v in 0..8 {
+            for (v, i) in index.iter_mut().enumerate() {
                 let (dx, dy, dz) = (v & 1, (v >> 1) & 1, (v >> 2) & 1);
-                index[v] = (hx[dx] ^ hy[dy] ^ hz[dz]) as usize & mask;
-                weight[v] = w[0][dx] * w[1][dy] * w[2][dz];
+                *i = (hx[dx] ^ hy[dy] ^ hz[dz]) as usize & mask;
             }
         }
-        (index, weight)
+        index
+    }
+
+    /// Table entries (within the level) and trilinear weights of the 8 vertices of the cell
+    /// holding `u` ∈ [0, 1]³ (module docs).
+    #[inline]
+    fn vertices(&self, u: [f64; 3]) -> ([usize; 8], [f64; 8]) {
+        let (cell, w, _) = self.locate(u);
+        let weight = std::array::from_fn(|v| w[0][v & 1] * w[1][(v >> 1) & 1] * w[2][(v >> 2) & 1]);
+        (self.indices(cell), weight)
+    }
+
+    /// [`Self::vertices`] with each weight's gradient with respect to the point x = 2u − 1
+    /// (zero along an axis where x is outside [−1, 1] and clamped).
+    #[inline]
+    fn vertices_with_gradient(&self, u: [f64; 3]) -> ([usize; 8], [f64; 8], [[f64; 3]; 8]) {
+        let (cell, w, slope) = self.locate(u);
+        let mut weight = [0f64; 8];
+        let mut grad = [[0f64; 3]; 8];
+        for v in 0..8 {
+            let b = [v & 1, (v >> 1) & 1, (v >> 2) & 1];
+            weight[v] = w[0][b[0]] * w[1][b[1]] * w[2][b[2]];
+            for d in 0..3 {
+                // d w_d[b]/dt is −1 for the lower vertex, +1 for the upper one.
+                let sign = if b[d] == 1 { 1.0 } else { -1.0 };
+                let others: f64 = (0..3).filter(|&e| e != d).map(|e| w[e][b[e]]).product();
+                grad[v][d] = sign * slope[d] * others;
+            }
+        }
+        (self.indices(cell), weight, grad)
     }
 }
 
@@ -336,6 +380,142 @@ impl HashGrid {
             });
         out
     }
+
+    /// The encoding's vector-Jacobian product with respect to the points, Σ_j g_j ∂h_j/∂x
+    /// `[N, 3]`, for the cotangent `g` `[N, L·F]` of the encoding of points `x` `[N, 3]` (the
+    /// first `active` levels): the term of ∇ₓS that passes through the encoding, for the
+    /// analytic gradient of the hash SDF ([`crate::fields::hash_sdf`]). Differentiable with
+    /// respect to the table and to `g`, not to `x` (module docs, "Position gradient").
+    pub fn position_vjp(
+        &self,
+        x: &Tensor,
+        table: &Tensor,
+        g: &Tensor,
+        active: usize,
+    ) -> Result<Tensor> {
+        let (e, f) = self.table_shape();
+        if table.dims() != [e, f] {
+            candle_core::bail!("hash table: expected [{e}, {f}], got {:?}", table.dims());
+        }
+        let n = match x.dims() {
+            [n, 3] => *n,
+            d => candle_core::bail!("hash encoding: points must be [N, 3], got {d:?}"),
+        };
+        if g.dims() != [n, self.out_dim()] {
+            candle_core::bail!(
+                "hash encoding: the cotangent must be [{n}, {}], got {:?}",
+                self.out_dim(),
+                g.dims()
+            );
+        }
+        let op = HashPositionVjpOp {
+            grid: self.clone(),
+            active: active.min(self.cfg.levels),
+        };
+        x.detach()
+            .contiguous()?
+            .apply_op3(&table.contiguous()?, &g.contiguous()?, op)
+    }
+
+    /// [`Self::position_vjp`] on host slices: rows of 3 values.
+    fn position_vjp_host<T: Real>(&self, x: &[T], table: &[T], g: &[T], active: usize) -> Vec<T> {
+        let (f, width) = (self.cfg.features, self.out_dim());
+        let n = x.len() / 3;
+        let mut out = vec![T::ZERO; n * 3];
+        out.par_chunks_mut(3 * ROWS)
+            .zip(x.par_chunks(3 * ROWS).zip(g.par_chunks(width * ROWS)))
+            .for_each(|(rows, (pts, gs))| {
+                for (row, (p, gp)) in rows.chunks_mut(3).zip(pts.chunks(3).zip(gs.chunks(width))) {
+                    let mut acc = [0f64; 3];
+                    for (level, g_l) in self.levels[..active].iter().zip(gp.chunks(f)) {
+                        let (idx, _, dw) = level.vertices_with_gradient(unit(p));
+                        for (i, dwv) in idx.iter().zip(dw) {
+                            let entry = &table[(level.offset + i) * f..][..f];
+                            let dot: f64 = entry
+                                .iter()
+                                .zip(g_l)
+                                .map(|(t, gv)| t.to_f64() * gv.to_f64())
+                                .sum();
+                            for d in 0..3 {
+                                acc[d] += dwv[d] * dot;
+                            }
+                        }
+                    }
+                    for (o, a) in row.iter_mut().zip(acc) {
+                        *o = <T as Real>::from_f64(a);
+                    }
+                }
+            });
+        out
+    }
+
+    /// The gradients of [`Self::position_vjp`] for its cotangent `r` `[N, 3]`: with a_v =
+    /// Σ_d r_d ∂w_v/∂x_d at each vertex v of a point's cell, ḡ = Σ_v a_v T_v (points in
+    /// parallel) and T̄_v += a_v g (a scatter-add with the levels in parallel, each adding its
+    /// points in order: deterministic, as [`Self::backward_host`]).
+    fn position_vjp_backward_host<T: Real>(
+        &self,
+        x: &[T],
+        table: &[T],
+        g: &[T],
+        r: &[T],
+        active: usize,
+    ) -> PositionVjpGrads<T> {
+        let (f, width) = (self.cfg.features, self.out_dim());
+        let n = x.len() / 3;
+        let weights = |level: &Level, p: &[T], rp: &[T]| {
+            let (idx, _, dw) = level.vertices_with_gradient(unit(p));
+            let a: [f64; 8] =
+                std::array::from_fn(|v| (0..3).map(|d| rp[d].to_f64() * dw[v][d]).sum::<f64>());
+            (idx, a)
+        };
+        let mut g_grad = vec![T::ZERO; n * width];
+        g_grad
+            .par_chunks_mut(width * ROWS)
+            .zip(x.par_chunks(3 * ROWS).zip(r.par_chunks(3 * ROWS)))
+            .for_each(|(rows, (pts, rs))| {
+                for (row, (p, rp)) in rows.chunks_mut(width).zip(pts.chunks(3).zip(rs.chunks(3))) {
+                    for (level, out_l) in self.levels[..active].iter().zip(row.chunks_mut(f)) {
+                        let (idx, a) = weights(level, p, rp);
+                        for (i, av) in idx.iter().zip(a) {
+                            let entry = &table[(level.offset + i) * f..][..f];
+                            for (o, t) in out_l.iter_mut().zip(entry) {
+                                *o += <T as Real>::from_f64(av * t.to_f64());
+                            }
+                        }
+                    }
+                }
+            });
+        let mut table_grad = vec![T::ZERO; self.entries * f];
+        let mut parts = Vec::with_capacity(active);
+        let mut rest = &mut table_grad[..];
+        for level in &self.levels[..active] {
+            let (part, tail) = rest.split_at_mut(level.entries * f);
+            parts.push((level, part));
+            rest = tail;
+        }
+        parts
+            .into_par_iter()
+            .enumerate()
+            .for_each(|(l, (level, part))| {
+                for ((p, rp), gp) in x.chunks(3).zip(r.chunks(3)).zip(g.chunks(width)) {
+                    let g_l = &gp[l * f..][..f];
+                    let (idx, a) = weights(level, p, rp);
+                    for (i, av) in idx.iter().zip(a) {
+                        for (o, gv) in part[i * f..][..f].iter_mut().zip(g_l) {
+                            *o += <T as Real>::from_f64(av * gv.to_f64());
+                        }
+                    }
+                }
+            });
+        PositionVjpGrads { table_grad, g_grad }
+    }
+}
+
+/// The gradients of [`HashGrid::position_vjp`] with respect to the table and the cotangent.
+struct PositionVjpGrads<T> {
+    table_grad: Vec<T>,
+    g_grad: Vec<T>,
 }
 
 /// Points per parallel task of the forward.
@@ -413,6 +593,97 @@ impl CustomOp2 for HashEncodeOp {
             dt => candle_core::bail!("hash encoding: unsupported dtype {dt:?}"),
         };
         Ok((None, Some(g)))
+    }
+}
+
+/// The candle op of [`HashGrid::position_vjp`] (module docs).
+#[derive(Clone, Debug)]
+pub struct HashPositionVjpOp {
+    grid: HashGrid,
+    active: usize,
+}
+
+impl HashPositionVjpOp {
+    fn fwd_typed<T: Real>(
+        &self,
+        x: (&CpuStorage, &Layout),
+        table: (&CpuStorage, &Layout),
+        g: (&CpuStorage, &Layout),
+    ) -> Result<Vec<T>> {
+        let xs = host_slice::<T>(x.0, x.1)?;
+        let ts = host_slice::<T>(table.0, table.1)?;
+        let gs = host_slice::<T>(g.0, g.1)?;
+        Ok(self.grid.position_vjp_host(xs, ts, gs, self.active))
+    }
+
+    fn bwd_typed<T: Real>(
+        &self,
+        x: &Tensor,
+        table: &Tensor,
+        g: &Tensor,
+        r: &Tensor,
+    ) -> Result<(Tensor, Tensor)> {
+        let grads = with_host_slice::<T, _>(x, |xs| {
+            with_host_slice::<T, _>(table, |ts| {
+                with_host_slice::<T, _>(g, |gs| {
+                    with_host_slice::<T, _>(&r.contiguous()?, |rs| {
+                        Ok(self
+                            .grid
+                            .position_vjp_backward_host(xs, ts, gs, rs, self.active))
+                    })
+                })
+            })
+        })?;
+        Ok((
+            Tensor::from_vec(grads.table_grad, table.shape(), table.device())?,
+            Tensor::from_vec(grads.g_grad, g.shape(), g.device())?,
+        ))
+    }
+}
+
+impl candle_core::CustomOp3 for HashPositionVjpOp {
+    fn name(&self) -> &'static str {
+        "hash-encoding-position-vjp"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let n = l1.shape().dims()[0];
+        let storage = match (s1, s2, s3) {
+            (CpuStorage::F32(_), CpuStorage::F32(_), CpuStorage::F32(_)) => {
+                CpuStorage::F32(self.fwd_typed::<f32>((s1, l1), (s2, l2), (s3, l3))?)
+            }
+            (CpuStorage::F64(_), CpuStorage::F64(_), CpuStorage::F64(_)) => {
+                CpuStorage::F64(self.fwd_typed::<f64>((s1, l1), (s2, l2), (s3, l3))?)
+            }
+            _ => candle_core::bail!(
+                "hash encoding: points, table and cotangent must all be f32 or f64"
+            ),
+        };
+        Ok((storage, Shape::from((n, 3))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        table: &Tensor,
+        g: &Tensor,
+        _res: &Tensor,
+        r: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (t, gg) = match table.dtype() {
+            DType::F32 => self.bwd_typed::<f32>(x, table, g, r)?,
+            DType::F64 => self.bwd_typed::<f64>(x, table, g, r)?,
+            dt => candle_core::bail!("hash encoding: unsupported dtype {dt:?}"),
+        };
+        Ok((None, Some(t), Some(gg)))
     }
 }
 
@@ -636,6 +907,105 @@ mod tests {
         let one = grad(1);
         assert_eq!(one, grad(2));
         assert_eq!(one, grad(5));
+    }
+
+    /// The position VJP is Σ_j g_j ∂h_j/∂x of the encoding's own values (central differences;
+    /// 0 along a clamped axis), its gradients with respect to the table and to g match finite
+    /// differences, and its backward does not depend on the thread count.
+    #[test]
+    fn position_vjp_is_the_encoding_jacobian_with_exact_gradients() {
+        use crate::params::testing::check_gradients;
+        use crate::params::{NamedVar, ParamKind};
+        let g = HashGrid::new(&small()).unwrap();
+        let dev = Device::Cpu;
+        let table = Var::from_tensor(&g.init_table("t", 3, DType::F64, &dev).unwrap()).unwrap();
+        let pts = points(60);
+        let n = pts.len();
+        let x = Tensor::from_vec(pts.concat(), (n, 3), &dev).unwrap();
+        let cot = Var::from_tensor(
+            &HostRng::for_param(2, "g")
+                .uniform_tensor(&[n, g.out_dim()], -1.0, 1.0, DType::F64, &dev)
+                .unwrap(),
+        )
+        .unwrap();
+        let active = 3;
+        let vjp: Vec<Vec<f64>> = g
+            .position_vjp(&x, table.as_tensor(), cot.as_tensor(), active)
+            .unwrap()
+            .to_vec2()
+            .unwrap();
+        let cots: Vec<Vec<f64>> = cot.to_vec2().unwrap();
+        let eps = 1e-7;
+        let mut clamped = 0;
+        for d in 0..3 {
+            let moved = |sign: f64| {
+                let mut p = pts.clone();
+                for q in &mut p {
+                    q[d] += sign * eps;
+                }
+                let xp = Tensor::from_vec(p.concat(), (n, 3), &dev).unwrap();
+                g.encode(&xp, table.as_tensor(), active)
+                    .unwrap()
+                    .to_vec2::<f64>()
+                    .unwrap()
+            };
+            let (plus, minus) = (moved(1.0), moved(-1.0));
+            for i in 0..n {
+                let fd: f64 = (0..g.out_dim())
+                    .map(|j| cots[i][j] * (plus[i][j] - minus[i][j]) / (2.0 * eps))
+                    .sum();
+                assert!(
+                    (vjp[i][d] - fd).abs() < 1e-6 * (1.0 + fd.abs()),
+                    "point {i} axis {d}: {} vs {fd}",
+                    vjp[i][d]
+                );
+                if pts[i][d].abs() > 1.0 {
+                    assert_eq!(vjp[i][d], 0.0, "a clamped axis has no gradient");
+                    clamped += 1;
+                }
+            }
+        }
+        assert!(clamped > 0, "no point outside the cube was checked");
+        let weights = HostRng::for_param(3, "r")
+            .uniform_tensor(&[n, 3], -1.0, 1.0, DType::F64, &dev)
+            .unwrap();
+        let vars = [("table", &table), ("cotangent", &cot)].map(|(name, var)| NamedVar {
+            name: name.into(),
+            var: var.clone(),
+            kind: ParamKind::Table,
+        });
+        let loss = || {
+            let v = g
+                .position_vjp(&x, table.as_tensor(), cot.as_tensor(), active)
+                .unwrap();
+            (v.sqr().unwrap() * &weights).unwrap().sum_all().unwrap()
+        };
+        let checked = check_gradients(&vars, loss, 40, 1e-6, 1e-6);
+        assert!(checked > 40, "{checked} non-zero gradients checked");
+        // f32 backward with 1, 2 and 5 threads.
+        let [x32, t32, c32] =
+            [&x, table.as_tensor(), cot.as_tensor()].map(|t| t.to_dtype(DType::F32).unwrap());
+        let (t32, c32) = (
+            Var::from_tensor(&t32).unwrap(),
+            Var::from_tensor(&c32).unwrap(),
+        );
+        let grads = |threads: usize| -> (Vec<f32>, Vec<f32>) {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                let v = g
+                    .position_vjp(&x32, t32.as_tensor(), c32.as_tensor(), active)
+                    .unwrap();
+                let grads = v.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+                let flat = |var: &Var| grads.get(var).unwrap().flatten_all().unwrap().to_vec1();
+                (flat(&t32).unwrap(), flat(&c32).unwrap())
+            })
+        };
+        let one = grads(1);
+        assert_eq!(one, grads(2));
+        assert_eq!(one, grads(5));
     }
 
     #[test]

@@ -18,8 +18,15 @@
 //! ∇ₓS (eikonal, NeuS's cosine, the normals the colour network sees) trains the table and the
 //! MLP, and the step's back-propagated gradient reaches the neighbouring cells, which smooths
 //! the surface while the fine levels are young. As levels open (coarse to fine,
-//! [`crate::encodings::HashGridConfig::active_levels`]) h shrinks with N_a. The analytic
-//! second-order path of NeuS2 was not implemented.
+//! [`crate::encodings::HashGridConfig::active_levels`]) h shrinks with N_a.
+//!
+//! **Analytic ∇ₓS** (`stage1.sdf.gradient = "analytic"`, NeuS2's path): ∇ₓS = ∂S/∂x +
+//! (∂h/∂x)ᵀ ∂S/∂h, the decoder's reverse sweep giving ∂S/∂[x, h] ([`crate::mlp`]) and
+//! [`HashGrid::position_vjp`] the second product. Both are differentiable with respect to the
+//! parameters (the fused backward carries the sweep's second-order terms back to h and so to
+//! the table), so a first-order backward of a loss of ∇ₓS trains them exactly. One evaluation
+//! per point instead of five, but no ΔS, so no curvature term, and no smoothing across cells:
+//! each sample's gradient reaches only its own cells.
 //!
 //! **ΔS from the same stencil**, for Neuralangelo's curvature term
 //! ([`crate::losses::curvature_loss`]): Taylor-expanding, `Σ_i S(x + h v_i) = 4 S(x) +
@@ -32,6 +39,7 @@ use candle_core::{DType, Device, Result, Tensor, Var};
 
 use crate::SdfConfig;
 use crate::encodings::HashGrid;
+use crate::fields::sdf::SdfGradient;
 use crate::fields::{Field, SdfField, SdfOutput, SdfRequest, check_rows};
 use crate::mlp::{Mlp, MlpBackend, MlpParams, MlpRequest};
 use crate::params::{NamedVar, ParamKind, Parameters};
@@ -110,6 +118,34 @@ impl HashSdf {
         2.0 * self.cfg.gradient_step / f64::from(res[params.active.clamp(1, res.len()) - 1])
     }
 
+    /// S (and f) at x with the exact ∇ₓS (module docs, "Analytic ∇ₓS"): the decoder's reverse
+    /// sweep gives ∂S/∂[x, h] and the encoding's vector-Jacobian product carries its h-part to
+    /// x.
+    fn eval_analytic(
+        &self,
+        params: &HashSdfParams,
+        x: &Tensor,
+        request: SdfRequest,
+    ) -> Result<SdfOutput> {
+        let mlp_request = MlpRequest {
+            outputs: self.cfg.head_outputs(request),
+            input_grad: Some(0),
+        };
+        let out = self
+            .mlp
+            .eval(&params.mlp, &self.input(params, x)?, mlp_request)?;
+        let g = out
+            .input_grad
+            .as_ref()
+            .ok_or_else(|| candle_core::Error::Msg("MLP input gradient missing".into()))?;
+        let width = self.grid.out_dim();
+        let through_encoding =
+            self.grid
+                .position_vjp(x, &params.table, &g.narrow(1, 3, width)?, params.active)?;
+        let gradient = (g.narrow(1, 0, 3)? + through_encoding)?;
+        SdfOutput::from_head(&out.y, self.cfg.feature_size, request, Some(gradient))
+    }
+
     /// The decoder's input [x, h(x)] `[N, 3 + L·F]`.
     fn input(&self, params: &HashSdfParams, x: &Tensor) -> Result<Tensor> {
         let enc = self.grid.encode(x, &params.table, params.active)?;
@@ -159,6 +195,9 @@ impl SdfField for HashSdf {
             let input = self.input(params, &x)?;
             let y = self.mlp.eval(&params.mlp, &input, mlp_request)?.y;
             return SdfOutput::from_head(&y, self.cfg.feature_size, request, None);
+        }
+        if self.cfg.gradient == SdfGradient::Analytic {
+            return self.eval_analytic(params, &x, request);
         }
         let h = self.gradient_step(params);
         let (dtype, device) = (x.dtype(), x.device().clone());
@@ -442,6 +481,60 @@ mod tests {
                 .laplacian
                 .is_none()
         );
+    }
+
+    /// With `gradient = "analytic"` ∇ₓS is the field's exact gradient (central differences of S
+    /// with a tiny step), there is no ΔS, and the parameter gradients of a loss of S, f and
+    /// ∇ₓS match finite differences: the table's through both h(x) and the encoding's Jacobian.
+    #[test]
+    fn analytic_gradient_is_exact_with_exact_parameter_gradients() {
+        let cfg = SdfConfig {
+            gradient: SdfGradient::Analytic,
+            ..config()
+        };
+        let mut f =
+            HashSdf::new("sdf", &cfg, MlpBackend::Fused, 3, DType::F64, &Device::Cpu).unwrap();
+        f.set_iteration(150);
+        let p = f.params_detached().unwrap();
+        let x = HostRng::for_param(6, "x")
+            .uniform_tensor(&[40, 3], -0.8, 0.8, DType::F64, &Device::Cpu)
+            .unwrap();
+        let out = f.eval(&p, &x, SdfRequest::ALL).unwrap();
+        assert!(out.laplacian.is_none());
+        let g: Vec<Vec<f64>> = out.gradient.unwrap().to_vec2().unwrap();
+        let eps = 1e-7;
+        for d in 0..3 {
+            let mut v = [0.0; 3];
+            v[d] = 1.0;
+            let plus = values(&f, &p, &shifted(&x, v, eps));
+            let minus = values(&f, &p, &shifted(&x, v, -eps));
+            for i in 0..40 {
+                let fd = (plus[i] - minus[i]) / (2.0 * eps);
+                assert!(
+                    (g[i][d] - fd).abs() < 1e-5 * (1.0 + fd.abs()),
+                    "{i} {d}: {} vs {fd}",
+                    g[i][d]
+                );
+            }
+        }
+        let loss = |f: &HashSdf| -> Tensor {
+            let out = f.eval(&f.params().unwrap(), &x, SdfRequest::ALL).unwrap();
+            let g = out.gradient.unwrap();
+            let norm = g.sqr().unwrap().sum_keepdim(1).unwrap().sqrt().unwrap();
+            let eik = (norm - 1.0).unwrap().sqr().unwrap().sum_all().unwrap();
+            let s = out.sdf.sqr().unwrap().sum_all().unwrap();
+            let feat = out.feature.unwrap().sum_all().unwrap();
+            ((eik + s).unwrap() + feat).unwrap()
+        };
+        let checked = check_gradients(&f.named_vars(), || loss(&f), 12, 1e-6, 1e-5);
+        assert!(checked > 20, "{checked} non-zero gradients checked");
+        // The curvature term needs ΔS: refused with the analytic gradient, naming the key.
+        let over = [
+            "stage1.sdf.gradient=\"analytic\"",
+            "stage1.train.curvature_weight=5e-4",
+        ];
+        let e = RunConfig::resolve(RunConfig::builtin("fast").unwrap(), &over).unwrap_err();
+        assert!(format!("{e:#}").contains("stage1.sdf.gradient"), "{e:#}");
     }
 
     /// The parameter gradients of a loss of S, f, ∇ₓS (eikonal-like) and ΔS against finite

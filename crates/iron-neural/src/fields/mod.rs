@@ -38,7 +38,7 @@ use radiance::{RadianceNetwork, SdfShading};
 
 pub use any_sdf::{AnySdf, AnySdfParams};
 pub use hash_sdf::{HashSdf, HashSdfParams};
-pub use sdf::SdfFieldKind;
+pub use sdf::{SdfFieldKind, SdfGradient};
 
 /// A learned field: trainable variables, and the values of its parameters for one step.
 pub trait Field: Parameters {

@@ -32,18 +32,17 @@ pub enum SdfFieldKind {
     Hash,
 }
 
-impl SdfFieldKind {
-    /// Refuses a positive weight `weight` of the curvature term (config key `key`) for a field
-    /// that does not compute the Laplacian ΔS it needs ([`crate::fields::SdfOutput::laplacian`]:
-    /// only the hash-grid SDF does).
-    pub fn check_curvature_weight(self, key: &str, weight: f64) -> anyhow::Result<()> {
-        anyhow::ensure!(
-            weight == 0.0 || self == Self::Hash,
-            "{key} is {weight}, but only the hash-grid SDF computes the Laplacian it needs: set \
-             stage1.sdf.field = \"hash\" (the `fast` preset) or the weight to 0"
-        );
-        Ok(())
-    }
+/// How the hash-grid SDF computes ∇ₓS (`stage1.sdf.gradient`; the MLP SDF's is always exact).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SdfGradient {
+    /// Neuralangelo's finite differences with a step tied to the finest active level
+    /// (`gradient_step`), which also give ΔS for the curvature term.
+    #[default]
+    Numerical,
+    /// The exact gradient, through the decoder's reverse sweep and the encoding's Jacobian
+    /// (NeuS2's analytic second-order path); no ΔS.
+    Analytic,
 }
 
 /// Shape and initialization of the SDF network; every field is a config key.
@@ -77,6 +76,11 @@ pub struct SdfConfig {
     /// (0.5: half a cell; Neuralangelo uses a whole one). Configs written before the key read 0.5.
     #[serde(default = "default_gradient_step")]
     pub gradient_step: f64,
+    /// How the `hash` field computes ∇ₓS: `"numerical"` (finite differences with
+    /// `gradient_step`, the default, also in configs written before the key existed) or
+    /// `"analytic"`.
+    #[serde(default)]
+    pub gradient: SdfGradient,
 }
 
 /// The `hash` field's finite-difference step of configs written before the key existed.
@@ -85,6 +89,24 @@ fn default_gradient_step() -> f64 {
 }
 
 impl SdfConfig {
+    /// Whether the field computes the Laplacian ΔS ([`crate::fields::SdfOutput::laplacian`]):
+    /// only the hash-grid SDF with numerical gradients does.
+    pub fn computes_laplacian(&self) -> bool {
+        self.field == SdfFieldKind::Hash && self.gradient == SdfGradient::Numerical
+    }
+
+    /// Refuses a positive weight `weight` of the curvature term (config key `key`) for a field
+    /// that does not compute the Laplacian ΔS it needs ([`Self::computes_laplacian`]).
+    pub fn check_curvature_weight(&self, key: &str, weight: f64) -> anyhow::Result<()> {
+        anyhow::ensure!(
+            weight == 0.0 || self.computes_laplacian(),
+            "{key} is {weight}, but only the hash-grid SDF with numerical gradients computes the \
+             Laplacian it needs: set stage1.sdf.field = \"hash\" (the `fast` preset) and \
+             stage1.sdf.gradient = \"numerical\", or the weight to 0"
+        );
+        Ok(())
+    }
+
     /// Checks `gradient_step` (a positive number of cells); the error names the key under
     /// `prefix` (e.g. `stage1.sdf`).
     pub fn validate_gradient_step(&self, prefix: &str) -> anyhow::Result<()> {

@@ -167,7 +167,6 @@ impl Stage1Config {
             );
         }
         self.sdf
-            .field
             .check_curvature_weight("train.curvature_weight", t.curvature_weight)?;
         ensure!(
             !t.curvature_decay || t.curvature_weight > 0.0,
