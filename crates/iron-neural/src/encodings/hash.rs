@@ -199,24 +199,22 @@ impl Level {
         (self.indices(cell), weight)
     }
 
-    /// [`Self::vertices`] with each weight's gradient with respect to the point x = 2u − 1
-    /// (zero along an axis where x is outside [−1, 1] and clamped).
+    /// Table entries (within the level) of the 8 vertices of the cell holding `u`, and the
+    /// gradients of their trilinear weights with respect to the point x = 2u − 1 (zero along an
+    /// axis where x is outside [−1, 1] and clamped).
     #[inline]
-    fn vertices_with_gradient(&self, u: [f64; 3]) -> ([usize; 8], [f64; 8], [[f64; 3]; 8]) {
+    fn vertex_gradients(&self, u: [f64; 3]) -> ([usize; 8], [[f64; 3]; 8]) {
         let (cell, w, slope) = self.locate(u);
-        let mut weight = [0f64; 8];
-        let mut grad = [[0f64; 3]; 8];
-        for v in 0..8 {
+        let grad = std::array::from_fn(|v| {
             let b = [v & 1, (v >> 1) & 1, (v >> 2) & 1];
-            weight[v] = w[0][b[0]] * w[1][b[1]] * w[2][b[2]];
-            for d in 0..3 {
+            std::array::from_fn(|d| {
                 // d w_d[b]/dt is −1 for the lower vertex, +1 for the upper one.
                 let sign = if b[d] == 1 { 1.0 } else { -1.0 };
                 let others: f64 = (0..3).filter(|&e| e != d).map(|e| w[e][b[e]]).product();
-                grad[v][d] = sign * slope[d] * others;
-            }
-        }
-        (self.indices(cell), weight, grad)
+                sign * slope[d] * others
+            })
+        });
+        (self.indices(cell), grad)
     }
 }
 
@@ -308,17 +306,22 @@ impl HashGrid {
         HostRng::for_param(seed, name).uniform_tensor(&[e, f], -s, s, dtype, device)
     }
 
-    /// The encoding `[N, L·F]` of points `x` `[N, 3]` with the table `table` `[E, F]` and the
-    /// first `active` levels (the others zero), differentiable with respect to the table.
-    pub fn encode(&self, x: &Tensor, table: &Tensor, active: usize) -> Result<Tensor> {
+    /// The number N of points `x` `[N, 3]`, after checking them and the table's shape.
+    fn check_inputs(&self, x: &Tensor, table: &Tensor) -> Result<usize> {
         let (e, f) = self.table_shape();
         if table.dims() != [e, f] {
             candle_core::bail!("hash table: expected [{e}, {f}], got {:?}", table.dims());
         }
         match x.dims() {
-            [_, 3] => {}
+            [n, 3] => Ok(*n),
             d => candle_core::bail!("hash encoding: points must be [N, 3], got {d:?}"),
         }
+    }
+
+    /// The encoding `[N, L·F]` of points `x` `[N, 3]` with the table `table` `[E, F]` and the
+    /// first `active` levels (the others zero), differentiable with respect to the table.
+    pub fn encode(&self, x: &Tensor, table: &Tensor, active: usize) -> Result<Tensor> {
+        self.check_inputs(x, table)?;
         let op = HashEncodeOp {
             grid: self.clone(),
             active: active.min(self.cfg.levels),
@@ -393,14 +396,7 @@ impl HashGrid {
         g: &Tensor,
         active: usize,
     ) -> Result<Tensor> {
-        let (e, f) = self.table_shape();
-        if table.dims() != [e, f] {
-            candle_core::bail!("hash table: expected [{e}, {f}], got {:?}", table.dims());
-        }
-        let n = match x.dims() {
-            [n, 3] => *n,
-            d => candle_core::bail!("hash encoding: points must be [N, 3], got {d:?}"),
-        };
+        let n = self.check_inputs(x, table)?;
         if g.dims() != [n, self.out_dim()] {
             candle_core::bail!(
                 "hash encoding: the cotangent must be [{n}, {}], got {:?}",
@@ -428,7 +424,7 @@ impl HashGrid {
                 for (row, (p, gp)) in rows.chunks_mut(3).zip(pts.chunks(3).zip(gs.chunks(width))) {
                     let mut acc = [0f64; 3];
                     for (level, g_l) in self.levels[..active].iter().zip(gp.chunks(f)) {
-                        let (idx, _, dw) = level.vertices_with_gradient(unit(p));
+                        let (idx, dw) = level.vertex_gradients(unit(p));
                         for (i, dwv) in idx.iter().zip(dw) {
                             let entry = &table[(level.offset + i) * f..][..f];
                             let dot: f64 = entry
@@ -464,7 +460,7 @@ impl HashGrid {
         let (f, width) = (self.cfg.features, self.out_dim());
         let n = x.len() / 3;
         let weights = |level: &Level, p: &[T], rp: &[T]| {
-            let (idx, _, dw) = level.vertices_with_gradient(unit(p));
+            let (idx, dw) = level.vertex_gradients(unit(p));
             let a: [f64; 8] =
                 std::array::from_fn(|v| (0..3).map(|d| rp[d].to_f64() * dw[v][d]).sum::<f64>());
             (idx, a)
