@@ -354,19 +354,30 @@ impl HashGrid {
         out
     }
 
-    /// The table's gradient for the cotangent `grad` `[N, L·F]` of the encoding of `x`: a
-    /// scatter-add with the levels in parallel (module docs).
-    fn backward_host<T: Real>(&self, x: &[T], grad: &[T], active: usize) -> Vec<T> {
-        let (f, width) = (self.cfg.features, self.out_dim());
-        let mut out = vec![T::ZERO; self.entries * f];
+    /// The first `active` levels with each its own part of `table_grad` (`[E, F]` row-major),
+    /// for a scatter-add with the levels in parallel.
+    fn level_parts<'a, T>(
+        &self,
+        table_grad: &'a mut [T],
+        active: usize,
+    ) -> Vec<(&Level, &'a mut [T])> {
+        let f = self.cfg.features;
         let mut parts = Vec::with_capacity(active);
-        let mut rest = &mut out[..];
+        let mut rest = table_grad;
         for level in &self.levels[..active] {
             let (part, tail) = rest.split_at_mut(level.entries * f);
             parts.push((level, part));
             rest = tail;
         }
         parts
+    }
+
+    /// The table's gradient for the cotangent `grad` `[N, L·F]` of the encoding of `x`: a
+    /// scatter-add with the levels in parallel (module docs).
+    fn backward_host<T: Real>(&self, x: &[T], grad: &[T], active: usize) -> Vec<T> {
+        let (f, width) = (self.cfg.features, self.out_dim());
+        let mut out = vec![T::ZERO; self.entries * f];
+        self.level_parts(&mut out, active)
             .into_par_iter()
             .enumerate()
             .for_each(|(l, (level, part))| {
@@ -483,14 +494,7 @@ impl HashGrid {
                 }
             });
         let mut table_grad = vec![T::ZERO; self.entries * f];
-        let mut parts = Vec::with_capacity(active);
-        let mut rest = &mut table_grad[..];
-        for level in &self.levels[..active] {
-            let (part, tail) = rest.split_at_mut(level.entries * f);
-            parts.push((level, part));
-            rest = tail;
-        }
-        parts
+        self.level_parts(&mut table_grad, active)
             .into_par_iter()
             .enumerate()
             .for_each(|(l, (level, part))| {

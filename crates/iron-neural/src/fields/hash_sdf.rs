@@ -293,6 +293,23 @@ mod tests {
             .unwrap()
     }
 
+    /// A loss of S, f and ∇ₓS (eikonal-like) at `x`, plus `laplacian_weight` times Σ (ΔS)²
+    /// where the weight is not 0.
+    fn test_loss(f: &HashSdf, x: &Tensor, laplacian_weight: f64) -> Tensor {
+        let out = f.eval(&f.params().unwrap(), x, SdfRequest::ALL).unwrap();
+        let g = out.gradient.unwrap();
+        let norm = g.sqr().unwrap().sum_keepdim(1).unwrap().sqrt().unwrap();
+        let eik = (norm - 1.0).unwrap().sqr().unwrap().sum_all().unwrap();
+        let s = out.sdf.sqr().unwrap().sum_all().unwrap();
+        let feat = out.feature.unwrap().sum_all().unwrap();
+        let loss = ((eik + s).unwrap() + feat).unwrap();
+        if laplacian_weight == 0.0 {
+            return loss;
+        }
+        let lap = out.laplacian.unwrap().sqr().unwrap().sum_all().unwrap();
+        (loss + lap.affine(laplacian_weight, 0.0).unwrap()).unwrap()
+    }
+
     /// `pts + h v` for the stencil's direction `v`.
     fn shifted(pts: &Tensor, v: [f64; 3], h: f64) -> Tensor {
         let step = Tensor::from_vec(v.map(|c| c * h).to_vec(), (1, 3), &Device::Cpu).unwrap();
@@ -517,16 +534,7 @@ mod tests {
                 );
             }
         }
-        let loss = |f: &HashSdf| -> Tensor {
-            let out = f.eval(&f.params().unwrap(), &x, SdfRequest::ALL).unwrap();
-            let g = out.gradient.unwrap();
-            let norm = g.sqr().unwrap().sum_keepdim(1).unwrap().sqrt().unwrap();
-            let eik = (norm - 1.0).unwrap().sqr().unwrap().sum_all().unwrap();
-            let s = out.sdf.sqr().unwrap().sum_all().unwrap();
-            let feat = out.feature.unwrap().sum_all().unwrap();
-            ((eik + s).unwrap() + feat).unwrap()
-        };
-        let checked = check_gradients(&f.named_vars(), || loss(&f), 12, 1e-6, 1e-5);
+        let checked = check_gradients(&f.named_vars(), || test_loss(&f, &x, 0.0), 12, 1e-6, 1e-5);
         assert!(checked > 20, "{checked} non-zero gradients checked");
         // The curvature term needs ΔS: refused with the analytic gradient, naming the key.
         let over = [
@@ -546,17 +554,7 @@ mod tests {
         let x = HostRng::for_param(4, "x")
             .uniform_tensor(&[30, 3], -0.7, 0.7, DType::F64, &Device::Cpu)
             .unwrap();
-        let loss = |f: &HashSdf| -> Tensor {
-            let out = f.eval(&f.params().unwrap(), &x, SdfRequest::ALL).unwrap();
-            let g = out.gradient.unwrap();
-            let norm = g.sqr().unwrap().sum_keepdim(1).unwrap().sqrt().unwrap();
-            let eik = (norm - 1.0).unwrap().sqr().unwrap().sum_all().unwrap();
-            let s = out.sdf.sqr().unwrap().sum_all().unwrap();
-            let feat = out.feature.unwrap().sum_all().unwrap();
-            let lap = out.laplacian.unwrap().sqr().unwrap().sum_all().unwrap();
-            (((eik + s).unwrap() + feat).unwrap() + lap.affine(1e-4, 0.0).unwrap()).unwrap()
-        };
-        let checked = check_gradients(&f.named_vars(), || loss(&f), 12, 1e-6, 1e-5);
+        let checked = check_gradients(&f.named_vars(), || test_loss(&f, &x, 1e-4), 12, 1e-6, 1e-5);
         assert!(checked > 20, "{checked} non-zero gradients checked");
     }
 }
