@@ -36,6 +36,7 @@ pub mod encodings;
 pub mod engine;
 pub mod fields;
 pub mod fused;
+mod host;
 pub mod logging;
 pub mod losses;
 pub mod meshing;

@@ -49,7 +49,7 @@ use anyhow::{Context, Result, anyhow, bail, ensure};
 use candle_core::{CpuStorage, DType, InplaceOp1, Layout, Tensor, Var, backprop::GradStore};
 use serde::{Deserialize, Serialize};
 
-use crate::fused::op::with_host_slice;
+use crate::host::with_host_slice;
 use crate::params::{NamedVar, ParamKind};
 
 /// Adam's hyper-parameters other than the learning rate (PyTorch's defaults).

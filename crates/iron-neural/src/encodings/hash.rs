@@ -41,7 +41,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::fused::Real;
-use crate::fused::op::{host_slice, with_host_slice};
+use crate::host::{HostForward, cpu_forward, with_host_slice};
 use crate::params::HostRng;
 
 /// Most levels L.
@@ -535,16 +535,6 @@ pub struct HashEncodeOp {
 }
 
 impl HashEncodeOp {
-    fn fwd_typed<T: Real>(
-        &self,
-        x: (&CpuStorage, &Layout),
-        table: (&CpuStorage, &Layout),
-    ) -> Result<Vec<T>> {
-        let xs = host_slice::<T>(x.0, x.1)?;
-        let ts = host_slice::<T>(table.0, table.1)?;
-        Ok(self.grid.forward_host(xs, ts, self.active))
-    }
-
     fn bwd_typed<T: Real>(&self, x: &Tensor, table: &Tensor, grad: &Tensor) -> Result<Tensor> {
         let g = with_host_slice::<T, _>(x, |xs| {
             with_host_slice::<T, _>(&grad.contiguous()?, |gs| {
@@ -552,6 +542,15 @@ impl HashEncodeOp {
             })
         })?;
         Tensor::from_vec(g, table.shape(), table.device())
+    }
+}
+
+impl HostForward for HashEncodeOp {
+    fn forward_f32(&self, inputs: &[&[f32]]) -> Result<Vec<f32>> {
+        Ok(self.grid.forward_host(inputs[0], inputs[1], self.active))
+    }
+    fn forward_f64(&self, inputs: &[&[f64]]) -> Result<Vec<f64>> {
+        Ok(self.grid.forward_host(inputs[0], inputs[1], self.active))
     }
 }
 
@@ -567,17 +566,12 @@ impl CustomOp2 for HashEncodeOp {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let n = l1.shape().dims()[0];
-        let storage = match (s1, s2) {
-            (CpuStorage::F32(_), CpuStorage::F32(_)) => {
-                CpuStorage::F32(self.fwd_typed::<f32>((s1, l1), (s2, l2))?)
-            }
-            (CpuStorage::F64(_), CpuStorage::F64(_)) => {
-                CpuStorage::F64(self.fwd_typed::<f64>((s1, l1), (s2, l2))?)
-            }
-            _ => candle_core::bail!("hash encoding: points and table must both be f32 or f64"),
-        };
-        Ok((storage, Shape::from((n, self.grid.out_dim()))))
+        cpu_forward(
+            self,
+            &[(s1, l1), (s2, l2)],
+            self.grid.out_dim(),
+            "hash encoding",
+        )
     }
 
     fn bwd(
@@ -604,18 +598,6 @@ pub struct HashPositionVjpOp {
 }
 
 impl HashPositionVjpOp {
-    fn fwd_typed<T: Real>(
-        &self,
-        x: (&CpuStorage, &Layout),
-        table: (&CpuStorage, &Layout),
-        g: (&CpuStorage, &Layout),
-    ) -> Result<Vec<T>> {
-        let xs = host_slice::<T>(x.0, x.1)?;
-        let ts = host_slice::<T>(table.0, table.1)?;
-        let gs = host_slice::<T>(g.0, g.1)?;
-        Ok(self.grid.position_vjp_host(xs, ts, gs, self.active))
-    }
-
     fn bwd_typed<T: Real>(
         &self,
         x: &Tensor,
@@ -641,6 +623,17 @@ impl HashPositionVjpOp {
     }
 }
 
+impl HostForward for HashPositionVjpOp {
+    fn forward_f32(&self, inputs: &[&[f32]]) -> Result<Vec<f32>> {
+        let [x, table, g] = [inputs[0], inputs[1], inputs[2]];
+        Ok(self.grid.position_vjp_host(x, table, g, self.active))
+    }
+    fn forward_f64(&self, inputs: &[&[f64]]) -> Result<Vec<f64>> {
+        let [x, table, g] = [inputs[0], inputs[1], inputs[2]];
+        Ok(self.grid.position_vjp_host(x, table, g, self.active))
+    }
+}
+
 impl candle_core::CustomOp3 for HashPositionVjpOp {
     fn name(&self) -> &'static str {
         "hash-encoding-position-vjp"
@@ -655,19 +648,12 @@ impl candle_core::CustomOp3 for HashPositionVjpOp {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let n = l1.shape().dims()[0];
-        let storage = match (s1, s2, s3) {
-            (CpuStorage::F32(_), CpuStorage::F32(_), CpuStorage::F32(_)) => {
-                CpuStorage::F32(self.fwd_typed::<f32>((s1, l1), (s2, l2), (s3, l3))?)
-            }
-            (CpuStorage::F64(_), CpuStorage::F64(_), CpuStorage::F64(_)) => {
-                CpuStorage::F64(self.fwd_typed::<f64>((s1, l1), (s2, l2), (s3, l3))?)
-            }
-            _ => candle_core::bail!(
-                "hash encoding: points, table and cotangent must all be f32 or f64"
-            ),
-        };
-        Ok((storage, Shape::from((n, 3))))
+        cpu_forward(
+            self,
+            &[(s1, l1), (s2, l2), (s3, l3)],
+            3,
+            "hash encoding's position VJP",
+        )
     }
 
     fn bwd(

@@ -34,9 +34,10 @@ use rayon::prelude::*;
 use super::BLOCK;
 use super::kernels::{BlockCotangent, chunk_rows, sum_in_order};
 use super::math::Real;
-use super::op::{HostForward, Tape, TapeElem, cpu_forward, with_host_slice};
+use super::op::{Tape, TapeElem};
 use super::plan::{FusedPlan, Weights, worth_transposing};
 use super::workspace::Workspace;
+use crate::host::{HostForward, cpu_forward, with_host_slice};
 
 /// Where a column range of the second network's input comes from.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -574,7 +575,10 @@ impl FusedChainOp {
 }
 
 impl HostForward for FusedChainOp {
-    fn forward_slices<T: TapeElem>(&self, inputs: &[&[T]]) -> Result<Vec<T>> {
+    fn forward_f32(&self, inputs: &[&[f32]]) -> Result<Vec<f32>> {
+        self.forward_host(inputs[0], inputs[1], inputs[2])
+    }
+    fn forward_f64(&self, inputs: &[&[f64]]) -> Result<Vec<f64>> {
         self.forward_host(inputs[0], inputs[1], inputs[2])
     }
 }

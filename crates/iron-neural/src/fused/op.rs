@@ -1,7 +1,6 @@
 //! [`FusedMlpOp`], the candle [`CustomOp2`] of the fused MLP: what it returns ([`FusedMode`]),
 //! the checks of its inputs, the drivers that split the points into blocks (in parallel) for the
-//! forward and into chunks for the backward, the tape of blocks kept between the two, and the
-//! glue to candle's CPU storage that [`super::chain`] shares.
+//! forward and into chunks for the backward, and the tape of blocks kept between the two.
 
 use candle_core::{CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
@@ -11,6 +10,7 @@ use super::kernels::{BlockCotangent, chunk_rows, lean_block_rows, sum_in_order};
 use super::math::Real;
 use super::plan::{FusedPlan, TransposedWeights, Weights, worth_transposing};
 use super::workspace::Workspace;
+use crate::host::{HostForward, cpu_forward, with_host_slice};
 
 /// What the op returns.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -336,73 +336,13 @@ impl FusedMlpOp {
     }
 }
 
-/// Runs `f` on a CPU tensor's contiguous elements in place, or on a copy when the tensor is
-/// strided.
-pub(crate) fn with_host_slice<T: Real, R>(
-    t: &Tensor,
-    f: impl FnOnce(&[T]) -> Result<R>,
-) -> Result<R> {
-    {
-        let (storage, layout) = t.storage_and_layout();
-        if let candle_core::Storage::Cpu(cpu) = &*storage
-            && layout.is_contiguous()
-        {
-            return f(host_slice::<T>(cpu, layout)?);
-        }
-    }
-    f(&t.flatten_all()?.to_vec1::<T>()?)
-}
-
-/// The elements of CPU storage `s` under the contiguous layout `l`.
-pub(crate) fn host_slice<'a, T: candle_core::WithDType>(
-    s: &'a CpuStorage,
-    l: &Layout,
-) -> Result<&'a [T]> {
-    let v = s.as_slice::<T>()?;
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&v[a..b]),
-        None => candle_core::bail!("fused MLP: inputs must be contiguous"),
-    }
-}
-
-/// A forward kernel on host slices, generic over the element type (for [`cpu_forward`]).
-pub(super) trait HostForward {
-    /// The op's output for its inputs' host slices (in the op's input order).
-    fn forward_slices<T: TapeElem>(&self, inputs: &[&[T]]) -> Result<Vec<T>>;
-}
-
 impl HostForward for FusedMlpOp {
-    fn forward_slices<T: TapeElem>(&self, inputs: &[&[T]]) -> Result<Vec<T>> {
+    fn forward_f32(&self, inputs: &[&[f32]]) -> Result<Vec<f32>> {
         self.forward_host(inputs[0], inputs[1])
     }
-}
-
-/// A custom op's `cpu_fwd`: runs `op` on the inputs' host slices, all f32 or all f64, and
-/// returns rows of `cols` columns.
-pub(super) fn cpu_forward(
-    op: &impl HostForward,
-    inputs: &[(&CpuStorage, &Layout)],
-    cols: usize,
-    what: &str,
-) -> Result<(CpuStorage, Shape)> {
-    fn slices<'a, T: candle_core::WithDType>(
-        inputs: &[(&'a CpuStorage, &Layout)],
-    ) -> Result<Vec<&'a [T]>> {
-        inputs.iter().map(|(s, l)| host_slice::<T>(s, l)).collect()
+    fn forward_f64(&self, inputs: &[&[f64]]) -> Result<Vec<f64>> {
+        self.forward_host(inputs[0], inputs[1])
     }
-    let all = |f: fn(&CpuStorage) -> bool| inputs.iter().all(|(s, _)| f(s));
-    let (storage, len) = if all(|s| matches!(s, CpuStorage::F32(_))) {
-        let y = op.forward_slices::<f32>(&slices(inputs)?)?;
-        let len = y.len();
-        (CpuStorage::F32(y), len)
-    } else if all(|s| matches!(s, CpuStorage::F64(_))) {
-        let y = op.forward_slices::<f64>(&slices(inputs)?)?;
-        let len = y.len();
-        (CpuStorage::F64(y), len)
-    } else {
-        candle_core::bail!("{what}: f32 or f64 inputs of one dtype")
-    };
-    Ok((storage, Shape::from((len / cols.max(1), cols))))
 }
 
 impl CustomOp2 for FusedMlpOp {

@@ -7,7 +7,7 @@ use candle_core::{DType, Result, Tensor};
 
 use super::BLOCK;
 use super::gemm::MatRef;
-use super::op::with_host_slice;
+use crate::host::with_host_slice;
 use crate::mlp::{Activation, MlpConfig, SkipStyle};
 
 /// Calls over at least this many points transpose the weights for themselves
