@@ -71,8 +71,10 @@ pub struct RenderSettings {
     /// 0: a dark room). Rays that miss the object stay black: the environment is seen only
     /// through what it lights.
     pub ambient: f64,
-    /// Directions sampled per shading point for the environment (cosine-weighted, with shadow
-    /// rays).
+    /// Directions sampled per pixel for the environment (cosine-weighted, with shadow rays),
+    /// split evenly over the `samples_per_axis`² sub-pixel rays (at least one each): the
+    /// environment's light is smooth across a pixel, so supersampling need not multiply its
+    /// cost. The pixel-centre ray of the AOVs uses all of them.
     pub ambient_samples: u32,
 }
 
@@ -369,6 +371,10 @@ impl Scene {
     pub fn render(&self, camera: &Camera, light: &Light, settings: &RenderSettings) -> Rendering {
         let (w, h) = (camera.width as usize, camera.height as usize);
         let n = settings.samples_per_axis.max(1);
+        let sub_pixel = RenderSettings {
+            ambient_samples: settings.ambient_samples.div_ceil(n * n).max(1),
+            ..*settings
+        };
         let rows: Vec<Vec<PixelOut>> = (0..h)
             .into_par_iter()
             .map(|j| {
@@ -396,7 +402,7 @@ impl Scene {
                                     let v = j as f64 + (sy as f64 + 0.5) / n as f64;
                                     let ray = camera.ray(u, v);
                                     if let Some(hit) = self.intersect(&ray) {
-                                        let (s, _, _) = self.shade(&ray, &hit, light, settings);
+                                        let (s, _, _) = self.shade(&ray, &hit, light, &sub_pixel);
                                         sum += s.diffuse + s.specular;
                                     }
                                 }
@@ -641,7 +647,8 @@ mod tests {
     }
 
     /// The environment's light on a convex sphere (nothing occludes it) against an independent
-    /// quadrature of the BRDF over the hemisphere; linear in the radiance; black background.
+    /// quadrature of the BRDF over the hemisphere, with one ray per pixel and with 3 x 3
+    /// sub-pixel rays sharing the pixel's directions; linear in the radiance; black background.
     #[test]
     fn ambient_light_matches_a_quadrature_of_the_brdf() {
         let scene = Scene::new(icosphere(0.7, 5), MaterialSource::Constant(material())).unwrap();
@@ -661,6 +668,12 @@ mod tests {
         let dark = Light::flash(0.0);
         let one = scene.render(&camera, &dark, &settings(0.5));
         let two = scene.render(&camera, &dark, &settings(1.0));
+        // 3 x 3 sub-pixel rays share the pixel's directions (114 each).
+        let supersampled = RenderSettings {
+            samples_per_axis: 3,
+            ..settings(1.0)
+        };
+        let three = scene.render(&camera, &dark, &supersampled);
         let brdf = RoughPlastic::iron();
         let m = material();
         let mut checked = 0;
@@ -692,6 +705,11 @@ mod tests {
             assert!(
                 (got / reference - 1.0).abs() < 0.05,
                 "({i}, {j}): {got} vs {reference}"
+            );
+            let sub = f64::from(three.color.pixel(i as usize, j as usize)[1]);
+            assert!(
+                (sub / reference - 1.0).abs() < 0.05,
+                "({i}, {j}) supersampled: {sub} vs {reference}"
             );
             let half = f64::from(one.color.pixel(i as usize, j as usize)[1]);
             assert!((2.0 * half / got - 1.0).abs() < 1e-6);
