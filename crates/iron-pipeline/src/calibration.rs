@@ -9,7 +9,7 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use iron_core::DVec3;
 use iron_core::camera::Camera;
-use iron_core::dataset::read_cam_dict;
+use iron_core::dataset::{LIGHT_FILE, read_cam_dict, read_light};
 use iron_core::synth::CaptureEffects;
 use iron_core::synth::capture::rotation_error_deg;
 use iron_core::synth::generate::{CAPTURE_TRUTH, TRUE_CAM_DICT};
@@ -34,8 +34,20 @@ pub struct CalibrationReport {
     /// Learned ambient radiance `A`, RGB (the model reflects `β·A`).
     pub ambient: Option<[f64; 3]>,
     /// The true constant environment's radiance (the simulation reflects it with the whole
-    /// BRDF and occlusion, so `A` is expected a little below it).
+    /// BRDF and occlusion, so `A` is expected a little below it at the run's scale,
+    /// [`Self::ambient_truth_scaled`]).
     pub ambient_truth: Option<f64>,
+    /// The learned flash intensity `L` of the run that learned `A`.
+    pub light_intensity: Option<f64>,
+    /// The true flash intensity (`DATA/light.txt`).
+    pub light_intensity_truth: Option<f64>,
+    /// The true radiance at the run's scale, `ambient_truth · L / L_true`: the photos fix the
+    /// albedos and the light only up to a common factor (β/k with k·L and k·A render the same
+    /// pixels), so `A` is to be compared with the truth scaled by the run's factor.
+    pub ambient_truth_scaled: Option<f64>,
+    /// `|mean(A) − ambient_truth_scaled| / ambient_truth_scaled` (mean over RGB; when the
+    /// truth is not 0).
+    pub ambient_relative_error: Option<f64>,
     /// Learned exposure of each training image in stops, the first 0.
     pub exposure_stops: Option<Vec<f64>>,
     /// The true exposures relative to the first image's, in stops.
@@ -95,6 +107,8 @@ struct CaptureTruth {
     light_offset: [f64; 3],
     cone_exponent: f64,
     ambient: f64,
+    /// The flash intensity of `DATA/light.txt`, when there is one.
+    light_intensity: Option<f64>,
     /// Stops of each training image (cam_dict order) relative to the first.
     exposure_stops: Vec<f64>,
     /// The training cameras as written (cam_dict order).
@@ -131,6 +145,12 @@ fn read_truth(data: &Path) -> Result<Option<CaptureTruth>> {
         .map(|(name, _)| json["exposure_gain"][name].as_f64().unwrap_or(1.0))
         .collect();
     let first = gains.first().copied().unwrap_or(1.0);
+    let light_path = data.join(LIGHT_FILE);
+    let light_intensity = if light_path.is_file() {
+        Some(read_light(&light_path)?)
+    } else {
+        None
+    };
     let true_path = data.join("train").join(TRUE_CAM_DICT);
     let true_cameras = if true_path.is_file() {
         let t = read_cam_dict(&true_path)?;
@@ -147,6 +167,7 @@ fn read_truth(data: &Path) -> Result<Option<CaptureTruth>> {
         light_offset: [f(&o[0]), f(&o[1]), f(&o[2])],
         cone_exponent,
         ambient: f(&c["ambient"]),
+        light_intensity,
         exposure_stops: gains.iter().map(|g| (g / first).log2()).collect(),
         written_cameras: cams.into_iter().map(|(_, c)| c).collect(),
         true_cameras,
@@ -179,6 +200,7 @@ impl CalibrationReport {
         }
         if let Some(a) = &m.ambient {
             r.ambient = Some(a.rgb()?);
+            r.light_intensity = Some(m.light_intensity()?);
         }
         r.exposure_stops = run.exposure_stops.clone();
         let poses = run.pose_corrections.as_deref();
@@ -210,8 +232,16 @@ impl CalibrationReport {
         if self.flash_cone.is_some() {
             self.flash_cone_truth = Some(t.cone_exponent);
         }
-        if self.ambient.is_some() {
+        if let Some(a) = self.ambient {
             self.ambient_truth = Some(t.ambient);
+            self.light_intensity_truth = t.light_intensity;
+            if let (Some(l), Some(lt)) = (self.light_intensity, t.light_intensity) {
+                let scaled = t.ambient * l / lt;
+                self.ambient_truth_scaled = Some(scaled);
+                let mean = (a[0] + a[1] + a[2]) / 3.0;
+                self.ambient_relative_error =
+                    (scaled > 0.0).then(|| (mean - scaled).abs() / scaled);
+            }
         }
         if let Some(e) = &self.exposure_stops
             && e.len() == t.exposure_stops.len()
@@ -301,6 +331,16 @@ impl CalibrationReport {
             if let Some(t) = self.ambient_truth {
                 l += &format!(", true environment {t:.4}");
             }
+            if let (Some(ts), Some(li), Some(lt)) = (
+                self.ambient_truth_scaled,
+                self.light_intensity,
+                self.light_intensity_truth,
+            ) {
+                l += &format!(" ({ts:.4} at the run's scale: flash {li:.2} against {lt:.2})");
+            }
+            if let Some(e) = self.ambient_relative_error {
+                l += &format!(", error {:.1}%", 100.0 * e);
+            }
             out.push(l);
         }
         if let Some(e) = &self.exposure_stops {
@@ -365,6 +405,7 @@ mod tests {
             light_offset: [0.04, -0.05, 0.0],
             cone_exponent: 0.0,
             ambient: 0.02,
+            light_intensity: Some(20.0),
             exposure_stops: vec![0.0, 0.12, -0.25],
             written_cameras: Vec::new(),
             true_cameras: None,
@@ -384,6 +425,47 @@ mod tests {
         let lines = r.lines();
         assert_eq!(lines.len(), 2, "{lines:?}");
         assert!(lines[0].contains("error 15.6%"), "{}", lines[0]);
+    }
+
+    /// The ambient radiance is compared with the truth at the run's scale: a run whose light
+    /// came out k times the true one has albedos k times too dark and an ambient k times too
+    /// bright, and that is no error.
+    #[test]
+    fn ambient_error_at_the_runs_light_scale() {
+        let truth = |light_intensity| CaptureTruth {
+            light_offset: [0.0; 3],
+            cone_exponent: 0.0,
+            ambient: 0.04,
+            light_intensity,
+            exposure_stops: Vec::new(),
+            written_cameras: Vec::new(),
+            true_cameras: None,
+        };
+        // Light 2.5x the truth: the truth is 0.1 at the run's scale; A's mean is 0.11.
+        let mut r = CalibrationReport {
+            ambient: Some([0.09, 0.11, 0.13]),
+            light_intensity: Some(50.0),
+            ..CalibrationReport::default()
+        };
+        r.compare(&truth(Some(20.0)));
+        assert_eq!(r.ambient_truth, Some(0.04));
+        assert_eq!(r.light_intensity_truth, Some(20.0));
+        assert!((r.ambient_truth_scaled.unwrap() - 0.1).abs() < 1e-12);
+        assert!((r.ambient_relative_error.unwrap() - 0.1).abs() < 1e-9);
+        let line = &r.lines()[0];
+        assert!(
+            line.contains("0.1000 at the run's scale") && line.contains("error 10.0%"),
+            "{line}"
+        );
+        // Without the true light there is no scale to compare at.
+        let mut r = CalibrationReport {
+            ambient: Some([0.09, 0.11, 0.13]),
+            light_intensity: Some(50.0),
+            ..CalibrationReport::default()
+        };
+        r.compare(&truth(None));
+        assert_eq!(r.ambient_truth, Some(0.04));
+        assert!(r.ambient_truth_scaled.is_none() && r.ambient_relative_error.is_none());
     }
 
     /// A correction that undoes a camera's error leaves none; none leaves the error.
@@ -414,6 +496,7 @@ mod tests {
                 light_offset: [0.0; 3],
                 cone_exponent: 0.0,
                 ambient: 0.0,
+                light_intensity: None,
                 exposure_stops: vec![0.0, 0.0],
                 written_cameras: cams,
                 true_cameras: Some(truth.clone()),

@@ -860,6 +860,11 @@ fn calibration_trains_resumes_and_is_reported_against_the_truth() {
             .is_finite()
     );
     assert_eq!(c["ambient_truth"].as_f64(), Some(0.0));
+    // The truth at the run's light scale (0 here, so no relative error).
+    assert!(c["light_intensity"].as_f64().unwrap() > 0.0);
+    assert!(c["light_intensity_truth"].as_f64().unwrap() > 0.0);
+    assert_eq!(c["ambient_truth_scaled"].as_f64(), Some(0.0));
+    assert!(c["ambient_relative_error"].is_null());
     let before = c["pose_error_before"]["rotation_max_deg"].as_f64().unwrap();
     assert!(before > 0.0 && before < 1.0, "{before}");
 }
