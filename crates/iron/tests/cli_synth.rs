@@ -307,6 +307,12 @@ fn synth_simulates_a_real_capture() {
     for w in ca.warnings.iter().chain(&cb.warnings) {
         assert!(!w.contains("background"), "{w}");
     }
+    // The sensor noise is found and warned about; the ideal photos' 8-bit steps are not.
+    let limit = iron_core::dataset::check::NOISE_WARNING;
+    let (na, nb) = (ca.noise.unwrap(), cb.noise.unwrap());
+    assert!(na < 0.5 * limit && nb > limit, "{na} {nb}");
+    assert!(cb.warnings.iter().any(|w| w.contains("photos are noisy")));
+    assert!(!ca.warnings.iter().any(|w| w.contains("noisy")));
     // The ideal capture records no capture settings.
     let gt = std::fs::read_to_string(ideal.join("gt_materials.json")).unwrap();
     assert!(!gt.contains("\"capture\"") && !ideal.join("train/capture_truth.json").exists());

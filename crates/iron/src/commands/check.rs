@@ -211,6 +211,10 @@ pub fn run(args: &CheckArgs) -> Result<()> {
         "  background brightness outside the sphere (linear): {}",
         col(&|v| v.background)
     );
+    println!(
+        "  noise on the object (gamma-encoded, 8-bit steps): {}",
+        col(&|v| v.noise.map(|n| 255.0 * n))
+    );
     let vis = |x: Visibility| rep.views.iter().filter(|v| v.visibility == x).count();
     println!(
         "  sees the unit sphere: whole {}, partly {}, not at all {}",
