@@ -163,6 +163,25 @@ fn check_ssim_options(opt: &SsimOptions) -> Result<()> {
 /// [`iron_core::metrics::ssim_map`]: Gaussian weights [`SsimOptions::weights`], population
 /// moments, `C1 = (K1 L)²`, `C2 = (K2 L)²`. Errors when the image is smaller than the window.
 pub fn ssim_map(pred: &Tensor, gt: &Tensor, opt: &SsimOptions) -> Result<Tensor> {
+    ssim_map_denoised(pred, gt, opt, 0.0)
+}
+
+/// [`ssim_map`] with the target's window variance taken as `max(σ_y² − gt_noise_var, 0)`: a
+/// photo's independent noise of variance `gt_noise_var` adds that much to `σ_y²` but nothing to
+/// the covariance, so the plain contrast term is largest for a prediction whose contrast is
+/// `√(1 + gt_noise_var/σ_t²)` times the noise-free target's (σ_t² its variance, `C2` aside):
+/// SSIM against a noisy photo asks for exaggerated contrast, most in flat regions. Removing the
+/// noise's share puts the optimum back at the target's contrast. 0 is [`ssim_map`] exactly.
+pub fn ssim_map_denoised(
+    pred: &Tensor,
+    gt: &Tensor,
+    opt: &SsimOptions,
+    gt_noise_var: f64,
+) -> Result<Tensor> {
+    ensure!(
+        gt_noise_var.is_finite() && gt_noise_var >= 0.0,
+        "SSIM: the target's noise variance must be finite and non-negative, got {gt_noise_var}"
+    );
     let (h, w, _) = check_pair(pred, gt, "SSIM")?;
     check_ssim_options(opt)?;
     let win = opt.window;
@@ -190,6 +209,11 @@ pub fn ssim_map(pred: &Tensor, gt: &Tensor, opt: &SsimOptions) -> Result<Tensor>
     let mxmy = (&mx * &my)?;
     let vx = (mxx - &mx2)?;
     let vy = (myy - &my2)?;
+    let vy = if gt_noise_var > 0.0 {
+        vy.affine(1.0, -gt_noise_var)?.relu()?
+    } else {
+        vy
+    };
     let cxy = (mxy - &mxmy)?;
     let num = (mxmy.affine(2.0, c1)? * cxy.affine(2.0, c2)?)?;
     let den = ((mx2 + my2)?.affine(1.0, c1)? * (vx + vy)?.affine(1.0, c2)?)?;
@@ -209,7 +233,18 @@ pub fn masked_ssim(
     mask: Option<&Tensor>,
     opt: &SsimOptions,
 ) -> Result<Option<Tensor>> {
-    let map = ssim_map(pred, gt, opt)?;
+    masked_ssim_denoised(pred, gt, mask, opt, 0.0)
+}
+
+/// [`masked_ssim`] on [`ssim_map_denoised`].
+pub fn masked_ssim_denoised(
+    pred: &Tensor,
+    gt: &Tensor,
+    mask: Option<&Tensor>,
+    opt: &SsimOptions,
+    gt_noise_var: f64,
+) -> Result<Option<Tensor>> {
+    let map = ssim_map_denoised(pred, gt, opt, gt_noise_var)?;
     let (c, mh, mw) = map.dims3()?;
     let Some(mask) = mask else {
         return Ok(Some(map.mean_all()?));
@@ -238,9 +273,17 @@ pub fn masked_ssim(
 /// The SSIM loss `1 - SSIM` of docs/method.md §4 with the standard window (11x11 Gaussian, σ 1.5,
 /// [`SsimOptions::default`]) over the hit/edge pixels `mask` (see [`masked_ssim`]); a scalar
 /// (rank-0) tensor, 0 (no gradient) when no window centre is inside the mask. Weighted by
-/// `stage2.train.ssim_weight` in the total loss.
-pub fn ssim_loss(pred: &Tensor, gt: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
-    match masked_ssim(pred, gt, mask, &SsimOptions::default())? {
+/// `stage2.train.ssim_weight` in the total loss. `gt_noise` is the photo's noise deviation
+/// (`stage2.train.ssim_noise`; 0 for none), whose variance [`ssim_map_denoised`] removes from
+/// the photo's.
+pub fn ssim_loss(
+    pred: &Tensor,
+    gt: &Tensor,
+    mask: Option<&Tensor>,
+    gt_noise: f64,
+) -> Result<Tensor> {
+    let opt = SsimOptions::default();
+    match masked_ssim_denoised(pred, gt, mask, &opt, gt_noise * gt_noise)? {
         Some(s) => Ok(s.affine(-1.0, 1.0)?),
         None => Ok(Tensor::zeros((), pred.dtype(), pred.device())?),
     }

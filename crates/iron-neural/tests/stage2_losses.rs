@@ -186,7 +186,7 @@ fn ssim_matches_scalar_metric() -> Result<()> {
             (masked - full).abs() > 1e-4,
             "the mask must matter in this test"
         );
-        let loss = scalar(&ssim_loss(&ta, &tb, Some(&tm))?)?;
+        let loss = scalar(&ssim_loss(&ta, &tb, Some(&tm), 0.0)?)?;
         assert!((loss - (1.0 - masked)).abs() < 1e-7);
     }
     // A mask with only border pixels: no window centre inside.
@@ -196,7 +196,7 @@ fn ssim_matches_scalar_metric() -> Result<()> {
     let tb = Tensor::from_vec(border, (h, w), &DEV)?;
     let ta = image_tensor(&a, h, w, c, DType::F64)?;
     assert!(masked_ssim(&ta, &ta, Some(&tb), &opt)?.is_none());
-    assert_eq!(scalar(&ssim_loss(&ta, &ta, Some(&tb))?)?, 0.0);
+    assert_eq!(scalar(&ssim_loss(&ta, &ta, Some(&tb), 0.0)?)?, 0.0);
     // Identical images: SSIM 1.
     assert!((scalar(&masked_ssim(&ta, &ta, None, &opt)?.unwrap())? - 1.0).abs() < 1e-12);
     // Smaller than the window, bad mask shape.
@@ -219,35 +219,72 @@ fn ssim_loss_gradient_matches_finite_differences() -> Result<()> {
         .collect();
     let tm = Tensor::from_vec(m, (h, w), &DEV)?;
     let tb = image_tensor(&b, h, w, c, DType::F64)?;
-    let f = |v: &[f64]| -> Result<f64> {
-        scalar(&ssim_loss(
-            &image_tensor(v, h, w, c, DType::F64)?,
-            &tb,
-            Some(&tm),
-        )?)
-    };
-    let pv = Var::from_tensor(&image_tensor(&a, h, w, c, DType::F64)?)?;
-    let grad = host(
-        ssim_loss(pv.as_tensor(), &tb, Some(&tm))?
-            .backward()?
-            .get(pv.as_tensor())
-            .unwrap(),
-    )?;
-    let mut rng = HostRng::for_param(24, "pick");
-    let mut worst = 0.0f64;
-    for _ in 0..30 {
-        let i = (rng.uniform(0.0, n as f64) as usize).min(n - 1);
-        let hs = 1e-6;
-        let mut p = a.clone();
-        p[i] += hs;
-        let fp = f(&p)?;
-        p[i] -= 2.0 * hs;
-        let fm = f(&p)?;
-        let fd = (fp - fm) / (2.0 * hs);
-        worst = worst.max((grad[i] - fd).abs() / fd.abs().max(1e-5));
+    // Without and with the photo's noise removed from its variance.
+    for noise in [0.0, 0.05] {
+        let f = |v: &[f64]| -> Result<f64> {
+            scalar(&ssim_loss(
+                &image_tensor(v, h, w, c, DType::F64)?,
+                &tb,
+                Some(&tm),
+                noise,
+            )?)
+        };
+        let pv = Var::from_tensor(&image_tensor(&a, h, w, c, DType::F64)?)?;
+        let grad = host(
+            ssim_loss(pv.as_tensor(), &tb, Some(&tm), noise)?
+                .backward()?
+                .get(pv.as_tensor())
+                .unwrap(),
+        )?;
+        let mut rng = HostRng::for_param(24, "pick");
+        let mut worst = 0.0f64;
+        for _ in 0..30 {
+            let i = (rng.uniform(0.0, n as f64) as usize).min(n - 1);
+            let hs = 1e-6;
+            let mut p = a.clone();
+            p[i] += hs;
+            let fp = f(&p)?;
+            p[i] -= 2.0 * hs;
+            let fm = f(&p)?;
+            let fd = (fp - fm) / (2.0 * hs);
+            worst = worst.max((grad[i] - fd).abs() / fd.abs().max(1e-5));
+        }
+        println!("SSIM loss gradient (noise {noise}): worst rel vs FD {worst:.2e}");
+        assert!(worst < 1e-5, "{worst}");
     }
-    println!("SSIM loss gradient: worst rel vs FD {worst:.2e}");
-    assert!(worst < 1e-5, "{worst}");
+    Ok(())
+}
+
+/// Against a noisy photo, plain SSIM is best for a prediction with exaggerated contrast; with
+/// the photo's noise variance removed, for the noise-free target's own contrast.
+#[test]
+fn denoised_ssim_is_best_at_the_targets_contrast() -> Result<()> {
+    let (h, w) = (48usize, 48usize);
+    let sigma = 0.05;
+    let clean: Vec<f64> = (0..h * w)
+        .map(|k| 0.5 + 0.05 * ((k % w) as f64 * 0.4).sin() * ((k / w) as f64 * 0.3).cos())
+        .collect();
+    // Uniform noise of deviation sigma.
+    let noise = values(41, h * w, -sigma * 3f64.sqrt(), sigma * 3f64.sqrt());
+    let photo: Vec<f64> = clean.iter().zip(&noise).map(|(c, n)| c + n).collect();
+    let tp = image_tensor(&photo, h, w, 1, DType::F64)?;
+    let best_contrast = |gt_noise: f64| -> Result<f64> {
+        let mut best = (f64::NEG_INFINITY, 0.0);
+        for step in 0..=30 {
+            let a = 0.7 + 0.05 * step as f64;
+            let pred: Vec<f64> = clean.iter().map(|c| 0.5 + a * (c - 0.5)).collect();
+            let tx = image_tensor(&pred, h, w, 1, DType::F64)?;
+            let s = scalar(&ssim_loss(&tx, &tp, None, gt_noise)?)?;
+            if -s > best.0 {
+                best = (-s, a);
+            }
+        }
+        Ok(best.1)
+    };
+    let (plain, denoised) = (best_contrast(0.0)?, best_contrast(sigma)?);
+    println!("best contrast: plain SSIM {plain:.2}, denoised {denoised:.2}");
+    assert!(plain >= 1.3, "{plain}");
+    assert!((denoised - 1.0).abs() <= 0.1, "{denoised}");
     Ok(())
 }
 

@@ -112,6 +112,12 @@ pub struct Stage2TrainConfig {
     pub pyramid_weight: f64,
     /// Weight of `1 − SSIM` over the hit/edge pixels (1).
     pub ssim_weight: f64,
+    /// The photos' noise deviation in gamma-encoded values (0–1), which the SSIM term removes
+    /// from the photos' window variance ([`crate::losses::ssim_map_denoised`]; `iron check`
+    /// prints it in 8-bit steps: divide by 255). Not in the paper: 0, none, also in configs
+    /// written before the key existed.
+    #[serde(default)]
+    pub ssim_noise: f64,
     /// Weight of the eikonal term on uniform + surface points (0.1).
     pub eikonal_weight: f64,
     /// Uniform eikonal points in [-1, 1]³ per iteration (8192; at most
@@ -211,6 +217,7 @@ impl Stage2Config {
             ("train.lr_light", t.lr_light),
             ("train.pyramid_weight", t.pyramid_weight),
             ("train.ssim_weight", t.ssim_weight),
+            ("train.ssim_noise", t.ssim_noise),
             ("train.eikonal_weight", t.eikonal_weight),
             ("train.roughness_range_weight", t.roughness_range_weight),
             ("train.curvature_weight", t.curvature_weight),

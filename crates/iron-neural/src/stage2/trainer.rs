@@ -326,7 +326,7 @@ impl Stage2Trainer {
         };
         let mask_t = Tensor::from_vec(mask, (size, size), &dev)?.to_dtype(DTYPE)?;
         let pyramid = pyramid_l2_loss(&pred, &gt)?;
-        let ssim = ssim_loss(&pred, &gt, Some(&mask_t))?;
+        let ssim = ssim_loss(&pred, &gt, Some(&mask_t), c.train.ssim_noise)?;
         let uniform = self.uniform_points(it)?;
         let g_uniform = sdf
             .eval(&uniform, SdfRequest::GRADIENT)?
