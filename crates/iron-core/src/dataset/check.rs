@@ -152,7 +152,7 @@ pub const AMBIENT_SHARE_WARNING: f64 = 0.5;
 pub const BACKGROUND_WARNING: f64 = 0.05;
 /// Above this median noise of the training photos ([`noise_sigma`], gamma-encoded 0–1 units:
 /// 2.5 8-bit steps), `iron check` warns.
-pub const NOISE_WARNING: f64 = 0.01;
+pub const NOISE_WARNING: f64 = 2.5 / 255.0;
 
 /// The noise of a photo where it shows the object, in gamma-encoded values (0–1; what the
 /// losses compare): the responses of the 3×3 kernel `[1 −2 1]ᵀ[1 −2 1]` at `pixels` whose
@@ -492,8 +492,8 @@ pub fn check_dataset(root: impl AsRef<Path>) -> Result<CheckReport> {
         rep.warnings.push(format!(
             "the training photos are noisy: about {:.1} 8-bit steps on the object (median over \
              the photos; warned above {:.1}); noise slows the sharpening of the surface in \
-             stage 1 and costs albedo (on the built-in blob, sensor noise of this size cost \
-             1.7 dB of albedo and 1.2x the surface error): lower the ISO, bring the flash \
+             stage 1 and costs albedo (on the built-in blob, noise of about 9 steps cost 1.7 dB \
+             of albedo and 1.2x the surface error): lower the ISO, bring the flash \
              closer, or average a burst of photos per view",
             255.0 * n,
             255.0 * NOISE_WARNING
