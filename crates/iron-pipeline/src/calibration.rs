@@ -9,7 +9,7 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use iron_core::DVec3;
 use iron_core::camera::Camera;
-use iron_core::dataset::{LIGHT_FILE, read_cam_dict, read_light};
+use iron_core::dataset::{dataset_layout, read_cam_dict, read_light};
 use iron_core::synth::CaptureEffects;
 use iron_core::synth::capture::rotation_error_deg;
 use iron_core::synth::generate::{CAPTURE_TRUTH, TRUE_CAM_DICT};
@@ -39,7 +39,7 @@ pub struct CalibrationReport {
     pub ambient_truth: Option<f64>,
     /// The learned flash intensity `L` of the run that learned `A`.
     pub light_intensity: Option<f64>,
-    /// The true flash intensity (`DATA/light.txt`).
+    /// The true flash intensity (the dataset's `light.txt`).
     pub light_intensity_truth: Option<f64>,
     /// The true radiance at the run's scale, `ambient_truth · L / L_true`: the photos fix the
     /// albedos and the light only up to a common factor (β/k with k·L and k·A render the same
@@ -107,7 +107,7 @@ struct CaptureTruth {
     light_offset: [f64; 3],
     cone_exponent: f64,
     ambient: f64,
-    /// The flash intensity of `DATA/light.txt`, when there is one.
+    /// The flash intensity of the dataset's `light.txt` ([`dataset_layout`]), when there is one.
     light_intensity: Option<f64>,
     /// Stops of each training image (cam_dict order) relative to the first.
     exposure_stops: Vec<f64>,
@@ -145,12 +145,7 @@ fn read_truth(data: &Path) -> Result<Option<CaptureTruth>> {
         .map(|(name, _)| json["exposure_gain"][name].as_f64().unwrap_or(1.0))
         .collect();
     let first = gains.first().copied().unwrap_or(1.0);
-    let light_path = data.join(LIGHT_FILE);
-    let light_intensity = if light_path.is_file() {
-        Some(read_light(&light_path)?)
-    } else {
-        None
-    };
+    let light_intensity = dataset_layout(data)?.light.map(read_light).transpose()?;
     let true_path = data.join("train").join(TRUE_CAM_DICT);
     let true_cameras = if true_path.is_file() {
         let t = read_cam_dict(&true_path)?;
