@@ -33,6 +33,42 @@ fn scalar(t: &Tensor) -> Result<f64> {
 
 /// Direct Gaussian-pyramid L2: 2-D 7x7 kernel exp(-(dx² + dy²)/2) normalized, zero padding,
 /// 2x2 average pooling (floor), Σ_levels Σ Δ² / pixels. Images `[h][w][c]` flattened.
+/// A check of a gradient against central differences at `picks` entries drawn by the
+/// `(seed, "pick")` stream.
+struct CentralDifferences {
+    seed: u64,
+    picks: usize,
+    /// The step on each side.
+    step: f64,
+    /// The smallest |difference| a relative error is taken against.
+    floor: f64,
+}
+
+impl CentralDifferences {
+    /// The worst relative error of `grad` against the central differences of `f` at `x`.
+    fn worst(
+        &self,
+        x: &[f64],
+        grad: &[f64],
+        mut f: impl FnMut(&[f64]) -> Result<f64>,
+    ) -> Result<f64> {
+        let n = x.len();
+        let mut rng = HostRng::for_param(self.seed, "pick");
+        let mut worst = 0.0f64;
+        for _ in 0..self.picks {
+            let i = (rng.uniform(0.0, n as f64) as usize).min(n - 1);
+            let mut p = x.to_vec();
+            p[i] += self.step;
+            let fp = f(&p)?;
+            p[i] -= 2.0 * self.step;
+            let fm = f(&p)?;
+            let fd = (fp - fm) / (2.0 * self.step);
+            worst = worst.max((grad[i] - fd).abs() / fd.abs().max(self.floor));
+        }
+        Ok(worst)
+    }
+}
+
 fn pyramid_direct(pred: &[f64], gt: &[f64], h: usize, w: usize, c: usize) -> f64 {
     let mut k2 = [[0.0f64; 7]; 7];
     let mut s = 0.0;
@@ -117,20 +153,14 @@ fn pyramid_l2_matches_direct_implementation() -> Result<()> {
         assert!(r32 < 1e-5);
         // Gradient against central differences of the direct implementation.
         let grad = host(loss.backward()?.get(pv.as_tensor()).unwrap())?;
-        let mut rng = HostRng::for_param(seed, "pick");
-        let mut worst = 0.0f64;
-        for _ in 0..25 {
-            let i = (rng.uniform(0.0, n as f64) as usize).min(n - 1);
-            // The loss is quadratic: central differences are exact up to round-off.
-            let hstep = 1e-3;
-            let mut pp = p.clone();
-            pp[i] += hstep;
-            let fp = pyramid_direct(&pp, &g, h, w, c);
-            pp[i] -= 2.0 * hstep;
-            let fm = pyramid_direct(&pp, &g, h, w, c);
-            let fd = (fp - fm) / (2.0 * hstep);
-            worst = worst.max((grad[i] - fd).abs() / fd.abs().max(1e-6));
-        }
+        // The loss is quadratic: central differences are exact up to round-off.
+        let fd = CentralDifferences {
+            seed,
+            picks: 25,
+            step: 1e-3,
+            floor: 1e-6,
+        };
+        let worst = fd.worst(&p, &grad, |pp| Ok(pyramid_direct(pp, &g, h, w, c)))?;
         println!("pyramid {h}x{w}x{c}: gradient worst rel vs FD {worst:.2e}");
         assert!(worst < 1e-6, "gradient off by {worst}");
     }
@@ -236,19 +266,13 @@ fn ssim_loss_gradient_matches_finite_differences() -> Result<()> {
                 .get(pv.as_tensor())
                 .unwrap(),
         )?;
-        let mut rng = HostRng::for_param(24, "pick");
-        let mut worst = 0.0f64;
-        for _ in 0..30 {
-            let i = (rng.uniform(0.0, n as f64) as usize).min(n - 1);
-            let hs = 1e-6;
-            let mut p = a.clone();
-            p[i] += hs;
-            let fp = f(&p)?;
-            p[i] -= 2.0 * hs;
-            let fm = f(&p)?;
-            let fd = (fp - fm) / (2.0 * hs);
-            worst = worst.max((grad[i] - fd).abs() / fd.abs().max(1e-5));
-        }
+        let fd = CentralDifferences {
+            seed: 24,
+            picks: 30,
+            step: 1e-6,
+            floor: 1e-5,
+        };
+        let worst = fd.worst(&a, &grad, f)?;
         println!("SSIM loss gradient (noise {noise}): worst rel vs FD {worst:.2e}");
         assert!(worst < 1e-5, "{worst}");
     }
